@@ -1,0 +1,1 @@
+"""Camera model, calibration targets, intrinsic and multi-camera calibration, the lab frame."""

@@ -1,0 +1,1 @@
+"""Frame sources, marker detection, triangulation, marker trajectories and the session pipeline."""

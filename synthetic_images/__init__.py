@@ -1,0 +1,1 @@
+"""Geometrically exact rendering of multi-camera marker sessions with ground truth."""
