@@ -1,0 +1,694 @@
+"""Marker trajectories: the container and its text files (TRC, CSV).
+
+A :class:`MarkerTrajectories` holds the 3D paths of labelled markers sampled at
+a fixed rate, as triangulated by markerlab or read from a C3D, TRC or CSV file.
+
+Conventions (see docs/conventions.md)
+-------------------------------------
+- ``positions`` has shape ``(n_frames, n_markers, 3)``, float64, in lab
+  **metres**; a missing sample (marker not seen, or not reconstructed) is NaN
+  in all three coordinates, never 0.
+- ``residuals`` ``(n_frames, n_markers)`` are the 3D reconstruction residuals
+  in metres (what C3D files store per point), NaN where the marker is missing.
+- ``n_cameras`` ``(n_frames, n_markers)`` int: how many cameras saw the marker
+  (0 where missing or unknown).
+- ``filled`` ``(n_frames, n_markers)`` bool: True where the sample was
+  gap-filled (spline or rigid-body fill), not measured.
+- Frames are counted from ``first_frame``, the number C3D gives the first
+  stored frame (1-based, as Vicon Nexus and the C3D header count). Frame
+  ``i`` of the container is at time ``(first_frame - 1 + i) / rate`` seconds,
+  so slicing a trial keeps its times.
+- Files users read are in millimetres: C3D and TRC are written in mm with
+  their unit field set; the CSV format is in metres and reads back exactly.
+
+File formats
+------------
+- C3D (:meth:`MarkerTrajectories.from_c3d`, :meth:`MarkerTrajectories.to_c3d`)
+  lives in :mod:`capture.trajectories_c3d`.
+- TRC follows OpenSim's header rules (``PathFileType``, ``DataRate CameraRate
+  NumFrames NumMarkers Units OrigDataRate OrigDataStartFrame OrigNumFrames``,
+  a marker-name row with each label over its X/Y/Z triplet, an ``X1 Y1 Z1``
+  row, ``Frame#`` and ``Time`` columns); missing samples are empty fields.
+- CSV is a wide table ``frame,time,<label>_x,<label>_y,<label>_z`` in metres,
+  preceded by one ``#`` comment line carrying the exact rate; missing samples
+  are empty fields.
+
+Every writer is atomic: it writes a temporary file in the target folder and
+renames it over the target (``os.replace``), so a crash never leaves half a
+file.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from kinematics.validation import MarkerlabError, ShapeError, check_shape
+
+__all__ = [
+    "MarkerTrajectories",
+    "PointQuantity",
+    "TrajectoryFileError",
+    "UnknownLabelError",
+]
+
+
+class UnknownLabelError(MarkerlabError, KeyError):
+    """A marker label asked for is not in the trajectories."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class TrajectoryFileError(MarkerlabError):
+    """A trajectory file (C3D, TRC, CSV) is malformed; the message names the file and line."""
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array = np.array(array, copy=True)
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class PointQuantity:
+    """A non-positional 3-component quantity stored in a C3D file's POINT block.
+
+    Vicon and Qualisys store joint angles, forces, moments, powers and scalars
+    as POINT entries listed in ``POINT:ANGLES`` (``FORCES``, ``MOMENTS``,
+    ``POWERS``, ``SCALARS``...), each kind with its own unit parameter
+    (``POINT:ANGLE_UNITS`` = "deg", ``FORCE_UNITS`` = "N", ``MOMENT_UNITS`` =
+    "Nmm", ``POWER_UNITS`` = "W"...). They are kept here exactly as stored,
+    never scaled, so that a file read and written again loses nothing.
+
+    Parameters
+    ----------
+    kind : str
+        The POINT parameter that lists it, e.g. ``"ANGLES"``.
+    unit : str
+        Its unit as the file states it, e.g. ``"deg"``; ``""`` if unstated.
+    values : ndarray of shape (n_frames, 3)
+        The values in ``unit``; NaN where the file marks the sample invalid.
+    """
+
+    kind: str
+    unit: str
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        values = check_shape(self.values, "(n_frames, 3)", "values")
+        object.__setattr__(self, "values", _readonly(values))
+        object.__setattr__(self, "kind", str(self.kind))
+        object.__setattr__(self, "unit", str(self.unit))
+
+
+def _per_sample(array, name: str, shape: tuple[int, int], dtype) -> np.ndarray | None:
+    if array is None:
+        return None
+    arr = check_shape(array, "(n_frames, n_markers)", name, dtype=None)
+    if arr.shape != shape:
+        raise ShapeError(
+            f"Expected `{name}` to have shape {shape} (n_frames, n_markers) like `positions`, "
+            f"got {arr.shape}."
+        )
+    if dtype is bool and arr.dtype != bool:
+        raise MarkerlabError(f"Expected `{name}` to be a boolean mask, got dtype {arr.dtype}.")
+    if np.issubdtype(np.dtype(dtype), np.integer):
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+                raise MarkerlabError(
+                    f"Expected `{name}` to hold whole numbers, got non-integer values "
+                    f"(dtype {arr.dtype})."
+                )
+        if arr.size and arr.min() < 0:
+            raise MarkerlabError(f"Expected `{name}` to be >= 0, got a minimum of {arr.min()}.")
+    return _readonly(arr.astype(dtype))
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerTrajectories:
+    """Labelled 3D marker paths sampled at a fixed rate.
+
+    Parameters
+    ----------
+    labels : sequence of str
+        One unique, non-empty label per marker, e.g. ``("RASI", "LASI")``.
+    rate : float
+        Sampling rate in Hz (> 0).
+    positions : array_like of shape (n_frames, n_markers, 3)
+        Marker positions in lab metres; NaN = missing (all three coordinates
+        are set to NaN if any is).
+    residuals : array_like of shape (n_frames, n_markers), optional
+        3D reconstruction residual in metres; forced to NaN where the marker
+        is missing.
+    n_cameras : array_like of shape (n_frames, n_markers), optional
+        Number of cameras that saw each marker (int >= 0; 0 where missing).
+    filled : array_like of shape (n_frames, n_markers), optional
+        True where a sample was gap-filled rather than measured.
+    first_frame : int
+        Frame number of the first frame, as C3D counts (1-based). Default 1.
+    camera_masks : array_like of shape (n_frames, n_markers), optional
+        C3D camera-contribution bit masks (bit k set = camera k+1 of 7
+        contributed), kept so that a C3D file read and written again keeps
+        them; int 0..127.
+    quantities : mapping of str to PointQuantity, optional
+        Non-positional POINT entries of a C3D file (angles, forces, moments,
+        powers, scalars) in their stored units; see :class:`PointQuantity`.
+
+    Notes
+    -----
+    The object is frozen and its arrays are read-only; derive a changed copy
+    with :func:`dataclasses.replace` (``replace(traj, positions=p)``).
+    Slicing (:meth:`frames`, :meth:`between`) and selecting (:meth:`select`)
+    return new objects and keep every per-sample array in step.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> traj = MarkerTrajectories(["RASI", "LASI"], 100.0, np.zeros((5, 2, 3)))
+    >>> traj["RASI"].shape
+    (5, 3)
+    """
+
+    labels: tuple[str, ...]
+    rate: float
+    positions: np.ndarray
+    residuals: np.ndarray | None = None
+    n_cameras: np.ndarray | None = None
+    filled: np.ndarray | None = None
+    first_frame: int = 1
+    camera_masks: np.ndarray | None = None
+    quantities: Mapping[str, PointQuantity] = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ validation
+    def __post_init__(self) -> None:
+        if isinstance(self.labels, str):
+            raise MarkerlabError(
+                f"Expected `labels` to be a sequence of marker names, got the single string "
+                f"{self.labels!r}. Likely fix: pass [{self.labels!r}]."
+            )
+        labels = tuple(self.labels)
+        for label in labels:
+            if not isinstance(label, str) or not label:
+                raise MarkerlabError(
+                    f"Expected every label to be a non-empty string, got {label!r}."
+                )
+        seen: set[str] = set()
+        duplicates = sorted({lab for lab in labels if lab in seen or seen.add(lab)})
+        if duplicates:
+            raise MarkerlabError(
+                f"Expected unique marker labels, got duplicates: {', '.join(duplicates)}. "
+                f"Likely fix: rename the repeated markers (e.g. RASI and RASI_2)."
+            )
+        object.__setattr__(self, "labels", labels)
+
+        try:
+            rate = float(self.rate)
+        except (TypeError, ValueError):
+            raise MarkerlabError(f"Expected `rate` to be a number in Hz, got {self.rate!r}.") from None
+        if not math.isfinite(rate) or rate <= 0:
+            raise MarkerlabError(f"Expected `rate` > 0 Hz, got {self.rate!r}.")
+        object.__setattr__(self, "rate", rate)
+
+        positions = check_shape(self.positions, "(n_frames, n_markers, 3)", "positions",
+                                hint="Trajectories are (n_frames, n_markers, 3) lab metres.")
+        if positions.shape[1] != len(labels):
+            raise ShapeError(
+                f"Expected `positions` to have one column per label ({len(labels)} labels), "
+                f"got {positions.shape[1]} markers in shape {positions.shape}."
+            )
+        positions = positions.copy()
+        missing = np.isnan(positions).any(axis=-1)
+        positions[missing] = np.nan
+        if np.isinf(positions).any():
+            raise MarkerlabError("Expected finite `positions` (NaN for missing), got inf values.")
+        object.__setattr__(self, "positions", _readonly(positions))
+
+        shape = positions.shape[:2]
+        residuals = _per_sample(self.residuals, "residuals", shape, np.float64)
+        if residuals is not None:
+            residuals = residuals.copy()
+            residuals[missing] = np.nan
+            residuals = _readonly(residuals)
+        object.__setattr__(self, "residuals", residuals)
+        n_cameras = _per_sample(self.n_cameras, "n_cameras", shape, np.int64)
+        if n_cameras is not None and missing.any():
+            n_cameras = np.where(missing, 0, n_cameras)
+            n_cameras = _readonly(n_cameras)
+        object.__setattr__(self, "n_cameras", n_cameras)
+        object.__setattr__(self, "filled", _per_sample(self.filled, "filled", shape, bool))
+        masks = _per_sample(self.camera_masks, "camera_masks", shape, np.int64)
+        if masks is not None and masks.size and masks.max() > 127:
+            raise MarkerlabError(
+                f"Expected `camera_masks` in 0..127 (7 camera bits, as C3D stores them), "
+                f"got a maximum of {masks.max()}."
+            )
+        object.__setattr__(self, "camera_masks", masks)
+
+        first = self.first_frame
+        if isinstance(first, bool) or not float(first).is_integer():
+            raise MarkerlabError(f"Expected `first_frame` to be an integer, got {first!r}.")
+        object.__setattr__(self, "first_frame", int(first))
+
+        quantities = dict(self.quantities or {})
+        for name, q in quantities.items():
+            if not isinstance(q, PointQuantity):
+                raise MarkerlabError(
+                    f"Expected quantities[{name!r}] to be a PointQuantity, got {type(q).__name__}."
+                )
+            if q.values.shape[0] != shape[0]:
+                raise ShapeError(
+                    f"Expected quantities[{name!r}] to have {shape[0]} frames like `positions`, "
+                    f"got {q.values.shape[0]}."
+                )
+            if name in labels:
+                raise MarkerlabError(
+                    f"Expected quantity names distinct from marker labels, got {name!r} in both."
+                )
+        object.__setattr__(self, "quantities", MappingProxyType(quantities))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_frames(self) -> int:
+        """Number of frames."""
+        return self.positions.shape[0]
+
+    @property
+    def n_markers(self) -> int:
+        """Number of markers."""
+        return self.positions.shape[1]
+
+    @property
+    def times(self) -> np.ndarray:
+        """Time of each frame in seconds, ``(first_frame - 1 + i) / rate``; shape (n_frames,)."""
+        t = (self.first_frame - 1 + np.arange(self.n_frames)) / self.rate
+        t.flags.writeable = False
+        return t
+
+    @property
+    def missing(self) -> np.ndarray:
+        """(n_frames, n_markers) bool, True where a marker is missing (NaN)."""
+        return np.isnan(self.positions[..., 0])
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def __contains__(self, label: object) -> bool:
+        return label in self.labels
+
+    def __repr__(self) -> str:
+        shown = ", ".join(self.labels[:6]) + (", ..." if self.n_markers > 6 else "")
+        return (f"MarkerTrajectories({self.n_frames} frames x {self.n_markers} markers "
+                f"[{shown}] at {self.rate:g} Hz, first_frame={self.first_frame})")
+
+    # ------------------------------------------------------------------ selection
+    def index(self, label: str) -> int:
+        """Column of `label` in `positions`; raises UnknownLabelError if absent."""
+        try:
+            return self.labels.index(label)
+        except ValueError:
+            raise UnknownLabelError(self._unknown_message([label])) from None
+
+    def _unknown_message(self, wanted: Iterable[str]) -> str:
+        missing = [lab for lab in wanted if lab not in self.labels]
+        shown = ", ".join(self.labels[:12]) + (", ..." if self.n_markers > 12 else "")
+        return (f"No marker labelled {', '.join(map(repr, missing))} in these trajectories; "
+                f"they have {self.n_markers}: {shown}. Likely fix: check the marker set's "
+                f"labels (labels are case-sensitive).")
+
+    def __getitem__(self, label: str) -> np.ndarray:
+        """Positions of one marker, (n_frames, 3) lab metres (read-only view)."""
+        if not isinstance(label, str):
+            raise TypeError(
+                "MarkerTrajectories is indexed by a marker label, e.g. traj['RASI']; "
+                "use traj.frames(start, stop) to slice frames and traj.select([...]) for markers."
+            )
+        return self.positions[:, self.index(label)]
+
+    def select(self, labels: Sequence[str]) -> MarkerTrajectories:
+        """The trajectories of `labels` only, in that order (quantities are kept)."""
+        if isinstance(labels, str):
+            labels = [labels]
+        labels = list(labels)
+        if any(lab not in self.labels for lab in labels):
+            raise UnknownLabelError(self._unknown_message(labels))
+        cols = np.array([self.labels.index(lab) for lab in labels], dtype=np.intp)
+        return self._take(markers=cols, new_labels=tuple(labels))
+
+    def frames(self, start: int | None = None, stop: int | None = None) -> MarkerTrajectories:
+        """Frames ``start:stop`` (0-based indices into this container, Python slice rules).
+
+        ``first_frame`` advances so that times are kept. ``start``/``stop`` are
+        container indices, not C3D frame numbers (frame number ``n`` is index
+        ``n - first_frame``).
+        """
+        begin, end, _ = slice(start, stop).indices(self.n_frames)
+        end = max(end, begin)
+        return self._take(rows=slice(begin, end), first_frame=self.first_frame + begin)
+
+    def between(self, t0: float, t1: float) -> MarkerTrajectories:
+        """Frames whose time lies in ``[t0, t1]`` seconds (both ends included, to 1 ns)."""
+        if not t1 >= t0:
+            raise MarkerlabError(f"Expected t0 <= t1 seconds, got t0={t0!r}, t1={t1!r}.")
+        t = self.times
+        keep = np.flatnonzero((t >= t0 - 1e-9) & (t <= t1 + 1e-9))
+        if keep.size == 0:
+            return self.frames(0, 0)
+        return self.frames(int(keep[0]), int(keep[-1]) + 1)
+
+    def _take(self, *, rows: slice = slice(None), markers=None, new_labels=None,
+              first_frame: int | None = None) -> MarkerTrajectories:
+        cols = slice(None) if markers is None else markers
+
+        def cut(a):
+            return None if a is None else a[rows][:, cols]
+
+        quantities = {name: replace(q, values=q.values[rows]) for name, q in self.quantities.items()}
+        return replace(
+            self,
+            labels=self.labels if new_labels is None else new_labels,
+            positions=cut(self.positions),
+            residuals=cut(self.residuals),
+            n_cameras=cut(self.n_cameras),
+            filled=cut(self.filled),
+            camera_masks=cut(self.camera_masks),
+            first_frame=self.first_frame if first_frame is None else first_frame,
+            quantities=quantities,
+        )
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """``{label: (n_frames, 3) positions in lab metres}``, read-only views, in label order."""
+        return {lab: self.positions[:, i] for i, lab in enumerate(self.labels)}
+
+    # ------------------------------------------------------------------ files
+    @classmethod
+    def from_c3d(cls, path: str | os.PathLike) -> MarkerTrajectories:
+        """Read a C3D file; see :func:`capture.trajectories_c3d.read_c3d`."""
+        from capture.trajectories_c3d import read_c3d
+
+        return read_c3d(path)
+
+    def to_c3d(self, path: str | os.PathLike) -> Path:
+        """Write a C3D file in millimetres; see :func:`capture.trajectories_c3d.write_c3d`."""
+        from capture.trajectories_c3d import write_c3d
+
+        return write_c3d(self, path)
+
+    @classmethod
+    def from_trc(cls, path: str | os.PathLike) -> MarkerTrajectories:
+        """Read an OpenSim TRC file (units m, cm or mm); empty fields are missing samples."""
+        return _read_trc(Path(path))
+
+    def to_trc(self, path: str | os.PathLike, *, decimals: int = 5) -> Path:
+        """Write an OpenSim TRC file in millimetres, missing samples as empty fields.
+
+        Parameters
+        ----------
+        path : path-like
+            Target file; written atomically.
+        decimals : int
+            Decimal places of the millimetre values (5 = 10 nm).
+
+        Returns
+        -------
+        Path
+            The path written.
+        """
+        return _write_trc(self, Path(path), decimals)
+
+    @classmethod
+    def from_csv(cls, path: str | os.PathLike) -> MarkerTrajectories:
+        """Read the wide CSV written by :meth:`to_csv` (metres, empty fields = missing)."""
+        return _read_csv(Path(path))
+
+    def to_csv(self, path: str | os.PathLike) -> Path:
+        """Write ``frame,time,<label>_x,<label>_y,<label>_z`` rows in metres.
+
+        Values are written with 17 significant digits, so :meth:`from_csv`
+        reads back exactly the same float64 positions; missing samples are
+        empty fields. The first line is a ``#`` comment with the exact rate.
+        Only positions, labels, rate and frame numbers are stored.
+        """
+        return _write_csv(self, Path(path))
+
+
+# ====================================================================== atomic writes
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
+    """Call ``write(tmp_path)`` then rename the temporary file over `path`.
+
+    The temporary file lives in the target's folder (so the rename is atomic
+    on POSIX and Windows) and keeps the target's suffix; it is removed if
+    `write` raises.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        write(tmp_path)
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+    return path
+
+
+# ====================================================================== TRC
+_TRC_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+_TRC_KEYS = ["DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
+             "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames"]
+
+
+def _fmt_rate(rate: float) -> str:
+    text = f"{rate:.6f}".rstrip("0")
+    return text + "0" if text.endswith(".") else text
+
+
+def _write_trc(traj: MarkerTrajectories, path: Path, decimals: int) -> Path:
+    for lab in traj.labels:
+        if any(c in lab for c in "\t\r\n"):
+            raise MarkerlabError(f"Cannot write label {lab!r} to TRC: it contains a tab or newline.")
+    n, m = traj.n_frames, traj.n_markers
+    rate = _fmt_rate(traj.rate)
+    header = [
+        f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
+        "\t".join(_TRC_KEYS),
+        "\t".join([rate, rate, str(n), str(m), "mm", rate, str(traj.first_frame), str(n)]),
+        "\t".join(["Frame#", "Time"] + [f"{lab}\t\t" for lab in traj.labels]).rstrip("\t"),
+        "\t".join(["", ""] + [f"X{i}\tY{i}\tZ{i}" for i in range(1, m + 1)]),
+        "",
+    ]
+    mm = traj.positions.reshape(n, 3 * m) * 1e3
+    text = np.char.mod(f"%.{int(decimals)}f", mm)
+    text[np.isnan(mm)] = ""
+    frames = np.arange(traj.first_frame, traj.first_frame + n).astype(str)
+    times = np.char.mod("%.6f", traj.times)
+    table = np.column_stack([frames, times, text]) if n else np.empty((0, 2 + 3 * m), str)
+    body = "\n".join("\t".join(row) for row in table.tolist())
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="\n", encoding="utf-8") as f:
+            f.write("\n".join(header) + "\n")
+            if body:
+                f.write(body + "\n")
+
+    return atomic_write(path, write)
+
+
+def _file_error(path: Path, line: int | None, message: str) -> TrajectoryFileError:
+    where = f"{path}, line {line}" if line is not None else f"{path}"
+    return TrajectoryFileError(f"{where}: {message}")
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as f:
+            return f.read().splitlines()
+    except FileNotFoundError:
+        raise TrajectoryFileError(f"{path}: no such file.") from None
+    except UnicodeDecodeError as exc:
+        raise TrajectoryFileError(f"{path}: not a text file ({exc}).") from None
+
+
+def _read_trc(path: Path) -> MarkerTrajectories:
+    lines = _read_lines(path)
+    if len(lines) < 5:
+        raise _file_error(path, len(lines) or None,
+                          f"a TRC file has at least 5 header lines, this one has {len(lines)}.")
+    if not lines[0].startswith("PathFileType"):
+        raise _file_error(path, 1, f"expected a TRC file starting with 'PathFileType', got "
+                                   f"{lines[0][:40]!r}. Likely cause: not a TRC file.")
+    keys = lines[1].strip().split("\t")
+    values = lines[2].strip().split("\t")
+    if keys[: len(_TRC_KEYS)] != _TRC_KEYS:
+        raise _file_error(path, 2, f"expected the TRC keys {' '.join(_TRC_KEYS)}, got "
+                                   f"{' '.join(keys)!r}.")
+    if len(values) < len(_TRC_KEYS):
+        raise _file_error(path, 3, f"expected {len(_TRC_KEYS)} values under the keys, got "
+                                   f"{len(values)}.")
+    info = dict(zip(keys, values))
+    try:
+        rate = float(info["DataRate"])
+        n_frames = int(info["NumFrames"])
+        n_markers = int(info["NumMarkers"])
+        start = int(float(info["OrigDataStartFrame"]))
+    except ValueError as exc:
+        raise _file_error(path, 3, f"bad number in the TRC header ({exc}).") from None
+    units = info["Units"].strip()
+    if units not in _TRC_UNITS:
+        raise _file_error(path, 3, f"unknown Units {units!r}; expected one of mm, cm, m.")
+
+    names = lines[3].rstrip("\r\n").split("\t")
+    if names[:2] != ["Frame#", "Time"]:
+        raise _file_error(path, 4, f"expected the row to start with 'Frame#<TAB>Time', got "
+                                   f"{'<TAB>'.join(names[:2])!r}.")
+    labels = [lab.strip() for lab in names[2::3] if lab.strip()]
+    off_triplet = [lab for i, lab in enumerate(names[2:]) if lab.strip() and i % 3]
+    if off_triplet:
+        raise _file_error(path, 4, f"each marker name must sit over its X column (every third "
+                                   f"column from the 3rd); {off_triplet[0]!r} does not.")
+    if len(labels) != n_markers:
+        raise _file_error(path, 4, f"NumMarkers says {n_markers} but the name row has "
+                                   f"{len(labels)} names.")
+    axes = lines[4].strip().split("\t")
+    want = [f"{a}{i}" for i in range(1, n_markers + 1) for a in "XYZ"]
+    if axes != want:
+        raise _file_error(path, 5, f"expected the axis row X1 Y1 Z1 ... Z{n_markers}, got "
+                                   f"{' '.join(axes[:6])!r}...")
+
+    rows: list[list[str]] = []
+    row_lines: list[int] = []
+    for number, line in enumerate(lines[5:], start=6):
+        if not line.strip():
+            continue
+        rows.append(line.rstrip("\r\n").split("\t"))
+        row_lines.append(number)
+    width = 2 + 3 * n_markers
+    table = np.full((len(rows), width), "", dtype=object)
+    for r, (fields, number) in enumerate(zip(rows, row_lines)):
+        if len(fields) > width and any(f.strip() for f in fields[width:]):
+            raise _file_error(path, number, f"expected {width} fields (Frame#, Time, 3 per "
+                                            f"marker), got {len(fields)}.")
+        fields = fields[:width]
+        table[r, : len(fields)] = fields
+    if len(rows) != n_frames:
+        raise _file_error(path, row_lines[-1] if row_lines else 6,
+                          f"NumFrames says {n_frames} but the file has {len(rows)} data rows.")
+    coords = table[:, 2:]
+    blank = np.vectorize(lambda s: not s.strip(), otypes=[bool])(coords) if coords.size else \
+        np.zeros(coords.shape, bool)
+    filled = np.where(blank, "nan", coords)
+    try:
+        mm = filled.astype(np.float64)
+    except ValueError:
+        for r, number in enumerate(row_lines):
+            for c in range(coords.shape[1]):
+                try:
+                    float(filled[r, c])
+                except ValueError:
+                    raise _file_error(path, number, f"not a number in column {c + 3} "
+                                                    f"({labels[c // 3]} {'XYZ'[c % 3]}): "
+                                                    f"{coords[r, c]!r}.") from None
+        raise
+    if n_frames:
+        try:
+            first = int(float(table[0, 0]))
+        except ValueError:
+            raise _file_error(path, row_lines[0], f"bad Frame# {table[0, 0]!r}.") from None
+    else:
+        first = start
+    positions = mm.reshape(len(rows), n_markers, 3) * _TRC_UNITS[units]
+    try:
+        return MarkerTrajectories(labels, rate, positions, first_frame=first)
+    except MarkerlabError as exc:
+        raise _file_error(path, None, str(exc)) from None
+
+
+# ====================================================================== CSV
+_AXES = ("x", "y", "z")
+
+
+def _write_csv(traj: MarkerTrajectories, path: Path) -> Path:
+    for lab in traj.labels:
+        if any(c in lab for c in ',"\r\n'):
+            raise MarkerlabError(f"Cannot write label {lab!r} to CSV: it contains a comma, "
+                                 f"quote or newline.")
+    n, m = traj.n_frames, traj.n_markers
+    header = ["frame", "time"] + [f"{lab}_{a}" for lab in traj.labels for a in _AXES]
+    values = traj.positions.reshape(n, 3 * m)
+    text = np.char.mod("%.17g", values)
+    text[np.isnan(values)] = ""
+    frames = np.arange(traj.first_frame, traj.first_frame + n).astype(str)
+    times = np.char.mod("%.17g", traj.times)
+    table = np.column_stack([frames, times, text]) if n else np.empty((0, 2 + 3 * m), str)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="\n", encoding="utf-8") as f:
+            f.write(f"# markerlab marker trajectories; rate={traj.rate!r} Hz; positions in metres\n")
+            f.write(",".join(header) + "\n")
+            for row in table.tolist():
+                f.write(",".join(row) + "\n")
+
+    return atomic_write(path, write)
+
+
+def _read_csv(path: Path) -> MarkerTrajectories:
+    lines = _read_lines(path)
+    rate = None
+    start = 0
+    if lines and lines[0].startswith("#"):
+        for part in lines[0].split(";"):
+            part = part.strip()
+            if part.startswith("rate="):
+                try:
+                    rate = float(part[5:].split()[0])
+                except (ValueError, IndexError):
+                    raise _file_error(path, 1, f"bad rate in the comment line: {part!r}.") from None
+        start = 1
+    if len(lines) <= start:
+        raise _file_error(path, None, "empty file; expected a header row frame,time,<label>_x,...")
+    reader = csv.reader(lines[start:])
+    header = next(reader)
+    if header[:2] != ["frame", "time"] or (len(header) - 2) % 3:
+        raise _file_error(path, start + 1, "expected the header frame,time,<label>_x,<label>_y,"
+                                           f"<label>_z,...; got {','.join(header[:5])!r}...")
+    labels = []
+    for k in range(2, len(header), 3):
+        trio = header[k: k + 3]
+        base = trio[0][:-2]
+        if [h[:-2] for h in trio] != [base] * 3 or [h[-2:] for h in trio] != ["_x", "_y", "_z"]:
+            raise _file_error(path, start + 1, f"columns {k + 1}-{k + 3} must be "
+                                               f"<label>_x,<label>_y,<label>_z; got {trio}.")
+        labels.append(base)
+    rows = []
+    for offset, fields in enumerate(reader):
+        number = start + 2 + offset
+        if not fields:
+            continue
+        if len(fields) != len(header):
+            raise _file_error(path, number, f"expected {len(header)} fields, got {len(fields)}.")
+        try:
+            rows.append([float(f) if f.strip() else np.nan for f in fields])
+        except ValueError as exc:
+            raise _file_error(path, number, f"not a number ({exc}).") from None
+    data = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
+    frames, times = data[:, 0], data[:, 1]
+    if rate is None:
+        if len(rows) < 2:
+            raise _file_error(path, None, "cannot tell the rate: no '# ... rate=' comment line "
+                                          "and fewer than two rows.")
+        rate = (frames[-1] - frames[0]) / (times[-1] - times[0])
+    first = int(frames[0]) if len(rows) else 1
+    positions = data[:, 2:].reshape(len(rows), len(labels), 3)
+    try:
+        return MarkerTrajectories(labels, rate, positions, first_frame=first)
+    except MarkerlabError as exc:
+        raise _file_error(path, None, str(exc)) from None
