@@ -118,13 +118,16 @@ def apply(T, p) -> np.ndarray:
     T = check_shape(T, "(..., 4, 4)", "T")
     p = check_shape(p, "(..., 3)", "p")
     try:
-        return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]
+        out = (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]
     except ValueError:
         raise MarkerlabError(
             f"Cannot broadcast transforms of batch shape {T.shape[:-2]} with points of batch "
             f"shape {p.shape[:-1]}. For one transform per frame and several points per frame, "
             "give T an axis of length 1: T[:, None]."
         ) from None
+    missing = np.isnan(T[..., :3, :]).any(axis=(-2, -1))[..., None] | np.isnan(p).any(
+        axis=-1, keepdims=True)
+    return np.where(missing, np.nan, out)
 
 
 def compose(*Ts) -> np.ndarray:
