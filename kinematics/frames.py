@@ -65,13 +65,18 @@ def _markers(m1, m2, m3, origin):
 
 
 def _assemble(x, y, z, origin, degenerate, kind):
-    """Stack unnormalised orthogonal axes into T; NaN where degenerate or missing."""
+    """Stack unnormalised orthogonal axes into T; NaN where degenerate or missing.
+
+    `degenerate` is computed from the inputs, so it is False where an input is NaN;
+    missing frames are those with a NaN axis or origin.
+    """
     T = np.zeros(x.shape[:-1] + (4, 4))
     for col, axis in enumerate((x, y, z)):
         with np.errstate(invalid="ignore", divide="ignore"):
             T[..., :3, col] = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
     T[..., :3, 3] = origin
-    missing = np.isnan(T[..., :3, :]).any(axis=(-2, -1))
+    missing = (np.isnan(x).any(axis=-1) | np.isnan(y).any(axis=-1)
+               | np.isnan(z).any(axis=-1) | np.isnan(origin).any(axis=-1))
     n_collinear = int(np.count_nonzero(degenerate & ~missing))
     bad = missing | degenerate
     if bad.any():
