@@ -322,7 +322,7 @@ class CharucoBoard:
                 + (", " + ", ".join(flags) if flags else ""))
 
     # --- detection
-    def detect(self, image, *, refine: str = "saddle", sigma: float = 0.8) -> BoardDetection:
+    def detect(self, image, *, refine: str = "saddle", sigma: float = 1.0) -> BoardDetection:
         """Find the board's inner corners in one image.
 
         Parameters
@@ -347,7 +347,7 @@ class CharucoBoard:
             gray = 255 - gray
         return self._detect_gray(gray, refine, sigma)
 
-    def _detect_gray(self, gray, refine="saddle", sigma=0.8) -> BoardDetection:
+    def _detect_gray(self, gray, refine="saddle", sigma=1.0) -> BoardDetection:
         ch_corners, ch_ids, m_corners, m_ids = self._detector.detectBoard(gray)
         if m_ids is None or len(m_ids) == 0:
             return BoardDetection.empty()
@@ -438,7 +438,7 @@ class Chessboard:
         return (f"chessboard {nx} x {ny} inner corners ({nx + 1} x {ny + 1} squares), "
                 f"square {self.square_length * 1000:g} mm")
 
-    def detect(self, image, *, refine: str = "saddle", sigma: float = 0.8,
+    def detect(self, image, *, refine: str = "saddle", sigma: float = 1.0,
                flags: int | None = None) -> BoardDetection:
         """Find the board's inner corners in one image.
 

@@ -13,7 +13,7 @@ point-symmetric about the junction: ``I(c + d) = I(c - d)``. A quadratic surface
 to samples taken on a grid that is symmetric about the current estimate has zero linear
 terms exactly when the estimate is the junction, and its stationary point is then the
 junction. So the junction is the fixed point of "fit the quadratic, move to its saddle
-point, re-sample" (Lucchese & Mitra 2002, "Using saddle points for subpixel feature
+point, re-centre the window" (Lucchese & Mitra 2002, "Using saddle points for subpixel feature
 detection in camera calibration targets"; Chen & Zhang 2005). It is exact for any
 symmetric blur and any perspective (edges stay straight), unlike the gradient-orthogonality
 condition of ``cv2.cornerSubPix``, which the nearby edges of ChArUco markers pull off the
@@ -21,10 +21,12 @@ corner by about 0.2 px on small squares.
 
 The window is a parallelogram spanned by the board's local axes in the image (the columns
 of a per-corner 2 x 2 matrix, pixels per window half-width), so that it covers the same
-part of the board at any tilt and keeps marker edges out. Every corner uses the same
-normalised sample grid, so the least-squares fit is one fixed (6, N) matrix applied to all
-corners at once; the image is sampled for all corners in one ``cv2.remap`` call. There is
-no Python loop over corners.
+part of the board at any tilt and keeps marker edges out. The fit uses the pixels
+themselves (no interpolation, whose phase-dependent error would break the symmetry), each
+weighted by a smooth cos^2 taper of its window coordinates, on a lightly smoothed image:
+with a band-limited image and a smooth weight the weighted sums over pixel centres equal
+their continuous integrals closely, so the symmetry argument holds. All corners are
+fitted at once (batched 6 x 6 normal equations); there is no Python loop over corners.
 """
 
 from __future__ import annotations
@@ -77,25 +79,15 @@ def _as_uint8(img: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(f) * scale + 0.5, 0, 255).astype(np.uint8)
 
 
-def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised sample grid (N, 2) in [-1, 1]^2, symmetric about 0, and its weights (N,)."""
-    t = np.linspace(-1.0, 1.0, n)
-    ux, uy = np.meshgrid(t, t)
-    u = np.stack([ux.ravel(), uy.ravel()], axis=-1)
-    # separable cos^2-like taper: smooth, symmetric, zero at the window's edge
-    w = (np.cos(0.5 * np.pi * u[:, 0]) * np.cos(0.5 * np.pi * u[:, 1])) ** 2 + 1e-3
-    return u, w
+def _taper(u: np.ndarray) -> np.ndarray:
+    """Window weights at window coordinates `u` (..., 2): a smooth separable bump,
+    cos^2 in each coordinate, zero outside [-1, 1]^2 and with a continuous slope there."""
+    inside = np.all(np.abs(u) < 1.0, axis=-1)
+    w = (np.cos(0.5 * np.pi * u[..., 0]) * np.cos(0.5 * np.pi * u[..., 1])) ** 2
+    return np.where(inside, w, 0.0)
 
 
-def _fit_matrix(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(6, N) matrix mapping samples to quadratic coefficients (a, b, c, d, e, g)."""
-    A = np.stack([u[:, 0] ** 2, u[:, 0] * u[:, 1], u[:, 1] ** 2, u[:, 0], u[:, 1],
-                  np.ones(len(u))], axis=-1)
-    Aw = A * w[:, None]
-    return np.linalg.solve(A.T @ Aw, Aw.T)
-
-
-def refine_saddle(image, corners, axes, *, sigma: float = 0.8, grid: int = 9,
+def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
                   max_iterations: int = 20, tol_px: float = 1e-3,
                   max_shift: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Refine corner estimates to the saddle point of the local image intensity.
@@ -116,8 +108,6 @@ def refine_saddle(image, corners, axes, *, sigma: float = 0.8, grid: int = 9,
     sigma : float
         Standard deviation (pixels) of the Gaussian smoothing applied before the fit; 0
         disables it.
-    grid : int
-        Samples per window side (odd, at least 5).
     max_iterations : int
         Re-centring iterations.
     tol_px : float
@@ -142,14 +132,17 @@ def refine_saddle(image, corners, axes, *, sigma: float = 0.8, grid: int = 9,
     J = check_shape(J, "(K, 2, 2)", "axes")
     if len(J) != K:
         raise MarkerlabError(f"Expected one window per corner ({K}), got {len(J)} in `axes`.")
-    if grid < 5 or grid % 2 == 0:
-        raise MarkerlabError(f"Expected `grid` to be an odd number >= 5, got {grid}.")
     if sigma > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), sigma)
-    u, w = _grid(grid)
-    P = _fit_matrix(u, w)                                  # (6, N)
-    offsets = np.einsum("kij,nj->kni", J, u)               # (K, N, 2) pixels
+    Jinv = np.linalg.inv(np.where(np.isfinite(J), J, np.eye(2)))
     finite = np.all(np.isfinite(c0), axis=1) & np.all(np.isfinite(J), axis=(1, 2))
+    # pixel box holding every window: half-size = largest extent of any window
+    extent = np.abs(J).sum(axis=2)                         # (K, 2) half-extent in x, y (px)
+    R = int(np.ceil(np.max(extent[finite], initial=1.0))) + 1
+    d = np.arange(-R, R + 1)
+    dy, dx = np.meshgrid(d, d, indexing="ij")
+    box = np.stack([dx.ravel(), dy.ravel()], axis=-1).astype(np.float64)   # (N, 2)
+    h, w_img = gray.shape
     c = np.where(finite[:, None], c0, 0.0)
     active = finite.copy()
     saddle = np.zeros(K, dtype=bool)
@@ -157,15 +150,27 @@ def refine_saddle(image, corners, axes, *, sigma: float = 0.8, grid: int = 9,
         if not active.any():
             break
         idx = np.flatnonzero(active)
-        pts = (c[idx, None, :] + offsets[idx]).astype(np.float32)   # (k, N, 2)
-        samples = cv2.remap(gray, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_REPLICATE).astype(np.float64)  # (k, N)
-        a, b, cc, d, e, _g = (samples @ P.T).T
+        base = np.round(c[idx])                                            # (k, 2)
+        px = base[:, None, :] + box[None]                                  # (k, N, 2) pixel centres
+        xi = np.clip(px[..., 0], 0, w_img - 1).astype(np.intp)
+        yi = np.clip(px[..., 1], 0, h - 1).astype(np.intp)
+        samples = gray[yi, xi].astype(np.float64)                          # (k, N)
+        u = np.einsum("kij,knj->kni", Jinv[idx], px - c[idx, None, :])     # (k, N, 2) window coords
+        wts = _taper(u)                                                    # (k, N)
+        ux, uy = u[..., 0], u[..., 1]
+        A = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, np.ones_like(ux)], axis=-1)  # (k, N, 6)
+        Aw = A * wts[..., None]
+        M = np.einsum("kni,knj->kij", Aw, A)
+        rhs = np.einsum("kni,kn->ki", Aw, samples)
+        good = np.linalg.cond(M) < 1e12
+        coef = np.zeros((len(idx), 6))
+        coef[good] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
+        a, b, cc, dd, e, _g = coef.T
         det = 4.0 * a * cc - b * b
-        is_saddle = det < 0
+        is_saddle = good & (det < 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            sx = (-2.0 * cc * d + b * e) / det
-            sy = (b * d - 2.0 * a * e) / det
+            sx = (-2.0 * cc * dd + b * e) / det
+            sy = (b * dd - 2.0 * a * e) / det
         step_u = np.stack([sx, sy], axis=-1)
         step_u = np.where(is_saddle[:, None] & np.isfinite(step_u), step_u, 0.0)
         # damp: never step further than half a window at once
@@ -175,8 +180,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 0.8, grid: int = 9,
         c[idx] += step_px
         saddle[idx] = is_saddle
         moved = np.linalg.norm(step_px, axis=1)
-        still = is_saddle & (moved > tol_px)
-        active[idx] = still
+        active[idx] = is_saddle & (moved > tol_px)
     half = np.sqrt(np.abs(np.linalg.det(J)))
     shift = np.linalg.norm(c - np.where(finite[:, None], c0, 0.0), axis=1)
     ok = finite & saddle & (shift <= max_shift * half)
