@@ -1,0 +1,1092 @@
+"""Kinematic models: segments, their frames and clusters, joints and their angles, from a TOML file.
+
+A model file declares
+
+* ``[points.<name>]`` — virtual landmarks: the ``midpoint`` of two or more
+  markers, a hip joint centre placed by a ``regression`` in the pelvis frame
+  (Harrington et al. 2007 or Bell et al. 1990), or a ``local`` point fixed in a
+  segment's frame. Anywhere a point is expected, a marker label or one of these
+  names may be given;
+* ``[segments.<name>]`` — each segment's skeletal (anatomical) frame, either
+  ``method = "isb"`` (an ``origin`` point; a primary ``axis`` from one point to
+  another; a second axis made to lie in the ``plane`` of the primary axis and a
+  third vector; the last axis completes a right-handed frame — the wording of
+  the ISB recommendations, Wu et al. 2002) or ``method = "landmarks"`` (three
+  landmarks m1, m2, m3 fed to :func:`kinematics.frames.skeletal_frame`, the
+  seed's construction, with an optional ``origin``); and optionally a technical
+  ``cluster`` of at least 3 markers (``tag_corners = true`` adds each tag's
+  corners ``<label>_c0`` .. ``<label>_c3`` when the static trial has them);
+* ``[joints.<name>]`` — ``proximal`` and ``distal`` segments, the rotation
+  ``sequence`` and ``convention`` (body = moving axes, space = fixed axes),
+  three ``angles`` names in sequence order, per-angle ``signs`` (±1) and
+  optional ``offsets`` in degrees: ``angle_k = sign_k * raw_k + offset_k``.
+
+Unknown keys, missing keys and wrong types are errors naming the file, the key
+and the fix.
+
+CAST (Cappozzo et al. 1995)
+---------------------------
+:meth:`Model.calibrate` reads a static trial: for every segment with a cluster,
+the cluster's mean marker positions give its reference geometry in a technical
+frame (:func:`kinematics.frames.segment_frame` of the first three markers), and
+:func:`kinematics.cast.static_offset` gives the fixed ``T_seg_skel`` from the
+technical to the skeletal frame. Regression landmarks become fixed points of
+their segment. In any later trial the technical pose is
+:func:`kinematics.frames.segment_frame` (exactly 3 markers) or
+:func:`kinematics.frames.fit_pose` (more, NaN-tolerant), and
+``T_lab_skel = T_lab_seg @ T_seg_skel``.
+
+Rule used by :meth:`CalibratedModel.skeletal_poses` (``source="auto"``): in each
+frame, a segment whose landmark definition is complete (every point it needs is
+present and finite) uses its landmarks; in the other frames it uses its cluster
+and static offset; a segment without a cluster has only its landmarks. Points
+fixed in a segment (e.g. the hip centre) follow that segment's pose, whichever
+way it was obtained. ``source="clusters"`` uses clusters wherever a segment has
+one, ``source="landmarks"`` never uses them.
+
+The default lower-limb model (``DEFAULT_MODEL``)
+------------------------------------------------
+Every skeletal frame follows ISB: x anterior, y superior (proximal), z to the
+subject's RIGHT, on both sides (Wu et al. 2002); the left side's angles get
+signs so that each angle means the same thing on both sides.
+
+* pelvis: origin mid-ASIS; z from LASI to RASI; x in the plane of the ASIS and
+  mid-PSIS, from mid-PSIS towards mid-ASIS; y = z × x, superior.
+* thigh: origin the hip joint centre (Harrington et al. 2007); y from the knee
+  centre (mid-epicondyles) to the hip centre; z in the plane of the
+  epicondyles, pointing right (medial→lateral on the right, lateral→medial on
+  the left); x = y × z, anterior.
+* shank: origin the ankle centre (mid-malleoli); y from the ankle centre to the
+  knee centre; z in the plane of the malleoli, pointing right; x anterior.
+* foot: origin HEE (no medial marker needed); x from HEE to TOE (the long axis); z in the
+  plane of MT1 and MT5, pointing right; y = z × x, superior.
+
+Joints (Grood & Suntay 1983 joint coordinate system = body Z-X-Y: flexion about
+the proximal z, ab/adduction about the floating axis, rotation about the distal
+y), angles in the order listed:
+
+========  =================================  =====================  ==============
+joint     angles                             right signs            left signs
+========  =================================  =====================  ==============
+hip       flexion, adduction, int. rotation  +1, +1, +1             +1, -1, -1
+knee      flexion, adduction, int. rotation  -1, +1, +1             -1, -1, -1
+ankle     dorsiflexion, inversion, int. rot. +1, +1, +1             +1, -1, -1
+========  =================================  =====================  ==============
+
+Why: a positive rotation about z (pointing right) turns x (anterior) towards y
+(up): the thigh flexes, the foot dorsiflexes, but the shank extends, so knee
+flexion is ``-z``. A positive rotation about the floating x axis (anterior)
+tilts y towards z (right): the distal end of a right limb moves medially
+(adduction, inversion) but that of a left limb moves laterally, so the left
+sign is -1. A positive rotation about y (up) turns x towards -z (left): right
+limbs rotate internally, left limbs externally, hence -1 on the left. The
+mapping to Vicon Plug-in Gait is in ``docs/conventions.md``.
+
+References
+----------
+Wu G et al. (2002). ISB recommendation on definitions of joint coordinate system
+of various joints for the reporting of human joint motion — part I: ankle, hip,
+and spine. J Biomech 35:543-548.
+Grood ES, Suntay WJ (1983). A joint coordinate system for the clinical
+description of three-dimensional motions: application to the knee. J Biomech Eng
+105:136-144.
+Cappozzo A, Catani F, Della Croce U, Leardini A (1995). Position and orientation
+in space of bones during movement: anatomical frame definition and
+determination. Clin Biomech 10:171-178.
+Harrington ME, Zavatsky AB, Lawson SEM, Yuan Z, Theologis TN (2007). Prediction
+of the hip joint centre in adults, children, and patients with cerebral palsy
+based on magnetic resonance imaging. J Biomech 40:595-602.
+Bell AL, Pedersen DR, Brand RA (1990). A comparison of the accuracy of several
+hip center location prediction methods. J Biomech 23:617-621.
+"""
+
+from __future__ import annotations
+
+import tomllib
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from kinematics import cast, frames, joints
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "DEFAULT_MODEL",
+    "CalibratedModel",
+    "Joint",
+    "Model",
+    "ModelError",
+    "MissingMarkersError",
+    "Point",
+    "Segment",
+    "load_model",
+]
+
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "lower_limb.toml"
+
+_AXES = "xyz"
+_SEQUENCES = {a + b + c for a in _AXES.upper() for b in _AXES.upper() for c in _AXES.upper()
+              if a != b and b != c}
+_FORMAT_VERSION = 1
+
+# Regression coefficients, metres, for the hip joint centre in the ISB pelvis
+# frame (origin mid-ASIS, x anterior, y superior, z right); PW = inter-ASIS
+# distance, PD = distance mid-ASIS to mid-PSIS. z is +right / -left.
+#   harrington: Harrington et al. 2007, the equations without leg length:
+#       x = -0.24 PD - 9.9 mm, y = -0.30 PW - 10.9 mm, z = ±(0.33 PW + 7.3 mm)
+#   bell: Bell et al. 1990: x = -0.19 PW, y = -0.30 PW, z = ±0.36 PW
+# Each row: (coefficient of PW, coefficient of PD, constant in metres).
+_REGRESSIONS = {
+    "harrington": np.array([[0.0, -0.24, -0.0099], [-0.30, 0.0, -0.0109], [0.33, 0.0, 0.0073]]),
+    "bell": np.array([[-0.19, 0.0, 0.0], [-0.30, 0.0, 0.0], [0.36, 0.0, 0.0]]),
+}
+
+
+class ModelError(MarkerlabError):
+    """A model file (or calibration file) is invalid."""
+
+
+class MissingMarkersError(MarkerlabError, KeyError):
+    """A trial lacks markers that the model needs."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+# --------------------------------------------------------------------------- definitions
+
+
+@dataclass(frozen=True)
+class Point:
+    """A virtual landmark.
+
+    Attributes
+    ----------
+    name : str
+    kind : {"midpoint", "regression", "local"}
+    of : tuple of str
+        ``midpoint``: the points averaged. ``regression``: (LASI, RASI, LPSI,
+        RPSI) as named in the file (``asis`` then ``psis``).
+    segment : str or None
+        ``regression`` and ``local``: the segment the point is fixed in.
+    method : str or None
+        ``regression``: "harrington" or "bell".
+    side : str or None
+        ``regression``: "right" or "left".
+    local : tuple of float or None
+        ``local``: coordinates in the segment's skeletal frame, metres.
+    """
+
+    name: str
+    kind: str
+    of: tuple[str, ...] = ()
+    segment: str | None = None
+    method: str | None = None
+    side: str | None = None
+    local: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A segment: how its skeletal frame is built, and its technical cluster.
+
+    Attributes
+    ----------
+    name : str
+    method : {"isb", "landmarks"}
+    origin : str or None
+        Point at the frame origin (``landmarks``: None = m2).
+    axis : tuple (axis letter, from point, to point) or None
+        ``isb``: the primary axis, exact.
+    plane : tuple (axis letter, from point, to point) or None
+        ``isb``: the second axis, this vector made orthogonal to the primary.
+    landmarks : tuple of str
+        ``landmarks``: m1, m2, m3 of :func:`kinematics.frames.skeletal_frame`.
+    cluster : tuple of str
+        Technical markers (empty = none).
+    tag_corners : bool
+        Add ``<label>_c0`` .. ``<label>_c3`` of each cluster label when present.
+    """
+
+    name: str
+    method: str
+    origin: str | None = None
+    axis: tuple[str, str, str] | None = None
+    plane: tuple[str, str, str] | None = None
+    landmarks: tuple[str, ...] = ()
+    cluster: tuple[str, ...] = ()
+    tag_corners: bool = False
+
+    @property
+    def points(self) -> tuple[str, ...]:
+        """Every point the skeletal frame uses, in order, without repeats."""
+        names = list(self.landmarks)
+        for spec in (self.axis, self.plane):
+            if spec is not None:
+                names += spec[1:]
+        if self.origin is not None:
+            names.append(self.origin)
+        return tuple(dict.fromkeys(names))
+
+    def cluster_labels(self, available=None) -> tuple[str, ...]:
+        """Cluster marker labels, with tag corners among `available` (all corners if None)."""
+        labels = list(self.cluster)
+        if self.tag_corners:
+            for label in self.cluster:
+                for k in range(4):
+                    corner = f"{label}_c{k}"
+                    if available is None or corner in available:
+                        labels.append(corner)
+        return tuple(labels)
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A joint: its two segments, rotation sequence, angle names and clinical signs.
+
+    Attributes
+    ----------
+    name, proximal, distal : str
+    sequence : str
+        Three axis letters, e.g. "ZXY".
+    convention : {"body", "space"}
+    angles : tuple of 3 str
+        Angle names in sequence order.
+    signs : tuple of 3 float
+        ±1 per angle.
+    offsets : tuple of 3 float
+        Degrees, added after the signs.
+    """
+
+    name: str
+    proximal: str
+    distal: str
+    sequence: str
+    convention: str
+    angles: tuple[str, str, str]
+    signs: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    offsets: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def columns(self) -> tuple[str, str, str]:
+        """File column names ``<joint>_<angle>``."""
+        return tuple(f"{self.name}_{a}" for a in self.angles)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Parser:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, where: str, message: str, fix: str = "") -> ModelError:
+        text = f"{self.source}: {where}: {message}"
+        if fix:
+            text += f" Likely fix: {fix}"
+        return ModelError(text)
+
+    def table(self, value, where: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
+        if not isinstance(value, dict):
+            raise self.fail(where, f"expected a table, got {type(value).__name__} {value!r}.",
+                            f"write it as [{where}] with key = value lines.")
+        allowed = list(required) + list(optional)
+        for key in value:
+            if key not in allowed:
+                raise self.fail(where, f"unknown key {key!r}.",
+                                f"check the spelling; allowed keys are {', '.join(allowed)}.")
+        for key in required:
+            if key not in value:
+                raise self.fail(where, f"missing key {key!r}.", f"add {key} = ... to [{where}].")
+        return value
+
+    def string(self, value, where: str, choices: Sequence[str] | None = None) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(where, f"expected a non-empty string, got {value!r}.")
+        if choices is not None and value not in choices:
+            raise self.fail(where, f"{value!r} is not one of {', '.join(map(repr, choices))}.",
+                            "use one of the listed values.")
+        return value
+
+    def strings(self, value, where: str, n: int | None = None, at_least: int | None = None) -> tuple:
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise self.fail(where, f"expected a list of strings, got {value!r}.",
+                            'write it as ["A", "B", ...].')
+        if n is not None and len(value) != n:
+            raise self.fail(where, f"expected exactly {n} names, got {len(value)}: {value!r}.")
+        if at_least is not None and len(value) < at_least:
+            raise self.fail(where, f"expected at least {at_least} names, got {len(value)}: {value!r}.")
+        if len(set(value)) != len(value):
+            raise self.fail(where, f"a name is repeated in {value!r}.", "list each name once.")
+        return tuple(value)
+
+    def numbers(self, value, where: str, n: int) -> tuple:
+        if (not isinstance(value, list) or len(value) != n
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+            raise self.fail(where, f"expected a list of {n} numbers, got {value!r}.")
+        return tuple(float(v) for v in value)
+
+    def directed_axis(self, value, where: str) -> tuple[str, str, str]:
+        if not isinstance(value, dict) or len(value) != 1:
+            raise self.fail(where, f"expected one axis, e.g. {{ z = [\"LASI\", \"RASI\"] }}, got {value!r}.",
+                            "give one of x, y, z with the two points it runs from and to.")
+        (letter, pts), = value.items()
+        if letter not in _AXES:
+            raise self.fail(where, f"unknown axis {letter!r}.", "use x, y or z.")
+        a, b = self.strings(pts, f"{where}.{letter}", n=2)
+        return (letter, a, b)
+
+
+def _parse(data: dict, source: str) -> tuple[str, dict, dict, dict]:
+    p = _Parser(source)
+    p.table(data, "top level", ["model", "segments", "joints"], ["points"])
+    head = p.table(data["model"], "model", ["name"], ["description", "version"])
+    name = p.string(head["name"], "model.name")
+    if "description" in head and not isinstance(head["description"], str):
+        raise p.fail("model.description", "expected a string.")
+    if head.get("version", _FORMAT_VERSION) != _FORMAT_VERSION:
+        raise p.fail("model.version", f"this markerlab reads model format {_FORMAT_VERSION}, "
+                     f"the file says {head['version']!r}.", f"set version = {_FORMAT_VERSION}.")
+
+    points: dict[str, Point] = {}
+    points_raw = data.get("points", {})
+    if not isinstance(points_raw, dict):
+        raise p.fail("points", f"expected [points.<name>] tables, got {points_raw!r}.")
+    for pname, spec in points_raw.items():
+        where = f"points.{pname}"
+        if not isinstance(spec, dict):
+            raise p.fail(where, f"expected a table, got {spec!r}.")
+        kinds = [k for k in ("midpoint", "regression", "local") if k in spec]
+        if len(kinds) != 1:
+            raise p.fail(where, "a point needs exactly one of 'midpoint', 'regression', 'local'.",
+                         'e.g. midpoint = ["RLFE", "RMFE"].')
+        kind = kinds[0]
+        if kind == "midpoint":
+            p.table(spec, where, ["midpoint"])
+            points[pname] = Point(pname, "midpoint", of=p.strings(spec["midpoint"], f"{where}.midpoint",
+                                                                   at_least=2))
+        elif kind == "regression":
+            p.table(spec, where, ["regression", "segment", "side", "asis", "psis"])
+            method = p.string(spec["regression"], f"{where}.regression", list(_REGRESSIONS))
+            asis = p.strings(spec["asis"], f"{where}.asis", n=2)
+            psis = p.strings(spec["psis"], f"{where}.psis", n=2)
+            points[pname] = Point(pname, "regression", of=asis + psis,
+                                  segment=p.string(spec["segment"], f"{where}.segment"),
+                                  method=method,
+                                  side=p.string(spec["side"], f"{where}.side", ["right", "left"]))
+        else:
+            p.table(spec, where, ["local", "segment"])
+            points[pname] = Point(pname, "local", segment=p.string(spec["segment"], f"{where}.segment"),
+                                  local=p.numbers(spec["local"], f"{where}.local", 3))
+
+    segs_raw = data["segments"]
+    if not isinstance(segs_raw, dict) or not segs_raw:
+        raise p.fail("segments", "expected at least one [segments.<name>] table.")
+    segments: dict[str, Segment] = {}
+    for sname, spec in segs_raw.items():
+        where = f"segments.{sname}"
+        if sname in points:
+            raise p.fail(where, f"{sname!r} names both a point and a segment.", "rename one of them.")
+        if not isinstance(spec, dict):
+            raise p.fail(where, f"expected a table, got {spec!r}.")
+        if "method" not in spec:
+            raise p.fail(where, "missing key 'method'.", 'add method = "isb" or method = "landmarks".')
+        method = p.string(spec["method"], f"{where}.method", ["isb", "landmarks"])
+        optional = ["cluster", "tag_corners"]
+        if method == "isb":
+            p.table(spec, where, ["method", "origin", "axis", "plane"], optional)
+            axis = p.directed_axis(spec["axis"], f"{where}.axis")
+            plane = p.directed_axis(spec["plane"], f"{where}.plane")
+            if axis[0] == plane[0]:
+                raise p.fail(f"{where}.plane", f"the plane axis {plane[0]!r} is the primary axis too.",
+                             "name two different axes, e.g. axis = { z = [...] } and plane = { x = [...] }.")
+            seg = dict(method=method, origin=p.string(spec["origin"], f"{where}.origin"),
+                       axis=axis, plane=plane)
+        else:
+            p.table(spec, where, ["method", "landmarks"], ["origin", *optional])
+            seg = dict(method=method, landmarks=p.strings(spec["landmarks"], f"{where}.landmarks", n=3),
+                       origin=p.string(spec["origin"], f"{where}.origin") if "origin" in spec else None)
+        if "cluster" in spec:
+            seg["cluster"] = p.strings(spec["cluster"], f"{where}.cluster", at_least=3)
+        if "tag_corners" in spec:
+            if not isinstance(spec["tag_corners"], bool):
+                raise p.fail(f"{where}.tag_corners", f"expected true or false, got {spec['tag_corners']!r}.")
+            if "cluster" not in spec:
+                raise p.fail(f"{where}.tag_corners", "tag_corners needs a cluster.", "add cluster = [...].")
+            seg["tag_corners"] = spec["tag_corners"]
+        segments[sname] = Segment(sname, **seg)
+
+    for pt in points.values():
+        if pt.segment is not None and pt.segment not in segments:
+            raise p.fail(f"points.{pt.name}.segment", f"unknown segment {pt.segment!r}.",
+                         f"use one of {', '.join(segments)}.")
+
+    joints_raw = data["joints"]
+    if not isinstance(joints_raw, dict):
+        raise p.fail("joints", "expected [joints.<name>] tables.")
+    joint_defs: dict[str, Joint] = {}
+    for jname, spec in joints_raw.items():
+        where = f"joints.{jname}"
+        p.table(spec, where, ["proximal", "distal", "sequence", "convention", "angles"],
+                ["signs", "offsets"])
+        prox = p.string(spec["proximal"], f"{where}.proximal", list(segments))
+        dist = p.string(spec["distal"], f"{where}.distal", list(segments))
+        if prox == dist:
+            raise p.fail(where, f"proximal and distal are both {prox!r}.", "name two segments.")
+        seq = p.string(spec["sequence"], f"{where}.sequence")
+        if seq not in _SEQUENCES:
+            raise p.fail(f"{where}.sequence", f"{seq!r} is not a rotation sequence.",
+                         'use three upper-case axis letters with no two neighbours equal, e.g. "ZXY".')
+        conv = p.string(spec["convention"], f"{where}.convention", ["body", "space"])
+        angles = p.strings(spec["angles"], f"{where}.angles", n=3)
+        signs = p.numbers(spec.get("signs", [1, 1, 1]), f"{where}.signs", 3)
+        if any(s not in (1.0, -1.0) for s in signs):
+            raise p.fail(f"{where}.signs", f"signs must be 1 or -1, got {list(signs)}.")
+        offsets = p.numbers(spec.get("offsets", [0, 0, 0]), f"{where}.offsets", 3)
+        joint_defs[jname] = Joint(jname, prox, dist, seq, conv, angles, signs, offsets)
+
+    _check_references(p, points, segments)
+    return name, points, segments, joint_defs
+
+
+def _check_references(p: _Parser, points: dict, segments: dict) -> None:
+    """Reject cycles: a point or segment that (indirectly) needs itself."""
+    state: dict[str, int] = {}
+
+    def deps(node: str) -> list[str]:
+        if node.startswith("seg:"):
+            return [f"pt:{n}" for n in segments[node[4:]].points]
+        pt = points.get(node[3:])
+        if pt is None:
+            return []
+        out = [f"pt:{n}" for n in pt.of]
+        if pt.segment is not None and pt.kind == "local":
+            out.append(f"seg:{pt.segment}")
+        return out
+
+    def visit(node: str, path: list[str]) -> None:
+        if state.get(node) == 2:
+            return
+        if state.get(node) == 1:
+            chain = " -> ".join(n.split(":", 1)[1] for n in path + [node])
+            raise p.fail("points", f"circular definition: {chain}.",
+                         "a segment's frame cannot use a point fixed in that same segment.")
+        state[node] = 1
+        for d in deps(node):
+            visit(d, path + [node])
+        state[node] = 2
+
+    for s in segments:
+        visit(f"seg:{s}", [])
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def isb_frame(origin, axis_from, axis_to, plane_from, plane_to, *, axis: str, plane: str) -> np.ndarray:
+    """Frame from an origin, one exact axis and a plane, as the ISB recommendations word it.
+
+    The primary axis runs from `axis_from` to `axis_to`; the `plane` axis is the
+    vector from `plane_from` to `plane_to` made orthogonal to the primary axis
+    (the two lie in one plane); the third axis completes a right-handed frame.
+
+    Parameters
+    ----------
+    origin, axis_from, axis_to, plane_from, plane_to : array_like of shape (..., 3)
+        Points in the lab, metres; NaN = missing.
+    axis, plane : {"x", "y", "z"}
+        Which axes of the frame the primary and the plane vectors are.
+
+    Returns
+    -------
+    T_lab_skel : ndarray of shape (..., 4, 4)
+        NaN (12 upper entries) where an input is NaN or the two vectors are parallel.
+    """
+    ia, ib = _AXES.index(axis), _AXES.index(plane)
+    if ia == ib:
+        raise MarkerlabError(f"isb_frame: axis and plane must differ, both are {axis!r}.")
+    pts = [check_shape(v, "(..., 3)", n) for v, n in
+           zip((origin, axis_from, axis_to, plane_from, plane_to),
+               ("origin", "axis_from", "axis_to", "plane_from", "plane_to"))]
+    o, a0, a1, b0, b1 = np.broadcast_arrays(*pts)
+    a = a1 - a0
+    v = b1 - b0
+    ic = 3 - ia - ib
+    if (ib - ia) % 3 == 1:          # e.g. primary z, plane x: y = z × x, x = y × z
+        c = np.cross(a, v)
+        b = np.cross(c, a)
+    else:                           # e.g. primary x, plane z: y = z × x, z = x × y
+        c = np.cross(v, a)
+        b = np.cross(a, c)
+    T = np.zeros(o.shape[:-1] + (4, 4))
+    T[..., :3, ia] = _unit(a)
+    T[..., :3, ib] = _unit(b)
+    T[..., :3, ic] = _unit(c)
+    T[..., :3, 3] = o
+    with np.errstate(invalid="ignore"):
+        parallel = np.linalg.norm(c, axis=-1) <= 1e-9 * np.linalg.norm(a, axis=-1) * np.linalg.norm(v, axis=-1)
+    missing = np.isnan(a).any(axis=-1) | np.isnan(v).any(axis=-1) | np.isnan(o).any(axis=-1)
+    bad = missing | parallel | np.isnan(T[..., :3, :]).any(axis=(-2, -1))
+    n_parallel = int(np.count_nonzero(parallel & ~missing))
+    if bad.any():
+        T[..., :3, :][bad] = np.nan
+    T[..., 3, 3] = 1.0
+    if n_parallel:
+        warnings.warn(f"isb_frame: the axis and plane vectors are parallel in {n_parallel} frames; "
+                      "those frames are NaN. Check the marker labels of the segment definition.",
+                      RuntimeWarning, stacklevel=2)
+    return T
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
+
+
+def _invert(T: np.ndarray) -> np.ndarray:
+    Ti = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    Ti[..., :3, :3] = Rt
+    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    Ti[..., 3, 3] = 1.0
+    return Ti
+
+
+def _pelvis_isb(lasi, rasi, lpsi, rpsi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ISB pelvis frame (Wu et al. 2002) and the pelvis width and depth, per frame."""
+    mid_a = 0.5 * (lasi + rasi)
+    mid_p = 0.5 * (lpsi + rpsi)
+    T = isb_frame(mid_a, lasi, rasi, mid_p, mid_a, axis="z", plane="x")
+    width = np.linalg.norm(rasi - lasi, axis=-1)
+    depth = np.linalg.norm(mid_a - mid_p, axis=-1)
+    return T, width, depth
+
+
+def hip_joint_centre(lasi, rasi, lpsi, rpsi, *, side: str, method: str = "harrington") -> np.ndarray:
+    """Hip joint centre from the pelvis landmarks by a published regression.
+
+    Parameters
+    ----------
+    lasi, rasi, lpsi, rpsi : array_like of shape (..., 3)
+        Left/right anterior and posterior superior iliac spines, lab metres; NaN = missing.
+    side : {"right", "left"}
+    method : {"harrington", "bell"}
+        ``"harrington"`` (Harrington et al. 2007, without leg length):
+        x = -0.24 PD - 9.9 mm, y = -0.30 PW - 10.9 mm, z = ±(0.33 PW + 7.3 mm);
+        ``"bell"`` (Bell et al. 1990): x = -0.19 PW, y = -0.30 PW, z = ±0.36 PW;
+        PW = inter-ASIS distance, PD = mid-ASIS to mid-PSIS distance, in the ISB
+        pelvis frame (origin mid-ASIS, x anterior, y superior, z right).
+
+    Returns
+    -------
+    p_lab : ndarray of shape (..., 3)
+        The joint centre in the lab, metres; NaN where a landmark is missing.
+    """
+    if method not in _REGRESSIONS:
+        raise MarkerlabError(f"Unknown hip-centre regression {method!r}; use one of {', '.join(_REGRESSIONS)}.")
+    if side not in ("right", "left"):
+        raise MarkerlabError(f"side must be 'right' or 'left', got {side!r}.")
+    arrs = [check_shape(v, "(..., 3)", n) for v, n in
+            zip((lasi, rasi, lpsi, rpsi), ("lasi", "rasi", "lpsi", "rpsi"))]
+    T, width, depth = _pelvis_isb(*np.broadcast_arrays(*arrs))
+    return _apply(T, _regression_local(width, depth, method, side))
+
+
+def _regression_local(width, depth, method, side) -> np.ndarray:
+    C = _REGRESSIONS[method]
+    local = (C[:, 0] * width[..., None] + C[:, 1] * depth[..., None] + C[:, 2])
+    if side == "left":
+        local = local * np.array([1.0, 1.0, -1.0])
+    return local
+
+
+# --------------------------------------------------------------------------- the model
+
+
+def _as_markers(markers) -> Mapping[str, np.ndarray]:
+    if hasattr(markers, "as_dict") and callable(markers.as_dict):
+        markers = markers.as_dict()
+    if not isinstance(markers, Mapping):
+        raise MarkerlabError(f"`markers` must map labels to (n_frames, 3) arrays, got {type(markers).__name__}. "
+                             "Likely fix: pass MarkerTrajectories.as_dict().")
+    return markers
+
+
+def _n_frames(markers: Mapping[str, np.ndarray]) -> int:
+    for v in markers.values():
+        return int(np.shape(v)[0])
+    raise MarkerlabError("`markers` is empty: no marker trajectories given.")
+
+
+class _Evaluator:
+    """Resolves points and poses for one trial, memoised, vectorised over frames."""
+
+    def __init__(self, model: Model, markers, *, strict: bool, calibration: CalibratedModel | None = None,
+                 source: str = "auto"):
+        self.model = model
+        self.markers = _as_markers(markers)
+        self.n = _n_frames(self.markers)
+        self.strict = strict
+        self.cal = calibration
+        self.source = source
+        self.points: dict[str, np.ndarray] = {}
+        self.poses: dict[str, np.ndarray] = {}
+        self.landmark_poses: dict[str, np.ndarray] = {}
+
+    def marker(self, label: str) -> np.ndarray:
+        if label in self.markers:
+            return check_shape(self.markers[label], f"({self.n}, 3)", f"markers[{label!r}]",
+                               hint="Every trajectory must have the same number of frames.")
+        if self.strict:
+            raise MissingMarkersError(f"The trial has no marker {label!r}, needed by model "
+                                      f"{self.model.name!r}.")
+        return np.full((self.n, 3), np.nan)
+
+    def point(self, name: str) -> np.ndarray:
+        if name in self.points:
+            return self.points[name]
+        pt = self.model.points.get(name)
+        if self.cal is not None and name in self.cal.fixed_points:
+            seg, local = self.cal.fixed_points[name]
+            value = _apply(self.pose(seg), local)
+        elif pt is None:
+            value = self.marker(name)
+        elif pt.kind == "midpoint":
+            value = np.mean([self.point(n) for n in pt.of], axis=0)
+        elif pt.kind == "regression":
+            value = hip_joint_centre(*(self.point(n) for n in pt.of), side=pt.side, method=pt.method)
+        else:
+            value = _apply(self.pose(pt.segment), np.asarray(pt.local))
+        self.points[name] = value
+        return value
+
+    def landmark_pose(self, name: str) -> np.ndarray:
+        if name in self.landmark_poses:
+            return self.landmark_poses[name]
+        seg = self.model.segments[name]
+        if seg.method == "isb":
+            T = isb_frame(self.point(seg.origin), self.point(seg.axis[1]), self.point(seg.axis[2]),
+                          self.point(seg.plane[1]), self.point(seg.plane[2]),
+                          axis=seg.axis[0], plane=seg.plane[0])
+        else:
+            m1, m2, m3 = (self.point(n) for n in seg.landmarks)
+            origin = None if seg.origin is None else self.point(seg.origin)
+            T = frames.skeletal_frame(m1, m2, m3, origin=origin)
+        self.landmark_poses[name] = T
+        return T
+
+    def pose(self, name: str) -> np.ndarray:
+        if name in self.poses:
+            return self.poses[name]
+        self.poses[name] = np.full((self.n, 4, 4), np.nan)  # guards against recursion
+        cal = self.cal
+        has_cluster = cal is not None and name in cal.clusters
+        if not has_cluster or self.source == "landmarks":
+            T = self.landmark_pose(name)
+        elif self.source == "clusters":
+            T = cal._skeletal_from_cluster(name, self)
+        else:
+            T = self.landmark_pose(name).copy()
+            missing = np.isnan(T[:, :3, :]).any(axis=(-2, -1))
+            if missing.any():
+                T[missing] = cal._skeletal_from_cluster(name, self)[missing]
+        self.poses[name] = T
+        return T
+
+
+@dataclass(frozen=True)
+class Model:
+    """A kinematic model read from a TOML file (see the module docstring for the schema).
+
+    Attributes
+    ----------
+    name : str
+    segments : mapping str -> Segment
+        In file order.
+    joints : mapping str -> Joint
+        In file order.
+    points : mapping str -> Point
+        Virtual landmarks.
+    source : str
+        Where the definition came from (a path), for messages.
+    definition : dict
+        The parsed TOML, kept so that a calibration file can embed the model.
+    """
+
+    name: str
+    segments: Mapping[str, Segment]
+    joints: Mapping[str, Joint]
+    points: Mapping[str, Point] = field(default_factory=dict)
+    source: str = "<model>"
+    definition: Mapping = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def from_dict(cls, data: Mapping, source: str = "<model>") -> Model:
+        """Build and validate a model from the TOML structure (a dict)."""
+        data = _plain(data)
+        name, points, segments, joint_defs = _parse(data, source)
+        return cls(name, MappingProxyType(segments), MappingProxyType(joint_defs),
+                   MappingProxyType(points), source, data)
+
+    @property
+    def landmarks(self) -> tuple[str, ...]:
+        """Marker labels the skeletal frames need (what a static trial must contain), in file order."""
+        out: list[str] = []
+
+        def walk(name: str) -> None:
+            pt = self.points.get(name)
+            if pt is None:
+                if name not in out:
+                    out.append(name)
+            else:
+                for n in pt.of:
+                    walk(n)
+
+        for seg in self.segments.values():
+            for n in seg.points:
+                walk(n)
+        return tuple(out)
+
+    @property
+    def cluster_markers(self) -> tuple[str, ...]:
+        """Technical cluster labels of every segment (tag corners not included)."""
+        return tuple(label for seg in self.segments.values() for label in seg.cluster)
+
+    @property
+    def angle_columns(self) -> list[str]:
+        """Column names ``<joint>_<angle>`` of every joint, in joint then angle order."""
+        return [c for j in self.joints.values() for c in j.columns]
+
+    def skeletal_poses(self, markers) -> dict[str, np.ndarray]:
+        """Skeletal frames of every segment from its landmarks.
+
+        Parameters
+        ----------
+        markers : mapping str -> array_like of shape (n_frames, 3), or MarkerTrajectories
+            Lab positions, metres; NaN = missing. Must hold every label in
+            :attr:`landmarks`.
+
+        Returns
+        -------
+        dict str -> ndarray of shape (n_frames, 4, 4)
+            ``T_lab_skel`` per segment, in model order; NaN in frames where a
+            landmark is missing.
+
+        Raises
+        ------
+        MissingMarkersError
+            A landmark label is absent (the message lists them all).
+        """
+        markers = _as_markers(markers)
+        missing = [m for m in self.landmarks if m not in markers]
+        if missing:
+            raise MissingMarkersError(
+                f"Model {self.name!r} ({self.source}) needs landmarks {', '.join(missing)}, which the "
+                "trial does not have. Likely fix: check the marker labels, or calibrate the model on a "
+                "static trial and use CalibratedModel.skeletal_poses, which falls back on clusters.")
+        ev = _Evaluator(self, markers, strict=True)
+        return {name: ev.pose(name) for name in self.segments}
+
+    def calibrate(self, static_markers, *, min_fraction: float = 0.5) -> CalibratedModel:
+        """Static calibration (CAST, Cappozzo et al. 1995).
+
+        Parameters
+        ----------
+        static_markers : mapping str -> array_like of shape (n_frames, 3), or MarkerTrajectories
+            The static trial, lab metres, NaN = missing; one frame is enough.
+        min_fraction : float
+            A landmark or cluster marker counts as present when finite in at least
+            this fraction of the static frames.
+
+        Returns
+        -------
+        CalibratedModel
+            Cluster reference geometry (technical frame), ``T_seg_skel`` per segment
+            with a cluster, and regression landmarks fixed in their segment.
+
+        Raises
+        ------
+        MissingMarkersError
+            The static trial lacks landmarks or cluster markers (all named).
+        """
+        markers = _as_markers(static_markers)
+        n = _n_frames(markers)
+
+        def present(label: str) -> bool:
+            if label not in markers:
+                return False
+            v = np.asarray(markers[label], dtype=float)
+            return np.isfinite(v).all(axis=-1).mean() >= min_fraction if n else False
+
+        lacking = [m for m in self.landmarks if not present(m)]
+        lacking_cl = [m for m in self.cluster_markers if not present(m)]
+        if lacking or lacking_cl:
+            parts = []
+            if lacking:
+                parts.append(f"landmarks {', '.join(lacking)}")
+            if lacking_cl:
+                parts.append(f"cluster markers {', '.join(lacking_cl)}")
+            raise MissingMarkersError(
+                f"The static trial lacks {' and '.join(parts)} (absent, or missing in more than "
+                f"{100 * (1 - min_fraction):.0f}% of its frames), which model {self.name!r} "
+                f"({self.source}) needs to calibrate. Likely fix: record the static trial with every "
+                "landmark and cluster marker visible, or check the labels.")
+
+        ev = _Evaluator(self, markers, strict=True)
+        skel = {name: ev.pose(name) for name in self.segments}
+        for name, T in skel.items():
+            if np.isnan(T[:, :3, :]).any(axis=(-2, -1)).all():
+                raise MarkerlabError(f"Calibration: segment {name!r} has no valid frame in the static "
+                                     "trial (its landmarks are never all present together, or are "
+                                     "collinear).")
+        clusters: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
+        offsets: dict[str, np.ndarray] = {}
+        for name, seg in self.segments.items():
+            if not seg.cluster:
+                continue
+            labels = tuple(lb for lb in seg.cluster_labels(markers) if present(lb))
+            obs = np.stack([np.asarray(markers[lb], dtype=float) for lb in labels], axis=1)  # (n, M, 3)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns are handled below
+                mean = np.nanmean(obs, axis=0)
+            T_ref = frames.segment_frame(mean[0], mean[1], mean[2])
+            if np.isnan(T_ref).any():
+                raise MarkerlabError(f"Calibration: the first three cluster markers of segment {name!r} "
+                                     f"({', '.join(labels[:3])}) are collinear in the static trial.")
+            reference = _apply(_invert(T_ref), mean)
+            clusters[name] = (labels, reference)
+            T_tech = _technical_pose(reference, obs)
+            offsets[name] = cast.static_offset(T_tech, skel[name])
+        fixed: dict[str, tuple[str, np.ndarray]] = {}
+        for pname, pt in self.points.items():
+            if pt.kind == "regression":
+                local = _apply(_invert(skel[pt.segment]), ev.point(pname))
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    fixed[pname] = (pt.segment, np.nanmedian(local, axis=0))
+        return CalibratedModel(self, MappingProxyType(clusters), MappingProxyType(offsets),
+                               MappingProxyType(fixed))
+
+    def joint_angles(self, poses: Mapping[str, np.ndarray], *, degrees: bool = False) -> dict[str, np.ndarray]:
+        """Joint angles of every joint, clinical signs and offsets applied.
+
+        Parameters
+        ----------
+        poses : mapping str -> array_like of shape (n_frames, 4, 4)
+            ``T_lab_skel`` per segment (from :meth:`skeletal_poses`).
+        degrees : bool
+            Return degrees instead of radians.
+
+        Returns
+        -------
+        dict str -> ndarray of shape (n_frames, 3)
+            Per joint, angles in the order of the joint's ``angles`` names; NaN where
+            a pose is missing.
+        """
+        out = {}
+        for name, j in self.joints.items():
+            prox, dist = _need_pose(poses, j.proximal, name), _need_pose(poses, j.distal, name)
+            raw = joints.joint_angles(prox, dist, sequence=j.sequence, convention=j.convention,
+                                      degrees=degrees)
+            off = np.asarray(j.offsets) if degrees else np.deg2rad(j.offsets)
+            out[name] = raw * np.asarray(j.signs) + off
+        return out
+
+    def angle_table(self, poses: Mapping[str, np.ndarray], *, degrees: bool = True) -> dict[str, np.ndarray]:
+        """Joint angles as columns ``<joint>_<angle>`` -> (n_frames,), ready for kinematics.io writers."""
+        angles = self.joint_angles(poses, degrees=degrees)
+        return {col: angles[j.name][:, k] for j in self.joints.values() for k, col in enumerate(j.columns)}
+
+    def joint_translations(self, poses: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Distal origin in the proximal skeletal frame per joint, metres, (n_frames, 3)."""
+        return {name: joints.joint_translations(_need_pose(poses, j.proximal, name),
+                                                _need_pose(poses, j.distal, name))
+                for name, j in self.joints.items()}
+
+
+def _need_pose(poses: Mapping, seg: str, joint: str) -> np.ndarray:
+    if seg not in poses:
+        raise MissingMarkersError(f"Joint {joint!r} needs the pose of segment {seg!r}, which `poses` "
+                                  f"lacks (it has {', '.join(poses) or 'none'}).")
+    return check_shape(poses[seg], "(..., 4, 4)", f"poses[{seg!r}]")
+
+
+def _technical_pose(reference: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """Technical frame of a cluster: segment_frame for exactly 3 markers, else fit_pose."""
+    if reference.shape[0] == 3:
+        return frames.segment_frame(observed[..., 0, :], observed[..., 1, :], observed[..., 2, :])
+    return frames.fit_pose(reference, observed)
+
+
+def _plain(obj):
+    if isinstance(obj, Mapping):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+@dataclass(frozen=True)
+class CalibratedModel:
+    """A model with its static calibration (CAST offsets and cluster geometry).
+
+    Attributes
+    ----------
+    model : Model
+    clusters : mapping segment -> (labels, reference (M, 3))
+        Cluster markers used and their positions in the technical frame, metres.
+    offsets : mapping segment -> ndarray (4, 4)
+        ``T_seg_skel``: the skeletal frame in the technical frame.
+    fixed_points : mapping point -> (segment, local (3,))
+        Regression landmarks fixed in their segment's skeletal frame, metres.
+    """
+
+    model: Model
+    clusters: Mapping[str, tuple[tuple[str, ...], np.ndarray]]
+    offsets: Mapping[str, np.ndarray]
+    fixed_points: Mapping[str, tuple[str, np.ndarray]] = field(default_factory=dict)
+
+    def _skeletal_from_cluster(self, name: str, ev: _Evaluator) -> np.ndarray:
+        labels, reference = self.clusters[name]
+        obs = np.stack([ev.marker(lb) for lb in labels], axis=1)
+        return cast.skeletal_from_segment(_technical_pose(reference, obs), self.offsets[name])
+
+    @property
+    def segments(self):
+        return self.model.segments
+
+    @property
+    def joints(self):
+        return self.model.joints
+
+    @property
+    def angle_columns(self) -> list[str]:
+        return self.model.angle_columns
+
+    def skeletal_poses(self, markers, *, source: str = "auto") -> dict[str, np.ndarray]:
+        """Skeletal frames of every segment, from landmarks or clusters + static offsets.
+
+        Parameters
+        ----------
+        markers : mapping str -> array_like of shape (n_frames, 3), or MarkerTrajectories
+            Lab metres, NaN = missing. Absent labels count as missing.
+        source : {"auto", "clusters", "landmarks"}
+            ``"auto"``: per frame, landmarks where the segment's landmark frame is
+            complete, else its cluster (module docstring). ``"clusters"``: the
+            cluster wherever the segment has one. ``"landmarks"``: never clusters.
+
+        Returns
+        -------
+        dict str -> ndarray of shape (n_frames, 4, 4)
+            ``T_lab_skel`` per segment; NaN where neither source is available.
+        """
+        if source not in ("auto", "clusters", "landmarks"):
+            raise MarkerlabError(f"source must be 'auto', 'clusters' or 'landmarks', got {source!r}.")
+        ev = _Evaluator(self.model, markers, strict=False, calibration=self, source=source)
+        return {name: ev.pose(name) for name in self.model.segments}
+
+    def joint_angles(self, poses, *, degrees: bool = False) -> dict[str, np.ndarray]:
+        """Same as :meth:`Model.joint_angles`."""
+        return self.model.joint_angles(poses, degrees=degrees)
+
+    def angle_table(self, poses, *, degrees: bool = True) -> dict[str, np.ndarray]:
+        """Same as :meth:`Model.angle_table`."""
+        return self.model.angle_table(poses, degrees=degrees)
+
+    def joint_translations(self, poses) -> dict[str, np.ndarray]:
+        """Same as :meth:`Model.joint_translations`."""
+        return self.model.joint_translations(poses)
+
+    def save(self, path) -> Path:
+        """Write the calibration, with the model definition embedded, to a TOML file (atomic)."""
+        import tomli_w
+
+        from kinematics.io import _atomic_write_text
+
+        doc = {
+            "calibration": {"format": _FORMAT_VERSION, "model_source": self.model.source},
+            "model_definition": _plain(self.model.definition),
+            "clusters": {name: {"markers": list(labels), "reference": reference.tolist(),
+                                "T_seg_skel": self.offsets[name].tolist()}
+                         for name, (labels, reference) in self.clusters.items()},
+            "fixed_points": {name: {"segment": seg, "local": local.tolist()}
+                             for name, (seg, local) in self.fixed_points.items()},
+        }
+        path = Path(path)
+        _atomic_write_text(path, tomli_w.dumps(doc))
+        return path
+
+    @classmethod
+    def load(cls, path) -> CalibratedModel:
+        """Read a file written by :meth:`save`; the embedded model is validated again."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ModelError(f"Cannot read calibration file {path}: {exc.strerror}.") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ModelError(f"{path} is not valid TOML: {exc}.") from None
+        p = _Parser(str(path))
+        p.table(data, "top level", ["calibration", "model_definition"], ["clusters", "fixed_points"])
+        head = p.table(data["calibration"], "calibration", ["format"], ["model_source"])
+        if head["format"] != _FORMAT_VERSION:
+            raise p.fail("calibration.format", f"unsupported format {head['format']!r}.",
+                         f"recalibrate with this markerlab (format {_FORMAT_VERSION}).")
+        model = Model.from_dict(data["model_definition"], source=f"{path} [model_definition]")
+        clusters, offsets, fixed = {}, {}, {}
+        for name, spec in data.get("clusters", {}).items():
+            where = f"clusters.{name}"
+            if name not in model.segments:
+                raise p.fail(where, f"unknown segment {name!r}.")
+            p.table(spec, where, ["markers", "reference", "T_seg_skel"])
+            labels = p.strings(spec["markers"], f"{where}.markers", at_least=3)
+            ref = check_shape(spec["reference"], f"({len(labels)}, 3)", f"{where}.reference")
+            T = check_shape(spec["T_seg_skel"], "(4, 4)", f"{where}.T_seg_skel")
+            clusters[name] = (labels, ref)
+            offsets[name] = T
+        for name, spec in data.get("fixed_points", {}).items():
+            where = f"fixed_points.{name}"
+            p.table(spec, where, ["segment", "local"])
+            seg = p.string(spec["segment"], f"{where}.segment", list(model.segments))
+            fixed[name] = (seg, np.asarray(p.numbers(spec["local"], f"{where}.local", 3)))
+        return cls(model, MappingProxyType(clusters), MappingProxyType(offsets), MappingProxyType(fixed))
+
+
+def load_model(path=None) -> Model:
+    """Read and validate a model TOML file.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The model file; None reads the default lower-limb model
+        (:data:`DEFAULT_MODEL`, ``kinematics/models/lower_limb.toml``).
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    ModelError
+        Unreadable file, invalid TOML, or an invalid definition; the message names
+        the file, the key and the likely fix.
+    """
+    path = DEFAULT_MODEL if path is None else Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ModelError(f"Cannot read model file {path}: {exc.strerror}. Likely fix: check the path "
+                         "(session.toml's model key), or omit it to use the default lower-limb model.") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelError(f"{path} is not valid TOML: {exc}.") from None
+    return Model.from_dict(data, source=str(path))
