@@ -20,12 +20,29 @@ What is read and written
   Virtual points (Plug-in Gait's segment frames PELO/PELA/PELL/PELP...,
   ``MODELED_MARKERS``) are positions and stay markers.
 
+The fourth word of floating-point files
+----------------------------------------
+In a floating-point C3D file (negative ``POINT:SCALE``) the fourth word of
+each sample is a float holding an integer: -1 for an invalid sample, otherwise
+``camera_byte << 8 | residual_byte`` with the residual in units of
+``|POINT:SCALE|`` point units (C3D user guide, "3D point data"). ezc3d 1.7
+swaps the two bytes and keeps only 7 bits of the residual for such files
+(pyomeca/ezc3d#386), so this module reads and writes that word itself from the
+data block; integer-format files keep ezc3d's decoding. Residuals are written
+with ``POINT:SCALE`` = -0.01 mm (Vicon's choice: 0.01 mm steps up to 2.55 mm)
+or the next of -0.1, -1, -10 mm that holds the largest residual; a measured
+sample's residual is at least one step, 0 being C3D's mark of a computed
+(filled) sample. On reading, a file whose valid samples all have residual 0
+carries no residuals (``residuals`` is None); otherwise residual 0 marks the
+sample ``filled``. All-zero camera bits likewise give ``n_cameras`` None.
+
 Reference: the C3D file format user guide, c3d.org (Motion Lab Systems).
 """
 
 from __future__ import annotations
 
 import os
+import struct
 import warnings
 from pathlib import Path
 
@@ -48,6 +65,7 @@ _LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0, "dm": 1e-1}
 _DEFAULT_TYPE_GROUPS = {"ANGLES": "ANGLE", "FORCES": "FORCE", "MOMENTS": "MOMENT",
                         "POWERS": "POWER", "SCALARS": "SCALAR", "REACTIONS": "REACTION"}
 _LABELS_PER_PARAMETER = 255
+_RESIDUAL_STEPS = (0.01, 0.1, 1.0, 10.0)  # |POINT:SCALE| candidates, mm per residual unit
 
 
 def _value(group: dict, name: str, default=None):
@@ -81,6 +99,72 @@ def _type_groups(point: dict) -> dict[str, str]:
         if plural:
             groups[plural.upper()] = singular.upper()
     return groups
+
+
+_PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
+
+
+def _dec_to_ieee(raw: np.ndarray) -> np.ndarray:
+    """DEC F-floating (bytes as stored) to float32: swap the 16-bit halves, divide by 4."""
+    halves = raw.view("<u2").reshape(raw.shape + (2,)).astype(np.uint32)
+    return ((halves[..., 0] << 16) | halves[..., 1]).view(np.float32) / np.float32(4.0)
+
+
+def _float_fourth_words(path: Path, n_frames: int) -> tuple[np.ndarray, float] | None:
+    """The integer value of each sample's fourth word, (n_frames, n_points), and |scale|.
+
+    Returns None for integer-format files or layouts this reader does not
+    know, where ezc3d's own decoding is used.
+    """
+    with open(path, "rb") as f:
+        head = f.read(512)
+        if len(head) < 512 or head[1] != 0x50:
+            return None
+        f.seek((head[0] - 1) * 512)
+        param_head = f.read(4)
+    if len(param_head) < 4 or param_head[3] not in _PROCESSORS:
+        return None
+    processor = _PROCESSORS[param_head[3]]
+    order = ">" if processor == "mips" else "<"
+    n_points, n_analog = struct.unpack_from(order + "HH", head, 2)
+    data_start = struct.unpack_from(order + "H", head, 16)[0]
+    scale_raw = np.frombuffer(head, dtype=np.uint8, count=4, offset=12)
+    if processor == "dec":
+        scale = float(_dec_to_ieee(scale_raw.copy().view("<f4"))[0])
+    else:
+        scale = float(np.frombuffer(scale_raw.tobytes(), dtype=order + "f4")[0])
+    if not scale < 0 or n_points == 0:
+        return None
+    width = 4 * n_points + n_analog
+    count = n_frames * width
+    words = np.fromfile(path, dtype=order + "f4", count=count, offset=(data_start - 1) * 512)
+    if words.size != count:
+        return None
+    fourth = words.reshape(n_frames, width)[:, 3:4 * n_points:4]
+    if processor == "dec":
+        fourth = _dec_to_ieee(fourth.astype("<f4"))
+    fourth = np.asarray(fourth, dtype=np.float64)
+    return np.where(np.isfinite(fourth), fourth, -1.0).astype(np.int64), -scale
+
+
+def _patch_fourth_words(path: Path, words: np.ndarray, scale: float) -> None:
+    """Overwrite the fourth word of every sample and the header scale of an Intel float file."""
+    with open(path, "r+b") as f:
+        head = f.read(512)
+        f.seek((head[0] - 1) * 512)
+        if f.read(4)[3] != 84:
+            raise RuntimeError(f"{path}: expected ezc3d to write an Intel-format file")
+        n_points, n_analog = struct.unpack_from("<HH", head, 2)
+        data_start = struct.unpack_from("<H", head, 16)[0]
+        f.seek(12)
+        f.write(struct.pack("<f", -scale))
+    n_frames = words.shape[0]
+    width = 4 * n_points + n_analog
+    block = np.memmap(path, dtype="<f4", mode="r+", offset=(data_start - 1) * 512,
+                      shape=(n_frames, width))
+    block[:, 3:4 * n_points:4] = words
+    block.flush()
+    del block
 
 
 def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
@@ -157,11 +241,19 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             if lab in labels and lab not in kinds:
                 kinds[lab] = (plural, unit)
 
-    residual = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)[0]
-    masks_bits = np.asarray(c3d["data"]["meta_points"]["camera_masks"], dtype=bool)
-    weights = (1 << np.arange(masks_bits.shape[0]))[:, None, None]
-    masks = (masks_bits * weights).sum(axis=0)  # (n_points, n_frames)
-    invalid = (residual < 0) | np.isnan(data[:3]).any(axis=0)
+    n_frames = data.shape[2]
+    raw = _float_fourth_words(path, n_frames) if n_frames else None
+    if raw is not None and raw[0].shape[1] == n_points:
+        words, step = raw
+        invalid = (words < 0).T
+        residual = ((words & 0xFF) * step).T  # (n_points, n_frames), point units
+        masks = ((words >> 8) & 0x7F).T
+    else:
+        residual = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)[0]
+        bits = np.asarray(c3d["data"]["meta_points"]["camera_masks"], dtype=bool)
+        masks = (bits * (1 << np.arange(bits.shape[0]))[:, None, None]).sum(axis=0)
+        invalid = residual < 0
+    invalid = invalid | np.isnan(data[:3]).any(axis=0)
 
     xyz = np.moveaxis(data[:3], 0, -1).transpose(1, 0, 2).copy()  # (n_frames, n_points, 3)
     xyz[invalid.T] = np.nan
@@ -176,19 +268,29 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             marker_cols.append(i)
     cols = np.array(marker_cols, dtype=np.intp)
     positions = xyz[:, cols] * to_m[cols, None]
-    residuals_m = np.where(invalid, np.nan, residual)[cols].T * to_m[cols]
-    camera_masks = np.where(invalid, 0, masks)[cols].T
-    n_cameras = np.zeros_like(camera_masks)
-    for bit in range(masks_bits.shape[0]):
-        n_cameras += (camera_masks >> bit) & 1
+    valid = ~invalid[cols].T  # (n_frames, n_markers)
+    residual_m = residual[cols].T * to_m[cols]
+    residuals = filled = None
+    if np.any(residual_m[valid] > 0):  # the file carries residuals; 0 = computed (filled)
+        residuals = np.where(valid, residual_m, np.nan)
+        filled = valid & (residual_m == 0)
+    camera_masks = np.where(valid, masks[cols].T, 0)
+    n_cameras = None
+    if camera_masks.any():
+        n_cameras = np.zeros_like(camera_masks)
+        for bit in range(7):
+            n_cameras += (camera_masks >> bit) & 1
+    else:
+        camera_masks = None
     first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
     try:
         return MarkerTrajectories(
             labels=[labels[i] for i in marker_cols],
             rate=rate,
             positions=positions,
-            residuals=residuals_m,
+            residuals=residuals,
             n_cameras=n_cameras,
+            filled=filled,
             camera_masks=camera_masks,
             first_frame=first_frame,
             quantities=quantities,
@@ -207,9 +309,11 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
 
     Markers are written first, then the ``quantities`` unchanged in their own
     units with their ``POINT:<KIND>`` lists and ``<KIND>_UNITS`` parameters.
-    Missing samples get residual -1 (the C3D "invalid" flag); measured samples
-    carry ``residuals`` (0 where unknown, C3D's "computed" value) and the camera
-    bits (``camera_masks``, else the lowest ``n_cameras`` bits).
+    Missing samples get the fourth word -1 (C3D's "invalid" flag); valid
+    samples carry the residual in steps of ``|POINT:SCALE|`` mm (see the module
+    notes; 0 for ``filled`` samples, and everywhere when ``residuals`` is None)
+    and the camera bits (``camera_masks``, else the lowest ``n_cameras`` bits,
+    at most 7).
 
     Parameters
     ----------
@@ -232,6 +336,12 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
             f"{traj.first_frame}. Likely fix: dataclasses.replace(traj, first_frame=1)."
         )
     n_frames, n_markers = traj.n_frames, traj.n_markers
+    if n_frames == 0 or n_markers + len(traj.quantities) == 0:
+        raise MarkerlabError(
+            f"Cannot write a C3D file with {n_frames} frames and {n_markers} markers: C3D "
+            f"needs at least one frame and one point. Likely cause: an empty frames()/between() "
+            f"selection."
+        )
     names = list(traj.quantities)
     point_labels = list(traj.labels) + names
     n_points = len(point_labels)
@@ -245,17 +355,27 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     invalid = np.isnan(xyz).any(axis=-1)  # (n_frames, n_points)
     data[:3] = np.where(invalid[..., None], 0.0, xyz).transpose(2, 1, 0)
 
-    residual = np.zeros((n_frames, n_points))
+    # fourth word per the C3D guide: -1 invalid, else camera_byte << 8 | residual_byte
+    residual_mm = np.zeros((n_frames, n_points))
     if traj.residuals is not None:
-        residual[:, :n_markers] = np.nan_to_num(traj.residuals * 1e3, nan=0.0)
-    residual[invalid] = -1.0
+        residual_mm[:, :n_markers] = np.nan_to_num(traj.residuals * 1e3, nan=0.0)
+    step = next((s for s in _RESIDUAL_STEPS if residual_mm.max(initial=0.0) <= 255 * s),
+                _RESIDUAL_STEPS[-1])
+    residual_byte = np.clip(np.rint(residual_mm / step), 0, 255).astype(np.int64)
+    if traj.residuals is not None:  # a measured sample keeps a non-zero residual
+        measured = np.zeros((n_frames, n_points), dtype=bool)
+        measured[:, :n_markers] = np.isfinite(traj.residuals)
+        if traj.filled is not None:
+            measured[:, :n_markers] &= ~traj.filled
+        residual_byte[measured] = np.maximum(residual_byte[measured], 1)
+    if traj.filled is not None:
+        residual_byte[:, :n_markers][traj.filled] = 0
     masks = np.zeros((n_frames, n_points), dtype=np.int64)
     if traj.camera_masks is not None:
         masks[:, :n_markers] = traj.camera_masks
     elif traj.n_cameras is not None:
         masks[:, :n_markers] = (1 << np.minimum(traj.n_cameras, 7)) - 1
-    masks[invalid] = 0
-    camera_bits = ((masks.T[None] >> np.arange(7)[:, None, None]) & 1).astype(bool)
+    words = np.where(invalid, -1, (masks << 8) | residual_byte).astype(np.float32)
 
     c3d = ezc3d.c3d()
     c3d["parameters"]["POINT"]["RATE"]["value"] = [traj.rate]
@@ -281,10 +401,16 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     if type_groups:
         c3d.add_parameter("POINT", "TYPE_GROUPS", type_groups)
     c3d["data"]["points"] = data
-    c3d["data"]["meta_points"] = {"residuals": residual.T[None], "camera_masks": camera_bits}
+    c3d["parameters"]["POINT"]["SCALE"]["value"] = [-step]
+    c3d["data"]["meta_points"] = {
+        "residuals": np.where(invalid, -1.0, 0.0).T[None],
+        "camera_masks": np.zeros((7, n_points, n_frames), dtype=bool),
+    }
     c3d["header"]["points"]["first_frame"] = traj.first_frame - 1
 
     def write(tmp: Path) -> None:
         c3d.write(str(tmp))
+        if n_frames and n_points:
+            _patch_fourth_words(tmp, words, step)
 
     return atomic_write(path, write)

@@ -2,6 +2,7 @@
 the independent `c3d` package, and real Vicon / kineticstoolkit files."""
 
 import warnings
+from dataclasses import replace
 
 import ezc3d
 import numpy as np
@@ -100,7 +101,8 @@ def test_gap_in_real_static_is_nan():
     gap = np.flatnonzero(np.isnan(traj["RASI"]).any(axis=1))
     assert gap.size == 9  # README: RASI missing for 9 frames
     np.testing.assert_array_equal(gap, np.arange(gap[0], gap[0] + 9))
-    assert np.isnan(traj.residuals[gap, traj.index("RASI")]).all()
+    # this Vicon file stores residual 0 (C3D's "computed") for every valid sample: no residuals
+    assert traj.residuals is None and traj.filled is None and traj.n_cameras is None
 
 
 @pytest.mark.skipif(not REAL_FILES, reason="no shared C3D data")
@@ -204,6 +206,84 @@ def test_write_errors(tmp_path):
     traj = _synthetic()
     with pytest.raises(MarkerlabError, match=r"\.c3d"):
         traj.to_c3d(tmp_path / "t.trc")
-    from dataclasses import replace
     with pytest.raises(MarkerlabError, match="start at 1"):
         replace(traj, first_frame=0).to_c3d(tmp_path / "t.c3d")
+    with pytest.raises(MarkerlabError, match="at least one frame"):
+        traj.frames(0, 0).to_c3d(tmp_path / "t.c3d")
+    assert list(tmp_path.iterdir()) == []
+
+
+def _with_metadata(seed=4, n_frames=25, n_markers=4):
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(-1.0, 1.0, (n_frames, n_markers, 3))
+    positions[rng.random((n_frames, n_markers)) < 0.1] = np.nan
+    residuals = rng.uniform(1e-5, 2.5e-3, (n_frames, n_markers))  # 0.01 .. 2.5 mm
+    n_cameras = rng.integers(2, 8, (n_frames, n_markers))
+    filled = rng.random((n_frames, n_markers)) < 0.1
+    return MarkerTrajectories([f"T{i}" for i in range(n_markers)], 120.0, positions,
+                              residuals=residuals, n_cameras=n_cameras, filled=filled)
+
+
+def test_residuals_cameras_and_filled_round_trip(tmp_path):
+    traj = _with_metadata()
+    back = MarkerTrajectories.from_c3d(traj.to_c3d(tmp_path / "r.c3d"))
+    _assert_same(back, traj)
+    valid = ~traj.missing
+    np.testing.assert_array_equal(back.filled, traj.filled & valid)
+    np.testing.assert_array_equal(back.n_cameras, traj.n_cameras)
+    measured = valid & ~traj.filled
+    # residuals are stored in 0.01 mm steps (POINT:SCALE -0.01), at least one step when measured
+    np.testing.assert_allclose(back.residuals[measured], traj.residuals[measured], atol=5e-6 + 1e-12)
+    assert np.isnan(back.residuals[~valid]).all()
+
+
+def test_large_residuals_choose_a_coarser_scale(tmp_path):
+    traj = _with_metadata(n_frames=5)
+    big = replace(traj, residuals=traj.residuals * 8.0, filled=None)  # up to 20 mm
+    back = MarkerTrajectories.from_c3d(big.to_c3d(tmp_path / "big.c3d"))
+    point = ezc3d.c3d(str(tmp_path / "big.c3d"))["parameters"]["POINT"]
+    assert point["SCALE"]["value"][0] == pytest.approx(-0.1)
+    valid = ~big.missing
+    np.testing.assert_allclose(back.residuals[valid], big.residuals[valid], atol=5e-5 + 1e-12)
+
+
+def test_c3d_package_reads_our_residuals_and_cameras(tmp_path):
+    c3d = pytest.importorskip("c3d")
+    traj = replace(_with_metadata(n_frames=10), filled=None)
+    path = traj.to_c3d(tmp_path / "r.c3d")
+    with open(path, "rb") as handle, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = c3d.Reader(handle)  # checks the header scale against POINT:SCALE
+        points = np.stack([p.copy() for _, p, _ in reader.read_frames()]).astype(np.float64)
+    valid = ~traj.missing
+    np.testing.assert_allclose(points[..., 3][valid] * 1e-3, traj.residuals[valid], atol=5e-6 + 1e-12)
+    bits = points[..., 4][valid].astype(int)
+    np.testing.assert_array_equal(bits, (1 << traj.n_cameras[valid]) - 1)
+
+
+def test_reads_residuals_written_by_c3d_package(tmp_path):
+    c3d = pytest.importorskip("c3d")
+    writer = c3d.Writer(point_rate=50.0, analog_rate=0.0, point_scale=-0.01)
+    writer.set_point_labels(["A", "B"])
+    frames = []
+    for i in range(4):
+        points = np.zeros((2, 5), np.float32)
+        points[:, :3] = [[100.0, 200.0, 300.0], [1.0, 2.0, 3.0]]
+        points[:, 3] = [0.5, 2.0]  # residuals, mm
+        points[:, 4] = [0b101, 0b1000001]  # cameras 1+3, 1+7
+        if i == 2:
+            points[1, 3] = -1.0
+        frames.append((points, np.zeros((0, 0), np.float32)))
+    writer.add_frames(frames)
+    path = tmp_path / "w.c3d"
+    with open(path, "wb") as handle, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "No analog data found in file."
+        writer.write(handle)
+    traj = MarkerTrajectories.from_c3d(path)
+    np.testing.assert_allclose(traj["A"], np.tile([0.1, 0.2, 0.3], (4, 1)), rtol=1e-7)
+    assert np.isnan(traj["B"][2]).all() and np.isfinite(traj["B"][[0, 1, 3]]).all()
+    np.testing.assert_allclose(traj.residuals[:, 0], 5e-4, rtol=1e-6)
+    np.testing.assert_allclose(traj.residuals[[0, 1, 3], 1], 2e-3, rtol=1e-6)
+    np.testing.assert_array_equal(traj.camera_masks[:, 0], 0b101)
+    np.testing.assert_array_equal(traj.n_cameras[:, 0], 2)
+    np.testing.assert_array_equal(traj.camera_masks[:, 1], [65, 65, 0, 65])
