@@ -192,6 +192,8 @@ def _unwrap_time(ang: np.ndarray) -> np.ndarray:
 def _angles_from_matrix(R, sequence, convention, degrees, unwrap, stacklevel):
     (i, j, k), convention = _parse(sequence, convention)
     R = check_shape(R, "(..., 3, 3)", "R")
+    batch = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
     if convention == "body":
         ang, lock = _body_angles(R, i, j, k, zero_first=False)
     else:   # space I-J-K (a, b, c) = body K-J-I (c, b, a): the space third is the body first
@@ -199,6 +201,7 @@ def _angles_from_matrix(R, sequence, convention, degrees, unwrap, stacklevel):
         ang = ang[..., ::-1]
     missing = np.isnan(R).any(axis=(-2, -1))
     ang[missing] = np.nan
+    ang = ang.reshape(batch + (3,))
     n_lock = int(np.count_nonzero(lock & ~missing))
     if n_lock:
         middle = "+-90 deg" if i != k else "0 or 180 deg"
