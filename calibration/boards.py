@@ -49,6 +49,7 @@ DICTIONARY_NAMES = tuple(sorted(
     if n.startswith("DICT_") and n == n.upper() and isinstance(getattr(cv2.aruco, n), int)))
 
 _REFINE = ("saddle", "opencv", "none")
+_MIN_WINDOW_PX = 3.0  # smallest saddle-fit window half-width, pixels
 # cornerSubPix settings of OpenCV's calibration test (modules/python/test/test_calibration.py)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 
@@ -189,14 +190,14 @@ def _refine(gray, corners, obj_xy, ids, board, fit_obj, fit_img, method, sigma):
         c = corners.astype(np.float32).reshape(-1, 1, 2).copy()
         c = cv2.cornerSubPix(gray, c, (5, 5), (-1, -1), _SUBPIX_CRITERIA)
         return c.reshape(-1, 2).astype(np.float64), np.ones(K, bool)
-    half = board._window_half_width
+    half, half_max = board._window_half_width
     axes = _local_axes(fit_obj, fit_img, obj_xy, half)
-    if axes is None:  # too few points for a homography: square window at the median spacing
-        axes = np.full(K, 3.0)
-    # keep windows in a sensible pixel range: >= 2 px half-width for a stable fit
-    size = np.sqrt(np.abs(np.linalg.det(axes))) if np.ndim(axes) == 3 else axes
-    grow = np.clip(2.0 / np.maximum(size, 1e-9), 1.0, None)
-    if np.ndim(axes) == 3:
+    if axes is None:  # too few points for a homography: a square window of the floor size
+        axes = np.full(K, _MIN_WINDOW_PX)
+    else:
+        # at least _MIN_WINDOW_PX half-width for a stable fit, but never past `half_max`
+        size = np.sqrt(np.abs(np.linalg.det(axes)))
+        grow = np.clip(_MIN_WINDOW_PX / np.maximum(size, 1e-9), 1.0, half_max / half)
         axes = axes * grow[:, None, None]
     return refine_saddle(gray, corners, axes, sigma=sigma)
 
@@ -306,12 +307,13 @@ class CharucoBoard:
         return len(self.cv_board.getIds())
 
     @property
-    def _window_half_width(self) -> float:
-        """Half-width (metres) of the corner window: the gap to the markers plus most of
-        the markers' black border, which is point-symmetric about the corner."""
+    def _window_half_width(self) -> tuple[float, float]:
+        """Preferred and largest half-width (metres) of the corner window: most of the gap
+        between the corner and the markers; at most the gap plus part of the markers' black
+        border (still point-symmetric about the corner) when the gap is only a few pixels."""
         gap = 0.5 * (self.square_length - self.marker_length)
-        bits = self.cv_dictionary.markerSize + 2
-        return min(gap + 0.6 * self.marker_length / bits, 0.4 * self.square_length)
+        bit = self.marker_length / (self.cv_dictionary.markerSize + 2)
+        return 0.8 * gap, min(gap + 0.6 * bit, 0.4 * self.square_length)
 
     def describe(self) -> str:
         """One line naming every parameter (for margins of prints and messages)."""
@@ -430,8 +432,8 @@ class Chessboard:
         return self.inner_corners[0] + 1, self.inner_corners[1] + 1
 
     @property
-    def _window_half_width(self) -> float:
-        return 0.35 * self.square_length
+    def _window_half_width(self) -> tuple[float, float]:
+        return 0.35 * self.square_length, 0.4 * self.square_length
 
     def describe(self) -> str:
         nx, ny = self.inner_corners
