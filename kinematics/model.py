@@ -960,15 +960,28 @@ class CalibratedModel:
         return cast.skeletal_from_segment(_technical_pose(reference, obs), self.offsets[name])
 
     @property
-    def segments(self):
+    def name(self) -> str:
+        """The model's name."""
+        return self.model.name
+
+    @property
+    def segments(self) -> Mapping[str, Segment]:
+        """The model's segments, in order."""
         return self.model.segments
 
     @property
-    def joints(self):
+    def joints(self) -> Mapping[str, Joint]:
+        """The model's joints, in order."""
         return self.model.joints
 
     @property
+    def landmarks(self) -> tuple[str, ...]:
+        """Landmark labels of the model (see :attr:`Model.landmarks`)."""
+        return self.model.landmarks
+
+    @property
     def angle_columns(self) -> list[str]:
+        """Column names ``<joint>_<angle>`` (see :attr:`Model.angle_columns`)."""
         return self.model.angle_columns
 
     def skeletal_poses(self, markers, *, source: str = "auto") -> dict[str, np.ndarray]:

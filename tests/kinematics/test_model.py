@@ -4,6 +4,9 @@ import textwrap
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
 from kinematics import frames
@@ -163,6 +166,37 @@ def test_isb_frame_axes_and_nan():
     assert np.isnan(T[:3]).all()
 
 
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, (5, 3), elements=st.floats(-1, 1)),
+       st.sampled_from([(a, b) for a in "xyz" for b in "xyz" if a != b]))
+def test_isb_frame_is_a_proper_frame_with_the_primary_axis_exact(pts, axes):
+    axis, plane = axes
+    a = pts[2] - pts[1]
+    v = pts[4] - pts[3]
+    cross = np.linalg.norm(np.cross(a, v))
+    if min(np.linalg.norm(a), np.linalg.norm(v)) < 1e-3 or cross < 1e-3 * np.linalg.norm(a) * np.linalg.norm(v):
+        return                                  # (near-)parallel input: covered by the NaN test
+    T = isb_frame(*pts, axis=axis, plane=plane)
+    R = T[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    ia, ib = "xyz".index(axis), "xyz".index(plane)
+    np.testing.assert_allclose(R[:, ia], a / np.linalg.norm(a), atol=1e-12)   # primary exact
+    assert R[:, ib] @ v > 0                     # plane axis on the side of the plane vector
+    assert abs(np.cross(R[:, ia], R[:, ib]) @ np.cross(a, v)) == pytest.approx(cross, rel=1e-9)
+    np.testing.assert_array_equal(T[:3, 3], pts[0])
+
+
+def test_calibrated_model_save_load_errors(model, tmp_path):
+    p = tmp_path / "cal.toml"
+    p.write_text('[calibration]\nformat = 7\n[model_definition]\n')
+    with pytest.raises(ModelError, match="unsupported format 7"):
+        CalibratedModel.load(p)
+    p.write_text('[calibration]\nformat = 1\nextra = 2\n[model_definition]\n')
+    with pytest.raises(ModelError, match="unknown key 'extra'"):
+        CalibratedModel.load(p)
+
+
 def test_cast_calibration_tracks_segments_without_medial_markers(model, tmp_path):
     rng = np.random.default_rng(4)
     static, _, _ = subject(8, rng, angle_scale=2.0)
@@ -182,6 +216,7 @@ def test_cast_calibration_tracks_segments_without_medial_markers(model, tmp_path
     # Round trip through the calibration file.
     path = cal.save(tmp_path / "cal.toml")
     cal2 = CalibratedModel.load(path)
+    assert cal2.name == "lower_limb" and cal2.angle_columns == model.angle_columns
     assert cal2.model.segments == model.segments and cal2.model.joints == model.joints
     est2 = cal2.skeletal_poses(walk)
     for seg in est:
