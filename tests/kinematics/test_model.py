@@ -70,6 +70,19 @@ def test_skeletal_poses_and_angles_recover_truth(model):
     np.testing.assert_allclose(table["ankle_l_inversion"], angles["ankle_l"][:, 1], atol=ANGLE_ATOL_DEG)
 
 
+def test_joint_translations_are_distal_origins_in_proximal_frames(model):
+    rng = np.random.default_rng(8)
+    markers, poses, _ = subject(6, rng)
+    tr = model.joint_translations(model.skeletal_poses(markers))
+    assert list(tr) == list(model.joints)
+    # Thigh origin = hip centre, fixed in the pelvis frame by the regression (mid-ASIS origin).
+    np.testing.assert_allclose(tr["hip_r"], np.tile(harrington_local("r"), (6, 1)), atol=1e-12)
+    np.testing.assert_allclose(tr["hip_l"], np.tile(harrington_local("l"), (6, 1)), atol=1e-12)
+    # Shank origin (ankle centre) seen from the thigh: |.| is thigh + shank length at most.
+    d = np.linalg.norm(tr["knee_r"], axis=1)
+    assert np.all(d <= 0.42 + 0.40 + 1e-12) and np.all(d > 0.40)
+
+
 def _rotate_limb_about(markers, labels, pivot, axis, angle):
     """Rotate the given markers rigidly about `pivot` (lab) around lab `axis`."""
     R = Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
