@@ -1,0 +1,495 @@
+"""Square-tag (ArUco / AprilTag) detection with edge-fitted sub-pixel corners.
+
+OpenCV's :class:`cv2.aruco.ArucoDetector` (Garrido-Jurado et al. 2014) finds
+the candidate quadrilaterals and decodes their ids; the corners are then
+refined by fitting the tags' four outer edges (:mod:`capture.edges`), which is
+unbiased and about ten times more accurate than OpenCV's corner-window
+(``cornerSubPix``) refinement on tags 20 px wide and more.
+
+Conventions: pixels, x = column, y = row, origin at the centre of the top-left
+pixel (OpenCV's convention, see docs/conventions.md); corners ``(K, 4, 2)`` in
+OpenCV's order: the printed tag's top-left, top-right, bottom-right and
+bottom-left corners (clockwise in an unmirrored image). A tag labelled ``L``
+gives the points ``L_c0 .. L_c3`` (its corners) and ``L`` (its centre, the
+intersection of the diagonals, which is the image of the printed centre
+under perspective, unlike the mean of the corners).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "ArucoDetections",
+    "TagDetector",
+    "detect_aruco",
+    "get_dictionary",
+    "dictionary_name",
+    "tag_point_labels",
+    "tag_centres",
+    "labelled_points",
+    "points_from_detections",
+]
+
+REFINE_METHODS = ("edges", "subpix", "none")
+
+
+class DetectionError(MarkerlabError):
+    """Bad input to tag detection (image, dictionary, options)."""
+
+
+@dataclass(frozen=True)
+class ArucoDetections:
+    """Tags found in one image.
+
+    Attributes
+    ----------
+    ids : ndarray of shape (K,), int
+        Tag ids, ascending (stable for repeated ids).
+    corners : ndarray of shape (K, 4, 2)
+        Corners in pixels (origin at the centre of the top-left pixel), OpenCV's
+        corner order.
+    """
+
+    ids: np.ndarray
+    corners: np.ndarray
+
+    def __post_init__(self):
+        ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
+        corners = np.asarray(self.corners, dtype=np.float64).reshape(-1, 4, 2)
+        if len(ids) != len(corners):
+            raise DetectionError(f"Expected one id per tag, got {len(ids)} ids for {len(corners)} tags.")
+        ids.setflags(write=False)
+        corners.setflags(write=False)
+        object.__setattr__(self, "ids", ids)
+        object.__setattr__(self, "corners", corners)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def centres(self) -> np.ndarray:
+        """Tag centres (K, 2), pixels: intersections of the diagonals."""
+        return tag_centres(self.corners)
+
+    @classmethod
+    def empty(cls) -> ArucoDetections:
+        return cls(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+
+
+# ---------------------------------------------------------------------------
+# dictionaries
+# ---------------------------------------------------------------------------
+
+def _predefined_names() -> dict[str, int]:
+    return {name[5:].upper(): getattr(cv2.aruco, name) for name in dir(cv2.aruco)
+            if name.startswith("DICT_")}
+
+
+def get_dictionary(dictionary) -> cv2.aruco.Dictionary:
+    """An OpenCV dictionary from a name (``"DICT_6X6_250"``, ``"6x6_250"``,
+    ``"apriltag_36h11"``), an OpenCV ``DICT_*`` constant, or a Dictionary."""
+    if isinstance(dictionary, cv2.aruco.Dictionary):
+        return dictionary
+    if isinstance(dictionary, (int, np.integer)) and not isinstance(dictionary, bool):
+        try:
+            return cv2.aruco.getPredefinedDictionary(int(dictionary))
+        except cv2.error:
+            raise DetectionError(f"Expected an OpenCV predefined dictionary constant, got {dictionary}.") from None
+    if isinstance(dictionary, str):
+        key = dictionary.strip().upper()
+        key = key[5:] if key.startswith("DICT_") else key
+        names = _predefined_names()
+        if key in names:
+            return _predefined(names[key])
+        raise DetectionError(
+            f"Unknown tag dictionary {dictionary!r}. Expected one of OpenCV's predefined names, e.g. "
+            f"'DICT_6X6_250' or 'DICT_APRILTAG_36h11' (known: {', '.join(sorted(names))}).")
+    raise DetectionError(f"Expected a dictionary name, OpenCV constant or cv2.aruco.Dictionary, "
+                         f"got {type(dictionary).__name__}.")
+
+
+@functools.lru_cache(maxsize=32)
+def _predefined(code: int) -> cv2.aruco.Dictionary:
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def dictionary_name(dictionary) -> str:
+    """A stable name for a dictionary: its predefined name, or a content hash for custom ones."""
+    if isinstance(dictionary, str):
+        key = dictionary.strip().upper()
+        key = key[5:] if key.startswith("DICT_") else key
+        if key in _predefined_names():
+            return "DICT_" + key
+    d = get_dictionary(dictionary)
+    digest = hashlib.sha1(np.ascontiguousarray(d.bytesList).tobytes()).hexdigest()[:12]
+    for name, code in _predefined_names().items():
+        ref = _predefined(code)
+        if ref.markerSize == d.markerSize and ref.bytesList.shape == d.bytesList.shape and \
+                np.array_equal(ref.bytesList, d.bytesList):
+            return "DICT_" + name
+    return f"custom_{d.markerSize}x{d.markerSize}_{len(d.bytesList)}_{digest}"
+
+
+def _copy_parameters(p: cv2.aruco.DetectorParameters | None) -> cv2.aruco.DetectorParameters:
+    out = cv2.aruco.DetectorParameters()
+    if p is None:
+        return out
+    for name in dir(p):
+        if name.startswith("_"):
+            continue
+        value = getattr(p, name)
+        if callable(value):
+            continue
+        try:
+            setattr(out, name, value)
+        except (AttributeError, TypeError):  # read-only attribute
+            pass
+    return out
+
+
+def parameters_fingerprint(p: cv2.aruco.DetectorParameters) -> dict:
+    """The detector parameters as a plain dict (for cache metadata)."""
+    out = {}
+    for name in sorted(dir(p)):
+        if name.startswith("_"):
+            continue
+        value = getattr(p, name)
+        if not callable(value):
+            out[name] = float(value) if isinstance(value, float) else value
+    return out
+
+
+# ---------------------------------------------------------------------------
+# detection
+# ---------------------------------------------------------------------------
+
+def _to_grey(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        if img.dtype != np.uint8:
+            img = _to_uint8(img)
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        return cv2.cvtColor(img, code)
+    if img.ndim != 2:
+        raise DetectionError(f"Expected `image` to be a grey (H, W) or BGR (H, W, 3) image, "
+                             f"got an array of shape {img.shape}.")
+    if img.size == 0:
+        raise DetectionError("Expected a non-empty image, got shape {img.shape}.")
+    return img if img.dtype == np.uint8 else _to_uint8(img)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    if img.dtype == np.uint8:
+        return img
+    if np.issubdtype(img.dtype, np.floating):
+        if not np.isfinite(img).all():
+            raise DetectionError("Expected a finite image, got NaN or infinite pixels.")
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.integer) or img.dtype == bool:
+        if img.dtype == np.uint16:
+            return (img >> 8).astype(np.uint8)
+        return np.clip(img, 0, 255).astype(np.uint8)
+    raise DetectionError(f"Expected an image of numbers, got dtype {img.dtype}.")
+
+
+@dataclass
+class TagDetector:
+    """A reusable tag detector: OpenCV's ArucoDetector plus edge refinement.
+
+    Parameters
+    ----------
+    dictionary : str, int or cv2.aruco.Dictionary
+        E.g. ``"DICT_6X6_250"`` or ``"DICT_APRILTAG_36h11"``.
+    inverted : bool
+        Also find tags printed light on dark (OpenCV's ``detectInvertedMarker``).
+    refine : {"edges", "subpix", "none"}
+        ``"edges"`` fits the four edges (:func:`capture.edges.refine_tag_corners`);
+        ``"subpix"`` is OpenCV's CORNER_REFINE_SUBPIX; ``"none"`` keeps the
+        detector's polygon corners.
+    parameters : cv2.aruco.DetectorParameters, optional
+        Copied; its ``cornerRefinementMethod`` is set from `refine`.
+    camera : calibration.camera.Camera, optional
+        With lens distortion, the edges are fitted in undistorted coordinates.
+    edge_settings : EdgeRefineSettings
+    """
+
+    dictionary: object = "DICT_6X6_250"
+    inverted: bool = False
+    refine: str = "edges"
+    parameters: cv2.aruco.DetectorParameters | None = None
+    camera: object = None
+    edge_settings: EdgeRefineSettings = field(default_factory=lambda: DEFAULT_SETTINGS)
+
+    def __post_init__(self):
+        if self.refine not in REFINE_METHODS:
+            raise DetectionError(f"Expected `refine` to be one of {REFINE_METHODS}, got {self.refine!r}.")
+        self._dictionary = get_dictionary(self.dictionary)
+        p = _copy_parameters(self.parameters)
+        p.detectInvertedMarker = bool(self.inverted or p.detectInvertedMarker)
+        p.cornerRefinementMethod = (cv2.aruco.CORNER_REFINE_SUBPIX if self.refine == "subpix"
+                                    else cv2.aruco.CORNER_REFINE_NONE)
+        self._parameters = p
+        self._detector = cv2.aruco.ArucoDetector(self._dictionary, p)
+
+    @property
+    def marker_size(self) -> int:
+        return int(self._dictionary.markerSize)
+
+    def settings(self) -> dict:
+        """Everything that changes the detections, as plain values (for cache metadata)."""
+        return {
+            "dictionary": dictionary_name(self._dictionary),
+            "inverted": bool(self.inverted),
+            "refine": self.refine,
+            "parameters": parameters_fingerprint(self._parameters),
+            "edge_settings": {k: getattr(self.edge_settings, k)
+                              for k in self.edge_settings.__dataclass_fields__},
+            "camera": None if self.camera is None else getattr(self.camera, "name", "camera"),
+        }
+
+    def detect_raw(self, grey: np.ndarray, offset=(0, 0)):
+        """OpenCV detection only: ids (K,) and unrefined corners (K, 4, 2), shifted by `offset`."""
+        corners, ids, _ = self._detector.detectMarkers(grey)
+        if ids is None or len(ids) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        if offset[0] or offset[1]:
+            c = c + np.asarray(offset, np.float64)
+        return np.asarray(ids, np.int64).reshape(-1), c
+
+    def refine_corners(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Apply the edge refinement (when ``refine="edges"``) to corners (K, 4, 2)."""
+        if self.refine != "edges" or len(corners) == 0:
+            return corners
+        border = int(self._parameters.markerBorderBits)
+        return refine_tag_corners(grey, corners, self.marker_size, border_bits=border,
+                                  camera=self.camera, settings=self.edge_settings)
+
+    def detect(self, image, regions: Sequence[Sequence[int]] | None = None) -> ArucoDetections:
+        """Detect tags in `image` (grey or BGR), optionally only inside `regions`.
+
+        Parameters
+        ----------
+        image : ndarray of shape (H, W) or (H, W, 3)
+        regions : list of (x0, y0, x1, y1), optional
+            Pixel boxes (x1, y1 exclusive) to search instead of the whole
+            image; a tag found in two overlapping boxes is kept once.
+        """
+        grey = _to_grey(image)
+        if regions is None:
+            ids, corners = self.detect_raw(grey)
+        else:
+            ids, corners = self._detect_regions(grey, regions)
+        corners = self.refine_corners(grey, corners)
+        order = np.argsort(ids, kind="stable")
+        return ArucoDetections(ids[order], corners[order])
+
+    def _detect_regions(self, grey, regions):
+        h, w = grey.shape
+        all_ids, all_c = [], []
+        for box in regions:
+            x0, y0, x1, y1 = (int(round(v)) for v in box)
+            x0, y0 = max(x0, 0), max(y0, 0)
+            x1, y1 = min(x1, w), min(y1, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            ids, c = self.detect_raw(grey[y0:y1, x0:x1], offset=(x0, y0))
+            all_ids.append(ids)
+            all_c.append(c)
+        if not all_ids:
+            return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+        ids = np.concatenate(all_ids)
+        c = np.concatenate(all_c)
+        if len(ids) > 1:   # the same tag seen from two overlapping boxes
+            cen = c.mean(1)
+            keep = np.ones(len(ids), bool)
+            for i in range(len(ids)):
+                if keep[i]:
+                    dup = (ids == ids[i]) & (np.linalg.norm(cen - cen[i], axis=1) < 3.0)
+                    dup[: i + 1] = False
+                    keep &= ~dup
+            ids, c = ids[keep], c[keep]
+        return ids, c
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_detector(dictionary_key, inverted, refine) -> TagDetector:
+    return TagDetector(dictionary_key, inverted=inverted, refine=refine)
+
+
+def detect_aruco(image, dictionary, *, inverted: bool = False, refine: str = "edges",
+                 parameters: cv2.aruco.DetectorParameters | None = None, camera=None,
+                 edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS) -> ArucoDetections:
+    """Detect ArUco / AprilTag tags and refine their corners.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W) or (H, W, 3)
+        Grey or BGR image (uint8; floats are rounded to 0..255).
+    dictionary : str, int or cv2.aruco.Dictionary
+        Tag family, e.g. ``"DICT_6X6_250"``, ``"DICT_APRILTAG_36h11"``.
+    inverted : bool
+        Also find tags printed light on dark.
+    refine : {"edges", "subpix", "none"}
+        Corner refinement: edge fitting (default, see :mod:`capture.edges`),
+        OpenCV's CORNER_REFINE_SUBPIX, or none.
+    parameters : cv2.aruco.DetectorParameters, optional
+        OpenCV's detector parameters (copied; the corner refinement method is
+        set from `refine`).
+    camera : calibration.camera.Camera, optional
+        Fit the edges in this camera's undistorted coordinates (lens distortion).
+    edge_settings : EdgeRefineSettings
+
+    Returns
+    -------
+    ArucoDetections
+        ``ids`` (K,) ascending and ``corners`` (K, 4, 2) in pixels, origin at
+        the centre of the top-left pixel, OpenCV's corner order.
+
+    Examples
+    --------
+    >>> det = detect_aruco(image, "DICT_6X6_250")          # doctest: +SKIP
+    >>> det.ids, det.corners.shape                         # doctest: +SKIP
+    """
+    if parameters is None and camera is None and edge_settings is DEFAULT_SETTINGS \
+            and isinstance(dictionary, (str, int, np.integer)):
+        key = dictionary if isinstance(dictionary, str) else int(dictionary)
+        detector = _cached_detector(key, bool(inverted), refine)
+    else:
+        detector = TagDetector(dictionary, inverted=inverted, refine=refine, parameters=parameters,
+                               camera=camera, edge_settings=edge_settings)
+    return detector.detect(image)
+
+
+# ---------------------------------------------------------------------------
+# labelled points
+# ---------------------------------------------------------------------------
+
+def tag_centres(corners) -> np.ndarray:
+    """Centres (..., 2) of tags with corners (..., 4, 2): the intersection of the diagonals.
+
+    Under perspective the printed centre maps to the diagonals' intersection,
+    not to the mean of the corners. NaN corners give NaN centres.
+    """
+    c = check_shape(corners, "(..., 4, 2)", "corners")
+    h = np.concatenate([c, np.ones(c.shape[:-1] + (1,))], axis=-1)
+    d1 = np.cross(h[..., 0, :], h[..., 2, :])
+    d2 = np.cross(h[..., 1, :], h[..., 3, :])
+    p = np.cross(d1, d2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = p[..., :2] / p[..., 2:]
+    return np.where(np.abs(p[..., 2:]) > 1e-12, out, np.nan)
+
+
+def tag_point_labels(marker_set: Mapping[str, int]) -> list[str]:
+    """Point labels given by a tag marker set: ``L, L_c0, L_c1, L_c2, L_c3`` per tag label ``L``."""
+    out = []
+    for label in marker_set:
+        out += [label] + [f"{label}_c{i}" for i in range(4)]
+    return out
+
+
+def _check_marker_set(marker_set: Mapping[str, int]) -> dict[str, int]:
+    if not isinstance(marker_set, Mapping):
+        raise DetectionError(f"Expected the marker set as a mapping {{label: tag_id}}, "
+                             f"got {type(marker_set).__name__}.")
+    ids = {}
+    for label, tag in marker_set.items():
+        try:
+            tid = int(tag)
+        except (TypeError, ValueError):
+            raise DetectionError(f"Expected an integer tag id for marker {label!r}, got {tag!r}.") from None
+        ids[str(label)] = tid
+    seen: dict[int, str] = {}
+    for label, tid in ids.items():
+        if tid in seen:
+            raise DetectionError(f"Tag id {tid} is given to two markers, {seen[tid]!r} and {label!r}; "
+                                 "each tag must be printed once in a marker set.")
+        seen[tid] = label
+    return ids
+
+
+def labelled_points(detections: ArucoDetections, marker_set: Mapping[str, int]) -> dict[str, np.ndarray]:
+    """Map detections to labelled image points.
+
+    Parameters
+    ----------
+    detections : ArucoDetections
+    marker_set : mapping of label -> tag id
+        E.g. ``{"RTH1": 10, "RTH2": 11}``.
+
+    Returns
+    -------
+    dict of label -> ndarray (2,)
+        For each tag found exactly once: ``L`` (centre, diagonals'
+        intersection) and ``L_c0 .. L_c3`` (corners, OpenCV's order), pixels.
+        Tags not found, or found more than once (ambiguous), are absent.
+    """
+    ids = _check_marker_set(marker_set)
+    out: dict[str, np.ndarray] = {}
+    centres = detections.centres
+    for label, tid in ids.items():
+        hit = np.flatnonzero(detections.ids == tid)
+        if len(hit) != 1:
+            continue
+        k = hit[0]
+        out[label] = centres[k]
+        for i in range(4):
+            out[f"{label}_c{i}"] = detections.corners[k, i]
+    return out
+
+
+def points_from_detections(ids, corners, marker_set: Mapping[str, int], labels: Sequence[str]) -> np.ndarray:
+    """Image points for `labels` from tag detections, NaN where unseen.
+
+    Parameters
+    ----------
+    ids : ndarray of shape (..., K), int
+        Tag ids; ``-1`` pads a slot with no tag.
+    corners : ndarray of shape (..., K, 4, 2)
+        Corners in pixels.
+    marker_set : mapping of label -> tag id
+    labels : sequence of str
+        Point labels (``L`` or ``L_cI``); labels not given by the marker set
+        stay NaN.
+
+    Returns
+    -------
+    ndarray of shape (..., len(labels), 2)
+        Pixels; NaN where the tag is not seen or seen more than once.
+    """
+    ids_map = _check_marker_set(marker_set)
+    ids = np.asarray(ids, np.int64)
+    corners = np.asarray(corners, np.float64)
+    batch = ids.shape[:-1]
+    out = np.full(batch + (len(labels), 2), np.nan)
+    if ids.shape[-1] == 0:
+        return out
+    centres = tag_centres(corners)                                     # (..., K, 2)
+    pts = np.concatenate([centres[..., None, :], corners], axis=-2)    # (..., K, 5, 2)
+    for j, label in enumerate(labels):
+        base, _, suffix = label.rpartition("_c")
+        if base and suffix in ("0", "1", "2", "3") and base in ids_map:
+            tag_label, slot = base, 1 + int(suffix)
+        elif label in ids_map:
+            tag_label, slot = label, 0
+        else:
+            continue
+        match = ids == ids_map[tag_label]                              # (..., K)
+        once = match.sum(-1) == 1
+        k = np.argmax(match, axis=-1)
+        val = np.take_along_axis(pts[..., slot, :], k[..., None, None], axis=-2)[..., 0, :]
+        out[..., j, :] = np.where(once[..., None], val, np.nan)
+    return out

@@ -1,0 +1,258 @@
+"""Sub-pixel refinement of square-tag corners by fitting the tag's four edges.
+
+Corner-window refiners (OpenCV's ``cornerSubPix``) look at the few pixels
+around each corner, where the image of a blurred, sampled corner is most
+distorted; they leave a few tenths of a pixel of error and an inward bias.
+Here each corner is instead the intersection of two straight lines, each
+fitted to many sub-pixel edge points measured along a whole side of the tag's
+outer black border, away from the corners (the approach of edge-based tag
+refiners such as AprilTag's ``refine_edges`` and Olson 2011; lines and their
+intersection as in Hartley & Zisserman, ch. 2).
+
+Edge points: across each side, at ``n_along`` positions, the grey level is
+sampled (bilinear interpolation) at ``n_across`` offsets along the side's
+normal over ``[-h, h]``, ``h`` about one module. With the inside and outside
+levels ``I_in``, ``I_out`` of that side, the edge offset is the first-moment
+(area) estimate
+
+    e = h - integral_{-h}^{h} (I(s) - I_in) / (I_out - I_in) ds,
+
+which is exact for a step edge blurred by any symmetric kernel (camera PSF,
+pixel area, bilinear interpolation) as long as the blur fits in the window,
+so it has no inward or outward bias. A sampling line that is not quite normal
+to the edge still crosses the edge where the estimate says, so the refinement
+does not depend on the initial corners' accuracy beyond the window size. The
+points of a side are fitted by a total-least-squares line with one robust
+re-weighting pass (points beyond 3 robust sigmas dropped), and corner ``i`` is
+the intersection of the lines of sides ``i-1`` and ``i`` (side ``i`` runs from
+corner ``i`` to corner ``i+1``).
+
+With lens distortion the sides are curved in the image. Given a ``camera``
+(``calibration.camera.Camera``), edge points are measured in the distorted
+image along the local normals, mapped to normalised undistorted coordinates
+with ``camera.undistort``, fitted there by straight lines, and the corners are
+mapped back to pixels through the camera's projection.
+
+Conventions: pixels, x = column, y = row, origin at the centre of the top-left
+pixel (OpenCV); corners ``(K, 4, 2)`` in OpenCV's tag order (clockwise in the
+image: top-left, top-right, bottom-right, bottom-left of the printed tag).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["EdgeRefineSettings", "refine_tag_corners"]
+
+
+@dataclass(frozen=True)
+class EdgeRefineSettings:
+    """Settings of :func:`refine_tag_corners` (defaults are the tested ones).
+
+    Attributes
+    ----------
+    n_along : int
+        Edge points per side.
+    n_across : int
+        Grey-level samples across the edge at each point.
+    window_modules : float
+        Half-width of the sampling window across the edge, in modules (the
+        tag's bit size); capped to ``[min_window_px, max_window_px]``.
+    min_window_px, max_window_px : float
+        Bounds of that half-width in pixels.
+    end_margin_px : float
+        Points closer than this (plus one module) to a corner are not used.
+    iterations : int
+        Measurement passes; each later pass samples along the previous lines.
+    min_contrast : float
+        Sides whose inside/outside grey levels differ by less than this (in
+        either direction: inverted tags are light on dark) are not used.
+    max_shift_px : float
+        Refined corners further than this (in module units, at least 1 px)
+        from the initial ones are rejected and the initial corners kept.
+    """
+
+    n_along: int = 20
+    n_across: int = 9
+    window_modules: float = 0.6
+    min_window_px: float = 1.5
+    max_window_px: float = 4.0
+    end_margin_px: float = 1.0
+    iterations: int = 2
+    min_contrast: float = 10.0
+    max_shift_px: float = 1.0
+
+
+DEFAULT_SETTINGS = EdgeRefineSettings()
+
+
+def _sample(grey: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear grey levels at float pixel positions (any shape), via cv2.remap."""
+    shape = x.shape
+    mx = np.ascontiguousarray(x.reshape(-1, 1), dtype=np.float32)
+    my = np.ascontiguousarray(y.reshape(-1, 1), dtype=np.float32)
+    v = cv2.remap(grey, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return v.reshape(shape)
+
+
+def _fit_lines(px: np.ndarray, py: np.ndarray, w: np.ndarray):
+    """Weighted total-least-squares lines through points (..., M); returns (a, b, c), a x + b y + c = 0."""
+    sw = w.sum(-1)
+    sw = np.where(sw > 0, sw, np.nan)
+    mx = np.einsum("...m,...m->...", w, px) / sw
+    my = np.einsum("...m,...m->...", w, py) / sw
+    dx = px - mx[..., None]
+    dy = py - my[..., None]
+    wdx = w * dx
+    sxx = np.einsum("...m,...m->...", wdx, dx)
+    sxy = np.einsum("...m,...m->...", wdx, dy)
+    syy = np.einsum("...m,...m->...", w * dy, dy)
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)       # direction of largest spread
+    a, b = -np.sin(theta), np.cos(theta)
+    return a, b, -(a * mx + b * my)
+
+
+@functools.lru_cache(maxsize=8)
+def _profile_weights(n: int) -> np.ndarray:
+    """(n, 3) weights: trapezoid sum over [-1, 1] in steps, mean of the two inner, two outer samples."""
+    W = np.zeros((n, 3), np.float32)
+    W[:, 0] = 1.0
+    W[[0, -1], 0] = 0.5
+    W[:2, 1] = 0.5
+    W[-2:, 2] = 0.5
+    return W
+
+
+def _edge_points(grey, p0, p1, n_modules: int, settings: EdgeRefineSettings):
+    """Sub-pixel edge points along each side.
+
+    p0, p1 : (K, 4, 2) ends of each side (side i from corner i to corner i+1).
+    Returns x, y (K, 4, M) edge points and valid (K, 4, M).
+    """
+    s = settings
+    d = p1 - p0
+    length = np.hypot(d[..., 0], d[..., 1])                          # (K, 4)
+    safe = np.where(length > 0, length, 1.0)
+    nx, ny = d[..., 1] / safe, -d[..., 0] / safe                      # outward normal (clockwise quad)
+    # Module size across each side (the tag's extent normal to it) sets the window: under strong
+    # foreshortening it differs from the module size along the side, which sets the end margins.
+    mid_opp = 0.5 * (np.roll(p0, -2, axis=1) + np.roll(p1, -2, axis=1))
+    across = np.abs((mid_opp[..., 0] - p0[..., 0]) * nx + (mid_opp[..., 1] - p0[..., 1]) * ny)
+    h = np.clip(s.window_modules * across / n_modules, s.min_window_px, s.max_window_px)  # (K, 4)
+    margin = np.minimum((length / n_modules + s.end_margin_px) / safe, 0.3)  # fraction of the side
+    t = margin[..., None] + (1 - 2 * margin[..., None]) * np.linspace(0.0, 1.0, s.n_along)
+    bx = p0[..., 0, None] + t * d[..., 0, None]                       # (K, 4, M)
+    by = p0[..., 1, None] + t * d[..., 1, None]
+    v = np.linspace(-1.0, 1.0, s.n_across)
+    ox = ((h * nx)[..., None] * v).astype(np.float32)                  # (K, 4, S)
+    oy = ((h * ny)[..., None] * v).astype(np.float32)
+    sx = bx.astype(np.float32)[..., None] + ox[..., None, :]          # (K, 4, M, S)
+    sy = by.astype(np.float32)[..., None] + oy[..., None, :]
+    k4 = sx.shape[0] * 4
+    prof = cv2.remap(grey, sx.reshape(k4, -1), sy.reshape(k4, -1), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    prof = prof.reshape(-1, s.n_across).astype(np.float32)
+    q = (prof @ _profile_weights(s.n_across)).reshape(sx.shape[:3] + (3,))   # (K, 4, M, 3)
+    lev = q[..., 1:].mean(axis=-2)                                     # (K, 4, 2) in, out
+    contrast = lev[..., 1] - lev[..., 0]
+    ok_side = np.abs(contrast) > s.min_contrast       # either polarity (inverted tags)
+    c = np.where(ok_side, contrast, 1.0)
+    # integral of (I - I_in) / (I_out - I_in) over [-h, h], with sample spacing 2h / (S - 1)
+    frac_int = (q[..., 0] - (s.n_across - 1) * lev[..., 0, None]) / c[..., None]
+    e = h[..., None] * (1.0 - frac_int * (2.0 / (s.n_across - 1)))     # (K, 4, M)
+    valid = ok_side[..., None] & (np.abs(e) < h[..., None])
+    return bx + e * nx[..., None], by + e * ny[..., None], valid
+
+
+def _robust_weights(x, y, w, lines, floor):
+    """Drop points further than 2.5 RMS residuals (at least `floor`) from their line."""
+    a, b, c = lines
+    r2 = (a[..., None] * x + b[..., None] * y + c[..., None]) ** 2
+    n = np.maximum(w.sum(-1, keepdims=True), 1.0)
+    ms = (w * r2).sum(-1, keepdims=True) / n
+    return w * (r2 <= np.maximum(6.25 * ms, floor ** 2))
+
+
+def _intersect(lines):
+    """Corner i = intersection of lines i-1 and i; lines (a, b, c) each (K, 4)."""
+    L = np.stack(lines, axis=-1)                       # (K, 4, 3)
+    P = np.cross(np.roll(L, 1, axis=1), L)             # (K, 4, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return P[..., :2] / P[..., 2:]
+
+
+def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
+                       camera=None,
+                       settings: EdgeRefineSettings = DEFAULT_SETTINGS) -> np.ndarray:
+    """Refine tag corners by fitting lines to the tag's four outer edges.
+
+    Parameters
+    ----------
+    grey : ndarray of shape (H, W)
+        Grey image (uint8 or float32).
+    corners : ndarray of shape (K, 4, 2)
+        Initial corners in pixels (origin at the centre of the top-left
+        pixel), OpenCV's tag order (clockwise in the image), within about a
+        module of the truth.
+    marker_size : int
+        Bits per side of the tag's code (6 for a 6x6 dictionary).
+    border_bits : int
+        Width of the black border in bits.
+    camera : calibration.camera.Camera, optional
+        With lens distortion: edges are fitted as straight lines in its
+        normalised undistorted coordinates (``camera.undistort``) and the
+        corners mapped back with its projection.
+    settings : EdgeRefineSettings
+
+    Returns
+    -------
+    ndarray of shape (K, 4, 2)
+        Refined corners in pixels. A tag whose refinement fails (low contrast,
+        too few edge points, a corner moving more than ``max_shift_px``
+        modules) keeps its initial corners.
+    """
+    corners = np.asarray(corners, dtype=np.float64)
+    if corners.size == 0:
+        return corners.reshape(0, 4, 2)
+    if grey.dtype not in (np.uint8, np.float32):
+        grey = grey.astype(np.float32)
+    s = settings
+    n_modules = marker_size + 2 * border_bits
+    side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
+    module = side.mean(-1) / n_modules                                  # (K,)
+    current = corners
+    for _ in range(max(1, s.iterations)):
+        p0 = current
+        p1 = np.roll(current, -1, axis=1)
+        ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s)
+        if camera is not None:
+            und = np.asarray(camera.undistort(np.stack([ex, ey], -1)), dtype=np.float64)
+            fx, fy = und[..., 0], und[..., 1]
+        else:
+            fx, fy = ex, ey
+        w = valid.astype(np.float64)
+        lines = _fit_lines(fx, fy, w)
+        floor = 0.02 if camera is None else 0.02 / float(np.asarray(camera.matrix)[0, 0])
+        w = _robust_weights(fx, fy, w, lines, floor)
+        lines = _fit_lines(fx, fy, w)
+        new = _intersect(lines)
+        if camera is not None:
+            new = _project_normalised(camera, new)
+        good = (w.sum(-1) >= 4).all(-1) & np.isfinite(new).all(axis=(-1, -2))
+        current = np.where(good[:, None, None], new, current)
+    shift = np.linalg.norm(current - corners, axis=-1).max(-1)
+    ok = shift <= np.maximum(s.max_shift_px * module, 1.0)
+    return np.where(ok[:, None, None], current, corners)
+
+
+def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
+    """Normalised undistorted camera coordinates (..., 2) -> distorted pixels (..., 2)."""
+    T_cam_lab = np.asarray(camera.T_cam_lab, dtype=np.float64)
+    R, t = T_cam_lab[:3, :3], T_cam_lab[:3, 3]
+    p_cam = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+    p_lab = (p_cam - t) @ R                      # R.T @ (p_cam - t), row vectors
+    return np.asarray(camera.project(p_lab), dtype=np.float64)
