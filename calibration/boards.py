@@ -195,10 +195,10 @@ def _refine(gray, corners, obj_xy, ids, board, fit_obj, fit_img, method, sigma):
     if axes is None:  # too few points for a homography: a square window of the floor size
         axes = np.full(K, _MIN_WINDOW_PX)
     else:
-        # at least _MIN_WINDOW_PX half-width for a stable fit, but never past `half_max`
-        size = np.sqrt(np.abs(np.linalg.det(axes)))
-        grow = np.clip(_MIN_WINDOW_PX / np.maximum(size, 1e-9), 1.0, half_max / half)
-        axes = axes * grow[:, None, None]
+        # each axis at least _MIN_WINDOW_PX long for a stable fit, but never past `half_max`
+        length = np.linalg.norm(axes, axis=1)                     # (K, 2) pixels per axis
+        grow = np.clip(_MIN_WINDOW_PX / np.maximum(length, 1e-9), 1.0, half_max / half)
+        axes = axes * grow[:, None, :]
     return refine_saddle(gray, corners, axes, sigma=sigma)
 
 
@@ -493,10 +493,11 @@ class Chessboard:
             handed = dx[0] * dy[1] - dx[1] * dy[0]
             if handed <= 0:
                 continue
-            # colour of the outer square diagonally before corner 0 minus the one after it
-            outside = g[0, 0] - 0.5 * dx - 0.5 * dy
-            inside = g[0, 0] + 0.5 * dx + 0.5 * dy
-            score = _sample(gray, inside) - _sample(gray, outside)  # black outside -> positive
+            # the outer square diagonally before corner 0 should be black: compare it with
+            # its neighbour along x (the other colour)
+            before = g[0, 0] - 0.5 * dx - 0.5 * dy
+            beside = g[0, 0] + 0.5 * dx - 0.5 * dy
+            score = _sample(gray, beside) - _sample(gray, before)  # black before -> positive
             if score > best_score:
                 best, best_score = g, score
         return np.ascontiguousarray(best.reshape(-1, 2))

@@ -89,7 +89,7 @@ def _taper(u: np.ndarray) -> np.ndarray:
 
 def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
                   max_iterations: int = 20, tol_px: float = 1e-3,
-                  max_shift: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                  max_shift: float = 1.0, min_contrast: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Refine corner estimates to the saddle point of the local image intensity.
 
     Parameters
@@ -115,6 +115,9 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     max_shift : float
         A corner whose total move exceeds `max_shift` window half-widths, or whose fitted
         surface is not a saddle, is not ok.
+    min_contrast : float
+        Smallest saddle strength ``sqrt(b^2 / 4 - a c)`` (grey levels per squared window
+        half-width) that counts as a corner; flat or noise-only windows fall below it.
 
     Returns
     -------
@@ -167,7 +170,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
         coef[good] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
         a, b, cc, dd, e, _g = coef.T
         det = 4.0 * a * cc - b * b
-        is_saddle = good & (det < 0)
+        is_saddle = good & (det < -4.0 * min_contrast ** 2)
         with np.errstate(divide="ignore", invalid="ignore"):
             sx = (-2.0 * cc * dd + b * e) / det
             sy = (b * dd - 2.0 * a * e) / det

@@ -1,6 +1,10 @@
 """A small exact renderer of planar boards, for tests: true corner positions are known.
 
-Each pixel is the mean of ``supersample x supersample`` sub-samples; each sub-sample is
+Each pixel is the mean of ``supersample ** 2`` sub-samples, stratified and jittered
+independently per pixel (seeded), so each pixel's value is an unbiased estimate of the
+exact area integral: a regular sub-sample grid would quantise edges to 1/supersample px in
+a pattern that repeats from pixel to pixel and biases corner positions by up to
+1/(2 supersample) px, while jitter turns that into small independent noise. Each sub-sample is
 mapped back to the board plane through the inverse homography and takes the colour of the
 board cell it falls in. The cell colours come from OpenCV's own board image, generated at
 one pixel per "module" (the largest length that divides the square, the marker gap and the
@@ -123,14 +127,15 @@ def render(board, H, size, *, supersample: int = 8, background: int | None = Non
     out = np.full((h, w), float(background))
     if x1 > x0 and y1 > y0:
         s = supersample
-        sub = (np.arange(s) + 0.5) / s - 0.5
+        jitter = np.random.default_rng(12345)
         acc = np.zeros((y1 - y0, x1 - x0))
         xs = np.arange(x0, x1, dtype=float)
-        for dy in sub:  # a loop over sub-sample rows, vectorised over pixels
-            ys = np.arange(y0, y1, dtype=float) + dy
-            X = (xs[None, :, None] + sub[None, None, :])                       # (1, W, s)
-            Y = np.broadcast_to(ys[:, None, None], (len(ys), len(xs), s))
-            X = np.broadcast_to(X, Y.shape)
+        ys = np.arange(y0, y1, dtype=float)
+        for i in range(s):  # a loop over sub-sample groups, vectorised over pixels
+            # stratified jitter: sub-sample (i, j) uniform in its cell, independently per pixel
+            shape = (len(ys), len(xs), s)
+            X = xs[None, :, None] + (np.arange(s) + jitter.random(shape)) / s - 0.5
+            Y = ys[:, None, None] + (i + jitter.random(shape)) / s - 0.5
             q = Hinv[:, 0, None, None, None] * X + Hinv[:, 1, None, None, None] * Y \
                 + Hinv[:, 2, None, None, None]
             bx = q[0] / q[2]
