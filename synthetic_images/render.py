@@ -1,0 +1,942 @@
+"""Geometrically exact rendering of planar prints, spheres and capsules through a lens model.
+
+Method
+------
+Every output pixel is split into ``s × s`` samples (supersampling, ``s = supersample``). Each
+sample position is back-projected once per camera through the full lens model with
+:meth:`calibration.camera.Camera.undistort` (Newton's method to 1e-10 px), giving an exact
+unnormalised ray ``(x_n, y_n, 1)`` in camera coordinates. Each frame the rays are
+intersected analytically with the scene's surfaces (planes, spheres, capsules), so the
+geometry has no interpolation or resampling step at all: a point of a surface appears where
+``Camera.project`` puts it, whatever the distortion.
+
+Anti-aliasing is done twice over, which keeps straight edges free of any systematic shift:
+
+* **prefiltering**: a printed pattern (ArUco tag, ChArUco board, floor) is a piecewise-constant
+  image on a rectilinear grid of breakpoints, so its box-filtered value over any axis-aligned
+  box is exact from a summed-area table (Crow 1984) evaluated bilinearly inside a cell. Each
+  sample takes the box that bounds its footprint on the surface (its 1/s-pixel square mapped
+  through the local ray Jacobian). Silhouettes of spheres and capsules get a linear coverage
+  ramp one footprint wide, centred on the true outline;
+* **supersampling**: the ``s × s`` samples of a pixel are averaged (a box filter in the image).
+
+Both filters are symmetric about the sample, so an edge keeps its exact position; the tests
+show ChArUco corners within 0.05 px RMS of ``Camera.project`` under k1 = -0.3 at 60° tilt.
+
+Visibility: surfaces are drawn far to near into a per-sample depth buffer (``z_cam``); a
+sample is written where the surface is nearer; partially covered samples blend over what is
+behind (premultiplied alpha).
+
+Conventions
+-----------
+- Pixels ``(x, y)`` = (column, row), origin at the centre of the top-left pixel (OpenCV).
+- A :class:`Plane` is posed by ``T_lab_obj``: its local x (``u``) runs along the printed rows,
+  local y (``v``) down the printed columns, local z = x × y points *into* the printed face,
+  exactly OpenCV's board frame; the print is seen from the side where local z is negative.
+- Images are float32 BGR in grey levels 0..255 until :func:`finish` makes them uint8.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import cached_property
+
+import cv2
+import numpy as np
+
+from calibration.camera import Camera
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "Capsule",
+    "CameraRenderer",
+    "Plane",
+    "RenderError",
+    "Sphere",
+    "Texture",
+    "charuco_texture",
+    "compose_textures",
+    "finish",
+    "tag_texture",
+    "uniform_texture",
+]
+
+#: Light: unit vector towards the light in the lab (from above, in front), ambient and diffuse.
+LIGHT_DIRECTION = np.array([0.3, -0.4, 0.866])
+AMBIENT = 0.62
+DIFFUSE = 0.38
+#: Grey level of a printed white (paper) and black (ink), before shading, 0..1.
+PAPER = 0.93
+INK = 0.07
+
+
+class RenderError(MarkerlabError):
+    """A scene or render request is invalid."""
+
+
+# ----------------------------------------------------------------------------- textures
+@dataclass(frozen=True, eq=False)
+class Texture:
+    """A piecewise-constant image on a rectilinear grid, box-filtered exactly.
+
+    Parameters
+    ----------
+    xs : array_like of shape (nx + 1,)
+        Increasing breakpoints along the local u axis, metres.
+    ys : array_like of shape (ny + 1,)
+        Increasing breakpoints along the local v axis, metres.
+    colour : array_like of shape (ny, nx, 3)
+        BGR reflectance 0..1 of each cell.
+    alpha : array_like of shape (ny, nx), optional
+        Coverage 0..1 of each cell (1 = opaque); outside the grid everything is transparent.
+
+    Notes
+    -----
+    :meth:`sample` returns the mean of premultiplied colour and of alpha over an axis-aligned
+    box, computed from the summed-area table (Crow 1984). The integral of a piecewise-constant
+    function is bilinear inside each cell, so the result is exact for any box size.
+    """
+
+    xs: np.ndarray
+    ys: np.ndarray
+    colour: np.ndarray
+    alpha: np.ndarray | None = None
+
+    def __post_init__(self):
+        xs = np.asarray(self.xs, dtype=np.float64)
+        ys = np.asarray(self.ys, dtype=np.float64)
+        colour = np.asarray(self.colour, dtype=np.float64)
+        if xs.ndim != 1 or ys.ndim != 1 or xs.size < 2 or ys.size < 2:
+            raise RenderError("Expected `xs` and `ys` to be 1-D breakpoint arrays of length >= 2, "
+                              f"got shapes {xs.shape}, {ys.shape}.")
+        if np.any(np.diff(xs) <= 0) or np.any(np.diff(ys) <= 0):
+            raise RenderError("Expected strictly increasing breakpoints `xs` and `ys`; sort them "
+                              "and remove duplicates.")
+        colour = check_shape(colour, f"({ys.size - 1}, {xs.size - 1}, 3)", "colour")
+        alpha = (np.ones(colour.shape[:2]) if self.alpha is None
+                 else check_shape(self.alpha, f"({ys.size - 1}, {xs.size - 1})", "alpha"))
+        for name, value in (("xs", xs), ("ys", ys), ("colour", colour), ("alpha", alpha)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(u_min, u_max, v_min, v_max)`` of the grid, metres."""
+        return float(self.xs[0]), float(self.xs[-1]), float(self.ys[0]), float(self.ys[-1])
+
+    @cached_property
+    def _table(self) -> np.ndarray:
+        """(ny, nx, 4, 4): per cell, [corner integral, d/du, d/dv, d2/dudv] of [B, G, R, A]."""
+        c = np.concatenate([self.colour * self.alpha[..., None], self.alpha[..., None]], axis=-1)
+        wx = np.diff(self.xs)
+        wy = np.diff(self.ys)
+        cell = c * wx[None, :, None] * wy[:, None, None]
+        node = np.zeros((c.shape[0] + 1, c.shape[1] + 1, 4))
+        node[1:, 1:] = cell.cumsum(0).cumsum(1)
+        # integral over v of column i from ys[0] to ys[j] (the d/du slope at node (j, i))
+        col = np.zeros((c.shape[0] + 1, c.shape[1], 4))
+        col[1:] = (c * wy[:, None, None]).cumsum(0)
+        row = np.zeros((c.shape[0], c.shape[1] + 1, 4))
+        row[:, 1:] = (c * wx[None, :, None]).cumsum(1)
+        return np.stack([node[:-1, :-1], col[:-1], row[:, :-1], c], axis=2)
+
+    def _integral(self, u, v):
+        """Integral of [premultiplied BGR, alpha] over [xs0, u] × [ys0, v]; (..., 4)."""
+        xs, ys = self.xs, self.ys
+        u = np.clip(u, xs[0], xs[-1])
+        v = np.clip(v, ys[0], ys[-1])
+        i = np.clip(np.searchsorted(xs, u, side="right") - 1, 0, xs.size - 2)
+        j = np.clip(np.searchsorted(ys, v, side="right") - 1, 0, ys.size - 2)
+        g = self._table[j, i]                     # (..., 4 terms, 4 channels)
+        a = (u - xs[i])[..., None]
+        b = (v - ys[j])[..., None]
+        return g[..., 0, :] + a * g[..., 1, :] + b * g[..., 2, :] + (a * b) * g[..., 3, :]
+
+    def sample(self, u, v, hu, hv) -> np.ndarray:
+        """Box-filtered premultiplied BGR and alpha, (..., 4), over ``[u ± hu] × [v ± hv]``.
+
+        Parameters
+        ----------
+        u, v : ndarray
+            Box centres in the local frame, metres. NaN gives NaN.
+        hu, hv : ndarray
+            Half-widths of the box, metres (> 0).
+        """
+        u = np.asarray(u, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        hu = np.maximum(np.asarray(hu, dtype=np.float64), 1e-9)
+        hv = np.maximum(np.asarray(hv, dtype=np.float64), 1e-9)
+        total = (self._integral(u + hu, v + hv) - self._integral(u - hu, v + hv)
+                 - self._integral(u + hu, v - hv) + self._integral(u - hu, v - hv))
+        return total / (4.0 * hu * hv)[..., None]
+
+    def lookup(self, u, v) -> tuple[np.ndarray, np.ndarray]:
+        """Point value: (colour (..., 3), alpha (...)) of the cell holding (u, v); 0 outside."""
+        u = np.asarray(u, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        i = np.searchsorted(self.xs, u, side="right") - 1
+        j = np.searchsorted(self.ys, v, side="right") - 1
+        inside = (i >= 0) & (i < self.xs.size - 1) & (j >= 0) & (j < self.ys.size - 1)
+        ic = np.clip(i, 0, self.xs.size - 2)
+        jc = np.clip(j, 0, self.ys.size - 2)
+        colour = np.where(inside[..., None], self.colour[jc, ic], 0.0)
+        alpha = np.where(inside, self.alpha[jc, ic], 0.0)
+        return colour, alpha
+
+
+def uniform_texture(extent, colour) -> Texture:
+    """One opaque colour over ``extent = (u_min, u_max, v_min, v_max)`` metres."""
+    u0, u1, v0, v1 = extent
+    return Texture([u0, u1], [v0, v1], np.broadcast_to(np.asarray(colour, float), (1, 1, 3)))
+
+
+def compose_textures(base: Texture, layers) -> Texture:
+    """Lay textures over a base (e.g. tags printed on a plate).
+
+    Parameters
+    ----------
+    base : Texture
+        The plate.
+    layers : iterable of (Texture, (du, dv))
+        Each texture shifted by ``(du, dv)`` metres in the base's frame, painted in order.
+
+    Returns
+    -------
+    Texture
+        On the union of all breakpoints (clipped to the base), exact: no resampling.
+    """
+    layers = list(layers)
+    xs = [base.xs] + [t.xs + d[0] for t, d in layers]
+    ys = [base.ys] + [t.ys + d[1] for t, d in layers]
+    xs = np.unique(np.concatenate(xs))
+    ys = np.unique(np.concatenate(ys))
+    xs = xs[(xs >= base.xs[0]) & (xs <= base.xs[-1])]
+    ys = ys[(ys >= base.ys[0]) & (ys <= base.ys[-1])]
+    cu = 0.5 * (xs[1:] + xs[:-1])
+    cv = 0.5 * (ys[1:] + ys[:-1])
+    U, V = np.meshgrid(cu, cv)
+    colour, alpha = base.lookup(U, V)
+    for tex, (du, dv) in layers:
+        c, a = tex.lookup(U - du, V - dv)
+        colour = c * a[..., None] + colour * (1.0 - a[..., None])
+        alpha = a + alpha * (1.0 - a)
+    return Texture(xs, ys, colour, alpha)
+
+
+def _cells_texture(bits: np.ndarray, xs, ys) -> Texture:
+    grey = np.where(np.asarray(bits) > 0, PAPER, INK)
+    return Texture(xs, ys, np.repeat(grey[..., None], 3, axis=-1))
+
+
+def _dictionary(dictionary):
+    if isinstance(dictionary, str):
+        if not hasattr(cv2.aruco, dictionary):
+            raise RenderError(f"Expected an OpenCV ArUco dictionary name such as 'DICT_4X4_50', got "
+                              f"{dictionary!r}.")
+        dictionary = getattr(cv2.aruco, dictionary)
+    if isinstance(dictionary, int | np.integer):
+        return cv2.aruco.getPredefinedDictionary(int(dictionary))
+    return dictionary
+
+
+def marker_bits(dictionary, marker_id: int) -> np.ndarray:
+    """(b + 2, b + 2) cells of an ArUco marker with its one-cell black border, 1 = white.
+
+    Taken from ``cv2.aruco.generateImageMarker`` at one pixel per cell, so the bit layout
+    (and its orientation: cell (0, 0) at the marker's corner 0) is OpenCV's.
+    """
+    d = _dictionary(dictionary)
+    n = d.markerSize + 2
+    if not 0 <= marker_id < len(d.bytesList):
+        raise RenderError(f"Expected a marker id in 0..{len(d.bytesList) - 1} for this dictionary, "
+                          f"got {marker_id}.")
+    img = cv2.aruco.generateImageMarker(d, int(marker_id), n, borderBits=1)
+    return (img > 127).astype(np.uint8)
+
+
+def tag_texture(dictionary, marker_id: int, tag_size: float, *, border: float | None = None,
+                inverted: bool = False) -> Texture:
+    """A printed ArUco tag centred on its local origin.
+
+    Parameters
+    ----------
+    dictionary : str, int or cv2.aruco.Dictionary
+        The ArUco dictionary.
+    marker_id : int
+        Marker id.
+    tag_size : float
+        Side of the black square (the marker including its black border), metres.
+    border : float, optional
+        Width of the white quiet zone around it, metres (default one bit cell).
+    inverted : bool
+        White-on-black print.
+
+    Returns
+    -------
+    Texture
+        Extent ``±(tag_size / 2 + border)``; the marker's corner k (OpenCV order: top-left,
+        top-right, bottom-right, bottom-left of the print) is at
+        ``(∓ tag_size / 2, ∓ tag_size / 2)`` in the order (-,-), (+,-), (+,+), (-,+).
+    """
+    bits = marker_bits(dictionary, marker_id)
+    n = bits.shape[0]
+    cell = tag_size / n
+    border = cell if border is None else float(border)
+    edges = -tag_size / 2 + cell * np.arange(n + 1)
+    if border > 0:
+        edges = np.concatenate([[-tag_size / 2 - border], edges, [tag_size / 2 + border]])
+        bits = np.pad(bits, 1, constant_values=1)
+    if inverted:
+        bits = 1 - bits
+    return _cells_texture(bits, edges, edges)
+
+
+def charuco_texture(squares, square_length: float, marker_length: float, dictionary, *,
+                    legacy: bool = False, inverted: bool = False, margin: float | None = None
+                    ) -> Texture:
+    """The printed face of an OpenCV ChArUco board, in OpenCV's board frame.
+
+    The layout (which squares hold which marker, legacy or not) is read from
+    ``cv2.aruco.CharucoBoard.getObjPoints``: markers sit in the white squares, every other
+    square is black. The board origin is the outer corner of the first square; x right,
+    y down the print.
+
+    Parameters
+    ----------
+    squares : (int, int)
+        Squares ``(nx, ny)``.
+    square_length, marker_length : float
+        Metres.
+    dictionary : str, int or cv2.aruco.Dictionary
+    legacy : bool
+        OpenCV's pre-4.6 layout (``setLegacyPattern``).
+    inverted : bool
+        Negative print (white squares and markers on black) of the squares area.
+    margin : float, optional
+        White paper margin around the squares, metres (default half a square).
+    """
+    d = _dictionary(dictionary)
+    nx, ny = int(squares[0]), int(squares[1])
+    board = cv2.aruco.CharucoBoard((nx, ny), float(square_length), float(marker_length), d)
+    board.setLegacyPattern(bool(legacy))
+    obj = np.array(board.getObjPoints(), dtype=np.float64).reshape(-1, 4, 3)
+    ids = np.array(board.getIds()).reshape(-1)
+    sl = float(square_length)
+    margin = 0.5 * sl if margin is None else float(margin)
+    cells = d.markerSize + 2
+    cell = float(marker_length) / cells
+    xs = [np.arange(nx + 1) * sl]
+    ys = [np.arange(ny + 1) * sl]
+    for corners in obj:
+        xs.append(corners[0, 0] + cell * np.arange(cells + 1))
+        ys.append(corners[0, 1] + cell * np.arange(cells + 1))
+    xs.append([-margin, nx * sl + margin])
+    ys.append([-margin, ny * sl + margin])
+    xs = np.unique(np.round(np.concatenate(xs), 12))
+    ys = np.unique(np.round(np.concatenate(ys), 12))
+    cu = 0.5 * (xs[1:] + xs[:-1])
+    cv_ = 0.5 * (ys[1:] + ys[:-1])
+    U, V = np.meshgrid(cu, cv_)
+    value = np.ones(U.shape)                     # 1 = white
+    inside = (U > 0) & (U < nx * sl) & (V > 0) & (V < ny * sl)
+    sq_i = np.floor(U / sl).astype(int)
+    sq_j = np.floor(V / sl).astype(int)
+    white_square = np.zeros((ny, nx), dtype=bool)
+    for corners in obj:
+        cx, cy = corners.mean(axis=0)[:2]
+        white_square[int(cy // sl), int(cx // sl)] = True
+    sq_white = white_square[np.clip(sq_j, 0, ny - 1), np.clip(sq_i, 0, nx - 1)]
+    value = np.where(inside & ~sq_white, 0.0, value)
+    for k, corners in enumerate(obj):
+        bits = marker_bits(d, int(ids[k]))
+        x0, y0 = corners[0, 0], corners[0, 1]
+        bi = np.floor((U - x0) / cell).astype(int)
+        bj = np.floor((V - y0) / cell).astype(int)
+        m = (bi >= 0) & (bi < cells) & (bj >= 0) & (bj < cells)
+        value = np.where(m, bits[np.clip(bj, 0, cells - 1), np.clip(bi, 0, cells - 1)], value)
+    if inverted:
+        value = np.where(inside, 1.0 - value, value)
+    return _cells_texture(value, xs, ys)
+
+
+# ----------------------------------------------------------------------------- primitives
+def _front_colour(colour) -> np.ndarray:
+    return np.asarray(colour, dtype=np.float64).reshape(3)
+
+
+@dataclass(frozen=True, eq=False)
+class Plane:
+    """A flat printed plate.
+
+    Parameters
+    ----------
+    T_lab_obj : array_like of shape (4, 4)
+        Pose of the plate in the lab (metres); local x, y span the print, local z points into
+        the printed face (OpenCV's board frame).
+    texture : Texture
+        The print; its extent is the plate's outline.
+    back : (3,) BGR 0..1
+        Colour of the back of the plate.
+    name : str
+        For the caller's bookkeeping.
+    """
+
+    T_lab_obj: np.ndarray
+    texture: Texture
+    back: tuple = (0.35, 0.35, 0.38)
+    name: str = ""
+    shaded: bool = True
+
+    def outline(self) -> np.ndarray:
+        u0, u1, v0, v1 = self.texture.extent
+        t = np.linspace(0.0, 1.0, 9)
+        u = np.concatenate([u0 + (u1 - u0) * t, np.full(9, u1), u1 - (u1 - u0) * t, np.full(9, u0)])
+        v = np.concatenate([np.full(9, v0), v0 + (v1 - v0) * t, np.full(9, v1), v1 - (v1 - v0) * t])
+        T = np.asarray(self.T_lab_obj, dtype=np.float64)
+        return u[:, None] * T[:3, 0] + v[:, None] * T[:3, 1] + T[:3, 3]
+
+    def depth_key(self, centre_lab) -> float:
+        return float(np.linalg.norm(np.asarray(self.T_lab_obj)[:3, 3] - centre_lab))
+
+
+@dataclass(frozen=True, eq=False)
+class Sphere:
+    """A matte coloured sphere: centre (3,) lab metres, radius metres, BGR colour 0..1."""
+
+    centre: np.ndarray
+    radius: float
+    colour: tuple = (0.2, 0.2, 0.9)
+    name: str = ""
+
+    def outline(self) -> np.ndarray:
+        c = np.asarray(self.centre, dtype=np.float64)
+        s = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+        return c + 1.05 * self.radius * s
+
+    def depth_key(self, centre_lab) -> float:
+        return float(np.linalg.norm(np.asarray(self.centre) - centre_lab))
+
+
+@dataclass(frozen=True, eq=False)
+class Capsule:
+    """An opaque capsule (body segment): axis from `a` to `b` (3,) lab metres, `radius` metres."""
+
+    a: np.ndarray
+    b: np.ndarray
+    radius: float
+    colour: tuple = (0.45, 0.5, 0.62)
+    name: str = ""
+
+    def outline(self) -> np.ndarray:
+        a = np.asarray(self.a, dtype=np.float64)
+        b = np.asarray(self.b, dtype=np.float64)
+        r = 1.05 * self.radius
+        axis = b - a
+        length = np.linalg.norm(axis)
+        e = axis / length if length > 0 else np.array([0.0, 0.0, 1.0])
+        h = np.array([1.0, 0.0, 0.0]) if abs(e[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        p = np.cross(e, h)
+        p /= np.linalg.norm(p)
+        q = np.cross(e, p)
+        pts = []
+        for t in np.linspace(0.0, 1.0, 5):
+            base = a + t * axis
+            for sp, sq in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                pts.append(base + r * (sp * p + sq * q))
+        pts = np.array(pts)
+        return np.concatenate([pts - r * e, pts + r * e])
+
+    def depth_key(self, centre_lab) -> float:
+        mid = 0.5 * (np.asarray(self.a) + np.asarray(self.b))
+        return float(np.linalg.norm(mid - centre_lab))
+
+
+# ----------------------------------------------------------------------------- the renderer
+def _safe_radius(camera: Camera, r_image: float) -> float:
+    """Normalised radius up to which the radial distortion is monotonic (a bound for culling)."""
+    d = np.zeros(8)
+    d[: min(8, camera.distortion.size)] = camera.distortion[:8]
+    if camera.model == "fisheye":
+        return 1.3 * r_image
+    r = np.linspace(0.0, 4.0 * max(r_image, 0.1), 4001)
+    r2 = r * r
+    f = r * (1 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (1 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
+    bad = np.flatnonzero(np.diff(f) <= 0)
+    fold = r[bad[0]] if bad.size else np.inf
+    return float(min(1.25 * r_image, 0.97 * fold))
+
+
+def _undistort_grid(camera: Camera, xs: np.ndarray, ys: np.ndarray, *, step: int = 4,
+                    tol_px: float = 1e-4) -> np.ndarray:
+    """``camera.undistort`` of every grid point ``(xs[i], ys[j])``, shape (len(ys), len(xs), 2).
+
+    The inverse lens map is analytic, so it is evaluated exactly on a grid ``step`` pixels
+    apart and interpolated by bicubic splines; 4000 random grid points are then checked
+    against the exact inverse and, if any is off by more than `tol_px` (re-projected
+    through the local scale), the whole grid is computed exactly instead (e.g. near a fold).
+    """
+    from scipy.interpolate import RectBivariateSpline
+
+    w, h = camera.size
+    cx = np.arange(-2.0 * step, w + 2.0 * step, step)
+    cy = np.arange(-2.0 * step, h + 2.0 * step, step)
+    coarse = camera.undistort(np.stack(np.meshgrid(cx, cy), axis=-1))
+    exact = None
+    if np.all(np.isfinite(coarse)):
+        sx = RectBivariateSpline(cy, cx, coarse[..., 0], kx=3, ky=3)
+        sy = RectBivariateSpline(cy, cx, coarse[..., 1], kx=3, ky=3)
+        out = np.stack([sx(ys, xs), sy(ys, xs)], axis=-1)
+        rng = np.random.default_rng(0)
+        j = rng.integers(0, ys.size, 4000)
+        i = rng.integers(0, xs.size, 4000)
+        truth = camera.undistort(np.stack([xs[i], ys[j]], axis=-1))
+        f = float(np.asarray(camera.matrix)[0, 0])
+        if np.all(np.isfinite(truth)) and np.max(np.abs(out[j, i] - truth)) * f <= tol_px:
+            exact = out
+    if exact is None:
+        exact = camera.undistort(np.stack(np.meshgrid(xs, ys), axis=-1))
+    return exact
+
+
+class CameraRenderer:
+    """Renders scenes through one camera.
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics, distortion and pose.
+    supersample : int
+        Samples per pixel along each axis (1..4).
+    static : sequence of Plane, Sphere or Capsule
+        Objects that never move (floor, walls); rendered once and reused every frame.
+    light : (3,) array_like
+        Lab direction towards the light.
+
+    Notes
+    -----
+    The rays of all ``W s × H s`` samples are computed once (``Camera.undistort``), together
+    with the local scale ``g`` of normalised coordinates per pixel, which sizes each sample's
+    footprint for prefiltering. Samples whose pixel the lens model cannot invert stay black.
+    """
+
+    def __init__(self, camera: Camera, *, supersample: int = 2, static=(), light=LIGHT_DIRECTION):
+        if not isinstance(camera, Camera):
+            raise RenderError(f"Expected a calibration.camera.Camera, got {type(camera).__name__}.")
+        s = int(supersample)
+        if not 1 <= s <= 4:
+            raise RenderError(f"Expected `supersample` in 1..4, got {supersample!r}.")
+        self.camera = camera
+        self.s = s
+        w, h = camera.size
+        self.size = (w, h)
+        sub = (np.arange(s) + 0.5) / s - 0.5
+        xs = (np.arange(w)[:, None] + sub[None, :]).reshape(-1)
+        ys = (np.arange(h)[:, None] + sub[None, :]).reshape(-1)
+        xy = _undistort_grid(camera, xs, ys)                       # (H s, W s, 2)
+        self.xn = xy[..., 0].astype(np.float32)
+        self.yn = xy[..., 1].astype(np.float32)
+        # local scale of normalised coordinates per pixel (sqrt |det J|), from neighbours
+        gx = np.gradient(xy, axis=1) * s
+        gy = np.gradient(xy, axis=0) * s
+        det = np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0])
+        g = np.sqrt(det) / s                                       # per sample step
+        self.g = np.where(np.isfinite(g), g, np.nanmedian(g)).astype(np.float32)
+        self.dn = np.sqrt(self.xn.astype(np.float64) ** 2 + self.yn ** 2 + 1.0).astype(np.float32)
+        corner_r = np.sqrt(self.xn ** 2 + self.yn ** 2)
+        self._safe_r = _safe_radius(camera, float(np.nanmax(corner_r)))
+        self.R = np.asarray(camera.rotation_matrix)
+        self.t = np.asarray(camera.translation)
+        self.centre = np.asarray(camera.center)
+        light = np.asarray(light, dtype=np.float64)
+        self.light_lab = light / np.linalg.norm(light)
+        self.light_cam = self.R @ self.light_lab
+        H, W = self.xn.shape
+        self.bg_colour = np.zeros((H, W, 3), np.float32)
+        self.bg_depth = np.full((H, W), np.inf, np.float32)
+        self._colour = self.bg_colour
+        self._depth = self.bg_depth
+        for obj in self._sorted(static):
+            self._draw(obj, full=True)
+        self.bg_out = self._downsample(self.bg_colour)
+        self._colour = self.bg_colour.copy()
+        self._depth = self.bg_depth.copy()
+
+    # ---------------------------------------------------------------- public
+    def render(self, objects) -> np.ndarray:
+        """Render the moving `objects` over the static background.
+
+        Parameters
+        ----------
+        objects : iterable of Plane, Sphere or Capsule
+
+        Returns
+        -------
+        ndarray of shape (H, W, 3), float32
+            BGR grey levels 0..255 (not yet quantised, blurred or noisy; see :func:`finish`).
+        """
+        out = self.bg_out.copy()
+        boxes = []
+        for obj in self._sorted(objects):
+            box = self._draw(obj)
+            if box is not None:
+                boxes.append(box)
+        s = self.s
+        for r0, r1, c0, c1 in boxes:
+            out[r0 // s:r1 // s, c0 // s:c1 // s] = self._downsample(self._colour[r0:r1, c0:c1])
+        for r0, r1, c0, c1 in boxes:                     # restore the background
+            self._colour[r0:r1, c0:c1] = self.bg_colour[r0:r1, c0:c1]
+            self._depth[r0:r1, c0:c1] = self.bg_depth[r0:r1, c0:c1]
+        return out
+
+    # ---------------------------------------------------------------- helpers
+    def _sorted(self, objects):
+        objs = list(objects)
+        keys = [o.depth_key(self.centre) for o in objs]
+        return [objs[i] for i in np.argsort(keys)[::-1]]
+
+    def _downsample(self, img: np.ndarray) -> np.ndarray:
+        s = self.s
+        if s == 1:
+            return img.copy()
+        h, w = img.shape[:2]
+        return img.reshape(h // s, s, w // s, s, -1).mean(axis=(1, 3), dtype=np.float32)
+
+    def _to_cam(self, p_lab):
+        return p_lab @ self.R.T + self.t
+
+    def _box(self, obj) -> tuple[int, int, int, int] | None:
+        """Bounding box (r0, r1, c0, c1) in sample coordinates, multiples of s; None if unseen."""
+        H, W = self.xn.shape
+        pc = self._to_cam(obj.outline())
+        z = pc[:, 2]
+        if np.all(z <= 1e-6):
+            return None
+        s = self.s
+        if np.any(z <= 1e-6):
+            return 0, H, 0, W
+        xn = pc[:, 0] / z
+        yn = pc[:, 1] / z
+        if np.any(np.hypot(xn, yn) > self._safe_r):
+            # part of it lies beyond the field where the lens model is monotonic: its image
+            # there is not bounded by projected points, so test every sample
+            return 0, H, 0, W
+        px = self.camera.project(obj.outline())
+        margin = 3.0
+        c0 = int(np.floor(px[:, 0].min() - margin + 0.5))
+        c1 = int(np.ceil(px[:, 0].max() + margin + 0.5))
+        r0 = int(np.floor(px[:, 1].min() - margin + 0.5))
+        r1 = int(np.ceil(px[:, 1].max() + margin + 0.5))
+        w, h = self.size
+        c0, c1 = max(c0, 0), min(c1, w)
+        r0, r1 = max(r0, 0), min(r1, h)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return r0 * s, r1 * s, c0 * s, c1 * s
+
+    def _draw(self, obj, full: bool = False):
+        if full:
+            H, W = self.xn.shape
+            box = (0, H, 0, W)
+        else:
+            box = self._box(obj)
+            if box is None:
+                return None
+        r0, r1, c0, c1 = box
+        sl = (slice(r0, r1), slice(c0, c1))
+        xn, yn, g, dn = self.xn[sl], self.yn[sl], self.g[sl], self.dn[sl]
+        if isinstance(obj, Plane):
+            res = self._plane(obj, xn, yn, g)
+        elif isinstance(obj, Sphere):
+            res = self._round(obj, xn, yn, g, dn, sphere=True)
+        elif isinstance(obj, Capsule):
+            res = self._round(obj, xn, yn, g, dn, sphere=False)
+        else:
+            raise RenderError(f"Cannot render a {type(obj).__name__}; expected Plane, Sphere or Capsule.")
+        if res is None:
+            return None
+        premult, alpha, z = res
+        colour = self._colour[sl]
+        depth = self._depth[sl]
+        with np.errstate(invalid="ignore"):
+            m = (alpha > 1e-4) & (z > 0) & (z < depth)
+        a = alpha[m][:, None]
+        colour[m] = premult[m] + (1.0 - a) * colour[m]
+        m2 = m & (alpha >= 0.5)
+        depth[m2] = z[m2]
+        return box
+
+    def _shade(self, normal_cam) -> np.ndarray:
+        lam = normal_cam @ self.light_cam
+        return AMBIENT + DIFFUSE * np.clip(lam, 0.0, None)
+
+    def _plane(self, obj: Plane, xn, yn, g):
+        T = np.asarray(obj.T_lab_obj, dtype=np.float64)
+        Rc = self.R @ T[:3, :3]
+        o = self.R @ T[:3, 3] + self.t                 # plate origin in camera coordinates
+        eu, ev, n = Rc[:, 0], Rc[:, 1], Rc[:, 2]
+        front = float(n @ o) > 0                       # camera on the -z side of the print
+        denom = n[0] * xn + n[1] * yn + n[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = (n @ o) / denom
+        z = z.astype(np.float64)
+        px = z * xn - o[0]
+        py = z * yn - o[1]
+        pz = z - o[2]
+        u = eu[0] * px + eu[1] * py + eu[2] * pz
+        v = ev[0] * px + ev[1] * py + ev[2] * pz
+        # footprint of one sample: rays step by g in x_n and in y_n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = z * g
+            qu = (eu[0] * xn + eu[1] * yn + eu[2]) / denom
+            qv = (ev[0] * xn + ev[1] * yn + ev[2]) / denom
+            hu = 0.5 * np.abs(k) * (np.abs(eu[0] - qu * n[0]) + np.abs(eu[1] - qu * n[1]))
+            hv = 0.5 * np.abs(k) * (np.abs(ev[0] - qv * n[0]) + np.abs(ev[1] - qv * n[1]))
+        ext = obj.texture.extent
+        big = max(ext[1] - ext[0], ext[3] - ext[2])
+        hu = np.minimum(np.nan_to_num(hu, nan=big), big)
+        hv = np.minimum(np.nan_to_num(hv, nan=big), big)
+        shade = 1.0
+        if obj.shaded:
+            shade = float(AMBIENT + DIFFUSE * max(0.0, float(-(T[:3, 2] @ self.light_lab))))
+        if front:
+            sampled = obj.texture.sample(u, v, hu, hv)
+            alpha = sampled[..., 3]
+            premult = sampled[..., :3] * (255.0 * shade)
+        else:
+            a_tex = Texture(obj.texture.xs[[0, -1]], obj.texture.ys[[0, -1]],
+                            np.ones((1, 1, 3)))
+            alpha = a_tex.sample(u, v, hu, hv)[..., 3]
+            back_shade = AMBIENT + DIFFUSE * max(0.0, float(T[:3, 2] @ self.light_lab))
+            premult = alpha[..., None] * (np.asarray(obj.back) * 255.0 * back_shade)
+        z = np.where(np.isfinite(z), z, -1.0)
+        return premult.astype(np.float32), alpha.astype(np.float32), z.astype(np.float32)
+
+    def _round(self, obj, xn, yn, g, dn, sphere: bool):
+        """Spheres and capsules: exact hits, a one-footprint coverage ramp on the outline."""
+        d = np.stack([xn / dn, yn / dn, 1.0 / dn], axis=-1).astype(np.float64)   # unit rays
+        if sphere:
+            c = self.R @ np.asarray(obj.centre, dtype=np.float64) + self.t
+            r = float(obj.radius)
+            tc = d @ c                                  # distance to closest approach
+            closest = d * tc[..., None]
+            offs = closest - c
+            dist = np.linalg.norm(offs, axis=-1)
+            h2 = r * r - dist * dist
+            hit = h2 >= 0
+            t_hit = tc - np.sqrt(np.where(hit, h2, 0.0))
+            p = d * t_hit[..., None]
+            normal = np.where(hit[..., None], (p - c) / r, offs / np.maximum(dist, 1e-12)[..., None])
+            t_edge = tc
+        else:
+            a = self.R @ np.asarray(obj.a, dtype=np.float64) + self.t
+            b = self.R @ np.asarray(obj.b, dtype=np.float64) + self.t
+            r = float(obj.radius)
+            ba = b - a
+            baba = float(ba @ ba)
+            # closest approach between the ray line and the segment: the distance from the
+            # segment point a + tau ba to the line is convex in tau, so the line-line
+            # solution clamped to [0, 1] is the minimiser
+            bard = d @ ba
+            oa = -a
+            baoa = float(ba @ oa)
+            rdoa = d @ oa
+            den = baba - bard * bard
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_line = (baba * -rdoa + baoa * bard) / den
+                tau = np.where(den > 1e-12 * baba, (t_line * bard + baoa) / baba, 0.5)
+            tau = np.clip(np.nan_to_num(tau, nan=0.5), 0.0, 1.0)
+            q = a + tau[..., None] * ba
+            tc = np.einsum("...k,...k->...", d, q)
+            offs = d * tc[..., None] - q
+            dist = np.linalg.norm(offs, axis=-1)
+            # exact ray-capsule intersection (cylinder, then the end spheres)
+            oaoa = float(oa @ oa)
+            A = den
+            B = baba * rdoa - baoa * bard
+            C = baba * oaoa - baoa * baoa - r * r * baba
+            disc = B * B - A * C
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_cyl = np.where(A > 1e-12, (-B - np.sqrt(np.maximum(disc, 0.0))) / A, np.inf)
+            y = baoa + t_cyl * bard
+            cyl_ok = (disc >= 0) & (y > 0) & (y < baba) & np.isfinite(t_cyl)
+            t_best = np.where(cyl_ok, t_cyl, np.inf)
+            for end in (a, b):
+                tce = d @ end
+                h2 = r * r - (float(end @ end) - tce * tce)
+                te = tce - np.sqrt(np.maximum(h2, 0.0))
+                t_best = np.where((h2 >= 0) & (te < t_best), te, t_best)
+            hit = np.isfinite(t_best)
+            t_hit = np.where(hit, t_best, tc)
+            p = d * t_hit[..., None]
+            tau_p = np.clip(((p - a) @ ba) / baba, 0.0, 1.0)
+            axis_p = a + tau_p[..., None] * ba
+            nrm = p - axis_p
+            normal = np.where(hit[..., None], nrm / np.maximum(np.linalg.norm(nrm, axis=-1), 1e-12)[..., None],
+                              offs / np.maximum(dist, 1e-12)[..., None])
+            t_edge = tc
+        width = np.maximum(tc * g / dn, 1e-9)          # footprint of a sample at that range
+        alpha = np.clip((r - dist) / width + 0.5, 0.0, 1.0)
+        alpha = np.where(tc > 0, alpha, 0.0)
+        if not np.any(alpha > 0):
+            return None
+        t = np.where(hit, t_hit, t_edge)
+        z = t / dn
+        shade = self._shade(normal)
+        colour = np.asarray(obj.colour, dtype=np.float64) * 255.0
+        premult = (alpha * shade)[..., None] * colour
+        return premult.astype(np.float32), alpha.astype(np.float32), z.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- post
+def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=None,
+           motion: float = 0.0) -> np.ndarray:
+    """Camera effects, then quantisation to uint8.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W, 3)
+        Rendered float image, grey levels.
+    rng : numpy.random.Generator, optional
+        Needed when ``noise > 0``.
+    noise : float
+        Standard deviation of additive Gaussian sensor noise, grey levels.
+    blur : float
+        Defocus: standard deviation of a Gaussian point-spread function, pixels.
+    previous, motion : optional
+        Motion blur by blending with the previous exposure (`previous`, same shape) with
+        weight `motion` (0..1); the session renders sub-frames for exact motion blur instead.
+
+    Returns
+    -------
+    ndarray of shape (H, W, 3), uint8
+    """
+    img = np.asarray(image, dtype=np.float32)
+    if previous is not None and motion > 0:
+        img = (1.0 - motion) * img + motion * np.asarray(previous, dtype=np.float32)
+    if blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=float(blur), sigmaY=float(blur),
+                               borderType=cv2.BORDER_REFLECT)
+    if noise > 0:
+        if rng is None:
+            raise RenderError("Expected a numpy Generator `rng` when `noise` > 0.")
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def replace(obj, **changes):
+    """``dataclasses.replace`` for the primitives."""
+    return dataclasses.replace(obj, **changes)
+
+
+
+# ----------------------------------------------------------------------------- truth visibility
+def _segment_distance(p0, p1, q0, q1):
+    """Shortest distance between segments p0-p1 and q0-q1 (broadcast over leading axes).
+
+    Ericson, *Real-Time Collision Detection* (2005), 5.1.9, vectorised.
+    """
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = np.einsum("...k,...k->...", d1, d1)
+    e = np.einsum("...k,...k->...", d2, d2)
+    f = np.einsum("...k,...k->...", d2, r)
+    c = np.einsum("...k,...k->...", d1, r)
+    b = np.einsum("...k,...k->...", d1, d2)
+    denom = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > 1e-15, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        t = (b * s + f) / e
+        t_c = np.clip(t, 0.0, 1.0)
+        s = np.where(t != t_c, np.clip((b * t_c - c) / a, 0.0, 1.0), s)
+    close_p = p0 + s[..., None] * d1
+    close_q = q0 + t_c[..., None] * d2
+    return np.linalg.norm(close_p - close_q, axis=-1)
+
+
+def point_visibility(camera: Camera, points, *, normals=None, owners=None, capsules=None,
+                     plates=None, spheres=None, clearance: float = 5e-4) -> dict:
+    """Whether each point is seen by `camera`: in the image, facing it, not occluded.
+
+    Parameters
+    ----------
+    camera : Camera
+    points : array_like of shape (n_frames, n_points, 3)
+        Lab metres; NaN = absent (never visible).
+    normals : array_like of shape (n_frames, n_points, 3), optional
+        Outward normal of the surface carrying each point (the visible side of a tag); NaN
+        or None = omnidirectional (a sphere centre).
+    owners : sequence of (kind, index) or None, one per point
+        The occluder carrying the point (``("plate", k)`` or ``("sphere", k)``), ignored when
+        testing that point.
+    capsules : (a (n_frames, n_c, 3), b (n_frames, n_c, 3), radius (n_c,)), optional
+    plates : (T_lab_obj (n_frames, n_p, 4, 4), extent (n_p, 4)), optional
+        Rectangles ``u_min, u_max, v_min, v_max`` in each plate's frame.
+    spheres : (centre (n_frames, n_s, 3), radius (n_s,)), optional
+    clearance : float
+        The last `clearance` metres of each sight line are not tested, so a surface carrying
+        a point does not hide it.
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``uv`` (n_frames, n_points, 2) pixels (NaN behind the camera) and boolean
+        (n_frames, n_points) ``in_image``, ``facing``, ``unoccluded`` and
+        ``visible`` (all three).
+    """
+    p = check_shape(points, "(F, P, 3)", "points")
+    F, P = p.shape[:2]
+    uv = camera.project(p)
+    in_image = camera.in_image(uv) & np.all(np.isfinite(uv), axis=-1)
+    C = np.asarray(camera.center)
+    sight = C - p
+    dist = np.linalg.norm(sight, axis=-1)
+    if normals is None:
+        facing = np.ones((F, P), dtype=bool)
+    else:
+        n = check_shape(normals, "(F, P, 3)", "normals")
+        dot = np.einsum("fpk,fpk->fp", n, sight)
+        facing = np.where(np.all(np.isfinite(n), axis=-1), dot > 0, True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        end = p + sight * (clearance / dist)[..., None]       # stop short of the point
+    occluded = np.zeros((F, P), dtype=bool)
+    owners = list(owners) if owners is not None else [None] * P
+    if capsules is not None:
+        a, b, r = capsules
+        a = np.asarray(a, float)[:, None]
+        b = np.asarray(b, float)[:, None]
+        d = _segment_distance(np.broadcast_to(C, end.shape)[:, :, None], end[:, :, None], a, b)
+        occluded |= np.any(d < np.asarray(r, float), axis=-1)
+    if plates is not None:
+        T, ext = plates
+        T = np.asarray(T, float)                              # (F, n_p, 4, 4)
+        ext = np.asarray(ext, float)
+        n_p = T.shape[1]
+        o = T[:, None, :, :3, 3]
+        nz = T[:, None, :, :3, 2]
+        seg = end[:, :, None] - C                             # (F, P, 1, 3)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.einsum("fpqk,fpqk->fpq", nz, o - C) / np.einsum("fpqk,fpqk->fpq", nz, seg)
+        x = C + t[..., None] * seg - o
+        u = np.einsum("fpqk,fpqk->fpq", x, T[:, None, :, :3, 0])
+        v = np.einsum("fpqk,fpqk->fpq", x, T[:, None, :, :3, 1])
+        hit = ((t > 0) & (t < 1) & (u >= ext[:, 0]) & (u <= ext[:, 1])
+               & (v >= ext[:, 2]) & (v <= ext[:, 3]))
+        for k, own in enumerate(owners):
+            if own is not None and own[0] == "plate":
+                hit[:, k, own[1]] = False
+        occluded |= np.any(hit, axis=-1) if n_p else False
+    if spheres is not None:
+        c, r = spheres
+        c = np.asarray(c, float)[:, None]
+        d = _segment_distance(np.broadcast_to(C, end.shape)[:, :, None], end[:, :, None], c, c)
+        hit = d < np.asarray(r, float)
+        for k, own in enumerate(owners):
+            if own is not None and own[0] == "sphere":
+                hit[:, k, own[1]] = False
+        occluded |= np.any(hit, axis=-1)
+    finite = np.all(np.isfinite(p), axis=-1)
+    unoccluded = ~occluded & finite
+    return {"uv": uv, "in_image": in_image, "facing": facing & finite, "unoccluded": unoccluded,
+            "visible": in_image & facing & unoccluded}
