@@ -464,7 +464,7 @@ def _check_references(p: _Parser, points: dict, segments: dict) -> None:
         if pt is None:
             return []
         out = [f"pt:{n}" for n in pt.of]
-        if pt.segment is not None and pt.kind == "local":
+        if pt.segment is not None:   # local points, and regression points once calibrated
             out.append(f"seg:{pt.segment}")
         return out
 
