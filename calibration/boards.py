@@ -560,7 +560,7 @@ def _variants(board):
             out.append((f"rows and columns swapped ({ny} x {nx} squares)", board.replace(squares=(ny, nx))))
             out.append((f"rows and columns swapped ({ny} x {nx} squares) with the other layout",
                         board.replace(squares=(ny, nx), legacy=not board.legacy)))
-        for name in DICTIONARY_NAMES:
+        for name in sorted(DICTIONARY_NAMES, key=_dictionary_capacity):
             if name == board.dictionary:
                 continue
             try:
@@ -572,11 +572,12 @@ def _variants(board):
         if nx != ny:
             out.append((f"rows and columns swapped ({ny} x {nx} inner corners)",
                         board.replace(inner_corners=(ny, nx))))
-        for dx, dy in ((-1, 0), (0, -1), (1, 0), (0, 1)):
+        for dx, dy in ((-1, -1), (-1, 0), (0, -1), (1, 0), (0, 1)):
             if nx + dx >= 2 and ny + dy >= 2:
-                out.append((f"{nx + dx} x {ny + dy} inner corners (squares counted instead of "
-                            "inner corners?)" if dx + dy < 0 else f"{nx + dx} x {ny + dy} inner corners",
-                            board.replace(inner_corners=(nx + dx, ny + dy))))
+                label = f"{nx + dx} x {ny + dy} inner corners"
+                if (dx, dy) == (-1, -1):
+                    label += " (squares counted instead of inner corners)"
+                out.append((label, board.replace(inner_corners=(nx + dx, ny + dy))))
     return out
 
 
