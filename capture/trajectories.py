@@ -54,6 +54,7 @@ import numpy as np
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = [
+    "C3DExtras",
     "MarkerTrajectories",
     "PointQuantity",
     "TrajectoryFileError",
@@ -110,6 +111,60 @@ class PointQuantity:
         object.__setattr__(self, "unit", str(self.unit))
 
 
+def _freeze(value):
+    """Read-only copy of a C3D parameter value: arrays read-only, lists as tuples."""
+    if isinstance(value, np.ndarray):
+        return _readonly(value)
+    if isinstance(value, (list, tuple)):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class C3DExtras:
+    """What a C3D file holds besides its 3D points, kept so that writing it back loses nothing.
+
+    Parameters
+    ----------
+    parameters : mapping
+        ``{group: {parameter: {"type", "value", "description", "is_locked"},
+        "__METADATA__": {"DESCRIPTION", "IS_LOCKED"}}}`` as ezc3d reads them:
+        every group (TRIAL, SUBJECTS, PROCESSING with the subject's
+        measurements, EVENT, ANALOG, FORCE_PLATFORM, MANUFACTURER...) and the
+        POINT parameters that the trajectories do not themselves hold
+        (X_SCREEN, MOVIE_ID, MODELED_MARKERS...). Read-only.
+    analogs : ndarray of shape (n_frames * ratio, n_channels)
+        The analog channels (force plates, EMG) in the file's analog units,
+        ``ratio`` samples per point frame; described by the ANALOG group.
+
+    Notes
+    -----
+    Parameter values are kept as read; after slicing frames, parameters that
+    count frames (TRIAL:ACTUAL_START_FIELD) are not rewritten, EVENT times
+    stay absolute.
+    """
+
+    parameters: Mapping = field(default_factory=dict)
+    analogs: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+    def __post_init__(self) -> None:
+        analogs = np.asarray(self.analogs, dtype=np.float64)
+        if analogs.ndim != 2:
+            raise ShapeError(f"Expected `analogs` to have shape (n_samples, n_channels), "
+                             f"got {analogs.shape}.")
+        object.__setattr__(self, "analogs", _readonly(analogs))
+        object.__setattr__(self, "parameters", _freeze(dict(self.parameters)))
+
+    def parameter(self, group: str, name: str, default=None):
+        """The value of parameter ``group:name`` (e.g. ``"PROCESSING", "LLegLength"``), or `default`."""
+        try:
+            return self.parameters[group][name]["value"]
+        except KeyError:
+            return default
+
+
 def _per_sample(array, name: str, shape: tuple[int, int], dtype) -> np.ndarray | None:
     if array is None:
         return None
@@ -162,6 +217,9 @@ class MarkerTrajectories:
     quantities : mapping of str to PointQuantity, optional
         Non-positional POINT entries of a C3D file (angles, forces, moments,
         powers, scalars) in their stored units; see :class:`PointQuantity`.
+    c3d_extras : C3DExtras, optional
+        The rest of a C3D file read (parameter groups, analog channels),
+        written back by :meth:`to_c3d`; None for trajectories not read from C3D.
 
     Notes
     -----
@@ -187,6 +245,7 @@ class MarkerTrajectories:
     first_frame: int = 1
     camera_masks: np.ndarray | None = None
     quantities: Mapping[str, PointQuantity] = field(default_factory=dict)
+    c3d_extras: C3DExtras | None = None
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -274,6 +333,18 @@ class MarkerTrajectories:
                     f"Expected quantity names distinct from marker labels, got {name!r} in both."
                 )
         object.__setattr__(self, "quantities", MappingProxyType(quantities))
+
+        extras = self.c3d_extras
+        if extras is not None:
+            if not isinstance(extras, C3DExtras):
+                raise MarkerlabError(f"Expected `c3d_extras` to be a C3DExtras, got "
+                                     f"{type(extras).__name__}.")
+            n_samples = extras.analogs.shape[0]
+            if n_samples and (shape[0] == 0 or n_samples % shape[0]):
+                raise ShapeError(
+                    f"Expected the {n_samples} analog samples of `c3d_extras` to be a whole "
+                    f"number per point frame ({shape[0]} frames)."
+                )
 
     # ------------------------------------------------------------------ properties
     @property
@@ -372,6 +443,11 @@ class MarkerTrajectories:
             return None if a is None else a[rows][:, cols]
 
         quantities = {name: replace(q, values=q.values[rows]) for name, q in self.quantities.items()}
+        extras = self.c3d_extras
+        if extras is not None and extras.analogs.shape[0] and self.n_frames:
+            ratio = extras.analogs.shape[0] // self.n_frames
+            begin, end, _ = rows.indices(self.n_frames)
+            extras = replace(extras, analogs=extras.analogs[begin * ratio:max(end, begin) * ratio])
         return replace(
             self,
             labels=self.labels if new_labels is None else new_labels,
@@ -382,6 +458,7 @@ class MarkerTrajectories:
             camera_masks=cut(self.camera_masks),
             first_frame=self.first_frame if first_frame is None else first_frame,
             quantities=quantities,
+            c3d_extras=extras,
         )
 
     def as_dict(self) -> dict[str, np.ndarray]:

@@ -19,6 +19,12 @@ What is read and written
   and are written back unchanged, with their lists and unit parameters.
   Virtual points (Plug-in Gait's segment frames PELO/PELA/PELL/PELP...,
   ``MODELED_MARKERS``) are positions and stay markers.
+- Everything else, every other parameter group (TRIAL, SUBJECTS, PROCESSING,
+  EVENT, ANALOG, FORCE_PLATFORM...), the remaining POINT parameters and the
+  analog channels, is kept in ``c3d_extras`` and written back, so a Vicon or
+  Qualisys file read and written again keeps its content. What is not kept:
+  the per-point DESCRIPTIONS, ezc3d's ROTATION extension, and BYTE-typed
+  parameters come back as INT (ezc3d writes them so).
 
 The fourth word of floating-point files
 ----------------------------------------
@@ -42,6 +48,7 @@ Reference: the C3D file format user guide, c3d.org (Motion Lab Systems).
 from __future__ import annotations
 
 import os
+import re
 import struct
 import warnings
 from pathlib import Path
@@ -50,6 +57,7 @@ import ezc3d
 import numpy as np
 
 from capture.trajectories import (
+    C3DExtras,
     MarkerTrajectories,
     PointQuantity,
     TrajectoryFileError,
@@ -65,6 +73,9 @@ _LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0, "dm": 1e-1}
 _DEFAULT_TYPE_GROUPS = {"ANGLES": "ANGLE", "FORCES": "FORCE", "MOMENTS": "MOMENT",
                         "POWERS": "POWER", "SCALARS": "SCALAR", "REACTIONS": "REACTION"}
 _LABELS_PER_PARAMETER = 255
+_MANAGED_POINT = re.compile(r"(USED|FRAMES|DATA_START|SCALE|RATE|TYPE_GROUPS|"
+                            r"(LABELS|DESCRIPTIONS|UNITS)\d*)")
+_DROPPED_GROUPS = {"EZC3D", "ROTATION"}  # ezc3d writes its own; rotations are not kept
 _RESIDUAL_STEPS = (0.01, 0.1, 1.0, 10.0)  # |POINT:SCALE| candidates, mm per residual unit
 
 
@@ -181,8 +192,9 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         Markers in lab metres (NaN where the file marks a sample invalid, with a
         negative residual, or stores NaN); ``residuals`` in metres,
         ``camera_masks`` / ``n_cameras`` from the camera bits, ``first_frame``
-        the C3D frame number of the first frame, and ``quantities`` holding
-        the non-positional POINT entries in their stored units.
+        the C3D frame number of the first frame, ``quantities`` holding
+        the non-positional POINT entries in their stored units, and
+        ``c3d_extras`` the other parameters and the analog channels.
 
     Raises
     ------
@@ -241,6 +253,11 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             if lab in labels and lab not in kinds:
                 kinds[lab] = (plural, unit)
 
+    quantity_params = set()
+    for kind, _ in set(kinds.values()):
+        quantity_params |= {kind, f"{_type_groups(point)[kind]}_UNITS"}
+    extras = _extras(c3d, quantity_params)
+
     n_frames = data.shape[2]
     raw = _float_fourth_words(path, n_frames) if n_frames else None
     if raw is not None and raw[0].shape[1] == n_points:
@@ -294,9 +311,78 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             camera_masks=camera_masks,
             first_frame=first_frame,
             quantities=quantities,
+            c3d_extras=extras,
         )
     except MarkerlabError as exc:
         raise TrajectoryFileError(f"{path}: {exc}") from None
+
+
+def _param_copy(param: dict) -> dict:
+    return {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in param.items()}
+
+
+def _extras(c3d, quantity_params: set[str]) -> C3DExtras:
+    """Every parameter group and POINT parameter the trajectories do not hold, and the analogs."""
+    groups = {}
+    for name in c3d["parameters"]:
+        if name in _DROPPED_GROUPS:
+            continue
+        group = c3d["parameters"][name]
+        kept = {}
+        for key, param in group.items():
+            if key == "__METADATA__":
+                kept[key] = dict(param)
+            elif name != "POINT" or key == "TYPE_GROUPS" or not (
+                    _MANAGED_POINT.fullmatch(key) or key in quantity_params):
+                kept[key] = _param_copy(param)
+        groups[name] = kept
+    analogs = np.asarray(c3d["data"]["analogs"], dtype=np.float64)  # (1, n_channels, n_samples)
+    return C3DExtras(parameters=groups, analogs=analogs[0].T)
+
+
+def _thaw(value):
+    if isinstance(value, np.ndarray):
+        return np.array(value)
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    if hasattr(value, "items"):
+        return {k: _thaw(v) for k, v in value.items()}
+    return value
+
+
+def _strings_of(value) -> list[str]:
+    return [value.strip()] if isinstance(value, str) else [str(v).strip() for v in value]
+
+
+def _restore_extras(c3d, traj: MarkerTrajectories, kinds: set[str]) -> list[str]:
+    """Put `traj.c3d_extras` into a fresh ezc3d object; return the TYPE_GROUPS it declared
+    (plural, singular, ...) that are still present, in their order."""
+    extras = traj.c3d_extras
+    if extras is None:
+        return []
+    kept = []
+    for name, group in extras.parameters.items():
+        group = _thaw(group)
+        if name != "POINT":
+            c3d["parameters"][name] = group
+            continue
+        declared = _strings_of(group.pop("TYPE_GROUPS", {}).get("value", []))
+        for plural, singular in zip(declared[0::2], declared[1::2]):
+            if plural in kinds:
+                kept += [plural, singular]
+            elif plural in group:  # a positional group (MODELED_MARKERS): markers in mm
+                members = [lab for lab in _strings_of(group[plural]["value"]) if lab in traj.labels]
+                group[plural]["value"] = members
+                if f"{singular}_UNITS" in group:
+                    group[f"{singular}_UNITS"]["value"] = ["mm"]
+                kept += [plural, singular]
+        target = c3d["parameters"]["POINT"]
+        for key, param in group.items():
+            if key != "__METADATA__":
+                target[key] = param
+    if extras.analogs.shape[1]:
+        c3d["data"]["analogs"] = extras.analogs.T[None].copy()
+    return kept
 
 
 def _split_labels(point_labels: list[str]) -> list[list[str]]:
@@ -308,7 +394,8 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     """Write `traj` to a C3D file in millimetres (POINT:UNITS "mm"), atomically.
 
     Markers are written first, then the ``quantities`` unchanged in their own
-    units with their ``POINT:<KIND>`` lists and ``<KIND>_UNITS`` parameters.
+    units with their ``POINT:<KIND>`` lists and ``<KIND>_UNITS`` parameters,
+    then whatever ``c3d_extras`` holds (parameter groups, analog channels).
     Missing samples get the fourth word -1 (C3D's "invalid" flag); valid
     samples carry the residual in steps of ``|POINT:SCALE|`` mm (see the module
     notes; 0 for ``filled`` samples, and everywhere when ``residuals`` is None)
@@ -378,6 +465,7 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     words = np.where(invalid, -1, (masks << 8) | residual_byte).astype(np.float32)
 
     c3d = ezc3d.c3d()
+    type_groups = _restore_extras(c3d, traj, {q.kind for q in traj.quantities.values()})
     c3d["parameters"]["POINT"]["RATE"]["value"] = [traj.rate]
     chunks = _split_labels(point_labels)
     c3d["parameters"]["POINT"]["LABELS"]["value"] = chunks[0]
@@ -387,9 +475,9 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     by_kind: dict[str, list[str]] = {}
     for name in names:
         by_kind.setdefault(traj.quantities[name].kind, []).append(name)
-    type_groups = []
     for kind, members in by_kind.items():
-        singular = kind[:-1] if kind.endswith("S") else kind
+        declared = dict(zip(type_groups[0::2], type_groups[1::2]))
+        singular = declared.get(kind, kind[:-1] if kind.endswith("S") else kind)
         units = {traj.quantities[name].unit for name in members}
         if len(units) > 1:
             raise MarkerlabError(
@@ -397,7 +485,8 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
             )
         c3d.add_parameter("POINT", kind, members)
         c3d.add_parameter("POINT", f"{singular}_UNITS", [units.pop()])
-        type_groups += [kind, singular]
+        if kind not in type_groups[0::2]:
+            type_groups += [kind, singular]
     if type_groups:
         c3d.add_parameter("POINT", "TYPE_GROUPS", type_groups)
     c3d["data"]["points"] = data

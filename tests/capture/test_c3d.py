@@ -287,3 +287,44 @@ def test_reads_residuals_written_by_c3d_package(tmp_path):
     np.testing.assert_array_equal(traj.camera_masks[:, 0], 0b101)
     np.testing.assert_array_equal(traj.n_cameras[:, 0], 2)
     np.testing.assert_array_equal(traj.camera_masks[:, 1], [65, 65, 0, 65])
+
+
+def _params_equal(a, b):
+    same_type = a["type"] == b["type"] or {a["type"], b["type"]} == {1, 2}  # ezc3d writes BYTE as INT
+    va, vb = a["value"], b["value"]
+    if isinstance(va, tuple) or isinstance(vb, tuple):
+        return same_type and tuple(va) == tuple(vb)
+    return same_type and np.array_equal(np.asarray(va), np.asarray(vb))
+
+
+def test_vicon_file_rewritten_loses_nothing(tmp_path):
+    path = shared_data("plugingait_cadop") / "Movement_trial.c3d"
+    traj = MarkerTrajectories.from_c3d(path)
+    extras = traj.c3d_extras
+    assert extras.parameter("PROCESSING", "LLegLength")[0] == 877.0  # README: leg length L877 mm
+    assert extras.parameter("PROCESSING", "Bodymass")[0] == pytest.approx(85.0)
+    assert extras.analogs.shape == (323 * 9, 69)  # 1080 Hz analog = 9 samples per 120 Hz frame
+    out = traj.to_c3d(tmp_path / "again.c3d")
+    back = MarkerTrajectories.from_c3d(out)
+    _assert_same(back, traj)
+    np.testing.assert_array_equal(back.c3d_extras.analogs, extras.analogs)
+    assert set(back.c3d_extras.parameters) == set(extras.parameters)  # group order is free
+    for group, params in extras.parameters.items():
+        assert set(back.c3d_extras.parameters[group]) == set(params)
+        for name, param in params.items():
+            if name != "__METADATA__":
+                assert _params_equal(param, back.c3d_extras.parameters[group][name]), (group, name)
+    # the POINT group has exactly the parameters the original has
+    original = set(ezc3d.c3d(str(path))["parameters"]["POINT"])
+    assert set(ezc3d.c3d(str(out))["parameters"]["POINT"]) == original
+
+
+def test_slicing_keeps_analogs_in_step(tmp_path):
+    traj = MarkerTrajectories.from_c3d(shared_data("plugingait_btk") / "PiG_Motion-FlatFoot-Full.c3d")
+    ratio = traj.c3d_extras.analogs.shape[0] // traj.n_frames
+    assert ratio == 10  # 1000 Hz analog, 100 Hz points
+    part = traj.frames(20, 50).select(["LASI", "RASI"])
+    np.testing.assert_array_equal(part.c3d_extras.analogs, traj.c3d_extras.analogs[200:500])
+    back = MarkerTrajectories.from_c3d(part.to_c3d(tmp_path / "part.c3d"))
+    _assert_same(back, part)
+    np.testing.assert_array_equal(back.c3d_extras.analogs, part.c3d_extras.analogs)
