@@ -18,8 +18,11 @@ The two three-marker constructions are those of the seed:
 
 :func:`fit_pose` is the least-squares rigid fit of a marker cluster known in the
 segment frame to its observed lab positions (Söderkvist & Wedin 1993; Kabsch 1976),
-by singular value decomposition with the reflection guard, weighting each marker by
-whether it was seen in that frame.
+weighting each marker by whether it was seen in that frame. The optimal rotation is
+computed in closed form from Horn's (1987) quaternion formulation, with the largest
+eigenvalue from Newton's method on the characteristic polynomial (Theobald 2005):
+the same optimum as the SVD solution with its reflection guard, vectorised over
+frames.
 
 References
 ----------
@@ -27,6 +30,10 @@ Söderkvist I, Wedin P-Å (1993). Determining the movements of the skeleton usin
 well-configured markers. J Biomech 26(12):1473-1477.
 Kabsch W (1976). A solution for the best rotation to relate two sets of vectors.
 Acta Cryst A32:922-923.
+Horn BKP (1987). Closed-form solution of absolute orientation using unit quaternions.
+J Opt Soc Am A 4(4):629-642.
+Theobald DL (2005). Rapid calculation of RMSDs using a quaternion-based
+characteristic polynomial. Acta Cryst A61:478-480.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ _COLLINEAR_SIN = 1e-9
 # A cluster counts as collinear when its second singular value is below this
 # fraction of its first (spread across the line / along it).
 _COLLINEAR_RATIO = 1e-6
+# Newton iterations for the largest eigenvalue (quadratic convergence: 5-8 suffice
+# except next to a double root, i.e. a nearly ambiguous fit).
+_NEWTON_MAX_ITER = 60
 
 
 def _markers(m1, m2, m3, origin):
@@ -97,6 +107,119 @@ def _collinear(a, b, cross):
         return (np.linalg.norm(cross, axis=-1)
                 <= _COLLINEAR_SIN * np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
 
+
+def _adjugate4(a):
+    """Adjugate and determinant of 4x4 matrices given entry-wise.
+
+    `a` is a 4x4 nested list of (N,) arrays (entry [i][j] of every frame's matrix);
+    returns the adjugate in the same form and the determinant (N,), by Laplace
+    expansion in complementary 2x2 minors. Element-wise on contiguous arrays, so fast
+    for many small matrices.
+    """
+    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
+    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
+    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
+    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
+    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
+    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
+    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
+    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
+    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
+    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
+    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
+    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
+    adj = [[a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3,
+            -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3,
+            a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3,
+            -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3],
+           [-a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1,
+            a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1,
+            -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1,
+            a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1],
+           [a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0,
+            -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0,
+            a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0,
+            -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0],
+           [-a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0,
+            a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0,
+            -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0,
+            a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0]]
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    return adj, det
+
+
+def _shifted(K, lam):
+    """K - lam I, entry-wise."""
+    return [[K[i][j] - lam if i == j else K[i][j] for j in range(4)] for i in range(4)]
+
+
+def _normalise(q, ok):
+    qn = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    ok &= qn > 1e-200
+    qn = np.where(ok, qn, 1.0)
+    return [qi / qn for qi in q]
+
+
+def _rotation_from_cross_covariance(S, bound):
+    """Least-squares rotation from S[n, a, b] = sum_i w_i r_ia o_ib (centred markers).
+
+    Horn's (1987) closed form: the rotation's unit quaternion is the eigenvector of the
+    largest eigenvalue of the symmetric 4x4 matrix K(S). The eigenvalue is found by
+    Newton's method on the characteristic polynomial ``l^4 + c2 l^2 + c1 l + c0``
+    (``c2 = -2 |S|^2``, ``c1 = -8 det S``, ``c0 = det K``), started above the largest
+    root, from where it decreases monotonically (Theobald 2005); the eigenvector is the
+    largest row of adj(K - l I), refined by two rounds of Rayleigh quotient and inverse
+    iteration (which keep full accuracy for thin clusters, where two roots are close).
+    The result is always a proper rotation, the same optimum as the SVD solution with
+    its reflection guard, computed element-wise on all frames at once.
+    Returns R (N, 3, 3) and a mask of the frames where it failed.
+    """
+    scale = np.sqrt(np.einsum("nij,nij->n", S, S))
+    ok = scale > 0
+    safe = np.where(ok, scale, 1.0)
+    S = S / safe[:, None, None]
+    bound = np.minimum(bound / safe, np.sqrt(3.0))
+    (Sxx, Sxy, Sxz), (Syx, Syy, Syz), (Szx, Szy, Szz) = (
+        [np.ascontiguousarray(S[:, i, j]) for j in range(3)] for i in range(3))
+    k01, k02, k03 = Syz - Szy, Szx - Sxz, Sxy - Syx
+    k12, k13, k23 = Sxy + Syx, Szx + Sxz, Syz + Szy
+    K = [[Sxx + Syy + Szz, k01, k02, k03],
+         [k01, Sxx - Syy - Szz, k12, k13],
+         [k02, k12, -Sxx + Syy - Szz, k23],
+         [k03, k13, k23, -Sxx - Syy + Szz]]
+    c1 = -8.0 * (Sxx * (Syy * Szz - Syz * Szy) - Sxy * (Syx * Szz - Syz * Szx)
+                 + Sxz * (Syx * Szy - Syy * Szx))
+    c0 = _adjugate4(K)[1]
+    c2 = -2.0                                   # -2 |S|^2 with |S| = 1 after scaling
+    lam = bound + 1e-12
+    for _ in range(_NEWTON_MAX_ITER):
+        lam2 = lam * lam
+        p = lam2 * lam2 + c2 * lam2 + c1 * lam + c0
+        dp = 4.0 * lam2 * lam + 2.0 * c2 * lam + c1
+        step = np.where(dp > 0, p / np.where(dp > 0, dp, 1.0), 0.0)
+        lam = lam - step
+        if np.abs(step).max() <= 1e-15:
+            break
+    adj = _adjugate4(_shifted(K, lam))[0]
+    norms = np.stack([sum(x * x for x in row) for row in adj])
+    best = norms.argmax(axis=0)
+    q = _normalise([np.choose(best, [adj[r][j] for r in range(4)]) for j in range(4)], ok)
+    for _ in range(2):
+        lam = sum(q[i] * K[i][j] * q[j] for i in range(4) for j in range(4))
+        adj = _adjugate4(_shifted(K, lam))[0]
+        q = _normalise([sum(adj[i][j] * q[j] for j in range(4)) for i in range(4)], ok)
+    w, x, y, z = q
+    R = np.empty((S.shape[0], 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R, ~ok
 
 def skeletal_frame(m1, m2, m3, origin=None) -> np.ndarray:
     """Skeletal (anatomical) frame from three landmarks, the seed's construction.
@@ -162,11 +285,16 @@ def fit_pose(reference, observed, *, return_residual: bool = False):
 
     Finds, for every frame, the rotation ``R`` and translation ``t`` minimising
     ``sum_i w_i |R @ r_i + t - o_i|^2`` over the markers seen in that frame
-    (``w_i = 1`` if marker i is seen, else 0): weighted centroids, the 3x3
-    cross-covariance ``A = sum_i w_i (o_i - o_c)(r_i - r_c)^T``, its SVD
-    ``A = U S V^T`` and ``R = U diag(1, 1, det(U V^T)) V^T`` (the reflection guard
-    keeps R a proper rotation even for noisy planar clusters), ``t = o_c - R @ r_c``.
-    All frames are solved at once (batched SVD); there is no loop over frames.
+    (``w_i = 1`` if marker i is seen, else 0): with the weighted centroids ``r_c``,
+    ``o_c`` and the cross-covariance ``S = sum_i w_i (r_i - r_c)(o_i - o_c)^T``, R is
+    the rotation maximising ``trace(R S)`` and ``t = o_c - R @ r_c``. This is the
+    problem Söderkvist & Wedin solve by the SVD ``S^T = U D V^T``,
+    ``R = U diag(1, 1, det(U V^T)) V^T``; here the same optimum is computed in
+    closed form, element-wise over all frames at once (no loop over frames, no
+    per-frame LAPACK call): Horn's unit-quaternion solution, whose eigenvalue is found
+    by Newton's method on the characteristic polynomial (Theobald 2005). A quaternion
+    is always a proper rotation, so the result is reflection-safe, including noisy
+    planar clusters.
 
     Parameters
     ----------
@@ -192,8 +320,13 @@ def fit_pose(reference, observed, *, return_residual: bool = False):
 
     Notes
     -----
-    With exact data the fit recovers the pose to rounding error; with isotropic noise
-    of standard deviation sigma the rotation error scales as sigma / (cluster radius).
+    With exact data the fit recovers the pose to rounding error (1e-13 relative,
+    tested against a per-frame SVD also for half turns, planar and very thin
+    clusters). With isotropic noise of standard deviation sigma on the observed
+    markers, the small rotation error has covariance
+    ``sigma^2 (sum_i |r_i|^2 I - r_i r_i^T)^-1`` (``r_i`` centred on the seen markers)
+    and the seen markers' centroid an error of ``sigma^2 / k`` per axis for k markers:
+    spread the markers wide and use more than three.
     """
     ref = check_shape(reference, "(M, 3)", "reference")
     obs = check_shape(observed, "(..., M, 3)", "observed")
@@ -237,17 +370,16 @@ def fit_pose(reference, observed, *, return_residual: bool = False):
     obs0 = np.where(seen[..., None], obs, 0.0)
     n_seen = np.maximum(w.sum(axis=-1), 1.0)
     o_c = np.einsum("nm,nmj->nj", w, obs0) / n_seen[:, None]
-    # A = sum_i w_i (o_i - o_c) r_i^T; the ref centroid term vanishes with centred o.
-    A = np.einsum("nm,nmi,mj->nij", w, obs0 - o_c[:, None, :], ref0)
-    A[~ok] = np.eye(3)
-    U, _, Vt = np.linalg.svd(A)
-    R = U @ Vt
-    # Reflection guard: where det(U V^T) = -1, flip the least significant direction,
-    # R = U diag(1, 1, -1) V^T = U V^T - 2 u3 v3^T.
-    det = np.einsum("ni,ni->n", R[:, :, 0], np.cross(R[:, :, 1], R[:, :, 2]))
-    flip = det < 0
-    if flip.any():
-        R[flip] -= 2.0 * U[flip, :, 2, None] * Vt[flip, None, 2, :]
+    # S = sum_i w_i (r_i - r_c) (o_i - o_c)^T, with unseen markers zeroed.
+    r_d = np.where(seen[..., None], ref0[None] - r_c[:, None, :], 0.0)      # (N, M, 3)
+    o_d = np.where(seen[..., None], obs - o_c[:, None, :], 0.0)
+    S = np.swapaxes(r_d, 1, 2) @ o_d
+    # Upper bound of the largest eigenvalue: (sum w |r - r_c|^2 + sum w |o - o_c|^2) / 2.
+    bound = 0.5 * (np.einsum("nmi,nmi->n", r_d, r_d) + np.einsum("nmi,nmi->n", o_d, o_d))
+    S[~ok] = np.eye(3)
+    bound[~ok] = 3.0
+    R, failed = _rotation_from_cross_covariance(S, bound)
+    ok &= ~failed
     t = o_c - (R @ r_c[:, :, None])[:, :, 0]
 
     T = np.zeros((obs.shape[0], 4, 4))

@@ -208,10 +208,17 @@ def test_fit_pose_recovers_random_poses_with_missing_markers(q, t, drop):
     if sum(not d for d in drop) < 3:
         assert np.isnan(T[:3]).all()
         return
-    # 0.1 mm noise on a 5 cm cluster: rotation within 0.01 rad, origin within 2 mm.
+    # Tolerance from least-squares theory for the markers seen (see the test above):
+    # rotation error rms = sigma sqrt(trace(C)), centroid error rms = sigma sqrt(3 / k);
+    # 6 times those is never exceeded by chance in practice.
+    sigma, seen = 1e-4, ~np.array(drop)
+    r = ref[seen] - ref[seen].mean(0)
+    rot_rms = sigma * np.sqrt(np.trace(np.linalg.inv((r**2).sum() * np.eye(3) - r.T @ r)))
     angle = Rotation.from_matrix(R.T @ T[:3, :3]).magnitude()
-    assert angle < 1e-2
-    assert np.linalg.norm(T[:3, 3] - t) < 2e-3
+    assert angle < 6 * rot_rms
+    centroid_fit = T[:3, :3] @ ref[seen].mean(0) + T[:3, 3]
+    centroid_true = R @ ref[seen].mean(0) + t
+    assert np.linalg.norm(centroid_fit - centroid_true) < 6 * sigma * np.sqrt(3 / seen.sum())
 
 
 def test_fit_pose_degenerate_frames_are_nan():
@@ -261,3 +268,43 @@ def test_fit_pose_bad_input():
         frames.fit_pose(CLUSTER, np.zeros((10, 3, 3)))
     with pytest.raises(ShapeError, match=r"`reference` to have shape \(M, 3\)"):
         frames.fit_pose(CLUSTER[None], np.zeros((10, 4, 3)))
+
+
+def svd_fit(ref, obs):
+    """Per-frame Kabsch with the reflection guard (numpy SVD), the textbook reference."""
+    rc, oc = ref.mean(0), obs.mean(0)
+    U, _, Vt = np.linalg.svd((obs - oc).T @ (ref - rc))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return R, oc - R @ rc
+
+
+@pytest.mark.parametrize("name", ["half_turns", "thin", "planar_triangle", "isotropic",
+                                  "far_from_origin"])
+def test_fit_pose_matches_svd_on_hard_configurations(name):
+    rng = np.random.default_rng(11)
+    n = 40
+    ref = CLUSTER
+    R, t = rigid(rng, n)
+    noise = 1e-3
+    if name == "half_turns":        # 180 deg rotations: quaternion scalar part 0
+        axis = rng.normal(size=(n, 3))
+        R = Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis, axis=1,
+                                                               keepdims=True)).as_matrix()
+    elif name == "thin":            # 0.1 mm across a 30 cm line: two nearly equal roots
+        ref = np.array([[0, 0, 0], [0.1, 0, 0], [0.2, 1e-4, 0], [0.3, 0, 5e-5]])
+        noise = 1e-6
+    elif name == "planar_triangle":
+        ref = np.array([[0.05, 0, 0], [0, 0.04, 0], [-0.05, -0.01, 0]])
+    elif name == "isotropic":       # octahedron: all directions equally determined
+        ref = 0.05 * np.vstack([np.eye(3), -np.eye(3)])
+    elif name == "far_from_origin":  # 2 cm cluster 1 km from the lab origin
+        ref, t, noise = 0.3 * CLUSTER, t + 1000.0, 1e-7
+    obs = place(R, t, ref) + rng.normal(scale=noise, size=(n, len(ref), 3))
+    T = frames.fit_pose(ref, obs)
+    for k in range(n):
+        R_ref, t_ref = svd_fit(ref, obs[k])
+        # The same optimum; 1e-8 covers the SVD's own error for the thin cluster
+        # (eps / relative gap of 2e-7), elsewhere both agree to 1e-13.
+        tol = 1e-8 if name == "thin" else 1e-12
+        np.testing.assert_allclose(T[k, :3, :3], R_ref, atol=tol)
+        np.testing.assert_allclose(T[k, :3, 3], t_ref, atol=tol * max(1, np.abs(t).max()))
