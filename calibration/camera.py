@@ -411,33 +411,57 @@ class Camera:
             Pixels per metre; NaN where `pixels` is NaN.
         """
         p = check_shape(p_lab, "(..., 3)", "p_lab")
-        R = self.rotation_matrix
-        t = self.translation
-        X = p[..., 0] * R[0, 0] + p[..., 1] * R[0, 1] + p[..., 2] * R[0, 2] + t[0]
-        Y = p[..., 0] * R[1, 0] + p[..., 1] * R[1, 1] + p[..., 2] * R[1, 2] + t[1]
-        Z = p[..., 0] * R[2, 0] + p[..., 1] * R[2, 1] + p[..., 2] * R[2, 2] + t[2]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            Z = np.where(Z > 0, Z, np.nan)
-            iz = 1.0 / Z
-            x = X * iz
-            y = Y * iz
-            out = self._distort(x, y, jacobian=return_jacobian)
+        out = self.project_components(p[..., 0], p[..., 1], p[..., 2], jacobian=return_jacobian)
         pixels = np.stack(out[:2], axis=-1)
         if not return_jacobian:
             return pixels
-        j00, j01, j10, j11 = out[2]
-        # d(x, y)/d(X, Y, Z) = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]; then d(X,Y,Z)/d(p_lab) = R
-        a0 = j00 * iz
-        a1 = j01 * iz
-        a2 = -(j00 * x + j01 * y) * iz
-        b0 = j10 * iz
-        b1 = j11 * iz
-        b2 = -(j10 * x + j11 * y) * iz
-        J = np.empty(p.shape[:-1] + (2, 3))
-        for k in range(3):
-            J[..., 0, k] = a0 * R[0, k] + a1 * R[1, k] + a2 * R[2, k]
-            J[..., 1, k] = b0 * R[0, k] + b1 * R[1, k] + b2 * R[2, k]
+        J = np.stack(out[2:], axis=-1).reshape(p.shape[:-1] + (2, 3))
         return pixels, J
+
+    def project_components(self, px, py, pz, *, jacobian: bool = False):
+        """:meth:`project` on coordinate arrays, for callers that work component-wise.
+
+        Parameters
+        ----------
+        px, py, pz : ndarray, same shape
+            Lab coordinates, metres (not validated).
+        jacobian : bool
+            Also return the six Jacobian entries.
+
+        Returns
+        -------
+        u, v : ndarray
+            Pixels; NaN as in :meth:`project`.
+        du_dx, du_dy, du_dz, dv_dx, dv_dy, dv_dz : ndarray, only if `jacobian`
+            ``d(u, v)/d(p_lab)``, pixels per metre.
+        """
+        R = self.rotation_matrix
+        t = self.translation
+        X = px * R[0, 0] + py * R[0, 1] + pz * R[0, 2] + t[0]
+        Y = px * R[1, 0] + py * R[1, 1] + pz * R[1, 2] + t[1]
+        Z = px * R[2, 0] + py * R[2, 1] + pz * R[2, 2] + t[2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            iz = np.divide(1.0, Z, out=np.full_like(Z, np.nan), where=Z > 0)
+            x = X * iz
+            y = Y * iz
+            out = self._distort(x, y, jacobian=jacobian)
+            if not jacobian:
+                return out
+            u, v, (j00, j01, j10, j11) = out
+            # d(x, y)/d(X, Y, Z) = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]; d(X, Y, Z)/d(p_lab) = R
+            a0 = j00 * iz
+            a1 = j01 * iz
+            a2 = -(a0 * x + a1 * y)
+            b0 = j10 * iz
+            b1 = j11 * iz
+            b2 = -(b0 * x + b1 * y)
+            return (u, v,
+                    a0 * R[0, 0] + a1 * R[1, 0] + a2 * R[2, 0],
+                    a0 * R[0, 1] + a1 * R[1, 1] + a2 * R[2, 1],
+                    a0 * R[0, 2] + a1 * R[1, 2] + a2 * R[2, 2],
+                    b0 * R[0, 0] + b1 * R[1, 0] + b2 * R[2, 0],
+                    b0 * R[0, 1] + b1 * R[1, 1] + b2 * R[2, 1],
+                    b0 * R[0, 2] + b1 * R[1, 2] + b2 * R[2, 2])
 
     def undistort(self, pixels, *, tol_px: float = 1e-10, max_iter: int = 50) -> np.ndarray:
         """Distorted pixels to normalised (undistorted) image coordinates.
@@ -467,41 +491,118 @@ class Camera:
         u_t = flat[:, 0]
         v_t = flat[:, 1]
         c = self._coefficients
-        out = np.full(flat.shape, np.nan)
         xd = (u_t - c["cx"]) / c["fx"]
         yd = (v_t - c["cy"]) / c["fy"]
         if self.model == "fisheye":
-            out[:] = self._undistort_fisheye(xd, yd, tol_px, max_iter)
-            return out.reshape(shape)
-        idx = np.flatnonzero(np.isfinite(xd) & np.isfinite(yd))
-        x = xd[idx]
-        y = yd[idx]
-        ut = u_t[idx]
-        vt = v_t[idx]
+            return self._undistort_fisheye(xd, yd, tol_px, max_iter).reshape(shape)
+        n = len(xd)
+        ox = np.full(n, np.nan)
+        oy = np.full(n, np.nan)
+        finite = np.isfinite(xd) & np.isfinite(yd)
+        if np.all(finite):
+            idx, ut, vt = np.arange(n), u_t, v_t
+        else:
+            idx = np.flatnonzero(finite)
+            ut, vt, xd, yd = u_t[idx], v_t[idx], xd[idx], yd[idx]
+        x, y = self._initial_undistorted(ut, vt, xd, yd)
+        self._newton_undistort(ox, oy, idx, ut, vt, x, y, tol_px, max_iter)
+        return np.stack([ox, oy], axis=-1).reshape(shape)
+
+    # Spacing (pixels) of the grid of exact inverses that starts Newton's method in undistort.
+    _GRID_STEP = 16.0
+
+    @cached_property
+    def _undistort_grid(self):
+        """Exact undistorted coordinates on a pixel grid covering the image and a margin."""
+        w, h = self.size
+        step = self._GRID_STEP
+        margin = 2 * step
+        us = np.arange(-margin, w + margin + step, step)
+        vs = np.arange(-margin, h + margin + step, step)
+        U, V = (a.ravel() for a in np.meshgrid(us, vs))
+        c = self._coefficients
+        nx = np.full(U.size, np.nan)
+        ny = np.full(U.size, np.nan)
+        self._newton_undistort(nx, ny, np.arange(U.size), U, V, (U - c["cx"]) / c["fx"],
+                               (V - c["cy"]) / c["fy"], 1e-10, 100)
+        return us[0], vs[0], 1.0 / step, us.size, vs.size, nx, ny
+
+    def _initial_undistorted(self, ut, vt, xd, yd):
+        """Start for Newton: bilinear interpolation in the grid of exact inverses (linear
+        extrapolation beyond it), else the distorted point itself."""
+        c = self._coefficients
+        if not (c["tangential"] or c["prism"] or c["tilt"] is not None or c["rational"]
+                or c["k1"] or c["k2"] or c["k3"]):
+            return xd, yd                   # no distortion: exact already
+        u0, v0, inv_step, nu, nv, nx, ny = self._undistort_grid
+        gu = (ut - u0) * inv_step
+        gv = (vt - v0) * inv_step
+        iu = np.clip(gu, 0, nu - 2).astype(np.intp)
+        iv = np.clip(gv, 0, nv - 2).astype(np.intp)
+        a = gu - iu
+        b = gv - iv
+        k = iv * nu + iu
+        ab = a * b
+        est = []
+        for nodes in (nx, ny):
+            n00 = nodes.take(k)
+            n01 = nodes.take(k + 1)
+            n10 = nodes.take(k + nu)
+            n11 = nodes.take(k + (nu + 1))
+            est.append(n00 + a * (n01 - n00) + b * (n10 - n00) + ab * (n11 - n10 - n01 + n00))
+        x, y = est
+        ok = np.isfinite(x) & np.isfinite(y)
+        if not np.all(ok):
+            x = np.where(ok, x, xd)
+            y = np.where(ok, y, yd)
+        return x, y
+
+    def _newton_undistort(self, ox, oy, idx, ut, vt, x, y, tol_px, max_iter):
+        """Newton's method on pixel(x, y) = (ut, vt); writes converged roots to ox/oy[idx].
+
+        The lens's own root has a positive radial factor and Jacobian determinant; beyond the
+        fold of a strongly distorting model Newton can reach a spurious mirror root, which is
+        rejected (left NaN).
+        """
         with np.errstate(all="ignore"):
-            for _ in range(max_iter + 1):
+            # First check without the Jacobian: a good start is often within tolerance.
+            u, v = self._distort(x, y)
+            ru = u - ut
+            rv = v - vt
+            done = (np.abs(ru) <= tol_px) & (np.abs(rv) <= tol_px) & (self._radial(x * x + y * y) > 0)
+            if np.all(done):
+                ox[idx] = x
+                oy[idx] = y
+                return
+            if np.any(done):
+                ox[idx[done]] = x[done]
+                oy[idx[done]] = y[done]
+                keep = ~done
+                idx, x, y, ut, vt = idx[keep], x[keep], y[keep], ut[keep], vt[keep]
+            for it in range(max_iter + 1):
                 u, v, (j00, j01, j10, j11) = self._distort(x, y, jacobian=True)
                 ru = u - ut
                 rv = v - vt
                 det = j00 * j11 - j01 * j10
-                done = (np.abs(ru) <= tol_px) & (np.abs(rv) <= tol_px)
-                if np.any(done):
-                    # The lens's own root has a positive radial factor and Jacobian; beyond the
-                    # fold of a strongly distorting model, Newton can find a spurious mirror root.
-                    good = done & (det > 0) & (self._radial(x * x + y * y) > 0)
-                    out[idx[good], 0] = x[good]
-                    out[idx[good], 1] = y[good]
-                    keep = ~done & np.isfinite(det)
-                    idx, x, y, ut, vt = idx[keep], x[keep], y[keep], ut[keep], vt[keep]
-                    ru, rv, det = ru[keep], rv[keep], det[keep]
-                    j00, j01, j10, j11 = j00[keep], j01[keep], j10[keep], j11[keep]
-                if idx.size == 0:
-                    break
-                # Newton step: solve J d = r
+                if it > 0:
+                    done = (np.abs(ru) <= tol_px) & (np.abs(rv) <= tol_px)
+                    n_done = np.count_nonzero(done)
+                    if n_done == idx.size or n_done > 0.3 * idx.size or it == max_iter:
+                        good = done & (det > 0) & (self._radial(x * x + y * y) > 0)
+                        ox[idx[good]] = x[good]
+                        oy[idx[good]] = y[good]
+                        if n_done == idx.size or it == max_iter:
+                            return
+                        keep = ~done & np.isfinite(det)
+                        idx, x, y, ut, vt = idx[keep], x[keep], y[keep], ut[keep], vt[keep]
+                        ru, rv, det = ru[keep], rv[keep], det[keep]
+                        j00, j01, j10, j11 = j00[keep], j01[keep], j10[keep], j11[keep]
+                        if idx.size == 0:
+                            return
+                # Newton step: solve J d = r (points already converged move by round-off only)
                 inv = 1.0 / det
                 x = x - (j11 * ru - j01 * rv) * inv
                 y = y - (j00 * rv - j10 * ru) * inv
-        return out.reshape(shape)
 
     def _undistort_fisheye(self, xd, yd, tol_px, max_iter):
         """Invert theta_d(theta) by 1-D Newton; the fisheye model is purely radial."""

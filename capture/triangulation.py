@@ -1,0 +1,381 @@
+"""Multi-camera triangulation of 2D observations into lab points, with uncertainty.
+
+Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
+----------------------------------------------------------------------------
+1. **Undistort** every observation with :meth:`calibration.Camera.undistort` (Newton on the
+   full lens model to an explicit pixel tolerance) into normalised image coordinates.
+2. **Linear estimate** (DLT): each view gives two equations ``x (P3 . X) - P1 . X = 0``,
+   ``y (P3 . X) - P2 . X = 0`` with ``P = [R | t]``. They are weighted by ``f / z_cam`` so that
+   the algebraic residual approximates the pixel residual (two passes: the depths come from
+   the first), and solved for ``X = (x, y, z, 1)`` (the inhomogeneous DLT, H&Z 12.2; a lab
+   point is never at infinity). The normal equations of all points are assembled with one
+   matrix product and solved in closed form (batched 3x3); there is no loop over points.
+3. **Gauss-Newton** on the pixel reprojection error ``sum_views |project(X) - observed|^2``
+   with the analytic Jacobian of :meth:`Camera.project` (the maximum-likelihood estimate
+   under isotropic Gaussian pixel noise), until every step is below ``tol`` metres.
+4. **Outlier views**: with 3 or more views, a point whose worst view is off by more than
+   ``outlier_threshold`` pixels has each view left out in turn (linear estimate without it);
+   the view whose removal best explains the others is dropped and the point refined again,
+   repeated while the point still has an outlying view and 3 or more views.
+5. **Covariance** ``pixel_noise^2 (J^T J)^-1`` from the Jacobian of the views used at the
+   solution: the Cramér-Rao bound for Gaussian pixel noise of that standard deviation, and to
+   first order the covariance of the estimate.
+
+Conventions: observations are distorted pixels ``(n_cams, ..., 2)`` (x = column, y = row),
+cameras in rig order, NaN = unseen; points are lab metres; NaN = not triangulated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.rig import CameraRig
+from kinematics.validation import MarkerlabError, ShapeError, check_shape
+
+__all__ = ["Triangulation", "triangulate"]
+
+# Points are processed in blocks of this many so that the temporaries stay in cache.
+_BLOCK = 8192
+
+
+@dataclass(frozen=True, eq=False)
+class Triangulation:
+    """Result of :func:`triangulate`.
+
+    Attributes
+    ----------
+    points : ndarray of shape (..., 3)
+        Lab coordinates, metres; NaN where fewer than ``min_cameras`` views were usable.
+    reprojection_error : ndarray of shape (...)
+        RMS over the views used of the Euclidean pixel error ``|project(point) - observed|``,
+        pixels; NaN where `points` is NaN.
+    n_cameras : ndarray of int of shape (...)
+        Number of views used (0 where `points` is NaN).
+    used : ndarray of bool of shape (n_cams, ...)
+        Which views were used; seen views not used were rejected as outliers.
+    covariance : ndarray of shape (..., 3, 3)
+        ``pixel_noise^2 (J^T J)^-1``, square metres; NaN where `points` is NaN.
+    view_error : ndarray of shape (n_cams, ...)
+        Pixel error of every seen view at the final point (used or not), pixels; NaN if unseen.
+    pixel_noise : float
+        The pixel standard deviation the covariance assumes, pixels.
+    """
+
+    points: np.ndarray
+    reprojection_error: np.ndarray
+    n_cameras: np.ndarray
+    used: np.ndarray
+    covariance: np.ndarray
+    view_error: np.ndarray
+    pixel_noise: float
+
+    def __post_init__(self):
+        for name in ("points", "reprojection_error", "n_cameras", "used", "covariance", "view_error"):
+            getattr(self, name).setflags(write=False)
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """RMS 3D uncertainty ``sqrt(trace(covariance))`` (...), metres (x 1000 for mm)."""
+        return np.sqrt(np.trace(self.covariance, axis1=-2, axis2=-1))
+
+
+def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise: float = 0.5,
+                outlier_threshold: float | None = 10.0, max_iter: int = 10, tol: float = 1e-7,
+                undistort_tol_px: float = 0.01) -> Triangulation:
+    """Triangulate distorted pixel observations from a calibrated rig.
+
+    Parameters
+    ----------
+    rig : CameraRig
+        The cameras, in the order of `observations`' first axis.
+    observations : array_like of shape (n_cams, ..., 2)
+        Distorted pixel coordinates ``(x, y)`` = (column, row) of each point in each camera,
+        e.g. ``(n_cams, n_frames, n_markers, 2)``. NaN (either coordinate) = unseen.
+    min_cameras : int
+        Fewest views a point needs (at least 2); points with fewer are NaN.
+    pixel_noise : float
+        Standard deviation of the observation noise, pixels, for the covariance.
+    outlier_threshold : float or None
+        A view whose pixel error exceeds this (pixels) is rejected when the point has 3 or
+        more views; None keeps every view.
+    max_iter : int
+        Gauss-Newton iterations at most.
+    tol : float
+        Gauss-Newton stops for a point once its update is below this, metres (the update is
+        applied; Gauss-Newton converges about quadratically here, so the returned point is
+        much closer than `tol` to the optimum).
+    undistort_tol_px : float
+        Pixel tolerance of the undistortion (step 1). It only seeds the linear estimate:
+        Gauss-Newton works on the distorted pixels themselves, so the result does not depend
+        on it.
+
+    Returns
+    -------
+    Triangulation
+
+    Raises
+    ------
+    ShapeError
+        `observations` is not ``(len(rig), ..., 2)``.
+    MarkerlabError
+        Invalid options.
+
+    Notes
+    -----
+    Reported errors and covariances are evaluated at the last Gauss-Newton iterate, which is
+    within `tol` of the returned point.
+    """
+    if not isinstance(rig, CameraRig):
+        raise MarkerlabError(f"Expected `rig` to be a CameraRig, got {type(rig).__name__}. "
+                             "Load one with CameraRig.load(path).")
+    obs = check_shape(observations, "(..., 2)", "observations")
+    n_cams = len(rig)
+    if obs.ndim < 2 or obs.shape[0] != n_cams:
+        raise ShapeError(f"Expected `observations` to have shape (n_cams, ..., 2) with n_cams = "
+                         f"{n_cams} (the rig's cameras {list(rig.names)}), got {obs.shape}. "
+                         "Put the camera axis first, in rig order.")
+    if isinstance(min_cameras, bool) or not isinstance(min_cameras, int | np.integer) or min_cameras < 2:
+        raise MarkerlabError(f"Expected `min_cameras` to be an integer >= 2, got {min_cameras!r}.")
+    if not (np.isfinite(pixel_noise) and pixel_noise > 0):
+        raise MarkerlabError(f"Expected `pixel_noise` > 0 pixels, got {pixel_noise!r}.")
+    if outlier_threshold is not None and not outlier_threshold > 0:
+        raise MarkerlabError(f"Expected `outlier_threshold` > 0 pixels or None, got "
+                             f"{outlier_threshold!r}.")
+
+    batch = obs.shape[1:-1]
+    flat = obs.reshape(n_cams, -1, 2)
+    n = flat.shape[1]
+    points = np.full((n, 3), np.nan)
+    rms = np.full(n, np.nan)
+    used = np.zeros((n_cams, n), dtype=bool)
+    hess = np.full((n, 6), np.nan)
+    view_err = np.full((n_cams, n), np.nan)
+    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px)
+    for start in range(0, n, _BLOCK):
+        sl = slice(start, min(start + _BLOCK, n))
+        points[sl], rms[sl], used[:, sl], hess[sl], view_err[:, sl] = solver.solve(flat[:, sl])
+
+    cov = _symmetric_inverse(hess) * pixel_noise ** 2
+    n_used = used.sum(axis=0)
+    return Triangulation(
+        points=points.reshape(batch + (3,)),
+        reprojection_error=rms.reshape(batch),
+        n_cameras=n_used.reshape(batch),
+        used=used.reshape((n_cams,) + batch),
+        covariance=cov.reshape(batch + (3, 3)),
+        view_error=view_err.reshape((n_cams,) + batch),
+        pixel_noise=float(pixel_noise),
+    )
+
+
+def _solve_sym3(h, g):
+    """Solve H x = g for symmetric 3x3 H given as (h00, h01, h02, h11, h12, h22); batched."""
+    h00, h01, h02, h11, h12, h22 = h
+    c00 = h11 * h22 - h12 * h12
+    c01 = h02 * h12 - h01 * h22
+    c02 = h01 * h12 - h02 * h11
+    c11 = h00 * h22 - h02 * h02
+    c12 = h01 * h02 - h00 * h12
+    c22 = h00 * h11 - h01 * h01
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        g0, g1, g2 = g
+        return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
+                (c01 * g0 + c11 * g1 + c12 * g2) * inv,
+                (c02 * g0 + c12 * g1 + c22 * g2) * inv)
+
+
+def _symmetric_inverse(h):
+    """(n, 6) packed symmetric matrices -> (n, 3, 3) inverses (NaN if singular or NaN)."""
+    cols = []
+    for e in np.eye(3):
+        cols.append(np.stack(_solve_sym3(h.T, (np.full(len(h), e[0]), np.full(len(h), e[1]),
+                                                np.full(len(h), e[2]))), axis=-1))
+    return np.stack(cols, axis=-1)
+
+
+class _Solver:
+    """Per-rig constants and the block solver (one instance per triangulate call)."""
+
+    def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px):
+        self.cameras = list(rig)
+        self.min_cameras = min_cameras
+        self.threshold = outlier_threshold
+        self.max_iter = max_iter
+        self.tol = tol
+        self.undistort_tol_px = undistort_tol_px
+        # Linear system blocks: for view features (w r2, w x, w y, w) the normal matrix
+        # entries (00, 01, 02, 11, 12, 22) and right-hand side (0, 1, 2), per camera.
+        blocks = []
+        self.focal2 = []
+        for cam in self.cameras:
+            R = cam.rotation_matrix
+            t = cam.translation
+            r1, r2, r3 = R
+            t1, t2, t3 = t
+            mats = [np.outer(r3, r3), -(np.outer(r3, r1) + np.outer(r1, r3)),
+                    -(np.outer(r3, r2) + np.outer(r2, r3)), np.outer(r1, r1) + np.outer(r2, r2)]
+            vecs = [t3 * r3, -(t1 * r3 + t3 * r1), -(t2 * r3 + t3 * r2), t1 * r1 + t2 * r2]
+            iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+            blocks.append(np.stack([np.concatenate([m[iu], -v]) for m, v in zip(mats, vecs)]))
+            self.focal2.append(0.5 * (cam.matrix[0, 0] ** 2 + cam.matrix[1, 1] ** 2))
+        self.blocks = np.concatenate(blocks)           # (4 n_cams, 9)
+        self.focal2 = np.array(self.focal2)
+        self.R = np.stack([c.rotation_matrix for c in self.cameras])
+        self.t = np.stack([c.translation for c in self.cameras])
+
+    # ---------------------------------------------------------------- linear
+    def _linear(self, xy, valid, weight):
+        """Weighted inhomogeneous DLT. xy (C, n, 2) normalised (0 where invalid), weight (C, n)."""
+        C, n = valid.shape
+        w = np.where(valid, weight, 0.0)
+        feats = np.empty((n, C, 4))
+        x = xy[..., 0]
+        y = xy[..., 1]
+        feats[:, :, 0] = (w * (x * x + y * y)).T
+        feats[:, :, 1] = (w * x).T
+        feats[:, :, 2] = (w * y).T
+        feats[:, :, 3] = w.T
+        sys = feats.reshape(n, 4 * C) @ self.blocks     # (n, 9)
+        s = sys.T
+        return np.stack(_solve_sym3(s[:6], s[6:]), axis=-1)
+
+    def _depths(self, X):
+        """z_cam (C, n) of points X (n, 3)."""
+        return np.einsum("ck,nk->cn", self.R[:, 2, :], X) + self.t[:, 2:3]
+
+    def _linear_two_pass(self, xy, valid):
+        X = self._linear(xy, valid, np.broadcast_to(self.focal2[:, None], valid.shape))
+        z = self._depths(X)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = self.focal2[:, None] / (z * z)
+        w = np.where(np.isfinite(w) & (z > 0), w, 0.0)
+        return self._linear(xy, valid, w)
+
+    # ---------------------------------------------------------------- refinement
+    def _gauss_newton(self, X, obs, used):
+        """Refine X (n, 3) on pixel error. Returns X, per-view squared errors (C, n),
+        packed J^T J (n, 6) at the last iterate and a convergence mask."""
+        n = X.shape[0]
+        C = len(self.cameras)
+        X = X.copy()
+        err2 = np.full((C, n), np.nan)
+        hess = np.full((n, 6), np.nan)
+        converged = np.zeros(n, dtype=bool)
+        active = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+        for _ in range(self.max_iter):
+            if active.size == 0:
+                break
+            Xa = X[active]
+            px, py, pz = Xa.T
+            h = np.zeros((6, active.size))
+            g = np.zeros((3, active.size))
+            e2 = np.empty((C, active.size))
+            for c, cam in enumerate(self.cameras):
+                u, v, ux, uy, uz, vx, vy, vz = cam.project_components(px, py, pz, jacobian=True)
+                ua = used[c, active]
+                ru = u - obs[c, active, 0]
+                rv = v - obs[c, active, 1]
+                sq = ru * ru + rv * rv
+                e2[c] = sq
+                ok = ua & np.isfinite(sq)
+                if not np.all(ok):
+                    ru = np.where(ok, ru, 0.0)
+                    rv = np.where(ok, rv, 0.0)
+                    ux, uy, uz, vx, vy, vz = (np.where(ok, a, 0.0) for a in (ux, uy, uz, vx, vy, vz))
+                h[0] += ux * ux + vx * vx
+                h[1] += ux * uy + vx * vy
+                h[2] += ux * uz + vx * vz
+                h[3] += uy * uy + vy * vy
+                h[4] += uy * uz + vy * vz
+                h[5] += uz * uz + vz * vz
+                g[0] += ux * ru + vx * rv
+                g[1] += uy * ru + vy * rv
+                g[2] += uz * ru + vz * rv
+            d0, d1, d2 = _solve_sym3(h, g)
+            Xa[:, 0] -= d0
+            Xa[:, 1] -= d1
+            Xa[:, 2] -= d2
+            X[active] = Xa
+            err2[:, active] = e2
+            hess[active] = h.T
+            step = np.maximum(np.maximum(np.abs(d0), np.abs(d1)), np.abs(d2))
+            done = step <= self.tol
+            bad = ~np.isfinite(step)
+            if np.any(bad):
+                X[active[bad]] = np.nan
+            converged[active[done]] = True
+            active = active[~(done | bad)]
+        return X, err2, hess, converged
+
+    # ---------------------------------------------------------------- block driver
+    def solve(self, obs):
+        C, n, _ = obs.shape
+        xy = np.stack([cam.undistort(obs[c], tol_px=self.undistort_tol_px)
+                       for c, cam in enumerate(self.cameras)])
+        valid = np.all(np.isfinite(xy), axis=-1)
+        xy = np.where(valid[..., None], xy, 0.0)
+        used = valid.copy()
+        enough = used.sum(axis=0) >= self.min_cameras
+        used &= enough
+        X = np.full((n, 3), np.nan)
+        X[enough] = self._linear_two_pass(xy[:, enough], used[:, enough])
+        X, err2, hess, conv = self._gauss_newton(X, obs, used)
+
+        if self.threshold is not None and C >= 3:
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, obs, xy, used)
+
+        # Views that project to NaN at the solution (behind a camera) are not used.
+        used &= np.isfinite(err2)
+        ok = conv & (used.sum(axis=0) >= self.min_cameras)
+        used &= ok
+        X[~ok] = np.nan
+        hess[~ok] = np.nan
+        with np.errstate(invalid="ignore"):
+            n_used = used.sum(axis=0)
+            rms = np.sqrt(np.where(used, err2, 0.0).sum(axis=0) / n_used)
+        rms[~ok] = np.nan
+        view_err = np.where(valid & ok, np.sqrt(err2), np.nan)
+        return X, rms, used, hess, view_err
+
+    def _reject(self, X, err2, hess, conv, obs, xy, used):
+        thr2 = self.threshold ** 2
+        C = len(self.cameras)
+        for _ in range(C - 2):
+            n_used = used.sum(axis=0)
+            worst = np.max(np.where(used, err2, 0.0), axis=0)
+            flagged = np.flatnonzero((n_used >= 3) & (worst > thr2))
+            if flagged.size == 0:
+                break
+            u_f = used[:, flagged]
+            xy_f = xy[:, flagged]
+            obs_f = obs[:, flagged]
+            z = self._depths(X[flagged])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                w = self.focal2[:, None] / (z * z)
+            w = np.where(np.isfinite(w) & (z > 0), w, self.focal2[:, None])
+            # Leave each view out in turn; score = worst remaining squared error.
+            score = np.full((C, flagged.size), np.inf)
+            for c in range(C):
+                keep = u_f.copy()
+                keep[c] = False
+                Xc = self._linear(xy_f, keep, w)
+                worst_c = np.zeros(flagged.size)
+                for k, cam in enumerate(self.cameras):
+                    pu, pv = cam.project_components(*Xc.T)
+                    e = (pu - obs_f[k, :, 0]) ** 2 + (pv - obs_f[k, :, 1]) ** 2
+                    e = np.where(keep[k], e, 0.0)
+                    worst_c = np.maximum(worst_c, np.where(np.isfinite(e), e, np.inf))
+                score[c] = np.where(u_f[c], worst_c, np.inf)
+            drop = np.argmin(score, axis=0)
+            used[drop, flagged] = False
+            Xf, e2f, hf, cf = self._gauss_newton(self._linear(xy_f, used[:, flagged], w),
+                                                 obs_f, used[:, flagged])
+            X[flagged] = Xf
+            err2[:, flagged] = e2f
+            hess[flagged] = hf
+            conv[flagged] = cf
+        return X, err2, hess, conv
