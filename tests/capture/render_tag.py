@@ -127,7 +127,7 @@ def tag_corners(H, from_plane=None) -> np.ndarray:
 
 
 def render_discs(size, discs, *, background=(128, 128, 128), supersample: int = 8,
-                 shading: float = 0.0) -> np.ndarray:
+                 shading: float = 0.0, base=None) -> np.ndarray:
     """Render filled discs (or shaded spheres) into a float64 BGR image (height, width, 3).
 
     Parameters
@@ -138,10 +138,12 @@ def render_discs(size, discs, *, background=(128, 128, 128), supersample: int = 
         0 draws flat discs; > 0 darkens towards the rim like a Lambertian sphere
         lit from the camera: colour * (1 - shading * (1 - cos)), cos = sqrt(1 - r²/R²).
         The silhouette centre stays the disc centre.
+    base : ndarray (height, width, 3), optional
+        Image to draw on instead of a uniform `background`.
     """
     w, h = size
     img = np.empty((h, w, 3))
-    img[:] = np.asarray(background, float)
+    img[:] = np.asarray(background, float) if base is None else base
     offs = (np.arange(supersample) + 0.5) / supersample - 0.5
     for center, radius, bgr in discs:
         cx, cy = center

@@ -1,0 +1,580 @@
+"""Detect the markers of a whole trial: every frame of every camera -> 2-D observations.
+
+The result is ``observations (n_cams, n_frames, n_points, 2)`` in pixels (x =
+column, y = row, origin at the centre of the top-left pixel), NaN where a
+point is not seen, for a given list of point labels: tag labels ``L`` (tag
+centre) and ``L_c0 .. L_c3`` (corners) from the marker set ``{L: tag_id}``,
+and colour names for coloured markers.
+
+Speed:
+
+* Tracking. While every tag of the last full-frame detection keeps being
+  found, each frame is searched only in boxes around the tags' positions
+  predicted from the two previous frames (constant velocity), enlarged by a
+  margin. When a tag is lost, and every ``full_frame_every`` frames (to pick
+  up tags that came into view), the whole frame is searched again.
+* Parallelism. The trial is cut into chunks of frames per camera, and chunks
+  are detected in parallel worker processes (one OpenCV thread each).
+* Cache. Each camera's raw detections (every tag found, not just the marker
+  set's) are stored in ``<out>/detections/<camera>.npz``, written atomically
+  (temporary file + rename), with metadata (source file size / mtime / frame
+  count, frame offset, dictionary, detector and refinement parameters,
+  camera model, colour ranges, tracking settings). A rerun with the same
+  metadata reads the cache instead of detecting; completed chunks of an
+  interrupted run are kept as ``<camera>.part-<start>-<stop>.npz`` and reused.
+  Changing the labels, the marker set or anything downstream (triangulation)
+  does not detect again.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture.colour import DEFAULT_COLOURS, ColourRange, detect_colour_markers
+from capture.detection import (
+    TagDetector,
+    _to_grey,
+    dictionary_name,
+    get_dictionary,
+    parameters_fingerprint,
+    points_from_detections,
+    tag_point_labels,
+)
+from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
+from capture.sources import FrameSource, MultiCameraSource
+from kinematics.validation import MarkerlabError
+
+__all__ = [
+    "TrackingSettings",
+    "CameraDetections",
+    "TrialDetections",
+    "detect_camera",
+    "detect_trial",
+]
+
+CACHE_VERSION = 1
+
+
+class TrialDetectionError(MarkerlabError):
+    """Bad input to trial detection."""
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """Region-of-interest tracking between full-frame detections.
+
+    Attributes
+    ----------
+    enabled : bool
+        False searches every frame fully.
+    full_frame_every : int
+        Search the whole frame at least this often (frames), to find new tags.
+    margin : float
+        Search box margin around a predicted tag, in tag widths.
+    min_margin_px : float
+        Smallest margin, pixels.
+    """
+
+    enabled: bool = True
+    full_frame_every: int = 30
+    margin: float = 0.6
+    min_margin_px: float = 12.0
+
+
+@dataclass(frozen=True)
+class CameraDetections:
+    """One camera's raw detections over frames ``start .. stop-1`` (ragged, one row per tag seen).
+
+    Attributes
+    ----------
+    camera : str
+    start, stop : int
+        Synchronised frame range.
+    frame : ndarray (M,), int
+        Frame index of each tag detection.
+    ids : ndarray (M,), int
+    corners : ndarray (M, 4, 2)
+        Pixels, OpenCV's corner order.
+    colour_frame : ndarray (C,), int
+    colour_index : ndarray (C,), int
+        Index into `colour_names`.
+    colour_centres : ndarray (C, 2)
+    colour_names : list of str
+    n_full : int
+        Frames searched in full (the rest were searched in tracked regions).
+    """
+
+    camera: str
+    start: int
+    stop: int
+    frame: np.ndarray
+    ids: np.ndarray
+    corners: np.ndarray
+    colour_frame: np.ndarray
+    colour_index: np.ndarray
+    colour_centres: np.ndarray
+    colour_names: list[str] = field(default_factory=list)
+    n_full: int = 0
+
+    @property
+    def n_frames(self) -> int:
+        return self.stop - self.start
+
+    @staticmethod
+    def concatenate(parts: Sequence[CameraDetections]) -> CameraDetections:
+        parts = sorted(parts, key=lambda p: p.start)
+        for a, b in zip(parts[:-1], parts[1:]):
+            if a.stop != b.start:
+                raise TrialDetectionError(f"Chunks of camera {a.camera!r} do not join: {a.stop} vs {b.start}.")
+        cat = np.concatenate
+        return CameraDetections(
+            parts[0].camera, parts[0].start, parts[-1].stop,
+            cat([p.frame for p in parts]), cat([p.ids for p in parts]), cat([p.corners for p in parts]),
+            cat([p.colour_frame for p in parts]), cat([p.colour_index for p in parts]),
+            cat([p.colour_centres for p in parts]), parts[0].colour_names, sum(p.n_full for p in parts))
+
+    def padded(self):
+        """Per-frame tag arrays: ids (n_frames, K) padded with -1, corners (n_frames, K, 4, 2) NaN-padded."""
+        n = self.n_frames
+        rel = self.frame - self.start
+        order = np.argsort(rel, kind="stable")
+        rel, ids, corners = rel[order], self.ids[order], self.corners[order]
+        counts = np.bincount(rel, minlength=n)
+        k = max(int(counts.max()) if len(counts) else 0, 1)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(len(rel)) - first[rel]
+        out_ids = np.full((n, k), -1, np.int64)
+        out_c = np.full((n, k, 4, 2), np.nan)
+        out_ids[rel, slot] = ids
+        out_c[rel, slot] = corners
+        return out_ids, out_c
+
+    def observations(self, marker_set: Mapping[str, int], labels: Sequence[str]) -> np.ndarray:
+        """Points (n_frames, len(labels), 2) in pixels, NaN = unseen (see module docstring)."""
+        ids, corners = self.padded()
+        out = points_from_detections(ids, corners, marker_set, labels)
+        for j, label in enumerate(labels):
+            if label in self.colour_names and label not in marker_set:
+                ci = self.colour_names.index(label)
+                sel = self.colour_index == ci
+                out[self.colour_frame[sel] - self.start, j] = self.colour_centres[sel]
+        return out
+
+    # -- files
+    def save(self, path: Path, meta: dict) -> None:
+        """Write atomically (temporary file in the same folder, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+        full_meta = dict(meta, camera=self.camera, start=self.start, stop=self.stop,
+                         colour_names=self.colour_names, n_full=self.n_full)
+        np.savez(tmp, frame=self.frame, ids=self.ids, corners=self.corners, colour_frame=self.colour_frame,
+                 colour_index=self.colour_index, colour_centres=self.colour_centres,
+                 meta=np.array(json.dumps(full_meta, sort_keys=True)))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path, meta: dict | None = None) -> CameraDetections | None:
+        """Read a cache file; None if it is missing, unreadable or its metadata differ from `meta`."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                stored = json.loads(str(z["meta"]))
+                if meta is not None and any(stored.get(k) != _jsonable(v) for k, v in meta.items()):
+                    return None
+                return cls(stored["camera"], int(stored["start"]), int(stored["stop"]), z["frame"], z["ids"],
+                           z["corners"], z["colour_frame"], z["colour_index"], z["colour_centres"],
+                           list(stored["colour_names"]), int(stored.get("n_full", 0)))
+        except (OSError, KeyError, ValueError, json.JSONDecodeError):
+            return None
+
+
+def _jsonable(v):
+    return json.loads(json.dumps(v, sort_keys=True))
+
+
+@dataclass(frozen=True)
+class TrialDetections:
+    """Observations of one trial.
+
+    Attributes
+    ----------
+    cameras : list of str
+        Camera order of the first axis.
+    labels : list of str
+        Point labels of the third axis.
+    observations : ndarray of shape (n_cams, n_frames, n_points, 2)
+        Pixels (origin at the centre of the top-left pixel); NaN = unseen.
+    per_camera : dict of str -> CameraDetections
+        The raw detections (all tags found).
+    """
+
+    cameras: list[str]
+    labels: list[str]
+    observations: np.ndarray
+    per_camera: dict[str, CameraDetections]
+
+
+# ---------------------------------------------------------------------------
+# one camera, one chunk
+# ---------------------------------------------------------------------------
+
+def _merge_boxes(boxes: list[list[float]]) -> list[list[float]]:
+    """Union overlapping boxes (x0, y0, x1, y1) until none overlap."""
+    boxes = [list(b) for b in boxes]
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        out: list[list[float]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
+                    o[0], o[1] = min(o[0], b[0]), min(o[1], b[1])
+                    o[2], o[3] = max(o[2], b[2]), max(o[3], b[3])
+                    merged = True
+                    break
+            else:
+                out.append(b)
+        boxes = out
+    return boxes
+
+
+def _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking: TrackingSettings):
+    boxes = []
+    for i, tag in enumerate(prev_ids):
+        c = prev_c[i]
+        j = np.flatnonzero(prev2_ids == tag) if prev2_ids is not None else []
+        vel = (c - prev2_c[j[0]]).mean(0) if len(j) == 1 else np.zeros(2)
+        pred = c + vel
+        size = np.linalg.norm(c[0] - c[2])
+        m = max(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max()
+        lo, hi = pred.min(0) - m, pred.max(0) + m
+        boxes.append([lo[0], lo[1], hi[0] + 1, hi[1] + 1])
+    return _merge_boxes(boxes)
+
+
+def _cat(rows, shape, dtype):
+    return np.concatenate(rows).astype(dtype) if rows else np.zeros(shape, dtype)
+
+
+def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector, *, camera: str | None = None,
+                  start: int = 0, stop: int | None = None, tracking: TrackingSettings = TrackingSettings(),
+                  colours: Mapping[str, ColourRange] | None = None, colour_options: Mapping | None = None,
+                  progress=None) -> CameraDetections:
+    """Detect tags (and colour markers) in frames ``start .. stop-1`` of one camera.
+
+    Parameters
+    ----------
+    source : FrameSource, or MultiCameraSource with `camera` given
+        Frames are streamed one at a time.
+    detector : TagDetector
+    tracking : TrackingSettings
+    colours : mapping name -> ColourRange, optional
+        Also find one coloured marker per colour in every frame.
+    progress : callable(int), optional
+        Called with 1 after each frame.
+    """
+    if isinstance(source, MultiCameraSource):
+        if camera is None:
+            raise TrialDetectionError("Expected `camera` when detecting one camera of a MultiCameraSource.")
+        n = len(source)
+        stop = n if stop is None else stop
+        frames = source.camera_frames(camera, start, stop)
+    else:
+        camera = camera or source.camera
+        n = len(source)
+        stop = n if stop is None else stop
+        frames = source.frames(start, stop)
+    colour_names = list(colours) if colours else []
+    f_rows, id_rows, c_rows = [], [], []
+    cf, ci, cc = [], [], []
+    prev_ids = prev2_ids = None
+    prev_c = prev2_c = None
+    expected: np.ndarray | None = None
+    last_full = -10 ** 9
+    n_full = 0
+    for t, frame in enumerate(frames, start=start):
+        grey = _to_grey(frame)
+        full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
+                or t - last_full >= tracking.full_frame_every)
+        if not full:
+            boxes = _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking)
+            ids, corners = detector._detect_regions(grey, boxes)
+            found = np.sort(ids)
+            if len(found) < len(expected) or not np.isin(expected, found).all():
+                full = True                                      # a tag was lost: search everything
+        if full:
+            ids, corners = detector.detect_raw(grey)
+            expected = np.sort(ids)
+            last_full = t
+            n_full += 1
+        corners = detector.refine_corners(grey, corners)
+        prev2_ids, prev2_c = prev_ids, prev_c
+        prev_ids, prev_c = ids, corners
+        if len(ids):
+            f_rows.append(np.full(len(ids), t, np.int64))
+            id_rows.append(ids)
+            c_rows.append(corners)
+        if colours:
+            found_c = detect_colour_markers(frame, colours, **(colour_options or {}))
+            for lab, centre in found_c.points.items():
+                cf.append(t)
+                ci.append(colour_names.index(lab))
+                cc.append(centre)
+        if progress is not None:
+            progress(1)
+    return CameraDetections(camera, start, stop, _cat(f_rows, (0,), np.int64), _cat(id_rows, (0,), np.int64),
+                            _cat(c_rows, (0, 4, 2), np.float64), np.asarray(cf, np.int64),
+                            np.asarray(ci, np.int64), np.asarray(cc, np.float64).reshape(-1, 2),
+                            colour_names, n_full)
+
+
+# ---------------------------------------------------------------------------
+# workers
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _DetectorSpec:
+    """A picklable description of a TagDetector (OpenCV objects cannot be pickled)."""
+
+    dictionary: object          # name, or (markerSize, maxCorrectionBits, bytesList) for custom ones
+    inverted: bool
+    refine: str
+    parameters: dict
+    edge_settings: dict
+    camera: object
+
+    @classmethod
+    def of(cls, det: TagDetector) -> _DetectorSpec:
+        d = det._dictionary
+        name = dictionary_name(d)
+        dic = name if not name.startswith("custom_") else (int(d.markerSize), int(d.maxCorrectionBits),
+                                                          np.asarray(d.bytesList).copy())
+        return cls(dic, det.inverted, det.refine, parameters_fingerprint(det._parameters),
+                   asdict(det.edge_settings), det.camera)
+
+    def build(self) -> TagDetector:
+        if isinstance(self.dictionary, tuple):
+            size, corr, blist = self.dictionary
+            d = cv2.aruco.Dictionary(blist, size, corr)
+        else:
+            d = get_dictionary(self.dictionary)
+        p = cv2.aruco.DetectorParameters()
+        for k, v in self.parameters.items():
+            try:
+                setattr(p, k, v)
+            except (AttributeError, TypeError):
+                pass
+        return TagDetector(d, inverted=self.inverted, refine=self.refine, parameters=p,
+                           camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings))
+
+
+def _worker_init():
+    cv2.setNumThreads(1)
+
+
+def _run_chunk(task):
+    spec, source, camera, start, stop, tracking, colours, colour_options = task
+    det = spec.build()
+    return detect_camera(source, det, camera=camera, start=start, stop=stop, tracking=tracking,
+                         colours=colours, colour_options=colour_options)
+
+
+# ---------------------------------------------------------------------------
+# the trial
+# ---------------------------------------------------------------------------
+
+def _camera_model_meta(camera) -> object:
+    if camera is None:
+        return None
+    out = {"name": getattr(camera, "name", None)}
+    for k in ("matrix", "distortion", "model"):
+        v = getattr(camera, k, None)
+        if v is not None:
+            out[k] = np.asarray(v).tolist() if not isinstance(v, str) else v
+    return out
+
+
+def _chunks(n: int, n_cams: int, n_workers: int, chunk_frames: int | None) -> list[tuple[int, int]]:
+    if chunk_frames is None:
+        per_cam = max(1, -(-2 * n_workers // n_cams)) if n_workers > 1 else 1
+        chunk_frames = max(50, -(-n // per_cam))
+    chunk_frames = max(1, int(chunk_frames))
+    return [(s, min(s + chunk_frames, n)) for s in range(0, n, chunk_frames)]
+
+
+def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_250", *,
+                 labels: Sequence[str] | None = None, out=None, colours=None, colour_options=None,
+                 refine: str = "edges", inverted: bool = False,
+                 parameters: cv2.aruco.DetectorParameters | None = None, cameras=None,
+                 edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS,
+                 tracking: TrackingSettings = TrackingSettings(), n_workers: int | None = None,
+                 chunk_frames: int | None = None, progress: bool = True, force: bool = False) -> TrialDetections:
+    """Detect the markers of every frame of every camera of a trial.
+
+    Parameters
+    ----------
+    sources : MultiCameraSource, or mapping camera name -> video file / image folder
+    marker_set : mapping label -> tag id
+        Tags of the session (e.g. ``{"RTH1": 10, ...}``).
+    dictionary : str, int or cv2.aruco.Dictionary
+    labels : sequence of str, optional
+        Point labels of the output (default: every tag's ``L, L_c0..L_c3``,
+        then the colours).
+    out : path, optional
+        Session output folder; detections are cached in ``out/detections``.
+    colours : sequence of names or mapping name -> ColourRange, optional
+        Coloured markers, labelled by colour name.
+    refine, inverted, parameters, edge_settings
+        As :func:`capture.detection.detect_aruco`.
+    cameras : CameraRig or mapping name -> Camera, optional
+        Cameras for distortion-aware edge fitting.
+    tracking : TrackingSettings
+    n_workers : int, optional
+        Worker processes (default: all cores); 1 detects in this process.
+    chunk_frames : int, optional
+        Frames per task (default: enough chunks to keep every worker busy).
+    progress : bool
+        Show a progress bar (tqdm).
+    force : bool
+        Ignore the cache and detect again.
+
+    Returns
+    -------
+    TrialDetections
+        ``observations (n_cams, n_frames, n_points, 2)``, pixels, NaN = unseen.
+    """
+    multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
+    names = multi.names
+    n = len(multi)
+    if colours is not None and not isinstance(colours, Mapping):
+        colours = {c: DEFAULT_COLOURS[c] if c in DEFAULT_COLOURS else _unknown_colour(c) for c in
+                   ([colours] if isinstance(colours, str) else colours)}
+    colour_names = list(colours) if colours else []
+    if labels is None:
+        labels = tag_point_labels(marker_set) + [c for c in colour_names if c not in marker_set]
+    labels = list(labels)
+    n_workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
+
+    detectors = {}
+    for name in names:
+        cam = None
+        if cameras is not None:
+            try:
+                cam = cameras[name]
+            except (KeyError, IndexError, TypeError):
+                raise TrialDetectionError(f"No camera model for camera {name!r} in `cameras`.") from None
+        detectors[name] = TagDetector(dictionary, inverted=inverted, refine=refine, parameters=parameters,
+                                      camera=cam, edge_settings=edge_settings)
+    metas = {}
+    for name in names:
+        src = multi[name]
+        metas[name] = _jsonable({
+            "version": CACHE_VERSION, "source": src.fingerprint(), "offset": multi.offsets[name],
+            "n_frames": n, "detector": detectors[name].settings(),
+            "camera_model": _camera_model_meta(detectors[name].camera),
+            "colours": {k: asdict(v) for k, v in (colours or {}).items()},
+            "colour_options": dict(colour_options or {}), "tracking": asdict(tracking),
+        })
+
+    cache_dir = Path(out) / "detections" if out is not None else None
+    results: dict[str, CameraDetections] = {}
+    chunks = _chunks(n, len(names), n_workers, chunk_frames)
+    todo = []
+    parts: dict[str, list[CameraDetections]] = {name: [] for name in names}
+    for name in names:
+        if cache_dir is not None and not force:
+            cached = CameraDetections.load(cache_dir / f"{name}.npz", metas[name])
+            if cached is not None and cached.start == 0 and cached.stop == n:
+                results[name] = cached
+                continue
+        for s, e in chunks:
+            part = None
+            if cache_dir is not None and not force:
+                part = CameraDetections.load(cache_dir / f"{name}.part-{s}-{e}.npz", metas[name])
+            if part is not None and part.start == s and part.stop == e:
+                parts[name].append(part)
+            else:
+                todo.append((name, s, e))
+
+    bar = _progress_bar(sum(e - s for _, s, e in todo), progress)
+    try:
+        if todo:
+            specs = {name: _DetectorSpec.of(detectors[name]) for name in names}
+            tasks = [(specs[name], multi, name, s, e, tracking, colours, colour_options) for name, s, e in todo]
+            if n_workers == 1 or len(tasks) == 1:
+                old = cv2.getNumThreads()
+                cv2.setNumThreads(1)
+                try:
+                    for (name, s, e) in todo:
+                        part = detect_camera(multi, detectors[name], camera=name, start=s, stop=e,
+                                             tracking=tracking, colours=colours,
+                                             colour_options=colour_options,
+                                             progress=bar.update if bar is not None else None)
+                        _keep_part(part, parts, cache_dir, metas)
+                finally:
+                    cv2.setNumThreads(old)
+            else:
+                ctx = mp.get_context("spawn")
+                with ctx.Pool(min(n_workers, len(tasks)), initializer=_worker_init) as pool:
+                    for part in pool.imap_unordered(_run_chunk, tasks):
+                        _keep_part(part, parts, cache_dir, metas)
+                        if bar is not None:
+                            bar.update(part.n_frames)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    for name in names:
+        if name in results:
+            continue
+        whole = CameraDetections.concatenate(parts[name])
+        if whole.start != 0 or whole.stop != n:
+            raise TrialDetectionError(f"Camera {name!r}: detections cover frames {whole.start}..{whole.stop}, "
+                                      f"expected 0..{n}.")
+        results[name] = whole
+        if cache_dir is not None:
+            whole.save(cache_dir / f"{name}.npz", metas[name])
+            for p in parts[name]:
+                (cache_dir / f"{name}.part-{p.start}-{p.stop}.npz").unlink(missing_ok=True)
+
+    obs = np.stack([results[name].observations(marker_set, labels) for name in names])
+    _warn_unseen(obs, labels)
+    return TrialDetections(names, labels, obs, results)
+
+
+def _unknown_colour(name):
+    raise TrialDetectionError(f"Unknown colour {name!r}; known: {', '.join(DEFAULT_COLOURS)}.")
+
+
+def _keep_part(part, parts, cache_dir, metas):
+    parts[part.camera].append(part)
+    if cache_dir is not None:
+        part.save(cache_dir / f"{part.camera}.part-{part.start}-{part.stop}.npz", metas[part.camera])
+
+
+def _progress_bar(total: int, enabled: bool):
+    if not enabled or total == 0:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="detecting markers", unit="frame")
+
+
+def _warn_unseen(obs: np.ndarray, labels: Sequence[str]) -> None:
+    if obs.size == 0:
+        return
+    seen = np.isfinite(obs[..., 0]).any(axis=(0, 1))
+    never = [lab for lab, s in zip(labels, seen) if not s]
+    if never:
+        warnings.warn(f"Points never seen by any camera in any frame: {never[:10]}"
+                      f"{' ...' if len(never) > 10 else ''}. Check the marker set's tag ids and the dictionary.",
+                      stacklevel=3)
