@@ -10,7 +10,13 @@ import capture.detect_trial as dt
 from capture.detect_trial import CameraDetections, TrackingSettings, detect_trial
 from capture.sources import MultiCameraSource
 from kinematics.validation import MarkerlabError
-from tests.capture.render_tag import homography_to, random_tag_corners, render_discs, render_tags, tag_bits, tag_corners
+from tests.capture.render_tag import (
+    homography_to,
+    random_tag_corners,
+    render_discs,
+    render_tags,
+    tag_bits,
+)
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
 MARKERS = {"RTH1": 10, "RTH2": 11, "RSH1": 12}
