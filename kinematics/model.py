@@ -70,7 +70,7 @@ joint     angles                             right signs            left signs
 ========  =================================  =====================  ==============
 hip       flexion, adduction, int. rotation  +1, +1, +1             +1, -1, -1
 knee      flexion, adduction, int. rotation  -1, +1, +1             -1, -1, -1
-ankle     dorsiflexion, inversion, int. rot.  +1, +1, +1             +1, -1, -1
+ankle     dorsiflexion, inversion, int. rot  +1, +1, +1             +1, -1, -1
 ========  =================================  =====================  ==============
 
 Why: a positive rotation about z (pointing right) turns x (anterior) towards y
