@@ -102,6 +102,7 @@ hip center location prediction methods. J Biomech 23:617-621.
 
 from __future__ import annotations
 
+import re
 import tomllib
 import warnings
 from collections.abc import Mapping, Sequence
@@ -132,6 +133,7 @@ _AXES = "xyz"
 _SEQUENCES = {a + b + c for a in _AXES.upper() for b in _AXES.upper() for c in _AXES.upper()
               if a != b and b != c}
 _FORMAT_VERSION = 1
+_NAME = re.compile(r"[A-Za-z0-9_]+")
 
 # Regression coefficients, metres, for the hip joint centre in the ISB pelvis
 # frame (origin mid-ASIS, x anterior, y superior, z right); PW = inter-ASIS
@@ -443,6 +445,10 @@ def _parse(data: dict, source: str) -> tuple[str, dict, dict, dict]:
                          'use three upper-case axis letters with no two neighbours equal, e.g. "ZXY".')
         conv = p.string(spec["convention"], f"{where}.convention", ["body", "space"])
         angles = p.strings(spec["angles"], f"{where}.angles", n=3)
+        for col in (jname, *angles):
+            if not _NAME.fullmatch(col):
+                raise p.fail(where, f"{col!r} cannot be part of a file column name "
+                             f"('{jname}_<angle>').", "use letters, digits and underscores only.")
         signs = p.numbers(spec.get("signs", [1, 1, 1]), f"{where}.signs", 3)
         if any(s not in (1.0, -1.0) for s in signs):
             raise p.fail(f"{where}.signs", f"signs must be 1 or -1, got {list(signs)}.")

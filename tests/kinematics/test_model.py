@@ -329,6 +329,7 @@ angles = ["f", "a", "r"]
     ('convention = "body"\n', '', r"joints\.j: missing key 'convention'"),
     ('distal = "b"', 'distal = "c"', r"joints\.j\.distal: 'c' is not one of 'a', 'b'"),
     ('angles = ["f", "a", "r"]', 'angles = ["f", "a"]', r"expected exactly 3 names"),
+    ('angles = ["f", "a", "r"]', 'angles = ["f", "a b", "r"]', r"'a b' cannot be part of a file column"),
     ('angles = ["f", "a", "r"]', 'angles = ["f", "a", "r"]\nsigns = [1, 2, 1]', "signs must be 1 or -1"),
     ('plane = { z = ["R", "S"] }', 'plane = { y = ["R", "S"] }', "is the primary axis too"),
     ('plane = { z = ["R", "S"] }', 'plane = { w = ["R", "S"] }', "unknown axis 'w'"),
