@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinematics.angles import _angles_from_matrix
-from kinematics.transforms import relative
+from kinematics.transforms import check_transform, relative
 
 __all__ = ["joint_angles", "joint_translations"]
 
@@ -75,8 +75,16 @@ def joint_angles(T_lab_prox, T_lab_dist, *, sequence: str, convention: str,
     RuntimeWarning
         Once per call if frames are in gimbal lock (see
         :func:`kinematics.angles.angles_from_matrix`).
+
+    Raises
+    ------
+    NotRigidError
+        If a frame is not a rigid transform (e.g. the transforms were filtered).
+    MarkerlabError
+        Unknown `sequence` or `convention`.
     """
-    T_prox_dist = relative(T_lab_prox, T_lab_dist)
+    T_prox_dist = relative(check_transform(T_lab_prox, "T_lab_prox"),
+                           check_transform(T_lab_dist, "T_lab_dist"))
     return _angles_from_matrix(T_prox_dist[..., :3, :3], sequence, convention, degrees,
                                unwrap, stacklevel=2)
 
@@ -94,5 +102,11 @@ def joint_translations(T_lab_prox, T_lab_dist) -> np.ndarray:
     ndarray of shape (..., 3)
         Metres, along the proximal frame's axes (``t_prox_dist``); NaN where either
         frame is missing.
+
+    Raises
+    ------
+    NotRigidError
+        If a frame is not a rigid transform.
     """
-    return relative(T_lab_prox, T_lab_dist)[..., :3, 3]
+    return relative(check_transform(T_lab_prox, "T_lab_prox"),
+                    check_transform(T_lab_dist, "T_lab_dist"))[..., :3, 3]

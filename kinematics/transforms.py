@@ -164,8 +164,14 @@ def relative(T_lab_a, T_lab_b) -> np.ndarray:
     ndarray of shape (..., 4, 4)
         ``T_a_b``; NaN (12 upper entries) where either pose is missing.
     """
-    T_a_lab = invert(T_lab_a)
-    return _nan_missing(T_a_lab @ check_shape(T_lab_b, "(..., 4, 4)", "T_lab_b"))
+    a = check_shape(T_lab_a, "(..., 4, 4)", "T_lab_a")
+    b = check_shape(T_lab_b, "(..., 4, 4)", "T_lab_b")
+    Ra_t = np.swapaxes(a[..., :3, :3], -1, -2)
+    R = Ra_t @ b[..., :3, :3]
+    out = np.zeros(R.shape[:-2] + (4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = (Ra_t @ (b[..., :3, 3] - a[..., :3, 3])[..., None])[..., 0]
+    return _nan_missing(out)
 
 
 def check_transform(T, name: str = "T", *, atol: float = 1e-6) -> np.ndarray:
@@ -199,28 +205,32 @@ def check_transform(T, name: str = "T", *, atol: float = 1e-6) -> np.ndarray:
     """
     T = check_shape(T, "(..., 4, 4)", name)
     flat = T.reshape(-1, 4, 4)
-    present = ~np.isnan(flat).any(axis=(-2, -1))
-    if not present.any():
-        return T
-    idx = np.flatnonzero(present)
-    M = flat[idx]
-    R = M[:, :3, :3]
-    bottom_err = np.abs(M[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
-    ortho_err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))
-    det = np.linalg.det(R)
+    # Errors of a frame containing NaN are NaN, and NaN > atol is False: missing frames
+    # pass without being singled out.
+    # Entry-wise on (n,) views: much faster than batched 3x3 products.
+    r = [[flat[:, i, j] for j in range(3)] for i in range(3)]
+    bottom_err = np.maximum.reduce([np.abs(flat[:, 3, 0]), np.abs(flat[:, 3, 1]),
+                                    np.abs(flat[:, 3, 2]), np.abs(flat[:, 3, 3] - 1.0)])
+    ortho_err = np.maximum.reduce([
+        np.abs(r[i][0] * r[k][0] + r[i][1] * r[k][1] + r[i][2] * r[k][2] - (i == k))
+        for i in range(3) for k in range(i, 3)])
+    det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+           - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+           + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
+    R = flat[:, :3, :3]
     n_total = flat.shape[0]
 
     def fail(bad, what, cause):
         k = int(np.count_nonzero(bad))
-        first = np.unravel_index(idx[np.flatnonzero(bad)[0]], T.shape[:-2]) if T.ndim > 2 else ()
+        first = np.unravel_index(np.flatnonzero(bad)[0], T.shape[:-2]) if T.ndim > 2 else ()
         where = f" (first at index {tuple(int(i) for i in first)})" if first else ""
         raise NotRigidError(
             f"`{name}` is not a rigid transform in {k} of {n_total} frames{where}: {what}. "
             f"Likely cause: {cause}"
         )
 
-    bad = ~np.isfinite(M).all(axis=(-2, -1))
-    if bad.any():
+    if np.isinf(flat).any():
+        bad = np.isinf(flat).any(axis=(-2, -1))
         fail(bad, "it contains inf", "a division by zero upstream (coincident markers?).")
     bad = bottom_err > atol
     if bad.any():

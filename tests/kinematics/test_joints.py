@@ -154,3 +154,13 @@ def test_elbow_angles_match_kineticstoolkit_on_real_data():
     assert got.shape == ref.shape
     d = (got - ref + 180.0) % 360.0 - 180.0
     np.testing.assert_allclose(d, 0.0, atol=1e-9)   # same maths in float64: round-off only
+
+
+def test_filtered_transforms_are_rejected():
+    rng = np.random.default_rng(4)
+    P, D, _ = joint_poses(rng, 20)
+    smoothed = (D[:-1] + D[1:]) / 2                 # a moving average of transforms
+    with pytest.raises(transforms.NotRigidError, match="`T_lab_dist`.*filter the marker"):
+        joints.joint_angles(P[:-1], smoothed, sequence="ZXY", convention="body")
+    with pytest.raises(transforms.NotRigidError, match="`T_lab_prox`"):
+        joints.joint_translations(smoothed, P[:-1])
