@@ -509,7 +509,7 @@ class Camera:
         return np.stack([ox, oy], axis=-1).reshape(shape)
 
     # Spacing (pixels) of the grid of exact inverses that starts Newton's method in undistort.
-    _GRID_STEP = 16.0
+    _GRID_STEP = 8.0
 
     @cached_property
     def _undistort_grid(self):

@@ -1,0 +1,263 @@
+"""Intrinsic calibration: OpenCV's published recipes, synthetic ground truth, the report."""
+
+import math
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.boards import CharucoBoard, Chessboard
+from calibration.intrinsics import (
+    CalibrationError,
+    View,
+    calibrate_camera,
+    detect_views,
+    select_views,
+)
+from kinematics.validation import MarkerlabError
+from tests.calibration.render_board import homography, render
+from tests.data import shared_data
+
+# README reference values (OpenCV modules/python/test/test_calibration.py)
+REF_RMS = 0.196334638034
+REF_K = np.array([[532.80992189, 0, 342.4952186], [0, 532.93346422, 233.8879292], [0, 0, 1]])
+REF_DIST = np.array([-2.81325576e-01, 2.91130406e-02, 1.21234330e-03, -1.40825372e-04, 1.54865844e-01])
+STEREO_BOARD = Chessboard((9, 6), 1.0)  # the test uses square_size 1.0
+
+
+def _stereo_files(side):
+    root = shared_data("opencv_stereo_chessboard")
+    return [root / f"{side}{i:02d}.jpg" for i in (1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14)]
+
+
+OPENCV_RECIPE = {"refine": "opencv", "reject_outliers": False, "max_views": None, "flags": 0}
+
+
+@pytest.fixture(scope="module")
+def stereo():
+    """Detections of both stereo cameras, in both refinements (detected once)."""
+    out = {}
+    for side in ("left", "right"):
+        for refine in ("opencv", "saddle"):
+            views, size, n = detect_views(_stereo_files(side), STEREO_BOARD, refine=refine)
+            out[side, refine] = (views, size)
+    return out
+
+
+def _calibrate(stereo, side, refine, **kw):
+    from calibration.intrinsics import calibrate_detections
+    views, size = stereo[side, refine]
+    return calibrate_detections(views, size, refine=refine, **kw)
+
+
+def test_opencv_stereo_recipe_reproduces_reference(stereo):
+    views, _ = stereo["left", "opencv"]
+    assert len(views) == 13
+    cam, rep = _calibrate(stereo, "left", "opencv", reject_outliers=False)
+    assert abs(rep.rms_px - REF_RMS) < 0.01  # the reference test's tolerance
+    np.testing.assert_allclose(cam.matrix, REF_K, atol=1.0)  # 1 px on every entry
+    assert np.abs(cam.distortion - REF_DIST).sum() < 0.05  # the reference test's L1 tolerance
+    assert rep.views_rejected == () and len(rep.per_view_rms_px) == 13
+
+
+def test_calibrate_camera_from_files_is_the_recipe():
+    cam, rep = calibrate_camera(_stereo_files("left"), STEREO_BOARD, warn=False, **OPENCV_RECIPE)
+    np.testing.assert_allclose(cam.matrix, REF_K, atol=1.0)
+    assert abs(rep.rms_px - REF_RMS) < 0.01
+    assert rep.n_frames == rep.n_detected == 13
+
+
+def test_saddle_corners_fit_better_on_stereo_chessboards(stereo):
+    _, rep_cv = _calibrate(stereo, "left", "opencv", reject_outliers=False)
+    cam, rep = _calibrate(stereo, "left", "saddle", reject_outliers=False)
+    # the lower reprojection error of the same model is the corners' gain (0.196 -> about 0.17)
+    assert rep.rms_px < rep_cv.rms_px - 0.01
+    np.testing.assert_allclose(cam.matrix, REF_K, atol=3.0)  # about 5 sigma of fx (0.4 px)
+
+
+def test_relative_pose_matches_stereo_calibrate(stereo):
+    """Relative pose from two separate calibrations = cv2.stereoCalibrate on the same corners."""
+    cams, reps = {}, {}
+    for side in ("left", "right"):
+        cams[side], reps[side] = _calibrate(stereo, side, "opencv", reject_outliers=False)
+    views_l, size = stereo["left", "opencv"]
+    views_r, _ = stereo["right", "opencv"]
+    assert [v.frame for v in views_l] == [v.frame for v in views_r]
+    # per view: T_right_left = T_right_board @ inv(T_left_board); average over views
+    T = reps["right"].T_cam_board @ np.linalg.inv(reps["left"].T_cam_board)
+    R_mean = Rotation.from_matrix(T[:, :3, :3]).mean()
+    t_mean = T[:, :3, 3].mean(axis=0)
+    obj = [v.detection.object_points.astype(np.float32) for v in views_l]
+    img_l = [v.detection.image_points.astype(np.float32) for v in views_l]
+    img_r = [v.detection.image_points.astype(np.float32) for v in views_r]
+    out = cv2.stereoCalibrate(obj, img_l, img_r, np.array(cams["left"].matrix),
+                              np.array(cams["left"].distortion), np.array(cams["right"].matrix),
+                              np.array(cams["right"].distortion), size, flags=cv2.CALIB_FIX_INTRINSIC)
+    rms, R, t = out[0], out[5], out[6].ravel()
+    assert rms < 0.3  # README: 0.2175 px
+    angle = np.degrees((R_mean * Rotation.from_matrix(R).inv()).magnitude())
+    assert angle < 0.1, angle  # degrees
+    np.testing.assert_allclose(t_mean, t, atol=0.03)  # squares; baseline 3.33 squares (README)
+    assert abs(np.linalg.norm(t) - 3.328) < 0.02
+
+
+def test_rational_model_fits_at_least_as_well(stereo):
+    cam5, rep5 = _calibrate(stereo, "left", "opencv", reject_outliers=False)
+    cam8, rep8 = _calibrate(stereo, "left", "opencv", reject_outliers=False, model="rational")
+    assert cam8.distortion.shape == (8,) and cam5.distortion.shape == (5,)
+    assert rep8.rms_px <= rep5.rms_px + 1e-6
+    assert rep8.distortion_std.shape == (8,)
+
+
+def test_charuco_tutorial_calibration():
+    root = shared_data("opencv_aruco_charuco_tutorial")
+    board = CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")
+    files = [root / f"img_0{i}.jpg" for i in range(4)]
+    with pytest.warns(UserWarning) as record:
+        cam, rep = calibrate_camera(files, board, refine="opencv")
+    assert any("only 4 views" in str(w.message) for w in record)
+    assert rep.n_detected == 4 and len(rep.views_used) == 4
+    # tutorial_camera_charuco.yml: fx 452.51, fy 456.77, cx 317.70, cy 277.75, RMS 0.182
+    np.testing.assert_allclose([cam.matrix[0, 0], cam.matrix[1, 1]], [452.51, 456.77], atol=8.0)
+    np.testing.assert_allclose([cam.matrix[0, 2], cam.matrix[1, 2]], [317.70, 277.75], atol=5.0)
+    assert abs(rep.rms_px - 0.182) < 0.02
+    # saddle corners: with 4 views of similar tilt f is weak (std ~12 px); stay within 3 sigma
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cam_s, rep_s = calibrate_camera(files, board)
+    assert abs(cam_s.matrix[0, 0] - 452.51) < 3 * rep_s.matrix_std[0]
+    assert rep_s.rms_px < rep.rms_px
+
+
+# ---------------------------------------------------------------------------- synthetic
+TRUE_K = np.array([[700.0, 0.0, 322.0], [0.0, 700.0, 236.0], [0.0, 0.0, 1.0]])
+SIZE = (640, 480)
+SYN_BOARD = CharucoBoard((7, 5), 0.04, 0.03, "DICT_4X4_50")
+
+
+def _synthetic_frames(n, rng, *, focal_scale=None, spread=1.0):
+    """Board poses spread over the image with 10-50 degree tilts, rendered exactly."""
+    frames = []
+    for k in range(n):
+        tilt = math.radians(rng.uniform(10, 50))
+        axis = rng.uniform(0, 2 * math.pi)
+        rvec = tilt * np.array([math.cos(axis), math.sin(axis), 0.0])
+        R = cv2.Rodrigues(rvec)[0] @ cv2.Rodrigues(np.array([0, 0, rng.uniform(-0.4, 0.4)]))[0]
+        centre = np.array([0.14, 0.10, 0.0])
+        target = np.array([rng.uniform(-0.12, 0.12) * spread, rng.uniform(-0.08, 0.08) * spread,
+                           rng.uniform(0.75, 1.0)])
+        t = target - R @ centre
+        K = TRUE_K.copy()
+        if focal_scale is not None and k == n - 1:
+            K[:2, :2] *= focal_scale  # a frame from another zoom: an outlier view
+        frames.append(render(SYN_BOARD, homography(K, R, t), SIZE, blur_sigma=0.6,
+                             noise_sigma=1.5, rng=rng))
+    return frames
+
+
+def _assert_matrix_within(cam, rep, n_sigma):
+    """fx, fy, cx, cy within n_sigma of the reported standard deviations of the truth."""
+    got = cam.matrix[[0, 1, 0, 1], [0, 1, 2, 2]]
+    want = TRUE_K[[0, 1, 0, 1], [0, 1, 2, 2]]
+    assert np.all(rep.matrix_std < 2.0), rep.matrix_std  # a well-posed fit: px
+    assert np.all(np.abs(got - want) < n_sigma * rep.matrix_std + 0.05), (got, rep.matrix_std)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return _synthetic_frames(14, np.random.default_rng(7))
+
+
+def test_synthetic_ground_truth_recovered(synthetic):
+    cam, rep = calibrate_camera(iter(synthetic), SYN_BOARD, warn=False)
+    assert rep.rms_px < 0.05  # exact renders: the saddle corners' accuracy
+    _assert_matrix_within(cam, rep, 3.0)
+    assert np.abs(cam.distortion[:2]).max() < 0.05
+    assert cam.size == SIZE and cam.model == "pinhole"
+    np.testing.assert_array_equal(cam.rotation, 0.0)
+
+
+def test_fisheye_model_on_undistorted_views(synthetic):
+    cam, rep = calibrate_camera(synthetic, SYN_BOARD, model="fisheye", warn=False)
+    assert cam.model == "fisheye" and cam.distortion.shape == (4,)
+    np.testing.assert_allclose(cam.matrix, TRUE_K, atol=2.0)
+    assert rep.rms_px < 0.1
+    assert np.isnan(rep.matrix_std).all()  # fisheye solver gives no uncertainties
+
+
+def test_outlier_view_rejected_and_named():
+    rng = np.random.default_rng(11)
+    frames = _synthetic_frames(10, rng, focal_scale=1.08)
+    cam, rep = calibrate_camera(frames, SYN_BOARD, warn=False)
+    assert rep.views_rejected == (9,)
+    assert rep.rejected_rms_px[0] > rep.rejection_threshold_px
+    assert 9 not in rep.views_used and len(rep.views_used) == 9
+    _assert_matrix_within(cam, rep, 3.0)
+    assert "rejected" in rep.summary() and "9" in rep.summary()
+
+
+def test_video_path_streams_frames(synthetic, tmp_path):
+    path = tmp_path / "calib.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, SIZE)
+    assert writer.isOpened()
+    for f in synthetic:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    cam, rep = calibrate_camera(path, SYN_BOARD, warn=False, every=2)
+    assert rep.n_frames == 14 and rep.views_used == tuple(range(0, 14, 2))
+    _assert_matrix_within(cam, rep, 3.0)  # JPEG-compressed frames
+
+
+def test_poor_coverage_and_tilt_warn(tmp_path):
+    rng = np.random.default_rng(5)
+    frames = []
+    for _ in range(6):  # board always in the centre, nearly facing the camera
+        R = cv2.Rodrigues(np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.0]))[0]
+        t = np.array([0.0, 0.0, 1.2]) - R @ np.array([0.14, 0.10, 0.0])
+        frames.append(render(SYN_BOARD, homography(TRUE_K, R, t), SIZE, blur_sigma=0.6))
+    png = tmp_path / "coverage.png"
+    with pytest.warns(UserWarning) as record:
+        cam, rep = calibrate_camera(frames, SYN_BOARD, coverage_png=png)
+    assert any("cover only" in str(w.message) for w in record)
+    assert any("never tilted" in str(w.message) for w in record)
+    assert rep.coverage_fraction < 0.5 and rep.tilt_deg.max() < 20
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 100
+    text = rep.summary()
+    assert "RMS reprojection error" in text and "warning" in text
+
+
+def test_select_views_spreads_over_the_image():
+    rng = np.random.default_rng(2)
+    obj = SYN_BOARD.object_points
+    views = []
+    def make(frame, shift, tilt):
+        R = cv2.Rodrigues(np.array([tilt, 0.0, 0.0]))[0]
+        t = np.array([shift[0], shift[1], 0.9]) - R @ np.array([0.14, 0.10, 0.0])
+        img = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t, TRUE_K, None)[0].reshape(-1, 2)
+        from calibration.boards import BoardDetection
+        return View(frame, BoardDetection(np.arange(len(obj)), obj, img))
+    for k in range(30):  # 30 near-duplicates in the centre
+        views.append(make(k, rng.normal(0, 0.002, 2), 0.2))
+    corners = [(-0.12, -0.08), (0.12, -0.08), (-0.12, 0.08), (0.12, 0.08)]
+    for k, c in enumerate(corners):
+        views.append(make(30 + k, c, 0.6))
+    chosen = select_views(views, SIZE, 5)
+    assert len(chosen) == 5
+    assert set(range(30, 34)) <= set(chosen)  # every distinct view is kept
+    assert select_views(views, SIZE, None) == list(range(34))
+
+
+def test_bad_inputs():
+    with pytest.raises(MarkerlabError, match="model"):
+        calibrate_camera([], SYN_BOARD, model="kannala")
+    with pytest.raises(CalibrationError, match="No frames"):
+        calibrate_camera([], SYN_BOARD)
+    with pytest.raises(CalibrationError, match="at least 3 frames"):
+        calibrate_camera([np.full((48, 64), 128, np.uint8)] * 2, SYN_BOARD)
+    with pytest.raises(MarkerlabError, match="frame 1"):
+        calibrate_camera([np.zeros((48, 64), np.uint8), np.zeros((40, 64), np.uint8)], SYN_BOARD)
+    with pytest.raises(FileNotFoundError):
+        calibrate_camera("/nonexistent/video.mp4", SYN_BOARD)
