@@ -124,8 +124,8 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
 
     Notes
     -----
-    Reported errors and covariances are evaluated at the last Gauss-Newton iterate, which is
-    within `tol` of the returned point.
+    The covariance is evaluated at the last Gauss-Newton iterate, within `tol` of the returned
+    point; the pixel errors at the returned point (to first order in that last update).
     """
     if not isinstance(rig, CameraRig):
         raise MarkerlabError(f"Expected `rig` to be a CameraRig, got {type(rig).__name__}. "
@@ -170,8 +170,8 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     )
 
 
-def _solve_sym3(h, g):
-    """Solve H x = g for symmetric 3x3 H given as (h00, h01, h02, h11, h12, h22); batched."""
+def _cofactors(h):
+    """Cofactors (c00, c01, c02, c11, c12, c22) and determinant of packed symmetric 3x3 H."""
     h00, h01, h02, h11, h12, h22 = h
     c00 = h11 * h22 - h12 * h12
     c01 = h02 * h12 - h01 * h22
@@ -180,21 +180,30 @@ def _solve_sym3(h, g):
     c12 = h01 * h02 - h00 * h12
     c22 = h00 * h11 - h01 * h01
     det = h00 * c00 + h01 * c01 + h02 * c02
+    return (c00, c01, c02, c11, c12, c22), det
+
+
+def _solve_sym3(h, g):
+    """Solve H x = g for symmetric 3x3 H given as (h00, h01, h02, h11, h12, h22); batched."""
+    (c00, c01, c02, c11, c12, c22), det = _cofactors(h)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / det
-        g0, g1, g2 = g
-        return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
-                (c01 * g0 + c11 * g1 + c12 * g2) * inv,
-                (c02 * g0 + c12 * g1 + c22 * g2) * inv)
+    g0, g1, g2 = g
+    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
+            (c01 * g0 + c11 * g1 + c12 * g2) * inv,
+            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
 
 
 def _symmetric_inverse(h):
     """(n, 6) packed symmetric matrices -> (n, 3, 3) inverses (NaN if singular or NaN)."""
-    cols = []
-    for e in np.eye(3):
-        cols.append(np.stack(_solve_sym3(h.T, (np.full(len(h), e[0]), np.full(len(h), e[1]),
-                                                np.full(len(h), e[2]))), axis=-1))
-    return np.stack(cols, axis=-1)
+    c, det = _cofactors(h.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0, 1.0 / det, np.nan)
+    out = np.empty((len(h), 3, 3))
+    for (i, j), cij in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), c):
+        out[:, i, j] = cij * inv
+        out[:, j, i] = out[:, i, j]
+    return out
 
 
 class _Solver:
@@ -257,31 +266,44 @@ class _Solver:
 
     # ---------------------------------------------------------------- refinement
     def _gauss_newton(self, X, obs, used):
-        """Refine X (n, 3) on pixel error. Returns X, per-view squared errors (C, n),
-        packed J^T J (n, 6) at the last iterate and a convergence mask."""
+        """Refine X (n, 3) on the pixel error of the used views.
+
+        Returns X, the per-view squared pixel errors (C, n) at X (linearised over the last
+        update, which is below `tol`), packed ``J^T J`` (n, 6) at the last iterate before that
+        update, and a convergence mask (n,).
+        """
         n = X.shape[0]
         C = len(self.cameras)
         X = X.copy()
+        obs_u = np.ascontiguousarray(obs[..., 0])
+        obs_v = np.ascontiguousarray(obs[..., 1])
         err2 = np.full((C, n), np.nan)
         hess = np.full((n, 6), np.nan)
         converged = np.zeros(n, dtype=bool)
         active = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+        everyone = active.size == n
         for _ in range(self.max_iter):
             if active.size == 0:
                 break
-            Xa = X[active]
-            px, py, pz = Xa.T
-            h = np.zeros((6, active.size))
-            g = np.zeros((3, active.size))
-            e2 = np.empty((C, active.size))
+            if everyone:
+                px, py, pz = X[:, 0].copy(), X[:, 1].copy(), X[:, 2].copy()
+                ou, ov, ua_all = obs_u, obs_v, used
+            else:
+                Xa = X[active]
+                px, py, pz = Xa[:, 0].copy(), Xa[:, 1].copy(), Xa[:, 2].copy()
+                ou, ov, ua_all = obs_u[:, active], obs_v[:, active], used[:, active]
+            m = px.size
+            h = np.zeros((6, m))
+            g = np.zeros((3, m))
+            e2 = np.empty((C, m))
+            parts = []
             for c, cam in enumerate(self.cameras):
                 u, v, ux, uy, uz, vx, vy, vz = cam.project_components(px, py, pz, jacobian=True)
-                ua = used[c, active]
-                ru = u - obs[c, active, 0]
-                rv = v - obs[c, active, 1]
+                ru = u - ou[c]
+                rv = v - ov[c]
                 sq = ru * ru + rv * rv
-                e2[c] = sq
-                ok = ua & np.isfinite(sq)
+                parts.append((ru, rv, ux, uy, uz, vx, vy, vz))
+                ok = ua_all[c] & np.isfinite(sq)
                 if not np.all(ok):
                     ru = np.where(ok, ru, 0.0)
                     rv = np.where(ok, rv, 0.0)
@@ -296,19 +318,33 @@ class _Solver:
                 g[1] += uy * ru + vy * rv
                 g[2] += uz * ru + vz * rv
             d0, d1, d2 = _solve_sym3(h, g)
-            Xa[:, 0] -= d0
-            Xa[:, 1] -= d1
-            Xa[:, 2] -= d2
-            X[active] = Xa
-            err2[:, active] = e2
-            hess[active] = h.T
+            # Errors at the updated point, to first order in the (small, final) update.
+            for c, (ru, rv, ux, uy, uz, vx, vy, vz) in enumerate(parts):
+                ru = ru - (ux * d0 + uy * d1 + uz * d2)
+                rv = rv - (vx * d0 + vy * d1 + vz * d2)
+                e2[c] = ru * ru + rv * rv
+            px -= d0
+            py -= d1
+            pz -= d2
             step = np.maximum(np.maximum(np.abs(d0), np.abs(d1)), np.abs(d2))
             done = step <= self.tol
             bad = ~np.isfinite(step)
-            if np.any(bad):
-                X[active[bad]] = np.nan
-            converged[active[done]] = True
+            if everyone:
+                X[:, 0], X[:, 1], X[:, 2] = px, py, pz
+                err2[:] = e2
+                hess[:] = h.T
+                converged |= done
+                if np.any(bad):
+                    X[bad] = np.nan
+            else:
+                X[active] = np.stack([px, py, pz], axis=-1)
+                err2[:, active] = e2
+                hess[active] = h.T
+                converged[active[done]] = True
+                if np.any(bad):
+                    X[active[bad]] = np.nan
             active = active[~(done | bad)]
+            everyone = False
         return X, err2, hess, converged
 
     # ---------------------------------------------------------------- block driver
