@@ -28,7 +28,9 @@ File formats
 - TRC follows OpenSim's header rules (``PathFileType``, ``DataRate CameraRate
   NumFrames NumMarkers Units OrigDataRate OrigDataStartFrame OrigNumFrames``,
   a marker-name row with each label over its X/Y/Z triplet, an ``X1 Y1 Z1``
-  row, ``Frame#`` and ``Time`` columns); missing samples are empty fields.
+  row, a blank line, then ``Frame#`` and ``Time`` columns), tab-separated
+  with a tab after every field as OpenSim's TRCFileAdapter writes; missing
+  samples are empty fields (OpenSim reads them as NaN).
 - CSV is a wide table ``frame,time,<label>_x,<label>_y,<label>_z`` in metres,
   preceded by one ``#`` comment line carrying the exact rate; missing samples
   are empty fields.
@@ -41,6 +43,7 @@ file.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import tempfile
@@ -545,8 +548,21 @@ _TRC_KEYS = ["DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
 
 
 def _fmt_rate(rate: float) -> str:
-    text = f"{rate:.6f}".rstrip("0")
-    return text + "0" if text.endswith(".") else text
+    return repr(float(rate))  # shortest text that reads back to the same float
+
+
+def _format_rows(traj: MarkerTrajectories, values: np.ndarray, delimiter: str, value_fmt: str,
+                 time_fmt: str, *, trailing: bool) -> str:
+    """Data rows ``frame, time, values...`` as text; NaN values become empty fields.
+
+    One ``%`` format per row does the number formatting in C; "nan" (the only
+    alphabetic text a row can hold) is then removed in one pass.
+    """
+    n, width = values.shape
+    fmt = delimiter.join(["%d", time_fmt] + [value_fmt] * width) + (delimiter if trailing else "")
+    frames = np.arange(traj.first_frame, traj.first_frame + n)
+    rows = np.column_stack([frames, traj.times, values]).tolist()
+    return "\n".join([fmt % tuple(row) for row in rows]).replace("nan", "")
 
 
 def _write_trc(traj: MarkerTrajectories, path: Path, decimals: int) -> Path:
@@ -559,17 +575,14 @@ def _write_trc(traj: MarkerTrajectories, path: Path, decimals: int) -> Path:
         f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
         "\t".join(_TRC_KEYS),
         "\t".join([rate, rate, str(n), str(m), "mm", rate, str(traj.first_frame), str(n)]),
-        "\t".join(["Frame#", "Time"] + [f"{lab}\t\t" for lab in traj.labels]).rstrip("\t"),
-        "\t".join(["", ""] + [f"X{i}\tY{i}\tZ{i}" for i in range(1, m + 1)]),
+        "Frame#\tTime\t" + "".join(f"{lab}\t\t\t" for lab in traj.labels),
+        "\t\t" + "".join(f"X{i}\tY{i}\tZ{i}\t" for i in range(1, m + 1)),
         "",
     ]
-    mm = traj.positions.reshape(n, 3 * m) * 1e3
-    text = np.char.mod(f"%.{int(decimals)}f", mm)
-    text[np.isnan(mm)] = ""
-    frames = np.arange(traj.first_frame, traj.first_frame + n).astype(str)
-    times = np.char.mod("%.6f", traj.times)
-    table = np.column_stack([frames, times, text]) if n else np.empty((0, 2 + 3 * m), str)
-    body = "\n".join("\t".join(row) for row in table.tolist())
+    # every field is followed by a tab, as OpenSim writes: a row whose last markers are
+    # missing then still has all its fields for OpenSim's reader
+    body = _format_rows(traj, traj.positions.reshape(n, 3 * m) * 1e3, "\t",
+                        f"%.{int(decimals)}f", "%.6f", trailing=True)
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="\n", encoding="utf-8") as f:
@@ -593,6 +606,60 @@ def _read_lines(path: Path) -> list[str]:
         raise TrajectoryFileError(f"{path}: no such file.") from None
     except UnicodeDecodeError as exc:
         raise TrajectoryFileError(f"{path}: not a text file ({exc}).") from None
+
+
+def _numeric_table(path: Path, lines: list[str], first_number: int, delimiter: str, width: int,
+                   names: Sequence[str], *, trailing: bool) -> np.ndarray:
+    """Parse data rows (empty field = NaN) into a (n_rows, width) float array.
+
+    The fast path rewrites empty fields as "nan" with string replacements and
+    parses the block with ``np.loadtxt`` (C code, no loop over rows here); if
+    that fails, a line-by-line pass finds the first bad line for the error
+    message (or parses a file the fast path could not). With `trailing`, rows
+    are expected to end with one delimiter, as OpenSim writes them (rows
+    without it are parsed too); blank lines are skipped. ``names[c]`` names column
+    ``c`` in messages; ``first_number`` is the file line number of ``lines[0]``.
+    """
+    d = delimiter
+    text = "\n".join(lines).replace("\r", "") + "\n"
+    if trailing:
+        text = text.replace(d + "\n", "\n")  # one trailing delimiter per row
+    while "\n\n" in text:  # blank lines
+        text = text.replace("\n\n", "\n")
+    text = text.lstrip("\n")
+    if not text.strip():
+        return np.empty((0, width))
+    # empty fields -> nan (twice: "\t\t\t" holds two overlapping pairs), then at line ends
+    text = text.replace(d + d, d + "nan" + d).replace(d + d, d + "nan" + d)
+    text = text.replace(d + "\n", d + "nan\n")
+    text = ("nan" + text) if text.startswith(d) else text
+    text = text.replace("\n" + d, "\nnan" + d)
+    try:
+        data = np.loadtxt(io.StringIO(text), delimiter=delimiter, ndmin=2, dtype=np.float64,
+                          comments=None)
+        if data.shape[1] == width:
+            return data
+    except ValueError:
+        pass
+    rows = []
+    for number, line in enumerate(lines, start=first_number):
+        if not line.strip():
+            continue
+        fields = line.rstrip("\r").split(delimiter)
+        if trailing and len(fields) == width + 1 and not fields[-1].strip():
+            fields = fields[:-1]
+        if len(fields) != width:
+            raise _file_error(path, number, f"expected {width} fields ({names[0]}, {names[1]}, 3 "
+                                            f"per marker), got {len(fields)}.")
+        row = []
+        for c, text_value in enumerate(fields):
+            try:
+                row.append(float(text_value) if text_value.strip() else np.nan)
+            except ValueError:
+                raise _file_error(path, number, f"not a number in column {c + 1} "
+                                                f"({names[c]}): {text_value!r}.") from None
+        rows.append(row)
+    return np.array(rows, dtype=np.float64).reshape(len(rows), width)
 
 
 def _read_trc(path: Path) -> MarkerTrajectories:
@@ -627,11 +694,8 @@ def _read_trc(path: Path) -> MarkerTrajectories:
     if names[:2] != ["Frame#", "Time"]:
         raise _file_error(path, 4, f"expected the row to start with 'Frame#<TAB>Time', got "
                                    f"{'<TAB>'.join(names[:2])!r}.")
-    labels = [lab.strip() for lab in names[2::3] if lab.strip()]
-    off_triplet = [lab for i, lab in enumerate(names[2:]) if lab.strip() and i % 3]
-    if off_triplet:
-        raise _file_error(path, 4, f"each marker name must sit over its X column (every third "
-                                   f"column from the 3rd); {off_triplet[0]!r} does not.")
+    # like OpenSim, take the non-empty names in order wherever the tabs put them
+    labels = [lab.strip() for lab in names[2:] if lab.strip()]
     if len(labels) != n_markers:
         raise _file_error(path, 4, f"NumMarkers says {n_markers} but the name row has "
                                    f"{len(labels)} names.")
@@ -641,48 +705,20 @@ def _read_trc(path: Path) -> MarkerTrajectories:
         raise _file_error(path, 5, f"expected the axis row X1 Y1 Z1 ... Z{n_markers}, got "
                                    f"{' '.join(axes[:6])!r}...")
 
-    rows: list[list[str]] = []
-    row_lines: list[int] = []
-    for number, line in enumerate(lines[5:], start=6):
-        if not line.strip():
-            continue
-        rows.append(line.rstrip("\r\n").split("\t"))
-        row_lines.append(number)
     width = 2 + 3 * n_markers
-    table = np.full((len(rows), width), "", dtype=object)
-    for r, (fields, number) in enumerate(zip(rows, row_lines)):
-        if len(fields) > width and any(f.strip() for f in fields[width:]):
-            raise _file_error(path, number, f"expected {width} fields (Frame#, Time, 3 per "
-                                            f"marker), got {len(fields)}.")
-        fields = fields[:width]
-        table[r, : len(fields)] = fields
-    if len(rows) != n_frames:
-        raise _file_error(path, row_lines[-1] if row_lines else 6,
-                          f"NumFrames says {n_frames} but the file has {len(rows)} data rows.")
-    coords = table[:, 2:]
-    blank = np.vectorize(lambda s: not s.strip(), otypes=[bool])(coords) if coords.size else \
-        np.zeros(coords.shape, bool)
-    filled = np.where(blank, "nan", coords)
-    try:
-        mm = filled.astype(np.float64)
-    except ValueError:
-        for r, number in enumerate(row_lines):
-            for c in range(coords.shape[1]):
-                try:
-                    float(filled[r, c])
-                except ValueError:
-                    raise _file_error(path, number, f"not a number in column {c + 3} "
-                                                    f"({labels[c // 3]} {'XYZ'[c % 3]}): "
-                                                    f"{coords[r, c]!r}.") from None
-        raise
+    names = ["Frame#", "Time"] + [f"{lab} {axis}" for lab in labels for axis in "XYZ"]
+    table = _numeric_table(path, lines[5:], 6, "\t", width, names, trailing=True)
+    if table.shape[0] != n_frames:
+        raise _file_error(path, len(lines), f"NumFrames says {n_frames} but the file has "
+                                            f"{table.shape[0]} data rows.")
     if n_frames:
-        try:
-            first = int(float(table[0, 0]))
-        except ValueError:
-            raise _file_error(path, row_lines[0], f"bad Frame# {table[0, 0]!r}.") from None
+        if not np.isfinite(table[0, 0]):
+            raise _file_error(path, 7, "the first data row has no Frame#.")
+        first = int(table[0, 0])
     else:
         first = start
-    positions = mm.reshape(len(rows), n_markers, 3) * _TRC_UNITS[units]
+    mm = table[:, 2:]
+    positions = mm.reshape(n_frames, n_markers, 3) * _TRC_UNITS[units]
     try:
         return MarkerTrajectories(labels, rate, positions, first_frame=first)
     except MarkerlabError as exc:
@@ -700,19 +736,15 @@ def _write_csv(traj: MarkerTrajectories, path: Path) -> Path:
                                  f"quote or newline.")
     n, m = traj.n_frames, traj.n_markers
     header = ["frame", "time"] + [f"{lab}_{a}" for lab in traj.labels for a in _AXES]
-    values = traj.positions.reshape(n, 3 * m)
-    text = np.char.mod("%.17g", values)
-    text[np.isnan(values)] = ""
-    frames = np.arange(traj.first_frame, traj.first_frame + n).astype(str)
-    times = np.char.mod("%.17g", traj.times)
-    table = np.column_stack([frames, times, text]) if n else np.empty((0, 2 + 3 * m), str)
+    body = _format_rows(traj, traj.positions.reshape(n, 3 * m), ",", "%.17g", "%.17g",
+                        trailing=False)
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="\n", encoding="utf-8") as f:
             f.write(f"# markerlab marker trajectories; rate={traj.rate!r} Hz; positions in metres\n")
             f.write(",".join(header) + "\n")
-            for row in table.tolist():
-                f.write(",".join(row) + "\n")
+            if body:
+                f.write(body + "\n")
 
     return atomic_write(path, write)
 
@@ -732,8 +764,7 @@ def _read_csv(path: Path) -> MarkerTrajectories:
         start = 1
     if len(lines) <= start:
         raise _file_error(path, None, "empty file; expected a header row frame,time,<label>_x,...")
-    reader = csv.reader(lines[start:])
-    header = next(reader)
+    header = next(csv.reader(lines[start:start + 1]))
     if header[:2] != ["frame", "time"] or (len(header) - 2) % 3:
         raise _file_error(path, start + 1, "expected the header frame,time,<label>_x,<label>_y,"
                                            f"<label>_z,...; got {','.join(header[:5])!r}...")
@@ -745,26 +776,17 @@ def _read_csv(path: Path) -> MarkerTrajectories:
             raise _file_error(path, start + 1, f"columns {k + 1}-{k + 3} must be "
                                                f"<label>_x,<label>_y,<label>_z; got {trio}.")
         labels.append(base)
-    rows = []
-    for offset, fields in enumerate(reader):
-        number = start + 2 + offset
-        if not fields:
-            continue
-        if len(fields) != len(header):
-            raise _file_error(path, number, f"expected {len(header)} fields, got {len(fields)}.")
-        try:
-            rows.append([float(f) if f.strip() else np.nan for f in fields])
-        except ValueError as exc:
-            raise _file_error(path, number, f"not a number ({exc}).") from None
-    data = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
+    data = _numeric_table(path, lines[start + 1:], start + 2, ",", len(header), header,
+                          trailing=False)
+    n_rows = data.shape[0]
     frames, times = data[:, 0], data[:, 1]
     if rate is None:
-        if len(rows) < 2:
+        if n_rows < 2:
             raise _file_error(path, None, "cannot tell the rate: no '# ... rate=' comment line "
                                           "and fewer than two rows.")
         rate = (frames[-1] - frames[0]) / (times[-1] - times[0])
-    first = int(frames[0]) if len(rows) else 1
-    positions = data[:, 2:].reshape(len(rows), len(labels), 3)
+    first = int(frames[0]) if n_rows else 1
+    positions = data[:, 2:].reshape(n_rows, len(labels), 3)
     try:
         return MarkerTrajectories(labels, rate, positions, first_frame=first)
     except MarkerlabError as exc:

@@ -159,7 +159,7 @@ def test_csv_errors_name_file_and_line(tmp_path):
     with pytest.raises(TrajectoryFileError, match=r"bad\.csv, line 1: expected the header"):
         MarkerTrajectories.from_csv(path)
     path.write_text("frame,time,A_x,A_y,A_z\n1,0,1,2\n")
-    with pytest.raises(TrajectoryFileError, match=r"line 2: expected 5 fields, got 4"):
+    with pytest.raises(TrajectoryFileError, match=r"line 2: expected 5 fields \(frame, time, 3 per marker\), got 4"):
         MarkerTrajectories.from_csv(path)
 
 
@@ -174,9 +174,12 @@ def test_trc_header_follows_opensim_rules(tmp_path):
     assert lines[2].split("\t") == ["100.0", "100.0", "4", "3", "mm", "100.0", "7", "4"]
     names = lines[3].split("\t")
     assert names[:2] == ["Frame#", "Time"]
-    assert names[2::3] == ["RASI", "LASI", "SAC1"] and set(names[3::3] + names[4::3]) == {""}
-    assert lines[4].split("\t") == ["", ""] + [f"{a}{i}" for i in (1, 2, 3) for a in "XYZ"]
+    assert names[2::3] == ["RASI", "LASI", "SAC1", ""]  # each label over its X column
+    assert set(names[3::3] + names[4::3]) == {""}
+    assert lines[4].split("\t") == ["", ""] + [f"{a}{i}" for i in (1, 2, 3) for a in "XYZ"] + [""]
+    assert lines[5] == ""  # OpenSim's blank line before the data
     first = lines[6].split("\t")
+    assert len(first) == 2 + 9 + 1  # a tab after every field, as OpenSim writes
     assert first[0] == "7" and float(first[1]) == pytest.approx(0.06)
     # millimetres, missing samples as empty fields
     row = traj.positions[0].ravel() * 1e3
@@ -184,10 +187,27 @@ def test_trc_header_follows_opensim_rules(tmp_path):
         assert (field == "") if np.isnan(value) else float(field) == pytest.approx(value, abs=1e-5)
 
 
+def _opensim_tokens(line):
+    """OpenSim's TRCFileAdapter row split: every tab ends a (possibly empty) field, and the
+    text after the last tab counts only if non-empty (FileAdapter::tokenize)."""
+    parts = line.split("\t")
+    return parts if parts[-1] else parts[:-1]
+
+
+def test_trc_rows_have_opensim_row_length_even_when_last_marker_missing(tmp_path):
+    p = np.ones((3, 2, 3))
+    p[1, 1] = np.nan  # last marker missing in one row
+    p[2] = np.nan  # everything missing
+    out = MarkerTrajectories(["A", "B"], 50.0, p).to_trc(tmp_path / "m.trc")
+    rows = out.read_text().splitlines()[6:]
+    assert [len(_opensim_tokens(r)) for r in rows] == [8, 8, 8]
+    assert _opensim_tokens(rows[1])[5:8] == ["", "", ""]
+
+
 def test_trc_round_trip(tmp_path):
-    traj = _traj(n_frames=30, first_frame=3)
+    traj = _traj(n_frames=30, first_frame=3, rate=69.99261474609375)
     back = MarkerTrajectories.from_trc(traj.to_trc(tmp_path / "m.trc"))
-    assert back.labels == traj.labels and back.rate == traj.rate
+    assert back.labels == traj.labels and back.rate == traj.rate  # rate written exactly
     assert back.first_frame == 3
     np.testing.assert_array_equal(np.isnan(back.positions), np.isnan(traj.positions))
     np.testing.assert_allclose(back.positions, traj.positions, atol=5e-9)  # 5 decimals of mm
@@ -199,7 +219,8 @@ def test_trc_round_trip(tmp_path):
     (2, "100\t100\t3\t9\tmm\t100\t1\t3", r"line 4: NumMarkers says 9"),
     (2, "100\t100\t5\t3\tmm\t100\t1\t5", r"NumFrames says 5 but the file has 3"),
     (4, "\t\tX1\tY1\tZ1", r"line 5: expected the axis row"),
-    (6, "1\t0\t1\t2\tabc", r"line 7: not a number in column 5 \(RASI Z\)"),
+    (6, "1\t0\t1\t2\tabc" + "\t" * 7, r"line 7: not a number in column 5 \(RASI Z\)"),
+    (7, "2\t0.01\t1\t2\t3", r"line 8: expected 11 fields \(Frame#, Time, 3 per marker\), got 5"),
 ])
 def test_trc_errors_name_file_and_line(tmp_path, line, text, message):
     path = _traj(n_frames=3).to_trc(tmp_path / "bad.trc")
