@@ -192,13 +192,16 @@ def _rotation_from_cross_covariance(S, bound):
     c0 = _adjugate4(K)[1]
     c2 = -2.0                                   # -2 |S|^2 with |S| = 1 after scaling
     lam = bound + 1e-12
+    active = np.arange(lam.size)              # iterate only on frames not yet converged
     for _ in range(_NEWTON_MAX_ITER):
-        lam2 = lam * lam
-        p = lam2 * lam2 + c2 * lam2 + c1 * lam + c0
-        dp = 4.0 * lam2 * lam + 2.0 * c2 * lam + c1
+        la, a0, a1 = lam[active], c0[active], c1[active]
+        la2 = la * la
+        p = la2 * la2 + c2 * la2 + a1 * la + a0
+        dp = 4.0 * la2 * la + 2.0 * c2 * la + a1
         step = np.where(dp > 0, p / np.where(dp > 0, dp, 1.0), 0.0)
-        lam = lam - step
-        if np.abs(step).max() <= 1e-15:
+        lam[active] = la - step
+        active = active[np.abs(step) > 1e-15]
+        if active.size == 0:
             break
     adj = _adjugate4(_shifted(K, lam))[0]
     norms = np.stack([sum(x * x for x in row) for row in adj])
@@ -313,7 +316,8 @@ def fit_pose(reference, observed, *, return_residual: bool = False):
     -------
     T_lab_seg : ndarray of shape (..., 4, 4)
         Pose of the segment frame in the lab. NaN (12 upper entries) in frames with
-        fewer than 3 seen markers or with the seen markers collinear.
+        fewer than 3 seen markers, with the seen markers collinear in `reference`, or
+        with all seen markers observed at one point.
     rms : ndarray of shape (...,)
         Only with ``return_residual=True``: RMS residual in metres over the seen
         markers; NaN where the pose is NaN.

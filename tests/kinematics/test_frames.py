@@ -308,3 +308,15 @@ def test_fit_pose_matches_svd_on_hard_configurations(name):
         tol = 1e-8 if name == "thin" else 1e-12
         np.testing.assert_allclose(T[k, :3, :3], R_ref, atol=tol)
         np.testing.assert_allclose(T[k, :3, 3], t_ref, atol=tol * max(1, np.abs(t).max()))
+
+
+def test_fit_pose_reference_nan_row_and_coincident_observation():
+    rng = np.random.default_rng(12)
+    R, t = rigid(rng, 5)
+    ref = np.vstack([CLUSTER, [np.nan, np.nan, np.nan]])    # a marker with no reference
+    obs = place(R, t, np.nan_to_num(ref))
+    T = frames.fit_pose(ref, obs)
+    np.testing.assert_allclose(T, frames.fit_pose(CLUSTER, obs[:, :4]), atol=1e-13)
+    obs[2, :4] = [1.0, 2.0, 3.0]                            # all seen markers at one point
+    T = frames.fit_pose(ref, obs)
+    assert np.isnan(T[2, :3]).all() and np.isfinite(T[[0, 1, 3, 4]]).all()
