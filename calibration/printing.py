@@ -1,0 +1,261 @@
+"""Printable calibration boards, and the ``markerlab board make / check`` commands.
+
+``board_image`` draws a board at an exact physical size for a given printer resolution
+(pixels per inch), with every parameter of its definition written in the margin, so a
+print can always be matched to its definition later. ``save_board`` writes it as PNG (with
+the resolution recorded) or PDF (exact page size); print at 100 % ("actual size") and
+measure one square to check. Inverted (white-on-black) boards are drawn inverted, margin
+included, so the board is surrounded by the dark quiet zone that inverted detection needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.boards import (
+    DICTIONARY_NAMES,
+    CharucoBoard,
+    Chessboard,
+    diagnose_board,
+)
+from kinematics.validation import MarkerlabError
+
+__all__ = ["board_image", "save_board", "add_board_commands", "board_from_args"]
+
+MM_PER_INCH = 25.4
+
+
+def _px(length_m: float, dpi: float) -> float:
+    return length_m * 1000.0 / MM_PER_INCH * dpi
+
+
+def _pattern(board, dpi: float) -> np.ndarray:
+    """The board pattern alone (uint8, black 0 / white 255, not inverted) at `dpi`."""
+    nx, ny = board.squares
+    w = int(round(_px(nx * board.square_length, dpi)))
+    h = int(round(_px(ny * board.square_length, dpi)))
+    if isinstance(board, CharucoBoard):
+        img = board.cv_board.generateImage((w, h), marginSize=0, borderBits=1)
+        return np.asarray(img, dtype=np.uint8)
+    # chessboard: square edges at the nearest pixel to their exact positions
+    xs = np.round(_px(board.square_length, dpi) * np.arange(nx + 1)).astype(int)
+    ys = np.round(_px(board.square_length, dpi) * np.arange(ny + 1)).astype(int)
+    col = np.searchsorted(xs, np.arange(w) + 0.5) - 1
+    row = np.searchsorted(ys, np.arange(h) + 0.5) - 1
+    black = (row[:, None] + col[None, :]) % 2 == 0  # the top-left square is black
+    return np.where(black, 0, 255).astype(np.uint8)
+
+
+def board_image(board, dpi: float = 300, margin_mm: float = 15.0) -> np.ndarray:
+    """The board drawn at its physical size, with its definition printed in the margin.
+
+    Parameters
+    ----------
+    board : CharucoBoard or Chessboard
+    dpi : float
+        Printer pixels per inch. The board spans ``squares * square_length`` metres, i.e.
+        ``squares * square_length / 0.0254 * dpi`` pixels (rounded to whole pixels).
+    margin_mm : float
+        White (black for inverted boards) margin around the board, millimetres; the text
+        goes in the bottom margin, which is at least 12 mm.
+
+    Returns
+    -------
+    ndarray of shape (H, W), uint8
+    """
+    if not isinstance(board, CharucoBoard | Chessboard):
+        raise MarkerlabError(f"Expected a CharucoBoard or Chessboard, got {type(board).__name__}.")
+    if not (np.isfinite(dpi) and 30 <= dpi <= 2400):
+        raise MarkerlabError(f"Expected `dpi` between 30 and 2400 pixels per inch, got {dpi}.")
+    if not (np.isfinite(margin_mm) and margin_mm >= 5):
+        raise MarkerlabError(f"Expected `margin_mm` >= 5 (a quiet zone around the board), got {margin_mm}.")
+    pattern = _pattern(board, dpi)
+    m = int(round(margin_mm / MM_PER_INCH * dpi))
+    bottom = max(m, int(round(12 / MM_PER_INCH * dpi)))
+    h, w = pattern.shape
+    page = np.full((h + m + bottom, w + 2 * m), 255, np.uint8)
+    page[m:m + h, m:m + w] = pattern
+    lines = [board.describe(),
+             f"print at 100% (actual size), {dpi:g} dpi; check: one square = "
+             f"{board.square_length * 1000:g} mm; board {w / dpi * MM_PER_INCH:.1f} x "
+             f"{h / dpi * MM_PER_INCH:.1f} mm"]
+    _write_lines(page, lines, x0=m, y0=m + h, height=bottom, width=w)
+    if getattr(board, "inverted", False):
+        page = 255 - page
+    return page
+
+
+def _write_lines(page: np.ndarray, lines: list[str], *, x0: int, y0: int, height: int, width: int):
+    """Write text lines into the band ``[y0, y0 + height)`` of `page`, fitted to `width`."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    line_h = height / (len(lines) + 1)
+    (tw, th), _ = cv2.getTextSize(max(lines, key=len), font, 1.0, 1)
+    scale = min(0.55 * line_h / th, 0.98 * width / tw)
+    thickness = max(1, int(round(scale * 1.5)))
+    for i, line in enumerate(lines):
+        y = int(y0 + (i + 1) * line_h)
+        cv2.putText(page, line, (x0, y), font, scale, 0, thickness, cv2.LINE_AA)
+
+
+def save_board(board, path, dpi: float = 300, margin_mm: float = 15.0) -> Path:
+    """Write :func:`board_image` as PNG (resolution recorded) or PDF (exact page size).
+
+    Parameters
+    ----------
+    board : CharucoBoard or Chessboard
+    path : str or Path
+        ``.png`` or ``.pdf``. Written atomically.
+    dpi, margin_mm
+        As for :func:`board_image`.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in ("png", "pdf"):
+        raise MarkerlabError(f"Expected a .png or .pdf output path, got {path.name!r}.")
+    image = board_image(board, dpi=dpi, margin_mm=margin_mm)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    h, w = image.shape
+    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
+    ax.set_axis_off()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix="." + fmt, dir=path.parent)
+    os.close(fd)
+    try:
+        if fmt == "png":
+            import matplotlib.image
+
+            matplotlib.image.imsave(tmp, image, cmap="gray", vmin=0, vmax=255, dpi=dpi, format="png")
+        else:
+            fig.savefig(tmp, format="pdf", dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+# ---------------------------------------------------------------------------- command line
+def _add_board_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--type", choices=("charuco", "chessboard"), default="charuco",
+                   help="board type (default charuco)")
+    p.add_argument("--squares", type=int, nargs=2, metavar=("NX", "NY"), default=(5, 7),
+                   help="ChArUco: squares along x and y (default 5 7)")
+    p.add_argument("--inner-corners", type=int, nargs=2, metavar=("NX", "NY"), default=(9, 6),
+                   help="chessboard: inner corners along x and y (default 9 6)")
+    p.add_argument("--square-mm", type=float, default=40.0, help="square side, mm (default 40)")
+    p.add_argument("--marker-mm", type=float, default=None,
+                   help="ChArUco marker side, mm (default 0.75 x square)")
+    p.add_argument("--dictionary", default="DICT_4X4_50",
+                   help=f"ArUco dictionary (default DICT_4X4_50; one of {', '.join(DICTIONARY_NAMES)})")
+    p.add_argument("--inverted", action="store_true", help="white-on-black print")
+    p.add_argument("--legacy", action="store_true", help="pattern of boards made before OpenCV 4.6")
+
+
+def board_from_args(args: argparse.Namespace):
+    """The board described by the options of :func:`add_board_commands` (lengths in mm)."""
+    if args.type == "chessboard":
+        return Chessboard(tuple(args.inner_corners), args.square_mm / 1000.0)
+    marker_mm = 0.75 * args.square_mm if args.marker_mm is None else args.marker_mm
+    return CharucoBoard(tuple(args.squares), args.square_mm / 1000.0, marker_mm / 1000.0,
+                        args.dictionary, inverted=args.inverted, legacy=args.legacy)
+
+
+def _cmd_make(args: argparse.Namespace) -> int:
+    board = board_from_args(args)
+    path = save_board(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
+    print(f"wrote {path}: {board.describe()} at {args.dpi:g} dpi. Print at 100% and measure a square.")
+    return 0
+
+
+def _check_frames(path: Path, n: int):
+    """(label, frame) pairs: the image itself, or up to `n` frames spread over a video."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is not None:
+        return [(path.name, img)]
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise MarkerlabError(f"Could not read {path} as an image or a video.")
+    try:
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or n
+        wanted = set(np.linspace(0, max(total - 1, 0), min(n, max(total, 1))).round().astype(int).tolist())
+        out, k = [], 0
+        while wanted and k <= max(wanted):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if k in wanted:
+                out.append((f"{path.name} frame {k}", frame))
+            k += 1
+    finally:
+        cap.release()
+    if not out:
+        raise MarkerlabError(f"No frames could be read from {path}.")
+    return out
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    board = board_from_args(args)
+    path = Path(args.image)
+    if not path.exists():
+        raise FileNotFoundError(f"No such image or video: {path}")
+    frames = _check_frames(path, args.frames)
+    fits, suggestions = 0, {}
+    for label, frame in frames:
+        d = diagnose_board(frame, board)
+        print(f"{label}: {d.message}")
+        fits += d.fits
+        if d.best is not None:
+            suggestions[d.best] = suggestions.get(d.best, 0) + 1
+    if fits:
+        print(f"The board definition fits {fits} of {len(frames)} image(s).")
+        return 0
+    if suggestions:
+        best = max(suggestions, key=suggestions.get)
+        print(f"The board definition does not fit; the print matches: {best.describe()}.")
+    else:
+        print("The board was not found.")
+    return 1
+
+
+def add_board_commands(subparsers) -> argparse.ArgumentParser:
+    """Register ``board make`` and ``board check`` on an argparse subparsers object.
+
+    Each command's ``func(args)`` returns the exit code (0 fits / written, 1 the board does
+    not fit the image); user errors raise :class:`MarkerlabError`.
+    """
+    board = subparsers.add_parser("board", help="make a printable calibration board, or check a photo of one")
+    sub = board.add_subparsers(dest="board_command", metavar="ACTION")
+    make = sub.add_parser("make", help="write a printable board (PNG or PDF) with its definition in the margin")
+    _add_board_options(make)
+    make.add_argument("output", help="output file, .png or .pdf")
+    make.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    make.add_argument("--margin-mm", type=float, default=15.0, help="margin, mm (default 15)")
+    make.set_defaults(func=_cmd_make)
+    check = sub.add_parser("check", help="check that a photo or video of a printed board fits its definition")
+    check.add_argument("image", metavar="IMAGE_OR_VIDEO")
+    _add_board_options(check)
+    check.add_argument("--frames", type=int, default=5, help="video: frames to check (default 5)")
+    check.set_defaults(func=_cmd_check)
+
+    def _help(_args):
+        board.print_help()
+        return 2
+
+    board.set_defaults(func=_help)
+    return board
+
