@@ -126,32 +126,41 @@ class Texture:
         return float(self.xs[0]), float(self.xs[-1]), float(self.ys[0]), float(self.ys[-1])
 
     @cached_property
+    def _mono(self):
+        """(base colour (3,), grey (ny, nx)) when the texture is opaque and one colour scaled
+        by a grey level (prints, floors): then one channel is integrated instead of four."""
+        if not np.all(self.alpha == 1.0):
+            return None
+        flat = self.colour.reshape(-1, 3)
+        base = flat[np.argmax(flat.sum(axis=1))]
+        if not np.any(base > 0):
+            return None
+        grey = self.colour @ base / float(base @ base)
+        if not np.allclose(grey[..., None] * base, self.colour, atol=1e-12):
+            return None
+        return base, grey
+
+    @cached_property
     def _table(self) -> np.ndarray:
-        """(ny, nx, 4, 4): per cell, [corner integral, d/du, d/dv, d2/dudv] of [B, G, R, A]."""
-        c = np.concatenate([self.colour * self.alpha[..., None], self.alpha[..., None]], axis=-1)
+        """(ny, nx, 4, k): per cell, [corner integral, d/du, d/dv, d2/dudv] of k channels
+        (premultiplied B, G, R and alpha; or the grey level alone for a mono texture)."""
+        mono = self._mono
+        if mono is not None:
+            c = mono[1][..., None]
+        else:
+            c = np.concatenate([self.colour * self.alpha[..., None], self.alpha[..., None]], axis=-1)
+        k = c.shape[-1]
         wx = np.diff(self.xs)
         wy = np.diff(self.ys)
         cell = c * wx[None, :, None] * wy[:, None, None]
-        node = np.zeros((c.shape[0] + 1, c.shape[1] + 1, 4))
+        node = np.zeros((c.shape[0] + 1, c.shape[1] + 1, k))
         node[1:, 1:] = cell.cumsum(0).cumsum(1)
         # integral over v of column i from ys[0] to ys[j] (the d/du slope at node (j, i))
-        col = np.zeros((c.shape[0] + 1, c.shape[1], 4))
+        col = np.zeros((c.shape[0] + 1, c.shape[1], k))
         col[1:] = (c * wy[:, None, None]).cumsum(0)
-        row = np.zeros((c.shape[0], c.shape[1] + 1, 4))
+        row = np.zeros((c.shape[0], c.shape[1] + 1, k))
         row[:, 1:] = (c * wx[None, :, None]).cumsum(1)
-        return np.stack([node[:-1, :-1], col[:-1], row[:, :-1], c], axis=2)
-
-    def _integral(self, u, v):
-        """Integral of [premultiplied BGR, alpha] over [xs0, u] × [ys0, v]; (..., 4)."""
-        xs, ys = self.xs, self.ys
-        u = np.clip(u, xs[0], xs[-1])
-        v = np.clip(v, ys[0], ys[-1])
-        i = np.clip(np.searchsorted(xs, u, side="right") - 1, 0, xs.size - 2)
-        j = np.clip(np.searchsorted(ys, v, side="right") - 1, 0, ys.size - 2)
-        g = self._table[j, i]                     # (..., 4 terms, 4 channels)
-        a = (u - xs[i])[..., None]
-        b = (v - ys[j])[..., None]
-        return g[..., 0, :] + a * g[..., 1, :] + b * g[..., 2, :] + (a * b) * g[..., 3, :]
+        return np.ascontiguousarray(np.stack([node[:-1, :-1], col[:-1], row[:, :-1], c], axis=2))
 
     def sample(self, u, v, hu, hv) -> np.ndarray:
         """Box-filtered premultiplied BGR and alpha, (..., 4), over ``[u ± hu] × [v ± hv]``.
@@ -167,9 +176,30 @@ class Texture:
         v = np.asarray(v, dtype=np.float64)
         hu = np.maximum(np.asarray(hu, dtype=np.float64), 1e-9)
         hv = np.maximum(np.asarray(hv, dtype=np.float64), 1e-9)
-        total = (self._integral(u + hu, v + hv) - self._integral(u - hu, v + hv)
-                 - self._integral(u + hu, v - hv) + self._integral(u - hu, v - hv))
-        return total / (4.0 * hu * hv)[..., None]
+        xs, ys = self.xs, self.ys
+        # the integral F(u, v) from the grid origin is bilinear inside a cell (exact)
+        uu = np.clip(np.stack([u - hu, u + hu]), xs[0], xs[-1])          # (2, ...)
+        vv = np.clip(np.stack([v - hv, v + hv]), ys[0], ys[-1])
+        i = np.clip(np.searchsorted(xs, uu, side="right") - 1, 0, xs.size - 2)
+        j = np.clip(np.searchsorted(ys, vv, side="right") - 1, 0, ys.size - 2)
+        a = uu - xs[i]
+        b = vv - ys[j]
+        table = self._table
+        total = 0.0
+        for sj, sign_j in ((0, -1.0), (1, 1.0)):
+            for si, sign_i in ((0, -1.0), (1, 1.0)):
+                g = table[j[sj], i[si]]                               # (..., 4, k)
+                aa = a[si][..., None]
+                bb = b[sj][..., None]
+                f = g[..., 0, :] + aa * g[..., 1, :] + bb * (g[..., 2, :] + aa * g[..., 3, :])
+                total = total + (sign_i * sign_j) * f
+        area = (4.0 * hu * hv)[..., None]
+        mono = self._mono
+        if mono is None:
+            return total / area
+        grey = total / area
+        cover = ((uu[1] - uu[0]) * (vv[1] - vv[0]))[..., None] / area
+        return np.concatenate([grey * mono[0], cover], axis=-1)
 
     def lookup(self, u, v) -> tuple[np.ndarray, np.ndarray]:
         """Point value: (colour (..., 3), alpha (...)) of the cell holding (u, v); 0 outside."""
@@ -552,12 +582,20 @@ class CameraRenderer:
         self.light_lab = light / np.linalg.norm(light)
         self.light_cam = self.R @ self.light_lab
         H, W = self.xn.shape
-        self.bg_colour = np.zeros((H, W, 3), np.float32)
-        self.bg_depth = np.full((H, W), np.inf, np.float32)
-        self._colour = self.bg_colour
-        self._depth = self.bg_depth
-        for obj in self._sorted(static):
-            self._draw(obj, full=True)
+        static = list(static)
+        if s > 1 and static:
+            # prints are prefiltered, so the static background is drawn once per pixel and
+            # its colour and depth repeated over the samples
+            base = CameraRenderer(camera, supersample=1, static=static, light=light)
+            self.bg_colour = np.repeat(np.repeat(base.bg_colour, s, axis=0), s, axis=1)
+            self.bg_depth = np.repeat(np.repeat(base.bg_depth, s, axis=0), s, axis=1)
+        else:
+            self.bg_colour = np.zeros((H, W, 3), np.float32)
+            self.bg_depth = np.full((H, W), np.inf, np.float32)
+            self._colour = self.bg_colour
+            self._depth = self.bg_depth
+            for obj in self._sorted(static):
+                self._draw(obj)
         self.bg_out = self._downsample(self.bg_colour)
         self._colour = self.bg_colour.copy()
         self._depth = self.bg_depth.copy()
@@ -634,14 +672,10 @@ class CameraRenderer:
             return None
         return r0 * s, r1 * s, c0 * s, c1 * s
 
-    def _draw(self, obj, full: bool = False):
-        if full:
-            H, W = self.xn.shape
-            box = (0, H, 0, W)
-        else:
-            box = self._box(obj)
-            if box is None:
-                return None
+    def _draw(self, obj):
+        box = self._box(obj)
+        if box is None:
+            return None
         r0, r1, c0, c1 = box
         sl = (slice(r0, r1), slice(c0, c1))
         xn, yn, g, dn = self.xn[sl], self.yn[sl], self.g[sl], self.dn[sl]
@@ -699,90 +733,106 @@ class CameraRenderer:
         shade = 1.0
         if obj.shaded:
             shade = float(AMBIENT + DIFFUSE * max(0.0, float(-(T[:3, 2] @ self.light_lab))))
+        u0, u1, v0, v1 = ext
+        with np.errstate(invalid="ignore"):
+            sel = ((z > 0) & (u > u0 - hu) & (u < u1 + hu) & (v > v0 - hv) & (v < v1 + hv))
+        if not np.any(sel):
+            return None
+        us, vs, hus, hvs = u[sel], v[sel], hu[sel], hv[sel]
         if front:
-            sampled = obj.texture.sample(u, v, hu, hv)
-            alpha = sampled[..., 3]
-            premult = sampled[..., :3] * (255.0 * shade)
+            sampled = obj.texture.sample(us, vs, hus, hvs)
+            col = sampled[:, :3] * (255.0 * shade)
+            a = sampled[:, 3]
         else:
-            a_tex = Texture(obj.texture.xs[[0, -1]], obj.texture.ys[[0, -1]],
-                            np.ones((1, 1, 3)))
-            alpha = a_tex.sample(u, v, hu, hv)[..., 3]
+            cover = ((np.clip(us + hus, u0, u1) - np.clip(us - hus, u0, u1))
+                     * (np.clip(vs + hvs, v0, v1) - np.clip(vs - hvs, v0, v1)) / (4 * hus * hvs))
             back_shade = AMBIENT + DIFFUSE * max(0.0, float(T[:3, 2] @ self.light_lab))
-            premult = alpha[..., None] * (np.asarray(obj.back) * 255.0 * back_shade)
-        z = np.where(np.isfinite(z), z, -1.0)
-        return premult.astype(np.float32), alpha.astype(np.float32), z.astype(np.float32)
+            col = cover[:, None] * (np.asarray(obj.back) * 255.0 * back_shade)
+            a = cover
+        premult = np.zeros(u.shape + (3,), np.float32)
+        alpha = np.zeros(u.shape, np.float32)
+        premult[sel] = col
+        alpha[sel] = a
+        z = np.where(sel, z, -1.0)
+        return premult, alpha, z.astype(np.float32)
 
     def _round(self, obj, xn, yn, g, dn, sphere: bool):
-        """Spheres and capsules: exact hits, a one-footprint coverage ramp on the outline."""
+        """Spheres and capsules: exact hits, a one-footprint coverage ramp on the outline.
+
+        The closest approach of each ray to the centre (sphere) or axis segment (capsule)
+        is computed for every sample of the box; the exact intersection and shading only
+        for the samples within a footprint of the outline.
+        """
         d = np.stack([xn / dn, yn / dn, 1.0 / dn], axis=-1).astype(np.float64)   # unit rays
+        r = float(obj.radius)
         if sphere:
             c = self.R @ np.asarray(obj.centre, dtype=np.float64) + self.t
-            r = float(obj.radius)
-            tc = d @ c                                  # distance to closest approach
-            closest = d * tc[..., None]
-            offs = closest - c
-            dist = np.linalg.norm(offs, axis=-1)
-            h2 = r * r - dist * dist
-            hit = h2 >= 0
-            t_hit = tc - np.sqrt(np.where(hit, h2, 0.0))
-            p = d * t_hit[..., None]
-            normal = np.where(hit[..., None], (p - c) / r, offs / np.maximum(dist, 1e-12)[..., None])
-            t_edge = tc
+            tc = d @ c                                  # range of the closest approach
+            q = np.broadcast_to(c, d.shape)
         else:
             a = self.R @ np.asarray(obj.a, dtype=np.float64) + self.t
             b = self.R @ np.asarray(obj.b, dtype=np.float64) + self.t
-            r = float(obj.radius)
             ba = b - a
             baba = float(ba @ ba)
-            # closest approach between the ray line and the segment: the distance from the
-            # segment point a + tau ba to the line is convex in tau, so the line-line
-            # solution clamped to [0, 1] is the minimiser
+            # the distance from a + tau ba to the ray line is convex in tau, so the line-line
+            # solution clamped to [0, 1] is the closest point of the segment
             bard = d @ ba
-            oa = -a
-            baoa = float(ba @ oa)
-            rdoa = d @ oa
+            rda = d @ a
             den = baba - bard * bard
             with np.errstate(divide="ignore", invalid="ignore"):
-                t_line = (baba * -rdoa + baoa * bard) / den
-                tau = np.where(den > 1e-12 * baba, (t_line * bard + baoa) / baba, 0.5)
+                tau = np.where(den > 1e-12 * baba, (rda * bard - float(a @ ba)) / den, 0.5)
             tau = np.clip(np.nan_to_num(tau, nan=0.5), 0.0, 1.0)
             q = a + tau[..., None] * ba
             tc = np.einsum("...k,...k->...", d, q)
-            offs = d * tc[..., None] - q
-            dist = np.linalg.norm(offs, axis=-1)
-            # exact ray-capsule intersection (cylinder, then the end spheres)
-            oaoa = float(oa @ oa)
-            A = den
-            B = baba * rdoa - baoa * bard
-            C = baba * oaoa - baoa * baoa - r * r * baba
+        offs = d * tc[..., None] - q
+        dist = np.sqrt(np.einsum("...k,...k->...", offs, offs))
+        width = np.maximum(tc * g / dn, 1e-9)          # footprint of a sample at that range
+        alpha = np.clip((r - dist) / width + 0.5, 0.0, 1.0)
+        alpha = np.where(tc > 0, alpha, 0.0)
+        near = alpha > 0
+        if not np.any(near):
+            return None
+        dn_ = d[near]
+        tc_ = tc[near]
+        dist_ = dist[near]
+        offs_ = offs[near]
+        if sphere:
+            h2 = r * r - dist_ * dist_
+            hit = h2 >= 0
+            t_hit = tc_ - np.sqrt(np.where(hit, h2, 0.0))
+            p = dn_ * t_hit[:, None]
+            normal = np.where(hit[:, None], (p - c) / r, offs_ / np.maximum(dist_, 1e-12)[:, None])
+        else:
+            # exact ray-capsule intersection: the cylinder, then the end spheres
+            bard_ = bard[near]
+            rdoa = -(dn_ @ a)
+            baoa = -float(ba @ a)
+            A = baba - bard_ * bard_
+            B = baba * rdoa - baoa * bard_
+            C = baba * float(a @ a) - baoa * baoa - r * r * baba
             disc = B * B - A * C
             with np.errstate(divide="ignore", invalid="ignore"):
                 t_cyl = np.where(A > 1e-12, (-B - np.sqrt(np.maximum(disc, 0.0))) / A, np.inf)
-            y = baoa + t_cyl * bard
+            y = baoa + t_cyl * bard_
             cyl_ok = (disc >= 0) & (y > 0) & (y < baba) & np.isfinite(t_cyl)
             t_best = np.where(cyl_ok, t_cyl, np.inf)
             for end in (a, b):
-                tce = d @ end
+                tce = dn_ @ end
                 h2 = r * r - (float(end @ end) - tce * tce)
                 te = tce - np.sqrt(np.maximum(h2, 0.0))
                 t_best = np.where((h2 >= 0) & (te < t_best), te, t_best)
             hit = np.isfinite(t_best)
-            t_hit = np.where(hit, t_best, tc)
-            p = d * t_hit[..., None]
+            t_hit = np.where(hit, t_best, tc_)
+            p = dn_ * t_hit[:, None]
             tau_p = np.clip(((p - a) @ ba) / baba, 0.0, 1.0)
-            axis_p = a + tau_p[..., None] * ba
-            nrm = p - axis_p
-            normal = np.where(hit[..., None], nrm / np.maximum(np.linalg.norm(nrm, axis=-1), 1e-12)[..., None],
-                              offs / np.maximum(dist, 1e-12)[..., None])
-            t_edge = tc
-        width = np.maximum(tc * g / dn, 1e-9)          # footprint of a sample at that range
-        alpha = np.clip((r - dist) / width + 0.5, 0.0, 1.0)
-        alpha = np.where(tc > 0, alpha, 0.0)
-        if not np.any(alpha > 0):
-            return None
-        t = np.where(hit, t_hit, t_edge)
-        z = t / dn
-        shade = self._shade(normal)
+            nrm = p - (a + tau_p[:, None] * ba)
+            normal = np.where(hit[:, None],
+                              nrm / np.maximum(np.linalg.norm(nrm, axis=-1), 1e-12)[:, None],
+                              offs_ / np.maximum(dist_, 1e-12)[:, None])
+        z = np.full(alpha.shape, np.inf)
+        z[near] = np.where(hit, t_hit, tc_) / dn[near]
+        shade = np.zeros(alpha.shape)
+        shade[near] = self._shade(normal)
         colour = np.asarray(obj.colour, dtype=np.float64) * 255.0
         premult = (alpha * shade)[..., None] * colour
         return premult.astype(np.float32), alpha.astype(np.float32), z.astype(np.float32)

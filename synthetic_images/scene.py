@@ -1,0 +1,492 @@
+"""Scenes: the camera rig, the room, calibration boards in motion, and the marked-up subject.
+
+Everything here is geometry in the lab frame (metres, Z up, origin at the floor board's
+origin as DESIGN.md defines it: X along the board's x, Y = Z × X); the renderer
+(:mod:`synthetic_images.render`) turns it into images.
+
+- :func:`default_rig` places N cameras on a ring around the capture volume, each with its own
+  intrinsics and OpenCV distortion (k1 in -0.3..-0.1 with k2 = k1² / 2 + noise, which keeps
+  the radial map monotonic over the whole image, and small tangential terms).
+- :func:`room` is the static background: a tiled, mottled floor and four walls.
+- :func:`board_motion` is a hand-held calibration board: a smooth Lissajous path through the
+  volume, its face turning to dwell between neighbouring cameras so that two or more see it.
+- :class:`MarkerSet` and :func:`marker_geometry` put ArUco tags (or coloured spheres) on the
+  subject's landmark sites and three-tag cluster plates on pelvis, thighs and shanks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.camera import Camera
+from kinematics.validation import MarkerlabError
+from synthetic_images.render import (
+    PAPER,
+    Capsule,
+    Plane,
+    Sphere,
+    Texture,
+    charuco_texture,
+    compose_textures,
+    tag_texture,
+    uniform_texture,
+)
+from synthetic_images.subject import CLUSTERS, Subject, SubjectState
+
+__all__ = [
+    "BoardSpec",
+    "MarkerSet",
+    "SceneError",
+    "board_motion",
+    "board_plane",
+    "default_rig",
+    "marker_geometry",
+    "room",
+]
+
+#: The capture volume: centre (lab metres) and size (X, Y, Z) — the floor board lies at its centre.
+VOLUME_SIZE = (3.0, 3.0, 2.0)
+
+
+class SceneError(MarkerlabError):
+    """A scene parameter is invalid."""
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A printed ChArUco board (OpenCV layout), as session.toml describes it."""
+
+    squares: tuple = (8, 6)
+    square_length: float = 0.075
+    marker_length: float = 0.056
+    dictionary: str = "DICT_5X5_100"
+    inverted: bool = False
+    legacy: bool = False
+
+    def texture(self) -> Texture:
+        return charuco_texture(self.squares, self.square_length, self.marker_length, self.dictionary,
+                               legacy=self.legacy, inverted=self.inverted)
+
+    def corners_local(self) -> np.ndarray:
+        """Inner chessboard corners (n, 3) in the board frame, OpenCV's id order."""
+        import cv2
+
+        b = cv2.aruco.CharucoBoard(tuple(self.squares), self.square_length, self.marker_length,
+                                   cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)))
+        b.setLegacyPattern(self.legacy)
+        return np.array(b.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def size(self) -> tuple[float, float]:
+        return self.squares[0] * self.square_length, self.squares[1] * self.square_length
+
+    def as_dict(self) -> dict:
+        return {"squares": list(self.squares), "square_length": self.square_length,
+                "marker_length": self.marker_length, "dictionary": self.dictionary,
+                "inverted": self.inverted, "legacy": self.legacy}
+
+
+CALIBRATION_BOARD = BoardSpec()
+FLOOR_BOARD = BoardSpec(squares=(10, 7), square_length=0.12, marker_length=0.09,
+                        dictionary="DICT_5X5_100")
+
+
+def volume_centre(floor_board: BoardSpec = FLOOR_BOARD) -> np.ndarray:
+    """Centre of the capture volume on the floor: the centre of the floor board."""
+    w, h = floor_board.size
+    return np.array([w / 2, -h / 2, 0.0])
+
+
+# ----------------------------------------------------------------------------- cameras
+def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0,
+                floor_board: BoardSpec = FLOOR_BOARD, k1_range=(-0.3, -0.1)) -> list[Camera]:
+    """N cameras on a ring around the capture volume, looking at its centre.
+
+    Parameters
+    ----------
+    n_cameras : int
+        2..12. Azimuths are evenly spaced (starting at 45°), heights alternate around
+        2.3 m and 1.9 m, distances 3.3..3.7 m from the volume's vertical axis.
+    size : (int, int)
+        Image (width, height).
+    seed : int
+        Draws the small per-camera variations (focal length, principal point, distortion).
+    k1_range : (float, float)
+        Range of the first radial distortion coefficient.
+
+    Returns
+    -------
+    list of Camera
+        Named ``cam_00`` ... in ring order.
+    """
+    if not 2 <= int(n_cameras) <= 12:
+        raise SceneError(f"Expected 2..12 cameras, got {n_cameras!r}.")
+    w, h = int(size[0]), int(size[1])
+    if w < 64 or h < 48:
+        raise SceneError(f"Expected an image size of at least 64 x 48, got {size!r}.")
+    rng = np.random.default_rng([seed, 7])
+    centre = volume_centre(floor_board)
+    cams = []
+    for k in range(int(n_cameras)):
+        az = np.deg2rad(45.0 + 360.0 * k / n_cameras)
+        dist = 3.5 + rng.uniform(-0.2, 0.2)
+        height = (2.3 if k % 2 == 0 else 1.9) + rng.uniform(-0.1, 0.1)
+        eye = centre + [dist * np.cos(az), dist * np.sin(az), height]
+        target = centre + [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.75]
+        # focal length: fit a 3.2 m wide, 1.9 m tall region at the centre into the image
+        f = min(0.5 * w * dist / 1.75, 0.5 * h * dist / 1.1) * rng.uniform(0.97, 1.03)
+        K = np.array([[f, 0.0, (w - 1) / 2 + rng.uniform(-0.01, 0.01) * w],
+                      [0.0, f * rng.uniform(0.998, 1.002), (h - 1) / 2 + rng.uniform(-0.01, 0.01) * h],
+                      [0.0, 0.0, 1.0]])
+        k1 = rng.uniform(*k1_range)
+        k2 = 0.5 * k1 * k1 + rng.uniform(0.0, 0.02)
+        dist_coeffs = [k1, k2, rng.uniform(-1e-3, 1e-3), rng.uniform(-1e-3, 1e-3), 0.0]
+        cams.append(Camera.look_at(f"cam_{k:02d}", (w, h), K, eye, target, distortion=dist_coeffs))
+    return cams
+
+
+# ----------------------------------------------------------------------------- room
+def _plane_pose(origin, x_axis, y_axis) -> np.ndarray:
+    x = np.asarray(x_axis, float)
+    y = np.asarray(y_axis, float)
+    x /= np.linalg.norm(x)
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, np.cross(x, y)
+    T[:3, 3] = origin
+    return T
+
+
+def _mottled(extent, tile, seam, cell, base, rng, contrast=0.05, seam_shade=0.6) -> Texture:
+    """Tiles with dark seams, each tile a slightly different shade, mottled in `cell` squares."""
+    u0, u1, v0, v1 = extent
+    def axis(a0, a1):
+        tiles = np.arange(np.floor(a0 / tile) * tile, a1 + tile, tile)
+        edges = np.concatenate([tiles, tiles + seam, np.arange(a0, a1, cell), [a0, a1]])
+        edges = np.unique(np.round(edges[(edges >= a0) & (edges <= a1)], 9))
+        return edges
+    xs, ys = axis(u0, u1), axis(v0, v1)
+    cu = 0.5 * (xs[1:] + xs[:-1])
+    cv = 0.5 * (ys[1:] + ys[:-1])
+    U, V = np.meshgrid(cu, cv)
+    ti = np.floor(U / tile).astype(int)
+    tj = np.floor(V / tile).astype(int)
+    tile_shade = 1.0 + contrast * np.sin(12.9898 * ti + 78.233 * tj) * 1.3
+    mottle = 1.0 + 0.6 * contrast * rng.standard_normal(U.shape)
+    in_seam = ((U - ti * tile) < seam) | ((V - tj * tile) < seam)
+    shade = np.where(in_seam, seam_shade, tile_shade * mottle)
+    return Texture(xs, ys, np.clip(shade[..., None] * np.asarray(base, float), 0.0, 1.0))
+
+
+def room(*, seed: int = 0, floor_board: BoardSpec = FLOOR_BOARD, half: float = 5.0,
+         height: float = 3.0) -> list[Plane]:
+    """The static background: a tiled floor (z = -1 mm, under the floor board) and four walls."""
+    rng = np.random.default_rng([seed, 11])
+    c = volume_centre(floor_board)
+    floor_tex = _mottled((-half, half, -half, half), 0.6, 0.006, 0.05, (0.50, 0.53, 0.55), rng)
+    # floor: local x = lab X, local y = lab Y, local z = +Z would point into the print from
+    # below; the print faces up, so local z = -Z: x = X, y = -Y
+    floor = Plane(_plane_pose(c + [0.0, 0.0, -0.001], [1, 0, 0], [0, -1, 0]), floor_tex, name="floor")
+    walls = []
+    wall_colour = [(0.72, 0.74, 0.70), (0.66, 0.70, 0.74), (0.70, 0.70, 0.66), (0.64, 0.66, 0.68)]
+    for k in range(4):
+        a = np.deg2rad(90.0 * k)
+        out = np.array([np.cos(a), np.sin(a), 0.0])
+        along = np.array([-np.sin(a), np.cos(a), 0.0])
+        origin = c + half * out
+        tex = _mottled((-half, half, -height, 0.0), 1.2, 0.01, 0.2, wall_colour[k], rng,
+                       contrast=0.03, seam_shade=0.85)
+        # seen from inside: local x along the wall, local y down, local z = outward (into print)
+        walls.append(Plane(_plane_pose(origin, -along, [0, 0, -1]), tex, name=f"wall_{k}"))
+        # a skirting board makes the floor line visible
+        skirt = uniform_texture((-half, half, -0.1, 0.0), (0.25, 0.25, 0.28))
+        walls.append(Plane(_plane_pose(origin - 0.002 * out, -along, [0, 0, -1]), skirt,
+                           name=f"skirting_{k}"))
+    return [floor, *walls]
+
+
+# ----------------------------------------------------------------------------- boards
+def board_plane(board: BoardSpec, T_lab_board: np.ndarray, texture: Texture | None = None) -> Plane:
+    """The board as a renderable plate (OpenCV board frame = the plate frame)."""
+    return Plane(np.asarray(T_lab_board, float), texture or board.texture(), back=(0.3, 0.3, 0.3),
+                 name="board")
+
+
+def floor_board_pose() -> np.ndarray:
+    """T_lab_board of the floor board: its origin is the lab origin, face up (DESIGN.md)."""
+    T = np.eye(4)
+    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
+    return T
+
+
+def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: int = 0,
+                 duration: float | None = None, floor_board: BoardSpec = FLOOR_BOARD) -> np.ndarray:
+    """A hand-held board's poses T_lab_board (n, 4, 4) at `times` (s).
+
+    The centre follows a Lissajous path through the volume (X, Y ± 1 m, height 0.7..1.7 m);
+    the printed face turns about the vertical so that it dwells facing the gap between two
+    neighbouring cameras (its azimuth moves fast past a camera and slowly between two) and
+    tilts up towards the cameras, with slow wobbles of ±25° tilt and ±20° roll — the smooth
+    motions of a person walking the board round the room.
+    """
+    t = np.atleast_1d(np.asarray(times, float))
+    T_total = float(duration if duration is not None else max(t.max(), 1e-6))
+    rng = np.random.default_rng([seed, 13])
+    ph = rng.uniform(0, 2 * np.pi, 8)
+    c = volume_centre(floor_board)
+    u = t / T_total
+    centre = c + np.stack([0.95 * np.sin(2 * np.pi * 1.0 * u + ph[0]),
+                           0.95 * np.sin(2 * np.pi * 1.5 * u + ph[1]),
+                           1.2 + 0.45 * np.sin(2 * np.pi * 2.5 * u + ph[2])], axis=-1)
+    centres = np.array([cam.center for cam in cameras])
+    az_cams = np.sort(np.mod(np.arctan2(centres[:, 1] - c[1], centres[:, 0] - c[0]), 2 * np.pi))
+    n = len(cameras)
+    gaps = np.diff(np.concatenate([az_cams, [az_cams[0] + 2 * np.pi]]))
+    mids = az_cams + gaps / 2                           # between neighbouring cameras
+    # azimuth of the face: one turn round the room, dwelling at each gap
+    s = u * n
+    k = np.floor(s).astype(int)
+    frac = s - k
+    eased = frac - 0.8 * np.sin(2 * np.pi * frac) / (2 * np.pi)
+    a0 = mids[k % n]
+    a1 = mids[(k + 1) % n] + np.where((k + 1) % n == 0, 2 * np.pi, 0.0)
+    az = a0 + (a1 - a0) * eased + 0.25 * np.sin(2 * np.pi * 3.0 * u + ph[3])
+    elev = np.deg2rad(28.0 + 18.0 * np.sin(2 * np.pi * 2.0 * u + ph[4]))
+    face = np.stack([np.cos(az) * np.cos(elev), np.sin(az) * np.cos(elev), np.sin(elev)], axis=-1)
+    roll = np.deg2rad(20.0 * np.sin(2 * np.pi * 1.7 * u + ph[5]))
+    # board frame: z into the print = -face; y (down the print) from lab down, rolled
+    z = -face
+    down = np.array([0.0, 0.0, -1.0])
+    y0 = down - (z @ down)[:, None] * z
+    y0 /= np.linalg.norm(y0, axis=1, keepdims=True)
+    x0 = np.cross(y0, z)
+    y = np.cos(roll)[:, None] * y0 + np.sin(roll)[:, None] * x0
+    x = np.cross(y, z)
+    T = np.tile(np.eye(4), (t.size, 1, 1))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, z
+    w, h = board.size
+    T[:, :3, 3] = centre - (x * w / 2 + y * h / 2)
+    return T
+
+
+# ----------------------------------------------------------------------------- markers
+#: Hues for colour markers: evenly spaced, the most saturated ones the detectors separate best.
+def _hue_colours(n: int) -> list[tuple[int, int, int]]:
+    import colorsys
+
+    out = []
+    for k in range(n):
+        r, g, b = colorsys.hsv_to_rgb(k / n, 1.0, 1.0)
+        out.append((round(255 * r), round(255 * g), round(255 * b)))
+    return out
+
+
+@dataclass(frozen=True)
+class MarkerSet:
+    """How markers are made: ArUco tags or coloured spheres on the landmarks, tag clusters.
+
+    Parameters
+    ----------
+    kind : {"aruco", "colour"}
+        Landmark markers as printed tags or as painted spheres. Clusters are always tags.
+    dictionary : str
+        OpenCV ArUco dictionary of all tags.
+    tag_size : float
+        Side of each tag's black square, metres.
+    border : float
+        White quiet zone around each tag, metres (default one bit cell).
+    sphere_diameter : float
+        Colour markers, metres.
+    """
+
+    kind: str = "aruco"
+    dictionary: str = "DICT_4X4_50"
+    tag_size: float = 0.055
+    border: float | None = None
+    sphere_diameter: float = 0.03
+    labels: tuple = field(default=())
+
+    def __post_init__(self):
+        if self.kind not in ("aruco", "colour"):
+            raise SceneError(f"Expected markers 'aruco' or 'colour', got {self.kind!r}.")
+        if not 0.005 <= float(self.tag_size) <= 0.3:
+            raise SceneError(f"Expected a tag_size in metres (0.005..0.3), got {self.tag_size!r}; "
+                             "give metres, not millimetres.")
+
+    @property
+    def cell(self) -> float:
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return self.tag_size / (d.markerSize + 2)
+
+    @property
+    def border_width(self) -> float:
+        return self.cell if self.border is None else float(self.border)
+
+    def ids(self, landmarks, clusters=CLUSTERS) -> dict[str, int]:
+        """Tag label -> id: the landmark tags first (aruco only), then the cluster tags."""
+        labels = (list(landmarks) if self.kind == "aruco" else []) + [
+            lab for labs in clusters.values() for lab in labs]
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        if len(labels) > len(d.bytesList):
+            raise SceneError(f"{len(labels)} tags need more ids than {self.dictionary} has "
+                             f"({len(d.bytesList)}); choose e.g. DICT_4X4_100.")
+        return {lab: k for k, lab in enumerate(labels)}
+
+    def colours(self, landmarks) -> dict[str, tuple[int, int, int]]:
+        """Colour marker label -> sRGB (0..255), one hue each."""
+        return dict(zip(landmarks, _hue_colours(len(landmarks))))
+
+
+def _tag_frame(normal, up) -> np.ndarray:
+    """Rotation (3, 3) of a tag whose print faces `normal`, its top towards `up`."""
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    up = np.asarray(up, float)
+    z = -n
+    y = -(up - np.sum(up * n, axis=-1, keepdims=True) * n)
+    y /= np.linalg.norm(y, axis=-1, keepdims=True)
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=-1)
+
+
+@dataclass
+class MarkerGeometry:
+    """Marker points and renderable objects of a subject over a set of times.
+
+    Attributes
+    ----------
+    points : dict str -> (n, 3)
+        Every marker point in lab metres: for each tag ``L`` its centre ``L`` and corners
+        ``L_c0`` .. ``L_c3``; for each sphere its centre.
+    normals : dict str -> (n, 3)
+        Outward normal of the print carrying each point (NaN for sphere centres).
+    owners : dict str -> (kind, index)
+        Which plate or sphere carries each point.
+    plates : list of (name, T_lab_obj (n, 4, 4), Texture)
+    spheres : list of (name, centre (n, 3), radius, colour BGR 0..1)
+    capsules : list of (name, a (n, 3), b (n, 3), radius, colour)
+    """
+
+    points: dict
+    normals: dict
+    owners: dict
+    plates: list
+    spheres: list
+    capsules: list
+
+    def objects(self, i: int) -> list:
+        """Renderable objects at time index `i`."""
+        out = [Capsule(a[i], b[i], r, colour, name) for name, a, b, r, colour in self.capsules]
+        out += [Plane(T[i], tex, name=name) for name, T, tex in self.plates]
+        out += [Sphere(c[i], r, colour, name) for name, c, r, colour in self.spheres]
+        return out
+
+
+_SKIN = {"pelvis": (0.30, 0.33, 0.40), "thigh": (0.42, 0.38, 0.33), "shank": (0.55, 0.62, 0.75),
+         "foot": (0.18, 0.18, 0.2)}
+
+
+def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *,
+                    remove=()) -> MarkerGeometry:
+    """Tags / spheres on the landmark sites and cluster plates, and the body capsules.
+
+    Parameters
+    ----------
+    subject, state : Subject and its poses.
+    markers : MarkerSet
+    remove : iterable of str
+        Landmark labels not worn (e.g. the medial markers of a walking trial).
+    """
+    T = state.T_lab_seg
+    ids = markers.ids(subject.landmarks)
+    ts = markers.tag_size
+    half = ts / 2
+    corners_local = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0],
+                              [-half, half, 0.0]])
+    points, normals, owners = {}, {}, {}
+    plates, spheres, capsules = [], [], []
+    removed = set(remove)
+    bw = markers.border_width
+
+    def add_tag(label, T_lab_tag, plate_index):
+        points[label] = T_lab_tag[:, :3, 3]
+        n = -T_lab_tag[:, :3, 2]
+        normals[label] = n
+        owners[label] = ("plate", plate_index)
+        for k in range(4):
+            points[f"{label}_c{k}"] = T_lab_tag[:, :3, :3] @ corners_local[k] + T_lab_tag[:, :3, 3]
+            normals[f"{label}_c{k}"] = n
+            owners[f"{label}_c{k}"] = ("plate", plate_index)
+
+    colours = markers.colours(subject.landmarks)
+    for label, site in subject.sites.items():
+        if label in removed:
+            continue
+        Ts = T[site.segment]
+        R_seg = Ts[:, :3, :3]
+        n_lab = R_seg @ np.asarray(site.normal, float)
+        n_lab /= np.linalg.norm(n_lab, axis=-1, keepdims=True)
+        p_lab = R_seg @ np.asarray(site.local, float) + Ts[:, :3, 3]
+        axis = 0 if abs(np.asarray(site.normal) @ [0, 1, 0]) / np.linalg.norm(site.normal) > 0.6 else 1
+        up = R_seg[:, :, axis]
+        if markers.kind == "aruco":
+            Tt = np.tile(np.eye(4), (p_lab.shape[0], 1, 1))
+            Tt[:, :3, :3] = _tag_frame(n_lab, up)
+            Tt[:, :3, 3] = p_lab
+            tex = tag_texture(markers.dictionary, ids[label], ts, border=bw)
+            plates.append((label, Tt, tex))
+            add_tag(label, Tt, len(plates) - 1)
+        else:
+            r = markers.sphere_diameter / 2
+            rgb = colours[label]
+            spheres.append((label, p_lab + r * n_lab, r, tuple(c / 255.0 for c in rgb[::-1])))
+            points[label] = p_lab + r * n_lab
+            normals[label] = np.full(p_lab.shape, np.nan)
+            owners[label] = ("sphere", len(spheres) - 1)
+    # cluster plates: three tags in a triangle (two above, one below)
+    pitch = ts + 2 * bw + 0.004
+    offsets = [(-pitch / 2, -pitch / 2), (pitch / 2, -pitch / 2), (0.0, pitch / 2)]
+    rim = 0.006
+    for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
+        labels = CLUSTERS[seg]
+        Ts = T[seg]
+        R_seg = Ts[:, :3, :3]
+        n_lab = R_seg @ (np.asarray(normal, float) / np.linalg.norm(normal))
+        up = R_seg @ np.asarray(up_local, float)
+        Tp = np.tile(np.eye(4), (Ts.shape[0], 1, 1))
+        Tp[:, :3, :3] = _tag_frame(n_lab, up)
+        Tp[:, :3, 3] = R_seg @ np.asarray(centre, float) + Ts[:, :3, 3]
+        ext = pitch + ts / 2 + bw + rim
+        base = uniform_texture((-ext, ext, -ext + pitch / 2, ext), (0.2, 0.2, 0.22))
+        inner = uniform_texture((-ext + rim, ext - rim, -ext + pitch / 2 + rim, ext - rim),
+                                (PAPER,) * 3)
+        layers = [(inner, (0.0, 0.0))]
+        for lab, off in zip(labels, offsets):
+            layers.append((tag_texture(markers.dictionary, ids[lab], ts, border=bw), off))
+        plates.append((f"plate_{seg}", Tp, compose_textures(base, layers)))
+        for lab, off in zip(labels, offsets):
+            Tt = Tp.copy()
+            Tt[:, :3, 3] = Tp[:, :3, 3] + Tp[:, :3, 0] * off[0] + Tp[:, :3, 1] * off[1]
+            add_tag(lab, Tt, len(plates) - 1)
+    for seg, (a, b, r) in subject.capsules().items():
+        Ts = T[seg]
+        pa = Ts[:, :3, :3] @ np.asarray(a, float) + Ts[:, :3, 3]
+        pb = Ts[:, :3, :3] @ np.asarray(b, float) + Ts[:, :3, 3]
+        capsules.append((seg, pa, pb, r, _SKIN[seg.split("_")[0]]))
+    return MarkerGeometry(points, normals, owners, plates, spheres, capsules)
+
+
+def landmark_positions(subject: Subject, state: SubjectState) -> dict[str, np.ndarray]:
+    """True positions (n, 3) of every landmark site (tag centres), including medial ones."""
+    out = {}
+    for label, site in subject.sites.items():
+        Ts = state.T_lab_seg[site.segment]
+        out[label] = Ts[:, :3, :3] @ np.asarray(site.local, float) + Ts[:, :3, 3]
+    return out
+
