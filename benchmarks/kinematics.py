@@ -13,8 +13,9 @@ Times, for one trial of `--frames` frames:
   the same fit done with one batched ``np.linalg.svd`` call.
 
 The loop runs on `--loop-frames` frames (all of them by default) and its time is
-scaled to `--frames` if fewer. The vectorised times are the best of 3 runs. Both
-results are compared to show that they compute the same thing.
+scaled to `--frames` if fewer. The vectorised times are the best of 3 runs (wall clock,
+with the process CPU time of that run, which a busy shared machine inflates less).
+Both results are compared to show that they compute the same thing.
 """
 
 from __future__ import annotations
@@ -45,12 +46,18 @@ CLUSTER = np.array([[0.06, 0.00, 0.00],
 
 
 def best_of(fn, repeats=3):
+    """Best wall-clock time of `repeats` runs; the CPU time of that run is kept in CPU."""
     best, out = np.inf, None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        if wall < best:
+            best, CPU[0] = wall, cpu
     return best, out
+
+
+CPU = [0.0]      # process CPU time of the last best_of's best run (robust to a busy machine)
 
 
 def timed(fn):
@@ -103,7 +110,8 @@ def report(name, t_vec, t_loop, n, n_loop, diff, target):
     t_loop_scaled = t_loop * n / n_loop
     note = "" if n_loop == n else f" (loop timed on {n_loop} frames, scaled)"
     ok = "meets" if t_vec < target else "MISSES"
-    print(f"{name:<34} vectorised {t_vec:8.3f} s   loop {t_loop_scaled:8.2f} s{note}   "
+    print(f"{name:<34} vectorised {t_vec:6.3f} s (cpu {CPU[0]:5.3f} s)   "
+          f"loop {t_loop_scaled:6.2f} s{note}   "
           f"ratio {t_loop_scaled / t_vec:7.1f}x   max |diff| {diff:.1e}   "
           f"({ok} target < {target} s)")
 
@@ -142,7 +150,7 @@ def main(argv=None):
     report("fit_pose (4 markers)", t_vec, t_loop, n, n_loop,
            np.abs(got[:n_loop] - ref).max(), 0.5)
     t_svd, ref_svd = best_of(lambda: batched_svd_fit_pose(CLUSTER, obs))
-    print(f"{'  (batched np.linalg.svd, same fit)':<34} {t_svd:8.3f} s   "
+    print(f"{'  (batched np.linalg.svd, same fit)':<34} {t_svd:6.3f} s (cpu {CPU[0]:5.3f} s)   "
           f"fit_pose is {t_svd / t_vec:.1f}x faster   max |diff| "
           f"{np.abs(got - ref_svd).max():.1e}")
 
