@@ -29,6 +29,13 @@ Elementary rotations (right-handed, positive anticlockwise looking down the axis
 
 Ranges of the extracted angles: first and third in (-pi, pi]; the middle one in
 [-pi/2, pi/2] for Cardan sequences and [0, pi] for Euler sequences.
+
+References
+----------
+Kane TR, Likins PW, Levinson DA (1983). Spacecraft Dynamics. McGraw-Hill (the space-
+and body-fixed rotation sequences and their names).
+Craig JJ. Introduction to Robotics: Mechanics and Control. Pearson (X-Y-Z fixed angles
+and their atan2 extraction, the worked case of :func:`angles_from_matrix`).
 """
 
 from __future__ import annotations

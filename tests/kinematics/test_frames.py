@@ -127,7 +127,7 @@ def test_frame_bad_input():
 def test_fit_pose_exact_recovery_any_number_of_markers():
     rng = np.random.default_rng(2)
     R, t = rigid(rng, 200)
-    for M in (3, 4, 8):
+    for M in (3, 4, 8, 70):         # 70: more markers than fit in a 62-bit seen-pattern code
         ref = rng.normal(scale=0.05, size=(M, 3))
         T, rms = frames.fit_pose(ref, place(R, t, ref), return_residual=True)
         assert T.shape == (200, 4, 4) and rms.shape == (200,)
@@ -320,3 +320,18 @@ def test_fit_pose_reference_nan_row_and_coincident_observation():
     obs[2, :4] = [1.0, 2.0, 3.0]                            # all seen markers at one point
     T = frames.fit_pose(ref, obs)
     assert np.isnan(T[2, :3]).all() and np.isfinite(T[[0, 1, 3, 4]]).all()
+
+
+def test_fit_pose_many_markers_with_gaps():
+    # More than 62 markers take the row-unique path for the seen patterns.
+    rng = np.random.default_rng(13)
+    ref = rng.normal(scale=0.1, size=(70, 3))
+    R, t = rigid(rng, 30)
+    obs = place(R, t, ref)
+    obs[rng.random((30, 70)) < 0.5] = np.nan
+    obs[3, 2:] = np.nan                               # two markers left: NaN
+    T = frames.fit_pose(ref, obs)
+    assert np.isnan(T[3, :3]).all()
+    ok = np.arange(30) != 3
+    np.testing.assert_allclose(T[ok, :3, :3], R[ok], atol=1e-10)
+    np.testing.assert_allclose(T[ok, :3, 3], t[ok], atol=1e-10)
