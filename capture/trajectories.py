@@ -598,17 +598,21 @@ def _file_error(path: Path, line: int | None, message: str) -> TrajectoryFileErr
     return TrajectoryFileError(f"{where}: {message}")
 
 
-def _read_lines(path: Path) -> list[str]:
+def _read_lines(path: Path, n_header: int) -> tuple[list[str], str]:
+    """The first `n_header` lines of a text file, and the rest as one string."""
     try:
         with open(path, encoding="utf-8-sig", newline="") as f:
-            return f.read().splitlines()
+            text = f.read().replace("\r\n", "\n").replace("\r", "\n")
+            parts = text.split("\n", n_header)
+            body = parts.pop() if len(parts) > n_header else ""
+            return parts, body
     except FileNotFoundError:
         raise TrajectoryFileError(f"{path}: no such file.") from None
     except UnicodeDecodeError as exc:
         raise TrajectoryFileError(f"{path}: not a text file ({exc}).") from None
 
 
-def _numeric_table(path: Path, lines: list[str], first_number: int, delimiter: str, width: int,
+def _numeric_table(path: Path, body: str, first_number: int, delimiter: str, width: int,
                    names: Sequence[str], *, trailing: bool) -> np.ndarray:
     """Parse data rows (empty field = NaN) into a (n_rows, width) float array.
 
@@ -621,7 +625,7 @@ def _numeric_table(path: Path, lines: list[str], first_number: int, delimiter: s
     ``c`` in messages; ``first_number`` is the file line number of ``lines[0]``.
     """
     d = delimiter
-    text = "\n".join(lines).replace("\r", "") + "\n"
+    text = body + "\n"
     if trailing:
         text = text.replace(d + "\n", "\n")  # one trailing delimiter per row
     while "\n\n" in text:  # blank lines
@@ -642,7 +646,7 @@ def _numeric_table(path: Path, lines: list[str], first_number: int, delimiter: s
     except ValueError:
         pass
     rows = []
-    for number, line in enumerate(lines, start=first_number):
+    for number, line in enumerate(body.split("\n"), start=first_number):
         if not line.strip():
             continue
         fields = line.rstrip("\r").split(delimiter)
@@ -663,7 +667,7 @@ def _numeric_table(path: Path, lines: list[str], first_number: int, delimiter: s
 
 
 def _read_trc(path: Path) -> MarkerTrajectories:
-    lines = _read_lines(path)
+    lines, body = _read_lines(path, 5)
     if len(lines) < 5:
         raise _file_error(path, len(lines) or None,
                           f"a TRC file has at least 5 header lines, this one has {len(lines)}.")
@@ -707,9 +711,9 @@ def _read_trc(path: Path) -> MarkerTrajectories:
 
     width = 2 + 3 * n_markers
     names = ["Frame#", "Time"] + [f"{lab} {axis}" for lab in labels for axis in "XYZ"]
-    table = _numeric_table(path, lines[5:], 6, "\t", width, names, trailing=True)
+    table = _numeric_table(path, body, 6, "\t", width, names, trailing=True)
     if table.shape[0] != n_frames:
-        raise _file_error(path, len(lines), f"NumFrames says {n_frames} but the file has "
+        raise _file_error(path, 6 + body.rstrip("\n").count("\n"), f"NumFrames says {n_frames} but the file has "
                                             f"{table.shape[0]} data rows.")
     if n_frames:
         if not np.isfinite(table[0, 0]):
@@ -750,11 +754,11 @@ def _write_csv(traj: MarkerTrajectories, path: Path) -> Path:
 
 
 def _read_csv(path: Path) -> MarkerTrajectories:
-    lines = _read_lines(path)
+    (first,), body = _read_lines(path, 1)
     rate = None
     start = 0
-    if lines and lines[0].startswith("#"):
-        for part in lines[0].split(";"):
+    if first.startswith("#"):
+        for part in first.split(";"):
             part = part.strip()
             if part.startswith("rate="):
                 try:
@@ -762,9 +766,10 @@ def _read_csv(path: Path) -> MarkerTrajectories:
                 except (ValueError, IndexError):
                     raise _file_error(path, 1, f"bad rate in the comment line: {part!r}.") from None
         start = 1
-    if len(lines) <= start:
-        raise _file_error(path, None, "empty file; expected a header row frame,time,<label>_x,...")
-    header = next(csv.reader(lines[start:start + 1]))
+        first, _, body = body.partition("\n")
+    if not first.strip():
+        raise _file_error(path, start + 1, "empty; expected a header row frame,time,<label>_x,...")
+    header = next(csv.reader([first]))
     if header[:2] != ["frame", "time"] or (len(header) - 2) % 3:
         raise _file_error(path, start + 1, "expected the header frame,time,<label>_x,<label>_y,"
                                            f"<label>_z,...; got {','.join(header[:5])!r}...")
@@ -776,7 +781,7 @@ def _read_csv(path: Path) -> MarkerTrajectories:
             raise _file_error(path, start + 1, f"columns {k + 1}-{k + 3} must be "
                                                f"<label>_x,<label>_y,<label>_z; got {trio}.")
         labels.append(base)
-    data = _numeric_table(path, lines[start + 1:], start + 2, ",", len(header), header,
+    data = _numeric_table(path, body, start + 2, ",", len(header), header,
                           trailing=False)
     n_rows = data.shape[0]
     frames, times = data[:, 0], data[:, 1]

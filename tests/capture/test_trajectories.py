@@ -232,9 +232,11 @@ def test_trc_errors_name_file_and_line(tmp_path, line, text, message):
         MarkerTrajectories.from_trc(path)
 
 
-def test_trc_in_metres_reads(tmp_path):
+@pytest.mark.parametrize("newline", ["\n", "\r\n"])
+def test_trc_in_metres_reads(tmp_path, newline):
+    # as other tools write it: no trailing tabs, CRLF line ends on Windows
     path = tmp_path / "m.trc"
-    path.write_text(
+    path.write_bytes((
         "PathFileType\t4\t(X/Y/Z)\tm.trc\n"
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n"
         "60\t60\t2\t1\tm\t60\t1\t2\n"
@@ -242,7 +244,7 @@ def test_trc_in_metres_reads(tmp_path):
         "\t\tX1\tY1\tZ1\n"
         "\n"
         "1\t0.000\t0.1\t0.2\t0.3\n"
-        "2\t0.017\t\t\t\n")
+        "2\t0.017\t\t\t\n").replace("\n", newline).encode())
     traj = MarkerTrajectories.from_trc(path)
     np.testing.assert_array_equal(traj["TOE"][0], [0.1, 0.2, 0.3])
     assert np.isnan(traj["TOE"][1]).all() and traj.rate == 60.0
