@@ -154,6 +154,7 @@ def rigid_body_fill(
     reference: np.ndarray | None = None,
     max_gap: int | None = None,
     min_markers: int = 3,
+    max_rms: float | None = None,
 ) -> MarkerTrajectories:
     """Fill missing markers of a rigid cluster from the cluster's other markers.
 
@@ -176,6 +177,12 @@ def rigid_body_fill(
     min_markers : int
         Fewest seen cluster markers a frame needs for its pose (>= 3, not
         collinear); frames with fewer stay missing.
+    max_rms : float, optional
+        Largest RMS distance (metres) between the fitted reference and the
+        markers seen in a frame; frames that fit worse (a marker knocked,
+        mislabelled or swapped) are not filled. Default None: no check.
+        With exactly 3 seen markers the fit is nearly exact whatever their
+        geometry, so the check needs 4 or more to catch anything.
 
     Returns
     -------
@@ -234,7 +241,9 @@ def rigid_body_fill(
     new = np.zeros(traj.missing.shape, dtype=bool)
     if frames.size == 0:
         return _with_filled(traj, positions, new)
-    T = fit_pose(reference, cluster[frames])  # (K, 4, 4) T_lab_cluster, NaN if unposable
+    T, rms = fit_pose(reference, cluster[frames], return_residual=True)  # (K, 4, 4) T_lab_cluster
+    if max_rms is not None:
+        T[~(rms <= max_rms)] = np.nan  # NaN rms (unposable) fails too
     predicted = np.einsum("kij,mj->kmi", T[:, :3, :3], reference) + T[:, None, :3, 3]
     for j, c in enumerate(target_cols):
         rows = need[frames, j] & np.isfinite(predicted[:, c, 0])

@@ -62,6 +62,7 @@ __all__ = [
     "PointQuantity",
     "TrajectoryFileError",
     "UnknownLabelError",
+    "atomic_write",
 ]
 
 

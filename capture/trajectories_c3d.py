@@ -220,16 +220,28 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             f"{n_points} points. Likely cause: a truncated or hand-edited file."
         )
     labels = labels[:n_points]
+    seen: dict[str, int] = {}
+    renamed = []
     for i, lab in enumerate(labels):
         if not lab:
-            labels[i] = f"*{i + 1}"
+            lab = labels[i] = f"*{i + 1}"
+        if lab in seen:
+            k = 2
+            while f"{lab}_{k}" in seen or f"{lab}_{k}" in labels:
+                k += 1
+            labels[i] = f"{lab}_{k}"
+            renamed.append(f"{lab} -> {labels[i]}")
+        seen[labels[i]] = i
+    if renamed:
+        warnings.warn(f"{path}: repeated POINT labels renamed: {', '.join(renamed)}.",
+                      stacklevel=3)
 
     rate = float(np.ravel(_value(point, "RATE", [0.0]))[0] or c3d["header"]["points"]["frame_rate"])
     unit_list = _strings(point, "UNITS")
     units = unit_list[0].lower() if unit_list and unit_list[0] else ""
     if not units:
         warnings.warn(f"{path}: POINT:UNITS is empty; assuming millimetres (the C3D default).",
-                      stacklevel=2)
+                      stacklevel=3)
         units = "mm"
     if units not in _LENGTH_UNITS:
         raise TrajectoryFileError(

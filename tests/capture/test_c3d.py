@@ -328,3 +328,14 @@ def test_slicing_keeps_analogs_in_step(tmp_path):
     back = MarkerTrajectories.from_c3d(part.to_c3d(tmp_path / "part.c3d"))
     _assert_same(back, part)
     np.testing.assert_array_equal(back.c3d_extras.analogs, part.c3d_extras.analogs)
+
+
+def test_repeated_labels_are_renamed_with_a_warning(tmp_path):
+    traj = _synthetic(n_frames=5, n_markers=3)
+    path = traj.to_c3d(tmp_path / "dup.c3d")
+    c = ezc3d.c3d(str(path))
+    c["parameters"]["POINT"]["LABELS"]["value"] = ["A", "A", "B"]
+    c.write(str(tmp_path / "dup2.c3d"))
+    with pytest.warns(UserWarning, match=r"repeated POINT labels renamed: A -> A_2"):
+        back = MarkerTrajectories.from_c3d(tmp_path / "dup2.c3d")
+    assert back.labels == ("A", "A_2", "B")

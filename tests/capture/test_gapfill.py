@@ -197,3 +197,16 @@ def test_spline_fill_on_real_gait(label):
     err = np.abs(out.positions[150:155, i] - truth[150:155, i]).max()
     assert err < 2e-3  # 2 mm: what labs accept from a short spline fill
     assert out.filled.sum() == 5
+
+
+def test_rigid_body_fill_rejects_frames_that_do_not_fit():
+    truth, obs = _rigid_motion(seed=7, n_frames=60)
+    obs = np.concatenate([obs, truth[:, :1] + [0.0, 0.0, 0.05]], axis=1)  # a fifth, rigid marker
+    labels = LABELS + ["RTH5"]
+    obs[20:30, 4] = np.nan
+    obs[25, 1] += 0.02  # a marker knocked by 2 cm in one frame
+    traj = MarkerTrajectories(labels, RATE, obs)
+    out = rigid_body_fill(traj, labels, max_rms=2e-3)
+    filled = np.flatnonzero(out.filled[:, 4])
+    np.testing.assert_array_equal(filled, [f for f in range(20, 30) if f != 25])
+    assert rigid_body_fill(traj, labels).filled[25, 4]  # without the check it is filled
