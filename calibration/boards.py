@@ -13,8 +13,10 @@ Conventions (see docs/conventions.md)
 
 Every detection is refined to sub-pixel accuracy by a saddle-point fit
 (:func:`calibration.corners.refine_saddle`) with a window shaped by the board's local
-homography, so that the markers' edges stay out of it; ``refine="opencv"`` reproduces
-OpenCV's ``cornerSubPix`` recipe instead.
+homography, so that the markers' edges stay out of it; a corner whose fit fails (no saddle
+there, or it would move by more than its window) is dropped rather than kept at OpenCV's
+estimate, which is then usually wrong by a pixel or more (a few in a thousand on real
+video). ``refine="opencv"`` reproduces OpenCV's ``cornerSubPix`` recipe instead.
 
 ``diagnose_board`` explains the most common failure of printed boards: a print that does
 not match its definition (another dictionary, the pre-4.6 "legacy" layout, an inverted
@@ -370,7 +372,8 @@ class CharucoBoard:
             fit_obj = np.concatenate([obj[:, :2],
                                       self.marker_object_points[pos[known]][..., :2].reshape(-1, 2)])
             fit_img = np.concatenate([img, m_corners[known].reshape(-1, 2)])
-            img, _ok = _refine(gray, img, obj[:, :2], ids, self, fit_obj, fit_img, refine, sigma)
+            img, ok = _refine(gray, img, obj[:, :2], ids, self, fit_obj, fit_img, refine, sigma)
+            ids, obj, img = ids[ok], obj[ok], img[ok]
         return BoardDetection(ids, obj, img, m_ids, m_corners)
 
 
@@ -461,7 +464,8 @@ class Chessboard:
         Returns
         -------
         BoardDetection
-            All ``nx * ny`` corners in canonical order, or K = 0 when the board is not found.
+            The ``nx * ny`` corners in canonical order (less any whose saddle fit failed),
+            or K = 0 when the board is not found.
         """
         if refine not in _REFINE:
             raise MarkerlabError(f"Expected `refine` to be one of {_REFINE}, got {refine!r}.")
@@ -475,8 +479,8 @@ class Chessboard:
         img = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
         img = self._canonical_order(gray, img)
         obj = self.object_points
-        img, _ok = _refine(gray, img, obj[:, :2], None, self, obj[:, :2], img, refine, sigma)
-        return BoardDetection(np.arange(nx * ny), obj, img)
+        img, ok = _refine(gray, img, obj[:, :2], None, self, obj[:, :2], img, refine, sigma)
+        return BoardDetection(np.arange(nx * ny)[ok], obj[ok], img[ok])
 
     def _canonical_order(self, gray, img) -> np.ndarray:
         """Reorder (nx*ny, 2) corners: not mirrored, black outer square before corner 0."""

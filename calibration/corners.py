@@ -126,7 +126,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     ok : ndarray of shape (K,), bool
         The fit converged to a saddle within `max_shift` of the start.
     """
-    gray = to_gray(image).astype(np.float32)
+    gray = to_gray(image)
     c0 = check_shape(corners, "(K, 2)", "corners")
     K = len(c0)
     J = np.asarray(axes, dtype=np.float64)
@@ -135,13 +135,25 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     J = check_shape(J, "(K, 2, 2)", "axes")
     if len(J) != K:
         raise MarkerlabError(f"Expected one window per corner ({K}), got {len(J)} in `axes`.")
-    if sigma > 0:
-        gray = cv2.GaussianBlur(gray, (0, 0), sigma)
     Jinv = np.linalg.inv(np.where(np.isfinite(J), J, np.eye(2)))
     finite = np.all(np.isfinite(c0), axis=1) & np.all(np.isfinite(J), axis=(1, 2))
     # pixel box holding every window: half-size = largest extent of any window
     extent = np.abs(J).sum(axis=2)                         # (K, 2) half-extent in x, y (px)
     R = int(np.ceil(np.max(extent[finite], initial=1.0))) + 1
+    # smooth only the part of the image around the corners (plus the blur's reach)
+    origin = np.zeros(2)
+    if finite.any():
+        pad = R + int(np.ceil(4 * sigma)) + 2 + int(np.ceil(max_shift * np.max(extent[finite])))
+        lo = np.maximum(np.floor(c0[finite].min(axis=0)) - pad, 0).astype(int)
+        hi = np.minimum(np.ceil(c0[finite].max(axis=0)) + pad + 1,
+                        [gray.shape[1], gray.shape[0]]).astype(int)
+        if np.all(hi > lo):
+            gray = gray[lo[1]:hi[1], lo[0]:hi[0]]
+            origin = lo.astype(np.float64)
+    gray = gray.astype(np.float32)
+    if sigma > 0:
+        gray = cv2.GaussianBlur(gray, (0, 0), sigma)
+    c0 = c0 - origin
     d = np.arange(-R, R + 1)
     dy, dx = np.meshgrid(d, d, indexing="ij")
     box = np.stack([dx.ravel(), dy.ravel()], axis=-1).astype(np.float64)   # (N, 2)
@@ -187,6 +199,6 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     half = np.sqrt(np.abs(np.linalg.det(J)))
     shift = np.linalg.norm(c - np.where(finite[:, None], c0, 0.0), axis=1)
     ok = finite & saddle & (shift <= max_shift * half)
-    refined = np.where(ok[:, None], c, c0)
+    refined = np.where(ok[:, None], c, c0) + origin
     refined[~finite] = np.nan
     return refined, ok

@@ -132,7 +132,7 @@ def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
     Returns
     -------
     views : list of View
-        Frames with at least `min_corners` corners (default: all corners of a chessboard,
+        Frames with at least `min_corners` corners (default: 90 % of a chessboard's corners,
         6 of a ChArUco board, which ``calibrateCamera`` needs as non-collinear points).
     size : (int, int) or None
         Image (width, height); None if there were no frames.
@@ -142,7 +142,8 @@ def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
     if not isinstance(board, CharucoBoard | Chessboard):
         raise MarkerlabError(f"Expected a CharucoBoard or Chessboard, got {type(board).__name__}.")
     if min_corners is None:
-        min_corners = len(board.object_points) if isinstance(board, Chessboard) else 6
+        # a chessboard is found whole; the saddle fit may drop a corner or two of it
+        min_corners = int(0.9 * len(board.object_points)) if isinstance(board, Chessboard) else 6
     frames = iter_frames(source, every=every)
     if progress:
         from tqdm import tqdm
@@ -160,7 +161,7 @@ def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
             raise MarkerlabError(f"Expected every frame to be {size[0]} x {size[1]} px, frame {k} is "
                                  f"{this[0]} x {this[1]}. Calibrate each camera resolution separately.")
         det = board.detect(frame, refine=refine)
-        if len(det) >= min_corners and (isinstance(board, Chessboard) or _not_collinear(det)):
+        if len(det) >= min_corners and _not_collinear(det):
             views.append(View(k, det))
     return views, size, n
 
@@ -355,7 +356,7 @@ def calibrate_camera(images: Iterable | str | Path, board, *, model: str = "pinh
     every : int
         Use every `every`-th frame only (for long videos).
     min_corners : int, optional
-        Fewest corners for a view to count (default: all of a chessboard, 6 of ChArUco).
+        Fewest corners for a view to count (default: 90 % of a chessboard's, 6 of ChArUco).
     coverage_png : str or Path, optional
         Also write the coverage map there.
     progress : bool
