@@ -170,14 +170,15 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
         xi = np.clip(px[..., 0], 0, w_img - 1).astype(np.intp)
         yi = np.clip(px[..., 1], 0, h - 1).astype(np.intp)
         samples = gray[yi, xi].astype(np.float64)                          # (k, N)
-        u = np.einsum("kij,knj->kni", Jinv[idx], px - c[idx, None, :])     # (k, N, 2) window coords
+        u = (px - c[idx, None, :]) @ Jinv[idx].transpose(0, 2, 1)          # (k, N, 2) window coords
         wts = _taper(u)                                                    # (k, N)
         ux, uy = u[..., 0], u[..., 1]
         A = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, np.ones_like(ux)], axis=-1)  # (k, N, 6)
         Aw = A * wts[..., None]
-        M = np.einsum("kni,knj->kij", Aw, A)
-        rhs = np.einsum("kni,kn->ki", Aw, samples)
-        good = np.linalg.cond(M) < 1e12
+        AwT = Aw.transpose(0, 2, 1)
+        M = AwT @ A                                                        # (k, 6, 6)
+        rhs = (AwT @ samples[..., None])[..., 0]                           # (k, 6)
+        good = np.abs(np.linalg.det(M)) > 1e-12 * np.einsum("kii->k", M) ** 6
         coef = np.zeros((len(idx), 6))
         coef[good] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
         a, b, cc, dd, e, _g = coef.T
@@ -191,7 +192,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
         # damp: never step further than half a window at once
         norm = np.linalg.norm(step_u, axis=1)
         step_u *= np.minimum(1.0, 0.5 / np.maximum(norm, 1e-300))[:, None]
-        step_px = np.einsum("kij,kj->ki", J[idx], step_u)
+        step_px = (J[idx] @ step_u[..., None])[..., 0]
         c[idx] += step_px
         saddle[idx] = is_saddle
         moved = np.linalg.norm(step_px, axis=1)
