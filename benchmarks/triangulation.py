@@ -123,8 +123,13 @@ def main(argv=None) -> int:
         t_loop, loop = best_time(lambda rig=rig, sub=obs[:, :m]: per_point_dlt(rig, sub), repeat=1)
         rate_loop = m / t_loop
         rate_ours = n / t_ours
-        rows = [("ours: triangulate (DLT + Gauss-Newton + outlier check)", rate_ours,
+        t_fast, fast = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX,
+                                                                     tol=1e-5))
+        dev = float(np.max(np.abs(fast.points - res.points)))
+        rows = [("ours: triangulate (DLT + Gauss-Newton + outlier check), tol 1e-7 m", rate_ours,
                  rms(res.points, p)),
+                (f"ours with tol 1e-5 m (max {dev * 1e9:.0f} nm from tol 1e-7 m)", n / t_fast,
+                 rms(fast.points, p)),
                 (f"per-point SVD DLT loop ({m} points)", rate_loop, rms(loop, p[:m]))]
         group = aniposelib_group(rig)
         if group is not None:

@@ -411,35 +411,33 @@ class Camera:
             Pixels per metre; NaN where `pixels` is NaN.
         """
         p = check_shape(p_lab, "(..., 3)", "p_lab")
-        out = self.project_components(p[..., 0], p[..., 1], p[..., 2], jacobian=return_jacobian)
-        pixels = np.stack(out[:2], axis=-1)
+        rows = p.reshape(-1, 3).T
+        out = self.project_rows(rows, jacobian=return_jacobian)
+        pixels = np.stack(out[:2], axis=-1).reshape(p.shape[:-1] + (2,))
         if not return_jacobian:
             return pixels
-        J = np.stack(out[2:], axis=-1).reshape(p.shape[:-1] + (2, 3))
+        J = np.stack(out[2:], axis=0).transpose(2, 0, 1).reshape(p.shape[:-1] + (2, 3))
         return pixels, J
 
-    def project_components(self, px, py, pz, *, jacobian: bool = False):
-        """:meth:`project` on coordinate arrays, for callers that work component-wise.
+    def project_rows(self, P, *, jacobian: bool = False):
+        """:meth:`project` for points stored as rows of coordinates, for batched solvers.
 
         Parameters
         ----------
-        px, py, pz : ndarray, same shape
-            Lab coordinates, metres (not validated).
+        P : ndarray of shape (3, n)
+            Lab coordinates ``(x, y, z)`` of n points as three rows, metres (not validated).
         jacobian : bool
-            Also return the six Jacobian entries.
+            Also return the Jacobian rows.
 
         Returns
         -------
-        u, v : ndarray
+        u, v : ndarray of shape (n,)
             Pixels; NaN as in :meth:`project`.
-        du_dx, du_dy, du_dz, dv_dx, dv_dy, dv_dz : ndarray, only if `jacobian`
-            ``d(u, v)/d(p_lab)``, pixels per metre.
+        du, dv : ndarray of shape (3, n), only if `jacobian`
+            ``d(u)/d(p_lab)`` and ``d(v)/d(p_lab)``, pixels per metre.
         """
         R = self.rotation_matrix
-        t = self.translation
-        X = px * R[0, 0] + py * R[0, 1] + pz * R[0, 2] + t[0]
-        Y = px * R[1, 0] + py * R[1, 1] + pz * R[1, 2] + t[1]
-        Z = px * R[2, 0] + py * R[2, 1] + pz * R[2, 2] + t[2]
+        X, Y, Z = R @ P + self.translation[:, None]
         with np.errstate(invalid="ignore", divide="ignore"):
             iz = np.divide(1.0, Z, out=np.full_like(Z, np.nan), where=Z > 0)
             x = X * iz
@@ -449,19 +447,15 @@ class Camera:
                 return out
             u, v, (j00, j01, j10, j11) = out
             # d(x, y)/d(X, Y, Z) = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]; d(X, Y, Z)/d(p_lab) = R
-            a0 = j00 * iz
-            a1 = j01 * iz
-            a2 = -(a0 * x + a1 * y)
-            b0 = j10 * iz
-            b1 = j11 * iz
-            b2 = -(b0 * x + b1 * y)
-            return (u, v,
-                    a0 * R[0, 0] + a1 * R[1, 0] + a2 * R[2, 0],
-                    a0 * R[0, 1] + a1 * R[1, 1] + a2 * R[2, 1],
-                    a0 * R[0, 2] + a1 * R[1, 2] + a2 * R[2, 2],
-                    b0 * R[0, 0] + b1 * R[1, 0] + b2 * R[2, 0],
-                    b0 * R[0, 1] + b1 * R[1, 1] + b2 * R[2, 1],
-                    b0 * R[0, 2] + b1 * R[1, 2] + b2 * R[2, 2])
+            A = np.empty((2, 3, Z.size))
+            np.multiply(j00, iz, out=A[0, 0])
+            np.multiply(j01, iz, out=A[0, 1])
+            np.multiply(j10, iz, out=A[1, 0])
+            np.multiply(j11, iz, out=A[1, 1])
+            A[0, 2] = -(A[0, 0] * x + A[0, 1] * y)
+            A[1, 2] = -(A[1, 0] * x + A[1, 1] * y)
+            RT = R.T
+            return u, v, RT @ A[0], RT @ A[1]
 
     def undistort(self, pixels, *, tol_px: float = 1e-10, max_iter: int = 50) -> np.ndarray:
         """Distorted pixels to normalised (undistorted) image coordinates.
@@ -486,27 +480,46 @@ class Camera:
             Jacobian is singular, or no convergence in `max_iter` iterations).
         """
         px = check_shape(pixels, "(..., 2)", "pixels")
-        shape = px.shape
         flat = px.reshape(-1, 2)
-        u_t = flat[:, 0]
-        v_t = flat[:, 1]
+        x, y = self.undistort_rows(flat[:, 0], flat[:, 1], tol_px=tol_px, max_iter=max_iter)
+        return np.stack([x, y], axis=-1).reshape(px.shape)
+
+    def undistort_rows(self, u, v, *, tol_px: float = 1e-10, max_iter: int = 50):
+        """:meth:`undistort` for pixel coordinates given as two arrays, for batched solvers.
+
+        Parameters
+        ----------
+        u, v : ndarray of shape (n,)
+            Distorted pixel coordinates (not validated); NaN = unseen.
+        tol_px, max_iter
+            As for :meth:`undistort`.
+
+        Returns
+        -------
+        x, y : ndarray of shape (n,)
+            Normalised image coordinates; NaN as in :meth:`undistort`.
+        """
         c = self._coefficients
-        xd = (u_t - c["cx"]) / c["fx"]
-        yd = (v_t - c["cy"]) / c["fy"]
+        xd = (u - c["cx"]) * (1.0 / c["fx"])
+        yd = (v - c["cy"]) * (1.0 / c["fy"])
         if self.model == "fisheye":
-            return self._undistort_fisheye(xd, yd, tol_px, max_iter).reshape(shape)
+            xy = self._undistort_fisheye(xd, yd, tol_px, max_iter)
+            return xy[:, 0], xy[:, 1]
         n = len(xd)
-        ox = np.full(n, np.nan)
-        oy = np.full(n, np.nan)
         finite = np.isfinite(xd) & np.isfinite(yd)
         if np.all(finite):
-            idx, ut, vt = np.arange(n), u_t, v_t
+            ox = np.empty(n)
+            oy = np.empty(n)
+            idx = slice(None)
+            ut, vt = u, v
         else:
+            ox = np.full(n, np.nan)
+            oy = np.full(n, np.nan)
             idx = np.flatnonzero(finite)
-            ut, vt, xd, yd = u_t[idx], v_t[idx], xd[idx], yd[idx]
+            ut, vt, xd, yd = u[idx], v[idx], xd[idx], yd[idx]
         x, y = self._initial_undistorted(ut, vt, xd, yd)
         self._newton_undistort(ox, oy, idx, ut, vt, x, y, tol_px, max_iter)
-        return np.stack([ox, oy], axis=-1).reshape(shape)
+        return ox, oy
 
     # Spacing (pixels) of the grid of exact inverses that starts Newton's method in undistort.
     _GRID_STEP = 8.0
@@ -574,6 +587,10 @@ class Camera:
                 ox[idx] = x
                 oy[idx] = y
                 return
+            if isinstance(idx, slice):
+                ox[:] = np.nan          # filled in below as points converge
+                oy[:] = np.nan
+                idx = np.arange(x.size)
             if np.any(done):
                 ox[idx[done]] = x[done]
                 oy[idx[done]] = y[done]

@@ -186,12 +186,12 @@ def _cofactors(h):
 def _solve_sym3(h, g):
     """Solve H x = g for symmetric 3x3 H given as (h00, h01, h02, h11, h12, h22); batched."""
     (c00, c01, c02, c11, c12, c22), det = _cofactors(h)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / det
     g0, g1, g2 = g
-    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
-            (c01 * g0 + c11 * g1 + c12 * g2) * inv,
-            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
+    with np.errstate(divide="ignore", invalid="ignore"):   # singular systems give inf/NaN
+        inv = 1.0 / det
+        return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
+                (c01 * g0 + c11 * g1 + c12 * g2) * inv,
+                (c02 * g0 + c12 * g1 + c22 * g2) * inv)
 
 
 def _symmetric_inverse(h):
@@ -207,7 +207,8 @@ def _symmetric_inverse(h):
 
 
 class _Solver:
-    """Per-rig constants and the block solver (one instance per triangulate call)."""
+    """Per-rig constants and the block solver. Arrays are stored as rows: points (3, n),
+    per-view quantities (n_cams, n), packed symmetric matrices (6, n)."""
 
     def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px):
         self.cameras = list(rig)
@@ -216,202 +217,212 @@ class _Solver:
         self.max_iter = max_iter
         self.tol = tol
         self.undistort_tol_px = undistort_tol_px
-        # Linear system blocks: for view features (w r2, w x, w y, w) the normal matrix
-        # entries (00, 01, 02, 11, 12, 22) and right-hand side (0, 1, 2), per camera.
+        # Linear system: for view features (w r2, w x, w y, w) the normal matrix entries
+        # (00, 01, 02, 11, 12, 22) and right-hand side (0, 1, 2), per camera, so that the
+        # systems of all points are one matrix product.
         blocks = []
-        self.focal2 = []
+        focal2 = []
+        iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
         for cam in self.cameras:
-            R = cam.rotation_matrix
-            t = cam.translation
-            r1, r2, r3 = R
-            t1, t2, t3 = t
+            r1, r2, r3 = cam.rotation_matrix
+            t1, t2, t3 = cam.translation
             mats = [np.outer(r3, r3), -(np.outer(r3, r1) + np.outer(r1, r3)),
                     -(np.outer(r3, r2) + np.outer(r2, r3)), np.outer(r1, r1) + np.outer(r2, r2)]
             vecs = [t3 * r3, -(t1 * r3 + t3 * r1), -(t2 * r3 + t3 * r2), t1 * r1 + t2 * r2]
-            iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
             blocks.append(np.stack([np.concatenate([m[iu], -v]) for m, v in zip(mats, vecs)]))
-            self.focal2.append(0.5 * (cam.matrix[0, 0] ** 2 + cam.matrix[1, 1] ** 2))
-        self.blocks = np.concatenate(blocks)           # (4 n_cams, 9)
-        self.focal2 = np.array(self.focal2)
-        self.R = np.stack([c.rotation_matrix for c in self.cameras])
-        self.t = np.stack([c.translation for c in self.cameras])
+            focal2.append(0.5 * (cam.matrix[0, 0] ** 2 + cam.matrix[1, 1] ** 2))
+        self.blocks_t = np.ascontiguousarray(np.concatenate(blocks).T)   # (9, 4 n_cams)
+        self.focal2 = np.array(focal2)[:, None]                          # (n_cams, 1)
+        self.R3 = np.stack([c.rotation_matrix[2] for c in self.cameras])  # (n_cams, 3)
+        self.t3 = np.array([c.translation[2] for c in self.cameras])[:, None]
 
     # ---------------------------------------------------------------- linear
-    def _linear(self, xy, valid, weight):
-        """Weighted inhomogeneous DLT. xy (C, n, 2) normalised (0 where invalid), weight (C, n)."""
-        C, n = valid.shape
-        w = np.where(valid, weight, 0.0)
-        feats = np.empty((n, C, 4))
-        x = xy[..., 0]
-        y = xy[..., 1]
-        feats[:, :, 0] = (w * (x * x + y * y)).T
-        feats[:, :, 1] = (w * x).T
-        feats[:, :, 2] = (w * y).T
-        feats[:, :, 3] = w.T
-        sys = feats.reshape(n, 4 * C) @ self.blocks     # (n, 9)
-        s = sys.T
-        return np.stack(_solve_sym3(s[:6], s[6:]), axis=-1)
+    def _linear(self, xs, ys, w):
+        """Weighted inhomogeneous DLT: xs, ys (C, n) normalised coordinates (0 where unseen),
+        w (C, n) weights (0 where unused) -> points (3, n)."""
+        C, n = xs.shape
+        F = np.empty((C, 4, n))
+        np.multiply(w, xs, out=F[:, 1])
+        np.multiply(w, ys, out=F[:, 2])
+        F[:, 0] = F[:, 1] * xs + F[:, 2] * ys
+        F[:, 3] = w
+        sys = self.blocks_t @ F.reshape(4 * C, n)          # (9, n)
+        return np.stack(_solve_sym3(sys[:6], sys[6:]))
 
-    def _depths(self, X):
-        """z_cam (C, n) of points X (n, 3)."""
-        return np.einsum("ck,nk->cn", self.R[:, 2, :], X) + self.t[:, 2:3]
-
-    def _linear_two_pass(self, xy, valid):
-        X = self._linear(xy, valid, np.broadcast_to(self.focal2[:, None], valid.shape))
-        z = self._depths(X)
+    def _depth_weights(self, X, fallback):
+        """f^2 / z_cam^2 (C, n) at points X (3, n): makes the algebraic error pixel-like."""
+        z = self.R3 @ X + self.t3
         with np.errstate(divide="ignore", invalid="ignore"):
-            w = self.focal2[:, None] / (z * z)
-        w = np.where(np.isfinite(w) & (z > 0), w, 0.0)
-        return self._linear(xy, valid, w)
+            w = self.focal2 / (z * z)
+        return np.where(z > 0, w, fallback)      # NaN or behind a camera: fallback
+
+    def _linear_two_pass(self, xs, ys, used):
+        w0 = np.where(used, self.focal2, 0.0)
+        X = self._linear(xs, ys, w0)
+        return self._linear(xs, ys, np.where(used, self._depth_weights(X, self.focal2), 0.0))
 
     # ---------------------------------------------------------------- refinement
-    def _gauss_newton(self, X, obs, used):
-        """Refine X (n, 3) on the pixel error of the used views.
+    def _gauss_newton(self, X, obs_u, obs_v, used):
+        """Refine X (3, n) on the pixel error of the used views.
 
         Returns X, the per-view squared pixel errors (C, n) at X (linearised over the last
-        update, which is below `tol`), packed ``J^T J`` (n, 6) at the last iterate before that
+        update, which is below `tol`), packed ``J^T J`` (6, n) at the last iterate before that
         update, and a convergence mask (n,).
         """
-        n = X.shape[0]
+        n = X.shape[1]
         C = len(self.cameras)
         X = X.copy()
-        obs_u = np.ascontiguousarray(obs[..., 0])
-        obs_v = np.ascontiguousarray(obs[..., 1])
         err2 = np.full((C, n), np.nan)
-        hess = np.full((n, 6), np.nan)
+        hess = np.full((6, n), np.nan)
         converged = np.zeros(n, dtype=bool)
-        active = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+        active = np.flatnonzero(np.all(np.isfinite(X), axis=0))
         everyone = active.size == n
         for _ in range(self.max_iter):
             if active.size == 0:
                 break
             if everyone:
-                px, py, pz = X[:, 0].copy(), X[:, 1].copy(), X[:, 2].copy()
+                P = X.copy()
                 ou, ov, ua_all = obs_u, obs_v, used
             else:
-                Xa = X[active]
-                px, py, pz = Xa[:, 0].copy(), Xa[:, 1].copy(), Xa[:, 2].copy()
+                P = X[:, active]
                 ou, ov, ua_all = obs_u[:, active], obs_v[:, active], used[:, active]
-            m = px.size
+            m = P.shape[1]
             h = np.zeros((6, m))
             g = np.zeros((3, m))
             e2 = np.empty((C, m))
             parts = []
             for c, cam in enumerate(self.cameras):
-                u, v, ux, uy, uz, vx, vy, vz = cam.project_components(px, py, pz, jacobian=True)
+                u, v, Ju, Jv = cam.project_rows(P, jacobian=True)
                 ru = u - ou[c]
                 rv = v - ov[c]
-                sq = ru * ru + rv * rv
-                parts.append((ru, rv, ux, uy, uz, vx, vy, vz))
+                sq = ru * ru
+                sq += rv * rv
+                e2[c] = sq
+                parts.append((ru, rv, Ju, Jv))
                 ok = ua_all[c] & np.isfinite(sq)
                 if not np.all(ok):
                     ru = np.where(ok, ru, 0.0)
                     rv = np.where(ok, rv, 0.0)
-                    ux, uy, uz, vx, vy, vz = (np.where(ok, a, 0.0) for a in (ux, uy, uz, vx, vy, vz))
+                    Ju = np.where(ok, Ju, 0.0)
+                    Jv = np.where(ok, Jv, 0.0)
+                ux, uy, uz = Ju
+                vx, vy, vz = Jv
                 h[0] += ux * ux + vx * vx
                 h[1] += ux * uy + vx * vy
                 h[2] += ux * uz + vx * vz
                 h[3] += uy * uy + vy * vy
                 h[4] += uy * uz + vy * vz
                 h[5] += uz * uz + vz * vz
-                g[0] += ux * ru + vx * rv
-                g[1] += uy * ru + vy * rv
-                g[2] += uz * ru + vz * rv
-            d0, d1, d2 = _solve_sym3(h, g)
-            # Errors at the updated point, to first order in the (small, final) update.
-            for c, (ru, rv, ux, uy, uz, vx, vy, vz) in enumerate(parts):
-                ru = ru - (ux * d0 + uy * d1 + uz * d2)
-                rv = rv - (vx * d0 + vy * d1 + vz * d2)
-                e2[c] = ru * ru + rv * rv
-            px -= d0
-            py -= d1
-            pz -= d2
-            step = np.maximum(np.maximum(np.abs(d0), np.abs(d1)), np.abs(d2))
+                g += Ju * ru
+                g += Jv * rv
+            d = np.stack(_solve_sym3(h, g))
+            step = np.max(np.abs(d), axis=0)
             done = step <= self.tol
             bad = ~np.isfinite(step)
+            if np.any(done):
+                # Errors at the updated point, to first order in the (small, final) update.
+                for c, (ru, rv, Ju, Jv) in enumerate(parts):
+                    ru = ru - (Ju[0] * d[0] + Ju[1] * d[1] + Ju[2] * d[2])
+                    rv = rv - (Jv[0] * d[0] + Jv[1] * d[1] + Jv[2] * d[2])
+                    e2[c] = np.where(done, ru * ru + rv * rv, e2[c])
+            P -= d
             if everyone:
-                X[:, 0], X[:, 1], X[:, 2] = px, py, pz
-                err2[:] = e2
-                hess[:] = h.T
+                X = P
+                err2 = e2
+                hess = h
                 converged |= done
                 if np.any(bad):
-                    X[bad] = np.nan
+                    X[:, bad] = np.nan
             else:
-                X[active] = np.stack([px, py, pz], axis=-1)
+                X[:, active] = P
                 err2[:, active] = e2
-                hess[active] = h.T
+                hess[:, active] = h
                 converged[active[done]] = True
                 if np.any(bad):
-                    X[active[bad]] = np.nan
+                    X[:, active[bad]] = np.nan
             active = active[~(done | bad)]
             everyone = False
         return X, err2, hess, converged
 
     # ---------------------------------------------------------------- block driver
     def solve(self, obs):
+        """obs (C, n, 2) -> points (n, 3), rms (n,), used (C, n), hess (n, 6), view error (C, n)."""
         C, n, _ = obs.shape
-        xy = np.stack([cam.undistort(obs[c], tol_px=self.undistort_tol_px)
-                       for c, cam in enumerate(self.cameras)])
-        valid = np.all(np.isfinite(xy), axis=-1)
-        xy = np.where(valid[..., None], xy, 0.0)
+        obs_u = np.ascontiguousarray(obs[..., 0])
+        obs_v = np.ascontiguousarray(obs[..., 1])
+        xs = np.empty((C, n))
+        ys = np.empty((C, n))
+        for c, cam in enumerate(self.cameras):
+            xs[c], ys[c] = cam.undistort_rows(obs_u[c], obs_v[c], tol_px=self.undistort_tol_px)
+        valid = np.isfinite(xs) & np.isfinite(ys)
+        all_valid = bool(np.all(valid))
+        if not all_valid:
+            xs[~valid] = 0.0
+            ys[~valid] = 0.0
         used = valid.copy()
         enough = used.sum(axis=0) >= self.min_cameras
-        used &= enough
-        X = np.full((n, 3), np.nan)
-        X[enough] = self._linear_two_pass(xy[:, enough], used[:, enough])
-        X, err2, hess, conv = self._gauss_newton(X, obs, used)
+        if not np.all(enough):
+            used &= enough
+        X = self._linear_two_pass(xs, ys, used)
+        X[:, ~enough] = np.nan
+        X, err2, hess, conv = self._gauss_newton(X, obs_u, obs_v, used)
 
         if self.threshold is not None and C >= 3:
-            X, err2, hess, conv = self._reject(X, err2, hess, conv, obs, xy, used)
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, obs_u, obs_v, xs, ys, used)
 
         # Views that project to NaN at the solution (behind a camera) are not used.
         used &= np.isfinite(err2)
-        ok = conv & (used.sum(axis=0) >= self.min_cameras)
-        used &= ok
-        X[~ok] = np.nan
-        hess[~ok] = np.nan
-        with np.errstate(invalid="ignore"):
-            n_used = used.sum(axis=0)
+        n_used = used.sum(axis=0)
+        ok = conv & (n_used >= self.min_cameras)
+        with np.errstate(invalid="ignore", divide="ignore"):
             rms = np.sqrt(np.where(used, err2, 0.0).sum(axis=0) / n_used)
-        rms[~ok] = np.nan
-        view_err = np.where(valid & ok, np.sqrt(err2), np.nan)
-        return X, rms, used, hess, view_err
+        view_err = np.sqrt(err2)
+        if not np.all(ok):
+            used &= ok
+            X[:, ~ok] = np.nan
+            hess[:, ~ok] = np.nan
+            rms[~ok] = np.nan
+            view_err[:, ~ok] = np.nan
+        if not all_valid:
+            view_err[~valid] = np.nan
+        return X.T, rms, used, hess.T, view_err
 
-    def _reject(self, X, err2, hess, conv, obs, xy, used):
+    def _reject(self, X, err2, hess, conv, obs_u, obs_v, xs, ys, used):
+        """Drop, one at a time, the view whose removal best explains the others, for points
+        with 3+ views whose worst view is off by more than the threshold."""
         thr2 = self.threshold ** 2
         C = len(self.cameras)
         for _ in range(C - 2):
             n_used = used.sum(axis=0)
-            worst = np.max(np.where(used, err2, 0.0), axis=0)
+            # a used view that projects to NaN (behind the camera) counts as outlying
+            worst = np.max(np.where(used, np.where(np.isnan(err2), np.inf, err2), 0.0), axis=0)
             flagged = np.flatnonzero((n_used >= 3) & (worst > thr2))
             if flagged.size == 0:
                 break
             u_f = used[:, flagged]
-            xy_f = xy[:, flagged]
-            obs_f = obs[:, flagged]
-            z = self._depths(X[flagged])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                w = self.focal2[:, None] / (z * z)
-            w = np.where(np.isfinite(w) & (z > 0), w, self.focal2[:, None])
+            xs_f, ys_f = xs[:, flagged], ys[:, flagged]
+            ou_f, ov_f = obs_u[:, flagged], obs_v[:, flagged]
+            w = self._depth_weights(X[:, flagged], self.focal2)
             # Leave each view out in turn; score = worst remaining squared error.
             score = np.full((C, flagged.size), np.inf)
             for c in range(C):
                 keep = u_f.copy()
                 keep[c] = False
-                Xc = self._linear(xy_f, keep, w)
+                Xc = self._linear(xs_f, ys_f, np.where(keep, w, 0.0))
                 worst_c = np.zeros(flagged.size)
                 for k, cam in enumerate(self.cameras):
-                    pu, pv = cam.project_components(*Xc.T)
-                    e = (pu - obs_f[k, :, 0]) ** 2 + (pv - obs_f[k, :, 1]) ** 2
+                    pu, pv = cam.project_rows(Xc)
+                    e = (pu - ou_f[k]) ** 2 + (pv - ov_f[k]) ** 2
                     e = np.where(keep[k], e, 0.0)
                     worst_c = np.maximum(worst_c, np.where(np.isfinite(e), e, np.inf))
                 score[c] = np.where(u_f[c], worst_c, np.inf)
             drop = np.argmin(score, axis=0)
             used[drop, flagged] = False
-            Xf, e2f, hf, cf = self._gauss_newton(self._linear(xy_f, used[:, flagged], w),
-                                                 obs_f, used[:, flagged])
-            X[flagged] = Xf
+            u_f = used[:, flagged]
+            Xf, e2f, hf, cf = self._gauss_newton(self._linear(xs_f, ys_f, np.where(u_f, w, 0.0)),
+                                                 ou_f, ov_f, u_f)
+            X[:, flagged] = Xf
             err2[:, flagged] = e2f
-            hess[flagged] = hf
+            hess[:, flagged] = hf
             conv[flagged] = cf
         return X, err2, hess, conv
