@@ -139,9 +139,11 @@ class C3DExtras:
         measurements, EVENT, ANALOG, FORCE_PLATFORM, MANUFACTURER...) and the
         POINT parameters that the trajectories do not themselves hold
         (X_SCREEN, MOVIE_ID, MODELED_MARKERS...). Read-only.
-    analogs : ndarray of shape (n_frames * ratio, n_channels)
-        The analog channels (force plates, EMG) in the file's analog units,
-        ``ratio`` samples per point frame; described by the ANALOG group.
+    analogs : ndarray of shape (n_frames * samples_per_frame, n_channels)
+        The analog channels (force plates, EMG) in the file's analog units;
+        described by the ANALOG group.
+    samples_per_frame : int
+        Analog samples per point frame (analog rate / point rate).
 
     Notes
     -----
@@ -152,12 +154,18 @@ class C3DExtras:
 
     parameters: Mapping = field(default_factory=dict)
     analogs: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    samples_per_frame: int = 0
 
     def __post_init__(self) -> None:
         analogs = np.asarray(self.analogs, dtype=np.float64)
         if analogs.ndim != 2:
             raise ShapeError(f"Expected `analogs` to have shape (n_samples, n_channels), "
                              f"got {analogs.shape}.")
+        ratio = self.samples_per_frame
+        if isinstance(ratio, bool) or not float(ratio).is_integer() or ratio < 0:
+            raise MarkerlabError(f"Expected `samples_per_frame` to be a whole number >= 0, "
+                                 f"got {ratio!r}.")
+        object.__setattr__(self, "samples_per_frame", int(ratio))
         object.__setattr__(self, "analogs", _readonly(analogs))
         object.__setattr__(self, "parameters", _freeze(dict(self.parameters)))
 
@@ -343,11 +351,12 @@ class MarkerTrajectories:
             if not isinstance(extras, C3DExtras):
                 raise MarkerlabError(f"Expected `c3d_extras` to be a C3DExtras, got "
                                      f"{type(extras).__name__}.")
-            n_samples = extras.analogs.shape[0]
-            if n_samples and (shape[0] == 0 or n_samples % shape[0]):
+            n_samples, n_channels = extras.analogs.shape
+            if n_channels and n_samples != shape[0] * extras.samples_per_frame:
                 raise ShapeError(
-                    f"Expected the {n_samples} analog samples of `c3d_extras` to be a whole "
-                    f"number per point frame ({shape[0]} frames)."
+                    f"Expected `c3d_extras` to hold {shape[0]} frames x "
+                    f"{extras.samples_per_frame} analog samples, got {n_samples}. Likely cause: "
+                    f"positions replaced with another number of frames; slice with frames()."
                 )
 
     # ------------------------------------------------------------------ properties
@@ -448,8 +457,8 @@ class MarkerTrajectories:
 
         quantities = {name: replace(q, values=q.values[rows]) for name, q in self.quantities.items()}
         extras = self.c3d_extras
-        if extras is not None and extras.analogs.shape[0] and self.n_frames:
-            ratio = extras.analogs.shape[0] // self.n_frames
+        if extras is not None and extras.analogs.shape[1]:
+            ratio = extras.samples_per_frame
             begin, end, _ = rows.indices(self.n_frames)
             extras = replace(extras, analogs=extras.analogs[begin * ratio:max(end, begin) * ratio])
         return replace(

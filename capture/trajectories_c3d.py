@@ -348,8 +348,14 @@ def _extras(c3d, quantity_params: set[str]) -> C3DExtras:
                     _MANAGED_POINT.fullmatch(key) or key in quantity_params):
                 kept[key] = _param_copy(param)
         groups[name] = kept
-    analogs = np.asarray(c3d["data"]["analogs"], dtype=np.float64)  # (1, n_channels, n_samples)
-    return C3DExtras(parameters=groups, analogs=analogs[0].T)
+    analogs = np.asarray(c3d["data"]["analogs"], dtype=np.float64)[0].T  # (n_samples, n_channels)
+    n_frames = c3d["data"]["points"].shape[2]
+    ratio = analogs.shape[0] // n_frames if n_frames and analogs.shape[1] else 0
+    if analogs.shape[1] and analogs.shape[0] != ratio * n_frames:
+        warnings.warn(f"{len(analogs)} analog samples are not a whole number per point frame "
+                      f"({n_frames} frames); the analog channels are dropped.", stacklevel=4)
+        analogs, ratio = np.zeros((0, 0)), 0
+    return C3DExtras(parameters=groups, analogs=analogs, samples_per_frame=ratio)
 
 
 def _thaw(value):

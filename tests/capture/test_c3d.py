@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from capture.trajectories import MarkerTrajectories, PointQuantity, TrajectoryFileError
-from kinematics.validation import MarkerlabError
+from kinematics.validation import MarkerlabError, ShapeError
 from tests.data import SHARED_DATA, shared_data
 
 REAL_FILES = sorted(
@@ -321,8 +321,9 @@ def test_vicon_file_rewritten_loses_nothing(tmp_path):
 
 def test_slicing_keeps_analogs_in_step(tmp_path):
     traj = MarkerTrajectories.from_c3d(shared_data("plugingait_btk") / "PiG_Motion-FlatFoot-Full.c3d")
-    ratio = traj.c3d_extras.analogs.shape[0] // traj.n_frames
-    assert ratio == 10  # 1000 Hz analog, 100 Hz points
+    assert traj.c3d_extras.samples_per_frame == 10  # 1000 Hz analog, 100 Hz points
+    with pytest.raises(ShapeError, match="slice with frames"):
+        replace(traj, positions=traj.positions[::3], quantities={})
     part = traj.frames(20, 50).select(["LASI", "RASI"])
     np.testing.assert_array_equal(part.c3d_extras.analogs, traj.c3d_extras.analogs[200:500])
     back = MarkerTrajectories.from_c3d(part.to_c3d(tmp_path / "part.c3d"))
