@@ -68,6 +68,12 @@ class EdgeRefineSettings:
         Points closer than this (plus one module) to a corner are not used.
     iterations : int
         Measurement passes; each later pass samples along the previous lines.
+    first_pass_along : float
+        Fraction of `n_along` used by the first pass, which only has to bring
+        the lines within a fraction of the window of the edges.
+    first_pass_window : float
+        Window widening of the first pass, so that initial corners off by
+        about a module still put every edge inside the window.
     min_contrast : float
         Sides whose inside/outside grey levels differ by less than this (in
         either direction: inverted tags are light on dark) are not used.
@@ -76,13 +82,15 @@ class EdgeRefineSettings:
         from the initial ones are rejected and the initial corners kept.
     """
 
-    n_along: int = 20
-    n_across: int = 9
+    n_along: int = 12
+    n_across: int = 7
     window_modules: float = 0.6
     min_window_px: float = 1.5
-    max_window_px: float = 4.0
+    max_window_px: float = 2.5
     end_margin_px: float = 1.0
     iterations: int = 2
+    first_pass_along: float = 0.5
+    first_pass_window: float = 1.0
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
 
@@ -127,7 +135,8 @@ def _profile_weights(n: int) -> np.ndarray:
     return W
 
 
-def _edge_points(grey, p0, p1, n_modules: int, settings: EdgeRefineSettings):
+def _edge_points(grey, p0, p1, n_modules: int, settings: EdgeRefineSettings, n_along: int,
+                 widen: float = 1.0):
     """Sub-pixel edge points along each side.
 
     p0, p1 : (K, 4, 2) ends of each side (side i from corner i to corner i+1).
@@ -142,9 +151,9 @@ def _edge_points(grey, p0, p1, n_modules: int, settings: EdgeRefineSettings):
     # foreshortening it differs from the module size along the side, which sets the end margins.
     mid_opp = 0.5 * (np.roll(p0, -2, axis=1) + np.roll(p1, -2, axis=1))
     across = np.abs((mid_opp[..., 0] - p0[..., 0]) * nx + (mid_opp[..., 1] - p0[..., 1]) * ny)
-    h = np.clip(s.window_modules * across / n_modules, s.min_window_px, s.max_window_px)  # (K, 4)
+    h = np.clip(s.window_modules * across / n_modules, s.min_window_px, s.max_window_px) * widen  # (K, 4)
     margin = np.minimum((length / n_modules + s.end_margin_px) / safe, 0.3)  # fraction of the side
-    t = margin[..., None] + (1 - 2 * margin[..., None]) * np.linspace(0.0, 1.0, s.n_along)
+    t = margin[..., None] + (1 - 2 * margin[..., None]) * np.linspace(0.0, 1.0, n_along)
     bx = p0[..., 0, None] + t * d[..., 0, None]                       # (K, 4, M)
     by = p0[..., 1, None] + t * d[..., 1, None]
     v = np.linspace(-1.0, 1.0, s.n_across)
@@ -186,8 +195,8 @@ def _intersect(lines):
 
 
 def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
-                       camera=None,
-                       settings: EdgeRefineSettings = DEFAULT_SETTINGS) -> np.ndarray:
+                       camera=None, settings: EdgeRefineSettings = DEFAULT_SETTINGS,
+                       backend: str = "auto") -> np.ndarray:
     """Refine tag corners by fitting lines to the tag's four outer edges.
 
     Parameters
@@ -207,6 +216,10 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         normalised undistorted coordinates (``camera.undistort``) and the
         corners mapped back with its projection.
     settings : EdgeRefineSettings
+    backend : {"auto", "numpy"}
+        ``"auto"`` uses the compiled kernel when numba is installed and no
+        camera is given (same algorithm, about 10x faster); ``"numpy"``
+        always uses the vectorised array code.
 
     Returns
     -------
@@ -222,13 +235,16 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         grey = grey.astype(np.float32)
     s = settings
     n_modules = marker_size + 2 * border_bits
+    if camera is None and _kernel is not None and backend != "numpy":
+        return _refine_compiled(np.ascontiguousarray(grey), corners, n_modules, s)
     side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
     module = side.mean(-1) / n_modules                                  # (K,)
     current = corners
-    for _ in range(max(1, s.iterations)):
+    for it in range(max(1, s.iterations)):
         p0 = current
         p1 = np.roll(current, -1, axis=1)
-        ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s)
+        widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
+        ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
         if camera is not None:
             und = np.asarray(camera.undistort(np.stack([ex, ey], -1)), dtype=np.float64)
             fx, fy = und[..., 0], und[..., 1]
@@ -249,6 +265,12 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
     return np.where(ok[:, None, None], current, corners)
 
 
+def _n_along(s: EdgeRefineSettings, iteration: int) -> int:
+    if iteration == 0 and s.iterations > 1:
+        return max(4, int(round(s.first_pass_along * s.n_along)))
+    return max(4, s.n_along)
+
+
 def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
     """Normalised undistorted camera coordinates (..., 2) -> distorted pixels (..., 2)."""
     T_cam_lab = np.asarray(camera.T_cam_lab, dtype=np.float64)
@@ -256,3 +278,191 @@ def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
     p_cam = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
     p_lab = (p_cam - t) @ R                      # R.T @ (p_cam - t), row vectors
     return np.asarray(camera.project(p_lab), dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------
+# Compiled kernel (numba, optional): the same algorithm as the array code
+# above, one tag at a time, without temporary arrays. Used when numba is
+# installed and no camera model is given; the array code is the reference
+# (tests check that both agree) and the fallback.
+# ---------------------------------------------------------------------------
+
+try:  # pragma: no cover - exercised when numba is installed
+    import numba as _numba
+except ImportError:  # pragma: no cover
+    _numba = None
+
+
+def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
+                   max_w, end_margin, iterations, min_contrast, max_shift, first_window):
+    K = corners.shape[0]
+    H, W = grey.shape
+    if H < 2 or W < 2:
+        return corners.copy()
+    out = corners.copy()
+    xs = np.empty(n_along_max)
+    ys = np.empty(n_along_max)
+    ok = np.empty(n_along_max, np.bool_)
+    trap_sum = np.empty(n_along_max)
+    lines = np.empty((4, 3))
+    cur = np.empty((4, 2))
+    for k in range(K):
+        for i in range(4):
+            cur[i, 0] = corners[k, i, 0]
+            cur[i, 1] = corners[k, i, 1]
+        perim = 0.0
+        for i in range(4):
+            j = (i + 1) % 4
+            perim += np.hypot(cur[j, 0] - cur[i, 0], cur[j, 1] - cur[i, 1])
+        module = perim / 4.0 / n_modules
+        for it in range(iterations):
+            n_along = n_along_first if it == 0 else n_along_max
+            widen = first_window if (it == 0 and iterations > 1) else 1.0
+            good = True
+            for i in range(4):
+                j = (i + 1) % 4
+                x0, y0 = cur[i, 0], cur[i, 1]
+                dx, dy = cur[j, 0] - x0, cur[j, 1] - y0
+                length = np.hypot(dx, dy)
+                if length <= 0:
+                    good = False
+                    break
+                nx, ny = dy / length, -dx / length
+                mx = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
+                my = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
+                across = abs((mx - x0) * nx + (my - y0) * ny)
+                h = min(max(window_modules * across / n_modules, min_w), max_w) * widen
+                margin = min((length / n_modules + end_margin) / length, 0.3)
+                step = 2.0 * h / (n_across - 1)
+                lev_in = 0.0
+                lev_out = 0.0
+                sx_step = step * nx
+                sy_step = step * ny
+                # fast path: every sample of this side lies inside the image (no clamping)
+                lo_x = min(x0, x0 + dx) - h - 1.0
+                hi_x = max(x0, x0 + dx) + h + 1.0
+                lo_y = min(y0, y0 + dy) - h - 1.0
+                hi_y = max(y0, y0 + dy) + h + 1.0
+                inside = lo_x >= 0 and lo_y >= 0 and hi_x <= W - 2 and hi_y <= H - 2
+                dt = (1.0 - 2.0 * margin) / (n_along - 1)
+                for m in range(n_along):
+                    t = margin + dt * m
+                    bx = x0 + t * dx
+                    by = y0 + t * dy
+                    px = bx - h * nx
+                    py = by - h * ny
+                    trap = 0.0
+                    for s in range(n_across):
+                        if inside:
+                            qx, qy = px, py
+                        else:
+                            qx = min(max(px, 0.0), W - 1.001)
+                            qy = min(max(py, 0.0), H - 1.001)
+                        ix = int(qx)
+                        iy = int(qy)
+                        fx = qx - ix
+                        fy = qy - iy
+                        v00 = np.float64(grey[iy, ix])
+                        v01 = np.float64(grey[iy, ix + 1])
+                        v10 = np.float64(grey[iy + 1, ix])
+                        v11 = np.float64(grey[iy + 1, ix + 1])
+                        top = v00 + (v01 - v00) * fx
+                        bot = v10 + (v11 - v10) * fx
+                        v = top + (bot - top) * fy
+                        trap += v
+                        if s < 2:
+                            lev_in += v
+                        elif s >= n_across - 2:
+                            lev_out += v
+                        if s == 0 or s == n_across - 1:
+                            trap -= 0.5 * v
+                        px += sx_step
+                        py += sy_step
+                    xs[m] = bx          # base point; the edge offset is added below
+                    ys[m] = by
+                    trap_sum[m] = trap
+                lev_in /= 2.0 * n_along
+                lev_out /= 2.0 * n_along
+                contrast = lev_out - lev_in
+                if abs(contrast) <= min_contrast:
+                    good = False
+                    break
+                for m in range(n_along):
+                    frac_int = (trap_sum[m] - (n_across - 1) * lev_in) / contrast
+                    e = h * (1.0 - frac_int * (2.0 / (n_across - 1)))
+                    ok[m] = abs(e) < h
+                    xs[m] += e * nx
+                    ys[m] += e * ny
+                # weighted total least squares, then one robust pass
+                a = b = c = 0.0
+                for rnd in range(2):
+                    sw = 0.0
+                    sx = 0.0
+                    sy = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            sw += 1.0
+                            sx += xs[m]
+                            sy += ys[m]
+                    if sw < 4:
+                        good = False
+                        break
+                    cx, cy = sx / sw, sy / sw
+                    sxx = syy = sxy = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            ddx, ddy = xs[m] - cx, ys[m] - cy
+                            sxx += ddx * ddx
+                            syy += ddy * ddy
+                            sxy += ddx * ddy
+                    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+                    a, b = -np.sin(theta), np.cos(theta)
+                    c = -(a * cx + b * cy)
+                    if rnd == 0:
+                        ms = 0.0
+                        for m in range(n_along):
+                            if ok[m]:
+                                r = a * xs[m] + b * ys[m] + c
+                                ms += r * r
+                        thr = max(6.25 * ms / sw, 0.02 ** 2)
+                        for m in range(n_along):
+                            if ok[m]:
+                                r = a * xs[m] + b * ys[m] + c
+                                ok[m] = r * r <= thr
+                if not good:
+                    break
+                lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
+            if not good:
+                continue            # this pass failed: keep the corners, try the next pass
+            new = np.empty((4, 2))
+            for i in range(4):
+                p = lines[(i + 3) % 4]
+                q = lines[i]
+                z = p[0] * q[1] - p[1] * q[0]
+                if abs(z) < 1e-12:
+                    good = False
+                    break
+                new[i, 0] = (p[1] * q[2] - p[2] * q[1]) / z
+                new[i, 1] = (p[2] * q[0] - p[0] * q[2]) / z
+            if good:
+                cur[:, :] = new
+        shift = 0.0
+        for i in range(4):
+            shift = max(shift, np.hypot(cur[i, 0] - corners[k, i, 0], cur[i, 1] - corners[k, i, 1]))
+        if shift <= max(max_shift * module, 1.0):
+            for i in range(4):
+                out[k, i, 0] = cur[i, 0]
+                out[k, i, 1] = cur[i, 1]
+    return out
+
+
+_kernel = (_numba.njit(cache=True, nogil=True, error_model="numpy")(_kernel_source)
+           if _numba is not None else None)
+
+
+def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings) -> np.ndarray:
+    n_iter = int(max(1, s.iterations))
+    return _kernel(grey, np.ascontiguousarray(corners, np.float64), float(n_modules), _n_along(s, 1),
+                   _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across), float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
+                   float(s.end_margin_px), n_iter, float(s.min_contrast),
+                   float(s.max_shift_px), float(s.first_pass_window))

@@ -109,7 +109,7 @@ def test_more_samples_do_not_change_the_answer_much():
     rng = np.random.default_rng(5)
     img, truth = _scene(rng, 60, n=4)
     ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
-    dense = refine_tag_corners(img, raw, 6, settings=EdgeRefineSettings(n_along=60, n_across=17))
+    dense = refine_tag_corners(img, raw, 6, settings=EdgeRefineSettings(n_along=60, n_across=17, max_window_px=4))
     err = dense - truth[ids]
     assert np.sqrt((err ** 2).sum(-1).mean()) <= 0.05
 
@@ -182,3 +182,15 @@ def test_with_the_calibration_camera_model():
     ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
     err = refine_tag_corners(img, raw, 6, camera=camera) - truth[ids]
     assert np.sqrt((err ** 2).sum(-1).mean()) <= 0.08
+
+
+def test_compiled_kernel_agrees_with_the_array_code():
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(8)
+    img, truth = _scene(rng, 30, n=8)
+    ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
+    fast = refine_tag_corners(img, raw, 6)
+    ref = refine_tag_corners(img, raw, 6, backend="numpy")
+    # the array code samples through cv2.remap (1/32 px weights, 8-bit rounding), the kernel exactly
+    np.testing.assert_allclose(fast, ref, atol=0.02)
+    assert np.sqrt(((ref - truth[ids]) ** 2).sum(-1).mean()) <= 0.08

@@ -1,0 +1,177 @@
+"""Detection benchmarks: corner refinement cost, whole-trial pipeline overhead and parallel speed-up.
+
+1. Corner refinement on one rendered 1280x720 frame with 16 tags (30-70 px):
+   edge fitting (capture.edges) against OpenCV's CORNER_REFINE_SUBPIX step, measured both as
+   the difference detectMarkers(SUBPIX) - detectMarkers(NONE) and as the bare cornerSubPix
+   calls with OpenCV's window rule (what the SUBPIX step runs).
+2. Whole trial: a rendered 4-camera trial (MJPG videos, 1280x720, 12 moving tags) detected by
+   capture.detect_trial.detect_trial against bare decoding + ArucoDetector.detectMarkers on the
+   same frames, one OpenCV thread each; then the pipeline with 2 worker processes against 1.
+
+Run:  /work/venv/bin/python benchmarks/detection.py [--frames 240]
+Every ratio is against a baseline run in the same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+import timeit
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from capture.detect_trial import detect_trial  # noqa: E402
+from capture.edges import refine_tag_corners  # noqa: E402
+from capture.sources import MultiCameraSource  # noqa: E402
+from tests.capture.render_tag import homography_to, random_tag_corners, render_tags, tag_bits  # noqa: E402
+
+DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
+
+
+def _best(f, number, repeat=7):
+    return min(timeit.repeat(f, number=number, repeat=repeat)) / number
+
+
+def refinement_cost() -> dict:
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(1)
+    tags = []
+    for i in range(16):
+        centre = (120 + (i % 4) * 300, 100 + (i // 4) * 170)
+        tags.append((tag_bits(DICT, i), homography_to(random_tag_corners(rng, centre, rng.uniform(30, 70)))))
+    img = render_tags((1280, 720), tags, supersample=4)
+    img = np.clip(np.rint(img * 0.75 + 30 + rng.normal(0, 2, img.shape)), 0, 255).astype(np.uint8)
+    p_none = cv2.aruco.DetectorParameters()
+    p_sub = cv2.aruco.DetectorParameters()
+    p_sub.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    d_none = cv2.aruco.ArucoDetector(DICT, p_none)
+    d_sub = cv2.aruco.ArucoDetector(DICT, p_sub)
+    corners, ids, _ = d_none.detectMarkers(img)
+    raw = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+    # OpenCV's window rule for the SUBPIX step (aruco_detector.cpp): per marker
+    # win = min(cornerRefinementWinSize, max(1, round(relativeCornerRefinmentWinSize * module)))
+    module = np.linalg.norm(raw - np.roll(raw, -1, 1), axis=-1).sum(-1) / (4 * (DICT.markerSize + 2))
+    win = np.minimum(p_sub.cornerRefinementWinSize,
+                     np.maximum(1, np.rint(p_sub.relativeCornerRefinmentWinSize * module))).astype(int)
+    groups = [(int(w), raw[win == w].reshape(-1, 1, 2).astype(np.float32)) for w in np.unique(win)]
+    crit = (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, p_sub.cornerRefinementMaxIterations,
+            p_sub.cornerRefinementMinAccuracy)
+
+    def subpix():
+        for w, pts in groups:
+            cv2.cornerSubPix(img, pts.copy(), (w, w), (-1, -1), crit)
+
+    t_sub = _best(subpix, 200)
+    t_det_none = _best(lambda: d_none.detectMarkers(img), 10, 15)
+    t_det_sub = _best(lambda: d_sub.detectMarkers(img), 10, 15)
+    t_edges = _best(lambda: refine_tag_corners(img, raw, DICT.markerSize), 100)
+    return {"n_tags": len(raw), "cornerSubPix": t_sub, "detect_none": t_det_none, "detect_subpix": t_det_sub,
+            "edges": t_edges}
+
+
+def render_trial(folder: Path, n_frames: int, n_cams: int = 4, size=(1280, 720), n_tags: int = 12) -> list[Path]:
+    """MJPG videos of tags moving smoothly; 40 distinct renders per camera played back and forth."""
+    rng = np.random.default_rng(7)
+    n_unique = min(40, n_frames)
+    paths = []
+    for c in range(n_cams):
+        base = [(tag_bits(DICT, k), random_tag_corners(rng, (140 + (k % 4) * 330, 130 + (k // 4) * 220),
+                                                          rng.uniform(35, 60), tilt=0.4))
+                for k in range(n_tags)]
+        renders = []
+        for t in range(n_unique):
+            tags = []
+            for k, (bits, corners) in enumerate(base):
+                ang = 0.01 * t * (1 + k % 3)
+                R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+                centre = corners.mean(0)
+                moved = (corners - centre) @ R.T + centre + [2.0 * t, (c - 1.5) * 0.7 * t]
+                tags.append((bits, homography_to(moved)))
+            img = render_tags(size, tags, supersample=2) * 0.8 + 25
+            img = np.clip(np.rint(img + rng.normal(0, 2, img.shape)), 0, 255).astype(np.uint8)
+            renders.append(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+        path = folder / f"cam_{c}.avi"
+        w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, size)
+        cycle = list(range(n_unique)) + list(range(n_unique - 2, 0, -1))
+        for i in range(n_frames):
+            w.write(renders[cycle[i % len(cycle)]])
+        w.release()
+        paths.append(path)
+    return paths
+
+
+def bare(paths) -> float:
+    """Decode every frame and run ArucoDetector.detectMarkers (no refinement), one thread."""
+    cv2.setNumThreads(1)
+    det = cv2.aruco.ArucoDetector(DICT, cv2.aruco.DetectorParameters())
+    t0 = time.perf_counter()
+    n = 0
+    for p in paths:
+        cap = cv2.VideoCapture(str(p))
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            det.detectMarkers(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+            n += 1
+        cap.release()
+    return time.perf_counter() - t0
+
+
+def pipeline(paths, n_workers) -> tuple[float, object]:
+    sources = MultiCameraSource({p.stem: p for p in paths})
+    marker_set = {f"T{k}": k for k in range(12)}
+    t0 = time.perf_counter()
+    res = detect_trial(sources, marker_set, "DICT_6X6_250", n_workers=n_workers, progress=False)
+    return time.perf_counter() - t0, res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=240, help="frames per camera")
+    ap.add_argument("--refine-only", action="store_true", help="only the corner refinement cost")
+    args = ap.parse_args(argv)
+
+    r = refinement_cost()
+    step = r["detect_subpix"] - r["detect_none"]
+    print(f"[refinement] {r['n_tags']} tags, 1280x720, one thread")
+    print(f"  detectMarkers NONE           {r['detect_none'] * 1e3:8.3f} ms")
+    print(f"  detectMarkers SUBPIX         {r['detect_subpix'] * 1e3:8.3f} ms  (SUBPIX step {step * 1e3:.3f} ms)")
+    print(f"  cornerSubPix, OpenCV windows {r['cornerSubPix'] * 1e3:8.3f} ms")
+    print(f"  edge fit (capture.edges)     {r['edges'] * 1e3:8.3f} ms")
+    print(f"  edge fit / cornerSubPix      {r['edges'] / r['cornerSubPix']:8.2f} x")
+    print(f"  edge fit / detectMarkers     {r['edges'] / r['detect_none']:8.3f} x")
+    if args.refine_only:
+        return 0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        paths = render_trial(Path(tmp), args.frames)
+        print(f"[trial] 4 cameras x {args.frames} frames 1280x720, 12 tags (rendered in {time.perf_counter() - t0:.0f} s)")
+        t_bare = min(bare(paths) for _ in range(2))
+        t_one, res1 = pipeline(paths, 1)
+        t_one = min(t_one, pipeline(paths, 1)[0])
+        t_two, res2 = pipeline(paths, 2)
+        t_two = min(t_two, pipeline(paths, 2)[0])
+        seen = np.isfinite(res1.observations[..., 0]).mean()
+        same = np.array_equal(res1.observations, res2.observations, equal_nan=True)
+        n_full = sum(d.n_full for d in res1.per_camera.values())
+        total = 4 * args.frames
+        print(f"  bare decode + detectMarkers  {t_bare:7.2f} s  ({t_bare / total * 1e3:.2f} ms/frame)")
+        print(f"  detect_trial, 1 worker       {t_one:7.2f} s  ({n_full} of {total} frames searched in full, "
+              f"{seen:.1%} of points seen)")
+        print(f"  detect_trial, 2 workers      {t_two:7.2f} s  (same observations: {same})")
+        print(f"  pipeline overhead over bare  {(t_one / t_bare - 1) * 100:+7.1f} %")
+        print(f"  2 workers speed-up           {t_one / t_two:7.2f} x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
