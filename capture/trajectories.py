@@ -474,6 +474,15 @@ class MarkerTrajectories:
             c3d_extras=extras,
         )
 
+    def rename(self, names: Mapping[str, str] | Callable[[str], str]) -> MarkerTrajectories:
+        """A copy with markers renamed, by a mapping (labels not in it are kept) or a function.
+
+        E.g. ``traj.rename(lambda lab: lab.split(":")[-1])`` drops Vicon's
+        ``Subject:`` label prefixes. The new labels must be unique.
+        """
+        rename = names if callable(names) else (lambda lab: names.get(lab, lab))
+        return replace(self, labels=tuple(rename(lab) for lab in self.labels))
+
     def as_dict(self) -> dict[str, np.ndarray]:
         """``{label: (n_frames, 3) positions in lab metres}``, read-only views, in label order."""
         return {lab: self.positions[:, i] for i, lab in enumerate(self.labels)}

@@ -7,6 +7,8 @@ from dataclasses import replace
 import ezc3d
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from capture.trajectories import MarkerTrajectories, PointQuantity, TrajectoryFileError
 from kinematics.validation import MarkerlabError, ShapeError
@@ -340,3 +342,28 @@ def test_repeated_labels_are_renamed_with_a_warning(tmp_path):
     with pytest.warns(UserWarning, match=r"repeated POINT labels renamed: A -> A_2"):
         back = MarkerTrajectories.from_c3d(tmp_path / "dup2.c3d")
     assert back.labels == ("A", "A_2", "B")
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 6), st.integers(1, 500), st.integers(0, 2**32 - 1))
+def test_c3d_round_trip_property(tmp_path_factory, n_frames, n_markers, first_frame, seed):
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(-5.0, 5.0, (n_frames, n_markers, 3))  # a 10 m volume
+    positions[rng.random((n_frames, n_markers)) < 0.3] = np.nan
+    traj = MarkerTrajectories([f"P{i}" for i in range(n_markers)], float(rng.uniform(10, 2000)),
+                              positions, residuals=rng.uniform(1e-5, 2e-3, (n_frames, n_markers)),
+                              n_cameras=rng.integers(0, 8, (n_frames, n_markers)),
+                              first_frame=first_frame)
+    path = tmp_path_factory.mktemp("c3d") / "p.c3d"
+    back = MarkerTrajectories.from_c3d(traj.to_c3d(path))
+    _assert_same(back, traj)
+    valid = ~traj.missing
+    if valid.any():
+        np.testing.assert_allclose(back.residuals[valid], traj.residuals[valid], atol=5e-6 + 1e-12)
+    else:  # nothing valid: the file carries no residual
+        assert back.residuals is None
+    expected_cameras = np.where(valid, traj.n_cameras, 0)
+    if expected_cameras.any():
+        np.testing.assert_array_equal(back.n_cameras, expected_cameras)
+    else:
+        assert back.n_cameras is None

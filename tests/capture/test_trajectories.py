@@ -256,3 +256,11 @@ def test_failed_write_leaves_no_file(tmp_path):
     with pytest.raises(MarkerlabError, match="comma"):
         bad.to_csv(tmp_path / "x.csv")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_rename():
+    traj = MarkerTrajectories(["Subj:RASI", "Subj:LASI"], 100.0, np.zeros((3, 2, 3)))
+    assert traj.rename(lambda lab: lab.split(":")[-1]).labels == ("RASI", "LASI")
+    assert traj.rename({"Subj:LASI": "LASI"}).labels == ("Subj:RASI", "LASI")
+    with pytest.raises(MarkerlabError, match="duplicates: X"):
+        traj.rename(lambda lab: "X")
