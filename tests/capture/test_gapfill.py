@@ -210,3 +210,23 @@ def test_rigid_body_fill_rejects_frames_that_do_not_fit():
     filled = np.flatnonzero(out.filled[:, 4])
     np.testing.assert_array_equal(filled, [f for f in range(20, 30) if f != 25])
     assert rigid_body_fill(traj, labels).filled[25, 4]  # without the check it is filled
+
+
+def test_rigid_body_fill_on_real_probe():
+    # kineticstoolkit's six-marker probe is a rigid body: hide Probe1 in every other frame
+    # and rebuild it from Probe2-6, with the geometry estimated from the frames left
+    from tests.data import shared_data
+
+    path = shared_data("kineticstoolkit_racing") / "kinematics_racing_probing_medial_epicondyle_R.c3d"
+    traj = MarkerTrajectories.from_c3d(path)
+    probe = [f"Probe{i}" for i in range(1, 7)]
+    i = traj.index("Probe1")
+    assert not traj.select(probe).missing.any()
+    hidden = np.arange(0, traj.n_frames, 2)
+    holes = traj.positions.copy()
+    holes[hidden, i] = np.nan
+    out = rigid_body_fill(MarkerTrajectories(traj.labels, traj.rate, holes), probe, fill=["Probe1"])
+    err = np.linalg.norm(out.positions[hidden, i] - traj.positions[hidden, i], axis=-1)
+    np.testing.assert_array_equal(np.flatnonzero(out.filled[:, i]), hidden)
+    # 0.5 mm: the probe's markers are measured to about 0.05 mm (their distances vary that much)
+    assert err.max() < 0.5e-3 and np.sqrt(np.mean(err**2)) < 0.2e-3
