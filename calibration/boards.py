@@ -266,6 +266,13 @@ class CharucoBoard:
     def __hash__(self):
         return hash(dataclasses.astuple(self))
 
+    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def __setstate__(self, state):
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+
     def replace(self, **changes) -> CharucoBoard:
         """A copy with some fields changed, validated again."""
         return dataclasses.replace(self, **changes)
@@ -416,6 +423,13 @@ class Chessboard:
 
     def __hash__(self):
         return hash(dataclasses.astuple(self))
+
+    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def __setstate__(self, state):
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
 
     def replace(self, **changes) -> Chessboard:
         """A copy with some fields changed, validated again."""

@@ -127,6 +127,16 @@ def test_chessboard_order_is_canonical_at_any_roll(roll):
     np.testing.assert_allclose(det.image_points, truth, atol=0.1)  # px; ids follow the board
 
 
+def test_boards_pickle_after_use():
+    import pickle
+    image, _ = _render(BOARD)
+    BOARD.detect(image)  # caches OpenCV objects, which cannot be pickled
+    copy = pickle.loads(pickle.dumps(BOARD))
+    assert copy == BOARD and len(copy.detect(image)) == 12
+    chess = Chessboard((7, 4), 0.04)
+    assert pickle.loads(pickle.dumps(chess)) == chess
+
+
 def test_refine_option_validated():
     with pytest.raises(ValueError, match="refine"):
         BOARD.detect(np.zeros((10, 10), np.uint8), refine="sub")
