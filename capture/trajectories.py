@@ -516,6 +516,11 @@ class MarkerTrajectories:
         decimals : int
             Decimal places of the millimetre values (5 = 10 nm).
 
+        Notes
+        -----
+        Only positions, labels, rate and frame numbers are stored; residuals,
+        camera counts, the filled mask and quantities need C3D.
+
         Returns
         -------
         Path
@@ -545,7 +550,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
 
     The temporary file lives in the target's folder (so the rename is atomic
     on POSIX and Windows) and keeps the target's suffix; it is removed if
-    `write` raises.
+    `write` raises. The result gets the permissions of the file it replaces,
+    or the usual ones for a new file (0666 less the umask), not the private
+    0600 of a temporary file.
     """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
@@ -553,6 +560,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        try:
+            mode = path.stat().st_mode & 0o7777
+        except FileNotFoundError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.chmod(tmp_path, mode)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

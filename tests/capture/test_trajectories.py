@@ -264,3 +264,21 @@ def test_rename():
     assert traj.rename({"Subj:LASI": "LASI"}).labels == ("Subj:RASI", "LASI")
     with pytest.raises(MarkerlabError, match="duplicates: X"):
         traj.rename(lambda lab: "X")
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    traj = _traj()
+    umask = os.umask(0o022)
+    try:
+        new = traj.to_csv(tmp_path / "new.csv")
+        assert stat.S_IMODE(new.stat().st_mode) == 0o644  # not the 0600 of a temporary file
+        existing = tmp_path / "old.trc"
+        existing.write_text("x")
+        existing.chmod(0o640)
+        traj.to_trc(existing)
+        assert stat.S_IMODE(existing.stat().st_mode) == 0o640
+    finally:
+        os.umask(umask)
