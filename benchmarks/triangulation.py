@@ -123,13 +123,13 @@ def main(argv=None) -> int:
         t_loop, loop = best_time(lambda rig=rig, sub=obs[:, :m]: per_point_dlt(rig, sub), repeat=1)
         rate_loop = m / t_loop
         rate_ours = n / t_ours
-        t_fast, fast = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX,
-                                                                     tol=1e-5))
-        dev = float(np.max(np.abs(fast.points - res.points)))
-        rows = [("ours: triangulate (DLT + Gauss-Newton + outlier check), tol 1e-7 m", rate_ours,
+        t_tight, tight = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX,
+                                                                       tol_px=1e-9))
+        dev = float(np.max(np.linalg.norm(tight.points - res.points, axis=-1)))
+        rows = [("ours: triangulate (DLT + Gauss-Newton + outlier check), tol_px 1e-3", rate_ours,
                  rms(res.points, p)),
-                (f"ours with tol 1e-5 m (max {dev * 1e9:.0f} nm from tol 1e-7 m)", n / t_fast,
-                 rms(fast.points, p)),
+                (f"ours with tol_px 1e-9 (default is max {dev * 1e9:.1f} nm from it)", n / t_tight,
+                 rms(tight.points, p)),
                 (f"per-point SVD DLT loop ({m} points)", rate_loop, rms(loop, p[:m]))]
         group = aniposelib_group(rig)
         if group is not None:

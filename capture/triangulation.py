@@ -12,7 +12,8 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
    matrix product and solved in closed form (batched 3x3); there is no loop over points.
 3. **Gauss-Newton** on the pixel reprojection error ``sum_views |project(X) - observed|^2``
    with the analytic Jacobian of :meth:`Camera.project` (the maximum-likelihood estimate
-   under isotropic Gaussian pixel noise), until every step is below ``tol`` metres.
+   under isotropic Gaussian pixel noise), until the update of every point moves its
+   reprojections by less than ``tol_px`` (``|J delta|`` over the views used).
 4. **Outlier views**: with 3 or more views, a point whose worst view is off by more than
    ``outlier_threshold`` pixels has each view left out in turn (linear estimate without it);
    the view whose removal best explains the others is dropped and the point refined again,
@@ -27,6 +28,7 @@ cameras in rig order, NaN = unseen; points are lab metres; NaN = not triangulate
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +84,7 @@ class Triangulation:
 
 
 def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise: float = 0.5,
-                outlier_threshold: float | None = 10.0, max_iter: int = 10, tol: float = 1e-7,
+                outlier_threshold: float | None = 10.0, max_iter: int = 10, tol_px: float = 1e-3,
                 undistort_tol_px: float = 0.01) -> Triangulation:
     """Triangulate distorted pixel observations from a calibrated rig.
 
@@ -102,10 +104,12 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         more views; None keeps every view.
     max_iter : int
         Gauss-Newton iterations at most.
-    tol : float
-        Gauss-Newton stops for a point once its update is below this, metres (the update is
-        applied; Gauss-Newton converges about quadratically here, so the returned point is
-        much closer than `tol` to the optimum).
+    tol_px : float
+        Gauss-Newton stops for a point once its update moves the reprojections by less than
+        this, pixels (``sqrt(delta^T J^T J delta)``: a tolerance in units of the measurement,
+        so equally strict for well and poorly conditioned points). The update is applied and
+        the iteration contracts, so the default 1e-3 px leaves the point within 1e-3 standard
+        deviations of full convergence (nanometres with four or more views).
     undistort_tol_px : float
         Pixel tolerance of the undistortion (step 1). It only seeds the linear estimate:
         Gauss-Newton works on the distorted pixels themselves, so the result does not depend
@@ -124,8 +128,8 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
 
     Notes
     -----
-    The covariance is evaluated at the last Gauss-Newton iterate, within `tol` of the returned
-    point; the pixel errors at the returned point (to first order in that last update).
+    The covariance is evaluated at the last Gauss-Newton iterate, within `tol_px` of the
+    returned point; the pixel errors at the returned point (to first order in that last update).
     """
     if not isinstance(rig, CameraRig):
         raise MarkerlabError(f"Expected `rig` to be a CameraRig, got {type(rig).__name__}. "
@@ -152,11 +156,18 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     used = np.zeros((n_cams, n), dtype=bool)
     hess = np.full((n, 6), np.nan)
     view_err = np.full((n_cams, n), np.nan)
-    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px)
+    if not tol_px > 0:
+        raise MarkerlabError(f"Expected `tol_px` > 0 pixels, got {tol_px!r}.")
+    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px)
     for start in range(0, n, _BLOCK):
         sl = slice(start, min(start + _BLOCK, n))
         points[sl], rms[sl], used[:, sl], hess[sl], view_err[:, sl] = solver.solve(flat[:, sl])
 
+    if solver.unconverged:
+        warnings.warn(f"{solver.unconverged} of {n} points still moved by more than tol_px = "
+                      f"{tol_px} px after max_iter = {max_iter} Gauss-Newton iterations; their last "
+                      "iterate is returned. A tol_px near floating-point round-off (< 1e-8 px) "
+                      "cannot be met; otherwise check the calibration.", stacklevel=2)
     cov = _symmetric_inverse(hess) * pixel_noise ** 2
     n_used = used.sum(axis=0)
     return Triangulation(
@@ -217,6 +228,7 @@ class _Solver:
         self.max_iter = max_iter
         self.tol = tol
         self.undistort_tol_px = undistort_tol_px
+        self.unconverged = 0          # points still moving by more than tol_px after max_iter
         # Linear system: for view features (w r2, w x, w y, w) the normal matrix entries
         # (00, 01, 02, 11, 12, 22) and right-hand side (0, 1, 2), per camera, so that the
         # systems of all points are one matrix product.
@@ -266,7 +278,7 @@ class _Solver:
         """Refine X (3, n) on the pixel error of the used views.
 
         Returns X, the per-view squared pixel errors (C, n) at X (linearised over the last
-        update, which is below `tol`), packed ``J^T J`` (6, n) at the last iterate before that
+        update, which is below `tol_px`), packed ``J^T J`` (6, n) at the last iterate before that
         update, and a convergence mask (n,).
         """
         n = X.shape[1]
@@ -316,7 +328,8 @@ class _Solver:
                 g += Ju * ru
                 g += Jv * rv
             d = np.stack(_solve_sym3(h, g))
-            step = np.max(np.abs(d), axis=0)
+            # size of the update in pixels: |J d| over the used views = sqrt(d . J^T J d)
+            step = np.sqrt(np.abs(np.einsum("im,im->m", d, g)))
             done = step <= self.tol
             bad = ~np.isfinite(step)
             if np.any(done):
@@ -373,7 +386,8 @@ class _Solver:
         # Views that project to NaN at the solution (behind a camera) are not used.
         used &= np.isfinite(err2)
         n_used = used.sum(axis=0)
-        ok = conv & (n_used >= self.min_cameras)
+        ok = np.all(np.isfinite(X), axis=0) & (n_used >= self.min_cameras)
+        self.unconverged += int(np.count_nonzero(ok & ~conv))
         with np.errstate(invalid="ignore", divide="ignore"):
             rms = np.sqrt(np.where(used, err2, 0.0).sum(axis=0) / n_used)
         view_err = np.sqrt(err2)

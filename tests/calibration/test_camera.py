@@ -210,3 +210,9 @@ def test_opencv_shaped_distortion_and_bad_transforms():
         Camera.look_at("c", SIZE, K, eye=[0, 0, 3], target=[0, 0, 0])
     with pytest.raises(MarkerlabError, match=r"Expected `p_lab` to have shape \(\.\.\., 3\)"):
         camera.project(np.zeros((4, 2)))
+
+
+def test_in_image_uses_pixel_centre_convention():
+    camera = Camera("c", (640, 480), K, (), [0, 0, 0], [0, 0, 0])
+    px = [[-0.5, -0.5], [639.5, 479.5], [-0.51, 10.0], [10.0, 479.6], [np.nan, 1.0]]
+    assert camera.in_image(px).tolist() == [True, True, False, False, False]

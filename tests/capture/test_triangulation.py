@@ -103,7 +103,7 @@ def test_an_outlying_view_of_four_is_rejected():
     assert np.all(rejected[bad_cam[bad], np.flatnonzero(bad)])       # every outlier found
     assert rejected.sum() == bad.sum()                                # and nothing else
     clean = triangulate(rig, np.where(rejected[..., None], np.nan, obs))
-    np.testing.assert_allclose(result.points, clean.points, atol=1e-9)
+    np.testing.assert_allclose(result.points, clean.points, atol=1e-7)  # both converged
     err = np.linalg.norm(result.points - p, axis=-1)
     assert np.max(err / result.uncertainty) < 6            # all within 6 sigma of the truth
     kept = triangulate(rig, obs, outlier_threshold=None)
@@ -149,7 +149,7 @@ def test_minimises_the_pixel_reprojection_error_like_least_squares():
     rng = np.random.default_rng(22)
     p = volume_points(rng, 20)
     obs = rig.project(p) + rng.normal(0, 1.0, (5, 20, 2))
-    result = triangulate(rig, obs, outlier_threshold=None)
+    result = triangulate(rig, obs, outlier_threshold=None, tol_px=1e-9)
     for i in range(20):
         fit = least_squares(lambda x, i=i: (rig.project(x) - obs[:, i]).ravel(), p[i],
                             xtol=1e-15, ftol=1e-15, gtol=1e-15)
@@ -218,6 +218,8 @@ def test_bad_input_is_rejected():
         triangulate(rig, obs, pixel_noise=0.0)
     with pytest.raises(MarkerlabError, match="outlier_threshold"):
         triangulate(rig, obs, outlier_threshold=-1.0)
+    with pytest.raises(MarkerlabError, match="tol_px"):
+        triangulate(rig, obs, tol_px=0.0)
     with pytest.raises(MarkerlabError, match="CameraRig"):
         triangulate(list(rig), obs)
 
@@ -255,3 +257,44 @@ def test_real_caliscope_charuco_corners():
     spacing = np.array(spacing)
     assert abs(spacing.mean() - 0.054) < 0.0005 and spacing.std() < 0.001
     assert np.median(result.uncertainty) < 0.003       # mm-level at 1 px noise
+
+
+def test_single_point_without_batch_axes():
+    rig = random_rig(3, 61)
+    p = np.array([0.1, 0.2, 1.0])
+    result = triangulate(rig, rig.project(p))
+    assert result.points.shape == (3,) and result.covariance.shape == (3, 3)
+    assert result.used.shape == (3,) and int(result.n_cameras) == 3
+    np.testing.assert_allclose(result.points, p, atol=1e-9)
+    empty = triangulate(rig, np.zeros((3, 0, 2)))
+    assert empty.points.shape == (0, 3) and empty.used.shape == (3, 0)
+
+
+@pytest.mark.parametrize("n_cams", [2, 4, 8])
+def test_default_tolerance_is_negligible_against_the_uncertainty(n_cams):
+    # The last update moves the reprojections by < 1e-3 px and the iteration contracts, so the
+    # result is within 1e-3 sigma of full convergence (two-view points can be poorly
+    # conditioned, hence the relative bound), and within 0.1 um with four or more views.
+    rig = random_rig(n_cams, 70 + n_cams)
+    rng = np.random.default_rng(71)
+    p = volume_points(rng, 5000)
+    obs = rig.project(p) + rng.normal(0, 1.0, (n_cams, 5000, 2))
+    default = triangulate(rig, obs)
+    tight = triangulate(rig, obs, tol_px=1e-9, undistort_tol_px=1e-10)
+    dev = np.linalg.norm(default.points - tight.points, axis=-1)
+    assert np.all(dev <= 1e-3 * tight.uncertainty)
+    if n_cams >= 4:
+        assert np.max(dev) < 1e-7
+    np.testing.assert_allclose(default.reprojection_error, tight.reprojection_error, atol=1e-4)
+
+
+def test_unreachable_tolerance_warns_and_keeps_the_points():
+    rig = random_rig(2, 81)
+    rng = np.random.default_rng(82)
+    p = volume_points(rng, 200)
+    obs = rig.project(p) + rng.normal(0, 1.0, (2, 200, 2))
+    with pytest.warns(UserWarning, match="still moved by more than tol_px"):
+        result = triangulate(rig, obs, tol_px=1e-18, max_iter=3)
+    assert np.all(np.isfinite(result.points))
+    np.testing.assert_allclose(result.points, triangulate(rig, obs).points,
+                               atol=1e-3 * np.max(result.uncertainty))
