@@ -367,3 +367,20 @@ def test_c3d_round_trip_property(tmp_path_factory, n_frames, n_markers, first_fr
         np.testing.assert_array_equal(back.n_cameras, expected_cameras)
     else:
         assert back.n_cameras is None
+
+
+def test_c3d_package_reads_the_same_analogs_after_rewrite(tmp_path):
+    c3d = pytest.importorskip("c3d")
+    original = shared_data("plugingait_btk") / "PiG_Motion-FlatFoot-Full.c3d"
+    rewritten = MarkerTrajectories.from_c3d(original).to_c3d(tmp_path / "again.c3d")
+
+    def analogs(path):
+        with open(path, "rb") as handle, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            reader = c3d.Reader(handle)
+            data = np.concatenate([a for _, _, a in reader.read_frames()], axis=1)
+            return data, reader.analog_rate, [lab.strip() for lab in reader.analog_labels]
+
+    (a, rate_a, labels_a), (b, rate_b, labels_b) = analogs(original), analogs(rewritten)
+    assert (rate_b, labels_b) == (rate_a, labels_a) and a.shape == (38, 3150)
+    np.testing.assert_array_equal(b, a)  # force-plate channels kept bit for bit
