@@ -39,6 +39,7 @@ Conventions
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -763,12 +764,14 @@ class CameraRenderer:
         is computed for every sample of the box; the exact intersection and shading only
         for the samples within a footprint of the outline.
         """
-        d = np.stack([xn / dn, yn / dn, 1.0 / dn], axis=-1).astype(np.float64)   # unit rays
         r = float(obj.radius)
+        # closest approach, written per component on the unnormalised rays e = (x_n, y_n, 1)
+        # (float32: the distance is needed to a fraction of a footprint, about 1e-3 of it)
+        inv = 1.0 / dn
         if sphere:
             c = self.R @ np.asarray(obj.centre, dtype=np.float64) + self.t
-            tc = d @ c                                  # range of the closest approach
-            q = np.broadcast_to(c, d.shape)
+            tc = (xn * np.float32(c[0]) + yn * np.float32(c[1]) + np.float32(c[2])) * inv
+            dist2 = np.float32(c @ c) - tc * tc
         else:
             a = self.R @ np.asarray(obj.a, dtype=np.float64) + self.t
             b = self.R @ np.asarray(obj.b, dtype=np.float64) + self.t
@@ -776,26 +779,38 @@ class CameraRenderer:
             baba = float(ba @ ba)
             # the distance from a + tau ba to the ray line is convex in tau, so the line-line
             # solution clamped to [0, 1] is the closest point of the segment
-            bard = d @ ba
-            rda = d @ a
-            den = baba - bard * bard
+            f32 = np.float32
+            bard = (xn * f32(ba[0]) + yn * f32(ba[1]) + f32(ba[2])) * inv
+            rda = (xn * f32(a[0]) + yn * f32(a[1]) + f32(a[2])) * inv
+            den = f32(baba) - bard * bard
             with np.errstate(divide="ignore", invalid="ignore"):
-                tau = np.where(den > 1e-12 * baba, (rda * bard - float(a @ ba)) / den, 0.5)
+                tau = (rda * bard - f32(a @ ba)) / den
+            tau = np.where(den > 1e-9 * baba, tau, f32(0.5))
             tau = np.clip(np.nan_to_num(tau, nan=0.5), 0.0, 1.0)
-            q = a + tau[..., None] * ba
-            tc = np.einsum("...k,...k->...", d, q)
-        offs = d * tc[..., None] - q
-        dist = np.sqrt(np.einsum("...k,...k->...", offs, offs))
-        width = np.maximum(tc * g / dn, 1e-9)          # footprint of a sample at that range
+            tc = rda + tau * bard
+            q2 = f32(a @ a) + tau * (f32(2.0 * (a @ ba)) + tau * f32(baba))
+            dist2 = q2 - tc * tc
+        dist = np.sqrt(np.maximum(dist2, 0.0))
+        width = np.maximum(tc * g * inv, 1e-9)          # footprint of a sample at that range
         alpha = np.clip((r - dist) / width + 0.5, 0.0, 1.0)
         alpha = np.where(tc > 0, alpha, 0.0)
         near = alpha > 0
         if not np.any(near):
             return None
-        dn_ = d[near]
-        tc_ = tc[near]
-        dist_ = dist[near]
-        offs_ = offs[near]
+        d = (np.stack([xn[near], yn[near], np.ones(int(near.sum()), np.float32)], axis=-1)
+             .astype(np.float64) / dn[near][:, None].astype(np.float64))          # unit rays
+        tc_ = np.einsum("nk,nk->n", d, np.broadcast_to(c, d.shape)) if sphere else None
+        if sphere:
+            offs_ = d * tc_[:, None] - c
+        else:
+            tau_ = tau[near].astype(np.float64)
+            q_ = a + tau_[:, None] * ba
+            tc_ = np.einsum("nk,nk->n", d, q_)
+            offs_ = d * tc_[:, None] - q_
+        dist_ = np.linalg.norm(offs_, axis=-1)
+        alpha = alpha.astype(np.float64)
+        alpha[near] = np.where(tc_ > 0, np.clip((r - dist_) / width[near] + 0.5, 0.0, 1.0), 0.0)
+        dn_ = d
         if sphere:
             h2 = r * r - dist_ * dist_
             hit = h2 >= 0
@@ -804,7 +819,7 @@ class CameraRenderer:
             normal = np.where(hit[:, None], (p - c) / r, offs_ / np.maximum(dist_, 1e-12)[:, None])
         else:
             # exact ray-capsule intersection: the cylinder, then the end spheres
-            bard_ = bard[near]
+            bard_ = dn_ @ ba
             rdoa = -(dn_ @ a)
             baoa = -float(ba @ a)
             A = baba - bard_ * bard_
@@ -839,6 +854,13 @@ class CameraRenderer:
 
 
 # ----------------------------------------------------------------------------- post
+@functools.lru_cache(maxsize=1)
+def _normal_table() -> np.ndarray:
+    from scipy.special import ndtri
+
+    return ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
+
+
 def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=None,
            motion: float = 0.0) -> np.ndarray:
     """Camera effects, then quantisation to uint8.
@@ -870,8 +892,12 @@ def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=N
     if noise > 0:
         if rng is None:
             raise RenderError("Expected a numpy Generator `rng` when `noise` > 0.")
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        # Gaussian by inverse transform of 16-bit uniforms through a table of the normal
+        # quantiles (2^16 equiprobable values): fast, and exact to 1e-4 sigma in distribution
+        table = _normal_table() * np.float32(noise)
+        img = cv2.add(img, table[rng.integers(0, 65536, img.shape, dtype=np.uint16)])
+    # round half up and saturate to 0..255 in one pass (cv2 rounds to nearest)
+    return cv2.convertScaleAbs(np.maximum(img, 0.0, dtype=np.float32))
 
 
 def replace(obj, **changes):

@@ -130,13 +130,18 @@ def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0,
     centre = volume_centre(floor_board)
     cams = []
     for k in range(int(n_cameras)):
-        az = np.deg2rad(45.0 + 360.0 * k / n_cameras)
-        dist = 3.5 + rng.uniform(-0.2, 0.2)
-        height = (2.3 if k % 2 == 0 else 1.9) + rng.uniform(-0.1, 0.1)
+        az = np.deg2rad(_azimuth(k, int(n_cameras)))
+        dist = 3.4 + rng.uniform(-0.15, 0.15)
+        height = (2.1 if (k // 2) % 2 == 0 else 1.8) + rng.uniform(-0.1, 0.1)
         eye = centre + [dist * np.cos(az), dist * np.sin(az), height]
-        target = centre + [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.75]
-        # focal length: fit a 3.2 m wide, 1.9 m tall region at the centre into the image
-        f = min(0.5 * w * dist / 1.75, 0.5 * h * dist / 1.1) * rng.uniform(0.97, 1.03)
+        target = centre + [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.55]
+        # focal length: the walkway (the subject's lower limbs over the volume's length)
+        # just fills the image, so that the markers are as large as they can be
+        probe = Camera.look_at("probe", (w, h), np.eye(3), eye, target)
+        box = np.array(np.meshgrid([-1.25, 1.25], [-0.35, 0.35], [0.0, 1.1])).reshape(3, -1).T
+        xy = probe.project(centre + box)                          # normalised (f = 1, c = 0)
+        f = min(0.47 * w / np.abs(xy[:, 0]).max(), 0.47 * h / np.abs(xy[:, 1]).max())
+        f *= rng.uniform(0.97, 1.03)
         K = np.array([[f, 0.0, (w - 1) / 2 + rng.uniform(-0.01, 0.01) * w],
                       [0.0, f * rng.uniform(0.998, 1.002), (h - 1) / 2 + rng.uniform(-0.01, 0.01) * h],
                       [0.0, 0.0, 1.0]])
@@ -145,6 +150,16 @@ def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0,
         dist_coeffs = [k1, k2, rng.uniform(-1e-3, 1e-3), rng.uniform(-1e-3, 1e-3), 0.0]
         cams.append(Camera.look_at(f"cam_{k:02d}", (w, h), K, eye, target, distortion=dist_coeffs))
     return cams
+
+
+def _azimuth(k: int, n: int) -> float:
+    """Azimuth (degrees) of camera k of n: the ring is split into two arcs facing the sides
+    of the walkway (which runs along X), so that every camera sees the walk broadside."""
+    side, j = k % 2, k // 2
+    m = (n - side + 1) // 2                               # cameras on this side
+    spread = min(110.0, 35.0 * (m - 1)) if m > 1 else 0.0
+    a = 90.0 - spread / 2 + (spread * j / (m - 1) if m > 1 else 0.0)
+    return a if side == 0 else a + 180.0
 
 
 # ----------------------------------------------------------------------------- room
@@ -303,7 +318,7 @@ class MarkerSet:
 
     kind: str = "aruco"
     dictionary: str = "DICT_4X4_50"
-    tag_size: float = 0.055
+    tag_size: float = 0.07
     border: float | None = None
     sphere_diameter: float = 0.03
     labels: tuple = field(default=())
@@ -449,12 +464,16 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
             points[label] = p_lab + r * n_lab
             normals[label] = np.full(p_lab.shape, np.nan)
             owners[label] = ("sphere", len(spheres) - 1)
-    # cluster plates: three tags in a triangle (two above, one below)
+    # cluster plates: three tags in a staggered column along a limb (a staggered row across
+    # the sacrum), so that their centres are not collinear
     pitch = ts + 2 * bw + 0.004
-    offsets = [(-pitch / 2, -pitch / 2), (pitch / 2, -pitch / 2), (0.0, pitch / 2)]
     rim = 0.006
     for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
         labels = CLUSTERS[seg]
+        if seg == "pelvis":
+            offsets = [(-pitch, 0.0), (0.0, -0.4 * pitch), (pitch, 0.0)]
+        else:
+            offsets = [(0.0, -pitch), (0.4 * pitch, 0.0), (0.0, pitch)]
         Ts = T[seg]
         R_seg = Ts[:, :3, :3]
         n_lab = R_seg @ (np.asarray(normal, float) / np.linalg.norm(normal))
@@ -462,9 +481,12 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
         Tp = np.tile(np.eye(4), (Ts.shape[0], 1, 1))
         Tp[:, :3, :3] = _tag_frame(n_lab, up)
         Tp[:, :3, 3] = R_seg @ np.asarray(centre, float) + Ts[:, :3, 3]
-        ext = pitch + ts / 2 + bw + rim
-        base = uniform_texture((-ext, ext, -ext + pitch / 2, ext), (0.2, 0.2, 0.22))
-        inner = uniform_texture((-ext + rim, ext - rim, -ext + pitch / 2 + rim, ext - rim),
+        hp = ts / 2 + bw + rim
+        ou = [o[0] for o in offsets]
+        ov = [o[1] for o in offsets]
+        ext = (min(ou) - hp, max(ou) + hp, min(ov) - hp, max(ov) + hp)
+        base = uniform_texture(ext, (0.2, 0.2, 0.2))
+        inner = uniform_texture((ext[0] + rim, ext[1] - rim, ext[2] + rim, ext[3] - rim),
                                 (PAPER,) * 3)
         layers = [(inner, (0.0, 0.0))]
         for lab, off in zip(labels, offsets):

@@ -171,12 +171,12 @@ class Subject:
             s[f"{p}GTR"] = Site(f"thigh_{sd}", (0.0, -0.02, side * 0.088), (0.0, 0.0, side))
             s[f"{p}LFE"] = Site(f"thigh_{sd}", (0.0, -lt, side * 0.05), (0.0, 0.0, side))
             s[f"{p}MFE"] = Site(f"thigh_{sd}", (0.0, -lt, -side * 0.05), (0.0, 0.0, -side))
-            s[f"{p}LMA"] = Site(f"shank_{sd}", (-0.01, -ls - 0.005, side * 0.037), (0.0, 0.0, side))
-            s[f"{p}MMA"] = Site(f"shank_{sd}", (0.005, -ls + 0.005, -side * 0.035), (0.0, 0.0, -side))
+            s[f"{p}LMA"] = Site(f"shank_{sd}", (0.0, -ls - 0.005, side * 0.037), (0.0, 0.0, side))
+            s[f"{p}MMA"] = Site(f"shank_{sd}", (0.0, -ls + 0.005, -side * 0.037), (0.0, 0.0, -side))
             s[f"{p}HEE"] = Site(f"foot_{sd}", (-0.065, -0.02, 0.0), (-0.9, 0.44, 0.0))
-            s[f"{p}TOE"] = Site(f"foot_{sd}", (0.20, -ah + 0.035, 0.0), (0.6, 0.8, 0.0))
-            s[f"{p}MT1"] = Site(f"foot_{sd}", (0.15, -ah + 0.027, -side * 0.04), (0.0, 0.7, -side * 0.7))
-            s[f"{p}MT5"] = Site(f"foot_{sd}", (0.13, -ah + 0.024, side * 0.036), (0.0, 0.7, side * 0.7))
+            s[f"{p}TOE"] = Site(f"foot_{sd}", (0.20, -0.02, 0.0), (0.6, 0.8, 0.0))
+            s[f"{p}MT1"] = Site(f"foot_{sd}", (0.15, -ah + 0.026, -side * 0.04), (0.0, 0.7, -side * 0.7))
+            s[f"{p}MT5"] = Site(f"foot_{sd}", (0.13, -ah + 0.026, side * 0.036), (0.0, 0.7, side * 0.7))
         return s
 
     @property
@@ -196,13 +196,15 @@ class Subject:
     def cluster_mounts(self) -> dict:
         """Pose of each cluster plate in its segment frame: (centre (3,), normal (3,), up (3,))."""
         lt, ls = self.thigh_length, self.shank_length
-        mounts = {"pelvis": ((-self.pelvis_depth - 0.01, 0.115, 0.0), (-0.97, 0.25, 0.0), (0, 1, 0))}
+        mounts = {"pelvis": ((-self.pelvis_depth - 0.01, 0.125, 0.0), (-0.97, 0.25, 0.0), (0, 1, 0))}
         for side, sd in ((1, "r"), (-1, "l")):
+            # thigh plate between the trochanter and epicondyle tags, shank plate above the
+            # malleoli; both antero-lateral, a centimetre off the skin
             n = np.array([0.35, 0.0, side * 0.94])
-            mounts[f"thigh_{sd}"] = (tuple(0.085 * n / np.linalg.norm(n) + [0, -0.5 * lt, 0]),
+            mounts[f"thigh_{sd}"] = (tuple(0.085 * n / np.linalg.norm(n) + [0, -(0.02 + lt) / 2, 0]),
                                      tuple(n), (0, 1, 0))
             n = np.array([0.55, 0.0, side * 0.84])
-            mounts[f"shank_{sd}"] = (tuple(0.064 * n / np.linalg.norm(n) + [0, -0.42 * ls, 0]),
+            mounts[f"shank_{sd}"] = (tuple(0.064 * n / np.linalg.norm(n) + [0, -0.49 * ls, 0]),
                                      tuple(n), (0, 1, 0))
         return mounts
 

@@ -1,0 +1,538 @@
+"""Write a complete synthetic session folder with its ground truth.
+
+Layout (DESIGN.md; keys of session.toml in docs/session.md)::
+
+    out/
+      session.toml
+      calibration/<camera>.mp4   (or <camera>/000000.png ...)  the board moved by hand
+      floor/<camera>.png                                       the floor board, one still
+      trials/static/<camera>.mp4, trials/walking/<camera>.mp4  frame-synchronised
+      truth/calibration.toml                                   the true rig (CameraRig format)
+      truth/calibration/board.npz                              board poses, corners, projections
+      truth/floor.npz                                          floor board corners, projections
+      truth/<trial>/markers.csv  poses.npz  angles.csv  projections.npz
+
+Truth: ``markers.csv`` lists every marker point worn in the trial (tag centres ``L`` and
+corners ``L_c0``..``L_c3``, sphere centres). The segment poses and joint angles are the
+model's (:func:`kinematics.model.load_model`) skeletal frames and angles computed from the
+true positions of *all* markers, the medial ones included — what a perfect measurement
+would give under the model's definitions. ``projections.npz`` holds, per camera, frame and
+point, the exact image position (``Camera.project``) and whether the point is visible: in
+the image, on a print facing the camera, and not hidden by the body or another plate.
+
+Rendering runs one process per camera (``processes``); frames are written as they are
+made, so memory does not grow with the number of frames. The same arguments give the same
+bytes for PNG output; the noise of each frame comes from its own seeded generator
+(``[seed, video, camera, frame]``), independent of scheduling.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import tomli_w
+
+from calibration.camera import Camera
+from calibration.rig import CameraRig
+from kinematics.validation import MarkerlabError
+from synthetic_images.render import CameraRenderer, finish, point_visibility
+from synthetic_images.scene import (
+    CALIBRATION_BOARD,
+    FLOOR_BOARD,
+    BoardSpec,
+    MarkerSet,
+    board_motion,
+    board_plane,
+    default_rig,
+    floor_board_pose,
+    marker_geometry,
+    room,
+    volume_centre,
+)
+from synthetic_images.subject import MEDIAL, Subject
+
+__all__ = ["SessionError", "SessionSpec", "make_session"]
+
+FORMAT_VERSION = 1
+#: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
+#: the walk is slower, at least 0.8 m/s, and shorter).
+WALK_LENGTH = 2.0
+
+
+class SessionError(MarkerlabError):
+    """A session request is invalid (bad option, existing output)."""
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """Everything that determines a synthetic session (defaults: the demo session).
+
+    Frame counts: ``frames`` walking frames, ``static_frames`` standing still,
+    ``calibration_frames`` of the hand-held board. The calibration footage is a time-lapse:
+    its frames are spread over ``calibration_duration`` seconds of board motion.
+    """
+
+    cameras: int = 4
+    size: tuple = (1280, 720)
+    frames: int = 100
+    static_frames: int = 5
+    calibration_frames: int = 60
+    calibration_duration: float = 30.0
+    rate: float = 50.0
+    seed: int = 0
+    noise: float = 2.0
+    blur: float = 0.6
+    motion_blur: int = 0
+    exposure: float = 0.008
+    markers: str = "aruco"
+    images: bool = False
+    supersample: int = 1
+    tag_size: float = 0.07
+    dictionary: str = "DICT_4X4_50"
+    height: float = 1.75
+    calibration_board: BoardSpec = field(default_factory=lambda: CALIBRATION_BOARD)
+    floor_board: BoardSpec = field(default_factory=lambda: FLOOR_BOARD)
+
+    def __post_init__(self):
+        checks = [
+            (2 <= int(self.cameras) <= 12, "cameras", "2..12"),
+            (int(self.frames) >= 1, "frames", ">= 1"),
+            (int(self.static_frames) >= 1, "static_frames", ">= 1"),
+            (int(self.calibration_frames) >= 1, "calibration_frames", ">= 1"),
+            (float(self.rate) > 0, "rate", "> 0 frames per second"),
+            (float(self.noise) >= 0, "noise", ">= 0 grey levels"),
+            (float(self.blur) >= 0, "blur", ">= 0 px"),
+            (int(self.motion_blur) >= 0, "motion_blur", ">= 0 sub-frames"),
+            (self.markers in ("aruco", "colour"), "markers", "'aruco' or 'colour'"),
+        ]
+        for ok, name, want in checks:
+            if not ok:
+                raise SessionError(f"Expected `{name}` {want}, got {getattr(self, name)!r}.")
+        size = tuple(int(v) for v in self.size)
+        if len(size) != 2 or size[0] < 64 or size[1] < 48:
+            raise SessionError(f"Expected `size` (width, height) of at least (64, 48), got {self.size!r}.")
+        object.__setattr__(self, "size", size)
+
+    @property
+    def marker_set(self) -> MarkerSet:
+        return MarkerSet(kind=self.markers, dictionary=self.dictionary, tag_size=self.tag_size)
+
+    def subject(self) -> Subject:
+        """The walking subject: crosses the volume along +X, centred on it."""
+        duration = self.frames / self.rate
+        speed = float(np.clip(WALK_LENGTH / duration, 0.8, 1.4))
+        distance = speed * duration
+        c = volume_centre(self.floor_board)
+        stride = 1.05 + 0.5 * (1.4 - speed)
+        return Subject(height=self.height, speed=speed, start=(c[0] - distance / 2, c[1]),
+                       stride_time=stride, phase=0.05)
+
+    def rig(self) -> list[Camera]:
+        return default_rig(self.cameras, self.size, seed=self.seed, floor_board=self.floor_board)
+
+
+# ----------------------------------------------------------------------------- scene timing
+def _trials(spec: SessionSpec) -> list[dict]:
+    c = volume_centre(spec.floor_board)
+    return [
+        {"name": "static", "static": True, "frames": int(spec.static_frames), "remove": (),
+         "position": (c[0] - 0.1, c[1])},
+        {"name": "walking", "static": False, "frames": int(spec.frames), "remove": MEDIAL,
+         "position": None},
+    ]
+
+
+def _sub_offsets(spec: SessionSpec) -> np.ndarray:
+    n = int(spec.motion_blur)
+    if n <= 1:
+        return np.zeros(1)
+    return (np.arange(n) / (n - 1) - 0.5) * spec.exposure
+
+
+def _geometry(spec: SessionSpec, trial: dict, times: np.ndarray, *, worn: bool = True):
+    subject = spec.subject()
+    state = subject.state(times, static=trial["static"],
+                          position=trial["position"] or (0.0, 0.0))
+    return subject, state, marker_geometry(subject, state, spec.marker_set,
+                                           remove=trial["remove"] if worn else ())
+
+
+def _calibration_times(spec: SessionSpec) -> np.ndarray:
+    n = int(spec.calibration_frames)
+    return np.linspace(0.0, spec.calibration_duration, n, endpoint=False) + 0.5 * spec.calibration_duration / n
+
+
+# ----------------------------------------------------------------------------- writers
+class _FrameWriter:
+    """One camera's frames: an mp4 (cv2.VideoWriter, mp4v) or a PNG folder."""
+
+    def __init__(self, path: Path, size, rate: float, images: bool):
+        self.images = images
+        self.path = path
+        self.k = 0
+        if images:
+            path.mkdir(parents=True, exist_ok=True)
+            self.writer = None
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(rate),
+                                          tuple(size))
+            if not self.writer.isOpened():
+                raise SessionError(f"OpenCV cannot write the video {path} (mp4v); use images=True "
+                                   "for PNG folders.")
+
+    def write(self, frame: np.ndarray) -> None:
+        if self.images:
+            cv2.imwrite(str(self.path / f"{self.k:06d}.png"), frame)
+        else:
+            self.writer.write(frame)
+        self.k += 1
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+
+
+def _media(spec: SessionSpec, folder: str, name: str) -> str:
+    return f"{folder}/{name}" if spec.images else f"{folder}/{name}.mp4"
+
+
+_PROGRESS = None
+
+
+def _init_worker(queue):
+    global _PROGRESS
+    _PROGRESS = queue
+    cv2.setNumThreads(1)
+
+
+def _tick(n: int = 1) -> None:
+    if _PROGRESS is not None:
+        _PROGRESS.put(n)
+
+
+def _render_camera(args) -> str:
+    """Render every video of one camera (run in a worker process)."""
+    spec, k, out = args
+    out = Path(out)
+    cam = spec.rig()[k]
+    renderer = CameraRenderer(cam, supersample=spec.supersample, static=room(seed=spec.seed,
+                                                                             floor_board=spec.floor_board))
+
+    def finished(img, video, frame):
+        rng = np.random.default_rng([spec.seed, video, k, frame])
+        return finish(img, rng=rng, noise=spec.noise, blur=spec.blur)
+
+    # floor board still
+    img = renderer.render([board_plane(spec.floor_board, floor_board_pose())])
+    (out / "floor").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "floor" / f"{cam.name}.png"), finished(img, 0, 0))
+    _tick()
+    # calibration footage
+    offsets = _sub_offsets(spec)
+    cameras = spec.rig()
+    times = _calibration_times(spec)
+    sub_times = (times[:, None] + offsets[None, :]).reshape(-1)
+    poses = board_motion(sub_times, cameras, spec.calibration_board, seed=spec.seed,
+                         duration=spec.calibration_duration, floor_board=spec.floor_board)
+    texture = spec.calibration_board.texture()
+    writer = _FrameWriter(out / _media(spec, "calibration", cam.name), spec.size, spec.rate, spec.images)
+    for i in range(times.size):
+        acc = None
+        for j in range(offsets.size):
+            img = renderer.render([board_plane(spec.calibration_board, poses[i * offsets.size + j], texture)])
+            acc = img if acc is None else acc + img
+        writer.write(finished(acc / offsets.size, 1, i))
+        _tick()
+    writer.close()
+    # trials
+    for v, trial in enumerate(_trials(spec), start=2):
+        times = np.arange(trial["frames"]) / spec.rate
+        sub_times = (times[:, None] + offsets[None, :]).reshape(-1)
+        _, _, geo = _geometry(spec, trial, sub_times)
+        writer = _FrameWriter(out / _media(spec, f"trials/{trial['name']}", cam.name), spec.size,
+                              spec.rate, spec.images)
+        for i in range(times.size):
+            acc = None
+            for j in range(offsets.size):
+                img = renderer.render(geo.objects(i * offsets.size + j))
+                acc = img if acc is None else acc + img
+            writer.write(finished(acc / offsets.size, v, i))
+            _tick()
+        writer.close()
+    return cam.name
+
+
+# ----------------------------------------------------------------------------- truth
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _save_npz(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _write_markers_csv(path: Path, labels, positions: np.ndarray) -> None:
+    """Long table frame,label,x,y,z (lab metres); positions (n_frames, n_labels, 3)."""
+    n, m = positions.shape[:2]
+    frames = np.repeat(np.arange(n), m)
+    labs = np.tile(np.asarray(labels, dtype=object), n)
+    xyz = positions.reshape(-1, 3)
+    body = "\n".join(f"{f},{lab},{x!r},{y!r},{z!r}" for f, lab, (x, y, z)
+                     in zip(frames.tolist(), labs, xyz.tolist()))
+    _atomic_bytes(path, ("frame,label,x,y,z\n" + body + "\n").encode())
+
+
+def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, folder: Path) -> None:
+    times = np.arange(trial["frames"]) / spec.rate
+    _, _, geo = _geometry(spec, trial, times)
+    _, _, full = _geometry(spec, trial, times, worn=False)
+    folder.mkdir(parents=True, exist_ok=True)
+    labels = list(geo.points)
+    pos = np.stack([geo.points[lab] for lab in labels], axis=1)
+    _write_markers_csv(folder / "markers.csv", labels, pos)
+    # model truth from the true positions of every marker (medial ones included)
+    markers_all = {lab: full.points[lab] for lab in full.points}
+    poses = model.skeletal_poses(markers_all)
+    _save_npz(folder / "poses.npz", **{k: np.asarray(v) for k, v in poses.items()})
+    from kinematics.io import write_angles_csv
+
+    write_angles_csv(folder / "angles.csv", times, model.angle_table(poses, degrees=True))
+    # projections and visibility
+    normals = np.stack([geo.normals[lab] for lab in labels], axis=1)
+    owners = [geo.owners[lab] for lab in labels]
+    caps = (np.stack([c[1] for c in geo.capsules], axis=1), np.stack([c[2] for c in geo.capsules], axis=1),
+            np.array([c[3] for c in geo.capsules]))
+    plates = (np.stack([p[1] for p in geo.plates], axis=1),
+              np.array([p[2].extent for p in geo.plates])) if geo.plates else None
+    spheres = ((np.stack([s[1] for s in geo.spheres], axis=1), np.array([s[2] for s in geo.spheres]))
+               if geo.spheres else None)
+    res = {key: [] for key in ("uv", "in_image", "facing", "unoccluded", "visible")}
+    for cam in cameras:
+        vis = point_visibility(cam, pos, normals=normals, owners=owners, capsules=caps,
+                               plates=plates, spheres=spheres)
+        for key in res:
+            res[key].append(vis[key])
+    _save_npz(folder / "projections.npz", labels=np.array(labels), cameras=np.array([c.name for c in cameras]),
+              time=times, **{k: np.stack(v) for k, v in res.items()})
+
+
+def _truth_boards(spec: SessionSpec, cameras, truth: Path) -> None:
+    board = spec.calibration_board
+    times = _calibration_times(spec)
+    T = board_motion(times, cameras, board, seed=spec.seed, duration=spec.calibration_duration,
+                     floor_board=spec.floor_board)
+    local = board.corners_local()
+    corners = np.einsum("nij,kj->nki", T[:, :3, :3], local) + T[:, None, :3, 3]
+    normals = np.broadcast_to(-T[:, None, :3, 2], corners.shape)
+    uv, visible = [], []
+    for cam in cameras:
+        vis = point_visibility(cam, corners, normals=normals)
+        uv.append(vis["uv"])
+        visible.append(vis["visible"])
+    (truth / "calibration").mkdir(parents=True, exist_ok=True)
+    _save_npz(truth / "calibration" / "board.npz", T_lab_board=T, corners=corners, time=times,
+              uv=np.stack(uv), visible=np.stack(visible), cameras=np.array([c.name for c in cameras]))
+    Tf = floor_board_pose()
+    fl = spec.floor_board.corners_local() @ Tf[:3, :3].T + Tf[:3, 3]
+    uv, visible = [], []
+    for cam in cameras:
+        vis = point_visibility(cam, fl[None], normals=np.broadcast_to([0.0, 0.0, 1.0], fl[None].shape))
+        uv.append(vis["uv"][0])
+        visible.append(vis["visible"][0])
+    _save_npz(truth / "floor.npz", T_lab_board=Tf, corners=fl, uv=np.stack(uv), visible=np.stack(visible),
+              cameras=np.array([c.name for c in cameras]))
+
+
+# ----------------------------------------------------------------------------- session.toml
+def session_document(spec: SessionSpec, cameras) -> dict:
+    """The session.toml content (schema in docs/session.md)."""
+    names = [c.name for c in cameras]
+    ms = spec.marker_set
+    subject = spec.subject()
+    markers = {"kind": spec.markers, "dictionary": ms.dictionary, "tag_size": ms.tag_size,
+               "tag_border": ms.border_width, "ids": ms.ids(subject.landmarks)}
+    if spec.markers == "colour":
+        markers["sphere_diameter"] = ms.sphere_diameter
+        markers["colours"] = {lab: list(rgb) for lab, rgb in ms.colours(subject.landmarks).items()}
+    trials = {}
+    for t in _trials(spec):
+        worn = [lab for lab in subject.landmarks if lab not in t["remove"]]
+        trials[t["name"]] = {"static": t["static"], "frames": t["frames"],
+                             "videos": {n: _media(spec, f"trials/{t['name']}", n) for n in names},
+                             "landmarks": worn}
+    return {
+        "session": {"format": FORMAT_VERSION, "name": "synthetic", "frame_rate": float(spec.rate),
+                    "media": "images" if spec.images else "video", "synthetic": True},
+        "cameras": {"names": names,
+                    "calibration": {n: _media(spec, "calibration", n) for n in names},
+                    "floor": {n: f"floor/{n}.png" for n in names}},
+        "calibration_board": {"type": "charuco", **spec.calibration_board.as_dict()},
+        "floor_board": {"type": "charuco", **spec.floor_board.as_dict()},
+        "markers": markers,
+        "trials": trials,
+        "static_trial": "static",
+        "model": {"file": "default"},
+        "synthetic": {"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
+                      "motion_blur": spec.motion_blur, "supersample": spec.supersample,
+                      "height": spec.height, "calibration_duration": spec.calibration_duration,
+                      "truth": "truth"},
+    }
+
+
+# ----------------------------------------------------------------------------- API
+def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 100, seed: int = 0,
+                 noise: float = 2.0, markers: str = "aruco", images: bool = False,
+                 static_frames: int = 5, calibration_frames: int = 60, rate: float = 50.0,
+                 blur: float = 0.6, motion_blur: int = 0, supersample: int = 1,
+                 tag_size: float = 0.07, height: float = 1.75, processes: int | None = None,
+                 overwrite: bool = False, progress: bool | Callable[[int, int], None] = False,
+                 model=None) -> Path:
+    """Render a synthetic session folder with complete ground truth.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The session folder to create (must be empty or absent unless `overwrite`).
+    cameras : int
+        Number of cameras, 2..12, on a ring around the volume (:func:`scene.default_rig`).
+    size : (int, int)
+        Image (width, height), pixels.
+    frames : int
+        Frames of the walking trial.
+    seed : int
+        Seeds the rig's variations, the board motion and the sensor noise.
+    noise : float
+        Gaussian sensor noise, grey levels (0 = none).
+    markers : {"aruco", "colour"}
+        Landmark markers as ArUco tags or coloured spheres (clusters are tags either way).
+    images : bool
+        PNG folders (byte-identical for the same arguments) instead of mp4 videos.
+    static_frames, calibration_frames : int
+        Frames of the static trial and of the calibration footage.
+    rate : float
+        Frame rate, frames per second.
+    blur : float
+        Defocus, Gaussian sigma in pixels (0 = none).
+    motion_blur : int
+        Sub-frames averaged over the exposure (0 or 1 = none).
+    supersample : int
+        Samples per pixel along each axis (1..4).
+    tag_size : float
+        Black-square side of every tag, metres.
+    height : float
+        Subject height, metres.
+    processes : int, optional
+        Worker processes (default: up to 2, one camera each at a time).
+    overwrite : bool
+        Replace an existing non-empty folder.
+    progress : bool or callable
+        True shows a tqdm bar; a callable gets ``(done, total)`` camera-frames.
+    model : str or Path, optional
+        Model file for the truth (default: the package's lower-limb model).
+
+    Returns
+    -------
+    Path
+        The session folder.
+    """
+    spec = SessionSpec(cameras=cameras, size=tuple(size), frames=frames, static_frames=static_frames,
+                       calibration_frames=calibration_frames, rate=rate, seed=seed, noise=noise,
+                       blur=blur, motion_blur=motion_blur, markers=markers, images=images,
+                       supersample=supersample, tag_size=tag_size, height=height)
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise SessionError(f"Output folder {out} exists and is not empty; choose another folder or "
+                               "pass overwrite=True (--overwrite).")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    from kinematics.model import load_model
+
+    model_obj = load_model(model)
+    rig = spec.rig()
+    truth = out / "truth"
+    truth.mkdir(exist_ok=True)
+    CameraRig(rig).save(truth / "calibration.toml")
+    for trial in _trials(spec):
+        _truth_trial(spec, trial, rig, model_obj, truth / trial["name"])
+    _truth_boards(spec, rig, truth)
+    doc = session_document(spec, rig)
+    if model is not None:
+        doc["model"]["file"] = str(model)
+    _atomic_bytes(out / "session.toml", tomli_w.dumps(doc).encode())
+
+    per_camera = 1 + spec.calibration_frames + sum(t["frames"] for t in _trials(spec))
+    total = per_camera * spec.cameras
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="frame", desc="rendering", leave=False)
+    report = (bar.update if bar is not None else None)
+    done = 0
+
+    def advance(n):
+        nonlocal done
+        done += n
+        if report is not None:
+            report(n)
+        elif callable(progress):
+            progress(done, total)
+
+    jobs = [(spec, k, str(out)) for k in range(spec.cameras)]
+    n_proc = min(spec.cameras, processes if processes is not None else min(2, os.cpu_count() or 1))
+    try:
+        if n_proc <= 1:
+            global _PROGRESS
+            q = _ListQueue(advance)
+            _PROGRESS = q
+            try:
+                for job in jobs:
+                    _render_camera(job)
+            finally:
+                _PROGRESS = None
+        else:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            queue = ctx.Queue()
+            with ctx.Pool(n_proc, initializer=_init_worker, initargs=(queue,)) as pool:
+                result = pool.map_async(_render_camera, jobs)
+                while not result.ready() or not queue.empty():
+                    try:
+                        advance(queue.get(timeout=0.2))
+                    except Exception:  # queue.Empty
+                        pass
+                result.get()
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+class _ListQueue:
+    """In-process stand-in for the progress queue."""
+
+    def __init__(self, callback):
+        self.callback = callback
+
+    def put(self, n):
+        self.callback(n)
+
+
+def read_spec(path) -> dict:
+    """The session.toml of a session folder, as a dict."""
+    with open(Path(path) / "session.toml", "rb") as f:
+        return tomllib.load(f)
+
