@@ -106,9 +106,9 @@ def test_millimetre_looking_file_without_units_warns(tmp_path):
 
 def test_aniposelib_reads_what_we_write_and_we_read_what_it_writes(tmp_path):
     aniposelib = pytest.importorskip("aniposelib")
-    rig = CameraRig([c for c in ring(12) if c.model == "pinhole" and c.distortion.size == 5]
-                    + [Camera("extra", (800, 600), K, [0.1, -0.2, 0.0, 0.0, 0.05], [0.1, 0.2, 0.3],
-                              [0.0, 0.1, 2.0])])
+    # 12 cameras named against sorted order: aniposelib sorts tables, our cam_00.. keep order
+    rig = CameraRig([Camera(f"view {11 - i}", (1280, 720), K, [0.01 * i, -0.02, 0.001, 0.0, 0.01],
+                            c.rotation, c.translation) for i, c in enumerate(ring(12))])
     path = rig.save(tmp_path / "calibration.toml")
     group = aniposelib.cameras.CameraGroup.load(str(path))
     assert group.get_names() == list(rig.names)     # zero-padded tables survive its sorting
