@@ -9,10 +9,9 @@ Method
 ------
 Around an X-junction of a chessboard (two straight edges crossing), the blurred image is
 point-symmetric about the junction: ``I(c + d) = I(c - d)``. A quadratic surface
-``f(u) = a u_x^2 + b u_x u_y + c u_y^2 + d u_x + e u_y + g`` fitted by weighted least squares
-to samples taken on a grid that is symmetric about the current estimate has zero linear
-terms exactly when the estimate is the junction, and its stationary point is then the
-junction. So the junction is the fixed point of "fit the quadratic, move to its saddle
+``f(u) = a u_x^2 + b u_x u_y + c u_y^2 + d u_x + e u_y + g`` fitted by weighted least squares,
+with weights symmetric about the current estimate, has zero linear terms exactly when the
+estimate is the junction, and its stationary point is then the junction. So the junction is the fixed point of "fit the quadratic, move to its saddle
 point, re-centre the window" (Lucchese & Mitra 2002, "Using saddle points for subpixel feature
 detection in camera calibration targets"; Chen & Zhang 2005). It is exact for any
 symmetric blur and any perspective (edges stay straight), unlike the gradient-orthogonality
