@@ -259,6 +259,13 @@ def test_diagnose_names_the_misprint(printed, expect):
     assert d.best_corners == 12 > d.n_corners
 
 
+def test_diagnose_combined_misprint():
+    printed = BOARD.replace(legacy=True, inverted=True)
+    image, _ = _render(BOARD, printed=printed)
+    d = diagnose_board(image, BOARD)
+    assert d.best == printed and "legacy" in d.message and "inverted" in d.message
+
+
 def test_diagnose_chessboard_miscounted():
     printed = Chessboard((7, 4), 0.04)
     image, _ = _render(printed)

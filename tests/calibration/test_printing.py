@@ -133,3 +133,17 @@ def test_board_check_video(tmp_path, capsys):
 def test_invalid_board_options_raise_user_error():
     with pytest.raises(MarkerlabError, match="less than"):
         _run(["board", "make", "x.png", "--square-mm", "20", "--marker-mm", "30"])
+
+
+def test_board_check_real_inverted_video(capsys):
+    from tests.data import shared_data
+
+    video = (shared_data("caliscope_multicam") / "post_optimization" / "calibration" / "extrinsic"
+             / "cam_0.mp4")
+    common = ["--squares", "4", "5", "--square-mm", "54", "--marker-mm", "40.5",
+              "--dictionary", "DICT_4X4_1000", "--frames", "1"]
+    assert _run(["board", "check", str(video), *common, "--inverted"]) == 0
+    capsys.readouterr()
+    assert _run(["board", "check", str(video), *common]) == 1  # the print is white-on-black
+    out = capsys.readouterr().out
+    assert "inverted (white-on-black) print" in out and "does not fit" in out
