@@ -1,21 +1,39 @@
 """The ``markerlab`` command line: one console script with subcommands.
 
-Each subcommand is a thin call into the library. User mistakes (a missing
-file, a malformed session, bad data) end with one clear message on stderr and
-a non-zero exit code, never a traceback.
+Each subcommand is a thin call into the library:
+
+- ``markerlab calibrate SESSION``: cameras and lab frame -> ``output/calibration.toml``;
+- ``markerlab track SESSION [--trial NAME]``: markers of every (or one) trial ->
+  ``output/<trial>/markers.c3d``, ``.trc``, ``.csv`` and ``summary.json``;
+- ``markerlab run SESSION [--only STEP] [--trial NAME]``: everything, resuming where a
+  previous run stopped, and ``output/report.html``;
+- ``markerlab kinematics MARKERS --static STATIC [--model MODEL]``: joint angles from
+  marker files of any system (C3D, TRC, CSV);
+- ``markerlab report SESSION``: rebuild ``output/report.html``;
+- ``markerlab demo [OUT]``: render a synthetic session, process it, compare with its truth;
+- ``markerlab board make|check``, ``markerlab synth`` (when installed).
+
+User mistakes (a missing file, a malformed session, bad data) end with one clear message on
+stderr and a non-zero exit code, never a traceback. Session commands log to
+``output/markerlab.log``; ``--quiet`` silences the console (errors are still printed).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from kinematics.validation import MarkerlabError
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 EXIT_USER_ERROR = 2
+LOG_FILE = "markerlab.log"
+
+log = logging.getLogger("markerlab")
 
 
 def _version() -> str:
@@ -27,24 +45,158 @@ def _version() -> str:
         return "unknown"
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    print("markerlab demo: renders a synthetic 4-camera session and measures the pipeline against its truth.")
-    print("Ready so far:")
-    import importlib.util
+# --------------------------------------------------------------------------- logging
 
-    for module, what in [
-        ("kinematics.angles", "joint kinematics"),
-        ("calibration.camera", "camera model"),
-        ("capture.trajectories", "marker trajectories and C3D/TRC/CSV files"),
-        ("synthetic_images.render", "renderer"),
-        ("capture.triangulation", "triangulation"),
-    ]:
-        state = "yes" if importlib.util.find_spec(module) is not None else "not yet"
-        print(f"  {what:45s} {state}")
+
+class _Logging:
+    """Console and log-file handlers on the ``markerlab`` logger for one command.
+
+    ``warnings.warn`` messages go to the same handlers as one line (no source line).
+    """
+
+    def __init__(self, quiet: bool):
+        import warnings
+
+        self.file: logging.Handler | None = None
+        self.console: logging.Handler | None = None
+        log.setLevel(logging.INFO)
+        log.propagate = False
+        if not quiet:
+            self.console = logging.StreamHandler(sys.stderr)
+            self.console.setFormatter(logging.Formatter("%(message)s"))
+            log.addHandler(self.console)
+        self._showwarning = warnings.showwarning
+        warnings.showwarning = lambda message, *rest, **kw: log.warning("warning: %s", message)
+
+    def to_file(self, out: Path) -> None:
+        """Also log to ``<out>/markerlab.log`` (appended)."""
+        if self.file is not None:
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        self.file = logging.FileHandler(out / LOG_FILE, encoding="utf-8")
+        self.file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(self.file)
+
+    def error(self, text: str) -> None:
+        """Print an error on stderr (once) and record it in the log file."""
+        print(text, file=sys.stderr)
+        if self.file is not None:
+            self.file.emit(log.makeRecord(log.name, logging.ERROR, "", 0, text, None, None))
+
+    def close(self) -> None:
+        import warnings
+
+        warnings.showwarning = self._showwarning
+        for h in (self.console, self.file):
+            if h is not None:
+                log.removeHandler(h)
+                h.close()
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _session(args: argparse.Namespace):
+    from capture.session import load_session
+
+    session = load_session(args.session)
+    changes = {}
+    for opt in ("min_cameras", "max_gap", "workers"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            changes[opt] = value
+    cutoff = getattr(args, "cutoff", None)
+    if cutoff is not None:
+        changes["cutoff"] = None if cutoff <= 0 else cutoff
+    if changes:
+        session = session.with_processing(**changes)
+    args.logging.to_file(session.output)
+    log.info("markerlab %s %s: session %s", _version(), args.command, session.path)
+    return session
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from capture.pipeline import calibrate_session
+
+    session = _session(args)
+    rig = calibrate_session(session, progress=not args.quiet, force=args.force)
+    _say(args, f"calibrated {len(rig)} cameras -> {session.output / 'calibration.toml'} (lab metres)")
     return 0
 
 
+def _cmd_track(args: argparse.Namespace) -> int:
+    from capture.pipeline import run_session
+
+    session = _session(args)
+    trials = [args.trial] if args.trial else None
+    result = run_session(session, only="track", trials=trials, progress=not args.quiet, force=args.force,
+                         calibration=args.calibration)
+    for trial, traj in result["trajectories"].items():
+        _say(args, f"{trial}: {traj.n_markers} markers x {traj.n_frames} frames -> "
+                   f"{session.output / trial / 'markers.c3d'} (.trc, .csv)")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from capture.pipeline import run_session
+
+    session = _session(args)
+    trials = [args.trial] if args.trial else None
+    result = run_session(session, only=args.only, trials=trials, progress=not args.quiet, force=args.force,
+                         calibration=args.calibration)
+    _say(args, f"report: {result['report']}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from capture.report import write_report
+
+    session = _session(args)
+    _say(args, f"report: {write_report(session)}")
+    return 0
+
+
+def _cmd_kinematics(args: argparse.Namespace) -> int:
+    from capture.pipeline import kinematics_from_files
+
+    cutoff = None if args.cutoff is not None and args.cutoff <= 0 else (args.cutoff or 6.0)
+    kin, out = kinematics_from_files(args.markers, args.static, model=args.model, out=args.out,
+                                     max_gap=args.max_gap if args.max_gap is not None else 10, cutoff=cutoff)
+    _say(args, f"{len(kin.angles)} joint angles x {len(kin.times)} frames -> {out} "
+               "(angles.mot, angles.csv in degrees; poses.npz)")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from capture.demo import run_demo
+
+    result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
+                      json_summary=args.json)
+    print(result["table"])
+    if args.json:
+        print(f"summary: {Path(args.out) / 'summary.json'}")
+    return 0
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(text)
+
+
 Command = Callable[[argparse.Namespace], int]
+
+
+def _processing_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("processing")
+    g.add_argument("--min-cameras", type=int, default=None, help="cameras needed to triangulate a marker (2)")
+    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (10)")
+    g.add_argument("--cutoff", type=float, default=None,
+                   help="low-pass cut-off of the marker paths, Hz (6; 0 = no filter)")
+    g.add_argument("--workers", type=int, default=None, help="detection processes (all cores)")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bars or messages (errors only)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,9 +207,66 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"markerlab {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    cal = sub.add_parser("calibrate", help="calibrate the cameras of a session (output/calibration.toml)")
+    cal.add_argument("session", metavar="SESSION", help="session folder (holding session.toml)")
+    cal.add_argument("--force", action="store_true", help="calibrate again even if up to date")
+    _common(cal)
+    cal.set_defaults(func=_cmd_calibrate)
+
+    track = sub.add_parser("track", help="detect, triangulate, fill and filter the markers of the trials")
+    track.add_argument("session", metavar="SESSION")
+    track.add_argument("--trial", metavar="NAME", help="only this trial")
+    track.add_argument("--calibration", metavar="FILE", help="use this calibration.toml instead of output/'s")
+    track.add_argument("--force", action="store_true", help="track again even if up to date")
+    _processing_options(track)
+    _common(track)
+    track.set_defaults(func=_cmd_track)
+
+    run = sub.add_parser("run", help="the whole pipeline: calibrate, track, kinematics, report")
+    run.add_argument("session", metavar="SESSION")
+    run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
+    run.add_argument("--trial", metavar="NAME", help="only this trial (and the static trial)")
+    run.add_argument("--calibration", metavar="FILE", help="use this calibration.toml instead of calibrating")
+    run.add_argument("--force", action="store_true", help="rerun every step even if up to date")
+    _processing_options(run)
+    _common(run)
+    run.set_defaults(func=_cmd_run)
+
+    kin = sub.add_parser("kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system")
+    kin.add_argument("markers", metavar="C3D_OR_TRC", help="the dynamic trial's marker file")
+    kin.add_argument("--static", required=True, metavar="STATIC", help="the static trial's marker file")
+    kin.add_argument("--model", metavar="MODEL", default=None,
+                     help="model TOML file (default: markerlab's lower-limb model)")
+    kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
+    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (10)")
+    kin.add_argument("--cutoff", type=float, default=None, help="low-pass cut-off, Hz (6; 0 = no filter)")
+    _common(kin)
+    kin.set_defaults(func=_cmd_kinematics)
+
+    rep = sub.add_parser("report", help="rebuild output/report.html of a session")
+    rep.add_argument("session", metavar="SESSION")
+    _common(rep)
+    rep.set_defaults(func=_cmd_report)
+
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
     demo.add_argument("out", nargs="?", default="markerlab-demo", help="output folder")
+    demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
+                      help="landmark markers: ArUco tags or coloured spheres")
+    demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
+    demo.add_argument("--quick", action="store_true", help="a smaller session (3 cameras, fewer frames)")
+    _common(demo)
     demo.set_defaults(func=_cmd_demo)
+
+    from calibration.printing import add_board_commands
+
+    add_board_commands(sub)
+    try:
+        from synthetic_images.cli import add_synth_command
+    except ImportError:  # the renderer's command is optional
+        pass
+    else:
+        add_synth_command(sub)
     return parser
 
 
@@ -69,14 +278,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return EXIT_USER_ERROR
+    if not hasattr(args, "quiet"):
+        args.quiet = False
+    args.logging = _Logging(args.quiet)
     try:
         return int(func(args) or 0)
-    except (MarkerlabError, FileNotFoundError, PermissionError) as exc:
-        print(f"markerlab {args.command}: error: {exc}", file=sys.stderr)
+    except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
+        args.logging.error(f"markerlab {args.command}: error: {exc}")
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        args.logging.error("interrupted")
         return 130
+    finally:
+        args.logging.close()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,235 @@
+"""The demo: render a synthetic session, run the whole pipeline on it, compare with its truth.
+
+:func:`run_demo` renders a session with :func:`synthetic_images.session.make_session`
+(default: 4 cameras, 1280 x 720, calibration footage, a static and a walking trial), runs
+:func:`capture.pipeline.run_session` on it, and measures the outputs against the truth the
+renderer wrote:
+
+- calibration, per camera: camera-centre error (mm), rotation error (the angle of
+  ``R_est R_true^T``, degrees), RMS reprojection error of the calibration (px);
+- markers, walking trial: RMS 3D error over every reconstructed sample of every worn
+  marker point (mm; gap-filled samples included), and the percentage of frames in which
+  each marker has a position;
+- joints, walking trial: RMS error of every joint angle against the model applied to the
+  true marker positions (degrees).
+
+A rerun in the same folder with the same options reuses the rendered session and the
+pipeline's finished steps.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from capture.pipeline import log, write_json
+
+__all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
+
+#: make_session arguments of the default demo (4 cameras, 1280 x 720).
+DEMO_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 100, "static_frames": 5,
+                "calibration_frames": 60, "seed": 0}
+#: ... and of ``--quick``.
+QUICK_SESSION = {"cameras": 3, "size": (960, 720), "frames": 40, "static_frames": 3,
+                 "calibration_frames": 40, "seed": 0}
+
+
+def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra @ Rb.T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _truth_markers(path: Path) -> tuple[list[str], np.ndarray]:
+    """truth/<trial>/markers.csv (long table frame,label,x,y,z) -> labels, (n_frames, n_labels, 3)."""
+    raw = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    frames = np.asarray(raw["frame"], dtype=int)
+    labels_all = np.asarray(raw["label"]).astype(str)
+    labels = list(dict.fromkeys(labels_all.tolist()))
+    index = {lab: k for k, lab in enumerate(labels)}
+    pos = np.full((frames.max() + 1, len(labels), 3), np.nan)
+    cols = np.array([index[lab] for lab in labels_all])
+    pos[frames, cols] = np.stack([raw["x"], raw["y"], raw["z"]], axis=1)
+    return labels, pos
+
+
+def compare_with_truth(session, trial: str = "walking") -> dict:
+    """Errors of a processed synthetic session against its truth (see the module docstring).
+
+    Returns
+    -------
+    dict
+        ``{"calibration": {camera: {"position_mm", "rotation_deg", "reprojection_px"}},
+        "markers": {"rms_mm", "coverage", "measured"}, "joints": {joint: {angle: rms_deg}}}``;
+        coverage and measured are percentages of frames per marker label.
+    """
+    from calibration.rig import CameraRig
+    from capture.trajectories import MarkerTrajectories
+    from kinematics.io import read_angles_csv
+
+    truth, out = session.truth, session.output
+    result: dict = {"calibration": {}, "markers": {}, "joints": {}}
+    if truth is None:
+        return result
+    cal_file = out / "calibration.toml"
+    if cal_file.is_file() and (truth / "calibration.toml").is_file():
+        est, true = CameraRig.load(cal_file), CameraRig.load(truth / "calibration.toml")
+        quality = json.loads((out / "calibration.json").read_text()) if (out / "calibration.json").is_file() else {}
+        for cam in true:
+            if cam.name not in est:
+                continue
+            e = est[cam.name]
+            result["calibration"][cam.name] = {
+                "position_mm": 1000.0 * float(np.linalg.norm(e.center - cam.center)),
+                "rotation_deg": _rotation_angle_deg(e.rotation_matrix, cam.rotation_matrix),
+                "reprojection_px": quality.get("cameras", {}).get(cam.name, {}).get("rms_px"),
+            }
+    tm = truth / trial / "markers.csv"
+    mm = out / trial / "markers.csv"
+    if tm.is_file() and mm.is_file():
+        labels, true_pos = _truth_markers(tm)
+        traj = MarkerTrajectories.from_csv(mm)
+        common = [lab for lab in labels if lab in traj.labels]
+        n = min(len(true_pos), traj.n_frames)
+        est = traj.select(common).positions[:n]
+        ref = true_pos[:n, [labels.index(lab) for lab in common]]
+        err = np.linalg.norm(est - ref, axis=-1)
+        ok = np.isfinite(err)
+        measured = None
+        tracking = out / trial / "tracking.npz"
+        if tracking.is_file():
+            with np.load(tracking) as z:
+                m = z["measured"][:n]
+            measured = {lab: 100.0 * float(m[:, traj.labels.index(lab)].mean()) for lab in common}
+        result["markers"] = {
+            "rms_mm": 1000.0 * float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
+            "median_mm": 1000.0 * float(np.median(err[ok])) if ok.any() else None,
+            "coverage": {lab: 100.0 * float(ok[:, k].mean()) for k, lab in enumerate(common)},
+            "measured": measured,
+        }
+    ta, ea = truth / trial / "angles.csv", out / trial / "angles.csv"
+    if ta.is_file() and ea.is_file():
+        _, true_cols = read_angles_csv(ta)
+        _, est_cols = read_angles_csv(ea)
+        from kinematics.model import load_model
+
+        model = load_model(session.model_path)
+        for joint in model.joints.values():
+            per = {}
+            for angle, col in zip(joint.angles, joint.columns):
+                if col in true_cols and col in est_cols:
+                    n = min(len(true_cols[col]), len(est_cols[col]))
+                    d = est_cols[col][:n] - true_cols[col][:n]
+                    d = d[np.isfinite(d)]
+                    per[angle] = float(np.sqrt(np.mean(d ** 2))) if d.size else None
+            result["joints"][joint.name] = per
+    return result
+
+
+def format_table(summary: dict) -> str:
+    """The demo's comparison with the truth as plain text."""
+    lines = [f"markerlab demo: {summary.get('seconds', float('nan')):.0f} s"]
+    if summary.get("notes"):
+        lines += [f"note: {n}" for n in summary["notes"]]
+    cal = summary.get("calibration", {})
+    if cal:
+        lines += ["", "calibration         centre (mm)  rotation (deg)  reprojection (px)"]
+        for cam, v in cal.items():
+            lines.append(f"  {cam:16s} {_f(v.get('position_mm'), 2):>11s}  {_f(v.get('rotation_deg'), 4):>14s}"
+                         f"  {_f(v.get('reprojection_px'), 3):>17s}")
+    m = summary.get("markers", {})
+    if m:
+        cov = m.get("coverage", {}) or {}
+        centres = {k: v for k, v in cov.items() if "_c" not in k}
+        lines += ["", f"markers (walking)   RMS {_f(m.get('rms_mm'), 3)} mm, median {_f(m.get('median_mm'), 3)} mm "
+                      f"over every reconstructed sample",
+                  "  % of frames with a position (tag centres / spheres):"]
+        row = []
+        for lab, v in centres.items():
+            row.append(f"{lab} {v:5.1f}")
+            if len(row) == 6:
+                lines.append("    " + "  ".join(row))
+                row = []
+        if row:
+            lines.append("    " + "  ".join(row))
+    joints = summary.get("joints", {})
+    if joints:
+        names = list(dict.fromkeys(a for per in joints.values() for a in per))
+        lines += ["", "joint angles (walking), RMS error (deg)",
+                  "  joint     " + "".join(f"{a:>20s}" for a in names)]
+        for j, per in joints.items():
+            lines.append(f"  {j:9s} " + "".join(f"{_f(per.get(a), 3):>20s}" for a in names))
+    return "\n".join(lines)
+
+
+def _f(v, digits: int) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
+
+
+def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,
+             json_summary: bool = False) -> dict:
+    """Render (or reuse) a synthetic session in `out`, process it, and compare with its truth.
+
+    Parameters
+    ----------
+    out : str or Path
+        Demo folder; the session is rendered into ``out/session``.
+    markers : {"aruco", "colour"}
+        Landmark markers as ArUco tags or coloured spheres.
+    quick : bool
+        A smaller session (:data:`QUICK_SESSION`).
+    progress : bool
+        Progress bars.
+    json_summary : bool
+        Also write ``out/summary.json``.
+
+    Returns
+    -------
+    dict
+        ``{"seconds", "calibration", "markers", "joints", "table", "session"}``.
+    """
+    from capture.pipeline import run_session
+    from capture.report import write_report
+    from capture.session import load_session
+    from synthetic_images.session import make_session
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    folder = out / "session"
+    params = dict(QUICK_SESSION if quick else DEMO_SESSION, markers=markers)
+    stamp = out / "demo.json"
+    previous = json.loads(stamp.read_text()) if stamp.is_file() else None
+    wanted = json.loads(json.dumps(params))
+    if previous != wanted or not (folder / "session.toml").is_file():
+        log.info("demo: rendering %d cameras at %d x %d into %s", params["cameras"], *params["size"], folder)
+        stamp.unlink(missing_ok=True)
+        make_session(folder, overwrite=True, progress=progress, **params)
+        write_json(stamp, wanted)
+    else:
+        log.info("demo: reusing the session rendered in %s", folder)
+    t_render = time.perf_counter() - t0
+    session = load_session(folder)
+    notes = []
+    calibration = None
+    try:
+        import calibration.rig_calibration  # noqa: F401
+    except ImportError:
+        calibration = session.truth / "calibration.toml"
+        notes.append("multi-camera calibration is not available in this installation: the pipeline used the "
+                     "TRUE calibration, so the calibration rows show no error")
+    result = run_session(session, progress=progress, calibration=calibration)
+    summary = compare_with_truth(session)
+    summary["seconds"] = time.perf_counter() - t0
+    summary["seconds_per_step"] = dict(result["seconds"], render=t_render)
+    summary["notes"] = notes
+    write_json(session.output / "truth_comparison.json", summary)
+    write_report(session)
+    summary["table"] = format_table(summary)
+    if json_summary:
+        write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
+                                                                  "seconds_per_step", "notes")})
+    summary["session"] = folder
+    return summary

@@ -1,0 +1,272 @@
+"""Figures of a processed session, written as PNG files (matplotlib, no global state).
+
+Every function draws one figure on its own :class:`matplotlib.figure.Figure` (never
+``pyplot``, so nothing leaks between calls or threads and no display is needed) and writes
+it atomically (temporary file + rename) to the path given.
+
+- :func:`plot_joint_angles`: every joint angle over time, in degrees, with the truth
+  (synthetic sessions) dashed on top when given.
+- :func:`plot_marker_quality`: per marker, the 3D residual over time and a map of the frames
+  where it was measured, filled or missing.
+- :func:`plot_camera_layout`: the cameras (centres, optical axes, viewing frusta) and the
+  capture volume in the lab frame, seen from above and from the side.
+- :func:`plot_reprojection_errors`: per camera, the distribution of reprojection errors in
+  pixels.
+
+Conventions (docs/conventions.md): lab metres, Z up; times in seconds; angles in the
+figures in degrees; residuals shown in millimetres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from capture.trajectories import MarkerTrajectories, atomic_write
+
+__all__ = [
+    "plot_camera_layout",
+    "plot_joint_angles",
+    "plot_marker_quality",
+    "plot_reprojection_errors",
+]
+
+_DPI = 90
+
+
+def _figure(width: float, height: float):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), dpi=_DPI, layout="constrained")
+
+
+def _save(fig, path) -> Path:
+    return atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=_DPI))
+
+
+def plot_joint_angles(times, angles: Mapping[str, np.ndarray], path, *, joints: Mapping[str, Sequence[str]],
+                      truth: Mapping[str, np.ndarray] | None = None, truth_times=None,
+                      title: str = "") -> Path:
+    """Joint angles over time, one row per joint, one column per angle.
+
+    Parameters
+    ----------
+    times : array_like of shape (n,)
+        Seconds.
+    angles : mapping column -> array_like of shape (n,)
+        Angle columns ``<joint>_<angle>`` in degrees; NaN = not computed.
+    path : str or Path
+        PNG file to write.
+    joints : mapping joint -> sequence of 3 column names
+        Layout: the rows and columns of the grid (e.g. ``{j.name: j.columns}`` of a model).
+    truth : mapping column -> array_like of shape (m,), optional
+        True angles in degrees (synthetic sessions), drawn dashed.
+    truth_times : array_like of shape (m,), optional
+        Times of `truth`, seconds (default: `times`).
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    Path
+    """
+    times = np.asarray(times, dtype=float)
+    truth_times = times if truth_times is None else np.asarray(truth_times, dtype=float)
+    names = list(joints)
+    fig = _figure(10.0, 1.9 * max(1, len(names)) + 0.4)
+    axes = fig.subplots(max(1, len(names)), 3, squeeze=False, sharex=True)
+    for r, joint in enumerate(names):
+        for c, column in enumerate(joints[joint]):
+            ax = axes[r, c]
+            if column in angles:
+                ax.plot(times, np.asarray(angles[column], dtype=float), color="C0", lw=1.2,
+                        label="measured")
+            if truth is not None and column in truth:
+                ax.plot(truth_times, np.asarray(truth[column], dtype=float), color="k", lw=0.9,
+                        ls="--", label="truth")
+            ax.set_title(column, fontsize=9)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.set_ylabel("deg", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)", fontsize=8)
+    if truth is not None:
+        axes[0, 0].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path)
+
+
+def plot_marker_quality(traj: MarkerTrajectories, path, *, measured: np.ndarray | None = None,
+                        title: str = "") -> Path:
+    """Marker residuals over time and a map of measured / filled / missing samples.
+
+    Parameters
+    ----------
+    traj : MarkerTrajectories
+        The trajectories; ``residuals`` (metres) are shown in millimetres when present,
+        ``filled`` marks gap-filled samples.
+    path : str or Path
+        PNG file to write.
+    measured : ndarray of bool of shape (n_frames, n_markers), optional
+        Where markers were measured before gap filling (default: not missing and not filled).
+    title : str
+
+    Returns
+    -------
+    Path
+    """
+    n, m = traj.n_frames, traj.n_markers
+    filled = np.zeros((n, m), bool) if traj.filled is None else np.asarray(traj.filled)
+    if measured is None:
+        measured = ~traj.missing & ~filled
+    state = np.where(measured, 2, np.where(~traj.missing, 1, 0))  # 2 measured, 1 filled, 0 missing
+    fig = _figure(10.0, 3.0 + 0.12 * m)
+    top, bottom = fig.subplots(2, 1, height_ratios=[1.0, max(1.0, 0.05 * m)])
+    t = traj.times
+    if traj.residuals is not None and np.isfinite(traj.residuals).any():
+        res_mm = 1000.0 * np.asarray(traj.residuals)
+        lo, med, hi = (_nan_rows_percentile(res_mm, q) for q in (5, 50, 95))
+        top.fill_between(t, lo, hi, color="C0", alpha=0.25, label="5-95 % of markers")
+        top.plot(t, med, color="C0", lw=1.2, label="median")
+        top.legend(fontsize=7, loc="upper right")
+    else:
+        top.text(0.5, 0.5, "no residuals recorded", ha="center", va="center", transform=top.transAxes)
+    top.set_ylabel("residual (mm)", fontsize=8)
+    top.set_xlabel("time (s)", fontsize=8)
+    top.tick_params(labelsize=7)
+    top.grid(alpha=0.3)
+    from matplotlib.colors import ListedColormap
+
+    cmap = ListedColormap(["#d62728", "#ffbf00", "#2ca02c"])
+    extent = (t[0] if n else 0.0, t[-1] if n else 1.0, m - 0.5, -0.5)
+    bottom.imshow(state.T, aspect="auto", interpolation="nearest", cmap=cmap, vmin=0, vmax=2,
+                  extent=extent)
+    bottom.set_yticks(range(m))
+    bottom.set_yticklabels(traj.labels, fontsize=max(3, min(7, 400 // max(m, 1))))
+    bottom.set_xlabel("time (s)   green measured, amber gap-filled, red missing", fontsize=8)
+    bottom.tick_params(axis="x", labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path)
+
+
+def _nan_rows_percentile(a: np.ndarray, q: float) -> np.ndarray:
+    out = np.full(a.shape[0], np.nan)
+    ok = np.isfinite(a).any(axis=1)
+    if ok.any():
+        out[ok] = np.nanpercentile(a[ok], q, axis=1)
+    return out
+
+
+def plot_camera_layout(rig, path, *, volume: np.ndarray | None = None, points: np.ndarray | None = None,
+                       frustum_depth: float = 0.6, title: str = "") -> Path:
+    """The cameras and the capture volume in the lab frame: top view and side view.
+
+    Parameters
+    ----------
+    rig : CameraRig
+        Calibrated cameras (lab frame).
+    path : str or Path
+        PNG file to write.
+    volume : ndarray of shape (2, 3), optional
+        Lower and upper corners of the capture volume (lab metres), drawn as a box.
+    points : ndarray of shape (..., 3), optional
+        Marker positions (lab metres, NaN ignored), drawn as a faint cloud.
+    frustum_depth : float
+        Depth at which each camera's viewing pyramid is cut, metres.
+    title : str
+
+    Returns
+    -------
+    Path
+    """
+    fig = _figure(10.0, 4.6)
+    top, side = fig.subplots(1, 2)
+    views = ((top, 0, 1, "X (m)", "Y (m)", "top view"), (side, 0, 2, "X (m)", "Z (m)", "side view"))
+    cloud = None
+    if points is not None:
+        cloud = np.asarray(points, dtype=float).reshape(-1, 3)
+        cloud = cloud[np.isfinite(cloud).all(axis=1)]
+        if len(cloud) > 20000:
+            cloud = cloud[:: len(cloud) // 20000 + 1]
+    for ax, i, j, xl, yl, name in views:
+        if cloud is not None and len(cloud):
+            ax.scatter(cloud[:, i], cloud[:, j], s=1, color="0.6", alpha=0.3, lw=0)
+        if volume is not None:
+            lo, hi = np.asarray(volume, dtype=float)
+            ax.add_patch(_rect(lo[i], lo[j], hi[i] - lo[i], hi[j] - lo[j]))
+        for k, cam in enumerate(rig):
+            c = cam.center
+            w, h = cam.size
+            corners_px = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1], [(w - 1) / 2, (h - 1) / 2]],
+                                  dtype=float)
+            rays = cam.undistort(corners_px)  # normalised (5, 2)
+            rays_cam = np.concatenate([rays, np.ones((5, 1))], axis=1) * frustum_depth
+            R = cam.rotation_matrix
+            far = (rays_cam - cam.translation) @ R  # lab: R^T (x_cam - t)
+            colour = f"C{k % 10}"
+            for p in far[:4]:
+                ax.plot([c[i], p[i]], [c[j], p[j]], color=colour, lw=0.6, alpha=0.7)
+            ring = np.vstack([far[:4], far[:1]])
+            ax.plot(ring[:, i], ring[:, j], color=colour, lw=0.6, alpha=0.7)
+            ax.plot([c[i], far[4, i]], [c[j], far[4, j]], color=colour, lw=1.4)
+            ax.plot(c[i], c[j], "o", color=colour, ms=5)
+            ax.annotate(cam.name, (c[i], c[j]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.plot([0, 0.3], [0, 0], color="r", lw=2)
+        ax.plot([0, 0], [0, 0.3], color="g" if j == 1 else "b", lw=2)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(xl, fontsize=8)
+        ax.set_ylabel(yl, fontsize=8)
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path)
+
+
+def _rect(x, y, w, h):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((x, y), w, h, fill=False, ls="--", lw=1.0, color="k")
+
+
+def plot_reprojection_errors(errors: Mapping[str, np.ndarray], path, *, title: str = "",
+                             unit: str = "px") -> Path:
+    """Distribution of reprojection errors per camera (box plot with the RMS marked).
+
+    Parameters
+    ----------
+    errors : mapping camera -> array_like of any shape
+        Reprojection errors in pixels; NaN ignored.
+    path : str or Path
+        PNG file to write.
+    title : str
+    unit : str
+        Axis unit.
+
+    Returns
+    -------
+    Path
+    """
+    names = list(errors)
+    data = [np.asarray(errors[n], dtype=float).ravel() for n in names]
+    data = [d[np.isfinite(d)] for d in data]
+    fig = _figure(max(4.0, 1.1 * len(names) + 2.0), 3.4)
+    ax = fig.subplots()
+    shown = [d if d.size else np.array([np.nan]) for d in data]
+    ax.boxplot(shown, showfliers=False)
+    ax.set_xticks(range(1, len(names) + 1), names, fontsize=8)
+    rms = [float(np.sqrt(np.mean(d ** 2))) if d.size else np.nan for d in data]
+    ax.plot(range(1, len(names) + 1), rms, "D", color="C3", ms=5, label="RMS")
+    ax.set_ylabel(f"reprojection error ({unit})", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=10)
+    return _save(fig, path)

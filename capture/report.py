@@ -1,0 +1,206 @@
+"""The session report: one self-contained HTML page a lab can read offline.
+
+:func:`write_report` gathers what the pipeline wrote in ``output/`` — ``calibration.json``,
+each trial's ``summary.json``, the PNG figures and, for a synthetic session run by the demo,
+``truth_comparison.json`` — and writes ``output/report.html``: tables of calibration
+quality, marker coverage and joint-angle ranges, and every figure embedded as a base64 PNG
+(``data:`` URIs), with inline CSS and no script, so the page opens from a USB stick or an
+e-mail attachment with no network and no other file.
+
+Units in the tables: pixels for reprojection errors, millimetres for residuals and
+positions errors, degrees for angles, metres for camera positions.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from capture.trajectories import atomic_write
+
+__all__ = ["render_report", "write_report"]
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:2em auto;max-width:1100px;
+color:#222;line-height:1.4;padding:0 1em}
+h1{border-bottom:2px solid #345;padding-bottom:.2em}h2{margin-top:2em;color:#345}
+table{border-collapse:collapse;margin:.8em 0;font-size:.9em}
+th,td{border:1px solid #bbb;padding:.25em .6em;text-align:right}
+th{background:#eef2f6}td:first-child,th:first-child{text-align:left}
+img{max-width:100%;border:1px solid #ddd;margin:.5em 0}
+.warn{color:#a40}.ok{color:#070}.muted{color:#777;font-size:.85em}
+details{margin:.5em 0}summary{cursor:pointer;color:#345}
+"""
+
+
+def _read(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _num(v, digits: int = 2, scale: float = 1.0, unit: str = "") -> str:
+    if v is None:
+        return "&ndash;"
+    try:
+        return f"{float(v) * scale:.{digits}f}{unit}"
+    except (TypeError, ValueError):
+        return html.escape(str(v))
+
+
+def _table(head: Sequence[str], rows: Iterable[Sequence[str]], *, css: str = "") -> str:
+    out = [f'<table class="{css}"><thead><tr>' + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+           + "</tr></thead><tbody>"]
+    for row in rows:
+        out.append("<tr>" + "".join(f"<td>{cell}</td>" for cell in row) + "</tr>")
+    out.append("</tbody></table>")
+    return "".join(out)
+
+
+def _image(path: Path, alt: str) -> str:
+    if not path.is_file():
+        return ""
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"></figure>'
+
+
+def _calibration_section(out: Path) -> str:
+    cal = _read(out / "calibration.json")
+    parts = ["<h2>Calibration</h2>"]
+    if not cal:
+        parts.append('<p class="muted">No calibration in this output folder.</p>')
+        return "".join(parts)
+    parts.append(f"<p>Overall RMS reprojection error: <b>{_num(cal.get('rms_px'), 3)} px</b>; "
+                 "calibration file <code>calibration.toml</code> (lab metres, Z up).</p>")
+    rows = []
+    for name, c in cal.get("cameras", {}).items():
+        centre = c.get("centre_m") or [None] * 3
+        rows.append([html.escape(name), _num(c.get("rms_px"), 3), _num(c.get("views"), 0),
+                     f"{c.get('size', ['?', '?'])[0]} &times; {c.get('size', ['?', '?'])[1]}",
+                     _num(c.get("fx_px"), 1), _num(c.get("fy_px"), 1), _num(c.get("cx_px"), 1),
+                     _num(c.get("cy_px"), 1), ", ".join(_num(v, 3) for v in centre)])
+    parts.append(_table(["camera", "RMS (px)", "views", "image (px)", "fx (px)", "fy (px)", "cx (px)",
+                         "cy (px)", "centre (m)"], rows, css="calibration"))
+    warns = cal.get("warnings") or []
+    if warns:
+        parts.append("<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warns) + "</ul>")
+    parts.append(_image(out / "camera_layout.png", "camera layout and capture volume"))
+    parts.append(_image(out / "calibration_errors.png", "reprojection errors per camera"))
+    return "".join(parts)
+
+
+def _coverage_section(out: Path, trials: Sequence[str]) -> str:
+    parts = ["<h2>Marker coverage</h2>"]
+    rows, details = [], []
+    for trial in trials:
+        m = _read(out / trial / "summary.json").get("markers")
+        if not m:
+            rows.append([html.escape(trial)] + ['<span class="muted">not tracked</span>'] + [""] * 6)
+            continue
+        mpf = m.get("markers_per_frame", {})
+        res = m.get("residual_mm", {})
+        rows.append([html.escape(trial), _num(m.get("frames"), 0), _num(m.get("markers"), 0),
+                     _num(m.get("measured_fraction"), 1, 100, " %"),
+                     f"{_num(mpf.get('min'), 0)} / {_num(mpf.get('median'), 0)} / {_num(mpf.get('max'), 0)}",
+                     _num(m.get("gaps"), 0), _num(m.get("filled_samples"), 0),
+                     f"{_num(res.get('median'), 2)} / {_num(res.get('p95'), 2)}"])
+        per = m.get("per_marker", {})
+        prow = [[html.escape(lab), _num(v.get("measured_fraction"), 1, 100, " %"),
+                 _num(v.get("final_fraction"), 1, 100, " %"), _num(v.get("gaps"), 0),
+                 _num(v.get("longest_gap_frames"), 0), _num(v.get("residual_mm_median"), 2),
+                 _num(v.get("mean_cameras"), 1)] for lab, v in per.items()]
+        reproj = m.get("reprojection", {})
+        rrow = [[html.escape(cam), _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
+                 _num(v.get("observations"), 0)] for cam, v in reproj.items()]
+        details.append(
+            f"<h3>{html.escape(trial)}</h3>"
+            + _image(out / trial / "marker_quality.png", f"{trial} residuals and gaps")
+            + (_table(["camera", "RMS (px)", "median (px)", "observations"], rrow, css="reprojection")
+               if rrow else "")
+            + _image(out / trial / "reprojection.png", f"{trial} reprojection errors")
+            + f"<details><summary>every marker of {html.escape(trial)}</summary>"
+            + _table(["marker", "measured", "after filling", "gaps", "longest gap (frames)",
+                      "median residual (mm)", "mean cameras"], prow, css="markers")
+            + "</details>")
+    parts.append(_table(["trial", "frames", "markers", "measured samples", "markers per frame min / median / max",
+                         "gaps", "filled samples", "residual median / p95 (mm)"], rows, css="coverage"))
+    parts.extend(details)
+    return "".join(parts)
+
+
+def _angles_section(out: Path, trials: Sequence[str]) -> str:
+    parts = ["<h2>Joint angles</h2>"]
+    any_ = False
+    for trial in trials:
+        k = _read(out / trial / "summary.json").get("kinematics")
+        if not k:
+            continue
+        any_ = True
+        rows = [[html.escape(col), _num(v.get("min"), 1), _num(v.get("max"), 1), _num(v.get("range"), 1),
+                 _num(v.get("mean"), 1), _num(v.get("valid_fraction"), 0, 100, " %")]
+                for col, v in k.get("angles", {}).items()]
+        parts.append(f"<h3>{html.escape(trial)}</h3>"
+                     + _table(["angle", "min (deg)", "max (deg)", "range (deg)", "mean (deg)", "frames"], rows,
+                              css="angles")
+                     + _image(out / trial / "angles.png", f"{trial} joint angles"))
+    if not any_:
+        parts.append('<p class="muted">No joint kinematics in this output folder.</p>')
+    return "".join(parts)
+
+
+def _truth_section(out: Path) -> str:
+    t = _read(out / "truth_comparison.json")
+    if not t:
+        return ""
+    parts = ["<h2>Against the truth (synthetic session)</h2>"]
+    rows = [[html.escape(cam), _num(v.get("position_mm"), 2), _num(v.get("rotation_deg"), 3),
+             _num(v.get("reprojection_px"), 3)] for cam, v in t.get("calibration", {}).items()]
+    if rows:
+        parts.append(_table(["camera", "centre error (mm)", "rotation error (deg)", "reprojection (px)"], rows,
+                            css="truth-calibration"))
+    m = t.get("markers", {})
+    if m:
+        parts.append(f"<p>Marker RMS error: <b>{_num(m.get('rms_mm'), 3)} mm</b>.</p>")
+    rows = [[html.escape(f"{j} {a}"), _num(v, 3)] for j, angles in t.get("joints", {}).items()
+            for a, v in angles.items()]
+    if rows:
+        parts.append(_table(["joint angle", "RMS error (deg)"], rows, css="truth-joints"))
+    return "".join(parts)
+
+
+def render_report(out, *, name: str, trials: Sequence[str], static_trial: str | None = None) -> str:
+    """The report page as HTML text (see :func:`write_report`)."""
+    out = Path(out)
+    when = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    trial_list = ", ".join(html.escape(t) + (" (static)" if t == static_trial else "") for t in trials)
+    body = [f"<h1>markerlab session report: {html.escape(name)}</h1>",
+            f'<p class="muted">Generated {when} from <code>{html.escape(str(out))}</code>. Trials: {trial_list}.'
+            " Lab frame: metres, Z up, origin at the floor board.</p>",
+            _calibration_section(out), _coverage_section(out, trials), _angles_section(out, trials),
+            _truth_section(out)]
+    return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>markerlab report: {html.escape(name)}</title><style>{_CSS}</style></head><body>"
+            + "".join(body) + "</body></html>\n")
+
+
+def write_report(session) -> Path:
+    """Write ``output/report.html`` for a session from what its output folder holds.
+
+    Parameters
+    ----------
+    session : capture.session.Session
+
+    Returns
+    -------
+    Path
+        The report file (written atomically).
+    """
+    text = render_report(session.output, name=session.name, trials=list(session.trials),
+                         static_trial=session.static_trial)
+    path = session.output / "report.html"
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))

@@ -1,0 +1,509 @@
+"""Session folders: ``session.toml`` read and validated, with the paths of everything in it.
+
+A session folder (DESIGN.md) holds ``session.toml`` (schema in ``docs/session.md``, as
+written by :func:`synthetic_images.session.make_session`), the calibration footage, the
+floor-board stills, the trials, and after processing ``output/``. :func:`load_session`
+reads the file, checks every key (unknown keys, missing keys, wrong types and values, and
+files that do not exist are errors whose message names the key, the file and the fix) and
+returns a :class:`Session`.
+
+Schema (format 1)::
+
+    static_trial = "static"                   # a trial below with static = true
+    [session]     format = 1, frame_rate = 50.0 (frames per second), name, media, synthetic
+    [cameras]     names = ["cam_00", ...]; [cameras.calibration] / [cameras.floor]:
+                  <camera> = "relative/path" (video file or image folder / still image)
+    [calibration_board], [floor_board]
+                  type = "charuco", squares = [nx, ny], square_length, marker_length
+                  (metres), dictionary, inverted, legacy  (or type = "chessboard",
+                  inner_corners = [nx, ny], square_length)
+    [markers]     kind = "aruco" | "colour", dictionary, tag_size (metres), tag_border,
+                  [markers.ids] <label> = tag id; colour: sphere_diameter,
+                  [markers.colours] <label> = [r, g, b] (0..255)
+    [trials.<name>] static = bool, frames, landmarks = [...],
+                  [trials.<name>.videos] <camera> = "relative/path"
+    [model]       file = "default" | "path/to/model.toml"
+    [synthetic]   seed, noise, blur, motion_blur, supersample, height,
+                  calibration_duration, truth = "truth"   (rendered sessions only)
+
+Paths are relative to the session folder. Lengths are metres, the frame rate is in frames
+per second.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import os
+import tomllib
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from kinematics.validation import MarkerlabError
+
+__all__ = ["Processing", "Session", "SessionFileError", "load_session"]
+
+FORMAT_VERSION = 1
+SESSION_FILE = "session.toml"
+
+#: Hue half-width (OpenCV units, 0..180) of the range that detects a colour marker.
+COLOUR_HUE_TOLERANCE = 3.0
+
+
+class SessionFileError(MarkerlabError):
+    """session.toml is missing, malformed, or names files that do not exist."""
+
+
+@dataclass(frozen=True)
+class Processing:
+    """Processing parameters of the pipeline (the one place their defaults live).
+
+    Attributes
+    ----------
+    min_cameras : int
+        Fewest cameras that must see a marker for it to be triangulated.
+    max_gap : int
+        Longest gap filled, frames (spline and rigid-body fill).
+    cutoff : float or None
+        Low-pass cut-off of the marker trajectories, Hz (4th-order zero-lag Butterworth,
+        Winter 2009); None = no filtering.
+    workers : int or None
+        Detection worker processes (None = all cores).
+    """
+
+    min_cameras: int = 2
+    max_gap: int = 10
+    cutoff: float | None = 6.0
+    workers: int | None = None
+
+
+@dataclass(frozen=True)
+class Session:
+    """A validated session folder.
+
+    Attributes
+    ----------
+    root : Path
+        The session folder.
+    path : Path
+        Its session.toml.
+    name : str
+    rate : float
+        Frame rate, frames per second.
+    cameras : tuple of str
+        Camera names, in order (the order of every camera axis).
+    calibration : dict camera -> Path
+        Calibration footage (video file or image folder).
+    floor : dict camera -> Path
+        Floor-board still image.
+    calibration_board, floor_board : CharucoBoard or Chessboard
+    marker_kind : {"aruco", "colour"}
+    dictionary : str
+        ArUco dictionary of the marker tags.
+    marker_set : dict label -> tag id
+    colours : dict label -> ColourRange
+        Coloured markers (empty for ArUco-only sessions).
+    trials : dict name -> dict camera -> Path
+        Trial videos (or image folders), in file order.
+    static_trial : str
+    landmarks : dict trial -> tuple of str
+        Landmark markers worn in each trial (as declared; may be empty).
+    model_path : Path or None
+        The model file; None = the default lower-limb model.
+    truth : Path or None
+        Ground-truth folder of a synthetic session.
+    processing : Processing
+    document : dict
+        The parsed TOML.
+    """
+
+    root: Path
+    path: Path
+    name: str
+    rate: float
+    cameras: tuple[str, ...]
+    calibration: dict
+    floor: dict
+    calibration_board: object
+    floor_board: object
+    marker_kind: str
+    dictionary: str
+    marker_set: dict
+    colours: dict
+    trials: dict
+    static_trial: str
+    landmarks: dict = field(default_factory=dict)
+    model_path: Path | None = None
+    truth: Path | None = None
+    processing: Processing = field(default_factory=Processing)
+    document: dict = field(default_factory=dict, repr=False, compare=False)
+
+    # ------------------------------------------------------------------ paths
+    @property
+    def output(self) -> Path:
+        """The output folder, ``<root>/output``."""
+        return self.root / "output"
+
+    @property
+    def calibration_dir(self) -> Path:
+        """Common folder of the calibration footage (for fingerprints)."""
+        return _common_parent(self.calibration.values(), self.root)
+
+    @property
+    def floor_dir(self) -> Path:
+        """Common folder of the floor stills."""
+        return _common_parent(self.floor.values(), self.root)
+
+    def trial_dir(self, trial: str) -> Path:
+        """Common folder of a trial's videos."""
+        return _common_parent(self.check_trial(trial).values(), self.root)
+
+    def check_trial(self, trial: str) -> dict:
+        """The videos of `trial`; raises SessionFileError naming the trials there are."""
+        if trial not in self.trials:
+            raise SessionFileError(f"No trial {trial!r} in {self.path}; its trials are "
+                                   f"{', '.join(self.trials)}. Likely fix: check --trial.")
+        return self.trials[trial]
+
+    def trial_sources(self, trial: str) -> dict:
+        """``{camera: video or image folder}`` of a trial, in camera order; each must exist."""
+        videos = self.check_trial(trial)
+        for cam, p in videos.items():
+            _need(p, f"trials.{trial}.videos.{cam}", self.path, "video of trial " + repr(trial))
+        return dict(videos)
+
+    def calibration_sources(self) -> dict:
+        """``{camera: calibration video or image folder}``; each must exist."""
+        for cam, p in self.calibration.items():
+            _need(p, f"cameras.calibration.{cam}", self.path, "calibration footage")
+        return dict(self.calibration)
+
+    def floor_images(self) -> dict:
+        """``{camera: floor still}``; each must exist."""
+        for cam, p in self.floor.items():
+            _need(p, f"cameras.floor.{cam}", self.path, "floor-board image")
+        return dict(self.floor)
+
+    def truth_angles(self, trial: str) -> Path | None:
+        """``truth/<trial>/angles.csv`` of a synthetic session, if any."""
+        return None if self.truth is None else self.truth / trial / "angles.csv"
+
+    # ------------------------------------------------------------------ fingerprints
+    @property
+    def clusters(self) -> list[tuple[str, ...]]:
+        """Technical cluster labels per segment of the session's model (for rigid-body fill)."""
+        from kinematics.model import load_model
+
+        try:
+            model = load_model(self.model_path)
+        except MarkerlabError:
+            return []
+        return [seg.cluster for seg in model.segments.values() if seg.cluster]
+
+    @property
+    def calibration_board_spec(self) -> dict:
+        return dict(self.document.get("calibration_board", {}))
+
+    @property
+    def floor_board_spec(self) -> dict:
+        return dict(self.document.get("floor_board", {}))
+
+    @property
+    def calibration_options(self) -> dict:
+        """Extra keyword arguments of the rig calibration (none in format 1)."""
+        return {}
+
+    @property
+    def marker_spec(self) -> dict:
+        return dict(self.document.get("markers", {}))
+
+    @property
+    def processing_spec(self) -> dict:
+        return asdict(self.processing)
+
+    def with_processing(self, **changes) -> Session:
+        """A copy with processing parameters changed (unknown names are errors)."""
+        return replace(self, processing=replace(self.processing, **changes))
+
+
+def _common_parent(paths, root: Path) -> Path:
+    paths = [str(Path(p).parent) for p in paths]
+    return Path(os.path.commonpath(paths)) if paths else root
+
+
+def _need(path: Path, key: str, source: Path, what: str) -> None:
+    if not Path(path).exists():
+        raise SessionFileError(f"{source}: {key} = {str(Path(path).name)!r}: the {what} {path} does not "
+                               f"exist. Likely fix: copy the file there, or correct {key} in session.toml.")
+
+
+# =========================================================================== parsing
+
+
+class _Checker:
+    def __init__(self, path: Path):
+        self.path = path
+
+    def fail(self, key: str, message: str, fix: str) -> SessionFileError:
+        return SessionFileError(f"{self.path}: {key}: {message} Likely fix: {fix}")
+
+    def table(self, value, key: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a table, got {type(value).__name__} {value!r}.",
+                            f"write it as [{key}] followed by key = value lines.")
+        allowed = list(required) + list(optional)
+        for k in value:
+            if k not in allowed:
+                raise self.fail(f"{key}.{k}" if key != "top level" else k, "unknown key.",
+                                f"check the spelling; the keys allowed in [{key}] are {', '.join(allowed)}.")
+        for k in required:
+            if k not in value:
+                where = k if key == "top level" else f"{key}.{k}"
+                raise self.fail(where, "missing.", f"add {k} = ... to [{key}] (see docs/session.md).")
+        return value
+
+    def string(self, value, key: str, choices: Sequence[str] | None = None) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(key, f"expected a non-empty string, got {value!r}.", f'write {key} = "...".')
+        if choices is not None and value not in choices:
+            raise self.fail(key, f"{value!r} is not one of {', '.join(map(repr, choices))}.",
+                            "use one of the listed values.")
+        return value
+
+    def number(self, value, key: str, *, positive: bool = False, minimum: float | None = None) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {value!r}.", f"write {key} = 1.0 (no quotes).")
+        v = float(value)
+        if positive and not v > 0:
+            raise self.fail(key, f"expected a positive number, got {value!r}.", "give a value > 0.")
+        if minimum is not None and v < minimum:
+            raise self.fail(key, f"expected at least {minimum:g}, got {value!r}.", f"give a value >= {minimum:g}.")
+        return v
+
+    def integer(self, value, key: str, minimum: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, f"expected a whole number, got {value!r}.", f"write {key} = 1 (no quotes).")
+        if minimum is not None and value < minimum:
+            raise self.fail(key, f"expected at least {minimum}, got {value!r}.", f"give a value >= {minimum}.")
+        return int(value)
+
+    def boolean(self, value, key: str) -> bool:
+        if not isinstance(value, bool):
+            raise self.fail(key, f"expected true or false, got {value!r}.", f"write {key} = true or false.")
+        return value
+
+    def names(self, value, key: str) -> tuple[str, ...]:
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise self.fail(key, f"expected a list of names, got {value!r}.", f'write {key} = ["a", "b"].')
+        dup = sorted({v for v in value if value.count(v) > 1})
+        if dup:
+            raise self.fail(key, f"{', '.join(dup)} listed more than once.", "list each name once.")
+        return tuple(value)
+
+    def per_camera(self, value, key: str, cameras: Sequence[str], root: Path) -> dict:
+        table = self.table(value, key, list(cameras))
+        out = {}
+        for cam in cameras:
+            rel = self.string(table[cam], f"{key}.{cam}")
+            out[cam] = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
+        return out
+
+    def pair(self, value, key: str) -> tuple[int, int]:
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+            raise self.fail(key, f"expected two whole numbers [nx, ny], got {value!r}.", f"write {key} = [8, 6].")
+        return int(value[0]), int(value[1])
+
+
+def _board(c: _Checker, value, key: str, *, charuco_only: bool = False):
+    from calibration.boards import CharucoBoard, Chessboard
+
+    if not isinstance(value, dict) or "type" not in value:
+        raise c.fail(f"{key}.type", "missing.", f'add type = "charuco" to [{key}].')
+    kind = c.string(value["type"], f"{key}.type", ["charuco"] if charuco_only else ["charuco", "chessboard"])
+    try:
+        if kind == "charuco":
+            b = c.table(value, key, ["type", "squares", "square_length", "marker_length", "dictionary"],
+                        ["inverted", "legacy"])
+            return CharucoBoard(c.pair(b["squares"], f"{key}.squares"),
+                                c.number(b["square_length"], f"{key}.square_length", positive=True),
+                                c.number(b["marker_length"], f"{key}.marker_length", positive=True),
+                                c.string(b["dictionary"], f"{key}.dictionary"),
+                                inverted=c.boolean(b.get("inverted", False), f"{key}.inverted"),
+                                legacy=c.boolean(b.get("legacy", False), f"{key}.legacy"))
+        b = c.table(value, key, ["type", "inner_corners", "square_length"])
+        return Chessboard(c.pair(b["inner_corners"], f"{key}.inner_corners"),
+                          c.number(b["square_length"], f"{key}.square_length", positive=True))
+    except SessionFileError:
+        raise
+    except MarkerlabError as exc:
+        raise c.fail(key, str(exc), "correct the board definition to match the printed board.") from None
+
+
+def colour_range(rgb, tolerance: float = COLOUR_HUE_TOLERANCE):
+    """The HSV range (OpenCV units) that detects a marker printed or painted in `rgb` (0..255)."""
+    from capture.colour import ColourRange
+
+    r, g, b = (float(v) / 255.0 for v in rgb)
+    h, s, v = colorsys.rgb_to_hsv(r, g, b)
+    hue = 180.0 * h
+    lo, hi = (hue - tolerance) % 180.0, (hue + tolerance) % 180.0
+    return ColourRange((lo, hi), saturation=(max(0.0, 255 * s * 0.45), 255.0),
+                       value=(max(0.0, 255 * v * 0.2), 255.0))
+
+
+def _markers(c: _Checker, value) -> tuple[str, str, dict, dict]:
+    m = c.table(value, "markers", ["kind", "dictionary", "ids"],
+                ["tag_size", "tag_border", "sphere_diameter", "colours"])
+    kind = c.string(m["kind"], "markers.kind", ["aruco", "colour"])
+    dictionary = c.string(m["dictionary"], "markers.dictionary")
+    from capture.detection import get_dictionary
+
+    try:
+        get_dictionary(dictionary)
+    except (MarkerlabError, AttributeError, KeyError, TypeError):
+        raise c.fail("markers.dictionary", f"{dictionary!r} is not an OpenCV ArUco dictionary.",
+                     'use a name such as "DICT_4X4_50".') from None
+    for k in ("tag_size", "tag_border", "sphere_diameter"):
+        if k in m:
+            c.number(m[k], f"markers.{k}", positive=k != "tag_border", minimum=0.0)
+    ids_raw = m["ids"]
+    if not isinstance(ids_raw, dict) or not ids_raw:
+        raise c.fail("markers.ids", f"expected a table of label = tag id, got {ids_raw!r}.",
+                     "add [markers.ids] with lines such as RASI = 0.")
+    ids = {lab: c.integer(v, f"markers.ids.{lab}", minimum=0) for lab, v in ids_raw.items()}
+    dup = sorted({i for i in ids.values() if list(ids.values()).count(i) > 1})
+    if dup:
+        raise c.fail("markers.ids", f"tag id(s) {dup} given to more than one label.",
+                     "give every tag its own id, as printed.")
+    colours = {}
+    if kind == "colour":
+        if "colours" not in m:
+            raise c.fail("markers.colours", "missing (markers.kind is 'colour').",
+                         "add [markers.colours] with lines such as RASI = [255, 0, 0].")
+        table = m["colours"]
+        if not isinstance(table, dict) or not table:
+            raise c.fail("markers.colours", f"expected a table of label = [r, g, b], got {table!r}.",
+                         "add lines such as RASI = [255, 0, 0].")
+        for lab, rgb in table.items():
+            key = f"markers.colours.{lab}"
+            if (not isinstance(rgb, list) or len(rgb) != 3
+                    or not all(isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= 255
+                               for v in rgb)):
+                raise c.fail(key, f"expected [r, g, b] with values 0..255, got {rgb!r}.",
+                             f"write {lab} = [255, 0, 0].")
+            if lab in ids:
+                raise c.fail(key, f"{lab!r} is both a tag (markers.ids) and a colour marker.",
+                             "keep it in one of the two tables.")
+            colours[lab] = colour_range(rgb)
+    elif "colours" in m:
+        raise c.fail("markers.colours", "given, but markers.kind is 'aruco'.",
+                     'set kind = "colour", or remove [markers.colours].')
+    return kind, dictionary, ids, colours
+
+
+def load_session(path) -> Session:
+    """Read and validate a session folder's session.toml.
+
+    Parameters
+    ----------
+    path : str or Path
+        The session folder, or its session.toml.
+
+    Returns
+    -------
+    Session
+
+    Raises
+    ------
+    SessionFileError
+        No session.toml; invalid TOML; unknown, missing or mistyped keys; files that do
+        not exist. The message names the file, the key and the fix.
+    """
+    p = Path(path)
+    toml = p / SESSION_FILE if p.is_dir() or p.suffix != ".toml" else p
+    root = toml.parent.resolve()
+    if not toml.is_file():
+        if not toml.parent.exists():
+            raise SessionFileError(f"Session folder {toml.parent} does not exist. Likely fix: check the "
+                                   "path, or make a session with `markerlab synth FOLDER`.")
+        raise SessionFileError(f"No {SESSION_FILE} in {toml.parent}. Likely fix: give the session folder "
+                               f"(the one holding {SESSION_FILE}; see docs/session.md), or write one.")
+    try:
+        doc = tomllib.loads(toml.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise SessionFileError(f"{toml} is not valid TOML: {exc}. Likely fix: correct that line.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionFileError(f"Cannot read {toml}: {exc}.") from None
+    c = _Checker(toml)
+    c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
+                               "static_trial"], ["model", "synthetic"])
+    s = c.table(doc["session"], "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
+    fmt = c.integer(s["format"], "session.format")
+    if fmt != FORMAT_VERSION:
+        raise c.fail("session.format", f"this markerlab reads format {FORMAT_VERSION}, the file says {fmt}.",
+                     f"set format = {FORMAT_VERSION} and check the keys against docs/session.md.")
+    rate = c.number(s["frame_rate"], "session.frame_rate", positive=True)
+    name = c.string(s["name"], "session.name") if "name" in s else root.name
+    if "media" in s:
+        c.string(s["media"], "session.media", ["video", "images"])
+    if "synthetic" in s:
+        c.boolean(s["synthetic"], "session.synthetic")
+
+    cams = c.table(doc["cameras"], "cameras", ["names", "calibration", "floor"])
+    cameras = c.names(cams["names"], "cameras.names")
+    if not cameras:
+        raise c.fail("cameras.names", "no cameras listed.", 'list them: names = ["cam_00", "cam_01"].')
+    calibration = c.per_camera(cams["calibration"], "cameras.calibration", cameras, root)
+    floor = c.per_camera(cams["floor"], "cameras.floor", cameras, root)
+
+    calibration_board = _board(c, doc["calibration_board"], "calibration_board")
+    floor_board = _board(c, doc["floor_board"], "floor_board", charuco_only=True)
+    kind, dictionary, ids, colours = _markers(c, doc["markers"])
+
+    trials_raw = doc["trials"]
+    if not isinstance(trials_raw, dict) or not trials_raw:
+        raise c.fail("trials", "no trials.", "add a [trials.<name>] table per trial (see docs/session.md).")
+    trials, landmarks, static_flags = {}, {}, {}
+    for tname, spec in trials_raw.items():
+        key = f"trials.{tname}"
+        t = c.table(spec, key, ["videos"], ["static", "frames", "landmarks"])
+        static_flags[tname] = c.boolean(t.get("static", False), f"{key}.static")
+        if "frames" in t:
+            c.integer(t["frames"], f"{key}.frames", minimum=1)
+        landmarks[tname] = c.names(t.get("landmarks", []), f"{key}.landmarks")
+        trials[tname] = c.per_camera(t["videos"], f"{key}.videos", cameras, root)
+    static = c.string(doc["static_trial"], "static_trial")
+    if static not in trials:
+        raise c.fail("static_trial", f"{static!r} is not one of the trials ({', '.join(trials)}).",
+                     "name the static (standing) trial's [trials.<name>] table.")
+    if "static" in trials_raw[static] and not static_flags[static]:
+        raise c.fail(f"trials.{static}.static", "is false, but static_trial names this trial.",
+                     f"set static = true in [trials.{static}], or name another static trial.")
+
+    model_path = None
+    if "model" in doc:
+        mt = c.table(doc["model"], "model", ["file"])
+        f = c.string(mt["file"], "model.file")
+        if f != "default":
+            model_path = (root / f).resolve()
+            if not model_path.is_file():
+                raise c.fail("model.file", f"the model file {model_path} does not exist.",
+                             'correct the path (relative to the session folder) or write file = "default".')
+    truth = None
+    if "synthetic" in doc:
+        syn = c.table(doc["synthetic"], "synthetic", [],
+                      ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
+                       "truth"])
+        for k in ("noise", "blur", "height", "calibration_duration"):
+            if k in syn:
+                c.number(syn[k], f"synthetic.{k}", minimum=0.0)
+        for k in ("seed", "motion_blur", "supersample"):
+            if k in syn:
+                c.integer(syn[k], f"synthetic.{k}", minimum=0)
+        if "truth" in syn:
+            truth = root / c.string(syn["truth"], "synthetic.truth")
+    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
+                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
+                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
+                   landmarks=landmarks, model_path=model_path, truth=truth, document=doc)

@@ -1,0 +1,210 @@
+"""session.toml loading: a valid file, and every kind of mistake named with its key, file and fix."""
+
+import re
+import textwrap
+
+import pytest
+
+from calibration.boards import CharucoBoard
+from capture.session import Processing, SessionFileError, colour_range, load_session
+
+CAMERAS = ("cam_0", "cam_1", "cam_2")
+
+VALID = textwrap.dedent("""\
+    static_trial = "static"
+
+    [session]
+    format = 1
+    name = "lab"
+    frame_rate = 100.0
+
+    [cameras]
+    names = ["cam_0", "cam_1", "cam_2"]
+
+    [cameras.calibration]
+    cam_0 = "calibration/cam_0.mp4"
+    cam_1 = "calibration/cam_1.mp4"
+    cam_2 = "calibration/cam_2"
+
+    [cameras.floor]
+    cam_0 = "floor/cam_0.png"
+    cam_1 = "floor/cam_1.png"
+    cam_2 = "floor/cam_2.png"
+
+    [calibration_board]
+    type = "charuco"
+    squares = [8, 6]
+    square_length = 0.075
+    marker_length = 0.056
+    dictionary = "DICT_5X5_100"
+
+    [floor_board]
+    type = "charuco"
+    squares = [10, 7]
+    square_length = 0.12
+    marker_length = 0.09
+    dictionary = "DICT_5X5_100"
+    inverted = false
+    legacy = false
+
+    [markers]
+    kind = "aruco"
+    dictionary = "DICT_4X4_50"
+    tag_size = 0.055
+
+    [markers.ids]
+    RASI = 0
+    LASI = 1
+
+    [trials.static]
+    static = true
+    frames = 5
+    landmarks = ["RASI", "LASI"]
+
+    [trials.static.videos]
+    cam_0 = "trials/static/cam_0.mp4"
+    cam_1 = "trials/static/cam_1.mp4"
+    cam_2 = "trials/static/cam_2.mp4"
+
+    [trials.walk]
+    static = false
+
+    [trials.walk.videos]
+    cam_0 = "trials/walk/cam_0.mp4"
+    cam_1 = "trials/walk/cam_1.mp4"
+    cam_2 = "trials/walk/cam_2.mp4"
+
+    [model]
+    file = "default"
+    """)
+
+
+def _write(folder, text=VALID, *, media=True):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "session.toml").write_text(text)
+    if media:
+        for cam in CAMERAS:
+            for rel in (f"calibration/{cam}.mp4", f"floor/{cam}.png", f"trials/static/{cam}.mp4",
+                        f"trials/walk/{cam}.mp4"):
+                (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+                (folder / rel).write_bytes(b"x")
+        (folder / "calibration" / "cam_2").mkdir(exist_ok=True)
+    return folder
+
+
+def test_valid_session_is_read_with_paths_boards_and_markers(tmp_path):
+    s = load_session(_write(tmp_path / "s"))
+    assert s.name == "lab" and s.rate == 100.0
+    assert s.cameras == CAMERAS
+    assert s.calibration_board == CharucoBoard((8, 6), 0.075, 0.056, "DICT_5X5_100")
+    assert s.floor_board.squares == (10, 7)
+    assert s.marker_set == {"RASI": 0, "LASI": 1} and s.colours == {}
+    assert list(s.trials) == ["static", "walk"] and s.static_trial == "static"
+    assert s.trial_sources("walk")["cam_1"] == (tmp_path / "s" / "trials/walk/cam_1.mp4").resolve()
+    assert s.calibration_sources()["cam_2"].is_dir()
+    assert s.output == (tmp_path / "s").resolve() / "output"
+    assert s.model_path is None and s.truth is None
+    assert s.landmarks["static"] == ("RASI", "LASI") and s.landmarks["walk"] == ()
+    assert s.processing == Processing()
+
+
+def test_session_toml_path_or_folder(tmp_path):
+    folder = _write(tmp_path / "s")
+    assert load_session(folder / "session.toml").root == load_session(folder).root
+
+
+def test_missing_folder_and_missing_file(tmp_path):
+    with pytest.raises(SessionFileError, match="does not exist"):
+        load_session(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SessionFileError, match=r"No session\.toml in .*empty.*Likely fix"):
+        load_session(tmp_path / "empty")
+
+
+def test_invalid_toml_names_the_file(tmp_path):
+    folder = _write(tmp_path / "s", VALID.replace('name = "lab"', 'name = lab'))
+    with pytest.raises(SessionFileError, match=r"session\.toml is not valid TOML"):
+        load_session(folder)
+
+
+@pytest.mark.parametrize("old, new, key, words", [
+    ('frame_rate = 100.0', 'frame_rate = 100.0\nframerate = 3', "session.framerate", "unknown key"),
+    ('[model]', '[modle]', "modle", "unknown key"),
+    ('frame_rate = 100.0', 'frame_rate = "fast"', "session.frame_rate", "expected a number"),
+    ('frame_rate = 100.0', 'frame_rate = -5.0', "session.frame_rate", "positive"),
+    ('format = 1', 'format = 2', "session.format", "reads format 1"),
+    ('static_trial = "static"', 'static_trial = "standing"', "static_trial", "not one of the trials"),
+    ('static = true', 'static = false', "trials.static.static", "is false"),
+    ('kind = "aruco"', 'kind = "paint"', "markers.kind", "not one of"),
+    ('dictionary = "DICT_4X4_50"', 'dictionary = "DICT_9X9_1"', "markers.dictionary", "not an OpenCV"),
+    ('LASI = 1', 'LASI = 0', "markers.ids", "more than one label"),
+    ('squares = [8, 6]', 'squares = [8]', "calibration_board.squares", "two whole numbers"),
+    ('marker_length = 0.056', 'marker_length = 0.08', "calibration_board", "less than"),
+    ('cam_2 = "floor/cam_2.png"', '', "cameras.floor.cam_2", "missing"),
+    ('file = "default"', 'file = "models/mine.toml"', "model.file", "does not exist"),
+    ('names = ["cam_0", "cam_1", "cam_2"]', 'names = ["cam_0", "cam_0"]', "cameras.names", "more than once"),
+])
+def test_mistakes_name_the_key_the_file_and_the_fix(tmp_path, old, new, key, words):
+    assert old in VALID
+    folder = _write(tmp_path / "s", VALID.replace(old, new, 1))
+    with pytest.raises(SessionFileError) as err:
+        load_session(folder)
+    text = str(err.value)
+    assert str(folder / "session.toml") in text
+    assert re.search(rf"(^|\W){re.escape(key)}\W", text), text
+    assert words in text and "Likely fix" in text
+
+
+def test_missing_table(tmp_path):
+    text = VALID[:VALID.index("[markers]")] + VALID[VALID.index("[trials.static]"):]
+    with pytest.raises(SessionFileError, match=r"markers: missing\..*Likely fix: add markers"):
+        load_session(_write(tmp_path / "s", text))
+
+
+def test_missing_video_is_named_when_used(tmp_path):
+    folder = _write(tmp_path / "s")
+    (folder / "trials/walk/cam_1.mp4").unlink()
+    s = load_session(folder)
+    s.trial_sources("static")  # the other trial is complete
+    with pytest.raises(SessionFileError, match=r"trials\.walk\.videos\.cam_1.*video of trial 'walk'.*cam_1\.mp4 "
+                                               r"does not exist.*Likely fix"):
+        s.trial_sources("walk")
+    with pytest.raises(SessionFileError, match=r"No trial 'run'.*static, walk"):
+        s.trial_sources("run")
+
+
+def test_colour_markers(tmp_path):
+    text = VALID.replace('kind = "aruco"', 'kind = "colour"').replace(
+        "[trials.static]\n", "[markers.colours]\nRGTR = [255, 0, 0]\nLGTR = [0, 255, 64]\n\n[trials.static]\n")
+    s = load_session(_write(tmp_path / "s", text))
+    assert list(s.colours) == ["RGTR", "LGTR"]
+    red = s.colours["RGTR"]
+    assert red.hue[0] > red.hue[1]  # wraps through 0
+    bad = text.replace("LGTR = [0, 255, 64]", "LGTR = [0, 300, 64]")
+    with pytest.raises(SessionFileError, match=r"markers\.colours\.LGTR.*0\.\.255"):
+        load_session(_write(tmp_path / "t", bad))
+    clash = text.replace("LGTR = [0, 255, 64]", "LASI = [0, 255, 64]")
+    with pytest.raises(SessionFileError, match=r"markers\.colours\.LASI.*both a tag"):
+        load_session(_write(tmp_path / "u", clash))
+    aruco = text.replace('kind = "colour"', 'kind = "aruco"')
+    with pytest.raises(SessionFileError, match=r"markers\.colours: given, but markers\.kind is 'aruco'"):
+        load_session(_write(tmp_path / "v", aruco))
+
+
+def test_colour_range_contains_its_colour():
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    for rgb in rng.integers(0, 256, size=(20, 3)):
+        rgb[rng.integers(3)] = 255  # a saturated printable colour
+        rgb[rng.integers(3)] = 0
+        hsv = cv2.cvtColor(np.uint8([[rgb[::-1]]]), cv2.COLOR_BGR2HSV)
+        assert colour_range(rgb).mask(hsv)[0, 0] == 255, rgb
+
+
+def test_processing_changes(tmp_path):
+    s = load_session(_write(tmp_path / "s")).with_processing(cutoff=None, max_gap=4)
+    assert s.processing.cutoff is None and s.processing.max_gap == 4
+    with pytest.raises(TypeError):
+        s.with_processing(cut_off=3)
