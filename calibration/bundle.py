@@ -1,0 +1,855 @@
+"""Multi-camera calibration from board detections: pose graph and sparse bundle adjustment.
+
+Works on detections only (no images): for every camera and frame, the image points of the
+board corners that were found. Every stage is vectorised over views and points; the only
+Python loops run over cameras, or over views in the one-off PnP initialisation.
+
+Method
+------
+1. **Single-view poses.** Each view (camera, frame) with enough corners gets the board pose
+   from ``cv2.solvePnP`` (IPPE for planar boards, Collins & Bartoli 2014), kept only if its
+   reprojection RMS is below ``max_pnp_rms_px``.
+2. **Relative camera poses.** For each camera pair, every frame both see gives one estimate of
+   ``T_ci_cj = T_ci_board @ inv(T_cj_board)``; the rotations are averaged robustly (chordal L2
+   mean, then the geodesic L1 median by Weiszfeld iterations in the tangent space; Hartley et
+   al. 2013, "Rotation averaging"), the translations by their coordinate-wise median.
+3. **Pose graph.** The maximum spanning tree over cameras, weighted by the number of shared
+   views, chains the pair poses from the first camera (the gauge: the first camera is fixed at
+   the origin of the rig frame, ``T_cam0_rig = I``; the board's known size fixes the scale).
+4. **Board poses.** Each frame's board pose in the rig frame from its best view (most corners,
+   then lowest PnP error).
+5. **Bundle adjustment** (Triggs et al. 2000) with ``scipy.optimize.least_squares``: method
+   ``"trf"``, a robust loss (``soft_l1`` by default, scale in pixels), ``x_scale="jac"`` and a
+   sparse ``jac_sparsity``, over the extrinsics of all cameras but the first, optionally their
+   intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3 of OpenCV's model, Zhang 2000), every board
+   pose and, optionally, the two ends of a wand of known length per wand frame (a distance
+   residual weighted against the pixel residuals).
+6. **Desynchronised views.** Unsynchronised webcams catch a moving board at slightly different
+   instants: such a view fits well alone but not against the board pose the other cameras
+   agree on. A view is flagged when its residual against the multi-camera board pose exceeds
+   both ``desync_min_px`` and ``desync_ratio`` times its own single-view PnP residual; flagged
+   views are left out and the adjustment is repeated until none is found.
+
+Conventions (docs/conventions.md): pixels ``(x, y)`` = (column, row), origin at the centre of
+the top-left pixel; ``x_cam = R @ x_rig + t``; ``T_A_B`` is the pose of frame B in frame A;
+NaN marks an unseen point. Distances in metres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.sparse
+from scipy.optimize import least_squares
+
+from calibration.camera import Camera
+
+try:  # BLAS threads fight over a small machine during the many short sparse products of LSMR
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - optional
+    threadpool_limits = None
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "BundleError",
+    "BundleResult",
+    "WandObservations",
+    "average_rotations",
+    "board_image_points",
+    "bundle_adjust",
+    "initial_poses",
+    "single_view_poses",
+    "triangulate_linear",
+]
+
+#: Intrinsic parameters refined per camera, in order.
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
+
+class BundleError(MarkerlabError):
+    """The detections cannot calibrate the rig (a camera shares no view, too few points...)."""
+
+
+# ---------------------------------------------------------------------------- small maths
+def _rodrigues(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3), vectorised."""
+    theta2 = np.sum(r * r, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-6
+    ts = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(r.shape[:-1] + (3, 3))
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) from rotation matrices (..., 3, 3) (via scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    shape = R.shape[:-2]
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(shape + (3,))
+
+
+def _transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def _invert(T: np.ndarray) -> np.ndarray:
+    R = T[..., :3, :3]
+    Rt = np.swapaxes(R, -1, -2)
+    return _transform(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
+
+
+def _project_normalised(x, y, intr):
+    """Apply OpenCV's 5-term distortion and the camera matrix; `intr` (..., 9) broadcasts."""
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = np.moveaxis(intr, -1, 0)
+    xx = x * x
+    yy = y * y
+    xy = x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    return np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
+
+
+def average_rotations(R: np.ndarray, *, iterations: int = 20) -> np.ndarray:
+    """Robust average of rotations: chordal L2 mean refined to the geodesic L1 median.
+
+    Parameters
+    ----------
+    R : array_like of shape (N, 3, 3)
+        Rotation matrices (finite, proper).
+    iterations : int
+        Weiszfeld iterations of the median in the tangent space.
+
+    Returns
+    -------
+    ndarray of shape (3, 3)
+        The chordal L2 mean (projection of the summed matrices onto SO(3) by SVD) followed by
+        Weiszfeld iterations of the geodesic median (Hartley, Trumpf, Dai & Li 2013), which a
+        minority of outliers (a mirrored planar PnP solution, say) does not pull away.
+    """
+    R = check_shape(R, "(N, 3, 3)", "R")
+    if R.shape[0] == 0:
+        raise BundleError("Expected at least one rotation to average, got none.")
+    U, _, Vt = np.linalg.svd(R.sum(axis=0))
+    M = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    for _ in range(iterations):
+        v = _rotvec(np.swapaxes(M, -1, -2)[None] @ R)           # (N, 3) in the tangent at M
+        d = np.linalg.norm(v, axis=-1)
+        w = 1.0 / np.maximum(d, 1e-9)
+        step = (w[:, None] * v).sum(axis=0) / w.sum()
+        M = M @ _rodrigues(step)
+        if np.linalg.norm(step) < 1e-12:
+            break
+    return M
+
+
+# ---------------------------------------------------------------------------- inputs
+def board_image_points(detections, n_points: int) -> np.ndarray:
+    """Dense image points from per-frame board detections of one camera.
+
+    Parameters
+    ----------
+    detections : iterable of BoardDetection or None
+        One item per frame: an object with ``ids`` (K,) and ``image_points`` (K, 2) pixels, or
+        None when the board was not found.
+    n_points : int
+        Number of board points (``len(board.object_points)``).
+
+    Returns
+    -------
+    ndarray of shape (n_frames, n_points, 2)
+        Pixels; NaN where a point was not detected.
+    """
+    rows = []
+    for det in detections:
+        row = np.full((n_points, 2), np.nan)
+        if det is not None and len(det.ids):
+            ids = np.asarray(det.ids, dtype=np.int64).reshape(-1)
+            row[ids] = np.asarray(det.image_points, dtype=np.float64).reshape(-1, 2)
+        rows.append(row)
+    return np.array(rows).reshape(len(rows), n_points, 2)
+
+
+def _intrinsics(camera: Camera) -> np.ndarray:
+    if camera.model != "pinhole":
+        raise BundleError(f"Camera {camera.name!r} uses the {camera.model} model; the bundle "
+                          "adjustment handles OpenCV's pinhole model with up to 5 distortion "
+                          "terms (k1, k2, p1, p2, k3). Calibrate it with the pinhole model.")
+    d = np.zeros(5)
+    n = min(camera.distortion.size, 5)
+    d[:n] = camera.distortion[:n]
+    if np.any(camera.distortion[5:] != 0):
+        raise BundleError(f"Camera {camera.name!r} has {camera.distortion.size} distortion terms "
+                          "with non-zero rational/prism/tilt terms; the bundle adjustment handles "
+                          "k1, k2, p1, p2, k3 only. Re-calibrate with the 5-term model.")
+    K = camera.matrix
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *d])
+
+
+def _camera_from(camera: Camera, intr: np.ndarray, T_cam_rig: np.ndarray) -> Camera:
+    K = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
+    return dataclasses.replace(camera, matrix=K, distortion=np.array(intr[4:9]),
+                               rotation=_rotvec(T_cam_rig[:3, :3]), translation=T_cam_rig[:3, 3])
+
+
+# ---------------------------------------------------------------------------- initialisation
+def single_view_poses(camera: Camera, image_points, object_points, *, min_points: int = 4):
+    """Board pose in the camera for every frame, from that view alone (PnP).
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics used (its pose is ignored).
+    image_points : array_like of shape (n_frames, n_points, 2)
+        Pixels; NaN = point not detected.
+    object_points : array_like of shape (n_points, 3)
+        Board points in the board frame, metres.
+    min_points : int
+        Views with fewer detected points get no pose.
+
+    Returns
+    -------
+    T_cam_board : ndarray of shape (n_frames, 4, 4)
+        NaN for frames without a pose.
+    rms_px : ndarray of shape (n_frames,)
+        Reprojection RMS of each single-view fit, pixels; NaN without a pose.
+
+    Notes
+    -----
+    Planar boards use ``cv2.SOLVEPNP_IPPE`` (both planar solutions are tried and the one with the
+    smaller error kept), then Levenberg-Marquardt refinement (``cv2.solvePnPRefineLM``).
+    """
+    img = check_shape(image_points, "(F, P, 2)", "image_points")
+    obj = check_shape(object_points, "(P, 3)", "object_points")
+    n_frames = img.shape[0]
+    planar = np.ptp(obj[:, 2]) < 1e-9
+    K = np.asarray(camera.matrix)
+    dist = np.asarray(camera.distortion)
+    T = np.full((n_frames, 4, 4), np.nan)
+    rms = np.full(n_frames, np.nan)
+    seen = np.all(np.isfinite(img), axis=-1)
+    counts = seen.sum(axis=1)
+    for f in np.flatnonzero(counts >= max(min_points, 4)):    # one-off initialisation per view
+        o = obj[seen[f]]
+        p = img[f, seen[f]]
+        flag = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_ITERATIVE
+        try:
+            n_sol, rvecs, tvecs, errs = cv2.solvePnPGeneric(o, p, K, dist, flags=flag)
+        except cv2.error:
+            continue
+        if n_sol == 0:
+            continue
+        best = int(np.argmin(np.asarray(errs).ravel()))
+        rvec, tvec = rvecs[best].copy(), tvecs[best].copy()
+        rvec, tvec = cv2.solvePnPRefineLM(o, p, K, dist, rvec, tvec)
+        proj, _ = cv2.projectPoints(o, rvec, tvec, K, dist)
+        if tvec[2, 0] <= 0:
+            continue
+        rms[f] = np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - p) ** 2, axis=-1)))
+        T[f] = _transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    return T, rms
+
+
+def _pair_pose(T_i_b: np.ndarray, T_j_b: np.ndarray) -> np.ndarray:
+    """Robust T_ci_cj from per-frame board poses (F, 4, 4) seen by both cameras."""
+    T_ij = T_i_b @ _invert(T_j_b)
+    R = average_rotations(T_ij[:, :3, :3])
+    t = np.median(T_ij[:, :3, 3], axis=0)
+    return _transform(R, t)
+
+
+def initial_poses(cameras, image_points, object_points, *, min_points: int = 4,
+                  max_pnp_rms_px: float = 3.0):
+    """Initial camera and board poses from the pose graph of single-view PnP solutions.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        Initial intrinsics, one per camera, in the order of `image_points`.
+    image_points : array_like of shape (n_cams, n_frames, n_points, 2)
+        Board points per camera and frame, pixels; NaN = unseen.
+    object_points : array_like of shape (n_points, 3)
+        Board points in the board frame, metres.
+    min_points : int
+        Fewest detected points for a view to be used.
+    max_pnp_rms_px : float
+        Views whose single-view PnP RMS exceeds this (pixels) are left out.
+
+    Returns
+    -------
+    T_cam_rig : ndarray of shape (n_cams, 4, 4)
+        Camera poses; the rig frame is the first camera's frame.
+    T_rig_board : ndarray of shape (n_frames, 4, 4)
+        Board pose per frame; NaN for frames no camera could pose.
+    T_cam_board : ndarray of shape (n_cams, n_frames, 4, 4)
+        Single-view PnP poses; NaN where not posed.
+    pnp_rms_px : ndarray of shape (n_cams, n_frames)
+        Single-view PnP RMS, pixels; NaN where not posed.
+
+    Raises
+    ------
+    BundleError
+        A camera shares no posed view with any other camera, or the cameras fall into groups
+        that share no view; the message names them.
+    """
+    img = check_shape(image_points, "(C, F, P, 2)", "image_points")
+    obj = check_shape(object_points, "(P, 3)", "object_points")
+    n_cams, n_frames = img.shape[:2]
+    if len(cameras) != n_cams:
+        raise BundleError(f"Expected one camera per row of `image_points` ({n_cams}), "
+                          f"got {len(cameras)} cameras.")
+    T_cb = np.full((n_cams, n_frames, 4, 4), np.nan)
+    rms = np.full((n_cams, n_frames), np.nan)
+    for c, cam in enumerate(cameras):
+        T_cb[c], rms[c] = single_view_poses(cam, img[c], obj, min_points=min_points)
+    ok = np.isfinite(rms) & (rms <= max_pnp_rms_px)
+    names = [cam.name for cam in cameras]
+    for c in range(n_cams):
+        if not ok[c].any():
+            raise BundleError(
+                f"Camera {names[c]!r} has no usable board view (none with {min_points}+ corners and "
+                f"a PnP error under {max_pnp_rms_px} px). Check that it films the board, that the "
+                "board definition (squares, dictionary, inverted) matches the print, and its "
+                "intrinsics.")
+    shared = ok.astype(np.int64) @ ok.T.astype(np.int64)
+    np.fill_diagonal(shared, 0)
+    for c in range(n_cams):
+        if n_cams > 1 and shared[c].max() == 0:
+            raise BundleError(
+                f"Camera {names[c]!r} shares no board view with any other camera (it sees the board "
+                f"in {int(ok[c].sum())} frames, but never while another camera does). Move the board "
+                "where it and a neighbouring camera both see it, or leave the camera out.")
+    # maximum spanning tree (Prim) from the first camera, by number of shared views
+    T_cam_rig = np.full((n_cams, 4, 4), np.nan)
+    T_cam_rig[0] = np.eye(4)
+    in_tree = {0}
+    while len(in_tree) < n_cams:
+        best = None
+        for p in in_tree:
+            for c in range(n_cams):
+                if c not in in_tree and shared[p, c] > 0 and (best is None or shared[p, c] > best[0]):
+                    best = (shared[p, c], p, c)
+        if best is None:
+            missing = [names[c] for c in range(n_cams) if c not in in_tree]
+            raise BundleError(
+                f"Cameras {missing} share no board view with camera {names[0]!r} or any camera "
+                "linked to it; the rig splits into unconnected groups. Record board views that "
+                "both groups see.")
+        _, p, c = best
+        both = ok[p] & ok[c]
+        T_c_p = _pair_pose(T_cb[c, both], T_cb[p, both])
+        T_cam_rig[c] = T_c_p @ T_cam_rig[p]
+        in_tree.add(c)
+    # board poses: per frame, the single-view candidate that reprojects best into every camera
+    # that sees the frame (a mirrored planar PnP solution fits its own view but no other)
+    intr = np.stack([_intrinsics(c) for c in cameras])
+    cand = _invert(T_cam_rig)[:, None] @ np.where(ok[..., None, None], T_cb, np.nan)   # (C, F, 4, 4)
+    seen = np.all(np.isfinite(img), axis=-1) & ok[..., None]                          # (C, F, P)
+    X_rig = np.einsum("cfij,pj->cfpi", cand[..., :3, :3], obj) + cand[:, :, None, :3, 3]
+    err = np.zeros((n_cams, n_frames))                   # candidate camera x frame
+    for k in range(n_cams):                              # loop over cameras only
+        Xk = np.einsum("ij,cfpj->cfpi", T_cam_rig[k, :3, :3], X_rig) + T_cam_rig[k, :3, 3]
+        z = np.where(Xk[..., 2] > 1e-6, Xk[..., 2], np.nan)
+        px = _project_normalised(Xk[..., 0] / z, Xk[..., 1] / z, intr[k])
+        d2 = np.sum((px - img[k][None]) ** 2, axis=-1)
+        d2 = np.where(seen[k][None], np.nan_to_num(d2, nan=1e12), 0.0)
+        err += np.minimum(d2, 1e12).sum(axis=-1)
+    err = np.where(ok, err, np.inf)
+    pick = np.argmin(err, axis=0)
+    T_rig_board = cand[pick, np.arange(n_frames)]
+    T_rig_board[~ok.any(axis=0)] = np.nan
+    return T_cam_rig, T_rig_board, T_cb, np.where(ok, rms, np.nan)
+
+
+# ---------------------------------------------------------------------------- wand
+@dataclass(frozen=True)
+class WandObservations:
+    """A wand of known length waved through the volume.
+
+    Parameters
+    ----------
+    image_points : array_like of shape (n_cams, n_frames, 2, 2)
+        Pixels of the wand's two ends (axis 2: end A, end B) per camera and frame, in the
+        cameras' order; NaN = end not seen.
+    length : float
+        Distance between the two ends, metres.
+    """
+
+    image_points: np.ndarray
+    length: float
+
+    def __post_init__(self):
+        pts = check_shape(self.image_points, "(C, F, 2, 2)", "image_points",
+                          hint="Give (n_cams, n_frames, 2 ends, 2 pixel coordinates), NaN = unseen.")
+        pts = pts.copy()
+        pts.setflags(write=False)
+        object.__setattr__(self, "image_points", pts)
+        if not (np.isfinite(self.length) and self.length > 0):
+            raise BundleError(f"Expected the wand `length` to be a positive distance in metres, "
+                              f"got {self.length!r}.")
+
+
+def triangulate_linear(cameras, image_points) -> np.ndarray:
+    """Linear (DLT) triangulation from undistorted rays, vectorised over points.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        Calibrated cameras, in the order of `image_points`.
+    image_points : array_like of shape (n_cams, ..., 2)
+        Pixels; NaN = unseen.
+
+    Returns
+    -------
+    ndarray of shape (..., 3)
+        Points in the cameras' common frame, metres; NaN where fewer than two cameras see the
+        point (Hartley & Zisserman 2004, section 12.2, on normalised coordinates).
+    """
+    img = check_shape(image_points, "(..., 2)", "image_points")
+    if img.ndim < 2 or img.shape[0] != len(cameras):
+        raise BundleError(f"Expected `image_points` of shape (n_cams, ..., 2) with n_cams = "
+                          f"{len(cameras)}, got {img.shape}.")
+    shape = img.shape[1:-1]
+    flat = img.reshape(len(cameras), -1, 2)
+    A = np.zeros((flat.shape[1], 2 * len(cameras), 4))
+    seen = np.zeros((len(cameras), flat.shape[1]), bool)
+    for c, cam in enumerate(cameras):
+        xy = cam.undistort(flat[c])
+        s = np.all(np.isfinite(xy), axis=-1)
+        seen[c] = s
+        P = cam.T_cam_lab[:3]
+        xy0 = np.where(s[:, None], xy, 0.0)
+        rows_x = xy0[:, :1] * P[2] - P[0]
+        rows_y = xy0[:, 1:] * P[2] - P[1]
+        A[:, 2 * c] = np.where(s[:, None], rows_x, 0.0)
+        A[:, 2 * c + 1] = np.where(s[:, None], rows_y, 0.0)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = X[:, :3] / X[:, 3:]
+    p[seen.sum(axis=0) < 2] = np.nan
+    return p.reshape(shape + (3,))
+
+
+# ---------------------------------------------------------------------------- adjustment
+@dataclass(frozen=True)
+class BundleResult:
+    """Outcome of :func:`bundle_adjust`.
+
+    Attributes
+    ----------
+    cameras : tuple of Camera
+        Refined cameras posed in the rig frame (the first camera's frame).
+    T_rig_board : ndarray of shape (n_frames, 4, 4)
+        Adjusted board pose per frame; NaN for frames not used.
+    view_rms_px : ndarray of shape (n_cams, n_frames)
+        Reprojection RMS of each view against the adjusted board pose, pixels; NaN where the
+        view was not used (including left-out desynchronised views).
+    pnp_rms_px : ndarray of shape (n_cams, n_frames)
+        Single-view PnP RMS with the final intrinsics, pixels; NaN where not posed.
+    rms_px : ndarray of shape (n_cams,)
+        Reprojection RMS per camera over the views used, pixels.
+    views_used : ndarray of shape (n_cams,)
+        Number of views per camera in the final adjustment.
+    desynchronised : tuple of (camera name, frame index)
+        Views left out as inconsistent across cameras.
+    wand_lengths : ndarray of shape (n_wand_frames,) or None
+        Wand length per wand frame triangulated with the final cameras, metres; NaN where an
+        end is seen by fewer than two cameras.
+    n_iterations : int
+        Total residual evaluations over all rounds of the adjustment.
+    seconds : float
+        Wall time of the adjustment.
+    """
+
+    cameras: tuple
+    T_rig_board: np.ndarray
+    view_rms_px: np.ndarray
+    pnp_rms_px: np.ndarray
+    rms_px: np.ndarray
+    views_used: np.ndarray
+    desynchronised: tuple
+    wand_lengths: np.ndarray | None
+    n_iterations: int
+    seconds: float
+
+
+class _Problem:
+    """Parameter packing, vectorised residuals and the Jacobian sparsity of one adjustment."""
+
+    def __init__(self, img, obj, use, n_cams, refine_intrinsics, fixed, wand, wand_weight):
+        self.obj = obj
+        self.n_cams = n_cams
+        self.refine_intrinsics = refine_intrinsics
+        self.frames = np.flatnonzero(use.any(axis=0))                 # frames with a board pose
+        frame_slot = np.full(use.shape[1], -1)
+        frame_slot[self.frames] = np.arange(self.frames.size)
+        c, f, p = np.nonzero(use[:, :, None] & np.all(np.isfinite(img), axis=-1))
+        self.obs_cam, self.obs_board, self.obs_point = c, frame_slot[f], p
+        self.obs_frame = f
+        self.observed = img[c, f, p]
+        self.free_cams = np.array([k for k in range(n_cams) if k not in fixed], dtype=np.int64)
+        self.cam_slot = np.full(n_cams, -1)
+        self.cam_slot[self.free_cams] = np.arange(self.free_cams.size)
+        n_intr = 9 if refine_intrinsics else 0
+        self.o_ext = 0
+        self.o_intr = 6 * self.free_cams.size
+        self.o_board = self.o_intr + n_intr * n_cams
+        self.o_wand = self.o_board + 6 * self.frames.size
+        self.wand = wand
+        self.wand_weight = wand_weight
+        if wand is not None:
+            wc, wf, we = np.nonzero(np.all(np.isfinite(wand["pixels"]), axis=-1))
+            self.w_cam, self.w_frame, self.w_end = wc, wf, we
+            self.w_observed = wand["pixels"][wc, wf, we]
+            self.n_wand = wand["pixels"].shape[1]
+        else:
+            self.n_wand = 0
+        self.n_params = self.o_wand + 6 * self.n_wand
+
+    def pack(self, ext, intr, boards, wand_pts):
+        parts = [ext[self.free_cams].ravel()]
+        if self.refine_intrinsics:
+            parts.append(intr.ravel())
+        parts.append(boards[self.frames].ravel())
+        if self.n_wand:
+            parts.append(wand_pts.ravel())
+        return np.concatenate(parts)
+
+    def unpack(self, x, ext0, intr0):
+        ext = ext0.copy()
+        ext[self.free_cams] = x[: self.o_intr].reshape(-1, 6)
+        intr = x[self.o_intr: self.o_board].reshape(self.n_cams, 9) if self.refine_intrinsics else intr0
+        boards = x[self.o_board: self.o_wand].reshape(-1, 6)
+        wand_pts = x[self.o_wand:].reshape(self.n_wand, 2, 3) if self.n_wand else None
+        return ext, intr, boards, wand_pts
+
+    def board_residuals(self, ext, intr, boards):
+        Rc = _rodrigues(ext[:, :3])
+        Rb = _rodrigues(boards[:, :3])
+        X = np.einsum("nij,nj->ni", Rb[self.obs_board], self.obj[self.obs_point]) + boards[self.obs_board, 3:]
+        Xc = np.einsum("nij,nj->ni", Rc[self.obs_cam], X) + ext[self.obs_cam, 3:]
+        return self._pixels(Xc, intr[self.obs_cam]) - self.observed
+
+    @staticmethod
+    def _pixels(Xc, intr):
+        z = Xc[:, 2]
+        z = np.where(z > 1e-9, z, 1e-9)       # keeps the residual finite if a step overshoots
+        return _project_normalised(Xc[:, 0] / z, Xc[:, 1] / z, intr)
+
+    def residuals(self, x, ext0, intr0):
+        ext, intr, boards, wand_pts = self.unpack(x, ext0, intr0)
+        r = [self.board_residuals(ext, intr, boards).ravel()]
+        if self.n_wand:
+            Rc = _rodrigues(ext[:, :3])
+            X = wand_pts[self.w_frame, self.w_end]
+            Xc = np.einsum("nij,nj->ni", Rc[self.w_cam], X) + ext[self.w_cam, 3:]
+            r.append((self._pixels(Xc, intr[self.w_cam]) - self.w_observed).ravel())
+            d = np.linalg.norm(wand_pts[:, 0] - wand_pts[:, 1], axis=-1)
+            r.append(self.wand_weight * (d - self.wand["length"]))
+        return np.concatenate(r)
+
+    def sparsity(self):
+        rows, cols = [], []
+
+        def block(res_rows, col_start, width):
+            # res_rows: (n,) first residual row of each 2-row observation
+            rr = (res_rows[:, None, None] + np.arange(2)[None, :, None]) + 0 * np.arange(width)[None, None, :]
+            cc = col_start[:, None, None] + np.arange(width)[None, None, :] + 0 * rr
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+
+        n_obs = self.obs_cam.size
+        r0 = 2 * np.arange(n_obs)
+        free = self.cam_slot[self.obs_cam] >= 0
+        block(r0[free], self.o_ext + 6 * self.cam_slot[self.obs_cam[free]], 6)
+        if self.refine_intrinsics:
+            block(r0, self.o_intr + 9 * self.obs_cam, 9)
+        block(r0, self.o_board + 6 * self.obs_board, 6)
+        n_rows = 2 * n_obs
+        if self.n_wand:
+            w0 = n_rows + 2 * np.arange(self.w_cam.size)
+            free = self.cam_slot[self.w_cam] >= 0
+            block(w0[free], self.o_ext + 6 * self.cam_slot[self.w_cam[free]], 6)
+            if self.refine_intrinsics:
+                block(w0, self.o_intr + 9 * self.w_cam, 9)
+            block(w0, self.o_wand + 6 * self.w_frame + 3 * self.w_end, 3)
+            n_rows += 2 * self.w_cam.size
+            d0 = n_rows + np.arange(self.n_wand)
+            rows.append(np.repeat(d0, 6))
+            cols.append((self.o_wand + 6 * np.arange(self.n_wand)[:, None] + np.arange(6)).ravel())
+            n_rows += self.n_wand
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        return scipy.sparse.csr_matrix((np.ones(r.size, dtype=np.int8), (r, c)),
+                                       shape=(n_rows, self.n_params))
+
+
+def _view_rms(problem, ext, intr, boards, shape):
+    res = problem.board_residuals(ext, intr, boards[problem.frames])
+    sq = np.sum(res * res, axis=-1)
+    total = np.zeros(shape)
+    count = np.zeros(shape)
+    np.add.at(total, (problem.obs_cam, problem.obs_frame), sq)
+    np.add.at(count, (problem.obs_cam, problem.obs_frame), 1)
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(total / count)
+
+
+_LSMR_TOL = 1e-8
+
+
+def _board_pixels(ext_c, intr_c, obj_c, boards):
+    """Pixels (F, P, 2) of the centred board points for board poses (F, 6) in one camera."""
+    R = _rodrigues(boards[:, :3])
+    X = np.einsum("fij,pj->fpi", R, obj_c) + boards[:, None, 3:]
+    Xc = X @ _rodrigues(ext_c[:3]).T + ext_c[3:]
+    z = np.where(Xc[..., 2] > 1e-9, Xc[..., 2], 1e-9)
+    return _project_normalised(Xc[..., 0] / z, Xc[..., 1] / z, intr_c)
+
+
+def _frame_rms(ext_c, intr_c, obj_c, img_c, boards, frames):
+    """RMS (n,) of one camera's views `frames` (mask over F) against board poses (F, 6)."""
+    d = _board_pixels(ext_c, intr_c, obj_c, boards[frames]) - img_c[frames]
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.nanmean(np.sum(d * d, axis=-1), axis=-1))
+
+
+def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
+    """Board poses (F, 6) of `frames` fitted to the views in `mask` (C, F), cameras fixed.
+
+    Damped Gauss-Newton, batched over frames (finite-difference Jacobian of six columns).
+    """
+    b = boards0.copy()
+    idx = np.flatnonzero(frames)
+    sub = b[idx]
+    m = mask[:, idx]                                                # (C, n)
+
+    def residual(bb):
+        r = np.stack([_board_pixels(ext[c], intr[c], obj_c, bb) - img[c, idx]
+                      for c in range(len(ext))], axis=1)            # (n, C, P, 2)
+        r = np.where(m.T[:, :, None, None] & np.isfinite(r), r, 0.0)
+        return r.reshape(len(idx), -1)
+
+    h = 1e-6
+    for _ in range(iterations):
+        r0 = residual(sub)
+        J = np.stack([(residual(sub + h * np.eye(6)[j]) - r0) / h for j in range(6)], axis=-1)
+        A = np.einsum("nmi,nmj->nij", J, J) + 1e-9 * np.eye(6)
+        g = np.einsum("nmi,nm->ni", J, r0)
+        sub = sub - np.linalg.solve(A, g[..., None])[..., 0]
+    b[idx] = sub
+    return b
+
+
+
+def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev):
+    kwargs = dict(jac_sparsity=problem.sparsity(), method="trf", loss=loss, f_scale=loss_scale_px,
+                  x_scale="jac", args=(ext, intr), max_nfev=max_nfev,
+                  tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
+    if threadpool_limits is None:
+        return least_squares(problem.residuals, x0, **kwargs)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return least_squares(problem.residuals, x0, **kwargs)
+
+
+def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bool = True,
+                  wand: WandObservations | None = None, wand_weight: float = 1000.0,
+                  loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
+                  max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
+                  desync_min_px: float = 1.5, desync_ratio: float = 3.0, max_rounds: int = 5,
+                  max_nfev: int | None = None) -> BundleResult:
+    """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        Initial cameras (their intrinsics are used, their poses ignored), in the order of
+        `image_points`. Pinhole model, up to 5 distortion terms.
+    image_points : array_like of shape (n_cams, n_frames, n_points, 2)
+        Detected board points per camera and (synchronised) frame, pixels; NaN = not detected.
+    object_points : array_like of shape (n_points, 3)
+        The board's points in its own frame, metres.
+    refine_intrinsics : bool
+        Also refine fx, fy, cx, cy, k1, k2, p1, p2, k3 of every camera.
+    wand : WandObservations, optional
+        Wand frames to include; each adds the two ends (rig frame) as unknowns, their
+        reprojection residuals, and ``wand_weight * (|A - B| - length)``.
+    wand_weight : float
+        Weight of the wand-length residual, pixels per metre (1000: an error of 1 mm weighs
+        as much as 1 px of reprojection error).
+    loss : str
+        Robust loss of ``scipy.optimize.least_squares`` ("soft_l1", "huber", "cauchy",
+        "linear").
+    loss_scale_px : float
+        Residual (pixels) beyond which the robust loss grows sub-quadratically.
+    min_points : int
+        Fewest detected points for a view to be used.
+    max_pnp_rms_px : float
+        Views whose single-view PnP RMS exceeds this (pixels) are left out from the start.
+    find_desynchronised : bool
+        Detect, leave out and report views inconsistent across cameras (see module notes).
+    desync_min_px, desync_ratio : float
+        A view is desynchronised when its RMS against the adjusted board pose exceeds
+        ``desync_min_px`` and ``desync_ratio`` times its single-view PnP RMS. Only frames that
+        at least two cameras see are tested, and per round only the worst view of a frame is
+        left out (a displaced view drags the frame's board pose away from its good views).
+    max_rounds : int
+        Adjustment rounds at most (each after leaving out newly found desynchronised views).
+    max_nfev : int, optional
+        Cap on residual evaluations per round (scipy's default otherwise).
+
+    Returns
+    -------
+    BundleResult
+
+    Raises
+    ------
+    BundleError
+        A camera has no usable view or shares none with the others (named in the message).
+    """
+    t_start = time.perf_counter()
+    cameras = tuple(cameras)
+    img = check_shape(image_points, "(C, F, P, 2)", "image_points",
+                      hint="Give (n_cams, n_frames, n_points, 2) pixels with NaN for unseen points.")
+    obj = check_shape(object_points, "(P, 3)", "object_points")
+    if img.shape[2] != obj.shape[0]:
+        raise BundleError(f"Expected `image_points` to have one column per board point "
+                          f"({obj.shape[0]}), got {img.shape[2]}.")
+    n_cams, n_frames = img.shape[:2]
+    names = [c.name for c in cameras]
+    intr = np.stack([_intrinsics(c) for c in cameras])
+    T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
+        cameras, img, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
+    ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
+    boards = np.zeros((n_frames, 6))
+    posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
+    boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
+    boards[posed, 3:] = T_rig_board[posed, :3, 3]
+    use = np.isfinite(pnp_rms) & posed[None]
+    # board poses are adjusted about the board's centroid, which decouples their rotation from
+    # their translation (far better conditioned normal equations, fewer LSMR iterations)
+    centroid = obj.mean(axis=0)
+    obj_c = obj - centroid
+    boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
+
+    wand_data = None
+    wand_pts = None
+    if wand is not None:
+        if wand.image_points.shape[0] != n_cams:
+            raise BundleError(f"Expected wand observations for {n_cams} cameras, got "
+                              f"{wand.image_points.shape[0]}.")
+        cams0 = [_camera_from(cameras[c], intr[c], T_cam_rig[c]) for c in range(n_cams)]
+        ends = triangulate_linear(cams0, wand.image_points)        # (F, 2, 3)
+        good = np.all(np.isfinite(ends.reshape(ends.shape[0], -1)), axis=1)
+        wand_pts = ends[good]
+        wand_data = {"pixels": np.asarray(wand.image_points)[:, good], "length": wand.length}
+
+    desync: list[tuple[int, int]] = []
+    nfev = 0
+    for _round in range(max_rounds):
+        problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight)
+        x0 = problem.pack(ext, intr, boards, wand_pts)
+        sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev)
+        nfev += sol.nfev
+        ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
+        boards[problem.frames] = b
+        if wp is not None:
+            wand_pts = wp
+        if not find_desynchronised:
+            break
+        # a frame is inconsistent when one of its views fits the joint board pose much worse
+        # than it fits alone
+        view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
+        multi = use.sum(axis=0) >= 2
+        cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
+        if not cand.any():
+            break
+        cams_now = [_camera_from(cameras[c], intr[c], np.eye(4)) for c in range(n_cams)]
+        alone = np.full((n_cams, n_frames), np.nan)
+        for c in range(n_cams):
+            frames = np.flatnonzero(cand[c])
+            sub = np.full_like(img[c], np.nan)
+            sub[frames] = img[c, frames]
+            alone[c, frames] = single_view_poses(cams_now[c], sub, obj, min_points=min_points)[1][frames]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.where(cand, view_rms / np.nan_to_num(alone, nan=np.inf), 0.0)
+        frames_bad = (ratio > desync_ratio).any(axis=0)
+        # the culprit: with three or more views, the view whose removal leaves the others
+        # consistent (leave-one-out; the joint pose is dragged toward a displaced view and
+        # spreads its error over all, so the largest joint residual can point at a good view).
+        # When no view stands out (the others' RMS without it under `desync_ratio` / 2 times
+        # that without any other view), or with two views, every view of the frame goes.
+        bad = np.zeros_like(cand)
+        bad[:, frames_bad] = use[:, frames_bad]
+        three = frames_bad & (use.sum(axis=0) >= 3)
+        if three.any():
+            rest = np.full((n_cams, n_frames), np.inf)
+            for k in range(n_cams):                   # loop over cameras only
+                test = use[k] & three
+                if not test.any():
+                    continue
+                others = use.copy()
+                others[k] = False
+                b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)
+                sq = np.zeros(n_frames)
+                n = np.zeros(n_frames)
+                for j in np.flatnonzero(others[:, test].any(axis=1)):
+                    d = _board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
+                    e = np.sum(d * d, axis=-1)
+                    ok = np.isfinite(e) & others[j, test][:, None]
+                    sq[test] += np.where(ok, e, 0.0).sum(axis=-1)
+                    n[test] += ok.sum(axis=-1)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    rest[k, test] = np.sqrt(sq[test] / n[test])
+            order = np.sort(rest, axis=0)
+            clear = three & (order[0] * desync_ratio / 2 < order[1])
+            culprit = np.argmin(rest, axis=0)
+            bad[:, clear] = False
+            bad[culprit[clear], np.flatnonzero(clear)] = True
+        if not bad.any():
+            break
+        desync.extend(zip(*np.nonzero(bad)))
+        use = use & ~bad
+
+    problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, None, wand_weight)
+    view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
+    T_cam = _transform(_rodrigues(ext[:, :3]), ext[:, 3:])
+    out_cams = tuple(_camera_from(cameras[c], intr[c], T_cam[c]) for c in range(n_cams))
+    pnp_final = np.full((n_cams, n_frames), np.nan)
+    for c in range(n_cams):
+        pnp_final[c] = single_view_poses(out_cams[c], img[c], obj, min_points=min_points)[1]
+    res = problem.board_residuals(ext, intr, boards[problem.frames])
+    sq = np.sum(res * res, axis=-1)
+    tot = np.bincount(problem.obs_cam, sq, minlength=n_cams)
+    cnt = np.bincount(problem.obs_cam, minlength=n_cams)
+    with np.errstate(invalid="ignore"):
+        rms_cam = np.sqrt(tot / cnt)
+    T_rb = np.full((n_frames, 4, 4), np.nan)
+    fr = problem.frames
+    R_fr = _rodrigues(boards[fr, :3])
+    T_rb[fr] = _transform(R_fr, boards[fr, 3:] - R_fr @ centroid)
+    wand_lengths = None
+    if wand is not None:
+        ends = triangulate_linear(out_cams, wand.image_points)
+        wand_lengths = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1)
+    desync_named = tuple(sorted((names[c], int(f)) for c, f in desync))
+    return BundleResult(
+        cameras=out_cams, T_rig_board=T_rb, view_rms_px=view_rms, pnp_rms_px=pnp_final,
+        rms_px=rms_cam, views_used=use.sum(axis=1), desynchronised=desync_named,
+        wand_lengths=wand_lengths, n_iterations=nfev, seconds=time.perf_counter() - t_start)
+

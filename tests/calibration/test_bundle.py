@@ -1,0 +1,251 @@
+"""Tests of calibration.bundle: pose graph and bundle adjustment on synthetic board detections.
+
+The detections are made by projecting the board's points through known cameras
+(Camera.project) and adding Gaussian pixel noise; the adjusted rig is compared with the truth.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from calibration.bundle import (
+    BundleError,
+    WandObservations,
+    average_rotations,
+    board_image_points,
+    bundle_adjust,
+    triangulate_linear,
+)
+from calibration.camera import Camera
+
+NOISE_PX = 0.2          # per-coordinate standard deviation of the injected pixel noise
+
+
+# ---------------------------------------------------------------------------- synthetic rig
+def synthetic_cameras(rng, n_cams=4, radius=1.5):
+    """Cameras on a circle around the volume, 1.4-1.8 m up, looking at (0, 0, 0.8)."""
+    cams = []
+    for k in range(n_cams):
+        a = np.deg2rad(45 + 360 / n_cams * k + rng.uniform(-10, 10))
+        eye = [radius * np.cos(a), radius * np.sin(a), 1.6 + rng.uniform(-0.2, 0.2)]
+        f = 900 + rng.uniform(-50, 50)
+        K = [[f, 0, 640 + rng.uniform(-10, 10)], [0, f * (1 + rng.uniform(-0.005, 0.005)),
+                                                    360 + rng.uniform(-10, 10)], [0, 0, 1]]
+        d = np.array([-0.12, 0.08, 0.001, -0.0005, -0.02]) * rng.uniform(0.5, 1.5)
+        cams.append(Camera.look_at(f"cam{k}", (1280, 720), K, eye, [0, 0, 0.8], distortion=d))
+    return cams
+
+
+def grid_points(nx=10, ny=7, square=0.05):
+    """A planar board's inner corners (nx * ny, 3), board frame, metres, OpenCV's order."""
+    g = np.stack(np.meshgrid(np.arange(1, nx + 1), np.arange(1, ny + 1)), -1).reshape(-1, 2)
+    return np.concatenate([g * square, np.zeros((len(g), 1))], axis=1)
+
+
+def synthetic_views(cams, obj, n_frames, rng, noise=NOISE_PX, spread=0.6, tilt=0.8):
+    """Board moved through the volume facing a random camera; (n_cams, n_frames, P, 2), T_lab_board.
+
+    A camera sees a view if the board's printed face (board -z) is within 70 degrees of it and
+    the point falls inside the image.
+    """
+    centers = np.array([c.center for c in cams])
+    img = np.full((len(cams), n_frames, len(obj), 2), np.nan)
+    T = np.tile(np.eye(4), (n_frames, 1, 1))
+    for f in range(n_frames):
+        pos = np.array([0, 0, 0.8]) + rng.uniform(-spread, spread, 3)
+        n = centers[rng.integers(len(cams))] - pos
+        n = Rotation.from_rotvec(rng.normal(0, tilt, 3)).apply(n / np.linalg.norm(n))
+        z = -n
+        x = np.cross([0, 0, 1], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z], 1) @ Rotation.from_rotvec(
+            [0, 0, rng.uniform(-np.pi, np.pi)]).as_matrix()
+        T[f, :3, :3] = R
+        T[f, :3, 3] = pos - R @ obj.mean(0)
+    X = np.einsum("fij,pj->fpi", T[:, :3, :3], obj) + T[:, None, :3, 3]
+    for c, cam in enumerate(cams):
+        v = cam.center - T[:, :3, 3]
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        faces = np.einsum("fi,fi->f", v, -T[:, :3, 2]) > np.cos(np.deg2rad(70))
+        px = cam.project(X) + rng.normal(0, noise, X.shape[:-1] + (2,))
+        px[~cam.in_image(px)] = np.nan
+        px[~faces] = np.nan
+        img[c] = px
+    return img, T
+
+
+def perturbed(cam):
+    """Initial guess: focal off by 1 %, principal point by 2-3 px, distortion by 20 %, no pose."""
+    K = cam.matrix.copy()
+    K[0, 0] *= 1.01
+    K[1, 1] *= 0.99
+    K[0, 2] += 2.5
+    K[1, 2] -= 2.0
+    return dataclasses.replace(cam, matrix=K, distortion=cam.distortion * 0.8,
+                               rotation=np.zeros(3), translation=np.zeros(3))
+
+
+def in_true_lab(cam_rig, true_cam0):
+    """An adjusted camera (rig frame = camera 0's frame) expressed in the true lab frame."""
+    return Camera.from_T_cam_lab(cam_rig.name, cam_rig.size, cam_rig.matrix, cam_rig.distortion,
+                                 cam_rig.T_cam_lab @ true_cam0.T_cam_lab)
+
+
+def rotation_error_deg(a, b):
+    return np.rad2deg(Rotation.from_matrix(a.rotation_matrix @ b.rotation_matrix.T).magnitude())
+
+
+DESYNC_SHIFT_PX = (5.0, -4.0)
+
+
+@pytest.fixture(scope="module")
+def rig_case():
+    """Four cameras, 80 board views, three views displaced as by a late shutter, one adjustment."""
+    rng = np.random.default_rng(7)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, T = synthetic_views(cams, obj, 80, rng)
+    seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20                 # well-seen views
+    multi = np.flatnonzero(seen.sum(axis=0) >= 3)
+    desync = {(int(np.flatnonzero(seen[:, f])[k % 3]), int(f)) for k, f in enumerate(multi[:3])}
+    for c, f in desync:
+        img[c, f] += DESYNC_SHIFT_PX
+    init = [perturbed(c) for c in cams]
+    result = bundle_adjust(init, img, obj)
+    return cams, obj, img, T, init, desync, result
+
+
+def test_adjusted_rig_matches_truth(rig_case):
+    cams, _, _, _, init, _, result = rig_case
+    for est, true, start in zip(result.cameras, cams, init):
+        lab = in_true_lab(est, cams[0])
+        # 2 mm / 0.1 degree: the acceptance figures of a mocap calibration
+        assert np.linalg.norm(lab.center - true.center) < 2e-3, est.name
+        assert rotation_error_deg(lab, true) < 0.1, est.name
+        # the principal point started 2-3.2 px off; ~35 views of a 0.5 m board at 0.2 px noise
+        # pin it to about 1 px (its standard error), so 1.5 px bounds a converged refinement
+        assert np.abs(est.matrix[:2, 2] - true.matrix[:2, 2]).max() < 1.5, est.name
+        assert np.abs(start.matrix[:2, 2] - true.matrix[:2, 2]).max() > 2.0
+        # focal started 1 % (9 px) off: refined to 0.1 %
+        np.testing.assert_allclose(np.diag(est.matrix)[:2], np.diag(true.matrix)[:2], rtol=1e-3)
+    pp_err = [np.abs(e.matrix[:2, 2] - t.matrix[:2, 2]) for e, t in zip(result.cameras, cams)]
+    pp_start = [np.abs(s.matrix[:2, 2] - t.matrix[:2, 2]) for s, t in zip(init, cams)]
+    assert np.mean(pp_err) < 0.4 * np.mean(pp_start)
+
+
+def test_reprojection_rms_is_the_injected_noise(rig_case):
+    *_, result = rig_case
+    # RMS of the 2-D error; for Gaussian noise of sigma per coordinate it is sigma * sqrt(2),
+    # slightly less after fitting (the parameters absorb a little of the noise): within 10 %
+    np.testing.assert_allclose(result.rms_px, NOISE_PX * np.sqrt(2), rtol=0.10)
+
+
+def test_desynchronised_views_are_found_and_left_out(rig_case):
+    cams, _, _, _, _, desync, result = rig_case
+    found = set(result.desynchronised)
+    injected = {(cams[c].name, f) for c, f in desync}
+    # every displaced view is found, in no other frame; a good view of the same frame may go
+    # with it when the leave-one-out test cannot single the displaced one out
+    assert injected <= found
+    assert {f for _, f in found} == {f for _, f in injected}
+    for c, f in desync:
+        assert np.isnan(result.view_rms_px[c, f])
+        # the displaced view still fits well on its own
+        assert result.pnp_rms_px[c, f] < 1.0
+
+
+def test_board_poses_match_truth(rig_case):
+    cams, obj, _, T, _, _, result = rig_case
+    T_lab_board = np.linalg.inv(cams[0].T_cam_lab) @ result.T_rig_board
+    used = np.isfinite(result.T_rig_board[:, 0, 0])
+    assert used.sum() > 60
+    err = np.linalg.norm(T_lab_board[used, :3, 3] - T[used, :3, 3], axis=-1)
+    assert np.median(err) < 2e-3          # 2 mm, as the cameras (the gauge is camera 0's pose)
+    corners = np.einsum("fij,pj->fpi", T_lab_board[used, :3, :3], obj) + T_lab_board[used, None, :3, 3]
+    spacing = np.linalg.norm(np.diff(corners, axis=1)[:, :9], axis=-1)   # along a row of 10
+    np.testing.assert_allclose(spacing.mean(), 0.05, atol=1e-4)          # the board's 50 mm
+
+
+def test_camera_sharing_no_view_fails_naming_it():
+    rng = np.random.default_rng(3)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 30, rng)
+    others = np.isfinite(img[:3, :, 0, 0]).any(axis=0)
+    img[3, others] = np.nan                 # cam3 sees the board only when no other camera does
+    assert np.isfinite(img[3]).any()
+    with pytest.raises(BundleError, match="Camera 'cam3' shares no board view"):
+        bundle_adjust([perturbed(c) for c in cams], img, obj)
+
+
+def test_camera_seeing_nothing_fails_naming_it():
+    rng = np.random.default_rng(4)
+    cams = synthetic_cameras(rng, n_cams=3)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 20, rng)
+    img[1] = np.nan
+    with pytest.raises(BundleError, match="Camera 'cam1' has no usable board view"):
+        bundle_adjust(cams, img, obj)
+
+
+def test_wand_length_is_reported_and_held():
+    rng = np.random.default_rng(11)
+    cams = synthetic_cameras(rng, n_cams=3)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 40, rng)
+    n = 60
+    a = np.array([0, 0, 0.8]) + rng.uniform(-0.5, 0.5, (n, 3))
+    direction = rng.normal(size=(n, 3))
+    b = a + 0.5 * direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    ends = np.stack([a, b], axis=1)                                         # (n, 2, 3)
+    wand_px = np.stack([c.project(ends) for c in cams]) + rng.normal(0, NOISE_PX, (3, n, 2, 2))
+    result = bundle_adjust([perturbed(c) for c in cams], img, obj,
+                           wand=WandObservations(wand_px, 0.5))
+    lengths = result.wand_lengths
+    assert np.isfinite(lengths).all()
+    # 0.2 px noise at 1.5 m with f = 900 px: about 0.3 mm per end; mean within 0.3 mm of 500 mm
+    assert abs(lengths.mean() - 0.5) < 3e-4
+    assert lengths.std() < 1e-3
+
+
+def test_board_image_points_from_detections():
+    class Det:
+        def __init__(self, ids, pts):
+            self.ids, self.image_points = np.array(ids), np.array(pts, float)
+
+    dense = board_image_points([Det([2, 0], [[1, 2], [3, 4]]), None], n_points=3)
+    assert dense.shape == (2, 3, 2)
+    np.testing.assert_array_equal(dense[0, 2], [1, 2])
+    np.testing.assert_array_equal(dense[0, 0], [3, 4])
+    assert np.isnan(dense[0, 1]).all() and np.isnan(dense[1]).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), outliers=st.integers(0, 3))
+def test_average_rotations_is_robust(seed, outliers):
+    rng = np.random.default_rng(seed)
+    centre = Rotation.random(random_state=rng)
+    small = Rotation.from_rotvec(rng.normal(0, 0.01, (12, 3)))
+    R = (centre * small).as_matrix()
+    R[:outliers] = Rotation.random(outliers, random_state=rng).as_matrix() if outliers else R[:0]
+    mean = average_rotations(R)
+    # 9-12 inliers with 0.01 rad per axis (0.017 rad in norm); up to 3 arbitrary outliers move
+    # the geodesic median by about one inlier spread, where a plain mean would move by ~1 rad
+    assert (Rotation.from_matrix(mean) * centre.inv()).magnitude() < 0.02
+
+
+def test_triangulate_linear_round_trip():
+    rng = np.random.default_rng(5)
+    cams = synthetic_cameras(rng, n_cams=3)
+    p = np.array([0, 0, 0.8]) + rng.uniform(-0.4, 0.4, (7, 5, 3))
+    px = np.stack([c.project(p) for c in cams])
+    px[2, 0] = np.nan                       # seen by two cameras: still triangulated
+    px[1:, 1] = np.nan                      # seen by one camera: NaN
+    out = triangulate_linear(cams, px)
+    assert out.shape == (7, 5, 3)
+    np.testing.assert_allclose(out[[0, *range(2, 7)]], p[[0, *range(2, 7)]], atol=1e-9)
+    assert np.isnan(out[1]).all()
