@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from capture.detect_trial import detect_trial  # noqa: E402
+from capture.detect_trial import TrackingSettings, detect_trial  # noqa: E402
 from capture.edges import refine_tag_corners  # noqa: E402
 from capture.sources import MultiCameraSource  # noqa: E402
 from tests.capture.render_tag import homography_to, random_tag_corners, render_tags, tag_bits  # noqa: E402
@@ -125,11 +125,12 @@ def bare(paths) -> float:
     return time.perf_counter() - t0
 
 
-def pipeline(paths, n_workers) -> tuple[float, object]:
+def pipeline(paths, n_workers, tracking=True) -> tuple[float, object]:
     sources = MultiCameraSource({p.stem: p for p in paths})
     marker_set = {f"T{k}": k for k in range(12)}
     t0 = time.perf_counter()
-    res = detect_trial(sources, marker_set, "DICT_6X6_250", n_workers=n_workers, progress=False)
+    res = detect_trial(sources, marker_set, "DICT_6X6_250", n_workers=n_workers, progress=False,
+                       tracking=TrackingSettings(enabled=tracking))
     return time.perf_counter() - t0, res
 
 
@@ -156,20 +157,24 @@ def main(argv=None) -> int:
         paths = render_trial(Path(tmp), args.frames)
         print(f"[trial] 4 cameras x {args.frames} frames 1280x720, 12 tags (rendered in {time.perf_counter() - t0:.0f} s)")
         t_bare = min(bare(paths) for _ in range(2))
+        t_full = min(pipeline(paths, 1, tracking=False)[0] for _ in range(2))
         t_one, res1 = pipeline(paths, 1)
         t_one = min(t_one, pipeline(paths, 1)[0])
-        t_two, res2 = pipeline(paths, 2)
-        t_two = min(t_two, pipeline(paths, 2)[0])
+        t_two_first, res2 = pipeline(paths, 2)             # includes starting the worker server
+        t_two = min(pipeline(paths, 2)[0] for _ in range(2))
         seen = np.isfinite(res1.observations[..., 0]).mean()
         same = np.array_equal(res1.observations, res2.observations, equal_nan=True)
         n_full = sum(d.n_full for d in res1.per_camera.values())
         total = 4 * args.frames
         print(f"  bare decode + detectMarkers  {t_bare:7.2f} s  ({t_bare / total * 1e3:.2f} ms/frame)")
+        print(f"  detect_trial, no tracking    {t_full:7.2f} s  (every frame searched in full, edge-fitted)")
         print(f"  detect_trial, 1 worker       {t_one:7.2f} s  ({n_full} of {total} frames searched in full, "
               f"{seen:.1%} of points seen)")
-        print(f"  detect_trial, 2 workers      {t_two:7.2f} s  (same observations: {same})")
-        print(f"  pipeline overhead over bare  {(t_one / t_bare - 1) * 100:+7.1f} %")
-        print(f"  2 workers speed-up           {t_one / t_two:7.2f} x")
+        print(f"  detect_trial, 2 workers      {t_two:7.2f} s  (first call {t_two_first:.2f} s; "
+              f"same observations: {same})")
+        print(f"  overhead over bare, no tracking {(t_full / t_bare - 1) * 100:+6.1f} %")
+        print(f"  overhead over bare, tracking    {(t_one / t_bare - 1) * 100:+6.1f} %")
+        print(f"  2 workers speed-up              {t_one / t_two:6.2f} x  (first call {t_one / t_two_first:.2f} x)")
     return 0
 
 

@@ -86,8 +86,8 @@ class TrackingSettings:
 
     enabled: bool = True
     full_frame_every: int = 30
-    margin: float = 0.6
-    min_margin_px: float = 12.0
+    margin: float = 0.3
+    min_margin_px: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -377,6 +377,16 @@ class _DetectorSpec:
                            camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings))
 
 
+def _mp_context():
+    """Worker processes that start clean (no inherited OpenCV threads) but fast: a fork server
+    that has imported this module (POSIX), else spawn."""
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["capture.detect_trial"])
+        return ctx
+    return mp.get_context("spawn")
+
+
 def _worker_init():
     cv2.setNumThreads(1)
 
@@ -523,7 +533,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
                 finally:
                     cv2.setNumThreads(old)
             else:
-                ctx = mp.get_context("spawn")
+                ctx = _mp_context()
                 with ctx.Pool(min(n_workers, len(tasks)), initializer=_worker_init) as pool:
                     for part in pool.imap_unordered(_run_chunk, tasks):
                         _keep_part(part, parts, cache_dir, metas)

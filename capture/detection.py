@@ -296,22 +296,64 @@ class TagDetector:
         order = np.argsort(ids, kind="stable")
         return ArucoDetections(ids[order], corners[order])
 
-    def _detect_regions(self, grey, regions):
+    def _detect_regions(self, grey, regions, pad: int = 6):
+        """Detect inside pixel boxes, all in one detector call on a mosaic of the crops.
+
+        OpenCV's detector has a fixed cost per call of about as much as a 300 x 300
+        image, so the crops are packed (shelf packing, each crop extended by `pad`
+        replicated pixels) into one small image and detected together; each tag is
+        mapped back through the offset of the tile holding its centre.
+        """
         h, w = grey.shape
-        all_ids, all_c = [], []
+        crops = []
         for box in regions:
             x0, y0, x1, y1 = (int(round(v)) for v in box)
             x0, y0 = max(x0, 0), max(y0, 0)
             x1, y1 = min(x1, w), min(y1, h)
-            if x1 - x0 < 8 or y1 - y0 < 8:
-                continue
-            ids, c = self.detect_raw(grey[y0:y1, x0:x1], offset=(x0, y0))
-            all_ids.append(ids)
-            all_c.append(c)
-        if not all_ids:
+            if x1 - x0 >= 8 and y1 - y0 >= 8:
+                crops.append((x0, y0, x1, y1))
+        if not crops:
             return np.zeros(0, np.int64), np.zeros((0, 4, 2))
-        ids = np.concatenate(all_ids)
-        c = np.concatenate(all_c)
+        if len(crops) == 1:
+            x0, y0, x1, y1 = crops[0]
+            ids, c = self.detect_raw(grey[y0:y1, x0:x1], offset=(x0, y0))
+            return ids, c
+        # shelf packing, tallest first, rows about as wide as the mosaic is tall
+        sizes = [(x1 - x0 + 2 * pad, y1 - y0 + 2 * pad) for x0, y0, x1, y1 in crops]
+        order = sorted(range(len(crops)), key=lambda i: -sizes[i][1])
+        area = sum(a * b for a, b in sizes)
+        row_w = max(max(a for a, _ in sizes), int(np.sqrt(area) * 1.2))
+        place = [None] * len(crops)
+        x = y = row_h = 0
+        for i in order:
+            cw, ch = sizes[i]
+            if x > 0 and x + cw > row_w:
+                x, y, row_h = 0, y + row_h, 0
+            place[i] = (x, y)
+            x += cw
+            row_h = max(row_h, ch)
+        mw = max(px + sizes[i][0] for i, (px, _) in enumerate(place))
+        mh = max(py + sizes[i][1] for i, (_, py) in enumerate(place))
+        mosaic = np.full((mh, mw), int(np.median(grey[::16, ::16])), np.uint8)
+        for i, (x0, y0, x1, y1) in enumerate(crops):
+            px, py = place[i]
+            tile = cv2.copyMakeBorder(grey[y0:y1, x0:x1], pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+            mosaic[py:py + tile.shape[0], px:px + tile.shape[1]] = tile
+        ids, c = self.detect_raw(mosaic)
+        if len(ids) == 0:
+            return ids, c
+        tiles = np.array([(px, py, px + sizes[i][0], py + sizes[i][1]) for i, (px, py) in enumerate(place)],
+                         float)
+        # mosaic pixel (px + pad, py + pad) of tile i is frame pixel (x0, y0) of crop i
+        origin = np.array([(x0 - place[i][0] - pad, y0 - place[i][1] - pad)
+                           for i, (x0, y0, _, _) in enumerate(crops)], float)
+        cen = c.mean(1)
+        inside = ((cen[:, None, 0] >= tiles[None, :, 0]) & (cen[:, None, 0] < tiles[None, :, 2])
+                  & (cen[:, None, 1] >= tiles[None, :, 1]) & (cen[:, None, 1] < tiles[None, :, 3]))
+        tile_of = np.where(inside.any(1), inside.argmax(1), -1)
+        keep = tile_of >= 0
+        ids, c, tile_of = ids[keep], c[keep], tile_of[keep]
+        c = c + origin[tile_of][:, None, :]
         if len(ids) > 1:   # the same tag seen from two overlapping boxes
             cen = c.mean(1)
             keep = np.ones(len(ids), bool)
