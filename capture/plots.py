@@ -19,6 +19,7 @@ figures in degrees; residuals shown in millimetres.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -34,6 +35,7 @@ __all__ = [
 ]
 
 _DPI = 90
+_CORNER = re.compile(r"_c[0-3]$")
 
 
 def _figure(width: float, height: float):
@@ -113,6 +115,8 @@ def plot_marker_quality(traj: MarkerTrajectories, path, *, measured: np.ndarray 
         PNG file to write.
     measured : ndarray of bool of shape (n_frames, n_markers), optional
         Where markers were measured before gap filling (default: not missing and not filled).
+        The map shows tag centres and spheres only (a tag's corners ``L_c0..L_c3`` are seen
+        with it); the residual band covers every point.
     title : str
 
     Returns
@@ -124,6 +128,9 @@ def plot_marker_quality(traj: MarkerTrajectories, path, *, measured: np.ndarray 
     if measured is None:
         measured = ~traj.missing & ~filled
     state = np.where(measured, 2, np.where(~traj.missing, 1, 0))  # 2 measured, 1 filled, 0 missing
+    # a tag's corners share its fate: map the tag centres (and spheres) only
+    rows = [j for j, lab in enumerate(traj.labels) if not _CORNER.search(lab)] or list(range(m))
+    state, names, m = state[:, rows], [traj.labels[j] for j in rows], len(rows)
     fig = _figure(10.0, 3.0 + 0.12 * m)
     top, bottom = fig.subplots(2, 1, height_ratios=[1.0, max(1.0, 0.05 * m)])
     t = traj.times
@@ -146,7 +153,7 @@ def plot_marker_quality(traj: MarkerTrajectories, path, *, measured: np.ndarray 
     bottom.imshow(state.T, aspect="auto", interpolation="nearest", cmap=cmap, vmin=0, vmax=2,
                   extent=extent)
     bottom.set_yticks(range(m))
-    bottom.set_yticklabels(traj.labels, fontsize=max(3, min(7, 400 // max(m, 1))))
+    bottom.set_yticklabels(names, fontsize=max(3, min(7, 400 // max(m, 1))))
     bottom.set_xlabel("time (s)   green measured, amber gap-filled, red missing", fontsize=8)
     bottom.tick_params(axis="x", labelsize=7)
     if title:

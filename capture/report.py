@@ -17,12 +17,15 @@ import base64
 import datetime as _dt
 import html
 import json
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from capture.trajectories import atomic_write
 
 __all__ = ["render_report", "write_report"]
+
+_CORNER = re.compile(r"_c[0-3]$")
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:2em auto;max-width:1100px;
@@ -113,7 +116,7 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
         prow = [[html.escape(lab), _num(v.get("measured_fraction"), 1, 100, " %"),
                  _num(v.get("final_fraction"), 1, 100, " %"), _num(v.get("gaps"), 0),
                  _num(v.get("longest_gap_frames"), 0), _num(v.get("residual_mm_median"), 2),
-                 _num(v.get("mean_cameras"), 1)] for lab, v in per.items()]
+                 _num(v.get("mean_cameras"), 1)] for lab, v in per.items() if not _CORNER.search(lab)]
         reproj = m.get("reprojection", {})
         rrow = [[html.escape(cam), _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
                  _num(v.get("observations"), 0)] for cam, v in reproj.items()]
@@ -123,7 +126,7 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
             + (_table(["camera", "RMS (px)", "median (px)", "observations"], rrow, css="reprojection")
                if rrow else "")
             + _image(out / trial / "reprojection.png", f"{trial} reprojection errors")
-            + f"<details><summary>every marker of {html.escape(trial)}</summary>"
+            + f"<details><summary>every marker of {html.escape(trial)} (tag centres)</summary>"
             + _table(["marker", "measured", "after filling", "gaps", "longest gap (frames)",
                       "median residual (mm)", "mean cameras"], prow, css="markers")
             + "</details>")
