@@ -106,7 +106,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     n = args.points
     print(f"# triangulation benchmark: {n} points, {NOISE_PX} px noise, one core "
-          f"(cpu {sorted(os.sched_getaffinity(0))}), numpy {np.__version__}, cv2 {cv2.__version__}")
+          f"(cpu {sorted(os.sched_getaffinity(0))}), numpy {np.__version__}, cv2 {cv2.__version__}, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
     print("| cameras | method | points/s | vs per-point loop | vs ours | RMS 3D error (mm) | "
           "error / CRB |")
     print("|---|---|---|---|---|---|---|")
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
         t_ours, res = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX))
         bound = float(np.sqrt(np.mean(np.trace(res.covariance, axis1=-2, axis2=-1))))
         m = args.loop_points
-        t_loop, loop = best_time(lambda rig=rig, sub=obs[:, :m]: per_point_dlt(rig, sub), repeat=1)
+        t_loop, loop = best_time(lambda rig=rig, sub=obs[:, :m]: per_point_dlt(rig, sub))
         rate_loop = m / t_loop
         rate_ours = n / t_ours
         t_tight, tight = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX,

@@ -332,12 +332,16 @@ class _Solver:
             step = np.sqrt(np.abs(np.einsum("im,im->m", d, g)))
             done = step <= self.tol
             bad = ~np.isfinite(step)
-            if np.any(done):
+            n_done = np.count_nonzero(done)
+            if n_done:
                 # Errors at the updated point, to first order in the (small, final) update.
+                sel = slice(None) if n_done == m else np.flatnonzero(done)
+                ds = d[:, sel]
                 for c, (ru, rv, Ju, Jv) in enumerate(parts):
-                    ru = ru - (Ju[0] * d[0] + Ju[1] * d[1] + Ju[2] * d[2])
-                    rv = rv - (Jv[0] * d[0] + Jv[1] * d[1] + Jv[2] * d[2])
-                    e2[c] = np.where(done, ru * ru + rv * rv, e2[c])
+                    Ju, Jv = Ju[:, sel], Jv[:, sel]
+                    ru = ru[sel] - (Ju[0] * ds[0] + Ju[1] * ds[1] + Ju[2] * ds[2])
+                    rv = rv[sel] - (Jv[0] * ds[0] + Jv[1] * ds[1] + Jv[2] * ds[2])
+                    e2[c, sel] = ru * ru + rv * rv
             P -= d
             if everyone:
                 X = P
