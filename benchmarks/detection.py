@@ -15,6 +15,7 @@ Every ratio is against a baseline run in the same process.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -138,6 +139,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=240, help="frames per camera")
     ap.add_argument("--refine-only", action="store_true", help="only the corner refinement cost")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
     args = ap.parse_args(argv)
 
     r = refinement_cost()
@@ -156,25 +158,45 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         paths = render_trial(Path(tmp), args.frames)
         print(f"[trial] 4 cameras x {args.frames} frames 1280x720, 12 tags (rendered in {time.perf_counter() - t0:.0f} s)")
-        t_bare = min(bare(paths) for _ in range(2))
-        t_full = min(pipeline(paths, 1, tracking=False)[0] for _ in range(2))
-        t_one, res1 = pipeline(paths, 1)
-        t_one = min(t_one, pipeline(paths, 1)[0])
-        t_two_first, res2 = pipeline(paths, 2)             # includes starting the worker server
-        t_two = min(pipeline(paths, 2)[0] for _ in range(2))
+        t0 = time.perf_counter()
+        _, res2 = pipeline(paths, 2)               # starts the worker server once
+        t_two_first = time.perf_counter() - t0
+        wall = {k: [] for k in ("bare", "full", "one", "two")}
+        cpu = {k: [] for k in ("bare", "full", "one")}
+        for _ in range(args.rounds):           # interleaved rounds, best of each (shared machine)
+            for key, fn in (("bare", lambda: bare(paths)), ("full", lambda: pipeline(paths, 1, False)),
+                            ("one", lambda: pipeline(paths, 1)), ("two", lambda: pipeline(paths, 2))):
+                w0, c0 = time.perf_counter(), time.process_time()
+                out = fn()
+                wall[key].append(time.perf_counter() - w0)
+                if key in cpu:
+                    cpu[key].append(time.process_time() - c0)
+                if key == "one":
+                    res1 = out[1]
+                if key == "two":
+                    worker_cpu = sum(d.cpu_seconds for d in out[1].per_camera.values())
+        b = {k: min(v) for k, v in wall.items()}
+        c = {k: min(v) for k, v in cpu.items()}
         seen = np.isfinite(res1.observations[..., 0]).mean()
         same = np.array_equal(res1.observations, res2.observations, equal_nan=True)
         n_full = sum(d.n_full for d in res1.per_camera.values())
         total = 4 * args.frames
-        print(f"  bare decode + detectMarkers  {t_bare:7.2f} s  ({t_bare / total * 1e3:.2f} ms/frame)")
-        print(f"  detect_trial, no tracking    {t_full:7.2f} s  (every frame searched in full, edge-fitted)")
-        print(f"  detect_trial, 1 worker       {t_one:7.2f} s  ({n_full} of {total} frames searched in full, "
-              f"{seen:.1%} of points seen)")
-        print(f"  detect_trial, 2 workers      {t_two:7.2f} s  (first call {t_two_first:.2f} s; "
-              f"same observations: {same})")
-        print(f"  overhead over bare, no tracking {(t_full / t_bare - 1) * 100:+6.1f} %")
-        print(f"  overhead over bare, tracking    {(t_one / t_bare - 1) * 100:+6.1f} %")
-        print(f"  2 workers speed-up              {t_one / t_two:6.2f} x  (first call {t_one / t_two_first:.2f} x)")
+        print(f"  (best of {args.rounds} interleaved rounds; wall s / this process's CPU s)")
+        print(f"  bare decode + detectMarkers     {b['bare']:6.2f} / {c['bare']:6.2f}  "
+              f"({c['bare'] / total * 1e3:.2f} ms CPU per frame)")
+        print(f"  detect_trial, no tracking       {b['full']:6.2f} / {c['full']:6.2f}  (every frame in full, edge-fitted)")
+        print(f"  detect_trial, tracking, 1 proc  {b['one']:6.2f} / {c['one']:6.2f}  ({n_full} of {total} frames "
+              f"searched in full, {seen:.1%} of points seen)")
+        print(f"  detect_trial, tracking, 2 procs {b['two']:6.2f} s wall (first call {t_two_first:.2f} s with "
+              f"worker start-up; same observations: {same})")
+        print(f"  overhead over bare, no tracking {(c['full'] / c['bare'] - 1) * 100:+6.1f} % CPU, "
+              f"{(b['full'] / b['bare'] - 1) * 100:+6.1f} % wall")
+        print(f"  overhead over bare, tracking    {(c['one'] / c['bare'] - 1) * 100:+6.1f} % CPU, "
+              f"{(b['one'] / b['bare'] - 1) * 100:+6.1f} % wall")
+        print(f"  2 processes vs 1                {b['one'] / b['two']:6.2f} x wall")
+        print(f"  CPU-limited estimate on 2 free cores: {c['one'] / (worker_cpu / 2):.2f} x  (1-process CPU over "
+              f"half the workers' CPU, {worker_cpu:.2f} s)")
+        print(f"  load average during the run    {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     return 0
 
 

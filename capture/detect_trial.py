@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -111,6 +112,8 @@ class CameraDetections:
     colour_names : list of str
     n_full : int
         Frames searched in full (the rest were searched in tracked regions).
+    cpu_seconds : float
+        CPU time the detection took (in whichever process ran it).
     """
 
     camera: str
@@ -124,6 +127,7 @@ class CameraDetections:
     colour_centres: np.ndarray
     colour_names: list[str] = field(default_factory=list)
     n_full: int = 0
+    cpu_seconds: float = 0.0
 
     @property
     def n_frames(self) -> int:
@@ -140,7 +144,8 @@ class CameraDetections:
             parts[0].camera, parts[0].start, parts[-1].stop,
             cat([p.frame for p in parts]), cat([p.ids for p in parts]), cat([p.corners for p in parts]),
             cat([p.colour_frame for p in parts]), cat([p.colour_index for p in parts]),
-            cat([p.colour_centres for p in parts]), parts[0].colour_names, sum(p.n_full for p in parts))
+            cat([p.colour_centres for p in parts]), parts[0].colour_names, sum(p.n_full for p in parts),
+            sum(p.cpu_seconds for p in parts))
 
     def padded(self):
         """Per-frame tag arrays: ids (n_frames, K) padded with -1, corners (n_frames, K, 4, 2) NaN-padded."""
@@ -176,7 +181,8 @@ class CameraDetections:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
         full_meta = dict(meta, camera=self.camera, start=self.start, stop=self.stop,
-                         colour_names=self.colour_names, n_full=self.n_full)
+                         colour_names=self.colour_names, n_full=self.n_full,
+                         cpu_seconds=self.cpu_seconds)
         np.savez(tmp, frame=self.frame, ids=self.ids, corners=self.corners, colour_frame=self.colour_frame,
                  colour_index=self.colour_index, colour_centres=self.colour_centres,
                  meta=np.array(json.dumps(full_meta, sort_keys=True)))
@@ -192,7 +198,8 @@ class CameraDetections:
                     return None
                 return cls(stored["camera"], int(stored["start"]), int(stored["stop"]), z["frame"], z["ids"],
                            z["corners"], z["colour_frame"], z["colour_index"], z["colour_centres"],
-                           list(stored["colour_names"]), int(stored.get("n_full", 0)))
+                           list(stored["colour_names"]), int(stored.get("n_full", 0)),
+                           float(stored.get("cpu_seconds", 0.0)))
         except (OSError, KeyError, ValueError, json.JSONDecodeError):
             return None
 
@@ -301,6 +308,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     expected: np.ndarray | None = None
     last_full = -10 ** 9
     n_full = 0
+    cpu0 = time.process_time()
     for t, frame in enumerate(frames, start=start):
         grey = _to_grey(frame)
         full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
@@ -334,7 +342,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     return CameraDetections(camera, start, stop, _cat(f_rows, (0,), np.int64), _cat(id_rows, (0,), np.int64),
                             _cat(c_rows, (0, 4, 2), np.float64), np.asarray(cf, np.int64),
                             np.asarray(ci, np.int64), np.asarray(cc, np.float64).reshape(-1, 2),
-                            colour_names, n_full)
+                            colour_names, n_full, time.process_time() - cpu0)
 
 
 # ---------------------------------------------------------------------------

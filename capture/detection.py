@@ -186,7 +186,7 @@ def _to_grey(image) -> np.ndarray:
         raise DetectionError(f"Expected `image` to be a grey (H, W) or BGR (H, W, 3) image, "
                              f"got an array of shape {img.shape}.")
     if img.size == 0:
-        raise DetectionError("Expected a non-empty image, got shape {img.shape}.")
+        raise DetectionError(f"Expected a non-empty image, got shape {img.shape}.")
     return img if img.dtype == np.uint8 else _to_uint8(img)
 
 
