@@ -5,7 +5,8 @@ Run from the project root:
     python -m benchmarks.triangulation [--points 100000] [--loop-points 5000]
 
 The process pins itself to one CPU and limits BLAS/XLA threads, so every method runs on one
-core. Synthetic rigs (4 and 8 cameras, 1280x720, 5-coefficient lens distortion, 2.5-4 m from
+core; rates are points per second of process CPU time (best of three runs), which other jobs
+sharing the machine disturb less than wall-clock time. Synthetic rigs (4 and 8 cameras, 1280x720, 5-coefficient lens distortion, 2.5-4 m from
 a 1.6 x 1.6 x 1.6 m volume) see random points with 0.5 px Gaussian noise. Reported per method:
 points per second, the ratio to the per-point loop and to ours, and the RMS 3D error against
 the Cramér-Rao bound sqrt(mean trace(cov)) of that noise. The per-point loop (undistortion with
@@ -57,12 +58,14 @@ def make_rig(n_cams: int, seed: int = 0) -> CameraRig:
 
 
 def best_time(fn, repeat=3):
+    """Best process CPU time of `repeat` runs (robust when other jobs share the machine; the
+    BLAS/XLA threads are limited to one, so CPU time is one core's time), and the result."""
     best = np.inf
     out = None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, time.process_time() - t)
     return best, out
 
 
@@ -108,7 +111,7 @@ def main(argv=None) -> int:
     print(f"# triangulation benchmark: {n} points, {NOISE_PX} px noise, one core "
           f"(cpu {sorted(os.sched_getaffinity(0))}), numpy {np.__version__}, cv2 {cv2.__version__}, "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
-    print("| cameras | method | points/s | vs per-point loop | vs ours | RMS 3D error (mm) | "
+    print("| cameras | method | points/s (CPU) | vs per-point loop | vs ours | RMS 3D error (mm) | "
           "error / CRB |")
     print("|---|---|---|---|---|---|---|")
     for n_cams in (4, 8):
