@@ -127,7 +127,9 @@ class Camera:
         name = self.name
         set_ = object.__setattr__
 
-        size = tuple(np.asarray(self.size).tolist()) if not isinstance(self.size, tuple) else self.size
+        size = self.size
+        if not isinstance(size, tuple):
+            size = tuple(np.asarray(size).tolist()) if np.ndim(size) == 1 else (size,)
         if (len(size) != 2 or not all(isinstance(s, int | np.integer) and not isinstance(s, bool)
                                       for s in size) or min(size) <= 0):
             raise CameraError(

@@ -190,6 +190,7 @@ def test_arrays_are_read_only_float64_and_replace_validates():
     ({"translation": [0, 0]}, "translation"),
     ({"size": (1280.5, 720)}, "two positive integers"),
     ({"size": (1280, 0)}, "two positive integers"),
+    ({"size": 1280}, "two positive integers"),
     ({"model": "kannala"}, "model"),
     ({"name": ""}, "name"),
 ])
