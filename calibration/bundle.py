@@ -671,7 +671,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                   wand: WandObservations | None = None, wand_weight: float = 1000.0,
                   loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
                   max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
-                  desync_min_px: float = 1.5, desync_ratio: float = 3.0, max_rounds: int = 5,
+                  desync_min_px: float = 1.0, desync_ratio: float = 3.0, max_rounds: int = 5,
                   max_nfev: int | None = None) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
 

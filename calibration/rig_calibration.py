@@ -1,0 +1,529 @@
+"""Calibrate a camera rig from board footage, and set the lab frame from a floor board.
+
+:func:`calibrate_rig` streams each camera's calibration frames, keeps only the board
+detections, calibrates the intrinsics of cameras not given (``calibrate_detections``, Zhang
+2000), then runs the pose graph and bundle adjustment of :mod:`calibration.bundle` (with
+optional wand refinement), leaving out desynchronised views. The rig comes out in the first
+camera's frame; :func:`set_lab_frame` re-expresses it in the lab frame of a board on the floor.
+
+Lab frame (docs/conventions.md): origin at the floor board's origin as OpenCV defines it (the
+outer corner of its first square), X along the board's x, Z up out of the printed face,
+Y = Z x X. OpenCV's board frame has its z axis *into* the printed face (x right, y down as
+printed, z = x cross y points away from a viewer facing the print), so for a board lying face
+up on the floor the lab frame is the board frame turned half a turn about x:
+``T_board_lab = diag(1, -1, -1, 1)``. Cameras above the floor then have positive lab Z.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from calibration.bundle import (
+    WandObservations,
+    board_image_points,
+    bundle_adjust,
+    single_view_poses,
+    triangulate_linear,
+)
+from calibration.camera import Camera
+from calibration.rig import CameraRig
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "RigCalibrationError",
+    "RigCalibrationReport",
+    "T_BOARD_LAB",
+    "calibrate_rig",
+    "detect_board_views",
+    "lab_frame_from_detections",
+    "plot_camera_layout",
+    "set_lab_frame",
+]
+
+#: The lab frame in the floor board's (OpenCV) frame: a half turn about x (z into the print
+#: becomes Z up out of it, and Y = Z x X).
+T_BOARD_LAB = np.diag([1.0, -1.0, -1.0, 1.0])
+T_BOARD_LAB.setflags(write=False)
+
+
+class RigCalibrationError(MarkerlabError):
+    """The calibration footage or floor views cannot calibrate the rig."""
+
+
+# ---------------------------------------------------------------------------- report
+@dataclass(frozen=True, eq=False)
+class RigCalibrationReport:
+    """What a rig calibration measured.
+
+    Attributes
+    ----------
+    cameras : tuple of str
+        Camera names, in rig order.
+    n_frames : int
+        Synchronised frames read per camera.
+    per_camera_rms_px : dict of str to float
+        Reprojection RMS (2-D error) of each camera over the views used, pixels.
+    views_per_camera : dict of str to int
+        Board views of each camera in the final adjustment.
+    rms_px : float
+        Reprojection RMS over all views used, pixels.
+    desynchronised : tuple of (str, int)
+        Views (camera, frame index) left out as inconsistent across cameras (the board caught
+        at another instant by an unsynchronised camera).
+    centers : ndarray of shape (n_cams, 3)
+        Camera centres in the rig's frame (the lab after :func:`set_lab_frame`... see
+        `frame`), metres.
+    rotations : ndarray of shape (n_cams, 3)
+        Rodrigues vectors of each camera's frame -> camera rotation (as Camera.rotation).
+    frame : str
+        The frame of `centers` and `rotations`: "first camera" from :func:`calibrate_rig`.
+    intrinsics : dict of str to CalibrationReport
+        The intrinsic calibration of each camera calibrated here (empty when given).
+    wand_length_mean_mm, wand_length_std_mm : float
+        Mean and standard deviation of the wand length triangulated with the final cameras,
+        millimetres (NaN without a wand).
+    wand_frames : int
+        Wand frames with both ends seen by two or more cameras.
+    seconds : float
+        Time of the bundle adjustment.
+    warnings : tuple of str
+    """
+
+    cameras: tuple
+    n_frames: int
+    per_camera_rms_px: dict
+    views_per_camera: dict
+    rms_px: float
+    desynchronised: tuple
+    centers: np.ndarray
+    rotations: np.ndarray
+    frame: str = "first camera"
+    intrinsics: dict = field(default_factory=dict)
+    wand_length_mean_mm: float = float("nan")
+    wand_length_std_mm: float = float("nan")
+    wand_frames: int = 0
+    seconds: float = 0.0
+    warnings: tuple = ()
+
+    def summary(self) -> str:
+        """A few lines for users: per camera RMS, views, position; wand; left-out views."""
+        lines = [f"rig calibration: {len(self.cameras)} cameras, {self.n_frames} frames, "
+                 f"RMS {self.rms_px:.3f} px ({self.seconds:.1f} s adjustment)"]
+        for k, name in enumerate(self.cameras):
+            c = self.centers[k]
+            lines.append(f"  {name}: RMS {self.per_camera_rms_px[name]:.3f} px over "
+                         f"{self.views_per_camera[name]} views, centre ({c[0]:+.3f}, {c[1]:+.3f}, "
+                         f"{c[2]:+.3f}) m")
+        if self.wand_frames:
+            lines.append(f"  wand: {self.wand_length_mean_mm:.2f} +/- {self.wand_length_std_mm:.2f} mm "
+                         f"over {self.wand_frames} frames")
+        if self.desynchronised:
+            lines.append(f"  {len(self.desynchronised)} desynchronised view(s) left out: "
+                         + ", ".join(f"{n}@{f}" for n, f in self.desynchronised))
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- detection
+def detect_board_views(name: str, source, board, *, progress: bool = False):
+    """Detect the board in every frame of one camera, streaming, keeping detections only.
+
+    Parameters
+    ----------
+    name : str
+        Camera name (for messages).
+    source : iterable of ndarray, or str / Path
+        Frames (grey or BGR), a video file, image files or a folder of images.
+    board : CharucoBoard or Chessboard
+        The board (its ``detect(image)``).
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    detections : list of BoardDetection or None
+        One per frame (None where the board was not found).
+    size : (int, int)
+        Image (width, height), pixels.
+
+    Raises
+    ------
+    RigCalibrationError
+        The source cannot be read (naming the camera and file), holds no frames, or its
+        frames change size.
+    """
+    from calibration.intrinsics import iter_frames
+
+    where = f"camera {name!r}" + (f" ({source})" if isinstance(source, str | Path) else "")
+    frames = iter_frames(source)
+    if progress:
+        from tqdm import tqdm
+        frames = tqdm(frames, desc=f"board {name}", unit="frame")
+    detections, size = [], None
+    try:
+        for k, frame in enumerate(frames):
+            frame = np.asarray(frame)
+            this = (int(frame.shape[1]), int(frame.shape[0]))
+            if size is None:
+                size = this
+            elif this != size:
+                raise RigCalibrationError(f"Frame {k} of {where} is {this[0]} x {this[1]} px, the "
+                                          f"first was {size[0]} x {size[1]}. Use one resolution per "
+                                          "camera.")
+            det = board.detect(frame)
+            detections.append(det if len(det) else None)
+    except (FileNotFoundError, MarkerlabError) as exc:
+        if isinstance(exc, RigCalibrationError):
+            raise
+        raise RigCalibrationError(f"Cannot read the calibration frames of {where}: {exc}") from exc
+    if not detections:
+        raise RigCalibrationError(
+            f"No frames in the calibration footage of {where}. The video may be corrupt or "
+            "empty; check that it plays, or re-export it as MP4 (H.264).")
+    return detections, size
+
+
+# ---------------------------------------------------------------------------- calibrate
+def _as_camera_list(cameras, names):
+    if isinstance(cameras, CameraRig | Mapping):
+        missing = [n for n in names if n not in cameras]
+        if missing:
+            have = list(cameras.names if isinstance(cameras, CameraRig) else cameras)
+            raise RigCalibrationError(f"No initial camera for {missing}; the cameras given are "
+                                      f"{have}. Name them as the keys of `views`.")
+        return [cameras[n] for n in names]
+    cams = list(cameras)
+    if [c.name for c in cams] != list(names):
+        raise RigCalibrationError(f"Expected initial cameras named {list(names)} in that order, "
+                                  f"got {[c.name for c in cams]}.")
+    return cams
+
+
+def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None = None,
+                  refine_intrinsics: bool = True, progress: bool = False,
+                  **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
+    """Calibrate the intrinsics and relative poses of synchronised cameras from board footage.
+
+    Parameters
+    ----------
+    views : dict of str to (iterable of ndarray, or str / Path)
+        Per camera, in rig order: its synchronised calibration frames, or a video file, image
+        files or an image folder. Frames are streamed; only detections are kept. Frame k of
+        every camera must be the same instant (up to the cameras' desynchronisation, which is
+        detected and left out).
+    board : CharucoBoard or Chessboard
+        The board moved through the volume.
+    cameras : CameraRig, dict of str to Camera or sequence of Camera, optional
+        Initial intrinsics (their poses are ignored). Cameras not given are calibrated first
+        from their own views (:func:`calibration.intrinsics.calibrate_detections`).
+    wand : WandObservations, optional
+        A wand of known length seen by the same cameras (rows in the order of `views`),
+        added to the adjustment; its length statistics go in the report.
+    refine_intrinsics : bool
+        Refine focal lengths, principal points and distortion in the bundle adjustment.
+    progress : bool
+        Progress bars while detecting.
+    **adjust_options
+        Passed to :func:`calibration.bundle.bundle_adjust` (``loss``, ``loss_scale_px``,
+        ``desync_min_px``, ``desync_ratio``, ``wand_weight``...).
+
+    Returns
+    -------
+    rig : CameraRig
+        The cameras in the frame of the first camera (metres); see :func:`set_lab_frame`.
+    report : RigCalibrationReport
+
+    Raises
+    ------
+    RigCalibrationError
+        Footage unreadable or empty, frame counts that differ between cameras, a camera that
+        never sees the board (each naming the camera and, when given, the file).
+    BundleError
+        A camera shares no board view with the others.
+    """
+    if not isinstance(views, Mapping) or not views:
+        raise RigCalibrationError("Expected `views` as a dict {camera name: frames or video path}, "
+                                  f"got {type(views).__name__}.")
+    names = list(views)
+    detections, sizes = {}, {}
+    for name in names:                                   # loop over cameras; frames streamed
+        detections[name], sizes[name] = detect_board_views(name, views[name], board,
+                                                           progress=progress)
+    counts = {n: len(d) for n, d in detections.items()}
+    if len(set(counts.values())) > 1:
+        raise RigCalibrationError(
+            "Expected the same number of synchronised frames from every camera, got "
+            + ", ".join(f"{n}: {c}" for n, c in counts.items())
+            + ". Trim the videos to the same start and length (frame k of every camera must be "
+            "the same instant).")
+    for name in names:
+        if not any(d is not None for d in detections[name]):
+            where = f" ({views[name]})" if isinstance(views[name], str | Path) else ""
+            raise RigCalibrationError(
+                f"The board was never detected by camera {name!r}{where} in {counts[name]} frames. "
+                "Check that the board definition (squares, marker size, dictionary, inverted "
+                "print) matches the printed board, and that the camera sees it.")
+    n_points = len(board.object_points)
+    image_points = np.stack([board_image_points(detections[n], n_points) for n in names])
+    intrinsic_reports = {}
+    if cameras is None:
+        from calibration.intrinsics import View, calibrate_detections
+
+        cams = []
+        for name in names:
+            vs = [View(k, d) for k, d in enumerate(detections[name]) if d is not None and len(d) >= 6]
+            try:
+                cam, rep = calibrate_detections(vs, sizes[name], name=name,
+                                                n_frames=counts[name])
+            except MarkerlabError as exc:
+                raise RigCalibrationError(f"Intrinsic calibration of camera {name!r} failed: {exc}") from exc
+            cams.append(cam)
+            intrinsic_reports[name] = rep
+    else:
+        cams = _as_camera_list(cameras, names)
+        for cam in cams:
+            if tuple(cam.size) != sizes[cam.name]:
+                raise RigCalibrationError(
+                    f"Camera {cam.name!r} was calibrated at {cam.size[0]} x {cam.size[1]} px but its "
+                    f"calibration frames are {sizes[cam.name][0]} x {sizes[cam.name][1]} px.")
+    result = bundle_adjust(cams, image_points, board.object_points,
+                           refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
+    rig = CameraRig(result.cameras)
+    return rig, _report(result, names, counts[names[0]], intrinsic_reports)
+
+
+def _report(result, names, n_frames, intrinsic_reports) -> RigCalibrationReport:
+    cams = result.cameras
+    warnings_ = []
+    views = {n: int(v) for n, v in zip(names, result.views_used)}
+    for n, v in views.items():
+        if v < 10:
+            warnings_.append(f"camera {n!r} has only {v} board views in the adjustment; record "
+                             "more (20 or more, over the whole image)")
+    used = np.isfinite(result.view_rms_px)
+    with np.errstate(invalid="ignore"):
+        # overall RMS from the per-view RMS weighted by their number of points is not kept;
+        # the per-camera RMS weighted by views is close and simple
+        total = np.nansum(result.rms_px ** 2 * used.sum(axis=1)) / max(used.sum(), 1)
+    wand_mean = wand_std = float("nan")
+    wand_frames = 0
+    if result.wand_lengths is not None:
+        lengths = result.wand_lengths[np.isfinite(result.wand_lengths)]
+        wand_frames = int(lengths.size)
+        if lengths.size:
+            wand_mean, wand_std = float(lengths.mean() * 1e3), float(lengths.std(ddof=1) * 1e3
+                                                                     if lengths.size > 1 else 0.0)
+    return RigCalibrationReport(
+        cameras=tuple(names), n_frames=int(n_frames),
+        per_camera_rms_px={n: float(r) for n, r in zip(names, result.rms_px)},
+        views_per_camera=views, rms_px=float(np.sqrt(total)),
+        desynchronised=result.desynchronised,
+        centers=np.stack([c.center for c in cams]), rotations=np.stack([c.rotation for c in cams]),
+        intrinsics=intrinsic_reports, wand_length_mean_mm=wand_mean, wand_length_std_mm=wand_std,
+        wand_frames=wand_frames, seconds=result.seconds, warnings=tuple(warnings_))
+
+
+# ---------------------------------------------------------------------------- lab frame
+def lab_frame_from_detections(rig: CameraRig, image_points, object_points) -> CameraRig:
+    """Re-express a rig in the lab frame of a floor board seen by some of its cameras.
+
+    Parameters
+    ----------
+    rig : CameraRig
+        Calibrated cameras in any common frame (e.g. the first camera's).
+    image_points : array_like of shape (n_cams, n_points, 2)
+        The floor board's points in each camera of the rig (rig order), pixels; NaN = unseen
+        (a camera that does not see the board has an all-NaN row).
+    object_points : array_like of shape (n_points, 3)
+        The board's points in its own (OpenCV) frame, metres.
+
+    Returns
+    -------
+    CameraRig
+        The same cameras posed in the lab frame (module notes): origin at the board origin,
+        X along the board's x, Z up out of its printed face.
+
+    Notes
+    -----
+    The board pose is estimated jointly from every camera that sees it: started from the
+    single-view PnP of the camera seeing the most points, then a least-squares fit of the six
+    pose parameters to all views with the cameras fixed (``scipy.optimize.least_squares``,
+    soft-L1 loss with a 1 px scale).
+    """
+    img = check_shape(image_points, "(C, P, 2)", "image_points")
+    obj = check_shape(object_points, "(P, 3)", "object_points")
+    if img.shape[0] != len(rig) or img.shape[1] != obj.shape[0]:
+        raise RigCalibrationError(f"Expected floor image points of shape ({len(rig)}, {obj.shape[0]}, 2) "
+                                  f"(cameras x board points), got {img.shape}.")
+    seen = np.all(np.isfinite(img), axis=-1)
+    counts = seen.sum(axis=1)
+    T_init = None
+    for c in np.argsort(-counts):
+        if counts[c] < 4:
+            break
+        T_cb, rms = single_view_poses(rig[int(c)], img[c][None], obj)
+        if np.isfinite(rms[0]):
+            T_init = np.linalg.inv(rig[int(c)].T_cam_lab) @ T_cb[0]
+            break
+    if T_init is None:
+        raise RigCalibrationError(
+            f"No camera of {list(rig.names)} sees the floor board well enough to pose it (4 or more "
+            "corners). Check the floor images and the floor board definition.")
+    from scipy.spatial.transform import Rotation
+
+    x0 = np.r_[Rotation.from_matrix(T_init[:3, :3]).as_rotvec(), T_init[:3, 3]]
+    users = [int(c) for c in np.flatnonzero(counts >= 1)]
+
+    def residual(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        p = obj @ R.T + x[3:]
+        return np.concatenate([np.nan_to_num(rig[c].project(p[seen[c]]) - img[c, seen[c]],
+                                             nan=1e3).ravel() for c in users])
+
+    sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0, x_scale="jac")
+    T_frame_board = np.eye(4)
+    T_frame_board[:3, :3] = Rotation.from_rotvec(sol.x[:3]).as_matrix()
+    T_frame_board[:3, 3] = sol.x[3:]
+    T_frame_lab = T_frame_board @ T_BOARD_LAB
+    out = []
+    for cam in rig:
+        T_cam_lab = np.asarray(cam.T_cam_lab) @ T_frame_lab
+        out.append(Camera.from_T_cam_lab(cam.name, cam.size, cam.matrix, cam.distortion, T_cam_lab,
+                                         model=cam.model))
+    lab = CameraRig(out)
+    below = [cam.name for k, cam in enumerate(lab) if counts[k] >= 4 and cam.center[2] <= 0]
+    if below:
+        raise RigCalibrationError(
+            f"Cameras {below} see the floor board from below its printed face (negative lab Z). "
+            "The floor board must lie face up; if it is mounted on a wall or upside down, the "
+            "lab frame is not the floor's.")
+    return lab
+
+
+def set_lab_frame(rig: CameraRig, floor_views, board) -> CameraRig:
+    """Re-express a calibrated rig in the lab frame of a board lying face up on the floor.
+
+    Parameters
+    ----------
+    rig : CameraRig
+        Calibrated cameras in a common frame (as :func:`calibrate_rig` returns them).
+    floor_views : dict of str to ndarray
+        One image (grey or BGR) per camera name of the board on the floor; cameras missing
+        from the dict, or not seeing the board, are still re-expressed.
+    board : CharucoBoard or Chessboard
+        The floor board.
+
+    Returns
+    -------
+    CameraRig
+        Lab frame: origin at the board's origin (OpenCV: outer corner of its first square),
+        X along the board's x, Z up out of the printed face, Y = Z x X. Cameras above the floor
+        have positive Z.
+    """
+    if not isinstance(floor_views, Mapping):
+        raise RigCalibrationError("Expected `floor_views` as a dict {camera name: image}, got "
+                                  f"{type(floor_views).__name__}.")
+    unknown = [n for n in floor_views if n not in rig]
+    if unknown:
+        raise RigCalibrationError(f"Floor views of cameras {unknown} that are not in the rig "
+                                  f"{list(rig.names)}.")
+    n_points = len(board.object_points)
+    img = np.full((len(rig), n_points, 2), np.nan)
+    for name, image in floor_views.items():
+        det = board.detect(np.asarray(image))
+        img[rig.index(name)] = board_image_points([det], n_points)[0]
+    if not np.isfinite(img).any():
+        raise RigCalibrationError(
+            f"The floor board was not detected in the floor views of {list(floor_views)}. Check "
+            "the floor board definition and that it is in view.")
+    return lab_frame_from_detections(rig, img, board.object_points)
+
+
+# ---------------------------------------------------------------------------- plot
+def plot_camera_layout(rig: CameraRig, path, *, volume=None, axis_length: float = 0.5,
+                       dpi: int = 100) -> Path:
+    """Write a top view (lab X-Y) of the camera layout and the capture volume as a PNG.
+
+    Parameters
+    ----------
+    rig : CameraRig
+        Cameras in the lab frame.
+    path : str or Path
+        PNG file to write (atomically).
+    volume : array_like of shape (2, 3) or (2, 2), optional
+        Opposite corners ``[[x0, y0(, z0)], [x1, y1(, z1)]]`` of the capture volume, lab
+        metres, drawn as a rectangle.
+    axis_length : float
+        Length of the drawn optical axes, metres.
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    path = Path(path)
+    fig = Figure(figsize=(6, 6))
+    ax = fig.add_subplot(1, 1, 1)
+    centers = np.stack([c.center for c in rig])
+    axes = np.stack([c.rotation_matrix[2] for c in rig])       # optical axis in lab
+    ax.scatter(centers[:, 0], centers[:, 1], c="tab:blue", zorder=3)
+    for cam, c, a in zip(rig, centers, axes):
+        ax.annotate("", xy=c[:2] + axis_length * a[:2], xytext=c[:2],
+                    arrowprops={"arrowstyle": "->", "color": "tab:blue"})
+        ax.annotate(f"{cam.name}\nz={c[2]:.2f} m", c[:2], textcoords="offset points",
+                    xytext=(6, 6), fontsize=8)
+    if volume is not None:
+        v = np.asarray(volume, dtype=float)
+        if v.shape not in ((2, 3), (2, 2)):
+            raise RigCalibrationError(f"Expected `volume` of shape (2, 3) or (2, 2), got {v.shape}.")
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        ax.add_patch(Rectangle(lo[:2], *(hi[:2] - lo[:2]), fill=False, ec="tab:orange",
+                               label="capture volume"))
+        ax.legend(loc="upper right", fontsize=8)
+    ax.plot([0, 0.3], [0, 0], color="red")
+    ax.plot([0, 0], [0, 0.3], color="green")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("lab X (m)")
+    ax.set_ylabel("lab Y (m)")
+    ax.set_title("camera layout (top view)")
+    ax.grid(True, alpha=0.3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def wand_lengths(rig: CameraRig, image_points, length: float):
+    """Triangulated wand length per frame, metres (NaN where an end is seen by < 2 cameras).
+
+    Parameters
+    ----------
+    rig : CameraRig
+    image_points : array_like of shape (n_cams, n_frames, 2, 2)
+        Pixels of both ends, NaN = unseen.
+    length : float
+        Unused except for validation (the known length, metres).
+    """
+    w = WandObservations(image_points, length)
+    ends = triangulate_linear(list(rig), w.image_points)
+    return np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1)
+

@@ -1,0 +1,157 @@
+"""Tests of calibration.rig_calibration: the lab frame, the report, the layout plot, bad input."""
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.boards import CharucoBoard
+from calibration.bundle import bundle_adjust
+from calibration.camera import Camera
+from calibration.rig import CameraRig
+from calibration.rig_calibration import (
+    T_BOARD_LAB,
+    RigCalibrationError,
+    calibrate_rig,
+    lab_frame_from_detections,
+    plot_camera_layout,
+    set_lab_frame,
+)
+from tests.calibration.test_bundle import (
+    grid_points,
+    perturbed,
+    rotation_error_deg,
+    synthetic_cameras,
+    synthetic_views,
+)
+from tests.data import shared_data
+
+FLOOR = CharucoBoard((7, 5), 0.08, 0.06, "DICT_4X4_50")
+#: An A0-sized floor board (1.0 x 0.7 m): the lab frame's axes are only as good as the floor
+#: board's pose, and a camera 2.5 m away multiplies its angle error by 2.5 m.
+BIG_FLOOR = CharucoBoard((10, 7), 0.1, 0.075, "DICT_4X4_50")
+
+
+def floor_points_lab(board):
+    """The floor board's points in the lab (board lying face up at the lab origin)."""
+    return board.object_points @ np.linalg.inv(T_BOARD_LAB)[:3, :3].T
+
+
+def render_floor(camera, board, px_per_m=1500):
+    """An image of the floor board seen by a distortion-free camera (a homography warp)."""
+    nx, ny = board.squares
+    w, h = int(nx * board.square_length * px_per_m), int(ny * board.square_length * px_per_m)
+    flat = board.cv_board.generateImage((w, h), marginSize=0)
+    # board image pixel (u, v) = (x, y) * px_per_m (board frame, metres; OpenCV's y down)
+    T_cam_board = camera.T_cam_lab @ np.linalg.inv(T_BOARD_LAB)
+    H = camera.matrix @ T_cam_board[:3][:, [0, 1, 3]] @ np.diag([1 / px_per_m, 1 / px_per_m, 1])
+    return cv2.warpPerspective(flat, H, camera.size, flags=cv2.INTER_AREA, borderValue=255)
+
+
+def in_other_frame(rig, T_lab_other):
+    """The rig re-expressed in another frame (to be brought back by the lab frame)."""
+    return CameraRig([Camera.from_T_cam_lab(c.name, c.size, c.matrix, c.distortion,
+                                            c.T_cam_lab @ T_lab_other) for c in rig])
+
+
+def random_transform(rng):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = rng.uniform(-2, 2, 3)
+    return T
+
+
+def test_lab_frame_from_images_puts_cameras_above_the_floor():
+    rng = np.random.default_rng(2)
+    truth = CameraRig([dataclasses.replace(c, distortion=np.zeros(5))
+                       for c in synthetic_cameras(rng, n_cams=3, radius=1.2)])
+    # aim the cameras down at the floor board (the synthetic rig looks at the volume centre)
+    truth = CameraRig([Camera.look_at(c.name, c.size, c.matrix, c.center, [0.28, -0.2, 0.0])
+                       for c in truth])
+    images = {c.name: render_floor(c, FLOOR) for c in truth}
+    moved = in_other_frame(truth, random_transform(rng))
+    lab = set_lab_frame(moved, images, FLOOR)
+    for est, true in zip(lab, truth):
+        assert est.center[2] > 1.0                       # above the floor: positive lab Z
+        # rendered floor corners are exact to ~0.05 px: 0.5 mm, 0.05 degree
+        np.testing.assert_allclose(est.center, true.center, atol=5e-4)
+        assert rotation_error_deg(est, true) < 0.05
+
+
+def test_synthetic_rig_in_the_lab_frame_matches_truth():
+    """Acceptance (a): 4 cameras, perturbed intrinsics, 2 mm and 0.1 degree in the lab frame."""
+    rng = np.random.default_rng(7)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 60, rng)
+    result = bundle_adjust([perturbed(c) for c in cams], img, obj)
+    floor_px = np.stack([c.project(floor_points_lab(BIG_FLOOR)) for c in cams])
+    floor_px += rng.normal(0, 0.2, floor_px.shape)
+    floor_px[~np.stack([c.in_image(p) for c, p in zip(cams, floor_px)])] = np.nan
+    lab = lab_frame_from_detections(CameraRig(result.cameras), floor_px, BIG_FLOOR.object_points)
+    for est, true in zip(lab, cams):
+        assert np.linalg.norm(est.center - true.center) < 2e-3, est.name        # 2 mm
+        assert rotation_error_deg(est, true) < 0.1, est.name                    # 0.1 degree
+        assert est.center[2] > 1.0
+
+
+def test_floor_board_seen_by_no_camera_fails():
+    rng = np.random.default_rng(1)
+    rig = CameraRig(synthetic_cameras(rng, n_cams=2))
+    blank = np.full((720, 1280), 255, np.uint8)
+    with pytest.raises(RigCalibrationError, match="floor board was not detected"):
+        set_lab_frame(rig, {"cam0": blank, "cam1": blank}, FLOOR)
+    with pytest.raises(RigCalibrationError, match=r"cameras \['camX'\] that are not in the rig"):
+        set_lab_frame(rig, {"camX": blank}, FLOOR)
+
+
+def test_camera_layout_png(tmp_path):
+    rng = np.random.default_rng(1)
+    rig = CameraRig(synthetic_cameras(rng))
+    out = plot_camera_layout(rig, tmp_path / "layout.png", volume=[[-1, -1, 0], [1, 1, 2]])
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[0] > 100
+    assert (image < 128).any()                               # something was drawn
+
+
+# ---------------------------------------------------------------------------- bad input
+BOARD = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
+
+
+def blank_frames(n):
+    return [np.zeros((72, 128), np.uint8) for _ in range(n)]
+
+
+def test_mismatched_frame_counts_fail_naming_cameras():
+    with pytest.raises(RigCalibrationError, match="a: 3, b: 4"):
+        calibrate_rig({"a": blank_frames(3), "b": blank_frames(4)}, BOARD)
+
+
+def test_board_never_detected_fails_naming_camera_and_file():
+    video = shared_data("caliscope_multicam") / "post_optimization/calibration/extrinsic/cam_0.mp4"
+    wrong = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=False)   # not inverted
+    frames = iter(blank_frames(57))
+    with pytest.raises(RigCalibrationError,
+                       match=r"never detected by camera 'cam_0' \(.*cam_0\.mp4\) in 57 frames"):
+        calibrate_rig({"cam_0": video, "cam_1": frames}, wrong)
+
+
+def test_camera_seeing_nothing_fails_naming_it():
+    with pytest.raises(RigCalibrationError, match="never detected by camera 'dark'"):
+        calibrate_rig({"dark": blank_frames(2), "also": blank_frames(2)}, BOARD)
+
+
+def test_corrupt_video_fails_naming_camera_and_file(tmp_path):
+    bad = tmp_path / "cam_1.mp4"
+    bad.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(RigCalibrationError, match=r"camera 'cam_1' \(.*cam_1\.mp4\)"):
+        calibrate_rig({"cam_1": bad, "cam_2": blank_frames(3)}, BOARD)
+    with pytest.raises(RigCalibrationError, match=r"camera 'cam_3' \(.*nothing\.mp4\)"):
+        calibrate_rig({"cam_3": tmp_path / "nothing.mp4"}, BOARD)
+
+
+def test_views_must_be_a_dict():
+    with pytest.raises(RigCalibrationError, match="Expected `views` as a dict"):
+        calibrate_rig([blank_frames(2)], BOARD)
