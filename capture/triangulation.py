@@ -9,7 +9,9 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
    the algebraic residual approximates the pixel residual (two passes: the depths come from
    the first), and solved for ``X = (x, y, z, 1)`` (the inhomogeneous DLT, H&Z 12.2; a lab
    point is never at infinity). The normal equations of all points are assembled with one
-   matrix product and solved in closed form (batched 3x3); there is no loop over points.
+   matrix product and solved in closed form (batched 3x3); there is no loop over points. (The
+   homogeneous form, a batched eigen-decomposition of 4x4 systems, costs about 10x more in
+   numpy, 170 ms per 100,000 points, and gains nothing as Gauss-Newton follows.)
 3. **Gauss-Newton** on the pixel reprojection error ``sum_views |project(X) - observed|^2``
    with the analytic Jacobian of :meth:`Camera.project` (the maximum-likelihood estimate
    under isotropic Gaussian pixel noise), until the update of every point moves its
@@ -148,6 +150,11 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         raise MarkerlabError(f"Expected `outlier_threshold` > 0 pixels or None, got "
                              f"{outlier_threshold!r}.")
 
+    if not tol_px > 0:
+        raise MarkerlabError(f"Expected `tol_px` > 0 pixels, got {tol_px!r}.")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 1:
+        raise MarkerlabError(f"Expected `max_iter` to be an integer >= 1, got {max_iter!r}.")
+
     batch = obs.shape[1:-1]
     flat = obs.reshape(n_cams, -1, 2)
     n = flat.shape[1]
@@ -156,8 +163,6 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     used = np.zeros((n_cams, n), dtype=bool)
     hess = np.full((n, 6), np.nan)
     view_err = np.full((n_cams, n), np.nan)
-    if not tol_px > 0:
-        raise MarkerlabError(f"Expected `tol_px` > 0 pixels, got {tol_px!r}.")
     solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px)
     for start in range(0, n, _BLOCK):
         sl = slice(start, min(start + _BLOCK, n))

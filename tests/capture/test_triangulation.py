@@ -220,6 +220,8 @@ def test_bad_input_is_rejected():
         triangulate(rig, obs, outlier_threshold=-1.0)
     with pytest.raises(MarkerlabError, match="tol_px"):
         triangulate(rig, obs, tol_px=0.0)
+    with pytest.raises(MarkerlabError, match="max_iter"):
+        triangulate(rig, obs, max_iter=0)
     with pytest.raises(MarkerlabError, match="CameraRig"):
         triangulate(list(rig), obs)
 
