@@ -116,10 +116,10 @@ def _session(args: argparse.Namespace):
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from capture.pipeline import calibrate_session
+    from capture.pipeline import run_session
 
     session = _session(args)
-    rig = calibrate_session(session, progress=not args.quiet, force=args.force)
+    rig = run_session(session, only="calibrate", progress=not args.quiet, force=args.force)["rig"]
     _say(args, f"calibrated {len(rig)} cameras -> {session.output / 'calibration.toml'} (lab metres)")
     return 0
 
@@ -158,10 +158,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_kinematics(args: argparse.Namespace) -> int:
     from capture.pipeline import kinematics_from_files
+    from capture.session import Processing
 
-    cutoff = None if args.cutoff is not None and args.cutoff <= 0 else (args.cutoff or 6.0)
+    defaults = Processing()
+    cutoff = defaults.cutoff if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
+    max_gap = defaults.max_gap if args.max_gap is None else args.max_gap
     kin, out = kinematics_from_files(args.markers, args.static, model=args.model, out=args.out,
-                                     max_gap=args.max_gap if args.max_gap is not None else 10, cutoff=cutoff)
+                                     max_gap=max_gap, cutoff=cutoff)
     _say(args, f"{len(kin.angles)} joint angles x {len(kin.times)} frames -> {out} "
                "(angles.mot, angles.csv in degrees; poses.npz)")
     return 0
@@ -175,7 +178,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
-    return 0
+    return 0 if result["ok"] else 1
 
 
 def _say(args: argparse.Namespace, text: str) -> None:
@@ -189,9 +192,9 @@ Command = Callable[[argparse.Namespace], int]
 def _processing_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("processing")
     g.add_argument("--min-cameras", type=int, default=None, help="cameras needed to triangulate a marker (2)")
-    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (10)")
+    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (5)")
     g.add_argument("--cutoff", type=float, default=None,
-                   help="low-pass cut-off of the marker paths, Hz (6; 0 = no filter)")
+                   help="low-pass cut-off of the marker paths, Hz (12; 0 = no filter)")
     g.add_argument("--workers", type=int, default=None, help="detection processes (all cores)")
 
 
@@ -239,8 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     kin.add_argument("--model", metavar="MODEL", default=None,
                      help="model TOML file (default: markerlab's lower-limb model)")
     kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
-    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (10)")
-    kin.add_argument("--cutoff", type=float, default=None, help="low-pass cut-off, Hz (6; 0 = no filter)")
+    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (5)")
+    kin.add_argument("--cutoff", type=float, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 

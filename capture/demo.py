@@ -19,6 +19,7 @@ pipeline's finished steps.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.pipeline import log, write_json
+from kinematics.validation import MarkerlabError
 
 __all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
 
@@ -188,7 +190,9 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     Returns
     -------
     dict
-        ``{"seconds", "calibration", "markers", "joints", "table", "session"}``.
+        ``{"seconds", "calibration", "markers", "joints", "table", "session", "notes", "ok"}``;
+        ``ok`` is False when a step failed (the notes say which and why; what was measured
+        before is still reported).
     """
     from capture.pipeline import run_session
     from capture.report import write_report
@@ -214,22 +218,37 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     session = load_session(folder)
     notes = []
     calibration = None
-    try:
-        import calibration.rig_calibration  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("calibration.rig_calibration") is None:
         calibration = session.truth / "calibration.toml"
         notes.append("multi-camera calibration is not available in this installation: the pipeline used the "
                      "TRUE calibration, so the calibration rows show no error")
-    result = run_session(session, progress=progress, calibration=calibration)
+    seconds = {"render": t_render}
+    failed = False
+    for attempt in range(2):
+        try:
+            seconds.update(run_session(session, progress=progress, calibration=calibration)["seconds"])
+            break
+        except MarkerlabError as exc:
+            failed = True
+            if attempt == 0 and calibration is None and not (session.output / "calibration.toml").is_file():
+                # measure the rest of the pipeline all the same, and say so
+                notes.append(f"calibration failed ({exc}); the pipeline used the TRUE calibration, so "
+                             "the calibration rows show no error")
+                calibration = session.truth / "calibration.toml"
+            else:
+                notes.append(f"the pipeline stopped: {exc}")
+                break
+            log.warning("demo: %s", notes[-1])
     summary = compare_with_truth(session)
     summary["seconds"] = time.perf_counter() - t0
-    summary["seconds_per_step"] = dict(result["seconds"], render=t_render)
+    summary["seconds_per_step"] = seconds
     summary["notes"] = notes
+    summary["ok"] = not failed
     write_json(session.output / "truth_comparison.json", summary)
     write_report(session)
     summary["table"] = format_table(summary)
     if json_summary:
         write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
-                                                                  "seconds_per_step", "notes")})
+                                                                  "seconds_per_step", "notes", "ok")})
     summary["session"] = folder
     return summary

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capture.session import Processing
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
@@ -56,6 +57,7 @@ __all__ = [
     "Kinematics",
     "calibrate_session",
     "compute_kinematics",
+    "draw_layout",
     "file_fingerprint",
     "kinematics_from_files",
     "kinematics_session",
@@ -71,6 +73,7 @@ __all__ = [
 
 log = logging.getLogger("markerlab")
 
+_DEFAULTS = Processing()
 STEPS_FILE = "steps.json"
 STEPS_VERSION = 1
 
@@ -256,9 +259,8 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     sources = session.calibration_sources()
     floor = session.floor_images()
     log.info("calibrate: %d cameras from %s", len(sources), session.calibration_dir)
-    views = {name: session.frames_of(path, name, progress=progress, desc=f"calibration {name}")
-             for name, path in sources.items()}
-    rig, report = calibrate_rig(views, session.calibration_board, **session.calibration_options)
+    rig, report = calibrate_rig(sources, session.calibration_board, progress=progress,
+                                **session.calibration_options)
     import cv2
 
     floor_views = {}
@@ -273,8 +275,8 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     quality = _calibration_quality(report, rig)
     rig.save(target, metadata={"error": quality["rms_px"] if quality["rms_px"] is not None else 0.0,
                                "adjusted": True, "session": session.name})
-    outputs = [target, write_json(out / "calibration.json", quality)]
-    outputs += _calibration_plots(out, rig, quality)
+    outputs = [target, write_json(out / "calibration.json", quality),
+               _calibration_error_plot(out, report, quality)]
     cache.record("calibrate", inputs, outputs)
     log.info("calibrate: done in %.1f s, RMS reprojection %.3f px -> %s", time.perf_counter() - t0,
              quality["rms_px"] or float("nan"), target)
@@ -324,17 +326,51 @@ def _calibration_quality(report, rig) -> dict:
             "summary": report.summary() if hasattr(report, "summary") else str(report)}
 
 
-def _calibration_plots(out: Path, rig, quality: dict, points=None) -> list[Path]:
+def _calibration_error_plot(out: Path, report, quality: dict) -> Path:
+    """Per camera: the per-view RMS of its intrinsic fit (box) and its bundle-adjustment RMS."""
+    from capture.plots import plot_reprojection_errors
+
+    intrinsics = getattr(report, "intrinsics", {}) or {}
+    errors, marks = {}, {}
+    for name, cam in quality["cameras"].items():
+        rep = intrinsics.get(name)
+        errors[name] = np.asarray(rep.per_view_rms_px) if rep is not None else np.array([cam["rms_px"] or np.nan])
+        marks[name] = cam["rms_px"]
+    return plot_reprojection_errors(errors, out / "calibration_errors.png", marks=marks, marks_label="bundle RMS",
+                                    title="calibration: per-view RMS of each camera (box), bundle RMS (diamond)")
+
+
+def draw_layout(session, rig, *, cache: StepCache | None = None) -> Path:
+    """``output/camera_layout.png``: the cameras and the capture volume the markers span.
+
+    The volume is the bounding box of every tracked marker of every trial (lab metres);
+    redrawn only when the calibration or a trial's markers changed.
+    """
     from capture.plots import plot_camera_layout
 
+    cache = cache or StepCache(session.output)
+    target = session.output / "camera_layout.png"
+    csvs = [session.output / t / "markers.csv" for t in session.trials]
+    inputs = {"calibration": file_fingerprint(session.output / "calibration.toml"),
+              "markers": [file_fingerprint(p) for p in csvs]}
+    if cache.fresh("layout", inputs):
+        return target
+    clouds = []
+    for csv in csvs:
+        if csv.is_file():
+            try:
+                clouds.append(MarkerTrajectories.from_csv(csv).positions[::5].reshape(-1, 3))
+            except MarkerlabError:
+                pass
+    points = np.concatenate(clouds) if clouds else None
     volume = None
-    if points is not None:
-        pts = np.asarray(points, dtype=float).reshape(-1, 3)
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        if len(pts):
-            volume = np.stack([pts.min(axis=0), pts.max(axis=0)])
-    return [plot_camera_layout(rig, out / "camera_layout.png", volume=volume, points=points,
-                               title="cameras and capture volume (lab frame)")]
+    if points is not None and np.isfinite(points).all(axis=1).any():
+        pts = points[np.isfinite(points).all(axis=1)]
+        volume = np.stack([pts.min(axis=0), pts.max(axis=0)])
+    plot_camera_layout(rig, target, volume=volume, points=points,
+                       title="cameras and capture volume (lab frame, dashed: box of the tracked markers)")
+    cache.record("layout", inputs, [target])
+    return target
 
 
 # =========================================================================== track
@@ -355,7 +391,8 @@ def _tag_groups(session, labels: Sequence[str]) -> list[list[str]]:
     return groups
 
 
-def process_markers(traj: MarkerTrajectories, *, max_gap: int = 10, cutoff: float | None = 6.0,
+def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_gap,
+                    cutoff: float | None = _DEFAULTS.cutoff,
                     rigid_groups: Sequence[Sequence[str]] = ()) -> MarkerTrajectories:
     """Gap filling then zero-lag low-pass of marker trajectories.
 
@@ -795,8 +832,12 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
     if only not in (None, "calibrate", "track", "kinematics"):
         raise PipelineError(f"--only must be calibrate, track or kinematics, got {only!r}.")
     chosen = list(session.trials) if trials is None else list(trials)
-    for t in chosen:
-        session.check_trial(t)
+    if only in (None, "track"):  # every video is there before anything runs
+        for t in set(chosen) | ({session.static_trial} if only is None else set()):
+            session.trial_sources(t)
+    else:
+        for t in chosen:
+            session.check_trial(t)
     out = session.output
     out.mkdir(parents=True, exist_ok=True)
     cache = StepCache(out)
@@ -836,27 +877,13 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
     if rig is None and (out / "calibration.toml").is_file():
         rig = _load_rig(out / "calibration.toml", session)
     if rig is not None:
-        _refresh_layout(session, rig)
+        draw_layout(session, rig, cache=cache)
     t = step("report")
     from capture.report import write_report
 
     result["report"] = write_report(session)
     seconds["report"] = time.perf_counter() - t
     return result
-
-
-def _refresh_layout(session, rig) -> None:
-    """Redraw the camera layout with the capture volume spanned by the tracked markers."""
-    clouds = []
-    for trial in session.trials:
-        csv = session.output / trial / "markers.csv"
-        if csv.is_file():
-            try:
-                clouds.append(MarkerTrajectories.from_csv(csv).positions[::5].reshape(-1, 3))
-            except MarkerlabError:
-                pass
-    points = np.concatenate(clouds) if clouds else None
-    _calibration_plots(session.output, rig, {}, points=points)
 
 
 # =========================================================================== marker files
@@ -877,8 +904,8 @@ def read_markers(path) -> MarkerTrajectories:
     raise PipelineError(f"Cannot read {p}: expected a .c3d, .trc or .csv marker file, got {suffix!r}.")
 
 
-def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int = 10,
-                          cutoff: float | None = 6.0) -> tuple[Kinematics, Path]:
+def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int = _DEFAULTS.max_gap,
+                          cutoff: float | None = _DEFAULTS.cutoff) -> tuple[Kinematics, Path]:
     """Joint kinematics of a marker file from any system: fill, filter, calibrate, angles.
 
     Parameters

@@ -243,7 +243,8 @@ def _rect(x, y, w, h):
 
 
 def plot_reprojection_errors(errors: Mapping[str, np.ndarray], path, *, title: str = "",
-                             unit: str = "px") -> Path:
+                             unit: str = "px", marks: Mapping[str, float | None] | None = None,
+                             marks_label: str = "RMS") -> Path:
     """Distribution of reprojection errors per camera (box plot with the RMS marked).
 
     Parameters
@@ -255,6 +256,10 @@ def plot_reprojection_errors(errors: Mapping[str, np.ndarray], path, *, title: s
     title : str
     unit : str
         Axis unit.
+    marks : mapping camera -> float, optional
+        One value per camera drawn as a diamond (default: the RMS of its errors).
+    marks_label : str
+        Legend of the diamonds.
 
     Returns
     -------
@@ -268,8 +273,11 @@ def plot_reprojection_errors(errors: Mapping[str, np.ndarray], path, *, title: s
     shown = [d if d.size else np.array([np.nan]) for d in data]
     ax.boxplot(shown, showfliers=False)
     ax.set_xticks(range(1, len(names) + 1), names, fontsize=8)
-    rms = [float(np.sqrt(np.mean(d ** 2))) if d.size else np.nan for d in data]
-    ax.plot(range(1, len(names) + 1), rms, "D", color="C3", ms=5, label="RMS")
+    if marks is None:
+        dots = [float(np.sqrt(np.mean(d ** 2))) if d.size else np.nan for d in data]
+    else:
+        dots = [np.nan if marks.get(n) is None else float(marks[n]) for n in names]
+    ax.plot(range(1, len(names) + 1), dots, "D", color="C3", ms=5, label=marks_label)
     ax.set_ylabel(f"reprojection error ({unit})", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3, axis="y")

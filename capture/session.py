@@ -63,17 +63,22 @@ class Processing:
     min_cameras : int
         Fewest cameras that must see a marker for it to be triangulated.
     max_gap : int
-        Longest gap filled, frames (spline and rigid-body fill).
+        Longest gap filled, frames (spline and rigid-body fill). 5 frames (0.1 s at 50 Hz):
+        on the synthetic walking session, spline-filled samples of gaps up to 5 frames are off
+        by 2 mm RMS, of gaps up to 10 frames by 16 mm (the feet move fast in swing).
     cutoff : float or None
         Low-pass cut-off of the marker trajectories, Hz (4th-order zero-lag Butterworth,
-        Winter 2009); None = no filtering.
+        Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz: the paths are
+        used for positions and angles, not differentiated, and a 6 Hz filter alone moves the
+        true marker paths of the synthetic walk by 1.5 mm RMS (10 Hz: 0.5 mm, 15 Hz: 0.2 mm)
+        while the triangulation noise it removes is below 1 mm.
     workers : int or None
         Detection worker processes (None = all cores).
     """
 
     min_cameras: int = 2
-    max_gap: int = 10
-    cutoff: float | None = 6.0
+    max_gap: int = 5
+    cutoff: float | None = 12.0
     workers: int | None = None
 
 

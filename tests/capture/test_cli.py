@@ -1,7 +1,58 @@
+"""The command line: the whole pipeline in a subprocess on small rendered sessions, and bad input.
+
+The rendered sessions are made once per module (module-scoped fixtures) and kept small so the
+module stays well under a minute or two of CPU: SESSION below.
+"""
+
+import hashlib
+import json
+import shutil
 import subprocess
 import sys
+import tomllib
+
+import numpy as np
+import pytest
 
 from capture.cli import main
+from capture.trajectories import MarkerTrajectories
+from kinematics.io import read_angles_csv, read_mot
+
+#: The small rendered session of these tests (make_session arguments).
+SESSION = {"cameras": 3, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
+           "seed": 1}
+
+TRIAL_FILES = ["markers.c3d", "markers.trc", "markers.csv", "summary.json", "marker_quality.png",
+               "reprojection.png"]
+KINEMATICS_FILES = ["angles.mot", "angles.csv", "poses.npz", "angles.png"]
+SESSION_FILES = ["calibration.toml", "calibration.json", "camera_layout.png", "calibration_errors.png",
+                 "model_calibration.toml", "report.html", "markerlab.log", "steps.json"]
+
+
+def markerlab(*args, timeout=600):
+    """Run the console script in a subprocess; (returncode, stdout, stderr)."""
+    proc = subprocess.run([sys.executable, "-m", "capture.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def assert_user_error(code, err, *words):
+    """Exit code 2, one message naming what and where, no traceback."""
+    assert code == 2, err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def digests(folder):
+    """{relative path: sha1} of every file below `folder` (the record of steps excluded)."""
+    return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name not in ("steps.json", "markerlab.log")}
+
+
+# --------------------------------------------------------------------------- fast checks
 
 
 def test_no_command_prints_help_and_fails(capsys):
@@ -10,6 +61,203 @@ def test_no_command_prints_help_and_fails(capsys):
 
 
 def test_console_script_runs_in_a_subprocess():
-    proc = subprocess.run([sys.executable, "-m", "capture.cli", "--version"], capture_output=True, text=True)
-    assert proc.returncode == 0
-    assert proc.stdout.startswith("markerlab ")
+    code, out, _ = markerlab("--version")
+    assert code == 0 and out.startswith("markerlab ")
+
+
+def test_every_subcommand_has_help():
+    for cmd in ("calibrate", "track", "run", "kinematics", "report", "demo", "board"):
+        code, out, err = markerlab(cmd, "--help")
+        assert code == 0, (cmd, err)
+        assert "usage: markerlab " + cmd in out
+
+
+def test_missing_session_toml(tmp_path):
+    code, _, err = markerlab("run", tmp_path)
+    assert_user_error(code, err, "No session.toml in", str(tmp_path))
+    code, _, err = markerlab("track", tmp_path / "nope")
+    assert_user_error(code, err, "does not exist")
+
+
+def test_kinematics_command_on_missing_files(tmp_path):
+    code, _, err = markerlab("kinematics", tmp_path / "walk.c3d", "--static", tmp_path / "static.c3d")
+    assert_user_error(code, err, "No such marker file", "walk.c3d")
+
+
+# --------------------------------------------------------------------------- rendered sessions
+
+
+def _render(folder, markers):
+    from synthetic_images.session import make_session
+
+    return make_session(folder, markers=markers, processes=2, **SESSION)
+
+
+@pytest.fixture(scope="module")
+def aruco_run(tmp_path_factory):
+    """A rendered ArUco session and the result of `markerlab run` on it."""
+    folder = _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
+    code, out, err = markerlab("run", folder, "--quiet")
+    return folder, code, out, err
+
+
+@pytest.fixture(scope="module")
+def colour_run(tmp_path_factory):
+    folder = _render(tmp_path_factory.mktemp("colour") / "session", "colour")
+    code, out, err = markerlab("run", folder, "--quiet")
+    return folder, code, out, err
+
+
+def _session(folder):
+    from capture.session import load_session
+
+    return load_session(folder)
+
+
+def _check_run(folder, code, out, err):
+    assert code == 0, err
+    assert "Traceback" not in err and out == "" and err == ""  # --quiet
+    output = folder / "output"
+    for name in SESSION_FILES:
+        assert (output / name).is_file(), name
+    for trial in ("static", "walking"):
+        for name in TRIAL_FILES:
+            assert (output / trial / name).is_file(), (trial, name)
+    for name in KINEMATICS_FILES:
+        assert (output / "walking" / name).is_file(), name
+    cal = tomllib.loads((output / "calibration.toml").read_text())
+    assert cal["metadata"]["units"] == "m"
+    traj = MarkerTrajectories.from_c3d(output / "walking" / "markers.c3d")
+    assert traj.n_frames == SESSION["frames"] and traj.rate == 50.0
+    assert traj.residuals is not None and traj.n_cameras is not None
+    _, mot, header = read_mot(output / "walking" / "angles.mot")
+    assert header.get("inDegrees") == "yes"
+    _, csv = read_angles_csv(output / "walking" / "angles.csv")
+    assert list(csv) == list(mot)
+    summary = json.loads((output / "walking" / "summary.json").read_text())
+    assert {"markers", "kinematics"} <= set(summary)
+    assert summary["markers"]["frames"] == SESSION["frames"]
+
+
+def _check_truth(folder, *, marker_rms_mm, angle_rms_deg, flexion_rms_deg):
+    from capture.demo import compare_with_truth
+
+    t = compare_with_truth(_session(folder))
+    for cam, v in t["calibration"].items():
+        # a 640 x 480 rig calibrated from 40 frames: centres to a few mm, axes to a few 0.01 deg
+        assert v["position_mm"] < 15.0, (cam, v)
+        assert v["rotation_deg"] < 0.3, (cam, v)
+    assert t["markers"]["rms_mm"] < marker_rms_mm, t["markers"]
+    for joint in ("hip_r", "hip_l", "knee_r", "knee_l", "ankle_r", "ankle_l"):
+        per = t["joints"][joint]
+        for angle, rms in per.items():
+            assert rms is not None and np.isfinite(rms), (joint, angle)
+            limit = flexion_rms_deg if angle in ("flexion", "dorsiflexion") else angle_rms_deg
+            assert rms < limit, (joint, angle, rms)
+    return t
+
+
+def test_run_writes_every_output(aruco_run):
+    _check_run(*aruco_run)
+
+
+def test_run_matches_the_truth(aruco_run):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    # tolerances for 3 cameras at 640 x 480 (tags ~15 px), a few times what the demo session reaches
+    _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
+
+
+def test_report_opens_in_a_browser(aruco_run):
+    from tests.capture.browser import rendered_dom
+    from tests.capture.test_report import _page
+
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    page = _page(rendered_dom(folder / "output" / "report.html"))
+    assert {"calibration", "coverage", "angles"} <= set(page.tables)
+    assert [r[0] for r in page.tables["calibration"][1:]] == ["cam_00", "cam_01", "cam_02"]
+    assert [r[0] for r in page.tables["coverage"][1:]] == ["static", "walking"]
+
+
+def test_rerun_skips_finished_steps(aruco_run):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    before = digests(folder / "output")
+    code, out, err = markerlab("run", folder)
+    assert code == 0, err
+    for step in ("calibrate:", "track static: up to date", "track walking: up to date",
+                 "kinematics walking: up to date"):
+        assert step in err, (step, err)
+    after = digests(folder / "output")
+    after.pop("report.html"), before.pop("report.html")  # the report is rebuilt (its time stamp)
+    assert after == before
+
+
+def _copy(folder, tmp_path):
+    """A copy of a processed session (modification times kept, so its steps stay fresh)."""
+    dst = tmp_path / "session"
+    shutil.copytree(folder, dst)
+    return dst
+
+
+def test_missing_camera_video(aruco_run, tmp_path):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    s = _copy(folder, tmp_path)
+    (s / "trials" / "walking" / "cam_01.mp4").unlink()
+    before = digests(s / "output")
+    code, _, err = markerlab("run", s, "--quiet")
+    assert_user_error(code, err, "trials.walking.videos.cam_01", str(s / "trials" / "walking" / "cam_01.mp4"))
+    assert digests(s / "output") == before
+
+
+def test_static_trial_without_the_landmarks(aruco_run, tmp_path):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    s = _copy(folder, tmp_path)
+    # the walking trial has no medial markers: as the static trial, the model cannot be calibrated
+    toml = (s / "session.toml").read_text().replace('"trials/static/', '"trials/walking/')
+    (s / "session.toml").write_text(toml)
+    keep = {k: v for k, v in digests(s / "output").items() if k.startswith(("calibration", "walking/markers"))}
+    code, _, err = markerlab("run", s, "--quiet")
+    assert_user_error(code, err, "static trial 'static'", "LMFE", "RMFE", "LMMA", "RMMA")
+    after = digests(s / "output")
+    assert all(after[k] == v for k, v in keep.items())
+    assert (s / "output" / "static" / "markers.c3d").is_file()  # the track step finished before
+
+
+def test_trial_with_no_markers_seen(aruco_run, tmp_path):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    s = _copy(folder, tmp_path)
+    # the calibration footage shows the board only: none of the session's tags
+    toml = (s / "session.toml").read_text().replace('"trials/walking/', '"calibration/')
+    (s / "session.toml").write_text(toml)
+    keep = {k: v for k, v in digests(s / "output").items() if not k.startswith("walking/")}
+    keep.pop("report.html")
+    code, _, err = markerlab("track", s, "--trial", "walking", "--quiet")
+    assert_user_error(code, err, "Trial 'walking'", "no marker was seen", str(s / "calibration"))
+    after = digests(s / "output")
+    assert all(after[k] == v for k, v in keep.items())
+
+
+def test_colour_session(colour_run):
+    folder, code, out, err = colour_run
+    _check_run(folder, code, out, err)
+    t = _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
+    assert t["markers"]["coverage"]["RGTR"] > 50.0  # a coloured landmark, found in most frames
+
+
+def test_kinematics_command_on_the_tracked_files(aruco_run, tmp_path):
+    folder, code, _, err = aruco_run
+    assert code == 0, err
+    out = folder / "output"
+    code, text, err = markerlab("kinematics", out / "walking" / "markers.trc", "--static",
+                                out / "static" / "markers.trc", "--out", tmp_path / "k")
+    assert code == 0, err
+    assert "18 joint angles" in text
+    _, a = read_angles_csv(tmp_path / "k" / "angles.csv")
+    _, b = read_angles_csv(out / "walking" / "angles.csv")
+    for col in b:  # the same pipeline steps on the same markers (TRC keeps 10 nm)
+        np.testing.assert_allclose(a[col], b[col], atol=0.05, err_msg=col)
