@@ -5,7 +5,7 @@ import csv
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import least_squares
 
@@ -51,6 +51,10 @@ def volume_points(rng, n):
 def test_project_then_triangulate_is_exact(n_cams, seed, point):
     rig = random_rig(n_cams, seed, fisheye_every=3)
     p = np.array([point])
+    rays = np.array([c.center - p[0] for c in rig])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    sin = np.sqrt(np.clip(1 - (rays @ rays.T) ** 2, 0, 1))
+    assume(np.max(sin) > np.sin(np.radians(3)))      # the views are not all along one line
     result = triangulate(rig, rig.project(p))
     np.testing.assert_allclose(result.points, p, rtol=0, atol=1e-9)   # 1 nm: round-off only
     assert result.n_cameras[0] == n_cams and result.reprojection_error[0] < 1e-6
