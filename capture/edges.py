@@ -217,9 +217,9 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         corners mapped back with its projection.
     settings : EdgeRefineSettings
     backend : {"auto", "numpy"}
-        ``"auto"`` uses the compiled kernel when numba is installed and no
-        camera is given (same algorithm, about 10x faster); ``"numpy"``
-        always uses the vectorised array code.
+        ``"auto"`` uses the compiled kernels when numba is installed (same
+        algorithm, about 10x faster; with a camera only the edge points are
+        measured compiled); ``"numpy"`` always uses the vectorised array code.
 
     Returns
     -------
@@ -235,8 +235,11 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         grey = grey.astype(np.float32)
     s = settings
     n_modules = marker_size + 2 * border_bits
-    if camera is None and _kernel is not None and backend != "numpy":
-        return _refine_compiled(np.ascontiguousarray(grey), corners, n_modules, s)
+    compiled = _kernel is not None and backend != "numpy"
+    if compiled:
+        grey = np.ascontiguousarray(grey)
+        if camera is None:
+            return _refine_compiled(grey, corners, n_modules, s)
     side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
     module = side.mean(-1) / n_modules                                  # (K,)
     current = corners
@@ -244,19 +247,28 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         p0 = current
         p1 = np.roll(current, -1, axis=1)
         widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
-        ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
-        if camera is not None:
+        if compiled:
+            ex, ey, valid = _edge_points_kernel(
+                grey, np.ascontiguousarray(current), float(n_modules), _n_along(s, it), int(s.n_across),
+                float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
+                float(s.end_margin_px), float(s.min_contrast), float(widen))
+        else:
+            ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
+        # With a camera, the first of several passes fits in pixels (a side's curvature is far
+        # inside the window) and the last ones in undistorted coordinates.
+        undistorted = camera is not None and (it > 0 or s.iterations == 1)
+        if undistorted:
             und = np.asarray(camera.undistort(np.stack([ex, ey], -1)), dtype=np.float64)
             fx, fy = und[..., 0], und[..., 1]
         else:
             fx, fy = ex, ey
         w = valid.astype(np.float64)
         lines = _fit_lines(fx, fy, w)
-        floor = 0.02 if camera is None else 0.02 / float(np.asarray(camera.matrix)[0, 0])
+        floor = 0.02 / float(np.asarray(camera.matrix)[0, 0]) if undistorted else 0.02
         w = _robust_weights(fx, fy, w, lines, floor)
         lines = _fit_lines(fx, fy, w)
         new = _intersect(lines)
-        if camera is not None:
+        if undistorted:
             new = _project_normalised(camera, new)
         good = (w.sum(-1) >= 4).all(-1) & np.isfinite(new).all(axis=(-1, -2))
         current = np.where(good[:, None, None], new, current)
@@ -281,16 +293,108 @@ def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------
-# Compiled kernel (numba, optional): the same algorithm as the array code
+# Compiled kernels (numba, optional): the same algorithm as the array code
 # above, one tag at a time, without temporary arrays. Used when numba is
-# installed and no camera model is given; the array code is the reference
-# (tests check that both agree) and the fallback.
+# installed (with a camera model, only the edge-point measurement); the array
+# code is the reference (tests check that both agree) and the fallback.
 # ---------------------------------------------------------------------------
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
 except ImportError:  # pragma: no cover
     _numba = None
+
+
+def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_across, window_modules,
+                         min_w, max_w, end_margin, min_contrast, widen, xs, ys, ok, trap_sum):
+    """Edge points of the side (x0, y0) -> (x1, y1) of a tag whose opposite side has midpoint
+    (xo, yo); fills xs, ys, ok[:n_along]. Returns False if the side has no usable contrast."""
+    H, W = grey.shape
+    dx, dy = x1 - x0, y1 - y0
+    length = np.hypot(dx, dy)
+    if length <= 0:
+        return False
+    nx, ny = dy / length, -dx / length
+    across = abs((xo - x0) * nx + (yo - y0) * ny)
+    h = min(max(window_modules * across / n_modules, min_w), max_w) * widen
+    margin = min((length / n_modules + end_margin) / length, 0.3)
+    step = 2.0 * h / (n_across - 1)
+    sx_step = step * nx
+    sy_step = step * ny
+    # fast path: every sample of this side lies inside the image (no clamping)
+    inside = (min(x0, x1) - h - 1.0 >= 0 and min(y0, y1) - h - 1.0 >= 0
+              and max(x0, x1) + h + 1.0 <= W - 2 and max(y0, y1) + h + 1.0 <= H - 2)
+    dt = (1.0 - 2.0 * margin) / (n_along - 1)
+    lev_in = 0.0
+    lev_out = 0.0
+    for m in range(n_along):
+        t = margin + dt * m
+        bx = x0 + t * dx
+        by = y0 + t * dy
+        px = bx - h * nx
+        py = by - h * ny
+        trap = 0.0
+        for s in range(n_across):
+            if inside:
+                qx, qy = px, py
+            else:
+                qx = min(max(px, 0.0), W - 1.001)
+                qy = min(max(py, 0.0), H - 1.001)
+            ix = int(qx)
+            iy = int(qy)
+            fx = qx - ix
+            fy = qy - iy
+            v00 = np.float64(grey[iy, ix])
+            v01 = np.float64(grey[iy, ix + 1])
+            v10 = np.float64(grey[iy + 1, ix])
+            v11 = np.float64(grey[iy + 1, ix + 1])
+            top = v00 + (v01 - v00) * fx
+            v = top + (v10 + (v11 - v10) * fx - top) * fy
+            trap += v
+            if s < 2:
+                lev_in += v
+            elif s >= n_across - 2:
+                lev_out += v
+            if s == 0 or s == n_across - 1:
+                trap -= 0.5 * v
+            px += sx_step
+            py += sy_step
+        xs[m] = bx          # base point; the edge offset is added below
+        ys[m] = by
+        trap_sum[m] = trap
+    lev_in /= 2.0 * n_along
+    lev_out /= 2.0 * n_along
+    contrast = lev_out - lev_in
+    if abs(contrast) <= min_contrast:
+        for m in range(n_along):
+            ok[m] = False
+        return False
+    for m in range(n_along):
+        frac_int = (trap_sum[m] - (n_across - 1) * lev_in) / contrast
+        e = h * (1.0 - frac_int * (2.0 / (n_across - 1)))
+        ok[m] = abs(e) < h
+        xs[m] += e * nx
+        ys[m] += e * ny
+    return True
+
+
+def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_modules, min_w, max_w,
+                               end_margin, min_contrast, widen):
+    """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2))."""
+    K = p.shape[0]
+    xs = np.empty((K, 4, n_along))
+    ys = np.empty((K, 4, n_along))
+    ok = np.zeros((K, 4, n_along), np.bool_)
+    trap_sum = np.empty(n_along)
+    for k in range(K):
+        for i in range(4):
+            j = (i + 1) % 4
+            xo = 0.5 * (p[k, (i + 2) % 4, 0] + p[k, (i + 3) % 4, 0])
+            yo = 0.5 * (p[k, (i + 2) % 4, 1] + p[k, (i + 3) % 4, 1])
+            _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules, n_along,
+                          n_across, window_modules, min_w, max_w, end_margin, min_contrast, widen,
+                          xs[k, i], ys[k, i], ok[k, i], trap_sum)
+    return xs, ys, ok
 
 
 def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
@@ -306,6 +410,7 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
     trap_sum = np.empty(n_along_max)
     lines = np.empty((4, 3))
     cur = np.empty((4, 2))
+    new = np.empty((4, 2))
     for k in range(K):
         for i in range(4):
             cur[i, 0] = corners[k, i, 0]
@@ -321,78 +426,13 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
             good = True
             for i in range(4):
                 j = (i + 1) % 4
-                x0, y0 = cur[i, 0], cur[i, 1]
-                dx, dy = cur[j, 0] - x0, cur[j, 1] - y0
-                length = np.hypot(dx, dy)
-                if length <= 0:
+                xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
+                yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
+                if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
+                                     n_along, n_across, window_modules, min_w, max_w, end_margin,
+                                     min_contrast, widen, xs, ys, ok, trap_sum):
                     good = False
                     break
-                nx, ny = dy / length, -dx / length
-                mx = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
-                my = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
-                across = abs((mx - x0) * nx + (my - y0) * ny)
-                h = min(max(window_modules * across / n_modules, min_w), max_w) * widen
-                margin = min((length / n_modules + end_margin) / length, 0.3)
-                step = 2.0 * h / (n_across - 1)
-                lev_in = 0.0
-                lev_out = 0.0
-                sx_step = step * nx
-                sy_step = step * ny
-                # fast path: every sample of this side lies inside the image (no clamping)
-                lo_x = min(x0, x0 + dx) - h - 1.0
-                hi_x = max(x0, x0 + dx) + h + 1.0
-                lo_y = min(y0, y0 + dy) - h - 1.0
-                hi_y = max(y0, y0 + dy) + h + 1.0
-                inside = lo_x >= 0 and lo_y >= 0 and hi_x <= W - 2 and hi_y <= H - 2
-                dt = (1.0 - 2.0 * margin) / (n_along - 1)
-                for m in range(n_along):
-                    t = margin + dt * m
-                    bx = x0 + t * dx
-                    by = y0 + t * dy
-                    px = bx - h * nx
-                    py = by - h * ny
-                    trap = 0.0
-                    for s in range(n_across):
-                        if inside:
-                            qx, qy = px, py
-                        else:
-                            qx = min(max(px, 0.0), W - 1.001)
-                            qy = min(max(py, 0.0), H - 1.001)
-                        ix = int(qx)
-                        iy = int(qy)
-                        fx = qx - ix
-                        fy = qy - iy
-                        v00 = np.float64(grey[iy, ix])
-                        v01 = np.float64(grey[iy, ix + 1])
-                        v10 = np.float64(grey[iy + 1, ix])
-                        v11 = np.float64(grey[iy + 1, ix + 1])
-                        top = v00 + (v01 - v00) * fx
-                        bot = v10 + (v11 - v10) * fx
-                        v = top + (bot - top) * fy
-                        trap += v
-                        if s < 2:
-                            lev_in += v
-                        elif s >= n_across - 2:
-                            lev_out += v
-                        if s == 0 or s == n_across - 1:
-                            trap -= 0.5 * v
-                        px += sx_step
-                        py += sy_step
-                    xs[m] = bx          # base point; the edge offset is added below
-                    ys[m] = by
-                    trap_sum[m] = trap
-                lev_in /= 2.0 * n_along
-                lev_out /= 2.0 * n_along
-                contrast = lev_out - lev_in
-                if abs(contrast) <= min_contrast:
-                    good = False
-                    break
-                for m in range(n_along):
-                    frac_int = (trap_sum[m] - (n_across - 1) * lev_in) / contrast
-                    e = h * (1.0 - frac_int * (2.0 / (n_across - 1)))
-                    ok[m] = abs(e) < h
-                    xs[m] += e * nx
-                    ys[m] += e * ny
                 # weighted total least squares, then one robust pass
                 a = b = c = 0.0
                 for rnd in range(2):
@@ -434,7 +474,6 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                 lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
             if not good:
                 continue            # this pass failed: keep the corners, try the next pass
-            new = np.empty((4, 2))
             for i in range(4):
                 p = lines[(i + 3) % 4]
                 q = lines[i]
@@ -456,8 +495,13 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
     return out
 
 
-_kernel = (_numba.njit(cache=True, nogil=True, error_model="numpy")(_kernel_source)
-           if _numba is not None else None)
+if _numba is not None:  # pragma: no branch
+    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy")
+    _measure_side = _jit(_measure_side_source)
+    _edge_points_kernel = _jit(_edge_points_kernel_source)
+    _kernel = _jit(_kernel_source)
+else:  # pragma: no cover
+    _measure_side = _edge_points_kernel = _kernel = None
 
 
 def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings) -> np.ndarray:
