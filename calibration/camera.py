@@ -318,19 +318,17 @@ class Camera:
                 drad = (dnum - radial * dden) / den          # d radial / d r2
             else:
                 drad = dnum
-            drad2 = 2.0 * drad
-            a = drad2 * x                                    # d radial / dx
-            b = drad2 * y                                    # d radial / dy
-            j00 = radial + x * a
-            j01 = x * b
-            j10 = y * a
-            j11 = radial + y * b
+            drad2 = 2.0 * drad               # d radial/dx = drad2 x, d radial/dy = drad2 y
+            j00 = radial + drad2 * xx
+            j01 = drad2 * xy                 # radial and tangential parts are symmetric
+            j11 = radial + drad2 * yy
             if c["tangential"]:
-                j00 += 2.0 * p1 * y + 6.0 * p2 * x
-                j01 += 2.0 * p1 * x + 2.0 * p2 * y
-                j10 += 2.0 * p1 * x + 2.0 * p2 * y
-                j11 += 6.0 * p1 * y + 2.0 * p2 * x
+                j00 += (2.0 * p1) * y + (6.0 * p2) * x
+                j01 += (2.0 * p1) * x + (2.0 * p2) * y
+                j11 += (6.0 * p1) * y + (2.0 * p2) * x
+            j10 = j01
             if c["prism"]:
+                j10 = j01.copy()
                 gx = 2.0 * (s1 + 2.0 * s2 * r2)
                 gy = 2.0 * (s3 + 2.0 * s4 * r2)
                 j00 += gx * x
@@ -441,7 +439,10 @@ class Camera:
         R = self.rotation_matrix
         X, Y, Z = R @ P + self.translation[:, None]
         with np.errstate(invalid="ignore", divide="ignore"):
-            iz = np.divide(1.0, Z, out=np.full_like(Z, np.nan), where=Z > 0)
+            iz = 1.0 / Z
+            in_front = Z > 0
+            if not np.all(in_front):
+                iz[~in_front] = np.nan
             x = X * iz
             y = Y * iz
             out = self._distort(x, y, jacobian=jacobian)
@@ -456,8 +457,8 @@ class Camera:
             np.multiply(j11, iz, out=A[1, 1])
             A[0, 2] = -(A[0, 0] * x + A[0, 1] * y)
             A[1, 2] = -(A[1, 0] * x + A[1, 1] * y)
-            RT = R.T
-            return u, v, RT @ A[0], RT @ A[1]
+            J = np.matmul(R.T, A)
+            return u, v, J[0], J[1]
 
     def undistort(self, pixels, *, tol_px: float = 1e-10, max_iter: int = 50) -> np.ndarray:
         """Distorted pixels to normalised (undistorted) image coordinates.
