@@ -173,6 +173,7 @@ def _cmd_kinematics(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from capture.demo import run_demo
 
+    args.logging.to_file(Path(args.out))
     result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
                       json_summary=args.json)
     print(result["table"])

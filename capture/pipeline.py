@@ -199,14 +199,6 @@ class StepCache:
         write_json(self.path, {"version": STEPS_VERSION, "steps": self.steps})
 
 
-def _progress(iterable, *, total=None, desc: str, enabled: bool):
-    if not enabled:
-        return iterable
-    from tqdm.auto import tqdm
-
-    return tqdm(iterable, total=total, desc=desc, unit="step", leave=False)
-
-
 # =========================================================================== calibrate
 
 
@@ -450,7 +442,6 @@ def marker_summary(traj: MarkerTrajectories, measured: np.ndarray, reprojection_
     """
     from capture.gapfill import gap_runs
 
-    n = max(traj.n_frames, 1)
     missing_raw = ~measured
     marker, start, stop = gap_runs(missing_raw)
     interior = (start > 0) & (stop < traj.n_frames)
@@ -496,7 +487,6 @@ def marker_summary(traj: MarkerTrajectories, measured: np.ndarray, reprojection_
                           "median_px": float(np.median(e)) if e.size else None,
                           "observations": int(e.size)}
         summary["reprojection"] = cams
-    del n
     return summary
 
 
@@ -516,6 +506,34 @@ def _residual_m(rig, tri, points: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.sqrt(out2 / tri.n_cameras)
     return np.where(tri.n_cameras > 0, r, np.nan)
+
+
+@dataclass(frozen=True)
+class _Triangulated:
+    points: np.ndarray        # (n_frames, n_points, 3) lab metres
+    n_cameras: np.ndarray     # (n_frames, n_points)
+    used: np.ndarray          # (n_cams, n_frames, n_points)
+    view_error: np.ndarray    # (n_cams, n_frames, n_points) px
+
+
+def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, progress: bool,
+                        block: int = 500) -> _Triangulated:
+    """:func:`capture.triangulation.triangulate` in blocks of frames, with a progress bar."""
+    from capture.triangulation import triangulate
+
+    n = observations.shape[1]
+    starts = range(0, n, block)
+    if progress and n > block:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="triangulating", unit="block", leave=False)
+    parts = [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras) for s in starts]
+    if not parts:
+        parts = [triangulate(rig, observations, min_cameras=min_cameras)]
+    return _Triangulated(np.concatenate([p.points for p in parts], axis=0),
+                         np.concatenate([p.n_cameras for p in parts], axis=0),
+                         np.concatenate([p.used for p in parts], axis=1),
+                         np.concatenate([p.view_error for p in parts], axis=1))
 
 
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,
@@ -545,7 +563,6 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     """
     from capture.detect_trial import detect_trial
     from capture.plots import plot_marker_quality, plot_reprojection_errors
-    from capture.triangulation import triangulate
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
@@ -570,8 +587,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
              det.observations.shape[1], len(det.cameras), time.perf_counter() - t0)
     cam_rig = rig if list(rig.names) == list(det.cameras) else type(rig)([rig[c] for c in det.cameras])
-    tri = triangulate(cam_rig, det.observations, min_cameras=proc.min_cameras)
-    points = np.asarray(tri.points)
+    tri = _triangulate_frames(cam_rig, det.observations, proc.min_cameras, progress=progress)
+    points = tri.points
     measured = np.isfinite(points[..., 0])
     if not measured.any():
         raise PipelineError(
@@ -580,16 +597,16 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
             f"videos show the markers, and the marker dictionary ({session.dictionary}) and tag ids in "
             f"{session.path}.")
     raw = MarkerTrajectories(labels, session.rate, points, residuals=_residual_m(cam_rig, tri, points),
-                             n_cameras=np.asarray(tri.n_cameras))
+                             n_cameras=tri.n_cameras)
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff,
                            rigid_groups=_tag_groups(session, labels))
     written = [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
     np_save = out / "tracking.npz"
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
-                                                          view_error_px=np.asarray(tri.view_error),
-                                                          n_cameras=np.asarray(tri.n_cameras)))
-    summary = marker_summary(traj, measured, np.asarray(tri.view_error), det.cameras)
+                                                          view_error_px=tri.view_error,
+                                                          n_cameras=tri.n_cameras))
+    summary = marker_summary(traj, measured, tri.view_error, det.cameras)
     summary["trial"] = trial
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)

@@ -224,7 +224,10 @@ class Session:
 
     @property
     def processing_spec(self) -> dict:
-        return asdict(self.processing)
+        """The processing parameters that change results (not the number of workers)."""
+        spec = asdict(self.processing)
+        spec.pop("workers")
+        return spec
 
     def with_processing(self, **changes) -> Session:
         """A copy with processing parameters changed (unknown names are errors)."""
