@@ -68,6 +68,8 @@ __all__ = [
 
 #: Intrinsic parameters refined per camera, in order.
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+#: Prior standard deviations of the intrinsics in the adjustment (fx, fy relative).
+DEFAULT_INTRINSIC_SIGMA = (0.03, 0.03, 10.0, 10.0, 0.05, 0.1, 0.005, 0.005, 0.2)
 
 
 class BundleError(MarkerlabError):
@@ -491,7 +493,9 @@ class BundleResult:
 class _Problem:
     """Parameter packing, vectorised residuals and the Jacobian sparsity of one adjustment."""
 
-    def __init__(self, img, obj, use, n_cams, refine_intrinsics, fixed, wand, wand_weight):
+    def __init__(self, img, obj, use, n_cams, refine_intrinsics, fixed, wand, wand_weight,
+                 prior=None):
+        self.prior = prior if refine_intrinsics else None      # (intr0 (C, 9), sigma (C, 9))
         self.obj = obj
         self.n_cams = n_cams
         self.refine_intrinsics = refine_intrinsics
@@ -554,6 +558,8 @@ class _Problem:
     def residuals(self, x, ext0, intr0):
         ext, intr, boards, wand_pts = self.unpack(x, ext0, intr0)
         r = [self.board_residuals(ext, intr, boards).ravel()]
+        if self.prior is not None:
+            r.append(((intr - self.prior[0]) / self.prior[1]).ravel())
         if self.n_wand:
             Rc = _rodrigues(ext[:, :3])
             X = wand_pts[self.w_frame, self.w_end]
@@ -593,6 +599,14 @@ class _Problem:
             rows.append(np.repeat(d0, 6))
             cols.append((self.o_wand + 6 * np.arange(self.n_wand)[:, None] + np.arange(6)).ravel())
             n_rows += self.n_wand
+        if self.prior is not None:
+            # the prior rows come right after the board rows in `residuals`: shift the others
+            n_prior = 9 * self.n_cams
+            board_rows = 2 * n_obs
+            rows = [np.where(rr >= board_rows, rr + n_prior, rr) for rr in rows]
+            rows.append(board_rows + np.arange(n_prior))
+            cols.append(self.o_intr + np.arange(n_prior))
+            n_rows += n_prior
         r = np.concatenate(rows)
         c = np.concatenate(cols)
         return scipy.sparse.csr_matrix((np.ones(r.size, dtype=np.int8), (r, c)),
@@ -672,6 +686,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                   loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
                   max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
                   desync_min_px: float = 1.0, desync_ratio: float = 3.0, max_rounds: int = 5,
+                  intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA,
                   max_nfev: int | None = None) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
 
@@ -710,6 +725,12 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         left out (a displaced view drags the frame's board pose away from its good views).
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
+    intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
+        Standard deviations of a Gaussian prior holding the refined intrinsics near their
+        initial values, in the order fx, fy (relative: 0.03 = 3 %), cx, cy (pixels), k1, k2,
+        p1, p2, k3. It keeps cameras that see the board in a few views, or in part of the
+        image only, from trading their focal length and distortion for pose (the default is
+        loose enough for a principal point a few pixels off). None: no prior.
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
 
@@ -733,6 +754,13 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     n_cams, n_frames = img.shape[:2]
     names = [c.name for c in cameras]
     intr = np.stack([_intrinsics(c) for c in cameras])
+    prior = None
+    if refine_intrinsics and intrinsic_sigma is not None:
+        sig = np.broadcast_to(np.asarray(intrinsic_sigma, dtype=np.float64), (n_cams, 9)).copy()
+        sig[:, :2] *= intr[:, :2]                  # focal sigmas are relative
+        if not np.all(sig > 0):
+            raise BundleError(f"Expected positive `intrinsic_sigma`, got {intrinsic_sigma!r}.")
+        prior = (intr.copy(), sig)
     T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
         cameras, img, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
     ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
@@ -762,7 +790,8 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     desync: list[tuple[int, int]] = []
     nfev = 0
     for _round in range(max_rounds):
-        problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight)
+        problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
+                           prior)
         x0 = problem.pack(ext, intr, boards, wand_pts)
         sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev)
         nfev += sol.nfev

@@ -94,6 +94,10 @@ class RigCalibrationReport:
     seconds : float
         Time of the bundle adjustment.
     warnings : tuple of str
+    image_points : ndarray of shape (n_cams, n_frames, n_points, 2)
+        The board detections used, pixels (NaN = not detected), for plots and checks.
+    views_used : ndarray of shape (n_cams, n_frames), bool
+        Views in the final adjustment (False for undetected, rejected and desynchronised).
     """
 
     cameras: tuple
@@ -111,6 +115,8 @@ class RigCalibrationReport:
     wand_frames: int = 0
     seconds: float = 0.0
     warnings: tuple = ()
+    image_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 2)))
+    views_used: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -296,10 +302,10 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     result = bundle_adjust(cams, image_points, board.object_points,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
     rig = CameraRig(result.cameras)
-    return rig, _report(result, names, counts[names[0]], intrinsic_reports)
+    return rig, _report(result, names, counts[names[0]], intrinsic_reports, image_points)
 
 
-def _report(result, names, n_frames, intrinsic_reports) -> RigCalibrationReport:
+def _report(result, names, n_frames, intrinsic_reports, image_points) -> RigCalibrationReport:
     cams = result.cameras
     warnings_ = []
     views = {n: int(v) for n, v in zip(names, result.views_used)}
@@ -327,7 +333,8 @@ def _report(result, names, n_frames, intrinsic_reports) -> RigCalibrationReport:
         desynchronised=result.desynchronised,
         centers=np.stack([c.center for c in cams]), rotations=np.stack([c.rotation for c in cams]),
         intrinsics=intrinsic_reports, wand_length_mean_mm=wand_mean, wand_length_std_mm=wand_std,
-        wand_frames=wand_frames, seconds=result.seconds, warnings=tuple(warnings_))
+        wand_frames=wand_frames, seconds=result.seconds, warnings=tuple(warnings_),
+        image_points=image_points, views_used=used)
 
 
 # ---------------------------------------------------------------------------- lab frame

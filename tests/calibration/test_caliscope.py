@@ -1,0 +1,83 @@
+"""Acceptance on real footage: caliscope's 4-webcam ChArUco recording (post_optimization).
+
+The board (inverted ChArUco, 4 x 5 squares of 54.0 mm, DICT_4X4_1000) is waved through the
+volume; its 12 inner corners are 54.0 mm apart. The rig is calibrated from the four videos
+(initial intrinsics from caliscope's camera_array.toml, refined in the adjustment), every
+frame seen by two or more cameras is triangulated, and the spacing of horizontally and
+vertically adjacent corners is compared with the printed 54.0 mm. Caliscope's own
+calibration of this footage, measured the same way, is the reference to beat
+(README: 53.82 +/- 0.78 mm by caliscope's triangulation; 53.78 +/- 0.62 mm by ours).
+"""
+
+import numpy as np
+import pytest
+
+from calibration.boards import CharucoBoard
+from calibration.bundle import triangulate_linear
+from calibration.rig import CameraRig
+from calibration.rig_calibration import calibrate_rig
+from tests.data import shared_data
+
+BOARD = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
+SQUARE_MM = 54.0
+
+
+def corner_spacing_mm(rig, image_points):
+    """Adjacent-corner distances (n_frames, 17) mm of the 3 x 4 corner grid, NaN if unseen."""
+    p = triangulate_linear(list(rig), image_points)             # (n_frames, 12, 3)
+    grid = p.reshape(len(p), 4, 3, 3)                            # ids row-major, 3 per row
+    along_x = np.linalg.norm(np.diff(grid, axis=2), axis=-1).reshape(len(p), -1)
+    along_y = np.linalg.norm(np.diff(grid, axis=1), axis=-1).reshape(len(p), -1)
+    return 1e3 * np.concatenate([along_x, along_y], axis=1)
+
+
+def stretch_mm(spacing):
+    """Spread of the per-frame mean spacing over the volume: its 5th-95th percentile range.
+
+    (The percentile range, not max - min, so that one frame caught mid-motion does not
+    decide it; max - min is recorded in benchmarks/RESULTS_calibration.md.)
+    """
+    seen = np.isfinite(spacing).any(axis=1)
+    per_frame = np.nanmean(spacing[seen], axis=1)
+    return np.percentile(per_frame, 95) - np.percentile(per_frame, 5)
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    initial = CameraRig.load(root / "camera_array.toml")
+    videos = {name: root / "calibration" / "extrinsic" / f"{name}.mp4" for name in initial.names}
+    rig, report = calibrate_rig(videos, BOARD, initial)
+    return initial, rig, report
+
+
+def test_reprojection_rms_per_camera_under_one_pixel(calibrated):
+    _, rig, report = calibrated
+    assert report.n_frames == 57
+    for name in rig.names:
+        assert report.per_camera_rms_px[name] <= 1.0, name
+        assert report.views_per_camera[name] >= 10, name
+
+
+def test_desynchronised_views_are_listed(calibrated):
+    _, rig, report = calibrated
+    # unsynchronised webcams: some views are displaced against the others
+    assert len(report.desynchronised) > 0
+    for name, frame in report.desynchronised:
+        assert name in rig.names and 0 <= frame < 57
+        assert not report.views_used[rig.index(name), frame]
+
+
+def test_board_square_is_54_mm_across_the_volume(calibrated):
+    initial, rig, report = calibrated
+    used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
+    spacing = corner_spacing_mm(rig, used)
+    seen = np.isfinite(spacing).any(axis=1)
+    assert seen.sum() >= 50                          # frames seen by two or more cameras
+    assert abs(np.nanmean(spacing) - SQUARE_MM) < 0.2
+    assert np.nanstd(spacing) <= 0.55
+    assert stretch_mm(spacing) <= 0.45
+    # better than caliscope's own calibration measured the same way (all its views)
+    reference = corner_spacing_mm(initial, report.image_points)
+    assert np.nanstd(spacing) < np.nanstd(reference)
+    assert abs(np.nanmean(spacing) - SQUARE_MM) < abs(np.nanmean(reference) - SQUARE_MM)
