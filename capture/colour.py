@@ -183,6 +183,42 @@ def _blob_centre(bgr: np.ndarray, filled: np.ndarray, x0: int, y0: int):
     return np.array([cx, cy]), area
 
 
+def _candidate_boxes(hsv: np.ndarray, ranges: Mapping[str, ColourRange], pad: int,
+                     max_regions: int = 256) -> list[tuple[int, int, int, int]]:
+    """Disjoint boxes (x0, y0, x1, y1) holding every pixel saturated and bright enough for any
+    colour, so that the per-colour masks are computed on small crops rather than whole frames
+    (the whole frame when the scene is too colourful for crops to pay off)."""
+    h, w = hsv.shape[:2]
+    s_min = min(r.saturation[0] for r in ranges.values())
+    v_min = min(r.value[0] for r in ranges.values())
+    cand = cv2.inRange(hsv, np.array([0.0, np.ceil(s_min), np.ceil(v_min)]), np.array([180.0, 255.0, 255.0]))
+    found, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not found:
+        return []
+    if len(found) > max_regions:
+        return [(0, 0, w, h)]
+    stats = np.array([cv2.boundingRect(c) for c in found]).reshape(-1, 4)
+    x0 = np.maximum(stats[:, 0] - pad, 0)
+    y0 = np.maximum(stats[:, 1] - pad, 0)
+    x1 = np.minimum(stats[:, 0] + stats[:, 2] + pad, w)
+    y1 = np.minimum(stats[:, 1] + stats[:, 3] + pad, h)
+    boxes = [list(b) for b in zip(x0.tolist(), y0.tolist(), x1.tolist(), y1.tolist())]
+    merged = True
+    while merged and len(boxes) > 1:           # union overlapping boxes until none overlap
+        merged = False
+        out: list[list[int]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
+                    o[:] = [min(o[0], b[0]), min(o[1], b[1]), max(o[2], b[2]), max(o[3], b[3])]
+                    merged = True
+                    break
+            else:
+                out.append(b)
+        boxes = out
+    return [tuple(b) for b in boxes]
+
+
 def detect_colour_markers(image, colours: Sequence[str] | Mapping[str, ColourRange] = tuple(DEFAULT_COLOURS),
                           *, min_area: float = 12.0, max_area: float | None = None,
                           min_circularity: float = 0.6, open_px: int = 1) -> ColourMarkers:
@@ -218,12 +254,16 @@ def detect_colour_markers(image, colours: Sequence[str] | Mapping[str, ColourRan
     h, w = hsv.shape[:2]
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1, 2 * open_px + 1)) \
         if open_px > 0 else None
+    boxes = _candidate_boxes(hsv, ranges, pad=open_px + 3)
     labels, centres, areas, circs, counts = [], [], [], [], {}
     for name, rng in ranges.items():
-        mask = rng.mask(hsv)
-        if kernel is not None:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours = []
+        for x0, y0, x1, y1 in boxes:
+            mask = rng.mask(hsv[y0:y1, x0:x1])
+            if kernel is not None:
+                mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
+            found, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
+            contours.extend(found)
         best = None
         n_valid = 0
         for c in contours:

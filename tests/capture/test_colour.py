@@ -111,3 +111,16 @@ def test_bad_input():
         ColourRange((0, 10), saturation=(200, 100))
     assert len(detect_colour_markers(np.full((20, 20, 3), 128, np.uint8))) == 0
     assert set(DEFAULT_COLOURS) >= {"red", "orange", "yellow", "green", "cyan", "blue", "magenta"}
+
+
+def test_colourful_scene_and_image_border():
+    """Hundreds of saturated specks (the whole-frame path) and a disc cut by the image border."""
+    rng = np.random.default_rng(6)
+    img = render_discs((400, 200), [((100.2, 100.6), 10.0, PAINTS["blue"]), ((3.0, 40.0), 6.0, PAINTS["green"])],
+                       background=(170, 175, 165))
+    ys, xs = rng.integers(150, 200, 400), rng.integers(200, 400, 400)
+    img[ys, xs] = PAINTS["magenta"]                      # isolated pixels: removed by the opening
+    img = np.clip(np.rint(img + rng.normal(0, 1.0, img.shape)), 0, 255).astype(np.uint8)
+    found = detect_colour_markers(img, ["blue", "green", "magenta"], min_circularity=0.3)
+    np.testing.assert_allclose(found.points["blue"], [100.2, 100.6], atol=0.03)
+    assert "green" in found.points and "magenta" not in found.points
