@@ -1,1 +1,36 @@
-"""Camera model, calibration targets, intrinsic and multi-camera calibration, the lab frame."""
+"""Camera model, calibration targets, intrinsic and multi-camera calibration, the lab frame.
+
+Cameras follow OpenCV (``x_cam = R @ x_lab + t``, x right, y down, z forward); the lab frame
+comes from a ChArUco board lying on the floor (``docs/conventions.md``).
+"""
+
+from calibration.boards import (
+    BoardDetection,
+    BoardDiagnosis,
+    BoardError,
+    CharucoBoard,
+    Chessboard,
+    diagnose_board,
+)
+from calibration.bundle import BundleError, WandObservations
+from calibration.camera import Camera, CameraError
+from calibration.corners import refine_saddle
+from calibration.intrinsics import CalibrationError, calibrate_camera
+from calibration.printing import board_image, save_board
+from calibration.report import CalibrationReport
+from calibration.rig import CameraRig, RigError, RigFileError
+from calibration.rig_calibration import (
+    RigCalibrationError,
+    RigCalibrationReport,
+    calibrate_rig,
+    plot_camera_layout,
+    set_lab_frame,
+)
+
+__all__ = [
+    "BoardDetection", "BoardDiagnosis", "BoardError", "CharucoBoard", "Chessboard",
+    "diagnose_board", "BundleError", "WandObservations", "Camera", "CameraError",
+    "refine_saddle", "CalibrationError", "calibrate_camera", "board_image", "save_board",
+    "CalibrationReport", "CameraRig", "RigError", "RigFileError", "RigCalibrationError",
+    "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
+]
