@@ -25,15 +25,15 @@ def _opencv(img, refine):
     return ids.ravel(), np.asarray(corners, float).reshape(-1, 4, 2)
 
 
-def _scene(rng, width, n=12, noise=2.0, inverted=False):
-    """n tags of about `width` px on a grid, tilted up to 20 deg, grey 30..221, Gaussian noise."""
+def _scene(rng, width, n=12, noise=2.0, inverted=False, tilt=0.35):
+    """n tags of about `width` px on a grid, tilted up to `tilt` rad, grey 30..221, Gaussian noise."""
     cell = int(3 * width)
     cols = 4
     size = (cols * cell, -(-n // cols) * cell)
     tags, truth = [], []
     for i in range(n):
         centre = ((i % cols + 0.5) * cell + rng.uniform(-1, 1), (i // cols + 0.5) * cell + rng.uniform(-1, 1))
-        H = homography_to(random_tag_corners(rng, centre, width * rng.uniform(1.0, 1.2)))
+        H = homography_to(random_tag_corners(rng, centre, width * rng.uniform(1.0, 1.2), tilt=tilt))
         bits = tag_bits(DICT, i)
         tags.append((~bits if inverted else bits, H))
         truth.append(tag_corners(H))
@@ -54,10 +54,10 @@ def _radial_bias(err, truth_of_found):
     return (err * u).sum(-1).mean()        # > 0: outward
 
 
-@pytest.mark.parametrize("width", [20, 30, 50, 80])
-def test_edge_fit_accuracy_and_bias_on_rendered_tags(width):
+@pytest.mark.parametrize("width,tilt", [(20, 0.35), (30, 0.35), (50, 0.35), (80, 0.35), (30, 0.7)])
+def test_edge_fit_accuracy_and_bias_on_rendered_tags(width, tilt):
     rng = np.random.default_rng(width)
-    img, truth = _scene(rng, width)
+    img, truth = _scene(rng, width, tilt=tilt)
     ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
     assert len(ids) == len(truth)
     refined = refine_tag_corners(img, raw, 6)
