@@ -236,15 +236,28 @@ def floor_board_pose() -> np.ndarray:
     return T
 
 
+def _camera_pairs(cameras, centre) -> list[tuple[int, ...]]:
+    """Neighbouring cameras (in azimuth about the volume's axis) less than 100° apart."""
+    az = np.array([np.arctan2(c.center[1] - centre[1], c.center[0] - centre[0]) for c in cameras])
+    order = np.argsort(az)
+    pairs = []
+    for a, b in zip(order, np.roll(order, -1)):
+        gap = np.mod(az[b] - az[a], 2 * np.pi)
+        if a != b and gap < np.deg2rad(100.0):
+            pairs.append((int(a), int(b)))
+    return pairs or [(int(k),) for k in order]
+
+
 def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: int = 0,
                  duration: float | None = None, floor_board: BoardSpec = FLOOR_BOARD) -> np.ndarray:
     """A hand-held board's poses T_lab_board (n, 4, 4) at `times` (s).
 
-    The centre follows a Lissajous path through the volume (X, Y ± 1 m, height 0.7..1.7 m);
-    the printed face turns about the vertical so that it dwells facing the gap between two
-    neighbouring cameras (its azimuth moves fast past a camera and slowly between two) and
-    tilts up towards the cameras, with slow wobbles of ±25° tilt and ±20° roll — the smooth
-    motions of a person walking the board round the room.
+    The centre follows a Lissajous path through the volume (X ± 1.1 m, Y ± 0.6 m about the
+    floor board's centre, height 0.45..1.35 m). The printed face turns to each pair of
+    neighbouring cameras in turn (the bisector of the directions to the two of them, so
+    both see it at moderate obliquity), dwelling on a pair and turning smoothly to the next,
+    with slow wobbles of ±15° tilt and ±20° roll: the smooth motion of a person showing the
+    board round the room.
     """
     t = np.atleast_1d(np.asarray(times, float))
     T_total = float(duration if duration is not None else max(t.max(), 1e-6))
@@ -252,25 +265,35 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
     ph = rng.uniform(0, 2 * np.pi, 8)
     c = volume_centre(floor_board)
     u = t / T_total
-    centre = c + np.stack([0.95 * np.sin(2 * np.pi * 1.0 * u + ph[0]),
-                           0.95 * np.sin(2 * np.pi * 1.5 * u + ph[1]),
-                           1.2 + 0.45 * np.sin(2 * np.pi * 2.5 * u + ph[2])], axis=-1)
-    centres = np.array([cam.center for cam in cameras])
-    az_cams = np.sort(np.mod(np.arctan2(centres[:, 1] - c[1], centres[:, 0] - c[0]), 2 * np.pi))
-    n = len(cameras)
-    gaps = np.diff(np.concatenate([az_cams, [az_cams[0] + 2 * np.pi]]))
-    mids = az_cams + gaps / 2                           # between neighbouring cameras
-    # azimuth of the face: one turn round the room, dwelling at each gap
-    s = u * n
-    k = np.floor(s).astype(int)
-    frac = s - k
-    eased = frac - 0.8 * np.sin(2 * np.pi * frac) / (2 * np.pi)
-    a0 = mids[k % n]
-    a1 = mids[(k + 1) % n] + np.where((k + 1) % n == 0, 2 * np.pi, 0.0)
-    az = a0 + (a1 - a0) * eased + 0.25 * np.sin(2 * np.pi * 3.0 * u + ph[3])
-    elev = np.deg2rad(28.0 + 18.0 * np.sin(2 * np.pi * 2.0 * u + ph[4]))
-    face = np.stack([np.cos(az) * np.cos(elev), np.sin(az) * np.cos(elev), np.sin(elev)], axis=-1)
-    roll = np.deg2rad(20.0 * np.sin(2 * np.pi * 1.7 * u + ph[5]))
+    centre = c + np.stack([1.35 * np.sin(2 * np.pi * 1.5 * u + ph[0]),
+                           0.75 * np.sin(2 * np.pi * 2.5 * u + ph[1]),
+                           0.95 + 0.55 * np.sin(2 * np.pi * 3.5 * u + ph[2])], axis=-1)
+    pairs = _camera_pairs(cameras, c)
+    eyes = np.array([cam.center for cam in cameras])
+
+    def aim(k):
+        """Bisector of the unit directions from the board to the cameras of pair k, (n, 3)."""
+        dirs = [eyes[i] - centre for i in pairs[k]]
+        v = sum(d / np.linalg.norm(d, axis=1, keepdims=True) for d in dirs)
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    n_pairs = len(pairs)
+    s = u * n_pairs
+    k = np.floor(s).astype(int) % n_pairs
+    frac = s - np.floor(s)
+    w = np.clip((frac - 0.7) / 0.3, 0.0, 1.0)
+    w = w * w * (3 - 2 * w)                                # dwell, then turn to the next pair
+    aims = np.stack([aim(j) for j in range(n_pairs)])      # (n_pairs, n, 3)
+    idx = np.arange(t.size)
+    face = (1 - w)[:, None] * aims[k, idx] + w[:, None] * aims[(k + 1) % n_pairs, idx]
+    face[:, 2] += 0.25                                    # held slightly tilted up
+    face /= np.linalg.norm(face, axis=1, keepdims=True)
+    # wobble: tilt about a horizontal axis in the board plane
+    tilt = np.deg2rad(15.0 * np.sin(2 * np.pi * 4.3 * u + ph[4]))
+    side = np.cross(face, [0.0, 0.0, 1.0])
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-9)
+    face = np.cos(tilt)[:, None] * face + np.sin(tilt)[:, None] * np.cross(side, face)
+    roll = np.deg2rad(20.0 * np.sin(2 * np.pi * 2.7 * u + ph[5]))
     # board frame: z into the print = -face; y (down the print) from lab down, rolled
     z = -face
     down = np.array([0.0, 0.0, -1.0])
@@ -281,8 +304,8 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
     x = np.cross(y, z)
     T = np.tile(np.eye(4), (t.size, 1, 1))
     T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, z
-    w, h = board.size
-    T[:, :3, 3] = centre - (x * w / 2 + y * h / 2)
+    bw, bh = board.size
+    T[:, :3, 3] = centre - (x * bw / 2 + y * bh / 2)
     return T
 
 

@@ -505,7 +505,8 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
             finally:
                 _PROGRESS = None
         else:
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            # "spawn": forking a process whose OpenCV or BLAS threads hold a lock deadlocks
+            ctx = mp.get_context("spawn")
             queue = ctx.Queue()
             with ctx.Pool(n_proc, initializer=_init_worker, initargs=(queue,)) as pool:
                 result = pool.map_async(_render_camera, jobs)

@@ -1,0 +1,61 @@
+"""The ``markerlab synth`` subcommand: render a synthetic session folder with its truth."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_synth_command"]
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 1280x720, got {text!r}") from None
+    return w, h
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from synthetic_images.session import make_session
+
+    out = make_session(args.out, cameras=args.cameras, size=args.size, frames=args.frames,
+                       seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
+                       static_frames=args.static_frames, calibration_frames=args.calibration_frames,
+                       overwrite=args.overwrite, processes=args.processes, progress=not args.quiet)
+    if not args.quiet:
+        print(f"wrote {out} (session.toml, calibration/, floor/, trials/, truth/)")
+    return 0
+
+
+def add_synth_command(subparsers) -> argparse.ArgumentParser:
+    """Register ``markerlab synth OUT [...]`` on an argparse subparsers object.
+
+    Returns the new subparser (its ``func`` default runs the command and returns the exit
+    code); :class:`~kinematics.validation.MarkerlabError` from bad options propagates to the
+    caller's handler.
+    """
+    p = subparsers.add_parser("synth", help="render a synthetic multi-camera session with ground truth",
+                              description="Render a synthetic marker motion-capture session (calibration "
+                                          "footage, floor board, static and walking trials) with its "
+                                          "complete ground truth; see docs/session.md.")
+    p.add_argument("out", help="session folder to create")
+    p.add_argument("--cameras", type=int, default=4, metavar="N", help="number of cameras, 2..12 (4)")
+    p.add_argument("--frames", type=int, default=100, metavar="F", help="walking-trial frames (100)")
+    p.add_argument("--static-frames", type=int, default=5, metavar="F", help="static-trial frames (5)")
+    p.add_argument("--calibration-frames", type=int, default=60, metavar="F",
+                   help="frames of calibration footage (60)")
+    p.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH", help="image size (1280x720)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (0)")
+    p.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
+                   help="sensor noise, grey levels (2.0; 0 for clean images)")
+    p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
+    p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
+                   help="landmark markers: ArUco tags or coloured spheres (aruco)")
+    p.add_argument("--processes", type=int, default=None, metavar="P",
+                   help="worker processes (default: up to 2)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_synth)
+    return p
+
+

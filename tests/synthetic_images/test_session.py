@@ -1,0 +1,136 @@
+"""Session folders: layout, schema, truth consistent with the images, determinism."""
+
+import hashlib
+import tomllib
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.rig import CameraRig
+from kinematics.io import read_angles_csv
+from kinematics.model import load_model
+from synthetic_images.session import SessionError, make_session
+from synthetic_images.subject import MEDIAL
+
+SMALL = dict(cameras=2, size=(320, 180), frames=3, static_frames=1, calibration_frames=2,
+             images=True, processes=1)
+
+
+def _digest(folder):
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    return make_session(tmp_path_factory.mktemp("s") / "session", **SMALL)
+
+
+def test_layout_and_schema(small):
+    doc = tomllib.loads((small / "session.toml").read_text())
+    names = doc["cameras"]["names"]
+    assert names == ["cam_00", "cam_01"] and doc["session"]["frame_rate"] == 50.0
+    for name in names:
+        assert len(list((small / doc["cameras"]["calibration"][name]).glob("*.png"))) == 2
+        assert (small / doc["cameras"]["floor"][name]).is_file()
+        for trial in doc["trials"].values():
+            assert len(list((small / trial["videos"][name]).glob("*.png"))) == trial["frames"]
+    assert doc["static_trial"] == "static" and doc["trials"]["static"]["static"] is True
+    assert doc["markers"]["kind"] == "aruco" and doc["markers"]["tag_size"] == pytest.approx(0.07)
+    ids = doc["markers"]["ids"]
+    assert len(set(ids.values())) == len(ids) and "RTH1" in ids and "LMMA" in ids
+    assert not set(MEDIAL) & set(doc["trials"]["walking"]["landmarks"])
+    for key in ("squares", "square_length", "marker_length", "dictionary", "inverted", "legacy"):
+        assert key in doc["calibration_board"] and key in doc["floor_board"]
+    rig = CameraRig.load(small / "truth" / "calibration.toml")
+    assert rig.names == tuple(names)
+
+
+def test_truth_files(small):
+    model = load_model()
+    for trial, n in (("static", 1), ("walking", 3)):
+        folder = small / "truth" / trial
+        lines = (folder / "markers.csv").read_text().splitlines()
+        assert lines[0] == "frame,label,x,y,z"
+        labels = {line.split(",")[1] for line in lines[1:]}
+        assert {"RTH1", "RTH1_c0", "RTH1_c3", "RASI_c2"} <= labels
+        assert (trial == "static") == ("RMFE" in labels)
+        assert len(lines) - 1 == n * len(labels)
+        poses = np.load(folder / "poses.npz")
+        assert set(poses.files) == set(model.segments)
+        assert poses["pelvis"].shape == (n, 4, 4) and np.all(np.isfinite(poses["foot_l"]))
+        time, angles = read_angles_csv(folder / "angles.csv")
+        assert list(angles) == model.angle_columns and time.shape == (n,)
+        proj = np.load(folder / "projections.npz")
+        assert proj["uv"].shape == (2, n, len(labels), 2)
+        assert proj["visible"].dtype == bool
+        np.testing.assert_array_equal(proj["visible"], proj["in_image"] & proj["facing"] & proj["unoccluded"])
+    board = np.load(small / "truth" / "calibration" / "board.npz")
+    assert board["T_lab_board"].shape == (2, 4, 4) and board["uv"].shape[:2] == (2, 2)
+
+
+def test_same_seed_same_bytes(small, tmp_path):
+    again = make_session(tmp_path / "again", **SMALL)
+    assert _digest(again) == _digest(small)
+    other = make_session(tmp_path / "other", **{**SMALL, "seed": 1})
+    assert _digest(other) != _digest(small)
+
+
+def test_truth_matches_what_opencv_detects(tmp_path):
+    """In a clean full-size frame every tag OpenCV finds is one the truth calls visible; an
+    unoccluded one of 20 px or more is at its true place (OpenCV's corners carry 0.2-0.9 px
+    of bias and more on foreshortened tags, hence 1.5 px), and most visible tags of 25 px
+    or more are found."""
+    out = make_session(tmp_path / "full", cameras=2, frames=1, static_frames=1, calibration_frames=1,
+                       images=True, noise=0.0, blur=0.0, processes=1)
+    doc = tomllib.loads((out / "session.toml").read_text())
+    by_id = {v: k for k, v in doc["markers"]["ids"].items()}
+    proj = np.load(out / "truth" / "walking" / "projections.npz")
+    labels = list(proj["labels"])
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    found_visible, n_visible_large, n_found_large = 0, 0, 0
+    for k, name in enumerate(doc["cameras"]["names"]):
+        img = cv2.imread(str(out / doc["trials"]["walking"]["videos"][name] / "000000.png"))
+        corners, ids, _ = detector.detectMarkers(img)
+        ids = [] if ids is None else ids.ravel().tolist()
+        found = {by_id[i]: c.reshape(4, 2) for i, c in zip(ids, corners)}
+        for label, c in found.items():
+            idx = [labels.index(f"{label}_c{j}") for j in range(4)]
+            assert proj["visible"][k, 0, labels.index(label)], label
+            uv = proj["uv"][k, 0, idx]
+            sides = np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1)
+            if proj["visible"][k, 0, idx].all() and sides.min() >= 20:
+                err = np.linalg.norm(c - uv, axis=1)
+                assert err.max() < 1.5, (label, err)
+                found_visible += 1
+        for label in doc["markers"]["ids"]:
+            if label not in labels or not proj["visible"][k, 0, labels.index(label)]:
+                continue
+            uv = proj["uv"][k, 0, [labels.index(f"{label}_c{j}") for j in range(4)]]
+            if np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1).min() >= 25:
+                n_visible_large += 1
+                n_found_large += label in found
+    assert found_visible >= 10
+    assert n_found_large >= 0.7 * n_visible_large
+
+
+def test_video_output(tmp_path):
+    out = make_session(tmp_path / "video", **{**SMALL, "images": False})
+    doc = tomllib.loads((out / "session.toml").read_text())
+    path = out / doc["trials"]["walking"]["videos"]["cam_00"]
+    assert path.suffix == ".mp4"
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 3
+
+
+def test_bad_requests(small):
+    with pytest.raises(SessionError, match="not empty"):
+        make_session(small, **SMALL)
+    with pytest.raises(SessionError, match="markers"):
+        make_session(small.parent / "x", **{**SMALL, "markers": "paint"})
+    with pytest.raises(SessionError, match="cameras"):
+        make_session(small.parent / "y", **{**SMALL, "cameras": 1})

@@ -1,0 +1,84 @@
+"""The subject: model-measured truth equals the generating motion; gait looks like gait."""
+
+import numpy as np
+import pytest
+
+from kinematics.model import load_model
+from synthetic_images.scene import MarkerSet, marker_geometry
+from synthetic_images.subject import MEDIAL, SEGMENTS, Subject, SubjectError
+
+
+@pytest.fixture(scope="module")
+def walk():
+    subject = Subject(speed=1.2, start=(-1.0, 0.0))
+    times = np.arange(0, 1.1, 0.02)
+    state = subject.state(times)
+    return subject, state, marker_geometry(subject, state, MarkerSet())
+
+
+def test_model_on_true_markers_recovers_generating_angles(walk):
+    """The subject's frames were built to be the default model's anatomical frames, so the model
+    applied to the true tag centres gives back the angles that posed it (an independent check of
+    both: one is forward kinematics, the other frames from landmarks)."""
+    _, state, geo = walk
+    model = load_model()
+    poses = model.skeletal_poses(geo.points)
+    angles = model.joint_angles(poses, degrees=True)
+    for joint, value in angles.items():
+        np.testing.assert_allclose(value, state.angles[joint], atol=1e-6)   # degrees, round-off
+    for seg in ("pelvis", "thigh_r", "thigh_l"):                            # same origins too
+        np.testing.assert_allclose(poses[seg], state.T_lab_seg[seg], atol=1e-9)
+
+
+def test_gait_ranges_and_floor_contact(walk):
+    subject, state, geo = walk
+    knee = state.angles["knee_r"][:, 0]
+    hip = state.angles["hip_r"][:, 0]
+    assert 55 < knee.max() < 70 and knee.min() < 8            # Winter (1991): ~60 deg in swing
+    assert 25 < hip.max() < 35 and -15 < hip.min() < -5
+    # the lower foot touches the floor in every frame, nothing goes below it
+    lowest = np.min([np.minimum(a[:, 2], b[:, 2]) - r for name, a, b, r, _ in geo.capsules
+                     if name.startswith("foot")], axis=0)
+    assert np.all(lowest > -0.005) and np.all(lowest < 0.005)           # metres: sole on floor
+    heel = np.minimum(geo.points["RHEE"][:, 2], geo.points["LHEE"][:, 2])
+    assert np.all(heel > 0.0) and np.all(heel < 0.1)
+    x = state.T_lab_seg["pelvis"][:, 0, 3]
+    np.testing.assert_allclose(np.diff(x) / 0.02, 1.2, rtol=1e-9)         # constant speed
+    assert set(state.T_lab_seg) == set(SEGMENTS)
+
+
+def test_markers_outside_body_and_medial_removal(walk):
+    subject, state, _ = walk
+    geo = marker_geometry(subject, state, MarkerSet(), remove=MEDIAL)
+    for lab in MEDIAL:
+        assert lab not in geo.points and f"{lab}_c0" not in geo.points
+    # every tag centre lies outside every capsule (tags sit on the skin, not inside it)
+    for name, a, b, r, _ in geo.capsules:
+        ab = b - a
+        for lab in subject.landmarks:
+            if lab in MEDIAL:
+                continue
+            p = geo.points[lab]
+            t = np.clip(np.einsum("nk,nk->n", p - a, ab) / np.einsum("nk,nk->n", ab, ab), 0, 1)
+            d = np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+            assert np.all(d > r), (lab, name)
+    # tag corners are tag_size apart, in OpenCV order (c0 -> c1 along the print's x)
+    ts = MarkerSet().tag_size
+    c = [geo.points[f"RTH1_c{k}"] for k in range(4)]
+    np.testing.assert_allclose(np.linalg.norm(c[1] - c[0], axis=1), ts, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(c[2] - c[0], axis=1), ts * np.sqrt(2), atol=1e-12)
+
+
+def test_colour_markers_are_spheres_off_the_skin(walk):
+    subject, state, _ = walk
+    ms = MarkerSet(kind="colour")
+    geo = marker_geometry(subject, state, ms)
+    assert len(geo.spheres) == len(subject.landmarks)
+    assert "RASI_c0" not in geo.points and "RTH1_c0" in geo.points      # clusters stay tags
+    colours = ms.colours(subject.landmarks)
+    assert len(set(colours.values())) == len(colours)                   # one hue each
+
+
+def test_bad_subject():
+    with pytest.raises(SubjectError, match="height"):
+        Subject(height=175)
