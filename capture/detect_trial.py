@@ -421,10 +421,15 @@ def _camera_model_meta(camera) -> object:
     return out
 
 
+MAX_CHUNK_FRAMES = 900
+
+
 def _chunks(n: int, n_cams: int, n_workers: int, chunk_frames: int | None) -> list[tuple[int, int]]:
+    """Frame ranges per task: at least two tasks per worker, at most MAX_CHUNK_FRAMES frames each
+    (a long recording is saved, and resumable, chunk by chunk)."""
     if chunk_frames is None:
         per_cam = max(1, -(-2 * n_workers // n_cams)) if n_workers > 1 else 1
-        chunk_frames = max(50, -(-n // per_cam))
+        chunk_frames = min(MAX_CHUNK_FRAMES, max(50, -(-n // per_cam)))
     chunk_frames = max(1, int(chunk_frames))
     return [(s, min(s + chunk_frames, n)) for s in range(0, n, chunk_frames)]
 
@@ -459,7 +464,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     n_workers : int, optional
         Worker processes (default: all cores); 1 detects in this process.
     chunk_frames : int, optional
-        Frames per task (default: enough chunks to keep every worker busy).
+        Frames per task (default: enough chunks to keep every worker busy, at most 900).
     progress : bool
         Show a progress bar (tqdm).
     force : bool
