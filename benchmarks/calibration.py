@@ -1,0 +1,162 @@
+"""Rig calibration: markerlab's bundle adjustment against OpenCV 5's cv2.calibrateMultiview.
+
+Both run in this process on the same detections:
+
+1. Synthetic: 4 cameras, 100 board views (10 x 7 corners, 50 mm), Gaussian pixel noise
+   0.3 px, ground truth known. calibrateMultiview diverges on partial views, so it gets the
+   full-board views only; markerlab gets the same full-board views (like for like) and then
+   every view (partial ones too). Accuracy is each camera's centre and orientation relative
+   to camera 0 (both methods fix camera 0), compared with the truth.
+2. Real: caliscope's 4-webcam footage (57 frames, inverted ChArUco, 54 mm squares): both on
+   the full-board views, markerlab also on all; the board's adjacent-corner spacing
+   triangulated (linear) with each rig, against the printed 54.0 mm.
+
+Run:  /work/venv/bin/python benchmarks/calibration.py
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calibration.boards import CharucoBoard  # noqa: E402
+from calibration.bundle import board_image_points, bundle_adjust, triangulate_linear  # noqa: E402
+from calibration.camera import Camera  # noqa: E402
+from calibration.rig import CameraRig  # noqa: E402
+from calibration.rig_calibration import detect_board_views  # noqa: E402
+from tests.calibration.test_bundle import (  # noqa: E402
+    grid_points,
+    perturbed,
+    synthetic_cameras,
+    synthetic_views,
+)
+
+
+def multiview(cams0, img, obj):
+    """cv2.calibrateMultiview on views where the whole board is seen; cameras in cam 0's frame."""
+    full = np.isfinite(img[..., 0]).all(axis=-1)
+    n_cams, n_frames = full.shape
+    objp = [obj.astype(np.float32)] * n_frames
+    ip = [[np.nan_to_num(img[c, f]).astype(np.float32) for f in range(n_frames)]
+          for c in range(n_cams)]
+    t = time.perf_counter()
+    rms, Ks, ds, Rs, Ts = cv2.calibrateMultiview(
+        objp, ip, [c.size for c in cams0], full.astype(np.uint8), np.zeros(n_cams, np.uint8),
+        None, None, None, None)
+    seconds = time.perf_counter() - t
+    cams = []
+    for c, K, d, r, tv in zip(cams0, Ks, ds, Rs, Ts):
+        K = np.array(K, float)
+        K[0, 1] = 0.0
+        cams.append(Camera(c.name, c.size, K, np.ravel(d)[:5], np.ravel(r), np.ravel(tv)))
+    return cams, seconds, rms
+
+
+def errors(cams, truth):
+    """Centre (mm) and orientation (deg) errors of each camera relative to camera 0."""
+    T0 = truth[0].T_cam_lab
+    centre, angle = [], []
+    for est, true in zip(cams, truth):
+        T = np.asarray(est.T_cam_lab) @ T0                       # into the true lab frame
+        R = T[:3, :3]
+        centre.append(1e3 * np.linalg.norm(-R.T @ T[:3, 3] - true.center))
+        angle.append(np.rad2deg(Rotation.from_matrix(R @ true.rotation_matrix.T).magnitude()))
+    return np.array(centre[1:]), np.array(angle[1:])
+
+
+def spacing_mm(rig, img):
+    p = triangulate_linear(list(rig), img)
+    g = p.reshape(len(p), 4, 3, 3)
+    s = np.concatenate([np.linalg.norm(np.diff(g, axis=2), axis=-1).reshape(len(p), -1),
+                        np.linalg.norm(np.diff(g, axis=1), axis=-1).reshape(len(p), -1)], axis=1)
+    s = 1e3 * s[np.isfinite(s).any(axis=1)]
+    per_frame = np.nanmean(s, axis=1)
+    return (np.nanmean(s), np.nanstd(s), per_frame.max() - per_frame.min(),
+            np.percentile(per_frame, 95) - np.percentile(per_frame, 5))
+
+
+def synthetic():
+    rng = np.random.default_rng(7)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 100, rng, noise=0.3)
+    full = np.isfinite(img[..., 0]).all(axis=-1)
+    img_full = np.where(full[..., None, None], img, np.nan)
+    print(f"synthetic: 4 cameras, 100 frames, {int(np.isfinite(img[..., 0, 0]).sum())} views "
+          f"({int(full.sum())} full-board), noise 0.3 px")
+    mv, t_mv, rms_mv = multiview(cams, img_full, obj)
+    init = [perturbed(c) for c in cams]
+    t = time.perf_counter()
+    ours_full = bundle_adjust(init, img_full, obj)
+    t_full = time.perf_counter() - t
+    t = time.perf_counter()
+    ours_all = bundle_adjust(init, img, obj)
+    t_all = time.perf_counter() - t
+    rows = [("cv2.calibrateMultiview (full views)", mv, t_mv),
+            ("markerlab bundle_adjust (full views)", ours_full.cameras, t_full),
+            ("markerlab bundle_adjust (all views)", ours_all.cameras, t_all)]
+    print(f"{'method':40s} {'centre err mm (max/mean)':>26s} {'rot err deg (max/mean)':>24s} {'time s':>8s}")
+    res = {}
+    for name, c, sec in rows:
+        ce, ro = errors(c, cams)
+        res[name] = (ce, ro, sec)
+        print(f"{name:40s} {ce.max():12.3f} / {ce.mean():6.3f} {ro.max():12.4f} / {ro.mean():6.4f} {sec:8.2f}")
+    ce_mv, ro_mv, _ = res[rows[0][0]]
+    ce_f, ro_f, _ = res[rows[1][0]]
+    print(f"ratio (multiview / markerlab, full views): centre error {ce_mv.mean() / ce_f.mean():.2f}x, "
+          f"rotation error {ro_mv.mean() / ro_f.mean():.2f}x, time {t_full / t_mv:.1f}x slower")
+    print(f"bundle adjustment, 4 cameras x 100 frames (all views): {t_all:.2f} s "
+          f"({ours_all.n_iterations} residual evaluations)")
+
+
+def real():
+    root = ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
+    if not root.is_dir():
+        print("caliscope data not found; real-data comparison skipped")
+        return
+    board = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
+    initial = CameraRig.load(root / "camera_array.toml")
+    img = np.stack([board_image_points(detect_board_views(
+        n, root / "calibration" / "extrinsic" / f"{n}.mp4", board)[0], 12) for n in initial.names])
+    full = np.isfinite(img[..., 0]).all(axis=-1)
+    img_full = np.where(full[..., None, None], img, np.nan)
+    print(f"\nreal (caliscope post_optimization): {int(np.isfinite(img[..., 0, 0]).sum())} views, "
+          f"{int(full.sum())} full-board; adjacent-corner spacing, printed 54.000 mm")
+    mv, t_mv, rms_mv = multiview(list(initial), img_full, board.object_points)
+    t = time.perf_counter()
+    ours_full = bundle_adjust(list(initial), img_full, board.object_points)
+    t_full = time.perf_counter() - t
+    t = time.perf_counter()
+    ours_all = bundle_adjust(list(initial), img, board.object_points)
+    t_all = time.perf_counter() - t
+
+    def kept(result, im):
+        out = im.copy()
+        out[~np.isfinite(result.view_rms_px)] = np.nan
+        return out
+
+    rows = [("caliscope camera_array.toml (all views)", list(initial), img, float("nan")),
+            ("cv2.calibrateMultiview (full views)", mv, img_full, t_mv),
+            ("markerlab bundle_adjust (full views)", ours_full.cameras, kept(ours_full, img_full), t_full),
+            ("markerlab bundle_adjust (all views)", ours_all.cameras, kept(ours_all, img), t_all)]
+    print(f"{'rig':42s} {'mean mm':>8s} {'std mm':>7s} {'max-min':>8s} {'p5-p95':>7s} {'time s':>7s}")
+    for name, c, im, sec in rows:
+        m, s, rng_, p = spacing_mm(c, im)
+        print(f"{name:42s} {m:8.3f} {s:7.3f} {rng_:8.3f} {p:7.3f} {sec:7.2f}")
+    print(f"cv2.calibrateMultiview RMS {rms_mv:.3f} px; markerlab RMS per camera (all views) "
+          + ", ".join(f"{r:.2f}" for r in ours_all.rms_px) + f" px, {len(ours_all.desynchronised)} "
+          "desynchronised views left out")
+
+
+if __name__ == "__main__":
+    print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
+    synthetic()
+    real()
