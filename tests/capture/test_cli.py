@@ -94,10 +94,26 @@ def _render(folder, markers):
 
 
 @pytest.fixture(scope="module")
-def aruco_run(tmp_path_factory):
-    """A rendered ArUco session and the result of `markerlab run` on it."""
-    folder = _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
+def rendered(tmp_path_factory):
+    """A small rendered ArUco session (never modified: tests copy it)."""
+    return _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
+
+
+@pytest.fixture(scope="module")
+def aruco_run(rendered, tmp_path_factory):
+    """`markerlab run` on a copy of the rendered session: the whole system."""
+    folder = tmp_path_factory.mktemp("run") / "session"
+    shutil.copytree(rendered, folder)
     code, out, err = markerlab("run", folder, "--quiet")
+    return folder, code, out, err
+
+
+@pytest.fixture(scope="module")
+def tracked(rendered, tmp_path_factory):
+    """`markerlab track` with the true calibration on a copy: detection to marker files only."""
+    folder = tmp_path_factory.mktemp("tracked") / "session"
+    shutil.copytree(rendered, folder)
+    code, out, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml", "--quiet")
     return folder, code, out, err
 
 
@@ -157,6 +173,9 @@ def _check_truth(folder, *, marker_rms_mm, angle_rms_deg, flexion_rms_deg):
     return t
 
 
+# the whole system --------------------------------------------------------------------------
+
+
 def test_run_writes_every_output(aruco_run):
     _check_run(*aruco_run)
 
@@ -194,17 +213,69 @@ def test_rerun_skips_finished_steps(aruco_run):
     assert after == before
 
 
+def test_colour_session(colour_run):
+    folder, code, out, err = colour_run
+    _check_run(folder, code, out, err)
+    t = _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
+    assert t["markers"]["coverage"]["RGTR"] > 50.0  # a coloured landmark, found in most frames
+
+
+# tracking with the true calibration -----------------------------------------------------------
+
+
+def test_track_writes_marker_files_close_to_the_truth(tracked):
+    from capture.demo import _truth_markers
+
+    folder, code, out, err = tracked
+    assert code == 0, err
+    assert out == "" and "Traceback" not in err
+    output = folder / "output"
+    for trial in ("static", "walking"):
+        for name in TRIAL_FILES:
+            assert (output / trial / name).is_file(), (trial, name)
+    assert not (output / "walking" / "angles.csv").exists()  # track stops before kinematics
+    labels, true = _truth_markers(folder / "truth" / "walking" / "markers.csv")
+    traj = MarkerTrajectories.from_csv(output / "walking" / "markers.csv")
+    common = [lab for lab in labels if lab in traj.labels]
+    err_mm = 1000 * np.linalg.norm(traj.select(common).positions - true[:, [labels.index(c) for c in common]],
+                                   axis=-1)
+    ok = np.isfinite(err_mm)
+    assert ok.mean() > 0.05  # some markers are found at this small size
+    # the 4-camera 1280 x 720 demo session reaches a median of 0.5 mm; at 640 x 480 a pixel covers
+    # twice the distance, and filled samples and grazing views make the tail
+    assert np.median(err_mm[ok]) < 2.0
+    assert np.sqrt(np.mean(err_mm[ok] ** 2)) < 4.0
+    c3d = MarkerTrajectories.from_c3d(output / "walking" / "markers.c3d")
+    np.testing.assert_allclose(c3d.positions, traj.positions, atol=2e-6)  # float32 mm
+    summary = json.loads((output / "walking" / "summary.json").read_text())["markers"]
+    assert summary["frames"] == SESSION["frames"] and set(summary["reprojection"]) == {"cam_00", "cam_01",
+                                                                                          "cam_02"}
+
+
+def test_track_again_is_up_to_date(tracked):
+    folder, code, _, err = tracked
+    assert code == 0, err
+    before = digests(folder / "output")
+    code, _, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml")
+    assert code == 0, err
+    assert "track static: up to date" in err and "track walking: up to date" in err
+    now = digests(folder / "output")
+    now.pop("report.html"), before.pop("report.html")
+    assert now == before
+
+
+# bad sessions -------------------------------------------------------------------------------
+
+
 def _copy(folder, tmp_path):
-    """A copy of a processed session (modification times kept, so its steps stay fresh)."""
+    """A copy of a session (modification times kept, so its finished steps stay fresh)."""
     dst = tmp_path / "session"
     shutil.copytree(folder, dst)
     return dst
 
 
-def test_missing_camera_video(aruco_run, tmp_path):
-    folder, code, _, err = aruco_run
-    assert code == 0, err
-    s = _copy(folder, tmp_path)
+def test_missing_camera_video(tracked, tmp_path):
+    s = _copy(tracked[0], tmp_path)
     (s / "trials" / "walking" / "cam_01.mp4").unlink()
     before = digests(s / "output")
     code, _, err = markerlab("run", s, "--quiet")
@@ -212,41 +283,35 @@ def test_missing_camera_video(aruco_run, tmp_path):
     assert digests(s / "output") == before
 
 
-def test_static_trial_without_the_landmarks(aruco_run, tmp_path):
-    folder, code, _, err = aruco_run
-    assert code == 0, err
-    s = _copy(folder, tmp_path)
+def test_static_trial_without_the_landmarks(tracked, tmp_path):
+    s = _copy(tracked[0], tmp_path)
     # the walking trial has no medial markers: as the static trial, the model cannot be calibrated
     toml = (s / "session.toml").read_text().replace('"trials/static/', '"trials/walking/')
     (s / "session.toml").write_text(toml)
-    keep = {k: v for k, v in digests(s / "output").items() if k.startswith(("calibration", "walking/markers"))}
-    code, _, err = markerlab("run", s, "--quiet")
-    assert_user_error(code, err, "static trial 'static'", "LMFE", "RMFE", "LMMA", "RMMA")
+    keep = {k: v for k, v in digests(s / "output").items() if k.startswith("walking/markers")}
+    code, _, err = markerlab("run", s, "--quiet", "--calibration", s / "truth" / "calibration.toml")
+    assert_user_error(code, err, "static trial 'static'", str(s / "trials" / "walking"), "LMFE", "RMFE", "LMMA",
+                      "RMMA")
     after = digests(s / "output")
     assert all(after[k] == v for k, v in keep.items())
-    assert (s / "output" / "static" / "markers.c3d").is_file()  # the track step finished before
+    for name in TRIAL_FILES:  # the track step of the (new) static trial finished before
+        assert (s / "output" / "static" / name).is_file()
+    assert not (s / "output" / "model_calibration.toml").exists()
 
 
-def test_trial_with_no_markers_seen(aruco_run, tmp_path):
-    folder, code, _, err = aruco_run
-    assert code == 0, err
-    s = _copy(folder, tmp_path)
+def test_trial_with_no_markers_seen(tracked, tmp_path):
+    s = _copy(tracked[0], tmp_path)
     # the calibration footage shows the board only: none of the session's tags
     toml = (s / "session.toml").read_text().replace('"trials/walking/', '"calibration/')
     (s / "session.toml").write_text(toml)
     keep = {k: v for k, v in digests(s / "output").items() if not k.startswith("walking/")}
     keep.pop("report.html")
-    code, _, err = markerlab("track", s, "--trial", "walking", "--quiet")
+    code, _, err = markerlab("track", s, "--trial", "walking", "--quiet", "--calibration",
+                             s / "truth" / "calibration.toml")
     assert_user_error(code, err, "Trial 'walking'", "no marker was seen", str(s / "calibration"))
     after = digests(s / "output")
     assert all(after[k] == v for k, v in keep.items())
-
-
-def test_colour_session(colour_run):
-    folder, code, out, err = colour_run
-    _check_run(folder, code, out, err)
-    t = _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
-    assert t["markers"]["coverage"]["RGTR"] > 50.0  # a coloured landmark, found in most frames
+    assert (s / "output" / "walking" / "markers.csv").is_file()  # the last good result stays
 
 
 def test_kinematics_command_on_the_tracked_files(aruco_run, tmp_path):
