@@ -194,3 +194,94 @@ def test_read_markers_rejects_unknown_formats(tmp_path):
         read_markers(tmp_path / "x.txt")
     with pytest.raises(FileNotFoundError, match="No such marker file"):
         read_markers(tmp_path / "y.c3d")
+
+
+# --------------------------------------------------------------------------- the calibrate step
+
+
+def _lab_session(tmp_path):
+    """A session folder (from test_session's file) with real floor images and known cameras."""
+    import cv2
+
+    from calibration.camera import Camera
+    from calibration.rig import CameraRig
+    from capture.session import load_session
+    from tests.capture.test_session import CAMERAS, _write
+
+    folder = _write(tmp_path / "s")
+    for cam in CAMERAS:
+        cv2.imwrite(str(folder / "floor" / f"{cam}.png"), np.zeros((48, 64, 3), np.uint8))
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    rig = CameraRig([Camera.look_at(c, (64, 48), K, (3 * np.cos(a), 3 * np.sin(a), 2.0), (0, 0, 0.5))
+                     for c, a in zip(CAMERAS, (0.3, 2.4, 4.5))])
+    return load_session(folder), rig
+
+
+@pytest.fixture
+def fake_rig_calibration(monkeypatch):
+    """calibrate_rig / set_lab_frame stand-ins that return a known rig and count their calls."""
+    import calibration.rig_calibration as rc
+
+    calls = []
+
+    def calibrate_rig(views, board, cameras=None, *, progress=False, **kw):
+        calls.append(dict(views))
+        rig = calls_rig[0]
+        report = rc.RigCalibrationReport(
+            cameras=rig.names, n_frames=30, per_camera_rms_px={c: 0.1 * (k + 1) for k, c in enumerate(rig.names)},
+            views_per_camera={c: 20 + k for k, c in enumerate(rig.names)}, rms_px=0.2, desynchronised=(),
+            centers=np.stack([c.center for c in rig]), rotations=np.stack([c.rotation for c in rig]))
+        return rig, report
+
+    calls_rig = []
+    monkeypatch.setattr(rc, "calibrate_rig", calibrate_rig)
+    monkeypatch.setattr(rc, "set_lab_frame", lambda rig, floor_views, board: rig)
+    return calls, calls_rig
+
+
+def test_calibrate_step_writes_reuses_and_redoes(tmp_path, fake_rig_calibration):
+    import tomllib
+
+    from capture.pipeline import calibrate_session
+
+    calls, calls_rig = fake_rig_calibration
+    session, rig = _lab_session(tmp_path)
+    calls_rig.append(rig)
+    out = calibrate_session(session, progress=False)
+    assert out.names == rig.names and len(calls) == 1
+    assert calls[0] == session.calibration  # the footage paths, in camera order
+    doc = tomllib.loads((session.output / "calibration.toml").read_text())
+    assert doc["metadata"]["units"] == "m" and doc["metadata"]["error"] == pytest.approx(0.2)
+    quality = json.loads((session.output / "calibration.json").read_text())
+    assert quality["cameras"]["cam_1"]["rms_px"] == pytest.approx(0.2)
+    assert quality["cameras"]["cam_2"]["views"] == 22
+    assert (session.output / "calibration_errors.png").is_file()
+    for c in rig:  # the saved rig is the calibrated one
+        np.testing.assert_allclose(out[c.name].center, c.center, atol=1e-12)
+    calibrate_session(session, progress=False)
+    assert len(calls) == 1  # up to date
+    video = session.calibration["cam_1"]
+    st = video.stat()
+    os.utime(video, ns=(st.st_atime_ns, st.st_mtime_ns + 5 * 10**9))
+    calibrate_session(session, progress=False)
+    assert len(calls) == 2  # new footage: calibrated again
+    calibrate_session(session, progress=False, force=True)
+    assert len(calls) == 3
+
+
+def test_calibration_copied_in_is_reused_when_newer_than_the_footage(tmp_path, fake_rig_calibration):
+    from capture.pipeline import calibrate_session
+
+    calls, calls_rig = fake_rig_calibration
+    session, rig = _lab_session(tmp_path)
+    session.output.mkdir()
+    rig.save(session.output / "calibration.toml")  # written after the footage: a lab's own calibration
+    assert calibrate_session(session, progress=False).names == rig.names
+    assert calls == []
+    from calibration.rig import CameraRig
+
+    CameraRig([rig["cam_0"], rig["cam_1"]]).save(session.output / "calibration.toml")
+    from capture.pipeline import PipelineError
+
+    with pytest.raises(PipelineError, match=r"has no camera 'cam_2'.*delete .*calibration\.toml"):
+        calibrate_session(session, progress=False)
