@@ -255,17 +255,23 @@ def _merge_boxes(boxes: list[list[float]]) -> list[list[float]]:
 
 
 def _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking: TrackingSettings):
-    boxes = []
-    for i, tag in enumerate(prev_ids):
-        c = prev_c[i]
-        j = np.flatnonzero(prev2_ids == tag) if prev2_ids is not None else []
-        vel = (c - prev2_c[j[0]]).mean(0) if len(j) == 1 else np.zeros(2)
-        pred = c + vel
-        size = np.linalg.norm(c[0] - c[2])
-        m = max(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max()
-        lo, hi = pred.min(0) - m, pred.max(0) + m
-        boxes.append([lo[0], lo[1], hi[0] + 1, hi[1] + 1])
-    return _merge_boxes(boxes)
+    """Search boxes around each tag's position predicted at constant velocity from the two
+    previous frames (tags seen once in both), enlarged by the margin and the velocity."""
+    vel = np.zeros((len(prev_ids), 2))
+    if prev2_ids is not None and len(prev2_ids):
+        order = np.argsort(prev2_ids, kind="stable")
+        ids2 = prev2_ids[order]
+        lo_pos = np.searchsorted(ids2, prev_ids, "left")
+        hi_pos = np.searchsorted(ids2, prev_ids, "right")
+        once = hi_pos - lo_pos == 1                       # seen exactly once in the frame before
+        j = order[np.minimum(lo_pos, len(ids2) - 1)]
+        vel[once] = (prev_c[once] - prev2_c[j[once]]).mean(1)
+    pred = prev_c + vel[:, None, :]
+    size = np.linalg.norm(prev_c[:, 0] - prev_c[:, 2], axis=-1)
+    m = np.maximum(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max(-1)
+    lo = pred.min(1) - m[:, None]
+    hi = pred.max(1) + m[:, None] + 1
+    return _merge_boxes(np.concatenate([lo, hi], axis=1).tolist())
 
 
 def _cat(rows, shape, dtype):
