@@ -11,6 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from calibration.camera import Camera
 from synthetic_images.render import (
+    INK,
+    PAPER,
     CameraRenderer,
     Capsule,
     Plane,
@@ -66,12 +68,20 @@ def symmetric_corners(gray, guesses, sigma=1.0, radius=5.0):
     return np.array(out)
 
 
-@pytest.mark.parametrize("angles, depth, legacy", [
-    ((35.0, 10.0, 15.0), 0.26, False),
-    ((-20.0, 55.0, -5.0), 0.26, True),
-    ((60.0, 0.0, 30.0), 0.22, False),
+@pytest.fixture(scope="module")
+def plain_renderer(strong_camera):
+    return CameraRenderer(strong_camera, supersample=1)
+
+
+@pytest.mark.parametrize("angles, depth, legacy, supersample", [
+    ((35.0, 10.0, 15.0), 0.26, False, 2),
+    ((-20.0, 55.0, -5.0), 0.26, True, 2),
+    ((60.0, 0.0, 30.0), 0.22, False, 1),
+    ((-45.0, -25.0, 60.0), 0.24, False, 1),
 ])
-def test_charuco_corners_match_projection(strong_camera, strong_renderer, angles, depth, legacy):
+def test_charuco_corners_match_projection(strong_camera, strong_renderer, plain_renderer, angles,
+                                          depth, legacy, supersample):
+    renderer = strong_renderer if supersample == 2 else plain_renderer
     squares, sq, ml = (5, 4), 0.04, 0.03
     tex = charuco_texture(squares, sq, ml, "DICT_5X5_100", legacy=legacy)
     board = cv2.aruco.CharucoBoard(squares, sq, ml,
@@ -79,7 +89,7 @@ def test_charuco_corners_match_projection(strong_camera, strong_renderer, angles
     board.setLegacyPattern(legacy)
     obj = np.array(board.getChessboardCorners())
     T = _pose(angles, [0.0, 0.0, depth], [squares[0] * sq / 2, squares[1] * sq / 2, 0.0])
-    img = strong_renderer.render([Plane(T, tex)])
+    img = renderer.render([Plane(T, tex)])
     true = strong_camera.project(obj @ T[:3, :3].T + T[:3, 3])
     ok = np.all((true > 12) & (true < [W - 12, H - 12]), axis=1)
     assert ok.sum() >= 8
@@ -109,6 +119,14 @@ def test_charuco_texture_follows_opencv_image():
         theirs = cv_img > 127
         # OpenCV rounds marker edges to whole pixels: allow the 1-px rims of the cells
         assert np.mean(ours != theirs) < 0.02
+
+
+def test_inverted_board_is_the_negative_print():
+    args = ((4, 3), 0.03, 0.022, "DICT_4X4_50")
+    normal = charuco_texture(*args, margin=0.0)
+    inverted = charuco_texture(*args, inverted=True, margin=0.0)
+    np.testing.assert_array_equal(normal.xs, inverted.xs)
+    np.testing.assert_allclose(normal.colour + inverted.colour, PAPER + INK)
 
 
 def _brute_force(camera, T, tex, box, n=12, seed=0):
