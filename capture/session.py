@@ -15,8 +15,7 @@ Schema (format 1)::
                   <camera> = "relative/path" (video file or image folder / still image)
     [calibration_board], [floor_board]
                   type = "charuco", squares = [nx, ny], square_length, marker_length
-                  (metres), dictionary, inverted, legacy  (or type = "chessboard",
-                  inner_corners = [nx, ny], square_length)
+                  (metres), dictionary, inverted, legacy
     [markers]     kind = "aruco" | "colour", dictionary, tag_size (metres), tag_border,
                   [markers.ids] <label> = tag id; colour: sphere_diameter,
                   [markers.colours] <label> = [r, g, b] (0..255)
@@ -101,7 +100,7 @@ class Session:
         Calibration footage (video file or image folder).
     floor : dict camera -> Path
         Floor-board still image.
-    calibration_board, floor_board : CharucoBoard or Chessboard
+    calibration_board, floor_board : CharucoBoard
     marker_kind : {"aruco", "colour"}
     dictionary : str
         ArUco dictionary of the marker tags.
@@ -323,25 +322,19 @@ class _Checker:
         return int(value[0]), int(value[1])
 
 
-def _board(c: _Checker, value, key: str, *, charuco_only: bool = False):
-    from calibration.boards import CharucoBoard, Chessboard
+def _board(c: _Checker, value, key: str):
+    from calibration.boards import CharucoBoard
 
-    if not isinstance(value, dict) or "type" not in value:
-        raise c.fail(f"{key}.type", "missing.", f'add type = "charuco" to [{key}].')
-    kind = c.string(value["type"], f"{key}.type", ["charuco"] if charuco_only else ["charuco", "chessboard"])
+    b = c.table(value, key, ["type", "squares", "square_length", "marker_length", "dictionary"],
+                ["inverted", "legacy"])
+    c.string(b["type"], f"{key}.type", ["charuco"])
     try:
-        if kind == "charuco":
-            b = c.table(value, key, ["type", "squares", "square_length", "marker_length", "dictionary"],
-                        ["inverted", "legacy"])
-            return CharucoBoard(c.pair(b["squares"], f"{key}.squares"),
-                                c.number(b["square_length"], f"{key}.square_length", positive=True),
-                                c.number(b["marker_length"], f"{key}.marker_length", positive=True),
-                                c.string(b["dictionary"], f"{key}.dictionary"),
-                                inverted=c.boolean(b.get("inverted", False), f"{key}.inverted"),
-                                legacy=c.boolean(b.get("legacy", False), f"{key}.legacy"))
-        b = c.table(value, key, ["type", "inner_corners", "square_length"])
-        return Chessboard(c.pair(b["inner_corners"], f"{key}.inner_corners"),
-                          c.number(b["square_length"], f"{key}.square_length", positive=True))
+        return CharucoBoard(c.pair(b["squares"], f"{key}.squares"),
+                            c.number(b["square_length"], f"{key}.square_length", positive=True),
+                            c.number(b["marker_length"], f"{key}.marker_length", positive=True),
+                            c.string(b["dictionary"], f"{key}.dictionary"),
+                            inverted=c.boolean(b.get("inverted", False), f"{key}.inverted"),
+                            legacy=c.boolean(b.get("legacy", False), f"{key}.legacy"))
     except SessionFileError:
         raise
     except MarkerlabError as exc:
@@ -466,7 +459,7 @@ def load_session(path) -> Session:
     floor = c.per_camera(cams["floor"], "cameras.floor", cameras, root)
 
     calibration_board = _board(c, doc["calibration_board"], "calibration_board")
-    floor_board = _board(c, doc["floor_board"], "floor_board", charuco_only=True)
+    floor_board = _board(c, doc["floor_board"], "floor_board")
     kind, dictionary, ids, colours = _markers(c, doc["markers"])
 
     trials_raw = doc["trials"]

@@ -139,6 +139,7 @@ def test_invalid_toml_names_the_file(tmp_path):
     ('dictionary = "DICT_4X4_50"', 'dictionary = "DICT_9X9_1"', "markers.dictionary", "not an OpenCV"),
     ('LASI = 1', 'LASI = 0', "markers.ids", "more than one label"),
     ('squares = [8, 6]', 'squares = [8]', "calibration_board.squares", "two whole numbers"),
+    ('type = "charuco"', 'type = "chessboard"', "calibration_board.type", "not one of 'charuco'"),
     ('marker_length = 0.056', 'marker_length = 0.08', "calibration_board", "less than"),
     ('cam_2 = "floor/cam_2.png"', '', "cameras.floor.cam_2", "missing"),
     ('file = "default"', 'file = "models/mine.toml"', "model.file", "does not exist"),
