@@ -11,27 +11,41 @@ intersection as in Hartley & Zisserman, ch. 2).
 
 Edge points: across each side, at ``n_along`` positions, the grey level is
 sampled (bilinear interpolation) at ``n_across`` offsets along the side's
-normal over ``[-h, h]``, ``h`` about one module. With the inside and outside
-levels ``I_in``, ``I_out`` of that side, the edge offset is the first-moment
-(area) estimate
+normal over ``[-h, h]``, ``h`` = 0.6 of the module size across that side
+(clipped to 1.5 .. 2.5 px), so that the window stays inside the one-module
+black border. With the inside and outside levels ``I_in``, ``I_out`` of that
+side (the window ends, averaged along the side), the edge offset is the
+first-moment (area) estimate
 
     e = h - integral_{-h}^{h} (I(s) - I_in) / (I_out - I_in) ds,
 
 which is exact for a step edge blurred by any symmetric kernel (camera PSF,
-pixel area, bilinear interpolation) as long as the blur fits in the window,
+pixel area, bilinear interpolation), and stays exact when the window cuts
+the blurred profile symmetrically (level errors from a symmetric cut cancel),
 so it has no inward or outward bias. A sampling line that is not quite normal
-to the edge still crosses the edge where the estimate says, so the refinement
-does not depend on the initial corners' accuracy beyond the window size. The
-points of a side are fitted by a total-least-squares line with one robust
-re-weighting pass (points beyond 3 robust sigmas dropped), and corner ``i`` is
-the intersection of the lines of sides ``i-1`` and ``i`` (side ``i`` runs from
-corner ``i`` to corner ``i+1``).
+to the edge still crosses the edge where the estimate says. Two passes: a
+coarse one (half the points) from the detector's corners, then the full one
+along the lines found. The points of a side are fitted by a total-least-squares
+line with one robust pass (points beyond 2.5 RMS residuals dropped), and
+corner ``i`` is the intersection of the lines of sides ``i-1`` and ``i`` (side
+``i`` runs from corner ``i`` to corner ``i+1``).
+
+Accuracy on exact renders (tests/capture/test_edges.py): 0.02-0.04 px RMS
+for tags 20-80 px wide tilted up to 40 degrees with noise; OpenCV's SUBPIX on
+the same images 0.2-0.6 px. Limits: the black border is one module wide, so
+on small tags a blur comparable to a module mixes in the code's edges
+(20 px 6x6 tags: 0.14 px RMS at Gaussian blur sigma 0.8 px, 0.33 px at 1.2;
+40 px tags: 0.04 and 0.09 px).
 
 With lens distortion the sides are curved in the image. Given a ``camera``
 (``calibration.camera.Camera``), edge points are measured in the distorted
 image along the local normals, mapped to normalised undistorted coordinates
 with ``camera.undistort``, fitted there by straight lines, and the corners are
-mapped back to pixels through the camera's projection.
+mapped back to pixels through the camera's projection (the first pass fits
+in pixels).
+
+A compiled kernel (numba, when installed) runs the same algorithm about ten
+times faster than the array code, which remains the reference and fallback.
 
 Conventions: pixels, x = column, y = row, origin at the centre of the top-left
 pixel (OpenCV); corners ``(K, 4, 2)`` in OpenCV's tag order (clockwise in the
