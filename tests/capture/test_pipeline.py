@@ -285,3 +285,46 @@ def test_calibration_copied_in_is_reused_when_newer_than_the_footage(tmp_path, f
 
     with pytest.raises(PipelineError, match=r"has no camera 'cam_2'.*delete .*calibration\.toml"):
         calibrate_session(session, progress=False)
+
+
+# --------------------------------------------------------------------------- the kinematics step
+
+
+def test_kinematics_step_from_tracked_files_with_resume(tmp_path):
+    from capture.pipeline import run_session
+    from kinematics.io import read_angles_csv
+
+    session, _ = _lab_session(tmp_path)
+    static, _ = _trial(3, 1, static=True)
+    walk, angles = _trial(40, 2, static=False)
+    for name, traj in (("static", static), ("walk", walk)):
+        (session.output / name).mkdir(parents=True)
+        traj.to_csv(session.output / name / "markers.csv")
+    session = session.with_processing(cutoff=None)
+    result = run_session(session, only="kinematics", progress=False)
+    assert list(result["kinematics"]) == ["walk"]
+    out = session.output / "walk"
+    for name in ("angles.mot", "angles.csv", "poses.npz", "angles.png", "summary.json"):
+        assert (out / name).is_file(), name
+    assert (session.output / "model_calibration.toml").is_file()
+    assert (session.output / "report.html").is_file()
+    _, table = read_angles_csv(out / "angles.csv")
+    np.testing.assert_allclose(table["hip_l_adduction"], angles["hip_l"][:, 1], atol=1e-6)  # CSV keeps 17 digits
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["kinematics"]["segments_posed_fraction"]["shank_r"] == 1.0
+    # nothing changed: nothing recomputed
+    again = run_session(session, only="kinematics", progress=False)
+    assert again["kinematics"] == {}
+    # new static markers: the model is calibrated again and the angles recomputed
+    static.to_csv(session.output / "static" / "markers.csv")
+    st = (session.output / "static" / "markers.csv").stat()
+    os.utime(session.output / "static" / "markers.csv", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert list(run_session(session, only="kinematics", progress=False)["kinematics"]) == ["walk"]
+
+
+def test_kinematics_step_needs_the_static_trial(tmp_path):
+    from capture.pipeline import PipelineError, run_session
+
+    session, _ = _lab_session(tmp_path)
+    with pytest.raises(PipelineError, match=r"static trial 'static' has not been tracked.*markerlab track"):
+        run_session(session, only="kinematics", progress=False)
