@@ -69,7 +69,7 @@ __all__ = [
 #: Intrinsic parameters refined per camera, in order.
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 #: Prior standard deviations of the intrinsics in the adjustment (fx, fy relative).
-DEFAULT_INTRINSIC_SIGMA = (0.03, 0.03, 10.0, 10.0, 0.05, 0.1, 0.005, 0.005, 0.2)
+DEFAULT_INTRINSIC_SIGMA = (0.01, 0.01, 5.0, 5.0, 0.02, 0.05, 0.002, 0.002, 0.1)
 
 
 class BundleError(MarkerlabError):
@@ -727,7 +727,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
         Standard deviations of a Gaussian prior holding the refined intrinsics near their
-        initial values, in the order fx, fy (relative: 0.03 = 3 %), cx, cy (pixels), k1, k2,
+        initial values, in the order fx, fy (relative: 0.01 = 1 %), cx, cy (pixels), k1, k2,
         p1, p2, k3. It keeps cameras that see the board in a few views, or in part of the
         image only, from trading their focal length and distortion for pose (the default is
         loose enough for a principal point a few pixels off). None: no prior.

@@ -45,6 +45,7 @@ __all__ = [
     "lab_frame_from_detections",
     "plot_camera_layout",
     "set_lab_frame",
+    "wand_lengths",
 ]
 
 #: The lab frame in the floor board's (OpenCV) frame: a half turn about x (z into the print
@@ -519,18 +520,24 @@ def plot_camera_layout(rig: CameraRig, path, *, volume=None, axis_length: float 
     return path
 
 
-def wand_lengths(rig: CameraRig, image_points, length: float):
-    """Triangulated wand length per frame, metres (NaN where an end is seen by < 2 cameras).
+def wand_lengths(rig: CameraRig, image_points) -> np.ndarray:
+    """Triangulated wand length per frame: the acceptance check of a calibrated rig.
 
     Parameters
     ----------
     rig : CameraRig
+        Calibrated cameras, in the order of `image_points`.
     image_points : array_like of shape (n_cams, n_frames, 2, 2)
-        Pixels of both ends, NaN = unseen.
-    length : float
-        Unused except for validation (the known length, metres).
+        Pixels of the wand's two ends per camera and frame; NaN = unseen.
+
+    Returns
+    -------
+    ndarray of shape (n_frames,)
+        Distance between the linearly triangulated ends, metres; NaN where an end is seen by
+        fewer than two cameras. Its mean and standard deviation (in mm) are the figures
+        Qualisys and Vicon report after a wand calibration.
     """
-    w = WandObservations(image_points, length)
-    ends = triangulate_linear(list(rig), w.image_points)
+    pts = check_shape(image_points, "(C, F, 2, 2)", "image_points")
+    ends = triangulate_linear(list(rig), pts)
     return np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1)
 

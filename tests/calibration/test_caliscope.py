@@ -81,3 +81,30 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
     reference = corner_spacing_mm(initial, report.image_points)
     assert np.nanstd(spacing) < np.nanstd(reference)
     assert abs(np.nanmean(spacing) - SQUARE_MM) < abs(np.nanmean(reference) - SQUARE_MM)
+
+
+def test_lab_frame_from_caliscope_origin_frame(calibrated):
+    """Caliscope set its world origin on the board at sync index 80 (capture_volume.toml),
+    video frame 45: our lab frame from that frame puts every camera above the board, at the
+    distance from the origin that caliscope's own calibration gives."""
+    import cv2
+
+    from calibration.rig_calibration import set_lab_frame
+
+    initial, rig, _ = calibrated
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    images = {}
+    for name in rig.names:
+        cap = cv2.VideoCapture(str(root / "calibration" / "extrinsic" / f"{name}.mp4"))
+        cap.set(cv2.CAP_PROP_POS_FRAMES, 45)
+        ok, images[name] = cap.read()
+        cap.release()
+        assert ok
+    lab = set_lab_frame(rig, images, BOARD)
+    for ours, theirs in zip(lab, initial):
+        assert ours.center[2] > 0.5, ours.name                   # above the board, Z up
+        assert ours.rotation_matrix[2, 2] < -0.5, ours.name      # looking down at it
+        # caliscope's world axes differ from ours, its origin is the same board corner; its
+        # calibration is another estimate, not the truth: agree within 1.5 % (2 cm at 1.4 m)
+        d_ours, d_theirs = np.linalg.norm(ours.center), np.linalg.norm(theirs.center)
+        assert abs(d_ours - d_theirs) < 0.015 * d_theirs, ours.name

@@ -18,6 +18,7 @@ from calibration.rig_calibration import (
     lab_frame_from_detections,
     plot_camera_layout,
     set_lab_frame,
+    wand_lengths,
 )
 from tests.calibration.test_bundle import (
     grid_points,
@@ -155,3 +156,15 @@ def test_corrupt_video_fails_naming_camera_and_file(tmp_path):
 def test_views_must_be_a_dict():
     with pytest.raises(RigCalibrationError, match="Expected `views` as a dict"):
         calibrate_rig([blank_frames(2)], BOARD)
+
+
+def test_wand_lengths_with_the_true_rig():
+    rng = np.random.default_rng(9)
+    rig = CameraRig(synthetic_cameras(rng, n_cams=3))
+    a = np.array([0, 0, 0.8]) + rng.uniform(-0.4, 0.4, (20, 3))
+    b = a + [0.0, 0.3, 0.0]
+    px = np.stack([c.project(np.stack([a, b], axis=1)) for c in rig])
+    px[1:, 0, 0] = np.nan                        # frame 0: end A seen by one camera only
+    lengths = wand_lengths(rig, px)
+    assert np.isnan(lengths[0])
+    np.testing.assert_allclose(lengths[1:], 0.3, atol=1e-9)     # exact projections
