@@ -399,7 +399,8 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
                  blur: float = 0.6, motion_blur: int = 0, supersample: int = 1,
                  tag_size: float = 0.07, height: float = 1.75, processes: int | None = None,
                  overwrite: bool = False, progress: bool | Callable[[int, int], None] = False,
-                 model=None) -> Path:
+                 model=None, calibration_board: BoardSpec | dict | None = None,
+                 floor_board: BoardSpec | dict | None = None) -> Path:
     """Render a synthetic session folder with complete ground truth.
 
     Parameters
@@ -442,6 +443,10 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
         True shows a tqdm bar; a callable gets ``(done, total)`` camera-frames.
     model : str or Path, optional
         Model file for the truth (default: the package's lower-limb model).
+    calibration_board, floor_board : BoardSpec or dict, optional
+        The ChArUco boards (keys as in session.toml: squares, square_length,
+        marker_length, dictionary, inverted, legacy); defaults 8 x 6 squares of 75 mm and
+        10 x 7 squares of 120 mm, DICT_5X5_100.
 
     Returns
     -------
@@ -451,7 +456,9 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
     spec = SessionSpec(cameras=cameras, size=tuple(size), frames=frames, static_frames=static_frames,
                        calibration_frames=calibration_frames, rate=rate, seed=seed, noise=noise,
                        blur=blur, motion_blur=motion_blur, markers=markers, images=images,
-                       supersample=supersample, tag_size=tag_size, height=height)
+                       supersample=supersample, tag_size=tag_size, height=height,
+                       **{k: _board(v) for k, v in (("calibration_board", calibration_board),
+                                                    ("floor_board", floor_board)) if v is not None})
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -520,6 +527,19 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
         if bar is not None:
             bar.close()
     return out
+
+
+def _board(value) -> BoardSpec:
+    if isinstance(value, BoardSpec):
+        return value
+    try:
+        d = dict(value)
+        d.pop("type", None)
+        d["squares"] = tuple(d.get("squares", BoardSpec.squares))
+        return BoardSpec(**d)
+    except TypeError as exc:
+        raise SessionError(f"Expected a board as BoardSpec or a table with squares, square_length, "
+                           f"marker_length, dictionary, inverted, legacy; got {value!r} ({exc}).") from None
 
 
 class _ListQueue:

@@ -115,6 +115,21 @@ def test_truth_matches_what_opencv_detects(tmp_path):
     assert n_found_large >= 0.7 * n_visible_large
 
 
+def test_motion_blur_and_custom_boards(tmp_path):
+    clean = dict(SMALL, noise=0.0)
+    sharp = make_session(tmp_path / "sharp", **clean)
+    board = {"squares": [5, 4], "square_length": 0.1, "marker_length": 0.07,
+             "dictionary": "DICT_4X4_50", "inverted": True, "legacy": True}
+    blurred = make_session(tmp_path / "blurred", motion_blur=3, calibration_board=board, **clean)
+    a, b = _digest(sharp), _digest(blurred)
+    # a standing subject does not smear; a walking one does
+    assert a["trials/static/cam_00/000000.png"] == b["trials/static/cam_00/000000.png"]
+    assert a["trials/walking/cam_00/000001.png"] != b["trials/walking/cam_00/000001.png"]
+    doc = tomllib.loads((blurred / "session.toml").read_text())
+    assert doc["calibration_board"]["squares"] == [5, 4] and doc["calibration_board"]["legacy"] is True
+    assert doc["calibration_board"]["inverted"] is True and doc["synthetic"]["motion_blur"] == 3
+
+
 def test_video_output(tmp_path):
     out = make_session(tmp_path / "video", **{**SMALL, "images": False})
     doc = tomllib.loads((out / "session.toml").read_text())
