@@ -64,8 +64,6 @@ __all__ = [
     "load_calibrated_model",
     "marker_summary",
     "process_markers",
-    "segment_markers",
-    "static_references",
     "read_markers",
     "run_session",
     "track_trial",
@@ -385,64 +383,9 @@ def _tag_groups(session, labels: Sequence[str]) -> list[list[str]]:
     return groups
 
 
-def segment_markers(model) -> dict[str, list[str]]:
-    """The markers carried by each segment of a model: its landmarks and its cluster.
-
-    A landmark belongs to the first segment (in model order) whose frame uses it directly or
-    through a midpoint (the femoral epicondyles to the thigh, not the shank; the ASIS and PSIS
-    to the pelvis); points fixed in another segment (regressions, local points) do not
-    count. Cluster tags come with their corners ``<tag>_c0`` .. ``<tag>_c3``.
-    """
-    taken: set[str] = set()
-    out: dict[str, list[str]] = {}
-
-    def walk(name: str, acc: list[str]) -> None:
-        pt = model.points.get(name)
-        if pt is None:
-            if name not in taken and name not in acc:
-                acc.append(name)
-        elif pt.kind == "midpoint":
-            for n in pt.of:
-                walk(n, acc)
-
-    for seg_name, seg in model.segments.items():
-        labels: list[str] = []
-        for n in seg.points:
-            walk(n, labels)
-        for tag in seg.cluster:
-            labels += [tag, *(f"{tag}_c{k}" for k in range(4))]
-        taken.update(labels)
-        out[seg_name] = labels
-    return out
-
-
-def static_references(static: MarkerTrajectories, groups: Mapping[str, Sequence[str]],
-                      labels: Sequence[str]) -> list[tuple[list[str], np.ndarray]]:
-    """Each segment's marker geometry in the static trial, for rigid-body fill of other trials.
-
-    Returns ``[(labels, reference (M, 3) lab metres)]`` per segment with at least 3 markers
-    that are in `labels` and were seen in the static trial (mean over its frames).
-    """
-    import warnings
-
-    out = []
-    for group in groups.values():
-        labs = [lab for lab in group if lab in labels and lab in static.labels]
-        if len(labs) < 3:
-            continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # markers never seen in the static trial
-            ref = np.nanmean(static.select(labs).positions, axis=0)
-        ok = np.isfinite(ref).all(axis=1)
-        if ok.sum() >= 3:
-            out.append(([lab for lab, k in zip(labs, ok) if k], ref[ok]))
-    return out
-
-
 def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_gap,
                     cutoff: float | None = _DEFAULTS.cutoff,
-                    rigid_groups: Sequence[Sequence[str]] = (),
-                    segment_references: Sequence[tuple[Sequence[str], np.ndarray]] = ()) -> MarkerTrajectories:
+                    rigid_groups: Sequence[Sequence[str]] = ()) -> MarkerTrajectories:
     """Gap filling then zero-lag low-pass of marker trajectories.
 
     Parameters
@@ -457,14 +400,6 @@ def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_ga
         Markers that move rigidly together (a tag's centre and corners, a cluster plate);
         their gaps are filled from the group's other markers first (the motion is then
         exact rather than interpolated).
-    segment_references : sequence of (labels, reference (M, 3))
-        Markers of one segment with their geometry in the static trial
-        (:func:`static_references`): in every frame where 10 or more of them are seen (two
-        tags' centres and corners: one tag alone is too small a base to place markers a
-        segment's length away), the missing ones are placed by the segment's fitted pose,
-        whatever the gap's length (rigid-body fill, the assumption CAST makes; Cappozzo et
-        al. 1995). On the synthetic walk this fills 2-3 times more samples at 1.7 mm RMS;
-        with 3 markers allowed, fills from a single tag were off by 3-5 mm.
 
     Returns
     -------
@@ -475,8 +410,6 @@ def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_ga
     from capture.gapfill import fill_gaps, rigid_body_fill
 
     out = traj
-    for labels, reference in segment_references:
-        out = rigid_body_fill(out, list(labels), reference=reference, min_markers=10)
     for group in rigid_groups:
         group = [g for g in group if g in out.labels]
         seen_together = (~out.select(group).missing).all(axis=1).any() if len(group) >= 3 else False
@@ -636,12 +569,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     cache = cache or StepCache(session.output)
     sources = session.trial_sources(trial)
     calib_file = session.output / "calibration.toml"
-    static_csv = session.output / session.static_trial / "markers.csv"
-    dynamic = trial != session.static_trial
     inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
               "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
-              "processing": session.processing_spec,
-              "static": file_fingerprint(static_csv) if dynamic else None}
+              "processing": session.processing_spec}
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -668,17 +598,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
             f"{session.path}.")
     raw = MarkerTrajectories(labels, session.rate, points, residuals=_residual_m(cam_rig, tri, points),
                              n_cameras=tri.n_cameras)
-    references = []
-    if dynamic and static_csv.is_file():
-        from kinematics.model import load_model
-
-        references = static_references(MarkerTrajectories.from_csv(static_csv),
-                                       segment_markers(load_model(session.model_path)), labels)
-    elif dynamic:
-        log.info("track %s: the static trial is not tracked yet; gaps are filled without its segment "
-                 "geometry", trial)
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff,
-                           rigid_groups=_tag_groups(session, labels), segment_references=references)
+                           rigid_groups=_tag_groups(session, labels))
     written = [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
     np_save = out / "tracking.npz"
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
@@ -1025,17 +946,11 @@ def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int
     """
     mpath = Path(markers)
     out = mpath.parent / f"{mpath.stem}_kinematics" if out is None else Path(out)
-    from kinematics.model import MissingMarkersError, load_model
-
-    model_def = load_model(model)
-    static_traj = process_markers(read_markers(static), max_gap=max_gap, cutoff=cutoff)
     traj = read_markers(mpath)
-    references = static_references(static_traj, segment_markers(model_def), traj.labels)
-    traj = process_markers(traj, max_gap=max_gap, cutoff=cutoff, segment_references=references)
-    try:
-        cal = model_def.calibrate(static_traj)
-    except MissingMarkersError as exc:
-        raise MissingMarkersError(f"static file {static}: {exc}") from None
+    static_traj = read_markers(static)
+    traj = process_markers(traj, max_gap=max_gap, cutoff=cutoff)
+    static_traj = process_markers(static_traj, max_gap=max_gap, cutoff=cutoff)
+    cal = load_calibrated_model(model, static_traj, where=f"static file {static}")
     kin = compute_kinematics(cal, traj)
     out.mkdir(parents=True, exist_ok=True)
     cal.save(out / "model_calibration.toml")

@@ -328,36 +328,3 @@ def test_kinematics_step_needs_the_static_trial(tmp_path):
     session, _ = _lab_session(tmp_path)
     with pytest.raises(PipelineError, match=r"static trial 'static' has not been tracked.*markerlab track"):
         run_session(session, only="kinematics", progress=False)
-
-
-def test_segment_markers_of_the_default_model():
-    from capture.pipeline import segment_markers
-    from kinematics.model import load_model
-
-    groups = segment_markers(load_model())
-    assert groups["pelvis"][:4] == ["LASI", "RASI", "LPSI", "RPSI"] and "SAC2_c3" in groups["pelvis"]
-    assert {"RLFE", "RMFE", "RTH1", "RTH1_c0"} <= set(groups["thigh_r"])
-    assert "RLFE" not in groups["shank_r"] and {"RLMA", "RMMA", "RSH3"} <= set(groups["shank_r"])
-    assert set(groups["foot_l"]) == {"LHEE", "LTOE", "LMT1", "LMT5"}
-    every = [lab for g in groups.values() for lab in g]
-    assert len(every) == len(set(every))  # each marker on one segment
-
-
-def test_static_geometry_fills_the_medial_markers_of_a_walk():
-    from capture.pipeline import segment_markers, static_references
-    from kinematics.model import load_model
-
-    static, _ = _trial(1, 1, static=True)  # one frame: the helper moves the pelvis between frames
-    markers, _, _ = subject(30, np.random.default_rng(2), angle_scale=25.0)
-    labels = list(markers)
-    full = np.stack([markers[k] for k in labels], axis=1)
-    walk = full.copy()
-    for lab in MEDIAL:
-        walk[:, labels.index(lab)] = np.nan
-    walk[5:9, labels.index("RTH2")] = np.nan  # a cluster tag lost for 4 frames
-    traj = MarkerTrajectories(labels, 100.0, walk)
-    refs = static_references(static, segment_markers(load_model()), labels)
-    out = process_markers(traj, cutoff=None, max_gap=0, segment_references=refs)
-    # rigid segments: the fill is exact, for a gap of any length
-    np.testing.assert_allclose(out.positions, full, atol=1e-9)
-    assert out.filled[:, labels.index("RMFE")].all() and not out.filled[:, labels.index("RLFE")].any()
