@@ -28,6 +28,7 @@ Speed:
 
 from __future__ import annotations
 
+import atexit
 import json
 import multiprocessing as mp
 import os
@@ -403,6 +404,36 @@ def _mp_context():
 
 def _worker_init():
     cv2.setNumThreads(1)
+    # load the compiled edge-fit kernel now rather than inside the first chunk
+    from capture.edges import refine_tag_corners
+
+    img = np.zeros((40, 40), np.uint8)
+    img[10:30, 10:30] = 255
+    refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
+
+
+_POOLS: dict[int, object] = {}
+
+
+def _pool(n_workers: int):
+    """A worker pool kept for the rest of the process (workers stay warm between trials)."""
+    pool = _POOLS.get(n_workers)
+    if pool is None:
+        pool = _POOLS[n_workers] = _mp_context().Pool(n_workers, initializer=_worker_init)
+    return pool
+
+
+def _drop_pool(n_workers: int) -> None:
+    pool = _POOLS.pop(n_workers, None)
+    if pool is not None:
+        pool.terminate()
+        pool.join()
+
+
+@atexit.register
+def _close_pools() -> None:
+    for n in list(_POOLS):
+        _drop_pool(n)
 
 
 def _run_chunk(task):
@@ -552,12 +583,15 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
                 finally:
                     cv2.setNumThreads(old)
             else:
-                ctx = _mp_context()
-                with ctx.Pool(min(n_workers, len(tasks)), initializer=_worker_init) as pool:
+                pool = _pool(n_workers)
+                try:
                     for part in pool.imap_unordered(_run_chunk, tasks):
                         _keep_part(part, parts, cache_dir, metas)
                         if bar is not None:
                             bar.update(part.n_frames)
+                except BaseException:
+                    _drop_pool(n_workers)         # interrupted or a worker failed: start afresh
+                    raise
     finally:
         if bar is not None:
             bar.close()

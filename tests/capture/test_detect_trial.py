@@ -199,3 +199,16 @@ def test_bad_input(trial):
         detect_trial({"a": root / "nope"}, MARKERS, n_workers=1, progress=False)
     with pytest.warns(UserWarning, match="never seen"):
         detect_trial(_sources(root), {"X": 99}, n_workers=1, progress=False)
+
+
+def test_unreadable_frame_in_a_worker_names_camera_and_frame(trial, tmp_path):
+    import shutil
+
+    from capture.sources import FrameSourceError
+
+    root, _ = trial
+    for cam in ("a", "b"):
+        shutil.copytree(root / cam, tmp_path / cam)
+    (tmp_path / "b" / "frame_5.png").write_bytes(b"broken")
+    with pytest.raises(FrameSourceError, match=r"Camera 'b': could not read frame 5 \(frame_5.png\)"):
+        detect_trial(_sources(tmp_path), MARKERS, n_workers=2, chunk_frames=12, progress=False)
