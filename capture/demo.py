@@ -158,11 +158,9 @@ def format_table(summary: dict) -> str:
             lines.append("    " + "  ".join(row))
     joints = summary.get("joints", {})
     if joints:
-        names = list(dict.fromkeys(a for per in joints.values() for a in per))
-        lines += ["", "joint angles (walking), RMS error (deg)",
-                  "  joint     " + "".join(f"{a:>20s}" for a in names)]
+        lines += ["", "joint angles (walking), RMS error (deg)"]
         for j, per in joints.items():
-            lines.append(f"  {j:9s} " + "".join(f"{_f(per.get(a), 3):>20s}" for a in names))
+            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {_f(v, 3):>6s}" for a, v in per.items()))
     return "\n".join(lines)
 
 
