@@ -726,11 +726,13 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
-        Standard deviations of a Gaussian prior holding the refined intrinsics near their
-        initial values, in the order fx, fy (relative: 0.01 = 1 %), cx, cy (pixels), k1, k2,
-        p1, p2, k3. It keeps cameras that see the board in a few views, or in part of the
-        image only, from trading their focal length and distortion for pose (the default is
-        loose enough for a principal point a few pixels off). None: no prior.
+        Scales of a prior holding the refined intrinsics near their initial values, in the
+        order fx, fy (relative: 0.01 = 1 %), cx, cy (pixels), k1, k2, p1, p2, k3: one residual
+        ``(value - initial) / sigma`` per parameter, so a deviation of one sigma costs as much
+        as one pixel of reprojection error (conservative for sub-pixel detections). It keeps
+        cameras that see the board in few views, or in part of the image only, from trading
+        focal length and distortion for pose; the default lets a principal point a few pixels
+        off move. None: no prior.
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
 
