@@ -69,10 +69,16 @@ def refinement_cost() -> dict:
         for w, pts in groups:
             cv2.cornerSubPix(img, pts.copy(), (w, w), (-1, -1), crit)
 
-    t_sub = _best(subpix, 200)
-    t_det_none = _best(lambda: d_none.detectMarkers(img), 10, 15)
-    t_det_sub = _best(lambda: d_sub.detectMarkers(img), 10, 15)
-    t_edges = _best(lambda: refine_tag_corners(img, raw, DICT.markerSize), 100)
+    def edges():
+        refine_tag_corners(img, raw, DICT.markerSize)
+
+    edges()                                    # compile / load the kernel
+    t_sub = t_edges = t_det_none = t_det_sub = np.inf
+    for _ in range(15):                        # interleaved, best of each (shared machine)
+        t_sub = min(t_sub, _best(subpix, 50, 1))
+        t_edges = min(t_edges, _best(edges, 50, 1))
+        t_det_none = min(t_det_none, _best(lambda: d_none.detectMarkers(img), 5, 1))
+        t_det_sub = min(t_det_sub, _best(lambda: d_sub.detectMarkers(img), 5, 1))
     return {"n_tags": len(raw), "cornerSubPix": t_sub, "detect_none": t_det_none, "detect_subpix": t_det_sub,
             "edges": t_edges}
 

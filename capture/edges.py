@@ -24,7 +24,7 @@ pixel area, bilinear interpolation), and stays exact when the window cuts
 the blurred profile symmetrically (level errors from a symmetric cut cancel),
 so it has no inward or outward bias. A sampling line that is not quite normal
 to the edge still crosses the edge where the estimate says. Two passes: a
-coarse one (half the points) from the detector's corners, then the full one
+coarse one (a third of the points) from the detector's corners, then the full one
 along the lines found. The points of a side are fitted by a total-least-squares
 line with one robust pass (points beyond 2.5 RMS residuals dropped), and
 corner ``i`` is the intersection of the lines of sides ``i-1`` and ``i`` (side
@@ -103,7 +103,7 @@ class EdgeRefineSettings:
     max_window_px: float = 2.5
     end_margin_px: float = 1.0
     iterations: int = 2
-    first_pass_along: float = 0.5
+    first_pass_along: float = 0.34
     first_pass_window: float = 1.0
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
@@ -510,7 +510,7 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
 
 
 if _numba is not None:  # pragma: no branch
-    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy")
+    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
     _measure_side = _jit(_measure_side_source)
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
