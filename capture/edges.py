@@ -108,6 +108,16 @@ class EdgeRefineSettings:
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
 
+    def __post_init__(self):
+        from kinematics.validation import MarkerlabError
+
+        if self.n_along < 4 or self.n_across < 4 or self.iterations < 1:
+            raise MarkerlabError(f"Expected n_along >= 4, n_across >= 4 and iterations >= 1, got "
+                                 f"{self.n_along}, {self.n_across}, {self.iterations}.")
+        if not 0 < self.min_window_px <= self.max_window_px:
+            raise MarkerlabError(f"Expected 0 < min_window_px <= max_window_px, got "
+                                 f"{self.min_window_px}, {self.max_window_px}.")
+
 
 DEFAULT_SETTINGS = EdgeRefineSettings()
 
@@ -341,6 +351,8 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
     dt = (1.0 - 2.0 * margin) / (n_along - 1)
     lev_in = 0.0
     lev_out = 0.0
+    wmax = W - 1.001
+    hmax = H - 1.001
     for m in range(n_along):
         t = margin + dt * m
         bx = x0 + t * dx
@@ -348,12 +360,13 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
         px = bx - h * nx
         py = by - h * ny
         trap = 0.0
+        first = 0.0
+        last = 0.0
         for s in range(n_across):
-            if inside:
-                qx, qy = px, py
-            else:
-                qx = min(max(px, 0.0), W - 1.001)
-                qy = min(max(py, 0.0), H - 1.001)
+            qx, qy = px, py
+            if not inside:
+                qx = min(max(qx, 0.0), wmax)
+                qy = min(max(qy, 0.0), hmax)
             ix = int(qx)
             iy = int(qy)
             fx = qx - ix
@@ -365,17 +378,20 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
             top = v00 + (v01 - v00) * fx
             v = top + (v10 + (v11 - v10) * fx - top) * fy
             trap += v
-            if s < 2:
+            if s == 0:
+                first = v
+            elif s == 1:
                 lev_in += v
-            elif s >= n_across - 2:
+            elif s == n_across - 2:
                 lev_out += v
-            if s == 0 or s == n_across - 1:
-                trap -= 0.5 * v
             px += sx_step
             py += sy_step
+        last = v
+        lev_in += first
+        lev_out += last
         xs[m] = bx          # base point; the edge offset is added below
         ys[m] = by
-        trap_sum[m] = trap
+        trap_sum[m] = trap - 0.5 * (first + last)
     lev_in /= 2.0 * n_along
     lev_out /= 2.0 * n_along
     contrast = lev_out - lev_in

@@ -194,3 +194,12 @@ def test_compiled_kernel_agrees_with_the_array_code():
     # the array code samples through cv2.remap (1/32 px weights, 8-bit rounding), the kernel exactly
     np.testing.assert_allclose(fast, ref, atol=0.02)
     assert np.sqrt(((ref - truth[ids]) ** 2).sum(-1).mean()) <= 0.08
+
+
+def test_bad_settings():
+    from kinematics.validation import MarkerlabError
+
+    with pytest.raises(MarkerlabError, match="n_along >= 4"):
+        EdgeRefineSettings(n_along=2)
+    with pytest.raises(MarkerlabError, match="min_window_px <= max_window_px"):
+        EdgeRefineSettings(min_window_px=3.0, max_window_px=2.0)
