@@ -55,19 +55,25 @@ def per_frame(n_frames: int) -> dict:
     return out
 
 
+def _cpu() -> float:
+    """CPU seconds (user + system) of this process and its finished children."""
+    a = resource.getrusage(resource.RUSAGE_SELF)
+    b = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def full_runs() -> dict:
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        make_session(Path(tmp) / "walk200", frames=200, processes=2)
-        res["walk200_s"] = time.perf_counter() - t0
-        spec = SessionSpec(frames=200)
-        res["walk200_camera_frames"] = 4 * (1 + spec.calibration_frames + spec.static_frames + 200)
-        t0 = time.perf_counter()
-        make_session(Path(tmp) / "demo", processes=2)
-        res["demo_s"] = time.perf_counter() - t0
-        spec = SessionSpec()
-        res["demo_camera_frames"] = 4 * (1 + spec.calibration_frames + spec.static_frames + spec.frames)
+        for key, frames in (("walk200", 200), ("demo", None)):
+            kwargs = {} if frames is None else {"frames": frames}
+            spec = SessionSpec(**kwargs)
+            c0, t0 = _cpu(), time.perf_counter()
+            make_session(Path(tmp) / key, processes=2, **kwargs)
+            res[f"{key}_s"] = time.perf_counter() - t0
+            res[f"{key}_cpu_s"] = _cpu() - c0
+            res[f"{key}_camera_frames"] = spec.cameras * (1 + spec.calibration_frames
+                                                          + spec.static_frames + spec.frames)
     res["max_rss_children_MB"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return res
 
@@ -84,10 +90,11 @@ def main(argv=None) -> int:
     print(f"  speed-up        : {r['ratio']:7.1f} x")
     if args.full:
         f = full_runs()
-        print(f"4 cameras, 200-frame walk (+ calibration, floor, static), 2 processes: "
-              f"{f['walk200_s']:.1f} s for {f['walk200_camera_frames']} camera-frames")
-        print(f"default demo session, 2 processes: {f['demo_s']:.1f} s for "
-              f"{f['demo_camera_frames']} camera-frames")
+        for key, what in (("walk200", "4 cameras, 200-frame walk (+ calibration, floor, static)"),
+                          ("demo", "default demo session")):
+            print(f"{what}, 2 processes: {f[key + '_s']:.1f} s wall, {f[key + '_cpu_s']:.1f} s CPU "
+                  f"(= {f[key + '_cpu_s'] / 2:.1f} s on 2 free cores) for "
+                  f"{f[key + '_camera_frames']} camera-frames")
         print(f"peak worker memory: {f['max_rss_children_MB']:.0f} MB")
     return 0
 
