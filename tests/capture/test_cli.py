@@ -118,9 +118,24 @@ def tracked(rendered, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def colour_run(tmp_path_factory):
-    folder = _render(tmp_path_factory.mktemp("colour") / "session", "colour")
+def colour_rendered(tmp_path_factory):
+    """The same session with coloured spheres on the landmarks."""
+    return _render(tmp_path_factory.mktemp("colour") / "session", "colour")
+
+
+@pytest.fixture(scope="module")
+def colour_run(colour_rendered, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("colour_run") / "session"
+    shutil.copytree(colour_rendered, folder)
     code, out, err = markerlab("run", folder, "--quiet")
+    return folder, code, out, err
+
+
+@pytest.fixture(scope="module")
+def colour_tracked(colour_rendered, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("colour_tracked") / "session"
+    shutil.copytree(colour_rendered, folder)
+    code, out, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml", "--quiet")
     return folder, code, out, err
 
 
@@ -250,6 +265,36 @@ def test_track_writes_marker_files_close_to_the_truth(tracked):
     summary = json.loads((output / "walking" / "summary.json").read_text())["markers"]
     assert summary["frames"] == SESSION["frames"] and set(summary["reprojection"]) == {"cam_00", "cam_01",
                                                                                           "cam_02"}
+
+
+def _marker_errors_mm(folder, trial="walking"):
+    """{label: errors (n_frames,) mm} of the tracked markers against the truth (NaN = no position)."""
+    from capture.demo import _truth_markers
+
+    labels, true = _truth_markers(folder / "truth" / trial / "markers.csv")
+    traj = MarkerTrajectories.from_csv(folder / "output" / trial / "markers.csv")
+    return {lab: 1000 * np.linalg.norm(traj[lab] - true[:, labels.index(lab)], axis=-1)
+            for lab in labels if lab in traj.labels}
+
+
+def test_colour_landmarks_are_tracked(colour_tracked):
+    folder, code, out, err = colour_tracked
+    assert code == 0, err
+    truth = np.load(folder / "truth" / "walking" / "projections.npz")
+    labels = list(truth["labels"])
+    seen2 = truth["visible"].sum(axis=0) >= 2  # (frames, points) in view of two cameras or more
+    measured = np.load(folder / "output" / "walking" / "tracking.npz")["measured"]
+    traj_labels = MarkerTrajectories.from_csv(folder / "output" / "walking" / "markers.csv").labels
+    spheres = [lab for lab in _session(folder).colours if lab in labels
+               and seen2[:, labels.index(lab)].mean() >= 0.9]
+    assert len(spheres) >= 8
+    found = np.array([measured[:, traj_labels.index(lab)].mean() for lab in spheres])
+    assert found.min() > 0.5 and found.mean() > 0.85, dict(zip(spheres, found))
+    errors = _marker_errors_mm(folder)
+    e = np.concatenate([errors[lab] for lab in spheres])
+    # sphere centroids at 640 x 480: within a few millimetres (the silhouette, not the centre,
+    # is what a camera sees; partial occlusion by the limbs shifts it)
+    assert np.nanmedian(e) < 4.0, np.nanmedian(e)
 
 
 def test_track_again_is_up_to_date(tracked):
