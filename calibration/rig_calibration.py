@@ -16,6 +16,7 @@ up on the floor the lab frame is the board frame turned half a turn about x:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from collections.abc import Mapping
@@ -214,8 +215,8 @@ def _as_camera_list(cameras, names):
 
 
 def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None = None,
-                  refine_intrinsics: bool = True, progress: bool = False,
-                  **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
+                  floor_views=None, floor_board=None, refine_intrinsics: bool = True,
+                  progress: bool = False, **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
     """Calibrate the intrinsics and relative poses of synchronised cameras from board footage.
 
     Parameters
@@ -233,6 +234,13 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     wand : WandObservations, optional
         A wand of known length seen by the same cameras (rows in the order of `views`),
         added to the adjustment; its length statistics go in the report.
+    floor_views : dict of str to ndarray, optional
+        One still per camera of a board lying face up on the floor: the floor board then
+        joins the adjustment as one more (static) frame, and the rig comes out in the lab
+        frame it defines (see :func:`set_lab_frame`, which does the same afterwards with the
+        cameras fixed).
+    floor_board : CharucoBoard or Chessboard, optional
+        The floor board (default: `board`).
     refine_intrinsics : bool
         Refine focal lengths, principal points and distortion in the bundle adjustment.
     progress : bool
@@ -244,7 +252,8 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     Returns
     -------
     rig : CameraRig
-        The cameras in the frame of the first camera (metres); see :func:`set_lab_frame`.
+        The cameras in the frame of the first camera (metres; see :func:`set_lab_frame`), or
+        in the lab frame with `floor_views`.
     report : RigCalibrationReport
 
     Raises
@@ -300,10 +309,52 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
                 raise RigCalibrationError(
                     f"Camera {cam.name!r} was calibrated at {cam.size[0]} x {cam.size[1]} px but its "
                     f"calibration frames are {sizes[cam.name][0]} x {sizes[cam.name][1]} px.")
-    result = bundle_adjust(cams, image_points, board.object_points,
+    object_points = board.object_points
+    adjusted_points = image_points
+    if floor_views is not None:
+        # the floor board as one more frame: its points get their own columns, so that the
+        # frame's pose is the floor board's (both boards' points in their own board frame)
+        floor_board = board if floor_board is None else floor_board
+        unknown = [n for n in floor_views if n not in names]
+        if unknown:
+            raise RigCalibrationError(f"Floor views of cameras {unknown} that are not in `views` "
+                                      f"{names}.")
+        n_floor = len(floor_board.object_points)
+        floor_px = np.full((len(names), 1, n_points + n_floor, 2), np.nan)
+        for name, image in floor_views.items():
+            det = floor_board.detect(np.asarray(image))
+            floor_px[names.index(name), 0, n_points:] = board_image_points([det], n_floor)[0]
+        if not np.isfinite(floor_px).any():
+            raise RigCalibrationError(f"The floor board was not detected in the floor views of "
+                                      f"{list(floor_views)}.")
+        pad = np.full(image_points.shape[:2] + (n_floor, 2), np.nan)
+        adjusted_points = np.concatenate(
+            [np.concatenate([image_points, pad], axis=2), floor_px], axis=1)
+        object_points = np.concatenate([object_points, floor_board.object_points])
+    result = bundle_adjust(cams, adjusted_points, object_points,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
     rig = CameraRig(result.cameras)
-    return rig, _report(result, names, counts[names[0]], intrinsic_reports, image_points)
+    frame = "first camera"
+    if floor_views is not None:
+        T_rig_floor = result.T_rig_board[-1]
+        if not np.all(np.isfinite(T_rig_floor)):
+            raise RigCalibrationError(
+                "The floor board could not be posed in the adjustment (seen with too few corners). "
+                "Use set_lab_frame with the calibrated rig instead.")
+        rig = _express_in(rig, T_rig_floor @ T_BOARD_LAB)
+        frame = "lab"
+        result = dataclasses.replace(result, cameras=tuple(rig),
+                                     view_rms_px=result.view_rms_px[:, :-1],
+                                     views_used=np.isfinite(result.view_rms_px[:, :-1]).sum(axis=1))
+    report = _report(result, names, counts[names[0]], intrinsic_reports, image_points)
+    return rig, dataclasses.replace(report, frame=frame)
+
+
+def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
+    """The rig's cameras re-expressed in a new frame given by its pose in the current one."""
+    return CameraRig([Camera.from_T_cam_lab(c.name, c.size, c.matrix, c.distortion,
+                                            np.asarray(c.T_cam_lab) @ T_frame_new, model=c.model)
+                      for c in rig])
 
 
 def _report(result, names, n_frames, intrinsic_reports, image_points) -> RigCalibrationReport:
@@ -399,13 +450,7 @@ def lab_frame_from_detections(rig: CameraRig, image_points, object_points) -> Ca
     T_frame_board = np.eye(4)
     T_frame_board[:3, :3] = Rotation.from_rotvec(sol.x[:3]).as_matrix()
     T_frame_board[:3, 3] = sol.x[3:]
-    T_frame_lab = T_frame_board @ T_BOARD_LAB
-    out = []
-    for cam in rig:
-        T_cam_lab = np.asarray(cam.T_cam_lab) @ T_frame_lab
-        out.append(Camera.from_T_cam_lab(cam.name, cam.size, cam.matrix, cam.distortion, T_cam_lab,
-                                         model=cam.model))
-    lab = CameraRig(out)
+    lab = _express_in(rig, T_frame_board @ T_BOARD_LAB)
     below = [cam.name for k, cam in enumerate(lab) if counts[k] >= 4 and cam.center[2] <= 0]
     if below:
         raise RigCalibrationError(

@@ -42,6 +42,21 @@ def stretch_mm(spacing):
     return np.percentile(per_frame, 95) - np.percentile(per_frame, 5)
 
 
+def origin_frame(names):
+    """Video frame 45 (sync index 80) of every camera: the board where caliscope put its origin."""
+    import cv2
+
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    images = {}
+    for name in names:
+        cap = cv2.VideoCapture(str(root / "calibration" / "extrinsic" / f"{name}.mp4"))
+        cap.set(cv2.CAP_PROP_POS_FRAMES, 45)
+        ok, images[name] = cap.read()
+        cap.release()
+        assert ok, name
+    return images
+
+
 @pytest.fixture(scope="module")
 def calibrated():
     root = shared_data("caliscope_multicam") / "post_optimization"
@@ -87,20 +102,10 @@ def test_lab_frame_from_caliscope_origin_frame(calibrated):
     """Caliscope set its world origin on the board at sync index 80 (capture_volume.toml),
     video frame 45: our lab frame from that frame puts every camera above the board, at the
     distance from the origin that caliscope's own calibration gives."""
-    import cv2
-
     from calibration.rig_calibration import set_lab_frame
 
     initial, rig, _ = calibrated
-    root = shared_data("caliscope_multicam") / "post_optimization"
-    images = {}
-    for name in rig.names:
-        cap = cv2.VideoCapture(str(root / "calibration" / "extrinsic" / f"{name}.mp4"))
-        cap.set(cv2.CAP_PROP_POS_FRAMES, 45)
-        ok, images[name] = cap.read()
-        cap.release()
-        assert ok
-    lab = set_lab_frame(rig, images, BOARD)
+    lab = set_lab_frame(rig, origin_frame(rig.names), BOARD)
     for ours, theirs in zip(lab, initial):
         assert ours.center[2] > 0.5, ours.name                   # above the board, Z up
         assert ours.rotation_matrix[2, 2] < -0.5, ours.name      # looking down at it
@@ -108,3 +113,19 @@ def test_lab_frame_from_caliscope_origin_frame(calibrated):
         # calibration is another estimate, not the truth: agree within 1.5 % (2 cm at 1.4 m)
         d_ours, d_theirs = np.linalg.norm(ours.center), np.linalg.norm(theirs.center)
         assert abs(d_ours - d_theirs) < 0.015 * d_theirs, ours.name
+
+
+def test_floor_views_joining_the_adjustment_give_the_same_lab(calibrated):
+    from calibration.rig_calibration import set_lab_frame
+
+    initial, rig, _ = calibrated
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    videos = {name: root / "calibration" / "extrinsic" / f"{name}.mp4" for name in initial.names}
+    floor = origin_frame(initial.names)
+    joint, report = calibrate_rig(videos, BOARD, initial, floor_views=floor)
+    after = set_lab_frame(rig, floor, BOARD)
+    assert report.frame == "lab"
+    for a, b in zip(joint, after):
+        assert a.center[2] > 0.5, a.name
+        # two estimates of one lab frame from the same footage: within 1 cm
+        assert np.linalg.norm(a.center - b.center) < 0.01, a.name
