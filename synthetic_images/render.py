@@ -396,6 +396,11 @@ def _front_colour(colour) -> np.ndarray:
     return np.asarray(colour, dtype=np.float64).reshape(3)
 
 
+_T9 = np.linspace(0.0, 1.0, 9)
+_EDGE_U = np.concatenate([_T9, np.ones(9), 1.0 - _T9, np.zeros(9)])
+_EDGE_V = np.concatenate([np.zeros(9), _T9, np.ones(9), 1.0 - _T9])
+
+
 @dataclass(frozen=True, eq=False)
 class Plane:
     """A flat printed plate.
@@ -420,10 +425,10 @@ class Plane:
     shaded: bool = True
 
     def outline(self) -> np.ndarray:
+        """Points (36, 3) along the plate's edges, lab metres (edges bow under distortion)."""
         u0, u1, v0, v1 = self.texture.extent
-        t = np.linspace(0.0, 1.0, 9)
-        u = np.concatenate([u0 + (u1 - u0) * t, np.full(9, u1), u1 - (u1 - u0) * t, np.full(9, u0)])
-        v = np.concatenate([np.full(9, v0), v0 + (v1 - v0) * t, np.full(9, v1), v1 - (v1 - v0) * t])
+        u = u0 + (u1 - u0) * _EDGE_U
+        v = v0 + (v1 - v0) * _EDGE_V
         T = np.asarray(self.T_lab_obj, dtype=np.float64)
         return u[:, None] * T[:3, 0] + v[:, None] * T[:3, 1] + T[:3, 3]
 
@@ -647,7 +652,8 @@ class CameraRenderer:
     def _box(self, obj) -> tuple[int, int, int, int] | None:
         """Bounding box (r0, r1, c0, c1) in sample coordinates, multiples of s; None if unseen."""
         H, W = self.xn.shape
-        pc = self._to_cam(obj.outline())
+        outline = obj.outline()
+        pc = self._to_cam(outline)
         z = pc[:, 2]
         if np.all(z <= 1e-6):
             return None
@@ -660,7 +666,7 @@ class CameraRenderer:
             # part of it lies beyond the field where the lens model is monotonic: its image
             # there is not bounded by projected points, so test every sample
             return 0, H, 0, W
-        px = self.camera.project(obj.outline())
+        px = self.camera.project(outline)
         margin = 3.0
         c0 = int(np.floor(px[:, 0].min() - margin + 0.5))
         c1 = int(np.ceil(px[:, 0].max() + margin + 0.5))
