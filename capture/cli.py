@@ -212,30 +212,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"markerlab {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    cal = sub.add_parser("calibrate", help="calibrate the cameras of a session (output/calibration.toml)")
-    cal.add_argument("session", metavar="SESSION", help="session folder (holding session.toml)")
-    cal.add_argument("--force", action="store_true", help="calibrate again even if up to date")
-    _common(cal)
-    cal.set_defaults(func=_cmd_calibrate)
+    def session_command(name: str, help: str, func: Command, *, trial_help: str | None = None,
+                        calibration_help: str | None = None, force_help: str, processing: bool = True):
+        p = sub.add_parser(name, help=help)
+        p.add_argument("session", metavar="SESSION", help="session folder (holding session.toml)")
+        if trial_help:
+            p.add_argument("--trial", metavar="NAME", help=trial_help)
+        if calibration_help:
+            p.add_argument("--calibration", metavar="FILE", help=calibration_help)
+        p.add_argument("--force", action="store_true", help=force_help)
+        if processing:
+            _processing_options(p)
+        _common(p)
+        p.set_defaults(func=func)
+        return p
 
-    track = sub.add_parser("track", help="detect, triangulate, fill and filter the markers of the trials")
-    track.add_argument("session", metavar="SESSION")
-    track.add_argument("--trial", metavar="NAME", help="only this trial")
-    track.add_argument("--calibration", metavar="FILE", help="use this calibration.toml instead of output/'s")
-    track.add_argument("--force", action="store_true", help="track again even if up to date")
-    _processing_options(track)
-    _common(track)
-    track.set_defaults(func=_cmd_track)
-
-    run = sub.add_parser("run", help="the whole pipeline: calibrate, track, kinematics, report")
-    run.add_argument("session", metavar="SESSION")
+    session_command("calibrate", "calibrate the cameras of a session (output/calibration.toml)", _cmd_calibrate,
+                    force_help="calibrate again even if up to date", processing=False)
+    session_command("track", "detect, triangulate, fill and filter the markers of the trials", _cmd_track,
+                    trial_help="only this trial", calibration_help="use this calibration.toml instead of output/'s",
+                    force_help="track again even if up to date")
+    run = session_command("run", "the whole pipeline: calibrate, track, kinematics, report", _cmd_run,
+                          trial_help="only this trial (and the static trial)",
+                          calibration_help="use this calibration.toml instead of calibrating",
+                          force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
-    run.add_argument("--trial", metavar="NAME", help="only this trial (and the static trial)")
-    run.add_argument("--calibration", metavar="FILE", help="use this calibration.toml instead of calibrating")
-    run.add_argument("--force", action="store_true", help="rerun every step even if up to date")
-    _processing_options(run)
-    _common(run)
-    run.set_defaults(func=_cmd_run)
 
     kin = sub.add_parser("kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system")
     kin.add_argument("markers", metavar="C3D_OR_TRC", help="the dynamic trial's marker file")

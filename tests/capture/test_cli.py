@@ -99,22 +99,27 @@ def rendered(tmp_path_factory):
     return _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
 
 
+def _on_copy(src, factory, name, command, *options):
+    """`markerlab COMMAND <copy of src> OPTIONS --quiet`: (folder, returncode, stdout, stderr)."""
+    folder = factory.mktemp(name) / "session"
+    shutil.copytree(src, folder)
+    options = [str(o).replace("{folder}", str(folder)) for o in options]
+    return (folder, *markerlab(command, folder, *options, "--quiet"))
+
+
+TRUE_CALIBRATION = ("--calibration", "{folder}/truth/calibration.toml")
+
+
 @pytest.fixture(scope="module")
 def aruco_run(rendered, tmp_path_factory):
     """`markerlab run` on a copy of the rendered session: the whole system."""
-    folder = tmp_path_factory.mktemp("run") / "session"
-    shutil.copytree(rendered, folder)
-    code, out, err = markerlab("run", folder, "--quiet")
-    return folder, code, out, err
+    return _on_copy(rendered, tmp_path_factory, "run", "run")
 
 
 @pytest.fixture(scope="module")
 def tracked(rendered, tmp_path_factory):
     """`markerlab track` with the true calibration on a copy: detection to marker files only."""
-    folder = tmp_path_factory.mktemp("tracked") / "session"
-    shutil.copytree(rendered, folder)
-    code, out, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml", "--quiet")
-    return folder, code, out, err
+    return _on_copy(rendered, tmp_path_factory, "tracked", "track", *TRUE_CALIBRATION)
 
 
 @pytest.fixture(scope="module")
@@ -125,18 +130,12 @@ def colour_rendered(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def colour_run(colour_rendered, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("colour_run") / "session"
-    shutil.copytree(colour_rendered, folder)
-    code, out, err = markerlab("run", folder, "--quiet")
-    return folder, code, out, err
+    return _on_copy(colour_rendered, tmp_path_factory, "colour_run", "run")
 
 
 @pytest.fixture(scope="module")
 def colour_tracked(colour_rendered, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("colour_tracked") / "session"
-    shutil.copytree(colour_rendered, folder)
-    code, out, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml", "--quiet")
-    return folder, code, out, err
+    return _on_copy(colour_rendered, tmp_path_factory, "colour_tracked", "track", *TRUE_CALIBRATION)
 
 
 def _session(folder):
