@@ -117,6 +117,38 @@ def synthetic():
           f"({ours_all.n_iterations} residual evaluations)")
 
 
+def wand():
+    """Board views in the middle of the volume only, then the wand through all of it."""
+    from calibration.bundle import WandObservations
+
+    rng = np.random.default_rng(21)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 40, rng, noise=0.3, spread=0.25)
+    n = 300
+    a = np.array([0, 0, 0.9]) + rng.uniform([-1.0, -1.0, -0.7], [1.0, 1.0, 0.9], (n, 3))
+    d = rng.normal(size=(n, 3))
+    b = a + 0.5 * d / np.linalg.norm(d, axis=-1, keepdims=True)
+    px = np.stack([c.project(np.stack([a, b], axis=1)) for c in cams])
+    px += rng.normal(0, 0.3, px.shape)
+    px[~np.stack([c.in_image(p) for c, p in zip(cams, px)])] = np.nan
+    w = WandObservations(px, 0.5)
+    init = [perturbed(c) for c in cams]
+    print(f"\nwand: 40 board frames in the central 0.5 m, then a 500 mm wand in {n} frames over "
+          "2 x 2 x 1.6 m, 0.3 px noise")
+    print(f"{'adjustment':30s} {'centre err mm (max/mean)':>26s} {'rot err deg (max/mean)':>24s} "
+          f"{'wand mm (mean +/- std)':>24s} {'time s':>7s}")
+    for name, kw in [("board only", {}), ("board + wand", {"wand": w})]:
+        t = time.perf_counter()
+        r = bundle_adjust(init, img, obj, **kw)
+        sec = time.perf_counter() - t
+        ce, ro = errors(r.cameras, cams)
+        ends = triangulate_linear(list(r.cameras), px)
+        L = 1e3 * np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1)
+        print(f"{name:30s} {ce.max():12.3f} / {ce.mean():6.3f} {ro.max():12.4f} / {ro.mean():6.4f} "
+              f"{np.nanmean(L):14.3f} +/- {np.nanstd(L):5.3f} {sec:7.2f}")
+
+
 def real():
     root = ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
     if not root.is_dir():
@@ -159,4 +191,5 @@ def real():
 if __name__ == "__main__":
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
     synthetic()
+    wand()
     real()
