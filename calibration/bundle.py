@@ -14,21 +14,28 @@ Method
    mean, then the geodesic L1 median by Weiszfeld iterations in the tangent space; Hartley et
    al. 2013, "Rotation averaging"), the translations by their coordinate-wise median.
 3. **Pose graph.** The maximum spanning tree over cameras, weighted by the number of shared
-   views, chains the pair poses from the first camera (the gauge: the first camera is fixed at
-   the origin of the rig frame, ``T_cam0_rig = I``; the board's known size fixes the scale).
-4. **Board poses.** Each frame's board pose in the rig frame from its best view (most corners,
-   then lowest PnP error).
+   views (Prim's algorithm), chains the pair poses from the first camera.
+4. **Board poses.** Each frame's board pose in the rig frame from the single-view candidate
+   that reprojects best into every camera seeing the frame (a mirrored planar PnP solution
+   fits its own view and no other).
 5. **Bundle adjustment** (Triggs et al. 2000) with ``scipy.optimize.least_squares``: method
    ``"trf"``, a robust loss (``soft_l1`` by default, scale in pixels), ``x_scale="jac"`` and a
    sparse ``jac_sparsity``, over the extrinsics of all cameras but the first, optionally their
-   intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3 of OpenCV's model, Zhang 2000), every board
-   pose and, optionally, the two ends of a wand of known length per wand frame (a distance
-   residual weighted against the pixel residuals).
+   intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3 of OpenCV's model, Zhang 2000; with a weak
+   prior toward the initial values), every board pose (parametrised about the board's
+   centroid) and, optionally, the two ends of a wand of known length per wand frame (a
+   distance residual weighted against the pixel residuals).
 6. **Desynchronised views.** Unsynchronised webcams catch a moving board at slightly different
    instants: such a view fits well alone but not against the board pose the other cameras
-   agree on. A view is flagged when its residual against the multi-camera board pose exceeds
-   both ``desync_min_px`` and ``desync_ratio`` times its own single-view PnP residual; flagged
-   views are left out and the adjustment is repeated until none is found.
+   agree on. A frame is inconsistent when one of its views fits the adjusted board pose with
+   an RMS above both ``desync_min_px`` and ``desync_ratio`` times its own single-view PnP RMS.
+   With three or more views the culprit is the view whose removal leaves the others
+   consistent (leave-one-out board fits, batched over frames); when none stands out, or with
+   two views, all the frame's views go. The adjustment is repeated without them until no
+   frame is inconsistent, and the views left out are reported.
+
+The first camera is the gauge: fixed at the origin of the rig frame (``T_cam0_rig = I``); the
+board's known size fixes the scale.
 
 Conventions (docs/conventions.md): pixels ``(x, y)`` = (column, row), origin at the centre of
 the top-left pixel; ``x_cam = R @ x_rig + t``; ``T_A_B`` is the pose of frame B in frame A;
@@ -47,12 +54,12 @@ import scipy.sparse
 from scipy.optimize import least_squares
 
 from calibration.camera import Camera
+from kinematics.validation import MarkerlabError, check_shape
 
 try:  # BLAS threads fight over a small machine during the many short sparse products of LSMR
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
-from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
     "BundleError",

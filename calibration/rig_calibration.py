@@ -80,12 +80,13 @@ class RigCalibrationReport:
         Views (camera, frame index) left out as inconsistent across cameras (the board caught
         at another instant by an unsynchronised camera).
     centers : ndarray of shape (n_cams, 3)
-        Camera centres in the rig's frame (the lab after :func:`set_lab_frame`... see
-        `frame`), metres.
+        Camera centres (positions) in the frame named by `frame`, metres.
     rotations : ndarray of shape (n_cams, 3)
-        Rodrigues vectors of each camera's frame -> camera rotation (as Camera.rotation).
+        Camera orientations: Rodrigues vectors of the frame-to-camera rotation (as
+        ``Camera.rotation``), radians.
     frame : str
-        The frame of `centers` and `rotations`: "first camera" from :func:`calibrate_rig`.
+        "first camera" (the rig frame is camera 0's), or "lab" when floor views joined the
+        adjustment.
     intrinsics : dict of str to CalibrationReport
         The intrinsic calibration of each camera calibrated here (empty when given).
     wand_length_mean_mm, wand_length_std_mm : float
