@@ -726,10 +726,10 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     find_desynchronised : bool
         Detect, leave out and report views inconsistent across cameras (see module notes).
     desync_min_px, desync_ratio : float
-        A view is desynchronised when its RMS against the adjusted board pose exceeds
-        ``desync_min_px`` and ``desync_ratio`` times its single-view PnP RMS. Only frames that
-        at least two cameras see are tested, and per round only the worst view of a frame is
-        left out (a displaced view drags the frame's board pose away from its good views).
+        A frame seen by two or more cameras is inconsistent when one of its views has an RMS
+        against the adjusted board pose above ``desync_min_px`` (pixels) and above
+        ``desync_ratio`` times its single-view PnP RMS; its culprit view (or all its views,
+        when the leave-one-out test cannot tell) is left out (module notes, step 6).
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
