@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
                       help="landmark markers: ArUco tags or coloured spheres")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
-    demo.add_argument("--quick", action="store_true", help="a smaller session (3 cameras, fewer frames)")
+    demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
 

@@ -35,7 +35,7 @@ __all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table"
 DEMO_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 100, "static_frames": 5,
                 "calibration_frames": 60, "seed": 0}
 #: ... and of ``--quick``.
-QUICK_SESSION = {"cameras": 3, "size": (960, 720), "frames": 40, "static_frames": 3,
+QUICK_SESSION = {"cameras": 4, "size": (960, 540), "frames": 40, "static_frames": 3,
                  "calibration_frames": 40, "seed": 0}
 
 
