@@ -265,13 +265,12 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     rig = set_lab_frame(rig, floor_views, session.floor_board)
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
-    rig.save(target, metadata={"error": quality["rms_px"] if quality["rms_px"] is not None else 0.0,
-                               "adjusted": True, "session": session.name})
+    rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})
     outputs = [target, write_json(out / "calibration.json", quality),
                _calibration_error_plot(out, report, quality)]
     cache.record("calibrate", inputs, outputs)
     log.info("calibrate: done in %.1f s, RMS reprojection %.3f px -> %s", time.perf_counter() - t0,
-             quality["rms_px"] or float("nan"), target)
+             quality["rms_px"], target)
     return rig
 
 
@@ -287,35 +286,19 @@ def _load_rig(path: Path, session):
     return CameraRig([rig[name] for name in session.cameras])
 
 
-def _report_value(report, *names, default=None):
-    for n in names:
-        v = getattr(report, n, None)
-        if v is not None:
-            return v
-    return default
-
-
 def _calibration_quality(report, rig) -> dict:
-    """Per-camera calibration quality from a rig calibration report, as plain JSON."""
+    """Per-camera calibration quality from a :class:`RigCalibrationReport`, as plain JSON."""
     per_camera = {}
-    rms_by_cam = _report_value(report, "per_camera_rms_px", "camera_rms_px", default={}) or {}
-    views_by_cam = _report_value(report, "views_per_camera", "n_views", default={}) or {}
-    for k, cam in enumerate(rig):
-        rms = rms_by_cam.get(cam.name) if isinstance(rms_by_cam, Mapping) else (
-            rms_by_cam[k] if len(rms_by_cam) > k else None)
-        views = views_by_cam.get(cam.name) if isinstance(views_by_cam, Mapping) else None
+    for cam in rig:
         per_camera[cam.name] = {
-            "rms_px": rms, "views": views,
+            "rms_px": report.per_camera_rms_px.get(cam.name), "views": report.views_per_camera.get(cam.name),
             "fx_px": float(cam.matrix[0, 0]), "fy_px": float(cam.matrix[1, 1]),
             "cx_px": float(cam.matrix[0, 2]), "cy_px": float(cam.matrix[1, 2]),
             "size": list(cam.size), "centre_m": cam.center.tolist(),
         }
-    rms = _report_value(report, "rms_px")
-    return {"units": {"position": "m", "errors": "px"},
-            "rms_px": None if rms is None else float(rms),
-            "cameras": per_camera,
-            "warnings": list(_report_value(report, "warnings", default=()) or ()),
-            "summary": report.summary() if hasattr(report, "summary") else str(report)}
+    return {"units": {"position": "m", "errors": "px"}, "rms_px": float(report.rms_px), "cameras": per_camera,
+            "frames": report.n_frames, "desynchronised_views": len(report.desynchronised),
+            "warnings": list(report.warnings), "summary": report.summary()}
 
 
 def _calibration_error_plot(out: Path, report, quality: dict) -> Path:

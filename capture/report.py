@@ -78,7 +78,9 @@ def _calibration_section(out: Path) -> str:
     if not cal:
         parts.append('<p class="muted">No calibration in this output folder.</p>')
         return "".join(parts)
-    parts.append(f"<p>Overall RMS reprojection error: <b>{_num(cal.get('rms_px'), 3)} px</b>; "
+    parts.append(f"<p>Overall RMS reprojection error: <b>{_num(cal.get('rms_px'), 3)} px</b> over "
+                 f"{_num(cal.get('frames'), 0)} frames of calibration footage"
+                 f" ({_num(cal.get('desynchronised_views'), 0)} desynchronised views left out); "
                  "calibration file <code>calibration.toml</code> (lab metres, Z up).</p>")
     rows = []
     for name, c in cal.get("cameras", {}).items():
