@@ -109,9 +109,13 @@ class VideoSource(FrameSource):
     n_frames : int, optional
         Frame count if known; default: the container's frame count. Videos whose
         container count is wrong are found out when a frame cannot be read.
+    count_frames : bool
+        Count the frames by reading through the file (slow, exact) instead of
+        trusting the container (some variable-frame-rate files report a wrong count).
     """
 
-    def __init__(self, path, camera: str | None = None, n_frames: int | None = None):
+    def __init__(self, path, camera: str | None = None, n_frames: int | None = None,
+                 count_frames: bool = False):
         self.path = Path(path)
         self.camera = _camera_name(self.path, camera)
         if not self.path.is_file():
@@ -124,6 +128,14 @@ class VideoSource(FrameSource):
             self.size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         finally:
             cap.release()
+        if n_frames is None and count_frames:
+            cap = self._open()
+            try:
+                count = 0
+                while cap.grab():
+                    count += 1
+            finally:
+                cap.release()
         self._n = int(n_frames) if n_frames is not None else count
         if self._n <= 0:
             raise FrameSourceError(f"Camera {self.camera!r}: video file {self.path} reports no frames; "

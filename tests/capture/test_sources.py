@@ -126,6 +126,11 @@ def test_missing_and_unreadable_files(tmp_path):
         list(src.frames(0, 9))
 
 
+def test_counting_frames_by_reading(tmp_path):
+    src = VideoSource(_video(tmp_path / "n.avi", 9), count_frames=True)
+    assert len(src) == 9 and len(list(src)) == 9
+
+
 def test_truncated_video_names_the_frame(tmp_path):
     path = _video(tmp_path / "t.avi", 10)
     src = VideoSource(path, n_frames=14)       # claims more frames than the file holds
