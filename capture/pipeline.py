@@ -3,9 +3,10 @@
 Steps and their outputs (all under the session's ``output/`` folder, every file written
 atomically: temporary file + rename):
 
-1. **calibrate** (:func:`calibrate_session`): the cameras' intrinsics and relative poses
-   from the calibration footage (:func:`calibration.calibrate_rig`), the lab frame from the
-   floor board (:func:`calibration.set_lab_frame`) -> ``calibration.toml`` (anipose format,
+1. **calibrate** (:func:`calibrate_session`): the cameras' intrinsics and poses from the
+   calibration footage and the floor-board stills in one bundle adjustment
+   (:func:`calibration.rig_calibration.calibrate_rig` with ``floor_views``: the floor board
+   sets the lab frame) -> ``calibration.toml`` (anipose format,
    lab metres, ``[metadata] units = "m"``), ``calibration.json`` (errors per camera),
    ``camera_layout.png``, ``calibration_errors.png``.
 2. **track** (:func:`track_trial`), per trial: marker detection in every frame of every
@@ -245,24 +246,25 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
             log.info("calibrate: %s is newer than the calibration footage, reusing it", target)
             return _load_rig(target, session)
 
-    from calibration.rig_calibration import calibrate_rig, set_lab_frame
+    import cv2
+
+    from calibration.rig_calibration import calibrate_rig
 
     t0 = time.perf_counter()
     sources = session.calibration_sources()
-    floor = session.floor_images()
-    log.info("calibrate: %d cameras from %s", len(sources), session.calibration_dir)
-    rig, report = calibrate_rig(sources, session.calibration_board, progress=progress,
-                                **session.calibration_options)
-    import cv2
-
     floor_views = {}
-    for name, path in floor.items():
+    for name, path in session.floor_images().items():
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
             raise PipelineError(f"Cannot read the floor image of camera {name!r}: {path}. "
                                 "Likely fix: re-export it as PNG.")
         floor_views[name] = img
-    rig = set_lab_frame(rig, floor_views, session.floor_board)
+    log.info("calibrate: %d cameras from %s", len(sources), session.calibration_dir)
+    # the floor board joins the bundle adjustment as one more (static) view, seen by every
+    # camera: it fixes the lab frame and links cameras that share few views of the moving board
+    rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
+                                floor_board=session.floor_board, progress=progress,
+                                **session.calibration_options)
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
     rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})

@@ -219,12 +219,13 @@ def _lab_session(tmp_path):
 
 @pytest.fixture
 def fake_rig_calibration(monkeypatch):
-    """calibrate_rig / set_lab_frame stand-ins that return a known rig and count their calls."""
+    """A calibrate_rig stand-in that returns a known rig and counts its calls."""
     import calibration.rig_calibration as rc
 
     calls = []
 
-    def calibrate_rig(views, board, cameras=None, *, progress=False, **kw):
+    def calibrate_rig(views, board, cameras=None, *, floor_views=None, floor_board=None, progress=False, **kw):
+        assert set(floor_views) == set(views) and floor_board is not None
         calls.append(dict(views))
         rig = calls_rig[0]
         report = rc.RigCalibrationReport(
@@ -235,7 +236,6 @@ def fake_rig_calibration(monkeypatch):
 
     calls_rig = []
     monkeypatch.setattr(rc, "calibrate_rig", calibrate_rig)
-    monkeypatch.setattr(rc, "set_lab_frame", lambda rig, floor_views, board: rig)
     return calls, calls_rig
 
 
