@@ -12,7 +12,7 @@ intersection as in Hartley & Zisserman, ch. 2).
 Edge points: across each side, at ``n_along`` positions, the grey level is
 sampled (bilinear interpolation) at ``n_across`` offsets along the side's
 normal over ``[-h, h]``, ``h`` = 0.6 of the module size across that side
-(clipped to 1.5 .. 2.5 px), so that the window stays inside the one-module
+(clipped to 1.5 .. 3 px), so that the window stays inside the one-module
 black border. With the inside and outside levels ``I_in``, ``I_out`` of that
 side (the window ends, averaged along the side), the edge offset is the
 first-moment (area) estimate
@@ -34,8 +34,8 @@ Accuracy on exact renders (tests/capture/test_edges.py): 0.02-0.04 px RMS
 for tags 20-80 px wide tilted up to 40 degrees with noise; OpenCV's SUBPIX on
 the same images 0.2-0.6 px. Limits: the black border is one module wide, so
 on small tags a blur comparable to a module mixes in the code's edges
-(20 px 6x6 tags: 0.14 px RMS at Gaussian blur sigma 0.8 px, 0.33 px at 1.2;
-40 px tags: 0.04 and 0.09 px).
+(RMS at Gaussian blur sigma 0.8 / 1.2 px: 6x6 tags 20 px wide 0.14 / 0.33 px,
+40 px 0.03 / 0.08 px; 4x4 tags 20 px 0.09 / 0.22 px, 40 px 0.03 / 0.07 px).
 
 With lens distortion the sides are curved in the image. Given a ``camera``
 (``calibration.camera.Camera``), edge points are measured in the distorted
@@ -102,7 +102,7 @@ class EdgeRefineSettings:
     n_across: int = 7
     window_modules: float = 0.6
     min_window_px: float = 1.5
-    max_window_px: float = 2.5
+    max_window_px: float = 3.0
     end_margin_px: float = 1.0
     iterations: int = 2
     first_pass_along: float = 0.34
