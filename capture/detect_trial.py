@@ -322,7 +322,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
                 or t - last_full >= tracking.full_frame_every)
         if not full:
             boxes = _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking)
-            ids, corners = detector._detect_regions(grey, boxes)
+            ids, corners = detector.detect_raw_regions(grey, boxes)
             found = np.sort(ids)
             if len(found) < len(expected) or not np.isin(expected, found).all():
                 full = True                                      # a tag was lost: search everything

@@ -291,13 +291,14 @@ class TagDetector:
         if regions is None:
             ids, corners = self.detect_raw(grey)
         else:
-            ids, corners = self._detect_regions(grey, regions)
+            ids, corners = self.detect_raw_regions(grey, regions)
         corners = self.refine_corners(grey, corners)
         order = np.argsort(ids, kind="stable")
         return ArucoDetections(ids[order], corners[order])
 
-    def _detect_regions(self, grey, regions, pad: int = 6):
-        """Detect inside pixel boxes, all in one detector call on a mosaic of the crops.
+    def detect_raw_regions(self, grey, regions, pad: int = 6):
+        """OpenCV detection inside pixel boxes (x0, y0, x1, y1): ids (K,) and unrefined corners
+        (K, 4, 2) in full-image pixels, all boxes in one detector call on a mosaic of the crops.
 
         OpenCV's detector has a fixed cost per call of about as much as a 300 x 300
         image, so the crops are packed (shelf packing, each crop extended by `pad`
