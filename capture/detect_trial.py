@@ -44,12 +44,12 @@ import numpy as np
 from capture.colour import DEFAULT_COLOURS, ColourRange, detect_colour_markers
 from capture.detection import (
     TagDetector,
-    _to_grey,
     dictionary_name,
     get_dictionary,
     parameters_fingerprint,
     points_from_detections,
     tag_point_labels,
+    to_grey,
 )
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
 from capture.sources import FrameSource, MultiCameraSource
@@ -317,7 +317,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     n_full = 0
     cpu0 = time.process_time()
     for t, frame in enumerate(frames, start=start):
-        grey = _to_grey(frame)
+        grey = to_grey(frame)
         full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
                 or t - last_full >= tracking.full_frame_every)
         if not full:

@@ -173,7 +173,8 @@ def parameters_fingerprint(p: cv2.aruco.DetectorParameters) -> dict:
 # detection
 # ---------------------------------------------------------------------------
 
-def _to_grey(image) -> np.ndarray:
+def to_grey(image) -> np.ndarray:
+    """A uint8 grey (H, W) image from grey or BGR(A) input (uint8, uint16 or floats on 0..255)."""
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
@@ -287,7 +288,7 @@ class TagDetector:
             Pixel boxes (x1, y1 exclusive) to search instead of the whole
             image; a tag found in two overlapping boxes is kept once.
         """
-        grey = _to_grey(image)
+        grey = to_grey(image)
         if regions is None:
             ids, corners = self.detect_raw(grey)
         else:
