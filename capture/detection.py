@@ -38,6 +38,8 @@ __all__ = [
     "tag_centres",
     "labelled_points",
     "points_from_detections",
+    "to_grey",
+    "DetectionError",
 ]
 
 REFINE_METHODS = ("edges", "subpix", "none")

@@ -62,7 +62,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["EdgeRefineSettings", "refine_tag_corners"]
+__all__ = ["EdgeRefineSettings", "refine_tag_corners", "DEFAULT_SETTINGS"]
 
 
 @dataclass(frozen=True)
