@@ -80,6 +80,11 @@ class TrackingSettings:
         False searches every frame fully.
     full_frame_every : int
         Search the whole frame at least this often (frames), to find new tags.
+    missing_retry_every : int
+        While a tag seen in the last `forget_after` frames is missing (occluded,
+        out of view), search the whole frame this often, to find it again soon.
+    forget_after : int
+        Frames after which a tag that is no longer seen stops being looked for.
     margin : float
         Search box margin around a predicted tag, in tag widths.
     min_margin_px : float
@@ -88,6 +93,8 @@ class TrackingSettings:
 
     enabled: bool = True
     full_frame_every: int = 30
+    missing_retry_every: int = 4
+    forget_after: int = 150
     margin: float = 0.3
     min_margin_px: float = 10.0
 
@@ -316,10 +323,14 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     last_full = -10 ** 9
     n_full = 0
     cpu0 = time.process_time()
+    last_seen: dict[int, int] = {}                    # tag id -> last frame it was found in
     for t, frame in enumerate(frames, start=start):
         grey = to_grey(frame)
+        missing = prev_ids is not None and any(
+            t - f <= tracking.forget_after for tag, f in last_seen.items() if f < t - 1)
+        every = tracking.missing_retry_every if missing else tracking.full_frame_every
         full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
-                or t - last_full >= tracking.full_frame_every)
+                or t - last_full >= every)
         if not full:
             boxes = _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking)
             ids, corners = detector.detect_raw_regions(grey, boxes)
@@ -332,6 +343,8 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
             last_full = t
             n_full += 1
         corners = detector.refine_corners(grey, corners)
+        for tag in ids.tolist():
+            last_seen[tag] = t
         prev2_ids, prev2_c = prev_ids, prev_c
         prev_ids, prev_c = ids, corners
         if len(ids):

@@ -95,11 +95,13 @@ def test_tracking_finds_the_same_points_with_fewer_full_frames(trial):
     assert full.per_camera["a"].n_full == N_FRAMES
     assert tracked.per_camera["a"].n_full == 3                   # frames 0, 10, 20
     a_f, a_t = full.observations, tracked.observations
-    # camera b loses RSH1 at frame 8 (full frame), finds it again only at the next full frame
+    # camera b loses RSH1 at frame 8 (a full-frame search), then searches the whole frame every
+    # 4 frames while it is missing (12, 16): back in view at 13, it is found again at 16
     seen_f, seen_t = np.isfinite(a_f[..., 0]), np.isfinite(a_t[..., 0])
     assert (seen_t <= seen_f).all()
     missed = np.argwhere(seen_f & ~seen_t)
-    assert set(missed[:, 0]) <= {1} and set(missed[:, 1]) <= set(range(13, 19))
+    assert set(missed[:, 0]) == {1} and set(missed[:, 1]) == {13, 14, 15}
+    assert tracked.per_camera["b"].n_full == 4                   # frames 0, 8, 12, 16
     both = seen_f & seen_t
     np.testing.assert_allclose(a_t[both], a_f[both], atol=0.02)  # crops vs full frame: same refined corners
 
