@@ -678,14 +678,66 @@ def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
 
 
 
+def _parameter_blocks(problem) -> list[np.ndarray]:
+    """Column indices of each camera's extrinsics and intrinsics, board pose and wand frame."""
+    out = [6 * k + np.arange(6) for k in range(problem.free_cams.size)]
+    if problem.refine_intrinsics:
+        out += [problem.o_intr + 9 * k + np.arange(9) for k in range(problem.n_cams)]
+    out += [problem.o_board + 6 * k + np.arange(6) for k in range(problem.frames.size)]
+    out += [problem.o_wand + 6 * k + np.arange(6) for k in range(problem.n_wand)]
+    return out
+
+
+def _block_whitening(problem, x0, ext, intr, sparsity) -> scipy.sparse.csr_matrix:
+    """Block-Jacobi preconditioner P = blockdiag((J_b^T J_b)^(-1/2)) at the start point.
+
+    Adjusting ``y`` with ``x = x0 + P y`` decorrelates the parameters within each block (a
+    board's rotation and translation, a camera's focal length and distortion), which the
+    diagonal scaling of ``x_scale="jac"`` cannot; LSMR then needs far fewer iterations per
+    step. P is block diagonal, so the whitened Jacobian stays as sparse (a residual touching
+    part of a block touches all of it).
+    """
+    from scipy.optimize._numdiff import approx_derivative
+
+    J = approx_derivative(problem.residuals, x0, sparsity=sparsity, args=(ext, intr))
+    JtJ = (J.T @ J).toarray()
+    rows, cols, vals = [], [], []
+    for block in _parameter_blocks(problem):                 # small blocks; loop is fine
+        A = JtJ[np.ix_(block, block)]
+        w, V = np.linalg.eigh(A)
+        w = np.maximum(w, 1e-18)
+        P = (V / np.sqrt(w)) @ V.T
+        r, c = np.meshgrid(block, block, indexing="ij")
+        rows.append(r.ravel())
+        cols.append(c.ravel())
+        vals.append(P.ravel())
+    return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                   shape=(x0.size, x0.size))
+
+
 def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev):
-    kwargs = dict(jac_sparsity=problem.sparsity(), method="trf", loss=loss, f_scale=loss_scale_px,
-                  x_scale="jac", args=(ext, intr), max_nfev=max_nfev,
-                  tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
+    """least_squares ("trf", robust loss, sparse FD Jacobian, x_scale="jac") on whitened blocks."""
+    sparsity = problem.sparsity()
+
+    def run():
+        P = _block_whitening(problem, x0, ext, intr, sparsity)
+        # a residual touching one column of a block (the intrinsics prior) touches the whole
+        # block in the whitened variables
+        sparsity_y = (sparsity.astype(np.float64) @ abs(P) != 0).astype(np.int8)
+
+        def fun(y, ext, intr):
+            return problem.residuals(x0 + P @ y, ext, intr)
+
+        sol = least_squares(fun, np.zeros_like(x0), jac_sparsity=sparsity_y, method="trf",
+                            loss=loss, f_scale=loss_scale_px, x_scale="jac", args=(ext, intr),
+                            max_nfev=max_nfev, tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
+        sol.x = x0 + P @ sol.x
+        return sol
+
     if threadpool_limits is None:
-        return least_squares(problem.residuals, x0, **kwargs)
+        return run()
     with threadpool_limits(limits=1, user_api="blas"):
-        return least_squares(problem.residuals, x0, **kwargs)
+        return run()
 
 
 def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bool = True,
