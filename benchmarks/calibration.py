@@ -92,14 +92,16 @@ def synthetic():
     img_full = np.where(full[..., None, None], img, np.nan)
     print(f"synthetic: 4 cameras, 100 frames, {int(np.isfinite(img[..., 0, 0]).sum())} views "
           f"({int(full.sum())} full-board), noise 0.3 px")
+    c0 = time.process_time()
     mv, t_mv, rms_mv = multiview(cams, img_full, obj)
+    cpu_mv = time.process_time() - c0
     init = [perturbed(c) for c in cams]
-    t = time.perf_counter()
+    t, c0 = time.perf_counter(), time.process_time()
     ours_full = bundle_adjust(init, img_full, obj)
-    t_full = time.perf_counter() - t
-    t = time.perf_counter()
+    t_full, cpu_full = time.perf_counter() - t, time.process_time() - c0
+    t, c0 = time.perf_counter(), time.process_time()
     ours_all = bundle_adjust(init, img, obj)
-    t_all = time.perf_counter() - t
+    t_all, cpu_all = time.perf_counter() - t, time.process_time() - c0
     rows = [("cv2.calibrateMultiview (full views)", mv, t_mv),
             ("markerlab bundle_adjust (full views)", ours_full.cameras, t_full),
             ("markerlab bundle_adjust (all views)", ours_all.cameras, t_all)]
@@ -112,9 +114,10 @@ def synthetic():
     ce_mv, ro_mv, _ = res[rows[0][0]]
     ce_f, ro_f, _ = res[rows[1][0]]
     print(f"ratio (multiview / markerlab, full views): centre error {ce_mv.mean() / ce_f.mean():.2f}x, "
-          f"rotation error {ro_mv.mean() / ro_f.mean():.2f}x, time {t_full / t_mv:.1f}x slower")
-    print(f"bundle adjustment, 4 cameras x 100 frames (all views): {t_all:.2f} s "
-          f"({ours_all.n_iterations} residual evaluations)")
+          f"rotation error {ro_mv.mean() / ro_f.mean():.2f}x, time {t_full / t_mv:.1f}x slower "
+          f"(CPU {cpu_full / cpu_mv:.1f}x: {cpu_full:.2f} s against {cpu_mv:.2f} s)")
+    print(f"bundle adjustment, 4 cameras x 100 frames (all views): {t_all:.2f} s wall, "
+          f"{cpu_all:.2f} s CPU ({ours_all.n_iterations} residual evaluations)")
 
 
 def wand():
