@@ -85,6 +85,9 @@ class TrackingSettings:
         out of view), search the whole frame this often, to find it again soon.
     forget_after : int
         Frames after which a tag that is no longer seen stops being looked for.
+    reacquire_frames : int
+        For this many frames after a tag is lost, the tracked search also covers
+        where it would be by now (constant velocity), to find it on its return.
     margin : float
         Search box margin around a predicted tag, in tag widths.
     min_margin_px : float
@@ -95,6 +98,7 @@ class TrackingSettings:
     full_frame_every: int = 30
     missing_retry_every: int = 4
     forget_after: int = 150
+    reacquire_frames: int = 12
     margin: float = 0.3
     min_margin_px: float = 10.0
 
@@ -262,11 +266,11 @@ def _merge_boxes(boxes: list[list[float]]) -> list[list[float]]:
     return boxes
 
 
-def _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking: TrackingSettings):
-    """Search boxes around each tag's position predicted at constant velocity from the two
-    previous frames (tags seen once in both), enlarged by the margin and the velocity."""
+def _velocities(prev_ids, prev_c, prev2_ids, prev2_c) -> np.ndarray:
+    """Per-frame image velocity (K, 2) of each tag of the previous frame (zero if not seen once
+    in the frame before)."""
     vel = np.zeros((len(prev_ids), 2))
-    if prev2_ids is not None and len(prev2_ids):
+    if prev2_ids is not None and len(prev2_ids) and len(prev_ids):
         order = np.argsort(prev2_ids, kind="stable")
         ids2 = prev2_ids[order]
         lo_pos = np.searchsorted(ids2, prev_ids, "left")
@@ -274,9 +278,16 @@ def _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking: TrackingSetti
         once = hi_pos - lo_pos == 1                       # seen exactly once in the frame before
         j = order[np.minimum(lo_pos, len(ids2) - 1)]
         vel[once] = (prev_c[once] - prev2_c[j[once]]).mean(1)
-    pred = prev_c + vel[:, None, :]
-    size = np.linalg.norm(prev_c[:, 0] - prev_c[:, 2], axis=-1)
-    m = np.maximum(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max(-1)
+    return vel
+
+
+def _predict_boxes(corners, vel, steps, tracking: TrackingSettings):
+    """Search boxes around tags predicted `steps` frames ahead at constant velocity, enlarged by
+    the margin, the motion and one pixel per frame of prediction beyond the first."""
+    pred = corners + (vel * steps[:, None])[:, None, :]
+    size = np.linalg.norm(corners[:, 0] - corners[:, 2], axis=-1)
+    m = (np.maximum(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max(-1) * steps
+         + (steps - 1))
     lo = pred.min(1) - m[:, None]
     hi = pred.max(1) + m[:, None] + 1
     return _merge_boxes(np.concatenate([lo, hi], axis=1).tolist())
@@ -324,6 +335,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     n_full = 0
     cpu0 = time.process_time()
     last_seen: dict[int, int] = {}                    # tag id -> last frame it was found in
+    last_pose: dict[int, tuple] = {}                  # tag id -> (corners (4, 2), velocity (2,))
     for t, frame in enumerate(frames, start=start):
         grey = to_grey(frame)
         missing = prev_ids is not None and any(
@@ -332,7 +344,15 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
         full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
                 or t - last_full >= every)
         if not full:
-            boxes = _predict_boxes(prev_ids, prev_c, prev2_ids, prev2_c, tracking)
+            vel = _velocities(prev_ids, prev_c, prev2_ids, prev2_c)
+            c_all, v_all, steps = [prev_c], [vel], [np.ones(len(prev_ids))]
+            lost = [tag for tag, f in last_seen.items() if 2 <= t - f <= tracking.reacquire_frames]
+            if lost:          # also look where recently lost tags would be now
+                c_all.append(np.array([last_pose[tag][0] for tag in lost]))
+                v_all.append(np.array([last_pose[tag][1] for tag in lost]))
+                steps.append(np.array([t - last_seen[tag] for tag in lost], float))
+            boxes = _predict_boxes(np.concatenate(c_all), np.concatenate(v_all), np.concatenate(steps),
+                                   tracking)
             ids, corners = detector.detect_raw_regions(grey, boxes)
             found = np.sort(ids)
             if len(found) < len(expected) or not np.isin(expected, found).all():
@@ -343,8 +363,11 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
             last_full = t
             n_full += 1
         corners = detector.refine_corners(grey, corners)
-        for tag in ids.tolist():
-            last_seen[tag] = t
+        if tracking.enabled and len(ids):
+            vel_now = _velocities(ids, corners, prev_ids, prev_c)
+            for k, tag in enumerate(ids.tolist()):
+                last_seen[tag] = t
+                last_pose[tag] = (corners[k], vel_now[k])
         prev2_ids, prev2_c = prev_ids, prev_c
         prev_ids, prev_c = ids, corners
         if len(ids):

@@ -95,13 +95,17 @@ def test_tracking_finds_the_same_points_with_fewer_full_frames(trial):
     assert full.per_camera["a"].n_full == N_FRAMES
     assert tracked.per_camera["a"].n_full == 3                   # frames 0, 10, 20
     a_f, a_t = full.observations, tracked.observations
-    # camera b loses RSH1 at frame 8 (a full-frame search), then searches the whole frame every
-    # 4 frames while it is missing (12, 16): back in view at 13, it is found again at 16
+    # camera b loses RSH1 at frame 8 (a full-frame search finds it gone); the tracked search keeps
+    # looking where it would be, so it is found again in frame 13, as soon as it is back in view
     seen_f, seen_t = np.isfinite(a_f[..., 0]), np.isfinite(a_t[..., 0])
-    assert (seen_t <= seen_f).all()
-    missed = np.argwhere(seen_f & ~seen_t)
-    assert set(missed[:, 0]) == {1} and set(missed[:, 1]) == {13, 14, 15}
-    assert tracked.per_camera["b"].n_full == 4                   # frames 0, 8, 12, 16
+    np.testing.assert_array_equal(seen_t, seen_f)
+    n_full_b = tracked.per_camera["b"].n_full
+    assert n_full_b == 4                                          # frames 0, 8, 12 (retry), 22
+    # without the search where lost tags would be, it is found at the next whole-frame retry (16)
+    slow = detect_trial(_sources(root), MARKERS, n_workers=1, progress=False,
+                        tracking=TrackingSettings(full_frame_every=10, reacquire_frames=0))
+    late = np.argwhere(seen_f & ~np.isfinite(slow.observations[..., 0]))
+    assert set(late[:, 0]) == {1} and set(late[:, 1]) == {13, 14, 15}
     both = seen_f & seen_t
     np.testing.assert_allclose(a_t[both], a_f[both], atol=0.02)  # crops vs full frame: same refined corners
 
