@@ -11,8 +11,12 @@ Speed:
 * Tracking. While every tag of the last full-frame detection keeps being
   found, each frame is searched only in boxes around the tags' positions
   predicted from the two previous frames (constant velocity), enlarged by a
-  margin. When a tag is lost, and every ``full_frame_every`` frames (to pick
-  up tags that came into view), the whole frame is searched again.
+  margin; the boxes are packed into one small mosaic image and detected in
+  one call. When a tag is lost the whole frame is searched again; while a
+  recently seen tag stays missing (occluded), the boxes also cover where it
+  would be by now and the whole frame is searched every
+  ``missing_retry_every`` frames; otherwise every ``full_frame_every`` frames
+  (to pick up tags that came into view).
 * Parallelism. The trial is cut into chunks of frames per camera, and chunks
   are detected in parallel worker processes (one OpenCV thread each).
 * Cache. Each camera's raw detections (every tag found, not just the marker
