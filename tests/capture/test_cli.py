@@ -18,10 +18,12 @@ from capture.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
 
-#: The small rendered session of these tests (make_session arguments).
-SESSION = {"cameras": 3, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
+#: The small rendered session of these tests (make_session arguments). Four cameras: with three,
+#: the renderer's board motion never shows the board to cam_01 (its truth says so).
+SESSION = {"cameras": 4, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
            "seed": 1}
 
+CAMERAS = [f"cam_{k:02d}" for k in range(SESSION["cameras"])]
 TRIAL_FILES = ["markers.c3d", "markers.trc", "markers.csv", "summary.json", "marker_quality.png",
                "reprojection.png"]
 KINEMATICS_FILES = ["angles.mot", "angles.csv", "poses.npz", "angles.png"]
@@ -194,10 +196,29 @@ def test_run_writes_every_output(aruco_run):
     _check_run(*aruco_run)
 
 
+def test_calibration_matches_the_truth(aruco_run):
+    from capture.demo import compare_with_truth
+
+    folder = aruco_run[0]  # the calibrate step runs first: its outputs stand whatever comes later
+    out = folder / "output"
+    for name in ("calibration.toml", "calibration.json", "calibration_errors.png"):
+        assert (out / name).is_file(), name
+    quality = json.loads((out / "calibration.json").read_text())
+    assert list(quality["cameras"]) == CAMERAS and quality["rms_px"] < 0.2
+    cal = compare_with_truth(_session(folder))["calibration"]
+    assert list(cal) == CAMERAS
+    for cam, v in cal.items():
+        # 640 x 480 from 40 frames and the floor board: the 1280 x 720 demo gets 0.3-3.3 mm and
+        # 0.02-0.15 deg; allow about 3x for half the resolution and fewer views
+        assert v["position_mm"] < 10.0, (cam, v)
+        assert v["rotation_deg"] < 0.5, (cam, v)
+        assert v["reprojection_px"] < 0.2, (cam, v)
+
+
 def test_run_matches_the_truth(aruco_run):
     folder, code, _, err = aruco_run
     assert code == 0, err
-    # tolerances for 3 cameras at 640 x 480 (tags ~15 px), a few times what the demo session reaches
+    # tolerances for 4 cameras at 640 x 480 (tags ~15 px), a few times what the demo session reaches
     _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
 
 
@@ -209,7 +230,7 @@ def test_report_opens_in_a_browser(aruco_run):
     assert code == 0, err
     page = _page(rendered_dom(folder / "output" / "report.html"))
     assert {"calibration", "coverage", "angles"} <= set(page.tables)
-    assert [r[0] for r in page.tables["calibration"][1:]] == ["cam_00", "cam_01", "cam_02"]
+    assert [r[0] for r in page.tables["calibration"][1:]] == CAMERAS
     assert [r[0] for r in page.tables["coverage"][1:]] == ["static", "walking"]
 
 
@@ -262,8 +283,7 @@ def test_track_writes_marker_files_close_to_the_truth(tracked):
     c3d = MarkerTrajectories.from_c3d(output / "walking" / "markers.c3d")
     np.testing.assert_allclose(c3d.positions, traj.positions, atol=2e-6)  # float32 mm
     summary = json.loads((output / "walking" / "summary.json").read_text())["markers"]
-    assert summary["frames"] == SESSION["frames"] and set(summary["reprojection"]) == {"cam_00", "cam_01",
-                                                                                          "cam_02"}
+    assert summary["frames"] == SESSION["frames"] and list(summary["reprojection"]) == CAMERAS
 
 
 def _marker_errors_mm(folder, trial="walking"):
