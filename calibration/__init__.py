@@ -12,7 +12,13 @@ from calibration.boards import (
     Chessboard,
     diagnose_board,
 )
-from calibration.bundle import BundleError, WandObservations
+from calibration.bundle import (
+    BundleError,
+    BundleResult,
+    WandObservations,
+    bundle_adjust,
+    triangulate_linear,
+)
 from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
 from calibration.intrinsics import CalibrationError, calibrate_camera
@@ -23,8 +29,10 @@ from calibration.rig_calibration import (
     RigCalibrationError,
     RigCalibrationReport,
     calibrate_rig,
+    lab_frame_from_detections,
     plot_camera_layout,
     set_lab_frame,
+    wand_lengths,
 )
 
 __all__ = [
@@ -33,4 +41,5 @@ __all__ = [
     "refine_saddle", "CalibrationError", "calibrate_camera", "board_image", "save_board",
     "CalibrationReport", "CameraRig", "RigError", "RigFileError", "RigCalibrationError",
     "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
+    "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
 ]
