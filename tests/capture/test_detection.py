@@ -312,3 +312,20 @@ def test_centre_is_the_image_of_the_tag_centre(jitter):
     c = H @ [0.5, 0.5, 1]
     np.testing.assert_allclose(tag_centres(corners), c[:2] / c[2], atol=1e-6)
     assert np.isnan(tag_centres(np.full((4, 2), np.nan))).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(0, 6), min_size=0, max_size=6), st.integers(0, 2 ** 32 - 1))
+def test_batched_points_agree_with_labelled_points(ids, seed):
+    rng = np.random.default_rng(seed)
+    corners = rng.uniform(0, 100, (len(ids), 4, 2))
+    det = ArucoDetections(np.array(ids, int), corners)
+    marker_set = {"A": 0, "B": 3, "C": 5}
+    labels = tag_point_labels(marker_set)
+    batched = points_from_detections(det.ids[None], det.corners[None], marker_set, labels)[0]
+    single = labelled_points(det, marker_set)
+    for j, lab in enumerate(labels):
+        if lab in single:
+            np.testing.assert_allclose(batched[j], single[lab], atol=1e-9)
+        else:
+            assert np.isnan(batched[j]).all()
