@@ -301,7 +301,17 @@ def _cat(rows, shape, dtype):
     return np.concatenate(rows).astype(dtype) if rows else np.zeros(shape, dtype)
 
 
-def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector, *, camera: str | None = None,
+def _colours_of_frame(frame, t, colours, colour_options, colour_names, cf, ci, cc) -> None:
+    if colours:
+        found = detect_colour_markers(frame, colours, **(colour_options or {}))
+        for lab, centre in found.points.items():
+            cf.append(t)
+            ci.append(colour_names.index(lab))
+            cc.append(centre)
+
+
+def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector | None, *,
+                  camera: str | None = None,
                   start: int = 0, stop: int | None = None, tracking: TrackingSettings = TrackingSettings(),
                   colours: Mapping[str, ColourRange] | None = None, colour_options: Mapping | None = None,
                   progress=None) -> CameraDetections:
@@ -311,7 +321,8 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     ----------
     source : FrameSource, or MultiCameraSource with `camera` given
         Frames are streamed one at a time.
-    detector : TagDetector
+    detector : TagDetector or None
+        None finds colour markers only.
     tracking : TrackingSettings
     colours : mapping name -> ColourRange, optional
         Also find one coloured marker per colour in every frame.
@@ -341,6 +352,11 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
     last_seen: dict[int, int] = {}                    # tag id -> last frame it was found in
     last_pose: dict[int, tuple] = {}                  # tag id -> (corners (4, 2), velocity (2,))
     for t, frame in enumerate(frames, start=start):
+        if detector is None:                          # colour markers only
+            _colours_of_frame(frame, t, colours, colour_options, colour_names, cf, ci, cc)
+            if progress is not None:
+                progress(1)
+            continue
         grey = to_grey(frame)
         missing = prev_ids is not None and any(
             t - f <= tracking.forget_after for tag, f in last_seen.items() if f < t - 1)
@@ -378,12 +394,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
             f_rows.append(np.full(len(ids), t, np.int64))
             id_rows.append(ids)
             c_rows.append(corners)
-        if colours:
-            found_c = detect_colour_markers(frame, colours, **(colour_options or {}))
-            for lab, centre in found_c.points.items():
-                cf.append(t)
-                ci.append(colour_names.index(lab))
-                cc.append(centre)
+        _colours_of_frame(frame, t, colours, colour_options, colour_names, cf, ci, cc)
         if progress is not None:
             progress(1)
     return CameraDetections(camera, start, stop, _cat(f_rows, (0,), np.int64), _cat(id_rows, (0,), np.int64),
@@ -478,7 +489,7 @@ def _close_pools() -> None:
 
 def _run_chunk(task):
     spec, source, camera, start, stop, tracking, colours, colour_options = task
-    det = spec.build()
+    det = spec.build() if spec is not None else None
     return detect_camera(source, det, camera=camera, start=start, stop=stop, tracking=tracking,
                          colours=colours, colour_options=colour_options)
 
@@ -564,6 +575,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     labels = list(labels)
     n_workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
 
+    detect_tags = len(marker_set) > 0          # a colour-only marker set skips tag detection
     detectors = {}
     for name in names:
         cam = None
@@ -579,8 +591,8 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
         src = multi[name]
         metas[name] = _jsonable({
             "version": CACHE_VERSION, "source": src.fingerprint(), "offset": multi.offsets[name],
-            "n_frames": n, "detector": detectors[name].settings(),
-            "camera_model": _camera_model_meta(detectors[name].camera),
+            "n_frames": n, "detector": detectors[name].settings() if detect_tags else None,
+            "camera_model": _camera_model_meta(detectors[name].camera) if detect_tags else None,
             "colours": {k: asdict(v) for k, v in (colours or {}).items()},
             "colour_options": dict(colour_options or {}), "tracking": asdict(tracking),
         })
@@ -608,14 +620,15 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     bar = _progress_bar(sum(e - s for _, s, e in todo), progress)
     try:
         if todo:
-            specs = {name: _DetectorSpec.of(detectors[name]) for name in names}
+            specs = {name: _DetectorSpec.of(detectors[name]) if detect_tags else None for name in names}
             tasks = [(specs[name], multi, name, s, e, tracking, colours, colour_options) for name, s, e in todo]
             if n_workers == 1 or len(tasks) == 1:
                 old = cv2.getNumThreads()
                 cv2.setNumThreads(1)
                 try:
                     for (name, s, e) in todo:
-                        part = detect_camera(multi, detectors[name], camera=name, start=s, stop=e,
+                        part = detect_camera(multi, detectors[name] if detect_tags else None,
+                                             camera=name, start=s, stop=e,
                                              tracking=tracking, colours=colours,
                                              colour_options=colour_options,
                                              progress=bar.update if bar is not None else None)

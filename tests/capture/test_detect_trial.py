@@ -218,3 +218,16 @@ def test_unreadable_frame_in_a_worker_names_camera_and_frame(trial, tmp_path):
     (tmp_path / "b" / "frame_5.png").write_bytes(b"broken")
     with pytest.raises(FrameSourceError, match=r"Camera 'b': could not read frame 5 \(frame_5.png\)"):
         detect_trial(_sources(tmp_path), MARKERS, n_workers=2, chunk_frames=12, progress=False)
+
+
+def test_colour_only_marker_set(trial, monkeypatch):
+    from capture.colour import DEFAULT_COLOURS
+    from capture.detection import TagDetector
+
+    root, _ = trial
+    monkeypatch.setattr(TagDetector, "detect_raw", lambda *a, **k: pytest.fail("tags searched"))
+    res = detect_trial(_sources(root), {}, colours={"RASI": DEFAULT_COLOURS["red"]}, n_workers=1,
+                       progress=False)
+    assert res.labels == ["RASI"]
+    red_truth = np.array([[[280.0 - 2 * t, 170.0 + 0.5 * c] for t in range(N_FRAMES)] for c in range(2)])
+    np.testing.assert_allclose(res.observations[:, :, 0], red_truth, atol=0.05)
