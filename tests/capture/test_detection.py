@@ -216,7 +216,7 @@ def test_edge_fit_matches_the_printed_board_layout_better(name):
     img = cv2.imread(str(folder / name))
     board = cv2.aruco.CharucoBoard((5, 7), 0.04, 0.02, DICT)
     rms = {r: _layout_rms(detect_aruco(img, DICT, refine=r), board) for r in ("none", "subpix", "edges")}
-    assert rms["edges"] < 0.55                                 # px; measured 0.42 / 0.50
+    assert rms["edges"] < 0.55                                 # px; measured 0.43 / 0.51
     assert rms["edges"] < 0.65 * min(rms["none"], rms["subpix"])  # OpenCV: 0.86 .. 1.02
 
 
@@ -234,7 +234,7 @@ def test_gridboard_layout_with_fitted_separation():
         return res.fun
 
     edges, sub = best("edges"), best("subpix")
-    assert edges < 0.5 and edges < 0.75 * sub                 # measured 0.41 vs 0.63
+    assert edges < 0.5 and edges < 0.75 * sub                 # measured 0.38 vs 0.63
 
 
 # --- AprilTag's test photos (apriltag C library detections, tag36h11)
