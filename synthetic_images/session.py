@@ -28,7 +28,6 @@ bytes for PNG output; the noise of each frame comes from its own seeded generato
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import shutil
 import tomllib
@@ -206,12 +205,6 @@ def _media(spec: SessionSpec, folder: str, name: str) -> str:
 
 
 _PROGRESS = None
-
-
-def _init_worker(queue):
-    global _PROGRESS
-    _PROGRESS = queue
-    cv2.setNumThreads(1)
 
 
 def _tick(n: int = 1) -> None:
@@ -504,29 +497,70 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
     try:
         if n_proc <= 1:
             global _PROGRESS
-            q = _ListQueue(advance)
-            _PROGRESS = q
+            _PROGRESS = _ListQueue(advance)
             try:
                 for job in jobs:
                     _render_camera(job)
             finally:
                 _PROGRESS = None
         else:
-            # "spawn": forking a process whose OpenCV or BLAS threads hold a lock deadlocks
-            ctx = mp.get_context("spawn")
-            queue = ctx.Queue()
-            with ctx.Pool(n_proc, initializer=_init_worker, initargs=(queue,)) as pool:
-                result = pool.map_async(_render_camera, jobs)
-                while not result.ready() or not queue.empty():
-                    try:
-                        advance(queue.get(timeout=0.2))
-                    except Exception:  # queue.Empty
-                        pass
-                result.get()
+            _run_workers(jobs, n_proc, advance)
     finally:
         if bar is not None:
             bar.close()
     return out
+
+
+def _run_workers(jobs, n_proc: int, advance) -> None:
+    """Render each job in a fresh interpreter (``python -m synthetic_images.session --worker``).
+
+    Fresh processes rather than ``multiprocessing``: forking a parent whose OpenCV or BLAS
+    threads hold a lock deadlocks, and "spawn" re-imports the caller's main script (which
+    would have to be guarded by ``if __name__ == "__main__"``). Each worker reads its job
+    (pickled) on stdin and reports one line per rendered frame on stdout.
+    """
+    import pickle
+    import selectors
+    import subprocess
+    import sys
+    import tempfile
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    pending = list(jobs)
+    running = {}
+    sel = selectors.DefaultSelector()
+    try:
+        while pending or running:
+            while pending and len(running) < n_proc:
+                job = pending.pop(0)
+                err = tempfile.TemporaryFile()
+                proc = subprocess.Popen([sys.executable, "-m", "synthetic_images.session", "--worker"],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
+                                        env=env)
+                proc.stdin.write(pickle.dumps(job))
+                proc.stdin.close()
+                running[proc.stdout] = (proc, err, job)
+                sel.register(proc.stdout, selectors.EVENT_READ)
+            for key, _ in sel.select(timeout=1.0):
+                line = key.fileobj.readline()
+                if line:
+                    advance(int(line))
+                    continue
+                sel.unregister(key.fileobj)
+                proc, err, job = running.pop(key.fileobj)
+                if proc.wait() != 0:
+                    err.seek(0)
+                    tail = err.read().decode(errors="replace")[-2000:]
+                    raise SessionError(f"Rendering camera {job[1]} failed (exit {proc.returncode}):\n{tail}")
+                err.close()
+    finally:
+        for proc, err, _ in running.values():
+            proc.kill()
+            proc.wait()
+            err.close()
+        sel.close()
 
 
 def _board(value) -> BoardSpec:
@@ -557,3 +591,33 @@ def read_spec(path) -> dict:
     with open(Path(path) / "session.toml", "rb") as f:
         return tomllib.load(f)
 
+
+
+class _StdoutTicks:
+    """Progress of a worker process: one line per rendered frame on stdout."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def put(self, n):
+        self.stream.write(f"{int(n)}\n".encode())
+        self.stream.flush()
+
+
+def _worker_main() -> int:
+    import pickle
+    import sys
+
+    global _PROGRESS
+    cv2.setNumThreads(1)
+    job = pickle.loads(sys.stdin.buffer.read())
+    _PROGRESS = _StdoutTicks(sys.stdout.buffer)
+    _render_camera(job)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] == ["--worker"]:
+        sys.exit(_worker_main())
