@@ -71,7 +71,7 @@ def test_truth_files(small):
 
 
 def test_same_seed_same_bytes(small, tmp_path):
-    again = make_session(tmp_path / "again", **SMALL)
+    again = make_session(tmp_path / "again", **{**SMALL, "processes": 2})   # worker processes
     assert _digest(again) == _digest(small)
     other = make_session(tmp_path / "other", **{**SMALL, "seed": 1})
     assert _digest(other) != _digest(small)
