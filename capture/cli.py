@@ -37,12 +37,9 @@ log = logging.getLogger("markerlab")
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    from capture.pipeline import markerlab_version
 
-    try:
-        return version("markerlab")
-    except PackageNotFoundError:  # running from a source tree
-        return "unknown"
+    return markerlab_version()
 
 
 # --------------------------------------------------------------------------- logging
@@ -193,7 +190,7 @@ Command = Callable[[argparse.Namespace], int]
 def _processing_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("processing")
     g.add_argument("--min-cameras", type=int, default=None, help="cameras needed to triangulate a marker (2)")
-    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (5)")
+    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (3)")
     g.add_argument("--cutoff", type=float, default=None,
                    help="low-pass cut-off of the marker paths, Hz (12; 0 = no filter)")
     g.add_argument("--workers", type=int, default=None, help="detection processes (all cores)")
@@ -244,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     kin.add_argument("--model", metavar="MODEL", default=None,
                      help="model TOML file (default: markerlab's lower-limb model)")
     kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
-    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (5)")
+    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (3)")
     kin.add_argument("--cutoff", type=float, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)

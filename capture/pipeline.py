@@ -64,6 +64,7 @@ __all__ = [
     "kinematics_session",
     "load_calibrated_model",
     "marker_summary",
+    "markerlab_version",
     "process_markers",
     "read_markers",
     "run_session",
@@ -75,6 +76,19 @@ __all__ = [
 log = logging.getLogger("markerlab")
 
 _DEFAULTS = Processing()
+
+
+def markerlab_version() -> str:
+    """The installed markerlab version ("unknown" in a source tree that is not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("markerlab")
+    except PackageNotFoundError:  # a source tree that is not installed
+        return "unknown"
+
+
+_VERSION = markerlab_version()
 STEPS_FILE = "steps.json"
 STEPS_VERSION = 1
 
@@ -175,9 +189,10 @@ class StepCache:
         self.steps: dict = data.get("steps", {}) if data.get("version") == STEPS_VERSION else {}
 
     def fresh(self, key: str, inputs) -> bool:
-        """Whether step `key` finished with these `inputs` and its outputs are intact."""
+        """Whether step `key` finished with these `inputs` (and this markerlab version) and its
+        outputs are intact."""
         rec = self.steps.get(key)
-        if rec is None or rec.get("inputs") != _jsonable(inputs):
+        if rec is None or rec.get("inputs") != _jsonable(inputs) or rec.get("version") != _VERSION:
             return False
         return all(file_fingerprint(self.out / rel) == fp for rel, fp in rec.get("outputs", {}).items())
 
@@ -187,7 +202,8 @@ class StepCache:
         for p in outputs:
             p = Path(p)
             outs[str(p.relative_to(self.out))] = file_fingerprint(p)
-        self.steps[key] = {"inputs": _jsonable(inputs), "outputs": outs, "finished": time.time()}
+        self.steps[key] = {"inputs": _jsonable(inputs), "outputs": outs, "version": _VERSION,
+                           "finished": time.time()}
         self._save()
 
     def forget(self, key: str) -> None:
@@ -399,7 +415,7 @@ def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_ga
         group = [g for g in group if g in out.labels]
         seen_together = (~out.select(group).missing).all(axis=1).any() if len(group) >= 3 else False
         if seen_together:
-            out = rigid_body_fill(out, group, max_gap=max_gap)
+            out = rigid_body_fill(out, group, max_gap=max_gap, min_markers=min(len(group) - 1, 10))
     out = fill_gaps(out, max_gap=max_gap)
     if cutoff is not None and out.n_frames >= min_run_length(4):
         nyquist = out.rate / 2

@@ -62,9 +62,9 @@ class Processing:
     min_cameras : int
         Fewest cameras that must see a marker for it to be triangulated.
     max_gap : int
-        Longest gap filled, frames (spline and rigid-body fill). 5 frames (0.1 s at 50 Hz):
-        on the synthetic walking session, spline-filled samples of gaps up to 5 frames are off
-        by 2 mm RMS, of gaps up to 10 frames by 16 mm (the feet move fast in swing).
+        Longest gap filled, frames (spline and rigid-body fill). 3 frames (60 ms at 50 Hz):
+        on the synthetic walking session the filled samples are off by 2.4 mm RMS with gaps
+        up to 3 frames, 3.4 mm up to 5 and 16 mm up to 10 (the feet move fast in swing).
     cutoff : float or None
         Low-pass cut-off of the marker trajectories, Hz (4th-order zero-lag Butterworth,
         Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz: the paths are
@@ -76,7 +76,7 @@ class Processing:
     """
 
     min_cameras: int = 2
-    max_gap: int = 5
+    max_gap: int = 3
     cutoff: float | None = 12.0
     workers: int | None = None
 
