@@ -867,6 +867,24 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
             on_step(name)
         return time.perf_counter()
 
+    try:
+        rig = _run_steps(session, only, chosen, calibration, cache, result, step, progress=progress,
+                         force=force)
+    except MarkerlabError:
+        try:  # the report of what was done, then the error
+            _finish(session, None, cache)
+        except (MarkerlabError, OSError) as exc:
+            log.warning("report not written: %s", exc)
+        raise
+    t = step("report")
+    result["report"] = _finish(session, rig, cache)
+    seconds["report"] = time.perf_counter() - t
+    return result
+
+
+def _run_steps(session, only, chosen, calibration, cache, result, step, *, progress, force):
+    """The steps of :func:`run_session`; returns the rig (or None)."""
+    seconds, out = result["seconds"], session.output
     rig = None
     if only in (None, "calibrate", "track"):
         t = step("calibrate")
@@ -892,16 +910,22 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
         result["kinematics"] = kinematics_session(session, dynamic, result["trajectories"], cache=cache,
                                                   force=force)
         seconds["kinematics"] = time.perf_counter() - t
-    if rig is None and (out / "calibration.toml").is_file():
-        rig = _load_rig(out / "calibration.toml", session)
-    if rig is not None:
-        draw_layout(session, rig, cache=cache)
-    t = step("report")
+    return rig
+
+
+def _finish(session, rig, cache) -> Path:
+    """Camera layout (when there is a calibration) and report.html from what output/ holds."""
     from capture.report import write_report
 
-    result["report"] = write_report(session)
-    seconds["report"] = time.perf_counter() - t
-    return result
+    calib = session.output / "calibration.toml"
+    if rig is None and calib.is_file():
+        try:
+            rig = _load_rig(calib, session)
+        except MarkerlabError:
+            rig = None
+    if rig is not None:
+        draw_layout(session, rig, cache=cache)
+    return write_report(session)
 
 
 # =========================================================================== marker files

@@ -227,11 +227,14 @@ def test_report_opens_in_a_browser(aruco_run):
     from tests.capture.test_report import _page
 
     folder, code, _, err = aruco_run
-    assert code == 0, err
+    # the report is written even when a later step fails: it shows what was done
     page = _page(rendered_dom(folder / "output" / "report.html"))
-    assert {"calibration", "coverage", "angles"} <= set(page.tables)
+    assert {"calibration", "coverage"} <= set(page.tables)
     assert [r[0] for r in page.tables["calibration"][1:]] == CAMERAS
     assert [r[0] for r in page.tables["coverage"][1:]] == ["static", "walking"]
+    assert len(page.images) >= 6  # layout, calibration errors, quality and reprojection of each trial
+    assert code == 0, err
+    assert "angles" in page.tables
 
 
 def test_rerun_skips_finished_steps(aruco_run):
