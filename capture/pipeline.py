@@ -394,7 +394,10 @@ def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_ga
     traj : MarkerTrajectories
         Lab metres, NaN = missing.
     max_gap : int
-        Longest gap (frames) filled by the cubic spline and by rigid-body fill.
+        Longest gap (frames) filled by the cubic spline and by rigid-body fill. A group
+        fills a frame when all but one of its markers, or 10 of them (two tags' centres and
+        corners), are seen there: a single tag is too small a base to place the plate's
+        other tags.
     cutoff : float or None
         Low-pass cut-off, Hz (4th-order zero-lag Butterworth); None = no filtering.
     rigid_groups : sequence of sequences of labels
@@ -421,7 +424,7 @@ def process_markers(traj: MarkerTrajectories, *, max_gap: int = _DEFAULTS.max_ga
         nyquist = out.rate / 2
         if cutoff >= nyquist:
             raise PipelineError(f"The low-pass cut-off {cutoff:g} Hz is not below half the {out.rate:g} Hz "
-                                "frame rate. Likely fix: lower processing.cutoff in session.toml.")
+                                "frame rate. Likely fix: a lower --cutoff (or --cutoff 0: no filter).")
         out = lowpass(out, cutoff)
     return out
 
@@ -538,7 +541,7 @@ def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, prog
 
 
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,
-                cache: StepCache | None = None) -> MarkerTrajectories:
+                cache: StepCache | None = None, calibration_file=None) -> MarkerTrajectories:
     """Detect, triangulate, gap-fill and filter one trial; write its marker files.
 
     Parameters
@@ -550,6 +553,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
         Calibrated cameras, in session order.
     progress, force, cache
         As :func:`calibrate_session`.
+    calibration_file : str or Path, optional
+        The file `rig` was read from, for the step's fingerprint (default
+        ``output/calibration.toml``).
 
     Returns
     -------
@@ -569,7 +575,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
     sources = session.trial_sources(trial)
-    calib_file = session.output / "calibration.toml"
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
               "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
               "processing": session.processing_spec}
@@ -902,7 +908,7 @@ def _run_steps(session, only, chosen, calibration, cache, result, step, *, progr
             if only is None or session.static_trial in chosen else chosen
         for trial in order:
             result["trajectories"][trial] = track_trial(session, trial, rig, progress=progress, force=force,
-                                                        cache=cache)
+                                                        cache=cache, calibration_file=calibration)
         seconds["track"] = time.perf_counter() - t
     if only in (None, "kinematics"):
         t = step("kinematics")
