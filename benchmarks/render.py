@@ -65,7 +65,7 @@ def _cpu() -> float:
 def full_runs() -> dict:
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for key, frames in (("walk200", 200), ("demo", None)):
+        for key, frames in (("demo", None), ("walk200", 200)):
             kwargs = {} if frames is None else {"frames": frames}
             spec = SessionSpec(**kwargs)
             c0, t0 = _cpu(), time.perf_counter()
@@ -74,7 +74,9 @@ def full_runs() -> dict:
             res[f"{key}_cpu_s"] = _cpu() - c0
             res[f"{key}_camera_frames"] = spec.cameras * (1 + spec.calibration_frames
                                                           + spec.static_frames + spec.frames)
-    res["max_rss_children_MB"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+            # peak memory of any worker so far: the demo runs first, so an unchanged figure
+            # after the 200-frame walk shows memory flat in the number of frames
+            res[f"{key}_rss_MB"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return res
 
 
@@ -90,12 +92,13 @@ def main(argv=None) -> int:
     print(f"  speed-up        : {r['ratio']:7.1f} x")
     if args.full:
         f = full_runs()
-        for key, what in (("walk200", "4 cameras, 200-frame walk (+ calibration, floor, static)"),
-                          ("demo", "default demo session")):
+        for key, what in (("demo", "default demo session"),
+                          ("walk200", "4 cameras, 200-frame walk (+ calibration, floor, static)")):
             print(f"{what}, 2 processes: {f[key + '_s']:.1f} s wall, {f[key + '_cpu_s']:.1f} s CPU "
                   f"(= {f[key + '_cpu_s'] / 2:.1f} s on 2 free cores) for "
                   f"{f[key + '_camera_frames']} camera-frames")
-        print(f"peak worker memory: {f['max_rss_children_MB']:.0f} MB")
+        print(f"peak worker memory: {f['demo_rss_MB']:.0f} MB after the demo (100-frame walk), "
+              f"{f['walk200_rss_MB']:.0f} MB after the 200-frame walk")
     return 0
 
 
