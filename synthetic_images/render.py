@@ -38,7 +38,6 @@ Conventions
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass
 from functools import cached_property
@@ -908,11 +907,6 @@ def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=N
         out = cv2.add(out.astype(np.int16), n, dtype=cv2.CV_16S)
         out = np.clip(out, 0, 255).astype(np.uint8)
     return out
-
-
-def replace(obj, **changes):
-    """``dataclasses.replace`` for the primitives."""
-    return dataclasses.replace(obj, **changes)
 
 
 

@@ -592,7 +592,6 @@ def read_spec(path) -> dict:
         return tomllib.load(f)
 
 
-
 class _StdoutTicks:
     """Progress of a worker process: one line per rendered frame on stdout."""
 
