@@ -90,6 +90,11 @@ class EdgeRefineSettings:
     first_pass_window : float
         Window widening of the first pass, so that initial corners off by
         about a module still put every edge inside the window.
+    max_iterations : int
+        Up to this many passes for a tag whose corners still moved by more
+        than `tolerance_px` in its last pass (initial corners far off).
+    tolerance_px : float
+        Corner movement below which a tag counts as converged.
     min_contrast : float
         Sides whose inside/outside grey levels differ by less than this (in
         either direction: inverted tags are light on dark) are not used.
@@ -107,6 +112,8 @@ class EdgeRefineSettings:
     iterations: int = 2
     first_pass_along: float = 0.34
     first_pass_window: float = 1.0
+    max_iterations: int = 3
+    tolerance_px: float = 0.2
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
 
@@ -220,6 +227,71 @@ def _intersect(lines):
         return P[..., :2] / P[..., 2:]
 
 
+def _refine_once(grey, corners, marker_size: int, *, border_bits: int = 1,
+                       camera=None, settings: EdgeRefineSettings = DEFAULT_SETTINGS,
+                       backend: str = "auto") -> np.ndarray:
+    """One refinement from the given corners (see :func:`refine_tag_corners`); also returns
+    which tags failed (K,) bool and kept their corners."""
+    corners = np.asarray(corners, dtype=np.float64)
+    if corners.size == 0:
+        return corners.reshape(0, 4, 2), np.zeros(0, bool)
+    if grey.dtype not in (np.uint8, np.float32):
+        grey = grey.astype(np.float32)
+    s = settings
+    n_modules = marker_size + 2 * border_bits
+    compiled = _kernel is not None and backend != "numpy"
+    if compiled:
+        grey = np.ascontiguousarray(grey)
+        if camera is None:
+            return _refine_compiled(grey, corners, n_modules, s)
+    side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
+    module = side.mean(-1) / n_modules                                  # (K,)
+    current = corners
+    # With a camera, the first of several passes fits in pixels (a side's curvature is far
+    # inside the window) and is followed by `iterations - 1` + 1 passes in undistorted coordinates.
+    n_passes = s.iterations + (1 if camera is not None and s.iterations > 1 else 0)
+    active = np.ones(len(corners), bool)      # tags still moving (extra passes up to max_iterations)
+    n_good = np.zeros(len(corners), int)
+    for it in range(max(n_passes, s.max_iterations + n_passes - s.iterations)):
+        if it >= n_passes and not active.any():
+            break
+        p0 = current
+        p1 = np.roll(current, -1, axis=1)
+        widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
+        if compiled:
+            ex, ey, valid = _edge_points_kernel(
+                grey, np.ascontiguousarray(current), float(n_modules), _n_along(s, it), int(s.n_across),
+                float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
+                float(s.end_margin_px), float(s.min_contrast), float(widen))
+        else:
+            ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
+        undistorted = camera is not None and (it > 0 or s.iterations == 1)
+        if undistorted:
+            und = np.asarray(camera.undistort(np.stack([ex, ey], -1)), dtype=np.float64)
+            fx, fy = und[..., 0], und[..., 1]
+        else:
+            fx, fy = ex, ey
+        w = valid.astype(np.float64)
+        lines = _fit_lines(fx, fy, w)
+        floor = 0.02 / float(np.asarray(camera.matrix)[0, 0]) if undistorted else 0.02
+        w = _robust_weights(fx, fy, w, lines, floor)
+        lines = _fit_lines(fx, fy, w)
+        new = _intersect(lines)
+        if undistorted:
+            new = _project_normalised(camera, new)
+        good = (w.sum(-1) >= 4).all(-1) & np.isfinite(new).all(axis=(-1, -2))
+        if it >= n_passes:
+            good &= active
+        move = np.where(good, np.linalg.norm(np.where(good[:, None, None], new, current) - current,
+                                             axis=-1).max(-1), 0.0)
+        current = np.where(good[:, None, None], new, current)
+        n_good += good
+        active = move >= s.tolerance_px
+    shift = np.linalg.norm(current - corners, axis=-1).max(-1)
+    ok = (shift <= np.maximum(s.max_shift_px * module, 1.0)) & (n_good > 0)
+    return np.where(ok[:, None, None], current, corners), ~ok
+
+
 def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
                        camera=None, settings: EdgeRefineSettings = DEFAULT_SETTINGS,
                        backend: str = "auto") -> np.ndarray:
@@ -250,58 +322,36 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
     Returns
     -------
     ndarray of shape (K, 4, 2)
-        Refined corners in pixels. A tag whose refinement fails (low contrast,
-        too few edge points, a corner moving more than ``max_shift_px``
-        modules) keeps its initial corners.
+        Refined corners in pixels. A tag whose refinement fails from the
+        given corners (a side too far off for its window: OpenCV's polygon
+        corners are sometimes 3 px off on small tags) is retried from
+        ``cornerSubPix`` corners; if that fails too (low contrast, too few
+        edge points, a corner moving more than ``max_shift_px`` modules), it
+        keeps its initial corners.
     """
     corners = np.asarray(corners, dtype=np.float64)
     if corners.size == 0:
         return corners.reshape(0, 4, 2)
-    if grey.dtype not in (np.uint8, np.float32):
-        grey = grey.astype(np.float32)
-    s = settings
-    n_modules = marker_size + 2 * border_bits
-    compiled = _kernel is not None and backend != "numpy"
-    if compiled:
-        grey = np.ascontiguousarray(grey)
-        if camera is None:
-            return _refine_compiled(grey, corners, n_modules, s)
-    side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
-    module = side.mean(-1) / n_modules                                  # (K,)
-    current = corners
-    # With a camera, the first of several passes fits in pixels (a side's curvature is far
-    # inside the window) and is followed by `iterations - 1` + 1 passes in undistorted coordinates.
-    n_passes = s.iterations + (1 if camera is not None and s.iterations > 1 else 0)
-    for it in range(n_passes):
-        p0 = current
-        p1 = np.roll(current, -1, axis=1)
-        widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
-        if compiled:
-            ex, ey, valid = _edge_points_kernel(
-                grey, np.ascontiguousarray(current), float(n_modules), _n_along(s, it), int(s.n_across),
-                float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-                float(s.end_margin_px), float(s.min_contrast), float(widen))
-        else:
-            ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
-        undistorted = camera is not None and (it > 0 or s.iterations == 1)
-        if undistorted:
-            und = np.asarray(camera.undistort(np.stack([ex, ey], -1)), dtype=np.float64)
-            fx, fy = und[..., 0], und[..., 1]
-        else:
-            fx, fy = ex, ey
-        w = valid.astype(np.float64)
-        lines = _fit_lines(fx, fy, w)
-        floor = 0.02 / float(np.asarray(camera.matrix)[0, 0]) if undistorted else 0.02
-        w = _robust_weights(fx, fy, w, lines, floor)
-        lines = _fit_lines(fx, fy, w)
-        new = _intersect(lines)
-        if undistorted:
-            new = _project_normalised(camera, new)
-        good = (w.sum(-1) >= 4).all(-1) & np.isfinite(new).all(axis=(-1, -2))
-        current = np.where(good[:, None, None], new, current)
-    shift = np.linalg.norm(current - corners, axis=-1).max(-1)
-    ok = shift <= np.maximum(s.max_shift_px * module, 1.0)
-    return np.where(ok[:, None, None], current, corners)
+    out, failed = _refine_once(grey, corners, marker_size, border_bits=border_bits, camera=camera,
+                               settings=settings, backend=backend)
+    if failed.any():
+        failed &= np.isfinite(corners).all(axis=(1, 2))
+    if failed.any():
+        g = np.asarray(grey)
+        g = g if g.dtype in (np.uint8, np.float32) else g.astype(np.float32)
+        start = corners[failed].reshape(-1, 1, 2).astype(np.float32)
+        module = np.linalg.norm(corners[failed] - np.roll(corners[failed], -1, 1), axis=-1).mean()
+        module /= marker_size + 2 * border_bits
+        win = int(np.clip(round(0.6 * module), 2, 5))
+        cv2.cornerSubPix(g, start, (win, win), (-1, -1),
+                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        start = start.reshape(-1, 4, 2).astype(np.float64)
+        retry, again = _refine_once(grey, start, marker_size, border_bits=border_bits, camera=camera,
+                                    settings=settings, backend=backend)
+        ok = ~again
+        sel = np.flatnonzero(failed)
+        out[sel[ok]] = retry[ok]
+    return out
 
 
 def _n_along(s: EdgeRefineSettings, iteration: int) -> int:
@@ -431,12 +481,14 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_mod
 
 
 def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
-                   max_w, end_margin, iterations, min_contrast, max_shift, first_window):
+                   max_w, end_margin, iterations, min_contrast, max_shift, first_window, max_iterations,
+                   tolerance):
     K = corners.shape[0]
     H, W = grey.shape
     if H < 2 or W < 2:
-        return corners.copy()
+        return corners.copy(), np.ones(corners.shape[0], np.bool_)
     out = corners.copy()
+    failed = np.ones(K, np.bool_)
     xs = np.empty(n_along_max)
     ys = np.empty(n_along_max)
     ok = np.empty(n_along_max, np.bool_)
@@ -453,9 +505,14 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
             j = (i + 1) % 4
             perim += np.hypot(cur[j, 0] - cur[i, 0], cur[j, 1] - cur[i, 1])
         module = perim / 4.0 / n_modules
-        for it in range(iterations):
+        last_move = 0.0
+        n_ok = 0
+        for it in range(max(iterations, max_iterations)):
+            if it >= iterations and last_move < tolerance:
+                break                   # converged: extra passes only for tags still moving
             n_along = n_along_first if it == 0 else n_along_max
             widen = first_window if (it == 0 and iterations > 1) else 1.0
+            last_move = 0.0
             good = True
             for i in range(4):
                 j = (i + 1) % 4
@@ -517,15 +574,19 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                 new[i, 0] = (p[1] * q[2] - p[2] * q[1]) / z
                 new[i, 1] = (p[2] * q[0] - p[0] * q[2]) / z
             if good:
+                for i in range(4):
+                    last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
                 cur[:, :] = new
+                n_ok += 1
         shift = 0.0
         for i in range(4):
             shift = max(shift, np.hypot(cur[i, 0] - corners[k, i, 0], cur[i, 1] - corners[k, i, 1]))
-        if shift <= max(max_shift * module, 1.0):
+        if n_ok > 0 and shift <= max(max_shift * module, 1.0):
+            failed[k] = False
             for i in range(4):
                 out[k, i, 0] = cur[i, 0]
                 out[k, i, 1] = cur[i, 1]
-    return out
+    return out, failed
 
 
 if _numba is not None:  # pragma: no branch
@@ -542,4 +603,5 @@ def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings) -> np.ndar
     return _kernel(grey, np.ascontiguousarray(corners, np.float64), float(n_modules), _n_along(s, 1),
                    _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across), float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
                    float(s.end_margin_px), n_iter, float(s.min_contrast),
-                   float(s.max_shift_px), float(s.first_pass_window))
+                   float(s.max_shift_px), float(s.first_pass_window), int(s.max_iterations),
+                   float(s.tolerance_px))

@@ -3,6 +3,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from capture.edges import EdgeRefineSettings, refine_tag_corners
 from tests.capture.render_tag import (
@@ -203,3 +205,36 @@ def test_bad_settings():
         EdgeRefineSettings(n_along=2)
     with pytest.raises(MarkerlabError, match="min_window_px <= max_window_px"):
         EdgeRefineSettings(min_window_px=3.0, max_window_px=2.0)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(22, 70), st.floats(-np.pi, np.pi), st.floats(0.0, 0.6), st.integers(0, 2 ** 32 - 1))
+def test_any_pose_is_refined(width, rotation, tilt, seed):
+    rng = np.random.default_rng(seed)
+    size = int(3 * width)
+    c = random_tag_corners(rng, (size / 2 + rng.uniform(-0.5, 0.5), size / 2 + rng.uniform(-0.5, 0.5)),
+                           width, tilt=tilt, rotation=rotation)
+    H = homography_to(c)
+    img = render_tags((size, size), [(tag_bits(DICT, 7), H)], supersample=6)
+    img = np.clip(np.rint(img * 0.75 + 30 + rng.normal(0, 2.0, img.shape)), 0, 255).astype(np.uint8)
+    ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
+    err = refine_tag_corners(img, raw, 6) - tag_corners(H)
+    # no pose breaks the fit: the worst corner of a single small, nearly axis-aligned tag can reach
+    # 0.2 px (its edge points share one sub-pixel phase); the RMS over poses is tested above
+    assert np.linalg.norm(err, axis=-1).max() < 0.3
+
+
+def test_far_off_initial_corners_are_retried_from_cornersubpix():
+    """A pose found by hypothesis where OpenCV's polygon corners are up to 2.9 px off (a 34 px
+    tag): a side lies outside its window, so the fit restarts from cornerSubPix corners."""
+    rng = np.random.default_rng(67108865)
+    c = random_tag_corners(rng, (51 + rng.uniform(-0.5, 0.5), 51 + rng.uniform(-0.5, 0.5)), 34.0,
+                           tilt=0.25, rotation=0.02)
+    H = homography_to(c)
+    img = render_tags((102, 102), [(tag_bits(DICT, 7), H)], supersample=6)
+    img = np.clip(np.rint(img * 0.75 + 30 + rng.normal(0, 2.0, img.shape)), 0, 255).astype(np.uint8)
+    ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
+    assert np.linalg.norm(raw - tag_corners(H), axis=-1).max() > 2.5
+    for backend in ("auto", "numpy"):
+        err = refine_tag_corners(img, raw, 6, backend=backend) - tag_corners(H)
+        assert np.linalg.norm(err, axis=-1).max() < 0.15
