@@ -25,7 +25,10 @@ the blurred profile symmetrically (level errors from a symmetric cut cancel),
 so it has no inward or outward bias. A sampling line that is not quite normal
 to the edge still crosses the edge where the estimate says. Two passes: a
 coarse one (a third of the points) from the detector's corners, then the full one
-along the lines found. The points of a side are fitted by a total-least-squares
+along the lines found (up to ``max_iterations`` for a tag still moving); a tag
+whose fit fails from the detector's corners (a side outside its window: OpenCV's
+polygon corners can be 3 px off on small tags) is retried from ``cornerSubPix``
+corners. The points of a side are fitted by a total-least-squares
 line with one robust pass (points beyond 2.5 RMS residuals dropped), and
 corner ``i`` is the intersection of the lines of sides ``i-1`` and ``i`` (side
 ``i`` runs from corner ``i`` to corner ``i+1``).
