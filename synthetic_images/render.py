@@ -894,8 +894,8 @@ def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=N
     if blur > 0:
         img = cv2.GaussianBlur(img, (0, 0), sigmaX=float(blur), sigmaY=float(blur),
                                borderType=cv2.BORDER_REFLECT)
-    # round to nearest and saturate to 0..255
-    out = cv2.convertScaleAbs(np.maximum(img, 0.0, dtype=np.float32))
+    # round to nearest and saturate to 0..255 (rendered grey levels are never negative)
+    out = cv2.convertScaleAbs(img)
     if noise > 0:
         if rng is None:
             raise RenderError("Expected a numpy Generator `rng` when `noise` > 0.")
@@ -903,9 +903,8 @@ def finish(image, *, rng=None, noise: float = 0.0, blur: float = 0.0, previous=N
         # quantiles (2^16 equiprobable values), rounded to whole grey levels (the variance
         # grows by 1/12 grey level^2); added with saturation
         table = np.rint(_normal_table() * np.float32(noise)).astype(np.int16)
-        n = table[rng.integers(0, 65536, out.shape, dtype=np.uint16)]
-        out = cv2.add(out.astype(np.int16), n, dtype=cv2.CV_16S)
-        out = np.clip(out, 0, 255).astype(np.uint8)
+        n = np.take(table, rng.integers(0, 65536, out.shape, dtype=np.uint16))
+        out = cv2.add(out, n, dtype=cv2.CV_8U)
     return out
 
 
