@@ -926,9 +926,9 @@ def _segment_distance(p0, p1, q0, q1):
     denom = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(denom > 1e-15, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
-        t = (b * s + f) / e
+        t = np.where(e > 1e-15, (b * s + f) / e, 0.0)      # q a point: t = 0
         t_c = np.clip(t, 0.0, 1.0)
-        s = np.where(t != t_c, np.clip((b * t_c - c) / a, 0.0, 1.0), s)
+        s = np.where((t != t_c) | (e <= 1e-15), np.clip((b * t_c - c) / a, 0.0, 1.0), s)
     close_p = p0 + s[..., None] * d1
     close_q = q0 + t_c[..., None] * d2
     return np.linalg.norm(close_p - close_q, axis=-1)

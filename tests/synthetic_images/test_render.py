@@ -284,3 +284,24 @@ def test_bad_input():
         tag_texture("DICT_4X4_50", 50, 0.05)
     with pytest.raises(RenderError, match="rng"):
         finish(np.zeros((4, 4, 3)), noise=2.0)
+
+
+def test_visibility_plates_and_spheres(strong_camera, strong_renderer):
+    """A tag behind another plate, or behind a sphere, is hidden (and not drawn); the
+    carrier of a point never hides it."""
+    tex = tag_texture("DICT_4X4_50", 5, 0.04)
+    T_far = _pose((0.0, 0.0, 0.0), [0.0, 0.0, 0.6], [0.0, 0.0, 0.0])
+    T_near = _pose((0.0, 0.0, 0.0), [0.01, 0.0, 0.4], [0.0, 0.0, 0.0])
+    ball = Sphere(np.array([0.15, 0.0, 0.45]), 0.03, (0.2, 0.3, 0.9))
+    pts = np.array([[T_far[:3, 3], T_near[:3, 3], [0.15 * 0.6 / 0.45, 0.0, 0.6], ball.centre]])
+    normals = np.array([[-T_far[:3, 2], -T_near[:3, 2], [0.0, 0.0, -1.0], [np.nan] * 3]])
+    vis = point_visibility(strong_camera, pts, normals=normals,
+                           owners=[("plate", 0), ("plate", 1), None, ("sphere", 0)],
+                           plates=(np.stack([T_far, T_near])[None], [tex.extent, tex.extent]),
+                           spheres=(ball.centre[None, None], [ball.radius]))
+    np.testing.assert_array_equal(vis["unoccluded"][0], [False, True, False, True])
+    # the renderer agrees: the far tag's centre shows the near tag, not itself
+    both = strong_renderer.render([Plane(T_far, tex), Plane(T_near, tex)])
+    near = strong_renderer.render([Plane(T_near, tex)])
+    c = np.rint(strong_camera.project(T_far[:3, 3])).astype(int)
+    np.testing.assert_allclose(both[c[1], c[0]], near[c[1], c[0]], atol=1e-3)
