@@ -313,11 +313,20 @@ def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, folder: Path) -
     spheres = ((np.stack([s[1] for s in geo.spheres], axis=1), np.array([s[2] for s in geo.spheres]))
                if geo.spheres else None)
     res = {key: [] for key in ("uv", "in_image", "facing", "unoccluded", "visible")}
+    chunk = 64                  # frames at a time: memory stays bounded for long trials
     for cam in cameras:
-        vis = point_visibility(cam, pos, normals=normals, owners=owners, capsules=caps,
-                               plates=plates, spheres=spheres)
+        parts = {key: [] for key in res}
+        for a in range(0, pos.shape[0], chunk):
+            sl = slice(a, a + chunk)
+            vis = point_visibility(
+                cam, pos[sl], normals=normals[sl], owners=owners,
+                capsules=(caps[0][sl], caps[1][sl], caps[2]),
+                plates=None if plates is None else (plates[0][sl], plates[1]),
+                spheres=None if spheres is None else (spheres[0][sl], spheres[1]))
+            for key in res:
+                parts[key].append(vis[key])
         for key in res:
-            res[key].append(vis[key])
+            res[key].append(np.concatenate(parts[key]))
     _save_npz(folder / "projections.npz", labels=np.array(labels), cameras=np.array([c.name for c in cameras]),
               time=times, **{k: np.stack(v) for k, v in res.items()})
 
