@@ -36,9 +36,12 @@ import atexit
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 import warnings
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -463,22 +466,26 @@ def _worker_init():
     refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
 
 
-_POOLS: dict[int, object] = {}
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+WORKER_START_HINT = (
+    "Worker processes re-import the main script: in a script, call detect_trial under "
+    "`if __name__ == \"__main__\":`, or pass n_workers=1.")
 
 
-def _pool(n_workers: int):
+def _pool(n_workers: int) -> ProcessPoolExecutor:
     """A worker pool kept for the rest of the process (workers stay warm between trials)."""
     pool = _POOLS.get(n_workers)
     if pool is None:
-        pool = _POOLS[n_workers] = _mp_context().Pool(n_workers, initializer=_worker_init)
+        pool = _POOLS[n_workers] = ProcessPoolExecutor(n_workers, mp_context=_mp_context(),
+                                                       initializer=_worker_init)
     return pool
 
 
 def _drop_pool(n_workers: int) -> None:
     pool = _POOLS.pop(n_workers, None)
     if pool is not None:
-        pool.terminate()
-        pool.join()
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 @atexit.register
@@ -550,7 +557,9 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
         Cameras for distortion-aware edge fitting.
     tracking : TrackingSettings
     n_workers : int, optional
-        Worker processes (default: all cores); 1 detects in this process.
+        Worker processes (default: all cores); 1 detects in this process. Workers
+        re-import the main script, so a script calls detect_trial under
+        ``if __name__ == "__main__":``.
     chunk_frames : int, optional
         Frames per task (default: enough chunks to keep every worker busy, at most 900).
     progress : bool
@@ -563,6 +572,9 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     TrialDetections
         ``observations (n_cams, n_frames, n_points, 2)``, pixels, NaN = unseen.
     """
+    if getattr(mp.current_process(), "_inheriting", False):
+        raise TrialDetectionError(f"detect_trial was called while a worker process was starting. "
+                                  f"{WORKER_START_HINT}")
     multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
     names = multi.names
     n = len(multi)
@@ -637,13 +649,22 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
                     cv2.setNumThreads(old)
             else:
                 pool = _pool(n_workers)
+                futures = [pool.submit(_run_chunk, task) for task in tasks]
                 try:
-                    for part in pool.imap_unordered(_run_chunk, tasks):
+                    for fut in as_completed(futures):
+                        part = fut.result()
                         _keep_part(part, parts, cache_dir, metas)
                         if bar is not None:
                             bar.update(part.n_frames)
+                except BrokenProcessPool:
+                    _drop_pool(n_workers)
+                    raise TrialDetectionError(f"Detection worker processes stopped unexpectedly. "
+                                              f"{WORKER_START_HINT}") from None
                 except BaseException:
-                    _drop_pool(n_workers)         # interrupted or a worker failed: start afresh
+                    for fut in futures:
+                        fut.cancel()
+                    if not isinstance(sys.exc_info()[1], Exception):   # interrupted: start afresh
+                        _drop_pool(n_workers)
                     raise
     finally:
         if bar is not None:
