@@ -231,3 +231,23 @@ def test_colour_only_marker_set(trial, monkeypatch):
     assert res.labels == ["RASI"]
     red_truth = np.array([[[280.0 - 2 * t, 170.0 + 0.5 * c] for t in range(N_FRAMES)] for c in range(2)])
     np.testing.assert_allclose(res.observations[:, :, 0], red_truth, atol=0.05)
+
+
+def test_script_without_main_guard_fails_clearly(trial, tmp_path):
+    """Worker processes re-import the main script; without a main guard that must end in a clear
+    error, not in workers that die and restart for ever."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root, _ = trial
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from capture.detect_trial import detect_trial\n"
+        f"detect_trial({{'a': {str(root / 'a')!r}, 'b': {str(root / 'b')!r}}}, {{'T': 10}},\n"
+        "             n_workers=2, chunk_frames=12, progress=False)\n")
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, str(script)], cwd=repo, capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "PYTHONPATH": str(repo)})
+    assert proc.returncode != 0
+    assert 'if __name__ == "__main__":' in proc.stderr and "n_workers=1" in proc.stderr
