@@ -222,18 +222,76 @@ def _symmetric_inverse(h):
     return out
 
 
+def _polynomial_lens(cam):
+    """(k1, k2, k3, p1, p2) of a pinhole camera whose lens model has no other terms (OpenCV's
+    0-, 4- and 5-coefficient models, or longer vectors whose other terms are zero), else None."""
+    if cam.model != "pinhole":
+        return None
+    d = np.zeros(14)
+    d[: cam.distortion.size] = cam.distortion
+    if np.any(d[5:]):
+        return None
+    k1, k2, p1, p2, k3 = d[:5]
+    return k1, k2, k3, p1, p2
+
+
+# Packed order of the unique entries of a symmetric 3x3 matrix.
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
 class _Solver:
-    """Per-rig constants and the block solver. Arrays are stored as rows: points (3, n),
-    per-view quantities (n_cams, n), packed symmetric matrices (6, n)."""
+    """Per-rig constants and the block solver.
+
+    Arrays are stored as rows: points (3, n), per-view quantities (C, n), packed symmetric
+    matrices (6, n), residuals (C, 2, n) and Jacobians (C, 3, 2, n) with ``J[c, k, 0]`` =
+    d u_c / d p_k and ``J[c, k, 1]`` = d v_c / d p_k. Inside, the cameras are reordered so that
+    those with a polynomial lens (k1, k2, k3, p1, p2) come first: their projections and
+    Jacobians are evaluated together on stacked (F, n) arrays, in place, by
+    :meth:`_evaluate_polynomial`; the others (fisheye, rational, thin-prism, tilted) through
+    :meth:`Camera.project_rows`.
+    """
 
     def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px):
-        self.cameras = list(rig)
+        cams = list(rig)
+        lens = [_polynomial_lens(c) for c in cams]
+        order = ([i for i, k in enumerate(lens) if k is not None]
+                 + [i for i, k in enumerate(lens) if k is None])
+        self.order = np.array(order, dtype=np.intp)       # internal camera c is rig camera order[c]
+        self.reordered = order != list(range(len(cams)))
+        self.cameras = [cams[i] for i in order]
         self.min_cameras = min_cameras
         self.threshold = outlier_threshold
         self.max_iter = max_iter
         self.tol = tol
         self.undistort_tol_px = undistort_tol_px
         self.unconverged = 0          # points still moving by more than tol_px after max_iter
+        self.cx = np.array([c.matrix[0, 2] for c in self.cameras])[:, None]   # (C, 1)
+        self.cy = np.array([c.matrix[1, 2] for c in self.cameras])[:, None]
+
+        # Polynomial-lens cameras, stacked: rows of R for (x_cam of every camera, then y_cam,
+        # then z_cam), so that one matrix product gives all camera coordinates; and the lens
+        # coefficients as (F, 1) columns.
+        F = self.n_poly = sum(k is not None for k in lens)
+        if F:
+            fast = self.cameras[:F]
+            R = np.stack([c.rotation_matrix for c in fast])                    # (F, 3, 3)
+            self.R_rows = np.ascontiguousarray(R.transpose(1, 0, 2).reshape(3 * F, 3))
+            self.t_rows = np.stack([c.translation for c in fast]).T.reshape(3 * F, 1).copy()
+            self.RT = np.ascontiguousarray(R.transpose(0, 2, 1))               # (F, 3, 3)
+            k = np.array([lens[i] for i in order[:F]])
+
+            def col(a):
+                return np.array(a, dtype=np.float64).reshape(F, 1)
+
+            k1, k2, k3, p1, p2 = (col(k[:, i]) for i in range(5))
+            self.k1, self.k2, self.k3 = k1, k2, k3
+            self.dk1, self.dk2, self.dk3 = 2.0 * k1, 4.0 * k2, 6.0 * k3       # 2 d(radial)/d(r2)
+            self.tangential = bool(np.any(k[:, 3:]))
+            self.p1, self.p2 = p1, p2
+            self.p1_2, self.p2_2, self.p1_6, self.p2_6 = 2.0 * p1, 2.0 * p2, 6.0 * p1, 6.0 * p2
+            self.fx = col([c.matrix[0, 0] for c in fast])
+            self.fy = col([c.matrix[1, 1] for c in fast])
+
         # Linear system: for view features (w r2, w x, w y, w) the normal matrix entries
         # (00, 01, 02, 11, 12, 22) and right-hand side (0, 1, 2), per camera, so that the
         # systems of all points are one matrix product.
@@ -278,13 +336,129 @@ class _Solver:
         X = self._linear(xs, ys, w0)
         return self._linear(xs, ys, np.where(used, self._depth_weights(X, self.focal2), 0.0))
 
+    # ---------------------------------------------------------------- projection
+    def _evaluate(self, P, ouc, ovc, jacobian=True):
+        """Pixel residuals of every view at points P (3, m), and their Jacobian.
+
+        `ouc`, `ovc` (C, m) are the observed pixels minus the principal point. Returns
+        r (C, 2, m) = projected - observed (pixels), e2 (C, m) = |r|^2 and, if `jacobian`,
+        J (C, 3, 2, m) in pixels per metre; NaN for NaN points and views behind their camera.
+        """
+        C = len(self.cameras)
+        F = self.n_poly
+        m = P.shape[1]
+        r = np.empty((C, 2, m))
+        J = np.empty((C, 3, 2, m)) if jacobian else None
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if F:
+                self._evaluate_polynomial(P, ouc[:F], ovc[:F], r[:F], J[:F] if jacobian else None)
+            for c in range(F, C):
+                out = self.cameras[c].project_rows(P, jacobian=jacobian)
+                np.subtract(out[0] - self.cx[c], ouc[c], out=r[c, 0])
+                np.subtract(out[1] - self.cy[c], ovc[c], out=r[c, 1])
+                if jacobian:
+                    J[c, :, 0] = out[2]
+                    J[c, :, 1] = out[3]
+        e2 = r[:, 0] * r[:, 0]
+        e2 += r[:, 1] * r[:, 1]
+        return r, e2, J
+
+    def _evaluate_polynomial(self, P, ouc, ovc, r, J):
+        """:meth:`_evaluate` of the F polynomial-lens cameras together, writing into r (F, 2, m)
+        and J (F, 3, 2, m) (or None). The model of :meth:`Camera.project` for
+        ``(k1, k2, p1, p2, k3)``, with its analytic Jacobian, on stacked arrays with few
+        temporaries."""
+        F = self.n_poly
+        m = P.shape[1]
+        W = self.R_rows @ P                      # (3F, m): camera coordinates of every view
+        W += self.t_rows
+        x, y, iz = W.reshape(3, F, m)
+        if not np.min(iz) > 0:                   # NaN points, views on or behind the camera
+            iz[~(iz > 0)] = np.nan
+        np.divide(1.0, iz, out=iz)
+        x *= iz
+        y *= iz
+        xx = x * x
+        yy = y * y
+        xy = x * y
+        r2 = xx + yy
+        rad = self.k3 * r2
+        rad += self.k2
+        rad *= r2
+        rad += self.k1
+        rad *= r2
+        rad += 1.0                               # radial factor 1 + k1 r2 + k2 r2^2 + k3 r2^3
+        ru = r[:, 0]
+        rv = r[:, 1]
+        np.multiply(rad, x, out=ru)
+        np.multiply(rad, y, out=rv)
+        tmp = np.empty_like(x)
+        if self.tangential:
+            ru += np.multiply(self.p1_2, xy, out=tmp)
+            ru += np.multiply(self.p2_2, xx, out=tmp)
+            ru += np.multiply(self.p2, r2, out=tmp)
+            rv += np.multiply(self.p2_2, xy, out=tmp)
+            rv += np.multiply(self.p1_2, yy, out=tmp)
+            rv += np.multiply(self.p1, r2, out=tmp)
+        ru *= self.fx
+        ru -= ouc
+        rv *= self.fy
+        rv -= ovc
+        if J is None:
+            return
+        # d(x_distorted, y_distorted)/d(x, y) = [[j00, j01], [j01, j11]], in the buffers of
+        # xx, xy and yy (the radial and tangential parts are symmetric).
+        drad = self.dk3 * r2                     # 2 d(radial)/d(r2)
+        drad += self.dk2
+        drad *= r2
+        drad += self.dk1
+        j00 = np.multiply(xx, drad, out=xx)
+        j00 += rad
+        j01 = np.multiply(xy, drad, out=xy)
+        j11 = np.multiply(yy, drad, out=yy)
+        j11 += rad
+        if self.tangential:
+            j00 += np.multiply(self.p1_2, y, out=tmp)
+            j00 += np.multiply(self.p2_6, x, out=tmp)
+            j01 += np.multiply(self.p1_2, x, out=tmp)
+            j01 += np.multiply(self.p2_2, y, out=tmp)
+            j11 += np.multiply(self.p1_6, y, out=tmp)
+            j11 += np.multiply(self.p2_2, x, out=tmp)
+        # Camera-frame Jacobian a = D (fx, fy) [[1/z, 0, -x/z], [0, 1/z, -y/z]], then rotated to
+        # the lab by one batched product with R^T.
+        A = np.empty((F, 3, 2, m))
+        su = np.multiply(self.fx, iz, out=rad)
+        sv = np.multiply(self.fy, iz, out=iz)
+        np.multiply(j00, su, out=A[:, 0, 0])
+        np.multiply(j01, su, out=A[:, 1, 0])
+        np.multiply(j01, sv, out=A[:, 0, 1])
+        np.multiply(j11, sv, out=A[:, 1, 1])
+        np.negative(x, out=x)
+        np.negative(y, out=y)
+        a2 = A[:, 2]
+        np.multiply(A[:, 0], x[:, None], out=a2)
+        a2 += np.multiply(A[:, 1], y[:, None])
+        np.matmul(self.RT, A.reshape(F, 3, 2 * m), out=J.reshape(F, 3, 2 * m))
+
     # ---------------------------------------------------------------- refinement
-    def _gauss_newton(self, X, obs_u, obs_v, used):
+    @staticmethod
+    def _normal_equations(J, r):
+        """Packed ``J^T J`` (6, m) and ``J^T r`` (3, m), summed over views and pixel axes."""
+        m = r.shape[-1]
+        h = np.empty((6, m))
+        g = np.empty((3, m))
+        for q, (a, b) in enumerate(_PAIRS):
+            np.einsum("cjm,cjm->m", J[:, a], J[:, b], out=h[q])
+        for k in range(3):
+            np.einsum("cjm,cjm->m", J[:, k], r, out=g[k])
+        return h, g
+
+    def _gauss_newton(self, X, ouc, ovc, used):
         """Refine X (3, n) on the pixel error of the used views.
 
         Returns X, the per-view squared pixel errors (C, n) at X (linearised over the last
         update, which is below `tol_px`), packed ``J^T J`` (6, n) at the last iterate before that
-        update, and a convergence mask (n,).
+        update, and a convergence mask (n,). Each point stops as soon as it has converged.
         """
         n = X.shape[1]
         C = len(self.cameras)
@@ -292,46 +466,23 @@ class _Solver:
         err2 = np.full((C, n), np.nan)
         hess = np.full((6, n), np.nan)
         converged = np.zeros(n, dtype=bool)
-        active = np.flatnonzero(np.all(np.isfinite(X), axis=0))
-        everyone = active.size == n
+        finite = np.all(np.isfinite(X), axis=0)
+        active = None if finite.all() else np.flatnonzero(finite)    # None: every point
         for _ in range(self.max_iter):
-            if active.size == 0:
+            if active is None:
+                P, ou, ov, ua = X, ouc, ovc, used
+            elif active.size == 0:
                 break
-            if everyone:
-                P = X.copy()
-                ou, ov, ua_all = obs_u, obs_v, used
             else:
-                P = X[:, active]
-                ou, ov, ua_all = obs_u[:, active], obs_v[:, active], used[:, active]
+                P, ou, ov, ua = X[:, active], ouc[:, active], ovc[:, active], used[:, active]
             m = P.shape[1]
-            h = np.zeros((6, m))
-            g = np.zeros((3, m))
-            e2 = np.empty((C, m))
-            parts = []
-            for c, cam in enumerate(self.cameras):
-                u, v, Ju, Jv = cam.project_rows(P, jacobian=True)
-                ru = u - ou[c]
-                rv = v - ov[c]
-                sq = ru * ru
-                sq += rv * rv
-                e2[c] = sq
-                parts.append((ru, rv, Ju, Jv))
-                ok = ua_all[c] & np.isfinite(sq)
-                if not np.all(ok):
-                    ru = np.where(ok, ru, 0.0)
-                    rv = np.where(ok, rv, 0.0)
-                    Ju = np.where(ok, Ju, 0.0)
-                    Jv = np.where(ok, Jv, 0.0)
-                ux, uy, uz = Ju
-                vx, vy, vz = Jv
-                h[0] += ux * ux + vx * vx
-                h[1] += ux * uy + vx * vy
-                h[2] += ux * uz + vx * vz
-                h[3] += uy * uy + vy * vy
-                h[4] += uy * uz + vy * vz
-                h[5] += uz * uz + vz * vz
-                g += Ju * ru
-                g += Jv * rv
+            r, e2, J = self._evaluate(P, ou, ov)
+            ok = ua & np.isfinite(e2)
+            if ok.all():
+                h, g = self._normal_equations(J, r)
+            else:
+                h, g = self._normal_equations(np.where(ok[:, None, None], J, 0.0),
+                                              np.where(ok[:, None], r, 0.0))
             d = np.stack(_solve_sym3(h, g))
             # size of the update in pixels: |J d| over the used views = sqrt(d . J^T J d)
             step = np.sqrt(np.abs(np.einsum("im,im->m", d, g)))
@@ -339,43 +490,54 @@ class _Solver:
             bad = ~np.isfinite(step)
             n_done = np.count_nonzero(done)
             if n_done:
-                # Errors at the updated point, to first order in the (small, final) update.
-                sel = slice(None) if n_done == m else np.flatnonzero(done)
-                ds = d[:, sel]
-                for c, (ru, rv, Ju, Jv) in enumerate(parts):
-                    Ju, Jv = Ju[:, sel], Jv[:, sel]
-                    ru = ru[sel] - (Ju[0] * ds[0] + Ju[1] * ds[1] + Ju[2] * ds[2])
-                    rv = rv[sel] - (Jv[0] * ds[0] + Jv[1] * ds[1] + Jv[2] * ds[2])
-                    e2[c, sel] = ru * ru + rv * rv
-            P -= d
-            if everyone:
-                X = P
+                # Errors of every view at the updated point, to first order in the (small,
+                # final) update.
+                if n_done == m:
+                    Js, rs, ds, sel = J, r, d, slice(None)
+                else:
+                    sel = np.flatnonzero(done)
+                    Js, rs, ds = J[..., sel], r[..., sel], d[:, sel]
+                rs = rs - Js[:, 0] * ds[0]
+                rs -= Js[:, 1] * ds[1]
+                rs -= Js[:, 2] * ds[2]
+                e2s = rs[:, 0] * rs[:, 0]
+                e2s += rs[:, 1] * rs[:, 1]
+                e2[:, sel] = e2s
+            P -= d                      # P is X itself, or a copy of the active columns
+            if active is None:
                 err2 = e2
                 hess = h
                 converged |= done
-                if np.any(bad):
+                if bad.any():
                     X[:, bad] = np.nan
+                active = np.flatnonzero(~(done | bad))
             else:
                 X[:, active] = P
                 err2[:, active] = e2
                 hess[:, active] = h
                 converged[active[done]] = True
-                if np.any(bad):
+                if bad.any():
                     X[:, active[bad]] = np.nan
-            active = active[~(done | bad)]
-            everyone = False
+                active = active[~(done | bad)]
         return X, err2, hess, converged
 
     # ---------------------------------------------------------------- block driver
     def solve(self, obs):
-        """obs (C, n, 2) -> points (n, 3), rms (n,), used (C, n), hess (n, 6), view error (C, n)."""
+        """obs (C, n, 2) in rig order -> points (n, 3), rms (n,), used (C, n), hess (n, 6),
+        view error (C, n), the last two in rig order."""
         C, n, _ = obs.shape
+        if self.reordered:
+            obs = obs[self.order]
         obs_u = np.ascontiguousarray(obs[..., 0])
         obs_v = np.ascontiguousarray(obs[..., 1])
         xs = np.empty((C, n))
         ys = np.empty((C, n))
         for c, cam in enumerate(self.cameras):
             xs[c], ys[c] = cam.undistort_rows(obs_u[c], obs_v[c], tol_px=self.undistort_tol_px)
+        ouc = obs_u
+        ouc -= self.cx
+        ovc = obs_v
+        ovc -= self.cy
         valid = np.isfinite(xs) & np.isfinite(ys)
         all_valid = bool(np.all(valid))
         if not all_valid:
@@ -387,10 +549,10 @@ class _Solver:
             used &= enough
         X = self._linear_two_pass(xs, ys, used)
         X[:, ~enough] = np.nan
-        X, err2, hess, conv = self._gauss_newton(X, obs_u, obs_v, used)
+        X, err2, hess, conv = self._gauss_newton(X, ouc, ovc, used)
 
         if self.threshold is not None and C >= 3:
-            X, err2, hess, conv = self._reject(X, err2, hess, conv, obs_u, obs_v, xs, ys, used)
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, ouc, ovc, xs, ys, used)
 
         # Views that project to NaN at the solution (behind a camera) are not used.
         used &= np.isfinite(err2)
@@ -408,37 +570,37 @@ class _Solver:
             view_err[:, ~ok] = np.nan
         if not all_valid:
             view_err[~valid] = np.nan
+        if self.reordered:
+            used[self.order] = used.copy()
+            view_err[self.order] = view_err.copy()
         return X.T, rms, used, hess.T, view_err
 
-    def _reject(self, X, err2, hess, conv, obs_u, obs_v, xs, ys, used):
+    def _reject(self, X, err2, hess, conv, ouc, ovc, xs, ys, used):
         """Drop, one at a time, the view whose removal best explains the others, for points
         with 3+ views whose worst view is off by more than the threshold."""
         thr2 = self.threshold ** 2
         C = len(self.cameras)
         for _ in range(C - 2):
-            n_used = used.sum(axis=0)
             # a used view that projects to NaN (behind the camera) counts as outlying
-            worst = np.max(np.where(used, np.where(np.isnan(err2), np.inf, err2), 0.0), axis=0)
-            flagged = np.flatnonzero((n_used >= 3) & (worst > thr2))
+            outlying = used & ~(err2 <= thr2)
+            if not outlying.any():              # the common case: one cheap pass, no work
+                break
+            flagged = np.flatnonzero(outlying.any(axis=0) & (used.sum(axis=0) >= 3))
             if flagged.size == 0:
                 break
             u_f = used[:, flagged]
             xs_f, ys_f = xs[:, flagged], ys[:, flagged]
-            ou_f, ov_f = obs_u[:, flagged], obs_v[:, flagged]
+            ou_f, ov_f = ouc[:, flagged], ovc[:, flagged]
             w = self._depth_weights(X[:, flagged], self.focal2)
             # Leave each view out in turn; score = worst remaining squared error.
             score = np.full((C, flagged.size), np.inf)
             for c in range(C):
                 keep = u_f.copy()
                 keep[c] = False
-                Xc = self._linear(xs_f, ys_f, np.where(keep, w, 0.0))
-                worst_c = np.zeros(flagged.size)
-                for k, cam in enumerate(self.cameras):
-                    pu, pv = cam.project_rows(Xc)
-                    e = (pu - ou_f[k]) ** 2 + (pv - ov_f[k]) ** 2
-                    e = np.where(keep[k], e, 0.0)
-                    worst_c = np.maximum(worst_c, np.where(np.isfinite(e), e, np.inf))
-                score[c] = np.where(u_f[c], worst_c, np.inf)
+                _, e, _ = self._evaluate(self._linear(xs_f, ys_f, np.where(keep, w, 0.0)),
+                                         ou_f, ov_f, jacobian=False)
+                e = np.where(keep, np.where(np.isnan(e), np.inf, e), 0.0)
+                score[c] = np.where(u_f[c], e.max(axis=0), np.inf)
             drop = np.argmin(score, axis=0)
             used[drop, flagged] = False
             u_f = used[:, flagged]
