@@ -22,7 +22,8 @@ Method
    ``"trf"``, a robust loss (``soft_l1`` by default, scale in pixels), ``x_scale="jac"`` and a
    sparse ``jac_sparsity``, over the extrinsics of all cameras but the first, optionally their
    intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3 of OpenCV's model, Zhang 2000; with a weak
-   prior toward the initial values), every board pose (parametrised about the board's
+   Gaussian prior toward the initial values, weighed against the detections' noise, which is
+   estimated from the fits themselves), every board pose (parametrised about the board's
    centroid) and, optionally, the two ends of a wand of known length per wand frame (a
    distance residual weighted against the pixel residuals).
 6. **Desynchronised views.** Unsynchronised webcams catch a moving board at slightly different
@@ -68,6 +69,7 @@ __all__ = [
     "average_rotations",
     "board_image_points",
     "bundle_adjust",
+    "detection_noise_px",
     "initial_poses",
     "single_view_poses",
     "triangulate_linear",
@@ -271,6 +273,35 @@ def single_view_poses(camera: Camera, image_points, object_points, *, min_points
         rms[f] = np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - p) ** 2, axis=-1)))
         T[f] = _transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
     return T, rms
+
+
+def detection_noise_px(pnp_rms_px, n_points) -> float:
+    """Standard deviation of the detections' pixel noise from single-view PnP fits.
+
+    Parameters
+    ----------
+    pnp_rms_px : array_like of shape (...)
+        Reprojection RMS (2-D error) of single-view fits, pixels; NaN = view not posed.
+    n_points : array_like of shape (...)
+        Points of each view.
+
+    Returns
+    -------
+    float
+        Per-coordinate standard deviation, pixels, pooled over the views with 6 or more
+        points: ``sqrt(sum(n rms^2) / sum(2 n - 6))`` (a pose fit to n points absorbs 6 of
+        the 2 n coordinates' degrees of freedom), leaving out views whose own estimate is
+        over three times the median (a board blurred by motion). NaN when no view qualifies.
+    """
+    rms = np.asarray(pnp_rms_px, dtype=np.float64)
+    n = np.asarray(n_points, dtype=np.float64)
+    ok = np.isfinite(rms) & (n >= 6)
+    if not ok.any():
+        return float("nan")
+    rms, n = rms[ok], n[ok]
+    each = rms * np.sqrt(n / (2.0 * n - 6.0))
+    keep = each <= 3.0 * np.median(each)
+    return float(np.sqrt(np.sum(n[keep] * rms[keep] ** 2) / np.sum(2.0 * n[keep] - 6.0)))
 
 
 def _pair_pose(T_i_b: np.ndarray, T_j_b: np.ndarray) -> np.ndarray:
@@ -483,6 +514,9 @@ class BundleResult:
         Total residual evaluations over all rounds of the adjustment.
     seconds : float
         Wall time of the adjustment.
+    noise_px : float
+        Per-coordinate standard deviation of the detection noise the intrinsics prior was
+        weighed against, pixels (given, or estimated by :func:`detection_noise_px`).
     """
 
     cameras: tuple
@@ -495,6 +529,7 @@ class BundleResult:
     wand_lengths: np.ndarray | None
     n_iterations: int
     seconds: float
+    noise_px: float = float("nan")
 
 
 class _Problem:
@@ -620,6 +655,28 @@ class _Problem:
                                        shape=(n_rows, self.n_params))
 
 
+def _effective_noise_px(problem, ext, intr, boards, white_px: float) -> float:
+    """Noise scale (pixels) to weigh the intrinsics prior against, from the residuals.
+
+    The residuals' per-coordinate variance ``SSR / (2 n_obs - n_params)`` is the detections'
+    white noise ``white_px**2`` (what the single-view fits show) plus error shared by all the
+    points of a view, which the single-view fits absorb: a desynchronised camera, rolling
+    shutter, a lens the model does not fit. That part is one error per view, not one per
+    point, so it counts ``n`` times (n = mean points per view) in the returned variance
+    ``white**2 + n * max(residual**2 - white**2, 0)``. With independent noise (a rendered
+    board) it is the noise itself; with webcams caught at different instants it is about the
+    size of a view's displacement.
+    """
+    res = problem.board_residuals(ext, intr, boards[problem.frames])
+    dof = res.size - (problem.n_params - 6 * problem.n_wand)
+    if dof < 1:
+        return float("nan")
+    var = np.sum(res * res) / dof
+    n_views = np.unique(problem.obs_cam * (problem.obs_board.max() + 1) + problem.obs_board).size
+    per_view = problem.obs_cam.size / max(n_views, 1)
+    return float(np.sqrt(white_px ** 2 + per_view * max(var - white_px ** 2, 0.0)))
+
+
 def _view_rms(problem, ext, intr, boards, shape):
     res = problem.board_residuals(ext, intr, boards[problem.frames])
     sq = np.sum(res * res, axis=-1)
@@ -632,6 +689,13 @@ def _view_rms(problem, ext, intr, boards, shape):
 
 
 _LSMR_TOL = 1e-8
+#: Residual evaluations of one whitened solve before the whitening is recomputed, and in all.
+_RESTART_NFEV = 40
+_MAX_NFEV = 1000
+#: Noise (pixels) the prior is weighed against in the first round when it is estimated.
+_FIRST_ROUND_NOISE_PX = 1.0
+#: Smallest detection noise (pixels) the prior is weighed against.
+_MIN_NOISE_PX = 1e-3
 
 
 def _board_pixels(ext_c, intr_c, obj_c, boards):
@@ -716,28 +780,46 @@ def _block_whitening(problem, x0, ext, intr, sparsity) -> scipy.sparse.csr_matri
 
 
 def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev):
-    """least_squares ("trf", robust loss, sparse FD Jacobian, x_scale="jac") on whitened blocks."""
+    """least_squares ("trf", robust loss, sparse FD Jacobian, x_scale="jac") on whitened blocks.
+
+    The whitening is that of the start point; when a run stops on its evaluation budget
+    (``_RESTART_NFEV``) rather than on convergence, it is recomputed where the run stopped and
+    the solve restarted from there, which keeps a long, curved valley (weakly observed
+    intrinsics) from costing thousands of steps in stale variables.
+    """
     sparsity = problem.sparsity()
 
-    def run():
-        P = _block_whitening(problem, x0, ext, intr, sparsity)
+    def run(x_start, budget):
+        P = _block_whitening(problem, x_start, ext, intr, sparsity)
         # a residual touching one column of a block (the intrinsics prior) touches the whole
         # block in the whitened variables
         sparsity_y = (sparsity.astype(np.float64) @ abs(P) != 0).astype(np.int8)
 
         def fun(y, ext, intr):
-            return problem.residuals(x0 + P @ y, ext, intr)
+            return problem.residuals(x_start + P @ y, ext, intr)
 
-        sol = least_squares(fun, np.zeros_like(x0), jac_sparsity=sparsity_y, method="trf",
+        sol = least_squares(fun, np.zeros_like(x_start), jac_sparsity=sparsity_y, method="trf",
                             loss=loss, f_scale=loss_scale_px, x_scale="jac", args=(ext, intr),
-                            max_nfev=max_nfev, tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
-        sol.x = x0 + P @ sol.x
+                            max_nfev=budget, tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
+        sol.x = x_start + P @ sol.x
         return sol
 
+    def restarted():
+        x, nfev = x0, 0
+        total = max_nfev if max_nfev is not None else _MAX_NFEV
+        while True:
+            budget = min(_RESTART_NFEV, total - nfev)
+            sol = run(x, budget)
+            nfev += sol.nfev
+            x = sol.x
+            if sol.status != 0 or nfev >= total:
+                sol.nfev = nfev
+                return sol
+
     if threadpool_limits is None:
-        return run()
+        return restarted()
     with threadpool_limits(limits=1, user_api="blas"):
-        return run()
+        return restarted()
 
 
 def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bool = True,
@@ -745,7 +827,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                   loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
                   max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
                   desync_min_px: float = 1.0, desync_ratio: float = 3.0, max_rounds: int = 5,
-                  intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA,
+                  intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA, noise_px: float | None = None,
                   max_nfev: int | None = None) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
 
@@ -785,13 +867,22 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
-        Scales of a prior holding the refined intrinsics near their initial values, in the
-        order fx, fy (relative: 0.01 = 1 %), cx, cy (pixels), k1, k2, p1, p2, k3: one residual
-        ``(value - initial) / sigma`` per parameter, so a deviation of one sigma costs as much
-        as one pixel of reprojection error (conservative for sub-pixel detections). It keeps
-        cameras that see the board in few views, or in part of the image only, from trading
-        focal length and distortion for pose; the default lets a principal point a few pixels
-        off move. None: no prior.
+        Standard deviations of a Gaussian prior holding the refined intrinsics near their
+        initial values, in the order fx, fy (relative: 0.01 = 1 %), cx, cy (pixels), k1, k2,
+        p1, p2, k3. It keeps cameras that see the board in few views, or in part of the image
+        only, from trading focal length and distortion for pose. Each parameter adds the
+        residual ``noise_px * (value - initial) / sigma``: with the pixel residuals in units of
+        the detection noise this is the maximum a posteriori estimate, so the prior weighs as
+        much against sub-pixel detections (a rendered board, 0.02 px) as against webcam ones
+        (0.3 px), and well-observed intrinsics move as far as the data say. None: no prior.
+    noise_px : float, optional
+        Per-coordinate standard deviation of the detection noise, pixels. When not given it
+        is estimated from each round's residuals (the first round holding the intrinsics as
+        if the noise were 1 px), where the variance the single-view fits do not show
+        (desynchronised cameras, rolling shutter: one error shared by a view's points) counts
+        once per view rather than once per point; the adjustment is repeated while the
+        estimate moves by more than 25 % (within `max_rounds`). The white noise in that
+        estimate comes from the single-view PnP fits (:func:`detection_noise_px`).
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
 
@@ -815,15 +906,27 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     n_cams, n_frames = img.shape[:2]
     names = [c.name for c in cameras]
     intr = np.stack([_intrinsics(c) for c in cameras])
-    prior = None
+    sig = None
     if refine_intrinsics and intrinsic_sigma is not None:
         sig = np.broadcast_to(np.asarray(intrinsic_sigma, dtype=np.float64), (n_cams, 9)).copy()
         sig[:, :2] *= intr[:, :2]                  # focal sigmas are relative
         if not np.all(sig > 0):
             raise BundleError(f"Expected positive `intrinsic_sigma`, got {intrinsic_sigma!r}.")
-        prior = (intr.copy(), sig)
+    if noise_px is not None and not (np.isfinite(noise_px) and noise_px > 0):
+        raise BundleError(f"Expected a positive `noise_px` (pixels), got {noise_px!r}.")
     T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
         cameras, img, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
+    estimate_noise = noise_px is None
+    if estimate_noise:
+        white_px = detection_noise_px(pnp_rms, np.all(np.isfinite(img), axis=-1).sum(axis=-1))
+        # floor: exact (noise-free) projections would otherwise switch the prior off
+        white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
+        # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
+        # so that views not yet found desynchronised cannot drag them; later rounds weigh the
+        # prior against the noise the residuals show
+        noise_px = max(_FIRST_ROUND_NOISE_PX, white_px)
+    prior_center = intr.copy()
+    prior = None if sig is None else (prior_center, sig / noise_px)
     ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
     boards = np.zeros((n_frames, 6))
     posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
@@ -860,7 +963,18 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         boards[problem.frames] = b
         if wp is not None:
             wand_pts = wp
+        # the noise the prior is weighed against: the adjustment's own residual scale
+        # (model errors included), estimated again until it settles
+        noise_changed = False
+        if estimate_noise and prior is not None:
+            new_noise = _effective_noise_px(problem, ext, intr, boards, white_px)
+            if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
+                noise_px = max(new_noise, _MIN_NOISE_PX)
+                prior = (prior_center, sig / noise_px)
+                noise_changed = True
         if not find_desynchronised:
+            if noise_changed:
+                continue
             break
         # a frame is inconsistent when one of its views fits the joint board pose much worse
         # than it fits alone
@@ -868,6 +982,8 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         multi = use.sum(axis=0) >= 2
         cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
         if not cand.any():
+            if noise_changed:
+                continue
             break
         cams_now = [_camera_from(cameras[c], intr[c], np.eye(4)) for c in range(n_cams)]
         alone = np.full((n_cams, n_frames), np.nan)
@@ -912,6 +1028,8 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
             bad[:, clear] = False
             bad[culprit[clear], np.flatnonzero(clear)] = True
         if not bad.any():
+            if noise_changed:
+                continue
             break
         desync.extend(zip(*np.nonzero(bad)))
         use = use & ~bad
@@ -941,5 +1059,6 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     return BundleResult(
         cameras=out_cams, T_rig_board=T_rb, view_rms_px=view_rms, pnp_rms_px=pnp_final,
         rms_px=rms_cam, views_used=use.sum(axis=1), desynchronised=desync_named,
-        wand_lengths=wand_lengths, n_iterations=nfev, seconds=time.perf_counter() - t_start)
+        wand_lengths=wand_lengths, n_iterations=nfev, seconds=time.perf_counter() - t_start,
+        noise_px=float(noise_px))
 

@@ -47,12 +47,15 @@ __all__ = [
     "plot_camera_layout",
     "set_lab_frame",
     "wand_lengths",
+    "weakest_link",
 ]
 
 #: The lab frame in the floor board's (OpenCV) frame: a half turn about x (z into the print
 #: becomes Z up out of it, and Y = Z x X).
 T_BOARD_LAB = np.diag([1.0, -1.0, -1.0, 1.0])
 T_BOARD_LAB.setflags(write=False)
+#: Fewest board views shared across a split of the rig before the report warns.
+WEAK_LINK_VIEWS = 5
 
 
 class RigCalibrationError(MarkerlabError):
@@ -101,6 +104,15 @@ class RigCalibrationReport:
         The board detections used, pixels (NaN = not detected), for plots and checks.
     views_used : ndarray of shape (n_cams, n_frames), bool
         Views in the final adjustment (False for undetected, rejected and desynchronised).
+    noise_px : float
+        Per-coordinate standard deviation of the detection noise the intrinsics prior was
+        weighed against, pixels (estimated by the adjustment unless given).
+    initial_cameras : tuple of Camera
+        The intrinsics the adjustment started from (given, or calibrated here), unposed.
+    weakest_link : int
+        Fewest calibration-board views shared across any split of the cameras into two groups
+        (the weakest edge of the maximum spanning tree of shared views); the floor board,
+        when it joins the adjustment, is not counted.
     """
 
     cameras: tuple
@@ -120,6 +132,9 @@ class RigCalibrationReport:
     warnings: tuple = ()
     image_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 2)))
     views_used: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    noise_px: float = float("nan")
+    initial_cameras: tuple = ()
+    weakest_link: int = 0
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -347,8 +362,9 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         result = dataclasses.replace(result, cameras=tuple(rig),
                                      view_rms_px=result.view_rms_px[:, :-1],
                                      views_used=np.isfinite(result.view_rms_px[:, :-1]).sum(axis=1))
-    report = _report(result, names, counts[names[0]], intrinsic_reports, image_points)
-    return rig, dataclasses.replace(report, frame=frame)
+    report = _report(result, names, counts[names[0]], intrinsic_reports, image_points,
+                     floor_joined=floor_views is not None)
+    return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams))
 
 
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
@@ -358,7 +374,59 @@ def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
                       for c in rig])
 
 
-def _report(result, names, n_frames, intrinsic_reports, image_points) -> RigCalibrationReport:
+def weakest_link(views_used) -> tuple[int, list[int], list[int]]:
+    """The weakest link of a rig: fewest shared views across a split of its cameras.
+
+    Parameters
+    ----------
+    views_used : array_like of shape (n_cams, n_frames), bool
+        Board views in the adjustment.
+
+    Returns
+    -------
+    shared : int
+        Views shared by the two groups joined by the weakest edge of the maximum spanning
+        tree of shared views (the widest-path bottleneck); 0 for a split rig.
+    group_a, group_b : list of int
+        Camera indices on either side of that edge.
+
+    Notes
+    -----
+    The relative pose of the two groups rests on those few views: a hand-held board shown to
+    neighbouring cameras only can link the two sides of a ring by one grazing view, and the
+    lab frame set afterwards from a floor board then splits their disagreement. A floor board
+    in the adjustment (``calibrate_rig(floor_views=...)``) links them.
+    """
+    used = np.asarray(views_used, dtype=bool)
+    n = used.shape[0]
+    if n < 2:
+        return 0, list(range(n)), []
+    shared = used.astype(np.int64) @ used.T.astype(np.int64)
+    np.fill_diagonal(shared, -1)
+    tree, edges = {0}, []
+    while len(tree) < n:                           # Prim's algorithm; loop over cameras only
+        out = [c for c in range(n) if c not in tree]
+        sub = shared[np.ix_(sorted(tree), out)]
+        i, j = np.unravel_index(np.argmax(sub), sub.shape)
+        edges.append((int(sub[i, j]), sorted(tree)[i], out[j]))
+        tree.add(out[j])
+    w, a, b = min(edges)
+    # the two groups: the tree without its weakest edge
+    adj = {c: set() for c in range(n)}
+    for _, p, q in edges:
+        if (p, q) != (a, b):
+            adj[p].add(q)
+            adj[q].add(p)
+    group, stack = {a}, [a]
+    while stack:
+        for q in adj[stack.pop()] - group:
+            group.add(q)
+            stack.append(q)
+    return max(w, 0), sorted(group), sorted(set(range(n)) - group)
+
+
+def _report(result, names, n_frames, intrinsic_reports, image_points, *,
+            floor_joined: bool = False) -> RigCalibrationReport:
     cams = result.cameras
     warnings_ = []
     views = {n: int(v) for n, v in zip(names, result.views_used)}
@@ -367,6 +435,13 @@ def _report(result, names, n_frames, intrinsic_reports, image_points) -> RigCali
             warnings_.append(f"camera {n!r} has only {v} board views in the adjustment; record "
                              "more (20 or more, over the whole image)")
     used = np.isfinite(result.view_rms_px)
+    link, group_a, group_b = weakest_link(used)
+    if link < WEAK_LINK_VIEWS and len(names) > 1 and not floor_joined:
+        warnings_.append(
+            f"cameras {[names[k] for k in group_a]} and {[names[k] for k in group_b]} share only "
+            f"{link} board view(s): their relative pose rests on them. Show the board to both "
+            "groups at once (held flat, face up, for cameras facing each other), or let a floor "
+            "board join the adjustment (floor_views)")
     with np.errstate(invalid="ignore"):
         # overall RMS from the per-view RMS weighted by their number of points is not kept;
         # the per-camera RMS weighted by views is close and simple
@@ -387,7 +462,8 @@ def _report(result, names, n_frames, intrinsic_reports, image_points) -> RigCali
         centers=np.stack([c.center for c in cams]), rotations=np.stack([c.rotation for c in cams]),
         intrinsics=intrinsic_reports, wand_length_mean_mm=wand_mean, wand_length_std_mm=wand_std,
         wand_frames=wand_frames, seconds=result.seconds, warnings=tuple(warnings_),
-        image_points=image_points, views_used=used)
+        image_points=image_points, views_used=used, noise_px=float(result.noise_px),
+        weakest_link=int(link))
 
 
 # ---------------------------------------------------------------------------- lab frame
