@@ -19,6 +19,7 @@ from calibration.rig_calibration import (
     plot_camera_layout,
     set_lab_frame,
     wand_lengths,
+    weakest_link,
 )
 from tests.calibration.test_bundle import (
     grid_points,
@@ -168,3 +169,87 @@ def test_wand_lengths_with_the_true_rig():
     lengths = wand_lengths(rig, px)
     assert np.isnan(lengths[0])
     np.testing.assert_allclose(lengths[1:], 0.3, atol=1e-9)     # exact projections
+
+
+# ---------------------------------------------------------------------------- rendered session
+#: A small session from the project's renderer: 4 cameras (two facing each other across the
+#: walkway), 24 frames of the hand-held board, the floor board; PNG frames (exact bytes).
+RENDERED = {"cameras": 4, "size": (960, 540), "frames": 1, "static_frames": 1,
+            "calibration_frames": 24, "seed": 0, "images": True, "processes": 1}
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    from capture.session import load_session
+    from synthetic_images.session import make_session
+
+    folder = make_session(tmp_path_factory.mktemp("rendered") / "session", **RENDERED)
+    session = load_session(folder)
+    floor = {name: cv2.imread(str(path)) for name, path in session.floor_images().items()}
+    rig, report = calibrate_rig(session.calibration_sources(), session.calibration_board,
+                                floor_views=floor, floor_board=session.floor_board)
+    truth = CameraRig.load(folder / "truth" / "calibration.toml")
+    return folder, session, floor, rig, report, truth
+
+
+def test_rendered_session_calibrates_to_the_truth(rendered):
+    """Acceptance: camera centres within 2 mm and orientations within 0.1 degree of the truth
+    in the lab frame of the floor board, from the rendered footage alone (own intrinsics)."""
+    *_, rig, report, truth = rendered
+    assert report.frame == "lab"
+    for est, true in zip(rig, truth):
+        assert np.linalg.norm(est.center - true.center) < 2e-3, est.name          # 2 mm
+        assert rotation_error_deg(est, true) < 0.1, est.name                      # 0.1 degree
+    # no shared bias along lab Z (the lab frame's height): within the per-camera tolerance / 2
+    dz = np.array([e.center[2] - t.center[2] for e, t in zip(rig, truth)])
+    assert abs(dz.mean()) < 1e-3
+
+
+def test_rendered_session_reprojection_rms_is_the_detection_noise(rendered):
+    folder, _, _, rig, report, _ = rendered
+    truth = np.load(folder / "truth" / "calibration" / "board.npz")
+    used = report.views_used[..., None] & np.isfinite(report.image_points[..., 0])
+    err = np.where(used[..., None], report.image_points - truth["uv"], np.nan)
+    for k, name in enumerate(rig.names):
+        # the renderer's image noise gives the corners an error of ~0.015 px against the exact
+        # projections; the 2-D RMS of the adjustment's residuals matches sqrt(2) times its
+        # per-coordinate RMS within 10 % (the parameters absorb a little of it)
+        injected = np.sqrt(np.nanmean(err[k] ** 2)) * np.sqrt(2)
+        np.testing.assert_allclose(report.per_camera_rms_px[name], injected, rtol=0.10)
+    # the noise the intrinsics prior was weighed against is the detections', not 1 px
+    per_coordinate = np.sqrt(np.nanmean(err ** 2))
+    assert per_coordinate / 2 < report.noise_px < 3 * per_coordinate
+
+
+def test_rendered_session_intrinsics_are_refined(rendered):
+    *_, rig, report, truth = rendered
+    start = report.initial_cameras
+    f_start = np.array([abs(s.matrix[0, 0] - t.matrix[0, 0]) for s, t in zip(start, truth)])
+    f_end = np.array([abs(e.matrix[0, 0] - t.matrix[0, 0]) for e, t in zip(rig, truth)])
+    pp_end = np.array([np.abs(e.matrix[:2, 2] - t.matrix[:2, 2]).max() for e, t in zip(rig, truth)])
+    # the single-camera calibrations (12 views each) leave the focal lengths ~1 px off; the
+    # joint adjustment brings them to a few tenths of a pixel and the principal points to
+    # within 1 px (the camera's yaw takes up what is left)
+    assert f_end.mean() < 0.5 * f_start.mean()
+    assert f_end.max() < 0.5                                        # px, of f ~ 900 px
+    assert pp_end.max() < 1.0
+
+
+def test_rendered_board_views_alone_leave_the_rig_split(rendered):
+    """The renderer shows the board to neighbouring cameras only: the two sides of the walkway
+    share (almost) no board view, which is why the floor board joins the adjustment; the
+    report says so without warning, since the floor links them."""
+    *_, report, _ = rendered
+    assert report.weakest_link < 5
+    assert not any("share only" in w for w in report.warnings)
+
+
+def test_weakest_link_finds_the_split():
+    used = np.zeros((4, 10), bool)
+    used[[0, 2], :6] = True                 # cameras 0 and 2 share 6 views
+    used[[1, 3], 6:] = True                 # cameras 1 and 3 share 4
+    used[[0, 1], 9] = True                  # one view links the pairs
+    shared, a, b = weakest_link(used)
+    assert shared == 1 and sorted([a, b]) == [[0, 2], [1, 3]]
+    used[:, 9] = False
+    assert weakest_link(used)[0] == 0       # split
