@@ -30,6 +30,7 @@ cameras in rig order, NaN = unseen; points are lab metres; NaN = not triangulate
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -39,6 +40,9 @@ from calibration.rig import CameraRig
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = ["Triangulation", "triangulate"]
+
+# Packed order of the unique entries of a symmetric 3x3 matrix.
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 # Points are processed in blocks of this many so that the temporaries stay in cache.
 _BLOCK = 8192
@@ -161,19 +165,19 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     points = np.full((n, 3), np.nan)
     rms = np.full(n, np.nan)
     used = np.zeros((n_cams, n), dtype=bool)
-    hess = np.full((n, 6), np.nan)
+    hess = np.full((6, n), np.nan)
     view_err = np.full((n_cams, n), np.nan)
     solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px)
     for start in range(0, n, _BLOCK):
         sl = slice(start, min(start + _BLOCK, n))
-        points[sl], rms[sl], used[:, sl], hess[sl], view_err[:, sl] = solver.solve(flat[:, sl])
+        points[sl], rms[sl], used[:, sl], hess[:, sl], view_err[:, sl] = solver.solve(flat[:, sl])
 
     if solver.unconverged:
         warnings.warn(f"{solver.unconverged} of {n} points still moved by more than tol_px = "
                       f"{tol_px} px after max_iter = {max_iter} Gauss-Newton iterations; their last "
                       "iterate is returned. A tol_px near floating-point round-off (< 1e-8 px) "
                       "cannot be met; otherwise check the calibration.", stacklevel=2)
-    cov = _symmetric_inverse(hess) * pixel_noise ** 2
+    cov = _symmetric_inverse(hess, pixel_noise ** 2)
     n_used = used.sum(axis=0)
     return Triangulation(
         points=points.reshape(batch + (3,)),
@@ -210,16 +214,17 @@ def _solve_sym3(h, g):
                 (c02 * g0 + c12 * g1 + c22 * g2) * inv)
 
 
-def _symmetric_inverse(h):
-    """(n, 6) packed symmetric matrices -> (n, 3, 3) inverses (NaN if singular or NaN)."""
-    c, det = _cofactors(h.T)
+def _symmetric_inverse(h, scale=1.0):
+    """(6, n) packed symmetric matrices -> `scale` times their (n, 3, 3) inverses (NaN if
+    singular or NaN)."""
+    c, det = _cofactors(h)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(det != 0, 1.0 / det, np.nan)
-    out = np.empty((len(h), 3, 3))
-    for (i, j), cij in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), c):
-        out[:, i, j] = cij * inv
-        out[:, j, i] = out[:, i, j]
-    return out
+        inv = np.where(det != 0, scale / det, np.nan)
+    rows = np.empty((9, h.shape[1]))
+    for (i, j), cij in zip(_PAIRS, c):
+        np.multiply(cij, inv, out=rows[3 * i + j])
+        rows[3 * j + i] = rows[3 * i + j]
+    return rows.T.reshape(-1, 3, 3)
 
 
 def _polynomial_lens(cam):
@@ -234,9 +239,6 @@ def _polynomial_lens(cam):
     k1, k2, p1, p2, k3 = d[:5]
     return k1, k2, k3, p1, p2
 
-
-# Packed order of the unique entries of a symmetric 3x3 matrix.
-_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 class _Solver:
@@ -265,6 +267,7 @@ class _Solver:
         self.tol = tol
         self.undistort_tol_px = undistort_tol_px
         self.unconverged = 0          # points still moving by more than tol_px after max_iter
+        self._buffers = {}
         self.cx = np.array([c.matrix[0, 2] for c in self.cameras])[:, None]   # (C, 1)
         self.cy = np.array([c.matrix[1, 2] for c in self.cameras])[:, None]
 
@@ -277,7 +280,9 @@ class _Solver:
             R = np.stack([c.rotation_matrix for c in fast])                    # (F, 3, 3)
             self.R_rows = np.ascontiguousarray(R.transpose(1, 0, 2).reshape(3 * F, 3))
             self.t_rows = np.stack([c.translation for c in fast]).T.reshape(3 * F, 1).copy()
-            self.RT = np.ascontiguousarray(R.transpose(0, 2, 1))               # (F, 3, 3)
+            # columns R[c, i, k] (F, 1) for the lab Jacobian; nR2 = -R[2]
+            self.R0, self.R1, self.nR2 = ([R[:, i, k].reshape(F, 1) * sign for k in range(3)]
+                                          for i, sign in ((0, 1.0), (1, 1.0), (2, -1.0)))
             k = np.array([lens[i] for i in order[:F]])
 
             def col(a):
@@ -337,40 +342,56 @@ class _Solver:
         return self._linear(xs, ys, np.where(used, self._depth_weights(X, self.focal2), 0.0))
 
     # ---------------------------------------------------------------- projection
+    def _scratch(self, name, shape):
+        """A scratch array of `shape` for `name`, reusing one buffer for every block and
+        iteration (recently touched memory stays in cache; fresh arrays are slower to write)."""
+        size = math.prod(shape)
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < size:
+            buf = self._buffers[name] = np.empty(size)
+        return buf[:size].reshape(shape)
+
     def _evaluate(self, P, ouc, ovc, jacobian=True):
         """Pixel residuals of every view at points P (3, m), and their Jacobian.
 
         `ouc`, `ovc` (C, m) are the observed pixels minus the principal point. Returns
-        r (C, 2, m) = projected - observed (pixels), e2 (C, m) = |r|^2 and, if `jacobian`,
-        J (C, 3, 2, m) in pixels per metre; NaN for NaN points and views behind their camera.
+        r (2, C, m) = projected - observed (pixels), e2 (C, m) = |r|^2 and, if `jacobian`,
+        J (3, 2, C, m) in pixels per metre (``J[k, 0, c]`` = d u_c / d p_k, ``J[k, 1, c]`` =
+        d v_c / d p_k); NaN for NaN points and views behind their camera. The arrays are
+        scratch buffers, valid until the next call.
         """
         C = len(self.cameras)
         F = self.n_poly
         m = P.shape[1]
-        r = np.empty((C, 2, m))
-        J = np.empty((C, 3, 2, m)) if jacobian else None
+        r = self._scratch("r", (2, C, m))
+        J = self._scratch("J", (3, 2, C, m)) if jacobian else None
         with np.errstate(invalid="ignore", divide="ignore"):
             if F:
-                self._evaluate_polynomial(P, ouc[:F], ovc[:F], r[:F], J[:F] if jacobian else None)
+                self._evaluate_polynomial(P, ouc[:F], ovc[:F], r[:, :F],
+                                          J[:, :, :F] if jacobian else None)
             for c in range(F, C):
                 out = self.cameras[c].project_rows(P, jacobian=jacobian)
-                np.subtract(out[0] - self.cx[c], ouc[c], out=r[c, 0])
-                np.subtract(out[1] - self.cy[c], ovc[c], out=r[c, 1])
+                np.subtract(out[0] - self.cx[c], ouc[c], out=r[0, c])
+                np.subtract(out[1] - self.cy[c], ovc[c], out=r[1, c])
                 if jacobian:
-                    J[c, :, 0] = out[2]
-                    J[c, :, 1] = out[3]
-        e2 = r[:, 0] * r[:, 0]
-        e2 += r[:, 1] * r[:, 1]
+                    J[:, 0, c] = out[2]
+                    J[:, 1, c] = out[3]
+        e2 = np.multiply(r[0], r[0], out=self._scratch("e2", (C, m)))
+        e2 += np.multiply(r[1], r[1], out=self._scratch("tmp", (C, m)))
         return r, e2, J
 
     def _evaluate_polynomial(self, P, ouc, ovc, r, J):
-        """:meth:`_evaluate` of the F polynomial-lens cameras together, writing into r (F, 2, m)
-        and J (F, 3, 2, m) (or None). The model of :meth:`Camera.project` for
-        ``(k1, k2, p1, p2, k3)``, with its analytic Jacobian, on stacked arrays with few
-        temporaries."""
+        """:meth:`_evaluate` of the F polynomial-lens cameras together, writing into r (2, F, m)
+        and J (3, 2, F, m) (or None): the model of :meth:`Camera.project` for
+        ``(k1, k2, p1, p2, k3)`` with its analytic Jacobian, on stacked arrays, in place in
+        reused buffers."""
         F = self.n_poly
         m = P.shape[1]
-        W = self.R_rows @ P                      # (3F, m): camera coordinates of every view
+
+        def buf(name):
+            return self._scratch(name, (F, m))
+
+        W = np.matmul(self.R_rows, P, out=self._scratch("W", (3 * F, m)))  # camera coordinates
         W += self.t_rows
         x, y, iz = W.reshape(3, F, m)
         if not np.min(iz) > 0:                   # NaN points, views on or behind the camera
@@ -378,21 +399,20 @@ class _Solver:
         np.divide(1.0, iz, out=iz)
         x *= iz
         y *= iz
-        xx = x * x
-        yy = y * y
-        xy = x * y
-        r2 = xx + yy
-        rad = self.k3 * r2
+        tmp = buf("t0")
+        xx = np.multiply(x, x, out=buf("xx"))
+        yy = np.multiply(y, y, out=buf("yy"))
+        xy = np.multiply(x, y, out=buf("xy"))
+        r2 = np.add(xx, yy, out=buf("r2"))
+        rad = np.multiply(self.k3, r2, out=buf("rad"))
         rad += self.k2
         rad *= r2
         rad += self.k1
         rad *= r2
         rad += 1.0                               # radial factor 1 + k1 r2 + k2 r2^2 + k3 r2^3
-        ru = r[:, 0]
-        rv = r[:, 1]
+        ru, rv = r
         np.multiply(rad, x, out=ru)
         np.multiply(rad, y, out=rv)
-        tmp = np.empty_like(x)
         if self.tangential:
             ru += np.multiply(self.p1_2, xy, out=tmp)
             ru += np.multiply(self.p2_2, xx, out=tmp)
@@ -406,11 +426,11 @@ class _Solver:
         rv -= ovc
         if J is None:
             return
-        # d(x_distorted, y_distorted)/d(x, y) = [[j00, j01], [j01, j11]], in the buffers of
-        # xx, xy and yy (the radial and tangential parts are symmetric).
-        drad = self.dk3 * r2                     # 2 d(radial)/d(r2)
+        # d(x_distorted, y_distorted)/d(x, y) = [[j00, j01], [j01, j11]] (the radial and
+        # tangential parts are symmetric), in the buffers of xx, xy and yy.
+        drad = np.multiply(self.dk3, r2, out=r2)  # 2 d(radial)/d(r2)
         drad += self.dk2
-        drad *= r2
+        drad *= np.add(xx, yy, out=tmp)
         drad += self.dk1
         j00 = np.multiply(xx, drad, out=xx)
         j00 += rad
@@ -424,33 +444,40 @@ class _Solver:
             j01 += np.multiply(self.p2_2, y, out=tmp)
             j11 += np.multiply(self.p1_6, y, out=tmp)
             j11 += np.multiply(self.p2_2, x, out=tmp)
-        # Camera-frame Jacobian a = D (fx, fy) [[1/z, 0, -x/z], [0, 1/z, -y/z]], then rotated to
-        # the lab by one batched product with R^T.
-        A = np.empty((F, 3, 2, m))
+        # Pixel Jacobian in the camera frame: row (a0, a1, -(a0 x + a1 y)) with
+        # (a0, a1) = (fx j00, fx j01) / z for u and (fy j01, fy j11) / z for v. In the lab,
+        # sum_i a_i R[i, k] = a0 b1_k + a1 b2_k with b1 = R[0] - x R[2], b2 = R[1] - y R[2].
         su = np.multiply(self.fx, iz, out=rad)
         sv = np.multiply(self.fy, iz, out=iz)
-        np.multiply(j00, su, out=A[:, 0, 0])
-        np.multiply(j01, su, out=A[:, 1, 0])
-        np.multiply(j01, sv, out=A[:, 0, 1])
-        np.multiply(j11, sv, out=A[:, 1, 1])
-        np.negative(x, out=x)
-        np.negative(y, out=y)
-        a2 = A[:, 2]
-        np.multiply(A[:, 0], x[:, None], out=a2)
-        a2 += np.multiply(A[:, 1], y[:, None])
-        np.matmul(self.RT, A.reshape(F, 3, 2 * m), out=J.reshape(F, 3, 2 * m))
+        a1u = np.multiply(j01, su, out=buf("a1u"))
+        a0u = np.multiply(j00, su, out=j00)
+        a0v = np.multiply(j01, sv, out=j01)
+        a1v = np.multiply(j11, sv, out=j11)
+        b = buf("b")
+        for k in range(3):
+            Ju, Jv = J[k]
+            np.multiply(x, self.nR2[k], out=b)
+            b += self.R0[k]
+            np.multiply(a0u, b, out=Ju)
+            np.multiply(a0v, b, out=Jv)
+            np.multiply(y, self.nR2[k], out=b)
+            b += self.R1[k]
+            Ju += np.multiply(a1u, b, out=tmp)
+            Jv += np.multiply(a1v, b, out=tmp)
 
     # ---------------------------------------------------------------- refinement
     @staticmethod
     def _normal_equations(J, r):
         """Packed ``J^T J`` (6, m) and ``J^T r`` (3, m), summed over views and pixel axes."""
         m = r.shape[-1]
+        Jf = J.reshape(3, -1, m)
+        rf = r.reshape(-1, m)
         h = np.empty((6, m))
         g = np.empty((3, m))
         for q, (a, b) in enumerate(_PAIRS):
-            np.einsum("cjm,cjm->m", J[:, a], J[:, b], out=h[q])
+            np.einsum("km,km->m", Jf[a], Jf[b], out=h[q])
         for k in range(3):
-            np.einsum("cjm,cjm->m", J[:, k], r, out=g[k])
+            np.einsum("km,km->m", Jf[k], rf, out=g[k])
         return h, g
 
     def _gauss_newton(self, X, ouc, ovc, used):
@@ -466,8 +493,11 @@ class _Solver:
         err2 = np.full((C, n), np.nan)
         hess = np.full((6, n), np.nan)
         converged = np.zeros(n, dtype=bool)
-        finite = np.all(np.isfinite(X), axis=0)
-        active = None if finite.all() else np.flatnonzero(finite)    # None: every point
+        failed = ~np.all(np.isfinite(X), axis=0)
+        # While most points still move, every column is iterated (None): a converged point
+        # then takes one more, smaller, step instead of every other point being copied out;
+        # once few remain, only their columns (`active`).
+        active = None if 2 * np.count_nonzero(failed) < n else np.flatnonzero(~failed)
         for _ in range(self.max_iter):
             if active is None:
                 P, ou, ov, ua = X, ouc, ovc, used
@@ -481,13 +511,15 @@ class _Solver:
             if ok.all():
                 h, g = self._normal_equations(J, r)
             else:
-                h, g = self._normal_equations(np.where(ok[:, None, None], J, 0.0),
-                                              np.where(ok[:, None], r, 0.0))
+                h, g = self._normal_equations(np.where(ok, J, 0.0), np.where(ok, r, 0.0))
             d = np.stack(_solve_sym3(h, g))
             # size of the update in pixels: |J d| over the used views = sqrt(d . J^T J d)
             step = np.sqrt(np.abs(np.einsum("im,im->m", d, g)))
             done = step <= self.tol
             bad = ~np.isfinite(step)
+            if active is None:
+                done |= converged       # stays converged; its error follows this last step
+                done &= ~bad
             n_done = np.count_nonzero(done)
             if n_done:
                 # Errors of every view at the updated point, to first order in the (small,
@@ -497,20 +529,26 @@ class _Solver:
                 else:
                     sel = np.flatnonzero(done)
                     Js, rs, ds = J[..., sel], r[..., sel], d[:, sel]
-                rs = rs - Js[:, 0] * ds[0]
-                rs -= Js[:, 1] * ds[1]
-                rs -= Js[:, 2] * ds[2]
-                e2s = rs[:, 0] * rs[:, 0]
-                e2s += rs[:, 1] * rs[:, 1]
+                rs = rs - Js[0] * ds[0]
+                rs -= Js[1] * ds[1]
+                rs -= Js[2] * ds[2]
+                e2s = rs[0] * rs[0]
+                e2s += rs[1] * rs[1]
                 e2[:, sel] = e2s
             P -= d                      # P is X itself, or a copy of the active columns
             if active is None:
-                err2 = e2
+                err2[:] = e2
                 hess = h
                 converged |= done
                 if bad.any():
                     X[:, bad] = np.nan
-                active = np.flatnonzero(~(done | bad))
+                    failed |= bad
+                moving = ~(converged | failed)
+                n_moving = np.count_nonzero(moving)
+                if n_moving == 0:
+                    break
+                if 2 * n_moving < n:
+                    active = np.flatnonzero(moving)
             else:
                 X[:, active] = P
                 err2[:, active] = e2
@@ -523,7 +561,7 @@ class _Solver:
 
     # ---------------------------------------------------------------- block driver
     def solve(self, obs):
-        """obs (C, n, 2) in rig order -> points (n, 3), rms (n,), used (C, n), hess (n, 6),
+        """obs (C, n, 2) in rig order -> points (n, 3), rms (n,), used (C, n), hess (6, n),
         view error (C, n), the last two in rig order."""
         C, n, _ = obs.shape
         if self.reordered:
@@ -573,7 +611,7 @@ class _Solver:
         if self.reordered:
             used[self.order] = used.copy()
             view_err[self.order] = view_err.copy()
-        return X.T, rms, used, hess.T, view_err
+        return X.T, rms, used, hess, view_err
 
     def _reject(self, X, err2, hess, conv, ouc, ovc, xs, ys, used):
         """Drop, one at a time, the view whose removal best explains the others, for points
