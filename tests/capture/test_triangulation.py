@@ -304,3 +304,89 @@ def test_unreachable_tolerance_warns_and_keeps_the_points():
     assert np.all(np.isfinite(result.points))
     np.testing.assert_allclose(result.points, triangulate(rig, obs).points,
                                atol=1e-3 * np.max(result.uncertainty))
+
+
+def reference_triangulate(rig, obs, *, threshold=10.0, pixel_noise=0.5, iterations=30):
+    """Textbook reference, straightforward and slow: homogeneous SVD DLT on the undistorted
+    rays, then plain Gauss-Newton on the pixel error with Camera.project's Jacobian and
+    np.linalg.solve, run for a fixed number of iterations; while a point with 3 or more views
+    has one off by more than `threshold` px, every fit leaving one view out is refined in full
+    and the view whose removal leaves the smallest worst error is dropped."""
+    n_cams, n = obs.shape[:2]
+    P = np.stack([c.T_cam_lab[:3] for c in rig])                         # (C, 3, 4)
+    xy = np.stack([c.undistort(obs[i]) for i, c in enumerate(rig)])      # (C, n, 2)
+    used = np.all(np.isfinite(xy), axis=-1)
+
+    def refine(used):
+        x0 = np.where(used[..., None], xy, 0.0)
+        A = np.concatenate([x0[..., :1] * P[:, None, 2] - P[:, None, 0],
+                            x0[..., 1:] * P[:, None, 2] - P[:, None, 1]])   # (2C, n, 4)
+        A = A * np.concatenate([used, used])[..., None]
+        X = np.linalg.svd(A.transpose(1, 0, 2))[2][:, -1]
+        X = X[:, :3] / X[:, 3:]
+        for _ in range(iterations):
+            H = np.zeros((n, 3, 3))
+            g = np.zeros((n, 3))
+            for i, cam in enumerate(rig):
+                px, J = cam.project(X, return_jacobian=True)
+                r = np.where(used[i, :, None], px - obs[i], 0.0)
+                J = np.where(used[i, :, None, None], J, 0.0)
+                H += np.einsum("nji,njk->nik", J, J)
+                g += np.einsum("nji,nj->ni", J, r)
+            X = X - np.linalg.solve(H, g[..., None])[..., 0]
+        err = np.linalg.norm(np.stack([c.project(X) for c in rig]) - obs, axis=-1)   # (C, n)
+        return X, err, H
+
+    X, err, H = refine(used)
+    while True:
+        worst = np.max(np.where(used, err, 0.0), axis=0)
+        flagged = (used.sum(axis=0) >= 3) & (worst > threshold)
+        if not flagged.any():
+            break
+        score = np.full((n_cams, n), np.inf)
+        for c in range(n_cams):
+            keep = used.copy()
+            keep[c] = False
+            _, err_c, _ = refine(keep)
+            score[c] = np.where(used[c], np.max(np.where(keep, err_c, 0.0), axis=0), np.inf)
+        drop = np.argmin(score, axis=0)
+        used[drop[flagged], np.flatnonzero(flagged)] = False
+        X_new, err_new, H_new = refine(used)
+        X[flagged], err[:, flagged], H[flagged] = X_new[flagged], err_new[:, flagged], H_new[flagged]
+    rms = np.sqrt(np.sum(np.where(used, err, 0.0) ** 2, axis=0) / used.sum(axis=0))
+    return X, used, err, rms, pixel_noise ** 2 * np.linalg.inv(H)
+
+
+@pytest.mark.parametrize(("n_cams", "seed", "fisheye_every"), [(6, 91, 0), (7, 92, 3)])
+def test_agrees_with_a_straightforward_reference(n_cams, seed, fisheye_every):
+    # Random lens models (polynomial, rational, thin-prism, tilted, fisheye), 0.5 px noise,
+    # about 15 % of the views missing (and 10 points seen once), and one gross outlier
+    # (30-150 px) on a quarter of the points seen by 4 or more cameras.
+    rig = random_rig(n_cams, seed, fisheye_every=fisheye_every)
+    rng = np.random.default_rng(seed)
+    n = 400
+    p = volume_points(rng, n)
+    obs = rig.project(p) + rng.normal(0, 0.5, (n_cams, n, 2))
+    obs[rng.random((n_cams, n)) < 0.15] = np.nan
+    obs[1:, :10] = np.nan                                     # one view: not triangulated
+    seen = np.all(np.isfinite(obs), axis=-1)
+    bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
+    bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
+    obs[bad_cam, bad] += rng.uniform(30, 150, (bad.size, 1)) * rng.choice([-1, 1], (bad.size, 2))
+    ok = seen.sum(axis=0) >= 2
+    assert bad.size > 30 and not ok.all()
+
+    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
+    X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
+    assert np.all(np.isnan(fast.points[~ok])) and not fast.used[:, ~ok].any()
+    np.testing.assert_array_equal(fast.used[:, ok], used)
+    assert not fast.used[bad_cam, bad].any()                  # every outlier rejected
+    np.testing.assert_allclose(fast.points[ok], X, rtol=0, atol=1e-9)    # 1 nm
+    np.testing.assert_allclose(fast.reprojection_error[ok], rms, rtol=1e-6)
+    np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
+                               np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
+    # and the default tolerance stays within 10 nm of it (four or more views) or 1e-3 sigma
+    default = triangulate(rig, obs, pixel_noise=0.5)
+    dev = np.linalg.norm(default.points[ok] - X, axis=-1)
+    assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
