@@ -221,27 +221,31 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
         notes.append("multi-camera calibration is not available in this installation: the pipeline used the "
                      "TRUE calibration, so the calibration rows show no error")
     seconds = {"render": t_render}
-    failed = False
-    for attempt in range(2):
+    steps: list[str] = []
+
+    def attempt(calibration_file) -> bool:
         try:
-            seconds.update(run_session(session, progress=progress, calibration=calibration)["seconds"])
-            break
+            seconds.update(run_session(session, progress=progress, calibration=calibration_file,
+                                       on_step=steps.append)["seconds"])
+            return True
         except MarkerlabError as exc:
-            failed = True
-            if attempt == 0 and calibration is None and not (session.output / "calibration.toml").is_file():
+            if steps[-1] == "calibrate" and calibration_file is None:
                 # measure the rest of the pipeline all the same, and say so
                 notes.append(f"calibration failed ({exc}); the pipeline used the TRUE calibration, so "
                              "the calibration rows show no error")
-                calibration = session.truth / "calibration.toml"
             else:
                 notes.append(f"the pipeline stopped: {exc}")
-                break
             log.warning("demo: %s", notes[-1])
+            return False
+
+    ok = attempt(calibration)
+    if not ok and calibration is None and steps[-1] == "calibrate":
+        attempt(session.truth / "calibration.toml")
     summary = compare_with_truth(session)
     summary["seconds"] = time.perf_counter() - t0
     summary["seconds_per_step"] = seconds
     summary["notes"] = notes
-    summary["ok"] = not failed
+    summary["ok"] = ok
     write_json(session.output / "truth_comparison.json", summary)
     write_report(session)
     summary["table"] = format_table(summary)
