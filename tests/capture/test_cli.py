@@ -109,7 +109,8 @@ STATIC_UNCALIBRATABLE = pytest.mark.xfail(
            "fewer than 2 cameras (renderer truth) and most landmark tags are not detected at 640 x 480")
 CALIBRATION_640 = pytest.mark.xfail(
     strict=True, raises=AssertionError,
-    reason="at 640 x 480 with 6-8 board views per camera calibrate_rig places cam_00 ~100 mm off")
+    reason="at 640 x 480 with 6-8 board views per camera calibrate_rig leaves camera centres 10-40 mm "
+           "(earlier versions ~100 mm) and 0.6 deg off")
 
 
 def _on_copy(src, factory, name, command, *options):
