@@ -2,11 +2,13 @@
 
 Run from the project root:
 
-    python -m benchmarks.triangulation [--points 100000] [--loop-points 5000]
+    python -m benchmarks.triangulation [--points 100000] [--loop-points 5000] [--compare REV]
 
-The process pins itself to one CPU and limits BLAS/XLA threads, so every method runs on one
-core; rates are points per second of process CPU time (best of three runs), which other jobs
-sharing the machine disturb less than wall-clock time. Synthetic rigs (4 and 8 cameras, 1280x720, 5-coefficient lens distortion, 2.5-4 m from
+The process pins itself to one CPU and limits BLAS/XLA threads to one (environment and
+threadpoolctl), so every method runs on one core; rates are points per second of process CPU
+time (best of five runs), which other jobs sharing the machine disturb less than wall-clock
+time. ``--compare REV`` also times capture/triangulation.py as it was at git revision REV,
+interleaved run by run with the current one so that both see the same load. Synthetic rigs (4 and 8 cameras, 1280x720, 5-coefficient lens distortion, 2.5-4 m from
 a 1.6 x 1.6 x 1.6 m volume) see random points with 0.5 px Gaussian noise. Reported per method:
 points per second, the ratio to the per-point loop and to ours, and the RMS 3D error against
 the Cramér-Rao bound sqrt(mean trace(cov)) of that noise. The per-point loop (undistortion with
@@ -26,12 +28,16 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from calibration.camera import Camera  # noqa: E402
 from calibration.rig import CameraRig  # noqa: E402
@@ -57,16 +63,35 @@ def make_rig(n_cams: int, seed: int = 0) -> CameraRig:
     return CameraRig(cameras)
 
 
-def best_time(fn, repeat=3):
+def best_time(fn, repeat=5):
     """Best process CPU time of `repeat` runs (robust when other jobs share the machine; the
     BLAS/XLA threads are limited to one, so CPU time is one core's time), and the result."""
-    best = np.inf
-    out = None
-    for _ in range(repeat):
-        t = time.process_time()
-        out = fn()
-        best = min(best, time.process_time() - t)
+    (best,), (out,) = best_times([fn], repeat)
     return best, out
+
+
+def best_times(fns, repeat=5):
+    """:func:`best_time` of several functions, run in turn in each round (same load)."""
+    best = [np.inf] * len(fns)
+    outs = [None] * len(fns)
+    for _ in range(repeat):
+        for i, fn in enumerate(fns):
+            t = time.process_time()
+            outs[i] = fn()
+            best[i] = min(best[i], time.process_time() - t)
+    return best, outs
+
+
+def triangulation_at(rev: str):
+    """capture.triangulation as it was at git revision `rev`, as a separate module."""
+    root = Path(__file__).resolve().parent.parent
+    src = subprocess.run(["git", "show", f"{rev}:capture/triangulation.py"], cwd=root,
+                         capture_output=True, text=True, check=True).stdout
+    name = f"_triangulation_{rev}"
+    module = types.ModuleType(name)
+    sys.modules[name] = module                       # dataclasses look the module up
+    exec(compile(src, f"{rev}:capture/triangulation.py", "exec"), module.__dict__)
+    return module
 
 
 def per_point_dlt(rig: CameraRig, obs: np.ndarray) -> np.ndarray:
@@ -106,7 +131,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--loop-points", type=int, default=5_000)
+    parser.add_argument("--compare", metavar="REV", help="also time triangulate at this git revision")
     args = parser.parse_args(argv)
+    with threadpool_limits(1):
+        return run(args)
+
+
+def run(args) -> int:
+    old = triangulation_at(args.compare) if args.compare else None
     n = args.points
     print(f"# triangulation benchmark: {n} points, {NOISE_PX} px noise, one core "
           f"(cpu {sorted(os.sched_getaffinity(0))}), numpy {np.__version__}, cv2 {cv2.__version__}, "
@@ -121,7 +153,12 @@ def main(argv=None) -> int:
         obs = rig.project(p) + rng.normal(0, NOISE_PX, (n_cams, n, 2))
 
         triangulate(rig, obs[:, :1000])                                   # warm the caches
-        t_ours, res = best_time(lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX))
+        fns = [lambda rig=rig, obs=obs: triangulate(rig, obs, pixel_noise=NOISE_PX)]
+        if old is not None:
+            old.triangulate(rig, obs[:, :1000])
+            fns.append(lambda rig=rig, obs=obs: old.triangulate(rig, obs, pixel_noise=NOISE_PX))
+        times, outs = best_times(fns)
+        t_ours, res = times[0], outs[0]
         bound = float(np.sqrt(np.mean(np.trace(res.covariance, axis1=-2, axis2=-1))))
         m = args.loop_points
         t_loop, loop = best_time(lambda rig=rig, sub=obs[:, :m]: per_point_dlt(rig, sub))
@@ -135,6 +172,10 @@ def main(argv=None) -> int:
                 (f"ours with tol_px 1e-9 (default is max {dev * 1e9:.1f} nm from it)", n / t_tight,
                  rms(tight.points, p)),
                 (f"per-point SVD DLT loop ({m} points)", rate_loop, rms(loop, p[:m]))]
+        if old is not None:
+            dev_old = float(np.max(np.linalg.norm(outs[1].points - res.points, axis=-1)))
+            rows.insert(1, (f"ours at {args.compare} (max {dev_old * 1e9:.1f} nm from ours)",
+                            n / times[1], rms(outs[1].points, p)))
         group = aniposelib_group(rig)
         if group is not None:
             group.triangulate(obs[:, :n].copy(), progress=False)         # jit compile

@@ -15,7 +15,13 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
 3. **Gauss-Newton** on the pixel reprojection error ``sum_views |project(X) - observed|^2``
    with the analytic Jacobian of :meth:`Camera.project` (the maximum-likelihood estimate
    under isotropic Gaussian pixel noise), until the update of every point moves its
-   reprojections by less than ``tol_px`` (``|J delta|`` over the views used).
+   reprojections by less than ``tol_px`` (``|J delta|`` over the views used). Cameras with a
+   polynomial lens (OpenCV's ``k1, k2, p1, p2, k3``) are projected together, with their
+   Jacobians, by one in-place kernel on stacked ``(n_cams, n)`` arrays (the same model as
+   :meth:`Camera.project`, checked against it by the tests); the others (fisheye, rational,
+   thin-prism, tilted) through :meth:`Camera.project_rows`. ``J^T J`` and ``J^T r`` are
+   accumulated directly as the 6 unique entries of a symmetric 3x3 and a 3-vector, and
+   solved in closed form (adjugate).
 4. **Outlier views**: with 3 or more views, a point whose worst view is off by more than
    ``outlier_threshold`` pixels has each view left out in turn (linear estimate without it);
    the view whose removal best explains the others is dropped and the point refined again,
@@ -44,7 +50,8 @@ __all__ = ["Triangulation", "triangulate"]
 # Packed order of the unique entries of a symmetric 3x3 matrix.
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
-# Points are processed in blocks of this many so that the temporaries stay in cache.
+# Points are processed in blocks of this many: numpy's per-call cost is then small against
+# the work, and the reused scratch buffers stay in cache (measured best of 2048-32768).
 _BLOCK = 8192
 
 
