@@ -251,8 +251,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     inputs = {"calibration": file_fingerprint(session.calibration_dir),
               "floor": file_fingerprint(session.floor_dir),
               "cameras": list(session.cameras),
-              "board": session.calibration_board_spec, "floor_board": session.floor_board_spec,
-              "calibration_options": session.calibration_options}
+              "board": session.calibration_board_spec, "floor_board": session.floor_board_spec}
     if not force and target.is_file():
         if cache.fresh("calibrate", inputs):
             log.info("calibrate: %s is up to date, reusing it", target)
@@ -279,8 +278,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     # the floor board joins the bundle adjustment as one more (static) view, seen by every
     # camera: it fixes the lab frame and links cameras that share few views of the moving board
     rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
-                                floor_board=session.floor_board, progress=progress,
-                                **session.calibration_options)
+                                floor_board=session.floor_board, progress=progress)
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
     rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})

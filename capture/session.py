@@ -213,11 +213,6 @@ class Session:
         return dict(self.document.get("floor_board", {}))
 
     @property
-    def calibration_options(self) -> dict:
-        """Extra keyword arguments of the rig calibration (none in format 1)."""
-        return {}
-
-    @property
     def marker_spec(self) -> dict:
         return dict(self.document.get("markers", {}))
 
