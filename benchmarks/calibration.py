@@ -191,8 +191,87 @@ def real():
           "desynchronised views left out")
 
 
+def rendered(folder=None, images=False):
+    """A session from the project's renderer, calibrated as the pipeline does, against its truth.
+
+    make_session(cameras=4, 1280 x 720, calibration_frames=40, seed=0; mp4 unless `images`),
+    then calibrate_rig with its own intrinsics and the floor board in the adjustment
+    (capture.pipeline.calibrate_session), compared with truth/calibration.toml in the lab
+    frame. Also: the intrinsics prior weighed as if the detections had 1 px of noise (the
+    previous default), the true intrinsics held fixed, and the board-only rig with the lab
+    frame set afterwards (set_lab_frame). "noise" is the per-coordinate RMS of the corner
+    detections against the truth's exact projections; the RMS columns are 2-D.
+    """
+    import tempfile
+
+    from calibration.bundle import BundleError
+    from calibration.rig_calibration import calibrate_rig, set_lab_frame
+    from capture.session import load_session
+    from synthetic_images.session import make_session
+
+    tmp = None
+    if folder is None:
+        tmp = tempfile.TemporaryDirectory()
+        folder = Path(tmp.name) / "session"
+        make_session(folder, cameras=4, size=(1280, 720), frames=1, static_frames=1,
+                     calibration_frames=40, seed=0, images=images, processes=2)
+    folder = Path(folder)
+    session = load_session(folder)
+    truth = CameraRig.load(folder / "truth" / "calibration.toml")
+    floor = {n: cv2.imread(str(p)) for n, p in session.floor_images().items()}
+    sources = session.calibration_sources()
+    board, floor_board = session.calibration_board, session.floor_board
+    uv = np.load(folder / "truth" / "calibration" / "board.npz")["uv"]
+
+    def lab_errors(rig):
+        ce = np.array([1e3 * np.linalg.norm(e.center - t.center) for e, t in zip(rig, truth)])
+        dz = np.array([1e3 * (e.center[2] - t.center[2]) for e, t in zip(rig, truth)])
+        ro = np.array([np.rad2deg(Rotation.from_matrix(e.rotation_matrix @ t.rotation_matrix.T).magnitude())
+                       for e, t in zip(rig, truth)])
+        return ce, dz, ro
+
+    t = time.perf_counter()
+    rig, rep = calibrate_rig(sources, board, floor_views=floor, floor_board=floor_board)
+    sec = time.perf_counter() - t
+    own = rep.initial_cameras
+    err = rep.image_points - uv
+    noise = np.sqrt(np.nanmean(err ** 2, axis=(1, 2, 3)))
+    media = "PNG" if session.document.get("session", {}).get("media") == "images" else "mp4"
+    print(f"\nrendered session ({media}, {folder.name}): detection noise per coordinate "
+          + " ".join(f"{v:.4f}" for v in noise) + f" px; estimated {rep.noise_px:.4f} px; "
+          f"weakest board-only link {rep.weakest_link} view(s)")
+    rows = [("joint floor, noise-weighted prior", rig, rep, sec)]
+    for label, kw in (("joint floor, prior at 1 px (previous)", {"noise_px": 1.0}),
+                      ("joint floor, true intrinsics fixed", {"refine_intrinsics": False})):
+        cams = list(truth) if "true" in label else own
+        t = time.perf_counter()
+        r, p = calibrate_rig(sources, board, cams, floor_views=floor, floor_board=floor_board, **kw)
+        rows.append((label, r, p, time.perf_counter() - t))
+    t = time.perf_counter()
+    try:
+        alone, p = calibrate_rig(sources, board, own)
+        rows.append(("board only, then set_lab_frame", set_lab_frame(alone, floor, floor_board), p,
+                     time.perf_counter() - t))
+    except BundleError as exc:
+        print(f"board only: {exc}")
+    print(f"{'adjustment':40s} {'centre mm (per camera)':>26s} {'lab dZ mm':>26s} "
+          f"{'rotation deg':>26s} {'RMS px':>24s} {'s':>5s}")
+    for label, r, p, sec in rows:
+        ce, dz, ro = lab_errors(r)
+        rms = [p.per_camera_rms_px[n] for n in r.names]
+        print(f"{label:40s} {' '.join(f'{v:6.2f}' for v in ce):>26s} "
+              f"{' '.join(f'{v:+6.2f}' for v in dz):>26s} {' '.join(f'{v:6.3f}' for v in ro):>26s} "
+              f"{' '.join(f'{v:.4f}' for v in rms):>24s} {sec:5.1f}")
+    if tmp is not None:
+        tmp.cleanup()
+
+
 if __name__ == "__main__":
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
-    synthetic()
-    wand()
-    real()
+    if sys.argv[1:2] == ["rendered"]:
+        rendered(*sys.argv[2:3])
+    else:
+        synthetic()
+        wand()
+        real()
+        rendered()
