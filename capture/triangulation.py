@@ -30,6 +30,15 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
    solution: the Cramér-Rao bound for Gaussian pixel noise of that standard deviation, and to
    first order the covariance of the estimate.
 
+Compiled kernels: when every camera has a polynomial lens and numba is installed, steps 1-3
+and 5 run as compiled loops over points (numba, ``cache=True``: compiled once per machine and
+source version, about 10 s, then loaded from ``__pycache__``), with the same model and the
+same stopping rule, each point refined on its own until it converges; step 4 keeps the array
+code's selection logic with compiled refits. The array code is the fallback (other lens
+models, no numba) and the reference: the two agree to nanometres at the default tolerance
+(the array code lets converged points take a further sub-tolerance step while other points
+of the block still move) and to round-off at ``tol_px = 1e-9``.
+
 Conventions: observations are distorted pixels ``(n_cams, ..., 2)`` (x = column, y = row),
 cameras in rig order, NaN = unseen; points are lab metres; NaN = not triangulated.
 """
@@ -169,22 +178,22 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     batch = obs.shape[1:-1]
     flat = obs.reshape(n_cams, -1, 2)
     n = flat.shape[1]
-    points = np.full((n, 3), np.nan)
-    rms = np.full(n, np.nan)
-    used = np.zeros((n_cams, n), dtype=bool)
-    hess = np.full((6, n), np.nan)
-    view_err = np.full((n_cams, n), np.nan)
-    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px)
+    points = np.empty((n, 3))
+    rms = np.empty(n)
+    used = np.empty((n_cams, n), dtype=bool)
+    cov = np.empty((n, 3, 3))
+    view_err = np.empty((n_cams, n))
+    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px,
+                     pixel_noise ** 2)
     for start in range(0, n, _BLOCK):
         sl = slice(start, min(start + _BLOCK, n))
-        points[sl], rms[sl], used[:, sl], hess[:, sl], view_err[:, sl] = solver.solve(flat[:, sl])
+        solver.solve(flat[:, sl], points[sl], rms[sl], used[:, sl], cov[sl], view_err[:, sl])
 
     if solver.unconverged:
         warnings.warn(f"{solver.unconverged} of {n} points still moved by more than tol_px = "
                       f"{tol_px} px after max_iter = {max_iter} Gauss-Newton iterations; their last "
                       "iterate is returned. A tol_px near floating-point round-off (< 1e-8 px) "
                       "cannot be met; otherwise check the calibration.", stacklevel=2)
-    cov = _symmetric_inverse(hess, pixel_noise ** 2)
     n_used = used.sum(axis=0)
     return Triangulation(
         points=points.reshape(batch + (3,)),
@@ -260,7 +269,8 @@ class _Solver:
     :meth:`Camera.project_rows`.
     """
 
-    def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px):
+    def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px,
+                 variance):
         cams = list(rig)
         lens = [_polynomial_lens(c) for c in cams]
         order = ([i for i, k in enumerate(lens) if k is not None]
@@ -273,6 +283,7 @@ class _Solver:
         self.max_iter = max_iter
         self.tol = tol
         self.undistort_tol_px = undistort_tol_px
+        self.variance = variance      # pixel_noise^2: covariance = variance (J^T J)^-1
         self.unconverged = 0          # points still moving by more than tol_px after max_iter
         self._buffers = {}
         self.cx = np.array([c.matrix[0, 2] for c in self.cameras])[:, None]   # (C, 1)
@@ -322,6 +333,37 @@ class _Solver:
         self.focal2 = np.array(focal2)[:, None]                          # (n_cams, 1)
         self.R3 = np.stack([c.rotation_matrix[2] for c in self.cameras])  # (n_cams, 3)
         self.t3 = np.array([c.translation[2] for c in self.cameras])[:, None]
+        # Compiled kernels when every camera has a polynomial lens.
+        self.compiled = _USE_COMPILED and _solve_kernel is not None and F == len(cams)
+        if self.compiled:
+            self._setup_compiled(lens)
+
+    def _setup_compiled(self, lens):
+        """Constants of the compiled kernels: camera rows (C, _NPAR) and the undistortion
+        grids of the distorting cameras (C, _NGRID), their nodes concatenated (N, 2)."""
+        C = len(self.cameras)
+        cp = np.zeros((C, _NPAR))
+        grid = np.zeros((C, _NGRID))
+        nodes = []
+        offset = 0
+        for c, cam in enumerate(self.cameras):
+            K = cam.matrix
+            k1, k2, k3, p1, p2 = lens[self.order[c]]
+            cp[c, _CR:_CR + 9] = cam.rotation_matrix.ravel()
+            cp[c, _CT:_CT + 3] = cam.translation
+            cp[c, [_CFX, _CFY, _CCX, _CCY]] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+            cp[c, [_CK1, _CK2, _CK3, _CP1, _CP2]] = k1, k2, k3, p1, p2
+            cp[c, _CF2] = self.focal2[c, 0]
+            if any((k1, k2, k3, p1, p2)):
+                # Camera.undistort_rows starts Newton from this grid of exact inverses (cached
+                # on the camera); the kernel starts from the same one.
+                u0, v0, inv_step, nu, nv, nx, ny = cam._undistort_grid
+                grid[c] = u0, v0, inv_step, nu, nv, offset, 1.0
+                nodes.append(np.stack([nx, ny], axis=-1))
+                offset += nx.size
+        self.cp = cp
+        self.grid = grid
+        self.nodes = np.ascontiguousarray(np.concatenate(nodes)) if nodes else np.zeros((1, 2))
 
     # ---------------------------------------------------------------- linear
     def _linear(self, xs, ys, w):
@@ -567,9 +609,11 @@ class _Solver:
         return X, err2, hess, converged
 
     # ---------------------------------------------------------------- block driver
-    def solve(self, obs):
-        """obs (C, n, 2) in rig order -> points (n, 3), rms (n,), used (C, n), hess (6, n),
-        view error (C, n), the last two in rig order."""
+    def solve(self, obs, points, rms, used_out, cov, view_err):
+        """Triangulate obs (C, n, 2) (rig order) into points (n, 3), rms (n,), used (C, n),
+        cov (n, 3, 3) and view errors (C, n) (rig order)."""
+        if self.compiled:
+            return self._solve_compiled(obs, points, rms, used_out, cov, view_err)
         C, n, _ = obs.shape
         if self.reordered:
             obs = obs[self.order]
@@ -597,8 +641,41 @@ class _Solver:
         X, err2, hess, conv = self._gauss_newton(X, ouc, ovc, used)
 
         if self.threshold is not None and C >= 3:
-            X, err2, hess, conv = self._reject(X, err2, hess, conv, ouc, ovc, xs, ys, used)
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, (ouc, ovc), xs, ys, used)
+        points[:], rms[:], used_out[:], hess, view_err[:] = self._finish(X, err2, hess, conv,
+                                                                        used, valid, all_valid)
+        cov[:] = _symmetric_inverse(hess, self.variance)
 
+    def _solve_compiled(self, obs, points, rms, used_out, cov, view_err):
+        """:meth:`solve` by the compiled kernels (every camera with a polynomial lens)."""
+        obs = np.ascontiguousarray(obs, dtype=np.float64)
+        C, n, _ = obs.shape
+        buf = self._scratch
+        xs = buf("xs", (C, n))
+        ys = buf("ys", (C, n))
+        X = buf("X", (3, n))
+        err2 = buf("err2", (C, n))
+        hess = buf("hess", (6, n))
+        valid = np.empty((C, n), dtype=bool)
+        used = np.empty((C, n), dtype=bool)
+        conv = np.empty(n, dtype=bool)
+        _undistort_kernel(obs, self.cp, self.grid, self.nodes, float(self.undistort_tol_px),
+                          xs, ys, valid)
+        thr2 = -1.0 if self.threshold is None or C < 3 else float(self.threshold) ** 2
+        flagged = _solve_kernel(obs, xs, ys, valid, self.cp, int(self.min_cameras),
+                                int(self.max_iter), float(self.tol), thr2, X, used, err2, hess,
+                                conv)
+        if flagged:
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, (obs,), xs, ys, used)
+        ve = buf("view_err", (C, n))
+        self.unconverged += _finish_kernel(X, err2, hess, conv, used, valid,
+                                           int(self.min_cameras), float(self.variance), points,
+                                           rms, cov, ve)
+        used_out[:] = used
+        view_err[:] = ve
+
+    def _finish(self, X, err2, hess, conv, used, valid, all_valid):
+        """Points (n, 3), rms, used, hess and view errors from the refined block."""
         # Views that project to NaN at the solution (behind a camera) are not used.
         used &= np.isfinite(err2)
         n_used = used.sum(axis=0)
@@ -620,9 +697,33 @@ class _Solver:
             view_err[self.order] = view_err.copy()
         return X.T, rms, used, hess, view_err
 
-    def _reject(self, X, err2, hess, conv, ouc, ovc, xs, ys, used):
+    def _linear_errors(self, xs, ys, w, views):
+        """Squared pixel errors (C, m) of every view at the linear estimate with weights w."""
+        if self.compiled:
+            e2 = np.empty(xs.shape)
+            _linear_errors_kernel(xs, ys, w, w > 0, views[0], self.cp, e2)
+            return e2
+        _, e2, _ = self._evaluate(self._linear(xs, ys, w), *views, jacobian=False)
+        return e2
+
+    def _refit(self, xs, ys, w, views, used):
+        """:meth:`_gauss_newton` from the linear estimate with weights w."""
+        if not self.compiled:
+            return self._gauss_newton(self._linear(xs, ys, w), *views, used)
+        C, m = xs.shape
+        X = np.empty((3, m))
+        err2 = np.empty((C, m))
+        hess = np.empty((6, m))
+        conv = np.empty(m, dtype=bool)
+        _refine_kernel(xs, ys, w, views[0], used, self.cp, int(self.max_iter),
+                       float(self.tol), X, err2, hess, conv)
+        return X, err2, hess, conv
+
+    def _reject(self, X, err2, hess, conv, views, xs, ys, used):
         """Drop, one at a time, the view whose removal best explains the others, for points
-        with 3+ views whose worst view is off by more than the threshold."""
+        with 3+ views whose worst view is off by more than the threshold. `views` are the
+        observations as the refinement takes them: (ouc, ovc) (C, n) each, or (obs,) (C, n, 2)
+        for the compiled kernels."""
         thr2 = self.threshold ** 2
         C = len(self.cameras)
         for _ in range(C - 2):
@@ -635,24 +736,476 @@ class _Solver:
                 break
             u_f = used[:, flagged]
             xs_f, ys_f = xs[:, flagged], ys[:, flagged]
-            ou_f, ov_f = ouc[:, flagged], ovc[:, flagged]
+            views_f = tuple(a[:, flagged] for a in views)
             w = self._depth_weights(X[:, flagged], self.focal2)
             # Leave each view out in turn; score = worst remaining squared error.
             score = np.full((C, flagged.size), np.inf)
             for c in range(C):
                 keep = u_f.copy()
                 keep[c] = False
-                _, e, _ = self._evaluate(self._linear(xs_f, ys_f, np.where(keep, w, 0.0)),
-                                         ou_f, ov_f, jacobian=False)
+                e = self._linear_errors(xs_f, ys_f, np.where(keep, w, 0.0), views_f)
                 e = np.where(keep, np.where(np.isnan(e), np.inf, e), 0.0)
                 score[c] = np.where(u_f[c], e.max(axis=0), np.inf)
             drop = np.argmin(score, axis=0)
             used[drop, flagged] = False
             u_f = used[:, flagged]
-            Xf, e2f, hf, cf = self._gauss_newton(self._linear(xs_f, ys_f, np.where(u_f, w, 0.0)),
-                                                 ou_f, ov_f, u_f)
+            Xf, e2f, hf, cf = self._refit(xs_f, ys_f, np.where(u_f, w, 0.0), views_f, u_f)
             X[:, flagged] = Xf
             err2[:, flagged] = e2f
             hess[:, flagged] = hf
             conv[flagged] = cf
         return X, err2, hess, conv
+
+
+# ---------------------------------------------------------------------------
+# Compiled kernels (numba): the same algorithm as _Solver's array code, for rigs whose
+# cameras all have a polynomial lens, one point at a time in registers (no temporary
+# arrays); the undistortion runs camera by camera so that each camera's grid stays in cache.
+# The array code is the reference (the tests check that both agree) and the fallback for the
+# other lens models and when numba is not installed. ``cache=True`` keeps the machine code in
+# __pycache__: it is compiled once per machine and source version, later processes load it.
+# ---------------------------------------------------------------------------
+
+try:  # pragma: no cover - exercised when numba is installed
+    import numba as _numba
+except ImportError:  # pragma: no cover
+    _numba = None
+
+# Columns of the per-camera parameter rows (C, _NPAR) the kernels read: R row-major, t, fx,
+# fy, cx, cy, k1, k2, k3, p1, p2 and the linear weight f^2.
+_CR, _CT, _CFX, _CFY, _CCX, _CCY, _CK1, _CK2, _CK3, _CP1, _CP2, _CF2 = (0, 9, 12, 13, 14, 15, 16,
+                                                                       17, 18, 19, 20, 21)
+_NPAR = 22
+# Columns of the per-camera undistortion grid rows (C, _NGRID): first node (u, v), 1 / spacing,
+# nodes along u and v, offset of the camera's nodes in the concatenated (N, 2) grid, and
+# whether the lens distorts at all (0/1).
+_NGRID = 7
+
+
+def _project_source(cp, c, X0, X1, X2, jacobian):
+    """Offset from the principal point (fx x_d, fy y_d) of the projection of lab point X in
+    camera c, and if `jacobian` its lab derivatives (du/dX0..2, dv/dX0..2); NaN if z_cam <= 0.
+    The model of Camera.project for the polynomial lens (see _Solver._evaluate_polynomial)."""
+    xc = cp[c, 0] * X0 + cp[c, 1] * X1 + cp[c, 2] * X2 + cp[c, 9]
+    yc = cp[c, 3] * X0 + cp[c, 4] * X1 + cp[c, 5] * X2 + cp[c, 10]
+    zc = cp[c, 6] * X0 + cp[c, 7] * X1 + cp[c, 8] * X2 + cp[c, 11]
+    iz = 1.0 / zc if zc > 0 else np.nan
+    x = xc * iz
+    y = yc * iz
+    k1 = cp[c, 16]
+    k2 = cp[c, 17]
+    k3 = cp[c, 18]
+    p1 = cp[c, 19]
+    p2 = cp[c, 20]
+    fx = cp[c, 12]
+    fy = cp[c, 13]
+    xx = x * x
+    yy = y * y
+    xy = x * y
+    r2 = xx + yy
+    rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    pu = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx))
+    pv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy))
+    if not jacobian:
+        return pu, pv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)       # 2 d(radial)/d(r2)
+    j01 = xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    su = fx * iz
+    sv = fy * iz
+    a0u = (rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x) * su
+    a1u = j01 * su
+    a0v = j01 * sv
+    a1v = (rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x) * sv
+    # lab rows of d(x, y): (R[0] - x R[2]) / z and (R[1] - y R[2]) / z (the 1/z is in a)
+    b10 = cp[c, 0] - x * cp[c, 6]
+    b11 = cp[c, 1] - x * cp[c, 7]
+    b12 = cp[c, 2] - x * cp[c, 8]
+    b20 = cp[c, 3] - y * cp[c, 6]
+    b21 = cp[c, 4] - y * cp[c, 7]
+    b22 = cp[c, 5] - y * cp[c, 8]
+    return (pu, pv, a0u * b10 + a1u * b20, a0u * b11 + a1u * b21, a0u * b12 + a1u * b22,
+            a0v * b10 + a1v * b20, a0v * b11 + a1v * b21, a0v * b12 + a1v * b22)
+
+
+def _solve3_source(h00, h01, h02, h11, h12, h22, g0, g1, g2):
+    """H^-1 g for symmetric 3x3 H by its adjugate (inf/NaN if H is singular)."""
+    c00 = h11 * h22 - h12 * h12
+    c01 = h02 * h12 - h01 * h22
+    c02 = h01 * h12 - h02 * h11
+    c11 = h00 * h22 - h02 * h02
+    c12 = h01 * h02 - h00 * h12
+    c22 = h00 * h11 - h01 * h01
+    inv = 1.0 / (h00 * c00 + h01 * c01 + h02 * c02)
+    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv, (c01 * g0 + c11 * g1 + c12 * g2) * inv,
+            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
+
+
+def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
+    """Weighted inhomogeneous DLT of point j (_Solver._linear) from normalised xs, ys (C, n).
+    Each view gives ``(x R[2] - R[0]) . X = t0 - x t2`` and ``(y R[2] - R[1]) . X = t1 - y t2``,
+    weighted by w[c, j] (0 = unused) if `w` has the shape of xs, else used views by f^2 and,
+    if `depth`, divided by z_cam^2 at (X0, X1, X2) (_Solver._depth_weights)."""
+    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+    weighted = w.shape == xs.shape
+    for c in range(xs.shape[0]):
+        r20 = cp[c, 6]
+        r21 = cp[c, 7]
+        r22 = cp[c, 8]
+        t2 = cp[c, 11]
+        if weighted:
+            wc = w[c, j]
+            if wc == 0.0:
+                continue
+        else:
+            if not used[c, j]:
+                continue
+            wc = cp[c, 21]
+            if depth:
+                z = r20 * X0 + r21 * X1 + r22 * X2 + t2
+                if z > 0:
+                    wc = wc / (z * z)
+        x = xs[c, j]
+        y = ys[c, j]
+        a0 = x * r20 - cp[c, 0]
+        a1 = x * r21 - cp[c, 1]
+        a2 = x * r22 - cp[c, 2]
+        b = cp[c, 9] - x * t2
+        e0 = y * r20 - cp[c, 3]
+        e1 = y * r21 - cp[c, 4]
+        e2 = y * r22 - cp[c, 5]
+        f = cp[c, 10] - y * t2
+        h00 += wc * (a0 * a0 + e0 * e0)
+        h01 += wc * (a0 * a1 + e0 * e1)
+        h02 += wc * (a0 * a2 + e0 * e2)
+        h11 += wc * (a1 * a1 + e1 * e1)
+        h12 += wc * (a1 * a2 + e1 * e2)
+        h22 += wc * (a2 * a2 + e2 * e2)
+        g0 += wc * (a0 * b + e0 * f)
+        g1 += wc * (a1 * b + e1 * f)
+        g2 += wc * (a2 * b + e2 * f)
+    return _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
+
+
+def _gauss_newton_point_source(j, X0, X1, X2, obs, used, cp, max_iter, tol, rj, err2, hess):
+    """_Solver._gauss_newton of point j from (X0, X1, X2): writes err2[:, j] (linearised over
+    the final update if it converged, else at the last iterate before the update) and
+    hess[:, j], returns the point and whether it converged (a NaN point if an update is not
+    finite). rj (C, 9) is scratch: residuals, Jacobian rows and squared error of each view."""
+    C = obs.shape[0]
+    h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+    converged = False
+    for _ in range(max_iter):
+        h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+        for c in range(C):
+            pu, pv, a0, a1, a2, b0, b1, b2 = _project(cp, c, X0, X1, X2, True)
+            ru = pu - (obs[c, j, 0] - cp[c, 14])
+            rv = pv - (obs[c, j, 1] - cp[c, 15])
+            e2 = ru * ru + rv * rv
+            rj[c, 0] = ru
+            rj[c, 1] = rv
+            rj[c, 2] = a0
+            rj[c, 3] = a1
+            rj[c, 4] = a2
+            rj[c, 5] = b0
+            rj[c, 6] = b1
+            rj[c, 7] = b2
+            rj[c, 8] = e2
+            if used[c, j] and np.isfinite(e2):
+                h00 += a0 * a0 + b0 * b0
+                h01 += a0 * a1 + b0 * b1
+                h02 += a0 * a2 + b0 * b2
+                h11 += a1 * a1 + b1 * b1
+                h12 += a1 * a2 + b1 * b2
+                h22 += a2 * a2 + b2 * b2
+                g0 += a0 * ru + b0 * rv
+                g1 += a1 * ru + b1 * rv
+                g2 += a2 * ru + b2 * rv
+        d0, d1, d2 = _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
+        # size of the update in pixels, |J d| = sqrt(d . J^T J d) = sqrt(d . g)
+        step2 = np.abs(d0 * g0 + d1 * g1 + d2 * g2)
+        if not np.isfinite(step2):
+            X0 = X1 = X2 = np.nan
+            break
+        X0 -= d0
+        X1 -= d1
+        X2 -= d2
+        if np.sqrt(step2) <= tol:
+            for c in range(C):      # errors at the updated point, to first order
+                ru = rj[c, 0] - (rj[c, 2] * d0 + rj[c, 3] * d1 + rj[c, 4] * d2)
+                rv = rj[c, 1] - (rj[c, 5] * d0 + rj[c, 6] * d1 + rj[c, 7] * d2)
+                rj[c, 8] = ru * ru + rv * rv
+            converged = True
+            break
+    for c in range(C):
+        err2[c, j] = rj[c, 8]
+    hess[0, j] = h00
+    hess[1, j] = h01
+    hess[2, j] = h02
+    hess[3, j] = h11
+    hess[4, j] = h12
+    hess[5, j] = h22
+    return X0, X1, X2, converged
+
+
+def _undistort_newton_source(cp, c, x, y, u, v, tol, max_iter):
+    """Camera._newton_undistort of one pixel (u, v) of a polynomial lens from (x, y), whose
+    residual is not within `tol`: the root (NaN if none within `max_iter` iterations, or a
+    spurious one with a radial factor or Jacobian determinant <= 0)."""
+    fx = cp[c, 12]
+    fy = cp[c, 13]
+    k1 = cp[c, 16]
+    k2 = cp[c, 17]
+    k3 = cp[c, 18]
+    p1 = cp[c, 19]
+    p2 = cp[c, 20]
+    for it in range(max_iter + 1):
+        xx = x * x
+        yy = y * y
+        xy = x * y
+        r2 = xx + yy
+        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        ru = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cp[c, 14] - u
+        rv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)) + cp[c, 15] - v
+        drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+        j = xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        j00 = fx * (rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x)
+        j01 = fx * j
+        j10 = fy * j
+        j11 = fy * (rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x)
+        det = j00 * j11 - j01 * j10
+        if it > 0 and abs(ru) <= tol and abs(rv) <= tol:
+            if det > 0 and rad > 0:
+                return x, y
+            return np.nan, np.nan
+        if it == max_iter or not np.isfinite(det):
+            return np.nan, np.nan
+        inv = 1.0 / det
+        x = x - (j11 * ru - j01 * rv) * inv
+        y = y - (j00 * rv - j10 * ru) * inv
+    return np.nan, np.nan
+
+
+def _undistort_kernel_source(obs, cp, grid, g2, tol, xs, ys, valid):
+    """Camera.undistort_rows of every view of obs (C, m, 2) into xs, ys (C, m) (0 where not
+    valid): the bilinear start in the camera's grid of exact inverses, accepted when it is
+    within `tol` pixels (the common case), else Newton's method."""
+    C, m = xs.shape
+    for c in range(C):
+        ifx = 1.0 / cp[c, 12]
+        ify = 1.0 / cp[c, 13]
+        cx = cp[c, 14]
+        cy = cp[c, 15]
+        fx = cp[c, 12]
+        fy = cp[c, 13]
+        k1 = cp[c, 16]
+        k2 = cp[c, 17]
+        k3 = cp[c, 18]
+        p1 = cp[c, 19]
+        p2 = cp[c, 20]
+        distorting = grid[c, 6] != 0.0
+        u0 = grid[c, 0]
+        v0 = grid[c, 1]
+        inv_step = grid[c, 2]
+        nu = int(grid[c, 3])
+        hi_u = grid[c, 3] - 2.0
+        hi_v = grid[c, 4] - 2.0
+        off = int(grid[c, 5])
+        for j in range(m):
+            u = obs[c, j, 0]
+            v = obs[c, j, 1]
+            x = (u - cx) * ifx
+            y = (v - cy) * ify
+            if not (np.isfinite(x) and np.isfinite(y)):
+                valid[c, j] = False
+                xs[c, j] = 0.0
+                ys[c, j] = 0.0
+                continue
+            if distorting:
+                gu = (u - u0) * inv_step
+                gv = (v - v0) * inv_step
+                iu = int(min(max(gu, 0.0), hi_u))
+                iv = int(min(max(gv, 0.0), hi_v))
+                a = gu - iu
+                b = gv - iv
+                k = off + iv * nu + iu
+                x00 = g2[k, 0]
+                x01 = g2[k + 1, 0]
+                x10 = g2[k + nu, 0]
+                x11 = g2[k + nu + 1, 0]
+                y00 = g2[k, 1]
+                y01 = g2[k + 1, 1]
+                y10 = g2[k + nu, 1]
+                y11 = g2[k + nu + 1, 1]
+                sx = x00 + a * (x01 - x00) + b * (x10 - x00) + a * b * (x11 - x10 - x01 + x00)
+                sy = y00 + a * (y01 - y00) + b * (y10 - y00) + a * b * (y11 - y10 - y01 + y00)
+                if np.isfinite(sx) and np.isfinite(sy):
+                    x = sx
+                    y = sy
+                xx = x * x
+                yy = y * y
+                xy = x * y
+                r2 = xx + yy
+                rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                ru = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx - u
+                rv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)) + cy - v
+                if not (abs(ru) <= tol and abs(rv) <= tol and rad > 0):
+                    x, y = _undistort_newton(cp, c, x, y, u, v, tol, 50)
+            ok = np.isfinite(x) and np.isfinite(y)
+            valid[c, j] = ok
+            xs[c, j] = x if ok else 0.0
+            ys[c, j] = y if ok else 0.0
+
+
+def _set_nan(j, X, err2, hess):
+    for c in range(err2.shape[0]):
+        err2[c, j] = np.nan
+    for q in range(6):
+        hess[q, j] = np.nan
+    X[0, j] = X[1, j] = X[2, j] = np.nan
+
+
+def _solve_kernel_source(obs, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
+                         X, used, err2, hess, conv):
+    """_Solver.solve's two-pass linear estimate and Gauss-Newton of every point, into X (3, m),
+    used (C, m), err2 (C, m), hess (6, m), conv (m,). Returns the number of points with 3 or
+    more views of which one is off by more than sqrt(thr2) pixels (not counted if thr2 < 0)."""
+    C, m = xs.shape
+    rj = np.empty((C, 9))
+    none = np.empty((0, 0))
+    flagged = 0
+    for j in range(m):
+        count = 0
+        for c in range(C):
+            used[c, j] = valid[c, j]
+            count += valid[c, j]
+        conv[j] = False
+        if count < min_cameras:
+            for c in range(C):
+                used[c, j] = False
+            _set_nan(j, X, err2, hess)
+            continue
+        X0, X1, X2 = _linear_point(xs, ys, none, used, cp, j, 0.0, 0.0, 0.0, False)
+        # f^2 / z^2 weights from the first estimate
+        X0, X1, X2 = _linear_point(xs, ys, none, used, cp, j, X0, X1, X2, True)
+        if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
+            _set_nan(j, X, err2, hess)
+            continue
+        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, used, cp, max_iter, tol,
+                                                  rj, err2, hess)
+        X[0, j] = X0
+        X[1, j] = X1
+        X[2, j] = X2
+        if thr2 >= 0 and count >= 3:
+            for c in range(C):
+                if used[c, j] and not err2[c, j] <= thr2:
+                    flagged += 1
+                    break
+    return flagged
+
+
+def _refine_kernel_source(xs, ys, w, obs, used, cp, max_iter, tol, X, err2, hess, conv):
+    """Linear estimate with weights w (C, m) (0 = unused), then Gauss-Newton on the used
+    views, of every point (the refit after an outlying view is dropped)."""
+    C, m = xs.shape
+    rj = np.empty((C, 9))
+    for j in range(m):
+        X0, X1, X2 = _linear_point(xs, ys, w, used, cp, j, 0.0, 0.0, 0.0, False)
+        conv[j] = False
+        if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
+            _set_nan(j, X, err2, hess)
+            continue
+        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, used, cp, max_iter, tol,
+                                                  rj, err2, hess)
+        X[0, j] = X0
+        X[1, j] = X1
+        X[2, j] = X2
+
+
+def _linear_errors_kernel_source(xs, ys, w, valid, obs, cp, e2):
+    """Squared pixel errors e2 (C, m) of every view at the linear estimate with weights w."""
+    C, m = xs.shape
+    for j in range(m):
+        X0, X1, X2 = _linear_point(xs, ys, w, valid, cp, j, 0.0, 0.0, 0.0, False)
+        for c in range(C):
+            pu, pv, _, _, _, _, _, _ = _project(cp, c, X0, X1, X2, False)
+            ru = pu - (obs[c, j, 0] - cp[c, 14])
+            rv = pv - (obs[c, j, 1] - cp[c, 15])
+            e2[c, j] = ru * ru + rv * rv
+
+
+def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale,
+                          points, rms, cov, view_err):
+    """_Solver._finish: views projecting to NaN are not used; points with fewer than
+    min_cameras views or not finite are NaN; points (m, 3), rms (m,), covariance
+    scale H^-1 (m, 3, 3) and view errors (C, m). Returns the number of unconverged points."""
+    C, m = err2.shape
+    unconverged = 0
+    for j in range(m):
+        n_used = 0
+        s = 0.0
+        for c in range(C):
+            u = used[c, j] and np.isfinite(err2[c, j])
+            used[c, j] = u
+            if u:
+                n_used += 1
+                s += err2[c, j]
+        ok = (n_used >= min_cameras and np.isfinite(X[0, j]) and np.isfinite(X[1, j])
+              and np.isfinite(X[2, j]))
+        if not ok:
+            for c in range(C):
+                used[c, j] = False
+                view_err[c, j] = np.nan
+            rms[j] = np.nan
+            for k in range(3):
+                points[j, k] = np.nan
+                for i in range(3):
+                    cov[j, k, i] = np.nan
+            continue
+        unconverged += not conv[j]
+        for k in range(3):
+            points[j, k] = X[k, j]
+        rms[j] = np.sqrt(s / n_used)
+        for c in range(C):
+            view_err[c, j] = np.sqrt(err2[c, j]) if valid[c, j] else np.nan
+        h00 = hess[0, j]
+        h01 = hess[1, j]
+        h02 = hess[2, j]
+        h11 = hess[3, j]
+        h12 = hess[4, j]
+        h22 = hess[5, j]
+        c00 = h11 * h22 - h12 * h12
+        c01 = h02 * h12 - h01 * h22
+        c02 = h01 * h12 - h02 * h11
+        c11 = h00 * h22 - h02 * h02
+        c12 = h01 * h02 - h00 * h12
+        c22 = h00 * h11 - h01 * h01
+        det = h00 * c00 + h01 * c01 + h02 * c02
+        inv = scale / det if det != 0 else np.nan
+        cov[j, 0, 0] = c00 * inv
+        cov[j, 0, 1] = cov[j, 1, 0] = c01 * inv
+        cov[j, 0, 2] = cov[j, 2, 0] = c02 * inv
+        cov[j, 1, 1] = c11 * inv
+        cov[j, 1, 2] = cov[j, 2, 1] = c12 * inv
+        cov[j, 2, 2] = c22 * inv
+    return unconverged
+
+
+if _numba is not None:  # pragma: no branch
+    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy")
+    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    _project = _inline(_project_source)
+    _solve3 = _inline(_solve3_source)
+    _linear_point = _inline(_linear_point_source)
+    _gauss_newton_point = _inline(_gauss_newton_point_source)
+    _set_nan = _jit(_set_nan)
+    _undistort_newton = _jit(_undistort_newton_source)
+    _undistort_kernel = _jit(_undistort_kernel_source)
+    _solve_kernel = _jit(_solve_kernel_source)
+    _refine_kernel = _jit(_refine_kernel_source)
+    _linear_errors_kernel = _jit(_linear_errors_kernel_source)
+    _finish_kernel = _jit(_finish_kernel_source)
+else:  # pragma: no cover
+    _solve_kernel = None
+
+# The compiled kernels are used when available (the tests switch them off to compare).
+_USE_COMPILED = True
