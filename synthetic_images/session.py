@@ -42,7 +42,7 @@ import tomli_w
 from calibration.camera import Camera
 from calibration.rig import CameraRig
 from kinematics.validation import MarkerlabError
-from synthetic_images.render import CameraRenderer, finish, point_visibility
+from synthetic_images.render import CameraRenderer, finish, point_visibility, tag_texture
 from synthetic_images.scene import (
     CALIBRATION_BOARD,
     FLOOR_BOARD,
@@ -160,8 +160,30 @@ def _geometry(spec: SessionSpec, trial: dict, times: np.ndarray, *, worn: bool =
     subject = spec.subject()
     state = subject.state(times, static=trial["static"],
                           position=trial["position"] or (0.0, 0.0))
-    return subject, state, marker_geometry(subject, state, spec.marker_set,
-                                           remove=trial["remove"] if worn else ())
+    geo = marker_geometry(subject, state, spec.marker_set, remove=trial["remove"] if worn else ())
+    return subject, state, sized_landmark_tags(geo, subject, spec.marker_set)
+
+
+def sized_landmark_tags(geo, subject: Subject, markers) -> object:
+    """Print each landmark tag at its site's own size (``Site.size``, e.g. smaller tags on the
+    knees, ankles and feet than on the clusters; None keeps the marker set's size). The tag
+    keeps its centre, orientation and id; its quiet zone scales with it; its corners move.
+    Modifies and returns `geo` (a :class:`scene.MarkerGeometry`)."""
+    if markers.kind != "aruco":
+        return geo
+    ids = markers.ids(subject.landmarks)
+    for label, site in subject.sites.items():
+        if site.size is None or label not in geo.points:
+            continue
+        k = geo.owners[label][1]
+        name, T, _ = geo.plates[k]
+        ts = float(site.size)
+        border = markers.border_width * ts / markers.tag_size
+        geo.plates[k] = (name, T, tag_texture(markers.dictionary, ids[label], ts, border=border))
+        h = ts / 2
+        for q, (u, v) in enumerate(((-h, -h), (h, -h), (h, h), (-h, h))):
+            geo.points[f"{label}_c{q}"] = T[:, :3, 0] * u + T[:, :3, 1] * v + T[:, :3, 3]
+    return geo
 
 
 def _calibration_times(spec: SessionSpec) -> np.ndarray:

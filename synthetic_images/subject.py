@@ -62,7 +62,32 @@ _CURVES = {
               "inversion": [2, -2, -3, -2, 0, 4, 8, 6, 4, 3, 2],
               "internal_rotation": [-2, 0, 2, 3, 2, 0, -3, -4, -3, -2, -2]},
 }
-_STATIC = {"hip": (3.0, -4.0, 2.0), "knee": (4.0, 0.5, 1.0), "ankle": (2.0, 1.0, 0.0)}
+# Static trial: feet apart (each hip abducted 8 deg, ankles about 0.45 m apart) and toes turned
+# out, as labs ask, so that the medial knee and ankle tags look through the gap between the legs
+_STATIC = {"hip": (3.0, -8.0, -5.0), "knee": (4.0, 0.5, 1.0), "ankle": (2.0, 1.0, 0.0)}
+#: Static trial: standing facing this many degrees from the walking direction (about +Z).
+STATIC_TURN = 0.0
+#: Body capsules: thigh capsule's lower end above the knee centre and its radius (slimmer than
+#: mid-thigh, so the knee is about as wide as the epicondyles), shank capsule's upper end below
+#: the knee centre (its end sphere is the knee), metres.
+BODY = {"thigh_end": 0.10, "thigh_radius": 0.06, "shank_top": 0.01}
+#: Tag sites (right side; the left mirrors z): print normals in the segment frame, the stand-off
+#: of the epicondyle and malleolus tags from the skin (m), the tag size of the small sites (m),
+#: and the foot tags: on the dorsum of the forefoot and heel, tilted 50 deg from the vertical
+#: (medially for the first metatarsal, laterally for the others), their centre (x, height above
+#: the sole, z) 15 mm off the skin. The cameras stand at the sides of the walkway, so the tags
+#: face sideways and somewhat up.
+SITE_GEOMETRY = {
+    "standoff": 0.01, "small": 0.05,
+    "asi": (0.45, 0.2, 0.87), "psi": (-0.5, 0.2, 0.85),
+    "lfe": (0.0, 0.25, 1.0), "mfe": (0.0, 0.25, -1.0), "lma": (0.0, 0.25, 1.0), "mma": (0.0, 0.25, -1.0),
+    "hee_local": (-0.075, 0.053, 0.032), "hee": (0.0, 0.643, 0.766),
+    "toe_local": (0.20, 0.053, 0.032), "toe": (0.0, 0.643, 0.766),
+    "mt": (0.15, 0.13, 0.053, 0.032), "mt1": (0.0, 0.643, -0.766), "mt5": (0.0, 0.643, 0.766),
+}
+#: The pelvis cluster: a plate on the right flank between the iliac crest and the trochanter, its
+#: three tags in a column, facing laterally and a little back and up (centre, normal, up).
+PELVIS_CLUSTER = ((-0.10, 0.22, 0.11), (-0.35, 0.2, 0.92), (1.0, 0.0, 0.0))
 # Pelvis angles (degrees): anterior tilt about z (negative raw), obliquity about x, rotation about y
 _PELVIS_MEAN_TILT = -9.0
 
@@ -73,11 +98,13 @@ class SubjectError(MarkerlabError):
 
 @dataclass(frozen=True)
 class Site:
-    """A landmark on a segment: position and outward skin normal in the segment frame."""
+    """A landmark tag on a segment: its centre and the outward normal of its print in the segment
+    frame, and its size (side of the black square, metres; None = the marker set's)."""
 
     segment: str
     local: tuple
     normal: tuple
+    size: float | None = None
 
 
 @dataclass(frozen=True)
@@ -163,20 +190,32 @@ class Subject:
     def _sites(self) -> dict:
         pw, pd = self.pelvis_width, self.pelvis_depth
         lt, ls, ah = self.thigh_length, self.shank_length, self.ankle_height
+        g = SITE_GEOMETRY
+        so, sm = g["standoff"], g["small"]
         s = {}
         for side, p in ((1, "R"), (-1, "L")):
             sd = "r" if side > 0 else "l"
-            s[f"{p}ASI"] = Site("pelvis", (0.0, 0.0, side * pw / 2), (0.85, 0.1, side * 0.5))
-            s[f"{p}PSI"] = Site("pelvis", (-pd, 0.0, side * 0.045), (-0.95, 0.15, side * 0.25))
+            s[f"{p}ASI"] = Site("pelvis", (0.0, 0.0, side * pw / 2), _side(g["asi"], side))
+            s[f"{p}PSI"] = Site("pelvis", (-pd, 0.0, side * 0.045), _side(g["psi"], side), sm)
             s[f"{p}GTR"] = Site(f"thigh_{sd}", (0.0, -0.02, side * 0.088), (0.0, 0.0, side))
-            s[f"{p}LFE"] = Site(f"thigh_{sd}", (0.0, -lt, side * 0.05), (0.0, 0.0, side))
-            s[f"{p}MFE"] = Site(f"thigh_{sd}", (0.0, -lt, -side * 0.05), (0.0, 0.0, -side))
-            s[f"{p}LMA"] = Site(f"shank_{sd}", (0.0, -ls - 0.005, side * 0.037), (0.0, 0.0, side))
-            s[f"{p}MMA"] = Site(f"shank_{sd}", (0.0, -ls + 0.005, -side * 0.037), (0.0, 0.0, -side))
-            s[f"{p}HEE"] = Site(f"foot_{sd}", (-0.065, -0.02, 0.0), (-0.9, 0.44, 0.0))
-            s[f"{p}TOE"] = Site(f"foot_{sd}", (0.20, -0.02, 0.0), (0.6, 0.8, 0.0))
-            s[f"{p}MT1"] = Site(f"foot_{sd}", (0.15, -ah + 0.026, -side * 0.04), (0.0, 0.7, -side * 0.7))
-            s[f"{p}MT5"] = Site(f"foot_{sd}", (0.13, -ah + 0.026, side * 0.036), (0.0, 0.7, side * 0.7))
+            # epicondyles and malleoli: tags on stand-off bases, lateral and medial at the same
+            # distance from the segment's long axis (their midpoints are the joint centres)
+            ze = 0.05 + so
+            s[f"{p}LFE"] = Site(f"thigh_{sd}", (0.0, -lt, side * ze), _side(g["lfe"], side), sm)
+            s[f"{p}MFE"] = Site(f"thigh_{sd}", (0.0, -lt, -side * ze), _side(g["mfe"], side), sm)
+            zm = 0.037 + so
+            s[f"{p}LMA"] = Site(f"shank_{sd}", (0.0, -ls - 0.005, side * zm), _side(g["lma"], side), sm)
+            s[f"{p}MMA"] = Site(f"shank_{sd}", (0.0, -ls + 0.005, -side * zm), _side(g["mma"], side), sm)
+            # heel and toe: lateral, at one height and one distance from the foot's long axis
+            # (the line through them is parallel to it)
+            for name in ("HEE", "TOE"):
+                x, y, z = g[f"{name.lower()}_local"]
+                s[f"{p}{name}"] = Site(f"foot_{sd}", (x, -ah + y, side * z), _side(g[name.lower()], side), sm)
+            # first and fifth metatarsal heads: tags on the dorsum of the forefoot, turned
+            # medially and laterally like a roof
+            x1, x5, y, z = g["mt"]
+            s[f"{p}MT1"] = Site(f"foot_{sd}", (x1, -ah + y, -side * z), _side(g["mt1"], side), sm)
+            s[f"{p}MT5"] = Site(f"foot_{sd}", (x5, -ah + y, side * z), _side(g["mt5"], side), sm)
         return s
 
     @property
@@ -187,16 +226,17 @@ class Subject:
         """Body capsules per segment: (a (3,), b (3,), radius) in the segment frame."""
         lt, ls, ah = self.thigh_length, self.shank_length, self.ankle_height
         caps = {"pelvis": ((-0.075, -0.045, -0.07), (-0.075, -0.045, 0.07), 0.075)}
+        tb, tr, sa = BODY["thigh_end"], BODY["thigh_radius"], BODY["shank_top"]
         for side, sd in ((1, "r"), (-1, "l")):
-            caps[f"thigh_{sd}"] = ((0.0, -0.06, side * 0.01), (0.0, -lt + 0.07, 0.0), 0.068)
-            caps[f"shank_{sd}"] = ((0.0, -0.05, 0.0), (0.0, -ls + 0.07, 0.0), 0.048)
+            caps[f"thigh_{sd}"] = ((0.0, -0.06, side * 0.01), (0.0, -lt + tb, 0.0), tr)
+            caps[f"shank_{sd}"] = ((0.0, -sa, 0.0), (0.0, -ls + 0.07, 0.0), 0.048)
             caps[f"foot_{sd}"] = ((-0.03, -ah + 0.028, 0.0), (0.16, -ah + 0.024, 0.0), 0.027)
         return caps
 
     def cluster_mounts(self) -> dict:
         """Pose of each cluster plate in its segment frame: (centre (3,), normal (3,), up (3,))."""
         lt, ls = self.thigh_length, self.shank_length
-        mounts = {"pelvis": ((-self.pelvis_depth - 0.01, 0.125, 0.0), (-0.97, 0.25, 0.0), (0, 1, 0))}
+        mounts = {"pelvis": PELVIS_CLUSTER}
         for side, sd in ((1, "r"), (-1, "l")):
             # thigh plate between the trochanter and epicondyle tags, shank plate above the
             # malleoli; both antero-lateral, a centimetre off the skin
@@ -227,10 +267,12 @@ class Subject:
         times : array_like of shape (n,)
             Seconds from the start of the trial.
         static : bool
-            Standing still at `position` (lab X, Y of mid-ASIS), facing `heading`.
+            Standing still at `position` (lab X, Y of mid-ASIS), facing :data:`STATIC_TURN`
+            degrees from `heading` (anticlockwise seen from above).
         """
         t = np.atleast_1d(np.asarray(times, dtype=np.float64))
         n = t.size
+        heading = self.heading + (np.deg2rad(STATIC_TURN) if static else 0.0)
         if static:
             angles = {f"{j}_{sd}": np.tile(v, (n, 1)) for j, v in _STATIC.items() for sd in "rl"}
             phase = np.zeros(n)
@@ -247,7 +289,7 @@ class Subject:
             pelvis = np.stack([_PELVIS_MEAN_TILT + 2.0 * np.sin(2 * w),
                                4.0 * np.sin(w + 0.3), -5.0 * np.sin(w)], axis=-1)
         # pelvis orientation: ISB axes x anterior -> heading, y -> lab Z, z -> right
-        c, s = np.cos(self.heading), np.sin(self.heading)
+        c, s = np.cos(heading), np.sin(heading)
         R0 = np.array([[c, 0.0, s], [s, 0.0, -c], [0.0, 1.0, 0.0]])
         R_pel = R0 @ _zxy(pelvis)
         T = {}
@@ -272,6 +314,11 @@ class Subject:
             T[name] = T[name].copy()
             T[name][:, 2, 3] -= z
         return SubjectState(t, {k: T[k] for k in SEGMENTS}, angles)
+
+
+def _side(v, side: int) -> tuple:
+    """A right-side vector of a segment frame mirrored to `side` (+1 right, -1 left): z flips."""
+    return (float(v[0]), float(v[1]), side * float(v[2]))
 
 
 def _zxy(angles_deg: np.ndarray) -> np.ndarray:
