@@ -185,9 +185,10 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     view_err = np.empty((n_cams, n))
     solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px,
                      pixel_noise ** 2)
+    if solver.compiled:
+        flat = np.ascontiguousarray(flat, dtype=np.float64)
     for start in range(0, n, _BLOCK):
-        sl = slice(start, min(start + _BLOCK, n))
-        solver.solve(flat[:, sl], points[sl], rms[sl], used[:, sl], cov[sl], view_err[:, sl])
+        solver.solve(flat, start, min(start + _BLOCK, n), points, rms, used, cov, view_err)
 
     if solver.unconverged:
         warnings.warn(f"{solver.unconverged} of {n} points still moved by more than tol_px = "
@@ -340,7 +341,13 @@ class _Solver:
 
     def _setup_compiled(self, lens):
         """Constants of the compiled kernels: camera rows (C, _NPAR) and the undistortion
-        grids of the distorting cameras (C, _NGRID), their nodes concatenated (N, 2)."""
+        grids of the distorting cameras (C, _NGRID), their nodes concatenated (N, 2). Kept
+        for the last few camera lists (a pipeline triangulates block by block)."""
+        key = tuple(id(cam) for cam in self.cameras)
+        hit = _CONSTANTS.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], self.cameras)):
+            self.cp, self.grid, self.nodes = hit[1:]
+            return
         C = len(self.cameras)
         cp = np.zeros((C, _NPAR))
         grid = np.zeros((C, _NGRID))
@@ -364,6 +371,10 @@ class _Solver:
         self.cp = cp
         self.grid = grid
         self.nodes = np.ascontiguousarray(np.concatenate(nodes)) if nodes else np.zeros((1, 2))
+        if len(_CONSTANTS) >= 8:
+            _CONSTANTS.pop(next(iter(_CONSTANTS)))
+        # the entry holds the cameras, so their ids are not reused while it exists
+        _CONSTANTS[key] = (tuple(self.cameras), cp, grid, self.nodes)
 
     # ---------------------------------------------------------------- linear
     def _linear(self, xs, ys, w):
@@ -609,11 +620,13 @@ class _Solver:
         return X, err2, hess, converged
 
     # ---------------------------------------------------------------- block driver
-    def solve(self, obs, points, rms, used_out, cov, view_err):
-        """Triangulate obs (C, n, 2) (rig order) into points (n, 3), rms (n,), used (C, n),
-        cov (n, 3, 3) and view errors (C, n) (rig order)."""
+    def solve(self, obs, start, stop, points, rms, used_out, cov, view_err):
+        """Triangulate obs[:, start:stop] (obs (C, N, 2) in rig order) into points (N, 3), rms
+        (N,), used (C, N), cov (N, 3, 3) and view errors (C, N) (rig order) at start:stop."""
         if self.compiled:
-            return self._solve_compiled(obs, points, rms, used_out, cov, view_err)
+            return self._solve_compiled(obs, start, stop, points, rms, used_out, cov, view_err)
+        sl = slice(start, stop)
+        obs = obs[:, sl]
         C, n, _ = obs.shape
         if self.reordered:
             obs = obs[self.order]
@@ -642,14 +655,15 @@ class _Solver:
 
         if self.threshold is not None and C >= 3:
             X, err2, hess, conv = self._reject(X, err2, hess, conv, (ouc, ovc), xs, ys, used)
-        points[:], rms[:], used_out[:], hess, view_err[:] = self._finish(X, err2, hess, conv,
-                                                                        used, valid, all_valid)
-        cov[:] = _symmetric_inverse(hess, self.variance)
+        points[sl], rms[sl], used_out[:, sl], hess, view_err[:, sl] = self._finish(
+            X, err2, hess, conv, used, valid, all_valid)
+        cov[sl] = _symmetric_inverse(hess, self.variance)
 
-    def _solve_compiled(self, obs, points, rms, used_out, cov, view_err):
-        """:meth:`solve` by the compiled kernels (every camera with a polynomial lens)."""
-        obs = np.ascontiguousarray(obs, dtype=np.float64)
-        C, n, _ = obs.shape
+    def _solve_compiled(self, obs, start, stop, points, rms, used_out, cov, view_err):
+        """:meth:`solve` by the compiled kernels (every camera with a polynomial lens); obs is
+        C-contiguous float64."""
+        C = obs.shape[0]
+        n = stop - start
         buf = self._scratch
         xs = buf("xs", (C, n))
         ys = buf("ys", (C, n))
@@ -659,20 +673,18 @@ class _Solver:
         valid = np.empty((C, n), dtype=bool)
         used = np.empty((C, n), dtype=bool)
         conv = np.empty(n, dtype=bool)
-        _undistort_kernel(obs, self.cp, self.grid, self.nodes, float(self.undistort_tol_px),
-                          xs, ys, valid)
+        _undistort_kernel(obs, start, self.cp, self.grid, self.nodes,
+                          float(self.undistort_tol_px), xs, ys, valid)
         thr2 = -1.0 if self.threshold is None or C < 3 else float(self.threshold) ** 2
-        flagged = _solve_kernel(obs, xs, ys, valid, self.cp, int(self.min_cameras),
+        flagged = _solve_kernel(obs, start, xs, ys, valid, self.cp, int(self.min_cameras),
                                 int(self.max_iter), float(self.tol), thr2, X, used, err2, hess,
                                 conv)
         if flagged:
-            X, err2, hess, conv = self._reject(X, err2, hess, conv, (obs,), xs, ys, used)
-        ve = buf("view_err", (C, n))
+            X, err2, hess, conv = self._reject(X, err2, hess, conv, (obs[:, start:stop],), xs,
+                                               ys, used)
         self.unconverged += _finish_kernel(X, err2, hess, conv, used, valid,
-                                           int(self.min_cameras), float(self.variance), points,
-                                           rms, cov, ve)
-        used_out[:] = used
-        view_err[:] = ve
+                                           int(self.min_cameras), float(self.variance), start,
+                                           points, rms, used_out, cov, view_err)
 
     def _finish(self, X, err2, hess, conv, used, valid, all_valid):
         """Points (n, 3), rms, used, hess and view errors from the refined block."""
@@ -886,11 +898,13 @@ def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
     return _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
 
 
-def _gauss_newton_point_source(j, X0, X1, X2, obs, used, cp, max_iter, tol, rj, err2, hess):
+def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, rj, err2,
+                               hess):
     """_Solver._gauss_newton of point j from (X0, X1, X2): writes err2[:, j] (linearised over
     the final update if it converged, else at the last iterate before the update) and
     hess[:, j], returns the point and whether it converged (a NaN point if an update is not
-    finite). rj (C, 9) is scratch: residuals, Jacobian rows and squared error of each view."""
+    finite). Its observations are obs[:, j0 + j]; rj (C, 9) is scratch: residuals, Jacobian
+    rows and squared error of each view."""
     C = obs.shape[0]
     h00 = h01 = h02 = h11 = h12 = h22 = 0.0
     converged = False
@@ -898,8 +912,8 @@ def _gauss_newton_point_source(j, X0, X1, X2, obs, used, cp, max_iter, tol, rj, 
         h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
         for c in range(C):
             pu, pv, a0, a1, a2, b0, b1, b2 = _project(cp, c, X0, X1, X2, True)
-            ru = pu - (obs[c, j, 0] - cp[c, 14])
-            rv = pv - (obs[c, j, 1] - cp[c, 15])
+            ru = pu - (obs[c, j0 + j, 0] - cp[c, 14])
+            rv = pv - (obs[c, j0 + j, 1] - cp[c, 15])
             e2 = ru * ru + rv * rv
             rj[c, 0] = ru
             rj[c, 1] = rv
@@ -985,8 +999,8 @@ def _undistort_newton_source(cp, c, x, y, u, v, tol, max_iter):
     return np.nan, np.nan
 
 
-def _undistort_kernel_source(obs, cp, grid, g2, tol, xs, ys, valid):
-    """Camera.undistort_rows of every view of obs (C, m, 2) into xs, ys (C, m) (0 where not
+def _undistort_kernel_source(obs, j0, cp, grid, g2, tol, xs, ys, valid):
+    """Camera.undistort_rows of every view of obs[:, j0:j0 + m] into xs, ys (C, m) (0 where not
     valid): the bilinear start in the camera's grid of exact inverses, accepted when it is
     within `tol` pixels (the common case), else Newton's method."""
     C, m = xs.shape
@@ -1011,8 +1025,8 @@ def _undistort_kernel_source(obs, cp, grid, g2, tol, xs, ys, valid):
         hi_v = grid[c, 4] - 2.0
         off = int(grid[c, 5])
         for j in range(m):
-            u = obs[c, j, 0]
-            v = obs[c, j, 1]
+            u = obs[c, j0 + j, 0]
+            v = obs[c, j0 + j, 1]
             x = (u - cx) * ifx
             y = (v - cy) * ify
             if not (np.isfinite(x) and np.isfinite(y)):
@@ -1064,9 +1078,10 @@ def _set_nan(j, X, err2, hess):
     X[0, j] = X[1, j] = X[2, j] = np.nan
 
 
-def _solve_kernel_source(obs, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
+def _solve_kernel_source(obs, j0, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
                          X, used, err2, hess, conv):
-    """_Solver.solve's two-pass linear estimate and Gauss-Newton of every point, into X (3, m),
+    """_Solver.solve's two-pass linear estimate and Gauss-Newton of every point of
+    obs[:, j0:j0 + m] (undistorted: xs, ys, valid (C, m)), into X (3, m),
     used (C, m), err2 (C, m), hess (6, m), conv (m,). Returns the number of points with 3 or
     more views of which one is off by more than sqrt(thr2) pixels (not counted if thr2 < 0)."""
     C, m = xs.shape
@@ -1090,8 +1105,8 @@ def _solve_kernel_source(obs, xs, ys, valid, cp, min_cameras, max_iter, tol, thr
         if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
             _set_nan(j, X, err2, hess)
             continue
-        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, used, cp, max_iter, tol,
-                                                  rj, err2, hess)
+        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, j0, used, cp, max_iter,
+                                                  tol, rj, err2, hess)
         X[0, j] = X0
         X[1, j] = X1
         X[2, j] = X2
@@ -1114,8 +1129,8 @@ def _refine_kernel_source(xs, ys, w, obs, used, cp, max_iter, tol, X, err2, hess
         if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
             _set_nan(j, X, err2, hess)
             continue
-        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, used, cp, max_iter, tol,
-                                                  rj, err2, hess)
+        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, 0, used, cp, max_iter,
+                                                  tol, rj, err2, hess)
         X[0, j] = X0
         X[1, j] = X1
         X[2, j] = X2
@@ -1133,11 +1148,12 @@ def _linear_errors_kernel_source(xs, ys, w, valid, obs, cp, e2):
             e2[c, j] = ru * ru + rv * rv
 
 
-def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale,
-                          points, rms, cov, view_err):
+def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale, j0,
+                          points, rms, used_out, cov, view_err):
     """_Solver._finish: views projecting to NaN are not used; points with fewer than
     min_cameras views or not finite are NaN; points (m, 3), rms (m,), covariance
-    scale H^-1 (m, 3, 3) and view errors (C, m). Returns the number of unconverged points."""
+    scale H^-1 (m, 3, 3) and view errors (C, m), written at j0 + j of points, rms, used_out,
+    cov and view_err. Returns the number of unconverged points."""
     C, m = err2.shape
     unconverged = 0
     for j in range(m):
@@ -1145,7 +1161,7 @@ def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale,
         s = 0.0
         for c in range(C):
             u = used[c, j] and np.isfinite(err2[c, j])
-            used[c, j] = u
+            used_out[c, j0 + j] = u
             if u:
                 n_used += 1
                 s += err2[c, j]
@@ -1153,20 +1169,20 @@ def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale,
               and np.isfinite(X[2, j]))
         if not ok:
             for c in range(C):
-                used[c, j] = False
-                view_err[c, j] = np.nan
-            rms[j] = np.nan
+                used_out[c, j0 + j] = False
+                view_err[c, j0 + j] = np.nan
+            rms[j0 + j] = np.nan
             for k in range(3):
-                points[j, k] = np.nan
+                points[j0 + j, k] = np.nan
                 for i in range(3):
-                    cov[j, k, i] = np.nan
+                    cov[j0 + j, k, i] = np.nan
             continue
         unconverged += not conv[j]
         for k in range(3):
-            points[j, k] = X[k, j]
-        rms[j] = np.sqrt(s / n_used)
+            points[j0 + j, k] = X[k, j]
+        rms[j0 + j] = np.sqrt(s / n_used)
         for c in range(C):
-            view_err[c, j] = np.sqrt(err2[c, j]) if valid[c, j] else np.nan
+            view_err[c, j0 + j] = np.sqrt(err2[c, j]) if valid[c, j] else np.nan
         h00 = hess[0, j]
         h01 = hess[1, j]
         h02 = hess[2, j]
@@ -1181,18 +1197,20 @@ def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale,
         c22 = h00 * h11 - h01 * h01
         det = h00 * c00 + h01 * c01 + h02 * c02
         inv = scale / det if det != 0 else np.nan
-        cov[j, 0, 0] = c00 * inv
-        cov[j, 0, 1] = cov[j, 1, 0] = c01 * inv
-        cov[j, 0, 2] = cov[j, 2, 0] = c02 * inv
-        cov[j, 1, 1] = c11 * inv
-        cov[j, 1, 2] = cov[j, 2, 1] = c12 * inv
-        cov[j, 2, 2] = c22 * inv
+        cov[j0 + j, 0, 0] = c00 * inv
+        cov[j0 + j, 0, 1] = cov[j0 + j, 1, 0] = c01 * inv
+        cov[j0 + j, 0, 2] = cov[j0 + j, 2, 0] = c02 * inv
+        cov[j0 + j, 1, 1] = c11 * inv
+        cov[j0 + j, 1, 2] = cov[j0 + j, 2, 1] = c12 * inv
+        cov[j0 + j, 2, 2] = c22 * inv
     return unconverged
 
 
 if _numba is not None:  # pragma: no branch
-    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy")
-    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    # fused multiply-add allowed (round-off only); no other fast-math (NaN marks unseen views)
+    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"},
+                          inline="always")
     _project = _inline(_project_source)
     _solve3 = _inline(_solve3_source)
     _linear_point = _inline(_linear_point_source)
@@ -1209,3 +1227,5 @@ else:  # pragma: no cover
 
 # The compiled kernels are used when available (the tests switch them off to compare).
 _USE_COMPILED = True
+# Constants of the compiled kernels for recent camera lists (_Solver._setup_compiled).
+_CONSTANTS = {}

@@ -120,7 +120,7 @@ def test_compiled_undistortion_matches_camera_undistort():
     obs = np.ascontiguousarray(px[None])
     m = px.shape[0]
     xs, ys, valid = np.empty((1, m)), np.empty((1, m)), np.empty((1, m), dtype=bool)
-    tri._undistort_kernel(obs, solver.cp, solver.grid, solver.nodes, 1e-3, xs, ys, valid)
+    tri._undistort_kernel(obs, 0, solver.cp, solver.grid, solver.nodes, 1e-3, xs, ys, valid)
     ref = cam.undistort(px, tol_px=1e-3)
     ok = np.all(np.isfinite(ref), axis=-1)
     assert 1000 < np.count_nonzero(~ok) < m - 10_000                  # both kinds present
