@@ -28,11 +28,11 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 import argparse  # noqa: E402
+import importlib.util  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
-import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
@@ -83,14 +83,20 @@ def best_times(fns, repeat=5):
 
 
 def triangulation_at(rev: str):
-    """capture.triangulation as it was at git revision `rev`, as a separate module."""
+    """capture.triangulation as it was at git revision `rev`, as a separate module (loaded
+    from a copy in the temporary directory, where numba can cache its kernels)."""
     root = Path(__file__).resolve().parent.parent
     src = subprocess.run(["git", "show", f"{rev}:capture/triangulation.py"], cwd=root,
                          capture_output=True, text=True, check=True).stdout
     name = f"_triangulation_{rev}"
-    module = types.ModuleType(name)
+    path = Path(tempfile.gettempdir()) / "markerlab_compare" / rev / f"{name}.py"
+    if not path.is_file() or path.read_text() != src:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(src)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module                       # dataclasses look the module up
-    exec(compile(src, f"{rev}:capture/triangulation.py", "exec"), module.__dict__)
+    spec.loader.exec_module(module)
     return module
 
 
