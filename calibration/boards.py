@@ -295,8 +295,46 @@ class CharucoBoard:
     def _detector(self):
         params = cv2.aruco.DetectorParameters()
         cparams = cv2.aruco.CharucoParameters()
-        cparams.tryRefineMarkers = False
+        cparams.tryRefineMarkers = False        # done in _markers, with a check
         return cv2.aruco.CharucoDetector(self.cv_board, cparams, params)
+
+    @cached_property
+    def _marker_detector(self):
+        return cv2.aruco.ArucoDetector(self.cv_dictionary, cv2.aruco.DetectorParameters(),
+                                       cv2.aruco.RefineParameters())
+
+    def _markers(self, gray):
+        """Marker corners (M, 1, 4, 2) float32 and ids (M, 1), or None.
+
+        The first pass is OpenCV's; then OpenCV looks again, where the board layout puts them,
+        for the markers it missed (``refineDetectedMarkers``): small or foreshortened boards (a
+        floor board seen at 60 deg in a 640 x 480 image: 1-16 of its 54 corners without it,
+        40-54 with it). A marker found that way is kept only if it agrees with a homography
+        fitted (RANSAC) to all the markers: from a pose guessed off two or three markers it
+        can take a wrong candidate 15 px away.
+        """
+        det = self._marker_detector
+        corners, ids, rejected = det.detectMarkers(gray)
+        if ids is None or len(ids) == 0:
+            return None, None
+        first = set(np.asarray(ids).ravel().tolist())
+        corners, ids, _, _ = det.refineDetectedMarkers(gray, self.cv_board, corners, ids, rejected)
+        ids = np.asarray(ids).reshape(-1)
+        img = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+        new = np.array([i not in first for i in ids.tolist()])
+        if new.any() and len(ids) >= 4:
+            board_ids = np.asarray(self.cv_board.getIds()).reshape(-1)
+            obj = self.marker_object_points[np.searchsorted(board_ids, ids)][..., :2]
+            side = np.median(np.linalg.norm(np.diff(img, axis=1), axis=-1))
+            tol = max(3.0, 0.3 * side)
+            H, _ = cv2.findHomography(obj.reshape(-1, 2), img.reshape(-1, 2), cv2.RANSAC, tol)
+            if H is not None and np.all(np.isfinite(H)):
+                X = np.concatenate([obj, np.ones(obj.shape[:2] + (1,))], axis=-1) @ H.T
+                off = np.linalg.norm(X[..., :2] / X[..., 2:] - img, axis=-1).max(axis=1)
+                keep = ~new | (off < tol)
+                img, ids = img[keep], ids[keep]
+        return (tuple(c.reshape(1, 4, 2).astype(np.float32) for c in img),
+                ids.reshape(-1, 1).astype(np.int32))
 
     @cached_property
     def object_points(self) -> np.ndarray:
@@ -359,9 +397,11 @@ class CharucoBoard:
         return self._detect_gray(gray, refine, sigma)
 
     def _detect_gray(self, gray, refine="saddle", sigma=1.0) -> BoardDetection:
-        ch_corners, ch_ids, m_corners, m_ids = self._detector.detectBoard(gray)
+        m_corners, m_ids = self._markers(gray)
         if m_ids is None or len(m_ids) == 0:
             return BoardDetection.empty()
+        ch_corners, ch_ids, _, _ = self._detector.detectBoard(gray, markerCorners=m_corners,
+                                                              markerIds=m_ids)
         m_ids = np.asarray(m_ids).reshape(-1).astype(np.int64)
         m_corners = np.asarray(m_corners, dtype=np.float64).reshape(-1, 4, 2)
         if ch_ids is None or len(ch_ids) == 0:

@@ -87,6 +87,20 @@ def test_detect_render_ids_and_points():
     assert len(det.marker_ids) == BOARD.n_markers
 
 
+def test_small_slanted_board_markers_found_again_from_the_layout():
+    """A floor board at 60 deg, 24 px squares in a 640 x 480 image: OpenCV's first pass finds
+    a few markers (2 corners); looking again where the board layout puts the missed markers
+    finds most of the 54 corners, each where the truth is."""
+    floor = CharucoBoard((10, 7), 0.12, 0.09, "DICT_5X5_100")
+    H, *_ = view(floor, px_per_square=24, tilt_deg=60, roll_deg=5, size=(640, 480))
+    image = render(floor, H, (640, 480), blur_sigma=0.6, noise_sigma=2.0, rng=np.random.default_rng(3))
+    first = cv2.aruco.CharucoDetector(floor.cv_board).detectBoard(image)[1]
+    assert first is None or len(first) < 10
+    det = floor.detect(image)
+    assert len(det) >= 40
+    np.testing.assert_allclose(det.image_points, true_corners(floor, H)[det.ids], atol=0.1)
+
+
 def test_detect_colour_image_same_as_grey():
     image, _ = _render(BOARD)
     bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
