@@ -74,7 +74,11 @@ class RigCalibrationReport:
     n_frames : int
         Synchronised frames read per camera.
     per_camera_rms_px : dict of str to float
-        Reprojection RMS (2-D error) of each camera over the views used, pixels.
+        Reprojection RMS (2-D error) of each camera over the calibration board's views used,
+        pixels.
+    floor_rms_px : dict of str to float
+        Reprojection RMS of each camera's floor view when the floor board joined the
+        adjustment (NaN for a camera whose floor view was not used; empty otherwise).
     views_per_camera : dict of str to int
         Board views of each camera in the final adjustment.
     rms_px : float
@@ -134,6 +138,7 @@ class RigCalibrationReport:
     views_used: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
     noise_px: float = float("nan")
     initial_cameras: tuple = ()
+    floor_rms_px: dict = field(default_factory=dict)
     weakest_link: int = 0
 
     def summary(self) -> str:
@@ -144,7 +149,9 @@ class RigCalibrationReport:
             c = self.centers[k]
             lines.append(f"  {name}: RMS {self.per_camera_rms_px[name]:.3f} px over "
                          f"{self.views_per_camera[name]} views, centre ({c[0]:+.3f}, {c[1]:+.3f}, "
-                         f"{c[2]:+.3f}) m")
+                         f"{c[2]:+.3f}) m"
+                         + (f", floor view RMS {self.floor_rms_px[name]:.3f} px"
+                            if name in self.floor_rms_px else ""))
         if self.wand_frames:
             lines.append(f"  wand: {self.wand_length_mean_mm:.2f} +/- {self.wand_length_std_mm:.2f} mm "
                          f"over {self.wand_frames} frames")
@@ -359,12 +366,19 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
                 "Use set_lab_frame with the calibrated rig instead.")
         rig = _express_in(rig, T_rig_floor @ T_BOARD_LAB)
         frame = "lab"
-        result = dataclasses.replace(result, cameras=tuple(rig),
-                                     view_rms_px=result.view_rms_px[:, :-1],
-                                     views_used=np.isfinite(result.view_rms_px[:, :-1]).sum(axis=1))
+        # the per-camera RMS over the calibration board's views (as the view counts), the
+        # floor view's on its own: its corners, seen at a slant, are the less precise ones
+        board_rms = result.view_rms_px[:, :-1]
+        n_pts = np.where(np.isfinite(board_rms), np.isfinite(image_points[..., 0]).sum(axis=2), 0)
+        with np.errstate(invalid="ignore"):
+            rms = np.sqrt(np.nansum(board_rms ** 2 * n_pts, axis=1) / n_pts.sum(axis=1))
+        floor_rms = {n: float(r) for n, r in zip(names, result.view_rms_px[:, -1])}
+        result = dataclasses.replace(result, cameras=tuple(rig), view_rms_px=board_rms, rms_px=rms,
+                                     views_used=np.isfinite(board_rms).sum(axis=1))
     report = _report(result, names, counts[names[0]], intrinsic_reports, image_points,
                      floor_joined=floor_views is not None)
-    return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams))
+    return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
+                                    floor_rms_px=floor_rms if floor_views is not None else {})
 
 
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:

@@ -221,13 +221,28 @@ def test_rendered_session_reprojection_rms_is_the_detection_noise(rendered):
     assert per_coordinate / 2 < report.noise_px < 3 * per_coordinate
 
 
+def test_rendered_session_floor_view_rms_is_its_detection_error(rendered):
+    """The floor view's RMS is reported on its own (its slanted corners are the less precise
+    ones): it matches the floor detections' error against the exact projections."""
+    folder, session, floor, rig, report, _ = rendered
+    truth = np.load(folder / "truth" / "floor.npz")
+    assert list(report.floor_rms_px) == list(rig.names)
+    for k, name in enumerate(rig.names):
+        det = session.floor_board.detect(floor[name])
+        assert len(det) >= 40, name                                  # of 54 corners
+        err = det.image_points - truth["uv"][k][det.ids]
+        injected = np.sqrt(np.mean(np.sum(err ** 2, axis=1)))
+        np.testing.assert_allclose(report.floor_rms_px[name], injected, rtol=0.15)
+        assert f"floor view RMS {report.floor_rms_px[name]:.3f} px" in report.summary()
+
+
 def test_rendered_session_intrinsics_are_refined(rendered):
     *_, rig, report, truth = rendered
     start = report.initial_cameras
     f_start = np.array([abs(s.matrix[0, 0] - t.matrix[0, 0]) for s, t in zip(start, truth)])
     f_end = np.array([abs(e.matrix[0, 0] - t.matrix[0, 0]) for e, t in zip(rig, truth)])
     pp_end = np.array([np.abs(e.matrix[:2, 2] - t.matrix[:2, 2]).max() for e, t in zip(rig, truth)])
-    # the single-camera calibrations (12 views each) leave the focal lengths ~1 px off; the
+    # the single-camera calibrations (9-11 views each) leave the focal lengths ~1 px off; the
     # joint adjustment brings them to a few tenths of a pixel and the principal points to
     # within 1 px (the camera's yaw takes up what is left)
     assert f_end.mean() < 0.5 * f_start.mean()
