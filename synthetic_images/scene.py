@@ -236,7 +236,7 @@ def floor_board_pose() -> np.ndarray:
     return T
 
 
-def _camera_pairs(cameras, centre) -> list[tuple[int, ...]]:
+def _camera_pairs(cameras, centre) -> list[tuple[int, int]]:
     """Neighbouring cameras (in azimuth about the volume's axis) less than 100° apart."""
     az = np.array([np.arctan2(c.center[1] - centre[1], c.center[0] - centre[0]) for c in cameras])
     order = np.argsort(az)
@@ -245,67 +245,136 @@ def _camera_pairs(cameras, centre) -> list[tuple[int, ...]]:
         gap = np.mod(az[b] - az[a], 2 * np.pi)
         if a != b and gap < np.deg2rad(100.0):
             pairs.append((int(a), int(b)))
-    return pairs or [(int(k),) for k in order]
+    return pairs
+
+
+def _board_groups(cameras, centre) -> list[tuple[int, ...]]:
+    """Whom the board is shown to, in turn round the room (in azimuth order): each camera on
+    its own, then that camera and its next neighbour together when they are less than 100°
+    apart (their shared views link them)."""
+    az = np.array([np.arctan2(c.center[1] - centre[1], c.center[0] - centre[0]) for c in cameras])
+    after = dict(_camera_pairs(cameras, centre))
+    groups = []
+    for a in np.argsort(az):
+        groups.append((int(a),))
+        if int(a) in after:
+            groups.append((int(a), after[int(a)]))
+    return groups
+
+
+def _rotate(v, axis, angle):
+    """Rodrigues: rotate vectors v (n, 3) about unit axes (n, 3) by angles (n,)."""
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    return v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, axis=1, keepdims=True) * (1 - c)
+
+
+#: Fraction of the image width the board spans when shown to one camera / to a pair.
+_FILL_SINGLE, _FILL_PAIR = 0.36, 0.27
+#: Share of the time spent walking and turning from one turn to the next.
+_TURN = 0.25
 
 
 def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: int = 0,
                  duration: float | None = None, floor_board: BoardSpec = FLOOR_BOARD) -> np.ndarray:
     """A hand-held board's poses T_lab_board (n, 4, 4) at `times` (s).
 
-    The centre follows a Lissajous path through the volume (X ± 1.1 m, Y ± 0.6 m about the
-    floor board's centre, height 0.45..1.35 m). The printed face turns to each pair of
-    neighbouring cameras in turn (the bisector of the directions to the two of them, so
-    both see it at moderate obliquity), dwelling on a pair and turning smoothly to the next,
-    with slow wobbles of ±15° tilt and ±20° roll: the smooth motion of a person showing the
-    board round the room.
+    A person walks round the room showing the board to each camera in turn (azimuth order):
+    to the camera alone, held close (it spans about a third of the image width) and swept
+    across the image -- corner to corner, tilted up to about 35° in pan and tilt and rolled
+    -- which is what the camera's intrinsics need; then, when the next camera is less than
+    100° away, to both together from a little farther, its face on the bisector of the
+    directions to them, which links the two. A camera with no such neighbour gets twice the
+    time on its own (it is linked to the others through the floor board). Between turns the
+    board is carried and turned smoothly to the next pose, at an even pace (a quarter of the
+    time in all, shared by the walks in proportion to their lengths).
+    `seed` varies the sweeps' phases and directions.
     """
+    from scipy.spatial.transform import Rotation
+
     t = np.atleast_1d(np.asarray(times, float))
     T_total = float(duration if duration is not None else max(t.max(), 1e-6))
     rng = np.random.default_rng([seed, 13])
-    ph = rng.uniform(0, 2 * np.pi, 8)
     c = volume_centre(floor_board)
-    u = t / T_total
-    centre = c + np.stack([1.35 * np.sin(2 * np.pi * 1.5 * u + ph[0]),
-                           0.75 * np.sin(2 * np.pi * 2.5 * u + ph[1]),
-                           0.95 + 0.55 * np.sin(2 * np.pi * 3.5 * u + ph[2])], axis=-1)
-    pairs = _camera_pairs(cameras, c)
-    eyes = np.array([cam.center for cam in cameras])
-
-    def aim(k):
-        """Bisector of the unit directions from the board to the cameras of pair k, (n, 3)."""
-        dirs = [eyes[i] - centre for i in pairs[k]]
-        v = sum(d / np.linalg.norm(d, axis=1, keepdims=True) for d in dirs)
-        return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-    n_pairs = len(pairs)
-    s = u * n_pairs
-    k = np.floor(s).astype(int) % n_pairs
-    frac = s - np.floor(s)
-    w = np.clip((frac - 0.7) / 0.3, 0.0, 1.0)
-    w = w * w * (3 - 2 * w)                                # dwell, then turn to the next pair
-    aims = np.stack([aim(j) for j in range(n_pairs)])      # (n_pairs, n, 3)
-    idx = np.arange(t.size)
-    face = (1 - w)[:, None] * aims[k, idx] + w[:, None] * aims[(k + 1) % n_pairs, idx]
-    face[:, 2] += 0.25                                    # held slightly tilted up
-    face /= np.linalg.norm(face, axis=1, keepdims=True)
-    # wobble: tilt about a horizontal axis in the board plane
-    tilt = np.deg2rad(15.0 * np.sin(2 * np.pi * 4.3 * u + ph[4]))
-    side = np.cross(face, [0.0, 0.0, 1.0])
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-9)
-    face = np.cos(tilt)[:, None] * face + np.sin(tilt)[:, None] * np.cross(side, face)
-    roll = np.deg2rad(20.0 * np.sin(2 * np.pi * 2.7 * u + ph[5]))
-    # board frame: z into the print = -face; y (down the print) from lab down, rolled
-    z = -face
-    down = np.array([0.0, 0.0, -1.0])
-    y0 = down - (z @ down)[:, None] * z
-    y0 /= np.linalg.norm(y0, axis=1, keepdims=True)
-    x0 = np.cross(y0, z)
-    y = np.cos(roll)[:, None] * y0 + np.sin(roll)[:, None] * x0
-    x = np.cross(y, z)
-    T = np.tile(np.eye(4), (t.size, 1, 1))
-    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, z
+    groups = _board_groups(cameras, c)
+    n_g = len(groups)
+    sign = rng.choice([-1.0, 1.0], size=(n_g, 2))
+    ph = rng.uniform(0, 2 * np.pi, (n_g, 4))
     bw, bh = board.size
-    T[:, :3, 3] = centre - (x * bw / 2 + y * bh / 2)
+    eyes = np.array([cam.center for cam in cameras])
+    def pose(g, vg, at=None):
+        """Centre (n, 3) and rotation (n, 3, 3) of the board in turn g at sweep phase vg."""
+        cams = [cameras[i] for i in groups[g]]
+        single = len(cams) == 1
+        f_over_w = np.mean([cam.matrix[0, 0] / cam.size[0] for cam in cams])
+        d = f_over_w * bw / (_FILL_SINGLE if single else _FILL_PAIR)
+        R = np.array([cam.rotation_matrix for cam in cams])            # rows: camera x, y, z
+        anchor = np.mean([cam.center + d * r[2] for cam, r in zip(cams, R)], axis=0)
+        ex, ey = R[:, 0].mean(axis=0), R[:, 1].mean(axis=0)
+        ex, ey = ex / np.linalg.norm(ex), ey / np.linalg.norm(ey)
+        half_w = d * np.mean([0.5 * cam.size[0] / cam.matrix[0, 0] for cam in cams])
+        half_h = d * np.mean([0.5 * cam.size[1] / cam.matrix[1, 1] for cam in cams])
+        reach = 1.0 if single else 0.6
+        ax = reach * max(half_w - 0.4 * bw, 0.0)
+        ay = reach * max(half_h - 0.4 * bh, 0.0)
+        lat = sign[g, 0] * -np.cos(np.pi * vg)                         # one side to the other
+        vert = sign[g, 1] * -np.cos(3 * np.pi * vg)                    # down, up, down, up
+        depth = 0.12 * d * np.sin(2 * np.pi * vg + ph[g, 0])
+        centre = (anchor + (ax * lat)[:, None] * ex + (ay * vert)[:, None] * ey
+                  + depth[:, None] * np.cross(ex, ey))                  # nearer, farther
+        p = centre if at is None else at
+        dirs = [eyes[i] - p for i in groups[g]]
+        face = sum(x / np.linalg.norm(x, axis=1, keepdims=True) for x in dirs)
+        face /= np.linalg.norm(face, axis=1, keepdims=True)
+        pan_amp, tilt_amp, roll_amp = (35.0, 30.0, 30.0) if single else (12.0, 18.0, 25.0)
+        pan = np.deg2rad(pan_amp * np.sin(2 * np.pi * 1.25 * vg + ph[g, 1]))
+        tilt = np.deg2rad(tilt_amp * np.sin(2 * np.pi * 1.75 * vg + ph[g, 2]))
+        roll = np.deg2rad(roll_amp * np.sin(2 * np.pi * vg + ph[g, 3]))
+        up = np.broadcast_to([0.0, 0.0, 1.0], face.shape)
+        face = _rotate(face, up, pan)
+        side = np.cross(face, up)
+        side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-9)
+        face = _rotate(face, side, tilt)
+        # board frame: z into the print = -face; y (down the print) from lab down, rolled
+        z = -face
+        y0 = -up - np.sum(z * -up, axis=1, keepdims=True) * z
+        y0 /= np.linalg.norm(y0, axis=1, keepdims=True)
+        x0 = np.cross(y0, z)
+        y = np.cos(roll)[:, None] * y0 + np.sin(roll)[:, None] * x0
+        return centre, np.stack([np.cross(y, z), y, z], axis=-1)
+
+    # time: each turn's sweep gets a share of (1 - _TURN) by its weight (twice for a camera
+    # with no neighbour), each walk to the next turn a share of _TURN by its length (at
+    # least 0.3 m: turning the board takes time too), so the board is carried at an even pace
+    paired = {i for g in groups if len(g) == 2 for i in g}
+    weight = np.array([2.0 if len(g) == 1 and g[0] not in paired else 1.0 for g in groups])
+    ends = np.array([pose(g, np.ones(1))[0][0] for g in range(n_g)])
+    starts = np.array([pose(g, np.zeros(1))[0][0] for g in range(n_g)])
+    walk = np.maximum(np.linalg.norm(np.roll(starts, -1, axis=0) - ends, axis=1), 0.3)
+    sweep_share = (1 - _TURN) * weight / weight.sum()
+    walk_share = _TURN * walk / walk.sum()
+    edges = np.concatenate([[0.0], np.cumsum(sweep_share + walk_share)])
+    u = np.mod(t / T_total, 1.0)
+    k = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, n_g - 1)
+    tau = u - edges[k]
+    v = np.clip(tau / sweep_share[k], 0.0, 1.0)               # phase of the sweep
+    w = np.clip((tau - sweep_share[k]) / walk_share[k], 0.0, 1.0)
+    w = w * w * (3 - 2 * w)                                   # then carried to the next turn
+
+    centre = np.empty((t.size, 3))
+    rot = np.empty((t.size, 3, 3))
+    for g in range(n_g):
+        sel = k == g
+        if not sel.any():
+            continue
+        c0, R0 = pose(g, v[sel])
+        c1, R1 = pose((g + 1) % n_g, np.zeros(sel.sum()))
+        ws = w[sel]
+        centre[sel] = (1 - ws)[:, None] * c0 + ws[:, None] * c1
+        ra, rb = Rotation.from_matrix(R0), Rotation.from_matrix(R1)
+        rot[sel] = (ra * Rotation.from_rotvec((ra.inv() * rb).as_rotvec() * ws[:, None])).as_matrix()
+    T = np.tile(np.eye(4), (t.size, 1, 1))
+    T[:, :3, :3] = rot
+    T[:, :3, 3] = centre - (rot[:, :, 0] * bw / 2 + rot[:, :, 1] * bh / 2)
     return T
 
 

@@ -34,8 +34,13 @@ def test_rig_sees_the_volume_with_monotonic_lenses(n):
         assert np.linalg.norm(px - np.array([w, h]) / 2) < 0.1 * w     # looking at the volume
 
 
-def test_board_motion_seen_by_two_cameras():
-    rig = default_rig(4, (640, 360))
+@pytest.mark.parametrize("n", [3, 4])
+def test_board_motion_shows_every_camera_the_board_over_its_image(n):
+    """60 frames over 30 s, 640 x 480: with three cameras too (cam_01 alone on its side of the
+    walkway), every camera gets the board in a third of the frames or more, large enough to
+    detect, over its whole image, often tilted; neighbouring cameras share views."""
+    w, h = 640, 480
+    rig = default_rig(n, (w, h))
     times = np.linspace(0.0, 30.0, 60, endpoint=False)
     T = board_motion(times, rig, duration=30.0)
     R = T[:, :3, :3]
@@ -43,12 +48,31 @@ def test_board_motion_seen_by_two_cameras():
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     corners = np.einsum("nij,kj->nki", R, CALIBRATION_BOARD.corners_local()) + T[:, None, :3, 3]
     normals = np.broadcast_to(-T[:, None, :3, 2], corners.shape)
-    seen = np.array([point_visibility(c, corners, normals=normals)["visible"].mean(axis=1) > 0.5
-                     for c in rig])
-    assert np.mean(seen.sum(axis=0) >= 2) > 0.7          # most frames: two views or more
-    assert np.all(seen.any(axis=1))                      # every camera gets the board
-    steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
-    assert steps.max() < 0.5                             # smooth: < 0.5 m per 0.5 s
+    vis = [point_visibility(c, corners, normals=normals) for c in rig]
+    seen = np.array([v["visible"].mean(axis=1) > 0.5 for v in vis])
+    nx, ny = CALIBRATION_BOARD.squares[0] - 1, CALIBRATION_BOARD.squares[1] - 1
+    for cam, v, s in zip(rig, vis, seen):
+        assert s.sum() >= 20, cam.name
+        # squares of 18 px or more (ChArUco detection at this size is reliable)
+        uv = v["uv"][s].reshape(-1, ny, nx, 2)
+        square = np.linalg.norm(np.diff(uv, axis=2), axis=-1).mean(axis=(1, 2))
+        assert np.median(square) > 18.0, (cam.name, square)
+        # corners in every cell of a 4 x 4 grid over the image (the lens model needs them all)
+        pts = v["uv"][s][v["visible"][s]]
+        cells = set(zip((pts[:, 0] * 4 // w).astype(int), (pts[:, 1] * 4 // h).astype(int)))
+        assert len(cells & {(i, j) for i in range(4) for j in range(4)}) == 16, (cam.name, cells)
+        # tilted views (> 25 deg from facing the camera) for the focal length
+        to = cam.center - corners[s].mean(axis=1)
+        to /= np.linalg.norm(to, axis=1, keepdims=True)
+        tilt = np.degrees(np.arccos(np.sum(-T[s, :3, 2] * to, axis=1)))
+        assert (tilt > 25.0).sum() >= 10, (cam.name, tilt)
+    # cameras less than 100 deg apart (cam_00 and cam_02; cam_01 and cam_03) share views
+    for a, b in [(0, 2)] + ([(1, 3)] if n == 4 else []):
+        assert (seen[a] & seen[b]).sum() >= 15, (a, b)
+    # carried at a person's pace: under 1 m per 0.5 s (the board's centre)
+    centre = T[:, :3, 3] + R @ np.array([*CALIBRATION_BOARD.size, 0.0]) / 2
+    assert np.linalg.norm(np.diff(centre, axis=0), axis=1).max() < 1.0
+    assert 0.3 < centre[:, 2].min() and centre[:, 2].max() < 2.0      # held at 0.3-2 m
 
 
 def test_floor_board_defines_the_lab_frame():
