@@ -18,9 +18,9 @@ from capture.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
 
-#: The small rendered session of these tests (make_session arguments). Four cameras: with three,
-#: the renderer's board motion never shows the board to cam_01 (its truth says so).
-SESSION = {"cameras": 4, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
+#: The small rendered session of these tests (make_session arguments): three cameras (cam_01
+#: alone on its side of the walkway, linked to the others through the floor board).
+SESSION = {"cameras": 3, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
            "seed": 1}
 
 CAMERAS = [f"cam_{k:02d}" for k in range(SESSION["cameras"])]
@@ -107,10 +107,6 @@ STATIC_UNCALIBRATABLE = pytest.mark.xfail(
     strict=True, raises=AssertionError,
     reason="the rendered static trial cannot calibrate the model: its medial landmarks are visible to "
            "fewer than 2 cameras (renderer truth) and most landmark tags are not detected at 640 x 480")
-CALIBRATION_640 = pytest.mark.xfail(
-    strict=True, raises=AssertionError,
-    reason="at 640 x 480 with 6-8 board views per camera calibrate_rig leaves camera centres 10-40 mm "
-           "(earlier versions ~100 mm) and 0.6 deg off")
 
 
 def _on_copy(src, factory, name, command, *options):
@@ -209,7 +205,6 @@ def test_run_writes_every_output(aruco_run):
     _check_run(*aruco_run)
 
 
-@CALIBRATION_640
 def test_calibration_matches_the_truth(aruco_run):
     from capture.demo import compare_with_truth
 
@@ -222,10 +217,10 @@ def test_calibration_matches_the_truth(aruco_run):
     cal = compare_with_truth(_session(folder))["calibration"]
     assert list(cal) == CAMERAS
     for cam, v in cal.items():
-        # 640 x 480 from 40 frames and the floor board: the 1280 x 720 demo gets 0.3-3.3 mm and
-        # 0.02-0.15 deg; allow about 3x for half the resolution and fewer views
-        assert v["position_mm"] < 10.0, (cam, v)
-        assert v["rotation_deg"] < 0.5, (cam, v)
+        # 640 x 480 from 40 frames (14-22 board views per camera) and the floor board: seeds 0-3
+        # give 0.2-3.8 mm and 0.01-0.11 deg (the lone cam_01 the worst; this seed 0.9 mm, 0.04 deg)
+        assert v["position_mm"] < 5.0, (cam, v)
+        assert v["rotation_deg"] < 0.1, (cam, v)
         assert v["reprojection_px"] < 0.2, (cam, v)
 
 
