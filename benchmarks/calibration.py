@@ -194,7 +194,8 @@ def real():
 def rendered(folder=None, images=False):
     """A session from the project's renderer, calibrated as the pipeline does, against its truth.
 
-    make_session(cameras=4, 1280 x 720, calibration_frames=40, seed=0; mp4 unless `images`),
+    make_session(cameras=4, 1280 x 720, calibration_frames=60, seed=0: the demo session; mp4
+    unless `images`),
     then calibrate_rig with its own intrinsics and the floor board in the adjustment
     (capture.pipeline.calibrate_session), compared with truth/calibration.toml in the lab
     frame. Also: the intrinsics prior weighed as if the detections had 1 px of noise (the
@@ -214,7 +215,7 @@ def rendered(folder=None, images=False):
         tmp = tempfile.TemporaryDirectory()
         folder = Path(tmp.name) / "session"
         make_session(folder, cameras=4, size=(1280, 720), frames=1, static_frames=1,
-                     calibration_frames=40, seed=0, images=images, processes=2)
+                     calibration_frames=60, seed=0, images=images, processes=2)
     folder = Path(folder)
     session = load_session(folder)
     truth = CameraRig.load(folder / "truth" / "calibration.toml")
