@@ -309,9 +309,10 @@ def test_unreachable_tolerance_warns_and_keeps_the_points():
 def reference_triangulate(rig, obs, *, threshold=10.0, pixel_noise=0.5, iterations=30):
     """Textbook reference, straightforward and slow: homogeneous SVD DLT on the undistorted
     rays, then plain Gauss-Newton on the pixel error with Camera.project's Jacobian and
-    np.linalg.solve, run for a fixed number of iterations; while a point with 3 or more views
-    has one off by more than `threshold` px, every fit leaving one view out is refined in full
-    and the view whose removal leaves the smallest worst error is dropped."""
+    np.linalg.pinv (the leave-one-out fits of points with two views are singular; only those
+    of flagged points are used), run for a fixed number of iterations; while a point with 3
+    or more views has one off by more than `threshold` px, every fit leaving one view out is
+    refined in full and the view whose removal leaves the smallest worst error is dropped."""
     n_cams, n = obs.shape[:2]
     P = np.stack([c.T_cam_lab[:3] for c in rig])                         # (C, 3, 4)
     xy = np.stack([c.undistort(obs[i]) for i, c in enumerate(rig)])      # (C, n, 2)
@@ -333,7 +334,7 @@ def reference_triangulate(rig, obs, *, threshold=10.0, pixel_noise=0.5, iteratio
                 J = np.where(used[i, :, None, None], J, 0.0)
                 H += np.einsum("nji,njk->nik", J, J)
                 g += np.einsum("nji,nj->ni", J, r)
-            X = X - np.linalg.solve(H, g[..., None])[..., 0]
+            X = X - (np.linalg.pinv(H) @ g[..., None])[..., 0]
         err = np.linalg.norm(np.stack([c.project(X) for c in rig]) - obs, axis=-1)   # (C, n)
         return X, err, H
 

@@ -131,3 +131,39 @@ def test_compiled_undistortion_matches_camera_undistort():
     np.testing.assert_allclose(ys[0, ok], ref[ok, 1], rtol=0, atol=3e-5)
     back = cam.project(np.stack([xs[0, ok], ys[0, ok], np.ones(np.count_nonzero(ok))], axis=-1))
     assert np.max(np.abs(back - px[ok])) <= 1e-3
+
+
+def test_compiled_kernels_agree_with_the_straightforward_reference():
+    # As test_triangulation's reference test, on a rig the compiled kernels handle.
+    from tests.capture.test_triangulation import reference_triangulate
+
+    n_cams, n = 6, 400
+    rig = polynomial_rig(n_cams, 93)
+    assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
+    rng = np.random.default_rng(94)
+    p = rng.uniform([-0.8, -0.8, 0.2], [0.8, 0.8, 1.8], (n, 3))
+    obs = rig.project(p) + rng.normal(0, 0.5, (n_cams, n, 2))
+    obs[rng.random((n_cams, n)) < 0.15] = np.nan
+    obs[1:, :10] = np.nan
+    # views beyond the fold of a lens are unusable to both; the reference's leave-one-out
+    # fits of points it does not flag would then be singular
+    beyond = np.stack([np.isnan(c.undistort(obs[i])[:, 0]) for i, c in enumerate(rig)])
+    obs[beyond] = np.nan
+    seen = np.all(np.isfinite(obs), axis=-1)
+    bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
+    bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
+    obs[bad_cam, bad] += rng.uniform(30, 150, (bad.size, 1)) * rng.choice([-1, 1], (bad.size, 2))
+    ok = seen.sum(axis=0) >= 2
+    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
+    X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
+    assert np.all(np.isnan(fast.points[~ok])) and bad.size > 30
+    np.testing.assert_array_equal(fast.used[:, ok], used)
+    assert not fast.used[bad_cam, bad].any()
+    np.testing.assert_allclose(fast.points[ok], X, rtol=0, atol=1e-9)    # 1 nm
+    np.testing.assert_allclose(fast.reprojection_error[ok], rms, rtol=1e-6)
+    np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
+                               np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
+    default = triangulate(rig, obs, pixel_noise=0.5)
+    dev = np.linalg.norm(default.points[ok] - X, axis=-1)
+    assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
