@@ -167,3 +167,32 @@ def test_compiled_kernels_agree_with_the_straightforward_reference():
     default = triangulate(rig, obs, pixel_noise=0.5)
     dev = np.linalg.norm(default.points[ok] - X, axis=-1)
     assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
+
+
+def test_compiled_kernels_batch_axes_and_unconverged_points():
+    # max_iter = 2 with an unreachable tolerance: every point takes exactly two updates in
+    # both implementations (the same iterates), and both warn.
+    rig = polynomial_rig(3, 11)
+    rng = np.random.default_rng(12)
+    p = rng.uniform([-0.8, -0.8, 0.2], [0.8, 0.8, 1.8], (4, 5, 3))
+    obs = rig.project(p) + rng.normal(0, 1.0, (3, 4, 5, 2))
+    obs = obs.astype(np.float32)
+    assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
+    with pytest.warns(UserWarning, match="20 of 20 points still moved"):
+        fast = triangulate(rig, obs, tol_px=1e-18, max_iter=2)
+    tri._USE_COMPILED = False
+    try:
+        with pytest.warns(UserWarning, match="20 of 20 points still moved"):
+            slow = triangulate(rig, obs, tol_px=1e-18, max_iter=2)
+    finally:
+        tri._USE_COMPILED = True
+    assert fast.points.shape == (4, 5, 3) and fast.used.shape == (3, 4, 5)
+    assert fast.covariance.shape == (4, 5, 3, 3) and fast.view_error.shape == (3, 4, 5)
+    np.testing.assert_allclose(fast.points, slow.points, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.covariance, slow.covariance, rtol=1e-9)
+    np.testing.assert_allclose(fast.view_error, slow.view_error, rtol=1e-9, atol=1e-12)
+    converged = triangulate(rig, obs)
+    np.testing.assert_allclose(fast.points, converged.points,
+                               atol=1e-3 * np.max(converged.uncertainty))
+    empty = triangulate(rig, np.zeros((3, 0, 2)))
+    assert empty.points.shape == (0, 3) and empty.used.shape == (3, 0)
