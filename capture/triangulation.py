@@ -32,7 +32,8 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
 
 Compiled kernels: when every camera has a polynomial lens and numba is installed, steps 1-3
 and 5 run as compiled loops over points (numba, ``cache=True``: compiled once per machine and
-source version, about 10 s, then loaded from ``__pycache__``), with the same model and the
+source version, about 10 s and as much again the first time a view is an outlier, then loaded
+from ``__pycache__`` in well under a second per process), with the same model and the
 same stopping rule, each point refined on its own until it converges; step 4 keeps the array
 code's selection logic with compiled refits. The array code is the fallback (other lens
 models, no numba) and the reference: the two agree to nanometres at the default tolerance
@@ -1070,7 +1071,8 @@ def _undistort_kernel_source(obs, j0, cp, grid, g2, tol, xs, ys, valid):
             ys[c, j] = y if ok else 0.0
 
 
-def _set_nan(j, X, err2, hess):
+def _set_nan_source(j, X, err2, hess):
+    """Point j is not triangulated: NaN point, errors and J^T J."""
     for c in range(err2.shape[0]):
         err2[c, j] = np.nan
     for q in range(6):
@@ -1215,7 +1217,7 @@ if _numba is not None:  # pragma: no branch
     _solve3 = _inline(_solve3_source)
     _linear_point = _inline(_linear_point_source)
     _gauss_newton_point = _inline(_gauss_newton_point_source)
-    _set_nan = _jit(_set_nan)
+    _set_nan = _jit(_set_nan_source)
     _undistort_newton = _jit(_undistort_newton_source)
     _undistort_kernel = _jit(_undistort_kernel_source)
     _solve_kernel = _jit(_solve_kernel_source)
