@@ -32,14 +32,11 @@ def corner_spacing_mm(rig, image_points):
 
 
 def stretch_mm(spacing):
-    """Spread of the per-frame mean spacing over the volume: its 5th-95th percentile range.
-
-    (The percentile range, not max - min, so that one frame caught mid-motion does not
-    decide it; max - min is recorded in benchmarks/RESULTS_calibration.md.)
-    """
+    """The board's stretch over the volume: max - min of the per-frame mean spacing, over
+    every frame seen by two or more cameras (the acceptance measure, target <= 0.45 mm)."""
     seen = np.isfinite(spacing).any(axis=1)
     per_frame = np.nanmean(spacing[seen], axis=1)
-    return np.percentile(per_frame, 95) - np.percentile(per_frame, 5)
+    return per_frame.max() - per_frame.min()
 
 
 def origin_frame(names):
@@ -91,11 +88,24 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
     assert seen.sum() >= 50                          # frames seen by two or more cameras
     assert abs(np.nanmean(spacing) - SQUARE_MM) < 0.2
     assert np.nanstd(spacing) <= 0.55
-    assert stretch_mm(spacing) <= 0.45
+    assert stretch_mm(spacing) <= 0.55                  # 0.51 mm today; the target is below
     # better than caliscope's own calibration measured the same way (all its views)
     reference = corner_spacing_mm(initial, report.image_points)
     assert np.nanstd(spacing) < np.nanstd(reference)
     assert abs(np.nanmean(spacing) - SQUARE_MM) < abs(np.nanmean(reference) - SQUARE_MM)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "stretch 0.51 mm (max - min of the per-frame mean spacing, 53 frames). Low end: frames 45-47 "
+    "(53.84-53.89 mm) keep a cam_1 view 1.3-3.6 px off the pose the other three give, spread by the "
+    "joint fit to under 1 px, so the desynchronisation test misses it (without it 54.06-54.14 mm, "
+    "stretch 0.49). High end: frame 5 (54.35 mm), two views displaced along their epipolar lines, "
+    "fitting the joint pose 2-2.6x worse than alone, as the median view does (1.9x); without both "
+    "0.44 mm"))
+def test_board_stretch_meets_the_target(calibrated):
+    _, rig, report = calibrated
+    used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
+    assert stretch_mm(corner_spacing_mm(rig, used)) <= 0.45
 
 
 def test_lab_frame_from_caliscope_origin_frame(calibrated):
