@@ -43,6 +43,7 @@ from calibration.camera import Camera
 from calibration.rig import CameraRig
 from kinematics.validation import MarkerlabError
 from synthetic_images.render import CameraRenderer, finish, point_visibility, tag_texture
+from synthetic_images.rig import default_rig
 from synthetic_images.scene import (
     CALIBRATION_BOARD,
     FLOOR_BOARD,
@@ -50,7 +51,6 @@ from synthetic_images.scene import (
     MarkerSet,
     board_motion,
     board_plane,
-    default_rig,
     floor_board_pose,
     marker_geometry,
     room,
@@ -432,7 +432,7 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
     out_dir : str or Path
         The session folder to create (must be empty or absent unless `overwrite`).
     cameras : int
-        Number of cameras, 2..12, on a ring around the volume (:func:`scene.default_rig`).
+        Number of cameras, 2..12, on a ring around the volume (:func:`rig.default_rig`).
     size : (int, int)
         Image (width, height), pixels.
     frames : int

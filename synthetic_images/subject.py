@@ -75,19 +75,31 @@ BODY = {"thigh_end": 0.10, "thigh_radius": 0.06, "shank_top": 0.01}
 #: of the epicondyle and malleolus tags from the skin (m), the tag size of the small sites (m),
 #: and the foot tags: on the dorsum of the forefoot and heel, tilted 50 deg from the vertical
 #: (medially for the first metatarsal, laterally for the others), their centre (x, height above
-#: the sole, z) 15 mm off the skin. The cameras stand at the sides of the walkway, so the tags
-#: face sideways and somewhat up.
+#: the sole, z) 15 mm off the skin; the heel tag on a bracket behind the heel (11 cm behind the
+#: ankle centre, clear of the lateral malleolus tag for the front camera). The cameras stand at
+#: the corners of the volume, 45 deg off the walkway (synthetic_images.rig), so the tags face
+#: straight sideways (the PSIS straight back), 14 deg up: each is seen by the front and the back
+#: camera of its side (the PSIS by both back cameras, the medial tags by the other side's
+#: cameras between the legs) at about 45 deg, whichever way the thigh and shank swing (a lateral
+#: normal is their flexion axis). The medial malleolus tag is not tilted (tilted, its upper
+#: edge would dip into the shank above it).
 SITE_GEOMETRY = {
-    "standoff": 0.01, "small": 0.05,
-    "asi": (0.45, 0.2, 0.87), "psi": (-0.5, 0.2, 0.85),
-    "lfe": (0.0, 0.25, 1.0), "mfe": (0.0, 0.25, -1.0), "lma": (0.0, 0.25, 1.0), "mma": (0.0, 0.25, -1.0),
-    "hee_local": (-0.075, 0.053, 0.032), "hee": (0.0, 0.643, 0.766),
+    "standoff": 0.01, "small": 0.06,
+    "asi": (0.0, 0.25, 1.0), "psi": (-1.0, 0.25, 0.0),
+    "lfe": (0.0, 0.25, 1.0), "mfe": (0.0, 0.25, -1.0), "lma": (0.0, 0.25, 1.0), "mma": (0.0, 0.0, -1.0),
+    "hee_local": (-0.11, 0.053, 0.032), "hee": (0.0, 0.643, 0.766),
     "toe_local": (0.20, 0.053, 0.032), "toe": (0.0, 0.643, 0.766),
     "mt": (0.15, 0.13, 0.053, 0.032), "mt1": (0.0, 0.643, -0.766), "mt5": (0.0, 0.643, 0.766),
 }
 #: The pelvis cluster: a plate on the right flank between the iliac crest and the trochanter, its
-#: three tags in a column, facing laterally and a little back and up (centre, normal, up).
-PELVIS_CLUSTER = ((-0.10, 0.22, 0.11), (-0.35, 0.2, 0.92), (1.0, 0.0, 0.0))
+#: three tags in a row (fore and aft), facing laterally and a little up (centre, normal, up).
+PELVIS_CLUSTER = ((-0.10, 0.13, 0.11), (0.0, 0.25, 1.0), (0.0, 1.0, 0.0))
+#: Thigh and shank cluster plates: where they sit round the limb (direction from its axis in the
+#: segment frame, right side: antero-lateral, clear of the trochanter and epicondyle tags) and
+#: which way they face (straight out sideways, on an angled base; tilted up, the long plates'
+#: upper ends would dip into the limb).
+LIMB_CLUSTERS = {"thigh": ((0.35, 0.0, 0.94), (0.0, 0.0, 1.0)),
+                 "shank": ((0.55, 0.0, 0.84), (0.0, 0.0, 1.0))}
 # Pelvis angles (degrees): anterior tilt about z (negative raw), obliquity about x, rotation about y
 _PELVIS_MEAN_TILT = -9.0
 
@@ -196,7 +208,7 @@ class Subject:
         for side, p in ((1, "R"), (-1, "L")):
             sd = "r" if side > 0 else "l"
             s[f"{p}ASI"] = Site("pelvis", (0.0, 0.0, side * pw / 2), _side(g["asi"], side))
-            s[f"{p}PSI"] = Site("pelvis", (-pd, 0.0, side * 0.045), _side(g["psi"], side), sm)
+            s[f"{p}PSI"] = Site("pelvis", (-pd, 0.0, side * 0.055), _side(g["psi"], side), sm)
             s[f"{p}GTR"] = Site(f"thigh_{sd}", (0.0, -0.02, side * 0.088), (0.0, 0.0, side))
             # epicondyles and malleoli: tags on stand-off bases, lateral and medial at the same
             # distance from the segment's long axis (their midpoints are the joint centres)
@@ -223,9 +235,11 @@ class Subject:
         return tuple(self.sites)
 
     def capsules(self) -> dict:
-        """Body capsules per segment: (a (3,), b (3,), radius) in the segment frame."""
+        """Body capsules per segment: (a (3,), b (3,), radius) in the segment frame. The pelvis is
+        narrower than the inter-ASIS width and its back 12 mm in front of the PSIS, so the ASIS
+        and PSIS tags (on stand-offs over the bone) clear it."""
         lt, ls, ah = self.thigh_length, self.shank_length, self.ankle_height
-        caps = {"pelvis": ((-0.075, -0.045, -0.07), (-0.075, -0.045, 0.07), 0.075)}
+        caps = {"pelvis": ((-0.07, -0.045, -0.04), (-0.07, -0.045, 0.04), 0.072)}
         tb, tr, sa = BODY["thigh_end"], BODY["thigh_radius"], BODY["shank_top"]
         for side, sd in ((1, "r"), (-1, "l")):
             caps[f"thigh_{sd}"] = ((0.0, -0.06, side * 0.01), (0.0, -lt + tb, 0.0), tr)
@@ -239,12 +253,12 @@ class Subject:
         mounts = {"pelvis": PELVIS_CLUSTER}
         for side, sd in ((1, "r"), (-1, "l")):
             # thigh plate between the trochanter and epicondyle tags, shank plate above the
-            # malleoli; both antero-lateral, a centimetre off the skin
-            n = np.array([0.35, 0.0, side * 0.94])
-            mounts[f"thigh_{sd}"] = (tuple(0.085 * n / np.linalg.norm(n) + [0, -(0.02 + lt) / 2, 0]),
+            # malleoli; both antero-lateral, facing sideways (LIMB_CLUSTERS)
+            at, n = (np.asarray(_side(v, side)) for v in LIMB_CLUSTERS["thigh"])
+            mounts[f"thigh_{sd}"] = (tuple(0.085 * at / np.linalg.norm(at) + [0, -(0.02 + lt) / 2, 0]),
                                      tuple(n), (0, 1, 0))
-            n = np.array([0.55, 0.0, side * 0.84])
-            mounts[f"shank_{sd}"] = (tuple(0.064 * n / np.linalg.norm(n) + [0, -0.49 * ls, 0]),
+            at, n = (np.asarray(_side(v, side)) for v in LIMB_CLUSTERS["shank"])
+            mounts[f"shank_{sd}"] = (tuple(0.064 * at / np.linalg.norm(at) + [0, -0.49 * ls, 0]),
                                      tuple(n), (0, 1, 0))
         return mounts
 

@@ -69,6 +69,34 @@ def test_markers_outside_body_and_medial_removal(walk):
     np.testing.assert_allclose(np.linalg.norm(c[2] - c[0], axis=1), ts * np.sqrt(2), atol=1e-12)
 
 
+def _inside_depth(points, a, b, r):
+    """How far points (n, k, 3) are inside the capsule a-b (n, 3) of radius r (negative: outside)."""
+    ab = (b - a)[:, None]
+    t = np.clip(np.sum((points - a[:, None]) * ab, -1) / np.sum(ab * ab, -1), 0, 1)
+    return r - np.linalg.norm(points - (a[:, None] + t[..., None] * ab), axis=-1)
+
+
+@pytest.mark.parametrize("static", [True, False])
+def test_prints_clear_the_body(static):
+    """Every printed tag and cluster plate, at the sizes the session prints them, lies 2 mm or
+    more outside every body capsule (a corner inside the body hides the tag's quiet zone), in
+    the static pose and through a stride; the PSIS tags included."""
+    from synthetic_images.session import SessionSpec, _geometry, _trials
+
+    spec = SessionSpec()
+    trial = _trials(spec)[0 if static else 1]
+    times = np.arange(0, 1 if static else spec.frames, 3) / spec.rate
+    _, _, geo = _geometry(spec, trial, times)
+    assert {"RPSI", "LPSI"} <= {name for name, _, _ in geo.plates}
+    for name, T, tex in geo.plates:
+        u0, u1, v0, v1 = tex.extent
+        uv = np.array(np.meshgrid(np.linspace(u0, u1, 5), np.linspace(v0, v1, 5))).reshape(2, -1).T
+        pts = T[:, None, :3, 0] * uv[None, :, :1] + T[:, None, :3, 1] * uv[None, :, 1:] + T[:, None, :3, 3]
+        for cap, a, b, r, _ in geo.capsules:
+            depth = _inside_depth(pts, a, b, r)
+            assert depth.max() < -0.002, (name, cap, 1000 * depth.max())
+
+
 def test_colour_markers_are_spheres_off_the_skin(walk):
     subject, state, _ = walk
     ms = MarkerSet(kind="colour")
