@@ -269,9 +269,11 @@ def _rotate(v, axis, angle):
 
 
 #: Fraction of the image width the board spans when shown to one camera / to a pair.
-_FILL_SINGLE, _FILL_PAIR = 0.36, 0.27
+_FILL_SINGLE, _FILL_PAIR = 0.5, 0.27
+#: Lowest height (m) of the board's centre: its corners stay clear of the floor.
+_LOWEST = 0.5
 #: Share of the time spent walking and turning from one turn to the next.
-_TURN = 0.25
+_TURN = 0.35
 
 
 def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: int = 0,
@@ -279,13 +281,13 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
     """A hand-held board's poses T_lab_board (n, 4, 4) at `times` (s).
 
     A person walks round the room showing the board to each camera in turn (azimuth order):
-    to the camera alone, held close (it spans about a third of the image width) and swept
-    across the image -- corner to corner, tilted up to about 35° in pan and tilt and rolled
+    to the camera alone, held close (it spans about half the image width) and swept
+    across the image -- corner to corner, tilted up to about 50° in pan and tilt and rolled
     -- which is what the camera's intrinsics need; then, when the next camera is less than
     100° away, to both together from a little farther, its face on the bisector of the
     directions to them, which links the two. A camera with no such neighbour gets twice the
     time on its own (it is linked to the others through the floor board). Between turns the
-    board is carried and turned smoothly to the next pose, at an even pace (a quarter of the
+    board is carried and turned smoothly to the next pose, at an even pace (a third of the
     time in all, shared by the walks in proportion to their lengths).
     `seed` varies the sweeps' phases and directions.
     """
@@ -321,11 +323,12 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
         depth = 0.12 * d * np.sin(2 * np.pi * vg + ph[g, 0])
         centre = (anchor + (ax * lat)[:, None] * ex + (ay * vert)[:, None] * ey
                   + depth[:, None] * np.cross(ex, ey))                  # nearer, farther
+        centre[:, 2] = np.maximum(centre[:, 2], _LOWEST)                # held above the floor
         p = centre if at is None else at
         dirs = [eyes[i] - p for i in groups[g]]
         face = sum(x / np.linalg.norm(x, axis=1, keepdims=True) for x in dirs)
         face /= np.linalg.norm(face, axis=1, keepdims=True)
-        pan_amp, tilt_amp, roll_amp = (35.0, 30.0, 30.0) if single else (12.0, 18.0, 25.0)
+        pan_amp, tilt_amp, roll_amp = (50.0, 45.0, 30.0) if single else (12.0, 18.0, 25.0)
         pan = np.deg2rad(pan_amp * np.sin(2 * np.pi * 1.25 * vg + ph[g, 1]))
         tilt = np.deg2rad(tilt_amp * np.sin(2 * np.pi * 1.75 * vg + ph[g, 2]))
         roll = np.deg2rad(roll_amp * np.sin(2 * np.pi * vg + ph[g, 3]))
