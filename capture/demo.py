@@ -11,7 +11,8 @@ renderer wrote:
   marker point (mm; gap-filled samples included), and the percentage of frames in which
   each marker has a position;
 - joints, walking trial: RMS error of every joint angle against the model applied to the
-  true marker positions (degrees).
+  true marker positions (degrees), over the frames that have a value, and the percentage of
+  frames in which each joint has all its angles.
 
 A rerun in the same folder with the same options reuses the rendered session and the
 pipeline's finished steps.
@@ -64,15 +65,16 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
     -------
     dict
         ``{"calibration": {camera: {"position_mm", "rotation_deg", "reprojection_px"}},
-        "markers": {"rms_mm", "coverage", "measured"}, "joints": {joint: {angle: rms_deg}}}``;
-        coverage and measured are percentages of frames per marker label.
+        "markers": {"rms_mm", "coverage", "measured"}, "joints": {joint: {angle: rms_deg}},
+        "joint_coverage": {joint: percent}}``; coverage and measured are percentages of frames
+        per marker label, joint_coverage of frames in which a joint has every angle.
     """
     from calibration.rig import CameraRig
     from capture.trajectories import MarkerTrajectories
     from kinematics.io import read_angles_csv
 
     truth, out = session.truth, session.output
-    result: dict = {"calibration": {}, "markers": {}, "joints": {}}
+    result: dict = {"calibration": {}, "markers": {}, "joints": {}, "joint_coverage": {}}
     if truth is None:
         return result
     cal_file = out / "calibration.toml"
@@ -119,14 +121,17 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
 
         model = load_model(session.model_path)
         for joint in model.joints.values():
-            per = {}
+            per, valued = {}, None
             for angle, col in zip(joint.angles, joint.columns):
                 if col in true_cols and col in est_cols:
                     n = min(len(true_cols[col]), len(est_cols[col]))
                     d = est_cols[col][:n] - true_cols[col][:n]
-                    d = d[np.isfinite(d)]
-                    per[angle] = float(np.sqrt(np.mean(d ** 2))) if d.size else None
+                    ok = np.isfinite(d)
+                    valued = ok if valued is None else valued & ok
+                    per[angle] = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else None
             result["joints"][joint.name] = per
+            if valued is not None:
+                result["joint_coverage"][joint.name] = 100.0 * float(valued.mean())
     return result
 
 
@@ -158,9 +163,11 @@ def format_table(summary: dict) -> str:
             lines.append("    " + "  ".join(row))
     joints = summary.get("joints", {})
     if joints:
-        lines += ["", "joint angles (walking), RMS error (deg)"]
+        cover = summary.get("joint_coverage", {}) or {}
+        lines += ["", "joint angles (walking), RMS error (deg); % of frames with a value"]
         for j, per in joints.items():
-            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {_f(v, 3):>6s}" for a, v in per.items()))
+            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {_f(v, 3):>6s}" for a, v in per.items())
+                         + (f"  {cover[j]:5.1f} %" if j in cover else ""))
     return "\n".join(lines)
 
 
@@ -251,6 +258,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     summary["table"] = format_table(summary)
     if json_summary:
         write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
+                                                                  "joint_coverage",
                                                                   "seconds_per_step", "notes", "ok")})
     summary["session"] = folder
     return summary

@@ -10,15 +10,15 @@ marker facing sideways, forwards, backwards or medially (through the gap between
 is seen by two of them. Neighbouring cameras are at most 90° apart (for 4 or more cameras),
 so a calibration board held between two of them is seen by both.
 
-Tripod heights alternate between about 1.65 m and 1.3 m round the ring (the lower cameras
+Tripod heights alternate between about 1.9 m and 1.4 m round the ring (the lower cameras
 look between the legs at the medial knee and ankle, the higher ones down at the feet and the
-floor board), distances are 4.5 +- 0.15 m from the volume's vertical axis (inside a 10 m
+floor board), distances are 4.0 +- 0.15 m from the volume's vertical axis (inside a 10 m
 room), and each camera is turned to the middle of the walkway's image. The focal length is
 chosen so the walkway (the lower limbs and the pelvis cluster over its whole length) just
-fits the image, which makes the markers as large as they can be: a 60 mm tag at the middle
-of the volume is about 20 px at 1280 x 720 seen 45 deg off face-on. Every camera has its own intrinsics and OpenCV distortion (k1 in `k1_range` with
-k2 = k1² / 2 + noise, which keeps the radial map monotonic over the whole image, and small
-tangential terms).
+fits the image, which makes the markers as large as they can be: a 60 mm tag in the middle
+of the volume is 18-22 px at 1280 x 720, seen 45 deg off face-on. Every camera has its own
+intrinsics and OpenCV distortion (k1 in `k1_range` with k2 = k1² / 2 + noise, which keeps the
+radial map monotonic over the whole image, and small tangential terms).
 
 Frames and units: lab metres, Z up (DESIGN.md); azimuths in degrees about the volume's
 vertical axis from lab +X.
@@ -33,15 +33,17 @@ from calibration.camera import Camera
 __all__ = ["default_rig", "rig_azimuth"]
 
 #: Distance (m) of the cameras from the volume's vertical axis, and its random spread.
-DISTANCE, DISTANCE_SPREAD = 4.5, 0.15
+DISTANCE, DISTANCE_SPREAD = 4.0, 0.15
 #: Tripod heights (m) alternating round the ring, and their random spread.
-HEIGHTS, HEIGHT_SPREAD = (1.65, 1.3), 0.08
+HEIGHTS, HEIGHT_SPREAD = (1.9, 1.4), 0.08
 #: Height (m) of the point each camera looks at, above the volume's centre on the floor.
 AIM_HEIGHT = 0.55
 #: The box (m, about the volume's centre: X, Y, Z ranges) that each image must hold.
-WALKWAY = ((-1.15, 1.15), (-0.3, 0.3), (0.0, 1.25))
-#: Fraction of the half-image the walkway box reaches at its widest.
-FILL = 0.48
+WALKWAY = ((-1.15, 1.15), (-0.25, 0.25), (0.0, 1.25))
+#: Fraction of the image (from its centre) the walkway box reaches at its widest; with the
+#: focal length's 3 % and the principal point's 1 % variation the box may overshoot the edge
+#: by a few pixels.
+FILL = 0.49
 
 
 def rig_azimuth(k: int, n: int) -> float:
@@ -69,7 +71,7 @@ def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0, floor_bo
     ----------
     n_cameras : int
         2..12. Azimuths from :func:`rig_azimuth`; heights alternate round the ring between
-        about 1.65 m and 1.3 m, distances 4.35..4.65 m from the volume's vertical axis.
+        about 1.9 m and 1.4 m, distances 3.85..4.15 m from the volume's vertical axis.
     size : (int, int)
         Image (width, height).
     seed : int

@@ -98,7 +98,7 @@ PELVIS_CLUSTER = ((-0.10, 0.13, 0.11), (0.0, 0.25, 1.0), (0.0, 1.0, 0.0))
 #: segment frame, right side: antero-lateral, clear of the trochanter and epicondyle tags) and
 #: which way they face (straight out sideways, on an angled base; tilted up, the long plates'
 #: upper ends would dip into the limb).
-LIMB_CLUSTERS = {"thigh": ((0.35, 0.0, 0.94), (0.0, 0.0, 1.0)),
+LIMB_CLUSTERS = {"thigh": ((0.5, 0.0, 0.87), (0.0, 0.0, 1.0)),
                  "shank": ((0.55, 0.0, 0.84), (0.0, 0.0, 1.0))}
 # Pelvis angles (degrees): anterior tilt about z (negative raw), obliquity about x, rotation about y
 _PELVIS_MEAN_TILT = -9.0

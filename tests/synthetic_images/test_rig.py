@@ -25,14 +25,14 @@ def test_rig_sees_the_volume_with_monotonic_lenses(n):
                                  np.stack([np.arange(w), np.full(w, h - 1)], 1),
                                  np.stack([np.zeros(h), np.arange(h)], 1)]).astype(float)
         assert np.all(np.isfinite(cam.undistort(border)))
-        # the whole walkway is in the image, and fills it (within 3 % of the edge, lens included)
+        # the walkway fills the image: its corners reach within 6 % of an edge and overshoot
+        # none by more than 1.5 % (the focal length and principal point vary by 3 % and 1 %)
         px = cam.project(box)
-        assert cam.in_image(px).all(), cam.name
         margin = np.minimum(px, [w - 1, h - 1] - px).min(axis=0) / [w, h]
-        assert margin.min() < 0.06, (cam.name, margin)
-        # on tripods (1.2-2.3 m) 4.3-4.7 m from the volume's axis
+        assert -0.015 < margin.min() < 0.06, (cam.name, margin)
+        # on tripods (1.2-2.3 m) 3.8-4.2 m from the volume's axis
         d = cam.center - centre
-        assert 1.2 <= d[2] <= 2.3 and 4.3 <= np.hypot(d[0], d[1]) <= 4.7
+        assert 1.2 <= d[2] <= 2.3 and 3.8 <= np.hypot(d[0], d[1]) <= 4.2
 
 
 def test_ring_layout():
