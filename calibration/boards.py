@@ -204,6 +204,34 @@ def _refine(gray, corners, obj_xy, ids, board, fit_obj, fit_img, method, sigma):
     return refine_saddle(gray, corners, axes, sigma=sigma)
 
 
+def _consistent_corners(grid: np.ndarray, img: np.ndarray, *, reach: int = 3,
+                        min_neighbours: int = 4) -> np.ndarray:
+    """Mask (K,) of corners that agree with their neighbours: each corner against the
+    homography of the corners within `reach` squares of it (itself left out; lens distortion
+    is negligible over so small a patch). A corner more than 0.08 squares (at least 0.5 px)
+    off is a wrong one -- a saddle fit caught by a marker's edge, or interpolated from a
+    wrong marker, on a small or steeply slanted board. Corners with fewer than
+    `min_neighbours` neighbours are kept unchecked."""
+    K = len(grid)
+    ok = np.ones(K, bool)
+    if K <= min_neighbours:
+        return ok
+    # (four neighbours give an exact homography: the corner itself is the check)
+    d = np.abs(grid[:, None, :] - grid[None, :, :]).max(axis=-1)
+    near = (d <= reach + 1e-6) & ~np.eye(K, dtype=bool)
+    for k in np.flatnonzero(near.sum(axis=1) >= min_neighbours):
+        nb = np.flatnonzero(near[k])
+        H, _ = cv2.findHomography(grid[nb], img[nb], 0)
+        if H is None or not np.all(np.isfinite(H)):
+            continue
+        q = np.array([[grid[k, 0], grid[k, 1], 1.0], [grid[k, 0] + 1.0, grid[k, 1], 1.0],
+                      [grid[k, 0], grid[k, 1] + 1.0, 1.0]]) @ H.T
+        q = q[:, :2] / q[:, 2:]
+        square = 0.5 * (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[0]))
+        ok[k] = np.linalg.norm(q[0] - img[k]) <= max(0.5, 0.08 * square)
+    return ok
+
+
 # ---------------------------------------------------------------------------- boards
 @dataclass(frozen=True, eq=True)
 class CharucoBoard:
@@ -421,6 +449,8 @@ class CharucoBoard:
             fit_img = np.concatenate([img, m_corners[known].reshape(-1, 2)])
             img, ok = _refine(gray, img, obj[:, :2], ids, self, fit_obj, fit_img, refine, sigma)
             ids, obj, img = ids[ok], obj[ok], img[ok]
+        ok = _consistent_corners(obj[:, :2] / self.square_length, img)
+        ids, obj, img = ids[ok], obj[ok], img[ok]
         return BoardDetection(ids, obj, img, m_ids, m_corners)
 
 
