@@ -208,34 +208,38 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     )
 
 
-def _cofactors(h):
-    """Cofactors (c00, c01, c02, c11, c12, c22) and determinant of packed symmetric 3x3 H."""
-    h00, h01, h02, h11, h12, h22 = h
+# Formulas on scalars that the array code applies to arrays too; the compiled kernels call
+# their compiled versions (_cofactors, _adjugate_solve).
+def _cofactors_source(h00, h01, h02, h11, h12, h22):
+    """Cofactors (c00, c01, c02, c11, c12, c22) and determinant of the symmetric 3x3 matrix
+    with unique entries h00 .. h22."""
     c00 = h11 * h22 - h12 * h12
     c01 = h02 * h12 - h01 * h22
     c02 = h01 * h12 - h02 * h11
     c11 = h00 * h22 - h02 * h02
     c12 = h01 * h02 - h00 * h12
     c22 = h00 * h11 - h01 * h01
-    det = h00 * c00 + h01 * c01 + h02 * c02
-    return (c00, c01, c02, c11, c12, c22), det
+    return c00, c01, c02, c11, c12, c22, h00 * c00 + h01 * c01 + h02 * c02
+
+
+def _adjugate_solve_source(c00, c01, c02, c11, c12, c22, det, g0, g1, g2):
+    """H^-1 g for symmetric 3x3 H from its cofactors and determinant: adjugate g / det
+    (inf/NaN if H is singular)."""
+    inv = 1.0 / det
+    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv, (c01 * g0 + c11 * g1 + c12 * g2) * inv,
+            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
 
 
 def _solve_sym3(h, g):
-    """Solve H x = g for symmetric 3x3 H given as (h00, h01, h02, h11, h12, h22); batched."""
-    (c00, c01, c02, c11, c12, c22), det = _cofactors(h)
-    g0, g1, g2 = g
+    """Solve H x = g for packed symmetric (6, n) H and (3, n) g."""
     with np.errstate(divide="ignore", invalid="ignore"):   # singular systems give inf/NaN
-        inv = 1.0 / det
-        return ((c00 * g0 + c01 * g1 + c02 * g2) * inv,
-                (c01 * g0 + c11 * g1 + c12 * g2) * inv,
-                (c02 * g0 + c12 * g1 + c22 * g2) * inv)
+        return _adjugate_solve_source(*_cofactors_source(*h), *g)
 
 
 def _symmetric_inverse(h, scale=1.0):
     """(6, n) packed symmetric matrices -> `scale` times their (n, 3, 3) inverses (NaN if
     singular or NaN)."""
-    c, det = _cofactors(h)
+    *c, det = _cofactors_source(*h)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(det != 0, scale / det, np.nan)
     rows = np.empty((9, h.shape[1]))
@@ -322,7 +326,7 @@ class _Solver:
         # systems of all points are one matrix product.
         blocks = []
         focal2 = []
-        iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+        iu = tuple(zip(*_PAIRS))                                # upper triangle
         for cam in self.cameras:
             r1, r2, r3 = cam.rotation_matrix
             t1, t2, t3 = cam.translation
@@ -795,62 +799,60 @@ _NPAR = 22
 _NGRID = 7
 
 
-def _project_source(cp, c, X0, X1, X2, jacobian):
-    """Offset from the principal point (fx x_d, fy y_d) of the projection of lab point X in
-    camera c, and if `jacobian` its lab derivatives (du/dX0..2, dv/dX0..2); NaN if z_cam <= 0.
-    The model of Camera.project for the polynomial lens (see _Solver._evaluate_polynomial)."""
-    xc = cp[c, 0] * X0 + cp[c, 1] * X1 + cp[c, 2] * X2 + cp[c, 9]
-    yc = cp[c, 3] * X0 + cp[c, 4] * X1 + cp[c, 5] * X2 + cp[c, 10]
-    zc = cp[c, 6] * X0 + cp[c, 7] * X1 + cp[c, 8] * X2 + cp[c, 11]
-    iz = 1.0 / zc if zc > 0 else np.nan
-    x = xc * iz
-    y = yc * iz
-    k1 = cp[c, 16]
-    k2 = cp[c, 17]
-    k3 = cp[c, 18]
-    p1 = cp[c, 19]
-    p2 = cp[c, 20]
-    fx = cp[c, 12]
-    fy = cp[c, 13]
+def _lens_source(cp, c):
+    """(fx, fy, k1, k2, k3, p1, p2) of camera c."""
+    return (cp[c, _CFX], cp[c, _CFY], cp[c, _CK1], cp[c, _CK2], cp[c, _CK3], cp[c, _CP1],
+            cp[c, _CP2])
+
+
+def _distort_source(x, y, k1, k2, k3, p1, p2, jacobian):
+    """The polynomial lens at normalised (x, y): distorted (x_d, y_d), the radial factor and,
+    if `jacobian`, d(x_d, y_d)/d(x, y) = [[j00, j01], [j01, j11]] (symmetric; else zeros).
+    The model of Camera.project (see _Solver._evaluate_polynomial)."""
     xx = x * x
     yy = y * y
     xy = x * y
     r2 = xx + yy
     rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    pu = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx))
-    pv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy))
+    xd = rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)
     if not jacobian:
-        return pu, pv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        return xd, yd, rad, 0.0, 0.0, 0.0
     drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)       # 2 d(radial)/d(r2)
-    j01 = xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    return (xd, yd, rad, rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x,
+            xy * drad + 2.0 * p1 * x + 2.0 * p2 * y, rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x)
+
+
+def _residual_source(cp, c, X0, X1, X2, u, v, jacobian):
+    """Projected minus observed pixel (u, v) of lab point X in camera c, and if `jacobian` its
+    lab derivatives (du/dX0..2, dv/dX0..2); NaN if z_cam <= 0."""
+    xc = cp[c, _CR] * X0 + cp[c, _CR + 1] * X1 + cp[c, _CR + 2] * X2 + cp[c, _CT]
+    yc = cp[c, _CR + 3] * X0 + cp[c, _CR + 4] * X1 + cp[c, _CR + 5] * X2 + cp[c, _CT + 1]
+    zc = cp[c, _CR + 6] * X0 + cp[c, _CR + 7] * X1 + cp[c, _CR + 8] * X2 + cp[c, _CT + 2]
+    iz = 1.0 / zc if zc > 0 else np.nan
+    x = xc * iz
+    y = yc * iz
+    fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
+    xd, yd, _, j00, j01, j11 = _distort(x, y, k1, k2, k3, p1, p2, jacobian)
+    ru = fx * xd - (u - cp[c, _CCX])
+    rv = fy * yd - (v - cp[c, _CCY])
+    if not jacobian:
+        return ru, rv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     su = fx * iz
     sv = fy * iz
-    a0u = (rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x) * su
+    a0u = j00 * su
     a1u = j01 * su
     a0v = j01 * sv
-    a1v = (rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x) * sv
+    a1v = j11 * sv
     # lab rows of d(x, y): (R[0] - x R[2]) / z and (R[1] - y R[2]) / z (the 1/z is in a)
-    b10 = cp[c, 0] - x * cp[c, 6]
-    b11 = cp[c, 1] - x * cp[c, 7]
-    b12 = cp[c, 2] - x * cp[c, 8]
-    b20 = cp[c, 3] - y * cp[c, 6]
-    b21 = cp[c, 4] - y * cp[c, 7]
-    b22 = cp[c, 5] - y * cp[c, 8]
-    return (pu, pv, a0u * b10 + a1u * b20, a0u * b11 + a1u * b21, a0u * b12 + a1u * b22,
+    b10 = cp[c, _CR] - x * cp[c, _CR + 6]
+    b11 = cp[c, _CR + 1] - x * cp[c, _CR + 7]
+    b12 = cp[c, _CR + 2] - x * cp[c, _CR + 8]
+    b20 = cp[c, _CR + 3] - y * cp[c, _CR + 6]
+    b21 = cp[c, _CR + 4] - y * cp[c, _CR + 7]
+    b22 = cp[c, _CR + 5] - y * cp[c, _CR + 8]
+    return (ru, rv, a0u * b10 + a1u * b20, a0u * b11 + a1u * b21, a0u * b12 + a1u * b22,
             a0v * b10 + a1v * b20, a0v * b11 + a1v * b21, a0v * b12 + a1v * b22)
-
-
-def _solve3_source(h00, h01, h02, h11, h12, h22, g0, g1, g2):
-    """H^-1 g for symmetric 3x3 H by its adjugate (inf/NaN if H is singular)."""
-    c00 = h11 * h22 - h12 * h12
-    c01 = h02 * h12 - h01 * h22
-    c02 = h01 * h12 - h02 * h11
-    c11 = h00 * h22 - h02 * h02
-    c12 = h01 * h02 - h00 * h12
-    c22 = h00 * h11 - h01 * h01
-    inv = 1.0 / (h00 * c00 + h01 * c01 + h02 * c02)
-    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv, (c01 * g0 + c11 * g1 + c12 * g2) * inv,
-            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
 
 
 def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
@@ -861,10 +863,10 @@ def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
     h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
     weighted = w.shape == xs.shape
     for c in range(xs.shape[0]):
-        r20 = cp[c, 6]
-        r21 = cp[c, 7]
-        r22 = cp[c, 8]
-        t2 = cp[c, 11]
+        r20 = cp[c, _CR + 6]
+        r21 = cp[c, _CR + 7]
+        r22 = cp[c, _CR + 8]
+        t2 = cp[c, _CT + 2]
         if weighted:
             wc = w[c, j]
             if wc == 0.0:
@@ -872,21 +874,21 @@ def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
         else:
             if not used[c, j]:
                 continue
-            wc = cp[c, 21]
+            wc = cp[c, _CF2]
             if depth:
                 z = r20 * X0 + r21 * X1 + r22 * X2 + t2
                 if z > 0:
                     wc = wc / (z * z)
         x = xs[c, j]
         y = ys[c, j]
-        a0 = x * r20 - cp[c, 0]
-        a1 = x * r21 - cp[c, 1]
-        a2 = x * r22 - cp[c, 2]
-        b = cp[c, 9] - x * t2
-        e0 = y * r20 - cp[c, 3]
-        e1 = y * r21 - cp[c, 4]
-        e2 = y * r22 - cp[c, 5]
-        f = cp[c, 10] - y * t2
+        a0 = x * r20 - cp[c, _CR]
+        a1 = x * r21 - cp[c, _CR + 1]
+        a2 = x * r22 - cp[c, _CR + 2]
+        b = cp[c, _CT] - x * t2
+        e0 = y * r20 - cp[c, _CR + 3]
+        e1 = y * r21 - cp[c, _CR + 4]
+        e2 = y * r22 - cp[c, _CR + 5]
+        f = cp[c, _CT + 1] - y * t2
         h00 += wc * (a0 * a0 + e0 * e0)
         h01 += wc * (a0 * a1 + e0 * e1)
         h02 += wc * (a0 * a2 + e0 * e2)
@@ -896,7 +898,8 @@ def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
         g0 += wc * (a0 * b + e0 * f)
         g1 += wc * (a1 * b + e1 * f)
         g2 += wc * (a2 * b + e2 * f)
-    return _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
+    c00, c01, c02, c11, c12, c22, det = _cofactors(h00, h01, h02, h11, h12, h22)
+    return _adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2)
 
 
 def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, rj, err2,
@@ -912,9 +915,8 @@ def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, 
     for _ in range(max_iter):
         h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
         for c in range(C):
-            pu, pv, a0, a1, a2, b0, b1, b2 = _project(cp, c, X0, X1, X2, True)
-            ru = pu - (obs[c, j0 + j, 0] - cp[c, 14])
-            rv = pv - (obs[c, j0 + j, 1] - cp[c, 15])
+            ru, rv, a0, a1, a2, b0, b1, b2 = _residual(cp, c, X0, X1, X2, obs[c, j0 + j, 0],
+                                                       obs[c, j0 + j, 1], True)
             e2 = ru * ru + rv * rv
             rj[c, 0] = ru
             rj[c, 1] = rv
@@ -935,7 +937,8 @@ def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, 
                 g0 += a0 * ru + b0 * rv
                 g1 += a1 * ru + b1 * rv
                 g2 += a2 * ru + b2 * rv
-        d0, d1, d2 = _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
+        c00, c01, c02, c11, c12, c22, det = _cofactors(h00, h01, h02, h11, h12, h22)
+        d0, d1, d2 = _adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2)
         # size of the update in pixels, |J d| = sqrt(d . J^T J d) = sqrt(d . g)
         step2 = np.abs(d0 * g0 + d1 * g1 + d2 * g2)
         if not np.isfinite(step2):
@@ -966,27 +969,17 @@ def _undistort_newton_source(cp, c, x, y, u, v, tol, max_iter):
     """Camera._newton_undistort of one pixel (u, v) of a polynomial lens from (x, y), whose
     residual is not within `tol`: the root (NaN if none within `max_iter` iterations, or a
     spurious one with a radial factor or Jacobian determinant <= 0)."""
-    fx = cp[c, 12]
-    fy = cp[c, 13]
-    k1 = cp[c, 16]
-    k2 = cp[c, 17]
-    k3 = cp[c, 18]
-    p1 = cp[c, 19]
-    p2 = cp[c, 20]
+    fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
+    cx = cp[c, _CCX]
+    cy = cp[c, _CCY]
     for it in range(max_iter + 1):
-        xx = x * x
-        yy = y * y
-        xy = x * y
-        r2 = xx + yy
-        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        ru = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cp[c, 14] - u
-        rv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)) + cp[c, 15] - v
-        drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
-        j = xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
-        j00 = fx * (rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x)
-        j01 = fx * j
-        j10 = fy * j
-        j11 = fy * (rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x)
+        xd, yd, rad, d00, d01, d11 = _distort(x, y, k1, k2, k3, p1, p2, True)
+        ru = fx * xd + cx - u
+        rv = fy * yd + cy - v
+        j00 = fx * d00          # pixel Jacobian d(u, v)/d(x, y)
+        j01 = fx * d01
+        j10 = fy * d01
+        j11 = fy * d11
         det = j00 * j11 - j01 * j10
         if it > 0 and abs(ru) <= tol and abs(rv) <= tol:
             if det > 0 and rad > 0:
@@ -1006,17 +999,11 @@ def _undistort_kernel_source(obs, j0, cp, grid, g2, tol, xs, ys, valid):
     within `tol` pixels (the common case), else Newton's method."""
     C, m = xs.shape
     for c in range(C):
-        ifx = 1.0 / cp[c, 12]
-        ify = 1.0 / cp[c, 13]
-        cx = cp[c, 14]
-        cy = cp[c, 15]
-        fx = cp[c, 12]
-        fy = cp[c, 13]
-        k1 = cp[c, 16]
-        k2 = cp[c, 17]
-        k3 = cp[c, 18]
-        p1 = cp[c, 19]
-        p2 = cp[c, 20]
+        fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
+        ifx = 1.0 / fx
+        ify = 1.0 / fy
+        cx = cp[c, _CCX]
+        cy = cp[c, _CCY]
         distorting = grid[c, 6] != 0.0
         u0 = grid[c, 0]
         v0 = grid[c, 1]
@@ -1056,13 +1043,9 @@ def _undistort_kernel_source(obs, j0, cp, grid, g2, tol, xs, ys, valid):
                 if np.isfinite(sx) and np.isfinite(sy):
                     x = sx
                     y = sy
-                xx = x * x
-                yy = y * y
-                xy = x * y
-                r2 = xx + yy
-                rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                ru = fx * (rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx - u
-                rv = fy * (rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)) + cy - v
+                xd, yd, rad, _, _, _ = _distort(x, y, k1, k2, k3, p1, p2, False)
+                ru = fx * xd + cx - u
+                rv = fy * yd + cy - v
                 if not (abs(ru) <= tol and abs(rv) <= tol and rad > 0):
                     x, y = _undistort_newton(cp, c, x, y, u, v, tol, 50)
             ok = np.isfinite(x) and np.isfinite(y)
@@ -1144,9 +1127,8 @@ def _linear_errors_kernel_source(xs, ys, w, valid, obs, cp, e2):
     for j in range(m):
         X0, X1, X2 = _linear_point(xs, ys, w, valid, cp, j, 0.0, 0.0, 0.0, False)
         for c in range(C):
-            pu, pv, _, _, _, _, _, _ = _project(cp, c, X0, X1, X2, False)
-            ru = pu - (obs[c, j, 0] - cp[c, 14])
-            rv = pv - (obs[c, j, 1] - cp[c, 15])
+            ru, rv, _, _, _, _, _, _ = _residual(cp, c, X0, X1, X2, obs[c, j, 0], obs[c, j, 1],
+                                                 False)
             e2[c, j] = ru * ru + rv * rv
 
 
@@ -1185,19 +1167,8 @@ def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale, 
         rms[j0 + j] = np.sqrt(s / n_used)
         for c in range(C):
             view_err[c, j0 + j] = np.sqrt(err2[c, j]) if valid[c, j] else np.nan
-        h00 = hess[0, j]
-        h01 = hess[1, j]
-        h02 = hess[2, j]
-        h11 = hess[3, j]
-        h12 = hess[4, j]
-        h22 = hess[5, j]
-        c00 = h11 * h22 - h12 * h12
-        c01 = h02 * h12 - h01 * h22
-        c02 = h01 * h12 - h02 * h11
-        c11 = h00 * h22 - h02 * h02
-        c12 = h01 * h02 - h00 * h12
-        c22 = h00 * h11 - h01 * h01
-        det = h00 * c00 + h01 * c01 + h02 * c02
+        c00, c01, c02, c11, c12, c22, det = _cofactors(hess[0, j], hess[1, j], hess[2, j],
+                                                       hess[3, j], hess[4, j], hess[5, j])
         inv = scale / det if det != 0 else np.nan
         cov[j0 + j, 0, 0] = c00 * inv
         cov[j0 + j, 0, 1] = cov[j0 + j, 1, 0] = c01 * inv
@@ -1210,11 +1181,16 @@ def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale, 
 
 if _numba is not None:  # pragma: no branch
     # fused multiply-add allowed (round-off only); no other fast-math (NaN marks unseen views)
-    _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"},
-                          inline="always")
-    _project = _inline(_project_source)
-    _solve3 = _inline(_solve3_source)
+    _JIT_OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+    _jit = _numba.njit(**_JIT_OPTIONS)
+    _inline = _numba.njit(inline="always", **_JIT_OPTIONS)
+    # The small formulas are compiled on their own and inlined by LLVM (as fast; inlining them
+    # into numba's IR as well made compiling about 40 % slower).
+    _cofactors = _jit(_cofactors_source)
+    _adjugate_solve = _jit(_adjugate_solve_source)
+    _lens = _jit(_lens_source)
+    _distort = _jit(_distort_source)
+    _residual = _inline(_residual_source)
     _linear_point = _inline(_linear_point_source)
     _gauss_newton_point = _inline(_gauss_newton_point_source)
     _set_nan = _jit(_set_nan_source)
