@@ -833,7 +833,7 @@ class Model:
             return np.isfinite(v).all(axis=-1).mean() >= min_fraction if n else False
 
         lacking = [m for m in self.landmarks if not present(m)]
-        lacking_cl = [m for m in self.cluster_markers if not present(m)]
+        lacking_cl = [m for m in self.cluster_markers if m not in lacking and not present(m)]
         if lacking or lacking_cl:
             parts = []
             if lacking:

@@ -49,7 +49,8 @@ def test_default_model_names_follow_shared_labels(model):
     assert set(model.landmarks) == {f"{s}{m}" for s in "LR" for m in
                                     ("ASI", "PSI", "LFE", "MFE", "LMA", "MMA", "HEE", "TOE", "MT1", "MT5")}
     assert model.cluster_markers == ("SAC1", "SAC2", "SAC3", "RTH1", "RTH2", "RTH3", "LTH1", "LTH2",
-                                     "LTH3", "RSH1", "RSH2", "RSH3", "LSH1", "LSH2", "LSH3")
+                                     "LTH3", "RSH1", "RSH2", "RSH3", "LSH1", "LSH2", "LSH3",
+                                     "RHEE", "RTOE", "RMT5", "LHEE", "LTOE", "LMT5")
     assert model.joints["knee_l"].proximal == "thigh_l" and model.joints["knee_l"].distal == "shank_l"
 
 
@@ -214,7 +215,7 @@ def test_cast_calibration_tracks_segments_without_medial_markers(model, tmp_path
     rng = np.random.default_rng(4)
     static, _, _ = subject(8, rng, angle_scale=2.0)
     cal = model.calibrate(static)
-    assert set(cal.clusters) == {"pelvis", "thigh_r", "thigh_l", "shank_r", "shank_l"}
+    assert set(cal.clusters) == {"pelvis", "thigh_r", "thigh_l", "shank_r", "shank_l", "foot_r", "foot_l"}
     assert len(cal.clusters["thigh_r"][0]) == 15     # 3 tag centres + 12 corners: fit_pose
     walk, poses, angles = subject(30, rng)
     walk = {k: v for k, v in walk.items() if k[1:] not in ("MFE", "MMA")}

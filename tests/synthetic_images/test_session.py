@@ -79,16 +79,20 @@ def test_same_seed_same_bytes(small, tmp_path):
 
 def test_truth_matches_what_opencv_detects(tmp_path):
     """In a clean full-size frame every tag OpenCV finds is one the truth calls visible; an
-    unoccluded one of 20 px or more is at its true place (OpenCV's corners carry 0.2-0.9 px
-    of bias and more on foreshortened tags, hence 1.5 px), and most visible tags of 25 px
-    or more are found."""
+    unoccluded one of 20 px or more is at its true place (OpenCV's SUBPIX corners carry
+    0.2-0.9 px of bias and more on foreshortened tags, hence 1.5 px; where another print
+    touches a tag's quiet zone (a neighbouring foot tag in this frame), OpenCV's corner
+    next to it is pulled by about 2 px, hence 2.5 px for the worst corner of a tag), and most
+    visible tags of 25 px or more are found."""
     out = make_session(tmp_path / "full", cameras=2, frames=1, static_frames=1, calibration_frames=1,
                        images=True, noise=0.0, blur=0.0, processes=1)
     doc = tomllib.loads((out / "session.toml").read_text())
     by_id = {v: k for k, v in doc["markers"]["ids"].items()}
     proj = np.load(out / "truth" / "walking" / "projections.npz")
     labels = list(proj["labels"])
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), params)
     found_visible, n_visible_large, n_found_large = 0, 0, 0
     for k, name in enumerate(doc["cameras"]["names"]):
         img = cv2.imread(str(out / doc["trials"]["walking"]["videos"][name] / "000000.png"))
@@ -102,7 +106,7 @@ def test_truth_matches_what_opencv_detects(tmp_path):
             sides = np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1)
             if proj["visible"][k, 0, idx].all() and sides.min() >= 20:
                 err = np.linalg.norm(c - uv, axis=1)
-                assert err.max() < 1.5, (label, err)
+                assert np.sort(err)[2] < 1.5 and err.max() < 2.5, (label, err)
                 found_visible += 1
         for label in doc["markers"]["ids"]:
             if label not in labels or not proj["visible"][k, 0, labels.index(label)]:
