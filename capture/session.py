@@ -350,7 +350,7 @@ def colour_range(rgb, tolerance: float = COLOUR_HUE_TOLERANCE):
 
 def _markers(c: _Checker, value) -> tuple[str, str, dict, dict]:
     m = c.table(value, "markers", ["kind", "dictionary", "ids"],
-                ["tag_size", "tag_border", "sphere_diameter", "colours"])
+                ["tag_size", "tag_border", "tag_sizes", "sphere_diameter", "colours"])
     kind = c.string(m["kind"], "markers.kind", ["aruco", "colour"])
     dictionary = c.string(m["dictionary"], "markers.dictionary")
     from capture.detection import get_dictionary
@@ -372,6 +372,15 @@ def _markers(c: _Checker, value) -> tuple[str, str, dict, dict]:
     if dup:
         raise c.fail("markers.ids", f"tag id(s) {dup} given to more than one label.",
                      "give every tag its own id, as printed.")
+    sizes = m.get("tag_sizes", {})
+    if not isinstance(sizes, dict):
+        raise c.fail("markers.tag_sizes", f"expected a table of label = size in metres, got {sizes!r}.",
+                     "write lines such as RLFE = 0.06.")
+    for lab, size in sizes.items():
+        if lab not in ids:
+            raise c.fail(f"markers.tag_sizes.{lab}", f"{lab!r} is not a tag of [markers.ids].",
+                         "give sizes only to labels of [markers.ids], or add the label there.")
+        c.number(size, f"markers.tag_sizes.{lab}", positive=True)
     colours = {}
     if kind == "colour":
         if "colours" not in m:

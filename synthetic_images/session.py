@@ -388,6 +388,10 @@ def session_document(spec: SessionSpec, cameras) -> dict:
     subject = spec.subject()
     markers = {"kind": spec.markers, "dictionary": ms.dictionary, "tag_size": ms.tag_size,
                "tag_border": ms.border_width, "ids": ms.ids(subject.landmarks)}
+    sizes = {lab: float(site.size) for lab, site in subject.sites.items()
+             if spec.markers == "aruco" and site.size is not None and site.size != ms.tag_size}
+    if sizes:
+        markers["tag_sizes"] = sizes
     if spec.markers == "colour":
         markers["sphere_diameter"] = ms.sphere_diameter
         markers["colours"] = {lab: list(rgb) for lab, rgb in ms.colours(subject.landmarks).items()}

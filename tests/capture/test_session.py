@@ -209,3 +209,12 @@ def test_processing_changes(tmp_path):
     assert s.processing.cutoff is None and s.processing.max_gap == 4
     with pytest.raises(TypeError):
         s.with_processing(cut_off=3)
+
+
+def test_tag_sizes_per_label(tmp_path):
+    text = VALID.replace("[trials.static]\n", "[markers.tag_sizes]\nRASI = 0.04\n\n[trials.static]\n")
+    load_session(_write(tmp_path / "s", text))
+    with pytest.raises(SessionFileError, match=r"markers\.tag_sizes\.RGTR.*not a tag of \[markers\.ids\]"):
+        load_session(_write(tmp_path / "t", text.replace("RASI = 0.04", "RGTR = 0.04")))
+    with pytest.raises(SessionFileError, match=r"markers\.tag_sizes\.RASI"):
+        load_session(_write(tmp_path / "u", text.replace("RASI = 0.04", "RASI = -0.04")))

@@ -47,6 +47,19 @@ def test_layout_and_schema(small):
     assert rig.names == tuple(names)
 
 
+def test_tag_sizes_in_session_toml_are_the_printed_sizes(small):
+    """Tags printed at their own size are listed in [markers.tag_sizes]; the truth's corners are
+    that far apart (and the cluster tags are tag_size apart)."""
+    doc = tomllib.loads((small / "session.toml").read_text())
+    sizes = doc["markers"]["tag_sizes"]
+    assert sizes and set(sizes) <= set(doc["markers"]["ids"])
+    rows = [line.split(",") for line in (small / "truth" / "static" / "markers.csv").read_text().splitlines()[1:]]
+    pos = {lab: np.array([float(v) for v in xyz]) for frame, lab, *xyz in rows if frame == "0"}
+    for label in [*sizes, "RTH1"]:
+        side = np.linalg.norm(pos[f"{label}_c1"] - pos[f"{label}_c0"])
+        assert side == pytest.approx(sizes.get(label, doc["markers"]["tag_size"]), abs=1e-9), label
+
+
 def test_truth_files(small):
     model = load_model()
     for trial, n in (("static", 1), ("walking", 3)):
