@@ -220,10 +220,10 @@ def test_calibration_matches_the_truth(aruco_run):
     assert list(cal) == CAMERAS
     for cam, v in cal.items():
         # 640 x 480 from 40 frames (13-16 board views per camera) and the floor board: seeds 0-3
-        # give 1.0-4.9 mm and 0.02-0.15 deg (principal points 1-2.5 px off; this seed 3.1 mm,
-        # 0.13 deg)
-        assert v["position_mm"] < 6.0, (cam, v)
-        assert v["rotation_deg"] < 0.2, (cam, v)
+        # give 0.4-2.9 mm and 0.03-0.13 deg (principal points 1-2.5 px off; this seed 1.5 mm,
+        # 0.07 deg; benchmarks/RESULTS_calibration.md)
+        assert v["position_mm"] < 5.0, (cam, v)
+        assert v["rotation_deg"] < 0.1, (cam, v)
         assert v["reprojection_px"] < 0.2, (cam, v)
 
 
