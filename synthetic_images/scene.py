@@ -4,12 +4,11 @@ Everything here is geometry in the lab frame (metres, Z up, origin at the floor 
 origin as DESIGN.md defines it: X along the board's x, Y = Z × X); the renderer
 (:mod:`synthetic_images.render`) turns it into images.
 
-- :func:`default_rig` places N cameras on a ring around the capture volume, each with its own
-  intrinsics and OpenCV distortion (k1 in -0.3..-0.1 with k2 = k1² / 2 + noise, which keeps
-  the radial map monotonic over the whole image, and small tangential terms).
+- :func:`default_rig` (from :mod:`synthetic_images.rig`) places N cameras on tripods round the
+  capture volume, each with its own intrinsics and OpenCV distortion.
 - :func:`room` is the static background: a tiled, mottled floor and four walls.
-- :func:`board_motion` is a hand-held calibration board: a smooth Lissajous path through the
-  volume, its face turning to dwell between neighbouring cameras so that two or more see it.
+- :func:`board_motion` is a hand-held calibration board shown to each camera in turn, and to
+  neighbouring cameras together.
 - :class:`MarkerSet` and :func:`marker_geometry` put ArUco tags (or coloured spheres) on the
   subject's landmark sites and three-tag cluster plates on pelvis, thighs and shanks.
 """
@@ -20,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.camera import Camera
 from kinematics.validation import MarkerlabError
 from synthetic_images.render import (
     PAPER,
@@ -33,6 +31,7 @@ from synthetic_images.render import (
     tag_texture,
     uniform_texture,
 )
+from synthetic_images.rig import default_rig
 from synthetic_images.subject import CLUSTERS, Subject, SubjectState
 
 __all__ = [
@@ -97,69 +96,6 @@ def volume_centre(floor_board: BoardSpec = FLOOR_BOARD) -> np.ndarray:
     """Centre of the capture volume on the floor: the centre of the floor board."""
     w, h = floor_board.size
     return np.array([w / 2, -h / 2, 0.0])
-
-
-# ----------------------------------------------------------------------------- cameras
-def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0,
-                floor_board: BoardSpec = FLOOR_BOARD, k1_range=(-0.3, -0.1)) -> list[Camera]:
-    """N cameras on a ring around the capture volume, looking at its centre.
-
-    Parameters
-    ----------
-    n_cameras : int
-        2..12. Azimuths are evenly spaced (starting at 45°), heights alternate around
-        2.3 m and 1.9 m, distances 3.3..3.7 m from the volume's vertical axis.
-    size : (int, int)
-        Image (width, height).
-    seed : int
-        Draws the small per-camera variations (focal length, principal point, distortion).
-    k1_range : (float, float)
-        Range of the first radial distortion coefficient.
-
-    Returns
-    -------
-    list of Camera
-        Named ``cam_00`` ... in ring order.
-    """
-    if not 2 <= int(n_cameras) <= 12:
-        raise SceneError(f"Expected 2..12 cameras, got {n_cameras!r}.")
-    w, h = int(size[0]), int(size[1])
-    if w < 64 or h < 48:
-        raise SceneError(f"Expected an image size of at least 64 x 48, got {size!r}.")
-    rng = np.random.default_rng([seed, 7])
-    centre = volume_centre(floor_board)
-    cams = []
-    for k in range(int(n_cameras)):
-        az = np.deg2rad(_azimuth(k, int(n_cameras)))
-        dist = 3.4 + rng.uniform(-0.15, 0.15)
-        height = (2.1 if (k // 2) % 2 == 0 else 1.8) + rng.uniform(-0.1, 0.1)
-        eye = centre + [dist * np.cos(az), dist * np.sin(az), height]
-        target = centre + [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.55]
-        # focal length: the walkway (the subject's lower limbs over the volume's length)
-        # just fills the image, so that the markers are as large as they can be
-        probe = Camera.look_at("probe", (w, h), np.eye(3), eye, target)
-        box = np.array(np.meshgrid([-1.25, 1.25], [-0.35, 0.35], [0.0, 1.1])).reshape(3, -1).T
-        xy = probe.project(centre + box)                          # normalised (f = 1, c = 0)
-        f = min(0.47 * w / np.abs(xy[:, 0]).max(), 0.47 * h / np.abs(xy[:, 1]).max())
-        f *= rng.uniform(0.97, 1.03)
-        K = np.array([[f, 0.0, (w - 1) / 2 + rng.uniform(-0.01, 0.01) * w],
-                      [0.0, f * rng.uniform(0.998, 1.002), (h - 1) / 2 + rng.uniform(-0.01, 0.01) * h],
-                      [0.0, 0.0, 1.0]])
-        k1 = rng.uniform(*k1_range)
-        k2 = 0.5 * k1 * k1 + rng.uniform(0.0, 0.02)
-        dist_coeffs = [k1, k2, rng.uniform(-1e-3, 1e-3), rng.uniform(-1e-3, 1e-3), 0.0]
-        cams.append(Camera.look_at(f"cam_{k:02d}", (w, h), K, eye, target, distortion=dist_coeffs))
-    return cams
-
-
-def _azimuth(k: int, n: int) -> float:
-    """Azimuth (degrees) of camera k of n: the ring is split into two arcs facing the sides
-    of the walkway (which runs along X), so that every camera sees the walk broadside."""
-    side, j = k % 2, k // 2
-    m = (n - side + 1) // 2                               # cameras on this side
-    spread = min(110.0, 35.0 * (m - 1)) if m > 1 else 0.0
-    a = 90.0 - spread / 2 + (spread * j / (m - 1) if m > 1 else 0.0)
-    return a if side == 0 else a + 180.0
 
 
 # ----------------------------------------------------------------------------- room

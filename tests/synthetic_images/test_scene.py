@@ -1,4 +1,5 @@
-"""The rig, the board motion and the floor board that defines the lab frame."""
+"""The board motion, the floor board that defines the lab frame, and the marker set (the rig:
+test_rig.py)."""
 
 import numpy as np
 import pytest
@@ -12,26 +13,7 @@ from synthetic_images.scene import (
     board_motion,
     default_rig,
     floor_board_pose,
-    volume_centre,
 )
-
-
-@pytest.mark.parametrize("n", [2, 4, 7, 12])
-def test_rig_sees_the_volume_with_monotonic_lenses(n):
-    rig = default_rig(n, (640, 360), seed=3)
-    assert [c.name for c in rig] == [f"cam_{k:02d}" for k in range(n)]
-    centre = volume_centre() + [0.0, 0.0, 0.55]
-    for cam in rig:
-        k1, k2 = cam.distortion[:2]
-        assert -0.3 <= k1 <= -0.1 and abs(cam.distortion[2]) < 2e-3
-        # every border pixel inverts (no fold of the radial map inside the image)
-        w, h = cam.size
-        border = np.concatenate([np.stack([np.arange(w), np.zeros(w)], 1),
-                                 np.stack([np.arange(w), np.full(w, h - 1)], 1),
-                                 np.stack([np.zeros(h), np.arange(h)], 1)]).astype(float)
-        assert np.all(np.isfinite(cam.undistort(border)))
-        px = cam.project(centre)
-        assert np.linalg.norm(px - np.array([w, h]) / 2) < 0.1 * w     # looking at the volume
 
 
 @pytest.mark.parametrize("n", [3, 4])
@@ -39,10 +21,8 @@ def test_board_motion_shows_every_camera_the_board_over_its_image(n):
     """60 frames over 30 s, 640 x 480, the sessions' rig: with three cameras too (cam_01 alone
     on its side of the walkway), every camera gets the board in a third of the frames or more,
     large enough to detect, over its whole image, often tilted; neighbours share views."""
-    from synthetic_images.rig import default_rig as session_rig
-
     w, h = 640, 480
-    rig = session_rig(n, (w, h))
+    rig = default_rig(n, (w, h))
     times = np.linspace(0.0, 30.0, 60, endpoint=False)
     T = board_motion(times, rig, duration=30.0)
     R = T[:, :3, :3]
