@@ -206,6 +206,15 @@ class StepCache:
                            "finished": time.time()}
         self._save()
 
+    def update_output(self, key: str, path: Path) -> None:
+        """Record that a later step rewrote `path`, an output of step `key`, on purpose (as the
+        kinematics step adds its part to the trial's summary.json): `key` stays up to date."""
+        rec = self.steps.get(key)
+        rel = str(Path(path).relative_to(self.out))
+        if rec is not None and rel in rec.get("outputs", {}):
+            rec["outputs"][rel] = file_fingerprint(Path(path))
+            self._save()
+
     def forget(self, key: str) -> None:
         """Drop the record of step `key` (it will run again)."""
         if self.steps.pop(key, None) is not None:
@@ -585,8 +594,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
-    det = detect_trial(sources, session.marker_set, session.dictionary, out=out,
-                       colours=session.colours or None, cameras=rig, progress=progress,
+    det = detect_trial(sources, session.worn(session.marker_set, trial), session.dictionary, out=out,
+                       colours=session.worn(session.colours, trial) or None, cameras=rig, progress=progress,
                        n_workers=proc.workers, force=force)
     labels = det.labels
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
@@ -814,6 +823,7 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
         files, summary = write_kinematics(out, kin, truth=_truth_angles(session, trial),
                                           title=f"{trial}: joint angles (deg)")
         files.append(_update_summary(out / "summary.json", {"kinematics": summary}))
+        cache.update_output(f"track/{trial}", out / "summary.json")
         cache.record(key, t_inputs, files)
         results[trial] = kin
         log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)

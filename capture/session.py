@@ -176,6 +176,17 @@ class Session:
             _need(p, f"trials.{trial}.videos.{cam}", self.path, "video of trial " + repr(trial))
         return dict(videos)
 
+    def worn(self, labels, trial: str) -> dict:
+        """The entries of `labels` (``marker_set`` or ``colours``) worn in `trial`: a landmark
+        that another trial declares but this one does not (the medial markers of a walking
+        trial) is left out; everything else is kept, and all of it when the trial declares no
+        landmarks."""
+        declared = set(self.landmarks.get(trial, ()))
+        if not declared:
+            return dict(labels)
+        removed = {lab for marks in self.landmarks.values() for lab in marks} - declared
+        return {k: v for k, v in labels.items() if k not in removed}
+
     def calibration_sources(self) -> dict:
         """``{camera: calibration video or image folder}``; each must exist."""
         for cam, p in self.calibration.items():

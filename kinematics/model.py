@@ -833,7 +833,20 @@ class Model:
             return np.isfinite(v).all(axis=-1).mean() >= min_fraction if n else False
 
         lacking = [m for m in self.landmarks if not present(m)]
-        lacking_cl = [m for m in self.cluster_markers if m not in lacking and not present(m)]
+        # a cluster marker missing from the static trial is left out of its cluster, as long as
+        # three of the cluster's points (tag corners included) remain to pose the segment
+        lacking_cl, left_out = [], []
+        for seg in self.segments.values():
+            missing = [m for m in seg.cluster if m not in lacking and not present(m)]
+            if len([lb for lb in seg.cluster_labels(markers) if present(lb)]) < 3:
+                lacking_cl += missing
+            else:
+                left_out += missing
+        if lacking or lacking_cl:
+            lacking_cl = [m for m in self.cluster_markers if m in lacking_cl or m in left_out]
+        elif left_out:
+            warnings.warn(f"The static trial lacks cluster markers {', '.join(left_out)}; they are left "
+                          "out of their clusters (the others pose the segments).", stacklevel=2)
         if lacking or lacking_cl:
             parts = []
             if lacking:

@@ -18,9 +18,11 @@ from capture.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
 
-#: The small rendered session of these tests (make_session arguments): three cameras (cam_01
-#: alone on its side of the walkway, linked to the others through the floor board).
-SESSION = {"cameras": 3, "size": (640, 480), "frames": 40, "static_frames": 3, "calibration_frames": 40,
+#: The small rendered session of these tests (make_session arguments): four cameras at 1280 x 720,
+#: 30 walking frames. Smaller images or fewer cameras cannot calibrate the model on the static trial:
+#: with three cameras each side's lateral tags face one camera only, and at 960 x 540 or 640 x 480
+#: the 60 mm landmark tags are 12-17 px, too small to decode reliably.
+SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames": 3, "calibration_frames": 40,
            "seed": 1}
 
 CAMERAS = [f"cam_{k:02d}" for k in range(SESSION["cameras"])]
@@ -101,16 +103,6 @@ def rendered(tmp_path_factory):
     return _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
 
 
-#: Known limits of the other modules that stop the whole run on the small session today. The
-#: tests below are strict: they fail as soon as the run succeeds, so the marks must then go.
-STATIC_UNCALIBRATABLE = pytest.mark.xfail(
-    strict=True, raises=AssertionError,
-    reason="the rendered static trial cannot calibrate the model: with three cameras (cam_01 alone on "
-           "the -Y side) the right-side, pelvis-cluster, PSIS and left medial tags face one camera only "
-           "(renderer truth), and at 640 x 480 the 60 mm landmark tags are 12-14 px, too small to detect "
-           "reliably (the 4-camera 1280 x 720 demo calibrates the model)")
-
-
 def _on_copy(src, factory, name, command, *options):
     """`markerlab COMMAND <copy of src> OPTIONS --quiet`: (folder, returncode, stdout, stderr)."""
     folder = factory.mktemp(name) / "session"
@@ -186,9 +178,9 @@ def _check_truth(folder, *, marker_rms_mm, angle_rms_deg, flexion_rms_deg):
 
     t = compare_with_truth(_session(folder))
     for cam, v in t["calibration"].items():
-        # a 640 x 480 rig calibrated from 40 frames: centres to a few mm, axes to a few 0.01 deg
-        assert v["position_mm"] < 15.0, (cam, v)
-        assert v["rotation_deg"] < 0.3, (cam, v)
+        # four cameras calibrated from 40 frames: centres to a few mm, axes to a few 0.01 deg
+        assert v["position_mm"] < 5.0, (cam, v)
+        assert v["rotation_deg"] < 0.1, (cam, v)
     assert t["markers"]["rms_mm"] < marker_rms_mm, t["markers"]
     for joint in ("hip_r", "hip_l", "knee_r", "knee_l", "ankle_r", "ankle_l"):
         per = t["joints"][joint]
@@ -202,7 +194,6 @@ def _check_truth(folder, *, marker_rms_mm, angle_rms_deg, flexion_rms_deg):
 # the whole system --------------------------------------------------------------------------
 
 
-@STATIC_UNCALIBRATABLE
 def test_run_writes_every_output(aruco_run):
     _check_run(*aruco_run)
 
@@ -219,23 +210,20 @@ def test_calibration_matches_the_truth(aruco_run):
     cal = compare_with_truth(_session(folder))["calibration"]
     assert list(cal) == CAMERAS
     for cam, v in cal.items():
-        # 640 x 480 from 40 frames (13-16 board views per camera) and the floor board: seeds 0-3
-        # give 0.4-2.9 mm and 0.03-0.13 deg (principal points 1-2.5 px off; this seed 1.5 mm,
-        # 0.07 deg; benchmarks/RESULTS_calibration.md)
-        assert v["position_mm"] < 5.0, (cam, v)
+        # 40 calibration frames and the floor board: 0.3-0.5 mm, 0.014-0.032 deg for this seed
+        # (3 cameras at 640 x 480: 0.4-2.9 mm, 0.03-0.13 deg; benchmarks/RESULTS_calibration.md)
+        assert v["position_mm"] < 2.0, (cam, v)
         assert v["rotation_deg"] < 0.1, (cam, v)
         assert v["reprojection_px"] < 0.2, (cam, v)
 
 
-@STATIC_UNCALIBRATABLE
 def test_run_matches_the_truth(aruco_run):
     folder, code, _, err = aruco_run
     assert code == 0, err
-    # tolerances for 4 cameras at 640 x 480 (tags ~15 px), a few times what the demo session reaches
-    _check_truth(folder, marker_rms_mm=3.0, angle_rms_deg=5.0, flexion_rms_deg=3.0)
+    # the demo's targets (this session reaches 0.53 mm, at most 0.21 deg, flexion at most 0.10 deg)
+    _check_truth(folder, marker_rms_mm=1.0, angle_rms_deg=1.0, flexion_rms_deg=0.5)
 
 
-@STATIC_UNCALIBRATABLE
 def test_report_opens_in_a_browser(aruco_run):
     from tests.capture.browser import rendered_dom
     from tests.capture.test_report import _page
@@ -251,7 +239,6 @@ def test_report_opens_in_a_browser(aruco_run):
     assert "angles" in page.tables
 
 
-@STATIC_UNCALIBRATABLE
 def test_rerun_skips_finished_steps(aruco_run):
     folder, code, _, err = aruco_run
     assert code == 0, err
@@ -266,7 +253,6 @@ def test_rerun_skips_finished_steps(aruco_run):
     assert after == before
 
 
-@STATIC_UNCALIBRATABLE
 def test_colour_session(colour_run):
     folder, code, out, err = colour_run
     _check_run(folder, code, out, err)
@@ -397,16 +383,17 @@ def test_trial_with_no_markers_seen(tracked, tmp_path):
     assert (s / "output" / "walking" / "markers.csv").is_file()  # the last good result stays
 
 
-@STATIC_UNCALIBRATABLE
 def test_kinematics_command_on_the_tracked_files(aruco_run, tmp_path):
     folder, code, _, err = aruco_run
     assert code == 0, err
     out = folder / "output"
+    # the marker files are already filled and filtered: --cutoff 0 runs the pipeline's own
+    # kinematics step on them (a second low-pass would move the trial's ends by ~0.1 deg)
     code, text, err = markerlab("kinematics", out / "walking" / "markers.trc", "--static",
-                                out / "static" / "markers.trc", "--out", tmp_path / "k")
+                                out / "static" / "markers.trc", "--out", tmp_path / "k", "--cutoff", "0")
     assert code == 0, err
     assert "18 joint angles" in text
     _, a = read_angles_csv(tmp_path / "k" / "angles.csv")
     _, b = read_angles_csv(out / "walking" / "angles.csv")
-    for col in b:  # the same pipeline steps on the same markers (TRC keeps 10 nm)
-        np.testing.assert_allclose(a[col], b[col], atol=0.05, err_msg=col)
+    for col in b:  # the same steps on the same markers (TRC keeps 10 nm: 1e-5 deg measured)
+        np.testing.assert_allclose(a[col], b[col], atol=1e-3, err_msg=col)

@@ -218,3 +218,13 @@ def test_tag_sizes_per_label(tmp_path):
         load_session(_write(tmp_path / "t", text.replace("RASI = 0.04", "RGTR = 0.04")))
     with pytest.raises(SessionFileError, match=r"markers\.tag_sizes\.RASI"):
         load_session(_write(tmp_path / "u", text.replace("RASI = 0.04", "RASI = -0.04")))
+
+
+def test_markers_worn_per_trial(tmp_path):
+    text = VALID.replace('landmarks = ["RASI", "LASI"]', 'landmarks = ["RASI", "LASI"]').replace(
+        "[trials.walk]\nstatic = false\n", '[trials.walk]\nstatic = false\nlandmarks = ["RASI"]\n')
+    s = load_session(_write(tmp_path / "s", text))
+    assert s.worn(s.marker_set, "static") == {"RASI": 0, "LASI": 1}
+    assert s.worn(s.marker_set, "walk") == {"RASI": 0}       # LASI taken off after the static trial
+    plain = load_session(_write(tmp_path / "t"))             # walk declares no landmarks: all worn
+    assert plain.worn(plain.marker_set, "walk") == {"RASI": 0, "LASI": 1}

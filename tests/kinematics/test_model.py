@@ -369,3 +369,28 @@ def test_missing_pose_and_missing_landmarks_messages(model):
         model.joint_angles({})
     with pytest.raises(MissingMarkersError, match="LASI, RASI"):
         model.skeletal_poses({"RTOE": np.zeros((2, 3))})
+
+
+def test_cluster_marker_missing_from_static_is_left_out_when_three_points_remain(model):
+    """Tag corners make a cluster of 15 points: one tag lost in the static trial leaves ten, and
+    the segment is still posed (with a warning); the walking angles are those of the full cluster."""
+    rng = np.random.default_rng(8)
+    static, _, _ = subject(6, rng, angle_scale=2.0)
+    walk, _, _ = subject(20, rng)
+
+    def with_corners(markers):
+        out = dict(markers)
+        for tag in ("RSH1", "RSH2", "RSH3"):
+            for k, d in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+                out[f"{tag}_c{k}"] = markers[tag] + 0.03 * np.array([d[0], d[1], 0.5 * d[0] * d[1]])
+        return out
+
+    static, walk = with_corners(static), with_corners(walk)
+    full = model.calibrate(static)
+    lost = {k: (np.full_like(v, np.nan) if k.startswith("RSH2") else v) for k, v in static.items()}
+    with pytest.warns(UserWarning, match="lacks cluster markers RSH2; they are left out"):
+        partial = model.calibrate(lost)
+    assert "RSH2" not in partial.clusters["shank_r"][0] and len(partial.clusters["shank_r"][0]) == 10
+    a = full.joint_angles(full.skeletal_poses(walk))
+    b = partial.joint_angles(partial.skeletal_poses(walk))
+    np.testing.assert_allclose(b["knee_r"], a["knee_r"], atol=1e-9)
