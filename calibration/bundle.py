@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 import scipy.sparse
 from scipy.optimize import least_squares
+from scipy.sparse.linalg import lsmr
 
 from calibration.camera import Camera
 from kinematics.validation import MarkerlabError, check_shape
@@ -689,6 +690,14 @@ def _view_rms(problem, ext, intr, boards, shape):
 
 
 _LSMR_TOL = 1e-8
+#: Relative finite-difference step in the whitened variables (scipy's default is sqrt(eps),
+#: 1.5e-8). A whitened unit moves the residuals by about 1 px in norm (a block's standard
+#: deviation at 1 px of noise). With the default step the Jacobian is noisy enough (the
+#: first-order optimality stalls near 1e-4) that the trust-region ratio test keeps failing
+#: once the cost has settled, and a solve spent 5-15 evaluations on steps changing the cost
+#: by under 1e-10 of itself; 1e-5 of a unit is still far inside the quadratic range
+#: (benchmarks/RESULTS_calibration.md: same errors to 0.02 mm).
+_DIFF_STEP = 1e-5
 #: Residual evaluations of one whitened solve before the whitening is recomputed, and in all.
 _RESTART_NFEV = 40
 _MAX_NFEV = 1000
@@ -752,14 +761,14 @@ def _parameter_blocks(problem) -> list[np.ndarray]:
     return out
 
 
-def _block_whitening(problem, x0, ext, intr, sparsity) -> scipy.sparse.csr_matrix:
+def _block_whitening(problem, x0, ext, intr, sparsity):
     """Block-Jacobi preconditioner P = blockdiag((J_b^T J_b)^(-1/2)) at the start point.
 
     Adjusting ``y`` with ``x = x0 + P y`` decorrelates the parameters within each block (a
     board's rotation and translation, a camera's focal length and distortion), which the
     diagonal scaling of ``x_scale="jac"`` cannot; LSMR then needs far fewer iterations per
     step. P is block diagonal, so the whitened Jacobian stays as sparse (a residual touching
-    part of a block touches all of it).
+    part of a block touches all of it). Returns P and the Jacobian J at x0.
     """
     from scipy.optimize._numdiff import approx_derivative
 
@@ -775,43 +784,74 @@ def _block_whitening(problem, x0, ext, intr, sparsity) -> scipy.sparse.csr_matri
         rows.append(r.ravel())
         cols.append(c.ravel())
         vals.append(P.ravel())
-    return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                                   shape=(x0.size, x0.size))
+    P = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                shape=(x0.size, x0.size))
+    return P, J
 
 
-def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev):
+def _warm_offset(problem, x0, ext, intr, P, J) -> np.ndarray:
+    """Start point of a warm whitened solve: a constant shift of length |Gauss-Newton step|.
+
+    scipy's "trf" takes its first trust radius from the norm of the (scaled) start point, 1
+    when it is zero, and doubles it at most once per iteration. From a previous solution (a
+    later round, the prior reweighed; a restart) the remaining correction is a long move along
+    weakly observed directions (intrinsics against all board poses, ~50-100 whitened units)
+    with a nearly quadratic cost, which from radius 1 takes 6-8 evaluations of doubling alone.
+    Shifting the whitened variables by a constant vector whose length is that of the
+    Gauss-Newton step (one LSMR solve, robust loss left out) lets the first step be the
+    Gauss-Newton step; a step too long is cut by the trust region at one evaluation each.
+    (The whitened Jacobian's columns have unit norm at x0, so the scaled norm scipy takes is
+    about the same.) Side effects of the shift: the finite-difference steps, relative to
+    ``max(1, |y|)``, and the ``xtol`` test, relative to ``|y|``, grow with it.
+    """
+    f = problem.residuals(x0, ext, intr)
+    step = lsmr((J @ P).tocsr(), -f, atol=_LSMR_TOL, btol=_LSMR_TOL)[0]
+    length = float(np.linalg.norm(step))
+    if not np.isfinite(length) or length == 0.0:
+        return np.zeros_like(x0)
+    return np.full_like(x0, length / np.sqrt(x0.size))
+
+
+def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=False):
     """least_squares ("trf", robust loss, sparse FD Jacobian, x_scale="jac") on whitened blocks.
 
     The whitening is that of the start point; when a run stops on its evaluation budget
     (``_RESTART_NFEV``) rather than on convergence, it is recomputed where the run stopped and
     the solve restarted from there, which keeps a long, curved valley (weakly observed
     intrinsics) from costing thousands of steps in stale variables.
+
+    ``warm``: x0 is a previous solution (a later round); the first trust radius is then the
+    length of the Gauss-Newton step (:func:`_warm_offset`), as for every restart.
     """
     sparsity = problem.sparsity()
 
-    def run(x_start, budget):
-        P = _block_whitening(problem, x_start, ext, intr, sparsity)
+    def run(x_start, budget, warm_start):
+        P, J = _block_whitening(problem, x_start, ext, intr, sparsity)
         # a residual touching one column of a block (the intrinsics prior) touches the whole
         # block in the whitened variables
         sparsity_y = (sparsity.astype(np.float64) @ abs(P) != 0).astype(np.int8)
+        y0 = (_warm_offset(problem, x_start, ext, intr, P, J) if warm_start
+              else np.zeros_like(x_start))
 
         def fun(y, ext, intr):
-            return problem.residuals(x_start + P @ y, ext, intr)
+            return problem.residuals(x_start + P @ (y - y0), ext, intr)
 
-        sol = least_squares(fun, np.zeros_like(x_start), jac_sparsity=sparsity_y, method="trf",
+        sol = least_squares(fun, y0, jac_sparsity=sparsity_y, method="trf",
                             loss=loss, f_scale=loss_scale_px, x_scale="jac", args=(ext, intr),
-                            max_nfev=budget, tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
-        sol.x = x_start + P @ sol.x
+                            max_nfev=budget, diff_step=_DIFF_STEP,
+                            tr_options={"atol": _LSMR_TOL, "btol": _LSMR_TOL})
+        sol.x = x_start + P @ (sol.x - y0)
         return sol
 
     def restarted():
-        x, nfev = x0, 0
+        x, nfev, warm_start = x0, 0, warm
         total = max_nfev if max_nfev is not None else _MAX_NFEV
         while True:
             budget = min(_RESTART_NFEV, total - nfev)
-            sol = run(x, budget)
+            sol = run(x, budget, warm_start)
             nfev += sol.nfev
             x = sol.x
+            warm_start = True
             if sol.status != 0 or nfev >= total:
                 sol.nfev = nfev
                 return sol
@@ -957,7 +997,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
                            prior)
         x0 = problem.pack(ext, intr, boards, wand_pts)
-        sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev)
+        sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=_round > 0)
         nfev += sol.nfev
         ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
         boards[problem.frames] = b
