@@ -375,7 +375,7 @@ def test_cluster_marker_missing_from_static_is_left_out_when_three_points_remain
     """Tag corners make a cluster of 15 points: one tag lost in the static trial leaves ten, and
     the segment is still posed (with a warning); the walking angles are those of the full cluster."""
     rng = np.random.default_rng(8)
-    static, _, _ = subject(6, rng, angle_scale=2.0)
+    static, _, _ = subject(1, rng, angle_scale=2.0)      # one frame: a steady static trial
     walk, _, _ = subject(20, rng)
 
     def with_corners(markers):
