@@ -26,7 +26,8 @@ from calibration.boards import (
 )
 from kinematics.validation import MarkerlabError
 
-__all__ = ["board_image", "save_board", "add_board_commands", "board_from_args"]
+__all__ = ["board_image", "save_board", "tag_sheet", "save_tag_sheet", "add_board_commands",
+           "board_from_args"]
 
 MM_PER_INCH = 25.4
 
@@ -118,11 +119,15 @@ def save_board(board, path, dpi: float = 300, margin_mm: float = 15.0) -> Path:
     -------
     Path
     """
+    return _save_page(board_image(board, dpi=dpi, margin_mm=margin_mm), path, dpi)
+
+
+def _save_page(image: np.ndarray, path, dpi: float) -> Path:
+    """A grey page as PNG (resolution recorded) or PDF (exact page size), written atomically."""
     path = Path(path)
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in ("png", "pdf"):
         raise MarkerlabError(f"Expected a .png or .pdf output path, got {path.name!r}.")
-    image = board_image(board, dpi=dpi, margin_mm=margin_mm)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -147,6 +152,64 @@ def save_board(board, path, dpi: float = 300, margin_mm: float = 15.0) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def tag_sheet(dictionary: str, tags, *, dpi: float = 300, border_mm: float = 10.0,
+              margin_mm: float = 10.0, columns: int = 4) -> np.ndarray:
+    """A printable sheet of ArUco tags, each at its exact size with its label and id below it.
+
+    Parameters
+    ----------
+    dictionary : str
+        OpenCV dictionary name, e.g. ``"DICT_4X4_50"``.
+    tags : sequence of (label, id, size_m)
+        Each tag's label, id and black-square side (metres).
+    dpi : float
+        Printer resolution, pixels per inch.
+    border_mm : float
+        White quiet zone printed round each tag (the detector needs it).
+    margin_mm : float
+        Page margin.
+    columns : int
+        Tags per row.
+
+    Returns
+    -------
+    ndarray of shape (H, W), uint8
+    """
+    from capture.detection import get_dictionary
+
+    tags = [(str(label), int(i), float(size)) for label, i, size in tags]
+    if not tags:
+        raise MarkerlabError("Expected at least one tag to print, got none.")
+    d = get_dictionary(dictionary)
+    for label, i, size in tags:
+        if not 0 <= i < len(d.bytesList):
+            raise MarkerlabError(f"Tag {label!r}: id {i} is not in {dictionary} (ids 0..{len(d.bytesList) - 1}).")
+        if not 0.005 <= size <= 0.5:
+            raise MarkerlabError(f"Tag {label!r}: expected a size in metres (0.005..0.5), got {size!r}.")
+    border, margin = _px(border_mm / 1000, dpi), _px(margin_mm / 1000, dpi)
+    cell = max(_px(size, dpi) for _, _, size in tags) + 2 * border
+    text_h = int(round(0.25 * cell))
+    cols = max(1, min(int(columns), len(tags)))
+    rows = -(-len(tags) // cols)
+    page = np.full((int(2 * margin + rows * (cell + text_h)), int(2 * margin + cols * cell)), 255, np.uint8)
+    for k, (label, i, size) in enumerate(tags):
+        side = int(round(_px(size, dpi)))
+        img = cv2.aruco.generateImageMarker(d, i, side)
+        r, c = divmod(k, cols)
+        y0 = int(margin + r * (cell + text_h) + (cell - side) / 2)
+        x0 = int(margin + c * cell + (cell - side) / 2)
+        page[y0:y0 + side, x0:x0 + side] = img
+        _write_lines(page, [f"{label}  id {i}  {1000 * size:g} mm"], x0=int(margin + c * cell + border),
+                     y0=int(margin + r * (cell + text_h) + cell - border / 2), height=text_h,
+                     width=int(cell - 2 * border))
+    return page
+
+
+def save_tag_sheet(dictionary: str, tags, path, *, dpi: float = 300, **options) -> Path:
+    """Write :func:`tag_sheet` as PNG or PDF (atomically); print at 100 % and measure a tag."""
+    return _save_page(tag_sheet(dictionary, tags, dpi=dpi, **options), path, dpi)
 
 
 # ---------------------------------------------------------------------------- command line
@@ -179,6 +242,29 @@ def _cmd_make(args: argparse.Namespace) -> int:
     board = board_from_args(args)
     path = save_board(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
     print(f"wrote {path}: {board.describe()} at {args.dpi:g} dpi. Print at 100% and measure a square.")
+    return 0
+
+
+def _cmd_tags(args: argparse.Namespace) -> int:
+    if args.session is not None:
+        from capture.session import load_session
+
+        session = load_session(args.session)
+        sizes = session.document.get("markers", {}).get("tag_sizes", {})
+        default = session.document.get("markers", {}).get("tag_size")
+        if default is None and args.size_mm is None:
+            raise MarkerlabError(f"{session.path}: [markers] gives no tag_size. Likely fix: give --size-mm.")
+        size = args.size_mm / 1000 if args.size_mm is not None else default
+        tags = [(lab, i, sizes.get(lab, size)) for lab, i in session.marker_set.items()]
+        dictionary = session.dictionary
+    else:
+        if not args.ids:
+            raise MarkerlabError("Expected --session SESSION or --ids ID [ID ...] (with --dictionary and --size-mm).")
+        size = (args.size_mm or 60.0) / 1000
+        tags = [(f"tag {i}", i, size) for i in args.ids]
+        dictionary = args.dictionary
+    path = save_tag_sheet(dictionary, tags, args.output, dpi=args.dpi)
+    print(f"wrote {path}: {len(tags)} tags of {dictionary} at {args.dpi:g} dpi. Print at 100% and measure a tag.")
     return 0
 
 
@@ -238,7 +324,8 @@ def add_board_commands(subparsers) -> argparse.ArgumentParser:
     Each command's ``func(args)`` returns the exit code (0 fits / written, 1 the board does
     not fit the image); user errors raise :class:`MarkerlabError`.
     """
-    board = subparsers.add_parser("board", help="make a printable calibration board, or check a photo of one")
+    board = subparsers.add_parser("board", help="make a printable calibration board or tag sheet, or check a "
+                                  "photo of a board")
     sub = board.add_subparsers(dest="board_command", metavar="ACTION")
     make = sub.add_parser("make", help="write a printable board (PNG or PDF) with its definition in the margin")
     _add_board_options(make)
@@ -251,6 +338,15 @@ def add_board_commands(subparsers) -> argparse.ArgumentParser:
     _add_board_options(check)
     check.add_argument("--frames", type=int, default=5, help="video: frames to check (default 5)")
     check.set_defaults(func=_cmd_check)
+    tags = sub.add_parser("tags", help="write a printable sheet of marker tags (a session's, or given ids)")
+    tags.add_argument("output", help="output file, .png or .pdf")
+    tags.add_argument("--session", default=None, help="print every tag of this session's marker set")
+    tags.add_argument("--ids", type=int, nargs="+", default=None, help="tag ids to print (without --session)")
+    tags.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
+    tags.add_argument("--size-mm", type=float, default=None,
+                      help="black-square side, mm (default: the session's tag sizes, else 60)")
+    tags.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    tags.set_defaults(func=_cmd_tags)
 
     def _help(_args):
         board.print_help()

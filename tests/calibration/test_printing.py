@@ -147,3 +147,31 @@ def test_board_check_real_inverted_video(capsys):
     assert _run(["board", "check", str(video), *common]) == 1  # the print is white-on-black
     out = capsys.readouterr().out
     assert "inverted (white-on-black) print" in out and "does not fit" in out
+
+
+def test_tag_sheet_prints_each_tag_at_its_size_and_id(tmp_path):
+    from calibration.printing import save_tag_sheet, tag_sheet
+    from capture.detection import detect_aruco
+
+    tags = [("RASI", 0, 0.07), ("RLFE", 7, 0.06), ("SAC1", 21, 0.07), ("RTOE", 30, 0.05), ("X", 3, 0.04)]
+    page = tag_sheet("DICT_4X4_50", tags, dpi=200)
+    det = detect_aruco(page, "DICT_4X4_50")
+    assert sorted(det.ids.tolist()) == sorted(i for _, i, _ in tags)
+    for tag_id, quad in zip(det.ids, det.corners):
+        size = next(s for _, i, s in tags if i == tag_id)
+        side = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+        # black square side = size * dpi / 25.4 mm, to the pixel grid's rounding
+        np.testing.assert_allclose(side, size * 1000 / 25.4 * 200, atol=1.0)
+    path = save_tag_sheet("DICT_4X4_50", tags, tmp_path / "tags.png", dpi=200)
+    assert path.is_file()
+    with pytest.raises(MarkerlabError, match="id 60 is not in DICT_4X4_50"):
+        tag_sheet("DICT_4X4_50", [("Y", 60, 0.05)])
+
+
+def test_board_tags_command(tmp_path):
+    from capture.cli import main
+
+    out = tmp_path / "tags.pdf"
+    assert main(["board", "tags", str(out), "--ids", "0", "1", "2", "--size-mm", "50"]) == 0
+    assert out.is_file() and out.read_bytes()[:4] == b"%PDF"
+    assert main(["board", "tags", str(tmp_path / "t.png")]) == 2
