@@ -11,8 +11,6 @@ included, so the board is surrounded by the dark quiet zone that inverted detect
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -24,9 +22,10 @@ from calibration.boards import (
     Chessboard,
     diagnose_board,
 )
+from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
 
-__all__ = ["board_image", "save_board", "tag_sheet", "save_tag_sheet", "add_board_commands",
+__all__ = ["board_image", "save_board", "tag_sheet", "tag_pages", "save_tag_sheet", "add_board_commands",
            "board_from_args"]
 
 MM_PER_INCH = 25.4
@@ -138,20 +137,16 @@ def _save_page(image: np.ndarray, path, dpi: float) -> Path:
     ax.imshow(image, cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
     ax.set_axis_off()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix="." + fmt, dir=path.parent)
-    os.close(fd)
-    try:
+
+    def write(tmp: Path) -> None:
         if fmt == "png":
             import matplotlib.image
 
             matplotlib.image.imsave(tmp, image, cmap="gray", vmin=0, vmax=255, dpi=dpi, format="png")
         else:
             fig.savefig(tmp, format="pdf", dpi=dpi)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+
+    return atomic_write(path, write)
 
 
 def tag_sheet(dictionary: str, tags, *, dpi: float = 300, border_mm: float = 10.0,
@@ -207,9 +202,58 @@ def tag_sheet(dictionary: str, tags, *, dpi: float = 300, border_mm: float = 10.
     return page
 
 
-def save_tag_sheet(dictionary: str, tags, path, *, dpi: float = 300, **options) -> Path:
-    """Write :func:`tag_sheet` as PNG or PDF (atomically); print at 100 % and measure a tag."""
-    return _save_page(tag_sheet(dictionary, tags, dpi=dpi, **options), path, dpi)
+def tag_pages(dictionary: str, tags, *, dpi: float = 300, page_mm=(210.0, 297.0), border_mm: float = 10.0,
+              margin_mm: float = 10.0) -> list[np.ndarray]:
+    """:func:`tag_sheet` split over pages of `page_mm` (width, height; A4 by default), as many
+    tags per page as fit; every page has the full page size."""
+    tags = list(tags)
+    if not tags:
+        raise MarkerlabError("Expected at least one tag to print, got none.")
+    width, height = (_px(v / 1000, dpi) for v in page_mm)
+    border, margin = _px(border_mm / 1000, dpi), _px(margin_mm / 1000, dpi)
+    cell = max(_px(float(size), dpi) for _, _, size in tags) + 2 * border
+    cols = int((width - 2 * margin) // cell)
+    rows = int((height - 2 * margin) // (1.25 * cell))
+    if cols < 1 or rows < 1:
+        raise MarkerlabError(f"A tag of {max(float(t[2]) for t in tags) * 1000:g} mm with its quiet zone does not fit "
+                             f"a page of {page_mm[0]:g} x {page_mm[1]:g} mm. Likely fix: a larger page or smaller tags.")
+    pages = []
+    for k in range(0, len(tags), cols * rows):
+        sheet = tag_sheet(dictionary, tags[k:k + cols * rows], dpi=dpi, border_mm=border_mm,
+                          margin_mm=margin_mm, columns=cols)
+        page = np.full((int(round(height)), int(round(width))), 255, np.uint8)
+        h, w = min(sheet.shape[0], page.shape[0]), min(sheet.shape[1], page.shape[1])
+        page[:h, :w] = sheet[:h, :w]
+        pages.append(page)
+    return pages
+
+
+def save_tag_sheet(dictionary: str, tags, path, *, dpi: float = 300, page_mm=(210.0, 297.0)) -> list[Path]:
+    """Write :func:`tag_pages` (atomically): one PDF of several pages, or one PNG per page
+    (``name.png``, or ``name-1.png``, ``name-2.png`` ... for several). Print at 100 % and
+    measure a tag."""
+    path = Path(path)
+    pages = tag_pages(dictionary, tags, dpi=dpi, page_mm=page_mm)
+    if path.suffix.lower() == ".pdf" and len(pages) > 1:
+        from matplotlib.backends.backend_pdf import PdfPages
+        from matplotlib.figure import Figure
+
+        def write(tmp: Path) -> None:
+            with PdfPages(tmp) as pdf:
+                for page in pages:
+                    h, w = page.shape
+                    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+                    ax = fig.add_axes((0, 0, 1, 1))
+                    ax.imshow(page, cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
+                    ax.set_axis_off()
+                    pdf.savefig(fig, dpi=dpi)
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return [atomic_write(path, write)]
+    if len(pages) == 1:
+        return [_save_page(pages[0], path, dpi)]
+    return [_save_page(page, path.with_name(f"{path.stem}-{k + 1}{path.suffix}"), dpi)
+            for k, page in enumerate(pages)]
 
 
 # ---------------------------------------------------------------------------- command line
@@ -263,8 +307,9 @@ def _cmd_tags(args: argparse.Namespace) -> int:
         size = (args.size_mm or 60.0) / 1000
         tags = [(f"tag {i}", i, size) for i in args.ids]
         dictionary = args.dictionary
-    path = save_tag_sheet(dictionary, tags, args.output, dpi=args.dpi)
-    print(f"wrote {path}: {len(tags)} tags of {dictionary} at {args.dpi:g} dpi. Print at 100% and measure a tag.")
+    paths = save_tag_sheet(dictionary, tags, args.output, dpi=args.dpi, page_mm=tuple(args.page_mm))
+    print(f"wrote {', '.join(map(str, paths))}: {len(tags)} tags of {dictionary} at {args.dpi:g} dpi on "
+          f"{args.page_mm[0]:g} x {args.page_mm[1]:g} mm pages. Print at 100% and measure a tag.")
     return 0
 
 
@@ -346,6 +391,8 @@ def add_board_commands(subparsers) -> argparse.ArgumentParser:
     tags.add_argument("--size-mm", type=float, default=None,
                       help="black-square side, mm (default: the session's tag sizes, else 60)")
     tags.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    tags.add_argument("--page-mm", type=float, nargs=2, metavar=("W", "H"), default=(210.0, 297.0),
+                      help="page size, mm (default A4: 210 297)")
     tags.set_defaults(func=_cmd_tags)
 
     def _help(_args):

@@ -11,12 +11,12 @@ angles in degrees only in the text of ``summary()`` and in fields named ``*_deg`
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from kinematics.files import atomic_write
 
 __all__ = ["CalibrationReport", "coverage_grid"]
 
@@ -218,12 +218,4 @@ class CalibrationReport:
         ax.set_ylabel("y (px)")
         fig.tight_layout()
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, format="png")
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))

@@ -20,8 +20,6 @@ Writes are atomic (a temporary file in the same folder, then ``os.replace``).
 
 from __future__ import annotations
 
-import os
-import tempfile
 import tomllib
 import warnings
 from collections.abc import Iterator
@@ -33,6 +31,7 @@ import tomli_w
 from scipy.spatial.transform import Rotation
 
 from calibration.camera import Camera
+from kinematics.files import atomic_write_text
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["CameraRig", "RigError", "RigFileError"]
@@ -219,7 +218,7 @@ class CameraRig:
             doc = self._caliscope_dict()
         else:
             raise RigFileError(f"Expected `format` to be one of {_FORMATS}, got {format!r}.")
-        _atomic_write(path, tomli_w.dumps(doc))
+        atomic_write_text(path, tomli_w.dumps(doc))
         return path
 
     def _anipose_dict(self, metadata: dict) -> dict:
@@ -373,20 +372,5 @@ def _camera(where, name, size, matrix, distortion, rotation, translation, model)
         raise
     except MarkerlabError as exc:
         raise RigFileError(f"In {where}: {exc}") from None
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 

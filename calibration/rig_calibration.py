@@ -17,8 +17,6 @@ up on the floor the lab frame is the board frame turned half a turn about x:
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +33,7 @@ from calibration.bundle import (
 )
 from calibration.camera import Camera
 from calibration.rig import CameraRig
+from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -645,15 +644,7 @@ def plot_camera_layout(rig: CameraRig, path, *, volume=None, axis_length: float 
     ax.set_title("camera layout (top view)")
     ax.grid(True, alpha=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
 
 
 def wand_lengths(rig: CameraRig, image_points) -> np.ndarray:

@@ -46,7 +46,6 @@ import csv
 import io
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -54,6 +53,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = [
@@ -542,36 +542,6 @@ class MarkerTrajectories:
         Only positions, labels, rate and frame numbers are stored.
         """
         return _write_csv(self, Path(path))
-
-
-# ====================================================================== atomic writes
-def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp_path)`` then rename the temporary file over `path`.
-
-    The temporary file lives in the target's folder (so the rename is atomic
-    on POSIX and Windows) and keeps the target's suffix; it is removed if
-    `write` raises. The result gets the permissions of the file it replaces,
-    or the usual ones for a new file (0666 less the umask), not the private
-    0600 of a temporary file.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        try:
-            mode = path.stat().st_mode & 0o7777
-        except FileNotFoundError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.chmod(tmp_path, mode)
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise
-    return path
 
 
 # ====================================================================== TRC

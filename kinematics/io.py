@@ -32,14 +32,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from kinematics.files import atomic_write_text
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -56,24 +55,6 @@ _FLOAT_FMT = "{:.10g}"
 
 class AnglesFileError(MarkerlabError):
     """An angles file (CSV or MOT) is malformed, or the data cannot be written."""
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _check_table(time, columns: Mapping[str, np.ndarray], path) -> tuple[np.ndarray, list[str], np.ndarray]:
@@ -149,7 +130,7 @@ def write_angles_csv(path, time, columns: Mapping[str, np.ndarray], *, in_degree
     path = Path(path)
     time, names, data = _check_table(time, columns, path)
     head = f"# inDegrees={'yes' if in_degrees else 'no'}\n" + ",".join(["time", *names]) + "\n"
-    _atomic_write_text(path, head + _rows(time, data, ","))
+    atomic_write_text(path, head + _rows(time, data, ","))
     return path
 
 
@@ -255,7 +236,7 @@ def write_mot(path, time, columns: Mapping[str, np.ndarray], in_degrees: bool = 
     head = (f"{title}\nversion=1\nnRows={time.shape[0]}\nnColumns={len(names) + 1}\n"
             f"inDegrees={'yes' if in_degrees else 'no'}\nendheader\n"
             + "\t".join(["time", *names]) + "\n")
-    _atomic_write_text(path, head + _rows(time, data, "\t"))
+    atomic_write_text(path, head + _rows(time, data, "\t"))
     return path
 
 

@@ -1041,7 +1041,7 @@ class CalibratedModel:
         """Write the calibration, with the model definition embedded, to a TOML file (atomic)."""
         import tomli_w
 
-        from kinematics.io import _atomic_write_text
+        from kinematics.files import atomic_write_text
 
         doc = {
             "calibration": {"format": _FORMAT_VERSION, "model_source": self.model.source},
@@ -1053,7 +1053,7 @@ class CalibratedModel:
                              for name, (seg, local) in self.fixed_points.items()},
         }
         path = Path(path)
-        _atomic_write_text(path, tomli_w.dumps(doc))
+        atomic_write_text(path, tomli_w.dumps(doc))
         return path
 
     @classmethod

@@ -162,8 +162,8 @@ def test_tag_sheet_prints_each_tag_at_its_size_and_id(tmp_path):
         side = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
         # black square side = size * dpi / 25.4 mm, to the pixel grid's rounding
         np.testing.assert_allclose(side, size * 1000 / 25.4 * 200, atol=1.0)
-    path = save_tag_sheet("DICT_4X4_50", tags, tmp_path / "tags.png", dpi=200)
-    assert path.is_file()
+    paths = save_tag_sheet("DICT_4X4_50", tags, tmp_path / "tags.png", dpi=200)
+    assert len(paths) == 2 and all(p.is_file() for p in paths)     # 4 tags of 70 mm to an A4 page
     with pytest.raises(MarkerlabError, match="id 60 is not in DICT_4X4_50"):
         tag_sheet("DICT_4X4_50", [("Y", 60, 0.05)])
 
@@ -175,3 +175,21 @@ def test_board_tags_command(tmp_path):
     assert main(["board", "tags", str(out), "--ids", "0", "1", "2", "--size-mm", "50"]) == 0
     assert out.is_file() and out.read_bytes()[:4] == b"%PDF"
     assert main(["board", "tags", str(tmp_path / "t.png")]) == 2
+
+
+def test_tag_pages_fit_the_page_and_hold_every_tag(tmp_path):
+    from calibration.printing import save_tag_sheet, tag_pages
+    from capture.detection import detect_aruco
+
+    tags = [(f"T{i}", i, 0.07 if i % 2 else 0.06) for i in range(11)]
+    pages = tag_pages("DICT_4X4_50", tags, dpi=100)
+    a4 = (round(210 / 25.4 * 100), round(297 / 25.4 * 100))
+    assert len(pages) == 3 and all(p.shape == (a4[1], a4[0]) for p in pages)   # 2 x 2 tags per page
+    found = sorted(i for p in pages for i in detect_aruco(p, "DICT_4X4_50").ids.tolist())
+    assert found == list(range(11))
+    paths = save_tag_sheet("DICT_4X4_50", tags, tmp_path / "t.png", dpi=100)
+    assert [p.name for p in paths] == ["t-1.png", "t-2.png", "t-3.png"]
+    (pdf,) = save_tag_sheet("DICT_4X4_50", tags, tmp_path / "t.pdf", dpi=100)
+    assert pdf.read_bytes().count(b"/Type /Page\n") + pdf.read_bytes().count(b"/Type /Page ") >= 3
+    with pytest.raises(MarkerlabError, match="does not fit a page"):
+        tag_pages("DICT_4X4_50", [("big", 0, 0.3)], page_mm=(210, 297))
