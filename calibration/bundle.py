@@ -55,7 +55,7 @@ import scipy.sparse
 from scipy.optimize import least_squares
 from scipy.sparse.linalg import lsmr
 
-from calibration.camera import Camera
+from calibration.camera import Camera, polynomial_distortion
 from kinematics.validation import MarkerlabError, check_shape
 
 try:  # BLAS threads fight over a small machine during the many short sparse products of LSMR
@@ -126,13 +126,7 @@ def _invert(T: np.ndarray) -> np.ndarray:
 def _project_normalised(x, y, intr):
     """Apply OpenCV's 5-term distortion and the camera matrix; `intr` (..., 9) broadcasts."""
     fx, fy, cx, cy, k1, k2, p1, p2, k3 = np.moveaxis(intr, -1, 0)
-    xx = x * x
-    yy = y * y
-    xy = x * y
-    r2 = xx + yy
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    xd, yd = polynomial_distortion(x, y, k1, k2, k3, p1, p2)[:2]
     return np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
 
 

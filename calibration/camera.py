@@ -47,7 +47,7 @@ from scipy.spatial.transform import Rotation
 
 from kinematics.validation import MarkerlabError, check_shape
 
-__all__ = ["Camera", "CameraError", "PINHOLE_DISTORTION_LENGTHS"]
+__all__ = ["Camera", "CameraError", "PINHOLE_DISTORTION_LENGTHS", "polynomial_distortion"]
 
 #: Lengths of the distortion vector that OpenCV accepts for the pinhole model.
 PINHOLE_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
@@ -679,3 +679,24 @@ class Camera:
         with np.errstate(invalid="ignore"):
             return ((px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5)
                     & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5))
+
+
+def polynomial_distortion(x, y, k1, k2, k3, p1, p2, jacobian=False):
+    """OpenCV's 5-coefficient lens at normalised (x, y): distorted (x_d, y_d), the radial factor
+    and, if `jacobian`, d(x_d, y_d)/d(x, y) = [[j00, j01], [j01, j11]] (symmetric; else zeros).
+
+    The polynomial case of :meth:`Camera.project`, written with scalar operations only so that
+    numba compiles it as it stands (capture.triangulation's kernels) and numpy evaluates it on
+    arrays (calibration.bundle)."""
+    xx = x * x
+    yy = y * y
+    xy = x * y
+    r2 = xx + yy
+    rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)
+    if not jacobian:
+        return xd, yd, rad, 0.0, 0.0, 0.0
+    drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)       # 2 d(radial)/d(r2)
+    return (xd, yd, rad, rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x,
+            xy * drad + 2.0 * p1 * x + 2.0 * p2 * y, rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x)

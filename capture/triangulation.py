@@ -52,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.camera import polynomial_distortion
 from calibration.rig import CameraRig
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
@@ -805,24 +806,6 @@ def _lens_source(cp, c):
             cp[c, _CP2])
 
 
-def _distort_source(x, y, k1, k2, k3, p1, p2, jacobian):
-    """The polynomial lens at normalised (x, y): distorted (x_d, y_d), the radial factor and,
-    if `jacobian`, d(x_d, y_d)/d(x, y) = [[j00, j01], [j01, j11]] (symmetric; else zeros).
-    The model of Camera.project (see _Solver._evaluate_polynomial)."""
-    xx = x * x
-    yy = y * y
-    xy = x * y
-    r2 = xx + yy
-    rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = rad * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = rad * y + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)
-    if not jacobian:
-        return xd, yd, rad, 0.0, 0.0, 0.0
-    drad = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)       # 2 d(radial)/d(r2)
-    return (xd, yd, rad, rad + xx * drad + 2.0 * p1 * y + 6.0 * p2 * x,
-            xy * drad + 2.0 * p1 * x + 2.0 * p2 * y, rad + yy * drad + 6.0 * p1 * y + 2.0 * p2 * x)
-
-
 def _residual_source(cp, c, X0, X1, X2, u, v, jacobian):
     """Projected minus observed pixel (u, v) of lab point X in camera c, and if `jacobian` its
     lab derivatives (du/dX0..2, dv/dX0..2); NaN if z_cam <= 0."""
@@ -1189,7 +1172,7 @@ if _numba is not None:  # pragma: no branch
     _cofactors = _jit(_cofactors_source)
     _adjugate_solve = _jit(_adjugate_solve_source)
     _lens = _jit(_lens_source)
-    _distort = _jit(_distort_source)
+    _distort = _jit(polynomial_distortion)
     _residual = _inline(_residual_source)
     _linear_point = _inline(_linear_point_source)
     _gauss_newton_point = _inline(_gauss_newton_point_source)

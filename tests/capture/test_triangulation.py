@@ -18,16 +18,22 @@ from tests.data import shared_data
 LENGTHS = (0, 4, 5, 8, 12, 14)
 
 
+def camera_placement(rng, i, n_cams):
+    """Camera i of n on a ring 2.5-4 m from the origin, 0.5-2.5 m high: (eye, K) for 1280 x 720."""
+    a = 2 * np.pi * i / n_cams + rng.uniform(-0.3, 0.3)
+    r = rng.uniform(2.5, 4.0)
+    eye = [r * np.cos(a), r * np.sin(a), rng.uniform(0.5, 2.5)]
+    f = rng.uniform(700, 1400)
+    K = [[f, 0, 640 + rng.uniform(-20, 20)], [0, f * rng.uniform(0.99, 1.01), 360], [0, 0, 1]]
+    return eye, K
+
+
 def random_rig(n_cams, seed, fisheye_every=0):
     """Cameras 2.5-4 m from the origin, 0.5-2.5 m high, looking at the volume's centre."""
     rng = np.random.default_rng(seed)
     cameras = []
     for i in range(n_cams):
-        a = 2 * np.pi * i / n_cams + rng.uniform(-0.3, 0.3)
-        r = rng.uniform(2.5, 4.0)
-        eye = [r * np.cos(a), r * np.sin(a), rng.uniform(0.5, 2.5)]
-        f = rng.uniform(700, 1400)
-        K = [[f, 0, 640 + rng.uniform(-20, 20)], [0, f * rng.uniform(0.99, 1.01), 360], [0, 0, 1]]
+        eye, K = camera_placement(rng, i, n_cams)
         if fisheye_every and i % fisheye_every == fisheye_every - 1:
             dist, model = rng.normal(0, 0.02, 4), "fisheye"
         else:

@@ -7,6 +7,7 @@ import capture.triangulation as tri
 from calibration.camera import Camera
 from calibration.rig import CameraRig
 from capture.triangulation import triangulate
+from tests.capture.test_triangulation import camera_placement
 
 pytest.importorskip("numba")
 
@@ -17,11 +18,7 @@ def polynomial_rig(n_cams, seed):
     rng = np.random.default_rng(seed)
     cameras = []
     for i in range(n_cams):
-        a = 2 * np.pi * i / n_cams + rng.uniform(-0.3, 0.3)
-        r = rng.uniform(2.5, 4.0)
-        eye = [r * np.cos(a), r * np.sin(a), rng.uniform(0.5, 2.5)]
-        f = rng.uniform(700, 1400)
-        K = [[f, 0, 640 + rng.uniform(-20, 20)], [0, f * rng.uniform(0.99, 1.01), 360], [0, 0, 1]]
+        eye, K = camera_placement(rng, i, n_cams)
         n = (0, 4, 5)[min(i, 1 + i % 2)]
         dist = (np.array([rng.uniform(-0.35, 0.1), 0.05, 0.001, -0.001, 0.01])
                 * rng.uniform(0.5, 1.0, 5))[:n]
