@@ -8,7 +8,8 @@
    capture.detect_trial.detect_trial against bare decoding + ArucoDetector.detectMarkers on the
    same frames, one OpenCV thread each; then the pipeline with 2 worker processes against 1.
 
-Run:  /work/venv/bin/python benchmarks/detection.py [--frames 240]
+Run:  /work/venv/bin/python benchmarks/detection.py [--frames 240] [--refine-only] [--compare REV]
+(``--compare REV`` also times capture/edges.py as it was at git revision REV.)
 Every ratio is against a baseline run in the same process.
 """
 
@@ -40,7 +41,8 @@ def _best(f, number, repeat=7):
     return min(timeit.repeat(f, number=number, repeat=repeat)) / number
 
 
-def refinement_cost() -> dict:
+def refinement_cost(old=None) -> dict:
+    """Best times of each refinement; `old`: capture.edges at another revision, timed too."""
     cv2.setNumThreads(1)
     rng = np.random.default_rng(1)
     tags = []
@@ -72,15 +74,24 @@ def refinement_cost() -> dict:
     def edges():
         refine_tag_corners(img, raw, DICT.markerSize)
 
+    def edges_old():
+        old.refine_tag_corners(img, raw, DICT.markerSize)
+
     edges()                                    # compile / load the kernel
-    t_sub = t_edges = t_det_none = t_det_sub = np.inf
+    dev_old = np.nan
+    if old is not None:
+        dev_old = np.abs(old.refine_tag_corners(img, raw, DICT.markerSize)
+                         - refine_tag_corners(img, raw, DICT.markerSize)).max()
+    t_sub = t_edges = t_old = t_det_none = t_det_sub = np.inf
     for _ in range(15):                        # interleaved, best of each (shared machine)
         t_sub = min(t_sub, _best(subpix, 50, 1))
         t_edges = min(t_edges, _best(edges, 50, 1))
+        if old is not None:
+            t_old = min(t_old, _best(edges_old, 50, 1))
         t_det_none = min(t_det_none, _best(lambda: d_none.detectMarkers(img), 5, 1))
         t_det_sub = min(t_det_sub, _best(lambda: d_sub.detectMarkers(img), 5, 1))
     return {"n_tags": len(raw), "cornerSubPix": t_sub, "detect_none": t_det_none, "detect_subpix": t_det_sub,
-            "edges": t_edges}
+            "edges": t_edges, "edges_old": t_old, "old_deviation_px": dev_old}
 
 
 def render_trial(folder: Path, n_frames: int, n_cams: int = 4, size=(1280, 720), n_tags: int = 12) -> list[Path]:
@@ -146,9 +157,14 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=240, help="frames per camera")
     ap.add_argument("--refine-only", action="store_true", help="only the corner refinement cost")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
+    ap.add_argument("--compare", metavar="REV", help="also time capture/edges.py at this git revision")
     args = ap.parse_args(argv)
 
-    r = refinement_cost()
+    old = None
+    if args.compare:
+        from benchmarks.revision import module_at
+        old = module_at(args.compare, "capture/edges.py")
+    r = refinement_cost(old)
     step = r["detect_subpix"] - r["detect_none"]
     print(f"[refinement] {r['n_tags']} tags, 1280x720, one thread")
     print(f"  detectMarkers NONE           {r['detect_none'] * 1e3:8.3f} ms")
@@ -157,6 +173,10 @@ def main(argv=None) -> int:
     print(f"  edge fit (capture.edges)     {r['edges'] * 1e3:8.3f} ms")
     print(f"  edge fit / cornerSubPix      {r['edges'] / r['cornerSubPix']:8.2f} x")
     print(f"  edge fit / detectMarkers     {r['edges'] / r['detect_none']:8.3f} x")
+    if old is not None:
+        print(f"  edge fit at {args.compare:<16} {r['edges_old'] * 1e3:8.3f} ms  "
+              f"({r['edges_old'] / r['cornerSubPix']:.2f} x cornerSubPix; ours / it "
+              f"{r['edges'] / r['edges_old']:.3f}; corners within {r['old_deviation_px']:.1e} px)")
     if args.refine_only:
         return 0
 

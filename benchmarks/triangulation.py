@@ -28,9 +28,6 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -39,6 +36,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
+from benchmarks.revision import module_at  # noqa: E402
 from calibration.camera import Camera  # noqa: E402
 from calibration.rig import CameraRig  # noqa: E402
 from capture.triangulation import triangulate  # noqa: E402
@@ -83,21 +81,8 @@ def best_times(fns, repeat=5):
 
 
 def triangulation_at(rev: str):
-    """capture.triangulation as it was at git revision `rev`, as a separate module (loaded
-    from a copy in the temporary directory, where numba can cache its kernels)."""
-    root = Path(__file__).resolve().parent.parent
-    src = subprocess.run(["git", "show", f"{rev}:capture/triangulation.py"], cwd=root,
-                         capture_output=True, text=True, check=True).stdout
-    name = f"_triangulation_{rev}"
-    path = Path(tempfile.gettempdir()) / "markerlab_compare" / rev / f"{name}.py"
-    if not path.is_file() or path.read_text() != src:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(src)
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module                       # dataclasses look the module up
-    spec.loader.exec_module(module)
-    return module
+    """capture.triangulation as it was at git revision `rev`, as a separate module."""
+    return module_at(rev, "capture/triangulation.py")
 
 
 def per_point_dlt(rig: CameraRig, obs: np.ndarray) -> np.ndarray:

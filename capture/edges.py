@@ -337,10 +337,13 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
         return corners.reshape(0, 4, 2)
     out, failed = _refine_once(grey, corners, marker_size, border_bits=border_bits, camera=camera,
                                settings=settings, backend=backend)
-    if failed.any():
-        failed &= np.isfinite(corners).all(axis=(1, 2))
-    if failed.any():
+    if np.count_nonzero(failed):
+        # cornerSubPix needs its start inside the image
         g = np.asarray(grey)
+        h, w = g.shape[:2]
+        failed &= ((corners[..., 0] >= 0) & (corners[..., 0] <= w - 1) & (corners[..., 1] >= 0)
+                   & (corners[..., 1] <= h - 1)).all(axis=1)
+    if np.count_nonzero(failed):
         g = g if g.dtype in (np.uint8, np.float32) else g.astype(np.float32)
         start = corners[failed].reshape(-1, 1, 2).astype(np.float32)
         module = np.linalg.norm(corners[failed] - np.roll(corners[failed], -1, 1), axis=-1).mean()
@@ -385,6 +388,20 @@ except ImportError:  # pragma: no cover
     _numba = None
 
 
+def _bilinear_source(grey, qx, qy):
+    """Bilinear grey level at (qx, qy), which must lie in [0, W - 1) x [0, H - 1)."""
+    ix = int(qx)
+    iy = int(qy)
+    fx = qx - ix
+    fy = qy - iy
+    v00 = np.float64(grey[iy, ix])
+    v01 = np.float64(grey[iy, ix + 1])
+    v10 = np.float64(grey[iy + 1, ix])
+    v11 = np.float64(grey[iy + 1, ix + 1])
+    top = v00 + (v01 - v00) * fx
+    return top + (v10 + (v11 - v10) * fx - top) * fy
+
+
 def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_across, window_modules,
                          min_w, max_w, end_margin, min_contrast, widen, xs, ys, ok, trap_sum):
     """Edge points of the side (x0, y0) -> (x1, y1) of a tag whose opposite side has midpoint
@@ -409,45 +426,38 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
     lev_out = 0.0
     wmax = W - 1.001
     hmax = H - 1.001
+    last_s = n_across - 1
     for m in range(n_along):
         t = margin + dt * m
         bx = x0 + t * dx
         by = y0 + t * dy
         px = bx - h * nx
         py = by - h * ny
-        trap = 0.0
-        first = 0.0
-        last = 0.0
-        for s in range(n_across):
-            qx, qy = px, py
-            if not inside:
-                qx = min(max(qx, 0.0), wmax)
-                qy = min(max(qy, 0.0), hmax)
-            ix = int(qx)
-            iy = int(qy)
-            fx = qx - ix
-            fy = qy - iy
-            v00 = np.float64(grey[iy, ix])
-            v01 = np.float64(grey[iy, ix + 1])
-            v10 = np.float64(grey[iy + 1, ix])
-            v11 = np.float64(grey[iy + 1, ix + 1])
-            top = v00 + (v01 - v00) * fx
-            v = top + (v10 + (v11 - v10) * fx - top) * fy
-            trap += v
-            if s == 0:
-                first = v
-            elif s == 1:
-                lev_in += v
-            elif s == n_across - 2:
-                lev_out += v
-            px += sx_step
-            py += sy_step
-        last = v
-        lev_in += first
-        lev_out += last
+        if inside:
+            first = _bilinear(grey, px, py)
+            second = _bilinear(grey, px + sx_step, py + sy_step)
+            pen = _bilinear(grey, px + (last_s - 1) * sx_step, py + (last_s - 1) * sy_step)
+            last = _bilinear(grey, px + last_s * sx_step, py + last_s * sy_step)
+            trap = second + pen
+            for s in range(2, last_s - 1):
+                trap += _bilinear(grey, px + s * sx_step, py + s * sy_step)
+        else:
+            first = _bilinear(grey, min(max(px, 0.0), wmax), min(max(py, 0.0), hmax))
+            qx, qy = px + sx_step, py + sy_step
+            second = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+            qx, qy = px + (last_s - 1) * sx_step, py + (last_s - 1) * sy_step
+            pen = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+            qx, qy = px + last_s * sx_step, py + last_s * sy_step
+            last = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+            trap = second + pen
+            for s in range(2, last_s - 1):
+                qx, qy = px + s * sx_step, py + s * sy_step
+                trap += _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+        lev_in += first + second
+        lev_out += last + pen
         xs[m] = bx          # base point; the edge offset is added below
         ys[m] = by
-        trap_sum[m] = trap - 0.5 * (first + last)
+        trap_sum[m] = trap + 0.5 * (first + last)   # trapezoid rule over the n_across samples
     lev_in /= 2.0 * n_along
     lev_out /= 2.0 * n_along
     contrast = lev_out - lev_in
@@ -548,8 +558,19 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                             sxx += ddx * ddx
                             syy += ddy * ddy
                             sxy += ddx * ddy
-                    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-                    a, b = -np.sin(theta), np.cos(theta)
+                    # direction of largest spread: the principal eigenvector of the scatter
+                    # matrix, in the form without cancellation for either sign of sxx - syy
+                    dd = sxx - syy
+                    rr = np.sqrt(dd * dd + 4.0 * sxy * sxy)
+                    if dd >= 0:
+                        ux, uy = dd + rr, 2.0 * sxy
+                    else:
+                        ux, uy = 2.0 * sxy, rr - dd
+                    un = np.sqrt(ux * ux + uy * uy)
+                    if un > 0:
+                        a, b = -uy / un, ux / un
+                    else:
+                        a, b = 0.0, 1.0
                     c = -(a * cx + b * cy)
                     if rnd == 0:
                         ms = 0.0
@@ -568,14 +589,15 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
             if not good:
                 continue            # this pass failed: keep the corners, try the next pass
             for i in range(4):
-                p = lines[(i + 3) % 4]
-                q = lines[i]
-                z = p[0] * q[1] - p[1] * q[0]
+                h = (i + 3) % 4
+                pa, pb, pc = lines[h, 0], lines[h, 1], lines[h, 2]
+                qa, qb, qc = lines[i, 0], lines[i, 1], lines[i, 2]
+                z = pa * qb - pb * qa
                 if abs(z) < 1e-12:
                     good = False
                     break
-                new[i, 0] = (p[1] * q[2] - p[2] * q[1]) / z
-                new[i, 1] = (p[2] * q[0] - p[0] * q[2]) / z
+                new[i, 0] = (pb * qc - pc * qb) / z
+                new[i, 1] = (pc * qa - pa * qc) / z
             if good:
                 for i in range(4):
                     last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
@@ -594,17 +616,27 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
 
 if _numba is not None:  # pragma: no branch
     _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
-    _measure_side = _jit(_measure_side_source)
+    _bilinear = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
+                            inline="always")(_bilinear_source)
+    _measure_side = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True,
+                                inline="always")(_measure_side_source)
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
 else:  # pragma: no cover
-    _measure_side = _edge_points_kernel = _kernel = None
+    _bilinear = _measure_side = _edge_points_kernel = _kernel = None
+
+
+@functools.lru_cache(maxsize=16)
+def _kernel_settings(s: EdgeRefineSettings) -> tuple:
+    """The kernel's arguments after the corners and module count, for settings `s`."""
+    n_iter = int(max(1, s.iterations))
+    return (_n_along(s, 1), _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across),
+            float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
+            float(s.end_margin_px), n_iter, float(s.min_contrast), float(s.max_shift_px),
+            float(s.first_pass_window), int(s.max_iterations), float(s.tolerance_px))
 
 
 def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings) -> np.ndarray:
-    n_iter = int(max(1, s.iterations))
-    return _kernel(grey, np.ascontiguousarray(corners, np.float64), float(n_modules), _n_along(s, 1),
-                   _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across), float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-                   float(s.end_margin_px), n_iter, float(s.min_contrast),
-                   float(s.max_shift_px), float(s.first_pass_window), int(s.max_iterations),
-                   float(s.tolerance_px))
+    if not corners.flags.c_contiguous:
+        corners = np.ascontiguousarray(corners)
+    return _kernel(grey, corners, float(n_modules), *_kernel_settings(s))

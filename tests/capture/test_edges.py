@@ -238,3 +238,14 @@ def test_far_off_initial_corners_are_retried_from_cornersubpix():
     for backend in ("auto", "numpy"):
         err = refine_tag_corners(img, raw, 6, backend=backend) - tag_corners(H)
         assert np.linalg.norm(err, axis=-1).max() < 0.15
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+def test_a_failed_tag_reaching_outside_the_image_keeps_its_corners(backend):
+    """A tag cut by the image border whose fit fails is not retried from cornerSubPix (which
+    needs its start inside the image): it keeps its initial corners."""
+    flat = np.full((120, 160), 128, np.uint8)
+    corners = np.array([[[-20.0, 10.0], [40.0, 12.0], [42.0, 70.0], [-18.0, 68.0]],
+                        [[60.0, 20.0], [100.0, 20.0], [100.0, 60.0], [60.0, 60.0]]])
+    out = refine_tag_corners(flat, corners, 6, backend=backend)
+    np.testing.assert_array_equal(out, corners)
