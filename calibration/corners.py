@@ -26,9 +26,27 @@ weighted by a smooth cos^2 taper of its window coordinates, on a lightly smoothe
 with a band-limited image and a smooth weight the weighted sums over pixel centres equal
 their continuous integrals closely, so the symmetry argument holds. All corners are
 fitted at once (batched 6 x 6 normal equations); there is no Python loop over corners.
+
+Uneven ink and lighting
+-----------------------
+A printed corner is two levels, ink and paper, and neither is flat on a real print: toner
+density drifts across each square (on OpenCV's ChArUco tutorial photos the black squares
+brighten by 3-4 grey levels per square, the same way in the board's frame in all four
+views) and the lighting has its own slope. A slope ``g`` of the mean level adds a linear
+term to the window, which the fit reads as a shift of ``g * half_width**2 / (0.8 contrast)``,
+of opposite sign at the two colourings of a chessboard corner (the saddle's sign flips, the
+slope does not). So after a first fit the ink and the paper each get a plane (pixels well
+inside the two dark and the two bright quadrants, away from the fitted edges, with smooth
+weights), their slopes are pooled over all corners (a slope per corner would be as noisy as
+the fit itself; the print's and the lighting's slopes vary little over a board), the
+samples are mapped through ``(I - ink(u)) / (paper(u) - ink(u))`` and the fit is iterated
+again. With even lighting the pooled slopes are zero up to noise and the map is affine, so
+the result is that of the plain fit.
 """
 
 from __future__ import annotations
+
+import math
 
 import cv2
 import numpy as np
@@ -86,9 +104,82 @@ def _taper(u: np.ndarray) -> np.ndarray:
     return np.where(inside, w, 0.0)
 
 
+def _fit(gray, c, idx, box, Jinv):
+    """Samples, window coordinates, weights of the windows of corners `idx` at `c[idx]`."""
+    h, w_img = gray.shape
+    base = np.round(c[idx])                                                # (k, 2)
+    px = base[:, None, :] + box[None]                                      # (k, N, 2) pixel centres
+    xi = np.clip(px[..., 0], 0, w_img - 1).astype(np.intp)
+    yi = np.clip(px[..., 1], 0, h - 1).astype(np.intp)
+    samples = gray[yi, xi].astype(np.float64)                              # (k, N)
+    u = (px - c[idx, None, :]) @ Jinv[idx].transpose(0, 2, 1)              # (k, N, 2) window coords
+    return samples, u, _taper(u)
+
+
+def _quadratic(samples, u, wts):
+    """Weighted least-squares coefficients (k, 6) of ``a ux^2 + b ux uy + c uy^2 + d ux +
+    e uy + g`` and whether the normal equations were regular (k,)."""
+    ux, uy = u[..., 0], u[..., 1]
+    A = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, np.ones_like(ux)], axis=-1)  # (k, N, 6)
+    Aw = A * wts[..., None]
+    AwT = Aw.transpose(0, 2, 1)
+    M = AwT @ A                                                            # (k, 6, 6)
+    rhs = (AwT @ samples[..., None])[..., 0]                               # (k, 6)
+    good = np.abs(np.linalg.det(M)) > 1e-12 * np.einsum("kii->k", M) ** 6
+    coef = np.zeros((len(samples), 6))
+    coef[good] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
+    return coef, good
+
+
+def _ramp(x):
+    """0 below 0, 1 above 1, a smooth step between (continuous slope)."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _level_planes(samples, u, wts, coef, Jinv, edge_px):
+    """Planes ``level + slope . u`` (k, 2, 3: ink, paper; constant and two slopes) fitted
+    to the pixels of the dark and of the bright quadrants of each window, and the weight
+    (k, 2) behind each. The quadrants are those of the fitted saddle, whose zero lines are
+    the edges; pixels within `edge_px` pixels of an edge are left out, those beyond twice
+    that kept, with a smooth step between so that the weights stay band-limited like the
+    image. The weights are returned as a fraction of the window's."""
+    a, b, cc = coef[:, 0], coef[:, 1], coef[:, 2]
+    # zero lines of a ux^2 + b ux uy + c uy^2 = l1 (e1.u)^2 + l2 (e2.u)^2, l1 > 0 > l2
+    lam, vec = np.linalg.eigh(np.stack([np.stack([a, 0.5 * b], -1),
+                                        np.stack([0.5 * b, cc], -1)], -2))
+    l2, l1 = lam[:, 0], lam[:, 1]
+    e2, e1 = vec[:, :, 0], vec[:, :, 1]
+    r1 = np.sqrt(np.maximum(l1, 0.0))[:, None]
+    r2 = np.sqrt(np.maximum(-l2, 0.0))[:, None]
+    n1, n2 = r1 * e1 - r2 * e2, r1 * e1 + r2 * e2                          # q = (n1.u)(n2.u)
+    n1 /= np.maximum(np.linalg.norm(n1, axis=1, keepdims=True), 1e-300)
+    n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-300)
+    # pixel distance to the line n.u = 0 is |n.u| / |J^-T n|
+    t1 = np.einsum("knj,kj->kn", u, n1)
+    t2 = np.einsum("knj,kj->kn", u, n2)
+    g1 = np.linalg.norm(np.einsum("kji,kj->ki", Jinv, n1), axis=1)[:, None] * edge_px
+    g2 = np.linalg.norm(np.einsum("kji,kj->ki", Jinv, n2), axis=1)[:, None] * edge_px
+    away = _ramp(np.abs(t1) / g1 - 1.0) * _ramp(np.abs(t2) / g2 - 1.0)
+    bright = t1 * t2 > 0.0
+    P = np.concatenate([np.ones_like(u[..., :1]), u], axis=-1)             # (k, N, 3)
+    planes = np.zeros((len(samples), 2, 3))
+    weight = np.zeros((len(samples), 2))
+    for j, side in enumerate((~bright, bright)):
+        w = wts * away * side
+        Pw = P * w[..., None]
+        M = Pw.transpose(0, 2, 1) @ P                                      # (k, 3, 3)
+        rhs = (Pw.transpose(0, 2, 1) @ samples[..., None])[..., 0]
+        good = np.linalg.det(M) > 1e-9 * np.maximum(np.einsum("kii->k", M), 1e-300) ** 3
+        planes[good, j] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
+        weight[:, j] = np.where(good, w.sum(axis=1), 0.0) / np.maximum(wts.sum(axis=1), 1e-300)
+    return planes, weight
+
+
 def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
                   max_iterations: int = 20, tol_px: float = 1e-3,
-                  max_shift: float = 1.0, min_contrast: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+                  max_shift: float = 1.0, min_contrast: float = 4.0,
+                  even_levels: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Refine corner estimates to the saddle point of the local image intensity.
 
     Parameters
@@ -108,7 +199,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
         Standard deviation (pixels) of the Gaussian smoothing applied before the fit; 0
         disables it.
     max_iterations : int
-        Re-centring iterations.
+        Re-centring iterations (of each of the two passes).
     tol_px : float
         Stop once no corner moves by more than this (pixels).
     max_shift : float
@@ -117,6 +208,10 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     min_contrast : float
         Smallest saddle strength ``sqrt(b^2 / 4 - a c)`` (grey levels per squared window
         half-width) that counts as a corner; flat or noise-only windows fall below it.
+    even_levels : bool
+        Take out the slopes of the ink and paper levels (pooled over the corners, in
+        window units) before a second pass of the fit (see the module notes); False is the
+        plain fit, which assumes both levels flat over each window.
 
     Returns
     -------
@@ -156,49 +251,62 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     d = np.arange(-R, R + 1)
     dy, dx = np.meshgrid(d, d, indexing="ij")
     box = np.stack([dx.ravel(), dy.ravel()], axis=-1).astype(np.float64)   # (N, 2)
-    h, w_img = gray.shape
     c = np.where(finite[:, None], c0, 0.0)
-    active = finite.copy()
     saddle = np.zeros(K, dtype=bool)
-    for _ in range(max_iterations):
-        if not active.any():
-            break
-        idx = np.flatnonzero(active)
-        base = np.round(c[idx])                                            # (k, 2)
-        px = base[:, None, :] + box[None]                                  # (k, N, 2) pixel centres
-        xi = np.clip(px[..., 0], 0, w_img - 1).astype(np.intp)
-        yi = np.clip(px[..., 1], 0, h - 1).astype(np.intp)
-        samples = gray[yi, xi].astype(np.float64)                          # (k, N)
-        u = (px - c[idx, None, :]) @ Jinv[idx].transpose(0, 2, 1)          # (k, N, 2) window coords
-        wts = _taper(u)                                                    # (k, N)
-        ux, uy = u[..., 0], u[..., 1]
-        A = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, np.ones_like(ux)], axis=-1)  # (k, N, 6)
-        Aw = A * wts[..., None]
-        AwT = Aw.transpose(0, 2, 1)
-        M = AwT @ A                                                        # (k, 6, 6)
-        rhs = (AwT @ samples[..., None])[..., 0]                           # (k, 6)
-        good = np.abs(np.linalg.det(M)) > 1e-12 * np.einsum("kii->k", M) ** 6
-        coef = np.zeros((len(idx), 6))
-        coef[good] = np.linalg.solve(M[good], rhs[good][..., None])[..., 0]
-        a, b, cc, dd, e, _g = coef.T
-        det = 4.0 * a * cc - b * b
-        is_saddle = good & (det < -4.0 * min_contrast ** 2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sx = (-2.0 * cc * dd + b * e) / det
-            sy = (b * dd - 2.0 * a * e) / det
-        step_u = np.stack([sx, sy], axis=-1)
-        step_u = np.where(is_saddle[:, None] & np.isfinite(step_u), step_u, 0.0)
-        # damp: never step further than half a window at once
-        norm = np.linalg.norm(step_u, axis=1)
-        step_u *= np.minimum(1.0, 0.5 / np.maximum(norm, 1e-300))[:, None]
-        step_px = (J[idx] @ step_u[..., None])[..., 0]
-        c[idx] += step_px
-        saddle[idx] = is_saddle
-        moved = np.linalg.norm(step_px, axis=1)
-        active[idx] = is_saddle & (moved > tol_px)
+    coef_all = np.zeros((K, 6))
+    slope = None           # (2,) pooled slope of the mean level, grey per window half-width
+    for pass_ in range(2 if even_levels else 1):
+        active = finite & (saddle if pass_ else True)
+        for _ in range(max_iterations):
+            if not active.any():
+                break
+            idx = np.flatnonzero(active)
+            samples, u, wts = _fit(gray, c, idx, box, Jinv)
+            if slope is not None:
+                samples = samples - u @ slope
+            coef, good = _quadratic(samples, u, wts)
+            a, b, cc, dd, e, _g = coef.T
+            det = 4.0 * a * cc - b * b
+            is_saddle = good & (det < -4.0 * min_contrast ** 2)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sx = (-2.0 * cc * dd + b * e) / det
+                sy = (b * dd - 2.0 * a * e) / det
+            step_u = np.stack([sx, sy], axis=-1)
+            step_u = np.where(is_saddle[:, None] & np.isfinite(step_u), step_u, 0.0)
+            # damp: never step further than half a window at once
+            norm = np.linalg.norm(step_u, axis=1)
+            step_u *= np.minimum(1.0, 0.5 / np.maximum(norm, 1e-300))[:, None]
+            step_px = (J[idx] @ step_u[..., None])[..., 0]
+            c[idx] += step_px
+            saddle[idx] = is_saddle
+            coef_all[idx] = coef
+            moved = np.linalg.norm(step_px, axis=1)
+            active[idx] = is_saddle & (moved > tol_px)
+        if pass_ == 0 and even_levels:
+            slope = _pooled_slope(gray, c, finite & saddle, box, Jinv, J, coef_all, sigma)
+            if slope is None:
+                break
     half = np.sqrt(np.abs(np.linalg.det(J)))
     shift = np.linalg.norm(c - np.where(finite[:, None], c0, 0.0), axis=1)
     ok = finite & saddle & (shift <= max_shift * half)
     refined = np.where(ok[:, None], c, c0) + origin
     refined[~finite] = np.nan
     return refined, ok
+
+
+def _pooled_slope(gray, c, use, box, Jinv, J, coef, sigma):
+    """The slope (2,) of the mean of the ink and paper levels, window units, pooled (median)
+    over the corners in `use`; None when no corner gives both planes."""
+    idx = np.flatnonzero(use)
+    if len(idx) == 0:
+        return None
+    samples, u, wts = _fit(gray, c, idx, box, Jinv)
+    # pixels within 2 blur widths of an edge (image blur ~0.7 px and the smoothing) left out,
+    # those beyond 4 kept: the levels are flat there
+    planes, weight = _level_planes(samples, u, wts, coef[idx], Jinv[idx],
+                                   2.0 * math.sqrt(sigma ** 2 + 0.5))
+    # windows too small to hold flat pixels on both levels do not count
+    ok = np.all(weight > 0.05, axis=1) & (planes[:, 1, 0] > planes[:, 0, 0])
+    if not ok.any():
+        return None
+    return np.median(0.5 * (planes[ok, 0, 1:] + planes[ok, 1, 1:]), axis=0)

@@ -121,3 +121,46 @@ def test_to_gray_matches_opencv_and_scales_floats():
     bgr = rng.integers(0, 256, (10, 12, 3), dtype=np.uint8)
     np.testing.assert_array_equal(to_gray(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
     np.testing.assert_array_equal(to_gray(np.full((4, 4), 0.5)), np.full((4, 4), 128, np.uint8))
+
+
+def _unevenly_lit(board, H, size, ink_slope, paper_slope, rng):
+    """An exact render whose ink and paper levels are planes (grey levels per pixel from the
+    image centre), blurred and noisy: lighting or toner that is not even."""
+    base = render(board, H, size).astype(np.float64)
+    f = (base - 20.0) / 210.0                      # 0 on ink, 1 on paper (render's levels)
+    y, x = np.mgrid[0:size[1], 0:size[0]] - np.array([size[1], size[0]])[:, None, None] / 2
+    ink = 45.0 + ink_slope[0] * x + ink_slope[1] * y
+    paper = 215.0 + paper_slope[0] * x + paper_slope[1] * y
+    img = cv2.GaussianBlur(ink + (paper - ink) * f, (0, 0), 0.8) + rng.normal(0, 1.5, f.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("board", [CHESS, CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")],
+                         ids=["chessboard", "charuco"])
+def test_uneven_lighting_does_not_split_the_two_corner_colourings(board):
+    """A brightness slope moves the plain saddle point one way at corners with ink on one
+    diagonal and the other way at the others; the pooled level slopes take it out."""
+    rng = np.random.default_rng(4)
+    px = 40 if isinstance(board, Chessboard) else 48
+    H, *_ = view(board, px_per_square=px, tilt_deg=20, tilt_axis_deg=30, roll_deg=10,
+                 size=(640, 480))
+    image = _unevenly_lit(board, H, (640, 480), (0.06, 0.03), (0.06, 0.03), rng)
+    truth = true_corners(board, H)
+    start = board.detect(image, refine="none" if isinstance(board, CharucoBoard) else "opencv")
+    ours = board.detect(image)
+    xy = np.round(np.asarray(board.object_points)[:, :2] / board.square_length).astype(int)
+    colour = xy.sum(axis=1) % 2
+
+    def split(ids, pts):  # mean error at one colouring minus the other's, pixels
+        e = pts - truth[ids]
+        return np.linalg.norm(e[colour[ids] == 1].mean(0) - e[colour[ids] == 0].mean(0))
+
+    from calibration.boards import _local_axes
+    half, _ = board._window_half_width
+    axes = _local_axes(start.object_points[:, :2], start.image_points,
+                       start.object_points[:, :2], half)
+    plain, ok = refine_saddle(image, start.image_points, axes, even_levels=False)
+    assert ok.all()
+    assert split(start.ids, plain) > 0.03  # the plain fit's bias: 0.037 (ChArUco), 0.069 px
+    assert split(ours.ids, ours.image_points) < 0.015  # 0.006-0.007 px
+    assert _rms(ours, truth) <= 0.025, _rms(ours, truth)  # as on evenly lit renders
