@@ -17,6 +17,10 @@ Speed:
   would be by now and the whole frame is searched every
   ``missing_retry_every`` frames; otherwise every ``full_frame_every`` frames
   (to pick up tags that came into view).
+* Small tags. Boxes whose tags are expected smaller than ``upsample_below``
+  pixels (shortest side) are decoded at twice their size, which finds tags of
+  14-18 px that decoding at their own size misses; a full-frame search (at the
+  image's resolution) is completed by the tags the upsampled box search finds.
 * Parallelism. The trial is cut into chunks of frames per camera, and chunks
   are detected in parallel worker processes (one OpenCV thread each).
 * Cache. Each camera's raw detections (every tag found, not just the marker
@@ -50,6 +54,7 @@ import numpy as np
 
 from capture.colour import DEFAULT_COLOURS, ColourRange, detect_colour_markers
 from capture.detection import (
+    UPSAMPLE_BELOW,
     TagDetector,
     dictionary_name,
     get_dictionary,
@@ -254,7 +259,8 @@ class TrialDetections:
 # ---------------------------------------------------------------------------
 
 def _merge_boxes(boxes: list[list[float]]) -> list[list[float]]:
-    """Union overlapping boxes (x0, y0, x1, y1) until none overlap."""
+    """Union overlapping boxes (x0, y0, x1, y1[, size]) until none overlap; a fifth entry (the
+    smallest tag side expected in the box) keeps the minimum of the merged boxes."""
     boxes = [list(b) for b in boxes]
     merged = True
     while merged and len(boxes) > 1:
@@ -265,12 +271,18 @@ def _merge_boxes(boxes: list[list[float]]) -> list[list[float]]:
                 if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
                     o[0], o[1] = min(o[0], b[0]), min(o[1], b[1])
                     o[2], o[3] = max(o[2], b[2]), max(o[3], b[3])
+                    o[4:] = [min(x, y) for x, y in zip(o[4:], b[4:])]
                     merged = True
                     break
             else:
                 out.append(b)
         boxes = out
     return boxes
+
+
+def _tag_sides(corners) -> np.ndarray:
+    """Shortest side (K,) of each quadrilateral (K, 4, 2), pixels."""
+    return np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1).min(-1)
 
 
 def _velocities(prev_ids, prev_c, prev2_ids, prev2_c) -> np.ndarray:
@@ -290,14 +302,47 @@ def _velocities(prev_ids, prev_c, prev2_ids, prev2_c) -> np.ndarray:
 
 def _predict_boxes(corners, vel, steps, tracking: TrackingSettings):
     """Search boxes around tags predicted `steps` frames ahead at constant velocity, enlarged by
-    the margin, the motion and one pixel per frame of prediction beyond the first."""
+    the margin, the motion and one pixel per frame of prediction beyond the first: a list of
+    boxes (x0, y0, x1, y1) and the smallest tag side (pixels) expected in each."""
     pred = corners + (vel * steps[:, None])[:, None, :]
     size = np.linalg.norm(corners[:, 0] - corners[:, 2], axis=-1)
     m = (np.maximum(tracking.min_margin_px, tracking.margin * size) + np.abs(vel).max(-1) * steps
          + (steps - 1))
     lo = pred.min(1) - m[:, None]
     hi = pred.max(1) + m[:, None] + 1
-    return _merge_boxes(np.concatenate([lo, hi], axis=1).tolist())
+    merged = _merge_boxes(np.concatenate([lo, hi, _tag_sides(corners)[:, None]], axis=1).tolist())
+    return [b[:4] for b in merged], [b[4] for b in merged]
+
+
+def _search_candidates(t, prev_ids, prev_c, prev2_ids, prev2_c, last_seen, last_pose, tracking):
+    """Tags to look for in frame `t`: those of the previous frame and those lost in the last
+    `reacquire_frames` frames, as ids (K,), corners (K, 4, 2), velocities (K, 2) and frames
+    since last seen (K,)."""
+    vel = _velocities(prev_ids, prev_c, prev2_ids, prev2_c)
+    lost = [tag for tag, f in last_seen.items() if 2 <= t - f <= tracking.reacquire_frames]
+    ids = np.concatenate([prev_ids, np.array(lost, np.int64)])
+    corners = np.concatenate([prev_c, np.array([last_pose[tag][0] for tag in lost]).reshape(-1, 4, 2)])
+    vels = np.concatenate([vel, np.array([last_pose[tag][1] for tag in lost]).reshape(-1, 2)])
+    steps = np.concatenate([np.ones(len(prev_ids)), np.array([t - last_seen[tag] for tag in lost], float)])
+    return ids, corners, vels, steps
+
+
+def _add_small_tags(t, grey, detector, ids, corners, region_ids, region_c, history, tracking):
+    """A full-frame search decodes at the image's own resolution, so small tags that the
+    tracked search (upsampled) found, or would find, can be missing from it: add the tags the
+    region search of this frame found, or else search (upsampled) where the expected small
+    tags that the full search missed would be."""
+    if region_ids is None:
+        cand = _search_candidates(t, *history, tracking)
+        miss = ~np.isin(cand[0], ids) & (_tag_sides(cand[1]) < detector.upsample_below)
+        if not miss.any():
+            return ids, corners
+        boxes, sizes = _predict_boxes(cand[1][miss], cand[2][miss], cand[3][miss], tracking)
+        region_ids, region_c = detector.detect_raw_regions(grey, boxes, tag_sizes=sizes)
+    new = ~np.isin(region_ids, ids)
+    if not new.any():
+        return ids, corners
+    return np.concatenate([ids, region_ids[new]]), np.concatenate([corners, region_c[new]])
 
 
 def _cat(rows, shape, dtype):
@@ -366,22 +411,23 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
         every = tracking.missing_retry_every if missing else tracking.full_frame_every
         full = (not tracking.enabled or prev_ids is None or len(prev_ids) == 0
                 or t - last_full >= every)
+        region_ids = region_c = None
         if not full:
-            vel = _velocities(prev_ids, prev_c, prev2_ids, prev2_c)
-            c_all, v_all, steps = [prev_c], [vel], [np.ones(len(prev_ids))]
-            lost = [tag for tag, f in last_seen.items() if 2 <= t - f <= tracking.reacquire_frames]
-            if lost:          # also look where recently lost tags would be now
-                c_all.append(np.array([last_pose[tag][0] for tag in lost]))
-                v_all.append(np.array([last_pose[tag][1] for tag in lost]))
-                steps.append(np.array([t - last_seen[tag] for tag in lost], float))
-            boxes = _predict_boxes(np.concatenate(c_all), np.concatenate(v_all), np.concatenate(steps),
-                                   tracking)
-            ids, corners = detector.detect_raw_regions(grey, boxes)
+            # the previous frame's tags, and where recently lost tags would be now
+            cand = _search_candidates(t, prev_ids, prev_c, prev2_ids, prev2_c, last_seen, last_pose,
+                                      tracking)
+            boxes, sizes = _predict_boxes(*cand[1:], tracking)
+            ids, corners = detector.detect_raw_regions(grey, boxes, tag_sizes=sizes)
+            region_ids, region_c = ids, corners
             found = np.sort(ids)
             if len(found) < len(expected) or not np.isin(expected, found).all():
                 full = True                                      # a tag was lost: search everything
         if full:
             ids, corners = detector.detect_raw(grey)
+            if tracking.enabled and prev_ids is not None and detector.upsample_below > 0:
+                ids, corners = _add_small_tags(t, grey, detector, ids, corners, region_ids, region_c,
+                                               (prev_ids, prev_c, prev2_ids, prev2_c, last_seen, last_pose),
+                                               tracking)
             expected = np.sort(ids)
             last_full = t
             n_full += 1
@@ -420,6 +466,7 @@ class _DetectorSpec:
     parameters: dict
     edge_settings: dict
     camera: object
+    upsample_below: float = UPSAMPLE_BELOW
 
     @classmethod
     def of(cls, det: TagDetector) -> _DetectorSpec:
@@ -428,7 +475,7 @@ class _DetectorSpec:
         dic = name if not name.startswith("custom_") else (int(d.markerSize), int(d.maxCorrectionBits),
                                                           np.asarray(d.bytesList).copy())
         return cls(dic, det.inverted, det.refine, parameters_fingerprint(det._parameters),
-                   asdict(det.edge_settings), det.camera)
+                   asdict(det.edge_settings), det.camera, det.upsample_below)
 
     def build(self) -> TagDetector:
         if isinstance(self.dictionary, tuple):
@@ -443,7 +490,8 @@ class _DetectorSpec:
             except (AttributeError, TypeError):
                 pass
         return TagDetector(d, inverted=self.inverted, refine=self.refine, parameters=p,
-                           camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings))
+                           camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings),
+                           upsample_below=self.upsample_below)
 
 
 def _mp_context():
@@ -534,8 +582,9 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
                  refine: str = "edges", inverted: bool = False,
                  parameters: cv2.aruco.DetectorParameters | None = None, cameras=None,
                  edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS,
-                 tracking: TrackingSettings = TrackingSettings(), n_workers: int | None = None,
-                 chunk_frames: int | None = None, progress: bool = True, force: bool = False) -> TrialDetections:
+                 tracking: TrackingSettings = TrackingSettings(), upsample_below: float = UPSAMPLE_BELOW,
+                 n_workers: int | None = None, chunk_frames: int | None = None, progress: bool = True,
+                 force: bool = False) -> TrialDetections:
     """Detect the markers of every frame of every camera of a trial.
 
     Parameters
@@ -556,6 +605,10 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     cameras : CameraRig or mapping name -> Camera, optional
         Cameras for distortion-aware edge fitting.
     tracking : TrackingSettings
+    upsample_below : float
+        Tracked regions whose smallest expected tag side is below this many pixels are
+        decoded at twice their size (:class:`capture.detection.TagDetector`); 0 never
+        upsamples.
     n_workers : int, optional
         Worker processes (default: all cores); 1 detects in this process. Workers
         re-import the main script, so a script calls detect_trial under
@@ -597,7 +650,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
             except (KeyError, IndexError, TypeError):
                 raise TrialDetectionError(f"No camera model for camera {name!r} in `cameras`.") from None
         detectors[name] = TagDetector(dictionary, inverted=inverted, refine=refine, parameters=parameters,
-                                      camera=cam, edge_settings=edge_settings)
+                                      camera=cam, edge_settings=edge_settings, upsample_below=upsample_below)
     metas = {}
     for name in names:
         src = multi[name]

@@ -6,6 +6,17 @@ refined by fitting the tags' four outer edges (:mod:`capture.edges`), which is
 unbiased and about ten times more accurate than OpenCV's corner-window
 (``cornerSubPix``) refinement on tags 20 px wide and more.
 
+Small tags. Below about 18 px OpenCV's decoding becomes unreliable. Two things
+help, both measured on the rendered demo session (benchmarks/RESULTS_detection.md):
+the default detector parameters sample each cell 8 x 8 and ignore 2 of the 8
+samples next to each cell edge (``perspectiveRemovePixelPerCell = 8``,
+``perspectiveRemoveIgnoredMarginPerCell = 0.3``; OpenCV's defaults, 4 and 0.13,
+average whole cells, so a corner error of a fraction of a 3 px cell mixes in the
+neighbouring cells), and, when searching regions, crops whose predicted tags are
+smaller than ``upsample_below`` are decoded at twice their size (bicubic). The
+corners are mapped back to the original pixels (pixel-centre convention:
+``x = (x' + 0.5) / 2 - 0.5``) and the edge fit runs on the original image.
+
 Conventions: pixels, x = column, y = row, origin at the centre of the top-left
 pixel (OpenCV's convention, see docs/conventions.md); corners ``(K, 4, 2)`` in
 OpenCV's order: the printed tag's top-left, top-right, bottom-right and
@@ -31,6 +42,7 @@ from kinematics.validation import MarkerlabError, check_shape
 __all__ = [
     "ArucoDetections",
     "TagDetector",
+    "default_parameters",
     "detect_aruco",
     "get_dictionary",
     "dictionary_name",
@@ -43,6 +55,20 @@ __all__ = [
 ]
 
 REFINE_METHODS = ("edges", "subpix", "none")
+
+UPSAMPLE_FACTOR = 2
+UPSAMPLE_BELOW = 22.0     # px, shortest tag side (see TagDetector)
+UPSAMPLE_INTERPOLATION = cv2.INTER_CUBIC
+
+
+def default_parameters() -> cv2.aruco.DetectorParameters:
+    """OpenCV's detector parameters with markerlab's decoding defaults: each cell sampled 8 x 8
+    pixels and its outer 2 samples on each side ignored (OpenCV's defaults: 4 x 4, none
+    ignored), which decodes small tags more reliably (see the module docstring)."""
+    p = cv2.aruco.DetectorParameters()
+    p.perspectiveRemovePixelPerCell = 8
+    p.perspectiveRemoveIgnoredMarginPerCell = 0.3
+    return p
 
 
 class DetectionError(MarkerlabError):
@@ -143,9 +169,9 @@ def dictionary_name(dictionary) -> str:
 
 
 def _copy_parameters(p: cv2.aruco.DetectorParameters | None) -> cv2.aruco.DetectorParameters:
-    out = cv2.aruco.DetectorParameters()
     if p is None:
-        return out
+        return default_parameters()
+    out = cv2.aruco.DetectorParameters()
     for name in dir(p):
         if name.startswith("_"):
             continue
@@ -222,10 +248,16 @@ class TagDetector:
         ``"subpix"`` is OpenCV's CORNER_REFINE_SUBPIX; ``"none"`` keeps the
         detector's polygon corners.
     parameters : cv2.aruco.DetectorParameters, optional
-        Copied; its ``cornerRefinementMethod`` is set from `refine`.
+        Copied; its ``cornerRefinementMethod`` is set from `refine`. Default:
+        :func:`default_parameters`.
     camera : calibration.camera.Camera, optional
         With lens distortion, the edges are fitted in undistorted coordinates.
     edge_settings : EdgeRefineSettings
+    upsample_below : float
+        In :meth:`detect_raw_regions`, regions whose smallest predicted tag side is
+        below this many pixels are decoded at twice their size; 0 never upsamples.
+        The default, 22 px, finds as many tags in the demo session as 26 px at less
+        cost (benchmarks/RESULTS_detection.md).
     """
 
     dictionary: object = "DICT_6X6_250"
@@ -234,10 +266,19 @@ class TagDetector:
     parameters: cv2.aruco.DetectorParameters | None = None
     camera: object = None
     edge_settings: EdgeRefineSettings = field(default_factory=lambda: DEFAULT_SETTINGS)
+    upsample_below: float = UPSAMPLE_BELOW
 
     def __post_init__(self):
         if self.refine not in REFINE_METHODS:
             raise DetectionError(f"Expected `refine` to be one of {REFINE_METHODS}, got {self.refine!r}.")
+        try:
+            self.upsample_below = float(self.upsample_below)
+        except (TypeError, ValueError):
+            raise DetectionError(f"Expected `upsample_below` to be a tag side in pixels (a number, "
+                                 f"0 to never upsample), got {self.upsample_below!r}.") from None
+        if not np.isfinite(self.upsample_below) or self.upsample_below < 0:
+            raise DetectionError(f"Expected `upsample_below` to be a tag side in pixels >= 0 "
+                                 f"(0 never upsamples), got {self.upsample_below}.")
         self._dictionary = get_dictionary(self.dictionary)
         p = _copy_parameters(self.parameters)
         p.detectInvertedMarker = bool(self.inverted or p.detectInvertedMarker)
@@ -260,6 +301,8 @@ class TagDetector:
             "edge_settings": {k: getattr(self.edge_settings, k)
                               for k in self.edge_settings.__dataclass_fields__},
             "camera": None if self.camera is None else getattr(self.camera, "name", "camera"),
+            "upsample_below": self.upsample_below,
+            "upsample": [UPSAMPLE_FACTOR, "cubic"],
         }
 
     def detect_raw(self, grey: np.ndarray, offset=(0, 0)):
@@ -280,7 +323,8 @@ class TagDetector:
         return refine_tag_corners(grey, corners, self.marker_size, border_bits=border,
                                   camera=self.camera, settings=self.edge_settings)
 
-    def detect(self, image, regions: Sequence[Sequence[int]] | None = None) -> ArucoDetections:
+    def detect(self, image, regions: Sequence[Sequence[int]] | None = None,
+               tag_sizes: Sequence[float] | None = None) -> ArucoDetections:
         """Detect tags in `image` (grey or BGR), optionally only inside `regions`.
 
         Parameters
@@ -289,41 +333,61 @@ class TagDetector:
         regions : list of (x0, y0, x1, y1), optional
             Pixel boxes (x1, y1 exclusive) to search instead of the whole
             image; a tag found in two overlapping boxes is kept once.
+        tag_sizes : list of float, optional
+            With `regions`: the smallest tag side (pixels) expected in each; regions
+            below ``upsample_below`` are decoded at twice their size.
         """
         grey = to_grey(image)
         if regions is None:
             ids, corners = self.detect_raw(grey)
         else:
-            ids, corners = self.detect_raw_regions(grey, regions)
+            ids, corners = self.detect_raw_regions(grey, regions, tag_sizes=tag_sizes)
         corners = self.refine_corners(grey, corners)
         order = np.argsort(ids, kind="stable")
         return ArucoDetections(ids[order], corners[order])
 
-    def detect_raw_regions(self, grey, regions, pad: int = 6):
+    def detect_raw_regions(self, grey, regions, pad: int = 6, tag_sizes=None):
         """OpenCV detection inside pixel boxes (x0, y0, x1, y1): ids (K,) and unrefined corners
         (K, 4, 2) in full-image pixels, all boxes in one detector call on a mosaic of the crops.
 
         OpenCV's detector has a fixed cost per call of about as much as a 300 x 300
         image, so the crops are packed (shelf packing, each crop extended by `pad`
         replicated pixels) into one small image and detected together; each tag is
-        mapped back through the offset of the tile holding its centre.
+        mapped back through the offset (and scale) of the tile holding its centre.
+
+        Parameters
+        ----------
+        tag_sizes : sequence of float, optional
+            The smallest tag side (pixels) expected in each region; regions below
+            ``upsample_below`` are put into the mosaic at twice their size (bicubic)
+            and their corners mapped back (``x = (x' + 0.5) / 2 - 0.5``).
         """
         h, w = grey.shape
-        crops = []
-        for box in regions:
+        if tag_sizes is not None and len(tag_sizes) != len(regions):
+            raise DetectionError(f"Expected one tag size per region, got {len(tag_sizes)} sizes for "
+                                 f"{len(regions)} regions.")
+        crops, scales = [], []
+        for k, box in enumerate(regions):
             x0, y0, x1, y1 = (int(round(v)) for v in box)
             x0, y0 = max(x0, 0), max(y0, 0)
             x1, y1 = min(x1, w), min(y1, h)
             if x1 - x0 >= 8 and y1 - y0 >= 8:
                 crops.append((x0, y0, x1, y1))
+                small = tag_sizes is not None and tag_sizes[k] < self.upsample_below
+                scales.append(UPSAMPLE_FACTOR if small else 1)
         if not crops:
             return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+        images = []
+        for (x0, y0, x1, y1), s in zip(crops, scales):
+            img = grey[y0:y1, x0:x1]
+            if s != 1:
+                img = cv2.resize(img, None, fx=s, fy=s, interpolation=UPSAMPLE_INTERPOLATION)
+            images.append(img)
         if len(crops) == 1:
-            x0, y0, x1, y1 = crops[0]
-            ids, c = self.detect_raw(grey[y0:y1, x0:x1], offset=(x0, y0))
-            return ids, c
+            ids, c = self.detect_raw(images[0])
+            return ids, _from_scaled(c, scales[0], crops[0][:2])
         # shelf packing, tallest first, rows about as wide as the mosaic is tall
-        sizes = [(x1 - x0 + 2 * pad, y1 - y0 + 2 * pad) for x0, y0, x1, y1 in crops]
+        sizes = [(im.shape[1] + 2 * pad, im.shape[0] + 2 * pad) for im in images]
         order = sorted(range(len(crops)), key=lambda i: -sizes[i][1])
         area = sum(a * b for a, b in sizes)
         row_w = max(max(a for a, _ in sizes), int(np.sqrt(area) * 1.2))
@@ -339,25 +403,28 @@ class TagDetector:
         mw = max(px + sizes[i][0] for i, (px, _) in enumerate(place))
         mh = max(py + sizes[i][1] for i, (_, py) in enumerate(place))
         mosaic = np.full((mh, mw), int(np.median(grey[::16, ::16])), np.uint8)
-        for i, (x0, y0, x1, y1) in enumerate(crops):
+        for i, img in enumerate(images):
             px, py = place[i]
-            tile = cv2.copyMakeBorder(grey[y0:y1, x0:x1], pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+            tile = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
             mosaic[py:py + tile.shape[0], px:px + tile.shape[1]] = tile
         ids, c = self.detect_raw(mosaic)
         if len(ids) == 0:
             return ids, c
         tiles = np.array([(px, py, px + sizes[i][0], py + sizes[i][1]) for i, (px, py) in enumerate(place)],
                          float)
-        # mosaic pixel (px + pad, py + pad) of tile i is frame pixel (x0, y0) of crop i
-        origin = np.array([(x0 - place[i][0] - pad, y0 - place[i][1] - pad)
-                           for i, (x0, y0, _, _) in enumerate(crops)], float)
         cen = c.mean(1)
         inside = ((cen[:, None, 0] >= tiles[None, :, 0]) & (cen[:, None, 0] < tiles[None, :, 2])
                   & (cen[:, None, 1] >= tiles[None, :, 1]) & (cen[:, None, 1] < tiles[None, :, 3]))
         tile_of = np.where(inside.any(1), inside.argmax(1), -1)
         keep = tile_of >= 0
         ids, c, tile_of = ids[keep], c[keep], tile_of[keep]
-        c = c + origin[tile_of][:, None, :]
+        # mosaic pixel (px + pad, py + pad) of tile i is pixel (0, 0) of crop i at scale s_i,
+        # and crop pixel x' at scale s is frame pixel x0 + (x' + 0.5) / s - 0.5
+        start = np.array([(place[i][0] + pad, place[i][1] + pad) for i in range(len(crops))], float)
+        frame0 = np.array([(x0, y0) for x0, y0, _, _ in crops], float)
+        scale = np.array(scales, float)
+        c = _from_scaled(c - start[tile_of][:, None, :], scale[tile_of][:, None, None],
+                         frame0[tile_of][:, None, :])
         if len(ids) > 1:   # the same tag seen from two overlapping boxes
             cen = c.mean(1)
             keep = np.ones(len(ids), bool)
@@ -368,6 +435,13 @@ class TagDetector:
                     keep &= ~dup
             ids, c = ids[keep], c[keep]
         return ids, c
+
+
+def _from_scaled(corners, scale, origin):
+    """Pixels of a crop resized by `scale` (cv2.resize's convention: destination pixel x'
+    samples source pixel (x' + 0.5) / scale - 0.5) -> pixels of the image the crop starts at
+    `origin` (x0, y0) of."""
+    return (corners + 0.5) / scale - 0.5 + np.asarray(origin, np.float64)
 
 
 @functools.lru_cache(maxsize=16)
@@ -393,7 +467,7 @@ def detect_aruco(image, dictionary, *, inverted: bool = False, refine: str = "ed
         OpenCV's CORNER_REFINE_SUBPIX, or none.
     parameters : cv2.aruco.DetectorParameters, optional
         OpenCV's detector parameters (copied; the corner refinement method is
-        set from `refine`).
+        set from `refine`). Default: :func:`default_parameters`.
     camera : calibration.camera.Camera, optional
         Fit the edges in this camera's undistorted coordinates (lens distortion).
     edge_settings : EdgeRefineSettings

@@ -251,3 +251,48 @@ def test_script_without_main_guard_fails_clearly(trial, tmp_path):
                           timeout=300, env={**os.environ, "PYTHONPATH": str(repo)})
     assert proc.returncode != 0
     assert 'if __name__ == "__main__":' in proc.stderr and "n_workers=1" in proc.stderr
+
+
+DICT_4 = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+SMALL_FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def small_trial(tmp_path_factory):
+    """One camera, 8 tags drifting 1 px per frame and shrinking from 17 to 11 px (walking away),
+    blurred and noisy."""
+    root = tmp_path_factory.mktemp("small")
+    rng = np.random.default_rng(5)
+    base = [random_tag_corners(rng, (30 + 40 * (k % 4), 40 + 70 * (k // 4)), 17, tilt=0.5) for k in range(8)]
+    scale = np.linspace(1, 11 / 17, SMALL_FRAMES)
+    truth = np.array([[(c - c.mean(0)) * scale[t] + c.mean(0) + [1.0 * t, 0.5 * t] for c in base]
+                      for t in range(SMALL_FRAMES)])
+    (root / "s").mkdir()
+    for t in range(SMALL_FRAMES):
+        img = render_tags((200, 160), [(tag_bits(DICT_4, k), homography_to(truth[t, k])) for k in range(8)],
+                          supersample=4, margin=0.3) * 0.8 + 25
+        img = cv2.GaussianBlur(img, (0, 0), 0.6) + rng.normal(0, 2, img.shape)
+        cv2.imwrite(str(root / "s" / f"frame_{t:02d}.png"), np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    return root, truth
+
+
+def test_small_tags_are_tracked_upsampled(small_trial, tmp_path, monkeypatch):
+    root, truth = small_trial
+    markers = {f"T{k}": k for k in range(8)}
+    labels = [f"T{k}_c{i}" for k in range(8) for i in range(4)]
+    src = MultiCameraSource({"s": root / "s"})
+    out = tmp_path / "out"
+    kw = dict(labels=labels, n_workers=1, progress=False, out=out)
+    up = detect_trial(src, markers, "DICT_4X4_50", **kw).observations[0]
+    calls = []
+    real = dt.detect_camera
+    monkeypatch.setattr(dt, "detect_camera", lambda *a, **k: (calls.append(k["camera"]), real(*a, **k))[1])
+    plain = detect_trial(src, markers, "DICT_4X4_50", upsample_below=0, **kw).observations[0]
+    assert calls == ["s"]                                 # the setting invalidates the cache
+    want = truth.reshape(SMALL_FRAMES, 32, 2)
+    seen_up, seen_plain = np.isfinite(up[..., 0]), np.isfinite(plain[..., 0])
+    # tracked crops decoded at twice their size keep every tag down to 11 px; at their own
+    # size 28 of the 384 corners are lost (most in the last frame)
+    assert seen_up.all() and seen_plain.sum() <= 370
+    err = up - want
+    assert np.abs(err).max() < 0.8 and np.sqrt((err ** 2).sum(-1).mean()) < 0.25     # px

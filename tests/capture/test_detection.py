@@ -329,3 +329,87 @@ def test_batched_points_agree_with_labelled_points(ids, seed):
             np.testing.assert_allclose(batched[j], single[lab], atol=1e-9)
         else:
             assert np.isnan(batched[j]).all()
+
+
+# ---------------------------------------------------------------------------
+# small tags: decoding parameters and upsampled regions
+# ---------------------------------------------------------------------------
+
+DICT_4 = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+
+
+def _small_tags(seed, width, n=16, size=(480, 240)):
+    """`n` tags about `width` px wide (tilted up to 0.5 rad) on a blurred, noisy render, as in
+    the rendered sessions (blur sigma 0.6 px, noise sigma 2 grey levels); true corners and a
+    search box (10 px margin) per tag."""
+    rng = np.random.default_rng(seed)
+    tags, truth, boxes = [], {}, []
+    for k in range(n):
+        centre = (30 + (k % 8) * 58 + rng.uniform(-3, 3), 60 + (k // 8) * 120 + rng.uniform(-3, 3))
+        c = random_tag_corners(rng, centre, width, tilt=0.5)
+        tags.append((tag_bits(DICT_4, k), homography_to(c)))
+        truth[k] = c
+        boxes.append((c[:, 0].min() - 10, c[:, 1].min() - 10, c[:, 0].max() + 11, c[:, 1].max() + 11))
+    img = cv2.GaussianBlur(render_tags(size, tags, supersample=4, margin=0.3) * 0.8 + 25, (0, 0), 0.6)
+    img = np.clip(np.rint(img + rng.normal(0, 2, img.shape)), 0, 255).astype(np.uint8)
+    return img, truth, boxes
+
+
+@pytest.fixture(scope="module")
+def small_tags():
+    return [_small_tags(seed, 14) for seed in range(3)]
+
+
+def test_small_tags_found_by_upsampled_regions(small_tags):
+    opencv = TagDetector(DICT_4, parameters=cv2.aruco.DetectorParameters(), upsample_below=0)
+    plain = TagDetector(DICT_4, upsample_below=0)          # markerlab's decoding parameters
+    up = TagDetector(DICT_4)                               # upsamples below 22 px
+    n = {"opencv": 0, "plain": 0, "up": 0}
+    for img, truth, boxes in small_tags:
+        sizes = [14.0] * len(boxes)
+        found = {}
+        for key, det in (("opencv", opencv), ("plain", plain), ("up", up)):
+            found[key] = det.detect(img, regions=boxes, tag_sizes=sizes)
+            ids = found[key].ids.tolist()
+            assert set(ids) <= set(truth)                      # no false ids
+            err = np.array([found[key].corners[i] - truth[t] for i, t in enumerate(ids)])
+            # edge fit on the original image: every corner of a 14 px tag within 0.5 px
+            assert np.abs(err).max() < 0.5
+            assert np.sqrt((err ** 2).sum(-1).mean()) < 0.2
+            n[key] += len(ids)
+        assert set(found["plain"].ids.tolist()) <= set(found["up"].ids.tolist())
+    # 3 x 16 tags: OpenCV's parameters 40, markerlab's 46, upsampled all 48
+    assert n["up"] == 48 and n["plain"] <= 47 and n["opencv"] <= 43
+
+
+def test_upsampled_corners_are_mapped_back_without_bias():
+    # OpenCV's polygon corners (no refinement) from a 2x resize: cv2.resize's destination pixel
+    # x' samples x = (x' + 0.5) / 2 - 0.5; mapping with x' / 2 would shift every corner -0.25 px
+    errs = {}
+    for below in (0, 100):
+        det = TagDetector(DICT_4, refine="none", upsample_below=below)
+        e = []
+        for seed in range(3):
+            img, truth, boxes = _small_tags(10 + seed, 24)
+            found = det.detect(img, regions=boxes, tag_sizes=[24] * len(boxes))
+            assert len(found) == 16
+            e += [found.corners[i] - truth[t] for i, t in enumerate(found.ids.tolist())]
+        errs[below] = np.array(e).reshape(-1, 2)
+    assert np.abs(errs[100].mean(0)).max() < 0.08
+    assert np.abs(errs[0].mean(0)).max() < 0.08
+    # single region (no mosaic) takes the same mapping
+    img, truth, boxes = _small_tags(20, 24, n=1)
+    one = TagDetector(DICT_4, refine="none", upsample_below=100).detect(img, regions=boxes, tag_sizes=[24])
+    assert one.ids.tolist() == [0] and np.abs(one.corners[0] - truth[0]).max() < 1.0
+
+
+def test_upsampling_setting_is_in_the_fingerprint_and_checked():
+    assert TagDetector(DICT_4).settings() != TagDetector(DICT_4, upsample_below=0).settings()
+    assert TagDetector(DICT_4).settings()["parameters"]["perspectiveRemovePixelPerCell"] == 8
+    with pytest.raises(MarkerlabError, match="upsample_below"):
+        TagDetector(DICT_4, upsample_below=-1)
+    with pytest.raises(MarkerlabError, match="upsample_below"):
+        TagDetector(DICT_4, upsample_below="big")
+    img, _, boxes = _small_tags(0, 20, n=2)
+    with pytest.raises(MarkerlabError, match="one tag size per region"):
+        TagDetector(DICT_4).detect(img, regions=boxes, tag_sizes=[20])
