@@ -163,6 +163,249 @@ def real_data():
                   f"({len(res['saddle'])} frames)")
 
 
+# ---------------------------------------------------------------------------- tutorial photos
+TUTORIAL_BOARD = CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")
+
+
+def _plain_saddle():
+    """Context: board detection with the plain saddle fit (flat ink and paper assumed)."""
+    import contextlib
+    import functools
+
+    import calibration.boards as boards
+    from calibration.corners import refine_saddle
+
+    @contextlib.contextmanager
+    def ctx():
+        boards.refine_saddle = functools.partial(refine_saddle, even_levels=False)
+        try:
+            yield
+        finally:
+            boards.refine_saddle = refine_saddle
+    return ctx()
+
+
+def _tutorial_views(files):
+    from calibration.intrinsics import detect_views
+    views = {r: detect_views(files, TUTORIAL_BOARD, refine=r)[0] for r in ("opencv", "saddle")}
+    with _plain_saddle():
+        views["plain"] = detect_views(files, TUTORIAL_BOARD, refine="saddle")[0]
+    return views
+
+
+def _colour_split(obj, img, K, D, rvecs, tvecs):
+    """Mean calibration residual at corners of one colouring minus the other's, in the
+    board frame (milli-squares), with its standard error."""
+    res, colour = [], []
+    for o, i, r, t in zip(obj, img, rvecs, tvecs):
+        p = cv2.projectPoints(o, r, t, K, D)[0].reshape(-1, 2)
+        H, _ = cv2.findHomography(o[:, :2], i)
+        X = np.c_[o[:, :2], np.ones(len(o))] @ H.T
+        q = X[:, :2] / X[:, 2:]
+        jac = (H[None, :2, :2] - q[:, :, None] * H[None, 2, :2][:, None, :]) / X[:, 2, None, None]
+        jac = jac * TUTORIAL_BOARD.square_length
+        res.append(np.linalg.solve(jac, (i - p)[..., None])[..., 0])
+        colour.append(np.round(o[:, :2] / TUTORIAL_BOARD.square_length).astype(int).sum(1) % 2)
+    res, colour = np.concatenate(res) * 1000, np.concatenate(colour)
+    a, b = res[colour == 1], res[colour == 0]
+    return a.mean(0) - b.mean(0), np.sqrt(a.var(0) / len(a) + b.var(0) / len(b))
+
+
+def _local_prediction(obj, img):
+    """RMS error (px) of each corner predicted by the homography of its neighbours within
+    2 squares (itself left out): corner noise, free of the lens model."""
+    err = []
+    for o, i in zip(obj, img):
+        g = np.round(o[:, :2] / TUTORIAL_BOARD.square_length).astype(int)
+        for k in range(len(o)):
+            nb = np.flatnonzero((np.abs(g - g[k]).max(1) <= 2) & (np.arange(len(o)) != k))
+            H, _ = cv2.findHomography(o[nb, :2], i[nb], 0)
+            q = cv2.perspectiveTransform(o[k:k + 1, None, :2].astype(np.float64), H).reshape(2)
+            err.append(i[k] - q)
+    return float(np.sqrt(np.mean(np.sum(np.square(err), axis=1))))
+
+
+def tutorial_photos(n_monte_carlo=300):
+    """OpenCV's ChArUco calibration photos (img_00..03, 640 x 480): which focal length?"""
+    root = Path(__file__).resolve().parents[2] / "shared" / "data" / "opencv_aruco_charuco_tutorial"
+    if not root.is_dir():
+        print(f"\n(no {root})")
+        return
+    files = [root / f"img_0{i}.jpg" for i in range(4)]
+    size = (640, 480)
+    views = _tutorial_views(files + [root / "chocclusion_original.jpg"])
+    held_out = {r: v[4] for r, v in views.items()}
+    views = {r: v[:4] for r, v in views.items()}
+    obj = [v.detection.object_points.astype(np.float32) for v in views["opencv"]]
+    img = {r: [v.detection.image_points.astype(np.float32) for v in vs] for r, vs in views.items()}
+    assert all(np.array_equal(a.detection.ids, b.detection.ids)
+               for r in views for a, b in zip(views[r], views["opencv"]))
+
+    print("\nOpenCV ChArUco tutorial photos img_00..03 (5 x 7, 24 corners each; "
+          "tutorial_camera_charuco.yml: fx 452.51 fy 456.77 cx 317.70 cy 277.75, RMS 0.182)")
+    print("corners, saddle minus OpenCV (CharucoDetector's cornerSubPix), per photo: "
+          "RMS / mean (px)")
+    for k in range(4):
+        for r in ("plain", "saddle"):
+            d = img[r][k] - img["opencv"][k]
+            print(f"  img_0{k} {r:6s}: RMS {np.sqrt(np.mean(np.sum(d * d, 1))):.3f}, "
+                  f"mean ({d[:, 0].mean():+.3f}, {d[:, 1].mean():+.3f})")
+
+    print("brightness slope inside each black square (grey levels per square, board frame; "
+          "mean +- s.e. over 18 squares)")
+    from calibration.corners import to_gray
+    for k, f in enumerate(files):
+        g = to_gray(cv2.imread(str(f))).astype(float)
+        d = views["opencv"][k].detection
+        H, _ = cv2.findHomography(d.object_points[:, :2], d.image_points)
+        yy, xx = np.mgrid[0:size[1], 0:size[0]]
+        q = np.c_[xx.ravel(), yy.ravel(), np.ones(xx.size)] @ np.linalg.inv(H).T
+        bx = (q[:, 0] / q[:, 2] / 0.04).reshape(xx.shape)
+        by = (q[:, 1] / q[:, 2] / 0.04).reshape(xx.shape)
+        sl = []
+        for a in range(5):
+            for b in range(a % 2, 7, 2):      # black squares: a + b even
+                fx, fy = bx - a - 0.5, by - b - 0.5
+                m = (np.abs(fx) < 0.35) & (np.abs(fy) < 0.35)
+                sl.append(np.linalg.lstsq(np.c_[fx[m], fy[m], np.ones(m.sum())], g[m],
+                                          rcond=None)[0])
+        sl = np.array(sl)
+        se = sl.std(0) / np.sqrt(len(sl))
+        print(f"  img_0{k}: along x {sl[:, 0].mean():+.2f} +- {se[0]:.2f}, along y "
+              f"{sl[:, 1].mean():+.2f} +- {se[1]:.2f} (ink level {sl[:, 2].mean():.0f})")
+
+    print("calibration (flags 0, 4 views): RMS, fx +- OpenCV's std, fy, cx, cy; residual "
+          "split between the two corner colourings (milli-squares +- s.e.); local homography "
+          "prediction RMS")
+    fits = {}
+    for r in ("opencv", "plain", "saddle"):
+        _, K, D, rv, tv, std, _, _ = cv2.calibrateCameraExtended(obj, img[r], size, None, None)
+        rms = float(np.sqrt(np.mean(np.concatenate([np.sum((cv2.projectPoints(
+            o, a, b, K, D)[0].reshape(-1, 2) - i) ** 2, 1) for o, i, a, b in zip(
+            obj, img[r], rv, tv)]))))
+        fits[r] = K, D
+        split, se = _colour_split(obj, img[r], K, D, rv, tv)
+        print(f"  {r:6s}: RMS {rms:.4f}, fx {K[0, 0]:.1f} +- {std[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
+              f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f} +- {std[3, 0]:.1f}; split ({split[0]:+.2f}, "
+              f"{split[1]:+.2f}) +- ({se[0]:.2f}, {se[1]:.2f}); local {_local_prediction(obj, img[r]):.3f}")
+    print("the same corners, other lens models: fx (fy, cy)")
+    models = {"k3 = 0": cv2.CALIB_FIX_K3, "no distortion": cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2
+              | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+              "principal point at centre": cv2.CALIB_FIX_PRINCIPAL_POINT,
+              "centre, k3 = 0": cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_FIX_K3}
+    for name, flags in models.items():
+        line = []
+        for r in ("opencv", "saddle"):
+            K = cv2.calibrateCamera(obj, img[r], size, None, None, flags=flags)[1]
+            line.append(f"{r} {K[0, 0]:.1f} ({K[1, 1]:.1f}, {K[1, 2]:.1f})")
+        print(f"  {name:26s}: " + ", ".join(line))
+
+    print(f"sensitivity: fx from the OpenCV fit's projections plus noise ({n_monte_carlo} draws; "
+          "median, 16-84 % and 5-95 % ranges)")
+    rng = np.random.default_rng(0)
+    _, K, D, rv, tv = cv2.calibrateCamera(obj, img["opencv"], size, None, None)
+    proj = [cv2.projectPoints(o, a, b, K, D)[0].reshape(-1, 2) for o, a, b in zip(obj, rv, tv)]
+    for sigma in (0.1, 0.16, 0.2):
+        fx = np.array([cv2.calibrateCamera(obj, [(p + rng.normal(0, sigma, p.shape)).astype(
+            np.float32) for p in proj], size, None, None)[1][0, 0] for _ in range(n_monte_carlo)])
+        q = np.percentile(fx, [5, 16, 50, 84, 95])
+        print(f"  noise {sigma:.2f} px: median {q[2]:.1f}, 16-84 % {q[1]:.1f}-{q[3]:.1f}, "
+              f"5-95 % {q[0]:.1f}-{q[4]:.1f}")
+    fx0 = fits["opencv"][0][0, 0]
+    shift = fits["saddle"][0][0, 0] - fx0
+    diff = [s - o for s, o in zip(img["saddle"], img["opencv"])]
+    fx = np.array([cv2.calibrateCamera(obj, [(o + d * rng.choice([-1, 1], (len(d), 1))).astype(
+        np.float32) for o, d in zip(img["opencv"], diff)], size, None, None)[1][0, 0]
+        for _ in range(n_monte_carlo)])
+    print(f"  OpenCV corners plus the saddle-OpenCV differences with random signs per corner: "
+          f"|fx change| >= the actual {abs(shift):.1f} px in {100 * np.mean(np.abs(fx - fx0) >= abs(shift)):.0f} % "
+          "of draws")
+
+    print("held out: img_0k left out of the calibration (3 views), or the 5th photo "
+          "chocclusion_original.jpg (16 corners, not used by any fit); PnP RMS (px) of "
+          "that photo's corners of each refiner")
+    for test in range(5):
+        train = [k for k in range(4) if k != test]
+        line = []
+        for r in ("opencv", "saddle"):
+            _, K, D, _, _ = cv2.calibrateCamera([obj[k] for k in train], [img[r][k] for k in train],
+                                                size, None, None)
+            errs = []
+            for rt in ("opencv", "saddle"):
+                d = held_out[rt].detection if test == 4 else views[rt][test].detection
+                _, rvec, tvec = cv2.solvePnP(d.object_points, d.image_points, K, D)
+                p = cv2.projectPoints(d.object_points, rvec, tvec, K, D)[0].reshape(-1, 2)
+                errs.append(np.sqrt(np.mean(np.sum((p - d.image_points) ** 2, 1))))
+            line.append(f"{r} fit (fx {K[0, 0]:5.1f}): {errs[0]:.3f} / {errs[1]:.3f}")
+        name = f"img_0{test}" if test < 4 else "chocclusion"
+        print(f"  {name:11s} " + "; ".join(line))
+
+    print("renders of the four photos' views, exact (no distortion: K and poses of a fit to "
+          "the photos), blur 1.0 px, noise 1.5 grey, JPEG 94, ink 45 / paper 218 with the "
+          "photos' lighting planes x scale; corner RMS vs truth (px), colouring split "
+          "(milli-squares) and fx of a calibration (flags 0) of the 4 renders")
+    _, K_cv, _, rv_cv, tv_cv = cv2.calibrateCamera(obj, img["opencv"], size, None, None)
+    for scale in (0.0, 1.0, 3.0):
+        frames, Hs = _tutorial_renders(K_cv, rv_cv, tv_cv, 1.0, 1.5, scale, 3)
+        line = []
+        for r in ("opencv", "plain", "saddle"):
+            px, split, fx = _render_scores(frames, Hs, r)
+            line.append(f"{r} {px:.3f} px, split ({split[0]:+.2f}, {split[1]:+.2f}), fx {fx:.1f}")
+        print(f"  lighting x{scale:g} (true fx {K_cv[0, 0]:.1f}): " + "; ".join(line))
+    print("fx from renders of the photos' views (as above, even lighting), 5 noise seeds per "
+          "blur: mean +- std (min..max) of the fx error, px")
+    for name, r in (("OpenCV fit's K and poses", "opencv"), ("saddle fit's K and poses", "saddle")):
+        _, K0, _, rv0, tv0 = cv2.calibrateCamera(obj, img[r], size, None, None)
+        for blur in (0.7, 1.0, 1.5):
+            err = {x: [] for x in ("opencv", "saddle")}
+            for seed in range(5):
+                frames, Hs = _tutorial_renders(K0, rv0, tv0, blur, 1.5, 0.0, seed)
+                for x in err:
+                    err[x].append(_render_scores(frames, Hs, x)[2] - K0[0, 0])
+            print(f"  {name} (fx {K0[0, 0]:.1f}), blur {blur}: " + "; ".join(
+                f"{x} {np.mean(e):+.1f} +- {np.std(e):.1f} ({min(e):+.1f}..{max(e):+.1f})"
+                for x, e in err.items()))
+
+
+def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed):
+    from tests.calibration.render_board import homography, render
+    size = (640, 480)
+    Hs = [homography(K, cv2.Rodrigues(a)[0], b.ravel()) for a, b in zip(rvecs, tvecs)]
+    yy, xx = np.mgrid[0:size[1], 0:size[0]] - np.array([[[240.0]], [[320.0]]])
+    ink = 45 + lighting * (-0.06 * xx + 0.01 * yy)         # the photos' planes (grey per px)
+    paper = 218 + lighting * (-0.035 * xx - 0.03 * yy)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for H in Hs:
+        f = (render(TUTORIAL_BOARD, H, size).astype(float) - 20) / 210
+        im = cv2.GaussianBlur(ink + (paper - ink) * f, (0, 0), blur) + rng.normal(0, noise, f.shape)
+        im = np.clip(np.round(im), 0, 255).astype(np.uint8)
+        frames.append(cv2.imdecode(cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 94])[1], 0))
+    return frames, Hs
+
+
+def _render_scores(frames, Hs, refine):
+    """Corner RMS vs truth (px), colouring split (milli-squares), fx of a calibration."""
+    from tests.calibration.render_board import true_corners
+    errs, oo, ii, px, colour = [], [], [], [], []
+    for H, im in zip(Hs, frames):
+        if refine == "plain":
+            with _plain_saddle():
+                d = TUTORIAL_BOARD.detect(im)
+        else:
+            d = TUTORIAL_BOARD.detect(im, refine=refine)
+        q = np.c_[d.image_points, np.ones(len(d))] @ np.linalg.inv(H).T
+        errs.append((q[:, :2] / q[:, 2:] - d.object_points[:, :2]) / 0.04 * 1000)
+        oo.append(d.object_points.astype(np.float32))
+        ii.append(d.image_points.astype(np.float32))
+        px.append(np.linalg.norm(d.image_points - true_corners(TUTORIAL_BOARD, H)[d.ids], axis=1))
+        colour.append(np.round(d.object_points[:, :2] / 0.04).astype(int).sum(1) % 2)
+    e, colour, px = np.concatenate(errs), np.concatenate(colour), np.concatenate(px)
+    split = e[colour == 1].mean(0) - e[colour == 0].mean(0)
+    fx = cv2.calibrateCamera(oo, ii, (640, 480), None, None)[1][0, 0]
+    return float(np.sqrt(np.mean(px ** 2))), split, fx
+
+
 def main():
     # the rig's case: 54/40.5 mm squares/markers, 27 px squares at 2.5 m from 960 x 540 cameras
     rig = CharucoBoard((5, 7), 0.054, 0.0405, "DICT_4X4_50")
@@ -171,7 +414,11 @@ def main():
     accuracy(Chessboard((7, 4), 0.04), [20, 40, 80], [30, 60], noise=2.0)
     speed(rig)
     real_data()
+    tutorial_photos()
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["tutorial"]:
+        tutorial_photos()
+    else:
+        main()

@@ -32,16 +32,20 @@ Uneven ink and lighting
 A printed corner is two levels, ink and paper, and neither is flat on a real print: toner
 density drifts across each square (on OpenCV's ChArUco tutorial photos the black squares
 brighten by 3-4 grey levels per square, the same way in the board's frame in all four
-views) and the lighting has its own slope. A slope ``g`` of the mean level adds a linear
-term to the window, which the fit reads as a shift of ``g * half_width**2 / (0.8 contrast)``,
-of opposite sign at the two colourings of a chessboard corner (the saddle's sign flips, the
-slope does not). So after a first fit the ink and the paper each get a plane (pixels well
-inside the two dark and the two bright quadrants, away from the fitted edges, with smooth
-weights), their slopes are pooled over all corners (a slope per corner would be as noisy as
-the fit itself; the print's and the lighting's slopes vary little over a board), the
-samples are mapped through ``(I - ink(u)) / (paper(u) - ink(u))`` and the fit is iterated
-again. With even lighting the pooled slopes are zero up to noise and the map is affine, so
-the result is that of the plain fit.
+views) and the lighting has its own slope. A slope ``g`` of the mean of the two levels adds
+a linear term to the window, which the fit reads as a shift of about
+``g * half_width**2 / (2.6 contrast)`` (the cos^2 taper, sharp edges), of opposite sign at the two colourings of a
+chessboard corner (the saddle's sign flips, the slope does not): no lens or pose can absorb
+that. So after a first fit the ink and the paper each get a plane (pixels well inside the
+two dark and the two bright quadrants, more than two blur widths from the fitted edges,
+with smooth weights), the slope of their mean is pooled over all corners (median, in window
+units: a slope per corner would be as noisy as the fit itself, and the print's and the
+lighting's slopes vary little over a board), subtracted from the samples, and the fit is
+iterated again. A difference of the two slopes (contrast varying) moves every corner the
+same way in the board's frame, as a shift of the board's origin would, which the pose
+absorbs; it is left alone. With even lighting the pooled slope is zero up to noise. Windows
+with too few flat pixels (small squares, where the shift, growing with the window's area, is
+small anyway) skip the second pass.
 """
 
 from __future__ import annotations
@@ -209,9 +213,10 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
         Smallest saddle strength ``sqrt(b^2 / 4 - a c)`` (grey levels per squared window
         half-width) that counts as a corner; flat or noise-only windows fall below it.
     even_levels : bool
-        Take out the slopes of the ink and paper levels (pooled over the corners, in
-        window units) before a second pass of the fit (see the module notes); False is the
-        plain fit, which assumes both levels flat over each window.
+        Take out the slope of the mean of the ink and paper levels (pooled over the
+        corners, in window units) and fit again (see the module notes); False is the plain
+        fit, which assumes both levels flat over each window. The second pass costs about
+        as much as the first.
 
     Returns
     -------

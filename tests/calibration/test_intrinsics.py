@@ -1,7 +1,6 @@
 """Intrinsic calibration: OpenCV's published recipes, synthetic ground truth, the report."""
 
 import math
-import warnings
 
 import cv2
 import numpy as np
@@ -111,24 +110,83 @@ def test_rational_model_fits_at_least_as_well(stereo):
     assert rep8.distortion_std.shape == (8,)
 
 
-def test_charuco_tutorial_calibration():
+TUTORIAL_BOARD = CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")
+
+
+def _tutorial_files():
     root = shared_data("opencv_aruco_charuco_tutorial")
-    board = CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")
-    files = [root / f"img_0{i}.jpg" for i in range(4)]
+    return [root / f"img_0{i}.jpg" for i in range(4)]
+
+
+def test_charuco_tutorial_calibration():
+    files = _tutorial_files()
     with pytest.warns(UserWarning) as record:
-        cam, rep = calibrate_camera(files, board, refine="opencv")
+        cam, rep = calibrate_camera(files, TUTORIAL_BOARD, refine="opencv")
     assert any("only 4 views" in str(w.message) for w in record)
     assert rep.n_detected == 4 and len(rep.views_used) == 4
     # tutorial_camera_charuco.yml: fx 452.51, fy 456.77, cx 317.70, cy 277.75, RMS 0.182
     np.testing.assert_allclose([cam.matrix[0, 0], cam.matrix[1, 1]], [452.51, 456.77], atol=8.0)
     np.testing.assert_allclose([cam.matrix[0, 2], cam.matrix[1, 2]], [317.70, 277.75], atol=5.0)
     assert abs(rep.rms_px - 0.182) < 0.02
-    # saddle corners: with 4 views of similar tilt f is weak (std ~12 px); stay within 3 sigma
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        cam_s, rep_s = calibrate_camera(files, board)
+
+
+def _colour_split(views, cam, rep, board):
+    """Mean calibration residual (board frame, milli-squares) at the corners with ink on one
+    diagonal minus the mean at the others: a per-colouring bias of the corners, which no
+    lens or pose can fit."""
+    res, colour = [], []
+    for v, T in zip(views, rep.T_cam_board):
+        d = v.detection
+        rvec = cv2.Rodrigues(T[:3, :3])[0]
+        p = cv2.projectPoints(d.object_points, rvec, T[:3, 3], cam.matrix, cam.distortion)[0]
+        H, _ = cv2.findHomography(d.object_points[:, :2], d.image_points)
+        X = np.c_[d.object_points[:, :2], np.ones(len(d))] @ H.T
+        q = X[:, :2] / X[:, 2:]
+        jac = (H[None, :2, :2] - q[:, :, None] * H[None, 2, :2][:, None, :]) / X[:, 2, None, None]
+        e = d.image_points - p.reshape(-1, 2)
+        res.append(np.linalg.solve(jac * board.square_length, e[..., None])[..., 0] * 1000)
+        colour.append(np.round(d.object_points[:, :2] / board.square_length).sum(1) % 2)
+    res, colour = np.concatenate(res), np.concatenate(colour)
+    return np.linalg.norm(res[colour == 1].mean(0) - res[colour == 0].mean(0))
+
+
+@pytest.fixture(scope="module")
+def tutorial_views():
+    return {r: detect_views(_tutorial_files(), TUTORIAL_BOARD, refine=r)[0]
+            for r in ("opencv", "saddle")}
+
+
+def test_charuco_tutorial_saddle_corners(tutorial_views):
+    """Saddle against OpenCV corners on the tutorial photos (benchmarks/RESULTS_corners.md).
+
+    Four views tilted 21-26 degrees leave fx poorly determined: the fit's own std is 12-16 px,
+    and noise of the photos' size (0.16 px) spreads fx over 437-480 px (16-84 %) in a
+    Monte Carlo; renders of these views with exactly known fx put OpenCV's corners 12-20 px
+    low and the saddle corners 0-10 px high. So fx is asserted only within that spread;
+    what the corners determine well agrees: the two sets differ by 0.09-0.18 px RMS per
+    photo, and with the principal point held at the image centre both give the same fx.
+    """
+    from calibration.intrinsics import calibrate_detections
+    views = tutorial_views
+    for vo, vs in zip(views["opencv"], views["saddle"]):
+        np.testing.assert_array_equal(vo.detection.ids, vs.detection.ids)
+        d = vs.detection.image_points - vo.detection.image_points
+        assert np.sqrt(np.mean(np.sum(d * d, axis=1))) < 0.2      # px; 0.094-0.177
+    fits = {r: calibrate_detections(v, (640, 480), refine=r) for r, v in views.items()}
+    (cam_o, rep_o), (cam_s, rep_s) = fits["opencv"], fits["saddle"]
+    assert rep_s.rms_px < rep_o.rms_px - 0.02                     # 0.159 vs 0.188 px
+    # fx 475.6 vs 457.3: within twice the saddle fit's std (11.9 px) of each other, and
+    # within 3 std of the tutorial's 452.51
+    assert abs(cam_s.matrix[0, 0] - cam_o.matrix[0, 0]) < 2 * rep_s.matrix_std[0]
     assert abs(cam_s.matrix[0, 0] - 452.51) < 3 * rep_s.matrix_std[0]
-    assert rep_s.rms_px < rep.rms_px
+    # the ink's brightness drifts by 3-4 grey levels per square on these prints; without
+    # the level correction it split the two corner colourings by 1.55 milli-squares
+    # (s.e. 0.5), with it 0.45 (OpenCV's corners: 0.70)
+    assert _colour_split(views["saddle"], cam_s, rep_s, TUTORIAL_BOARD) < 0.8
+    # the well-determined direction: principal point at the centre, fx 503.7 vs 505.8
+    centre = {r: calibrate_detections(v, (640, 480), refine=r, flags=cv2.CALIB_FIX_PRINCIPAL_POINT)
+              for r, v in views.items()}
+    assert abs(centre["saddle"][0].matrix[0, 0] - centre["opencv"][0].matrix[0, 0]) < 4.0
 
 
 # ---------------------------------------------------------------------------- synthetic
