@@ -51,6 +51,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 from scipy.optimize import least_squares
 from scipy.sparse.linalg import lsmr
@@ -531,7 +532,7 @@ class _Problem:
     """Parameter packing, vectorised residuals and the Jacobian sparsity of one adjustment."""
 
     def __init__(self, img, obj, use, n_cams, refine_intrinsics, fixed, wand, wand_weight,
-                 prior=None):
+                 prior=None, view_weight=None):
         self.prior = prior if refine_intrinsics else None      # (intr0 (C, 9), sigma (C, 9))
         self.obj = obj
         self.n_cams = n_cams
@@ -543,6 +544,10 @@ class _Problem:
         self.obs_cam, self.obs_board, self.obs_point = c, frame_slot[f], p
         self.obs_frame = f
         self.observed = img[c, f, p]
+        # each view's residuals weighed by its precision relative to the detections' (1 for
+        # most; less for a view whose own fit shows noisier corners)
+        self.obs_weight = (np.ones(c.size) if view_weight is None
+                           else np.asarray(view_weight, dtype=np.float64)[c, f])
         self.free_cams = np.array([k for k in range(n_cams) if k not in fixed], dtype=np.int64)
         self.cam_slot = np.full(n_cams, -1)
         self.cam_slot[self.free_cams] = np.arange(self.free_cams.size)
@@ -594,7 +599,7 @@ class _Problem:
 
     def residuals(self, x, ext0, intr0):
         ext, intr, boards, wand_pts = self.unpack(x, ext0, intr0)
-        r = [self.board_residuals(ext, intr, boards).ravel()]
+        r = [(self.board_residuals(ext, intr, boards) * self.obs_weight[:, None]).ravel()]
         if self.prior is not None:
             r.append(((intr - self.prior[0]) / self.prior[1]).ravel())
         if self.n_wand:
@@ -650,26 +655,125 @@ class _Problem:
                                        shape=(n_rows, self.n_params))
 
 
-def _effective_noise_px(problem, ext, intr, boards, white_px: float) -> float:
+def _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px: float,
+                        loss: str = "linear", loss_scale_px: float = 1.0) -> float:
     """Noise scale (pixels) to weigh the intrinsics prior against, from the residuals.
 
-    The residuals' per-coordinate variance ``SSR / (2 n_obs - n_params)`` is the detections'
-    white noise ``white_px**2`` (what the single-view fits show) plus error shared by all the
-    points of a view, which the single-view fits absorb: a desynchronised camera, rolling
-    shutter, a lens the model does not fit. That part is one error per view, not one per
-    point, so it counts ``n`` times (n = mean points per view) in the returned variance
-    ``white**2 + n * max(residual**2 - white**2, 0)``. With independent noise (a rendered
-    board) it is the noise itself; with webcams caught at different instants it is about the
-    size of a view's displacement.
+    The detections' white noise ``white_px`` (what the single-view fits show) plus error
+    shared by all the points of a view, which the single-view fits absorb: a desynchronised
+    camera, rolling shutter, a board caught moving. A shared error is one error per view, not
+    one per point, so its per-coordinate variance ``s**2`` counts ``n`` times (n = mean points
+    per view): the returned scale is ``sqrt(white**2 + n * s**2)``.
+
+    ``s**2`` is measured from the views' mean residual vectors (view-level offsets) on the
+    linearised adjustment. The residuals are ``r = (I - H) e``, H the (robust-loss weighted)
+    hat matrix of the adjustment's Jacobian, prior rows included, and the errors
+    ``e = A s + w``: A spreads an offset ``s_v`` over the points of view v, w is independent
+    noise of the view's own scatter about its mean (per coordinate, at least the detections'
+    noise). The views' mean residuals ``m = M r`` (M averages per view) then have the
+    covariance ``C + s**2 G G^T`` with ``G = M (I - H) A`` and
+    ``C = M (I - H) D (I - H)^T M^T``, D = diag of the independent variances. The board
+    poses and cameras absorb most offsets (a frame of two views keeps about one of its four
+    offset coordinates, the one across the epipolar lines); G says what is left. ``s**2``
+    is the root of the Gaussian likelihood's score with the coordinates taken as independent,
+    ``sum g (m**2 - c - s**2 g) / (c + s**2 g)**2 = 0`` (c, g: diagonals of C and G G^T),
+    found by fixed-point iteration from 0, and 0 when the views' offsets are no larger than
+    their own noise predicts. So a view with large but independent residuals (corners seen
+    at a slant) adds nothing, and weighs little, while a desynchronised view (the whole board
+    displaced) adds its displacement.
     """
-    res = problem.board_residuals(ext, intr, boards[problem.frames])
-    dof = res.size - (problem.n_params - 6 * problem.n_wand)
-    if dof < 1:
+    from scipy.optimize._numdiff import approx_derivative
+
+    n_obs = problem.obs_cam.size
+    if n_obs == 0:
         return float("nan")
-    var = np.sum(res * res) / dof
-    n_views = np.unique(problem.obs_cam * (problem.obs_board.max() + 1) + problem.obs_board).size
-    per_view = problem.obs_cam.size / max(n_views, 1)
-    return float(np.sqrt(white_px ** 2 + per_view * max(var - white_px ** 2, 0.0)))
+    x = problem.pack(ext, intr, boards, wand_pts)
+    J = approx_derivative(problem.residuals, x, sparsity=problem.sparsity(),
+                          args=(ext, intr)).tocsr()
+    # the robust loss weighs each residual as iteratively reweighted least squares does
+    weight = _loss_weight(problem.residuals(x, ext, intr), loss, loss_scale_px)
+    Jb = J[: 2 * n_obs]                                # board rows: observation-major, (x, y)
+    WJ = scipy.sparse.diags(weight[: 2 * n_obs]) @ Jb
+    res = (problem.board_residuals(ext, intr, boards[problem.frames])
+           * problem.obs_weight[:, None]).ravel()
+    key = problem.obs_cam * (int(problem.obs_frame.max()) + 1) + problem.obs_frame
+    _, view, n = np.unique(key, return_inverse=True, return_counts=True)
+    n_views = n.size
+    cols = 2 * np.repeat(view, 2) + np.tile([0, 1], n_obs)          # (view, coordinate)
+    A = scipy.sparse.csr_matrix((np.ones(2 * n_obs), (np.arange(2 * n_obs), cols)),
+                                shape=(2 * n_obs, 2 * n_views))
+    inv_n = 1.0 / np.repeat(n, 2)
+    mean = (A.T @ res) * inv_n
+    dev = res - A @ mean
+    scatter = np.bincount(view, (dev * dev).reshape(-1, 2).sum(axis=-1))
+    var_v = scatter / (2.0 * np.maximum(n - 1, 1))
+    var_rows = np.maximum(np.repeat(var_v[view], 2), white_px ** 2)
+    MJ = (scipy.sparse.diags(inv_n) @ (A.T @ Jb)).toarray()          # (2V, params)
+    N = (J.T @ scipy.sparse.diags(weight) @ J).toarray()
+    N[np.diag_indices_from(N)] += 1e-12 * np.trace(N) / N.shape[0]
+    try:
+        Y = scipy.linalg.solve(N, MJ.T, assume_a="pos").T            # M J N^-1
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        Y = np.linalg.lstsq(N, MJ.T, rcond=None)[0].T
+    G = np.eye(2 * n_views) - Y @ (WJ.T @ A).toarray()
+    g = np.sum(G * G, axis=1)
+    # diag(C) = diag(M D M^T) - 2 diag(Y J^T W D M^T) + diag(Y J^T W D W J Y^T)
+    D = scipy.sparse.diags(var_rows)
+    JWDM = (WJ.T @ D @ A).toarray() * inv_n                          # (params, 2V)
+    c = ((A.T @ var_rows) * inv_n ** 2 - 2.0 * np.sum(Y * JWDM.T, axis=1)
+         + np.sum((Y @ (WJ.T @ D @ WJ).toarray()) * Y, axis=1))
+    m2 = mean * mean
+    shared_var = 0.0
+    for _ in range(_NOISE_ITERATIONS):
+        w = g / (c + shared_var * g) ** 2
+        info = float(np.sum(w * g))
+        if not info > 0:
+            break
+        new = max(float(np.sum(w * (m2 - c))) / info, 0.0)
+        done = abs(new - shared_var) <= 1e-4 * new
+        shared_var = new
+        if done:
+            break
+    return float(np.sqrt(white_px ** 2 + n_obs / n_views * shared_var))
+
+
+def _view_weights(pnp_rms_px, n_points, white_px: float) -> np.ndarray:
+    """Weight (n_cams, n_frames) of each view's residuals: the detections' noise over the
+    view's own, as far as the view's own fit proves it noisier.
+
+    The per-coordinate noise of a view's single-view PnP fit (which absorbs 6 of its 2 n
+    coordinates) is estimated with ``dof = 2 n - 6`` degrees of freedom; the weight is
+    ``min(1, white / sigma_low)`` with ``sigma_low`` its lower one-sided confidence bound
+    (``_VIEW_NOISE_CONFIDENCE``, chi-square). A view of noisier corners (seen at a slant,
+    blurred) then weighs as its precision says (maximum likelihood with one noise level per
+    view), a view of a few points whose scatter is only by chance above the detections' keeps
+    weight 1, and no view weighs more than 1. Views of 4 or fewer points, and views not
+    posed, keep weight 1.
+    """
+    from scipy.stats import chi2
+
+    rms = np.asarray(pnp_rms_px, dtype=np.float64)
+    n = np.asarray(n_points, dtype=np.float64)
+    dof = 2.0 * n - 6.0
+    ok = np.isfinite(rms) & (dof > 0) & (rms > 0)
+    w = np.ones(rms.shape)
+    var_low = n[ok] * rms[ok] ** 2 / chi2.ppf(_VIEW_NOISE_CONFIDENCE, dof[ok])
+    w[ok] = np.minimum(white_px / np.sqrt(var_low), 1.0)
+    return w
+
+
+def _loss_weight(res, loss: str, scale: float) -> np.ndarray:
+    """Weights rho'(z), z = (res / scale)**2, of residuals under scipy's robust losses."""
+    z = (res / scale) ** 2
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    if loss == "arctan":
+        return 1.0 / (1.0 + z * z)
+    return np.ones_like(z)
 
 
 def _view_rms(problem, ext, intr, boards, shape):
@@ -697,6 +801,10 @@ _RESTART_NFEV = 40
 _MAX_NFEV = 1000
 #: Noise (pixels) the prior is weighed against in the first round when it is estimated.
 _FIRST_ROUND_NOISE_PX = 1.0
+#: Fixed-point iterations of the estimate of the error shared by a view's points.
+_NOISE_ITERATIONS = 50
+#: Confidence with which a view's own fit must show it noisier before it weighs less.
+_VIEW_NOISE_CONFIDENCE = 0.99
 #: Smallest detection noise (pixels) the prior is weighed against.
 _MIN_NOISE_PX = 1e-3
 
@@ -850,10 +958,17 @@ def _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=False):
                 sol.nfev = nfev
                 return sol
 
+    with _one_blas_thread():
+        return restarted()
+
+
+def _one_blas_thread():
+    """One BLAS thread (many short products; threads fight over a small machine)."""
+    import contextlib
+
     if threadpool_limits is None:
-        return restarted()
-    with threadpool_limits(limits=1, user_api="blas"):
-        return restarted()
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bool = True,
@@ -862,7 +977,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                   max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
                   desync_min_px: float = 1.0, desync_ratio: float = 3.0, max_rounds: int = 5,
                   intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA, noise_px: float | None = None,
-                  max_nfev: int | None = None) -> BundleResult:
+                  max_nfev: int | None = None, weigh_views: bool = True) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
 
     Parameters
@@ -912,11 +1027,11 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     noise_px : float, optional
         Per-coordinate standard deviation of the detection noise, pixels. When not given it
         is estimated from each round's residuals (the first round holding the intrinsics as
-        if the noise were 1 px), where the variance the single-view fits do not show
-        (desynchronised cameras, rolling shutter: one error shared by a view's points) counts
-        once per view rather than once per point; the adjustment is repeated while the
-        estimate moves by more than 25 % (within `max_rounds`). The white noise in that
-        estimate comes from the single-view PnP fits (:func:`detection_noise_px`).
+        if the noise were 1 px): the white noise of the single-view PnP fits
+        (:func:`detection_noise_px`) plus the error shared by a view's points (desynchronised
+        cameras, rolling shutter), measured from the views' mean residuals and counted once
+        per view rather than once per point (:func:`_effective_noise_px`); the adjustment is
+        repeated while the estimate moves by more than 25 % (within `max_rounds`).
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
 
@@ -951,10 +1066,14 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
         cameras, img, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
     estimate_noise = noise_px is None
+    n_seen = np.all(np.isfinite(img), axis=-1).sum(axis=-1)
+    white_px = detection_noise_px(pnp_rms, n_seen)
+    # floor: exact (noise-free) projections would otherwise switch the prior off
+    white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
+    view_weight = None
+    if weigh_views:
+        view_weight = _view_weights(pnp_rms, n_seen, white_px)
     if estimate_noise:
-        white_px = detection_noise_px(pnp_rms, np.all(np.isfinite(img), axis=-1).sum(axis=-1))
-        # floor: exact (noise-free) projections would otherwise switch the prior off
-        white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
         # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
         # so that views not yet found desynchronised cannot drag them; later rounds weigh the
         # prior against the noise the residuals show
@@ -989,7 +1108,7 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     nfev = 0
     for _round in range(max_rounds):
         problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
-                           prior)
+                           prior, view_weight)
         x0 = problem.pack(ext, intr, boards, wand_pts)
         sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=_round > 0)
         nfev += sol.nfev
@@ -1001,7 +1120,9 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         # (model errors included), estimated again until it settles
         noise_changed = False
         if estimate_noise and prior is not None:
-            new_noise = _effective_noise_px(problem, ext, intr, boards, white_px)
+            with _one_blas_thread():
+                new_noise = _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px,
+                                                loss, loss_scale_px)
             if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
                 noise_px = max(new_noise, _MIN_NOISE_PX)
                 prior = (prior_center, sig / noise_px)

@@ -249,3 +249,30 @@ def test_triangulate_linear_round_trip():
     assert out.shape == (7, 5, 3)
     np.testing.assert_allclose(out[[0, *range(2, 7)]], p[[0, *range(2, 7)]], atol=1e-9)
     assert np.isnan(out[1]).all()
+
+
+
+@pytest.mark.parametrize("case", ["shared", "independent"])
+def test_noise_estimate_separates_view_offsets_from_noisy_views(case):
+    """The noise the intrinsics prior is weighed against counts an error shared by a view's
+    points (the whole board displaced) once per point, and a view with large but independent
+    residuals (corners seen at a slant) not at all."""
+    rng = np.random.default_rng(1)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, _ = synthetic_views(cams, obj, 40, rng)
+    n_per_view = np.isfinite(img[..., 0]).sum() / np.isfinite(img[..., 0]).any(axis=-1).sum()
+    if case == "shared":
+        shared = 0.3                                     # px per coordinate, one per view
+        img += rng.normal(0, shared, img.shape[:2] + (1, 2))
+        expected = np.sqrt(NOISE_PX ** 2 + n_per_view * shared ** 2)       # ~2.5 px
+    else:
+        noisy = rng.random(img.shape[:2]) < 0.15          # views of 4x noisier corners
+        img += np.where(noisy[..., None, None], rng.normal(0, 4 * NOISE_PX, img.shape), 0.0)
+        expected = NOISE_PX
+    # the true intrinsics, unposed: no model error, the noise estimate alone is tested
+    start = [dataclasses.replace(c, rotation=np.zeros(3), translation=np.zeros(3)) for c in cams]
+    result = bundle_adjust(start, img, obj, find_desynchronised=False)
+    # the board poses and cameras absorb all but ~15 of the 130 offset coordinates: an estimate
+    # of the shared variance from those has a standard error of ~35 % (18 % in the scale)
+    assert expected / 1.3 < result.noise_px < expected * 1.3

@@ -218,10 +218,6 @@ def test_rendered_session_reprojection_rms_is_the_detection_noise(rendered):
         np.testing.assert_allclose(report.per_camera_rms_px[name], injected, rtol=0.10)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "the estimate (0.19 px) is 12x the board detections' noise (0.016 px): the floor view, seen at "
-    "70 deg by the corner rig, has residuals of 0.08-0.15 px, which _effective_noise_px takes for an "
-    "error shared by a view's points and counts once per point"))
 def test_rendered_session_noise_estimate_is_the_detections(rendered):
     folder, _, _, rig, report, _ = rendered
     truth = np.load(folder / "truth" / "calibration" / "board.npz")
