@@ -311,6 +311,13 @@ def tutorial_photos(n_monte_carlo=300):
         q = np.percentile(fx, [5, 16, 50, 84, 95])
         print(f"  noise {sigma:.2f} px: median {q[2]:.1f}, 16-84 % {q[1]:.1f}-{q[3]:.1f}, "
               f"5-95 % {q[0]:.1f}-{q[4]:.1f}")
+    # the renders below have no distortion: exact projections of such a camera plus noise
+    proj0 = [cv2.projectPoints(o, a, b, K, None)[0].reshape(-1, 2) for o, a, b in zip(obj, rv, tv)]
+    rng0 = np.random.default_rng(1)
+    fx = np.array([cv2.calibrateCamera(obj, [(p + rng0.normal(0, 0.01, p.shape)).astype(
+        np.float32) for p in proj0], size, None, None)[1][0, 0] for _ in range(n_monte_carlo)])
+    print(f"  same K and poses without distortion (the renders' case), noise 0.01 px: fx error "
+          f"{np.mean(fx) - K[0, 0]:+.1f} +- {np.std(fx):.1f} (std)")
     fx0 = fits["opencv"][0][0, 0]
     shift = fits["saddle"][0][0, 0] - fx0
     diff = [s - o for s, o in zip(img["saddle"], img["opencv"])]
@@ -349,25 +356,40 @@ def tutorial_photos(n_monte_carlo=300):
         frames, Hs = _tutorial_renders(K_cv, rv_cv, tv_cv, 1.0, 1.5, scale, 3)
         line = []
         for r in ("opencv", "plain", "saddle"):
-            px, split, fx = _render_scores(frames, Hs, r)
+            px, split, fx, _ = _render_scores(frames, Hs, r)
             line.append(f"{r} {px:.3f} px, split ({split[0]:+.2f}, {split[1]:+.2f}), fx {fx:.1f}")
         print(f"  lighting x{scale:g} (true fx {K_cv[0, 0]:.1f}): " + "; ".join(line))
-    print("fx from renders of the photos' views (as above, even lighting), 5 noise seeds per "
-          "blur: mean +- std (min..max) of the fx error, px")
+    print("fx from renders of the photos' views (even lighting, blur 1.0 px), 8 draws of the "
+          "pixel grid's phase (principal point moved by up to +-0.5 px; the renderer's "
+          "supersampling jitter is fixed per pixel): fx error mean +- s.e. (min..max), px; "
+          "corner RMS and the RMS of its part common to all draws")
     for name, r in (("OpenCV fit's K and poses", "opencv"), ("saddle fit's K and poses", "saddle")):
         _, K0, _, rv0, tv0 = cv2.calibrateCamera(obj, img[r], size, None, None)
-        for blur in (0.7, 1.0, 1.5):
+        for noise in (0.0, 1.5):
+            rng = np.random.default_rng(5)
             err = {x: [] for x in ("opencv", "saddle")}
-            for seed in range(5):
-                frames, Hs = _tutorial_renders(K0, rv0, tv0, blur, 1.5, 0.0, seed)
+            corner = {x: [] for x in err}
+            for seed in range(8):
+                K1 = K0.copy()
+                K1[:2, 2] += rng.uniform(-0.5, 0.5, 2)
+                frames, Hs = _tutorial_renders(K1, rv0, tv0, 1.0, noise, 0.0, seed,
+                                               jpeg=noise > 0)
                 for x in err:
-                    err[x].append(_render_scores(frames, Hs, x)[2] - K0[0, 0])
-            print(f"  {name} (fx {K0[0, 0]:.1f}), blur {blur}: " + "; ".join(
-                f"{x} {np.mean(e):+.1f} +- {np.std(e):.1f} ({min(e):+.1f}..{max(e):+.1f})"
-                for x, e in err.items()))
+                    _, _, fx, e = _render_scores(frames, Hs, x)
+                    err[x].append(fx - K1[0, 0])
+                    corner[x].append(e)
+            line = []
+            for x, e in err.items():
+                c = np.array(corner[x])                       # (draws, corners, 2)
+                common = np.sqrt(np.mean(np.sum(c.mean(0) ** 2, axis=1)))
+                line.append(f"{x} {np.mean(e):+.1f} +- {np.std(e) / np.sqrt(len(e)):.1f} "
+                            f"({min(e):+.1f}..{max(e):+.1f}), corners "
+                            f"{np.sqrt(np.mean(np.sum(c ** 2, axis=2))):.4f} / {common:.4f} px")
+            what = "noise 1.5, JPEG 94" if noise else "no noise"
+            print(f"  {name} (fx {K0[0, 0]:.1f}), {what}: " + "; ".join(line))
 
 
-def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed):
+def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed, jpeg=True):
     from tests.calibration.render_board import homography, render
     size = (640, 480)
     Hs = [homography(K, cv2.Rodrigues(a)[0], b.ravel()) for a, b in zip(rvecs, tvecs)]
@@ -380,12 +402,15 @@ def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed):
         f = (render(TUTORIAL_BOARD, H, size).astype(float) - 20) / 210
         im = cv2.GaussianBlur(ink + (paper - ink) * f, (0, 0), blur) + rng.normal(0, noise, f.shape)
         im = np.clip(np.round(im), 0, 255).astype(np.uint8)
-        frames.append(cv2.imdecode(cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 94])[1], 0))
+        if jpeg:
+            im = cv2.imdecode(cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 94])[1], 0)
+        frames.append(im)
     return frames, Hs
 
 
 def _render_scores(frames, Hs, refine):
-    """Corner RMS vs truth (px), colouring split (milli-squares), fx of a calibration."""
+    """Corner RMS vs truth (px), colouring split (milli-squares), fx of a calibration and
+    the corner errors (N, 2) in id order (px; the board is found whole in these renders)."""
     from tests.calibration.render_board import true_corners
     errs, oo, ii, px, colour = [], [], [], [], []
     for H, im in zip(Hs, frames):
@@ -398,12 +423,12 @@ def _render_scores(frames, Hs, refine):
         errs.append((q[:, :2] / q[:, 2:] - d.object_points[:, :2]) / 0.04 * 1000)
         oo.append(d.object_points.astype(np.float32))
         ii.append(d.image_points.astype(np.float32))
-        px.append(np.linalg.norm(d.image_points - true_corners(TUTORIAL_BOARD, H)[d.ids], axis=1))
+        px.append(d.image_points - true_corners(TUTORIAL_BOARD, H)[d.ids])
         colour.append(np.round(d.object_points[:, :2] / 0.04).astype(int).sum(1) % 2)
     e, colour, px = np.concatenate(errs), np.concatenate(colour), np.concatenate(px)
     split = e[colour == 1].mean(0) - e[colour == 0].mean(0)
     fx = cv2.calibrateCamera(oo, ii, (640, 480), None, None)[1][0, 0]
-    return float(np.sqrt(np.mean(px ** 2))), split, fx
+    return float(np.sqrt(np.mean(np.sum(px ** 2, axis=1)))), split, fx, px
 
 
 def main():

@@ -161,8 +161,8 @@ def test_charuco_tutorial_saddle_corners(tutorial_views):
 
     Four views tilted 21-26 degrees leave fx poorly determined: the fit's own std is 12-16 px,
     and noise of the photos' size (0.16 px) spreads fx over 437-480 px (16-84 %) in a
-    Monte Carlo; renders of these views with exactly known fx put OpenCV's corners 12-20 px
-    low and the saddle corners 0-10 px high. So fx is asserted only within that spread;
+    Monte Carlo, while on renders of these views with known fx the refiners' own biases are
+    2-4 px (saddle) and about +10 px (OpenCV). So fx is asserted only within that spread;
     what the corners determine well agrees: the two sets differ by 0.09-0.18 px RMS per
     photo, and with the principal point held at the image centre both give the same fx.
     """
