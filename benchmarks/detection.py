@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from capture.detect_trial import TrackingSettings, detect_trial  # noqa: E402
+from capture.detection import default_parameters  # noqa: E402
 from capture.edges import refine_tag_corners  # noqa: E402
 from capture.sources import MultiCameraSource  # noqa: E402
 from tests.capture.render_tag import homography_to, random_tag_corners, render_tags, tag_bits  # noqa: E402
@@ -126,9 +127,10 @@ def render_trial(folder: Path, n_frames: int, n_cams: int = 4, size=(1280, 720),
 
 
 def bare(paths) -> float:
-    """Decode every frame and run ArucoDetector.detectMarkers (no refinement), one thread."""
+    """Decode every frame and run ArucoDetector.detectMarkers (no refinement; the pipeline's
+    decoding parameters), one thread."""
     cv2.setNumThreads(1)
-    det = cv2.aruco.ArucoDetector(DICT, cv2.aruco.DetectorParameters())
+    det = cv2.aruco.ArucoDetector(DICT, default_parameters())
     t0 = time.perf_counter()
     n = 0
     for p in paths:
