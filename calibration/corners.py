@@ -45,7 +45,7 @@ iterated again. A difference of the two slopes (contrast varying) moves every co
 same way in the board's frame, as a shift of the board's origin would, which the pose
 absorbs; it is left alone. With even lighting the pooled slope is zero up to noise. Windows
 with too few flat pixels (small squares, where the shift, growing with the window's area, is
-small anyway) skip the second pass.
+small anyway) do not count, and fewer than four counting corners skip the second pass.
 """
 
 from __future__ import annotations
@@ -58,6 +58,9 @@ import numpy as np
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["refine_saddle", "to_gray"]
+
+#: Fewest corners whose level slopes are pooled for the second pass (see the module notes).
+MIN_POOLED = 4
 
 
 def to_gray(image) -> np.ndarray:
@@ -301,7 +304,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
 
 def _pooled_slope(gray, c, use, box, Jinv, J, coef, sigma):
     """The slope (2,) of the mean of the ink and paper levels, window units, pooled (median)
-    over the corners in `use`; None when no corner gives both planes."""
+    over the corners in `use`; None when fewer than `MIN_POOLED` corners give both planes."""
     idx = np.flatnonzero(use)
     if len(idx) == 0:
         return None
@@ -310,8 +313,9 @@ def _pooled_slope(gray, c, use, box, Jinv, J, coef, sigma):
     # those beyond 4 kept: the levels are flat there
     planes, weight = _level_planes(samples, u, wts, coef[idx], Jinv[idx],
                                    2.0 * math.sqrt(sigma ** 2 + 0.5))
-    # windows too small to hold flat pixels on both levels do not count
+    # windows too small to hold flat pixels on both levels do not count; one corner's or a
+    # few corners' slopes would add more noise than they take bias out
     ok = np.all(weight > 0.05, axis=1) & (planes[:, 1, 0] > planes[:, 0, 0])
-    if not ok.any():
+    if ok.sum() < MIN_POOLED:
         return None
     return np.median(0.5 * (planes[ok, 0, 1:] + planes[ok, 1, 1:]), axis=0)
