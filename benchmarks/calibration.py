@@ -191,6 +191,134 @@ def real():
           "desynchronised views left out")
 
 
+def consensus(statistic="mean", alpha=0.01, max_rounds=8):
+    """Caliscope: views tested against the board pose of the other views of their frame.
+
+    After each adjustment (bundle_adjust with its own desynchronisation test), every view of a
+    frame seen by two or more cameras is compared with the board pose fitted to the frame's
+    other views (cameras fixed). Its residuals against that pose are modelled as Gaussian:
+    white detection noise (the pooled single-view PnP estimate), one offset per view shared by
+    its points (variance s**2 per coordinate), and the uncertainty of the other views' pose
+    (their information, under the same noise model, projected into the view). s**2 is the
+    maximum likelihood estimate over all tested views (refitted without the views beyond the
+    bound). `statistic`: "mean", the view's mean offset (2 degrees of freedom: the whole board
+    displaced), or "full", all its residuals (2 n: a different pose). A view is inconsistent
+    when its chi-square p-value is below `alpha` / (views tested) (Bonferroni); per frame the
+    least consistent view goes (both views of a two-view frame, which cannot be told apart),
+    and the adjustment is repeated without them until no view is inconsistent.
+    """
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import chi2
+
+    from calibration.bundle import (
+        _board_pixels,
+        _fit_boards,
+        _intrinsics,
+        _rotvec,
+        detection_noise_px,
+        initial_poses,
+    )
+
+    root = ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
+    if not root.is_dir():
+        print("caliscope data not found; consensus test skipped")
+        return
+    board = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
+    initial = CameraRig.load(root / "camera_array.toml")
+    img0 = np.stack([board_image_points(detect_board_views(
+        n, root / "calibration" / "extrinsic" / f"{n}.mp4", board)[0], 12) for n in initial.names])
+    obj = board.object_points
+    obj_c = obj - obj.mean(axis=0)
+    pnp_rms = initial_poses(list(initial), img0, obj)[3]
+    white = detection_noise_px(pnp_rms, np.isfinite(img0[..., 0]).sum(axis=-1))
+    eye6 = 1e-6 * np.eye(6)
+
+    def pixels(ext_c, intr_c, b, seen):
+        p0 = _board_pixels(ext_c, intr_c, obj_c, b[None])[0][seen]
+        J = np.stack([(_board_pixels(ext_c, intr_c, obj_c, (b + eye6[j])[None])[0][seen] - p0)
+                      / 1e-6 for j in range(6)], axis=-1)
+        return p0, J.reshape(-1, 6)                                   # (n, 2), (2 n, 6)
+
+    def noise_cov(n, s2):
+        A = np.kron(np.ones((n, 1)), np.eye(2))
+        return white ** 2 * np.eye(2 * n) + s2 * A @ A.T
+
+    print(f"\nconsensus ({statistic}, alpha {alpha}): caliscope, white noise {white:.3f} px")
+    print(f"{'round':>5s} {'s px':>6s} {'mean mm':>8s} {'std mm':>7s} {'max-min':>8s} "
+          f"{'frames':>6s} {'RMS px (cam_0..3)':>22s} {'views':>14s} {'left out':>14s}  flagged")
+    excluded = np.zeros(img0.shape[:2], bool)
+    for round_ in range(max_rounds):
+        img = np.where(excluded[..., None, None], np.nan, img0)
+        res = bundle_adjust(list(initial), img, obj)
+        use = np.isfinite(res.view_rms_px)
+        ext = np.stack([np.r_[c.rotation, c.translation] for c in res.cameras])
+        intr = np.stack([_intrinsics(c) for c in res.cameras])
+        T = res.T_rig_board
+        posed = np.isfinite(T[:, 0, 0])
+        boards = np.zeros((T.shape[0], 6))
+        boards[posed, :3] = _rotvec(T[posed, :3, :3])
+        boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ obj.mean(axis=0)
+        tests = []                              # (camera, frame, residuals, J, others' Js)
+        for v in range(use.shape[0]):                 # loops over cameras and frames: a benchmark
+            frames = use[v] & (use.sum(axis=0) >= 2)
+            others = use.copy()
+            others[v] = False
+            b = _fit_boards(ext, intr, obj_c, img, others, boards, frames)
+            for f in np.flatnonzero(frames):
+                seen = np.isfinite(img[v, f, :, 0])
+                p0, J = pixels(ext[v], intr[v], b[f], seen)
+                d = (img[v, f][seen] - p0).ravel()
+                Jo = [pixels(ext[u], intr[u], b[f], np.isfinite(img[u, f, :, 0]))[1]
+                      for u in np.flatnonzero(others[:, f])]
+                tests.append((v, f, d, J, Jo))
+
+        def model(t, s2):
+            v, f, d, J, Jo = t
+            info = sum(Ju.T @ np.linalg.solve(noise_cov(len(Ju) // 2, s2), Ju) for Ju in Jo)
+            S = noise_cov(len(d) // 2, s2) + J @ np.linalg.inv(info) @ J.T
+            if statistic == "mean":                          # the mean offset of the view
+                n = len(d) // 2
+                M = np.kron(np.ones((1, n)), np.eye(2)) / n
+                d, S = M @ d, M @ S @ M.T
+            return d, S
+
+        def nll(log_s2, subset):
+            out = 0.0
+            for t in subset:
+                d, S = model(t, np.exp(log_s2))
+                out += 0.5 * (np.linalg.slogdet(S)[1] + d @ np.linalg.solve(S, d))
+            return out
+
+        subset, bound = tests, alpha / len(tests)
+        for _ in range(4):                         # ML of s**2, refitted without outliers
+            log_s2 = minimize_scalar(nll, bounds=(np.log(1e-4), np.log(25.0)), args=(subset,),
+                                     method="bounded").x
+            p = np.array([chi2.sf(d @ np.linalg.solve(S, d), len(d))
+                          for d, S in (model(t, np.exp(log_s2)) for t in tests)])
+            keep = [t for t, pv in zip(tests, p) if pv >= bound]
+            if len(keep) == len(subset):
+                break
+            subset = keep
+        flagged = []
+        for f in sorted({t[1] for t in tests}):
+            idx = [i for i, t in enumerate(tests) if t[1] == f]
+            worst = min(idx, key=lambda i: p[i])
+            if p[worst] < bound:
+                flagged += [(tests[i][0], f) for i in (idx if len(idx) == 2 else [worst])]
+        m, s, rng_, _ = spacing_mm(res.cameras, np.where(use[..., None, None], img0, np.nan))
+        n_frames = int((use.sum(axis=0) >= 2).sum())
+        left = (~use & np.isfinite(img0[..., 0]).any(axis=-1)).sum(axis=1)
+        print(f"{round_:5d} {np.sqrt(np.exp(log_s2)):6.3f} {m:8.3f} {s:7.3f} {rng_:8.3f} "
+              f"{n_frames:6d} {' '.join(f'{r:.2f}' for r in res.rms_px):>22s} "
+              f"{' '.join(str(int(k)) for k in res.views_used):>14s} "
+              f"{' '.join(str(int(k)) for k in left):>14s}  "
+              + " ".join(f"{initial.names[v]}@{f}" for v, f in flagged))
+        if not flagged:
+            break
+        for v, f in flagged:
+            excluded[v, f] = True
+
+
 def rendered(folder=None, images=False):
     """A session from the project's renderer, calibrated as the pipeline does, against its truth.
 
@@ -271,6 +399,8 @@ if __name__ == "__main__":
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
     if sys.argv[1:2] == ["rendered"]:
         rendered(*sys.argv[2:3])
+    elif sys.argv[1:2] == ["consensus"]:
+        consensus(*sys.argv[2:3])
     else:
         synthetic()
         wand()

@@ -88,7 +88,7 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
     assert seen.sum() >= 50                          # frames seen by two or more cameras
     assert abs(np.nanmean(spacing) - SQUARE_MM) < 0.2
     assert np.nanstd(spacing) <= 0.55
-    assert stretch_mm(spacing) <= 0.55                  # 0.51 mm today; the target is below
+    assert stretch_mm(spacing) <= 0.55                  # 0.52 mm today; the target is below
     # better than caliscope's own calibration measured the same way (all its views)
     reference = corner_spacing_mm(initial, report.image_points)
     assert np.nanstd(spacing) < np.nanstd(reference)
@@ -96,12 +96,14 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "stretch 0.51 mm (max - min of the per-frame mean spacing, 53 frames). Low end: frames 45-47 "
-    "(53.84-53.89 mm) keep a cam_1 view 1.3-3.6 px off the pose the other three give, spread by the "
-    "joint fit to under 1 px, so the desynchronisation test misses it (without it 54.06-54.14 mm, "
-    "stretch 0.49). High end: frame 5 (54.35 mm), two views displaced along their epipolar lines, "
-    "fitting the joint pose 2-2.6x worse than alone, as the median view does (1.9x); without both "
-    "0.44 mm"))
+    "stretch 0.52 mm (max - min of the per-frame mean spacing, 53 frames). Low end: frames 45 and "
+    "47 keep a cam_1 view 3.4 px off the pose the other three give, spread by the joint fit to "
+    "under 1 px. A leave-one-out test of each view against the pose of its frame's other views (noise, "
+    "a per-view offset of ML scale 0.37 px, the pose's covariance; chi-square, Bonferroni 1 %) finds "
+    "them and cam_1's views of frames 27, 48, 52, 55, but leaves cam_1 6 views (< 10) and 0.48 mm "
+    "(frames 1 and 5, two-view frames); testing all of a view's residuals reaches 0.23 mm but over 43 "
+    "frames (< 50), cam_1 with 7 views: the footage holds too few views consistent across cameras "
+    "(benchmarks/RESULTS_calibration.md)"))
 def test_board_stretch_meets_the_target(calibrated):
     _, rig, report = calibrated
     used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
