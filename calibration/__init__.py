@@ -23,7 +23,7 @@ from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
 from calibration.intrinsics import CalibrationError, calibrate_camera
 from calibration.printing import board_image, save_board
-from calibration.report import CalibrationReport
+from calibration.report import CalibrationReport, CameraCalibrationReport
 from calibration.rig import CameraRig, RigError, RigFileError
 from calibration.rig_calibration import (
     RigCalibrationError,
@@ -39,7 +39,7 @@ __all__ = [
     "BoardDetection", "BoardDiagnosis", "BoardError", "CharucoBoard", "Chessboard",
     "diagnose_board", "BundleError", "WandObservations", "Camera", "CameraError",
     "refine_saddle", "CalibrationError", "calibrate_camera", "board_image", "save_board",
-    "CalibrationReport", "CameraRig", "RigError", "RigFileError", "RigCalibrationError",
-    "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
+    "CalibrationReport", "CameraCalibrationReport", "CameraRig", "RigError", "RigFileError",
+    "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
     "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
 ]

@@ -6,7 +6,7 @@ views (positions over the image, distances, tilts) instead of thousands of near-
 frames, calibrates with OpenCV (``cv2.calibrateCameraExtended``: 5 distortion coefficients
 by default, 8 with the rational model; ``cv2.fisheye.calibrate`` for fisheye lenses),
 rejects views whose reprojection error is an outlier (above median + k * 1.4826 * MAD),
-recalibrates, and reports what it did (:class:`calibration.report.CalibrationReport`).
+recalibrates, and reports what it did (:class:`calibration.report.CameraCalibrationReport`).
 
 Conventions (see docs/conventions.md): pixels ``(x, y)``, origin at the centre of the
 top-left pixel; the returned :class:`calibration.camera.Camera` sits at the lab origin
@@ -27,7 +27,7 @@ import numpy as np
 
 from calibration.boards import BoardDetection, CharucoBoard, Chessboard
 from calibration.camera import Camera
-from calibration.report import CalibrationReport, coverage_grid
+from calibration.report import CameraCalibrationReport, coverage_grid
 from kinematics.validation import MarkerlabError
 
 __all__ = ["CalibrationError", "calibrate_camera", "calibrate_detections", "detect_views",
@@ -258,7 +258,7 @@ def _solve(views: list[View], size, model: str, flags: int):
 def calibrate_detections(views: list[View], size: tuple[int, int], *, model: str = "pinhole",
                          name: str = "camera", flags: int = 0, reject_outliers: bool = True,
                          outlier_k: float = 3.0, n_frames: int | None = None,
-                         refine: str = "saddle") -> tuple[Camera, CalibrationReport]:
+                         refine: str = "saddle") -> tuple[Camera, CameraCalibrationReport]:
     """Calibrate from detections already made (see :func:`calibrate_camera`)."""
     if model not in MODELS:
         raise MarkerlabError(f"Expected `model` to be one of {MODELS}, got {model!r}.")
@@ -311,7 +311,7 @@ def calibrate_detections(views: list[View], size: tuple[int, int], *, model: str
     if rejected:
         notes.append(f"{len(rejected)} view(s) rejected as outliers: frames "
                      + ", ".join(map(str, rejected)))
-    report = CalibrationReport(
+    report = CameraCalibrationReport(
         camera=name, model=model, image_size=size, rms_px=float(rms),
         views_used=tuple(v.frame for v in views), per_view_rms_px=per_view,
         views_rejected=tuple(rejected), rejected_rms_px=rejected_err,
@@ -327,7 +327,7 @@ def calibrate_camera(images: Iterable | str | Path, board, *, model: str = "pinh
                      max_views: int | None = 40, name: str = "camera", refine: str = "saddle",
                      flags: int = 0, reject_outliers: bool = True, outlier_k: float = 3.0,
                      every: int = 1, min_corners: int | None = None, coverage_png=None,
-                     progress: bool = False, warn: bool = True) -> tuple[Camera, CalibrationReport]:
+                     progress: bool = False, warn: bool = True) -> tuple[Camera, CameraCalibrationReport]:
     """Calibrate one camera's intrinsics from frames showing a board.
 
     Parameters
@@ -368,7 +368,7 @@ def calibrate_camera(images: Iterable | str | Path, board, *, model: str = "pinh
     -------
     camera : Camera
         Intrinsics and distortion; pose at the lab origin (rotation = translation = 0).
-    report : CalibrationReport
+    report : CameraCalibrationReport
 
     Raises
     ------

@@ -1,7 +1,9 @@
 """What a calibration measured: errors, the views used and rejected, uncertainties, coverage.
 
-A :class:`CalibrationReport` is a plain frozen dataclass (change it with
-``dataclasses.replace``); its arrays are read-only. Fields that later stages add are
+:class:`CalibrationReport` is what every calibration returns (``calibrate_camera`` a
+:class:`CameraCalibrationReport`, ``calibrate_rig`` a
+:class:`calibration.rig_calibration.RigCalibrationReport`). A :class:`CameraCalibrationReport`
+is a plain frozen dataclass (change it with ``dataclasses.replace``); its arrays are read-only. Fields that later stages add are
 optional and come last. ``summary()`` is the text shown to users; ``save_coverage_map``
 draws where in the image the board's corners were seen (matplotlib, no global state).
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from kinematics.files import atomic_write
 
-__all__ = ["CalibrationReport", "coverage_grid"]
+__all__ = ["CalibrationReport", "CameraCalibrationReport", "coverage_grid"]
 
 #: Coverage grid cells across the image's longer side.
 COVERAGE_CELLS = 8
@@ -59,8 +61,19 @@ def coverage_grid(corners_px: np.ndarray, size: tuple[int, int],
     return grid
 
 
-@dataclass(frozen=True, eq=False)
 class CalibrationReport:
+    """What a calibration measured: the base of :class:`CameraCalibrationReport` (one
+    camera's intrinsics) and of ``RigCalibrationReport`` (a rig's bundle adjustment).
+    ``summary()`` is the text shown to users."""
+
+    __slots__ = ()
+
+    def summary(self) -> str:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True, eq=False)
+class CameraCalibrationReport(CalibrationReport):
     """The outcome of an intrinsic calibration of one camera.
 
     Parameters

@@ -319,3 +319,17 @@ def test_bad_inputs():
         calibrate_camera([np.zeros((48, 64), np.uint8), np.zeros((40, 64), np.uint8)], SYN_BOARD)
     with pytest.raises(FileNotFoundError):
         calibrate_camera("/nonexistent/video.mp4", SYN_BOARD)
+
+
+def test_the_report_is_a_calibration_report():
+    import warnings
+
+    from calibration import CalibrationReport, CameraCalibrationReport
+
+    root = shared_data("opencv_aruco_charuco_tutorial")
+    board = CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, rep = calibrate_camera([root / f"img_0{i}.jpg" for i in range(4)], board)
+    assert isinstance(rep, CameraCalibrationReport) and isinstance(rep, CalibrationReport)
+    assert "RMS" in rep.summary()
