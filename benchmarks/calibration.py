@@ -191,7 +191,7 @@ def real():
           "desynchronised views left out")
 
 
-def consensus(statistic="mean", alpha=0.01, max_rounds=8):
+def consensus(statistic="mean", alone=False, alpha=0.01, max_rounds=12):
     """Caliscope: views tested against the board pose of the other views of their frame.
 
     After each adjustment (bundle_adjust with its own desynchronisation test), every view of a
@@ -205,7 +205,8 @@ def consensus(statistic="mean", alpha=0.01, max_rounds=8):
     displaced), or "full", all its residuals (2 n: a different pose). A view is inconsistent
     when its chi-square p-value is below `alpha` / (views tested) (Bonferroni); per frame the
     least consistent view goes (both views of a two-view frame, which cannot be told apart),
-    and the adjustment is repeated without them until no view is inconsistent.
+    and the adjustment is repeated without them until no view is inconsistent. `alone`: the
+    adjustment's own desynchronisation test switched off, this test the only one.
     """
     from scipy.optimize import minimize_scalar
     from scipy.stats import chi2
@@ -243,13 +244,14 @@ def consensus(statistic="mean", alpha=0.01, max_rounds=8):
         A = np.kron(np.ones((n, 1)), np.eye(2))
         return white ** 2 * np.eye(2 * n) + s2 * A @ A.T
 
-    print(f"\nconsensus ({statistic}, alpha {alpha}): caliscope, white noise {white:.3f} px")
+    print(f"\nconsensus ({statistic}{', alone' if alone else ''}, alpha {alpha}): caliscope, "
+          f"white noise {white:.3f} px")
     print(f"{'round':>5s} {'s px':>6s} {'mean mm':>8s} {'std mm':>7s} {'max-min':>8s} "
           f"{'frames':>6s} {'RMS px (cam_0..3)':>22s} {'views':>14s} {'left out':>14s}  flagged")
     excluded = np.zeros(img0.shape[:2], bool)
     for round_ in range(max_rounds):
         img = np.where(excluded[..., None, None], np.nan, img0)
-        res = bundle_adjust(list(initial), img, obj)
+        res = bundle_adjust(list(initial), img, obj, find_desynchronised=not alone)
         use = np.isfinite(res.view_rms_px)
         ext = np.stack([np.r_[c.rotation, c.translation] for c in res.cameras])
         intr = np.stack([_intrinsics(c) for c in res.cameras])
@@ -400,7 +402,7 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["rendered"]:
         rendered(*sys.argv[2:3])
     elif sys.argv[1:2] == ["consensus"]:
-        consensus(*sys.argv[2:3])
+        consensus(*sys.argv[2:3], alone="alone" in sys.argv[3:])
     else:
         synthetic()
         wand()

@@ -102,8 +102,8 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
     "views (noise, a per-view offset of ML scale 0.37 px, the pose's covariance; chi-square, "
     "Bonferroni 1 %) finds them and cam_1's views of frames 27, 48, 52, 55, but leaves cam_1 6 "
     "views (< 10) and 0.48 mm (frames 1 and 5, two-view frames); testing all of a view's "
-    "residuals reaches 0.23 mm but over 43 frames (< 50), cam_1 with 7 views: the footage holds "
-    "too few views consistent across cameras (benchmarks/RESULTS_calibration.md)"))
+    "residuals reaches 0.23-0.36 mm but over 40-43 frames (< 50), the two-view frames lost: the "
+    "footage holds too few views consistent across cameras (benchmarks/RESULTS_calibration.md)"))
 def test_board_stretch_meets_the_target(calibrated):
     _, rig, report = calibrated
     used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
