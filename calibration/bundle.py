@@ -25,7 +25,8 @@ Method
    Gaussian prior toward the initial values, weighed against the detections' noise, which is
    estimated from the fits themselves), every board pose (parametrised about the board's
    centroid) and, optionally, the two ends of a wand of known length per wand frame (a
-   distance residual weighted against the pixel residuals).
+   distance residual weighted against the pixel residuals). A view whose own single-view fit
+   shows noisier corners than the detections' (seen at a slant, blurred) weighs less.
 6. **Desynchronised views.** Unsynchronised webcams catch a moving board at slightly different
    instants: such a view fits well alone but not against the board pose the other cameras
    agree on. A frame is inconsistent when one of its views fits the adjusted board pose with
@@ -1034,6 +1035,10 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         repeated while the estimate moves by more than 25 % (within `max_rounds`).
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
+    weigh_views : bool
+        Weigh each view's residuals by the detections' noise over the view's own, where its
+        single-view fit proves it noisier (:func:`_view_weights`: corners seen at a slant,
+        a blurred board); False: every point weighs alike.
 
     Returns
     -------
