@@ -32,6 +32,7 @@ from calibration.bundle import (
     triangulate_linear,
 )
 from calibration.camera import Camera
+from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError, check_shape
@@ -63,7 +64,7 @@ class RigCalibrationError(MarkerlabError):
 
 # ---------------------------------------------------------------------------- report
 @dataclass(frozen=True, eq=False)
-class RigCalibrationReport:
+class RigCalibrationReport(CalibrationReport):
     """What a rig calibration measured.
 
     Attributes

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from calibration.boards import CharucoBoard
 from calibration.bundle import bundle_adjust
 from calibration.camera import Camera
+from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
 from calibration.rig_calibration import (
     T_BOARD_LAB,
@@ -197,6 +198,7 @@ def test_rendered_session_calibrates_to_the_truth(rendered):
     in the lab frame of the floor board, from the rendered footage alone (own intrinsics)."""
     *_, rig, report, truth = rendered
     assert report.frame == "lab"
+    assert isinstance(report, CalibrationReport)        # DESIGN.md: calibrate_rig's report type
     for est, true in zip(rig, truth):
         assert np.linalg.norm(est.center - true.center) < 2e-3, est.name          # 2 mm
         assert rotation_error_deg(est, true) < 0.1, est.name                      # 0.1 degree
