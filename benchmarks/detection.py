@@ -29,6 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from calibration.camera import Camera  # noqa: E402
 from capture.detect_trial import TrackingSettings, detect_trial  # noqa: E402
 from capture.detection import default_parameters  # noqa: E402
 from capture.edges import refine_tag_corners  # noqa: E402
@@ -42,16 +43,43 @@ def _best(f, number, repeat=7):
     return min(timeit.repeat(f, number=number, repeat=repeat)) / number
 
 
-def refinement_cost(old=None) -> dict:
-    """Best times of each refinement; `old`: capture.edges at another revision, timed too."""
-    cv2.setNumThreads(1)
+#: The lens of the distorted refinement image: a wide webcam-like barrel lens (corners of the
+#: 1280 x 720 image displaced by about 40 px).
+LENS = Camera("lens", (1280, 720), [[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]],
+              [-0.25, 0.08, 0.0005, -0.0005, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+
+
+def _lens_from_plane(xy):
+    xy = np.asarray(xy, np.float64)
+    return LENS.project(np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1))
+
+
+def refinement_image(lens: bool = False):
+    """16 tags 30-70 px on a 1280x720 frame, optionally seen through LENS (the same tags' pixel
+    layout, each tag's sides then curved by the lens)."""
     rng = np.random.default_rng(1)
     tags = []
     for i in range(16):
         centre = (120 + (i % 4) * 300, 100 + (i // 4) * 170)
-        tags.append((tag_bits(DICT, i), homography_to(random_tag_corners(rng, centre, rng.uniform(30, 70)))))
-    img = render_tags((1280, 720), tags, supersample=4)
-    img = np.clip(np.rint(img * 0.75 + 30 + rng.normal(0, 2, img.shape)), 0, 255).astype(np.uint8)
+        H = homography_to(random_tag_corners(rng, centre, rng.uniform(30, 70)))
+        if lens:                       # pixel layout -> plane coordinates of an undistorted view
+            K_inv = np.linalg.inv(LENS.matrix)
+            H = K_inv @ H
+        tags.append((tag_bits(DICT, i), H))
+    if lens:
+        img = render_tags((1280, 720), tags, supersample=2, to_plane=LENS.undistort,
+                          from_plane=_lens_from_plane)
+    else:
+        img = render_tags((1280, 720), tags, supersample=4)
+    return np.clip(np.rint(img * 0.75 + 30 + rng.normal(0, 2, img.shape)), 0, 255).astype(np.uint8)
+
+
+def refinement_cost(old=None, lens: bool = False) -> dict:
+    """Best times of each refinement; `old`: capture.edges at another revision, timed too;
+    `lens`: on the image seen through LENS, the edge fit given that camera."""
+    cv2.setNumThreads(1)
+    img = refinement_image(lens)
+    camera = LENS if lens else None
     p_none = cv2.aruco.DetectorParameters()
     p_sub = cv2.aruco.DetectorParameters()
     p_sub.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -73,16 +101,15 @@ def refinement_cost(old=None) -> dict:
             cv2.cornerSubPix(img, pts.copy(), (w, w), (-1, -1), crit)
 
     def edges():
-        refine_tag_corners(img, raw, DICT.markerSize)
+        return refine_tag_corners(img, raw, DICT.markerSize, camera=camera)
 
     def edges_old():
-        old.refine_tag_corners(img, raw, DICT.markerSize)
+        return old.refine_tag_corners(img, raw, DICT.markerSize, camera=camera)
 
     edges()                                    # compile / load the kernel
     dev_old = np.nan
     if old is not None:
-        dev_old = np.abs(old.refine_tag_corners(img, raw, DICT.markerSize)
-                         - refine_tag_corners(img, raw, DICT.markerSize)).max()
+        dev_old = np.abs(edges_old() - edges()).max()
     t_sub = t_edges = t_old = t_det_none = t_det_sub = np.inf
     for _ in range(15):                        # interleaved, best of each (shared machine)
         t_sub = min(t_sub, _best(subpix, 50, 1))
@@ -166,19 +193,21 @@ def main(argv=None) -> int:
     if args.compare:
         from benchmarks.revision import module_at
         old = module_at(args.compare, "capture/edges.py")
-    r = refinement_cost(old)
-    step = r["detect_subpix"] - r["detect_none"]
-    print(f"[refinement] {r['n_tags']} tags, 1280x720, one thread")
-    print(f"  detectMarkers NONE           {r['detect_none'] * 1e3:8.3f} ms")
-    print(f"  detectMarkers SUBPIX         {r['detect_subpix'] * 1e3:8.3f} ms  (SUBPIX step {step * 1e3:.3f} ms)")
-    print(f"  cornerSubPix, OpenCV windows {r['cornerSubPix'] * 1e3:8.3f} ms")
-    print(f"  edge fit (capture.edges)     {r['edges'] * 1e3:8.3f} ms")
-    print(f"  edge fit / cornerSubPix      {r['edges'] / r['cornerSubPix']:8.2f} x")
-    print(f"  edge fit / detectMarkers     {r['edges'] / r['detect_none']:8.3f} x")
-    if old is not None:
-        print(f"  edge fit at {args.compare:<16} {r['edges_old'] * 1e3:8.3f} ms  "
-              f"({r['edges_old'] / r['cornerSubPix']:.2f} x cornerSubPix; ours / it "
-              f"{r['edges'] / r['edges_old']:.3f}; corners within {r['old_deviation_px']:.1e} px)")
+    for lens in (False, True):
+        r = refinement_cost(old, lens)
+        step = r["detect_subpix"] - r["detect_none"]
+        print(f"[refinement] {r['n_tags']} tags, 1280x720, one thread"
+              + (", through a barrel lens (k1 -0.25), edge fit given the camera" if lens else ""))
+        print(f"  detectMarkers NONE           {r['detect_none'] * 1e3:8.3f} ms")
+        print(f"  detectMarkers SUBPIX         {r['detect_subpix'] * 1e3:8.3f} ms  (SUBPIX step {step * 1e3:.3f} ms)")
+        print(f"  cornerSubPix, OpenCV windows {r['cornerSubPix'] * 1e3:8.3f} ms")
+        print(f"  edge fit (capture.edges)     {r['edges'] * 1e3:8.3f} ms")
+        print(f"  edge fit / cornerSubPix      {r['edges'] / r['cornerSubPix']:8.2f} x")
+        print(f"  edge fit / detectMarkers     {r['edges'] / r['detect_none']:8.3f} x")
+        if old is not None:
+            print(f"  edge fit at {args.compare:<16} {r['edges_old'] * 1e3:8.3f} ms  "
+                  f"({r['edges_old'] / r['cornerSubPix']:.2f} x cornerSubPix; ours / it "
+                  f"{r['edges'] / r['edges_old']:.3f}; corners within {r['old_deviation_px']:.1e} px)")
     if args.refine_only:
         return 0
 

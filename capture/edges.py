@@ -45,12 +45,16 @@ With lens distortion the sides are curved in the image. Given a ``camera``
 image along the local normals, mapped to normalised undistorted coordinates
 with ``camera.undistort``, fitted there by straight lines, and the corners are
 mapped back to pixels through the camera's projection (the first pass fits
-in pixels, then two passes in undistorted coordinates: 0.02 px RMS on
+in pixels, the others in undistorted coordinates: 0.02-0.03 px RMS on
 renders through k1 = -0.35 near the image corners, against 0.27 px for
 straight lines in the image).
 
 A compiled kernel (numba, when installed) runs the same algorithm about ten
-times faster than the array code, which remains the reference and fallback.
+times faster than the array code, which remains the reference and fallback;
+with a camera whose lens is OpenCV's 5-coefficient polynomial (or fewer, no
+skew) the whole refinement is compiled, undistortion included (Newton's method,
+each edge point started from its neighbour's solution); other lens models
+measure the edge points compiled and fit in the array code.
 
 Conventions: pixels, x = column, y = row, origin at the centre of the top-left
 pixel (OpenCV); corners ``(K, 4, 2)`` in OpenCV's tag order (clockwise in the
@@ -64,6 +68,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from calibration.camera import polynomial_distortion
 
 __all__ = ["EdgeRefineSettings", "refine_tag_corners", "DEFAULT_SETTINGS"]
 
@@ -97,7 +103,9 @@ class EdgeRefineSettings:
         Up to this many passes for a tag whose corners still moved by more
         than `tolerance_px` in its last pass (initial corners far off).
     tolerance_px : float
-        Corner movement below which a tag counts as converged.
+        Corner movement below which a tag counts as converged: a third of the
+        smallest window, so that a tag's last sampling lines were well within
+        the window of its edges (where the edge estimate is exact).
     min_contrast : float
         Sides whose inside/outside grey levels differ by less than this (in
         either direction: inverted tags are light on dark) are not used.
@@ -116,7 +124,7 @@ class EdgeRefineSettings:
     first_pass_along: float = 0.34
     first_pass_window: float = 1.0
     max_iterations: int = 3
-    tolerance_px: float = 0.2
+    tolerance_px: float = 0.5
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
 
@@ -247,12 +255,15 @@ def _refine_once(grey, corners, marker_size: int, *, border_bits: int = 1,
         grey = np.ascontiguousarray(grey)
         if camera is None:
             return _refine_compiled(grey, corners, n_modules, s)
+        lens = _polynomial_lens(camera) if s.iterations > 1 else None
+        if lens is not None:
+            return _refine_compiled(grey, corners, n_modules, s, lens)
     side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
     module = side.mean(-1) / n_modules                                  # (K,)
     current = corners
     # With a camera, the first of several passes fits in pixels (a side's curvature is far
-    # inside the window) and is followed by `iterations - 1` + 1 passes in undistorted coordinates.
-    n_passes = s.iterations + (1 if camera is not None and s.iterations > 1 else 0)
+    # inside the window) and the `iterations - 1` others in undistorted coordinates.
+    n_passes = s.iterations
     active = np.ones(len(corners), bool)      # tags still moving (extra passes up to max_iterations)
     n_good = np.zeros(len(corners), int)
     for it in range(max(n_passes, s.max_iterations + n_passes - s.iterations)):
@@ -493,9 +504,49 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_mod
     return xs, ys, ok
 
 
+def _undistort_point_source(lens, u, v, x, y):
+    """Normalised undistorted coordinates of the distorted pixel (u, v) through the polynomial
+    lens `lens` = (fx, fy, cx, cy, k1, k2, k3, p1, p2), from the guess (x, y): Newton's method
+    on the pixel residual (Camera.undistort's) until a step from within 0.01 px; NaN beyond
+    the lens model's fold or without convergence. Also returns the inverse pixel Jacobian d(x, y)/d(u, v) there,
+    (i00, i01, i10, i11), from which the next point along a side gets its guess."""
+    fx, fy, cx, cy = lens[0], lens[1], lens[2], lens[3]
+    k1, k2, k3, p1, p2 = lens[4], lens[5], lens[6], lens[7], lens[8]
+    for it in range(51):
+        xd, yd, rad, d00, d01, d11 = _distort(x, y, k1, k2, k3, p1, p2, True)
+        ru = fx * xd + cx - u
+        rv = fy * yd + cy - v
+        j00 = fx * d00
+        j01 = fx * d01
+        j10 = fy * d01
+        j11 = fy * d11
+        det = j00 * j11 - j01 * j10
+        if not np.isfinite(det) or det == 0:
+            break
+        inv = 1.0 / det
+        done = abs(ru) <= 1e-10 and abs(rv) <= 1e-10
+        if it == 50 and not done:
+            break
+        if not done:
+            x -= (j11 * ru - j01 * rv) * inv
+            y -= (j00 * rv - j10 * ru) * inv
+            # within 0.01 px Newton's step leaves an error of the order of the lens map's
+            # curvature (1e-3 / px for strong barrel lenses) times its square: under 1e-7 px
+            done = abs(ru) <= 1e-2 and abs(rv) <= 1e-2
+        if done:
+            if det > 0 and rad > 0:
+                return x, y, j11 * inv, -j01 * inv, -j10 * inv, j00 * inv
+            break
+    return np.nan, np.nan, 0.0, 0.0, 0.0, 0.0
+
+
 def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
                    max_w, end_margin, iterations, min_contrast, max_shift, first_window, max_iterations,
-                   tolerance):
+                   tolerance, lens, px_passes):
+    """Refined corners (K, 4, 2) and which tags failed (K,). Passes from `px_passes` on fit the
+    lines in the normalised undistorted coordinates of the polynomial lens `lens` (see
+    _undistort_point_source) and map the corners back through it; without a lens, `px_passes`
+    is at least the number of passes."""
     K = corners.shape[0]
     H, W = grey.shape
     if H < 2 or W < 2:
@@ -536,6 +587,30 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                                      min_contrast, widen, xs, ys, ok, trap_sum):
                     good = False
                     break
+                floor = 0.02
+                if it >= px_passes:             # edge points to undistorted coordinates
+                    floor = 0.02 / lens[0]
+                    gx = (xs[0] - lens[2]) / lens[0]      # first guess: no distortion
+                    gy = (ys[0] - lens[3]) / lens[1]
+                    pu = xs[0]
+                    pv = ys[0]
+                    i00 = 1.0 / lens[0]
+                    i11 = 1.0 / lens[1]
+                    i01 = i10 = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            # guess: the previous point's solution moved by the local inverse
+                            du = xs[m] - pu
+                            dv = ys[m] - pv
+                            pu = xs[m]
+                            pv = ys[m]
+                            x, y, j00, j01, j10, j11 = _undistort_point(
+                                lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
+                            ok[m] = np.isfinite(x) and np.isfinite(y)
+                            if ok[m]:
+                                xs[m] = x
+                                ys[m] = y
+                                gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
                 # weighted total least squares, then one robust pass
                 a = b = c = 0.0
                 for rnd in range(2):
@@ -578,7 +653,7 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                             if ok[m]:
                                 r = a * xs[m] + b * ys[m] + c
                                 ms += r * r
-                        thr = max(6.25 * ms / sw, 0.02 ** 2)
+                        thr = max(6.25 * ms / sw, floor * floor)
                         for m in range(n_along):
                             if ok[m]:
                                 r = a * xs[m] + b * ys[m] + c
@@ -598,6 +673,13 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                     break
                 new[i, 0] = (pb * qc - pc * qb) / z
                 new[i, 1] = (pc * qa - pa * qc) / z
+            if good and it >= px_passes:        # corners back to distorted pixels
+                for i in range(4):
+                    xd, yd, rad, _, _, _ = _distort(new[i, 0], new[i, 1], lens[4], lens[5], lens[6],
+                                                    lens[7], lens[8], False)
+                    new[i, 0] = lens[0] * xd + lens[2]
+                    new[i, 1] = lens[1] * yd + lens[3]
+                    good = good and np.isfinite(new[i, 0]) and np.isfinite(new[i, 1])
             if good:
                 for i in range(4):
                     last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
@@ -620,10 +702,15 @@ if _numba is not None:  # pragma: no branch
                             inline="always")(_bilinear_source)
     _measure_side = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True,
                                 inline="always")(_measure_side_source)
+    _distort = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
+                           inline="always")(polynomial_distortion)
+    _undistort_point = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
+                                   inline="always")(_undistort_point_source)
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
 else:  # pragma: no cover
-    _bilinear = _measure_side = _edge_points_kernel = _kernel = None
+    _bilinear = _measure_side = _distort = _undistort_point = None
+    _edge_points_kernel = _kernel = None
 
 
 @functools.lru_cache(maxsize=16)
@@ -636,7 +723,27 @@ def _kernel_settings(s: EdgeRefineSettings) -> tuple:
             float(s.first_pass_window), int(s.max_iterations), float(s.tolerance_px))
 
 
-def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings) -> np.ndarray:
+_NO_LENS = np.zeros(9)
+
+
+def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings, lens=None) -> np.ndarray:
+    """The compiled kernel; `lens` (fx, fy, cx, cy, k1, k2, k3, p1, p2): the first pass in
+    pixels, the others in the lens's undistorted coordinates (as the array code)."""
     if not corners.flags.c_contiguous:
         corners = np.ascontiguousarray(corners)
-    return _kernel(grey, corners, float(n_modules), *_kernel_settings(s))
+    if lens is None:
+        return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), _NO_LENS, 1 << 30)
+    return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), lens, 1)
+
+
+def _polynomial_lens(camera):
+    """(fx, fy, cx, cy, k1, k2, k3, p1, p2) of a pinhole camera without skew whose distortion
+    is OpenCV's 5-coefficient polynomial (or fewer), else None (the array code handles it)."""
+    if getattr(camera, "model", "pinhole") != "pinhole":
+        return None
+    K = camera.matrix
+    d = camera.distortion
+    if len(d) not in (0, 4, 5) or K[0][1] != 0 or K[2][2] != 1:
+        return None
+    k1, k2, p1, p2, k3 = (list(d) + [0.0] * 5)[:5]
+    return np.array([K[0][0], K[1][1], K[0][2], K[1][2], k1, k2, k3, p1, p2], dtype=np.float64)

@@ -249,3 +249,23 @@ def test_a_failed_tag_reaching_outside_the_image_keeps_its_corners(backend):
                         [[60.0, 20.0], [100.0, 20.0], [100.0, 60.0], [60.0, 60.0]]])
     out = refine_tag_corners(flat, corners, 6, backend=backend)
     np.testing.assert_array_equal(out, corners)
+
+
+def test_compiled_kernel_with_a_lens_agrees_with_the_array_code():
+    """With a polynomial lens the compiled kernel fits in undistorted coordinates too."""
+    pytest.importorskip("numba")
+    from calibration.camera import Camera
+
+    camera = Camera("c", (640, 480), [[400.0, 0, 320], [0, 400, 240], [0, 0, 1]],
+                    [-0.35, 0.15, 0.001, -0.002, 0.01], [0.1, -0.2, 0.05], [0.1, 0.0, 2.0])
+    img, truth = _distorted_scene(np.random.default_rng(23), _CvCamera(camera.matrix,
+                                                                        camera.distortion), 70)
+    ids, raw = _opencv(img, cv2.aruco.CORNER_REFINE_NONE)
+    fast = refine_tag_corners(img, raw, 6, camera=camera)
+    ref = refine_tag_corners(img, raw, 6, camera=camera, backend="numpy")
+    np.testing.assert_allclose(fast, ref, atol=0.02)
+    assert np.sqrt(((fast - truth[ids]) ** 2).sum(-1).mean()) <= 0.08
+    # a lens the kernel does not handle (rational, 8 coefficients) goes through the array code
+    rational = Camera("r", (640, 480), camera.matrix, list(camera.distortion) + [0.0, 0.0, 0.0],
+                      camera.rotation, camera.translation)
+    np.testing.assert_allclose(refine_tag_corners(img, raw, 6, camera=rational), fast, atol=0.02)
