@@ -507,12 +507,15 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_mod
 def _undistort_point_source(lens, u, v, x, y):
     """Normalised undistorted coordinates of the distorted pixel (u, v) through the polynomial
     lens `lens` = (fx, fy, cx, cy, k1, k2, k3, p1, p2), from the guess (x, y): Newton's method
-    on the pixel residual (Camera.undistort's) until a step from within 0.01 px; NaN beyond
-    the lens model's fold or without convergence. Also returns the inverse pixel Jacobian d(x, y)/d(u, v) there,
-    (i00, i01, i10, i11), from which the next point along a side gets its guess."""
+    on the pixel residual (Camera.undistort's) until a step from within 0.01 px. Returns
+    (ok, x, y, i00, i01, i10, i11): ok is False beyond the lens model's fold (radial factor
+    or Jacobian determinant <= 0) or without convergence; (i00, i01, i10, i11) is the inverse
+    pixel Jacobian d(x, y)/d(u, v) there, from which the next point along a side gets its
+    guess. Validity is decided by comparisons only (the kernels are compiled with fast-math,
+    under which NaN tests may be optimised away)."""
     fx, fy, cx, cy = lens[0], lens[1], lens[2], lens[3]
     k1, k2, k3, p1, p2 = lens[4], lens[5], lens[6], lens[7], lens[8]
-    for it in range(51):
+    for _ in range(50):
         xd, yd, rad, d00, d01, d11 = _distort(x, y, k1, k2, k3, p1, p2, True)
         ru = fx * xd + cx - u
         rv = fy * yd + cy - v
@@ -521,23 +524,19 @@ def _undistort_point_source(lens, u, v, x, y):
         j10 = fy * d01
         j11 = fy * d11
         det = j00 * j11 - j01 * j10
-        if not np.isfinite(det) or det == 0:
+        if not (det > 0 and rad > 0):
             break
         inv = 1.0 / det
-        done = abs(ru) <= 1e-10 and abs(rv) <= 1e-10
-        if it == 50 and not done:
-            break
-        if not done:
-            x -= (j11 * ru - j01 * rv) * inv
-            y -= (j00 * rv - j10 * ru) * inv
-            # within 0.01 px Newton's step leaves an error of the order of the lens map's
-            # curvature (1e-3 / px for strong barrel lenses) times its square: under 1e-7 px
-            done = abs(ru) <= 1e-2 and abs(rv) <= 1e-2
+        # within 0.01 px Newton's step leaves an error of the order of the lens map's curvature
+        # (1e-3 - 5e-3 / px for strong barrel lenses) times its square: under 1e-6 px
+        done = abs(ru) <= 1e-2 and abs(rv) <= 1e-2
+        x -= (j11 * ru - j01 * rv) * inv
+        y -= (j00 * rv - j10 * ru) * inv
         if done:
-            if det > 0 and rad > 0:
-                return x, y, j11 * inv, -j01 * inv, -j10 * inv, j00 * inv
-            break
-    return np.nan, np.nan, 0.0, 0.0, 0.0, 0.0
+            return True, x, y, j11 * inv, -j01 * inv, -j10 * inv, j00 * inv
+        if not (abs(x) < 1e3 and abs(y) < 1e3):
+            break                               # diverging
+    return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
 
 
 def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
@@ -604,10 +603,10 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                             dv = ys[m] - pv
                             pu = xs[m]
                             pv = ys[m]
-                            x, y, j00, j01, j10, j11 = _undistort_point(
+                            good_m, x, y, j00, j01, j10, j11 = _undistort_point(
                                 lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
-                            ok[m] = np.isfinite(x) and np.isfinite(y)
-                            if ok[m]:
+                            ok[m] = good_m
+                            if good_m:
                                 xs[m] = x
                                 ys[m] = y
                                 gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
@@ -679,7 +678,7 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                                                     lens[7], lens[8], False)
                     new[i, 0] = lens[0] * xd + lens[2]
                     new[i, 1] = lens[1] * yd + lens[3]
-                    good = good and np.isfinite(new[i, 0]) and np.isfinite(new[i, 1])
+                    good = good and rad > 0            # not beyond the lens model's fold
             if good:
                 for i in range(4):
                     last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
