@@ -69,7 +69,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.camera import polynomial_distortion
+from calibration.camera import Camera, polynomial_distortion
 
 __all__ = ["EdgeRefineSettings", "refine_tag_corners", "DEFAULT_SETTINGS"]
 
@@ -255,7 +255,12 @@ def _refine_once(grey, corners, marker_size: int, *, border_bits: int = 1,
         grey = np.ascontiguousarray(grey)
         if camera is None:
             return _refine_compiled(grey, corners, n_modules, s)
-        lens = _polynomial_lens(camera) if s.iterations > 1 else None
+        if s.iterations < 2:
+            lens = None
+        elif isinstance(camera, Camera):        # frozen, read-only arrays: its lens is fixed
+            lens = _by_identity(camera, _polynomial_lens)
+        else:
+            lens = _polynomial_lens(camera)
         if lens is not None:
             return _refine_compiled(grey, corners, n_modules, s, lens)
     side = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1)
@@ -712,14 +717,33 @@ else:  # pragma: no cover
     _edge_points_kernel = _kernel = None
 
 
-@functools.lru_cache(maxsize=16)
-def _kernel_settings(s: EdgeRefineSettings) -> tuple:
-    """The kernel's arguments after the corners and module count, for settings `s`."""
+#: Per-object results for frozen objects (settings, calibration cameras), looked up by identity
+#: (hashing a settings dataclass costs more than the lookup): id -> (object, value).
+_BY_IDENTITY: dict = {}
+
+
+def _by_identity(obj, make):
+    hit = _BY_IDENTITY.get(id(obj))
+    if hit is not None and hit[0] is obj:
+        return hit[1]
+    value = make(obj)
+    if len(_BY_IDENTITY) >= 64:
+        _BY_IDENTITY.clear()
+    _BY_IDENTITY[id(obj)] = (obj, value)          # the reference keeps the id from being reused
+    return value
+
+
+def _kernel_settings_of(s: EdgeRefineSettings) -> tuple:
     n_iter = int(max(1, s.iterations))
     return (_n_along(s, 1), _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across),
             float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
             float(s.end_margin_px), n_iter, float(s.min_contrast), float(s.max_shift_px),
             float(s.first_pass_window), int(s.max_iterations), float(s.tolerance_px))
+
+
+def _kernel_settings(s: EdgeRefineSettings) -> tuple:
+    """The kernel's arguments after the corners and module count, for settings `s`."""
+    return _by_identity(s, _kernel_settings_of)
 
 
 _NO_LENS = np.zeros(9)
