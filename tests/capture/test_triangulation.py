@@ -364,6 +364,33 @@ def reference_triangulate(rig, obs, *, threshold=10.0, pixel_noise=0.5, iteratio
     return X, used, err, rms, pixel_noise ** 2 * np.linalg.inv(H)
 
 
+def assert_agrees_with_reference(rig, obs, seen, rng):
+    """Add one gross outlier (30-150 px) to a quarter of the points seen by 4 or more cameras
+    (`obs` changed in place), then check triangulate against reference_triangulate: the views
+    used, every outlier rejected, points to 1 nm, errors and covariances to 1e-6, unseen points
+    NaN; the default tolerance within 10 nm (four or more views) or 1e-3 sigma of it."""
+    n = obs.shape[1]
+    bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
+    bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
+    obs[bad_cam, bad] += rng.uniform(30, 150, (bad.size, 1)) * rng.choice([-1, 1], (bad.size, 2))
+    ok = seen.sum(axis=0) >= 2
+    assert bad.size > 30
+
+    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
+    X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
+    assert np.all(np.isnan(fast.points[~ok])) and not fast.used[:, ~ok].any()
+    np.testing.assert_array_equal(fast.used[:, ok], used)
+    assert not fast.used[bad_cam, bad].any()                  # every outlier rejected
+    np.testing.assert_allclose(fast.points[ok], X, rtol=0, atol=1e-9)    # 1 nm
+    np.testing.assert_allclose(fast.reprojection_error[ok], rms, rtol=1e-6)
+    np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
+                               np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
+    default = triangulate(rig, obs, pixel_noise=0.5)
+    dev = np.linalg.norm(default.points[ok] - X, axis=-1)
+    assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
+
+
 @pytest.mark.parametrize(("n_cams", "seed", "fisheye_every"), [(6, 91, 0), (7, 92, 3)])
 def test_agrees_with_a_straightforward_reference(n_cams, seed, fisheye_every):
     # Random lens models (polynomial, rational, thin-prism, tilted, fisheye), 0.5 px noise,
@@ -377,23 +404,5 @@ def test_agrees_with_a_straightforward_reference(n_cams, seed, fisheye_every):
     obs[rng.random((n_cams, n)) < 0.15] = np.nan
     obs[1:, :10] = np.nan                                     # one view: not triangulated
     seen = np.all(np.isfinite(obs), axis=-1)
-    bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
-    bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
-    obs[bad_cam, bad] += rng.uniform(30, 150, (bad.size, 1)) * rng.choice([-1, 1], (bad.size, 2))
-    ok = seen.sum(axis=0) >= 2
-    assert bad.size > 30 and not ok.all()
-
-    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
-    X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
-    assert np.all(np.isnan(fast.points[~ok])) and not fast.used[:, ~ok].any()
-    np.testing.assert_array_equal(fast.used[:, ok], used)
-    assert not fast.used[bad_cam, bad].any()                  # every outlier rejected
-    np.testing.assert_allclose(fast.points[ok], X, rtol=0, atol=1e-9)    # 1 nm
-    np.testing.assert_allclose(fast.reprojection_error[ok], rms, rtol=1e-6)
-    np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
-                               np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
-    # and the default tolerance stays within 10 nm of it (four or more views) or 1e-3 sigma
-    default = triangulate(rig, obs, pixel_noise=0.5)
-    dev = np.linalg.norm(default.points[ok] - X, axis=-1)
-    assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
+    assert not (seen.sum(axis=0) >= 2).all()
+    assert_agrees_with_reference(rig, obs, seen, rng)

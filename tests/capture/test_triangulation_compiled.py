@@ -132,7 +132,7 @@ def test_compiled_undistortion_matches_camera_undistort():
 
 def test_compiled_kernels_agree_with_the_straightforward_reference():
     # As test_triangulation's reference test, on a rig the compiled kernels handle.
-    from tests.capture.test_triangulation import reference_triangulate
+    from tests.capture.test_triangulation import assert_agrees_with_reference
 
     n_cams, n = 6, 400
     rig = polynomial_rig(n_cams, 93)
@@ -147,23 +147,7 @@ def test_compiled_kernels_agree_with_the_straightforward_reference():
     beyond = np.stack([np.isnan(c.undistort(obs[i])[:, 0]) for i, c in enumerate(rig)])
     obs[beyond] = np.nan
     seen = np.all(np.isfinite(obs), axis=-1)
-    bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
-    bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
-    obs[bad_cam, bad] += rng.uniform(30, 150, (bad.size, 1)) * rng.choice([-1, 1], (bad.size, 2))
-    ok = seen.sum(axis=0) >= 2
-    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
-    X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
-    assert np.all(np.isnan(fast.points[~ok])) and bad.size > 30
-    np.testing.assert_array_equal(fast.used[:, ok], used)
-    assert not fast.used[bad_cam, bad].any()
-    np.testing.assert_allclose(fast.points[ok], X, rtol=0, atol=1e-9)    # 1 nm
-    np.testing.assert_allclose(fast.reprojection_error[ok], rms, rtol=1e-6)
-    np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
-                               np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
-    default = triangulate(rig, obs, pixel_noise=0.5)
-    dev = np.linalg.norm(default.points[ok] - X, axis=-1)
-    assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))
+    assert_agrees_with_reference(rig, obs, seen, rng)
 
 
 def test_compiled_kernels_batch_axes_and_unconverged_points():
