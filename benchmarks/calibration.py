@@ -152,15 +152,25 @@ def wand():
               f"{np.nanmean(L):14.3f} +/- {np.nanstd(L):5.3f} {sec:7.2f}")
 
 
-def real():
+def caliscope_views():
+    """Caliscope's post_optimization recording: (board, caliscope's own rig, board image points
+    (cameras, frames, 12, 2) detected in its four videos), or None without the data."""
     root = ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
     if not root.is_dir():
-        print("caliscope data not found; real-data comparison skipped")
-        return
+        return None
     board = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
     initial = CameraRig.load(root / "camera_array.toml")
     img = np.stack([board_image_points(detect_board_views(
         n, root / "calibration" / "extrinsic" / f"{n}.mp4", board)[0], 12) for n in initial.names])
+    return board, initial, img
+
+
+def real():
+    data = caliscope_views()
+    if data is None:
+        print("caliscope data not found; real-data comparison skipped")
+        return
+    board, initial, img = data
     full = np.isfinite(img[..., 0]).all(axis=-1)
     img_full = np.where(full[..., None, None], img, np.nan)
     print(f"\nreal (caliscope post_optimization): {int(np.isfinite(img[..., 0, 0]).sum())} views, "
@@ -220,14 +230,11 @@ def consensus(statistic="mean", alone=False, alpha=0.01, max_rounds=12):
         initial_poses,
     )
 
-    root = ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
-    if not root.is_dir():
+    data = caliscope_views()
+    if data is None:
         print("caliscope data not found; consensus test skipped")
         return
-    board = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=True)
-    initial = CameraRig.load(root / "camera_array.toml")
-    img0 = np.stack([board_image_points(detect_board_views(
-        n, root / "calibration" / "extrinsic" / f"{n}.mp4", board)[0], 12) for n in initial.names])
+    board, initial, img0 = data
     obj = board.object_points
     obj_c = obj - obj.mean(axis=0)
     pnp_rms = initial_poses(list(initial), img0, obj)[3]
