@@ -418,6 +418,11 @@ def _bilinear_source(grey, qx, qy):
     return top + (v10 + (v11 - v10) * fx - top) * fy
 
 
+def _bilinear_clamped_source(grey, qx, qy, wmax, hmax):
+    """Bilinear grey level at (qx, qy) moved to the nearest point of [0, wmax] x [0, hmax]."""
+    return _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+
+
 def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_across, window_modules,
                          min_w, max_w, end_margin, min_contrast, widen, xs, ys, ok, trap_sum):
     """Edge points of the side (x0, y0) -> (x1, y1) of a tag whose opposite side has midpoint
@@ -458,17 +463,14 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
             for s in range(2, last_s - 1):
                 trap += _bilinear(grey, px + s * sx_step, py + s * sy_step)
         else:
-            first = _bilinear(grey, min(max(px, 0.0), wmax), min(max(py, 0.0), hmax))
-            qx, qy = px + sx_step, py + sy_step
-            second = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
-            qx, qy = px + (last_s - 1) * sx_step, py + (last_s - 1) * sy_step
-            pen = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
-            qx, qy = px + last_s * sx_step, py + last_s * sy_step
-            last = _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+            first = _bilinear_clamped(grey, px, py, wmax, hmax)
+            second = _bilinear_clamped(grey, px + sx_step, py + sy_step, wmax, hmax)
+            pen = _bilinear_clamped(grey, px + (last_s - 1) * sx_step,
+                                    py + (last_s - 1) * sy_step, wmax, hmax)
+            last = _bilinear_clamped(grey, px + last_s * sx_step, py + last_s * sy_step, wmax, hmax)
             trap = second + pen
             for s in range(2, last_s - 1):
-                qx, qy = px + s * sx_step, py + s * sy_step
-                trap += _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
+                trap += _bilinear_clamped(grey, px + s * sx_step, py + s * sy_step, wmax, hmax)
         lev_in += first + second
         lev_out += last + pen
         xs[m] = bx          # base point; the edge offset is added below
@@ -704,6 +706,8 @@ if _numba is not None:  # pragma: no branch
     _jit = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
     _bilinear = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
                             inline="always")(_bilinear_source)
+    _bilinear_clamped = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
+                                    inline="always")(_bilinear_clamped_source)
     _measure_side = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True,
                                 inline="always")(_measure_side_source)
     _distort = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
@@ -713,7 +717,7 @@ if _numba is not None:  # pragma: no branch
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
 else:  # pragma: no cover
-    _bilinear = _measure_side = _distort = _undistort_point = None
+    _bilinear = _bilinear_clamped = _measure_side = _distort = _undistort_point = None
     _edge_points_kernel = _kernel = None
 
 
