@@ -201,131 +201,129 @@ def real():
           "desynchronised views left out")
 
 
-def consensus(statistic="mean", alone=False, alpha=0.01, max_rounds=12):
-    """Caliscope: views tested against the board pose of the other views of their frame.
+def desynchronised(seeds=8):
+    """Unsynchronised cameras, truth known: the RMS test alone against the chi-square test.
 
-    After each adjustment (bundle_adjust with its own desynchronisation test), every view of a
-    frame seen by two or more cameras is compared with the board pose fitted to the frame's
-    other views (cameras fixed). Its residuals against that pose are modelled as Gaussian:
-    white detection noise (the pooled single-view PnP estimate), one offset per view shared by
-    its points (variance s**2 per coordinate), and the uncertainty of the other views' pose
-    (their information, under the same noise model, projected into the view). s**2 is the
-    maximum likelihood estimate over all tested views (refitted without the views beyond the
-    bound). `statistic`: "mean", the view's mean offset (2 degrees of freedom: the whole board
-    displaced), or "full", all its residuals (2 n: a different pose). A view is inconsistent
-    when its chi-square p-value is below `alpha` / (views tested) (Bonferroni); per frame the
-    least consistent view goes (both views of a two-view frame, which cannot be told apart),
-    and the adjustment is repeated without them until no view is inconsistent. `alone`: the
-    adjustment's own desynchronisation test switched off, this test the only one.
+    The rig and board views of `synthetic()` (80 frames, 0.15 px noise); the board moves at
+    0.5 m/s and 1 rad/s (random directions per frame), and every view catches it at its own
+    instant, uniform within +/- 5, 20, 8, 8 ms of the frame's (cam_1 the worst, like
+    caliscope's cam_1). Camera errors against the truth, for bundle_adjust with its RMS test
+    only (the default) and with ``consistency_alpha=0.01``.
     """
-    from scipy.optimize import minimize_scalar
-    from scipy.stats import chi2
+    print(f"\ndesynchronised synthetic rig ({seeds} seeds): centre error mm (mean over cameras "
+          "1-3), rotation deg, views left out")
+    print(f"{'seed':>4s} {'RMS test: mm':>13s} {'deg':>6s} {'out':>4s} {'+ chi-square: mm':>17s} "
+          f"{'deg':>6s} {'out':>4s}  views kept per camera (RMS test / + chi-square)")
+    jitter = np.array([0.005, 0.020, 0.008, 0.008])
+    totals = np.zeros((2, 2))
+    for seed in range(seeds):
+        rng = np.random.default_rng(100 + seed)
+        cams = synthetic_cameras(rng)
+        obj = grid_points()
+        img, T = synthetic_views(cams, obj, 80, rng, noise=0.15)
+        v, w = rng.normal(0, 0.5, (80, 3)), rng.normal(0, 1.0, (80, 3))
+        centre = obj.mean(axis=0)
+        for c, cam in enumerate(cams):
+            dt = rng.uniform(-1, 1, 80) * jitter[c]
+            R = Rotation.from_rotvec(w * dt[:, None]).as_matrix() @ T[:, :3, :3]
+            X = (np.einsum("fij,pj->fpi", R, obj - centre)
+                 + (T[:, :3, :3] @ centre + T[:, :3, 3] + v * dt[:, None])[:, None])
+            px = cam.project(X) + rng.normal(0, 0.15, X.shape[:-1] + (2,))
+            img[c] = np.where(np.isfinite(img[c]), px, np.nan)
+        init = [perturbed(c) for c in cams]
+        row, kept = [], []
+        for k, alpha in enumerate((None, 0.01)):
+            r = bundle_adjust(init, img, obj, consistency_alpha=alpha)
+            ce, ro = errors(r.cameras, cams)
+            totals[k] += ce.mean(), ro.mean()
+            row.append(f"{ce.mean():13.2f} {ro.mean():6.3f} {len(r.desynchronised):4d}")
+            kept.append(" ".join(str(int(n)) for n in r.views_used))
+        print(f"{seed:4d} {row[0]} {row[1]:>28s}  {kept[0]} / {kept[1]}")
+    print(f"mean {totals[0, 0] / seeds:13.2f} {totals[0, 1] / seeds:6.3f}      "
+          f"{totals[1, 0] / seeds:17.2f} {totals[1, 1] / seeds:6.3f}")
 
-    from calibration.bundle import (
-        _board_pixels,
-        _fit_boards,
-        _intrinsics,
-        _rotvec,
-        detection_noise_px,
-        initial_poses,
-    )
 
+def consistency():
+    """Caliscope's footage: the RMS test alone against the chi-square test of each view against
+    its frame's other views (calibration.bundle.inconsistent_views)."""
     data = caliscope_views()
     if data is None:
-        print("caliscope data not found; consensus test skipped")
+        print("caliscope data not found; consistency comparison skipped")
         return
-    board, initial, img0 = data
-    obj = board.object_points
-    obj_c = obj - obj.mean(axis=0)
-    pnp_rms = initial_poses(list(initial), img0, obj)[3]
-    white = detection_noise_px(pnp_rms, np.isfinite(img0[..., 0]).sum(axis=-1))
-    eye6 = 1e-6 * np.eye(6)
+    board, initial, img = data
+    print("\ncaliscope: views tested against the others' board pose; spacing over the views used")
+    print(f"{'adjustment':34s} {'mean mm':>8s} {'std mm':>7s} {'max-min':>8s} {'frames':>6s} "
+          f"{'RMS px cam_0..3':>20s} {'views cam_0..3':>15s} {'left out':>8s} {'time s':>7s}")
+    for name, alpha in (("RMS test (default)", None), ("+ chi-square, alpha 0.01", 0.01)):
+        t = time.perf_counter()
+        r = bundle_adjust(list(initial), img, board.object_points, consistency_alpha=alpha)
+        sec = time.perf_counter() - t
+        use = np.isfinite(r.view_rms_px)
+        m, sd, st, _ = spacing_mm(r.cameras, np.where(use[..., None, None], img, np.nan))
+        print(f"{name:34s} {m:8.3f} {sd:7.3f} {st:8.3f} {int((use.sum(axis=0) >= 2).sum()):6d} "
+              f"{' '.join(f'{x:.2f}' for x in r.rms_px):>20s} "
+              f"{' '.join(str(int(n)) for n in r.views_used):>15s} {len(r.desynchronised):8d} "
+              f"{sec:7.2f}")
+        if alpha is None:
+            plain = r
+    desynchrony(plain, img, board.object_points)
 
-    def pixels(ext_c, intr_c, b, seen):
-        p0 = _board_pixels(ext_c, intr_c, obj_c, b[None])[0][seen]
-        J = np.stack([(_board_pixels(ext_c, intr_c, obj_c, (b + eye6[j])[None])[0][seen] - p0)
-                      / 1e-6 for j in range(6)], axis=-1)
-        return p0, J.reshape(-1, 6)                                   # (n, 2), (2 n, 6)
 
-    def noise_cov(n, s2):
-        A = np.kron(np.ones((n, 1)), np.eye(2))
-        return white ** 2 * np.eye(2 * n) + s2 * A @ A.T
+def desynchrony(result, img, obj):
+    """How far each camera's views are off the board pose the other cameras give, and the time
+    offset along the board's motion that would explain it (caliscope's footage)."""
+    import csv
 
-    print(f"\nconsensus ({statistic}{', alone' if alone else ''}, alpha {alpha}): caliscope, "
-          f"white noise {white:.3f} px")
-    print(f"{'round':>5s} {'s px':>6s} {'mean mm':>8s} {'std mm':>7s} {'max-min':>8s} "
-          f"{'frames':>6s} {'RMS px (cam_0..3)':>22s} {'views':>14s} {'left out':>14s}  flagged")
-    excluded = np.zeros(img0.shape[:2], bool)
-    for round_ in range(max_rounds):
-        img = np.where(excluded[..., None, None], np.nan, img0)
-        res = bundle_adjust(list(initial), img, obj, find_desynchronised=not alone)
-        use = np.isfinite(res.view_rms_px)
-        ext = np.stack([np.r_[c.rotation, c.translation] for c in res.cameras])
-        intr = np.stack([_intrinsics(c) for c in res.cameras])
-        T = res.T_rig_board
-        posed = np.isfinite(T[:, 0, 0])
-        boards = np.zeros((T.shape[0], 6))
-        boards[posed, :3] = _rotvec(T[posed, :3, :3])
-        boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ obj.mean(axis=0)
-        tests = []                              # (camera, frame, residuals, J, others' Js)
-        for v in range(use.shape[0]):                 # loops over cameras and frames: a benchmark
-            frames = use[v] & (use.sum(axis=0) >= 2)
-            others = use.copy()
-            others[v] = False
-            b = _fit_boards(ext, intr, obj_c, img, others, boards, frames)
-            for f in np.flatnonzero(frames):
-                seen = np.isfinite(img[v, f, :, 0])
-                p0, J = pixels(ext[v], intr[v], b[f], seen)
-                d = (img[v, f][seen] - p0).ravel()
-                Jo = [pixels(ext[u], intr[u], b[f], np.isfinite(img[u, f, :, 0]))[1]
-                      for u in np.flatnonzero(others[:, f])]
-                tests.append((v, f, d, J, Jo))
+    from calibration.bundle import _fit_boards, _intrinsics, _pose_jacobians, _rotvec
 
-        def model(t, s2):
-            v, f, d, J, Jo = t
-            info = sum(Ju.T @ np.linalg.solve(noise_cov(len(Ju) // 2, s2), Ju) for Ju in Jo)
-            S = noise_cov(len(d) // 2, s2) + J @ np.linalg.inv(info) @ J.T
-            if statistic == "mean":                          # the mean offset of the view
-                n = len(d) // 2
-                M = np.kron(np.ones((1, n)), np.eye(2)) / n
-                d, S = M @ d, M @ S @ M.T
-            return d, S
-
-        def nll(log_s2, subset):
-            out = 0.0
-            for t in subset:
-                d, S = model(t, np.exp(log_s2))
-                out += 0.5 * (np.linalg.slogdet(S)[1] + d @ np.linalg.solve(S, d))
-            return out
-
-        subset, bound = tests, alpha / len(tests)
-        for _ in range(4):                         # ML of s**2, refitted without outliers
-            log_s2 = minimize_scalar(nll, bounds=(np.log(1e-4), np.log(25.0)), args=(subset,),
-                                     method="bounded").x
-            p = np.array([chi2.sf(d @ np.linalg.solve(S, d), len(d))
-                          for d, S in (model(t, np.exp(log_s2)) for t in tests)])
-            keep = [t for t, pv in zip(tests, p) if pv >= bound]
-            if len(keep) == len(subset):
-                break
-            subset = keep
-        flagged = []
-        for f in sorted({t[1] for t in tests}):
-            idx = [i for i, t in enumerate(tests) if t[1] == f]
-            worst = min(idx, key=lambda i: p[i])
-            if p[worst] < bound:
-                flagged += [(tests[i][0], f) for i in (idx if len(idx) == 2 else [worst])]
-        m, s, rng_, _ = spacing_mm(res.cameras, np.where(use[..., None, None], img0, np.nan))
-        n_frames = int((use.sum(axis=0) >= 2).sum())
-        left = (~use & np.isfinite(img0[..., 0]).any(axis=-1)).sum(axis=1)
-        print(f"{round_:5d} {np.sqrt(np.exp(log_s2)):6.3f} {m:8.3f} {s:7.3f} {rng_:8.3f} "
-              f"{n_frames:6d} {' '.join(f'{r:.2f}' for r in res.rms_px):>22s} "
-              f"{' '.join(str(int(k)) for k in res.views_used):>14s} "
-              f"{' '.join(str(int(k)) for k in left):>14s}  "
-              + " ".join(f"{initial.names[v]}@{f}" for v, f in flagged))
-        if not flagged:
-            break
-        for v, f in flagged:
-            excluded[v, f] = True
+    stamps = (ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
+              / "calibration" / "extrinsic" / "timestamps.csv")
+    n_cams, n_frames = img.shape[:2]
+    t = np.full((n_cams, n_frames), np.nan)
+    with open(stamps) as fh:
+        rows = list(csv.DictReader(fh))
+    first = min(int(row["sync_index"]) for row in rows)          # video frame = sync - first
+    for row in rows:
+        t[int(row["cam_id"]), int(row["sync_index"]) - first] = float(row["frame_time"])
+    t_frame = np.nanmedian(t, axis=0)
+    use = np.isfinite(result.view_rms_px)
+    ext = np.stack([np.r_[c.rotation, c.translation] for c in result.cameras])
+    intr = np.stack([_intrinsics(c) for c in result.cameras])
+    T = result.T_rig_board
+    posed = np.isfinite(T[:, 0, 0])
+    centroid = obj.mean(axis=0)
+    boards = np.zeros((n_frames, 6))
+    boards[posed, :3] = _rotvec(T[posed, :3, :3])
+    boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ centroid
+    velocity = np.full((n_frames, 6), np.nan)                    # pose change per second
+    inner = np.flatnonzero(posed[:-2] & posed[2:]) + 1
+    velocity[inner] = ((boards[inner + 1] - boards[inner - 1])
+                       / (t_frame[inner + 1] - t_frame[inner - 1])[:, None])
+    stamp_ms = 1e3 * np.nanstd(t - t_frame, axis=1)
+    print(f"\ncaliscope views against the board pose of the other cameras (the RMS test's rig; "
+          f"frames {1e3 * np.nanmedian(np.diff(t_frame)):.0f} ms apart)")
+    print(f"{'camera':>6s} {'views':>5s} {'RMS px (median)':>16s} {'kept / left out':>16s} "
+          f"{'offset ms (median, IQR)':>24s} {'RMS px after':>13s} {'stamps ms std':>14s}")
+    detected = np.isfinite(img[..., 0]).sum(axis=-1) >= 4
+    for k in range(n_cams):
+        others = use.copy()
+        others[k] = False
+        test = detected[k] & (others.sum(axis=0) >= 1) & np.isfinite(velocity[:, 0])
+        b_k = _fit_boards(ext, intr, obj - centroid, img, others, boards, test)
+        rms, after, tau = [], [], []
+        for f in np.flatnonzero(test):
+            p0, J = _pose_jacobians(ext[k], intr[k], obj - centroid, b_k[f][None])
+            seen = np.isfinite(img[k, f, :, 0])
+            d = (img[k, f] - p0[0])[seen]
+            g = (J[0] @ velocity[f])[seen]                       # pixels per second
+            tau.append(np.sum(d * g) / np.sum(g * g))
+            rms.append(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+            after.append(np.sqrt(np.mean(np.sum((d - tau[-1] * g) ** 2, axis=1))))
+        rms, after, tau, kept = np.array(rms), np.array(after), 1e3 * np.array(tau), use[k, test]
+        q1, q3 = np.percentile(tau, [25, 75])
+        print(f"cam_{k:<2d} {test.sum():5d} {np.median(rms):16.2f} "
+              f"{np.median(rms[kept]):7.2f} / {np.median(rms[~kept]) if (~kept).any() else np.nan:6.2f} "
+              f"{np.median(tau):12.1f}, {q3 - q1:9.1f} {np.median(after):13.2f} {stamp_ms[k]:14.1f}")
 
 
 def rendered(folder=None, images=False):
@@ -408,8 +406,9 @@ if __name__ == "__main__":
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
     if sys.argv[1:2] == ["rendered"]:
         rendered(*sys.argv[2:3])
-    elif sys.argv[1:2] == ["consensus"]:
-        consensus(*sys.argv[2:3], alone="alone" in sys.argv[3:])
+    elif sys.argv[1:2] == ["desynchronised"]:
+        desynchronised(*[int(a) for a in sys.argv[2:3]])
+        consistency()
     else:
         synthetic()
         wand()

@@ -34,7 +34,10 @@ Method
    With three or more views the culprit is the view whose removal leaves the others
    consistent (leave-one-out board fits, batched over frames); when none stands out, or with
    two views, all the frame's views go. The adjustment is repeated without them until no
-   frame is inconsistent, and the views left out are reported.
+   frame is inconsistent, and the views left out are reported. Optionally
+   (``consistency_alpha``), each view is then tested against the board pose of its frame's
+   other views alone, with a chi-square test of a noise model fitted to the views
+   (:func:`inconsistent_views`), and the rig is calibrated again without the failures.
 
 The first camera is the gauge: fixed at the origin of the rig frame (``T_cam0_rig = I``); the
 board's known size fixes the scale.
@@ -73,6 +76,7 @@ __all__ = [
     "board_image_points",
     "bundle_adjust",
     "detection_noise_px",
+    "inconsistent_views",
     "initial_poses",
     "single_view_poses",
     "triangulate_linear",
@@ -854,6 +858,193 @@ def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
 
 
 
+def _pose_jacobians(ext_c, intr_c, obj_c, boards, h=1e-6):
+    """Pixels (F, P, 2) of board poses (F, 6) in one camera and their Jacobian (F, P, 2, 6)."""
+    p0 = _board_pixels(ext_c, intr_c, obj_c, boards)
+    J = np.stack([(_board_pixels(ext_c, intr_c, obj_c, boards + h * np.eye(6)[j]) - p0) / h
+                  for j in range(6)], axis=-1)
+    return p0, J
+
+
+def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
+                       alpha: float = 0.01, refits: int = 4):
+    """Views (C, F) inconsistent with their frame's other views, and the offset scale (px).
+
+    Each used view of a frame seen by two or more cameras is tested against the board pose
+    fitted to the frame's other views alone (cameras fixed), so that a displaced view cannot
+    hide behind its share of the joint fit. Its residuals against that pose are modelled as
+    Gaussian: the detections' white noise ``white_px`` per coordinate (a float, or (C, F) for
+    each view's own: a slanted or blurred board's corners are noisier), one offset per view
+    shared by all its points (variance ``s**2`` per coordinate: rolling shutter, a board
+    caught moving), and the uncertainty of the other views' pose (their information under
+    the same model, projected into the view). ``s**2`` is the maximum likelihood estimate
+    over the tested views, refitted without those beyond the bound (`refits` times at most).
+    A view is inconsistent when the chi-square probability of its residuals (2 n degrees of
+    freedom: a displaced view fits the others' pose with the wrong shape as well as in the
+    wrong place) is below ``alpha / (views tested)`` (Bonferroni). Per frame only the least
+    consistent view is flagged; with two views, which cannot be told apart, both are.
+
+    Returns
+    -------
+    bad : ndarray of bool, shape (C, F)
+    s_px : float
+        The fitted offset scale (per coordinate), pixels; NaN when no view could be tested.
+    """
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import chi2
+
+    n_cams, n_frames, n_pts = img.shape[:3]
+    w2_view = np.broadcast_to(np.asarray(white_px, dtype=np.float64) ** 2, use.shape)
+    multi = use.sum(axis=0) >= 2
+    seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
+    # per test (camera k, frame f): residuals, Jacobian, and the other views' normal blocks
+    rows_d, rows_J, rows_m, rows_G, rows_a, rows_n, rows_w, rows_cf = [], [], [], [], [], [], [], []
+    for k in range(n_cams):                                           # loop over cameras only
+        test = use[k] & multi
+        if not test.any():
+            continue
+        others = use.copy()
+        others[k] = False
+        b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)[test]
+        idx = np.flatnonzero(test)
+        p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
+        m = seen_all[k, idx]                                          # (T, P)
+        d = np.where(m[..., None], img[k, idx] - p0, 0.0)
+        J = np.where(m[..., None, None], J, 0.0)
+        G = np.zeros((idx.size, n_cams, 6, 6))
+        a = np.zeros((idx.size, n_cams, 2, 6))
+        n = np.zeros((idx.size, n_cams))
+        w2 = np.ones((idx.size, n_cams))
+        for u in range(n_cams):
+            if u == k:
+                continue
+            mu = seen_all[u, idx] & others[u, idx][:, None]
+            if not mu.any():
+                continue
+            Ju = np.where(mu[..., None, None], _pose_jacobians(ext[u], intr[u], obj_c, b_k)[1],
+                          0.0)
+            G[:, u] = np.einsum("tpci,tpcj->tij", Ju, Ju)
+            a[:, u] = Ju.sum(axis=1)
+            n[:, u] = mu.sum(axis=1)
+            w2[:, u] = w2_view[u, idx]
+        rows_d.append(d.reshape(idx.size, -1))
+        rows_J.append(J.reshape(idx.size, -1, 6))
+        rows_m.append(np.repeat(m, 2, axis=1))
+        rows_G.append(G)
+        rows_a.append(np.einsum("tcki,tckj->tcij", a, a))
+        rows_n.append(n)
+        rows_w.append(np.concatenate([w2_view[k, idx][:, None], w2], axis=1))
+        rows_cf.append(np.stack([np.full(idx.size, k), idx], axis=1))
+    bad = np.zeros((n_cams, n_frames), bool)
+    if not rows_d:
+        return bad, float("nan")
+    d = np.concatenate(rows_d)                                        # (T, 2P)
+    J = np.concatenate(rows_J)                                        # (T, 2P, 6)
+    mask = np.concatenate(rows_m).astype(np.float64)                  # (T, 2P)
+    G = np.concatenate(rows_G)
+    aa = np.concatenate(rows_a)
+    n_u = np.concatenate(rows_n)
+    w2_all = np.concatenate(rows_w)
+    w2, w2_u = w2_all[:, 0], w2_all[:, 1:]                             # the view's, the others'
+    cf = np.concatenate(rows_cf)
+    n_t = mask.sum(axis=1) / 2.0
+    # A spreads a view's offset over its points' (x, y) coordinates
+    A = np.tile(np.eye(2), (n_pts, 1))[None] * mask[..., None]        # (T, 2P, 2)
+
+    def covariance(s2):
+        # the others' information: (G - s2 / (w2 + n s2) a^T a) / w2 per view (Woodbury)
+        info = np.sum((G - (s2 / (w2_u + n_u * s2))[..., None, None] * aa)
+                      / w2_u[..., None, None], axis=1)
+        P = np.linalg.inv(info + 1e-12 * np.eye(6))
+        S = (w2[:, None, None] * mask[:, :, None] * np.eye(mask.shape[1])
+             + s2 * A @ np.swapaxes(A, 1, 2)
+             + J @ P @ np.swapaxes(J, 1, 2))
+        return S + (1.0 - mask)[:, :, None] * np.eye(mask.shape[1])    # unseen rows: 1
+
+    def chi_square(s2):
+        S = covariance(s2)
+        q = np.einsum("ti,ti->t", d, np.linalg.solve(S, d[..., None])[..., 0])
+        return q, np.linalg.slogdet(S)[1]
+
+    def nll(log_s2, subset):
+        q, logdet = chi_square(np.exp(log_s2))
+        return 0.5 * float(np.sum((logdet + q)[subset]))
+
+    bound = alpha / len(d)
+    subset = np.ones(len(d), bool)
+    for _ in range(refits):
+        log_s2 = minimize_scalar(nll, bounds=(np.log(1e-6), np.log(25.0)), args=(subset,),
+                                 method="bounded").x
+        p = chi2.sf(chi_square(np.exp(log_s2))[0], 2.0 * n_t)
+        keep = p >= bound
+        if np.array_equal(keep, subset):
+            break
+        subset = keep
+    for f in np.unique(cf[:, 1]):
+        rows = np.flatnonzero(cf[:, 1] == f)
+        worst = rows[np.argmin(p[rows])]
+        if p[worst] < bound:
+            flag = rows if rows.size == 2 else [worst]
+            bad[cf[flag, 0], f] = True
+    return bad, float(np.sqrt(np.exp(log_s2)))
+
+
+def _rms_outliers(problem, cameras, ext, intr, obj, obj_c, img, use, boards,
+                  desync_min_px: float, desync_ratio: float, min_points: int) -> np.ndarray:
+    """Views (C, F) of frames where a view fits the joint board pose much worse than alone."""
+    n_cams, n_frames = use.shape
+    # a frame is inconsistent when one of its views fits the joint board pose much worse
+    # than it fits alone
+    view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
+    multi = use.sum(axis=0) >= 2
+    cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
+    if not cand.any():
+        return cand
+    cams_now = [_camera_from(cameras[c], intr[c], np.eye(4)) for c in range(n_cams)]
+    alone = np.full((n_cams, n_frames), np.nan)
+    for c in range(n_cams):
+        frames = np.flatnonzero(cand[c])
+        sub = np.full_like(img[c], np.nan)
+        sub[frames] = img[c, frames]
+        alone[c, frames] = single_view_poses(cams_now[c], sub, obj, min_points=min_points)[1][frames]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(cand, view_rms / np.nan_to_num(alone, nan=np.inf), 0.0)
+    frames_bad = (ratio > desync_ratio).any(axis=0)
+    # the culprit: with three or more views, the view whose removal leaves the others
+    # consistent (leave-one-out; the joint pose is dragged toward a displaced view and
+    # spreads its error over all, so the largest joint residual can point at a good view).
+    # When no view stands out (the others' RMS without it under `desync_ratio` / 2 times
+    # that without any other view), or with two views, every view of the frame goes.
+    bad = np.zeros_like(cand)
+    bad[:, frames_bad] = use[:, frames_bad]
+    three = frames_bad & (use.sum(axis=0) >= 3)
+    if three.any():
+        rest = np.full((n_cams, n_frames), np.inf)
+        for k in range(n_cams):                   # loop over cameras only
+            test = use[k] & three
+            if not test.any():
+                continue
+            others = use.copy()
+            others[k] = False
+            b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)
+            sq = np.zeros(n_frames)
+            n = np.zeros(n_frames)
+            for j in np.flatnonzero(others[:, test].any(axis=1)):
+                d = _board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
+                e = np.sum(d * d, axis=-1)
+                ok = np.isfinite(e) & others[j, test][:, None]
+                sq[test] += np.where(ok, e, 0.0).sum(axis=-1)
+                n[test] += ok.sum(axis=-1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rest[k, test] = np.sqrt(sq[test] / n[test])
+        order = np.sort(rest, axis=0)
+        clear = three & (order[0] * desync_ratio / 2 < order[1])
+        culprit = np.argmin(rest, axis=0)
+        bad[:, clear] = False
+        bad[culprit[clear], np.flatnonzero(clear)] = True
+    return bad
+
+
 def _parameter_blocks(problem) -> list[np.ndarray]:
     """Column indices of each camera's extrinsics and intrinsics, board pose and wand frame."""
     out = [6 * k + np.arange(6) for k in range(problem.free_cams.size)]
@@ -976,7 +1167,8 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                   wand: WandObservations | None = None, wand_weight: float = 1000.0,
                   loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
                   max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
-                  desync_min_px: float = 1.0, desync_ratio: float = 3.0, max_rounds: int = 5,
+                  desync_min_px: float = 1.0, desync_ratio: float = 3.0,
+                  consistency_alpha: float | None = None, max_rounds: int = 5,
                   intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA, noise_px: float | None = None,
                   max_nfev: int | None = None, weigh_views: bool = True) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
@@ -1014,6 +1206,15 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         against the adjusted board pose above ``desync_min_px`` (pixels) and above
         ``desync_ratio`` times its single-view PnP RMS; its culprit view (or all its views,
         when the leave-one-out test cannot tell) is left out (module notes, step 6).
+    consistency_alpha : float, optional
+        After the adjustment, test each view against the board pose of its frame's other views
+        (:func:`inconsistent_views`, chi-square at this family-wise level, Bonferroni over the
+        views tested), leave the inconsistent ones out as desynchronised too, and calibrate
+        once more from the start. None (default): the RMS test only. The kept views then
+        agree better (caliscope's webcams at 0.01: 63 of 207 views left out instead of 47,
+        the board's stretch 0.25 mm instead of 0.52), but on a desynchronised synthetic rig
+        the cameras come out no closer to the truth on average, so it is not the default
+        (benchmarks/RESULTS_calibration.md).
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
@@ -1068,131 +1269,106 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
             raise BundleError(f"Expected positive `intrinsic_sigma`, got {intrinsic_sigma!r}.")
     if noise_px is not None and not (np.isfinite(noise_px) and noise_px > 0):
         raise BundleError(f"Expected a positive `noise_px` (pixels), got {noise_px!r}.")
-    T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
-        cameras, img, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
-    estimate_noise = noise_px is None
-    n_seen = np.all(np.isfinite(img), axis=-1).sum(axis=-1)
-    white_px = detection_noise_px(pnp_rms, n_seen)
-    # floor: exact (noise-free) projections would otherwise switch the prior off
-    white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
-    view_weight = None
-    if weigh_views:
-        view_weight = _view_weights(pnp_rms, n_seen, white_px)
-    if estimate_noise:
-        # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
-        # so that views not yet found desynchronised cannot drag them; later rounds weigh the
-        # prior against the noise the residuals show
-        noise_px = max(_FIRST_ROUND_NOISE_PX, white_px)
-    prior_center = intr.copy()
-    prior = None if sig is None else (prior_center, sig / noise_px)
-    ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
-    boards = np.zeros((n_frames, 6))
-    posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
-    boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
-    boards[posed, 3:] = T_rig_board[posed, :3, 3]
-    use = np.isfinite(pnp_rms) & posed[None]
-    # board poses are adjusted about the board's centroid, which decouples their rotation from
-    # their translation (far better conditioned normal equations, fewer LSMR iterations)
+    def adjust(excluded, intr, noise_px):
+        """Pose graph and adjustment rounds without the views `excluded` (C, F), from the
+        initial intrinsics `intr` (C, 9) and the given noise (None: estimated)."""
+        img_k = np.where(excluded[..., None, None], np.nan, img)
+        T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
+            cameras, img_k, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
+        estimate_noise = noise_px is None
+        n_seen = np.all(np.isfinite(img_k), axis=-1).sum(axis=-1)
+        white_px = detection_noise_px(pnp_rms, n_seen)
+        # floor: exact (noise-free) projections would otherwise switch the prior off
+        white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
+        view_weight = None
+        if weigh_views:
+            view_weight = _view_weights(pnp_rms, n_seen, white_px)
+        if estimate_noise:
+            # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
+            # so that views not yet found desynchronised cannot drag them; later rounds weigh the
+            # prior against the noise the residuals show
+            noise_px = max(_FIRST_ROUND_NOISE_PX, white_px)
+        prior_center = intr.copy()
+        prior = None if sig is None else (prior_center, sig / noise_px)
+        ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
+        boards = np.zeros((n_frames, 6))
+        posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
+        boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
+        boards[posed, 3:] = T_rig_board[posed, :3, 3]
+        use = np.isfinite(pnp_rms) & posed[None]
+        # board poses are adjusted about the board's centroid, which decouples their rotation from
+        # their translation (far better conditioned normal equations, fewer LSMR iterations)
+        centroid = obj.mean(axis=0)
+        obj_c = obj - centroid
+        boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
+
+        wand_data = None
+        wand_pts = None
+        if wand is not None:
+            if wand.image_points.shape[0] != n_cams:
+                raise BundleError(f"Expected wand observations for {n_cams} cameras, got "
+                                  f"{wand.image_points.shape[0]}.")
+            cams0 = [_camera_from(cameras[c], intr[c], T_cam_rig[c]) for c in range(n_cams)]
+            ends = triangulate_linear(cams0, wand.image_points)        # (F, 2, 3)
+            good = np.all(np.isfinite(ends.reshape(ends.shape[0], -1)), axis=1)
+            wand_pts = ends[good]
+            wand_data = {"pixels": np.asarray(wand.image_points)[:, good], "length": wand.length}
+
+        desync: list[tuple[int, int]] = []
+        nfev = 0
+        for _round in range(max_rounds):
+            problem = _Problem(img_k, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
+                               prior, view_weight)
+            x0 = problem.pack(ext, intr, boards, wand_pts)
+            sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=_round > 0)
+            nfev += sol.nfev
+            ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
+            boards[problem.frames] = b
+            if wp is not None:
+                wand_pts = wp
+            # the noise the prior is weighed against: the adjustment's own residual scale
+            # (model errors included), estimated again until it settles
+            noise_changed = False
+            if estimate_noise and prior is not None:
+                with _one_blas_thread():
+                    new_noise = _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px,
+                                                    loss, loss_scale_px)
+                if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
+                    noise_px = max(new_noise, _MIN_NOISE_PX)
+                    prior = (prior_center, sig / noise_px)
+                    noise_changed = True
+            if not find_desynchronised:
+                if noise_changed:
+                    continue
+                break
+            bad = _rms_outliers(problem, cameras, ext, intr, obj, obj_c, img_k, use, boards,
+                                desync_min_px, desync_ratio, min_points)
+            if not bad.any():
+                if noise_changed:
+                    continue
+                break
+            desync.extend(zip(*np.nonzero(bad)))
+            use = use & ~bad
+        view_noise = white_px if view_weight is None else white_px / view_weight
+        return ext, intr, boards, use, desync, nfev, noise_px, view_noise
+
+    # views inconsistent with the other cameras' pose of their frame are left out, and the rig
+    # is calibrated once more from the start: the RMS test's choices, made against a rig those
+    # views had dragged, are made again. One test, not a loop: testing the survivors again
+    # against the offset scale of the survivors alone would cut into consistent views.
     centroid = obj.mean(axis=0)
     obj_c = obj - centroid
-    boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
-
-    wand_data = None
-    wand_pts = None
-    if wand is not None:
-        if wand.image_points.shape[0] != n_cams:
-            raise BundleError(f"Expected wand observations for {n_cams} cameras, got "
-                              f"{wand.image_points.shape[0]}.")
-        cams0 = [_camera_from(cameras[c], intr[c], T_cam_rig[c]) for c in range(n_cams)]
-        ends = triangulate_linear(cams0, wand.image_points)        # (F, 2, 3)
-        good = np.all(np.isfinite(ends.reshape(ends.shape[0], -1)), axis=1)
-        wand_pts = ends[good]
-        wand_data = {"pixels": np.asarray(wand.image_points)[:, good], "length": wand.length}
-
-    desync: list[tuple[int, int]] = []
-    nfev = 0
-    for _round in range(max_rounds):
-        problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
-                           prior, view_weight)
-        x0 = problem.pack(ext, intr, boards, wand_pts)
-        sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=_round > 0)
-        nfev += sol.nfev
-        ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
-        boards[problem.frames] = b
-        if wp is not None:
-            wand_pts = wp
-        # the noise the prior is weighed against: the adjustment's own residual scale
-        # (model errors included), estimated again until it settles
-        noise_changed = False
-        if estimate_noise and prior is not None:
-            with _one_blas_thread():
-                new_noise = _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px,
-                                                loss, loss_scale_px)
-            if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
-                noise_px = max(new_noise, _MIN_NOISE_PX)
-                prior = (prior_center, sig / noise_px)
-                noise_changed = True
-        if not find_desynchronised:
-            if noise_changed:
-                continue
-            break
-        # a frame is inconsistent when one of its views fits the joint board pose much worse
-        # than it fits alone
-        view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
-        multi = use.sum(axis=0) >= 2
-        cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
-        if not cand.any():
-            if noise_changed:
-                continue
-            break
-        cams_now = [_camera_from(cameras[c], intr[c], np.eye(4)) for c in range(n_cams)]
-        alone = np.full((n_cams, n_frames), np.nan)
-        for c in range(n_cams):
-            frames = np.flatnonzero(cand[c])
-            sub = np.full_like(img[c], np.nan)
-            sub[frames] = img[c, frames]
-            alone[c, frames] = single_view_poses(cams_now[c], sub, obj, min_points=min_points)[1][frames]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ratio = np.where(cand, view_rms / np.nan_to_num(alone, nan=np.inf), 0.0)
-        frames_bad = (ratio > desync_ratio).any(axis=0)
-        # the culprit: with three or more views, the view whose removal leaves the others
-        # consistent (leave-one-out; the joint pose is dragged toward a displaced view and
-        # spreads its error over all, so the largest joint residual can point at a good view).
-        # When no view stands out (the others' RMS without it under `desync_ratio` / 2 times
-        # that without any other view), or with two views, every view of the frame goes.
-        bad = np.zeros_like(cand)
-        bad[:, frames_bad] = use[:, frames_bad]
-        three = frames_bad & (use.sum(axis=0) >= 3)
-        if three.any():
-            rest = np.full((n_cams, n_frames), np.inf)
-            for k in range(n_cams):                   # loop over cameras only
-                test = use[k] & three
-                if not test.any():
-                    continue
-                others = use.copy()
-                others[k] = False
-                b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)
-                sq = np.zeros(n_frames)
-                n = np.zeros(n_frames)
-                for j in np.flatnonzero(others[:, test].any(axis=1)):
-                    d = _board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
-                    e = np.sum(d * d, axis=-1)
-                    ok = np.isfinite(e) & others[j, test][:, None]
-                    sq[test] += np.where(ok, e, 0.0).sum(axis=-1)
-                    n[test] += ok.sum(axis=-1)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    rest[k, test] = np.sqrt(sq[test] / n[test])
-            order = np.sort(rest, axis=0)
-            clear = three & (order[0] * desync_ratio / 2 < order[1])
-            culprit = np.argmin(rest, axis=0)
-            bad[:, clear] = False
-            bad[culprit[clear], np.flatnonzero(clear)] = True
-        if not bad.any():
-            if noise_changed:
-                continue
-            break
-        desync.extend(zip(*np.nonzero(bad)))
-        use = use & ~bad
+    excluded = np.zeros((n_cams, n_frames), bool)
+    ext, intr, boards, use, desync, nfev, noise_est, view_noise = adjust(excluded, intr, noise_px)
+    if find_desynchronised and consistency_alpha is not None:
+        excluded = inconsistent_views(ext, intr, obj_c, img, use, boards, view_noise,
+                                      alpha=consistency_alpha)[0]
+        if excluded.any():
+            ext, intr, boards, use, desync, n_eval, noise_est, view_noise = adjust(
+                excluded, np.stack([_intrinsics(c) for c in cameras]), noise_px)
+            nfev += n_eval
+    noise_px = noise_est
+    desync = sorted(set(desync) | set(zip(*np.nonzero(excluded))))
 
     problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, None, wand_weight)
     view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))

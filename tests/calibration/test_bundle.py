@@ -158,6 +158,67 @@ def test_desynchronised_views_are_found_and_left_out(rig_case):
         assert result.pnp_rms_px[c, f] < 1.0
 
 
+
+@pytest.fixture(scope="module")
+def subtle_case():
+    """The rig of `rig_case` without its 5 px shifts; instead three views catch the board turned
+    0.4 degrees about its normal (a board caught turning a moment later), moving its corners
+    by 0.2-0.6 px: under the RMS test's 1 px floor."""
+    rng = np.random.default_rng(7)
+    cams = synthetic_cameras(rng)
+    obj = grid_points()
+    img, T = synthetic_views(cams, obj, 80, rng)
+    seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20
+    multi = np.flatnonzero(seen.sum(axis=0) >= 3)
+    turned = {(int(np.flatnonzero(seen[:, f])[k % 3]), int(f)) for k, f in enumerate(multi[:3])}
+    clean = img.copy()
+    turn = Rotation.from_rotvec([0, 0, np.deg2rad(0.4)]).as_matrix()
+    centre = obj.mean(axis=0)
+    for c, f in turned:
+        X = (obj - centre) @ turn.T + centre
+        X = X @ T[f, :3, :3].T + T[f, :3, 3]
+        px = cams[c].project(X) + rng.normal(0, NOISE_PX, (len(obj), 2))
+        img[c, f] = np.where(np.isfinite(img[c, f]), px, np.nan)
+    init = [perturbed(c) for c in cams]
+    return cams, obj, clean, img, init, turned
+
+
+def test_consistency_test_finds_views_of_a_turned_board(subtle_case):
+    cams, obj, _, img, init, shifted = subtle_case
+    plain = bundle_adjust(init, img, obj)
+    tested = bundle_adjust(init, img, obj, consistency_alpha=0.01)
+    injected = {(cams[c].name, f) for c, f in shifted}
+    assert not injected & set(plain.desynchronised)           # under the RMS test's floor
+    assert injected <= set(tested.desynchronised)
+    # nothing else (a frame of two views would lose both; these frames have three or more)
+    assert set(tested.desynchronised) == injected
+    for c, f in shifted:
+        assert np.isnan(tested.view_rms_px[c, f])
+
+
+def test_consistency_test_leaves_consistent_views_alone(subtle_case):
+    """On views with Gaussian noise only, the Bonferroni bound (1 % for the whole rig) finds
+    none, so the adjustment is the plain one."""
+    cams, obj, clean, _, init, _ = subtle_case
+    ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
+    intr = np.stack([[c.matrix[0, 0], c.matrix[1, 1], c.matrix[0, 2], c.matrix[1, 2],
+                      *c.distortion[:5]] for c in cams])
+    obj_c = obj - obj.mean(axis=0)
+    use = np.isfinite(clean[..., 0]).sum(axis=-1) >= 4
+    boards = np.zeros((clean.shape[1], 6))
+    result = bundle_adjust(init, clean, obj, consistency_alpha=0.01)
+    assert result.desynchronised == bundle_adjust(init, clean, obj).desynchronised == ()
+    # against the true cameras and poses, the offset scale fitted to the views is ~0 and no
+    # view fails
+    from calibration.bundle import _fit_boards, inconsistent_views
+
+    boards = _fit_boards(ext, intr, obj_c, clean, use, boards + [0, 0, 0, 0, 0, 1.0],
+                         use.sum(axis=0) >= 1, iterations=12)
+    bad, s_px = inconsistent_views(ext, intr, obj_c, clean, use, boards, NOISE_PX)
+    assert not bad.any()
+    assert s_px < 0.05                                          # pixels, against 0.2 of noise
+
+
 def test_board_poses_match_truth(rig_case):
     cams, obj, _, T, _, _, result = rig_case
     T_lab_board = np.linalg.inv(cams[0].T_cam_lab) @ result.T_rig_board

@@ -96,18 +96,42 @@ def test_board_square_is_54_mm_across_the_volume(calibrated):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "stretch 0.52 mm (max - min of the per-frame mean spacing, 53 frames). Low end: frames 45 "
-    "and 47 keep a cam_1 view 3.4 px off the pose the other three give, spread by the joint fit "
-    "to under 1 px. A leave-one-out test of each view against the pose of its frame's other "
-    "views (noise, a per-view offset of ML scale 0.37 px, the pose's covariance; chi-square, "
-    "Bonferroni 1 %) finds them and cam_1's views of frames 27, 48, 52, 55, but leaves cam_1 6 "
-    "views (< 10) and 0.48 mm (frames 1 and 5, two-view frames); testing all of a view's "
-    "residuals reaches 0.23-0.36 mm but over 40-43 frames (< 50), the two-view frames lost: the "
-    "footage holds too few views consistent across cameras (benchmarks/RESULTS_calibration.md)"))
+    "stretch 0.52 mm (max - min of the per-frame mean spacing, 53 frames). The webcams are "
+    "desynchronised by tens of milliseconds: cam_1's views sit 4.2 px (median) off the board "
+    "pose of the other cameras, and per-view time offsets fitted along the board's motion "
+    "spread over 94 ms (interquartile). Which views are kept then sets the stretch: the "
+    "chi-square test of each view against the others (consistency_alpha, below) keeps those "
+    "that agree and reaches 0.25 mm, but on a synthetic desynchronised rig with known truth "
+    "the same test does not make the cameras more accurate (8 seeds: 15.3 against 15.5 mm, "
+    "0.35 against 0.31 deg), so it is not the default (benchmarks/RESULTS_calibration.md)"))
 def test_board_stretch_meets_the_target(calibrated):
     _, rig, report = calibrated
     used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
     assert stretch_mm(corner_spacing_mm(rig, used)) <= 0.45
+
+
+
+def test_chi_square_consistency_test_keeps_views_that_agree(calibrated):
+    """With the optional test of each view against its frame's other views, the views kept
+    agree on a board of 54.0 mm within the acceptance figures (a measure of the views kept,
+    which the selection favours, not of the cameras' accuracy alone)."""
+    from calibration.bundle import bundle_adjust
+
+    initial, _, report = calibrated
+    plain = bundle_adjust(list(initial), report.image_points, BOARD.object_points)
+    result = bundle_adjust(list(initial), report.image_points, BOARD.object_points,
+                           consistency_alpha=0.01)
+    assert set(plain.desynchronised) != set(result.desynchronised)
+    used = np.isfinite(result.view_rms_px)
+    spacing = corner_spacing_mm(result.cameras, np.where(used[..., None, None],
+                                                         report.image_points, np.nan))
+    assert np.isfinite(spacing).any(axis=1).sum() >= 45           # of 57 frames (48 today)
+    assert abs(np.nanmean(spacing) - SQUARE_MM) < 0.2
+    assert np.nanstd(spacing) <= 0.55
+    assert stretch_mm(spacing) <= 0.45
+    assert np.all(result.rms_px <= 1.0)
+    # cam_1, the least synchronised camera, keeps the fewest views
+    assert np.argmin(result.views_used) == 1 and result.views_used.min() >= 8
 
 
 def test_lab_frame_from_caliscope_origin_frame(calibrated):
