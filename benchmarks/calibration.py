@@ -303,7 +303,8 @@ def desynchrony(result, img, obj):
     print(f"\ncaliscope views against the board pose of the other cameras (the RMS test's rig; "
           f"frames {1e3 * np.nanmedian(np.diff(t_frame)):.0f} ms apart)")
     print(f"{'camera':>6s} {'views':>5s} {'RMS px (median)':>16s} {'kept / left out':>16s} "
-          f"{'offset ms (median, IQR)':>24s} {'RMS px after':>13s} {'stamps ms std':>14s}")
+          f"{'offset ms (median, IQR)':>24s} {'RMS px after':>13s} {'stamps ms std':>14s} "
+          f"{'resection px':>12s}")
     detected = np.isfinite(img[..., 0]).sum(axis=-1) >= 4
     for k in range(n_cams):
         others = use.copy()
@@ -323,7 +324,25 @@ def desynchrony(result, img, obj):
         q1, q3 = np.percentile(tau, [25, 75])
         print(f"cam_{k:<2d} {test.sum():5d} {np.median(rms):16.2f} "
               f"{np.median(rms[kept]):7.2f} / {np.median(rms[~kept]) if (~kept).any() else np.nan:6.2f} "
-              f"{np.median(tau):12.1f}, {q3 - q1:9.1f} {np.median(after):13.2f} {stamp_ms[k]:14.1f}")
+              f"{np.median(tau):12.1f}, {q3 - q1:9.1f} {np.median(after):13.2f} {stamp_ms[k]:14.1f} "
+              f"{resection_px(ext[k], intr[k], obj - centroid, img[k], b_k, test):11.2f}")
+
+
+def resection_px(ext_c, intr_c, obj_c, img_c, boards, frames):
+    """Median point error (px) of one camera re-fitted, pose and all nine intrinsics, to the
+    board poses the other cameras give (soft_l1): what a better lens model could explain."""
+    from scipy.optimize import least_squares
+
+    from calibration.bundle import _board_pixels
+
+    uv = img_c[frames]
+    seen = np.isfinite(uv[..., 0])
+
+    def residual(p):
+        return (_board_pixels(p[:6], p[6:], obj_c, boards[frames]) - uv)[seen].ravel()
+
+    fit = least_squares(residual, np.r_[ext_c, intr_c], loss="soft_l1", x_scale="jac")
+    return float(np.median(np.hypot(*fit.fun.reshape(-1, 2).T)))
 
 
 def rendered(folder=None, images=False):
