@@ -50,6 +50,10 @@ __all__ = [
     "weakest_link",
 ]
 
+#: A camera is warned about as desynchronised when at least this many of its views shared with
+#: other cameras, and this share of them, were left out as desynchronised.
+DESYNC_WARN_VIEWS = 5
+DESYNC_WARN_SHARE = 1 / 3
 #: The lab frame in the floor board's (OpenCV) frame: a half turn about x (z into the print
 #: becomes Z up out of it, and Y = Z x X).
 T_BOARD_LAB = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -448,6 +452,19 @@ def _report(result, names, n_frames, intrinsic_reports, image_points, *,
         if v < 10:
             warnings_.append(f"camera {n!r} has only {v} board views in the adjustment; record "
                              "more (20 or more, over the whole image)")
+    # a camera most of whose shared views disagree with the others is out of step with them
+    detected = np.isfinite(np.asarray(image_points)[..., 0]).any(axis=-1)
+    shared = detected & (detected.sum(axis=0) >= 2)[None]
+    off = {n: 0 for n in names}
+    for n, _ in result.desynchronised:
+        off[n] += 1
+    for k, n in enumerate(names):
+        if off[n] >= DESYNC_WARN_VIEWS and off[n] >= DESYNC_WARN_SHARE * shared[k].sum():
+            warnings_.append(
+                f"camera {n!r}: {off[n]} of its {int(shared[k].sum())} views shared with other "
+                "cameras caught the board at another instant (desynchronised) and were left out; "
+                "its frames are not in step with the others'. Synchronise the cameras (a common "
+                "trigger, or one capture clock), or move the board slowly")
     used = np.isfinite(result.view_rms_px)
     link, group_a, group_b = weakest_link(used)
     if link < WEAK_LINK_VIEWS and len(names) > 1 and not floor_joined:

@@ -80,6 +80,15 @@ def test_desynchronised_views_are_listed(calibrated):
         assert not report.views_used[rig.index(name), frame]
 
 
+def test_the_out_of_step_camera_is_named(calibrated):
+    """cam_1's views sit a median 4.2 px off the board pose of the other cameras (most of its
+    views are left out as desynchronised): the report says so, of it alone."""
+    _, rig, report = calibrated
+    named = [w for w in report.warnings if "desynchronised" in w]
+    assert len(named) == 1 and named[0].startswith("camera 'cam_1'")
+    assert "Synchronise the cameras" in report.summary()
+
+
 def test_board_square_is_54_mm_across_the_volume(calibrated):
     initial, rig, report = calibrated
     used = np.where(report.views_used[..., None, None], report.image_points, np.nan)
