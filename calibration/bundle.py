@@ -1364,8 +1364,15 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         excluded = inconsistent_views(ext, intr, obj_c, img, use, boards, view_noise,
                                       alpha=consistency_alpha)[0]
         if excluded.any():
-            ext, intr, boards, use, desync, n_eval, noise_est, view_noise = adjust(
-                excluded, np.stack([_intrinsics(c) for c in cameras]), noise_px)
+            try:
+                ext, intr, boards, use, desync, n_eval, noise_est, view_noise = adjust(
+                    excluded, np.stack([_intrinsics(c) for c in cameras]), noise_px)
+            except BundleError as exc:
+                raise BundleError(
+                    f"Without the {int(excluded.sum())} views the consistency test found "
+                    f"inconsistent across cameras: {exc} Calibrate without the test "
+                    "(consistency_alpha=None), or record views the cameras share in step."
+                ) from exc
             nfev += n_eval
     noise_px = noise_est
     desync = sorted(set(desync) | set(zip(*np.nonzero(excluded))))
