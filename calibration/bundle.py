@@ -884,6 +884,23 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
     wrong place) is below ``alpha / (views tested)`` (Bonferroni). Per frame only the least
     consistent view is flagged; with two views, which cannot be told apart, both are.
 
+    Parameters
+    ----------
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        Each camera's rotation vector and translation (x_cam = R x_rig + t), and its
+        intrinsics in :data:`INTRINSIC_NAMES` order.
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    use : ndarray of bool, shape (C, F)
+        The views in the adjustment; only they are tested, and only against each other.
+    boards : ndarray of shape (F, 6)
+        Board poses (rotation vector, centroid position in the rig frame) to start the
+        leave-one-out fits from.
+    alpha : float
+        Family-wise significance level.
+
     Returns
     -------
     bad : ndarray of bool, shape (C, F)
