@@ -858,6 +858,18 @@ def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
 
 
 
+def _leave_one_out(ext, intr, obj_c, img, use, boards, frames):
+    """For each camera k with used views in `frames` (F,): (k, its frames, the other cameras'
+    used views, their board poses (F, 6) fitted without camera k). Loops over cameras only."""
+    for k in range(len(ext)):
+        test = use[k] & frames
+        if not test.any():
+            continue
+        others = use.copy()
+        others[k] = False
+        yield k, test, others, _fit_boards(ext, intr, obj_c, img, others, boards, test)
+
+
 def _pose_jacobians(ext_c, intr_c, obj_c, boards, h=1e-6):
     """Pixels (F, P, 2) of board poses (F, 6) in one camera and their Jacobian (F, P, 2, 6)."""
     p0 = _board_pixels(ext_c, intr_c, obj_c, boards)
@@ -916,13 +928,8 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
     seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
     # per test (camera k, frame f): residuals, Jacobian, and the other views' normal blocks
     rows_d, rows_J, rows_m, rows_G, rows_a, rows_n, rows_w, rows_cf = [], [], [], [], [], [], [], []
-    for k in range(n_cams):                                           # loop over cameras only
-        test = use[k] & multi
-        if not test.any():
-            continue
-        others = use.copy()
-        others[k] = False
-        b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)[test]
+    for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi):
+        b_k = b_k[test]
         idx = np.flatnonzero(test)
         p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
         m = seen_all[k, idx]                                          # (T, P)
@@ -1037,13 +1044,7 @@ def _rms_outliers(problem, cameras, ext, intr, obj, obj_c, img, use, boards,
     three = frames_bad & (use.sum(axis=0) >= 3)
     if three.any():
         rest = np.full((n_cams, n_frames), np.inf)
-        for k in range(n_cams):                   # loop over cameras only
-            test = use[k] & three
-            if not test.any():
-                continue
-            others = use.copy()
-            others[k] = False
-            b_k = _fit_boards(ext, intr, obj_c, img, others, boards, test)
+        for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, three):
             sq = np.zeros(n_frames)
             n = np.zeros(n_frames)
             for j in np.flatnonzero(others[:, test].any(axis=1)):
@@ -1277,15 +1278,20 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
                           f"({obj.shape[0]}), got {img.shape[2]}.")
     n_cams, n_frames = img.shape[:2]
     names = [c.name for c in cameras]
-    intr = np.stack([_intrinsics(c) for c in cameras])
+    intr0 = np.stack([_intrinsics(c) for c in cameras])
     sig = None
     if refine_intrinsics and intrinsic_sigma is not None:
         sig = np.broadcast_to(np.asarray(intrinsic_sigma, dtype=np.float64), (n_cams, 9)).copy()
-        sig[:, :2] *= intr[:, :2]                  # focal sigmas are relative
+        sig[:, :2] *= intr0[:, :2]                 # focal sigmas are relative
         if not np.all(sig > 0):
             raise BundleError(f"Expected positive `intrinsic_sigma`, got {intrinsic_sigma!r}.")
     if noise_px is not None and not (np.isfinite(noise_px) and noise_px > 0):
         raise BundleError(f"Expected a positive `noise_px` (pixels), got {noise_px!r}.")
+    # board poses are adjusted about the board's centroid, which decouples their rotation from
+    # their translation (far better conditioned normal equations, fewer LSMR iterations)
+    centroid = obj.mean(axis=0)
+    obj_c = obj - centroid
+
     def adjust(excluded, intr, noise_px):
         """Pose graph and adjustment rounds without the views `excluded` (C, F), from the
         initial intrinsics `intr` (C, 9) and the given noise (None: estimated)."""
@@ -1313,10 +1319,6 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
         boards[posed, 3:] = T_rig_board[posed, :3, 3]
         use = np.isfinite(pnp_rms) & posed[None]
-        # board poses are adjusted about the board's centroid, which decouples their rotation from
-        # their translation (far better conditioned normal equations, fewer LSMR iterations)
-        centroid = obj.mean(axis=0)
-        obj_c = obj - centroid
         boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
 
         wand_data = None
@@ -1373,17 +1375,15 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     # is calibrated once more from the start: the RMS test's choices, made against a rig those
     # views had dragged, are made again. One test, not a loop: testing the survivors again
     # against the offset scale of the survivors alone would cut into consistent views.
-    centroid = obj.mean(axis=0)
-    obj_c = obj - centroid
     excluded = np.zeros((n_cams, n_frames), bool)
-    ext, intr, boards, use, desync, nfev, noise_est, view_noise = adjust(excluded, intr, noise_px)
+    ext, intr, boards, use, desync, nfev, noise_est, view_noise = adjust(excluded, intr0, noise_px)
     if find_desynchronised and consistency_alpha is not None:
         excluded = inconsistent_views(ext, intr, obj_c, img, use, boards, view_noise,
                                       alpha=consistency_alpha)[0]
         if excluded.any():
             try:
                 ext, intr, boards, use, desync, n_eval, noise_est, view_noise = adjust(
-                    excluded, np.stack([_intrinsics(c) for c in cameras]), noise_px)
+                    excluded, intr0, noise_px)
             except BundleError as exc:
                 raise BundleError(
                     f"Without the {int(excluded.sum())} views the consistency test found "

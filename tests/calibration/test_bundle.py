@@ -200,9 +200,10 @@ def test_consistency_test_leaves_consistent_views_alone(subtle_case):
     """On views with Gaussian noise only, the Bonferroni bound (1 % for the whole rig) finds
     none, so the adjustment is the plain one."""
     cams, obj, clean, _, init, _ = subtle_case
+    from calibration.bundle import _fit_boards, _intrinsics, inconsistent_views
+
     ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
-    intr = np.stack([[c.matrix[0, 0], c.matrix[1, 1], c.matrix[0, 2], c.matrix[1, 2],
-                      *c.distortion[:5]] for c in cams])
+    intr = np.stack([_intrinsics(c) for c in cams])
     obj_c = obj - obj.mean(axis=0)
     use = np.isfinite(clean[..., 0]).sum(axis=-1) >= 4
     boards = np.zeros((clean.shape[1], 6))
@@ -210,8 +211,6 @@ def test_consistency_test_leaves_consistent_views_alone(subtle_case):
     assert result.desynchronised == bundle_adjust(init, clean, obj).desynchronised == ()
     # against the true cameras and poses, the offset scale fitted to the views is ~0 and no
     # view fails
-    from calibration.bundle import _fit_boards, inconsistent_views
-
     boards = _fit_boards(ext, intr, obj_c, clean, use, boards + [0, 0, 0, 0, 0, 1.0],
                          use.sum(axis=0) >= 1, iterations=12)
     bad, s_px = inconsistent_views(ext, intr, obj_c, clean, use, boards, NOISE_PX)
