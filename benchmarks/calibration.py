@@ -351,7 +351,7 @@ def rendered(folder=None, images=False):
     make_session(cameras=4, 1280 x 720, calibration_frames=60, seed=0: the demo session; mp4
     unless `images`),
     then calibrate_rig with its own intrinsics and the floor board in the adjustment
-    (capture.pipeline.calibrate_session), compared with truth/calibration.toml in the lab
+    (capture.app.pipeline.calibrate_session), compared with truth/calibration.toml in the lab
     frame. Also: the intrinsics prior weighed as if the detections had 1 px of noise (the
     previous default), the true intrinsics held fixed, and the board-only rig with the lab
     frame set afterwards (set_lab_frame). "noise" is the per-coordinate RMS of the corner
@@ -361,7 +361,7 @@ def rendered(folder=None, images=False):
 
     from calibration.bundle import BundleError
     from calibration.rig_calibration import calibrate_rig, set_lab_frame
-    from capture.session import load_session
+    from capture.app.session import load_session
     from synthetic_images.session import make_session
 
     tmp = None

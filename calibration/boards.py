@@ -26,6 +26,8 @@ print, rows and columns swapped).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -38,6 +40,9 @@ from kinematics.validation import MarkerlabError
 __all__ = [
     "BoardDetection",
     "BoardError",
+    "DictionaryError",
+    "dictionary_name",
+    "get_dictionary",
     "CharucoBoard",
     "Chessboard",
     "BoardDiagnosis",
@@ -60,15 +65,84 @@ class BoardError(MarkerlabError):
     """A board definition is invalid."""
 
 
-def _dictionary_name(dictionary) -> str:
-    """Canonical name ("DICT_4X4_50") of a dictionary given by name or cv2 constant."""
+# ---------------------------------------------------------------------------
+# dictionaries: the one lookup of ArUco dictionaries (boards and marker tags)
+# ---------------------------------------------------------------------------
+
+class DictionaryError(BoardError):
+    """A dictionary name, constant or object that OpenCV does not know."""
+
+
+@functools.lru_cache(maxsize=1)
+def _predefined_names() -> dict[str, int]:
+    """OpenCV's predefined dictionaries, ``{"6X6_250": code, "APRILTAG_36H11": code, ...}``."""
+    return {name[5:].upper(): getattr(cv2.aruco, name) for name in dir(cv2.aruco)
+            if name.startswith("DICT_")}
+
+
+@functools.lru_cache(maxsize=32)
+def _predefined(code: int) -> cv2.aruco.Dictionary:
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def _predefined_key(text: str) -> str | None:
+    """``"6X6_250"`` for ``"DICT_6X6_250"``, ``"6x6_250"`` or ``" dict_6x6_250 "``; None if unknown."""
+    key = text.strip().upper()
+    key = key[5:] if key.startswith("DICT_") else key
+    return key if key in _predefined_names() else None
+
+
+def get_dictionary(dictionary) -> cv2.aruco.Dictionary:
+    """An OpenCV dictionary from a name (``"DICT_6X6_250"``, ``"6x6_250"``,
+    ``"apriltag_36h11"``), an OpenCV ``DICT_*`` constant, or a Dictionary.
+
+    Raises
+    ------
+    DictionaryError
+        An unknown name or constant, or another type.
+    """
+    if isinstance(dictionary, cv2.aruco.Dictionary):
+        return dictionary
+    if isinstance(dictionary, int | np.integer) and not isinstance(dictionary, bool):
+        try:
+            return cv2.aruco.getPredefinedDictionary(int(dictionary))
+        except cv2.error:
+            raise DictionaryError(f"Expected an OpenCV predefined dictionary constant, got {dictionary}.") from None
     if isinstance(dictionary, str):
-        key = dictionary.strip().upper()
-        if not key.startswith("DICT_"):
-            key = "DICT_" + key
-        if key in DICTIONARY_NAMES:
-            return key
-        raise BoardError(
+        key = _predefined_key(dictionary)
+        if key is not None:
+            return _predefined(_predefined_names()[key])
+        raise DictionaryError(
+            f"Unknown tag dictionary {dictionary!r}. Expected one of OpenCV's predefined names, e.g. "
+            f"'DICT_6X6_250' or 'DICT_APRILTAG_36h11' (known: {', '.join(sorted(_predefined_names()))}).")
+    raise DictionaryError(f"Expected a dictionary name, OpenCV constant or cv2.aruco.Dictionary, "
+                          f"got {type(dictionary).__name__}.")
+
+
+def dictionary_name(dictionary) -> str:
+    """A stable name for a dictionary: its predefined name, or a content hash for custom ones."""
+    if isinstance(dictionary, str):
+        key = _predefined_key(dictionary)
+        if key is not None:
+            return "DICT_" + key
+    d = get_dictionary(dictionary)
+    digest = hashlib.sha1(np.ascontiguousarray(d.bytesList).tobytes()).hexdigest()[:12]
+    for name, code in _predefined_names().items():
+        ref = _predefined(code)
+        if ref.markerSize == d.markerSize and ref.bytesList.shape == d.bytesList.shape and \
+                np.array_equal(ref.bytesList, d.bytesList):
+            return "DICT_" + name
+    return f"custom_{d.markerSize}x{d.markerSize}_{len(d.bytesList)}_{digest}"
+
+
+def _dictionary_name(dictionary) -> str:
+    """Canonical name ("DICT_4X4_50") of a board's dictionary, given by name or cv2 constant:
+    one of :data:`DICTIONARY_NAMES` (the ArUco dictionaries a ChArUco board can use)."""
+    if isinstance(dictionary, str):
+        key = _predefined_key(dictionary)
+        if key is not None and "DICT_" + key in DICTIONARY_NAMES:
+            return "DICT_" + key
+        raise DictionaryError(
             f"Expected `dictionary` to be one of OpenCV's predefined dictionaries "
             f"({', '.join(DICTIONARY_NAMES[:4])}, ...), got {dictionary!r}. Names look like "
             "'DICT_4X4_50': marker bits x bits, then the number of markers.")
@@ -76,8 +150,8 @@ def _dictionary_name(dictionary) -> str:
         for n in DICTIONARY_NAMES:
             if getattr(cv2.aruco, n) == int(dictionary):
                 return n
-    raise BoardError(f"Expected `dictionary` as a name like 'DICT_4X4_50' or a cv2.aruco.DICT_* "
-                     f"constant, got {dictionary!r}.")
+    raise DictionaryError(f"Expected `dictionary` as a name like 'DICT_4X4_50' or a cv2.aruco.DICT_* "
+                          f"constant, got {dictionary!r}.")
 
 
 def _dictionary_capacity(name: str) -> tuple[int, int]:

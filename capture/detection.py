@@ -29,13 +29,13 @@ under perspective, unlike the mean of the corners).
 from __future__ import annotations
 
 import functools
-import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from calibration.boards import dictionary_name, get_dictionary
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
 from kinematics.validation import MarkerlabError, check_shape
 
@@ -115,58 +115,8 @@ class ArucoDetections:
 
 
 # ---------------------------------------------------------------------------
-# dictionaries
+# detector parameters
 # ---------------------------------------------------------------------------
-
-def _predefined_names() -> dict[str, int]:
-    return {name[5:].upper(): getattr(cv2.aruco, name) for name in dir(cv2.aruco)
-            if name.startswith("DICT_")}
-
-
-def get_dictionary(dictionary) -> cv2.aruco.Dictionary:
-    """An OpenCV dictionary from a name (``"DICT_6X6_250"``, ``"6x6_250"``,
-    ``"apriltag_36h11"``), an OpenCV ``DICT_*`` constant, or a Dictionary."""
-    if isinstance(dictionary, cv2.aruco.Dictionary):
-        return dictionary
-    if isinstance(dictionary, (int, np.integer)) and not isinstance(dictionary, bool):
-        try:
-            return cv2.aruco.getPredefinedDictionary(int(dictionary))
-        except cv2.error:
-            raise DetectionError(f"Expected an OpenCV predefined dictionary constant, got {dictionary}.") from None
-    if isinstance(dictionary, str):
-        key = dictionary.strip().upper()
-        key = key[5:] if key.startswith("DICT_") else key
-        names = _predefined_names()
-        if key in names:
-            return _predefined(names[key])
-        raise DetectionError(
-            f"Unknown tag dictionary {dictionary!r}. Expected one of OpenCV's predefined names, e.g. "
-            f"'DICT_6X6_250' or 'DICT_APRILTAG_36h11' (known: {', '.join(sorted(names))}).")
-    raise DetectionError(f"Expected a dictionary name, OpenCV constant or cv2.aruco.Dictionary, "
-                         f"got {type(dictionary).__name__}.")
-
-
-@functools.lru_cache(maxsize=32)
-def _predefined(code: int) -> cv2.aruco.Dictionary:
-    return cv2.aruco.getPredefinedDictionary(code)
-
-
-def dictionary_name(dictionary) -> str:
-    """A stable name for a dictionary: its predefined name, or a content hash for custom ones."""
-    if isinstance(dictionary, str):
-        key = dictionary.strip().upper()
-        key = key[5:] if key.startswith("DICT_") else key
-        if key in _predefined_names():
-            return "DICT_" + key
-    d = get_dictionary(dictionary)
-    digest = hashlib.sha1(np.ascontiguousarray(d.bytesList).tobytes()).hexdigest()[:12]
-    for name, code in _predefined_names().items():
-        ref = _predefined(code)
-        if ref.markerSize == d.markerSize and ref.bytesList.shape == d.bytesList.shape and \
-                np.array_equal(ref.bytesList, d.bytesList):
-            return "DICT_" + name
-    return f"custom_{d.markerSize}x{d.markerSize}_{len(d.bytesList)}_{digest}"
-
 
 def _copy_parameters(p: cv2.aruco.DetectorParameters | None) -> cv2.aruco.DetectorParameters:
     if p is None:

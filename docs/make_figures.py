@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from calibration.rig import CameraRig
+from capture.app.session import load_session
 from capture.detection import detect_aruco
-from capture.session import load_session
 from capture.sources import open_source
 from capture.trajectories import MarkerTrajectories
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.camera import Camera
+from synthetic_images.layout import FLOOR_BOARD, SceneError, volume_centre
 
 __all__ = ["default_rig", "rig_azimuth"]
 
@@ -87,8 +88,6 @@ def default_rig(n_cameras: int = 4, size=(1280, 720), *, seed: int = 0, floor_bo
     list of Camera
         Named ``cam_00`` ... (even numbers on the +Y side of the walkway, odd on the -Y side).
     """
-    from synthetic_images.scene import FLOOR_BOARD, SceneError, volume_centre
-
     if not 2 <= int(n_cameras) <= 12:
         raise SceneError(f"Expected 2..12 cameras, got {n_cameras!r}.")
     w, h = int(size[0]), int(size[1])

@@ -9,7 +9,8 @@ import pytest
 from PIL import Image
 
 from calibration.boards import CharucoBoard, Chessboard
-from calibration.printing import add_board_commands, board_image, save_board
+from calibration.printing import board_image, save_board
+from capture.app.cli_board import add_board_commands
 from kinematics.validation import MarkerlabError
 from tests.calibration.render_board import render, view
 
@@ -169,7 +170,7 @@ def test_tag_sheet_prints_each_tag_at_its_size_and_id(tmp_path):
 
 
 def test_board_tags_command(tmp_path):
-    from capture.cli import main
+    from capture.app.cli import main
 
     out = tmp_path / "tags.pdf"
     assert main(["board", "tags", str(out), "--ids", "0", "1", "2", "--size-mm", "50"]) == 0

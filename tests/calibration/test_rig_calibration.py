@@ -181,7 +181,7 @@ RENDERED = {"cameras": 4, "size": (960, 540), "frames": 1, "static_frames": 1,
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    from capture.session import load_session
+    from capture.app.session import load_session
     from synthetic_images.session import make_session
 
     folder = make_session(tmp_path_factory.mktemp("rendered") / "session", **RENDERED)

@@ -198,7 +198,7 @@ def write_report(session) -> Path:
 
     Parameters
     ----------
-    session : capture.session.Session
+    session : capture.app.session.Session
 
     Returns
     -------

@@ -21,7 +21,7 @@ atomically: temporary file + rename):
    ``model_calibration.toml``; for every dynamic trial the segment poses, joint angles
    (degrees in the files) and joint translations -> ``<trial>/angles.mot``, ``angles.csv``,
    ``poses.npz``, the ``kinematics`` part of ``summary.json``, ``<trial>/angles.png``.
-4. **report**: ``report.html`` (:mod:`capture.report`), rebuilt after every run.
+4. **report**: ``report.html`` (:mod:`capture.app.report`), rebuilt after every run.
 
 Resuming
 --------
@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.session import Processing
+from capture.app.session import Processing
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
@@ -233,7 +233,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
 
     Parameters
     ----------
-    session : capture.session.Session
+    session : capture.app.session.Session
     progress : bool
         Show progress bars.
     force : bool
@@ -328,7 +328,7 @@ def _calibration_quality(report, rig) -> dict:
 
 def _calibration_error_plot(out: Path, report, quality: dict) -> Path:
     """Per camera: the per-view RMS of its intrinsic fit (box) and its bundle-adjustment RMS."""
-    from capture.plots import plot_reprojection_errors
+    from capture.app.plots import plot_reprojection_errors
 
     intrinsics = getattr(report, "intrinsics", {}) or {}
     errors, marks = {}, {}
@@ -346,7 +346,7 @@ def draw_layout(session, rig, *, cache: StepCache | None = None) -> Path:
     The volume is the bounding box of every tracked marker of every trial (lab metres);
     redrawn only when the calibration or a trial's markers changed.
     """
-    from capture.plots import plot_camera_layout
+    from capture.app.plots import plot_camera_layout
 
     cache = cache or StepCache(session.output)
     target = session.output / "camera_layout.png"
@@ -553,7 +553,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     Parameters
     ----------
-    session : capture.session.Session
+    session : capture.app.session.Session
     trial : str
         Trial name (a folder of ``trials/``).
     rig : CameraRig
@@ -575,8 +575,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     PipelineError
         No marker was triangulated in any frame.
     """
+    from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.detect_trial import detect_trial
-    from capture.plots import plot_marker_quality, plot_reprojection_errors
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
@@ -728,7 +728,7 @@ def compute_kinematics(model, traj: MarkerTrajectories) -> Kinematics:
 def write_kinematics(out: Path, kin: Kinematics, *, name: str = "angles", truth=None,
                      title: str = "") -> tuple[list[Path], dict]:
     """Write angles.mot, angles.csv (degrees), poses.npz and angles.png; return (files, summary)."""
-    from capture.plots import plot_joint_angles
+    from capture.app.plots import plot_joint_angles
     from kinematics.io import write_angles_csv, write_mot
 
     out = Path(out)
@@ -782,7 +782,7 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
 
     Parameters
     ----------
-    session : capture.session.Session
+    session : capture.app.session.Session
     trials : sequence of str
         Dynamic trials to process.
     tracked : mapping trial -> MarkerTrajectories
@@ -840,7 +840,7 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
 
     Parameters
     ----------
-    session : capture.session.Session
+    session : capture.app.session.Session
     only : {"calibrate", "track", "kinematics"}, optional
         Run one step only (the earlier steps' outputs must exist).
     trials : sequence of str, optional
@@ -929,7 +929,7 @@ def _run_steps(session, only, chosen, calibration, cache, result, step, *, progr
 
 def _finish(session, rig, cache) -> Path:
     """Camera layout (when there is a calibration) and report.html from what output/ holds."""
-    from capture.report import write_report
+    from capture.app.report import write_report
 
     calib = session.output / "calibration.toml"
     if rig is None and calib.is_file():

@@ -2,7 +2,7 @@
 
 :func:`run_demo` renders a session with :func:`synthetic_images.session.make_session`
 (default: 4 cameras, 1280 x 720, calibration footage, a static and a walking trial), runs
-:func:`capture.pipeline.run_session` on it, and measures the outputs against the truth the
+:func:`capture.app.pipeline.run_session` on it, and measures the outputs against the truth the
 renderer wrote:
 
 - calibration, per camera: camera-centre error (mm), rotation error (the angle of
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.pipeline import log, write_json
+from capture.app.pipeline import log, write_json
 from kinematics.validation import MarkerlabError
 
 __all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
@@ -199,9 +199,9 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
         ``ok`` is False when a step failed (the notes say which and why; what was measured
         before is still reported).
     """
-    from capture.pipeline import run_session
-    from capture.report import write_report
-    from capture.session import load_session
+    from capture.app.pipeline import run_session
+    from capture.app.report import write_report
+    from capture.app.session import load_session
     from synthetic_images.session import make_session
 
     t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from capture.pipeline import (
+from capture.app.pipeline import (
     StepCache,
     file_fingerprint,
     kinematics_from_files,
@@ -205,8 +205,8 @@ def _lab_session(tmp_path):
 
     from calibration.camera import Camera
     from calibration.rig import CameraRig
-    from capture.session import load_session
-    from tests.capture.test_session import CAMERAS, _write
+    from capture.app.session import load_session
+    from tests.capture.app.test_session import CAMERAS, _write
 
     folder = _write(tmp_path / "s")
     for cam in CAMERAS:
@@ -242,7 +242,7 @@ def fake_rig_calibration(monkeypatch):
 def test_calibrate_step_writes_reuses_and_redoes(tmp_path, fake_rig_calibration):
     import tomllib
 
-    from capture.pipeline import calibrate_session
+    from capture.app.pipeline import calibrate_session
 
     calls, calls_rig = fake_rig_calibration
     session, rig = _lab_session(tmp_path)
@@ -270,7 +270,7 @@ def test_calibrate_step_writes_reuses_and_redoes(tmp_path, fake_rig_calibration)
 
 
 def test_calibration_copied_in_is_reused_when_newer_than_the_footage(tmp_path, fake_rig_calibration):
-    from capture.pipeline import calibrate_session
+    from capture.app.pipeline import calibrate_session
 
     calls, calls_rig = fake_rig_calibration
     session, rig = _lab_session(tmp_path)
@@ -281,7 +281,7 @@ def test_calibration_copied_in_is_reused_when_newer_than_the_footage(tmp_path, f
     from calibration.rig import CameraRig
 
     CameraRig([rig["cam_0"], rig["cam_1"]]).save(session.output / "calibration.toml")
-    from capture.pipeline import PipelineError
+    from capture.app.pipeline import PipelineError
 
     with pytest.raises(PipelineError, match=r"has no camera 'cam_2'.*delete .*calibration\.toml"):
         calibrate_session(session, progress=False)
@@ -291,7 +291,7 @@ def test_calibration_copied_in_is_reused_when_newer_than_the_footage(tmp_path, f
 
 
 def test_kinematics_step_from_tracked_files_with_resume(tmp_path):
-    from capture.pipeline import run_session
+    from capture.app.pipeline import run_session
     from kinematics.io import read_angles_csv
 
     session, _ = _lab_session(tmp_path)
@@ -323,7 +323,7 @@ def test_kinematics_step_from_tracked_files_with_resume(tmp_path):
 
 
 def test_kinematics_step_needs_the_static_trial(tmp_path):
-    from capture.pipeline import PipelineError, run_session
+    from capture.app.pipeline import PipelineError, run_session
 
     session, _ = _lab_session(tmp_path)
     with pytest.raises(PipelineError, match=r"static trial 'static' has not been tracked.*markerlab track"):

@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from capture.plots import plot_joint_angles, plot_marker_quality, plot_reprojection_errors
-from capture.report import render_report, write_report
+from capture.app.plots import plot_joint_angles, plot_marker_quality, plot_reprojection_errors
+from capture.app.report import render_report, write_report
 from capture.trajectories import MarkerTrajectories
-from tests.capture.browser import rendered_dom
+from tests.capture.app.browser import rendered_dom
 
 
 class _Page(HTMLParser):

@@ -6,7 +6,7 @@ import textwrap
 import pytest
 
 from calibration.boards import CharucoBoard
-from capture.session import Processing, SessionFileError, colour_range, load_session
+from capture.app.session import Processing, SessionFileError, colour_range, load_session
 
 CAMERAS = ("cam_0", "cam_1", "cam_2")
 

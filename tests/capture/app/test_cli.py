@@ -14,7 +14,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from capture.cli import main
+from capture.app.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
 
@@ -35,7 +35,7 @@ SESSION_FILES = ["calibration.toml", "calibration.json", "camera_layout.png", "c
 
 def markerlab(*args, timeout=600):
     """Run the console script in a subprocess; (returncode, stdout, stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "capture.cli", *map(str, args)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", *map(str, args)], capture_output=True,
                           text=True, timeout=timeout)
     return proc.returncode, proc.stdout, proc.stderr
 
@@ -143,7 +143,7 @@ def colour_tracked(colour_rendered, tmp_path_factory):
 
 
 def _session(folder):
-    from capture.session import load_session
+    from capture.app.session import load_session
 
     return load_session(folder)
 
@@ -174,7 +174,7 @@ def _check_run(folder, code, out, err):
 
 
 def _check_truth(folder, *, marker_rms_mm, angle_rms_deg, flexion_rms_deg):
-    from capture.demo import compare_with_truth
+    from capture.app.demo import compare_with_truth
 
     t = compare_with_truth(_session(folder))
     for cam, v in t["calibration"].items():
@@ -199,7 +199,7 @@ def test_run_writes_every_output(aruco_run):
 
 
 def test_calibration_matches_the_truth(aruco_run):
-    from capture.demo import compare_with_truth
+    from capture.app.demo import compare_with_truth
 
     folder = aruco_run[0]  # the calibrate step runs first: its outputs stand whatever comes later
     out = folder / "output"
@@ -225,8 +225,8 @@ def test_run_matches_the_truth(aruco_run):
 
 
 def test_report_opens_in_a_browser(aruco_run):
-    from tests.capture.browser import rendered_dom
-    from tests.capture.test_report import _page
+    from tests.capture.app.browser import rendered_dom
+    from tests.capture.app.test_report import _page
 
     folder, code, _, err = aruco_run
     # the report is written even when a later step fails: it shows what was done
@@ -264,7 +264,7 @@ def test_colour_session(colour_run):
 
 
 def test_track_writes_marker_files_close_to_the_truth(tracked):
-    from capture.demo import _truth_markers
+    from capture.app.demo import _truth_markers
 
     folder, code, out, err = tracked
     assert code == 0, err
@@ -293,7 +293,7 @@ def test_track_writes_marker_files_close_to_the_truth(tracked):
 
 def _marker_errors_mm(folder, trial="walking"):
     """{label: errors (n_frames,) mm} of the tracked markers against the truth (NaN = no position)."""
-    from capture.demo import _truth_markers
+    from capture.app.demo import _truth_markers
 
     labels, true = _truth_markers(folder / "truth" / trial / "markers.csv")
     traj = MarkerTrajectories.from_csv(folder / "output" / trial / "markers.csv")

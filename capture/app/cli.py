@@ -37,7 +37,7 @@ log = logging.getLogger("markerlab")
 
 
 def _version() -> str:
-    from capture.pipeline import markerlab_version
+    from capture.app.pipeline import markerlab_version
 
     return markerlab_version()
 
@@ -94,7 +94,7 @@ class _Logging:
 
 
 def _session(args: argparse.Namespace):
-    from capture.session import load_session
+    from capture.app.session import load_session
 
     session = load_session(args.session)
     changes = {}
@@ -113,7 +113,7 @@ def _session(args: argparse.Namespace):
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from capture.pipeline import run_session
+    from capture.app.pipeline import run_session
 
     session = _session(args)
     rig = run_session(session, only="calibrate", progress=not args.quiet, force=args.force)["rig"]
@@ -122,7 +122,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from capture.pipeline import run_session
+    from capture.app.pipeline import run_session
 
     session = _session(args)
     trials = [args.trial] if args.trial else None
@@ -135,7 +135,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from capture.pipeline import run_session
+    from capture.app.pipeline import run_session
 
     session = _session(args)
     trials = [args.trial] if args.trial else None
@@ -146,7 +146,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from capture.report import write_report
+    from capture.app.report import write_report
 
     session = _session(args)
     _say(args, f"report: {write_report(session)}")
@@ -154,8 +154,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_kinematics(args: argparse.Namespace) -> int:
-    from capture.pipeline import kinematics_from_files
-    from capture.session import Processing
+    from capture.app.pipeline import kinematics_from_files
+    from capture.app.session import Processing
 
     defaults = Processing()
     cutoff = defaults.cutoff if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
@@ -168,7 +168,7 @@ def _cmd_kinematics(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from capture.demo import run_demo
+    from capture.app.demo import run_demo
 
     args.logging.to_file(Path(args.out))
     result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
@@ -260,15 +260,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
 
-    from calibration.printing import add_board_commands
+    from capture.app.cli_board import add_board_commands
+    from capture.app.cli_synth import add_synth_command
 
     add_board_commands(sub)
-    try:
-        from synthetic_images.cli import add_synth_command
-    except ImportError:  # the renderer's command is optional
-        pass
-    else:
-        add_synth_command(sub)
+    add_synth_command(sub)
     return parser
 
 

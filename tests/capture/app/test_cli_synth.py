@@ -5,7 +5,7 @@ import tomllib
 
 import pytest
 
-from synthetic_images.cli import add_synth_command
+from capture.app.cli_synth import add_synth_command
 
 
 def _parser():

@@ -1,0 +1,167 @@
+"""The ``markerlab board make / check / tags`` commands: printable boards and tag sheets, and
+a check that a photo of a printed board fits its definition.
+
+Thin argparse handlers over :mod:`calibration.printing` (drawing) and
+:func:`calibration.boards.diagnose_board` (the check).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.boards import DICTIONARY_NAMES, CharucoBoard, Chessboard, diagnose_board
+from calibration.printing import save_board, save_tag_sheet
+from kinematics.validation import MarkerlabError
+
+__all__ = ["add_board_commands", "board_from_args"]
+
+
+def _add_board_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--type", choices=("charuco", "chessboard"), default="charuco",
+                   help="board type (default charuco)")
+    p.add_argument("--squares", type=int, nargs=2, metavar=("NX", "NY"), default=(5, 7),
+                   help="ChArUco: squares along x and y (default 5 7)")
+    p.add_argument("--inner-corners", type=int, nargs=2, metavar=("NX", "NY"), default=(9, 6),
+                   help="chessboard: inner corners along x and y (default 9 6)")
+    p.add_argument("--square-mm", type=float, default=40.0, help="square side, mm (default 40)")
+    p.add_argument("--marker-mm", type=float, default=None,
+                   help="ChArUco marker side, mm (default 0.75 x square)")
+    p.add_argument("--dictionary", default="DICT_4X4_50",
+                   help=f"ArUco dictionary (default DICT_4X4_50; one of {', '.join(DICTIONARY_NAMES)})")
+    p.add_argument("--inverted", action="store_true", help="white-on-black print")
+    p.add_argument("--legacy", action="store_true", help="pattern of boards made before OpenCV 4.6")
+
+
+def board_from_args(args: argparse.Namespace):
+    """The board described by the options of :func:`add_board_commands` (lengths in mm)."""
+    if args.type == "chessboard":
+        return Chessboard(tuple(args.inner_corners), args.square_mm / 1000.0)
+    marker_mm = 0.75 * args.square_mm if args.marker_mm is None else args.marker_mm
+    return CharucoBoard(tuple(args.squares), args.square_mm / 1000.0, marker_mm / 1000.0,
+                        args.dictionary, inverted=args.inverted, legacy=args.legacy)
+
+
+def _cmd_make(args: argparse.Namespace) -> int:
+    board = board_from_args(args)
+    path = save_board(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
+    print(f"wrote {path}: {board.describe()} at {args.dpi:g} dpi. Print at 100% and measure a square.")
+    return 0
+
+
+def _cmd_tags(args: argparse.Namespace) -> int:
+    if args.session is not None:
+        from capture.app.session import load_session
+
+        session = load_session(args.session)
+        sizes = session.document.get("markers", {}).get("tag_sizes", {})
+        default = session.document.get("markers", {}).get("tag_size")
+        if default is None and args.size_mm is None:
+            raise MarkerlabError(f"{session.path}: [markers] gives no tag_size. Likely fix: give --size-mm.")
+        size = args.size_mm / 1000 if args.size_mm is not None else default
+        tags = [(lab, i, sizes.get(lab, size)) for lab, i in session.marker_set.items()]
+        dictionary = session.dictionary
+    else:
+        if not args.ids:
+            raise MarkerlabError("Expected --session SESSION or --ids ID [ID ...] (with --dictionary and --size-mm).")
+        size = (args.size_mm or 60.0) / 1000
+        tags = [(f"tag {i}", i, size) for i in args.ids]
+        dictionary = args.dictionary
+    paths = save_tag_sheet(dictionary, tags, args.output, dpi=args.dpi, page_mm=tuple(args.page_mm))
+    print(f"wrote {', '.join(map(str, paths))}: {len(tags)} tags of {dictionary} at {args.dpi:g} dpi on "
+          f"{args.page_mm[0]:g} x {args.page_mm[1]:g} mm pages. Print at 100% and measure a tag.")
+    return 0
+
+
+def _check_frames(path: Path, n: int):
+    """(label, frame) pairs: the image itself, or up to `n` frames spread over a video."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is not None:
+        return [(path.name, img)]
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise MarkerlabError(f"Could not read {path} as an image or a video.")
+    try:
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or n
+        wanted = set(np.linspace(0, max(total - 1, 0), min(n, max(total, 1))).round().astype(int).tolist())
+        out, k = [], 0
+        while wanted and k <= max(wanted):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if k in wanted:
+                out.append((f"{path.name} frame {k}", frame))
+            k += 1
+    finally:
+        cap.release()
+    if not out:
+        raise MarkerlabError(f"No frames could be read from {path}.")
+    return out
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    board = board_from_args(args)
+    path = Path(args.image)
+    if not path.exists():
+        raise FileNotFoundError(f"No such image or video: {path}")
+    frames = _check_frames(path, args.frames)
+    fits, suggestions = 0, {}
+    for label, frame in frames:
+        d = diagnose_board(frame, board)
+        print(f"{label}: {d.message}")
+        fits += d.fits
+        if d.best is not None:
+            suggestions[d.best] = suggestions.get(d.best, 0) + 1
+    if fits:
+        print(f"The board definition fits {fits} of {len(frames)} image(s).")
+        return 0
+    if suggestions:
+        best = max(suggestions, key=suggestions.get)
+        print(f"The board definition does not fit; the print matches: {best.describe()}.")
+    else:
+        print("The board was not found.")
+    return 1
+
+
+def add_board_commands(subparsers) -> argparse.ArgumentParser:
+    """Register ``board make`` and ``board check`` on an argparse subparsers object.
+
+    Each command's ``func(args)`` returns the exit code (0 fits / written, 1 the board does
+    not fit the image); user errors raise :class:`MarkerlabError`.
+    """
+    board = subparsers.add_parser("board", help="make a printable calibration board or tag sheet, or check a "
+                                  "photo of a board")
+    sub = board.add_subparsers(dest="board_command", metavar="ACTION")
+    make = sub.add_parser("make", help="write a printable board (PNG or PDF) with its definition in the margin")
+    _add_board_options(make)
+    make.add_argument("output", help="output file, .png or .pdf")
+    make.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    make.add_argument("--margin-mm", type=float, default=15.0, help="margin, mm (default 15)")
+    make.set_defaults(func=_cmd_make)
+    check = sub.add_parser("check", help="check that a photo or video of a printed board fits its definition")
+    check.add_argument("image", metavar="IMAGE_OR_VIDEO")
+    _add_board_options(check)
+    check.add_argument("--frames", type=int, default=5, help="video: frames to check (default 5)")
+    check.set_defaults(func=_cmd_check)
+    tags = sub.add_parser("tags", help="write a printable sheet of marker tags (a session's, or given ids)")
+    tags.add_argument("output", help="output file, .png or .pdf")
+    tags.add_argument("--session", default=None, help="print every tag of this session's marker set")
+    tags.add_argument("--ids", type=int, nargs="+", default=None, help="tag ids to print (without --session)")
+    tags.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50)")
+    tags.add_argument("--size-mm", type=float, default=None,
+                      help="black-square side, mm (default: the session's tag sizes, else 60)")
+    tags.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    tags.add_argument("--page-mm", type=float, nargs=2, metavar=("W", "H"), default=(210.0, 297.0),
+                      help="page size, mm (default A4: 210 297)")
+    tags.set_defaults(func=_cmd_tags)
+
+    def _help(_args):
+        board.print_help()
+        return 2
+
+    board.set_defaults(func=_help)
+    return board
+
