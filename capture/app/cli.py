@@ -107,9 +107,18 @@ def _session(args: argparse.Namespace):
         changes["cutoff"] = None if cutoff <= 0 else cutoff
     if changes:
         session = session.with_processing(**changes)
+    _check_cutoff(session.processing.cutoff, session.rate, f"the frame rate of {session.path}")
     args.logging.to_file(session.output)
     log.info("markerlab %s %s: session %s", _version(), args.command, session.path)
     return session
+
+
+def _check_cutoff(cutoff: float | None, rate: float, where: str) -> None:
+    """A low-pass cut-off must lie below the Nyquist frequency (checked before any work)."""
+    if cutoff is not None and cutoff >= rate / 2:
+        raise MarkerlabError(f"The low-pass cut-off {cutoff:g} Hz is not below half the {rate:g} Hz "
+                             f"frame rate ({where}). Likely fix: a lower --cutoff (or --cutoff 0: no "
+                             "filter).")
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
@@ -187,13 +196,41 @@ def _say(args: argparse.Namespace, text: str) -> None:
 Command = Callable[[argparse.Namespace], int]
 
 
-def _processing_options(p: argparse.ArgumentParser) -> None:
+def _whole(low: int, what: str) -> Callable[[str], int]:
+    """An argparse type: a whole number >= `low`."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, a whole number >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected {what}, a whole number >= {low}, got {value}")
+        return value
+    return parse
+
+
+def _frequency(text: str) -> float:
+    """An argparse type: a cut-off frequency >= 0 Hz (0 = no filter)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a frequency in Hz (0 = no filter), got {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a frequency >= 0 Hz (0 = no filter), got {text}")
+    return value
+
+
+def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> None:
     g = p.add_argument_group("processing")
-    g.add_argument("--min-cameras", type=int, default=None, help="cameras needed to triangulate a marker (2)")
-    g.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (3)")
-    g.add_argument("--cutoff", type=float, default=None,
+    g.add_argument("--min-cameras", type=_whole(2, "a number of cameras"), default=None,
+                   help="cameras needed to triangulate a marker (2)")
+    g.add_argument("--max-gap", type=_whole(0, "a number of frames"), default=None,
+                   help="longest gap filled, frames (3)")
+    g.add_argument("--cutoff", type=_frequency, default=None,
                    help="low-pass cut-off of the marker paths, Hz (12; 0 = no filter)")
-    g.add_argument("--workers", type=int, default=None, help="detection processes (all cores)")
+    if workers:
+        g.add_argument("--workers", type=_whole(1, "a number of processes"), default=None,
+                       help="detection processes (all cores)")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -241,8 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     kin.add_argument("--model", metavar="MODEL", default=None,
                      help="model TOML file (default: markerlab's lower-limb model)")
     kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
-    kin.add_argument("--max-gap", type=int, default=None, help="longest gap filled, frames (3)")
-    kin.add_argument("--cutoff", type=float, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
+    kin.add_argument("--max-gap", type=_whole(0, "a number of frames"), default=None,
+                     help="longest gap filled, frames (3)")
+    kin.add_argument("--cutoff", type=_frequency, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 
@@ -268,8 +306,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM (or SIGHUP) arrived: unwind like Ctrl-C, so that every ``finally`` runs (worker
+    processes stopped, temporary files removed) before the process exits."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, _frame):
+    raise Terminated(signum)
+
+
+def _on_termination():
+    """Install :func:`_raise_terminated` for SIGTERM and SIGHUP; return a function that puts the
+    previous handlers back (only in the main thread, where Python delivers signals)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {n: signal.signal(getattr(signal, n), _raise_terminated) for n in names}
+    return lambda: [signal.signal(getattr(signal, n), h) for n, h in previous.items()]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; return the exit code."""
+    """Run the command line; return the exit code.
+
+    Exit codes: 0 done, 1 a check that did not pass (``board check``, a demo beyond its
+    targets), 2 a user error (one line on stderr: what, and the likely fix), 130 interrupted
+    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Command | None = getattr(args, "func", None)
@@ -279,15 +348,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not hasattr(args, "quiet"):
         args.quiet = False
     args.logging = _Logging(args.quiet)
+    restore = _on_termination()
     try:
         return int(func(args) or 0)
     except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
         args.logging.error(f"markerlab {args.command}: error: {exc}")
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        args.logging.error("interrupted")
+        args.logging.error(f"markerlab {args.command}: interrupted")
         return 130
+    except Terminated as exc:
+        args.logging.error(f"markerlab {args.command}: terminated (signal {exc.signum})")
+        return 128 + exc.signum
     finally:
+        restore()
         args.logging.close()
 
 

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capture.app.lock import SessionLock
 from capture.app.session import Processing
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
@@ -860,6 +861,12 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
     dict
         ``{"rig": CameraRig, "trajectories": {trial: MarkerTrajectories},
         "kinematics": {trial: Kinematics}, "report": Path, "seconds": {step: float}}``.
+
+    Raises
+    ------
+    SessionLockedError
+        Another run holds the session's lock (:mod:`capture.app.lock`): one run per session
+        at a time.
     """
     if only not in (None, "calibrate", "track", "kinematics"):
         raise PipelineError(f"--only must be calibrate, track or kinematics, got {only!r}.")
@@ -870,8 +877,14 @@ def run_session(session, *, only: str | None = None, trials: Sequence[str] | Non
     else:
         for t in chosen:
             session.check_trial(t)
+    with SessionLock(session.output, command=f"markerlab {only or 'run'}"):
+        return _run_locked(session, only, chosen, calibration, progress=progress, force=force,
+                           on_step=on_step)
+
+
+def _run_locked(session, only, chosen, calibration, *, progress, force, on_step) -> dict:
+    """:func:`run_session` once the session's lock is held."""
     out = session.output
-    out.mkdir(parents=True, exist_ok=True)
     cache = StepCache(out)
     seconds: dict[str, float] = {}
     result = {"rig": None, "trajectories": {}, "kinematics": {}, "seconds": seconds}

@@ -206,7 +206,8 @@ def _lab_session(tmp_path):
     from calibration.camera import Camera
     from calibration.rig import CameraRig
     from capture.app.session import load_session
-    from tests.capture.app.test_session import CAMERAS, _write
+    from tests.capture.app.sessions import CAMERAS
+    from tests.capture.app.sessions import write_folder as _write
 
     folder = _write(tmp_path / "s")
     for cam in CAMERAS:
