@@ -889,7 +889,11 @@ def _run_locked(session, only, chosen, calibration, *, progress, force, on_step)
     seconds: dict[str, float] = {}
     result = {"rig": None, "trajectories": {}, "kinematics": {}, "seconds": seconds}
 
+    current = {"step": None}
+    command = f"markerlab {only or 'run'}"
+
     def step(name):
+        current["step"] = name
         if on_step is not None:
             on_step(name)
         return time.perf_counter()
@@ -897,16 +901,34 @@ def _run_locked(session, only, chosen, calibration, *, progress, force, on_step)
     try:
         rig = _run_steps(session, only, chosen, calibration, cache, result, step, progress=progress,
                          force=force)
-    except MarkerlabError:
+    except MarkerlabError as exc:
+        _record_run(out, command, "failed", current["step"], str(exc))
         try:  # the report of what was done, then the error
             _finish(session, None, cache)
-        except (MarkerlabError, OSError) as exc:
-            log.warning("report not written: %s", exc)
+        except (MarkerlabError, OSError) as err:
+            log.warning("report not written: %s", err)
+        raise
+    except BaseException as exc:  # interrupted, terminated, or a defect: said in the next report
+        _record_run(out, command, "interrupted" if not isinstance(exc, Exception) else "failed",
+                    current["step"], f"{type(exc).__name__}: {exc}" if isinstance(exc, Exception) else "")
         raise
     t = step("report")
+    _record_run(out, command, "ok", None, "")
     result["report"] = _finish(session, rig, cache)
     seconds["report"] = time.perf_counter() - t
     return result
+
+
+def _record_run(out: Path, command: str, status: str, step: str | None, error: str) -> None:
+    """``output/last_run.json``: how the run ended (``ok``, ``failed`` or ``interrupted``), in
+    which step and why; the report shows it."""
+    from capture.app.report import LAST_RUN_FILE
+
+    try:
+        write_json(out / LAST_RUN_FILE, {"status": status, "command": command, "step": step,
+                                         "error": error, "finished": time.time()})
+    except OSError as exc:
+        log.warning("could not record how the run ended in %s: %s", out / LAST_RUN_FILE, exc)
 
 
 def _run_steps(session, only, chosen, calibration, cache, result, step, *, progress, force):

@@ -23,7 +23,10 @@ from pathlib import Path
 
 from capture.trajectories import atomic_write
 
-__all__ = ["render_report", "write_report"]
+__all__ = ["LAST_RUN_FILE", "render_report", "write_report"]
+
+#: How the last run of the session ended (written by the pipeline, shown by the report).
+LAST_RUN_FILE = "last_run.json"
 
 _CORNER = re.compile(r"_c[0-3]$")
 
@@ -178,19 +181,48 @@ def _truth_section(out: Path) -> str:
     return "".join(parts)
 
 
+def _last_run_section(out: Path) -> str:
+    """A banner when the last run did not finish: what it was doing and why it stopped."""
+    run = _read(out / LAST_RUN_FILE)
+    status = run.get("status")
+    if status in (None, "ok"):
+        return ""
+    when = (_dt.datetime.fromtimestamp(run["finished"], _dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+            if isinstance(run.get("finished"), int | float) else "at an unknown time")
+    what = {"failed": "failed", "interrupted": "was interrupted"}.get(status, html.escape(str(status)))
+    step = f" in step <b>{html.escape(str(run['step']))}</b>" if run.get("step") else ""
+    error = f": {html.escape(str(run['error']))}" if run.get("error") else "."
+    return (f'<p class="warn last-run"><b>The last run ({html.escape(str(run.get("command", "markerlab")))}, '
+            f"{when}) {what}</b>{step}{error} What follows is what earlier runs left in the output "
+            "folder.</p>")
+
+
 def render_report(out, *, name: str, trials: Sequence[str], static_trial: str | None = None) -> str:
-    """The report page as HTML text (see :func:`write_report`)."""
+    """The report page as HTML text (see :func:`write_report`).
+
+    The page names no path of the machine that made it (it is shared with others): the
+    output folder is the session's ``output/``.
+    """
     out = Path(out)
     when = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     trial_list = ", ".join(html.escape(t) + (" (static)" if t == static_trial else "") for t in trials)
-    body = [f"<h1>markerlab session report: {html.escape(name)}</h1>",
-            f'<p class="muted">Generated {when} from <code>{html.escape(str(out))}</code>. Trials: {trial_list}.'
-            " Lab frame: metres, Z up, origin at the floor board.</p>",
+    body = [f"<h1>markerlab session report: {html.escape(name)}</h1>", _last_run_section(out),
+            f'<p class="muted">Generated {when} from the session\'s <code>output/</code> folder. Trials: '
+            f"{trial_list}. Lab frame: metres, Z up, origin at the floor board.</p>",
             _calibration_section(out), _coverage_section(out, trials), _angles_section(out, trials),
             _truth_section(out)]
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>markerlab report: {html.escape(name)}</title><style>{_CSS}</style></head><body>"
             + "".join(body) + "</body></html>\n")
+
+
+def _without_root(text: str, root: Path) -> str:
+    """`text` with the session folder's absolute path taken out of every path under it (as
+    written, resolved, and HTML-escaped), so that the page names no folder of this machine."""
+    for r in {str(Path(root)), str(Path(root).resolve())}:
+        for form in {r, html.escape(r)}:
+            text = text.replace(form + "/", "").replace(form, ".")
+    return text
 
 
 def write_report(session) -> Path:
@@ -205,7 +237,7 @@ def write_report(session) -> Path:
     Path
         The report file (written atomically).
     """
-    text = render_report(session.output, name=session.name, trials=list(session.trials),
-                         static_trial=session.static_trial)
+    text = _without_root(render_report(session.output, name=session.name, trials=list(session.trials),
+                                       static_trial=session.static_trial), session.root)
     path = session.output / "report.html"
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))

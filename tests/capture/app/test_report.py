@@ -135,7 +135,7 @@ def test_report_of_an_empty_output_folder(tmp_path):
 
 def test_report_renders_in_a_browser(output, tmp_path):
     out, _ = output
-    session = SimpleNamespace(output=out, name="lab <day> & night", trials={"static": {}, "walk": {}},
+    session = SimpleNamespace(output=out, root=out.parent, name="lab <day> & night", trials={"static": {}, "walk": {}},
                               static_trial="static")
     path = write_report(session)
     shot = tmp_path / "shot.png"
