@@ -373,6 +373,55 @@ def test_tibial_torsion_turns_the_knee_only(models):
         np.testing.assert_allclose(_wrapped(b[col] - expected), 0.0, atol=1e-9, err_msg=col)
 
 
+@pytest.mark.parametrize("quarter_turns", [1, 2, 3])
+def test_angles_do_not_depend_on_the_walking_direction(models, quarter_turns):
+    """Turning the whole lab about the vertical by 90, 180 or 270 deg (and shifting it) changes no angle.
+
+    The progression frame turns with the subject, whichever lab axis the walk (dynamic trial)
+    or the pelvis (static trial) points along.
+    """
+    static, motion = _trials("3_FF")
+    c, s = np.cos(quarter_turns * np.pi / 2), np.sin(quarter_turns * np.pi / 2)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    shift = np.array([1.5, -2.0, 0.1])
+
+    def turned(traj):
+        return {k: v @ R.T + shift for k, v in traj.as_dict().items()}
+
+    cal = models["3_FF"]
+    cal2 = pg.calibrate(turned(static), cal.subject)
+    assert cal2.static_parameters() == pytest.approx(cal.static_parameters(), abs=1e-9)
+    for trial, static_model in ((motion, False), (static, True)):
+        a = cal.angle_table(cal.skeletal_poses(trial, static=static_model))
+        b = cal2.angle_table(cal2.skeletal_poses(turned(trial), static=static_model))
+        for col in a:
+            np.testing.assert_allclose(_wrapped(b[col] - a[col]), 0.0, atol=1e-8, err_msg=col)
+
+
+def test_chord_function_geometry():
+    """The chord point: at `offset` from the marker, right angle at it, in the plane, away from the wand."""
+    from kinematics.plugingait_geometry import chord
+
+    rng = np.random.default_rng(7)
+    marker = rng.normal(size=(200, 3))
+    centre = marker + rng.normal(size=(200, 3)) * 0.3 + np.array([0.0, 0.0, 0.4])
+    wand = marker + rng.normal(size=(200, 3)) * 0.2
+    offset = 0.05
+    j = chord(marker, centre, wand, offset)
+    np.testing.assert_allclose(np.linalg.norm(j - marker, axis=1), offset, atol=1e-12)
+    np.testing.assert_allclose(np.sum((j - marker) * (j - centre), axis=1), 0.0, atol=1e-12)
+    normal = np.cross(centre - marker, wand - marker)
+    np.testing.assert_allclose(np.sum((j - marker) * normal, axis=1), 0.0, atol=1e-12)
+    u = (centre - marker) / np.linalg.norm(centre - marker, axis=1, keepdims=True)
+
+    def across(p):  # component across the marker-centre line
+        v = p - marker
+        return v - np.sum(v * u, axis=1, keepdims=True) * u
+
+    assert (np.sum(across(j) * across(wand), axis=1) < 0).all()
+    assert np.isnan(chord(np.full(3, np.nan), centre[0], wand[0], offset)).all()
+
+
 def test_pipeline_compute_kinematics_runs_the_model(models):
     """capture.app.pipeline.compute_kinematics runs the calibrated model unchanged."""
     from capture.app.pipeline import compute_kinematics
