@@ -1,0 +1,477 @@
+"""Identical spheres in images: many blobs per colour group, sub-pixel centres, merged blobs split.
+
+A sphere marker set has a few colour groups (one colour for all markers, or 1 to 4 colours
+each shared by many markers; for retro-reflective markers under ring lights, one group of
+bright blobs on a dark image). In every image each group's pixels (an HSV range, as
+:class:`capture.colour.ColourRange`) form connected blobs, and **every** round blob is a
+marker candidate, kept with its group index; which marker it is is decided later, in 3D
+(:mod:`capture.correspondence`, :mod:`capture.labelling`).
+
+Centres
+-------
+- A round blob's centre is the coverage-weighted centroid of :mod:`capture.colour` (its
+  silhouette filled, the one-pixel boundary band weighted by the unmixed fraction of marker
+  colour): a few hundredths of a pixel for an area-sampled disc.
+- **Perspective correction.** A sphere's silhouette is the section of the cone of rays
+  tangent to it, an ellipse whose centre is not the image of the sphere's centre: for a sphere
+  of angular radius ``alpha`` seen at ``theta`` off the optical axis, the ellipse centre lies at
+  ``tan(theta) cos^2(theta) / (cos^2(theta) - sin^2(alpha))`` from the principal point on the
+  normalised image plane, the centre's image at ``tan(theta)``, and the ellipse's area is
+  ``pi sin^2(alpha) cos(alpha) / (cos^2(theta) - sin^2(alpha))^(3/2)`` (the section of a right
+  circular cone; e.g. Hartley & Zisserman 2004, sec. 8.3 on the image of a sphere).
+  :func:`correct_sphere_centres` solves these two relations for ``theta`` and ``alpha`` from a
+  blob's undistorted centre and its area (scaled by the lens's local Jacobian), and moves the
+  centre back along the radial direction. The shift grows with the sphere's angular size and
+  its distance from the image centre: about 0.01 px for a 25 mm sphere 4 m away at the image
+  edge, 0.1-0.3 px at 1 m.
+- **Merged blobs** (two spheres touching or overlapping in the image, one behind the other)
+  are not round. A blob below ``min_circularity`` is split when its outline has exactly two
+  concavities deep enough (``cv2.convexityDefects``): the outline is cut there and a circle is
+  fitted by least squares to each arc (Kasa 1976); each arc is an unoccluded part of a
+  sphere's silhouette, so its circle's centre is that sphere's image centre whichever sphere
+  is in front. A blob that cannot be split so (three or more spheres, arcs that are not
+  circular, a smear) is rejected: a marker missed in one view costs less than a false centre.
+
+References: Kasa I (1976) A circle fitting procedure and its error analysis, IEEE Trans.
+Instrum. Meas. 25:8-14. Hartley R, Zisserman A (2004) Multiple View Geometry, 2nd ed.
+
+Conventions: pixels, x = column, y = row, origin at the centre of the top-left pixel
+(OpenCV); images are BGR uint8 (floats on 0..255 are rounded; a grey image is taken as
+grey BGR). Missing is NaN.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibration.camera import Camera
+from capture.colour import DEFAULT_COLOURS, ColourRange, _blob_centre
+from kinematics.validation import MarkerlabError, check_shape
+
+__all__ = [
+    "SPHERE_COLOURS",
+    "BlobError",
+    "BlobTable",
+    "Blobs",
+    "correct_sphere_centres",
+    "detect_blobs",
+]
+
+
+class BlobError(MarkerlabError):
+    """Bad input to sphere-blob detection."""
+
+
+#: Colour groups for sphere markers: the painted colours of :data:`capture.colour.DEFAULT_COLOURS`,
+#: ``white`` (unsaturated and bright: white spheres under room light) and ``bright`` (any
+#: colour, very bright: retro-reflective spheres under ring lights, on a dark image).
+SPHERE_COLOURS: dict[str, ColourRange] = {
+    **DEFAULT_COLOURS,
+    "white": ColourRange((0, 180), (0, 70), (150, 255)),
+    "bright": ColourRange((0, 180), (0, 255), (170, 255)),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Blobs:
+    """Sphere blobs found in one image.
+
+    Attributes
+    ----------
+    centres : ndarray of shape (n, 2)
+        Sub-pixel centres, pixels (perspective-corrected when a camera was given).
+    radii : ndarray of shape (n,)
+        Radius of each blob, pixels (``sqrt(area / pi)``, or the fitted circle's for a split blob).
+    areas : ndarray of shape (n,)
+        Coverage-weighted area, px² (``pi radius^2`` for a split blob).
+    group : ndarray of int of shape (n,)
+        Index into `groups` of each blob's colour group.
+    split : ndarray of bool of shape (n,)
+        True for the centres of a merged blob that was split (less precise: a circle fitted
+        to part of the outline).
+    groups : tuple of str
+        The colour group names, in the order asked.
+    n_rejected : int
+        Merged or irregular blobs rejected.
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    areas: np.ndarray
+    group: np.ndarray
+    split: np.ndarray
+    groups: tuple[str, ...]
+    n_rejected: int = 0
+
+    def __post_init__(self):
+        for name in ("centres", "radii", "areas", "group", "split"):
+            getattr(self, name).setflags(write=False)
+
+    def __len__(self) -> int:
+        return len(self.group)
+
+
+@dataclass(frozen=True, eq=False)
+class BlobTable:
+    """The blobs of one camera over a trial: one row per blob, frames in ascending order.
+
+    Parameters
+    ----------
+    frame : array_like of int of shape (K,)
+        Frame index (0-based) of each blob.
+    centres : array_like of shape (K, 2)
+        Distorted pixel centres ``(x, y)``; rows with NaN are dropped.
+    group : array_like of int of shape (K,), optional
+        Colour group index of each blob (default all 0).
+    radii : array_like of shape (K,), optional
+        Blob radii, pixels (NaN = unknown).
+    groups : sequence of str
+        Colour group names; ``group`` indexes it.
+    n_frames : int, optional
+        Frames in the trial (default: last frame + 1).
+
+    Notes
+    -----
+    Rows are sorted by frame (stably) when built, so that a row index is the blob's identity
+    in :class:`capture.correspondence.FramePoints`.
+    """
+
+    frame: np.ndarray
+    centres: np.ndarray
+    group: np.ndarray | None = None
+    radii: np.ndarray | None = None
+    groups: tuple[str, ...] = ("spheres",)
+    n_frames: int | None = None
+
+    def __post_init__(self):
+        c = check_shape(self.centres, "(K, 2)", "centres")
+        frame = np.asarray(self.frame)
+        if frame.shape != (len(c),) or (frame.size and not np.issubdtype(frame.dtype, np.integer)):
+            raise BlobError(f"Expected `frame` to be {len(c)} integers (one per blob), got shape "
+                            f"{frame.shape} of {frame.dtype}.")
+        group = np.zeros(len(c), np.int64) if self.group is None else np.asarray(self.group)
+        radii = np.full(len(c), np.nan) if self.radii is None else np.asarray(self.radii, float)
+        if group.shape != (len(c),) or radii.shape != (len(c),):
+            raise BlobError(f"Expected `group` and `radii` with one value per blob ({len(c)}), got "
+                            f"shapes {group.shape} and {radii.shape}.")
+        groups = tuple(self.groups)
+        if len(c) and (group.min() < 0 or group.max() >= len(groups)):
+            raise BlobError(f"Expected group indices in 0..{len(groups) - 1} (groups {groups}), "
+                            f"got {group.min()}..{group.max()}.")
+        if len(c) and frame.min() < 0:
+            raise BlobError(f"Expected frame indices >= 0, got {frame.min()}.")
+        keep = np.isfinite(c).all(axis=1)
+        order = np.argsort(frame[keep], kind="stable")
+        n = int(frame.max()) + 1 if frame.size else 0
+        n_frames = n if self.n_frames is None else int(self.n_frames)
+        if n_frames < n:
+            raise BlobError(f"Expected `n_frames` >= {n} (the last blob is in frame {n - 1}), got "
+                            f"{self.n_frames}.")
+        for name, value in (("frame", frame[keep][order].astype(np.int64)),
+                            ("centres", c[keep][order]), ("group", group[keep][order].astype(np.int64)),
+                            ("radii", radii[keep][order])):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "groups", groups)
+        object.__setattr__(self, "n_frames", n_frames)
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    @classmethod
+    def from_frames(cls, blobs: Sequence[Blobs], groups: Sequence[str] | None = None) -> BlobTable:
+        """Stack the :class:`Blobs` of consecutive frames (frame k = ``blobs[k]``)."""
+        if groups is None:
+            groups = blobs[0].groups if blobs else ("spheres",)
+        for k, b in enumerate(blobs):
+            if tuple(b.groups) != tuple(groups):
+                raise BlobError(f"Frame {k} has colour groups {b.groups}, expected {tuple(groups)}; "
+                                "detect every frame with the same groups.")
+        frame = np.repeat(np.arange(len(blobs)), [len(b) for b in blobs])
+        return cls(frame, _cat([b.centres for b in blobs], (0, 2)),
+                   _cat([b.group for b in blobs], (0,), np.int64),
+                   _cat([b.radii for b in blobs], (0,)), tuple(groups), len(blobs))
+
+    def frame_slices(self) -> np.ndarray:
+        """Row ranges per frame: ``rows[f]:rows[f + 1]`` are frame f's blobs, (n_frames + 1,)."""
+        return np.searchsorted(self.frame, np.arange(self.n_frames + 1))
+
+
+def _cat(arrays, empty_shape, dtype=np.float64) -> np.ndarray:
+    """Concatenate `arrays` as `dtype` (an empty array of `empty_shape` when there are none)."""
+    return np.concatenate(arrays).astype(dtype) if arrays else np.zeros(empty_shape, dtype)
+
+
+# --------------------------------------------------------------------------- perspective
+
+def _lab_on_ray(camera: Camera, xy: np.ndarray) -> np.ndarray:
+    """Lab points (..., 3) at unit depth on the rays of normalised points xy (..., 2)."""
+    p_cam = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+    return (p_cam - camera.translation) @ camera.rotation_matrix
+
+
+def _silhouettes(camera: Camera, xy: np.ndarray, sin_a: np.ndarray, n: int = 48):
+    """Centroids (m, 2) and areas (m,) in distorted pixels of the silhouettes of spheres whose
+    centres are on the rays of normalised points xy (m, 2), of angular radius asin(sin_a) (m,):
+    the tangent circle of each (at unit distance) projected through the lens, as a polygon."""
+    R = camera.rotation_matrix
+    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ R           # ray directions, lab
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a = np.cross(d, R[1])                                                 # R[1]: camera y in lab
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(d, a)
+    cos_a = np.sqrt(1.0 - sin_a ** 2)
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    ring = np.cos(t)[None, :, None] * a[:, None] + np.sin(t)[None, :, None] * b[:, None]
+    pts = camera.center + d[:, None] * cos_a[:, None, None] ** 2 + (sin_a * cos_a)[:, None, None] * ring
+    uv = camera.project(pts)                                              # (m, n, 2)
+    x, y = uv[..., 0], uv[..., 1]
+    xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cross = x * yn - xn * y
+    area = cross.sum(axis=1) / 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.stack([((x + xn) * cross).sum(axis=1), ((y + yn) * cross).sum(axis=1)], axis=1) / (6 * area[:, None])
+    return c, np.abs(area)
+
+
+def correct_sphere_centres(camera: Camera, centres, areas, *, iterations: int = 3) -> np.ndarray:
+    """Image of each sphere's centre from its silhouette's centroid and area.
+
+    Parameters
+    ----------
+    camera : Camera
+        The camera that took the image (lens model included).
+    centres : array_like of shape (n, 2)
+        Silhouette centroids, distorted pixels (e.g. coverage-weighted centroids); NaN = none.
+    areas : array_like of shape (n,)
+        Silhouette areas, px².
+    iterations : int
+        Refinements of the model silhouette (each halves the error many times over).
+
+    Returns
+    -------
+    ndarray of shape (n, 2)
+        The projection of each sphere's centre, distorted pixels; NaN where the input is NaN
+        or the blob is too large to be a sphere in front of the camera.
+
+    Notes
+    -----
+    Finds the sphere (direction of its centre, angular radius) whose silhouette, projected
+    through the camera's lens, has the measured centroid and area: starting from the closed
+    form of the module docstring on the undistorted centre, each iteration projects the model
+    silhouette (its tangent circle, a 48-gon) and moves the centre by the centroid's residual
+    and the angular radius by the square root of the area ratio. Through a distorting lens the
+    silhouette's centroid also moves with the distortion's curvature across the blob, an effect
+    as large as the perspective shift near the image corners; the model includes both.
+    """
+    c = check_shape(centres, "(n, 2)", "centres")
+    a = np.asarray(areas, dtype=np.float64).reshape(-1)
+    if a.shape != (len(c),):
+        raise BlobError(f"Expected one area per centre ({len(c)}), got shape {np.shape(areas)}.")
+    out = np.full_like(c, np.nan)
+    ok = np.isfinite(c).all(axis=1) & (a > 0)
+    if not ok.any():
+        return out
+    m = camera.undistort(c[ok], tol_px=1e-6)
+    good = np.isfinite(m).all(axis=1)
+    m, aa, cc, idx = m[good], a[ok][good], c[ok][good], np.flatnonzero(ok)[good]
+    _, J = camera.project(_lab_on_ray(camera, m), return_jacobian=True)
+    J_xy = J @ camera.rotation_matrix.T[:, :2]                    # d pixel / d normalised (n, 2, 2)
+    area_n = aa / np.abs(np.linalg.det(J_xy))                     # silhouette area, normalised plane
+    cos2 = 1.0 / (1.0 + (m ** 2).sum(axis=1))
+    sin_a = np.sqrt(np.clip(area_n / np.pi * cos2 ** 1.5, 0.0, 0.25))   # small-angle start
+    px = cc.copy()                                                # the centre's image, pixels
+    xy = m
+    for _ in range(int(iterations)):
+        c_model, a_model = _silhouettes(camera, xy, sin_a)
+        px = px + (cc - c_model)
+        sin_a = np.clip(sin_a * np.sqrt(aa / a_model), 0.0, 0.5)
+        xy = camera.undistort(px, tol_px=1e-6)
+    bad = ~np.isfinite(xy).all(axis=1)
+    px[bad] = np.nan
+    out[idx] = px
+    return out
+
+
+# --------------------------------------------------------------------------- detection
+
+def _as_image(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise BlobError(f"Expected a BGR image (H, W, 3) or a grey image (H, W), got shape {img.shape}.")
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    if np.issubdtype(img.dtype, np.floating) and not np.isfinite(img).all():
+        raise BlobError("Expected a finite image, got NaN or infinite pixels.")
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _resolve_groups(groups) -> dict[str, ColourRange]:
+    if isinstance(groups, str):
+        groups = [groups]
+    if isinstance(groups, Mapping):
+        out = {}
+        for k, v in groups.items():
+            if not isinstance(v, ColourRange):
+                raise BlobError(f"Expected a ColourRange for colour group {k!r}, got {type(v).__name__}.")
+            out[str(k)] = v
+        return out
+    out = {}
+    for name in groups:
+        if name not in SPHERE_COLOURS:
+            raise BlobError(f"Unknown colour group {name!r}. Known: {', '.join(SPHERE_COLOURS)}; for "
+                            "another colour pass {name: ColourRange(...)}, e.g. from "
+                            "capture.colour.learn_colour_range.")
+        out[name] = SPHERE_COLOURS[name]
+    if not out:
+        raise BlobError("Expected at least one colour group, got none.")
+    return out
+
+
+def _fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares circle (Kasa 1976) through points (n, 2): centre, radius, RMS residual."""
+    A = np.column_stack([pts, np.ones(len(pts))])
+    b = -(pts ** 2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    centre = -0.5 * sol[:2]
+    r2 = centre @ centre - sol[2]
+    if not r2 > 0:
+        return centre, np.nan, np.inf
+    r = float(np.sqrt(r2))
+    res = np.hypot(*(pts - centre).T) - r
+    return centre, r, float(np.sqrt(np.mean(res ** 2)))
+
+
+def _round_enough(rms: float, radius: float) -> bool:
+    """Whether an outline's circle-fit residual (px) is that of one digital disc of `radius`
+    (about 0.2-0.3 px from pixel quantisation; two merged discs give 0.7 px and more)."""
+    return rms <= 0.4 + 0.03 * radius
+
+
+def _split_merged(contour: np.ndarray, radius_eq: float):
+    """Split the outline of two merged discs at its two deepest concavities.
+
+    Returns a list of two (centre (2,), radius) or None when the outline is not two discs.
+    """
+    if len(contour) < 12:
+        return None
+    hull = cv2.convexHull(contour, returnPoints=False)
+    try:
+        defects = cv2.convexityDefects(contour, np.sort(hull, axis=0))
+    except cv2.error:
+        return None
+    if defects is None:
+        return None
+    defects = defects.reshape(-1, 4)
+    depth = defects[:, 3] / 256.0
+    deep = defects[depth > max(0.6, 0.1 * radius_eq)]
+    if len(deep) != 2:
+        return None
+    i, j = sorted(int(k) for k in deep[:, 2])
+    pts = contour[:, 0].astype(np.float64)
+    trim = 1                                          # the cusps belong to neither circle cleanly
+    arcs = (pts[i + trim:j + 1 - trim], np.concatenate([pts[j + trim:], pts[:max(i + 1 - trim, 0)]]))
+    out = []
+    for arc in arcs:
+        if len(arc) < 5:
+            return None
+        centre, r, rms = _fit_circle(arc)
+        if not (np.isfinite(r) and rms < 0.5 + 0.05 * r and 0.2 * radius_eq < r < 1.2 * radius_eq):
+            return None
+        out.append((centre, r + 0.5))     # contour through boundary pixel centres: 0.5 px inside
+    return out
+
+
+def _blob_centres(bgr, mask, stats, labels_img, k, min_circularity, split):
+    """Centres (m, 2), radii, areas and split flags of connected component k (m = 0, 1 or 2)."""
+    h, w = mask.shape
+    x, y, bw, bh = stats[k, :4]
+    x0, y0, x1, y1 = max(x - 3, 0), max(y - 3, 0), min(x + bw + 3, w), min(y + bh + 3, h)
+    comp = (labels_img[y0:y1, x0:x1] == k).astype(np.uint8) * 255
+    found, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    c = max(found, key=cv2.contourArea)
+    filled = np.zeros_like(comp)
+    cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
+    arc = cv2.arcLength(c, True)
+    area = cv2.contourArea(c) + 0.5 * arc              # pixel-centre outline -> pixel area
+    circ = min(4 * np.pi * area / (arc + np.pi) ** 2, 1.0)
+    _, r_fit, rms = _fit_circle(c[:, 0].astype(np.float64)) if len(c) >= 5 else (None, 0.0, 0.0)
+    if circ >= min_circularity and _round_enough(rms, r_fit):
+        centre, area_w = _blob_centre(bgr[y0:y1, x0:x1], filled, x0, y0)
+        return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
+    if not split:
+        return None
+    parts = _split_merged(c, np.sqrt(area / np.pi))
+    if parts is None:
+        return None
+    centres = np.array([p[0] for p in parts]) + [x0, y0]
+    radii = np.array([p[1] for p in parts])
+    return centres, radii, np.pi * radii ** 2, True
+
+
+def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("white",), *,
+                 camera: Camera | None = None, min_area: float = 4.0, max_area: float | None = None,
+                 min_circularity: float = 0.8, split: bool = True) -> Blobs:
+    """Find every sphere blob of each colour group in one image.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W, 3) or (H, W)
+        BGR image, uint8 (floats are rounded to 0..255); a grey image for bright markers.
+    groups : sequence of names or mapping name -> ColourRange
+        Colour groups: names from :data:`SPHERE_COLOURS` (e.g. ``["white"]``, ``["bright"]``,
+        ``["red", "green", "blue"]``) or HSV ranges.
+    camera : Camera, optional
+        The camera that took the image: centres then get the sphere's perspective
+        correction (:func:`correct_sphere_centres`).
+    min_area, max_area : float
+        Blob area bounds, px² (of the filled blob; a merged blob's area counts once).
+    min_circularity : float
+        ``4 pi A / P^2`` below which a blob is taken as merged (digital discs of radius 3 px
+        and more score 0.85 or more; two touching discs about 0.6).
+    split : bool
+        Split merged blobs of two spheres (see the module docstring); False rejects them.
+
+    Returns
+    -------
+    Blobs
+        Every blob of every group, group by group in the order asked.
+    """
+    bgr = _as_image(image)
+    ranges = _resolve_groups(groups)
+    if min_area < 0 or (max_area is not None and max_area < min_area):
+        raise BlobError(f"Expected 0 <= min_area <= max_area, got {min_area}, {max_area}.")
+    if not 0 < min_circularity <= 1:
+        raise BlobError(f"Expected 0 < min_circularity <= 1, got {min_circularity}.")
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    centres, radii, areas, group, was_split = [], [], [], [], []
+    rejected = 0
+    for g, rng in enumerate(ranges.values()):
+        mask = rng.mask(hsv)
+        n, labels_img, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        size = stats[1:, cv2.CC_STAT_AREA]
+        keep = np.flatnonzero((size >= min_area) & ((size <= max_area) if max_area is not None else True)) + 1
+        for k in keep:                                # blobs of one image and group
+            got = _blob_centres(bgr, mask, stats, labels_img, k, min_circularity, split)
+            if got is None:
+                rejected += 1
+                continue
+            c, r, a, s = got
+            centres.append(c)
+            radii.append(r)
+            areas.append(a)
+            group.append(np.full(len(c), g))
+            was_split.append(np.full(len(c), s))
+    c = _cat(centres, (0, 2))
+    a = _cat(areas, (0,))
+    if camera is not None and len(c):
+        corrected = correct_sphere_centres(camera, c, a)
+        c = np.where(np.isfinite(corrected), corrected, c)
+    return Blobs(c, _cat(radii, (0,)), a, _cat(group, (0,), np.int64), _cat(was_split, (0,), bool),
+                 tuple(ranges), rejected)
