@@ -7,7 +7,8 @@ f_last)``, Bar-Shalom & Li 1995); a track of one point borrows the velocity of t
 track of two or more points in that frame (markers near each other ride on the same segment),
 so that a marker seen again in the middle of a fast swing is linked from its second frame.
 
-Points are assigned to predictions within the same colour group and within ``gate`` metres,
+Points are assigned to predictions within the same colour group and within ``gate`` metres
+(``first_gate`` for a track of one point that found no neighbour to borrow a velocity from),
 nearest first, one point per track and one track per point. A link is made only when it is
 unambiguous: the point's next-nearest prediction and the prediction's next-nearest point must
 both be more than ``ambiguity`` metres farther than the link. Where the assignment is
@@ -16,9 +17,9 @@ starts a new one: continuity is split rather than guessed, and the labeller, whi
 segment's rigid geometry, joins the pieces again (:mod:`capture.labelling`). A track that
 misses more than ``max_gap`` frames ends too.
 
-Tracks shorter than ``min_length`` points are dropped: points built from wrong matches
-(ghosts, :mod:`capture.correspondence`) rarely last more than a frame or two, while a marker
-lasts as long as it is seen.
+Tracks shorter than ``min_length`` points can be dropped: points built from wrong matches
+(ghosts, :mod:`capture.correspondence`) rarely last more than a frame, while a marker lasts as
+long as it is seen. The default keeps every track (the labeller leaves ghosts unlabelled).
 
 The frame-by-frame recursion is compiled (numba); everything else is vectorised.
 
@@ -94,12 +95,13 @@ class Tracks:
 
 
 @numba.njit(cache=True, nogil=True)
-def _link_kernel(slices, X, group, gate, ambiguity, max_gap, track):  # pragma: no cover
+def _link_kernel(slices, X, group, gate, first_gate, ambiguity, max_gap, track):  # pragma: no cover
     """Frame-by-frame linking; writes each point's track id into `track`; returns
     (number of tracks, number of ambiguous links refused)."""
     n_pts = X.shape[0]
     last = np.empty((n_pts, 3))
     vel = np.zeros((n_pts, 3))
+    has_vel = np.zeros(n_pts, np.bool_)
     last_f = np.empty(n_pts, np.int64)
     length = np.zeros(n_pts, np.int64)
     grp = np.empty(n_pts, np.int64)
@@ -158,7 +160,8 @@ def _link_kernel(slices, X, group, gate, ambiguity, max_gap, track):  # pragma: 
         for a in range(n_alive):
             j = arg_t[a]
             d = best_t[a]
-            if j < 0 or d > gate or best_p[j] < d:
+            g = gate if has_vel[alive[a]] else first_gate
+            if j < 0 or d > g or best_p[j] < d:
                 continue                      # no point near, or the point is nearer another track
             if second_t[a] - d <= ambiguity or second_p[j] - d <= ambiguity:
                 refused += 1
@@ -176,6 +179,7 @@ def _link_kernel(slices, X, group, gate, ambiguity, max_gap, track):  # pragma: 
                     last[t, c] = X[p, c]
                 last_f[t] = f
                 length[t] += 1
+                has_vel[t] = True
                 track[p] = t
         new_first = n_tracks
         for j in range(m):
@@ -204,6 +208,7 @@ def _link_kernel(slices, X, group, gate, ambiguity, max_gap, track):  # pragma: 
                         d += e * e
                     if d < dmin:
                         dmin = d
+                        has_vel[t] = True
                         for c in range(3):
                             vel[t, c] = vel[s, c]
         # tracks refused or unmatched this frame end if they cannot bridge a gap
@@ -218,8 +223,8 @@ def _link_kernel(slices, X, group, gate, ambiguity, max_gap, track):  # pragma: 
     return n_tracks, refused
 
 
-def link_tracks(points: FramePoints, *, gate: float = 0.03, ambiguity: float = 0.01,
-                max_gap: int = 0, min_length: int = 3) -> Tracks:
+def link_tracks(points: FramePoints, *, gate: float = 0.03, first_gate: float = 0.1,
+                ambiguity: float = 0.01, max_gap: int = 0, min_length: int = 1) -> Tracks:
     """Link each frame's unlabelled points into tracks.
 
     Parameters
@@ -230,6 +235,10 @@ def link_tracks(points: FramePoints, *, gate: float = 0.03, ambiguity: float = 0
         Largest distance between a point and a track's predicted position, metres. It must
         cover the constant-velocity prediction error, acceleration x frame interval²: about
         16 mm on the foot in gait at 50 Hz, 4 mm at 100 Hz.
+    first_gate : float
+        The gate of a track's second point when it has no velocity yet (no established track
+        near it to borrow one from): the farthest a marker moves in a frame, metres (0.1 m is
+        5 m/s at 50 Hz, the foot in swing).
     ambiguity : float
         A link is refused (the track split) unless the next-nearest candidate is this much
         farther, metres.
@@ -250,7 +259,7 @@ def link_tracks(points: FramePoints, *, gate: float = 0.03, ambiguity: float = 0
     """
     if not isinstance(points, FramePoints):
         raise TrackingError(f"Expected FramePoints (from reconstruct_frames), got {type(points).__name__}.")
-    for name, v in (("gate", gate), ("ambiguity", ambiguity)):
+    for name, v in (("gate", gate), ("first_gate", first_gate), ("ambiguity", ambiguity)):
         if not (np.isfinite(v) and v >= 0):
             raise TrackingError(f"Expected `{name}` >= 0 metres, got {v!r}.")
     if not gate > ambiguity:
@@ -261,7 +270,7 @@ def link_tracks(points: FramePoints, *, gate: float = 0.03, ambiguity: float = 0
     track = np.full(len(points), -1, np.int64)
     n_tracks, refused = _link_kernel(points.frame_slices(), np.ascontiguousarray(points.points),
                                      np.ascontiguousarray(points.group), float(gate),
-                                     float(ambiguity), int(max_gap), track)
+                                     float(max(first_gate, gate)), float(ambiguity), int(max_gap), track)
     length = np.bincount(track, minlength=n_tracks)
     keep = length >= min_length
     new_id = np.where(keep, np.cumsum(keep) - 1, -1)
