@@ -368,13 +368,13 @@ def _hand_positions(hand_labels) -> dict[str, np.ndarray]:
                          f"(e.g. a static frame labelled by hand, read from C3D), got {type(hand_labels).__name__}.")
 
 
-def _static_failure(template_src, failed, fits, labels, seg_rows, n_points, spread, forward) -> str:
+def _static_failure(template_src, failed, fits, point, labels, seg_rows, n_points, spread, forward) -> str:
     lines = []
     for name in failed:
         rows = seg_rows[name]
+        found = [labels[r] for r in rows if point[r] >= 0]
         ft = fits.get(name)
-        found = [] if ft is None else [labels[r] for r in ft.rows]
-        rms = "" if ft is None else f", RMS {1000 * ft.rms:.0f} mm"
+        rms = f", RMS {1000 * ft.rms:.0f} mm from the template" if ft is not None else ""
         lines.append(f"  {name}: {len(found)} of {len(rows)} markers found"
                      f"{' (' + ', '.join(found) + ')' if found else ''}{rms}")
     moved = int(np.sum(spread > 0.01))
@@ -383,10 +383,10 @@ def _static_failure(template_src, failed, fits, labels, seg_rows, n_points, spre
             f"template did not fit segment(s) {', '.join(failed)}:\n" + "\n".join(lines) +
             f"\n{n_points} stationary points were found for {len(labels)} template markers.{why} Likely "
             f"causes: markers missing or hidden in the static trial, the subject not standing upright "
-            f"facing the walking direction ({', '.join(f'{v:.2f}' for v in np.ravel(forward))}), or markers far from the "
-            "template's sites. Fix: label one static frame by hand (e.g. in Mokka or Vicon Nexus, saved "
-            "as a C3D file) and pass it as hand_labels=MarkerTrajectories.from_c3d(path) (or a mapping "
-            "label -> (x, y, z) in lab metres), or write a template for this marker set.")
+            f"facing the walking direction ({', '.join(f'{v:.2f}' for v in np.ravel(forward))}), or markers "
+            "far from the template's sites. Fix: label one static frame by hand (e.g. in Mokka or Vicon "
+            "Nexus, saved as a C3D file) and pass it as hand_labels=MarkerTrajectories.from_c3d(path) "
+            "(or a mapping label -> (x, y, z) in lab metres), or write a template for this marker set.")
 
 
 def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
@@ -468,7 +468,8 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
     found = point >= 0
     failed = [n for n, rows in seg_rows.items() if len(rows) and found[rows].sum() < min(min_markers, len(rows))]
     if failed:
-        raise StaticLabellingError(_static_failure(src, failed, fits, labels, seg_rows, len(P), spread, forward))
+        raise StaticLabellingError(_static_failure(src, failed, fits, point, labels, seg_rows, len(P), spread,
+                                                   forward))
     reference = np.full((len(labels), 3), np.nan)
     reference[found] = P[point[found]]
     static_rms = {n: float(ft.rms) for n, ft in fits.items() if ft is not None}

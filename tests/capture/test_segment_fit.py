@@ -1,0 +1,130 @@
+"""Rigid fits behind the labelling, against independent references (kinematics.frames.fit_pose,
+brute-force assignment, Monte Carlo)."""
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from capture.segment_fit import (
+    apply,
+    assign_points,
+    consistent_poses,
+    match_segment,
+    prediction_spread,
+    rigid_fits,
+)
+from kinematics.frames import fit_pose
+
+
+def _pose(rng):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = rng.uniform(-1, 1, 3)
+    return T
+
+
+def test_rigid_fits_agree_with_fit_pose():
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(6, 3)) * 0.1
+    T = np.stack([_pose(rng) for _ in range(200)])
+    obs = apply(T, ref) + rng.normal(0, 1e-3, (200, 6, 3))
+    obs[rng.random((200, 6)) < 0.3] = np.nan
+    ours, theirs = rigid_fits(ref, obs), fit_pose(ref, obs)
+    ok = np.isfinite(theirs[:, 0, 0])
+    np.testing.assert_array_equal(np.isfinite(ours[:, 0, 0]), ok)
+    np.testing.assert_allclose(ours[ok], theirs[ok], atol=1e-9)
+    # one reference per batch item
+    refs = rng.normal(size=(200, 6, 3)) * 0.1
+    per = rigid_fits(refs, apply(T, refs))
+    np.testing.assert_allclose(per, T, atol=1e-9)
+
+
+def test_assignment_is_the_optimal_one():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        pred = rng.uniform(0, 0.1, (5, 3))
+        pts = pred[rng.permutation(5)] + rng.normal(0, 0.01, (5, 3))
+        rows, cols, dist = assign_points(pred, pts, gate=1.0)
+        best = min(itertools.permutations(range(5)),
+                   key=lambda p: sum(np.linalg.norm(pred[i] - pts[j]) for i, j in enumerate(p)))
+        np.testing.assert_array_equal(cols[np.argsort(rows)], best)
+    rows, cols, _ = assign_points(pred, pts, gate=0.0)
+    assert len(rows) == 0
+    groups = np.array([0, 0, 1, 1, 1])
+    rows, cols, _ = assign_points(pred, pred, gate=1.0, pred_group=groups, pt_group=1 - groups)
+    assert np.all(groups[rows] != groups[cols]) or len(rows) == 0
+
+
+def test_consistent_poses_leave_out_swapped_markers():
+    rng = np.random.default_rng(2)
+    ref = rng.normal(size=(6, 3)) * 0.08
+    T = np.stack([_pose(rng) for _ in range(50)])
+    obs = apply(T, ref) + rng.normal(0, 5e-4, (50, 6, 3))
+    obs[10:20, [1, 2]] = obs[10:20, [2, 1]]                 # two labels swapped
+    obs[30, 3:] = np.nan                                     # three left: no check possible
+    obs[40, [0, 1, 2, 3]] = np.nan                           # two left: no pose
+    Tf, bad = consistent_poses(ref[None], obs[:, None], gate=0.01)
+    Tf, bad = Tf[:, 0], bad[:, 0]
+    expected = np.zeros((50, 6), bool)
+    expected[10:20, [1, 2]] = True
+    np.testing.assert_array_equal(bad, expected)
+    ok = np.isfinite(Tf[:, 0, 0])
+    assert not ok[40] and ok.sum() == 49
+    np.testing.assert_allclose(Tf[ok][:, :3, 3], T[ok][:, :3, 3], atol=2e-3)
+
+
+def test_match_segment_finds_a_segment_in_any_pose_and_refuses_its_mirror():
+    rng = np.random.default_rng(3)
+    ref = np.array([[0.0, 0, 0], [0.08, 0, 0], [0.0, 0.1, 0], [0.03, 0.04, 0.06], [0.05, -0.05, 0.02]])
+    for _ in range(10):
+        T = _pose(rng)
+        seg = apply(T, ref)
+        clutter = rng.uniform(-1, 1, (30, 3))
+        pts = np.concatenate([clutter, seg + rng.normal(0, 5e-4, seg.shape)])
+        fit = match_segment(ref, pts, gate=0.01)
+        assert fit is not None and len(fit.rows) == 5
+        np.testing.assert_array_equal(fit.cols[np.argsort(fit.rows)], 30 + np.arange(5))
+        mirror = seg * [-1.0, 1.0, 1.0]                       # the other side's segment
+        fit = match_segment(ref, mirror, gate=0.01)
+        assert fit is None or len(fit.rows) < 5
+
+
+def test_match_segment_ties_need_a_prior():
+    rng = np.random.default_rng(4)
+    ref = rng.normal(size=(4, 3)) * 0.05
+    T1, T2 = _pose(rng), _pose(rng)
+    pts = np.concatenate([apply(T1, ref), apply(T2, ref)])     # two identical segments
+    assert match_segment(ref, pts, gate=0.01) is None
+    fit = match_segment(ref, pts, gate=0.01, prior=apply(T2, ref[:1])[0] + 0.02, pivot=0)
+    np.testing.assert_array_equal(np.sort(fit.cols), np.arange(4, 8))
+
+
+def test_prediction_spread_matches_monte_carlo():
+    rng = np.random.default_rng(5)
+    line = np.array([[0.0, 0, 0], [0.3, 0.01, 0.0], [0.1, -0.005, 0.004], [0.15, 0.08, 0.0]])
+    used = np.array([[True, True, True, False]])
+    spread = prediction_spread(line, used, 1e-3)[0]
+    sims = []
+    for _ in range(400):
+        noisy = line[:3] + rng.normal(0, 1e-3, (3, 3))
+        Tn = rigid_fits(line[:3], noisy)
+        sims.append(np.linalg.norm(apply(Tn, line[3:])[0] - line[3]))
+    rms = np.sqrt(np.mean(np.square(sims)))
+    assert 0.3 < spread[3] / rms < 3.0                        # an order-of-magnitude bound
+    assert spread[3] > 10 * 1e-3                               # nearly collinear: poor
+    assert np.isinf(prediction_spread(line, np.array([[True, True, False, False]]), 1e-3)).all()
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_icp_with_scale_recovers_a_similarity(scale):
+    from capture.segment_fit import icp_assign
+    rng = np.random.default_rng(6)
+    ref = rng.normal(size=(10, 3)) * 0.2
+    T = np.eye(4)
+    T[:3, :3] = scale * Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    T[:3, 3] = [0.02, -0.01, 0.0]
+    pts = apply(T, ref)[rng.permutation(10)]
+    fit = icp_assign(ref, pts, np.diag([scale, scale, scale, 1.0]), (0.2, 0.1, 0.01), scale=True)
+    np.testing.assert_allclose(fit.T, T, atol=1e-9)
