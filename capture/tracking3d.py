@@ -95,6 +95,63 @@ class Tracks:
 
 
 @numba.njit(cache=True, nogil=True)
+def _distances(last, vel, last_f, grp, alive, f, X, group, p0, m):  # pragma: no cover
+    """Distances (n_alive, m) from each live track's prediction at frame f to the frame's points
+    (rows p0 .. p0 + m - 1); inf across colour groups."""
+    n_alive = alive.shape[0]
+    D = np.full((n_alive, m), np.inf)
+    for a in range(n_alive):
+        t = alive[a]
+        dt = f - last_f[t]
+        for j in range(m):
+            if grp[t] == group[p0 + j]:
+                d = 0.0
+                for c in range(3):
+                    e = X[p0 + j, c] - (last[t, c] + vel[t, c] * dt)
+                    d += e * e
+                D[a, j] = np.sqrt(d)
+    return D
+
+
+@numba.njit(cache=True, nogil=True)
+def _links(D, gates, ambiguity, alive):  # pragma: no cover
+    """The point (-1: none) each live track links to: its nearest, within its gate, nearest to
+    it of all tracks, and unambiguous both ways; and the number of links refused as ambiguous."""
+    n_alive, m = D.shape
+    best_t = np.full(n_alive, np.inf)
+    second_t = np.full(n_alive, np.inf)
+    arg_t = np.full(n_alive, -1)
+    best_p = np.full(m, np.inf)
+    second_p = np.full(m, np.inf)
+    for a in range(n_alive):
+        for j in range(m):
+            d = D[a, j]
+            if d < best_t[a]:
+                second_t[a] = best_t[a]
+                best_t[a] = d
+                arg_t[a] = j
+            elif d < second_t[a]:
+                second_t[a] = d
+            if d < best_p[j]:
+                second_p[j] = best_p[j]
+                best_p[j] = d
+            elif d < second_p[j]:
+                second_p[j] = d
+    linked = np.full(m, -1)
+    refused = 0
+    for a in range(n_alive):
+        j = arg_t[a]
+        d = best_t[a]
+        if j < 0 or d > gates[a] or best_p[j] < d:
+            continue                      # no point near, or the point is nearer another track
+        if second_t[a] - d <= ambiguity or second_p[j] - d <= ambiguity:
+            refused += 1
+            continue
+        linked[j] = alive[a]
+    return linked, refused
+
+
+@numba.njit(cache=True, nogil=True)
 def _link_kernel(slices, X, group, gate, first_gate, ambiguity, max_gap, track):  # pragma: no cover
     """Frame-by-frame linking; writes each point's track id into `track`; returns
     (number of tracks, number of ambiguous links refused)."""
@@ -106,118 +163,55 @@ def _link_kernel(slices, X, group, gate, first_gate, ambiguity, max_gap, track):
     length = np.zeros(n_pts, np.int64)
     grp = np.empty(n_pts, np.int64)
     alive = np.empty(n_pts, np.int64)
-    n_alive = 0
-    n_tracks = 0
-    refused = 0
-    big = 1e300
+    n_alive = n_tracks = refused = 0
     for f in range(slices.shape[0] - 1):
-        p0, p1 = slices[f], slices[f + 1]
-        m = p1 - p0
-        # keep the tracks still within max_gap
+        p0, m = slices[f], slices[f + 1] - slices[f]
         k = 0
-        for a in range(n_alive):
-            t = alive[a]
-            if f - last_f[t] <= max_gap + 1:
-                alive[k] = t
+        for a in range(n_alive):                           # tracks within max_gap
+            if f - last_f[alive[a]] <= max_gap + 1:
+                alive[k] = alive[a]
                 k += 1
         n_alive = k
-        pred = np.empty((n_alive, 3))
-        for a in range(n_alive):
-            t = alive[a]
-            dt = f - last_f[t]
-            for c in range(3):
-                pred[a, c] = last[t, c] + vel[t, c] * dt
-        D = np.full((n_alive, m), big)
-        for a in range(n_alive):
-            for j in range(m):
-                if grp[alive[a]] == group[p0 + j]:
-                    d = 0.0
-                    for c in range(3):
-                        e = X[p0 + j, c] - pred[a, c]
-                        d += e * e
-                    D[a, j] = np.sqrt(d)
-        # nearest and next-nearest along rows (tracks) and columns (points)
-        best_t = np.full(n_alive, big)
-        second_t = np.full(n_alive, big)
-        arg_t = np.full(n_alive, -1)
-        best_p = np.full(m, big)
-        second_p = np.full(m, big)
-        for a in range(n_alive):
-            for j in range(m):
-                d = D[a, j]
-                if d < best_t[a]:
-                    second_t[a] = best_t[a]
-                    best_t[a] = d
-                    arg_t[a] = j
-                elif d < second_t[a]:
-                    second_t[a] = d
-                if d < best_p[j]:
-                    second_p[j] = best_p[j]
-                    best_p[j] = d
-                elif d < second_p[j]:
-                    second_p[j] = d
-        linked = np.full(m, -1)
-        for a in range(n_alive):
-            j = arg_t[a]
-            d = best_t[a]
-            g = gate if has_vel[alive[a]] else first_gate
-            if j < 0 or d > g or best_p[j] < d:
-                continue                      # no point near, or the point is nearer another track
-            if second_t[a] - d <= ambiguity or second_p[j] - d <= ambiguity:
-                refused += 1
-                continue
-            linked[j] = alive[a]
-        # update linked tracks, start new ones
-        k = n_alive
-        for j in range(m):
-            p = p0 + j
-            t = linked[j]
-            if t >= 0:
-                dt = f - last_f[t]
-                for c in range(3):
-                    vel[t, c] = (X[p, c] - last[t, c]) / dt
-                    last[t, c] = X[p, c]
-                last_f[t] = f
-                length[t] += 1
-                has_vel[t] = True
-                track[p] = t
+        live = alive[:n_alive].copy()
+        gates = np.where(has_vel[live], gate, first_gate)
+        linked, r = _links(_distances(last, vel, last_f, grp, live, f, X, group, p0, m), gates,
+                           ambiguity, live)
+        refused += r
         new_first = n_tracks
         for j in range(m):
-            if linked[j] < 0:
-                p = p0 + j
+            p, t = p0 + j, linked[j]
+            if t < 0:                                       # a new track
                 t = n_tracks
                 n_tracks += 1
-                for c in range(3):
-                    last[t, c] = X[p, c]
-                last_f[t] = f
-                length[t] = 1
+                length[t] = 0
                 grp[t] = group[p]
-                track[p] = t
-                alive[k] = t
-                k += 1
-        n_alive = k
-        # a new track borrows the velocity of the nearest established track linked this frame
-        for t in range(new_first, n_tracks):
-            dmin = big
+                alive[n_alive] = t
+                n_alive += 1
+            else:
+                for c in range(3):
+                    vel[t, c] = (X[p, c] - last[t, c]) / (f - last_f[t])
+                has_vel[t] = True
+            for c in range(3):
+                last[t, c] = X[p, c]
+            last_f[t] = f
+            length[t] += 1
+            track[p] = t
+        for t in range(new_first, n_tracks):    # borrow the nearest established track's velocity
+            dmin = np.inf
             for j in range(m):
                 s = linked[j]
                 if s >= 0 and length[s] >= 2:
-                    d = 0.0
-                    for c in range(3):
-                        e = last[s, c] - last[t, c]
-                        d += e * e
+                    d = (last[s, 0] - last[t, 0]) ** 2 + (last[s, 1] - last[t, 1]) ** 2 + \
+                        (last[s, 2] - last[t, 2]) ** 2
                     if d < dmin:
                         dmin = d
                         has_vel[t] = True
-                        for c in range(3):
-                            vel[t, c] = vel[s, c]
-        # tracks refused or unmatched this frame end if they cannot bridge a gap
-        if max_gap == 0:
+                        vel[t] = vel[s]
+        if max_gap == 0:                        # tracks not linked this frame end
             k = 0
             for a in range(n_alive):
-                t = alive[a]
-                if last_f[t] == f:
-                    alive[k] = t
+                if last_f[alive[a]] == f:
+                    alive[k] = alive[a]
                     k += 1
             n_alive = k
     return n_tracks, refused
