@@ -336,16 +336,21 @@ def _resolve_groups(groups) -> dict[str, ColourRange]:
 
 def _fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Least-squares circle (Kasa 1976) through points (n, 2): centre, radius, RMS residual."""
-    A = np.column_stack([pts, np.ones(len(pts))])
-    b = -(pts ** 2).sum(axis=1)
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    m = pts.mean(axis=0)
+    q = pts - m                                   # centred: well conditioned normal equations
+    A = np.column_stack([q, np.ones(len(q))])
+    b = -(q ** 2).sum(axis=1)
+    try:
+        sol = np.linalg.solve(A.T @ A, A.T @ b)
+    except np.linalg.LinAlgError:
+        return m, np.nan, np.inf
     centre = -0.5 * sol[:2]
     r2 = centre @ centre - sol[2]
     if not r2 > 0:
-        return centre, np.nan, np.inf
+        return centre + m, np.nan, np.inf
     r = float(np.sqrt(r2))
-    res = np.hypot(*(pts - centre).T) - r
-    return centre, r, float(np.sqrt(np.mean(res ** 2)))
+    res = np.hypot(*(q - centre).T) - r
+    return centre + m, r, float(np.sqrt(np.mean(res ** 2)))
 
 
 def _round_enough(rms: float, radius: float) -> bool:
@@ -388,15 +393,14 @@ def _split_merged(contour: np.ndarray, radius_eq: float):
     return out
 
 
-def _blob_centres(bgr, mask, stats, labels_img, k, min_circularity, split):
-    """Centres (m, 2), radii, areas and split flags of connected component k (m = 0, 1 or 2)."""
-    h, w = mask.shape
-    x, y, bw, bh = stats[k, :4]
+def _blob_centres(bgr, contour, min_circularity, split):
+    """Centres (m, 2), radii, areas and split flag of the blob outlined by `contour` (m = 1 or
+    2), or None when it is rejected."""
+    h, w = bgr.shape[:2]
+    x, y, bw, bh = cv2.boundingRect(contour)
     x0, y0, x1, y1 = max(x - 3, 0), max(y - 3, 0), min(x + bw + 3, w), min(y + bh + 3, h)
-    comp = (labels_img[y0:y1, x0:x1] == k).astype(np.uint8) * 255
-    found, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    c = max(found, key=cv2.contourArea)
-    filled = np.zeros_like(comp)
+    filled = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    c = contour - [x0, y0]
     cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
     arc = cv2.arcLength(c, True)
     area = cv2.contourArea(c) + 0.5 * arc              # pixel-centre outline -> pixel area
@@ -453,12 +457,12 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
     centres, radii, areas, group, was_split = [], [], [], [], []
     rejected = 0
     for g, rng in enumerate(ranges.values()):
-        mask = rng.mask(hsv)
-        n, labels_img, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        size = stats[1:, cv2.CC_STAT_AREA]
-        keep = np.flatnonzero((size >= min_area) & ((size <= max_area) if max_area is not None else True)) + 1
-        for k in keep:                                # blobs of one image and group
-            got = _blob_centres(bgr, mask, stats, labels_img, k, min_circularity, split)
+        found, _ = cv2.findContours(rng.mask(hsv), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for contour in found:                         # blobs of one image and group
+            area = cv2.contourArea(contour) + 0.5 * cv2.arcLength(contour, True)
+            if area < min_area or (max_area is not None and area > max_area):
+                continue
+            got = _blob_centres(bgr, contour, min_circularity, split)
             if got is None:
                 rejected += 1
                 continue

@@ -21,16 +21,23 @@ Dynamic trials (:func:`label_trial`)
 ------------------------------------
 Labels are given to whole tracks (:mod:`capture.tracking3d`), segment by segment:
 
-1. **Seeding.** In one frame (the one with the most points at first), the subject's static
-   geometry is placed by the walking direction and the points' centroid and fitted as in the
-   static trial, segment by segment from rotations of up to 60 degrees about the lateral
-   axis (a leg in swing), with this subject's exact geometry and the tight ``gate``.
+1. **Seeding.** In one frame (at first the one whose unlabelled points belong to the longest
+   tracks), each segment without a pose is found among the points from this subject's exact
+   geometry, in whatever pose it is (:func:`capture.segment_fit.match_segment`: triples of
+   points at the distances of triples of the segment's markers, scored by the other
+   markers they predict; a mirror image fits the triangle, not the rest), proximal to
+   distal, the parent's pose telling where the segment's joint region should be; markers of
+   the segment already labelled in that frame take part and must keep their labels.
 2. **Propagation.** In every frame, each segment's pose is fitted to its labelled markers
    (trimmed: a marker that breaks the segment's rigid geometry is left out, see
    :func:`capture.segment_fit.consistent_poses`), and predicts its missing markers. An
    unlabelled track takes the label whose prediction it follows, within ``gate`` in every
    frame where that label is predicted and free; competing tracks are taken best first, one
-   track per label at a time. A track that follows a prediction in some frames and not in
+   track per label at a time. Where the markers a pose is fitted to are nearly collinear (the
+   foot's heel, toe and fifth metatarsal when the first is hidden) the prediction of the
+   others is weak (:func:`capture.segment_fit.prediction_spread`), and a track follows a
+   label there when its distances to the segment's labelled markers are the label's
+   (trilateration). A track that follows a prediction in some frames and not in
    others is split where it changes (two markers swapped by the tracker).
 3. **Swaps.** A labelled track whose points are left out of their segment's fit is split
    there; the pieces go back to step 2 (counted as swaps corrected).
