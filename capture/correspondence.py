@@ -42,7 +42,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from calibration.rig import CameraRig
 from capture.blobs import BlobTable
@@ -50,10 +49,6 @@ from capture.triangulation import triangulate
 from kinematics.validation import MarkerlabError
 
 __all__ = ["CorrespondenceError", "FramePoints", "reconstruct_frames"]
-
-# Key spacing of the (x, y, key) KD-trees: blobs of different frames or groups are this many
-# pixels apart, so that a radius search never crosses frames.
-_KEY_SPACING = 1.0e5
 
 
 class CorrespondenceError(MarkerlabError):
@@ -159,7 +154,7 @@ class _CameraChunk:
     key: np.ndarray         # (n,) frame-in-chunk * n_groups + group, sorted
     xh: np.ndarray          # (n, 3) undistorted normalised homogeneous points
     ray: np.ndarray         # (n, 3) unit ray directions, lab
-    tree: cKDTree | None    # (x, y, key * spacing) of the blobs
+    uv: np.ndarray          # (n, 2) distorted pixels
 
 
 def _chunk(cam, table: BlobTable, lo: int, hi: int, f0: int, n_groups: int) -> _CameraChunk:
@@ -173,9 +168,7 @@ def _chunk(cam, table: BlobTable, lo: int, hi: int, f0: int, n_groups: int) -> _
     xh = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     ray = xh @ cam.rotation_matrix
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    uv = table.centres[rows]
-    tree = cKDTree(np.column_stack([uv, key * _KEY_SPACING])) if len(rows) else None
-    return _CameraChunk(rows, key, xh, ray, tree)
+    return _CameraChunk(rows, key, xh, ray, np.ascontiguousarray(table.centres[rows]))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -252,21 +245,35 @@ def _pair_candidates(rig, cams, i: int, j: int, epipolar_px: float):
     return a[front], b[front], X[front]
 
 
+@numba.njit(cache=True, nogil=True)
+def _nearest_kernel(lo, hi, uv, q, radius, out):  # pragma: no cover
+    """For each query q[i] (2,), the index in lo[i]:hi[i] of the nearest uv within radius (-1)."""
+    r2 = radius * radius
+    for i in range(q.shape[0]):
+        best = r2
+        out[i] = -1
+        for j in range(lo[i], hi[i]):
+            d = (uv[j, 0] - q[i, 0]) ** 2 + (uv[j, 1] - q[i, 1]) ** 2
+            if d <= best:
+                best = d
+                out[i] = j
+
+
 def _support(rig, cams, X: np.ndarray, key: np.ndarray, k: int, support_px: float) -> np.ndarray:
     """Row (in camera k's table) of the blob nearest each point's projection, -1 if none near."""
     out = np.full(len(X), -1, np.int64)
-    if cams[k].tree is None or not len(X):
+    ck = cams[k]
+    if not len(ck.rows) or not len(X):
         return out
     uv = rig[k].project(X)
-    ok = np.isfinite(uv).all(axis=1)
-    if not ok.any():
+    ok = np.flatnonzero(np.isfinite(uv).all(axis=1))
+    if not len(ok):
         return out
-    q = np.column_stack([uv[ok], key[ok] * _KEY_SPACING])
-    dist, idx = cams[k].tree.query(q, k=1, distance_upper_bound=support_px)
-    hit = np.isfinite(dist)
-    rows = np.full(ok.sum(), -1, np.int64)
-    rows[hit] = cams[k].rows[idx[hit]]
-    out[ok] = rows
+    lo = np.searchsorted(ck.key, key[ok], side="left")     # the blobs of the same frame and group
+    hi = np.searchsorted(ck.key, key[ok], side="right")
+    idx = np.empty(len(ok), np.int64)
+    _nearest_kernel(lo, hi, ck.uv, np.ascontiguousarray(uv[ok]), float(support_px), idx)
+    out[ok] = np.where(idx >= 0, ck.rows[np.maximum(idx, 0)], -1)
     return out
 
 
