@@ -440,6 +440,11 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
     if not isinstance(static, Tracks):
         raise LabellingError(f"Expected the static trial's Tracks (link_tracks), got {type(static).__name__}.")
     P, Pg, _, spread = _static_points(static, min_fraction)
+    if len(P) < 3:
+        raise StaticLabellingError(
+            f"The static trial has {len(P)} points seen in {100 * min_fraction:.0f} % of its "
+            f"{static.n_frames} frames; labelling needs the markers seen standing still. Check "
+            "that the static trial shows the subject and that the calibration is right.")
     extra = dict(extra_segments or {})
     fits: dict = {}
     if hand_labels is None:

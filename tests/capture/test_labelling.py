@@ -191,6 +191,20 @@ def test_static_subject_not_standing_names_the_segments():
     assert len(failed) >= 3 and "hand_labels" in str(err.value)
 
 
+def test_the_static_trial_itself_is_labelled_by_label_trial():
+    scene, tracks, labeller = _static(1, groups=True)
+    traj, report = label_trial(labeller, tracks, rate=scene.rate)
+    right, wrong = _right_and_wrong(traj, scene)
+    assert wrong.sum() == 0 and report.labelled_fraction == 1.0
+    assert right.sum() == len(tracks.points)
+
+
+def test_static_trial_where_the_subject_walks():
+    walk, pts, _, _, _ = _walking(0)
+    with pytest.raises(StaticLabellingError, match="did not stand still"):
+        label_static(MODEL, link_tracks(pts))
+
+
 def test_swapped_tracks_are_split_and_relabelled():
     """Tracks handed over swapped: RTH1 and RTH2 exchange tracks from frame 50, as a tracker
     would when the two crossed; the labeller splits both and labels every sample right."""
