@@ -70,7 +70,7 @@ from capture.segment_fit import (
     assign_points,
     fit_segments,
     icp_assign,
-    resolve_assignment,
+    match_segment,
     rigid_fits,
 )
 from capture.tracking3d import Tracks
@@ -290,8 +290,38 @@ def _static_points(tracks: Tracks, min_fraction: float):
 
 # --------------------------------------------------------------------------- static trial
 
-def _fit_template(template_pos, seg_rows, parent, pivot, P, Pg, label_group, forward, max_turn):
-    """Place, scale and fit the template; returns (point per label (-1 none), per-segment fits)."""
+def _match_plates(template_pos, posed, clusters, P, label_group, Pg) -> dict[int, int]:
+    """Cluster plates found by their exact shape (the template's, unscaled: plates are made, not
+    grown) near where the posed template puts them: {label row: point}."""
+    fixed: dict[int, int] = {}
+    for rows in clusters.values():
+        if len(rows) < 3:
+            continue
+        free = np.setdiff1d(np.arange(len(P)), list(fixed.values()))
+        fit = match_segment(template_pos[rows], P[free], 0.012, tol=0.008, prior=posed[rows[0]], pivot=0,
+                            reach=0.12, ref_group=None if label_group is None else label_group[rows],
+                            pt_group=Pg[free])
+        if fit is not None and len(fit.rows) == len(rows):
+            fixed.update({int(rows[r]): int(free[c]) for r, c in zip(fit.rows, fit.cols)})
+    return fixed
+
+
+def _assign_with_fixed(posed, poses, seg_rows, P, gate, fixed, label_group, Pg) -> np.ndarray:
+    """resolve_assignment of the markers not in `fixed` to the points not in it, then `fixed`."""
+    point = np.full(len(posed), -1, np.int64)
+    rows = np.setdiff1d(np.arange(len(posed)), list(fixed))
+    pts = np.setdiff1d(np.arange(len(P)), list(fixed.values()))
+    pred = _predictions(posed, poses, seg_rows)
+    r, c, _ = assign_points(pred[rows], P[pts], gate, None if label_group is None else label_group[rows], Pg[pts])
+    point[rows[r]] = pts[c]
+    for k, v in fixed.items():
+        point[k] = v
+    return point
+
+
+def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_group, forward, max_turn):
+    """Place, scale and fit the template; returns (point per label (-1 none), per-segment fits,
+    the direction the subject faces)."""
     f = _horizontal(forward)
     lateral = np.cross(_UP, f)
     z90 = np.percentile(P[:, 2], 90) if len(P) else 1.0
@@ -317,8 +347,9 @@ def _fit_template(template_pos, seg_rows, parent, pivot, P, Pg, label_group, for
     fits = fit_segments(posed, seg_rows, par, piv, P, np.eye(4), lateral, (-20.0, 0.0, 20.0),
                         (0.10, 0.07, 0.05), ref_group=label_group, pt_group=Pg)
     poses = {n: (ft.T if ft is not None else np.eye(4)) for n, ft in fits.items()}
+    fixed = _match_plates(template_pos, posed, clusters, P, label_group, Pg)
     for gate in (0.06, 0.05):              # assign all at once, refit each segment, again
-        point = resolve_assignment(posed, poses, seg_rows, P, gate, ref_group=label_group, pt_group=Pg)
+        point = _assign_with_fixed(posed, poses, seg_rows, P, gate, fixed, label_group, Pg)
         for n, rows in seg_rows.items():
             got = rows[point[rows] >= 0]
             if len(got) >= 3:
@@ -331,13 +362,19 @@ def _fit_template(template_pos, seg_rows, parent, pivot, P, Pg, label_group, for
     return point, fits, facing
 
 
+def _predictions(posed, poses, seg_rows) -> np.ndarray:
+    """Each template marker's position from its segment's pose (L, 3); NaN without a pose."""
+    pred = np.full((len(posed), 3), np.nan)
+    for n, T in poses.items():
+        pred[seg_rows[n]] = apply(T, posed[seg_rows[n]])
+    return pred
+
+
 def _leftovers(posed, poses, seg_rows, P, point, label_group, Pg, gate: float = 0.08) -> None:
     """Give template markers still without a point the leftover point that is mutually nearest
     (within `gate`, and nearer than any rival by half again): a marker placed farther from its
     template site than the others. Modifies `point` in place."""
-    pred = np.full((len(posed), 3), np.nan)
-    for n, T in poses.items():
-        pred[seg_rows[n]] = apply(T, posed[seg_rows[n]])
+    pred = _predictions(posed, poses, seg_rows)
     labs = np.flatnonzero((point < 0) & np.isfinite(pred[:, 0]))
     free = np.setdiff1d(np.arange(len(P)), point[point >= 0])
     if not len(labs) or not len(free):
@@ -471,8 +508,10 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
     seg_rows = {n: np.flatnonzero(seg_of == s) for s, n in enumerate(names)}
     facing = _horizontal(forward)
     if hand_labels is None:
-        point, fits, facing = _fit_template(pos, seg_rows, parent, _pivots(pos, seg_of, parent), P, Pg,
-                                            lgroup, forward, max_turn_deg)
+        clusters = {n: np.array([labels.index(k) for k in model.segments[n].cluster if k in labels], int)
+                    for n in names}
+        point, fits, facing = _fit_template(pos, seg_rows, clusters, parent, _pivots(pos, seg_of, parent),
+                                            P, Pg, lgroup, forward, max_turn_deg)
     else:
         rows, cols, _ = assign_points(pos, P, 0.02, lgroup, Pg)
         point = np.full(len(labels), -1, np.int64)

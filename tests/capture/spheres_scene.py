@@ -7,8 +7,9 @@ with the occlusion a camera would see and the noise a blob detector leaves:
   ``kind="colour"`` gives the landmark spheres, 1 sphere radius off their sites; the cluster
   spheres sit one radius above the plate's tag centres; ``four_sphere_plates`` adds a fourth
   sphere per plate, as labs' 4-marker plates have);
-- optionally each marker moved off its site by a random offset along the skin, fixed in its
-  segment, and each plate turned about its normal (another subject, another experimenter);
+- optionally each landmark moved off its site by a random offset along the skin, fixed in its
+  segment, and each cluster plate moved by twice as much (its spheres together: the plate is
+  rigid) and turned about its normal (another subject, another experimenter);
 - occlusion by the body: a sphere is hidden from a camera when the line of sight to its centre
   passes within ``0.5 radius`` of a body capsule's surface (the legs, the pelvis, the feet,
   each other);
@@ -98,13 +99,18 @@ def sphere_scene(*, static: bool = False, frames: int = 100, rate: float = 50.0,
     labels = tuple(points)
     P = np.stack([points[k] for k in labels], axis=1)
     if placement_sd:                # the same offset of a marker in every trial of the subject
-        off = np.array([np.random.default_rng([seed, 12, zlib.crc32(k.encode())]).normal(0.0, placement_sd, 3)
-                        for k in labels])
+        # a landmark moves on its own; a plate's spheres move together, by twice as much (the plate
+        # is rigid: one offset, along the skin under the plate's centre)
+        plate = {k: seg for seg, labs in CLUSTERS.items() for k in labs + (labs[0][:-1] + "4",)}
         R = np.stack([state.T_lab_seg[segment[k]][:, :3, :3] for k in labels], axis=1)
         t = np.stack([state.T_lab_seg[segment[k]][:, :3, 3] for k in labels], axis=1)
         local = np.einsum("mji,mj->mi", R[0], P[0] - t[0])             # in the segment frame
-        radial = local * [1.0, 0.0, 1.0]                               # off the long (y) axis
+        where = np.array([local[[j for j, o in enumerate(labels) if plate.get(o) == plate[lab]]].mean(axis=0)
+                          if lab in plate else local[k] for k, lab in enumerate(labels)])
+        radial = where * [1.0, 0.0, 1.0]                               # off the long (y) axis
         radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        off = np.array([np.random.default_rng([seed, 12, zlib.crc32(plate.get(k, k).encode())])
+                        .normal(0.0, placement_sd * (2 if k in plate else 1), 3) for k in labels])
         off -= np.sum(off * radial, axis=1, keepdims=True) * radial    # along the skin
         P = P + np.einsum("fmij,mj->fmi", R, off)
     caps = [(a, b, rad) for _, a, b, rad, _ in geo.capsules]

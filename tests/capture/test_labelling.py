@@ -2,7 +2,8 @@
 
 Blobs come from tests/capture/spheres_scene.py (default 4-camera rig, 0.3 px noise, body
 occlusion, 3 % dropouts); each marker is moved off its site by a random 1 cm offset along the
-skin and each plate turned by about 10 degrees, so that the subject differs from the template.
+skin, each cluster plate by 2 cm and turned by about 10 degrees, so that the subject differs
+from the template.
 A labelled sample is right when it lies within 10 mm of that marker's true position; it is
 wrong when it lies within 10 mm of another marker.
 """
@@ -108,7 +109,7 @@ def test_walking_trial_labels(groups, seed):
     walk, pts, ids, traj, report = _walking(seed, groups)
     truth = S.point_truth(pts, ids, walk)
     right, wrong = _right_and_wrong(traj, walk)
-    assert right.sum() / (truth >= 0).sum() >= 0.995          # measured 100 %
+    assert right.sum() / (truth >= 0).sum() >= 0.995          # measured 99.94-100 %
     runs = gap_runs(wrong)
     assert not len(runs[0]) or (runs[2] - runs[1]).max() <= 2  # measured: no wrong sample
     assert report.labelled_fraction >= 0.995
