@@ -298,7 +298,7 @@ def _match_plates(template_pos, posed, clusters, P, label_group, Pg) -> dict[int
         if len(rows) < 3:
             continue
         free = np.setdiff1d(np.arange(len(P)), list(fixed.values()))
-        fit = match_segment(template_pos[rows], P[free], 0.012, tol=0.008, prior=posed[rows[0]], pivot=0,
+        fit = match_segment(template_pos[rows], P[free], 0.012, tol=0.008, prior=posed[rows],
                             reach=0.12, ref_group=None if label_group is None else label_group[rows],
                             pt_group=Pg[free])
         if fit is not None and len(fit.rows) == len(rows):

@@ -250,9 +250,11 @@ def match_segment(ref, pts, gate: float, *, tol: float | None = None, prior=None
         A predicted marker within this of a point matches it, metres.
     tol : float, optional
         Tolerance on each inter-marker distance, metres (default 0.6 gate).
-    prior : array_like of shape (3,), optional
-        Where the marker `pivot` is expected (e.g. from the parent segment), lab metres;
-        hypotheses putting it farther than `reach` are refused, and near-ties go to the nearest.
+    prior : array_like of shape (3,) or (k, 3), optional
+        Where the marker `pivot` is expected (e.g. from the parent segment), or where every
+        marker is (NaN rows: unknown), lab metres; hypotheses farther than `reach` (RMS over the
+        markers) are refused, and of those matching as many markers about as well (RMS within
+        half of `tol`), the nearest is taken.
     ref_group, pt_group : ndarray of int, optional
         Colour groups of the markers and points (-1: any).
 
@@ -279,16 +281,27 @@ def match_segment(ref, pts, gate: float, *, tol: float | None = None, prior=None
     hit = dist < gate
     count = hit.sum(axis=1)
     rms = np.sqrt(np.where(hit, dist ** 2, 0).sum(axis=1) / np.maximum(count, 1))
-    away = np.zeros(len(T)) if prior is None else np.linalg.norm(pred[:, pivot] - prior, axis=1)
+    if prior is None:
+        away = np.zeros(len(T))
+    else:
+        prior = np.asarray(prior, float)
+        if prior.ndim == 1:                                      # where the pivot should be
+            away = np.linalg.norm(pred[:, pivot] - prior, axis=1)
+        else:                                                    # where every marker should be
+            seen = np.isfinite(prior[:, 0]) & np.isfinite(ref[:, 0])
+            away = np.sqrt(np.mean(np.sum((pred[:, seen] - prior[seen]) ** 2, axis=-1), axis=1))
     ok = (count >= 3) & (away <= reach)
     if not ok.any():
         return None
-    order = np.lexsort((away if prior is not None else rms, rms.round(3), -count))
-    order = order[ok[order]]
-    best = order[0]
+    # most markers matched; among those fitting as well (within the distance tolerance), the one
+    # nearest the prior, else the smallest RMS (refused if another place fits about as well)
+    top = ok & (count == count[ok].max())
+    close = top & (rms <= rms[top].min() + 0.5 * tol)
+    key = away if prior is not None else rms
+    best = int(np.flatnonzero(close)[np.argmin(key[close])])
     sets = np.where(hit, idx, -1)
-    rivals = order[(count[order] == count[best]) & np.any(sets[order] != sets[best], axis=1)]
-    if len(rivals) and prior is None and rms[rivals[0]] - rms[best] < 0.2 * gate:
+    rivals = np.flatnonzero(top & np.any(sets != sets[best], axis=1))
+    if len(rivals) and prior is None and rms[rivals].min() - rms[best] < 0.2 * gate:
         return None                                              # two places fit as well
     known = np.flatnonzero(np.isfinite(ref[:, 0]))
     fit = icp_assign(ref[known], pts, T[best], (gate,), pt_group=pt_group,

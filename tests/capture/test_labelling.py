@@ -62,7 +62,7 @@ def _static(seed=0, groups=False, **kw):
 
 @cache
 def _walking(seed=0, groups=False, four_sphere_plates=False):
-    scene, _, labeller = _static(seed, groups)
+    scene, _, labeller = _static(seed, groups, four_sphere_plates=four_sphere_plates)
     walk = S.sphere_scene(frames=100, four_sphere_plates=four_sphere_plates, **_subject(seed))
     pts, ids = _observe(walk, seed + 100, groups)
     worn = [k for k in labeller.labels if k in walk.labels]
@@ -85,12 +85,17 @@ def _right_and_wrong(traj, scene):
 
 
 @pytest.mark.parametrize("kw", [dict(height=1.62), dict(height=1.88, static_heading_deg=20.0),
-                                dict(height=1.75, position=(0.9, -0.2)), dict(groups=True)],
-                         ids=["short", "tall-turned-20deg", "elsewhere", "3-colour-groups"])
+                                dict(height=1.75, position=(0.9, -0.2)), dict(groups=True),
+                                dict(four_sphere_plates=True)],
+                         ids=["short", "tall-turned-20deg", "elsewhere", "3-colour-groups",
+                              "4-sphere-plates"])
 def test_static_trial_is_labelled_from_the_template(kw):
+    """The 4-sphere plates are parallelograms: the template's 3-sphere plate fits two of their
+    triangles (turned half a turn); the one the posed template predicts is taken."""
     scene, tracks, labeller = _static(**kw)
     assert isinstance(labeller, CalibratedLabeller)
-    assert set(labeller.labels) >= set(scene.labels) and labeller.missing == ()
+    assert set(labeller.labels) >= set(scene.labels) - {"SAC4", "RTH4", "LTH4", "RSH4", "LSH4"}
+    assert labeller.missing == ()
     truth = scene.positions.mean(axis=0)
     for k, lab in enumerate(labeller.labels):
         if lab in scene.labels:

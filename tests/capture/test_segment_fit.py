@@ -128,3 +128,18 @@ def test_icp_with_scale_recovers_a_similarity(scale):
     pts = apply(T, ref)[rng.permutation(10)]
     fit = icp_assign(ref, pts, np.diag([scale, scale, scale, 1.0]), (0.2, 0.1, 0.01), scale=True)
     np.testing.assert_allclose(fit.T, T, atol=1e-9)
+
+
+def test_a_plate_of_four_spheres_fits_a_three_sphere_plate_twice():
+    """A parallelogram holds two copies of the triangle of three of its corners (half a turn
+    apart): without a prior the match is refused, with each marker's expected position the
+    nearer copy is taken."""
+    rng = np.random.default_rng(7)
+    p = 0.1
+    ref = np.array([[0.0, -p, 0.0], [0.4 * p, 0.0, 0.0], [0.0, p, 0.0]])
+    T = _pose(rng)
+    plate = apply(T, np.vstack([ref, ref[0] + ref[2] - ref[1]]))
+    assert match_segment(ref, plate, gate=0.01) is None
+    expected = apply(T, ref) + rng.normal(0, 0.02, (3, 3))    # a template 2 cm off
+    fit = match_segment(ref, plate, gate=0.01, prior=expected)
+    np.testing.assert_array_equal(fit.cols[np.argsort(fit.rows)], [0, 1, 2])
