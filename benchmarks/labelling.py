@@ -121,19 +121,21 @@ def _truth_of_views(views, ids):
 
 
 def _labels_right(traj, scene, pts, ids):
-    """Share of the template markers' reconstructed samples labelled right, and wrong labels."""
+    """Share of the template markers' reconstructed samples (frame, marker) whose label's column
+    holds them (within 10 mm) in that frame, and the samples carrying another marker's label."""
     truth = S.point_truth(pts, ids, scene)
-    truth = np.where(np.isin(truth, [scene.labels.index(k) for k in traj.labels if k in scene.labels]),
-                     truth, -1)
-    right = wrong = 0
-    for k, lab in enumerate(traj.labels):
-        if lab not in scene.labels:
-            continue
-        d = np.linalg.norm(traj.positions[:, k, None] - scene.positions, axis=-1)   # (F, M)
+    present = np.zeros((scene.n_frames, len(scene.labels)), bool)
+    present[pts.frame[truth >= 0], truth[truth >= 0]] = True
+    ours = [k for k in traj.labels if k in scene.labels]
+    present = present[:, [scene.labels.index(k) for k in ours]]
+    right = np.zeros_like(present)
+    wrong = 0
+    for j, lab in enumerate(ours):
+        d = np.linalg.norm(traj.positions[:, traj.labels.index(lab), None] - scene.positions, axis=-1)
         own = scene.labels.index(lab)
-        right += int(np.sum(d[:, own] < 0.01))
+        right[:, j] = d[:, own] < 0.01
         wrong += int(np.sum((d.min(axis=1) < 0.01) & (d.argmin(axis=1) != own)))
-    return right / max(int((truth >= 0).sum()), 1), wrong
+    return (right & present).sum() / max(int(present.sum()), 1), wrong
 
 
 def run_rig(n_cams: int, args):

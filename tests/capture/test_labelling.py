@@ -114,7 +114,11 @@ def test_walking_trial_labels(groups, seed):
     walk, pts, ids, traj, report = _walking(seed, groups)
     truth = S.point_truth(pts, ids, walk)
     right, wrong = _right_and_wrong(traj, walk)
-    assert right.sum() / (truth >= 0).sum() >= 0.995          # measured 99.94-100 %
+    cols = [walk.labels.index(k) for k in traj.labels if k in walk.labels]
+    present = np.zeros((walk.n_frames, len(walk.labels)), bool)
+    present[pts.frame[truth >= 0], truth[truth >= 0]] = True
+    present = present[:, cols]                                # the markers' reconstructed samples
+    assert (right & present).sum() / present.sum() >= 0.995   # measured 99.94-100 %
     runs = gap_runs(wrong)
     assert not len(runs[0]) or (runs[2] - runs[1]).max() <= 2  # measured: no wrong sample
     assert report.labelled_fraction >= 0.995
