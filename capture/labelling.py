@@ -9,13 +9,18 @@ marker positions on a standing subject, by segment) is placed in the lab from th
 ``max_turn_deg``), which settles the left/right and front/back symmetries a rigid fit alone
 could not; it is scaled to the subject's size and fitted to the points by a similarity ICP
 with one-to-one assignment, then each segment is fitted rigidly on its own, proximal to
-distal, from a few rotations about the lateral axis (knees a little bent, toes turned out),
-and all segments' predictions are assigned to the points at once
-(:mod:`capture.segment_fit`). A segment with fewer than 3 markers found, or whose markers
-do not fit the template's shape, fails: the error names it, and says how to label one frame
-by hand instead (``hand_labels``). The labelled static points are this subject's marker
-geometry: every segment's rigid inter-marker distances, kept in the returned
-:class:`CalibratedLabeller`.
+distal, from a few rotations about the lateral axis (knees a little bent, toes turned out).
+Cluster plates are found first by their exact shape (the template's plate, not scaled: plates
+are made, not grown) where the posed template puts them; then all segments' predictions are
+assigned to the remaining points at once (:mod:`capture.segment_fit`), and a last pass gives
+a marker still without a point the leftover point that is unambiguously nearest it. A segment
+with fewer than ``min_markers`` markers found fails: the error names it, lists what was
+found, and says how to label one frame by hand instead (``hand_labels``). The labelled static
+points are this subject's marker geometry: every segment's rigid inter-marker distances, kept
+in the returned :class:`CalibratedLabeller`. The template need only be close: with landmarks
+within about 1 cm and plates within about 2 cm (and 10 degrees) of the template's sites the
+static trial is labelled in full; markers placed much farther from them may be labelled
+wrongly, which is what ``hand_labels`` is for.
 
 Dynamic trials (:func:`label_trial`)
 ------------------------------------
