@@ -142,9 +142,11 @@ def test_cache_is_reused_and_invalidated(trial, tmp_path, monkeypatch):
     calls.clear()
     detect_trial(_sources(root), MARKERS, out=out, refine="subpix", n_workers=1, progress=False)
     assert calls == []
+    # an edited file gets a modification time later than any of the folder's (the fixture's
+    # frames are written over more than a second on a busy machine)
     f = root / "b" / "frame_3.png"
-    st = f.stat()
-    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    newest = max(g.stat().st_mtime_ns for g in (root / "b").iterdir())
+    os.utime(f, ns=(f.stat().st_atime_ns, newest + 10 ** 9))
     detect_trial(_sources(root), MARKERS, out=out, refine="subpix", n_workers=1, progress=False)
     assert calls == ["b"]
 
