@@ -7,24 +7,10 @@ import capture.triangulation as tri
 from calibration.camera import Camera
 from calibration.rig import CameraRig
 from capture.triangulation import triangulate
-from tests.capture.test_triangulation import camera_placement
+from tests.capture.reference_triangulation import assert_agrees_with_reference
+from tests.capture.rigs import polynomial_rig
 
 pytest.importorskip("numba")
-
-
-def polynomial_rig(n_cams, seed):
-    """Cameras 2.5-4 m from the origin with OpenCV's 0-, 4- and 5-coefficient lenses (the
-    first without distortion), k1 up to -0.35 (barrel), looking at the volume's centre."""
-    rng = np.random.default_rng(seed)
-    cameras = []
-    for i in range(n_cams):
-        eye, K = camera_placement(rng, i, n_cams)
-        n = (0, 4, 5)[min(i, 1 + i % 2)]
-        dist = (np.array([rng.uniform(-0.35, 0.1), 0.05, 0.001, -0.001, 0.01])
-                * rng.uniform(0.5, 1.0, 5))[:n]
-        target = rng.uniform(-0.2, 0.2, 3) + [0, 0, 1]
-        cameras.append(Camera.look_at(f"cam_{i}", (1280, 720), K, eye, target, distortion=dist))
-    return CameraRig(cameras)
 
 
 def both(rig, obs, **options):
@@ -132,8 +118,6 @@ def test_compiled_undistortion_matches_camera_undistort():
 
 def test_compiled_kernels_agree_with_the_straightforward_reference():
     # As test_triangulation's reference test, on a rig the compiled kernels handle.
-    from tests.capture.test_triangulation import assert_agrees_with_reference
-
     n_cams, n = 6, 400
     rig = polynomial_rig(n_cams, 93)
     assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
