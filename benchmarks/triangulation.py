@@ -28,6 +28,8 @@ if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
 import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -36,7 +38,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from benchmarks.revision import module_at  # noqa: E402
+from benchmarks.revision import ROOT, module_at  # noqa: E402
 from calibration.camera import Camera  # noqa: E402
 from calibration.rig import CameraRig  # noqa: E402
 from capture.triangulation import triangulate  # noqa: E402
@@ -81,8 +83,23 @@ def best_times(fns, repeat=5):
 
 
 def triangulation_at(rev: str):
-    """capture.triangulation as it was at git revision `rev`, as a separate module."""
-    return module_at(rev, "capture/triangulation.py")
+    """capture.triangulation as it was at git revision `rev`, as a separate module; at the
+    revisions that have capture/triangulation_kernels.py, with those kernels (the old module
+    imports them as capture.triangulation_kernels, which is theirs while it loads)."""
+    kernels_path = "capture/triangulation_kernels.py"
+    listed = subprocess.run(["git", "ls-tree", "--name-only", rev, kernels_path], cwd=ROOT,
+                            capture_output=True, text=True, check=True).stdout
+    if not listed.strip():
+        return module_at(rev, "capture/triangulation.py")
+    import capture
+    import capture.triangulation_kernels as current
+
+    name = "capture.triangulation_kernels"
+    sys.modules[name] = capture.triangulation_kernels = module_at(rev, kernels_path)
+    try:
+        return module_at(rev, "capture/triangulation.py")
+    finally:
+        sys.modules[name] = capture.triangulation_kernels = current
 
 
 def per_point_dlt(rig: CameraRig, obs: np.ndarray) -> np.ndarray:

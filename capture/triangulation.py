@@ -30,11 +30,11 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
    solution: the Cramér-Rao bound for Gaussian pixel noise of that standard deviation, and to
    first order the covariance of the estimate.
 
-Compiled kernels: when every camera has a polynomial lens and numba is installed, steps 1-3
-and 5 run as compiled loops over points (numba, ``cache=True``: compiled once per machine and
-source version, about 10 s and as much again the first time a view is an outlier, then loaded
-from ``__pycache__`` in well under a second per process), with the same model and the
-same stopping rule, each point refined on its own until it converges; step 4 keeps the array
+Compiled kernels (:mod:`capture.triangulation_kernels`): when every camera has a polynomial
+lens and numba is installed, steps 1-3 and 5 run as compiled loops over points (numba,
+``cache=True``: compiled once per machine and source version, about 10 s and as much again
+the first time a view is an outlier, then loaded from ``__pycache__`` in well under a second
+per process), with the same model and the same stopping rule, each point refined on its own until it converges; step 4 keeps the array
 code's selection logic with compiled refits. The array code is the fallback (other lens
 models, no numba) and the reference: the two agree to nanometres at the default tolerance
 (the array code lets converged points take a further sub-tolerance step while other points
@@ -52,8 +52,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibration.camera import polynomial_distortion
 from calibration.rig import CameraRig
+from capture import triangulation_kernels as kernels
+from capture.triangulation_kernels import adjugate_solve, cofactors, polynomial_lens
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = ["Triangulation", "triangulate"]
@@ -107,9 +108,47 @@ class Triangulation:
         return np.sqrt(np.trace(self.covariance, axis1=-2, axis2=-1))
 
 
+@dataclass(frozen=True)
+class _Options:
+    """The options of :func:`triangulate` (documented there), checked."""
+
+    min_cameras: int
+    outlier_threshold: float | None
+    max_iter: int
+    tol_px: float
+    undistort_tol_px: float
+    pixel_noise: float
+    backend: str
+
+    def __post_init__(self):
+        n, noise, thr, tol, it = (self.min_cameras, self.pixel_noise, self.outlier_threshold,
+                                  self.tol_px, self.max_iter)
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 2:
+            raise MarkerlabError(f"Expected `min_cameras` to be an integer >= 2, got {n!r}.")
+        if not (np.isfinite(noise) and noise > 0):
+            raise MarkerlabError(f"Expected `pixel_noise` > 0 pixels, got {noise!r}.")
+        if thr is not None and not thr > 0:
+            raise MarkerlabError(f"Expected `outlier_threshold` > 0 pixels or None, got {thr!r}.")
+        if not tol > 0:
+            raise MarkerlabError(f"Expected `tol_px` > 0 pixels, got {tol!r}.")
+        if isinstance(it, bool) or not isinstance(it, int | np.integer) or it < 1:
+            raise MarkerlabError(f"Expected `max_iter` to be an integer >= 1, got {it!r}.")
+        if self.backend not in _BACKENDS:
+            raise MarkerlabError(f"Expected `backend` to be one of {_BACKENDS}, got "
+                                 f"{self.backend!r}.")
+
+    @property
+    def variance(self) -> float:
+        """``pixel_noise^2``, pixels^2: the covariance is ``variance (J^T J)^-1``."""
+        return self.pixel_noise ** 2
+
+
+_BACKENDS = ("auto", "compiled", "numpy")
+
+
 def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise: float = 0.5,
                 outlier_threshold: float | None = 10.0, max_iter: int = 10, tol_px: float = 1e-3,
-                undistort_tol_px: float = 0.01) -> Triangulation:
+                undistort_tol_px: float = 0.01, backend: str = "auto") -> Triangulation:
     """Triangulate distorted pixel observations from a calibrated rig.
 
     Parameters
@@ -138,6 +177,11 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         Pixel tolerance of the undistortion (step 1). It only seeds the linear estimate:
         Gauss-Newton works on the distorted pixels themselves, so the result does not depend
         on it.
+    backend : {"auto", "compiled", "numpy"}
+        ``"auto"`` uses the compiled kernels (:mod:`capture.triangulation_kernels`) when numba
+        is installed and every camera has a polynomial lens (OpenCV's ``k1, k2, p1, p2, k3``),
+        else the array code; ``"compiled"`` requires the kernels; ``"numpy"`` always uses the
+        array code. Both give the same points to nanometres (see the module notes).
 
     Returns
     -------
@@ -148,7 +192,7 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     ShapeError
         `observations` is not ``(len(rig), ..., 2)``.
     MarkerlabError
-        Invalid options.
+        Invalid options, or ``backend="compiled"`` where the kernels cannot run.
 
     Notes
     -----
@@ -164,18 +208,8 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         raise ShapeError(f"Expected `observations` to have shape (n_cams, ..., 2) with n_cams = "
                          f"{n_cams} (the rig's cameras {list(rig.names)}), got {obs.shape}. "
                          "Put the camera axis first, in rig order.")
-    if isinstance(min_cameras, bool) or not isinstance(min_cameras, int | np.integer) or min_cameras < 2:
-        raise MarkerlabError(f"Expected `min_cameras` to be an integer >= 2, got {min_cameras!r}.")
-    if not (np.isfinite(pixel_noise) and pixel_noise > 0):
-        raise MarkerlabError(f"Expected `pixel_noise` > 0 pixels, got {pixel_noise!r}.")
-    if outlier_threshold is not None and not outlier_threshold > 0:
-        raise MarkerlabError(f"Expected `outlier_threshold` > 0 pixels or None, got "
-                             f"{outlier_threshold!r}.")
-
-    if not tol_px > 0:
-        raise MarkerlabError(f"Expected `tol_px` > 0 pixels, got {tol_px!r}.")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 1:
-        raise MarkerlabError(f"Expected `max_iter` to be an integer >= 1, got {max_iter!r}.")
+    options = _Options(min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px,
+                       pixel_noise, backend)
 
     batch = obs.shape[1:-1]
     flat = obs.reshape(n_cams, -1, 2)
@@ -185,8 +219,7 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     used = np.empty((n_cams, n), dtype=bool)
     cov = np.empty((n, 3, 3))
     view_err = np.empty((n_cams, n))
-    solver = _Solver(rig, min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px,
-                     pixel_noise ** 2)
+    solver = _Solver(rig, options)
     if solver.compiled:
         flat = np.ascontiguousarray(flat, dtype=np.float64)
     for start in range(0, n, _BLOCK):
@@ -209,38 +242,16 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
     )
 
 
-# Formulas on scalars that the array code applies to arrays too; the compiled kernels call
-# their compiled versions (_cofactors, _adjugate_solve).
-def _cofactors_source(h00, h01, h02, h11, h12, h22):
-    """Cofactors (c00, c01, c02, c11, c12, c22) and determinant of the symmetric 3x3 matrix
-    with unique entries h00 .. h22."""
-    c00 = h11 * h22 - h12 * h12
-    c01 = h02 * h12 - h01 * h22
-    c02 = h01 * h12 - h02 * h11
-    c11 = h00 * h22 - h02 * h02
-    c12 = h01 * h02 - h00 * h12
-    c22 = h00 * h11 - h01 * h01
-    return c00, c01, c02, c11, c12, c22, h00 * c00 + h01 * c01 + h02 * c02
-
-
-def _adjugate_solve_source(c00, c01, c02, c11, c12, c22, det, g0, g1, g2):
-    """H^-1 g for symmetric 3x3 H from its cofactors and determinant: adjugate g / det
-    (inf/NaN if H is singular)."""
-    inv = 1.0 / det
-    return ((c00 * g0 + c01 * g1 + c02 * g2) * inv, (c01 * g0 + c11 * g1 + c12 * g2) * inv,
-            (c02 * g0 + c12 * g1 + c22 * g2) * inv)
-
-
 def _solve_sym3(h, g):
     """Solve H x = g for packed symmetric (6, n) H and (3, n) g."""
     with np.errstate(divide="ignore", invalid="ignore"):   # singular systems give inf/NaN
-        return _adjugate_solve_source(*_cofactors_source(*h), *g)
+        return adjugate_solve(*cofactors(*h), *g)
 
 
 def _symmetric_inverse(h, scale=1.0):
     """(6, n) packed symmetric matrices -> `scale` times their (n, 3, 3) inverses (NaN if
     singular or NaN)."""
-    *c, det = _cofactors_source(*h)
+    *c, det = cofactors(*h)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(det != 0, scale / det, np.nan)
     rows = np.empty((9, h.shape[1]))
@@ -250,18 +261,15 @@ def _symmetric_inverse(h, scale=1.0):
     return rows.T.reshape(-1, 3, 3)
 
 
-def _polynomial_lens(cam):
-    """(k1, k2, k3, p1, p2) of a pinhole camera whose lens model has no other terms (OpenCV's
-    0-, 4- and 5-coefficient models, or longer vectors whose other terms are zero), else None."""
-    if cam.model != "pinhole":
-        return None
-    d = np.zeros(14)
-    d[: cam.distortion.size] = cam.distortion
-    if np.any(d[5:]):
-        return None
-    k1, k2, p1, p2, k3 = d[:5]
-    return k1, k2, k3, p1, p2
 
+def _not_compiled_message(cameras, lens) -> str:
+    if not kernels.AVAILABLE:
+        return ("backend='compiled' needs numba, which is not installed. Likely fix: install "
+                "numba, or pass backend='auto'.")
+    other = [f"{c.name!r} ({c.model}, {c.distortion.size} coefficients)"
+             for c, k in zip(cameras, lens) if k is None]
+    return (f"backend='compiled' needs every camera to have OpenCV's polynomial lens (k1, k2, "
+            f"p1, p2, k3), got {', '.join(other)}. Likely fix: pass backend='auto'.")
 
 
 class _Solver:
@@ -276,21 +284,20 @@ class _Solver:
     :meth:`Camera.project_rows`.
     """
 
-    def __init__(self, rig, min_cameras, outlier_threshold, max_iter, tol, undistort_tol_px,
-                 variance):
+    def __init__(self, rig: CameraRig, options: _Options):
         cams = list(rig)
-        lens = [_polynomial_lens(c) for c in cams]
+        lens = [polynomial_lens(c) for c in cams]
         order = ([i for i, k in enumerate(lens) if k is not None]
                  + [i for i, k in enumerate(lens) if k is None])
         self.order = np.array(order, dtype=np.intp)       # internal camera c is rig camera order[c]
         self.reordered = order != list(range(len(cams)))
         self.cameras = [cams[i] for i in order]
-        self.min_cameras = min_cameras
-        self.threshold = outlier_threshold
-        self.max_iter = max_iter
-        self.tol = tol
-        self.undistort_tol_px = undistort_tol_px
-        self.variance = variance      # pixel_noise^2: covariance = variance (J^T J)^-1
+        self.min_cameras = options.min_cameras
+        self.threshold = options.outlier_threshold
+        self.max_iter = options.max_iter
+        self.tol = options.tol_px
+        self.undistort_tol_px = options.undistort_tol_px
+        self.variance = options.variance  # pixel_noise^2: covariance = variance (J^T J)^-1
         self.unconverged = 0          # points still moving by more than tol_px after max_iter
         self._buffers = {}
         self.cx = np.array([c.matrix[0, 2] for c in self.cameras])[:, None]   # (C, 1)
@@ -341,46 +348,11 @@ class _Solver:
         self.R3 = np.stack([c.rotation_matrix[2] for c in self.cameras])  # (n_cams, 3)
         self.t3 = np.array([c.translation[2] for c in self.cameras])[:, None]
         # Compiled kernels when every camera has a polynomial lens.
-        self.compiled = _USE_COMPILED and _solve_kernel is not None and F == len(cams)
+        self.compiled = options.backend != "numpy" and kernels.AVAILABLE and F == len(cams)
+        if options.backend == "compiled" and not self.compiled:
+            raise MarkerlabError(_not_compiled_message(cams, lens))
         if self.compiled:
-            self._setup_compiled(lens)
-
-    def _setup_compiled(self, lens):
-        """Constants of the compiled kernels: camera rows (C, _NPAR) and the undistortion
-        grids of the distorting cameras (C, _NGRID), their nodes concatenated (N, 2). Kept
-        for the last few camera lists (a pipeline triangulates block by block)."""
-        key = tuple(id(cam) for cam in self.cameras)
-        hit = _CONSTANTS.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit[0], self.cameras)):
-            self.cp, self.grid, self.nodes = hit[1:]
-            return
-        C = len(self.cameras)
-        cp = np.zeros((C, _NPAR))
-        grid = np.zeros((C, _NGRID))
-        nodes = []
-        offset = 0
-        for c, cam in enumerate(self.cameras):
-            K = cam.matrix
-            k1, k2, k3, p1, p2 = lens[self.order[c]]
-            cp[c, _CR:_CR + 9] = cam.rotation_matrix.ravel()
-            cp[c, _CT:_CT + 3] = cam.translation
-            cp[c, [_CFX, _CFY, _CCX, _CCY]] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-            cp[c, [_CK1, _CK2, _CK3, _CP1, _CP2]] = k1, k2, k3, p1, p2
-            cp[c, _CF2] = self.focal2[c, 0]
-            if any((k1, k2, k3, p1, p2)):
-                # Camera.undistort_rows starts Newton from this grid of exact inverses (cached
-                # on the camera); the kernel starts from the same one.
-                u0, v0, inv_step, nu, nv, nx, ny = cam._undistort_grid
-                grid[c] = u0, v0, inv_step, nu, nv, offset, 1.0
-                nodes.append(np.stack([nx, ny], axis=-1))
-                offset += nx.size
-        self.cp = cp
-        self.grid = grid
-        self.nodes = np.ascontiguousarray(np.concatenate(nodes)) if nodes else np.zeros((1, 2))
-        if len(_CONSTANTS) >= 8:
-            _CONSTANTS.pop(next(iter(_CONSTANTS)))
-        # the entry holds the cameras, so their ids are not reused while it exists
-        _CONSTANTS[key] = (tuple(self.cameras), cp, grid, self.nodes)
+            self.cp, self.grid, self.nodes = kernels.camera_constants(self.cameras)
 
     # ---------------------------------------------------------------- linear
     def _linear(self, xs, ys, w):
@@ -679,16 +651,16 @@ class _Solver:
         valid = np.empty((C, n), dtype=bool)
         used = np.empty((C, n), dtype=bool)
         conv = np.empty(n, dtype=bool)
-        _undistort_kernel(obs, start, self.cp, self.grid, self.nodes,
+        kernels.undistort(obs, start, self.cp, self.grid, self.nodes,
                           float(self.undistort_tol_px), xs, ys, valid)
         thr2 = -1.0 if self.threshold is None or C < 3 else float(self.threshold) ** 2
-        flagged = _solve_kernel(obs, start, xs, ys, valid, self.cp, int(self.min_cameras),
+        flagged = kernels.solve(obs, start, xs, ys, valid, self.cp, int(self.min_cameras),
                                 int(self.max_iter), float(self.tol), thr2, X, used, err2, hess,
                                 conv)
         if flagged:
             X, err2, hess, conv = self._reject(X, err2, hess, conv, (obs[:, start:stop],), xs,
                                                ys, used)
-        self.unconverged += _finish_kernel(X, err2, hess, conv, used, valid,
+        self.unconverged += kernels.finish(X, err2, hess, conv, used, valid,
                                            int(self.min_cameras), float(self.variance), start,
                                            points, rms, used_out, cov, view_err)
 
@@ -719,7 +691,7 @@ class _Solver:
         """Squared pixel errors (C, m) of every view at the linear estimate with weights w."""
         if self.compiled:
             e2 = np.empty(xs.shape)
-            _linear_errors_kernel(xs, ys, w, w > 0, views[0], self.cp, e2)
+            kernels.linear_errors(xs, ys, w, w > 0, views[0], self.cp, e2)
             return e2
         _, e2, _ = self._evaluate(self._linear(xs, ys, w), *views, jacobian=False)
         return e2
@@ -733,7 +705,7 @@ class _Solver:
         err2 = np.empty((C, m))
         hess = np.empty((6, m))
         conv = np.empty(m, dtype=bool)
-        _refine_kernel(xs, ys, w, views[0], used, self.cp, int(self.max_iter),
+        kernels.refine(xs, ys, w, views[0], used, self.cp, int(self.max_iter),
                        float(self.tol), X, err2, hess, conv)
         return X, err2, hess, conv
 
@@ -774,419 +746,3 @@ class _Solver:
             conv[flagged] = cf
         return X, err2, hess, conv
 
-
-# ---------------------------------------------------------------------------
-# Compiled kernels (numba): the same algorithm as _Solver's array code, for rigs whose
-# cameras all have a polynomial lens, one point at a time in registers (no temporary
-# arrays); the undistortion runs camera by camera so that each camera's grid stays in cache.
-# The array code is the reference (the tests check that both agree) and the fallback for the
-# other lens models and when numba is not installed. ``cache=True`` keeps the machine code in
-# __pycache__: it is compiled once per machine and source version, later processes load it.
-# ---------------------------------------------------------------------------
-
-try:  # pragma: no cover - exercised when numba is installed
-    import numba as _numba
-except ImportError:  # pragma: no cover
-    _numba = None
-
-# Columns of the per-camera parameter rows (C, _NPAR) the kernels read: R row-major, t, fx,
-# fy, cx, cy, k1, k2, k3, p1, p2 and the linear weight f^2.
-_CR, _CT, _CFX, _CFY, _CCX, _CCY, _CK1, _CK2, _CK3, _CP1, _CP2, _CF2 = (0, 9, 12, 13, 14, 15, 16,
-                                                                       17, 18, 19, 20, 21)
-_NPAR = 22
-# Columns of the per-camera undistortion grid rows (C, _NGRID): first node (u, v), 1 / spacing,
-# nodes along u and v, offset of the camera's nodes in the concatenated (N, 2) grid, and
-# whether the lens distorts at all (0/1).
-_NGRID = 7
-
-
-def _lens_source(cp, c):
-    """(fx, fy, k1, k2, k3, p1, p2) of camera c."""
-    return (cp[c, _CFX], cp[c, _CFY], cp[c, _CK1], cp[c, _CK2], cp[c, _CK3], cp[c, _CP1],
-            cp[c, _CP2])
-
-
-def _residual_source(cp, c, X0, X1, X2, u, v, jacobian):
-    """Projected minus observed pixel (u, v) of lab point X in camera c, and if `jacobian` its
-    lab derivatives (du/dX0..2, dv/dX0..2); NaN if z_cam <= 0."""
-    xc = cp[c, _CR] * X0 + cp[c, _CR + 1] * X1 + cp[c, _CR + 2] * X2 + cp[c, _CT]
-    yc = cp[c, _CR + 3] * X0 + cp[c, _CR + 4] * X1 + cp[c, _CR + 5] * X2 + cp[c, _CT + 1]
-    zc = cp[c, _CR + 6] * X0 + cp[c, _CR + 7] * X1 + cp[c, _CR + 8] * X2 + cp[c, _CT + 2]
-    iz = 1.0 / zc if zc > 0 else np.nan
-    x = xc * iz
-    y = yc * iz
-    fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
-    xd, yd, _, j00, j01, j11 = _distort(x, y, k1, k2, k3, p1, p2, jacobian)
-    ru = fx * xd - (u - cp[c, _CCX])
-    rv = fy * yd - (v - cp[c, _CCY])
-    if not jacobian:
-        return ru, rv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    su = fx * iz
-    sv = fy * iz
-    a0u = j00 * su
-    a1u = j01 * su
-    a0v = j01 * sv
-    a1v = j11 * sv
-    # lab rows of d(x, y): (R[0] - x R[2]) / z and (R[1] - y R[2]) / z (the 1/z is in a)
-    b10 = cp[c, _CR] - x * cp[c, _CR + 6]
-    b11 = cp[c, _CR + 1] - x * cp[c, _CR + 7]
-    b12 = cp[c, _CR + 2] - x * cp[c, _CR + 8]
-    b20 = cp[c, _CR + 3] - y * cp[c, _CR + 6]
-    b21 = cp[c, _CR + 4] - y * cp[c, _CR + 7]
-    b22 = cp[c, _CR + 5] - y * cp[c, _CR + 8]
-    return (ru, rv, a0u * b10 + a1u * b20, a0u * b11 + a1u * b21, a0u * b12 + a1u * b22,
-            a0v * b10 + a1v * b20, a0v * b11 + a1v * b21, a0v * b12 + a1v * b22)
-
-
-def _linear_point_source(xs, ys, w, used, cp, j, X0, X1, X2, depth):
-    """Weighted inhomogeneous DLT of point j (_Solver._linear) from normalised xs, ys (C, n).
-    Each view gives ``(x R[2] - R[0]) . X = t0 - x t2`` and ``(y R[2] - R[1]) . X = t1 - y t2``,
-    weighted by w[c, j] (0 = unused) if `w` has the shape of xs, else used views by f^2 and,
-    if `depth`, divided by z_cam^2 at (X0, X1, X2) (_Solver._depth_weights)."""
-    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
-    weighted = w.shape == xs.shape
-    for c in range(xs.shape[0]):
-        r20 = cp[c, _CR + 6]
-        r21 = cp[c, _CR + 7]
-        r22 = cp[c, _CR + 8]
-        t2 = cp[c, _CT + 2]
-        if weighted:
-            wc = w[c, j]
-            if wc == 0.0:
-                continue
-        else:
-            if not used[c, j]:
-                continue
-            wc = cp[c, _CF2]
-            if depth:
-                z = r20 * X0 + r21 * X1 + r22 * X2 + t2
-                if z > 0:
-                    wc = wc / (z * z)
-        x = xs[c, j]
-        y = ys[c, j]
-        a0 = x * r20 - cp[c, _CR]
-        a1 = x * r21 - cp[c, _CR + 1]
-        a2 = x * r22 - cp[c, _CR + 2]
-        b = cp[c, _CT] - x * t2
-        e0 = y * r20 - cp[c, _CR + 3]
-        e1 = y * r21 - cp[c, _CR + 4]
-        e2 = y * r22 - cp[c, _CR + 5]
-        f = cp[c, _CT + 1] - y * t2
-        h00 += wc * (a0 * a0 + e0 * e0)
-        h01 += wc * (a0 * a1 + e0 * e1)
-        h02 += wc * (a0 * a2 + e0 * e2)
-        h11 += wc * (a1 * a1 + e1 * e1)
-        h12 += wc * (a1 * a2 + e1 * e2)
-        h22 += wc * (a2 * a2 + e2 * e2)
-        g0 += wc * (a0 * b + e0 * f)
-        g1 += wc * (a1 * b + e1 * f)
-        g2 += wc * (a2 * b + e2 * f)
-    c00, c01, c02, c11, c12, c22, det = _cofactors(h00, h01, h02, h11, h12, h22)
-    return _adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2)
-
-
-def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, rj, err2,
-                               hess):
-    """_Solver._gauss_newton of point j from (X0, X1, X2): writes err2[:, j] (linearised over
-    the final update if it converged, else at the last iterate before the update) and
-    hess[:, j], returns the point and whether it converged (a NaN point if an update is not
-    finite). Its observations are obs[:, j0 + j]; rj (C, 9) is scratch: residuals, Jacobian
-    rows and squared error of each view."""
-    C = obs.shape[0]
-    h00 = h01 = h02 = h11 = h12 = h22 = 0.0
-    converged = False
-    for _ in range(max_iter):
-        h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
-        for c in range(C):
-            ru, rv, a0, a1, a2, b0, b1, b2 = _residual(cp, c, X0, X1, X2, obs[c, j0 + j, 0],
-                                                       obs[c, j0 + j, 1], True)
-            e2 = ru * ru + rv * rv
-            rj[c, 0] = ru
-            rj[c, 1] = rv
-            rj[c, 2] = a0
-            rj[c, 3] = a1
-            rj[c, 4] = a2
-            rj[c, 5] = b0
-            rj[c, 6] = b1
-            rj[c, 7] = b2
-            rj[c, 8] = e2
-            if used[c, j] and np.isfinite(e2):
-                h00 += a0 * a0 + b0 * b0
-                h01 += a0 * a1 + b0 * b1
-                h02 += a0 * a2 + b0 * b2
-                h11 += a1 * a1 + b1 * b1
-                h12 += a1 * a2 + b1 * b2
-                h22 += a2 * a2 + b2 * b2
-                g0 += a0 * ru + b0 * rv
-                g1 += a1 * ru + b1 * rv
-                g2 += a2 * ru + b2 * rv
-        c00, c01, c02, c11, c12, c22, det = _cofactors(h00, h01, h02, h11, h12, h22)
-        d0, d1, d2 = _adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2)
-        # size of the update in pixels, |J d| = sqrt(d . J^T J d) = sqrt(d . g)
-        step2 = np.abs(d0 * g0 + d1 * g1 + d2 * g2)
-        if not np.isfinite(step2):
-            X0 = X1 = X2 = np.nan
-            break
-        X0 -= d0
-        X1 -= d1
-        X2 -= d2
-        if np.sqrt(step2) <= tol:
-            for c in range(C):      # errors at the updated point, to first order
-                ru = rj[c, 0] - (rj[c, 2] * d0 + rj[c, 3] * d1 + rj[c, 4] * d2)
-                rv = rj[c, 1] - (rj[c, 5] * d0 + rj[c, 6] * d1 + rj[c, 7] * d2)
-                rj[c, 8] = ru * ru + rv * rv
-            converged = True
-            break
-    for c in range(C):
-        err2[c, j] = rj[c, 8]
-    hess[0, j] = h00
-    hess[1, j] = h01
-    hess[2, j] = h02
-    hess[3, j] = h11
-    hess[4, j] = h12
-    hess[5, j] = h22
-    return X0, X1, X2, converged
-
-
-def _undistort_newton_source(cp, c, x, y, u, v, tol, max_iter):
-    """Camera._newton_undistort of one pixel (u, v) of a polynomial lens from (x, y), whose
-    residual is not within `tol`: the root (NaN if none within `max_iter` iterations, or a
-    spurious one with a radial factor or Jacobian determinant <= 0)."""
-    fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
-    cx = cp[c, _CCX]
-    cy = cp[c, _CCY]
-    for it in range(max_iter + 1):
-        xd, yd, rad, d00, d01, d11 = _distort(x, y, k1, k2, k3, p1, p2, True)
-        ru = fx * xd + cx - u
-        rv = fy * yd + cy - v
-        j00 = fx * d00          # pixel Jacobian d(u, v)/d(x, y)
-        j01 = fx * d01
-        j10 = fy * d01
-        j11 = fy * d11
-        det = j00 * j11 - j01 * j10
-        if it > 0 and abs(ru) <= tol and abs(rv) <= tol:
-            if det > 0 and rad > 0:
-                return x, y
-            return np.nan, np.nan
-        if it == max_iter or not np.isfinite(det):
-            return np.nan, np.nan
-        inv = 1.0 / det
-        x = x - (j11 * ru - j01 * rv) * inv
-        y = y - (j00 * rv - j10 * ru) * inv
-    return np.nan, np.nan
-
-
-def _undistort_kernel_source(obs, j0, cp, grid, g2, tol, xs, ys, valid):
-    """Camera.undistort_rows of every view of obs[:, j0:j0 + m] into xs, ys (C, m) (0 where not
-    valid): the bilinear start in the camera's grid of exact inverses, accepted when it is
-    within `tol` pixels (the common case), else Newton's method."""
-    C, m = xs.shape
-    for c in range(C):
-        fx, fy, k1, k2, k3, p1, p2 = _lens(cp, c)
-        ifx = 1.0 / fx
-        ify = 1.0 / fy
-        cx = cp[c, _CCX]
-        cy = cp[c, _CCY]
-        distorting = grid[c, 6] != 0.0
-        u0 = grid[c, 0]
-        v0 = grid[c, 1]
-        inv_step = grid[c, 2]
-        nu = int(grid[c, 3])
-        hi_u = grid[c, 3] - 2.0
-        hi_v = grid[c, 4] - 2.0
-        off = int(grid[c, 5])
-        for j in range(m):
-            u = obs[c, j0 + j, 0]
-            v = obs[c, j0 + j, 1]
-            x = (u - cx) * ifx
-            y = (v - cy) * ify
-            if not (np.isfinite(x) and np.isfinite(y)):
-                valid[c, j] = False
-                xs[c, j] = 0.0
-                ys[c, j] = 0.0
-                continue
-            if distorting:
-                gu = (u - u0) * inv_step
-                gv = (v - v0) * inv_step
-                iu = int(min(max(gu, 0.0), hi_u))
-                iv = int(min(max(gv, 0.0), hi_v))
-                a = gu - iu
-                b = gv - iv
-                k = off + iv * nu + iu
-                x00 = g2[k, 0]
-                x01 = g2[k + 1, 0]
-                x10 = g2[k + nu, 0]
-                x11 = g2[k + nu + 1, 0]
-                y00 = g2[k, 1]
-                y01 = g2[k + 1, 1]
-                y10 = g2[k + nu, 1]
-                y11 = g2[k + nu + 1, 1]
-                sx = x00 + a * (x01 - x00) + b * (x10 - x00) + a * b * (x11 - x10 - x01 + x00)
-                sy = y00 + a * (y01 - y00) + b * (y10 - y00) + a * b * (y11 - y10 - y01 + y00)
-                if np.isfinite(sx) and np.isfinite(sy):
-                    x = sx
-                    y = sy
-                xd, yd, rad, _, _, _ = _distort(x, y, k1, k2, k3, p1, p2, False)
-                ru = fx * xd + cx - u
-                rv = fy * yd + cy - v
-                if not (abs(ru) <= tol and abs(rv) <= tol and rad > 0):
-                    x, y = _undistort_newton(cp, c, x, y, u, v, tol, 50)
-            ok = np.isfinite(x) and np.isfinite(y)
-            valid[c, j] = ok
-            xs[c, j] = x if ok else 0.0
-            ys[c, j] = y if ok else 0.0
-
-
-def _set_nan_source(j, X, err2, hess):
-    """Point j is not triangulated: NaN point, errors and J^T J."""
-    for c in range(err2.shape[0]):
-        err2[c, j] = np.nan
-    for q in range(6):
-        hess[q, j] = np.nan
-    X[0, j] = X[1, j] = X[2, j] = np.nan
-
-
-def _solve_kernel_source(obs, j0, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
-                         X, used, err2, hess, conv):
-    """_Solver.solve's two-pass linear estimate and Gauss-Newton of every point of
-    obs[:, j0:j0 + m] (undistorted: xs, ys, valid (C, m)), into X (3, m),
-    used (C, m), err2 (C, m), hess (6, m), conv (m,). Returns the number of points with 3 or
-    more views of which one is off by more than sqrt(thr2) pixels (not counted if thr2 < 0)."""
-    C, m = xs.shape
-    rj = np.empty((C, 9))
-    none = np.empty((0, 0))
-    flagged = 0
-    for j in range(m):
-        count = 0
-        for c in range(C):
-            used[c, j] = valid[c, j]
-            count += valid[c, j]
-        conv[j] = False
-        if count < min_cameras:
-            for c in range(C):
-                used[c, j] = False
-            _set_nan(j, X, err2, hess)
-            continue
-        X0, X1, X2 = _linear_point(xs, ys, none, used, cp, j, 0.0, 0.0, 0.0, False)
-        # f^2 / z^2 weights from the first estimate
-        X0, X1, X2 = _linear_point(xs, ys, none, used, cp, j, X0, X1, X2, True)
-        if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
-            _set_nan(j, X, err2, hess)
-            continue
-        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, j0, used, cp, max_iter,
-                                                  tol, rj, err2, hess)
-        X[0, j] = X0
-        X[1, j] = X1
-        X[2, j] = X2
-        if thr2 >= 0 and count >= 3:
-            for c in range(C):
-                if used[c, j] and not err2[c, j] <= thr2:
-                    flagged += 1
-                    break
-    return flagged
-
-
-def _refine_kernel_source(xs, ys, w, obs, used, cp, max_iter, tol, X, err2, hess, conv):
-    """Linear estimate with weights w (C, m) (0 = unused), then Gauss-Newton on the used
-    views, of every point (the refit after an outlying view is dropped)."""
-    C, m = xs.shape
-    rj = np.empty((C, 9))
-    for j in range(m):
-        X0, X1, X2 = _linear_point(xs, ys, w, used, cp, j, 0.0, 0.0, 0.0, False)
-        conv[j] = False
-        if not (np.isfinite(X0) and np.isfinite(X1) and np.isfinite(X2)):
-            _set_nan(j, X, err2, hess)
-            continue
-        X0, X1, X2, conv[j] = _gauss_newton_point(j, X0, X1, X2, obs, 0, used, cp, max_iter,
-                                                  tol, rj, err2, hess)
-        X[0, j] = X0
-        X[1, j] = X1
-        X[2, j] = X2
-
-
-def _linear_errors_kernel_source(xs, ys, w, valid, obs, cp, e2):
-    """Squared pixel errors e2 (C, m) of every view at the linear estimate with weights w."""
-    C, m = xs.shape
-    for j in range(m):
-        X0, X1, X2 = _linear_point(xs, ys, w, valid, cp, j, 0.0, 0.0, 0.0, False)
-        for c in range(C):
-            ru, rv, _, _, _, _, _, _ = _residual(cp, c, X0, X1, X2, obs[c, j, 0], obs[c, j, 1],
-                                                 False)
-            e2[c, j] = ru * ru + rv * rv
-
-
-def _finish_kernel_source(X, err2, hess, conv, used, valid, min_cameras, scale, j0,
-                          points, rms, used_out, cov, view_err):
-    """_Solver._finish: views projecting to NaN are not used; points with fewer than
-    min_cameras views or not finite are NaN; points (m, 3), rms (m,), covariance
-    scale H^-1 (m, 3, 3) and view errors (C, m), written at j0 + j of points, rms, used_out,
-    cov and view_err. Returns the number of unconverged points."""
-    C, m = err2.shape
-    unconverged = 0
-    for j in range(m):
-        n_used = 0
-        s = 0.0
-        for c in range(C):
-            u = used[c, j] and np.isfinite(err2[c, j])
-            used_out[c, j0 + j] = u
-            if u:
-                n_used += 1
-                s += err2[c, j]
-        ok = (n_used >= min_cameras and np.isfinite(X[0, j]) and np.isfinite(X[1, j])
-              and np.isfinite(X[2, j]))
-        if not ok:
-            for c in range(C):
-                used_out[c, j0 + j] = False
-                view_err[c, j0 + j] = np.nan
-            rms[j0 + j] = np.nan
-            for k in range(3):
-                points[j0 + j, k] = np.nan
-                for i in range(3):
-                    cov[j0 + j, k, i] = np.nan
-            continue
-        unconverged += not conv[j]
-        for k in range(3):
-            points[j0 + j, k] = X[k, j]
-        rms[j0 + j] = np.sqrt(s / n_used)
-        for c in range(C):
-            view_err[c, j0 + j] = np.sqrt(err2[c, j]) if valid[c, j] else np.nan
-        c00, c01, c02, c11, c12, c22, det = _cofactors(hess[0, j], hess[1, j], hess[2, j],
-                                                       hess[3, j], hess[4, j], hess[5, j])
-        inv = scale / det if det != 0 else np.nan
-        cov[j0 + j, 0, 0] = c00 * inv
-        cov[j0 + j, 0, 1] = cov[j0 + j, 1, 0] = c01 * inv
-        cov[j0 + j, 0, 2] = cov[j0 + j, 2, 0] = c02 * inv
-        cov[j0 + j, 1, 1] = c11 * inv
-        cov[j0 + j, 1, 2] = cov[j0 + j, 2, 1] = c12 * inv
-        cov[j0 + j, 2, 2] = c22 * inv
-    return unconverged
-
-
-if _numba is not None:  # pragma: no branch
-    # fused multiply-add allowed (round-off only); no other fast-math (NaN marks unseen views)
-    _JIT_OPTIONS = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-    _jit = _numba.njit(**_JIT_OPTIONS)
-    _inline = _numba.njit(inline="always", **_JIT_OPTIONS)
-    # The small formulas are compiled on their own and inlined by LLVM (as fast; inlining them
-    # into numba's IR as well made compiling about 40 % slower).
-    _cofactors = _jit(_cofactors_source)
-    _adjugate_solve = _jit(_adjugate_solve_source)
-    _lens = _jit(_lens_source)
-    _distort = _jit(polynomial_distortion)
-    _residual = _inline(_residual_source)
-    _linear_point = _inline(_linear_point_source)
-    _gauss_newton_point = _inline(_gauss_newton_point_source)
-    _set_nan = _jit(_set_nan_source)
-    _undistort_newton = _jit(_undistort_newton_source)
-    _undistort_kernel = _jit(_undistort_kernel_source)
-    _solve_kernel = _jit(_solve_kernel_source)
-    _refine_kernel = _jit(_refine_kernel_source)
-    _linear_errors_kernel = _jit(_linear_errors_kernel_source)
-    _finish_kernel = _jit(_finish_kernel_source)
-else:  # pragma: no cover
-    _solve_kernel = None
-
-# The compiled kernels are used when available (the tests switch them off to compare).
-_USE_COMPILED = True
-# Constants of the compiled kernels for recent camera lists (_Solver._setup_compiled).
-_CONSTANTS = {}

@@ -57,11 +57,12 @@ def reference_triangulate(rig, obs, *, threshold=10.0, pixel_noise=0.5, iteratio
     return X, used, err, rms, pixel_noise ** 2 * np.linalg.inv(H)
 
 
-def assert_agrees_with_reference(rig, obs, seen, rng):
+def assert_agrees_with_reference(rig, obs, seen, rng, backend="auto"):
     """Add one gross outlier (30-150 px) to a quarter of the points seen by 4 or more cameras
-    (`obs` changed in place), then check triangulate against reference_triangulate: the views
-    used, every outlier rejected, points to 1 nm, errors and covariances to 1e-6, unseen points
-    NaN; the default tolerance within 10 nm (four or more views) or 1e-3 sigma of it."""
+    (`obs` changed in place), then check triangulate (with `backend`) against
+    reference_triangulate: the views used, every outlier rejected, points to 1 nm, errors and
+    covariances to 1e-6, unseen points NaN; the default tolerance within 10 nm (four or more
+    views) or 1e-3 sigma of it."""
     n = obs.shape[1]
     bad = np.flatnonzero((seen.sum(axis=0) >= 4) & (rng.random(n) < 0.25))
     bad_cam = np.array([rng.choice(np.flatnonzero(seen[:, i])) for i in bad])
@@ -69,7 +70,7 @@ def assert_agrees_with_reference(rig, obs, seen, rng):
     ok = seen.sum(axis=0) >= 2
     assert bad.size > 30
 
-    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9)
+    fast = triangulate(rig, obs, pixel_noise=0.5, tol_px=1e-9, backend=backend)
     X, used, err, rms, cov = reference_triangulate(rig, obs[:, ok])
     assert np.all(np.isnan(fast.points[~ok])) and not fast.used[:, ~ok].any()
     np.testing.assert_array_equal(fast.used[:, ok], used)
@@ -79,6 +80,6 @@ def assert_agrees_with_reference(rig, obs, seen, rng):
     np.testing.assert_allclose(np.where(seen, fast.view_error, 0)[:, ok],
                                np.where(seen[:, ok], err, 0), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(fast.covariance[ok], cov, rtol=1e-6)
-    default = triangulate(rig, obs, pixel_noise=0.5)
+    default = triangulate(rig, obs, pixel_noise=0.5, backend=backend)
     dev = np.linalg.norm(default.points[ok] - X, axis=-1)
     assert np.all((dev < 1e-8) | (dev < 1e-3 * default.uncertainty[ok]))

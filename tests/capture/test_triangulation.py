@@ -201,6 +201,11 @@ def test_bad_input_is_rejected():
         triangulate(rig, obs, max_iter=0)
     with pytest.raises(MarkerlabError, match="CameraRig"):
         triangulate(list(rig), obs)
+    with pytest.raises(MarkerlabError, match="backend"):
+        triangulate(rig, obs, backend="fast")
+    fisheye = random_rig(3, 51, fisheye_every=3)
+    with pytest.raises(MarkerlabError, match=r"'cam_02' \(fisheye"):
+        triangulate(fisheye, obs, backend="compiled")
 
 
 def test_real_caliscope_charuco_corners():

@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 
-import capture.triangulation as tri
 from calibration.camera import Camera
-from calibration.rig import CameraRig
 from capture.triangulation import triangulate
+from capture.triangulation_kernels import camera_constants, undistort
 from tests.capture.reference_triangulation import assert_agrees_with_reference
 from tests.capture.rigs import polynomial_rig
 
@@ -15,14 +14,8 @@ pytest.importorskip("numba")
 
 def both(rig, obs, **options):
     """triangulate by the compiled kernels and by the array code."""
-    assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled      # the kernels' case
-    fast = triangulate(rig, obs, **options)
-    tri._USE_COMPILED = False
-    try:
-        assert not tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
-        slow = triangulate(rig, obs, **options)
-    finally:
-        tri._USE_COMPILED = True
+    fast = triangulate(rig, obs, backend="compiled", **options)
+    slow = triangulate(rig, obs, backend="numpy", **options)
     return fast, slow
 
 
@@ -96,14 +89,14 @@ def test_compiled_undistortion_matches_camera_undistort():
     # where the model folds over and Camera.undistort gives NaN.
     K = [[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]
     cam = Camera("c", (1280, 720), K, [-0.45, 0.12, 0.002, -0.001, -0.01], [0, 0, 0], [0, 0, 0])
-    solver = tri._Solver(CameraRig([cam]), 2, None, 10, 1e-3, 1e-3, 1.0)
+    cp, grid, nodes = camera_constants([cam])
     rng = np.random.default_rng(9)
     px = np.concatenate([rng.uniform([-400, -400], [1680, 1120], (20_000, 2)),
                          [[np.nan, 5.0], [640.0, 360.0], [1e12, 1e12]]])
     obs = np.ascontiguousarray(px[None])
     m = px.shape[0]
     xs, ys, valid = np.empty((1, m)), np.empty((1, m)), np.empty((1, m), dtype=bool)
-    tri._undistort_kernel(obs, 0, solver.cp, solver.grid, solver.nodes, 1e-3, xs, ys, valid)
+    undistort(obs, 0, cp, grid, nodes, 1e-3, xs, ys, valid)
     ref = cam.undistort(px, tol_px=1e-3)
     ok = np.all(np.isfinite(ref), axis=-1)
     assert 1000 < np.count_nonzero(~ok) < m - 10_000                  # both kinds present
@@ -120,7 +113,6 @@ def test_compiled_kernels_agree_with_the_straightforward_reference():
     # As test_triangulation's reference test, on a rig the compiled kernels handle.
     n_cams, n = 6, 400
     rig = polynomial_rig(n_cams, 93)
-    assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
     rng = np.random.default_rng(94)
     p = rng.uniform([-0.8, -0.8, 0.2], [0.8, 0.8, 1.8], (n, 3))
     obs = rig.project(p) + rng.normal(0, 0.5, (n_cams, n, 2))
@@ -131,7 +123,7 @@ def test_compiled_kernels_agree_with_the_straightforward_reference():
     beyond = np.stack([np.isnan(c.undistort(obs[i])[:, 0]) for i, c in enumerate(rig)])
     obs[beyond] = np.nan
     seen = np.all(np.isfinite(obs), axis=-1)
-    assert_agrees_with_reference(rig, obs, seen, rng)
+    assert_agrees_with_reference(rig, obs, seen, rng, backend="compiled")
 
 
 def test_compiled_kernels_batch_axes_and_unconverged_points():
@@ -142,15 +134,10 @@ def test_compiled_kernels_batch_axes_and_unconverged_points():
     p = rng.uniform([-0.8, -0.8, 0.2], [0.8, 0.8, 1.8], (4, 5, 3))
     obs = rig.project(p) + rng.normal(0, 1.0, (3, 4, 5, 2))
     obs = obs.astype(np.float32)
-    assert tri._Solver(rig, 2, 10.0, 10, 1e-3, 0.01, 1.0).compiled
     with pytest.warns(UserWarning, match="20 of 20 points still moved"):
-        fast = triangulate(rig, obs, tol_px=1e-18, max_iter=2)
-    tri._USE_COMPILED = False
-    try:
-        with pytest.warns(UserWarning, match="20 of 20 points still moved"):
-            slow = triangulate(rig, obs, tol_px=1e-18, max_iter=2)
-    finally:
-        tri._USE_COMPILED = True
+        fast = triangulate(rig, obs, tol_px=1e-18, max_iter=2, backend="compiled")
+    with pytest.warns(UserWarning, match="20 of 20 points still moved"):
+        slow = triangulate(rig, obs, tol_px=1e-18, max_iter=2, backend="numpy")
     assert fast.points.shape == (4, 5, 3) and fast.used.shape == (3, 4, 5)
     assert fast.covariance.shape == (4, 5, 3, 3) and fast.view_error.shape == (3, 4, 5)
     np.testing.assert_allclose(fast.points, slow.points, rtol=0, atol=1e-12)
