@@ -36,16 +36,11 @@ Speed:
 
 from __future__ import annotations
 
-import atexit
 import json
-import multiprocessing as mp
 import os
-import sys
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -65,6 +60,7 @@ from capture.detection import (
 )
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
 from capture.sources import FrameSource, MultiCameraSource
+from capture.workers import WORKER_START_HINT, WorkersStopped, run_pooled, starting_worker
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -494,54 +490,6 @@ class _DetectorSpec:
                            upsample_below=self.upsample_below)
 
 
-def _mp_context():
-    """Worker processes that start clean (no inherited OpenCV threads) but fast: a fork server
-    that has imported this module (POSIX), else spawn."""
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["capture.detect_trial"])
-        return ctx
-    return mp.get_context("spawn")
-
-
-def _worker_init():
-    cv2.setNumThreads(1)
-    # load the compiled edge-fit kernel now rather than inside the first chunk
-    from capture.edges import refine_tag_corners
-
-    img = np.zeros((40, 40), np.uint8)
-    img[10:30, 10:30] = 255
-    refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
-
-
-_POOLS: dict[int, ProcessPoolExecutor] = {}
-
-WORKER_START_HINT = (
-    "Worker processes re-import the main script: in a script, call detect_trial under "
-    "`if __name__ == \"__main__\":`, or pass n_workers=1.")
-
-
-def _pool(n_workers: int) -> ProcessPoolExecutor:
-    """A worker pool kept for the rest of the process (workers stay warm between trials)."""
-    pool = _POOLS.get(n_workers)
-    if pool is None:
-        pool = _POOLS[n_workers] = ProcessPoolExecutor(n_workers, mp_context=_mp_context(),
-                                                       initializer=_worker_init)
-    return pool
-
-
-def _drop_pool(n_workers: int) -> None:
-    pool = _POOLS.pop(n_workers, None)
-    if pool is not None:
-        pool.shutdown(wait=False, cancel_futures=True)
-
-
-@atexit.register
-def _close_pools() -> None:
-    for n in list(_POOLS):
-        _drop_pool(n)
-
-
 def _run_chunk(task):
     spec, source, camera, start, stop, tracking, colours, colour_options = task
     det = spec.build() if spec is not None else None
@@ -625,7 +573,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     TrialDetections
         ``observations (n_cams, n_frames, n_points, 2)``, pixels, NaN = unseen.
     """
-    if getattr(mp.current_process(), "_inheriting", False):
+    if starting_worker():
         raise TrialDetectionError(f"detect_trial was called while a worker process was starting. "
                                   f"{WORKER_START_HINT}")
     multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
@@ -701,24 +649,16 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
                 finally:
                     cv2.setNumThreads(old)
             else:
-                pool = _pool(n_workers)
-                futures = [pool.submit(_run_chunk, task) for task in tasks]
+                def keep(part):
+                    _keep_part(part, parts, cache_dir, metas)
+                    if bar is not None:
+                        bar.update(part.n_frames)
+
                 try:
-                    for fut in as_completed(futures):
-                        part = fut.result()
-                        _keep_part(part, parts, cache_dir, metas)
-                        if bar is not None:
-                            bar.update(part.n_frames)
-                except BrokenProcessPool:
-                    _drop_pool(n_workers)
+                    run_pooled(n_workers, _run_chunk, tasks, keep)
+                except WorkersStopped:
                     raise TrialDetectionError(f"Detection worker processes stopped unexpectedly. "
                                               f"{WORKER_START_HINT}") from None
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    if not isinstance(sys.exc_info()[1], Exception):   # interrupted: start afresh
-                        _drop_pool(n_workers)
-                    raise
     finally:
         if bar is not None:
             bar.close()
