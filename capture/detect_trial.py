@@ -41,8 +41,9 @@ import os
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -65,6 +66,7 @@ from kinematics.validation import MarkerlabError
 
 __all__ = [
     "TrackingSettings",
+    "TrialDetectionSettings",
     "CameraDetections",
     "TrialDetections",
     "detect_camera",
@@ -109,6 +111,45 @@ class TrackingSettings:
     reacquire_frames: int = 12
     margin: float = 0.3
     min_margin_px: float = 10.0
+
+
+@dataclass(frozen=True)
+class TrialDetectionSettings:
+    """How :func:`detect_trial` detects the markers and runs; its defaults are these.
+
+    Attributes
+    ----------
+    dictionary : str, int or cv2.aruco.Dictionary
+        The tags' dictionary, e.g. ``"DICT_6X6_250"``.
+    refine : {"edges", "subpix", "none"}
+    inverted : bool
+    parameters : cv2.aruco.DetectorParameters or None
+    edge_settings : EdgeRefineSettings
+        As :class:`capture.detection.TagDetector` (whose defaults these are).
+    upsample_below : float
+        Tracked regions whose smallest expected tag side is below this many pixels are
+        decoded at twice their size (:class:`capture.detection.TagDetector`); 0 never
+        upsamples.
+    tracking : TrackingSettings
+    colour_options : mapping, optional
+        Keyword arguments of :func:`capture.colour.detect_colour_markers`.
+    n_workers : int, optional
+        Worker processes (None: all cores); 1 detects in this process.
+    chunk_frames : int, optional
+        Frames per task (None: enough chunks to keep every worker busy, at most
+        :data:`MAX_CHUNK_FRAMES`).
+    """
+
+    dictionary: object = TagDetector.dictionary
+    refine: str = TagDetector.refine
+    inverted: bool = TagDetector.inverted
+    parameters: cv2.aruco.DetectorParameters | None = None
+    edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS
+    upsample_below: float = UPSAMPLE_BELOW
+    tracking: TrackingSettings = TrackingSettings()
+    colour_options: Mapping | None = None
+    n_workers: int | None = None
+    chunk_frames: int | None = None
 
 
 @dataclass(frozen=True)
@@ -490,7 +531,21 @@ class _DetectorSpec:
                            upsample_below=self.upsample_below)
 
 
-def _run_chunk(task):
+class _ChunkTask(NamedTuple):
+    """One chunk for a worker process: what :func:`detect_camera` takes, the detector as a
+    picklable spec (None: colour markers only)."""
+
+    spec: _DetectorSpec | None
+    source: MultiCameraSource
+    camera: str
+    start: int
+    stop: int
+    tracking: TrackingSettings
+    colours: Mapping[str, ColourRange] | None
+    colour_options: Mapping | None
+
+
+def _run_chunk(task: _ChunkTask) -> CameraDetections:
     spec, source, camera, start, stop, tracking, colours, colour_options = task
     det = spec.build() if spec is not None else None
     return detect_camera(source, det, camera=camera, start=start, stop=stop, tracking=tracking,
@@ -525,14 +580,10 @@ def _chunks(n: int, n_cams: int, n_workers: int, chunk_frames: int | None) -> li
     return [(s, min(s + chunk_frames, n)) for s in range(0, n, chunk_frames)]
 
 
-def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_250", *,
-                 labels: Sequence[str] | None = None, out=None, colours=None, colour_options=None,
-                 refine: str = "edges", inverted: bool = False,
-                 parameters: cv2.aruco.DetectorParameters | None = None, cameras=None,
-                 edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS,
-                 tracking: TrackingSettings = TrackingSettings(), upsample_below: float = UPSAMPLE_BELOW,
-                 n_workers: int | None = None, chunk_frames: int | None = None, progress: bool = True,
-                 force: bool = False) -> TrialDetections:
+def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
+                 labels: Sequence[str] | None = None, out=None, colours=None, cameras=None,
+                 settings: TrialDetectionSettings | None = None, progress: bool = True,
+                 force: bool = False, **options) -> TrialDetections:
     """Detect the markers of every frame of every camera of a trial.
 
     Parameters
@@ -540,7 +591,8 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     sources : MultiCameraSource, or mapping camera name -> video file / image folder
     marker_set : mapping label -> tag id
         Tags of the session (e.g. ``{"RTH1": 10, ...}``).
-    dictionary : str, int or cv2.aruco.Dictionary
+    dictionary : str, int or cv2.aruco.Dictionary, optional
+        The tags' dictionary (default: the settings', ``"DICT_6X6_250"``).
     labels : sequence of str, optional
         Point labels of the output (default: every tag's ``L, L_c0..L_c3``,
         then the colours).
@@ -548,25 +600,20 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
         Session output folder; detections are cached in ``out/detections``.
     colours : sequence of names or mapping name -> ColourRange, optional
         Coloured markers, labelled by colour name.
-    refine, inverted, parameters, edge_settings
-        As :func:`capture.detection.detect_aruco`.
     cameras : CameraRig or mapping name -> Camera, optional
         Cameras for distortion-aware edge fitting.
-    tracking : TrackingSettings
-    upsample_below : float
-        Tracked regions whose smallest expected tag side is below this many pixels are
-        decoded at twice their size (:class:`capture.detection.TagDetector`); 0 never
-        upsamples.
-    n_workers : int, optional
-        Worker processes (default: all cores); 1 detects in this process. Workers
-        re-import the main script, so a script calls detect_trial under
-        ``if __name__ == "__main__":``.
-    chunk_frames : int, optional
-        Frames per task (default: enough chunks to keep every worker busy, at most 900).
+    settings : TrialDetectionSettings, optional
+        How to detect and how to run (default: ``TrialDetectionSettings()``).
     progress : bool
         Show a progress bar (tqdm).
     force : bool
         Ignore the cache and detect again.
+    **options
+        Fields of :class:`TrialDetectionSettings` (``refine``, ``inverted``, ``parameters``,
+        ``edge_settings``, ``upsample_below``, ``tracking``, ``colour_options``,
+        ``n_workers``, ``chunk_frames``) that replace those of `settings`. Workers re-import
+        the main script, so a script calls detect_trial under ``if __name__ == "__main__":``
+        (or passes ``n_workers=1``).
 
     Returns
     -------
@@ -576,119 +623,259 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary="DICT_6X6_25
     if starting_worker():
         raise TrialDetectionError(f"detect_trial was called while a worker process was starting. "
                                   f"{WORKER_START_HINT}")
+    settings = _with_options(settings, dictionary, options)
+    # sources, labels, detectors, cache metadata and chunks
+    plan = _plan(sources, marker_set, labels, out, colours, cameras, settings)
+    # whole cameras and finished chunks from out/detections, and the chunks left
+    cached = _load_cached(plan, force)
+    # those chunks, in worker processes or in this one
+    _run_chunks(plan, cached.todo, cached.parts, progress)
+    # each camera's chunks joined, checked and cached
+    results = _assemble(plan, cached)
+    obs = np.stack([results[name].observations(marker_set, plan.labels) for name in plan.names])
+    _warn_unseen(obs, plan.labels)
+    return TrialDetections(plan.names, plan.labels, obs, results)
+
+
+def _with_options(settings: TrialDetectionSettings | None, dictionary,
+                  options: Mapping) -> TrialDetectionSettings:
+    """`settings` (default: the defaults) with `dictionary` (if given) and `options` put in."""
+    known = {f.name for f in fields(TrialDetectionSettings)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(f"detect_trial() got an unexpected keyword argument {unknown[0]!r} "
+                        f"(settings: {', '.join(sorted(known))})")
+    if dictionary is not None:
+        options = dict(options, dictionary=dictionary)
+    settings = TrialDetectionSettings() if settings is None else settings
+    return replace(settings, **options) if options else settings
+
+
+class _Chunk(NamedTuple):
+    """Frames ``start .. stop-1`` of one camera: one task."""
+
+    camera: str
+    start: int
+    stop: int
+
+
+@dataclass(frozen=True)
+class _TrialPlan:
+    """What :func:`detect_trial` works on, from :func:`_plan`.
+
+    Attributes
+    ----------
+    source : MultiCameraSource
+    names : list of str
+        Camera order.
+    n_frames : int
+    labels : list of str
+        Point labels of the output.
+    colours : dict of str -> ColourRange, or None
+    settings : TrialDetectionSettings
+    n_workers : int
+    detectors : dict of str -> TagDetector
+        One per camera (its camera model for the edge fit).
+    detect_tags : bool
+        False for a colour-only marker set: no tag is searched.
+    metas : dict of str -> dict
+        Each camera's cache metadata.
+    cache_dir : Path or None
+        ``out/detections``; None without `out`.
+    chunks : list of (start, stop)
+        Frame ranges of the tasks, the same for every camera.
+    """
+
+    source: MultiCameraSource
+    names: list[str]
+    n_frames: int
+    labels: list[str]
+    colours: dict[str, ColourRange] | None
+    settings: TrialDetectionSettings
+    n_workers: int
+    detectors: dict[str, TagDetector]
+    detect_tags: bool
+    metas: dict[str, dict]
+    cache_dir: Path | None
+    chunks: list[tuple[int, int]]
+
+    def detector(self, name: str) -> TagDetector | None:
+        """The tag detector of camera `name`, None if no tag is searched."""
+        return self.detectors[name] if self.detect_tags else None
+
+    def cache_file(self, name: str, chunk: tuple[int, int] | None = None) -> Path:
+        """Cache file of camera `name`: all its frames, or one chunk (start, stop)."""
+        if chunk is None:
+            return self.cache_dir / f"{name}.npz"
+        return self.cache_dir / f"{name}.part-{chunk[0]}-{chunk[1]}.npz"
+
+
+@dataclass(frozen=True)
+class _Cached:
+    """What the cache holds for a plan (:func:`_load_cached`): cameras read whole (`done`), the
+    finished chunks of the others (`parts`, completed by :func:`_run_chunks`) and the chunks
+    still to detect (`todo`)."""
+
+    done: dict[str, CameraDetections]
+    parts: dict[str, list[CameraDetections]]
+    todo: list[_Chunk]
+
+
+def _plan(sources, marker_set, labels, out, colours, cameras,
+          settings: TrialDetectionSettings) -> _TrialPlan:
     multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
     names = multi.names
     n = len(multi)
-    if colours is not None and not isinstance(colours, Mapping):
-        colours = {c: DEFAULT_COLOURS[c] if c in DEFAULT_COLOURS else _unknown_colour(c) for c in
-                   ([colours] if isinstance(colours, str) else colours)}
+    colours = _colour_ranges(colours)
     colour_names = list(colours) if colours else []
     if labels is None:
         labels = tag_point_labels(marker_set) + [c for c in colour_names if c not in marker_set]
-    labels = list(labels)
+    n_workers = settings.n_workers
     n_workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
-
     detect_tags = len(marker_set) > 0          # a colour-only marker set skips tag detection
-    detectors = {}
-    for name in names:
-        cam = None
-        if cameras is not None:
-            try:
-                cam = cameras[name]
-            except (KeyError, IndexError, TypeError):
-                raise TrialDetectionError(f"No camera model for camera {name!r} in `cameras`.") from None
-        detectors[name] = TagDetector(dictionary, inverted=inverted, refine=refine, parameters=parameters,
-                                      camera=cam, edge_settings=edge_settings, upsample_below=upsample_below)
-    metas = {}
-    for name in names:
-        src = multi[name]
-        metas[name] = _jsonable({
-            "version": CACHE_VERSION, "source": src.fingerprint(), "offset": multi.offsets[name],
-            "n_frames": n, "detector": detectors[name].settings() if detect_tags else None,
-            "camera_model": _camera_model_meta(detectors[name].camera) if detect_tags else None,
-            "colours": {k: asdict(v) for k, v in (colours or {}).items()},
-            "colour_options": dict(colour_options or {}), "tracking": asdict(tracking),
-        })
+    detectors = {name: _detector(settings, _camera_model(cameras, name)) for name in names}
+    metas = {name: _cache_meta(multi, name, detectors[name] if detect_tags else None, colours,
+                               settings) for name in names}
+    return _TrialPlan(multi, names, n, list(labels), colours, settings, n_workers, detectors,
+                      detect_tags, metas, Path(out) / "detections" if out is not None else None,
+                      _chunks(n, len(names), n_workers, settings.chunk_frames))
 
-    cache_dir = Path(out) / "detections" if out is not None else None
-    results: dict[str, CameraDetections] = {}
-    chunks = _chunks(n, len(names), n_workers, chunk_frames)
-    todo = []
-    parts: dict[str, list[CameraDetections]] = {name: [] for name in names}
-    for name in names:
-        if cache_dir is not None and not force:
-            cached = CameraDetections.load(cache_dir / f"{name}.npz", metas[name])
-            if cached is not None and cached.start == 0 and cached.stop == n:
-                results[name] = cached
+
+def _colour_ranges(colours) -> dict[str, ColourRange] | None:
+    """Colour names (one, or a sequence) -> their DEFAULT_COLOURS ranges; a mapping as given."""
+    if colours is not None and not isinstance(colours, Mapping):
+        colours = {c: DEFAULT_COLOURS[c] if c in DEFAULT_COLOURS else _unknown_colour(c) for c in
+                   ([colours] if isinstance(colours, str) else colours)}
+    return colours
+
+
+def _camera_model(cameras, name: str):
+    if cameras is None:
+        return None
+    try:
+        return cameras[name]
+    except (KeyError, IndexError, TypeError):
+        raise TrialDetectionError(f"No camera model for camera {name!r} in `cameras`.") from None
+
+
+def _detector(settings: TrialDetectionSettings, camera) -> TagDetector:
+    s = settings
+    return TagDetector(s.dictionary, inverted=s.inverted, refine=s.refine, parameters=s.parameters,
+                       camera=camera, edge_settings=s.edge_settings, upsample_below=s.upsample_below)
+
+
+def _cache_meta(multi: MultiCameraSource, name: str, detector: TagDetector | None, colours,
+                settings: TrialDetectionSettings) -> dict:
+    """What camera `name`'s detections depend on (None `detector`: no tag is searched)."""
+    return _jsonable({
+        "version": CACHE_VERSION, "source": multi[name].fingerprint(), "offset": multi.offsets[name],
+        "n_frames": len(multi), "detector": detector.settings() if detector is not None else None,
+        "camera_model": _camera_model_meta(detector.camera) if detector is not None else None,
+        "colours": {k: asdict(v) for k, v in (colours or {}).items()},
+        "colour_options": dict(settings.colour_options or {}), "tracking": asdict(settings.tracking),
+    })
+
+
+def _load_cached(plan: _TrialPlan, force: bool) -> _Cached:
+    """The cameras whose whole detections are cached, the cached chunks of the others, and the
+    chunks left to detect (all of them with `force` or without a cache folder)."""
+    done: dict[str, CameraDetections] = {}
+    parts: dict[str, list[CameraDetections]] = {name: [] for name in plan.names}
+    todo: list[_Chunk] = []
+    use_cache = plan.cache_dir is not None and not force
+    for name in plan.names:
+        if use_cache:
+            whole = CameraDetections.load(plan.cache_file(name), plan.metas[name])
+            if whole is not None and whole.start == 0 and whole.stop == plan.n_frames:
+                done[name] = whole
                 continue
-        for s, e in chunks:
-            part = None
-            if cache_dir is not None and not force:
-                part = CameraDetections.load(cache_dir / f"{name}.part-{s}-{e}.npz", metas[name])
+        for s, e in plan.chunks:
+            part = CameraDetections.load(plan.cache_file(name, (s, e)), plan.metas[name]) if use_cache else None
             if part is not None and part.start == s and part.stop == e:
                 parts[name].append(part)
             else:
-                todo.append((name, s, e))
+                todo.append(_Chunk(name, s, e))
+    return _Cached(done, parts, todo)
 
-    bar = _progress_bar(sum(e - s for _, s, e in todo), progress)
+
+def _run_chunks(plan: _TrialPlan, todo: list[_Chunk], parts: dict[str, list[CameraDetections]],
+                progress: bool) -> None:
+    """Detect the chunks `todo`, each added to `parts` (and cached) as it finishes: in worker
+    processes, or in this one with one worker or one chunk."""
+    bar = _progress_bar(sum(c.stop - c.start for c in todo), progress)
     try:
-        if todo:
-            specs = {name: _DetectorSpec.of(detectors[name]) if detect_tags else None for name in names}
-            tasks = [(specs[name], multi, name, s, e, tracking, colours, colour_options) for name, s, e in todo]
-            if n_workers == 1 or len(tasks) == 1:
-                old = cv2.getNumThreads()
-                cv2.setNumThreads(1)
-                try:
-                    for (name, s, e) in todo:
-                        part = detect_camera(multi, detectors[name] if detect_tags else None,
-                                             camera=name, start=s, stop=e,
-                                             tracking=tracking, colours=colours,
-                                             colour_options=colour_options,
-                                             progress=bar.update if bar is not None else None)
-                        _keep_part(part, parts, cache_dir, metas)
-                finally:
-                    cv2.setNumThreads(old)
-            else:
-                def keep(part):
-                    _keep_part(part, parts, cache_dir, metas)
-                    if bar is not None:
-                        bar.update(part.n_frames)
-
-                try:
-                    run_pooled(n_workers, _run_chunk, tasks, keep)
-                except WorkersStopped:
-                    raise TrialDetectionError(f"Detection worker processes stopped unexpectedly. "
-                                              f"{WORKER_START_HINT}") from None
+        if not todo:
+            return
+        if plan.n_workers == 1 or len(todo) == 1:
+            _run_in_process(plan, todo, parts, bar)
+        else:
+            _run_in_workers(plan, todo, parts, bar)
     finally:
         if bar is not None:
             bar.close()
 
-    for name in names:
+
+def _run_in_process(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for chunk in todo:
+            s = plan.settings
+            part = detect_camera(plan.source, plan.detector(chunk.camera), camera=chunk.camera,
+                                 start=chunk.start, stop=chunk.stop, tracking=s.tracking,
+                                 colours=plan.colours, colour_options=s.colour_options,
+                                 progress=bar.update if bar is not None else None)
+            _keep_part(plan, part, parts)
+    finally:
+        cv2.setNumThreads(old)
+
+
+def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
+    specs = {name: _DetectorSpec.of(plan.detectors[name]) if plan.detect_tags else None
+             for name in plan.names}
+    s = plan.settings
+    tasks = [_ChunkTask(specs[c.camera], plan.source, c.camera, c.start, c.stop, s.tracking,
+                        plan.colours, s.colour_options) for c in todo]
+
+    def keep(part: CameraDetections) -> None:
+        _keep_part(plan, part, parts)
+        if bar is not None:
+            bar.update(part.n_frames)
+
+    try:
+        run_pooled(plan.n_workers, _run_chunk, tasks, keep)
+    except WorkersStopped:
+        raise TrialDetectionError(f"Detection worker processes stopped unexpectedly. "
+                                  f"{WORKER_START_HINT}") from None
+
+
+def _keep_part(plan: _TrialPlan, part: CameraDetections, parts) -> None:
+    parts[part.camera].append(part)
+    if plan.cache_dir is not None:
+        part.save(plan.cache_file(part.camera, (part.start, part.stop)), plan.metas[part.camera])
+
+
+def _assemble(plan: _TrialPlan, cached: _Cached) -> dict[str, CameraDetections]:
+    """Each camera's detections: read whole from the cache, or its chunks joined, checked to
+    cover the trial and cached in place of the chunks."""
+    results = dict(cached.done)
+    for name in plan.names:
         if name in results:
             continue
-        whole = CameraDetections.concatenate(parts[name])
-        if whole.start != 0 or whole.stop != n:
+        whole = CameraDetections.concatenate(cached.parts[name])
+        if whole.start != 0 or whole.stop != plan.n_frames:
             raise TrialDetectionError(f"Camera {name!r}: detections cover frames {whole.start}..{whole.stop}, "
-                                      f"expected 0..{n}.")
+                                      f"expected 0..{plan.n_frames}.")
         results[name] = whole
-        if cache_dir is not None:
-            whole.save(cache_dir / f"{name}.npz", metas[name])
-            for p in parts[name]:
-                (cache_dir / f"{name}.part-{p.start}-{p.stop}.npz").unlink(missing_ok=True)
-
-    obs = np.stack([results[name].observations(marker_set, labels) for name in names])
-    _warn_unseen(obs, labels)
-    return TrialDetections(names, labels, obs, results)
+        if plan.cache_dir is not None:
+            whole.save(plan.cache_file(name), plan.metas[name])
+            for p in cached.parts[name]:
+                plan.cache_file(name, (p.start, p.stop)).unlink(missing_ok=True)
+    return results
 
 
 def _unknown_colour(name):
     raise TrialDetectionError(f"Unknown colour {name!r}; known: {', '.join(DEFAULT_COLOURS)}.")
-
-
-def _keep_part(part, parts, cache_dir, metas):
-    parts[part.camera].append(part)
-    if cache_dir is not None:
-        part.save(cache_dir / f"{part.camera}.part-{part.start}-{part.stop}.npz", metas[part.camera])
 
 
 def _progress_bar(total: int, enabled: bool):
