@@ -62,6 +62,7 @@ from capture.detection import (
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
 from capture.sources import FrameSource, MultiCameraSource
 from capture.workers import WORKER_START_HINT, WorkersStopped, run_pooled, starting_worker
+from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -237,17 +238,20 @@ class CameraDetections:
 
     # -- files
     def save(self, path: Path, meta: dict) -> None:
-        """Write atomically (temporary file in the same folder, then rename)."""
+        """Write atomically (:func:`kinematics.files.atomic_write`), creating the folder."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
         full_meta = dict(meta, camera=self.camera, start=self.start, stop=self.stop,
                          colour_names=self.colour_names, n_full=self.n_full,
                          cpu_seconds=self.cpu_seconds)
-        np.savez(tmp, frame=self.frame, ids=self.ids, corners=self.corners, colour_frame=self.colour_frame,
-                 colour_index=self.colour_index, colour_centres=self.colour_centres,
-                 meta=np.array(json.dumps(full_meta, sort_keys=True)))
-        os.replace(tmp, path)
+
+        def write(tmp: Path) -> None:     # tmp ends in .npz, so np.savez keeps its name
+            np.savez(tmp, frame=self.frame, ids=self.ids, corners=self.corners,
+                     colour_frame=self.colour_frame, colour_index=self.colour_index,
+                     colour_centres=self.colour_centres,
+                     meta=np.array(json.dumps(full_meta, sort_keys=True)))
+
+        atomic_write(path, write)
 
     @classmethod
     def load(cls, path: Path, meta: dict | None = None) -> CameraDetections | None:

@@ -53,7 +53,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from kinematics.files import atomic_write
+from kinematics.files import atomic_write  # also re-exported: capture.app imports it from here
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = [

@@ -56,13 +56,8 @@ from pathlib import Path
 import ezc3d
 import numpy as np
 
-from capture.trajectories import (
-    C3DExtras,
-    MarkerTrajectories,
-    PointQuantity,
-    TrajectoryFileError,
-    atomic_write,
-)
+from capture.trajectories import C3DExtras, MarkerTrajectories, PointQuantity, TrajectoryFileError
+from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
 
 __all__ = ["read_c3d", "write_c3d"]
