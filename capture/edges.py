@@ -64,7 +64,9 @@ image: top-left, top-right, bottom-right, bottom-left of the printed tag).
 from __future__ import annotations
 
 import functools
+import typing
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -127,6 +129,11 @@ class EdgeRefineSettings:
     tolerance_px: float = 0.5
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
+
+    @functools.cached_property
+    def _kernel_record(self) -> np.ndarray:
+        """These settings as the compiled kernels read them (built on first use)."""
+        return _KernelSettings.record(self)
 
     def __post_init__(self):
         from kinematics.validation import MarkerlabError
@@ -278,10 +285,8 @@ def _refine_once(grey, corners, marker_size: int, *, border_bits: int = 1,
         p1 = np.roll(current, -1, axis=1)
         widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
         if compiled:
-            ex, ey, valid = _edge_points_kernel(
-                grey, np.ascontiguousarray(current), float(n_modules), _n_along(s, it), int(s.n_across),
-                float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-                float(s.end_margin_px), float(s.min_contrast), float(widen))
+            ex, ey, valid = _edge_points_kernel(grey, np.ascontiguousarray(current), float(n_modules),
+                                                _n_along(s, it), float(widen), s._kernel_record)
         else:
             ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
         undistorted = camera is not None and (it > 0 or s.iterations == 1)
@@ -394,14 +399,70 @@ def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # Compiled kernels (numba, optional): the same algorithm as the array code
 # above, one tag at a time, without temporary arrays. Used when numba is
-# installed (with a camera model, only the edge-point measurement); the array
-# code is the reference (tests check that both agree) and the fallback.
+# installed (with a camera whose lens is not OpenCV's polynomial, only the
+# edge-point measurement); the array code is the reference (tests check that
+# both agree) and the fallback. _kernel runs a tag's passes (_refine_tag), each
+# fitting the four sides (_fit_sides: _measure_side, _undistort_side,
+# _fit_line) and intersecting them (_intersect_sides, _distort_corners); the
+# helpers are inlined into it.
 # ---------------------------------------------------------------------------
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
 except ImportError:  # pragma: no cover
     _numba = None
+
+
+class _KernelSettings(NamedTuple):
+    """EdgeRefineSettings as the compiled kernels read them: ``n_along`` and
+    ``n_along_first`` are the edge points per side of the later passes and of the first,
+    ``iterations`` is at least 1, the other fields are the settings' own. The kernels take
+    them as one record (:meth:`record`: numba dispatches on an array as fast as on scalars)
+    and read it into this tuple by field name (_unpack_settings_source), so that no argument
+    order has to match."""
+
+    n_along: int
+    n_along_first: int
+    n_across: int
+    window_modules: float
+    min_window_px: float
+    max_window_px: float
+    end_margin_px: float
+    iterations: int
+    min_contrast: float
+    max_shift_px: float
+    first_pass_window: float
+    max_iterations: int
+    tolerance_px: float
+
+    @classmethod
+    def record(cls, s: EdgeRefineSettings) -> np.ndarray:
+        """The read-only 0-d record (dtype :data:`_KERNEL_RECORD`) of settings `s`."""
+        iterations = max(1, s.iterations)
+        own = {name: getattr(s, name) for name in cls._fields
+               if name not in ("n_along", "n_along_first", "iterations")}
+        values = cls(n_along=_n_along(s, 1),
+                     n_along_first=_n_along(s, 0) if iterations > 1 else _n_along(s, 1),
+                     iterations=iterations, **own)
+        record = np.array(tuple(values), dtype=_KERNEL_RECORD)
+        record.flags.writeable = False
+        return record
+
+
+_KERNEL_RECORD = np.dtype([(name, np.int64 if kind is int else np.float64)
+                           for name, kind in typing.get_type_hints(_KernelSettings).items()])
+
+
+def _unpack_settings_source(settings):
+    """The _KernelSettings in the record `settings`."""
+    r = settings[()]
+    return _KernelSettings(
+        n_along=r.n_along, n_along_first=r.n_along_first, n_across=r.n_across,
+        window_modules=r.window_modules, min_window_px=r.min_window_px,
+        max_window_px=r.max_window_px, end_margin_px=r.end_margin_px, iterations=r.iterations,
+        min_contrast=r.min_contrast, max_shift_px=r.max_shift_px,
+        first_pass_window=r.first_pass_window, max_iterations=r.max_iterations,
+        tolerance_px=r.tolerance_px)
 
 
 def _bilinear_source(grey, qx, qy):
@@ -423,10 +484,14 @@ def _bilinear_clamped_source(grey, qx, qy, wmax, hmax):
     return _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
 
 
-def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_across, window_modules,
-                         min_w, max_w, end_margin, min_contrast, widen, xs, ys, ok, trap_sum):
+def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, widen, ks, xs, ys, ok,
+                         trap_sum):
     """Edge points of the side (x0, y0) -> (x1, y1) of a tag whose opposite side has midpoint
-    (xo, yo); fills xs, ys, ok[:n_along]. Returns False if the side has no usable contrast."""
+    (xo, yo), with `n_along` points and the window widened by `widen`, for the settings `ks`
+    (a _KernelSettings); fills xs, ys, ok[:n_along]. Returns False if the side has no
+    usable contrast."""
+    n_across = ks.n_across
+    min_contrast = ks.min_contrast
     H, W = grey.shape
     dx, dy = x1 - x0, y1 - y0
     length = np.hypot(dx, dy)
@@ -434,8 +499,8 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
         return False
     nx, ny = dy / length, -dx / length
     across = abs((xo - x0) * nx + (yo - y0) * ny)
-    h = min(max(window_modules * across / n_modules, min_w), max_w) * widen
-    margin = min((length / n_modules + end_margin) / length, 0.3)
+    h = min(max(ks.window_modules * across / n_modules, ks.min_window_px), ks.max_window_px) * widen
+    margin = min((length / n_modules + ks.end_margin_px) / length, 0.3)
     step = 2.0 * h / (n_across - 1)
     sx_step = step * nx
     sy_step = step * ny
@@ -492,9 +557,10 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
     return True
 
 
-def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_modules, min_w, max_w,
-                               end_margin, min_contrast, widen):
-    """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2))."""
+def _edge_points_kernel_source(grey, p, n_modules, n_along, widen, settings):
+    """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2)), for the
+    settings record `settings` (_KernelSettings.record)."""
+    ks = _unpack_settings(settings)
     K = p.shape[0]
     xs = np.empty((K, 4, n_along))
     ys = np.empty((K, 4, n_along))
@@ -506,8 +572,7 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_mod
             xo = 0.5 * (p[k, (i + 2) % 4, 0] + p[k, (i + 3) % 4, 0])
             yo = 0.5 * (p[k, (i + 2) % 4, 1] + p[k, (i + 3) % 4, 1])
             _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules, n_along,
-                          n_across, window_modules, min_w, max_w, end_margin, min_contrast, widen,
-                          xs[k, i], ys[k, i], ok[k, i], trap_sum)
+                          widen, ks, xs[k, i], ys[k, i], ok[k, i], trap_sum)
     return xs, ys, ok
 
 
@@ -546,23 +611,24 @@ def _undistort_point_source(lens, u, v, x, y):
     return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
 
 
-def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
-                   max_w, end_margin, iterations, min_contrast, max_shift, first_window, max_iterations,
-                   tolerance, lens, px_passes):
-    """Refined corners (K, 4, 2) and which tags failed (K,). Passes from `px_passes` on fit the
-    lines in the normalised undistorted coordinates of the polynomial lens `lens` (see
-    _undistort_point_source) and map the corners back through it; without a lens, `px_passes`
-    is at least the number of passes."""
+def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
+    """Refined corners (K, 4, 2) and which tags failed (K,), for the settings record
+    `settings` (_KernelSettings.record). Passes from `px_passes` on fit the lines in the
+    normalised undistorted coordinates of the polynomial lens `lens` (see
+    _undistort_point_source) and map the corners back through it; without a lens,
+    `px_passes` is at least the number of passes."""
+    ks = _unpack_settings(settings)
     K = corners.shape[0]
     H, W = grey.shape
     if H < 2 or W < 2:
         return corners.copy(), np.ones(corners.shape[0], np.bool_)
+    max_shift = ks.max_shift_px
     out = corners.copy()
     failed = np.ones(K, np.bool_)
-    xs = np.empty(n_along_max)
-    ys = np.empty(n_along_max)
-    ok = np.empty(n_along_max, np.bool_)
-    trap_sum = np.empty(n_along_max)
+    xs = np.empty(ks.n_along)
+    ys = np.empty(ks.n_along)
+    ok = np.empty(ks.n_along, np.bool_)
+    trap_sum = np.empty(ks.n_along)
     lines = np.empty((4, 3))
     cur = np.empty((4, 2))
     new = np.empty((4, 2))
@@ -575,122 +641,7 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
             j = (i + 1) % 4
             perim += np.hypot(cur[j, 0] - cur[i, 0], cur[j, 1] - cur[i, 1])
         module = perim / 4.0 / n_modules
-        last_move = 0.0
-        n_ok = 0
-        for it in range(max(iterations, max_iterations)):
-            if it >= iterations and last_move < tolerance:
-                break                   # converged: extra passes only for tags still moving
-            n_along = n_along_first if it == 0 else n_along_max
-            widen = first_window if (it == 0 and iterations > 1) else 1.0
-            last_move = 0.0
-            good = True
-            for i in range(4):
-                j = (i + 1) % 4
-                xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
-                yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
-                if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
-                                     n_along, n_across, window_modules, min_w, max_w, end_margin,
-                                     min_contrast, widen, xs, ys, ok, trap_sum):
-                    good = False
-                    break
-                floor = 0.02
-                if it >= px_passes:             # edge points to undistorted coordinates
-                    floor = 0.02 / lens[0]
-                    gx = (xs[0] - lens[2]) / lens[0]      # first guess: no distortion
-                    gy = (ys[0] - lens[3]) / lens[1]
-                    pu = xs[0]
-                    pv = ys[0]
-                    i00 = 1.0 / lens[0]
-                    i11 = 1.0 / lens[1]
-                    i01 = i10 = 0.0
-                    for m in range(n_along):
-                        if ok[m]:
-                            # guess: the previous point's solution moved by the local inverse
-                            du = xs[m] - pu
-                            dv = ys[m] - pv
-                            pu = xs[m]
-                            pv = ys[m]
-                            good_m, x, y, j00, j01, j10, j11 = _undistort_point(
-                                lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
-                            ok[m] = good_m
-                            if good_m:
-                                xs[m] = x
-                                ys[m] = y
-                                gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
-                # weighted total least squares, then one robust pass
-                a = b = c = 0.0
-                for rnd in range(2):
-                    sw = 0.0
-                    sx = 0.0
-                    sy = 0.0
-                    for m in range(n_along):
-                        if ok[m]:
-                            sw += 1.0
-                            sx += xs[m]
-                            sy += ys[m]
-                    if sw < 4:
-                        good = False
-                        break
-                    cx, cy = sx / sw, sy / sw
-                    sxx = syy = sxy = 0.0
-                    for m in range(n_along):
-                        if ok[m]:
-                            ddx, ddy = xs[m] - cx, ys[m] - cy
-                            sxx += ddx * ddx
-                            syy += ddy * ddy
-                            sxy += ddx * ddy
-                    # direction of largest spread: the principal eigenvector of the scatter
-                    # matrix, in the form without cancellation for either sign of sxx - syy
-                    dd = sxx - syy
-                    rr = np.sqrt(dd * dd + 4.0 * sxy * sxy)
-                    if dd >= 0:
-                        ux, uy = dd + rr, 2.0 * sxy
-                    else:
-                        ux, uy = 2.0 * sxy, rr - dd
-                    un = np.sqrt(ux * ux + uy * uy)
-                    if un > 0:
-                        a, b = -uy / un, ux / un
-                    else:
-                        a, b = 0.0, 1.0
-                    c = -(a * cx + b * cy)
-                    if rnd == 0:
-                        ms = 0.0
-                        for m in range(n_along):
-                            if ok[m]:
-                                r = a * xs[m] + b * ys[m] + c
-                                ms += r * r
-                        thr = max(6.25 * ms / sw, floor * floor)
-                        for m in range(n_along):
-                            if ok[m]:
-                                r = a * xs[m] + b * ys[m] + c
-                                ok[m] = r * r <= thr
-                if not good:
-                    break
-                lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
-            if not good:
-                continue            # this pass failed: keep the corners, try the next pass
-            for i in range(4):
-                h = (i + 3) % 4
-                pa, pb, pc = lines[h, 0], lines[h, 1], lines[h, 2]
-                qa, qb, qc = lines[i, 0], lines[i, 1], lines[i, 2]
-                z = pa * qb - pb * qa
-                if abs(z) < 1e-12:
-                    good = False
-                    break
-                new[i, 0] = (pb * qc - pc * qb) / z
-                new[i, 1] = (pc * qa - pa * qc) / z
-            if good and it >= px_passes:        # corners back to distorted pixels
-                for i in range(4):
-                    xd, yd, rad, _, _, _ = _distort(new[i, 0], new[i, 1], lens[4], lens[5], lens[6],
-                                                    lens[7], lens[8], False)
-                    new[i, 0] = lens[0] * xd + lens[2]
-                    new[i, 1] = lens[1] * yd + lens[3]
-                    good = good and rad > 0            # not beyond the lens model's fold
-            if good:
-                for i in range(4):
-                    last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
-                cur[:, :] = new
-                n_ok += 1
+        n_ok = _refine_tag(grey, cur, new, lines, n_modules, ks, lens, px_passes, xs, ys, ok, trap_sum)
         shift = 0.0
         for i in range(4):
             shift = max(shift, np.hypot(cur[i, 0] - corners[k, i, 0], cur[i, 1] - corners[k, i, 1]))
@@ -700,6 +651,163 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                 out[k, i, 0] = cur[i, 0]
                 out[k, i, 1] = cur[i, 1]
     return out, failed
+
+
+def _refine_tag_source(grey, cur, new, lines, n_modules, ks, lens, px_passes, xs, ys, ok, trap_sum):
+    """The passes of one tag from its corners `cur` (4, 2), updated in place after each pass
+    that succeeds (`new`, `lines` and the edge-point arrays are scratch); returns how many
+    passes succeeded. Extra passes, up to ``max_iterations``, only while the corners still
+    move by ``tolerance_px`` or more."""
+    iterations = ks.iterations
+    last_move = 0.0
+    n_ok = 0
+    for it in range(max(iterations, ks.max_iterations)):
+        if it >= iterations and last_move < ks.tolerance_px:
+            break                   # converged: extra passes only for tags still moving
+        n_along = ks.n_along_first if it == 0 else ks.n_along
+        widen = ks.first_pass_window if (it == 0 and iterations > 1) else 1.0
+        last_move = 0.0
+        if not _fit_sides(grey, cur, lines, n_modules, n_along, widen, ks, lens, it >= px_passes, xs,
+                          ys, ok, trap_sum):
+            continue            # this pass failed: keep the corners, try the next pass
+        good = _intersect_sides(lines, new)
+        if good and it >= px_passes:        # corners back to distorted pixels
+            good = _distort_corners(new, lens)
+        if good:
+            for i in range(4):
+                last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
+            cur[:, :] = new
+            n_ok += 1
+    return n_ok
+
+
+def _fit_sides_source(grey, cur, lines, n_modules, n_along, widen, ks, lens, undistorted, xs, ys, ok,
+                      trap_sum):
+    """One pass's lines (4, 3) ``a x + b y + c = 0`` of the four sides of the tag with corners
+    `cur`, in pixels or (`undistorted`) in the normalised undistorted coordinates of `lens`;
+    False if a side has too little contrast or too few edge points."""
+    for i in range(4):
+        j = (i + 1) % 4
+        xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
+        yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
+        if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
+                             n_along, widen, ks, xs, ys, ok, trap_sum):
+            return False
+        floor = 0.02
+        if undistorted:             # edge points to undistorted coordinates
+            floor = 0.02 / lens[0]
+            _undistort_side(lens, xs, ys, ok, n_along)
+        good, a, b, c = _fit_line(xs, ys, ok, n_along, floor)
+        if not good:
+            return False
+        lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
+    return True
+
+
+def _undistort_side_source(lens, xs, ys, ok, n_along):
+    """Edge points xs, ys[:n_along] (distorted pixels) to the normalised undistorted coordinates
+    of `lens`, in place; a point beyond the lens model's fold is no longer ok."""
+    gx = (xs[0] - lens[2]) / lens[0]      # first guess: no distortion
+    gy = (ys[0] - lens[3]) / lens[1]
+    pu = xs[0]
+    pv = ys[0]
+    i00 = 1.0 / lens[0]
+    i11 = 1.0 / lens[1]
+    i01 = i10 = 0.0
+    for m in range(n_along):
+        if ok[m]:
+            # guess: the previous point's solution moved by the local inverse
+            du = xs[m] - pu
+            dv = ys[m] - pv
+            pu = xs[m]
+            pv = ys[m]
+            good_m, x, y, j00, j01, j10, j11 = _undistort_point(
+                lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
+            ok[m] = good_m
+            if good_m:
+                xs[m] = x
+                ys[m] = y
+                gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
+
+
+def _fit_line_source(xs, ys, ok, n_along, floor):
+    """(good, a, b, c): the total-least-squares line ``a x + b y + c = 0`` through the ok
+    points of xs, ys[:n_along], fitted again without the points beyond 2.5 RMS residuals (at
+    least `floor`), which are no longer ok; good is False with fewer than 4 points."""
+    a = b = c = 0.0
+    for rnd in range(2):
+        sw = 0.0
+        sx = 0.0
+        sy = 0.0
+        for m in range(n_along):
+            if ok[m]:
+                sw += 1.0
+                sx += xs[m]
+                sy += ys[m]
+        if sw < 4:
+            return False, a, b, c
+        cx, cy = sx / sw, sy / sw
+        sxx = syy = sxy = 0.0
+        for m in range(n_along):
+            if ok[m]:
+                ddx, ddy = xs[m] - cx, ys[m] - cy
+                sxx += ddx * ddx
+                syy += ddy * ddy
+                sxy += ddx * ddy
+        # direction of largest spread: the principal eigenvector of the scatter
+        # matrix, in the form without cancellation for either sign of sxx - syy
+        dd = sxx - syy
+        rr = np.sqrt(dd * dd + 4.0 * sxy * sxy)
+        if dd >= 0:
+            ux, uy = dd + rr, 2.0 * sxy
+        else:
+            ux, uy = 2.0 * sxy, rr - dd
+        un = np.sqrt(ux * ux + uy * uy)
+        if un > 0:
+            a, b = -uy / un, ux / un
+        else:
+            a, b = 0.0, 1.0
+        c = -(a * cx + b * cy)
+        if rnd == 0:
+            ms = 0.0
+            for m in range(n_along):
+                if ok[m]:
+                    r = a * xs[m] + b * ys[m] + c
+                    ms += r * r
+            thr = max(6.25 * ms / sw, floor * floor)
+            for m in range(n_along):
+                if ok[m]:
+                    r = a * xs[m] + b * ys[m] + c
+                    ok[m] = r * r <= thr
+    return True, a, b, c
+
+
+def _intersect_sides_source(lines, new):
+    """Corner i = intersection of the lines (4, 3) of sides i-1 and i, into new (4, 2); False
+    if two neighbouring lines are parallel."""
+    for i in range(4):
+        h = (i + 3) % 4
+        pa, pb, pc = lines[h, 0], lines[h, 1], lines[h, 2]
+        qa, qb, qc = lines[i, 0], lines[i, 1], lines[i, 2]
+        z = pa * qb - pb * qa
+        if abs(z) < 1e-12:
+            return False
+        new[i, 0] = (pb * qc - pc * qb) / z
+        new[i, 1] = (pc * qa - pa * qc) / z
+    return True
+
+
+def _distort_corners_source(new, lens):
+    """Corners (4, 2) from normalised undistorted coordinates to the distorted pixels of `lens`,
+    in place; False if one lies beyond the lens model's fold."""
+    good = True
+    for i in range(4):
+        xd, yd, rad, _, _, _ = _distort(new[i, 0], new[i, 1], lens[4], lens[5], lens[6], lens[7],
+                                        lens[8], False)
+        new[i, 0] = lens[0] * xd + lens[2]
+        new[i, 1] = lens[1] * yd + lens[3]
+        good = good and rad > 0            # not beyond the lens model's fold
+    return good
 
 
 if _numba is not None:  # pragma: no branch
@@ -714,15 +822,26 @@ if _numba is not None:  # pragma: no branch
                            inline="always")(polynomial_distortion)
     _undistort_point = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
                                    inline="always")(_undistort_point_source)
+    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True,
+                          inline="always")
+    _unpack_settings = _inline(_unpack_settings_source)
+    _undistort_side = _inline(_undistort_side_source)
+    _fit_line = _inline(_fit_line_source)
+    _intersect_sides = _inline(_intersect_sides_source)
+    _distort_corners = _inline(_distort_corners_source)
+    _fit_sides = _inline(_fit_sides_source)
+    _refine_tag = _inline(_refine_tag_source)
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
 else:  # pragma: no cover
     _bilinear = _bilinear_clamped = _measure_side = _distort = _undistort_point = None
-    _edge_points_kernel = _kernel = None
+    _undistort_side = _fit_line = _intersect_sides = _distort_corners = _fit_sides = None
+    _unpack_settings = None
+    _refine_tag = _edge_points_kernel = _kernel = None
 
 
-#: Per-object results for frozen objects (settings, calibration cameras), looked up by identity
-#: (hashing a settings dataclass costs more than the lookup): id -> (object, value).
+#: Per-camera results for calibration cameras (frozen, but unhashable: arrays inside), looked
+#: up by identity: id -> (camera, value).
 _BY_IDENTITY: dict = {}
 
 
@@ -737,19 +856,6 @@ def _by_identity(obj, make):
     return value
 
 
-def _kernel_settings_of(s: EdgeRefineSettings) -> tuple:
-    n_iter = int(max(1, s.iterations))
-    return (_n_along(s, 1), _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across),
-            float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-            float(s.end_margin_px), n_iter, float(s.min_contrast), float(s.max_shift_px),
-            float(s.first_pass_window), int(s.max_iterations), float(s.tolerance_px))
-
-
-def _kernel_settings(s: EdgeRefineSettings) -> tuple:
-    """The kernel's arguments after the corners and module count, for settings `s`."""
-    return _by_identity(s, _kernel_settings_of)
-
-
 _NO_LENS = np.zeros(9)
 
 
@@ -759,8 +865,8 @@ def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings, lens=None)
     if not corners.flags.c_contiguous:
         corners = np.ascontiguousarray(corners)
     if lens is None:
-        return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), _NO_LENS, 1 << 30)
-    return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), lens, 1)
+        return _kernel(grey, corners, float(n_modules), s._kernel_record, _NO_LENS, 1 << 30)
+    return _kernel(grey, corners, float(n_modules), s._kernel_record, lens, 1)
 
 
 def _polynomial_lens(camera):
