@@ -261,103 +261,21 @@ class MarkerTrajectories:
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
-        if isinstance(self.labels, str):
-            raise MarkerlabError(
-                f"Expected `labels` to be a sequence of marker names, got the single string "
-                f"{self.labels!r}. Likely fix: pass [{self.labels!r}]."
-            )
-        labels = tuple(self.labels)
-        for label in labels:
-            if not isinstance(label, str) or not label:
-                raise MarkerlabError(
-                    f"Expected every label to be a non-empty string, got {label!r}."
-                )
-        seen: set[str] = set()
-        duplicates = sorted({lab for lab in labels if lab in seen or seen.add(lab)})
-        if duplicates:
-            raise MarkerlabError(
-                f"Expected unique marker labels, got duplicates: {', '.join(duplicates)}. "
-                f"Likely fix: rename the repeated markers (e.g. RASI and RASI_2)."
-            )
+        labels = _checked_labels(self.labels)
         object.__setattr__(self, "labels", labels)
-
-        try:
-            rate = float(self.rate)
-        except (TypeError, ValueError):
-            raise MarkerlabError(f"Expected `rate` to be a number in Hz, got {self.rate!r}.") from None
-        if not math.isfinite(rate) or rate <= 0:
-            raise MarkerlabError(f"Expected `rate` > 0 Hz, got {self.rate!r}.")
-        object.__setattr__(self, "rate", rate)
-
-        positions = check_shape(self.positions, "(n_frames, n_markers, 3)", "positions",
-                                hint="Trajectories are (n_frames, n_markers, 3) lab metres.")
-        if positions.shape[1] != len(labels):
-            raise ShapeError(
-                f"Expected `positions` to have one column per label ({len(labels)} labels), "
-                f"got {positions.shape[1]} markers in shape {positions.shape}."
-            )
-        positions = positions.copy()
-        missing = np.isnan(positions).any(axis=-1)
-        positions[missing] = np.nan
-        if np.isinf(positions).any():
-            raise MarkerlabError("Expected finite `positions` (NaN for missing), got inf values.")
-        object.__setattr__(self, "positions", _readonly(positions))
-
+        object.__setattr__(self, "rate", _checked_rate(self.rate))
+        positions, missing = _checked_positions(self.positions, labels)
+        object.__setattr__(self, "positions", positions)
         shape = positions.shape[:2]
-        residuals = _per_sample(self.residuals, "residuals", shape, np.float64)
-        if residuals is not None:
-            residuals = residuals.copy()
-            residuals[missing] = np.nan
-            residuals = _readonly(residuals)
-        object.__setattr__(self, "residuals", residuals)
-        n_cameras = _per_sample(self.n_cameras, "n_cameras", shape, np.int64)
-        if n_cameras is not None and missing.any():
-            n_cameras = np.where(missing, 0, n_cameras)
-            n_cameras = _readonly(n_cameras)
-        object.__setattr__(self, "n_cameras", n_cameras)
-        object.__setattr__(self, "filled", _per_sample(self.filled, "filled", shape, bool))
-        masks = _per_sample(self.camera_masks, "camera_masks", shape, np.int64)
-        if masks is not None and masks.size and masks.max() > 127:
-            raise MarkerlabError(
-                f"Expected `camera_masks` in 0..127 (7 camera bits, as C3D stores them), "
-                f"got a maximum of {masks.max()}."
-            )
-        object.__setattr__(self, "camera_masks", masks)
-
+        for name, value in _checked_samples(self, shape, missing).items():
+            object.__setattr__(self, name, value)
         first = self.first_frame
         if isinstance(first, bool) or not float(first).is_integer():
             raise MarkerlabError(f"Expected `first_frame` to be an integer, got {first!r}.")
         object.__setattr__(self, "first_frame", int(first))
-
-        quantities = dict(self.quantities or {})
-        for name, q in quantities.items():
-            if not isinstance(q, PointQuantity):
-                raise MarkerlabError(
-                    f"Expected quantities[{name!r}] to be a PointQuantity, got {type(q).__name__}."
-                )
-            if q.values.shape[0] != shape[0]:
-                raise ShapeError(
-                    f"Expected quantities[{name!r}] to have {shape[0]} frames like `positions`, "
-                    f"got {q.values.shape[0]}."
-                )
-            if name in labels:
-                raise MarkerlabError(
-                    f"Expected quantity names distinct from marker labels, got {name!r} in both."
-                )
+        quantities = _checked_quantities(self.quantities, shape[0], labels)
         object.__setattr__(self, "quantities", MappingProxyType(quantities))
-
-        extras = self.c3d_extras
-        if extras is not None:
-            if not isinstance(extras, C3DExtras):
-                raise MarkerlabError(f"Expected `c3d_extras` to be a C3DExtras, got "
-                                     f"{type(extras).__name__}.")
-            n_samples, n_channels = extras.analogs.shape
-            if n_channels and n_samples != shape[0] * extras.samples_per_frame:
-                raise ShapeError(
-                    f"Expected `c3d_extras` to hold {shape[0]} frames x "
-                    f"{extras.samples_per_frame} analog samples, got {n_samples}. Likely cause: "
-                    f"positions replaced with another number of frames; slice with frames()."
-                )
+        _check_extras(self.c3d_extras, shape[0])
 
     # ------------------------------------------------------------------ properties
     @property
@@ -548,6 +466,112 @@ class MarkerTrajectories:
 _TRC_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _TRC_KEYS = ["DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
              "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames"]
+
+
+def _checked_labels(labels) -> tuple[str, ...]:
+    if isinstance(labels, str):
+        raise MarkerlabError(
+            f"Expected `labels` to be a sequence of marker names, got the single string "
+            f"{labels!r}. Likely fix: pass [{labels!r}]."
+        )
+    labels = tuple(labels)
+    for label in labels:
+        if not isinstance(label, str) or not label:
+            raise MarkerlabError(
+                f"Expected every label to be a non-empty string, got {label!r}."
+            )
+    seen: set[str] = set()
+    duplicates = sorted({lab for lab in labels if lab in seen or seen.add(lab)})
+    if duplicates:
+        raise MarkerlabError(
+            f"Expected unique marker labels, got duplicates: {', '.join(duplicates)}. "
+            f"Likely fix: rename the repeated markers (e.g. RASI and RASI_2)."
+        )
+    return labels
+
+
+def _checked_rate(rate) -> float:
+    try:
+        value = float(rate)
+    except (TypeError, ValueError):
+        raise MarkerlabError(f"Expected `rate` to be a number in Hz, got {rate!r}.") from None
+    if not math.isfinite(value) or value <= 0:
+        raise MarkerlabError(f"Expected `rate` > 0 Hz, got {rate!r}.")
+    return value
+
+
+def _checked_positions(positions, labels: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only positions (NaN in all three coordinates where any is NaN) and the missing
+    mask (n_frames, n_markers)."""
+    positions = check_shape(positions, "(n_frames, n_markers, 3)", "positions",
+                            hint="Trajectories are (n_frames, n_markers, 3) lab metres.")
+    if positions.shape[1] != len(labels):
+        raise ShapeError(
+            f"Expected `positions` to have one column per label ({len(labels)} labels), "
+            f"got {positions.shape[1]} markers in shape {positions.shape}."
+        )
+    positions = positions.copy()
+    missing = np.isnan(positions).any(axis=-1)
+    positions[missing] = np.nan
+    if np.isinf(positions).any():
+        raise MarkerlabError("Expected finite `positions` (NaN for missing), got inf values.")
+    return _readonly(positions), missing
+
+
+def _checked_samples(traj: MarkerTrajectories, shape: tuple[int, int], missing: np.ndarray) -> dict:
+    """The per-sample arrays of `traj` checked against `shape` (residuals NaN and camera counts
+    0 where a marker is `missing`), read-only; None where not given."""
+    residuals = _per_sample(traj.residuals, "residuals", shape, np.float64)
+    if residuals is not None:
+        residuals = residuals.copy()
+        residuals[missing] = np.nan
+        residuals = _readonly(residuals)
+    n_cameras = _per_sample(traj.n_cameras, "n_cameras", shape, np.int64)
+    if n_cameras is not None and missing.any():
+        n_cameras = np.where(missing, 0, n_cameras)
+        n_cameras = _readonly(n_cameras)
+    filled = _per_sample(traj.filled, "filled", shape, bool)
+    masks = _per_sample(traj.camera_masks, "camera_masks", shape, np.int64)
+    if masks is not None and masks.size and masks.max() > 127:
+        raise MarkerlabError(
+            f"Expected `camera_masks` in 0..127 (7 camera bits, as C3D stores them), "
+            f"got a maximum of {masks.max()}."
+        )
+    return {"residuals": residuals, "n_cameras": n_cameras, "filled": filled, "camera_masks": masks}
+
+
+def _checked_quantities(quantities, n_frames: int, labels: tuple[str, ...]) -> dict:
+    quantities = dict(quantities or {})
+    for name, q in quantities.items():
+        if not isinstance(q, PointQuantity):
+            raise MarkerlabError(
+                f"Expected quantities[{name!r}] to be a PointQuantity, got {type(q).__name__}."
+            )
+        if q.values.shape[0] != n_frames:
+            raise ShapeError(
+                f"Expected quantities[{name!r}] to have {n_frames} frames like `positions`, "
+                f"got {q.values.shape[0]}."
+            )
+        if name in labels:
+            raise MarkerlabError(
+                f"Expected quantity names distinct from marker labels, got {name!r} in both."
+            )
+    return quantities
+
+
+def _check_extras(extras, n_frames: int) -> None:
+    if extras is None:
+        return
+    if not isinstance(extras, C3DExtras):
+        raise MarkerlabError(f"Expected `c3d_extras` to be a C3DExtras, got "
+                             f"{type(extras).__name__}.")
+    n_samples, n_channels = extras.analogs.shape
+    if n_channels and n_samples != n_frames * extras.samples_per_frame:
+        raise ShapeError(
+            f"Expected `c3d_extras` to hold {n_frames} frames x "
+            f"{extras.samples_per_frame} analog samples, got {n_samples}. Likely cause: "
+            f"positions replaced with another number of frames; slice with frames()."
+        )
 
 
 def _fmt_rate(rate: float) -> str:

@@ -207,7 +207,40 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
     point = c3d["parameters"]["POINT"]
     data = np.asarray(c3d["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
     n_points = data.shape[1]
+    labels = _unique_labels(path, point, n_points)
+    rate = float(np.ravel(_value(point, "RATE", [0.0]))[0] or c3d["header"]["points"]["frame_rate"])
+    to_m = _metres_per_unit(path, point, n_points)
+    kinds = _quantity_kinds(point, labels, to_m)
+    quantity_params = set()
+    for kind, _ in set(kinds.values()):
+        quantity_params |= {kind, f"{_type_groups(point)[kind]}_UNITS"}
+    extras = _extras(c3d, quantity_params)
 
+    invalid, residual, masks = _fourth_words(path, c3d, data)
+    xyz = np.moveaxis(data[:3], 0, -1).transpose(1, 0, 2).copy()  # (n_frames, n_points, 3)
+    xyz[invalid.T] = np.nan
+    quantities = {}
+    marker_cols = []
+    for i, lab in enumerate(labels):
+        if lab in kinds:
+            kind, unit = kinds[lab]
+            quantities[lab] = PointQuantity(kind, unit, xyz[:, i])
+        else:
+            marker_cols.append(i)
+    cols = np.array(marker_cols, dtype=np.intp)
+    samples = _marker_samples(xyz[:, cols], invalid[cols], residual[cols], masks[cols], to_m[cols])
+    first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
+    try:
+        return MarkerTrajectories(labels=[labels[i] for i in marker_cols], rate=rate,
+                                  first_frame=first_frame, quantities=quantities, c3d_extras=extras,
+                                  **samples)
+    except MarkerlabError as exc:
+        raise TrajectoryFileError(f"{path}: {exc}") from None
+
+
+def _unique_labels(path: Path, point: dict, n_points: int) -> list[str]:
+    """The labels of the `n_points` points: empty ones named ``*<i>`` (1-based), repeated ones
+    given a suffix ``_2``, ``_3``... (with a warning)."""
     labels = _point_labels(point)
     if len(labels) < n_points:
         raise TrajectoryFileError(
@@ -229,21 +262,28 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         seen[labels[i]] = i
     if renamed:
         warnings.warn(f"{path}: repeated POINT labels renamed: {', '.join(renamed)}.",
-                      stacklevel=3)
+                      stacklevel=4)
+    return labels
 
-    rate = float(np.ravel(_value(point, "RATE", [0.0]))[0] or c3d["header"]["points"]["frame_rate"])
+
+def _metres_per_unit(path: Path, point: dict, n_points: int) -> np.ndarray:
+    """Metres per point unit (n_points,), from POINT:UNITS (millimetres if it is empty)."""
     unit_list = _strings(point, "UNITS")
     units = unit_list[0].lower() if unit_list and unit_list[0] else ""
     if not units:
         warnings.warn(f"{path}: POINT:UNITS is empty; assuming millimetres (the C3D default).",
-                      stacklevel=3)
+                      stacklevel=4)
         units = "mm"
     if units not in _LENGTH_UNITS:
         raise TrajectoryFileError(
             f"{path}: POINT:UNITS is {unit_list[0]!r}; expected a length unit (mm, cm, m)."
         )
-    to_m = np.full(n_points, _LENGTH_UNITS[units])
+    return np.full(n_points, _LENGTH_UNITS[units])
 
+
+def _quantity_kinds(point: dict, labels: list[str], to_m: np.ndarray) -> dict[str, tuple[str, str]]:
+    """{label: (kind, unit)} of the non-positional POINT entries; the members of a type group
+    whose unit is a length (MODELED_MARKERS) stay markers, with that unit set in `to_m`."""
     kinds: dict[str, tuple[str, str]] = {}  # label -> (kind, unit)
     for plural, singular in _type_groups(point).items():
         members = _strings(point, plural)
@@ -259,13 +299,14 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         for lab in members:
             if lab in labels and lab not in kinds:
                 kinds[lab] = (plural, unit)
+    return kinds
 
-    quantity_params = set()
-    for kind, _ in set(kinds.values()):
-        quantity_params |= {kind, f"{_type_groups(point)[kind]}_UNITS"}
-    extras = _extras(c3d, quantity_params)
 
-    n_frames = data.shape[2]
+def _fourth_words(path: Path, c3d, data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each sample's invalid flag, residual (point units) and camera mask, (n_points, n_frames)
+    each, from the fourth words of a floating-point file (see the module notes), else as
+    ezc3d decodes them; a sample with a NaN coordinate is invalid too."""
+    n_points, n_frames = data.shape[1:]
     raw = _float_fourth_words(path, n_frames) if n_frames else None
     if raw is not None and raw[0].shape[1] == n_points:
         words, step = raw
@@ -277,28 +318,22 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         bits = np.asarray(c3d["data"]["meta_points"]["camera_masks"], dtype=bool)
         masks = (bits * (1 << np.arange(bits.shape[0]))[:, None, None]).sum(axis=0)
         invalid = residual < 0
-    invalid = invalid | np.isnan(data[:3]).any(axis=0)
+    return invalid | np.isnan(data[:3]).any(axis=0), residual, masks
 
-    xyz = np.moveaxis(data[:3], 0, -1).transpose(1, 0, 2).copy()  # (n_frames, n_points, 3)
-    xyz[invalid.T] = np.nan
 
-    quantities = {}
-    marker_cols = []
-    for i, lab in enumerate(labels):
-        if lab in kinds:
-            kind, unit = kinds[lab]
-            quantities[lab] = PointQuantity(kind, unit, xyz[:, i])
-        else:
-            marker_cols.append(i)
-    cols = np.array(marker_cols, dtype=np.intp)
-    positions = xyz[:, cols] * to_m[cols, None]
-    valid = ~invalid[cols].T  # (n_frames, n_markers)
-    residual_m = residual[cols].T * to_m[cols]
+def _marker_samples(xyz, invalid, residual, masks, to_m) -> dict:
+    """MarkerTrajectories' per-sample arguments from the markers' points (n_frames, n_markers,
+    3) in point units and their invalid flags, residuals and camera masks (n_markers,
+    n_frames); residuals and filled None if every valid residual is 0, camera masks and
+    counts None if no camera bit is set."""
+    positions = xyz * to_m[:, None]
+    valid = ~invalid.T  # (n_frames, n_markers)
+    residual_m = residual.T * to_m
     residuals = filled = None
     if np.any(residual_m[valid] > 0):  # the file carries residuals; 0 = computed (filled)
         residuals = np.where(valid, residual_m, np.nan)
         filled = valid & (residual_m == 0)
-    camera_masks = np.where(valid, masks[cols].T, 0)
+    camera_masks = np.where(valid, masks.T, 0)
     n_cameras = None
     if camera_masks.any():
         n_cameras = np.zeros_like(camera_masks)
@@ -306,22 +341,8 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
             n_cameras += (camera_masks >> bit) & 1
     else:
         camera_masks = None
-    first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
-    try:
-        return MarkerTrajectories(
-            labels=[labels[i] for i in marker_cols],
-            rate=rate,
-            positions=positions,
-            residuals=residuals,
-            n_cameras=n_cameras,
-            filled=filled,
-            camera_masks=camera_masks,
-            first_frame=first_frame,
-            quantities=quantities,
-            c3d_extras=extras,
-        )
-    except MarkerlabError as exc:
-        raise TrajectoryFileError(f"{path}: {exc}") from None
+    return {"positions": positions, "residuals": residuals, "n_cameras": n_cameras,
+            "filled": filled, "camera_masks": camera_masks}
 
 
 def _param_copy(param: dict) -> dict:
@@ -428,6 +449,42 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
         The path written.
     """
     path = Path(path)
+    _check_writable(traj, path)
+    n_frames = traj.n_frames
+    names = list(traj.quantities)
+    point_labels = list(traj.labels) + names
+    n_points = len(point_labels)
+    data, invalid = _point_block(traj, names)
+    words, step = _fourth_word_values(traj, invalid)
+
+    c3d = ezc3d.c3d()
+    type_groups = _restore_extras(c3d, traj, {q.kind for q in traj.quantities.values()})
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [traj.rate]
+    chunks = _split_labels(point_labels)
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = chunks[0]
+    for k, chunk in enumerate(chunks[1:], start=2):
+        c3d.add_parameter("POINT", f"LABELS{k}", chunk)
+    c3d.add_parameter("POINT", "UNITS", ["mm"])
+    type_groups = _add_quantity_kinds(c3d, traj, names, type_groups)
+    if type_groups:
+        c3d.add_parameter("POINT", "TYPE_GROUPS", type_groups)
+    c3d["data"]["points"] = data
+    c3d["parameters"]["POINT"]["SCALE"]["value"] = [-step]
+    c3d["data"]["meta_points"] = {
+        "residuals": np.where(invalid, -1.0, 0.0).T[None],
+        "camera_masks": np.zeros((7, n_points, n_frames), dtype=bool),
+    }
+    c3d["header"]["points"]["first_frame"] = traj.first_frame - 1
+
+    def write(tmp: Path) -> None:
+        c3d.write(str(tmp))
+        if n_frames and n_points:
+            _patch_fourth_words(tmp, words, step)
+
+    return atomic_write(path, write)
+
+
+def _check_writable(traj: MarkerTrajectories, path: Path) -> None:
     if path.suffix.lower() != ".c3d":
         raise MarkerlabError(f"Expected a .c3d path, got {str(path)!r}. Likely fix: add '.c3d'.")
     if traj.first_frame < 1:
@@ -442,10 +499,14 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
             f"needs at least one frame and one point. Likely cause: an empty frames()/between() "
             f"selection."
         )
-    names = list(traj.quantities)
-    point_labels = list(traj.labels) + names
-    n_points = len(point_labels)
 
+
+def _point_block(traj: MarkerTrajectories, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """ezc3d's point data (4, n_points, n_frames): the markers in millimetres, then the
+    quantities `names` in their units, 0 where invalid; and the invalid mask (n_frames,
+    n_points)."""
+    n_frames, n_markers = traj.n_frames, traj.n_markers
+    n_points = n_markers + len(names)
     data = np.zeros((4, n_points, n_frames))
     data[3] = 1.0
     xyz = np.empty((n_frames, n_points, 3))
@@ -454,8 +515,15 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
         xyz[:, n_markers + k] = traj.quantities[name].values
     invalid = np.isnan(xyz).any(axis=-1)  # (n_frames, n_points)
     data[:3] = np.where(invalid[..., None], 0.0, xyz).transpose(2, 1, 0)
+    return data, invalid
 
-    # fourth word per the C3D guide: -1 invalid, else camera_byte << 8 | residual_byte
+
+def _fourth_word_values(traj: MarkerTrajectories, invalid: np.ndarray) -> tuple[np.ndarray, float]:
+    """The fourth word of every sample (n_frames, n_points), float32, per the C3D guide: -1
+    invalid, else ``camera_byte << 8 | residual_byte``; and the residual step |POINT:SCALE|,
+    mm (see the module notes)."""
+    n_frames, n_points = invalid.shape
+    n_markers = traj.n_markers
     residual_mm = np.zeros((n_frames, n_points))
     if traj.residuals is not None:
         residual_mm[:, :n_markers] = np.nan_to_num(traj.residuals * 1e3, nan=0.0)
@@ -475,16 +543,13 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
         masks[:, :n_markers] = traj.camera_masks
     elif traj.n_cameras is not None:
         masks[:, :n_markers] = (1 << np.minimum(traj.n_cameras, 7)) - 1
-    words = np.where(invalid, -1, (masks << 8) | residual_byte).astype(np.float32)
+    return np.where(invalid, -1, (masks << 8) | residual_byte).astype(np.float32), step
 
-    c3d = ezc3d.c3d()
-    type_groups = _restore_extras(c3d, traj, {q.kind for q in traj.quantities.values()})
-    c3d["parameters"]["POINT"]["RATE"]["value"] = [traj.rate]
-    chunks = _split_labels(point_labels)
-    c3d["parameters"]["POINT"]["LABELS"]["value"] = chunks[0]
-    for k, chunk in enumerate(chunks[1:], start=2):
-        c3d.add_parameter("POINT", f"LABELS{k}", chunk)
-    c3d.add_parameter("POINT", "UNITS", ["mm"])
+
+def _add_quantity_kinds(c3d, traj: MarkerTrajectories, names: list[str],
+                        type_groups: list[str]) -> list[str]:
+    """Add the POINT:<KIND> list and <KIND>_UNITS of each kind of the quantities `names`;
+    returns `type_groups` (plural, singular, ...) with the kinds it did not declare added."""
     by_kind: dict[str, list[str]] = {}
     for name in names:
         by_kind.setdefault(traj.quantities[name].kind, []).append(name)
@@ -500,19 +565,4 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
         c3d.add_parameter("POINT", f"{singular}_UNITS", [units.pop()])
         if kind not in type_groups[0::2]:
             type_groups += [kind, singular]
-    if type_groups:
-        c3d.add_parameter("POINT", "TYPE_GROUPS", type_groups)
-    c3d["data"]["points"] = data
-    c3d["parameters"]["POINT"]["SCALE"]["value"] = [-step]
-    c3d["data"]["meta_points"] = {
-        "residuals": np.where(invalid, -1.0, 0.0).T[None],
-        "camera_masks": np.zeros((7, n_points, n_frames), dtype=bool),
-    }
-    c3d["header"]["points"]["first_frame"] = traj.first_frame - 1
-
-    def write(tmp: Path) -> None:
-        c3d.write(str(tmp))
-        if n_frames and n_points:
-            _patch_fourth_words(tmp, words, step)
-
-    return atomic_write(path, write)
+    return type_groups
