@@ -3,17 +3,17 @@
 OpenCV's :class:`cv2.aruco.ArucoDetector` (Garrido-Jurado et al. 2014) finds
 the candidate quadrilaterals and decodes their ids; the corners are then
 refined by fitting the tags' four outer edges (:mod:`capture.edges`), which is
-unbiased and about ten times more accurate than OpenCV's corner-window
-(``cornerSubPix``) refinement on tags 20 px wide and more.
+unbiased and more accurate than OpenCV's corner-window (``cornerSubPix``)
+refinement (:mod:`capture.edges` states the bounds its tests check).
 
 Small tags. Below about 18 px OpenCV's decoding becomes unreliable. Two things
-help, both measured on the rendered demo session (benchmarks/RESULTS_detection.md):
-the default detector parameters sample each cell 8 x 8 and ignore 2 of the 8
-samples next to each cell edge (``perspectiveRemovePixelPerCell = 8``,
-``perspectiveRemoveIgnoredMarginPerCell = 0.3``; OpenCV's defaults, 4 and 0.13,
-average whole cells, so a corner error of a fraction of a 3 px cell mixes in the
-neighbouring cells), and, when searching regions, crops whose predicted tags are
-smaller than ``upsample_below`` are decoded at twice their size (bicubic). The
+help (benchmarks/RESULTS_detection.md): the default detector parameters sample
+each cell 8 x 8 and ignore 2 of the 8 samples next to each cell edge
+(``perspectiveRemovePixelPerCell = 8``, ``perspectiveRemoveIgnoredMarginPerCell =
+0.3``; OpenCV's defaults, 4 and 0.13, average whole cells, so a corner error of a
+fraction of a 3 px cell mixes in the neighbouring cells), and, when searching
+regions, crops whose predicted tags are smaller than ``upsample_below`` are
+decoded at twice their size (bicubic). The
 corners are mapped back to the original pixels (pixel-centre convention:
 ``x = (x' + 0.5) / 2 - 0.5``) and the edge fit runs on the original image.
 
@@ -205,9 +205,8 @@ class TagDetector:
     edge_settings : EdgeRefineSettings
     upsample_below : float
         In :meth:`detect_raw_regions`, regions whose smallest predicted tag side is
-        below this many pixels are decoded at twice their size; 0 never upsamples.
-        The default, 22 px, finds as many tags in the demo session as 26 px at less
-        cost (benchmarks/RESULTS_detection.md).
+        below this many pixels are decoded at twice their size; 0 never upsamples
+        (the default's choice: benchmarks/RESULTS_detection.md).
     """
 
     dictionary: object = "DICT_6X6_250"

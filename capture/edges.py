@@ -33,24 +33,25 @@ line with one robust pass (points beyond 2.5 RMS residuals dropped), and
 corner ``i`` is the intersection of the lines of sides ``i-1`` and ``i`` (side
 ``i`` runs from corner ``i`` to corner ``i+1``).
 
-Accuracy on exact renders (tests/capture/test_edges.py): 0.02-0.04 px RMS
-for tags 20-80 px wide tilted up to 40 degrees with noise; OpenCV's SUBPIX on
-the same images 0.2-0.6 px. Limits: the black border is one module wide, so
-on small tags a blur comparable to a module mixes in the code's edges
-(RMS at Gaussian blur sigma 0.8 / 1.2 px: 6x6 tags 20 px wide 0.14 / 0.33 px,
-40 px 0.03 / 0.08 px; 4x4 tags 20 px 0.09 / 0.22 px, 40 px 0.03 / 0.07 px).
+Accuracy: on exact renders of tags 20-80 px wide, tilted and with noise, the
+corners are within 0.08 px RMS without inward or outward bias, and more than
+twice as accurate as OpenCV's SUBPIX refinement (tests/capture/test_edges.py).
+Limits: the black border is one module wide, so on small tags a blur
+comparable to a module mixes in the code's edges, and the error grows with the
+blur.
 
 With lens distortion the sides are curved in the image. Given a ``camera``
 (``calibration.camera.Camera``), edge points are measured in the distorted
 image along the local normals, mapped to normalised undistorted coordinates
 with ``camera.undistort``, fitted there by straight lines, and the corners are
 mapped back to pixels through the camera's projection (the first pass fits
-in pixels, the others in undistorted coordinates: 0.02-0.03 px RMS on
-renders through k1 = -0.35 near the image corners, against 0.27 px for
-straight lines in the image).
+in pixels, the others in undistorted coordinates; on renders through a strong
+barrel lens, k1 = -0.35, the corners near the image's edges stay within
+0.08 px RMS, where straight lines in the image are measurably worse:
+tests/capture/test_edges.py).
 
-A compiled kernel (numba, when installed) runs the same algorithm about ten
-times faster than the array code, which remains the reference and fallback;
+A compiled kernel (numba, when installed) runs the same algorithm one tag at a
+time without temporary arrays; the array code remains the reference and fallback;
 with a camera whose lens is OpenCV's 5-coefficient polynomial (or fewer, no
 skew) the whole refinement is compiled, undistortion included (Newton's method,
 each edge point started from its neighbour's solution); other lens models
@@ -340,8 +341,9 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
     settings : EdgeRefineSettings
     backend : {"auto", "numpy"}
         ``"auto"`` uses the compiled kernels when numba is installed (same
-        algorithm, about 10x faster; with a camera only the edge points are
-        measured compiled); ``"numpy"`` always uses the vectorised array code.
+        algorithm; with a camera whose lens is not OpenCV's polynomial, only the
+        edge points are measured compiled); ``"numpy"`` always uses the
+        vectorised array code.
 
     Returns
     -------

@@ -10,8 +10,8 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
    the first), and solved for ``X = (x, y, z, 1)`` (the inhomogeneous DLT, H&Z 12.2; a lab
    point is never at infinity). The normal equations of all points are assembled with one
    matrix product and solved in closed form (batched 3x3); there is no loop over points. (The
-   homogeneous form, a batched eigen-decomposition of 4x4 systems, costs about 10x more in
-   numpy, 170 ms per 100,000 points, and gains nothing as Gauss-Newton follows.)
+   homogeneous form, a batched eigen-decomposition of 4x4 systems, would cost more and gain
+   nothing, as Gauss-Newton follows.)
 3. **Gauss-Newton** on the pixel reprojection error ``sum_views |project(X) - observed|^2``
    with the analytic Jacobian of :meth:`Camera.project` (the maximum-likelihood estimate
    under isotropic Gaussian pixel noise), until the update of every point moves its
@@ -32,9 +32,8 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
 
 Compiled kernels (:mod:`capture.triangulation_kernels`): when every camera has a polynomial
 lens and numba is installed, steps 1-3 and 5 run as compiled loops over points (numba,
-``cache=True``: compiled once per machine and source version, about 10 s and as much again
-the first time a view is an outlier, then loaded from ``__pycache__`` in well under a second
-per process), with the same model and the same stopping rule, each point refined on its own until it converges; step 4 keeps the array
+``cache=True``: compiled on first use, once per machine and source version, then loaded
+from ``__pycache__``), with the same model and the same stopping rule, each point refined on its own until it converges; step 4 keeps the array
 code's selection logic with compiled refits. The array code is the fallback (other lens
 models, no numba) and the reference: the two agree to nanometres at the default tolerance
 (the array code lets converged points take a further sub-tolerance step while other points
@@ -63,7 +62,7 @@ __all__ = ["Triangulation", "triangulate"]
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 # Points are processed in blocks of this many: numpy's per-call cost is then small against
-# the work, and the reused scratch buffers stay in cache (measured best of 2048-32768).
+# the work, and the reused scratch buffers stay in cache.
 _BLOCK = 8192
 
 
