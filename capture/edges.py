@@ -65,9 +65,7 @@ image: top-left, top-right, bottom-right, bottom-left of the printed tag).
 from __future__ import annotations
 
 import functools
-import typing
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -134,7 +132,7 @@ class EdgeRefineSettings:
     @functools.cached_property
     def _kernel_record(self) -> np.ndarray:
         """These settings as the compiled kernels read them (built on first use)."""
-        return _KernelSettings.record(self)
+        return _kernel_record_of(self)
 
     def __post_init__(self):
         from kinematics.validation import MarkerlabError
@@ -403,10 +401,7 @@ def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
 # above, one tag at a time, without temporary arrays. Used when numba is
 # installed (with a camera whose lens is not OpenCV's polynomial, only the
 # edge-point measurement); the array code is the reference (tests check that
-# both agree) and the fallback. _kernel runs a tag's passes (_refine_tag), each
-# fitting the four sides (_fit_sides: _measure_side, _undistort_side,
-# _fit_line) and intersecting them (_intersect_sides, _distort_corners); the
-# helpers are inlined into it.
+# both agree) and the fallback.
 # ---------------------------------------------------------------------------
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -415,56 +410,32 @@ except ImportError:  # pragma: no cover
     _numba = None
 
 
-class _KernelSettings(NamedTuple):
-    """EdgeRefineSettings as the compiled kernels read them: ``n_along`` and
-    ``n_along_first`` are the edge points per side of the later passes and of the first,
-    ``iterations`` is at least 1, the other fields are the settings' own. The kernels take
-    them as one record (:meth:`record`: numba dispatches on an array as fast as on scalars)
-    and read it into this tuple by field name (_unpack_settings_source), so that no argument
-    order has to match."""
-
-    n_along: int
-    n_along_first: int
-    n_across: int
-    window_modules: float
-    min_window_px: float
-    max_window_px: float
-    end_margin_px: float
-    iterations: int
-    min_contrast: float
-    max_shift_px: float
-    first_pass_window: float
-    max_iterations: int
-    tolerance_px: float
-
-    @classmethod
-    def record(cls, s: EdgeRefineSettings) -> np.ndarray:
-        """The read-only 0-d record (dtype :data:`_KERNEL_RECORD`) of settings `s`."""
-        iterations = max(1, s.iterations)
-        own = {name: getattr(s, name) for name in cls._fields
-               if name not in ("n_along", "n_along_first", "iterations")}
-        values = cls(n_along=_n_along(s, 1),
-                     n_along_first=_n_along(s, 0) if iterations > 1 else _n_along(s, 1),
-                     iterations=iterations, **own)
-        record = np.array(tuple(values), dtype=_KERNEL_RECORD)
-        record.flags.writeable = False
-        return record
+#: The settings as the compiled kernels read them: one record (a 0-d array of this dtype:
+#: numba dispatches on an array as fast as on scalars), filled and read by field name, so
+#: that no argument order has to match. ``n_along`` and ``n_along_first`` are the edge points
+#: per side of the later passes and of the first, ``iterations`` is at least 1; the other
+#: fields are those of EdgeRefineSettings.
+_KERNEL_RECORD = np.dtype([
+    ("n_along", np.int64), ("n_along_first", np.int64), ("n_across", np.int64),
+    ("window_modules", np.float64), ("min_window_px", np.float64), ("max_window_px", np.float64),
+    ("end_margin_px", np.float64), ("iterations", np.int64), ("min_contrast", np.float64),
+    ("max_shift_px", np.float64), ("first_pass_window", np.float64), ("max_iterations", np.int64),
+    ("tolerance_px", np.float64),
+])
 
 
-_KERNEL_RECORD = np.dtype([(name, np.int64 if kind is int else np.float64)
-                           for name, kind in typing.get_type_hints(_KernelSettings).items()])
-
-
-def _unpack_settings_source(settings):
-    """The _KernelSettings in the record `settings`."""
-    r = settings[()]
-    return _KernelSettings(
-        n_along=r.n_along, n_along_first=r.n_along_first, n_across=r.n_across,
-        window_modules=r.window_modules, min_window_px=r.min_window_px,
-        max_window_px=r.max_window_px, end_margin_px=r.end_margin_px, iterations=r.iterations,
-        min_contrast=r.min_contrast, max_shift_px=r.max_shift_px,
-        first_pass_window=r.first_pass_window, max_iterations=r.max_iterations,
-        tolerance_px=r.tolerance_px)
+def _kernel_record_of(s: EdgeRefineSettings) -> np.ndarray:
+    """The read-only _KERNEL_RECORD record of settings `s`."""
+    record = np.zeros((), _KERNEL_RECORD)
+    iterations = max(1, s.iterations)
+    for name in _KERNEL_RECORD.names:
+        if name not in ("n_along", "n_along_first", "iterations"):
+            record[name] = getattr(s, name)
+    record["iterations"] = iterations
+    record["n_along"] = _n_along(s, 1)
+    record["n_along_first"] = _n_along(s, 0) if iterations > 1 else _n_along(s, 1)
+    record.flags.writeable = False
+    return record
 
 
 def _bilinear_source(grey, qx, qy):
@@ -486,14 +457,10 @@ def _bilinear_clamped_source(grey, qx, qy, wmax, hmax):
     return _bilinear(grey, min(max(qx, 0.0), wmax), min(max(qy, 0.0), hmax))
 
 
-def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, widen, ks, xs, ys, ok,
-                         trap_sum):
+def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_across, window_modules,
+                         min_w, max_w, end_margin, min_contrast, widen, xs, ys, ok, trap_sum):
     """Edge points of the side (x0, y0) -> (x1, y1) of a tag whose opposite side has midpoint
-    (xo, yo), with `n_along` points and the window widened by `widen`, for the settings `ks`
-    (a _KernelSettings); fills xs, ys, ok[:n_along]. Returns False if the side has no
-    usable contrast."""
-    n_across = ks.n_across
-    min_contrast = ks.min_contrast
+    (xo, yo); fills xs, ys, ok[:n_along]. Returns False if the side has no usable contrast."""
     H, W = grey.shape
     dx, dy = x1 - x0, y1 - y0
     length = np.hypot(dx, dy)
@@ -501,8 +468,8 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, widen
         return False
     nx, ny = dy / length, -dx / length
     across = abs((xo - x0) * nx + (yo - y0) * ny)
-    h = min(max(ks.window_modules * across / n_modules, ks.min_window_px), ks.max_window_px) * widen
-    margin = min((length / n_modules + ks.end_margin_px) / length, 0.3)
+    h = min(max(window_modules * across / n_modules, min_w), max_w) * widen
+    margin = min((length / n_modules + end_margin) / length, 0.3)
     step = 2.0 * h / (n_across - 1)
     sx_step = step * nx
     sy_step = step * ny
@@ -561,8 +528,14 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, widen
 
 def _edge_points_kernel_source(grey, p, n_modules, n_along, widen, settings):
     """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2)), for the
-    settings record `settings` (_KernelSettings.record)."""
-    ks = _unpack_settings(settings)
+    settings record `settings` (see _KERNEL_RECORD)."""
+    ks = settings[()]
+    n_across = ks.n_across
+    window_modules = ks.window_modules
+    min_w = ks.min_window_px
+    max_w = ks.max_window_px
+    end_margin = ks.end_margin_px
+    min_contrast = ks.min_contrast
     K = p.shape[0]
     xs = np.empty((K, 4, n_along))
     ys = np.empty((K, 4, n_along))
@@ -573,8 +546,11 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, widen, settings):
             j = (i + 1) % 4
             xo = 0.5 * (p[k, (i + 2) % 4, 0] + p[k, (i + 3) % 4, 0])
             yo = 0.5 * (p[k, (i + 2) % 4, 1] + p[k, (i + 3) % 4, 1])
-            _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules, n_along,
-                          widen, ks, xs[k, i], ys[k, i], ok[k, i], trap_sum)
+            _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules,
+                          n_along=n_along, n_across=n_across, window_modules=window_modules,
+                          min_w=min_w, max_w=max_w, end_margin=end_margin,
+                          min_contrast=min_contrast, widen=widen, xs=xs[k, i], ys=ys[k, i],
+                          ok=ok[k, i], trap_sum=trap_sum)
     return xs, ys, ok
 
 
@@ -614,23 +590,42 @@ def _undistort_point_source(lens, u, v, x, y):
 
 
 def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
-    """Refined corners (K, 4, 2) and which tags failed (K,), for the settings record
-    `settings` (_KernelSettings.record). Passes from `px_passes` on fit the lines in the
-    normalised undistorted coordinates of the polynomial lens `lens` (see
-    _undistort_point_source) and map the corners back through it; without a lens,
-    `px_passes` is at least the number of passes."""
-    ks = _unpack_settings(settings)
+    """Refined corners (K, 4, 2) and which tags failed (K,), for the settings record `settings`
+    (see _KERNEL_RECORD). Passes from `px_passes` on fit the lines in the normalised
+    undistorted coordinates of the polynomial lens `lens` (see _undistort_point_source) and
+    map the corners back through it; without a lens, `px_passes` is at least the number of
+    passes.
+
+    One function, not split into helpers: its passes' parts (side fit, line fit,
+    undistortion, intersection) as separate inlined functions make the compiled code slower
+    (benchmarks/detection.py --refine-only). The settings are read from the record once, here,
+    into locals, and handed to _measure_side by keyword: read inside the loops, fast-math
+    compiles them to code that rounds differently.
+    """
+    ks = settings[()]
+    n_along_max = ks.n_along
+    n_along_first = ks.n_along_first
+    n_across = ks.n_across
+    window_modules = ks.window_modules
+    min_w = ks.min_window_px
+    max_w = ks.max_window_px
+    end_margin = ks.end_margin_px
+    iterations = ks.iterations
+    min_contrast = ks.min_contrast
+    max_shift = ks.max_shift_px
+    first_window = ks.first_pass_window
+    max_iterations = ks.max_iterations
+    tolerance = ks.tolerance_px
     K = corners.shape[0]
     H, W = grey.shape
     if H < 2 or W < 2:
         return corners.copy(), np.ones(corners.shape[0], np.bool_)
-    max_shift = ks.max_shift_px
     out = corners.copy()
     failed = np.ones(K, np.bool_)
-    xs = np.empty(ks.n_along)
-    ys = np.empty(ks.n_along)
-    ok = np.empty(ks.n_along, np.bool_)
-    trap_sum = np.empty(ks.n_along)
+    xs = np.empty(n_along_max)
+    ys = np.empty(n_along_max)
+    ok = np.empty(n_along_max, np.bool_)
+    trap_sum = np.empty(n_along_max)
     lines = np.empty((4, 3))
     cur = np.empty((4, 2))
     new = np.empty((4, 2))
@@ -643,7 +638,124 @@ def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
             j = (i + 1) % 4
             perim += np.hypot(cur[j, 0] - cur[i, 0], cur[j, 1] - cur[i, 1])
         module = perim / 4.0 / n_modules
-        n_ok = _refine_tag(grey, cur, new, lines, n_modules, ks, lens, px_passes, xs, ys, ok, trap_sum)
+        last_move = 0.0
+        n_ok = 0
+        for it in range(max(iterations, max_iterations)):
+            if it >= iterations and last_move < tolerance:
+                break                   # converged: extra passes only for tags still moving
+            n_along = n_along_first if it == 0 else n_along_max
+            widen = first_window if (it == 0 and iterations > 1) else 1.0
+            last_move = 0.0
+            good = True
+            for i in range(4):
+                j = (i + 1) % 4
+                xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
+                yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
+                if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
+                                     n_along=n_along, n_across=n_across, window_modules=window_modules,
+                                     min_w=min_w, max_w=max_w, end_margin=end_margin,
+                                     min_contrast=min_contrast, widen=widen, xs=xs, ys=ys, ok=ok,
+                                     trap_sum=trap_sum):
+                    good = False
+                    break
+                floor = 0.02
+                if it >= px_passes:             # edge points to undistorted coordinates
+                    floor = 0.02 / lens[0]
+                    gx = (xs[0] - lens[2]) / lens[0]      # first guess: no distortion
+                    gy = (ys[0] - lens[3]) / lens[1]
+                    pu = xs[0]
+                    pv = ys[0]
+                    i00 = 1.0 / lens[0]
+                    i11 = 1.0 / lens[1]
+                    i01 = i10 = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            # guess: the previous point's solution moved by the local inverse
+                            du = xs[m] - pu
+                            dv = ys[m] - pv
+                            pu = xs[m]
+                            pv = ys[m]
+                            good_m, x, y, j00, j01, j10, j11 = _undistort_point(
+                                lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
+                            ok[m] = good_m
+                            if good_m:
+                                xs[m] = x
+                                ys[m] = y
+                                gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
+                # weighted total least squares, then one robust pass
+                a = b = c = 0.0
+                for rnd in range(2):
+                    sw = 0.0
+                    sx = 0.0
+                    sy = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            sw += 1.0
+                            sx += xs[m]
+                            sy += ys[m]
+                    if sw < 4:
+                        good = False
+                        break
+                    cx, cy = sx / sw, sy / sw
+                    sxx = syy = sxy = 0.0
+                    for m in range(n_along):
+                        if ok[m]:
+                            ddx, ddy = xs[m] - cx, ys[m] - cy
+                            sxx += ddx * ddx
+                            syy += ddy * ddy
+                            sxy += ddx * ddy
+                    # direction of largest spread: the principal eigenvector of the scatter
+                    # matrix, in the form without cancellation for either sign of sxx - syy
+                    dd = sxx - syy
+                    rr = np.sqrt(dd * dd + 4.0 * sxy * sxy)
+                    if dd >= 0:
+                        ux, uy = dd + rr, 2.0 * sxy
+                    else:
+                        ux, uy = 2.0 * sxy, rr - dd
+                    un = np.sqrt(ux * ux + uy * uy)
+                    if un > 0:
+                        a, b = -uy / un, ux / un
+                    else:
+                        a, b = 0.0, 1.0
+                    c = -(a * cx + b * cy)
+                    if rnd == 0:
+                        ms = 0.0
+                        for m in range(n_along):
+                            if ok[m]:
+                                r = a * xs[m] + b * ys[m] + c
+                                ms += r * r
+                        thr = max(6.25 * ms / sw, floor * floor)
+                        for m in range(n_along):
+                            if ok[m]:
+                                r = a * xs[m] + b * ys[m] + c
+                                ok[m] = r * r <= thr
+                if not good:
+                    break
+                lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
+            if not good:
+                continue            # this pass failed: keep the corners, try the next pass
+            for i in range(4):
+                h = (i + 3) % 4
+                pa, pb, pc = lines[h, 0], lines[h, 1], lines[h, 2]
+                qa, qb, qc = lines[i, 0], lines[i, 1], lines[i, 2]
+                z = pa * qb - pb * qa
+                if abs(z) < 1e-12:
+                    good = False
+                    break
+                new[i, 0] = (pb * qc - pc * qb) / z
+                new[i, 1] = (pc * qa - pa * qc) / z
+            if good and it >= px_passes:        # corners back to distorted pixels
+                for i in range(4):
+                    xd, yd, rad, _, _, _ = _distort(new[i, 0], new[i, 1], lens[4], lens[5], lens[6],
+                                                    lens[7], lens[8], False)
+                    new[i, 0] = lens[0] * xd + lens[2]
+                    new[i, 1] = lens[1] * yd + lens[3]
+                    good = good and rad > 0            # not beyond the lens model's fold
+            if good:
+                for i in range(4):
+                    last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
+                cur[:, :] = new
+                n_ok += 1
         shift = 0.0
         for i in range(4):
             shift = max(shift, np.hypot(cur[i, 0] - corners[k, i, 0], cur[i, 1] - corners[k, i, 1]))
@@ -653,163 +765,6 @@ def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
                 out[k, i, 0] = cur[i, 0]
                 out[k, i, 1] = cur[i, 1]
     return out, failed
-
-
-def _refine_tag_source(grey, cur, new, lines, n_modules, ks, lens, px_passes, xs, ys, ok, trap_sum):
-    """The passes of one tag from its corners `cur` (4, 2), updated in place after each pass
-    that succeeds (`new`, `lines` and the edge-point arrays are scratch); returns how many
-    passes succeeded. Extra passes, up to ``max_iterations``, only while the corners still
-    move by ``tolerance_px`` or more."""
-    iterations = ks.iterations
-    last_move = 0.0
-    n_ok = 0
-    for it in range(max(iterations, ks.max_iterations)):
-        if it >= iterations and last_move < ks.tolerance_px:
-            break                   # converged: extra passes only for tags still moving
-        n_along = ks.n_along_first if it == 0 else ks.n_along
-        widen = ks.first_pass_window if (it == 0 and iterations > 1) else 1.0
-        last_move = 0.0
-        if not _fit_sides(grey, cur, lines, n_modules, n_along, widen, ks, lens, it >= px_passes, xs,
-                          ys, ok, trap_sum):
-            continue            # this pass failed: keep the corners, try the next pass
-        good = _intersect_sides(lines, new)
-        if good and it >= px_passes:        # corners back to distorted pixels
-            good = _distort_corners(new, lens)
-        if good:
-            for i in range(4):
-                last_move = max(last_move, np.hypot(new[i, 0] - cur[i, 0], new[i, 1] - cur[i, 1]))
-            cur[:, :] = new
-            n_ok += 1
-    return n_ok
-
-
-def _fit_sides_source(grey, cur, lines, n_modules, n_along, widen, ks, lens, undistorted, xs, ys, ok,
-                      trap_sum):
-    """One pass's lines (4, 3) ``a x + b y + c = 0`` of the four sides of the tag with corners
-    `cur`, in pixels or (`undistorted`) in the normalised undistorted coordinates of `lens`;
-    False if a side has too little contrast or too few edge points."""
-    for i in range(4):
-        j = (i + 1) % 4
-        xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
-        yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
-        if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
-                             n_along, widen, ks, xs, ys, ok, trap_sum):
-            return False
-        floor = 0.02
-        if undistorted:             # edge points to undistorted coordinates
-            floor = 0.02 / lens[0]
-            _undistort_side(lens, xs, ys, ok, n_along)
-        good, a, b, c = _fit_line(xs, ys, ok, n_along, floor)
-        if not good:
-            return False
-        lines[i, 0], lines[i, 1], lines[i, 2] = a, b, c
-    return True
-
-
-def _undistort_side_source(lens, xs, ys, ok, n_along):
-    """Edge points xs, ys[:n_along] (distorted pixels) to the normalised undistorted coordinates
-    of `lens`, in place; a point beyond the lens model's fold is no longer ok."""
-    gx = (xs[0] - lens[2]) / lens[0]      # first guess: no distortion
-    gy = (ys[0] - lens[3]) / lens[1]
-    pu = xs[0]
-    pv = ys[0]
-    i00 = 1.0 / lens[0]
-    i11 = 1.0 / lens[1]
-    i01 = i10 = 0.0
-    for m in range(n_along):
-        if ok[m]:
-            # guess: the previous point's solution moved by the local inverse
-            du = xs[m] - pu
-            dv = ys[m] - pv
-            pu = xs[m]
-            pv = ys[m]
-            good_m, x, y, j00, j01, j10, j11 = _undistort_point(
-                lens, xs[m], ys[m], gx + i00 * du + i01 * dv, gy + i10 * du + i11 * dv)
-            ok[m] = good_m
-            if good_m:
-                xs[m] = x
-                ys[m] = y
-                gx, gy, i00, i01, i10, i11 = x, y, j00, j01, j10, j11
-
-
-def _fit_line_source(xs, ys, ok, n_along, floor):
-    """(good, a, b, c): the total-least-squares line ``a x + b y + c = 0`` through the ok
-    points of xs, ys[:n_along], fitted again without the points beyond 2.5 RMS residuals (at
-    least `floor`), which are no longer ok; good is False with fewer than 4 points."""
-    a = b = c = 0.0
-    for rnd in range(2):
-        sw = 0.0
-        sx = 0.0
-        sy = 0.0
-        for m in range(n_along):
-            if ok[m]:
-                sw += 1.0
-                sx += xs[m]
-                sy += ys[m]
-        if sw < 4:
-            return False, a, b, c
-        cx, cy = sx / sw, sy / sw
-        sxx = syy = sxy = 0.0
-        for m in range(n_along):
-            if ok[m]:
-                ddx, ddy = xs[m] - cx, ys[m] - cy
-                sxx += ddx * ddx
-                syy += ddy * ddy
-                sxy += ddx * ddy
-        # direction of largest spread: the principal eigenvector of the scatter
-        # matrix, in the form without cancellation for either sign of sxx - syy
-        dd = sxx - syy
-        rr = np.sqrt(dd * dd + 4.0 * sxy * sxy)
-        if dd >= 0:
-            ux, uy = dd + rr, 2.0 * sxy
-        else:
-            ux, uy = 2.0 * sxy, rr - dd
-        un = np.sqrt(ux * ux + uy * uy)
-        if un > 0:
-            a, b = -uy / un, ux / un
-        else:
-            a, b = 0.0, 1.0
-        c = -(a * cx + b * cy)
-        if rnd == 0:
-            ms = 0.0
-            for m in range(n_along):
-                if ok[m]:
-                    r = a * xs[m] + b * ys[m] + c
-                    ms += r * r
-            thr = max(6.25 * ms / sw, floor * floor)
-            for m in range(n_along):
-                if ok[m]:
-                    r = a * xs[m] + b * ys[m] + c
-                    ok[m] = r * r <= thr
-    return True, a, b, c
-
-
-def _intersect_sides_source(lines, new):
-    """Corner i = intersection of the lines (4, 3) of sides i-1 and i, into new (4, 2); False
-    if two neighbouring lines are parallel."""
-    for i in range(4):
-        h = (i + 3) % 4
-        pa, pb, pc = lines[h, 0], lines[h, 1], lines[h, 2]
-        qa, qb, qc = lines[i, 0], lines[i, 1], lines[i, 2]
-        z = pa * qb - pb * qa
-        if abs(z) < 1e-12:
-            return False
-        new[i, 0] = (pb * qc - pc * qb) / z
-        new[i, 1] = (pc * qa - pa * qc) / z
-    return True
-
-
-def _distort_corners_source(new, lens):
-    """Corners (4, 2) from normalised undistorted coordinates to the distorted pixels of `lens`,
-    in place; False if one lies beyond the lens model's fold."""
-    good = True
-    for i in range(4):
-        xd, yd, rad, _, _, _ = _distort(new[i, 0], new[i, 1], lens[4], lens[5], lens[6], lens[7],
-                                        lens[8], False)
-        new[i, 0] = lens[0] * xd + lens[2]
-        new[i, 1] = lens[1] * yd + lens[3]
-        good = good and rad > 0            # not beyond the lens model's fold
-    return good
 
 
 if _numba is not None:  # pragma: no branch
@@ -824,22 +779,11 @@ if _numba is not None:  # pragma: no branch
                            inline="always")(polynomial_distortion)
     _undistort_point = _numba.njit(nogil=True, error_model="numpy", fastmath=True,
                                    inline="always")(_undistort_point_source)
-    _inline = _numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True,
-                          inline="always")
-    _unpack_settings = _inline(_unpack_settings_source)
-    _undistort_side = _inline(_undistort_side_source)
-    _fit_line = _inline(_fit_line_source)
-    _intersect_sides = _inline(_intersect_sides_source)
-    _distort_corners = _inline(_distort_corners_source)
-    _fit_sides = _inline(_fit_sides_source)
-    _refine_tag = _inline(_refine_tag_source)
     _edge_points_kernel = _jit(_edge_points_kernel_source)
     _kernel = _jit(_kernel_source)
 else:  # pragma: no cover
     _bilinear = _bilinear_clamped = _measure_side = _distort = _undistort_point = None
-    _undistort_side = _fit_line = _intersect_sides = _distort_corners = _fit_sides = None
-    _unpack_settings = None
-    _refine_tag = _edge_points_kernel = _kernel = None
+    _edge_points_kernel = _kernel = None
 
 
 #: Per-camera results for calibration cameras (frozen, but unhashable: arrays inside), looked
