@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 import capture.detect_trial as dt
-from capture.detect_trial import CameraDetections, TrackingSettings, detect_trial
+from capture.detect_trial import (
+    CameraDetections,
+    TrackingSettings,
+    TrialDetectionSettings,
+    detect_trial,
+)
 from capture.sources import MultiCameraSource
 from kinematics.validation import MarkerlabError
 from tests.capture.render_tag import (
@@ -90,8 +95,8 @@ def test_tracking_finds_the_same_points_with_fewer_full_frames(trial):
     root, _ = trial
     full = detect_trial(_sources(root), MARKERS, n_workers=1, progress=False,
                         tracking=TrackingSettings(enabled=False))
-    tracked = detect_trial(_sources(root), MARKERS, n_workers=1, progress=False,
-                           tracking=TrackingSettings(full_frame_every=10))
+    settings = TrialDetectionSettings(tracking=TrackingSettings(full_frame_every=10), n_workers=1)
+    tracked = detect_trial(_sources(root), MARKERS, settings=settings, progress=False)
     assert full.per_camera["a"].n_full == N_FRAMES
     assert tracked.per_camera["a"].n_full == 3                   # frames 0, 10, 20
     a_f, a_t = full.observations, tracked.observations
@@ -207,6 +212,8 @@ def test_bad_input(trial):
         detect_trial({"a": root / "nope"}, MARKERS, n_workers=1, progress=False)
     with pytest.warns(UserWarning, match="never seen"):
         detect_trial(_sources(root), {"X": 99}, n_workers=1, progress=False)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'workers'.*n_workers"):
+        detect_trial(_sources(root), MARKERS, workers=1, progress=False)
 
 
 def test_unreadable_frame_in_a_worker_names_camera_and_frame(trial, tmp_path):
