@@ -727,6 +727,8 @@ class _Cached:
 
 def _plan(sources, marker_set, labels, out, colours, cameras,
           settings: TrialDetectionSettings) -> _TrialPlan:
+    """The sources, labels, worker count, per-camera detectors and cache metadata, and the
+    chunks (detect_trial's arguments, checked in this order)."""
     multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
     names = multi.names
     n = len(multi)
@@ -754,6 +756,7 @@ def _colour_ranges(colours) -> dict[str, ColourRange] | None:
 
 
 def _camera_model(cameras, name: str):
+    """Camera `name`'s model in `cameras` (None without cameras)."""
     if cameras is None:
         return None
     try:
@@ -763,6 +766,7 @@ def _camera_model(cameras, name: str):
 
 
 def _detector(settings: TrialDetectionSettings, camera) -> TagDetector:
+    """The tag detector of the settings, with `camera`'s model for the edge fit."""
     s = settings
     return TagDetector(s.dictionary, inverted=s.inverted, refine=s.refine, parameters=s.parameters,
                        camera=camera, edge_settings=s.edge_settings, upsample_below=s.upsample_below)
@@ -820,11 +824,12 @@ def _run_chunks(plan: _TrialPlan, todo: list[_Chunk], parts: dict[str, list[Came
 
 
 def _run_in_process(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
+    """The chunks one after the other in this process, OpenCV on one thread."""
+    s = plan.settings
     old = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         for chunk in todo:
-            s = plan.settings
             part = detect_camera(plan.source, plan.detector(chunk.camera), camera=chunk.camera,
                                  start=chunk.start, stop=chunk.stop, tracking=s.tracking,
                                  colours=plan.colours, colour_options=s.colour_options,
@@ -835,6 +840,7 @@ def _run_in_process(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
 
 
 def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
+    """The chunks in the worker processes (capture.workers), each kept as it finishes."""
     specs = {name: _DetectorSpec.of(plan.detectors[name]) if plan.detect_tags else None
              for name in plan.names}
     s = plan.settings
@@ -854,6 +860,7 @@ def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
 
 
 def _keep_part(plan: _TrialPlan, part: CameraDetections, parts) -> None:
+    """Add a finished chunk to `parts` and cache it."""
     parts[part.camera].append(part)
     if plan.cache_dir is not None:
         part.save(plan.cache_file(part.camera, (part.start, part.stop)), plan.metas[part.camera])
