@@ -33,24 +33,25 @@ line with one robust pass (points beyond 2.5 RMS residuals dropped), and
 corner ``i`` is the intersection of the lines of sides ``i-1`` and ``i`` (side
 ``i`` runs from corner ``i`` to corner ``i+1``).
 
-Accuracy on exact renders (tests/capture/test_edges.py): 0.02-0.04 px RMS
-for tags 20-80 px wide tilted up to 40 degrees with noise; OpenCV's SUBPIX on
-the same images 0.2-0.6 px. Limits: the black border is one module wide, so
-on small tags a blur comparable to a module mixes in the code's edges
-(RMS at Gaussian blur sigma 0.8 / 1.2 px: 6x6 tags 20 px wide 0.14 / 0.33 px,
-40 px 0.03 / 0.08 px; 4x4 tags 20 px 0.09 / 0.22 px, 40 px 0.03 / 0.07 px).
+Accuracy: on exact renders of tags 20-80 px wide, tilted and with noise, the
+corners are within 0.08 px RMS without inward or outward bias, and more than
+twice as accurate as OpenCV's SUBPIX refinement (tests/capture/test_edges.py).
+Limits: the black border is one module wide, so on small tags a blur
+comparable to a module mixes in the code's edges, and the error grows with the
+blur.
 
 With lens distortion the sides are curved in the image. Given a ``camera``
 (``calibration.camera.Camera``), edge points are measured in the distorted
 image along the local normals, mapped to normalised undistorted coordinates
 with ``camera.undistort``, fitted there by straight lines, and the corners are
 mapped back to pixels through the camera's projection (the first pass fits
-in pixels, the others in undistorted coordinates: 0.02-0.03 px RMS on
-renders through k1 = -0.35 near the image corners, against 0.27 px for
-straight lines in the image).
+in pixels, the others in undistorted coordinates; on renders through a strong
+barrel lens, k1 = -0.35, the corners near the image's edges stay within
+0.08 px RMS, where straight lines in the image are measurably worse:
+tests/capture/test_edges.py).
 
-A compiled kernel (numba, when installed) runs the same algorithm about ten
-times faster than the array code, which remains the reference and fallback;
+A compiled kernel (numba, when installed) runs the same algorithm one tag at a
+time without temporary arrays; the array code remains the reference and fallback;
 with a camera whose lens is OpenCV's 5-coefficient polynomial (or fewer, no
 skew) the whole refinement is compiled, undistortion included (Newton's method,
 each edge point started from its neighbour's solution); other lens models
@@ -127,6 +128,11 @@ class EdgeRefineSettings:
     tolerance_px: float = 0.5
     min_contrast: float = 10.0
     max_shift_px: float = 1.0
+
+    @functools.cached_property
+    def _kernel_record(self) -> np.ndarray:
+        """These settings as the compiled kernels read them (built on first use)."""
+        return _kernel_record_of(self)
 
     def __post_init__(self):
         from kinematics.validation import MarkerlabError
@@ -278,10 +284,8 @@ def _refine_once(grey, corners, marker_size: int, *, border_bits: int = 1,
         p1 = np.roll(current, -1, axis=1)
         widen = s.first_pass_window if (it == 0 and s.iterations > 1) else 1.0
         if compiled:
-            ex, ey, valid = _edge_points_kernel(
-                grey, np.ascontiguousarray(current), float(n_modules), _n_along(s, it), int(s.n_across),
-                float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-                float(s.end_margin_px), float(s.min_contrast), float(widen))
+            ex, ey, valid = _edge_points_kernel(grey, np.ascontiguousarray(current), float(n_modules),
+                                                _n_along(s, it), float(widen), s._kernel_record)
         else:
             ex, ey, valid = _edge_points(grey, p0, p1, n_modules, s, _n_along(s, it), widen)
         undistorted = camera is not None and (it > 0 or s.iterations == 1)
@@ -335,8 +339,9 @@ def refine_tag_corners(grey, corners, marker_size: int, *, border_bits: int = 1,
     settings : EdgeRefineSettings
     backend : {"auto", "numpy"}
         ``"auto"`` uses the compiled kernels when numba is installed (same
-        algorithm, about 10x faster; with a camera only the edge points are
-        measured compiled); ``"numpy"`` always uses the vectorised array code.
+        algorithm; with a camera whose lens is not OpenCV's polynomial, only the
+        edge points are measured compiled); ``"numpy"`` always uses the
+        vectorised array code.
 
     Returns
     -------
@@ -394,14 +399,43 @@ def _project_normalised(camera, xy: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # Compiled kernels (numba, optional): the same algorithm as the array code
 # above, one tag at a time, without temporary arrays. Used when numba is
-# installed (with a camera model, only the edge-point measurement); the array
-# code is the reference (tests check that both agree) and the fallback.
+# installed (with a camera whose lens is not OpenCV's polynomial, only the
+# edge-point measurement); the array code is the reference (tests check that
+# both agree) and the fallback.
 # ---------------------------------------------------------------------------
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
 except ImportError:  # pragma: no cover
     _numba = None
+
+
+#: The settings as the compiled kernels read them: one record (a 0-d array of this dtype:
+#: numba dispatches on an array as fast as on scalars), filled and read by field name, so
+#: that no argument order has to match. ``n_along`` and ``n_along_first`` are the edge points
+#: per side of the later passes and of the first, ``iterations`` is at least 1; the other
+#: fields are those of EdgeRefineSettings.
+_KERNEL_RECORD = np.dtype([
+    ("n_along", np.int64), ("n_along_first", np.int64), ("n_across", np.int64),
+    ("window_modules", np.float64), ("min_window_px", np.float64), ("max_window_px", np.float64),
+    ("end_margin_px", np.float64), ("iterations", np.int64), ("min_contrast", np.float64),
+    ("max_shift_px", np.float64), ("first_pass_window", np.float64), ("max_iterations", np.int64),
+    ("tolerance_px", np.float64),
+])
+
+
+def _kernel_record_of(s: EdgeRefineSettings) -> np.ndarray:
+    """The read-only _KERNEL_RECORD record of settings `s`."""
+    record = np.zeros((), _KERNEL_RECORD)
+    iterations = max(1, s.iterations)
+    for name in _KERNEL_RECORD.names:
+        if name not in ("n_along", "n_along_first", "iterations"):
+            record[name] = getattr(s, name)
+    record["iterations"] = iterations
+    record["n_along"] = _n_along(s, 1)
+    record["n_along_first"] = _n_along(s, 0) if iterations > 1 else _n_along(s, 1)
+    record.flags.writeable = False
+    return record
 
 
 def _bilinear_source(grey, qx, qy):
@@ -492,9 +526,16 @@ def _measure_side_source(grey, x0, y0, x1, y1, xo, yo, n_modules, n_along, n_acr
     return True
 
 
-def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_modules, min_w, max_w,
-                               end_margin, min_contrast, widen):
-    """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2))."""
+def _edge_points_kernel_source(grey, p, n_modules, n_along, widen, settings):
+    """Edge points (K, 4, n_along) of every side of every tag (corners `p` (K, 4, 2)), for the
+    settings record `settings` (see _KERNEL_RECORD)."""
+    ks = settings[()]
+    n_across = ks.n_across
+    window_modules = ks.window_modules
+    min_w = ks.min_window_px
+    max_w = ks.max_window_px
+    end_margin = ks.end_margin_px
+    min_contrast = ks.min_contrast
     K = p.shape[0]
     xs = np.empty((K, 4, n_along))
     ys = np.empty((K, 4, n_along))
@@ -505,9 +546,11 @@ def _edge_points_kernel_source(grey, p, n_modules, n_along, n_across, window_mod
             j = (i + 1) % 4
             xo = 0.5 * (p[k, (i + 2) % 4, 0] + p[k, (i + 3) % 4, 0])
             yo = 0.5 * (p[k, (i + 2) % 4, 1] + p[k, (i + 3) % 4, 1])
-            _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules, n_along,
-                          n_across, window_modules, min_w, max_w, end_margin, min_contrast, widen,
-                          xs[k, i], ys[k, i], ok[k, i], trap_sum)
+            _measure_side(grey, p[k, i, 0], p[k, i, 1], p[k, j, 0], p[k, j, 1], xo, yo, n_modules,
+                          n_along=n_along, n_across=n_across, window_modules=window_modules,
+                          min_w=min_w, max_w=max_w, end_margin=end_margin,
+                          min_contrast=min_contrast, widen=widen, xs=xs[k, i], ys=ys[k, i],
+                          ok=ok[k, i], trap_sum=trap_sum)
     return xs, ys, ok
 
 
@@ -546,13 +589,33 @@ def _undistort_point_source(lens, u, v, x, y):
     return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
 
 
-def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_across, window_modules, min_w,
-                   max_w, end_margin, iterations, min_contrast, max_shift, first_window, max_iterations,
-                   tolerance, lens, px_passes):
-    """Refined corners (K, 4, 2) and which tags failed (K,). Passes from `px_passes` on fit the
-    lines in the normalised undistorted coordinates of the polynomial lens `lens` (see
-    _undistort_point_source) and map the corners back through it; without a lens, `px_passes`
-    is at least the number of passes."""
+def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
+    """Refined corners (K, 4, 2) and which tags failed (K,), for the settings record `settings`
+    (see _KERNEL_RECORD). Passes from `px_passes` on fit the lines in the normalised
+    undistorted coordinates of the polynomial lens `lens` (see _undistort_point_source) and
+    map the corners back through it; without a lens, `px_passes` is at least the number of
+    passes.
+
+    One function, not split into helpers: its passes' parts (side fit, line fit,
+    undistortion, intersection) as separate inlined functions make the compiled code slower
+    (benchmarks/detection.py --refine-only). The settings are read from the record once, here,
+    into locals, and handed to _measure_side by keyword: read inside the loops, fast-math
+    compiles them to code that rounds differently.
+    """
+    ks = settings[()]
+    n_along_max = ks.n_along
+    n_along_first = ks.n_along_first
+    n_across = ks.n_across
+    window_modules = ks.window_modules
+    min_w = ks.min_window_px
+    max_w = ks.max_window_px
+    end_margin = ks.end_margin_px
+    iterations = ks.iterations
+    min_contrast = ks.min_contrast
+    max_shift = ks.max_shift_px
+    first_window = ks.first_pass_window
+    max_iterations = ks.max_iterations
+    tolerance = ks.tolerance_px
     K = corners.shape[0]
     H, W = grey.shape
     if H < 2 or W < 2:
@@ -589,8 +652,10 @@ def _kernel_source(grey, corners, n_modules, n_along_max, n_along_first, n_acros
                 xo = 0.5 * (cur[(i + 2) % 4, 0] + cur[(i + 3) % 4, 0])
                 yo = 0.5 * (cur[(i + 2) % 4, 1] + cur[(i + 3) % 4, 1])
                 if not _measure_side(grey, cur[i, 0], cur[i, 1], cur[j, 0], cur[j, 1], xo, yo, n_modules,
-                                     n_along, n_across, window_modules, min_w, max_w, end_margin,
-                                     min_contrast, widen, xs, ys, ok, trap_sum):
+                                     n_along=n_along, n_across=n_across, window_modules=window_modules,
+                                     min_w=min_w, max_w=max_w, end_margin=end_margin,
+                                     min_contrast=min_contrast, widen=widen, xs=xs, ys=ys, ok=ok,
+                                     trap_sum=trap_sum):
                     good = False
                     break
                 floor = 0.02
@@ -721,8 +786,8 @@ else:  # pragma: no cover
     _edge_points_kernel = _kernel = None
 
 
-#: Per-object results for frozen objects (settings, calibration cameras), looked up by identity
-#: (hashing a settings dataclass costs more than the lookup): id -> (object, value).
+#: Per-camera results for calibration cameras (frozen, but unhashable: arrays inside), looked
+#: up by identity: id -> (camera, value).
 _BY_IDENTITY: dict = {}
 
 
@@ -737,19 +802,6 @@ def _by_identity(obj, make):
     return value
 
 
-def _kernel_settings_of(s: EdgeRefineSettings) -> tuple:
-    n_iter = int(max(1, s.iterations))
-    return (_n_along(s, 1), _n_along(s, 0) if n_iter > 1 else _n_along(s, 1), int(s.n_across),
-            float(s.window_modules), float(s.min_window_px), float(s.max_window_px),
-            float(s.end_margin_px), n_iter, float(s.min_contrast), float(s.max_shift_px),
-            float(s.first_pass_window), int(s.max_iterations), float(s.tolerance_px))
-
-
-def _kernel_settings(s: EdgeRefineSettings) -> tuple:
-    """The kernel's arguments after the corners and module count, for settings `s`."""
-    return _by_identity(s, _kernel_settings_of)
-
-
 _NO_LENS = np.zeros(9)
 
 
@@ -759,8 +811,8 @@ def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings, lens=None)
     if not corners.flags.c_contiguous:
         corners = np.ascontiguousarray(corners)
     if lens is None:
-        return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), _NO_LENS, 1 << 30)
-    return _kernel(grey, corners, float(n_modules), *_kernel_settings(s), lens, 1)
+        return _kernel(grey, corners, float(n_modules), s._kernel_record, _NO_LENS, 1 << 30)
+    return _kernel(grey, corners, float(n_modules), s._kernel_record, lens, 1)
 
 
 def _polynomial_lens(camera):
