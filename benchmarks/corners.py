@@ -1,8 +1,8 @@
 """Corner accuracy and speed: saddle-point refinement against OpenCV, on exact renders.
 
-Run:  /work/venv/bin/python benchmarks/corners.py  (from the project root)
+Run:  python -m benchmarks.corners  (from the project root)
 
-Boards are rendered exactly (tests/calibration/render_board.py: jittered 8 x 8 supersampling
+Boards are rendered exactly (synthetic_images/exact.py: jittered 8 x 8 supersampling
 of OpenCV's own pattern through a homography), so the true corners are known. For each size
 (pixels per square) and tilt, the RMS distance to the truth is printed for
 - OpenCV: CharucoDetector.detectBoard (its internal cornerSubPix), or for chessboards
@@ -21,10 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from calibration.boards import CharucoBoard, Chessboard  # noqa: E402
-from tests.calibration.render_board import render, true_corners, view  # noqa: E402
+from calibration.boards import CharucoBoard, Chessboard
+from synthetic_images.exact import board_corners as true_corners
+from synthetic_images.exact import board_view as view
+from synthetic_images.exact import render_board as render
 
 
 def rms(det, truth):
@@ -390,7 +390,7 @@ def tutorial_photos(n_monte_carlo=300):
 
 
 def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed, jpeg=True):
-    from tests.calibration.render_board import homography, render
+    from synthetic_images.exact import board_homography as homography
     size = (640, 480)
     Hs = [homography(K, cv2.Rodrigues(a)[0], b.ravel()) for a, b in zip(rvecs, tvecs)]
     yy, xx = np.mgrid[0:size[1], 0:size[0]] - np.array([[[240.0]], [[320.0]]])
@@ -411,7 +411,6 @@ def _tutorial_renders(K, rvecs, tvecs, blur, noise, lighting, seed, jpeg=True):
 def _render_scores(frames, Hs, refine):
     """Corner RMS vs truth (px), colouring split (milli-squares), fx of a calibration and
     the corner errors (N, 2) in id order (px; the board is found whole in these renders)."""
-    from tests.calibration.render_board import true_corners
     errs, oo, ii, px, colour = [], [], [], [], []
     for H, im in zip(Hs, frames):
         if refine == "plain":

@@ -8,7 +8,7 @@
    capture.detect_trial.detect_trial against bare decoding + ArucoDetector.detectMarkers on the
    same frames, one OpenCV thread each; then the pipeline with 2 worker processes against 1.
 
-Run:  /work/venv/bin/python benchmarks/detection.py [--frames 240] [--refine-only] [--compare REV]
+Run:  python -m benchmarks.detection [--frames 240] [--refine-only] [--compare REV]
 (``--compare REV`` also times capture/edges.py as it was at git revision REV.)
 Every ratio is against a baseline run in the same process.
 """
@@ -26,15 +26,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from calibration.camera import Camera  # noqa: E402
-from capture.detect_trial import TrackingSettings, detect_trial  # noqa: E402
-from capture.detection import default_parameters  # noqa: E402
-from capture.edges import refine_tag_corners  # noqa: E402
-from capture.sources import MultiCameraSource  # noqa: E402
-from tests.capture.render_tag import homography_to, random_tag_corners, render_tags, tag_bits  # noqa: E402
+from calibration.camera import Camera
+from capture.detect_trial import TrackingSettings, detect_trial
+from capture.detection import default_parameters
+from capture.edges import refine_tag_corners
+from capture.sources import MultiCameraSource
+from synthetic_images.exact import homography_to, random_tag_corners, render_tags, tag_bits
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
 

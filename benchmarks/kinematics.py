@@ -1,6 +1,6 @@
 """Speed of the kinematics core against a per-frame Python loop, in the same run.
 
-    python benchmarks/kinematics.py [--frames 100000] [--loop-frames 100000]
+    python -m benchmarks.kinematics [--frames 100000] [--loop-frames 100000]
 
 Times, for one trial of `--frames` frames:
 
@@ -23,21 +23,12 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# This file is named like the package it measures: take its own folder off the import
-# path (Python puts it first when the file is run as a script) and import the
-# project's package instead.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from kinematics import angles, frames, joints, transforms  # noqa: E402
+from kinematics import angles, frames, joints, transforms
 
 CLUSTER = np.array([[0.06, 0.00, 0.00],
                     [0.00, 0.05, 0.01],

@@ -1,6 +1,6 @@
 """Speed of the model layer (default lower-limb model) against a per-frame loop, in the same run.
 
-    python benchmarks/model.py [--frames 20000] [--loop-frames 200]
+    python -m benchmarks.model [--frames 20000] [--loop-frames 200]
 
 Times, for one walking trial of `--frames` frames of the synthetic lower-limb subject (tag
 clusters with corners, medial markers removed so that thighs and shanks come from their
@@ -17,16 +17,12 @@ from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from kinematics.model import load_model  # noqa: E402
-from tests.kinematics._lower_limb_subject import subject  # noqa: E402
+from kinematics.model import load_model
+from tests.kinematics._lower_limb_subject import subject
 
 
 def main(argv=None) -> int:

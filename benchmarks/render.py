@@ -1,6 +1,6 @@
 """Renderer speed: camera-frames per second at 1280x720, against an unculled baseline.
 
-Run:  /work/venv/bin/python benchmarks/render.py [--frames N] [--full]
+Run:  python -m benchmarks.render [--frames N] [--full]
 
 1. Per-frame rendering of the walking-trial scene (37 tags and plates, 7 body capsules over
    the cached room) through one camera: the renderer (each object only in its projected
@@ -22,11 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from synthetic_images.render import CameraRenderer  # noqa: E402
-from synthetic_images.scene import room  # noqa: E402
-from synthetic_images.session import SessionSpec, _geometry, _trials, make_session  # noqa: E402
+from synthetic_images.render import CameraRenderer
+from synthetic_images.scene import room
+from synthetic_images.session import SessionSpec, _geometry, _trials, make_session
 
 
 class _Unculled(CameraRenderer):

@@ -1,6 +1,6 @@
 """Speed of marker-trajectory files, gap filling and filtering, each against a baseline run here.
 
-    python benchmarks/trajectories.py [--frames 6000] [--markers 40]
+    python -m benchmarks.trajectories [--frames 6000] [--markers 40]
 
 One synthetic trial (`--frames` x `--markers`, 100 Hz, smooth paths, 5 % of the samples
 missing in gaps of 1-8 frames) is timed through:
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,13 +29,10 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.signal import sosfiltfilt
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from capture.filtering import butterworth_sos, lowpass, min_run_length  # noqa: E402
-from capture.gapfill import fill_gaps, gap_runs, rigid_body_fill  # noqa: E402
-from capture.trajectories import MarkerTrajectories  # noqa: E402
-from kinematics.frames import fit_pose  # noqa: E402
+from capture.filtering import butterworth_sos, lowpass, min_run_length
+from capture.gapfill import fill_gaps, gap_runs, rigid_body_fill
+from capture.trajectories import MarkerTrajectories
+from kinematics.frames import fit_pose
 
 
 def best(f, repeat=3):

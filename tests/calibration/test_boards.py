@@ -14,7 +14,9 @@ from calibration.boards import (
     Chessboard,
     diagnose_board,
 )
-from tests.calibration.render_board import render, true_corners, view
+from synthetic_images.exact import board_corners as true_corners
+from synthetic_images.exact import board_view as view
+from synthetic_images.exact import render_board as render
 from tests.data import shared_data
 
 BOARD = CharucoBoard((5, 4), 0.04, 0.03, "DICT_4X4_50")  # 4 rows: legacy layout differs

@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 from calibration.boards import CharucoBoard, Chessboard
 from calibration.corners import refine_saddle, to_gray
 from kinematics.validation import MarkerlabError, ShapeError
-from tests.calibration.render_board import render, true_corners, view
+from synthetic_images.exact import board_corners as true_corners
+from synthetic_images.exact import board_view as view
+from synthetic_images.exact import render_board as render
 
 # lengths chosen so that square, marker gap and marker bits share a 5 mm module (exact lookup)
 CHARUCO = CharucoBoard((7, 5), 0.04, 0.03, "DICT_4X4_50")
@@ -96,7 +98,7 @@ def test_parallelogram_window_follows_strong_tilt():
     # board x axis 0.35 square, board y axis foreshortened by cos(70 deg)
     xy = np.asarray(CHESS.object_points)[:, :2]
     eps = 1e-6
-    from tests.calibration.render_board import project
+    from synthetic_images.exact import project_board as project
     ax = (project(H, xy + [eps, 0]) - project(H, xy)) / eps * 0.35 * CHESS.square_length
     ay = (project(H, xy + [0, eps]) - project(H, xy)) / eps * 0.35 * CHESS.square_length
     axes = np.stack([ax, ay], axis=-1)

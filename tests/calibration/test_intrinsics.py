@@ -16,7 +16,8 @@ from calibration.intrinsics import (
     select_views,
 )
 from kinematics.validation import MarkerlabError
-from tests.calibration.render_board import homography, render
+from synthetic_images.exact import board_homography as homography
+from synthetic_images.exact import render_board as render
 from tests.data import shared_data
 
 # README reference values (OpenCV modules/python/test/test_calibration.py)

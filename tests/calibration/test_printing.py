@@ -12,7 +12,8 @@ from calibration.boards import CharucoBoard, Chessboard
 from calibration.printing import board_image, save_board
 from capture.app.cli_board import add_board_commands
 from kinematics.validation import MarkerlabError
-from tests.calibration.render_board import render, view
+from synthetic_images.exact import board_view as view
+from synthetic_images.exact import render_board as render
 
 BOARD = CharucoBoard((5, 7), 0.04, 0.03, "DICT_4X4_50")
 

@@ -11,7 +11,7 @@ from capture.colour import (
     learn_colour_range,
 )
 from kinematics.validation import MarkerlabError
-from tests.capture.render_tag import render_discs
+from synthetic_images.exact import render_discs
 
 # printable marker colours (BGR) and the default colour each should be found as
 PAINTS = {"red": (40, 30, 220), "orange": (20, 120, 240), "yellow": (30, 220, 230),

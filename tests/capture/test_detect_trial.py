@@ -10,7 +10,7 @@ import capture.detect_trial as dt
 from capture.detect_trial import CameraDetections, TrackingSettings, detect_trial
 from capture.sources import MultiCameraSource
 from kinematics.validation import MarkerlabError
-from tests.capture.render_tag import (
+from synthetic_images.exact import (
     homography_to,
     random_tag_corners,
     render_discs,

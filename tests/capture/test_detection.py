@@ -20,7 +20,7 @@ from capture.detection import (
     tag_point_labels,
 )
 from kinematics.validation import MarkerlabError
-from tests.capture.render_tag import (
+from synthetic_images.exact import (
     homography_to,
     random_tag_corners,
     render_tags,

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from capture.edges import EdgeRefineSettings, refine_tag_corners
-from tests.capture.render_tag import (
+from synthetic_images.exact import (
     homography_to,
     random_tag_corners,
     render_tags,
