@@ -1,4 +1,5 @@
-"""Where the real reference data lives (../shared/data), for tests that read it."""
+"""The tests' data: where the real reference data lives (../shared/data), and the small rendered
+sessions of the end-to-end tests (rendered once per test run by the fixtures of conftest.py)."""
 
 from pathlib import Path
 
@@ -6,6 +7,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
+
+#: The rendered session of the command-line tests (make_session arguments; ``markers`` is
+#: "aruco" or "colour"): four cameras at 1280 x 720, 30 walking frames. Smaller images or fewer
+#: cameras cannot calibrate the model on the static trial: with three cameras each side's lateral
+#: tags face one camera only, and at 960 x 540 or 640 x 480 the 60 mm landmark tags are 12-17 px,
+#: too small to decode reliably.
+CLI_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames": 3, "calibration_frames": 40,
+               "seed": 1}
+
+#: The rendered session of the rig-calibration tests: 4 cameras (at the corners of the volume,
+#: 90 deg apart), 24 frames of the hand-held board, the floor board; PNG frames (exact bytes).
+RIG_SESSION = {"cameras": 4, "size": (960, 540), "frames": 1, "static_frames": 1, "calibration_frames": 24,
+               "seed": 0, "images": True}
 
 
 def shared_data(name: str) -> Path:

@@ -173,18 +173,16 @@ def test_wand_lengths_with_the_true_rig():
 
 
 # ---------------------------------------------------------------------------- rendered session
-#: A small session from the project's renderer: 4 cameras (at the corners of the volume, 90 deg
-#: apart), 24 frames of the hand-held board, the floor board; PNG frames (exact bytes).
-RENDERED = {"cameras": 4, "size": (960, 540), "frames": 1, "static_frames": 1,
-            "calibration_frames": 24, "seed": 0, "images": True, "processes": 1}
+# A small session from the project's renderer (tests.data.RIG_SESSION, rendered once per test run
+# by tests/conftest.py): 4 cameras (at the corners of the volume, 90 deg apart), 24 frames of the
+# hand-held board, the floor board; PNG frames (exact bytes).
 
 
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
+def rendered(rig_session):
     from capture.app.session import load_session
-    from synthetic_images.session import make_session
 
-    folder = make_session(tmp_path_factory.mktemp("rendered") / "session", **RENDERED)
+    folder = rig_session
     session = load_session(folder)
     floor = {name: cv2.imread(str(path)) for name, path in session.floor_images().items()}
     rig, report = calibrate_rig(session.calibration_sources(), session.calibration_board,

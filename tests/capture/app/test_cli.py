@@ -1,7 +1,8 @@
 """The command line: the whole pipeline in a subprocess on small rendered sessions, and bad input.
 
-The rendered sessions are made once per module (module-scoped fixtures) and kept small so the
-module stays well under a minute or two of CPU: SESSION below.
+The rendered sessions (tests.data.CLI_SESSION, kept small) are made once per test run by the
+session-scoped fixtures of tests/conftest.py, which mark the tests that use them ``slow``; each
+pipeline run below works on its own copy.
 """
 
 import hashlib
@@ -17,13 +18,7 @@ import pytest
 from capture.app.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
-
-#: The small rendered session of these tests (make_session arguments): four cameras at 1280 x 720,
-#: 30 walking frames. Smaller images or fewer cameras cannot calibrate the model on the static trial:
-#: with three cameras each side's lateral tags face one camera only, and at 960 x 540 or 640 x 480
-#: the 60 mm landmark tags are 12-17 px, too small to decode reliably.
-SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames": 3, "calibration_frames": 40,
-           "seed": 1}
+from tests.data import CLI_SESSION as SESSION
 
 CAMERAS = [f"cam_{k:02d}" for k in range(SESSION["cameras"])]
 TRIAL_FILES = ["markers.c3d", "markers.trc", "markers.csv", "summary.json", "marker_quality.png",
@@ -91,18 +86,6 @@ def test_kinematics_command_on_missing_files(tmp_path):
 # --------------------------------------------------------------------------- rendered sessions
 
 
-def _render(folder, markers):
-    from synthetic_images.session import make_session
-
-    return make_session(folder, markers=markers, processes=2, **SESSION)
-
-
-@pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    """A small rendered ArUco session (never modified: tests copy it)."""
-    return _render(tmp_path_factory.mktemp("aruco") / "session", "aruco")
-
-
 def _on_copy(src, factory, name, command, *options):
     """`markerlab COMMAND <copy of src> OPTIONS --quiet`: (folder, returncode, stdout, stderr)."""
     folder = factory.mktemp(name) / "session"
@@ -115,31 +98,26 @@ TRUE_CALIBRATION = ("--calibration", "{folder}/truth/calibration.toml")
 
 
 @pytest.fixture(scope="module")
-def aruco_run(rendered, tmp_path_factory):
+def aruco_run(aruco_session, tmp_path_factory):
     """`markerlab run` on a copy of the rendered session: the whole system."""
-    return _on_copy(rendered, tmp_path_factory, "run", "run")
+    return _on_copy(aruco_session, tmp_path_factory, "run", "run")
 
 
 @pytest.fixture(scope="module")
-def tracked(rendered, tmp_path_factory):
+def tracked(aruco_session, tmp_path_factory):
     """`markerlab track` with the true calibration on a copy: detection to marker files only."""
-    return _on_copy(rendered, tmp_path_factory, "tracked", "track", *TRUE_CALIBRATION)
+    return _on_copy(aruco_session, tmp_path_factory, "tracked", "track", *TRUE_CALIBRATION)
 
 
 @pytest.fixture(scope="module")
-def colour_rendered(tmp_path_factory):
-    """The same session with coloured spheres on the landmarks."""
-    return _render(tmp_path_factory.mktemp("colour") / "session", "colour")
+def colour_run(colour_session, tmp_path_factory):
+    """`markerlab run` on a copy of the session with coloured spheres on the landmarks."""
+    return _on_copy(colour_session, tmp_path_factory, "colour_run", "run")
 
 
 @pytest.fixture(scope="module")
-def colour_run(colour_rendered, tmp_path_factory):
-    return _on_copy(colour_rendered, tmp_path_factory, "colour_run", "run")
-
-
-@pytest.fixture(scope="module")
-def colour_tracked(colour_rendered, tmp_path_factory):
-    return _on_copy(colour_rendered, tmp_path_factory, "colour_tracked", "track", *TRUE_CALIBRATION)
+def colour_tracked(colour_session, tmp_path_factory):
+    return _on_copy(colour_session, tmp_path_factory, "colour_tracked", "track", *TRUE_CALIBRATION)
 
 
 def _session(folder):
@@ -239,9 +217,10 @@ def test_report_opens_in_a_browser(aruco_run):
     assert "angles" in page.tables
 
 
-def test_rerun_skips_finished_steps(aruco_run):
+def test_rerun_skips_finished_steps(aruco_run, tmp_path):
     folder, code, _, err = aruco_run
     assert code == 0, err
+    folder = _copy(folder, tmp_path)  # the run writes into the session
     before = digests(folder / "output")
     code, out, err = markerlab("run", folder)
     assert code == 0, err
@@ -321,9 +300,10 @@ def test_colour_landmarks_are_tracked(colour_tracked):
     assert np.nanmedian(e) < 4.0, np.nanmedian(e)
 
 
-def test_track_again_is_up_to_date(tracked):
+def test_track_again_is_up_to_date(tracked, tmp_path):
     folder, code, _, err = tracked
     assert code == 0, err
+    folder = _copy(folder, tmp_path)  # the run writes into the session
     before = digests(folder / "output")
     code, _, err = markerlab("track", folder, "--calibration", folder / "truth" / "calibration.toml")
     assert code == 0, err

@@ -1,0 +1,54 @@
+"""Fixtures shared by the whole suite, and the ``slow`` marker.
+
+The end-to-end tests need rendered sessions (synthetic_images.make_session), which take tens
+of seconds each. Each one is rendered once per test run, by a session-scoped fixture below, and
+never modified: a test that writes into a session works on a copy (``shutil.copytree``, which
+keeps the modification times, so the copy's finished steps stay fresh).
+
+Every test that uses one of these sessions (directly or through another fixture) is marked
+``slow`` here, so ``pytest -m "not slow"`` is a quick loop without them; the plain
+``python -m pytest`` (README.md, CI) runs everything.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.data import CLI_SESSION, RIG_SESSION
+
+#: The session fixtures below; a test that uses any of them is an end-to-end test.
+RENDERED_SESSIONS = ("aruco_session", "colour_session", "rig_session")
+
+
+def _render(factory, name: str, **kwargs) -> Path:
+    from synthetic_images.session import make_session
+
+    return make_session(factory.mktemp(name) / "session", **kwargs)
+
+
+@pytest.fixture(scope="session")
+def aruco_session(tmp_path_factory) -> Path:
+    """The command-line tests' session (tests.data.CLI_SESSION) with ArUco landmark tags.
+    Never modified: copy it to write into it."""
+    return _render(tmp_path_factory, "aruco", markers="aruco", processes=2, **CLI_SESSION)
+
+
+@pytest.fixture(scope="session")
+def colour_session(tmp_path_factory) -> Path:
+    """The same session with coloured spheres on the landmarks. Never modified."""
+    return _render(tmp_path_factory, "colour", markers="colour", processes=2, **CLI_SESSION)
+
+
+@pytest.fixture(scope="session")
+def rig_session(tmp_path_factory) -> Path:
+    """The rig-calibration tests' session (tests.data.RIG_SESSION), PNG frames. Never modified."""
+    return _render(tmp_path_factory, "rig", processes=1, **RIG_SESSION)
+
+
+def pytest_collection_modifyitems(items):
+    """Mark ``slow`` every test that needs a rendered session."""
+    for item in items:
+        if any(name in RENDERED_SESSIONS for name in getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
