@@ -15,7 +15,7 @@ from capture.detect_trial import (
 )
 from capture.sources import MultiCameraSource
 from kinematics.validation import MarkerlabError
-from tests.capture.render_tag import (
+from synthetic_images.exact import (
     homography_to,
     random_tag_corners,
     render_discs,
