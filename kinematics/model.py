@@ -4,14 +4,15 @@ A model file declares
 
 * ``[points.<name>]`` — virtual landmarks: the ``midpoint`` of two or more
   markers, a hip joint centre placed by a ``regression`` in the pelvis frame
-  (Harrington et al. 2007 or Bell et al. 1990), or a ``local`` point fixed in a
+  (Harrington et al. 2007 or Bell et al. 1990; :func:`kinematics.anatomy.hip_joint_centre`),
+  or a ``local`` point fixed in a
   segment's frame. Anywhere a point is expected, a marker label or one of these
   names may be given;
 * ``[segments.<name>]`` — each segment's skeletal (anatomical) frame, either
   ``method = "isb"`` (an ``origin`` point; a primary ``axis`` from one point to
   another; a second axis made to lie in the ``plane`` of the primary axis and a
   third vector; the last axis completes a right-handed frame — the wording of
-  the ISB recommendations, Wu et al. 2002) or ``method = "landmarks"`` (three
+  the ISB recommendations, Wu et al. 2002; :func:`kinematics.anatomy.isb_frame`) or ``method = "landmarks"`` (three
   landmarks m1, m2, m3 fed to :func:`kinematics.frames.skeletal_frame`, the
   seed's construction, with an optional ``origin``); and optionally a technical
   ``cluster`` of at least 3 markers (``tag_corners = true`` adds each tag's
@@ -113,6 +114,8 @@ from types import MappingProxyType
 import numpy as np
 
 from kinematics import cast, frames, joints
+from kinematics.anatomy import AXES, REGRESSIONS, _apply, hip_joint_centre, isb_frame
+from kinematics.transforms import invert
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -129,23 +132,10 @@ __all__ = [
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "lower_limb.toml"
 
-_AXES = "xyz"
-_SEQUENCES = {a + b + c for a in _AXES.upper() for b in _AXES.upper() for c in _AXES.upper()
+_SEQUENCES = {a + b + c for a in AXES.upper() for b in AXES.upper() for c in AXES.upper()
               if a != b and b != c}
 _FORMAT_VERSION = 1
 _NAME = re.compile(r"[A-Za-z0-9_]+")
-
-# Regression coefficients, metres, for the hip joint centre in the ISB pelvis
-# frame (origin mid-ASIS, x anterior, y superior, z right); PW = inter-ASIS
-# distance, PD = distance mid-ASIS to mid-PSIS. z is +right / -left.
-#   harrington: Harrington et al. 2007, the equations without leg length:
-#       x = -0.24 PD - 9.9 mm, y = -0.30 PW - 10.9 mm, z = ±(0.33 PW + 7.3 mm)
-#   bell: Bell et al. 1990: x = -0.19 PW, y = -0.30 PW, z = ±0.36 PW
-# Each row: (coefficient of PW, coefficient of PD, constant in metres).
-_REGRESSIONS = {
-    "harrington": np.array([[0.0, -0.24, -0.0099], [-0.30, 0.0, -0.0109], [0.33, 0.0, 0.0073]]),
-    "bell": np.array([[-0.19, 0.0, 0.0], [-0.30, 0.0, 0.0], [0.36, 0.0, 0.0]]),
-}
 
 
 class ModelError(MarkerlabError):
@@ -337,7 +327,7 @@ class _Parser:
             raise self.fail(where, f"expected one axis, e.g. {{ z = [\"LASI\", \"RASI\"] }}, got {value!r}.",
                             "give one of x, y, z with the two points it runs from and to.")
         (letter, pts), = value.items()
-        if letter not in _AXES:
+        if letter not in AXES:
             raise self.fail(where, f"unknown axis {letter!r}.", "use x, y or z.")
         a, b = self.strings(pts, f"{where}.{letter}", n=2)
         return (letter, a, b)
@@ -373,7 +363,7 @@ def _parse(data: dict, source: str) -> tuple[str, dict, dict, dict]:
                                                                    at_least=2))
         elif kind == "regression":
             p.table(spec, where, ["regression", "segment", "side", "asis", "psis"])
-            method = p.string(spec["regression"], f"{where}.regression", list(_REGRESSIONS))
+            method = p.string(spec["regression"], f"{where}.regression", list(REGRESSIONS))
             asis = p.strings(spec["asis"], f"{where}.asis", n=2)
             psis = p.strings(spec["psis"], f"{where}.psis", n=2)
             points[pname] = Point(pname, "regression", of=asis + psis,
@@ -488,130 +478,6 @@ def _check_references(p: _Parser, points: dict, segments: dict) -> None:
 
     for s in segments:
         visit(f"seg:{s}", [])
-
-
-# --------------------------------------------------------------------------- geometry
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def isb_frame(origin, axis_from, axis_to, plane_from, plane_to, *, axis: str, plane: str) -> np.ndarray:
-    """Frame from an origin, one exact axis and a plane, as the ISB recommendations word it.
-
-    The primary axis runs from `axis_from` to `axis_to`; the `plane` axis is the
-    vector from `plane_from` to `plane_to` made orthogonal to the primary axis
-    (the two lie in one plane); the third axis completes a right-handed frame.
-
-    Parameters
-    ----------
-    origin, axis_from, axis_to, plane_from, plane_to : array_like of shape (..., 3)
-        Points in the lab, metres; NaN = missing.
-    axis, plane : {"x", "y", "z"}
-        Which axes of the frame the primary and the plane vectors are.
-
-    Returns
-    -------
-    T_lab_skel : ndarray of shape (..., 4, 4)
-        NaN (12 upper entries) where an input is NaN or the two vectors are parallel.
-    """
-    ia, ib = _AXES.index(axis), _AXES.index(plane)
-    if ia == ib:
-        raise MarkerlabError(f"isb_frame: axis and plane must differ, both are {axis!r}.")
-    pts = [check_shape(v, "(..., 3)", n) for v, n in
-           zip((origin, axis_from, axis_to, plane_from, plane_to),
-               ("origin", "axis_from", "axis_to", "plane_from", "plane_to"))]
-    o, a0, a1, b0, b1 = np.broadcast_arrays(*pts)
-    a = a1 - a0
-    v = b1 - b0
-    ic = 3 - ia - ib
-    if (ib - ia) % 3 == 1:          # e.g. primary z, plane x: y = z × x, x = y × z
-        c = np.cross(a, v)
-        b = np.cross(c, a)
-    else:                           # e.g. primary x, plane z: y = z × x, z = x × y
-        c = np.cross(v, a)
-        b = np.cross(a, c)
-    T = np.zeros(o.shape[:-1] + (4, 4))
-    T[..., :3, ia] = _unit(a)
-    T[..., :3, ib] = _unit(b)
-    T[..., :3, ic] = _unit(c)
-    T[..., :3, 3] = o
-    with np.errstate(invalid="ignore"):
-        parallel = np.linalg.norm(c, axis=-1) <= 1e-9 * np.linalg.norm(a, axis=-1) * np.linalg.norm(v, axis=-1)
-    missing = np.isnan(a).any(axis=-1) | np.isnan(v).any(axis=-1) | np.isnan(o).any(axis=-1)
-    bad = missing | parallel | np.isnan(T[..., :3, :]).any(axis=(-2, -1))
-    n_parallel = int(np.count_nonzero(parallel & ~missing))
-    if bad.any():
-        T[..., :3, :][bad] = np.nan
-    T[..., 3, 3] = 1.0
-    if n_parallel:
-        warnings.warn(f"isb_frame: the axis and plane vectors are parallel in {n_parallel} frames; "
-                      "those frames are NaN. Check the marker labels of the segment definition.",
-                      RuntimeWarning, stacklevel=2)
-    return T
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    Ti = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    Ti[..., :3, :3] = Rt
-    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    Ti[..., 3, 3] = 1.0
-    return Ti
-
-
-def _pelvis_isb(lasi, rasi, lpsi, rpsi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ISB pelvis frame (Wu et al. 2002) and the pelvis width and depth, per frame."""
-    mid_a = 0.5 * (lasi + rasi)
-    mid_p = 0.5 * (lpsi + rpsi)
-    T = isb_frame(mid_a, lasi, rasi, mid_p, mid_a, axis="z", plane="x")
-    width = np.linalg.norm(rasi - lasi, axis=-1)
-    depth = np.linalg.norm(mid_a - mid_p, axis=-1)
-    return T, width, depth
-
-
-def hip_joint_centre(lasi, rasi, lpsi, rpsi, *, side: str, method: str = "harrington") -> np.ndarray:
-    """Hip joint centre from the pelvis landmarks by a published regression.
-
-    Parameters
-    ----------
-    lasi, rasi, lpsi, rpsi : array_like of shape (..., 3)
-        Left/right anterior and posterior superior iliac spines, lab metres; NaN = missing.
-    side : {"right", "left"}
-    method : {"harrington", "bell"}
-        ``"harrington"`` (Harrington et al. 2007, without leg length):
-        x = -0.24 PD - 9.9 mm, y = -0.30 PW - 10.9 mm, z = ±(0.33 PW + 7.3 mm);
-        ``"bell"`` (Bell et al. 1990): x = -0.19 PW, y = -0.30 PW, z = ±0.36 PW;
-        PW = inter-ASIS distance, PD = mid-ASIS to mid-PSIS distance, in the ISB
-        pelvis frame (origin mid-ASIS, x anterior, y superior, z right).
-
-    Returns
-    -------
-    p_lab : ndarray of shape (..., 3)
-        The joint centre in the lab, metres; NaN where a landmark is missing.
-    """
-    if method not in _REGRESSIONS:
-        raise MarkerlabError(f"Unknown hip-centre regression {method!r}; use one of {', '.join(_REGRESSIONS)}.")
-    if side not in ("right", "left"):
-        raise MarkerlabError(f"side must be 'right' or 'left', got {side!r}.")
-    arrs = [check_shape(v, "(..., 3)", n) for v, n in
-            zip((lasi, rasi, lpsi, rpsi), ("lasi", "rasi", "lpsi", "rpsi"))]
-    T, width, depth = _pelvis_isb(*np.broadcast_arrays(*arrs))
-    return _apply(T, _regression_local(width, depth, method, side))
-
-
-def _regression_local(width, depth, method, side) -> np.ndarray:
-    C = _REGRESSIONS[method]
-    local = (C[:, 0] * width[..., None] + C[:, 1] * depth[..., None] + C[:, 2])
-    if side == "left":
-        local = local * np.array([1.0, 1.0, -1.0])
-    return local
 
 
 # --------------------------------------------------------------------------- the model
@@ -880,14 +746,14 @@ class Model:
             if np.isnan(T_ref).any():
                 raise MarkerlabError(f"Calibration: the first three cluster markers of segment {name!r} "
                                      f"({', '.join(labels[:3])}) are collinear in the static trial.")
-            reference = _apply(_invert(T_ref), mean)
+            reference = _apply(invert(T_ref), mean)
             clusters[name] = (labels, reference)
             T_tech = _technical_pose(reference, obs)
             offsets[name] = cast.static_offset(T_tech, skel[name])
         fixed: dict[str, tuple[str, np.ndarray]] = {}
         for pname, pt in self.points.items():
             if pt.kind == "regression":
-                local = _apply(_invert(skel[pt.segment]), ev.point(pname))
+                local = _apply(invert(skel[pt.segment]), ev.point(pname))
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
                     fixed[pname] = (pt.segment, np.nanmedian(local, axis=0))
