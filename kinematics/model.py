@@ -103,7 +103,6 @@ hip center location prediction methods. J Biomech 23:617-621.
 
 from __future__ import annotations
 
-import tomllib
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -120,9 +119,9 @@ from kinematics.model_file import (
     ModelError,
     Point,
     Segment,
-    _Parser,  # the checker of the calibration file's keys
     parse_model,
 )
+from kinematics.schema import Schema, read_toml
 from kinematics.transforms import invert
 from kinematics.validation import MarkerlabError, check_shape
 
@@ -594,13 +593,8 @@ class CalibratedModel:
     def load(cls, path) -> CalibratedModel:
         """Read a file written by :meth:`save`; the embedded model is validated again."""
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ModelError(f"Cannot read calibration file {path}: {exc.strerror}.") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ModelError(f"{path} is not valid TOML: {exc}.") from None
-        p = _Parser(str(path))
+        data = read_toml(path, what="calibration file", error=ModelError)
+        p = Schema(str(path), ModelError)
         p.table(data, "top level", ["calibration", "model_definition"], ["clusters", "fixed_points"])
         head = p.table(data["calibration"], "calibration", ["format"], ["model_source"])
         if head["format"] != FORMAT_VERSION:
@@ -613,7 +607,7 @@ class CalibratedModel:
             if name not in model.segments:
                 raise p.fail(where, f"unknown segment {name!r}.")
             p.table(spec, where, ["markers", "reference", "T_seg_skel"])
-            labels = p.strings(spec["markers"], f"{where}.markers", at_least=3)
+            labels = p.names(spec["markers"], f"{where}.markers", at_least=3)
             ref = check_shape(spec["reference"], f"({len(labels)}, 3)", f"{where}.reference")
             T = check_shape(spec["T_seg_skel"], "(4, 4)", f"{where}.T_seg_skel")
             clusters[name] = (labels, ref)
@@ -642,17 +636,12 @@ def load_model(path=None) -> Model:
     Raises
     ------
     ModelError
-        Unreadable file, invalid TOML, or an invalid definition; the message names
-        the file, the key and the likely fix.
+        Unreadable file, a file that is not UTF-8 text, invalid TOML, or an invalid
+        definition; the message names the file, the key and the likely fix. A UTF-8
+        byte-order mark is accepted (:func:`kinematics.schema.read_toml`).
     """
     path = DEFAULT_MODEL if path is None else Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ModelError(f"Cannot read model file {path}: {exc.strerror}. Likely fix: check the path "
-                         "(session.toml's model key), or omit it to use the default lower-limb model.") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ModelError(f"{path} is not valid TOML: {exc}.") from None
+    data = read_toml(path, what="model file", error=ModelError,
+                     fix="check the path (session.toml's model key), or omit it to use the default "
+                         "lower-limb model.")
     return Model.from_dict(data, source=str(path))

@@ -10,11 +10,11 @@ likely fix.
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 from kinematics.anatomy import AXES, REGRESSIONS
 from kinematics.angles import SEQUENCES
+from kinematics.schema import Schema
 from kinematics.validation import MarkerlabError
 
 __all__ = ["FORMAT_VERSION", "Joint", "ModelError", "Point", "Segment", "parse_model"]
@@ -151,65 +151,16 @@ class Joint:
 # --------------------------------------------------------------------------- parsing
 
 
-class _Parser:
-    def __init__(self, source: str):
-        self.source = source
-
-    def fail(self, where: str, message: str, fix: str = "") -> ModelError:
-        text = f"{self.source}: {where}: {message}"
-        if fix:
-            text += f" Likely fix: {fix}"
-        return ModelError(text)
-
-    def table(self, value, where: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
-        if not isinstance(value, dict):
-            raise self.fail(where, f"expected a table, got {type(value).__name__} {value!r}.",
-                            f"write it as [{where}] with key = value lines.")
-        allowed = list(required) + list(optional)
-        for key in value:
-            if key not in allowed:
-                raise self.fail(where, f"unknown key {key!r}.",
-                                f"check the spelling; allowed keys are {', '.join(allowed)}.")
-        for key in required:
-            if key not in value:
-                raise self.fail(where, f"missing key {key!r}.", f"add {key} = ... to [{where}].")
-        return value
-
-    def string(self, value, where: str, choices: Sequence[str] | None = None) -> str:
-        if not isinstance(value, str) or not value:
-            raise self.fail(where, f"expected a non-empty string, got {value!r}.")
-        if choices is not None and value not in choices:
-            raise self.fail(where, f"{value!r} is not one of {', '.join(map(repr, choices))}.",
-                            "use one of the listed values.")
-        return value
-
-    def strings(self, value, where: str, n: int | None = None, at_least: int | None = None) -> tuple:
-        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise self.fail(where, f"expected a list of strings, got {value!r}.",
-                            'write it as ["A", "B", ...].')
-        if n is not None and len(value) != n:
-            raise self.fail(where, f"expected exactly {n} names, got {len(value)}: {value!r}.")
-        if at_least is not None and len(value) < at_least:
-            raise self.fail(where, f"expected at least {at_least} names, got {len(value)}: {value!r}.")
-        if len(set(value)) != len(value):
-            raise self.fail(where, f"a name is repeated in {value!r}.", "list each name once.")
-        return tuple(value)
-
-    def numbers(self, value, where: str, n: int) -> tuple:
-        if (not isinstance(value, list) or len(value) != n
-                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
-            raise self.fail(where, f"expected a list of {n} numbers, got {value!r}.")
-        return tuple(float(v) for v in value)
-
-    def directed_axis(self, value, where: str) -> tuple[str, str, str]:
-        if not isinstance(value, dict) or len(value) != 1:
-            raise self.fail(where, f"expected one axis, e.g. {{ z = [\"LASI\", \"RASI\"] }}, got {value!r}.",
-                            "give one of x, y, z with the two points it runs from and to.")
-        (letter, pts), = value.items()
-        if letter not in AXES:
-            raise self.fail(where, f"unknown axis {letter!r}.", "use x, y or z.")
-        a, b = self.strings(pts, f"{where}.{letter}", n=2)
-        return (letter, a, b)
+def _directed_axis(p: Schema, value, where: str) -> tuple[str, str, str]:
+    """``{ z = ["LASI", "RASI"] }``: an axis letter and the two points it runs from and to."""
+    if not isinstance(value, dict) or len(value) != 1:
+        raise p.fail(where, f"expected one axis, e.g. {{ z = [\"LASI\", \"RASI\"] }}, got {value!r}.",
+                     "give one of x, y, z with the two points it runs from and to.")
+    (letter, pts), = value.items()
+    if letter not in AXES:
+        raise p.fail(where, f"unknown axis {letter!r}.", "use x, y or z.")
+    a, b = p.names(pts, f"{where}.{letter}", n=2)
+    return (letter, a, b)
 
 
 def parse_model(data: dict, source: str) -> tuple[str, dict, dict, dict]:
@@ -235,7 +186,7 @@ def parse_model(data: dict, source: str) -> tuple[str, dict, dict, dict]:
     ModelError
         The first invalid key, named with the file and the likely fix.
     """
-    p = _Parser(source)
+    p = Schema(source, ModelError)
     p.table(data, "top level", ["model", "segments", "joints"], ["points"])
     name = _head(p, data["model"])
     points = _points(p, data.get("points", {}))
@@ -249,7 +200,7 @@ def parse_model(data: dict, source: str) -> tuple[str, dict, dict, dict]:
     return name, points, segments, joint_defs
 
 
-def _head(p: _Parser, value) -> str:
+def _head(p: Schema, value) -> str:
     """``[model]``: the model's name (description and version checked)."""
     head = p.table(value, "model", ["name"], ["description", "version"])
     name = p.string(head["name"], "model.name")
@@ -261,14 +212,14 @@ def _head(p: _Parser, value) -> str:
     return name
 
 
-def _points(p: _Parser, points_raw) -> dict[str, Point]:
+def _points(p: Schema, points_raw) -> dict[str, Point]:
     """``[points.<name>]``: virtual landmarks."""
     if not isinstance(points_raw, dict):
         raise p.fail("points", f"expected [points.<name>] tables, got {points_raw!r}.")
     return {pname: _point(p, pname, spec) for pname, spec in points_raw.items()}
 
 
-def _point(p: _Parser, pname: str, spec) -> Point:
+def _point(p: Schema, pname: str, spec) -> Point:
     where = f"points.{pname}"
     if not isinstance(spec, dict):
         raise p.fail(where, f"expected a table, got {spec!r}.")
@@ -279,12 +230,12 @@ def _point(p: _Parser, pname: str, spec) -> Point:
     kind = kinds[0]
     if kind == "midpoint":
         p.table(spec, where, ["midpoint"])
-        return Point(pname, "midpoint", of=p.strings(spec["midpoint"], f"{where}.midpoint", at_least=2))
+        return Point(pname, "midpoint", of=p.names(spec["midpoint"], f"{where}.midpoint", at_least=2))
     if kind == "regression":
         p.table(spec, where, ["regression", "segment", "side", "asis", "psis"])
         method = p.string(spec["regression"], f"{where}.regression", list(REGRESSIONS))
-        asis = p.strings(spec["asis"], f"{where}.asis", n=2)
-        psis = p.strings(spec["psis"], f"{where}.psis", n=2)
+        asis = p.names(spec["asis"], f"{where}.asis", n=2)
+        psis = p.names(spec["psis"], f"{where}.psis", n=2)
         return Point(pname, "regression", of=asis + psis,
                      segment=p.string(spec["segment"], f"{where}.segment"),
                      method=method,
@@ -294,7 +245,7 @@ def _point(p: _Parser, pname: str, spec) -> Point:
                  local=p.numbers(spec["local"], f"{where}.local", 3))
 
 
-def _segments(p: _Parser, segs_raw, points: dict) -> dict[str, Segment]:
+def _segments(p: Schema, segs_raw, points: dict) -> dict[str, Segment]:
     """``[segments.<name>]``: skeletal frames and clusters."""
     if not isinstance(segs_raw, dict) or not segs_raw:
         raise p.fail("segments", "expected at least one [segments.<name>] table.")
@@ -307,7 +258,7 @@ def _segments(p: _Parser, segs_raw, points: dict) -> dict[str, Segment]:
     return segments
 
 
-def _segment(p: _Parser, sname: str, spec) -> Segment:
+def _segment(p: Schema, sname: str, spec) -> Segment:
     where = f"segments.{sname}"
     if not isinstance(spec, dict):
         raise p.fail(where, f"expected a table, got {spec!r}.")
@@ -317,8 +268,8 @@ def _segment(p: _Parser, sname: str, spec) -> Segment:
     optional = ["cluster", "tag_corners"]
     if method == "isb":
         p.table(spec, where, ["method", "origin", "axis", "plane"], optional)
-        axis = p.directed_axis(spec["axis"], f"{where}.axis")
-        plane = p.directed_axis(spec["plane"], f"{where}.plane")
+        axis = _directed_axis(p, spec["axis"], f"{where}.axis")
+        plane = _directed_axis(p, spec["plane"], f"{where}.plane")
         if axis[0] == plane[0]:
             raise p.fail(f"{where}.plane", f"the plane axis {plane[0]!r} is the primary axis too.",
                          "name two different axes, e.g. axis = { z = [...] } and plane = { x = [...] }.")
@@ -326,27 +277,26 @@ def _segment(p: _Parser, sname: str, spec) -> Segment:
                    axis=axis, plane=plane)
     else:
         p.table(spec, where, ["method", "landmarks"], ["origin", *optional])
-        seg = dict(method=method, landmarks=p.strings(spec["landmarks"], f"{where}.landmarks", n=3),
+        seg = dict(method=method, landmarks=p.names(spec["landmarks"], f"{where}.landmarks", n=3),
                    origin=p.string(spec["origin"], f"{where}.origin") if "origin" in spec else None)
     if "cluster" in spec:
-        seg["cluster"] = p.strings(spec["cluster"], f"{where}.cluster", at_least=3)
+        seg["cluster"] = p.names(spec["cluster"], f"{where}.cluster", at_least=3)
     if "tag_corners" in spec:
-        if not isinstance(spec["tag_corners"], bool):
-            raise p.fail(f"{where}.tag_corners", f"expected true or false, got {spec['tag_corners']!r}.")
+        p.boolean(spec["tag_corners"], f"{where}.tag_corners")
         if "cluster" not in spec:
             raise p.fail(f"{where}.tag_corners", "tag_corners needs a cluster.", "add cluster = [...].")
         seg["tag_corners"] = spec["tag_corners"]
     return Segment(sname, **seg)
 
 
-def _joints(p: _Parser, joints_raw, segments: dict) -> dict[str, Joint]:
+def _joints(p: Schema, joints_raw, segments: dict) -> dict[str, Joint]:
     """``[joints.<name>]``: segment pairs, rotation sequences, angle names and signs."""
     if not isinstance(joints_raw, dict):
         raise p.fail("joints", "expected [joints.<name>] tables.")
     return {jname: _joint(p, jname, spec, segments) for jname, spec in joints_raw.items()}
 
 
-def _joint(p: _Parser, jname: str, spec, segments: dict) -> Joint:
+def _joint(p: Schema, jname: str, spec, segments: dict) -> Joint:
     where = f"joints.{jname}"
     p.table(spec, where, ["proximal", "distal", "sequence", "convention", "angles"],
             ["signs", "offsets"])
@@ -359,7 +309,7 @@ def _joint(p: _Parser, jname: str, spec, segments: dict) -> Joint:
         raise p.fail(f"{where}.sequence", f"{seq!r} is not a rotation sequence.",
                      'use three upper-case axis letters with no two neighbours equal, e.g. "ZXY".')
     conv = p.string(spec["convention"], f"{where}.convention", ["body", "space"])
-    angles = p.strings(spec["angles"], f"{where}.angles", n=3)
+    angles = p.names(spec["angles"], f"{where}.angles", n=3)
     for col in (jname, *angles):
         if not _NAME.fullmatch(col):
             raise p.fail(where, f"{col!r} cannot be part of a file column name "
@@ -371,7 +321,7 @@ def _joint(p: _Parser, jname: str, spec, segments: dict) -> Joint:
     return Joint(jname, prox, dist, seq, conv, angles, signs, offsets)
 
 
-def _check_references(p: _Parser, points: dict, segments: dict) -> None:
+def _check_references(p: Schema, points: dict, segments: dict) -> None:
     """Reject cycles: a point or segment that (indirectly) needs itself."""
     state: dict[str, int] = {}
 

@@ -33,11 +33,11 @@ from __future__ import annotations
 
 import colorsys
 import os
-import tomllib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from kinematics.schema import Schema, read_toml
 from kinematics.validation import MarkerlabError
 
 __all__ = ["Processing", "Session", "SessionFileError", "load_session"]
@@ -253,82 +253,22 @@ def _need(path: Path, key: str, source: Path, what: str) -> None:
 # =========================================================================== parsing
 
 
-class _Checker:
-    def __init__(self, path: Path):
-        self.path = path
-
-    def fail(self, key: str, message: str, fix: str) -> SessionFileError:
-        return SessionFileError(f"{self.path}: {key}: {message} Likely fix: {fix}")
-
-    def table(self, value, key: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
-        if not isinstance(value, dict):
-            raise self.fail(key, f"expected a table, got {type(value).__name__} {value!r}.",
-                            f"write it as [{key}] followed by key = value lines.")
-        allowed = list(required) + list(optional)
-        for k in value:
-            if k not in allowed:
-                raise self.fail(f"{key}.{k}" if key != "top level" else k, "unknown key.",
-                                f"check the spelling; the keys allowed in [{key}] are {', '.join(allowed)}.")
-        for k in required:
-            if k not in value:
-                where = k if key == "top level" else f"{key}.{k}"
-                raise self.fail(where, "missing.", f"add {k} = ... to [{key}] (see docs/session.md).")
-        return value
-
-    def string(self, value, key: str, choices: Sequence[str] | None = None) -> str:
-        if not isinstance(value, str) or not value:
-            raise self.fail(key, f"expected a non-empty string, got {value!r}.", f'write {key} = "...".')
-        if choices is not None and value not in choices:
-            raise self.fail(key, f"{value!r} is not one of {', '.join(map(repr, choices))}.",
-                            "use one of the listed values.")
-        return value
-
-    def number(self, value, key: str, *, positive: bool = False, minimum: float | None = None) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {value!r}.", f"write {key} = 1.0 (no quotes).")
-        v = float(value)
-        if positive and not v > 0:
-            raise self.fail(key, f"expected a positive number, got {value!r}.", "give a value > 0.")
-        if minimum is not None and v < minimum:
-            raise self.fail(key, f"expected at least {minimum:g}, got {value!r}.", f"give a value >= {minimum:g}.")
-        return v
-
-    def integer(self, value, key: str, minimum: int | None = None) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"expected a whole number, got {value!r}.", f"write {key} = 1 (no quotes).")
-        if minimum is not None and value < minimum:
-            raise self.fail(key, f"expected at least {minimum}, got {value!r}.", f"give a value >= {minimum}.")
-        return int(value)
-
-    def boolean(self, value, key: str) -> bool:
-        if not isinstance(value, bool):
-            raise self.fail(key, f"expected true or false, got {value!r}.", f"write {key} = true or false.")
-        return value
-
-    def names(self, value, key: str) -> tuple[str, ...]:
-        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise self.fail(key, f"expected a list of names, got {value!r}.", f'write {key} = ["a", "b"].')
-        dup = sorted({v for v in value if value.count(v) > 1})
-        if dup:
-            raise self.fail(key, f"{', '.join(dup)} listed more than once.", "list each name once.")
-        return tuple(value)
-
-    def per_camera(self, value, key: str, cameras: Sequence[str], root: Path) -> dict:
-        table = self.table(value, key, list(cameras))
-        out = {}
-        for cam in cameras:
-            rel = self.string(table[cam], f"{key}.{cam}")
-            out[cam] = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
-        return out
-
-    def pair(self, value, key: str) -> tuple[int, int]:
-        if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-            raise self.fail(key, f"expected two whole numbers [nx, ny], got {value!r}.", f"write {key} = [8, 6].")
-        return int(value[0]), int(value[1])
+def _checker(toml: Path) -> Schema:
+    """The checker of session.toml's keys (messages name each key by its dotted path)."""
+    return Schema(toml, SessionFileError, key_paths=True, docs="docs/session.md")
 
 
-def _board(c: _Checker, value, key: str):
+def _per_camera(c: Schema, value, key: str, cameras: Sequence[str], root: Path) -> dict:
+    """``<camera> = "relative/path"`` for every camera, resolved against the session folder."""
+    table = c.table(value, key, list(cameras))
+    out = {}
+    for cam in cameras:
+        rel = c.string(table[cam], f"{key}.{cam}")
+        out[cam] = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
+    return out
+
+
+def _board(c: Schema, value, key: str):
     from calibration.boards import CharucoBoard
 
     b = c.table(value, key, ["type", "squares", "square_length", "marker_length", "dictionary"],
@@ -359,7 +299,7 @@ def colour_range(rgb, tolerance: float = COLOUR_HUE_TOLERANCE):
                        value=(max(0.0, 255 * v * 0.2), 255.0))
 
 
-def _markers(c: _Checker, value) -> tuple[str, str, dict, dict]:
+def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
     m = c.table(value, "markers", ["kind", "dictionary", "ids"],
                 ["tag_size", "tag_border", "tag_sizes", "sphere_diameter", "colours"])
     kind = c.string(m["kind"], "markers.kind", ["aruco", "colour"])
@@ -433,8 +373,9 @@ def load_session(path) -> Session:
     Raises
     ------
     SessionFileError
-        No session.toml; invalid TOML; unknown, missing or mistyped keys; files that do
-        not exist. The message names the file, the key and the fix.
+        No session.toml; a file that is not UTF-8 text; invalid TOML; unknown, missing or
+        mistyped keys; files that do not exist. The message names the file, the key and the
+        fix. A UTF-8 byte-order mark (as Windows Notepad writes) is accepted.
     """
     p = Path(path)
     toml = p / SESSION_FILE if p.is_dir() or p.suffix != ".toml" else p
@@ -445,13 +386,8 @@ def load_session(path) -> Session:
                                    "path, or make a session with `markerlab synth FOLDER`.")
         raise SessionFileError(f"No {SESSION_FILE} in {toml.parent}. Likely fix: give the session folder "
                                f"(the one holding {SESSION_FILE}; see docs/session.md), or write one.")
-    try:
-        doc = tomllib.loads(toml.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise SessionFileError(f"{toml} is not valid TOML: {exc}. Likely fix: correct that line.") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionFileError(f"Cannot read {toml}: {exc}.") from None
-    c = _Checker(toml)
+    doc = read_toml(toml, what="session file", error=SessionFileError)
+    c = _checker(toml)
     c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
                                "static_trial"], ["model", "synthetic"])
     s = c.table(doc["session"], "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
@@ -470,8 +406,8 @@ def load_session(path) -> Session:
     cameras = c.names(cams["names"], "cameras.names")
     if not cameras:
         raise c.fail("cameras.names", "no cameras listed.", 'list them: names = ["cam_00", "cam_01"].')
-    calibration = c.per_camera(cams["calibration"], "cameras.calibration", cameras, root)
-    floor = c.per_camera(cams["floor"], "cameras.floor", cameras, root)
+    calibration = _per_camera(c, cams["calibration"], "cameras.calibration", cameras, root)
+    floor = _per_camera(c, cams["floor"], "cameras.floor", cameras, root)
 
     calibration_board = _board(c, doc["calibration_board"], "calibration_board")
     floor_board = _board(c, doc["floor_board"], "floor_board")
@@ -488,7 +424,7 @@ def load_session(path) -> Session:
         if "frames" in t:
             c.integer(t["frames"], f"{key}.frames", minimum=1)
         landmarks[tname] = c.names(t.get("landmarks", []), f"{key}.landmarks")
-        trials[tname] = c.per_camera(t["videos"], f"{key}.videos", cameras, root)
+        trials[tname] = _per_camera(c, t["videos"], f"{key}.videos", cameras, root)
     static = c.string(doc["static_trial"], "static_trial")
     if static not in trials:
         raise c.fail("static_trial", f"{static!r} is not one of the trials ({', '.join(trials)}).",

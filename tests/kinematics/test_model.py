@@ -356,6 +356,17 @@ def test_invalid_model_files_name_file_key_and_fix(tmp_path, old, new, match):
     assert str(p) in str(info.value)
 
 
+def test_model_file_with_byte_order_mark_or_in_utf16(tmp_path):
+    """Notepad's UTF-8 (byte-order mark, CRLF) reads as the plain file; UTF-16 is named."""
+    plain = load_model(_write(tmp_path, _GOOD))
+    p = tmp_path / "notepad.toml"
+    p.write_bytes(b"\xef\xbb\xbf" + _GOOD.replace("\n", "\r\n").encode("utf-8"))
+    assert load_model(p).definition == plain.definition
+    p.write_bytes(_GOOD.encode("utf-16"))
+    with pytest.raises(ModelError, match=r"expected the model file as UTF-8 text \(TOML\), got UTF-16"):
+        load_model(p)
+
+
 def test_good_model_parses_and_file_errors(tmp_path):
     assert load_model(_write(tmp_path, _GOOD)).landmarks == ("P", "Q", "R", "S")
     with pytest.raises(ModelError, match="Cannot read model file"):

@@ -127,6 +127,23 @@ def test_invalid_toml_names_the_file(tmp_path):
         load_session(folder)
 
 
+def test_notepad_files_are_read_and_binary_files_named(tmp_path):
+    """Windows Notepad saves UTF-8 with a byte-order mark and CRLF line ends: read as the plain
+    file. A file that is not UTF-8 text gets one error saying so, not a decoding traceback."""
+    plain = load_session(_write(tmp_path / "plain"))
+    folder = _write(tmp_path / "notepad")
+    (folder / "session.toml").write_bytes(b"\xef\xbb\xbf" + VALID.replace("\n", "\r\n").encode("utf-8"))
+    notepad = load_session(folder)
+    assert notepad.document == plain.document and notepad.cameras == plain.cameras
+    (folder / "session.toml").write_bytes(b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR")  # an image given by mistake
+    with pytest.raises(SessionFileError, match=r"session\.toml: expected the session file as UTF-8 text "
+                                               r"\(TOML\), got binary data.*Likely fix: check the path"):
+        load_session(folder)
+    (folder / "session.toml").write_bytes(VALID.replace('"lab"', '"Labor Müller"').encode("cp1252"))
+    with pytest.raises(SessionFileError, match=r"got the byte 0xFC at line 5, column 16, which is not UTF-8"):
+        load_session(folder)
+
+
 @pytest.mark.parametrize("old, new, key, words", [
     ('frame_rate = 100.0', 'frame_rate = 100.0\nframerate = 3', "session.framerate", "unknown key"),
     ('[model]', '[modle]', "modle", "unknown key"),
