@@ -1,9 +1,9 @@
 """Write a complete synthetic session folder with its ground truth.
 
-Layout (DESIGN.md; keys of session.toml in docs/session.md)::
+Layout (DESIGN.md)::
 
     out/
-      session.toml
+      session.toml                                             capture.app.session writes it
       calibration/<camera>.mp4   (or <camera>/000000.png ...)  the board moved by hand
       floor/<camera>.png                                       the floor board, one still
       trials/static/<camera>.mp4, trials/walking/<camera>.mp4  frame-synchronised
@@ -11,6 +11,10 @@ Layout (DESIGN.md; keys of session.toml in docs/session.md)::
       truth/calibration/board.npz                              board poses, corners, projections
       truth/floor.npz                                          floor board corners, projections
       truth/<trial>/markers.csv  poses.npz  angles.csv  projections.npz
+
+The keys of session.toml are in docs/session.md; its content is built and written by
+:func:`capture.app.session.session_document` and :func:`~capture.app.session.write_session`,
+and the truth files by :mod:`synthetic_images.truth`, which also reads them.
 
 Truth: ``markers.csv`` lists every marker point worn in the trial (tag centres ``L`` and
 corners ``L_c0``..``L_c3``, sphere centres). The segment poses and joint angles are the
@@ -30,17 +34,15 @@ from __future__ import annotations
 
 import os
 import shutil
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-import tomli_w
 
 from calibration.camera import Camera
-from calibration.rig import CameraRig
+from capture.app.session import session_document, write_session
 from kinematics.validation import MarkerlabError
 from synthetic_images.render import CameraRenderer, finish, point_visibility, tag_texture
 from synthetic_images.rig import default_rig
@@ -57,10 +59,19 @@ from synthetic_images.scene import (
     volume_centre,
 )
 from synthetic_images.subject import MEDIAL, Subject
+from synthetic_images.truth import (
+    TruthFolder,
+    write_angles,
+    write_board,
+    write_floor,
+    write_markers,
+    write_poses,
+    write_projections,
+    write_rig,
+)
 
 __all__ = ["SessionError", "SessionSpec", "make_session"]
 
-FORMAT_VERSION = 1
 #: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
 #: the walk is slower, at least 0.8 m/s, and shorter).
 WALK_LENGTH = 2.0
@@ -287,44 +298,19 @@ def _render_camera(args) -> str:
 
 
 # ----------------------------------------------------------------------------- truth
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
-def _save_npz(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _write_markers_csv(path: Path, labels, positions: np.ndarray) -> None:
-    """Long table frame,label,x,y,z (lab metres); positions (n_frames, n_labels, 3)."""
-    n, m = positions.shape[:2]
-    frames = np.repeat(np.arange(n), m)
-    labs = np.tile(np.asarray(labels, dtype=object), n)
-    xyz = positions.reshape(-1, 3)
-    body = "\n".join(f"{f},{lab},{x!r},{y!r},{z!r}" for f, lab, (x, y, z)
-                     in zip(frames.tolist(), labs, xyz.tolist()))
-    _atomic_bytes(path, ("frame,label,x,y,z\n" + body + "\n").encode())
-
-
-def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, folder: Path) -> None:
+def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, truth: TruthFolder) -> None:
     times = np.arange(trial["frames"]) / spec.rate
     _, _, geo = _geometry(spec, trial, times)
     _, _, full = _geometry(spec, trial, times, worn=False)
-    folder.mkdir(parents=True, exist_ok=True)
+    name = trial["name"]
     labels = list(geo.points)
     pos = np.stack([geo.points[lab] for lab in labels], axis=1)
-    _write_markers_csv(folder / "markers.csv", labels, pos)
+    write_markers(truth.markers(name), labels, pos)
     # model truth from the true positions of every marker (medial ones included)
     markers_all = {lab: full.points[lab] for lab in full.points}
     poses = model.skeletal_poses(markers_all)
-    _save_npz(folder / "poses.npz", **{k: np.asarray(v) for k, v in poses.items()})
-    from kinematics.io import write_angles_csv
-
-    write_angles_csv(folder / "angles.csv", times, model.angle_table(poses, degrees=True))
+    write_poses(truth.poses(name), poses)
+    write_angles(truth.angles(name), times, model.angle_table(poses, degrees=True))
     # projections and visibility
     normals = np.stack([geo.normals[lab] for lab in labels], axis=1)
     owners = [geo.owners[lab] for lab in labels]
@@ -349,11 +335,11 @@ def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, folder: Path) -
                 parts[key].append(vis[key])
         for key in res:
             res[key].append(np.concatenate(parts[key]))
-    _save_npz(folder / "projections.npz", labels=np.array(labels), cameras=np.array([c.name for c in cameras]),
-              time=times, **{k: np.stack(v) for k, v in res.items()})
+    write_projections(truth.projections(name), labels=labels, cameras=[c.name for c in cameras], time=times,
+                      visibility={k: np.stack(v) for k, v in res.items()})
 
 
-def _truth_boards(spec: SessionSpec, cameras, truth: Path) -> None:
+def _truth_boards(spec: SessionSpec, cameras, truth: TruthFolder) -> None:
     board = spec.calibration_board
     times = _calibration_times(spec)
     T = board_motion(times, cameras, board, seed=spec.seed, duration=spec.calibration_duration,
@@ -366,9 +352,8 @@ def _truth_boards(spec: SessionSpec, cameras, truth: Path) -> None:
         vis = point_visibility(cam, corners, normals=normals)
         uv.append(vis["uv"])
         visible.append(vis["visible"])
-    (truth / "calibration").mkdir(parents=True, exist_ok=True)
-    _save_npz(truth / "calibration" / "board.npz", T_lab_board=T, corners=corners, time=times,
-              uv=np.stack(uv), visible=np.stack(visible), cameras=np.array([c.name for c in cameras]))
+    write_board(truth.board, T_lab_board=T, corners=corners, time=times, uv=np.stack(uv),
+                visible=np.stack(visible), cameras=[c.name for c in cameras])
     Tf = floor_board_pose()
     fl = spec.floor_board.corners_local() @ Tf[:3, :3].T + Tf[:3, 3]
     uv, visible = [], []
@@ -376,13 +361,13 @@ def _truth_boards(spec: SessionSpec, cameras, truth: Path) -> None:
         vis = point_visibility(cam, fl[None], normals=np.broadcast_to([0.0, 0.0, 1.0], fl[None].shape))
         uv.append(vis["uv"][0])
         visible.append(vis["visible"][0])
-    _save_npz(truth / "floor.npz", T_lab_board=Tf, corners=fl, uv=np.stack(uv), visible=np.stack(visible),
-              cameras=np.array([c.name for c in cameras]))
+    write_floor(truth.floor, T_lab_board=Tf, corners=fl, uv=np.stack(uv), visible=np.stack(visible),
+                cameras=[c.name for c in cameras])
 
 
 # ----------------------------------------------------------------------------- session.toml
-def session_document(spec: SessionSpec, cameras) -> dict:
-    """The session.toml content (schema in docs/session.md)."""
+def _document(spec: SessionSpec, cameras, model=None) -> dict:
+    """The session.toml content of the rendered session (:func:`capture.app.session.session_document`)."""
     names = [c.name for c in cameras]
     ms = spec.marker_set
     subject = spec.subject()
@@ -401,23 +386,17 @@ def session_document(spec: SessionSpec, cameras) -> dict:
         trials[t["name"]] = {"static": t["static"], "frames": t["frames"],
                              "videos": {n: _media(spec, f"trials/{t['name']}", n) for n in names},
                              "landmarks": worn}
-    return {
-        "session": {"format": FORMAT_VERSION, "name": "synthetic", "frame_rate": float(spec.rate),
-                    "media": "images" if spec.images else "video", "synthetic": True},
-        "cameras": {"names": names,
-                    "calibration": {n: _media(spec, "calibration", n) for n in names},
-                    "floor": {n: f"floor/{n}.png" for n in names}},
-        "calibration_board": {"type": "charuco", **spec.calibration_board.as_dict()},
-        "floor_board": {"type": "charuco", **spec.floor_board.as_dict()},
-        "markers": markers,
-        "trials": trials,
-        "static_trial": "static",
-        "model": {"file": "default"},
-        "synthetic": {"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
-                      "motion_blur": spec.motion_blur, "supersample": spec.supersample,
-                      "height": spec.height, "calibration_duration": spec.calibration_duration,
-                      "truth": "truth"},
-    }
+    return session_document(
+        name="synthetic", frame_rate=spec.rate, media="images" if spec.images else "video",
+        cameras=names, calibration={n: _media(spec, "calibration", n) for n in names},
+        floor={n: f"floor/{n}.png" for n in names},
+        calibration_board=spec.calibration_board.as_dict(), floor_board=spec.floor_board.as_dict(),
+        markers=markers, trials=trials, static_trial="static",
+        model="default" if model is None else str(model),
+        synthetic={"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
+                   "motion_blur": spec.motion_blur, "supersample": spec.supersample,
+                   "height": spec.height, "calibration_duration": spec.calibration_duration,
+                   "truth": "truth"})
 
 
 # ----------------------------------------------------------------------------- API
@@ -498,16 +477,12 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
 
     model_obj = load_model(model)
     rig = spec.rig()
-    truth = out / "truth"
-    truth.mkdir(exist_ok=True)
-    CameraRig(rig).save(truth / "calibration.toml")
+    truth = TruthFolder(out / "truth")
+    write_rig(truth.rig, rig)
     for trial in _trials(spec):
-        _truth_trial(spec, trial, rig, model_obj, truth / trial["name"])
+        _truth_trial(spec, trial, rig, model_obj, truth)
     _truth_boards(spec, rig, truth)
-    doc = session_document(spec, rig)
-    if model is not None:
-        doc["model"]["file"] = str(model)
-    _atomic_bytes(out / "session.toml", tomli_w.dumps(doc).encode())
+    write_session(out, _document(spec, rig, model))
 
     per_camera = 1 + spec.calibration_frames + sum(t["frames"] for t in _trials(spec))
     total = per_camera * spec.cameras
@@ -619,12 +594,6 @@ class _ListQueue:
 
     def put(self, n):
         self.callback(n)
-
-
-def read_spec(path) -> dict:
-    """The session.toml of a session folder, as a dict."""
-    with open(Path(path) / "session.toml", "rb") as f:
-        return tomllib.load(f)
 
 
 class _StdoutTicks:

@@ -45,19 +45,6 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _truth_markers(path: Path) -> tuple[list[str], np.ndarray]:
-    """truth/<trial>/markers.csv (long table frame,label,x,y,z) -> labels, (n_frames, n_labels, 3)."""
-    raw = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
-    frames = np.asarray(raw["frame"], dtype=int)
-    labels_all = np.asarray(raw["label"]).astype(str)
-    labels = list(dict.fromkeys(labels_all.tolist()))
-    index = {lab: k for k, lab in enumerate(labels)}
-    pos = np.full((frames.max() + 1, len(labels), 3), np.nan)
-    cols = np.array([index[lab] for lab in labels_all])
-    pos[frames, cols] = np.stack([raw["x"], raw["y"], raw["z"]], axis=1)
-    return labels, pos
-
-
 def compare_with_truth(session, trial: str = "walking") -> dict:
     """Errors of a processed synthetic session against its truth (see the module docstring).
 
@@ -72,14 +59,16 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
     from calibration.rig import CameraRig
     from capture.trajectories import MarkerTrajectories
     from kinematics.io import read_angles_csv
+    from synthetic_images.truth import TruthFolder, read_angles, read_markers, read_rig
 
-    truth, out = session.truth, session.output
+    out = session.output
     result: dict = {"calibration": {}, "markers": {}, "joints": {}, "joint_coverage": {}}
-    if truth is None:
+    if session.truth is None:
         return result
+    truth = TruthFolder(session.truth)
     cal_file = out / "calibration.toml"
-    if cal_file.is_file() and (truth / "calibration.toml").is_file():
-        est, true = CameraRig.load(cal_file), CameraRig.load(truth / "calibration.toml")
+    if cal_file.is_file() and truth.rig.is_file():
+        est, true = CameraRig.load(cal_file), read_rig(truth.rig)
         quality = json.loads((out / "calibration.json").read_text()) if (out / "calibration.json").is_file() else {}
         for cam in true:
             if cam.name not in est:
@@ -90,10 +79,10 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
                 "rotation_deg": _rotation_angle_deg(e.rotation_matrix, cam.rotation_matrix),
                 "reprojection_px": quality.get("cameras", {}).get(cam.name, {}).get("rms_px"),
             }
-    tm = truth / trial / "markers.csv"
+    tm = truth.markers(trial)
     mm = out / trial / "markers.csv"
     if tm.is_file() and mm.is_file():
-        labels, true_pos = _truth_markers(tm)
+        labels, true_pos = read_markers(tm)
         traj = MarkerTrajectories.from_csv(mm)
         common = [lab for lab in labels if lab in traj.labels]
         n = min(len(true_pos), traj.n_frames)
@@ -113,9 +102,9 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
             "coverage": {lab: 100.0 * float(ok[:, k].mean()) for k, lab in enumerate(common)},
             "measured": measured,
         }
-    ta, ea = truth / trial / "angles.csv", out / trial / "angles.csv"
+    ta, ea = truth.angles(trial), out / trial / "angles.csv"
     if ta.is_file() and ea.is_file():
-        _, true_cols = read_angles_csv(ta)
+        _, true_cols = read_angles(ta)
         _, est_cols = read_angles_csv(ea)
         from kinematics.model import load_model
 
@@ -203,6 +192,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     from capture.app.report import write_report
     from capture.app.session import load_session
     from synthetic_images.session import make_session
+    from synthetic_images.truth import TruthFolder
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -224,7 +214,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     notes = []
     calibration = None
     if importlib.util.find_spec("calibration.rig_calibration") is None:
-        calibration = session.truth / "calibration.toml"
+        calibration = TruthFolder(session.truth).rig
         notes.append("multi-camera calibration is not available in this installation: the pipeline used the "
                      "TRUE calibration, so the calibration rows show no error")
     seconds = {"render": t_render}
@@ -247,7 +237,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
 
     ok = attempt(calibration)
     if not ok and calibration is None and steps[-1] == "calibrate":
-        attempt(session.truth / "calibration.toml")
+        attempt(TruthFolder(session.truth).rig)
     summary = compare_with_truth(session)
     summary["seconds"] = time.perf_counter() - t0
     summary["seconds_per_step"] = seconds

@@ -1,11 +1,12 @@
 """Session folders: ``session.toml`` read and validated, with the paths of everything in it.
 
-A session folder (DESIGN.md) holds ``session.toml`` (schema in ``docs/session.md``, as
-written by :func:`synthetic_images.session.make_session`), the calibration footage, the
-floor-board stills, the trials, and after processing ``output/``. :func:`load_session`
-reads the file, checks every key (unknown keys, missing keys, wrong types and values, and
-files that do not exist are errors whose message names the key, the file and the fix) and
-returns a :class:`Session`.
+A session folder (DESIGN.md) holds ``session.toml`` (schema in ``docs/session.md``), the
+calibration footage, the floor-board stills, the trials, and after processing ``output/``.
+This module is the one reader and writer of that file: :func:`load_session` reads it, checks
+every key (unknown keys, missing keys, wrong types and values, and files that do not exist
+are errors whose message names the key, the file and the fix) and returns a
+:class:`Session`; :func:`session_document` builds its content and :func:`write_session`
+writes it (as :func:`synthetic_images.session.make_session` does for rendered sessions).
 
 Schema (format 1)::
 
@@ -33,14 +34,14 @@ from __future__ import annotations
 
 import colorsys
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from kinematics.schema import Schema, read_toml
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Processing", "Session", "SessionFileError", "load_session"]
+__all__ = ["Processing", "Session", "SessionFileError", "load_session", "session_document", "write_session"]
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.toml"
@@ -200,8 +201,13 @@ class Session:
         return dict(self.floor)
 
     def truth_angles(self, trial: str) -> Path | None:
-        """``truth/<trial>/angles.csv`` of a synthetic session, if any."""
-        return None if self.truth is None else self.truth / trial / "angles.csv"
+        """``truth/<trial>/angles.csv`` of a synthetic session (layout:
+        :class:`synthetic_images.truth.TruthFolder`); None for a recorded session."""
+        if self.truth is None:
+            return None
+        from synthetic_images.truth import TruthFolder
+
+        return TruthFolder(self.truth).angles(trial)
 
     # ------------------------------------------------------------------ fingerprints
     @property
@@ -459,3 +465,92 @@ def load_session(path) -> Session:
                    floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
                    dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
                    landmarks=landmarks, model_path=model_path, truth=truth, document=doc)
+
+
+# =========================================================================== writing
+
+
+def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], floor: Mapping[str, str],
+                     calibration_board: Mapping, floor_board: Mapping, markers: Mapping,
+                     trials: Mapping[str, Mapping], static_trial: str, frame_rate: float,
+                     name: str | None = None, media: str | None = None, model: str = "default",
+                     synthetic: Mapping | None = None) -> dict:
+    """The content of a session.toml (schema in the module docstring and ``docs/session.md``).
+
+    Parameters
+    ----------
+    cameras : sequence of str
+        Camera names, in order.
+    calibration, floor : mapping camera -> str
+        Calibration footage (video file or image folder) and floor-board still of each
+        camera, relative to the session folder.
+    calibration_board, floor_board : mapping
+        ChArUco boards: squares, square_length, marker_length (metres), dictionary, and
+        optionally inverted, legacy (``type = "charuco"`` is added).
+    markers : mapping
+        The ``[markers]`` table: kind, dictionary, ids, and the optional keys of its kind.
+    trials : mapping trial -> mapping
+        Per trial ``videos`` (camera -> relative path) and optionally ``static``, ``frames``
+        and ``landmarks``, in file order.
+    static_trial : str
+        The static (standing) trial.
+    frame_rate : float
+        Frames per second.
+    name, media : str, optional
+        Session name; ``"video"`` or ``"images"``.
+    model : str
+        The model file, relative to the session folder, or ``"default"``.
+    synthetic : mapping, optional
+        The ``[synthetic]`` table of a rendered session (it also sets ``session.synthetic``).
+
+    Returns
+    -------
+    dict
+        Tables in schema order, ready for :func:`write_session`.
+    """
+    session = {"format": FORMAT_VERSION}
+    if name is not None:
+        session["name"] = name
+    session["frame_rate"] = float(frame_rate)
+    if media is not None:
+        session["media"] = media
+    if synthetic is not None:
+        session["synthetic"] = True
+    doc = {
+        "session": session,
+        "cameras": {"names": list(cameras), "calibration": dict(calibration), "floor": dict(floor)},
+        "calibration_board": {"type": "charuco", **calibration_board},
+        "floor_board": {"type": "charuco", **floor_board},
+        "markers": dict(markers),
+        "trials": {t: {k: spec[k] for k in ("static", "frames", "videos", "landmarks") if k in spec}
+                   for t, spec in trials.items()},
+        "static_trial": static_trial,
+        "model": {"file": str(model)},
+    }
+    if synthetic is not None:
+        doc["synthetic"] = dict(synthetic)
+    return doc
+
+
+def write_session(path, document: Mapping) -> Path:
+    """Write a session.toml (atomic: a finished file appears, or none).
+
+    Parameters
+    ----------
+    path : str or Path
+        The session folder (the file is ``<path>/session.toml``), or the .toml file itself.
+    document : mapping
+        The content, as :func:`session_document` builds it.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    import tomli_w
+
+    from kinematics.files import atomic_write_text
+
+    p = Path(path)
+    toml = p if p.suffix == ".toml" else p / SESSION_FILE
+    return atomic_write_text(toml, tomli_w.dumps(document))

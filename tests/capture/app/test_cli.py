@@ -264,7 +264,7 @@ def test_colour_session(colour_run):
 
 
 def test_track_writes_marker_files_close_to_the_truth(tracked):
-    from capture.app.demo import _truth_markers
+    from synthetic_images.truth import read_markers as _truth_markers
 
     folder, code, out, err = tracked
     assert code == 0, err
@@ -293,7 +293,7 @@ def test_track_writes_marker_files_close_to_the_truth(tracked):
 
 def _marker_errors_mm(folder, trial="walking"):
     """{label: errors (n_frames,) mm} of the tracked markers against the truth (NaN = no position)."""
-    from capture.app.demo import _truth_markers
+    from synthetic_images.truth import read_markers as _truth_markers
 
     labels, true = _truth_markers(folder / "truth" / trial / "markers.csv")
     traj = MarkerTrajectories.from_csv(folder / "output" / trial / "markers.csv")

@@ -6,7 +6,14 @@ import textwrap
 import pytest
 
 from calibration.boards import CharucoBoard
-from capture.app.session import Processing, SessionFileError, colour_range, load_session
+from capture.app.session import (
+    Processing,
+    SessionFileError,
+    colour_range,
+    load_session,
+    session_document,
+    write_session,
+)
 
 CAMERAS = ("cam_0", "cam_1", "cam_2")
 
@@ -106,6 +113,36 @@ def test_valid_session_is_read_with_paths_boards_and_markers(tmp_path):
     assert s.model_path is None and s.truth is None
     assert s.landmarks["static"] == ("RASI", "LASI") and s.landmarks["walk"] == ()
     assert s.processing == Processing()
+
+
+def test_written_session_reads_back_as_the_hand_written_file(tmp_path):
+    """session_document + write_session give the file VALID spells out by hand (compared as
+    parsed by load_session); the write is atomic and leaves no temporary file."""
+    by_hand = load_session(_write(tmp_path / "by_hand"))
+    folder = _write(tmp_path / "written", media=True)
+    (folder / "session.toml").unlink()
+    videos = {t: {c: f"trials/{t}/{c}.mp4" for c in CAMERAS} for t in ("static", "walk")}
+    doc = session_document(
+        name="lab", frame_rate=100, cameras=CAMERAS,
+        calibration={"cam_0": "calibration/cam_0.mp4", "cam_1": "calibration/cam_1.mp4",
+                     "cam_2": "calibration/cam_2"},
+        floor={c: f"floor/{c}.png" for c in CAMERAS},
+        calibration_board={"squares": [8, 6], "square_length": 0.075, "marker_length": 0.056,
+                           "dictionary": "DICT_5X5_100"},
+        floor_board={"squares": [10, 7], "square_length": 0.12, "marker_length": 0.09,
+                     "dictionary": "DICT_5X5_100", "inverted": False, "legacy": False},
+        markers={"kind": "aruco", "dictionary": "DICT_4X4_50", "tag_size": 0.055,
+                 "ids": {"RASI": 0, "LASI": 1}},
+        trials={"static": {"videos": videos["static"], "landmarks": ["RASI", "LASI"], "frames": 5,
+                           "static": True},
+                "walk": {"static": False, "videos": videos["walk"]}},
+        static_trial="static")
+    assert write_session(folder, doc) == folder / "session.toml"
+    written = load_session(folder)
+    assert written.document == by_hand.document
+    assert list(doc["trials"]["static"]) == ["static", "frames", "videos", "landmarks"]  # schema order
+    assert (written.cameras, written.trials.keys()) == (by_hand.cameras, by_hand.trials.keys())
+    assert sorted(p.name for p in folder.iterdir()) == ["calibration", "floor", "session.toml", "trials"]
 
 
 def test_session_toml_path_or_folder(tmp_path):
