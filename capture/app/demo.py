@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.app.pipeline import log, write_json
+from capture.app.text import fmt_number
 from kinematics.validation import MarkerlabError
 
 __all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
@@ -133,13 +134,13 @@ def format_table(summary: dict) -> str:
     if cal:
         lines += ["", "calibration         centre (mm)  rotation (deg)  reprojection (px)"]
         for cam, v in cal.items():
-            lines.append(f"  {cam:16s} {_f(v.get('position_mm'), 2):>11s}  {_f(v.get('rotation_deg'), 4):>14s}"
-                         f"  {_f(v.get('reprojection_px'), 3):>17s}")
+            lines.append(f"  {cam:16s} {fmt_number(v.get('position_mm'), 2):>11s}  {fmt_number(v.get('rotation_deg'), 4):>14s}"
+                         f"  {fmt_number(v.get('reprojection_px'), 3):>17s}")
     m = summary.get("markers", {})
     if m:
         cov = m.get("coverage", {}) or {}
         centres = {k: v for k, v in cov.items() if "_c" not in k}
-        lines += ["", f"markers (walking)   RMS {_f(m.get('rms_mm'), 3)} mm, median {_f(m.get('median_mm'), 3)} mm "
+        lines += ["", f"markers (walking)   RMS {fmt_number(m.get('rms_mm'), 3)} mm, median {fmt_number(m.get('median_mm'), 3)} mm "
                       f"over every reconstructed sample",
                   "  % of frames with a position (tag centres / spheres):"]
         row = []
@@ -155,13 +156,9 @@ def format_table(summary: dict) -> str:
         cover = summary.get("joint_coverage", {}) or {}
         lines += ["", "joint angles (walking), RMS error (deg); % of frames with a value"]
         for j, per in joints.items():
-            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {_f(v, 3):>6s}" for a, v in per.items())
+            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {fmt_number(v, 3):>6s}" for a, v in per.items())
                          + (f"  {cover[j]:5.1f} %" if j in cover else ""))
     return "\n".join(lines)
-
-
-def _f(v, digits: int) -> str:
-    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
 def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.app.session import Processing
+from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
@@ -633,12 +634,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     cache.record(key, inputs, written)
     log.info("track %s: %d markers, %.0f %% of samples measured, median residual %s mm (%.1f s)",
              trial, traj.n_markers, 100 * summary["measured_fraction"],
-             _fmt(summary["residual_mm"]["median"]), time.perf_counter() - t0)
+             fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
     return traj
-
-
-def _fmt(v, digits: int = 2) -> str:
-    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
 def _read_tracked(out: Path) -> MarkerTrajectories:

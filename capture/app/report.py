@@ -21,6 +21,7 @@ import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from capture.app.text import fmt_number
 from capture.trajectories import atomic_write
 
 __all__ = ["render_report", "write_report"]
@@ -48,12 +49,8 @@ def _read(path: Path) -> dict:
 
 
 def _num(v, digits: int = 2, scale: float = 1.0, unit: str = "") -> str:
-    if v is None:
-        return "&ndash;"
-    try:
-        return f"{float(v) * scale:.{digits}f}{unit}"
-    except (TypeError, ValueError):
-        return html.escape(str(v))
+    """:func:`~capture.app.text.fmt_number` for HTML: escaped, an en dash where not measured."""
+    return "&ndash;" if v is None else html.escape(fmt_number(v, digits, scale=scale, unit=unit))
 
 
 def _table(head: Sequence[str], rows: Iterable[Sequence[str]], *, css: str = "") -> str:
