@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinematics.validation import MarkerlabError
-from synthetic_images.render import Texture, charuco_texture
+from synthetic_images.textures import Texture, charuco_texture
 
 __all__ = ["BoardSpec", "CALIBRATION_BOARD", "FLOOR_BOARD", "SceneError", "VOLUME_SIZE", "volume_centre"]
 

@@ -44,7 +44,7 @@ import numpy as np
 from calibration.camera import Camera
 from capture.app.session import session_document, write_session
 from kinematics.validation import MarkerlabError
-from synthetic_images.render import CameraRenderer, finish, point_visibility, tag_texture
+from synthetic_images.render import CameraRenderer, finish, point_visibility
 from synthetic_images.rig import default_rig
 from synthetic_images.scene import (
     CALIBRATION_BOARD,
@@ -59,6 +59,7 @@ from synthetic_images.scene import (
     volume_centre,
 )
 from synthetic_images.subject import MEDIAL, Subject
+from synthetic_images.textures import tag_texture
 from synthetic_images.truth import (
     TruthFolder,
     write_angles,
