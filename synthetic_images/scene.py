@@ -27,18 +27,10 @@ from synthetic_images.layout import (  # noqa: F401  (re-exported: the scene's b
     SceneError,
     volume_centre,
 )
-from synthetic_images.render import (
-    PAPER,
-    Capsule,
-    Plane,
-    Sphere,
-    Texture,
-    compose_textures,
-    tag_texture,
-    uniform_texture,
-)
+from synthetic_images.render import Capsule, Plane, Sphere
 from synthetic_images.rig import default_rig
 from synthetic_images.subject import CLUSTERS, Subject, SubjectState
+from synthetic_images.textures import PAPER, Texture, compose_textures, tag_texture, uniform_texture
 
 __all__ = [
     "BoardSpec",
@@ -180,21 +172,41 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
     time in all, shared by the walks in proportion to their lengths).
     `seed` varies the sweeps' phases and directions.
     """
-    from scipy.spatial.transform import Rotation
-
     t = np.atleast_1d(np.asarray(times, float))
     T_total = float(duration if duration is not None else max(t.max(), 1e-6))
-    rng = np.random.default_rng([seed, 13])
-    c = volume_centre(floor_board)
-    groups = _board_groups(cameras, c)
-    n_g = len(groups)
-    sign = rng.choice([-1.0, 1.0], size=(n_g, 2))
-    ph = rng.uniform(0, 2 * np.pi, (n_g, 4))
+    turns = _Turns(cameras, board, _board_groups(cameras, volume_centre(floor_board)),
+                   np.random.default_rng([seed, 13]))
+    k, v, w = turns.schedule(np.mod(t / T_total, 1.0))
+    centre, rot = turns.carry(k, v, w)
     bw, bh = board.size
-    eyes = np.array([cam.center for cam in cameras])
-    def pose(g, vg, at=None):
-        """Centre (n, 3) and rotation (n, 3, 3) of the board in turn g at sweep phase vg."""
-        cams = [cameras[i] for i in groups[g]]
+    T = np.tile(np.eye(4), (t.size, 1, 1))
+    T[:, :3, :3] = rot
+    T[:, :3, 3] = centre - (rot[:, :, 0] * bw / 2 + rot[:, :, 1] * bh / 2)
+    return T
+
+
+class _Turns:
+    """The turns of :func:`board_motion`: whom the board is shown to (`groups`, in order) and
+    how it is swept in each turn (directions and phases drawn from `rng`)."""
+
+    def __init__(self, cameras, board: BoardSpec, groups, rng):
+        self.cameras = cameras
+        self.groups = groups
+        self.n = len(groups)
+        self.sign = rng.choice([-1.0, 1.0], size=(self.n, 2))
+        self.ph = rng.uniform(0, 2 * np.pi, (self.n, 4))
+        self.bw, self.bh = board.size
+        self.eyes = np.array([cam.center for cam in cameras])
+
+    def pose(self, g: int, vg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (n, 3) and rotation (n, 3, 3) of the board in turn g at sweep phases vg (n,)."""
+        centre = self._centre(g, vg)
+        return centre, self._rotation(g, vg, centre)
+
+    def _centre(self, g: int, vg: np.ndarray) -> np.ndarray:
+        """Held before the cameras of turn g, swept across their images and in depth."""
+        bw, bh = self.bw, self.bh
+        cams = [self.cameras[i] for i in self.groups[g]]
         single = len(cams) == 1
         f_over_w = np.mean([cam.matrix[0, 0] / cam.size[0] for cam in cams])
         d = f_over_w * bw / (_FILL_SINGLE if single else _FILL_PAIR)
@@ -207,20 +219,24 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
         reach = 1.0 if single else 0.6
         ax = reach * max(half_w - 0.4 * bw, 0.0)
         ay = reach * max(half_h - 0.4 * bh, 0.0)
-        lat = sign[g, 0] * -np.cos(np.pi * vg)                         # one side to the other
-        vert = sign[g, 1] * -np.cos(3 * np.pi * vg)                    # down, up, down, up
-        depth = 0.12 * d * np.sin(2 * np.pi * vg + ph[g, 0])
+        lat = self.sign[g, 0] * -np.cos(np.pi * vg)                    # one side to the other
+        vert = self.sign[g, 1] * -np.cos(3 * np.pi * vg)               # down, up, down, up
+        depth = 0.12 * d * np.sin(2 * np.pi * vg + self.ph[g, 0])
         centre = (anchor + (ax * lat)[:, None] * ex + (ay * vert)[:, None] * ey
                   + depth[:, None] * np.cross(ex, ey))                  # nearer, farther
         centre[:, 2] = np.maximum(centre[:, 2], _LOWEST)                # held above the floor
-        p = centre if at is None else at
-        dirs = [eyes[i] - p for i in groups[g]]
+        return centre
+
+    def _rotation(self, g: int, vg: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """Facing the cameras of turn g from `centre`, panned, tilted and rolled."""
+        ph = self.ph[g]
+        dirs = [self.eyes[i] - centre for i in self.groups[g]]
         face = sum(x / np.linalg.norm(x, axis=1, keepdims=True) for x in dirs)
         face /= np.linalg.norm(face, axis=1, keepdims=True)
-        pan_amp, tilt_amp, roll_amp = (50.0, 45.0, 30.0) if single else (12.0, 18.0, 25.0)
-        pan = np.deg2rad(pan_amp * np.sin(2 * np.pi * 1.25 * vg + ph[g, 1]))
-        tilt = np.deg2rad(tilt_amp * np.sin(2 * np.pi * 1.75 * vg + ph[g, 2]))
-        roll = np.deg2rad(roll_amp * np.sin(2 * np.pi * vg + ph[g, 3]))
+        pan_amp, tilt_amp, roll_amp = (50.0, 45.0, 30.0) if len(dirs) == 1 else (12.0, 18.0, 25.0)
+        pan = np.deg2rad(pan_amp * np.sin(2 * np.pi * 1.25 * vg + ph[1]))
+        tilt = np.deg2rad(tilt_amp * np.sin(2 * np.pi * 1.75 * vg + ph[2]))
+        roll = np.deg2rad(roll_amp * np.sin(2 * np.pi * vg + ph[3]))
         up = np.broadcast_to([0.0, 0.0, 1.0], face.shape)
         face = _rotate(face, up, pan)
         side = np.cross(face, up)
@@ -232,42 +248,49 @@ def board_motion(times, cameras, board: BoardSpec = CALIBRATION_BOARD, *, seed: 
         y0 /= np.linalg.norm(y0, axis=1, keepdims=True)
         x0 = np.cross(y0, z)
         y = np.cos(roll)[:, None] * y0 + np.sin(roll)[:, None] * x0
-        return centre, np.stack([np.cross(y, z), y, z], axis=-1)
+        return np.stack([np.cross(y, z), y, z], axis=-1)
 
-    # time: each turn's sweep gets a share of (1 - _TURN) by its weight (twice for a camera
-    # with no neighbour), each walk to the next turn a share of _TURN by its length (at
-    # least 0.3 m: turning the board takes time too), so the board is carried at an even pace
-    paired = {i for g in groups if len(g) == 2 for i in g}
-    weight = np.array([2.0 if len(g) == 1 and g[0] not in paired else 1.0 for g in groups])
-    ends = np.array([pose(g, np.ones(1))[0][0] for g in range(n_g)])
-    starts = np.array([pose(g, np.zeros(1))[0][0] for g in range(n_g)])
-    walk = np.maximum(np.linalg.norm(np.roll(starts, -1, axis=0) - ends, axis=1), 0.3)
-    sweep_share = (1 - _TURN) * weight / weight.sum()
-    walk_share = _TURN * walk / walk.sum()
-    edges = np.concatenate([[0.0], np.cumsum(sweep_share + walk_share)])
-    u = np.mod(t / T_total, 1.0)
-    k = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, n_g - 1)
-    tau = u - edges[k]
-    v = np.clip(tau / sweep_share[k], 0.0, 1.0)               # phase of the sweep
-    w = np.clip((tau - sweep_share[k]) / walk_share[k], 0.0, 1.0)
-    w = w * w * (3 - 2 * w)                                   # then carried to the next turn
+    def schedule(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At fractions `u` (n,) of the footage: the turn k, the sweep phase v and the share w
+        of the walk to the next turn done (0..1, smoothstep), each (n,).
 
-    centre = np.empty((t.size, 3))
-    rot = np.empty((t.size, 3, 3))
-    for g in range(n_g):
-        sel = k == g
-        if not sel.any():
-            continue
-        c0, R0 = pose(g, v[sel])
-        c1, R1 = pose((g + 1) % n_g, np.zeros(sel.sum()))
-        ws = w[sel]
-        centre[sel] = (1 - ws)[:, None] * c0 + ws[:, None] * c1
-        ra, rb = Rotation.from_matrix(R0), Rotation.from_matrix(R1)
-        rot[sel] = (ra * Rotation.from_rotvec((ra.inv() * rb).as_rotvec() * ws[:, None])).as_matrix()
-    T = np.tile(np.eye(4), (t.size, 1, 1))
-    T[:, :3, :3] = rot
-    T[:, :3, 3] = centre - (rot[:, :, 0] * bw / 2 + rot[:, :, 1] * bh / 2)
-    return T
+        Each turn's sweep gets a share of (1 - _TURN) by its weight (twice for a camera with
+        no neighbour), each walk to the next turn a share of _TURN by its length (at least
+        0.3 m: turning the board takes time too), so the board is carried at an even pace.
+        """
+        groups = self.groups
+        paired = {i for g in groups if len(g) == 2 for i in g}
+        weight = np.array([2.0 if len(g) == 1 and g[0] not in paired else 1.0 for g in groups])
+        ends = np.array([self.pose(g, np.ones(1))[0][0] for g in range(self.n)])
+        starts = np.array([self.pose(g, np.zeros(1))[0][0] for g in range(self.n)])
+        walk = np.maximum(np.linalg.norm(np.roll(starts, -1, axis=0) - ends, axis=1), 0.3)
+        sweep_share = (1 - _TURN) * weight / weight.sum()
+        walk_share = _TURN * walk / walk.sum()
+        edges = np.concatenate([[0.0], np.cumsum(sweep_share + walk_share)])
+        k = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, self.n - 1)
+        tau = u - edges[k]
+        v = np.clip(tau / sweep_share[k], 0.0, 1.0)               # phase of the sweep
+        w = np.clip((tau - sweep_share[k]) / walk_share[k], 0.0, 1.0)
+        return k, v, w * w * (3 - 2 * w)                          # then carried to the next turn
+
+    def carry(self, k, v, w) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (n, 3) and rotations (n, 3, 3): the sweep's pose, carried towards the next
+        turn's first pose by w (linearly, and along the shortest rotation)."""
+        from scipy.spatial.transform import Rotation
+
+        centre = np.empty((k.size, 3))
+        rot = np.empty((k.size, 3, 3))
+        for g in range(self.n):
+            sel = k == g
+            if not sel.any():
+                continue
+            c0, R0 = self.pose(g, v[sel])
+            c1, R1 = self.pose((g + 1) % self.n, np.zeros(sel.sum()))
+            ws = w[sel]
+            centre[sel] = (1 - ws)[:, None] * c0 + ws[:, None] * c1
+            ra, rb = Rotation.from_matrix(R0), Rotation.from_matrix(R1)
+            rot[sel] = (ra * Rotation.from_rotvec((ra.inv() * rb).as_rotvec() * ws[:, None])).as_matrix()
+        return centre, rot
 
 
 # ----------------------------------------------------------------------------- markers
@@ -402,32 +425,43 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
     remove : iterable of str
         Landmark labels not worn (e.g. the medial markers of a walking trial).
     """
-    T = state.T_lab_seg
+    geo = MarkerGeometry({}, {}, {}, [], [], [])
     ids = markers.ids(subject.landmarks)
-    ts = markers.tag_size
-    half = ts / 2
+    _landmark_markers(geo, subject, state, markers, ids, set(remove))
+    _cluster_plates(geo, subject, state, markers, ids)
+    for seg, (a, b, r) in subject.capsules().items():
+        Ts = state.T_lab_seg[seg]
+        pa = Ts[:, :3, :3] @ np.asarray(a, float) + Ts[:, :3, 3]
+        pb = Ts[:, :3, :3] @ np.asarray(b, float) + Ts[:, :3, 3]
+        geo.capsules.append((seg, pa, pb, r, _SKIN[seg.split("_")[0]]))
+    return geo
+
+
+def _add_tag(geo: MarkerGeometry, label: str, T_lab_tag: np.ndarray, plate_index: int,
+             tag_size: float) -> None:
+    """A tag's centre and corners ``<label>_c0`` .. ``_c3`` (OpenCV order), carried by a plate."""
+    half = tag_size / 2
     corners_local = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0],
                               [-half, half, 0.0]])
-    points, normals, owners = {}, {}, {}
-    plates, spheres, capsules = [], [], []
-    removed = set(remove)
-    bw = markers.border_width
+    geo.points[label] = T_lab_tag[:, :3, 3]
+    n = -T_lab_tag[:, :3, 2]
+    geo.normals[label] = n
+    geo.owners[label] = ("plate", plate_index)
+    for k in range(4):
+        geo.points[f"{label}_c{k}"] = T_lab_tag[:, :3, :3] @ corners_local[k] + T_lab_tag[:, :3, 3]
+        geo.normals[f"{label}_c{k}"] = n
+        geo.owners[f"{label}_c{k}"] = ("plate", plate_index)
 
-    def add_tag(label, T_lab_tag, plate_index):
-        points[label] = T_lab_tag[:, :3, 3]
-        n = -T_lab_tag[:, :3, 2]
-        normals[label] = n
-        owners[label] = ("plate", plate_index)
-        for k in range(4):
-            points[f"{label}_c{k}"] = T_lab_tag[:, :3, :3] @ corners_local[k] + T_lab_tag[:, :3, 3]
-            normals[f"{label}_c{k}"] = n
-            owners[f"{label}_c{k}"] = ("plate", plate_index)
 
+def _landmark_markers(geo: MarkerGeometry, subject: Subject, state: SubjectState, markers: MarkerSet,
+                      ids: dict, removed: set) -> None:
+    """A tag (or a sphere) on every landmark site worn, facing out of the skin."""
+    ts = markers.tag_size
     colours = markers.colours(subject.landmarks)
     for label, site in subject.sites.items():
         if label in removed:
             continue
-        Ts = T[site.segment]
+        Ts = state.T_lab_seg[site.segment]
         R_seg = Ts[:, :3, :3]
         n_lab = R_seg @ np.asarray(site.normal, float)
         n_lab /= np.linalg.norm(n_lab, axis=-1, keepdims=True)
@@ -438,18 +472,24 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
             Tt = np.tile(np.eye(4), (p_lab.shape[0], 1, 1))
             Tt[:, :3, :3] = _tag_frame(n_lab, up)
             Tt[:, :3, 3] = p_lab
-            tex = tag_texture(markers.dictionary, ids[label], ts, border=bw)
-            plates.append((label, Tt, tex))
-            add_tag(label, Tt, len(plates) - 1)
+            tex = tag_texture(markers.dictionary, ids[label], ts, border=markers.border_width)
+            geo.plates.append((label, Tt, tex))
+            _add_tag(geo, label, Tt, len(geo.plates) - 1, ts)
         else:
             r = markers.sphere_diameter / 2
             rgb = colours[label]
-            spheres.append((label, p_lab + r * n_lab, r, tuple(c / 255.0 for c in rgb[::-1])))
-            points[label] = p_lab + r * n_lab
-            normals[label] = np.full(p_lab.shape, np.nan)
-            owners[label] = ("sphere", len(spheres) - 1)
-    # cluster plates: three tags in a staggered column along a limb (a staggered row across
-    # the sacrum), so that their centres are not collinear
+            geo.spheres.append((label, p_lab + r * n_lab, r, tuple(c / 255.0 for c in rgb[::-1])))
+            geo.points[label] = p_lab + r * n_lab
+            geo.normals[label] = np.full(p_lab.shape, np.nan)
+            geo.owners[label] = ("sphere", len(geo.spheres) - 1)
+
+
+def _cluster_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, markers: MarkerSet,
+                    ids: dict) -> None:
+    """Cluster plates: three tags in a staggered column along a limb (a staggered row across the
+    sacrum), so that their centres are not collinear."""
+    ts = markers.tag_size
+    bw = markers.border_width
     pitch = ts + 2 * bw + 0.004
     rim = 0.006
     for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
@@ -458,7 +498,7 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
             offsets = [(-pitch, 0.0), (0.0, -0.4 * pitch), (pitch, 0.0)]
         else:
             offsets = [(0.0, -pitch), (0.4 * pitch, 0.0), (0.0, pitch)]
-        Ts = T[seg]
+        Ts = state.T_lab_seg[seg]
         R_seg = Ts[:, :3, :3]
         n_lab = R_seg @ (np.asarray(normal, float) / np.linalg.norm(normal))
         up = R_seg @ np.asarray(up_local, float)
@@ -475,17 +515,11 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
         layers = [(inner, (0.0, 0.0))]
         for lab, off in zip(labels, offsets):
             layers.append((tag_texture(markers.dictionary, ids[lab], ts, border=bw), off))
-        plates.append((f"plate_{seg}", Tp, compose_textures(base, layers)))
+        geo.plates.append((f"plate_{seg}", Tp, compose_textures(base, layers)))
         for lab, off in zip(labels, offsets):
             Tt = Tp.copy()
             Tt[:, :3, 3] = Tp[:, :3, 3] + Tp[:, :3, 0] * off[0] + Tp[:, :3, 1] * off[1]
-            add_tag(lab, Tt, len(plates) - 1)
-    for seg, (a, b, r) in subject.capsules().items():
-        Ts = T[seg]
-        pa = Ts[:, :3, :3] @ np.asarray(a, float) + Ts[:, :3, 3]
-        pb = Ts[:, :3, :3] @ np.asarray(b, float) + Ts[:, :3, 3]
-        capsules.append((seg, pa, pb, r, _SKIN[seg.split("_")[0]]))
-    return MarkerGeometry(points, normals, owners, plates, spheres, capsules)
+            _add_tag(geo, lab, Tt, len(geo.plates) - 1, ts)
 
 
 def landmark_positions(subject: Subject, state: SubjectState) -> dict[str, np.ndarray]:
