@@ -383,20 +383,41 @@ def load_session(path) -> Session:
         mistyped keys; files that do not exist. The message names the file, the key and the
         fix. A UTF-8 byte-order mark (as Windows Notepad writes) is accepted.
     """
+    toml = _session_file(path)
+    root = toml.parent.resolve()
+    doc = read_toml(toml, what="session file", error=SessionFileError)
+    c = _checker(toml)
+    c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
+                               "static_trial"], ["model", "synthetic"])
+    name, rate = _session_table(c, doc["session"], root)
+    cameras, calibration, floor = _cameras(c, doc["cameras"], root)
+    calibration_board = _board(c, doc["calibration_board"], "calibration_board")
+    floor_board = _board(c, doc["floor_board"], "floor_board")
+    kind, dictionary, ids, colours = _markers(c, doc["markers"])
+    trials, landmarks, static = _trials(c, doc["trials"], doc["static_trial"], cameras, root)
+    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
+                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
+                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
+                   landmarks=landmarks, model_path=_model_path(c, doc.get("model"), root),
+                   truth=_truth(c, doc.get("synthetic"), root), document=doc)
+
+
+def _session_file(path) -> Path:
+    """The session.toml of a session folder (or the file itself); it must exist."""
     p = Path(path)
     toml = p / SESSION_FILE if p.is_dir() or p.suffix != ".toml" else p
-    root = toml.parent.resolve()
     if not toml.is_file():
         if not toml.parent.exists():
             raise SessionFileError(f"Session folder {toml.parent} does not exist. Likely fix: check the "
                                    "path, or make a session with `markerlab synth FOLDER`.")
         raise SessionFileError(f"No {SESSION_FILE} in {toml.parent}. Likely fix: give the session folder "
                                f"(the one holding {SESSION_FILE}; see docs/session.md), or write one.")
-    doc = read_toml(toml, what="session file", error=SessionFileError)
-    c = _checker(toml)
-    c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
-                               "static_trial"], ["model", "synthetic"])
-    s = c.table(doc["session"], "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
+    return toml
+
+
+def _session_table(c: Schema, value, root: Path) -> tuple[str, float]:
+    """``[session]``: the name (default: the folder's) and the frame rate."""
+    s = c.table(value, "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
     fmt = c.integer(s["format"], "session.format")
     if fmt != FORMAT_VERSION:
         raise c.fail("session.format", f"this markerlab reads format {FORMAT_VERSION}, the file says {fmt}.",
@@ -407,19 +428,24 @@ def load_session(path) -> Session:
         c.string(s["media"], "session.media", ["video", "images"])
     if "synthetic" in s:
         c.boolean(s["synthetic"], "session.synthetic")
+    return name, rate
 
-    cams = c.table(doc["cameras"], "cameras", ["names", "calibration", "floor"])
+
+def _cameras(c: Schema, value, root: Path) -> tuple[tuple[str, ...], dict, dict]:
+    """``[cameras]``: the names, in order, and each camera's calibration footage and floor still."""
+    cams = c.table(value, "cameras", ["names", "calibration", "floor"])
     cameras = c.names(cams["names"], "cameras.names")
     if not cameras:
         raise c.fail("cameras.names", "no cameras listed.", 'list them: names = ["cam_00", "cam_01"].')
     calibration = _per_camera(c, cams["calibration"], "cameras.calibration", cameras, root)
     floor = _per_camera(c, cams["floor"], "cameras.floor", cameras, root)
+    return cameras, calibration, floor
 
-    calibration_board = _board(c, doc["calibration_board"], "calibration_board")
-    floor_board = _board(c, doc["floor_board"], "floor_board")
-    kind, dictionary, ids, colours = _markers(c, doc["markers"])
 
-    trials_raw = doc["trials"]
+def _trials(c: Schema, trials_raw, static_trial, cameras: Sequence[str], root: Path
+            ) -> tuple[dict, dict, str]:
+    """``[trials.<name>]`` and ``static_trial``: each trial's videos and landmarks, and the
+    static trial (which must not say ``static = false``)."""
     if not isinstance(trials_raw, dict) or not trials_raw:
         raise c.fail("trials", "no trials.", "add a [trials.<name>] table per trial (see docs/session.md).")
     trials, landmarks, static_flags = {}, {}, {}
@@ -431,40 +457,45 @@ def load_session(path) -> Session:
             c.integer(t["frames"], f"{key}.frames", minimum=1)
         landmarks[tname] = c.names(t.get("landmarks", []), f"{key}.landmarks")
         trials[tname] = _per_camera(c, t["videos"], f"{key}.videos", cameras, root)
-    static = c.string(doc["static_trial"], "static_trial")
+    static = c.string(static_trial, "static_trial")
     if static not in trials:
         raise c.fail("static_trial", f"{static!r} is not one of the trials ({', '.join(trials)}).",
                      "name the static (standing) trial's [trials.<name>] table.")
     if "static" in trials_raw[static] and not static_flags[static]:
         raise c.fail(f"trials.{static}.static", "is false, but static_trial names this trial.",
                      f"set static = true in [trials.{static}], or name another static trial.")
+    return trials, landmarks, static
 
-    model_path = None
-    if "model" in doc:
-        mt = c.table(doc["model"], "model", ["file"])
-        f = c.string(mt["file"], "model.file")
-        if f != "default":
-            model_path = (root / f).resolve()
-            if not model_path.is_file():
-                raise c.fail("model.file", f"the model file {model_path} does not exist.",
-                             'correct the path (relative to the session folder) or write file = "default".')
-    truth = None
-    if "synthetic" in doc:
-        syn = c.table(doc["synthetic"], "synthetic", [],
-                      ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
-                       "truth"])
-        for k in ("noise", "blur", "height", "calibration_duration"):
-            if k in syn:
-                c.number(syn[k], f"synthetic.{k}", minimum=0.0)
-        for k in ("seed", "motion_blur", "supersample"):
-            if k in syn:
-                c.integer(syn[k], f"synthetic.{k}", minimum=0)
-        if "truth" in syn:
-            truth = root / c.string(syn["truth"], "synthetic.truth")
-    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
-                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
-                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
-                   landmarks=landmarks, model_path=model_path, truth=truth, document=doc)
+
+def _model_path(c: Schema, value, root: Path) -> Path | None:
+    """``[model]``: the model file (None = the default model); it must exist."""
+    if value is None:
+        return None
+    mt = c.table(value, "model", ["file"])
+    f = c.string(mt["file"], "model.file")
+    if f == "default":
+        return None
+    model_path = (root / f).resolve()
+    if not model_path.is_file():
+        raise c.fail("model.file", f"the model file {model_path} does not exist.",
+                     'correct the path (relative to the session folder) or write file = "default".')
+    return model_path
+
+
+def _truth(c: Schema, value, root: Path) -> Path | None:
+    """``[synthetic]`` (rendered sessions): its values checked, and the truth folder."""
+    if value is None:
+        return None
+    syn = c.table(value, "synthetic", [],
+                  ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
+                   "truth"])
+    for k in ("noise", "blur", "height", "calibration_duration"):
+        if k in syn:
+            c.number(syn[k], f"synthetic.{k}", minimum=0.0)
+    for k in ("seed", "motion_blur", "supersample"):
+        if k in syn:
+            c.integer(syn[k], f"synthetic.{k}", minimum=0)
+    return root / c.string(syn["truth"], "synthetic.truth") if "truth" in syn else None
 
 
 # =========================================================================== writing
