@@ -35,7 +35,7 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -86,9 +86,47 @@ class SessionError(MarkerlabError):
 class SessionSpec:
     """Everything that determines a synthetic session (defaults: the demo session).
 
-    Frame counts: ``frames`` walking frames, ``static_frames`` standing still,
-    ``calibration_frames`` of the hand-held board. The calibration footage is a time-lapse:
-    its frames are spread over ``calibration_duration`` seconds of board motion.
+    Attributes
+    ----------
+    cameras : int
+        Number of cameras, 2..12, on a ring around the volume (:func:`rig.default_rig`).
+    size : (int, int)
+        Image (width, height), pixels.
+    frames, static_frames : int
+        Frames of the walking trial and of the static (standing) trial.
+    calibration_frames : int
+        Frames of the hand-held board. The calibration footage is a time-lapse: its frames
+        are spread over `calibration_duration` seconds of board motion.
+    calibration_duration : float
+        Seconds.
+    rate : float
+        Frame rate, frames per second.
+    seed : int
+        Seeds the rig's variations, the board motion and the sensor noise.
+    noise : float
+        Gaussian sensor noise, grey levels (0 = none).
+    blur : float
+        Defocus, Gaussian sigma in pixels (0 = none).
+    motion_blur : int
+        Sub-frames averaged over the exposure (0 or 1 = none).
+    exposure : float
+        Exposure time of motion blur, seconds.
+    markers : {"aruco", "colour"}
+        Landmark markers as ArUco tags or coloured spheres (clusters are tags either way).
+    images : bool
+        PNG folders (byte-identical for the same arguments) instead of mp4 videos.
+    supersample : int
+        Samples per pixel along each axis (1..4).
+    tag_size : float
+        Black-square side of every tag, metres.
+    dictionary : str
+        OpenCV ArUco dictionary of the tags.
+    height : float
+        Subject height, metres.
+    calibration_board, floor_board : BoardSpec or dict
+        The ChArUco boards (a dict has the keys of session.toml: squares, square_length,
+        marker_length, dictionary, inverted, legacy; None = the default); defaults 8 x 6
+        squares of 75 mm and 10 x 7 squares of 120 mm, DICT_5X5_100.
     """
 
     cameras: int = 4
@@ -113,6 +151,9 @@ class SessionSpec:
     floor_board: BoardSpec = field(default_factory=lambda: FLOOR_BOARD)
 
     def __post_init__(self):
+        for name, default in (("calibration_board", CALIBRATION_BOARD), ("floor_board", FLOOR_BOARD)):
+            value = getattr(self, name)
+            object.__setattr__(self, name, default if value is None else _board(value))
         checks = [
             (2 <= int(self.cameras) <= 12, "cameras", "2..12"),
             (int(self.frames) >= 1, "frames", ">= 1"),
@@ -132,6 +173,22 @@ class SessionSpec:
             raise SessionError(f"Expected `size` (width, height) of at least (64, 48), got {self.size!r}.")
         object.__setattr__(self, "size", size)
 
+    @classmethod
+    def from_options(cls, spec: SessionSpec | None = None, **options) -> SessionSpec:
+        """`spec` (default: the defaults) with the fields named in `options` replaced.
+
+        Raises
+        ------
+        SessionError
+            An option that is not a field (the message lists the fields).
+        """
+        names = [f.name for f in fields(cls)]
+        unknown = [k for k in options if k not in names]
+        if unknown:
+            raise SessionError(f"Unknown session option(s) {', '.join(map(repr, unknown))}. Likely fix: "
+                               f"use the fields of SessionSpec: {', '.join(names)}.")
+        return cls(**options) if spec is None else replace(spec, **options)
+
     @property
     def marker_set(self) -> MarkerSet:
         return MarkerSet(kind=self.markers, dictionary=self.dictionary, tag_size=self.tag_size)
@@ -149,31 +206,57 @@ class SessionSpec:
     def rig(self) -> list[Camera]:
         return default_rig(self.cameras, self.size, seed=self.seed, floor_board=self.floor_board)
 
+    def trials(self) -> list[Trial]:
+        """The trials, in session order: standing still near the volume's centre, then walking
+        across it without the medial markers."""
+        c = volume_centre(self.floor_board)
+        return [Trial("static", static=True, frames=int(self.static_frames), position=(c[0] - 0.1, c[1])),
+                Trial("walking", static=False, frames=int(self.frames), remove=MEDIAL)]
+
+    def geometry(self, trial: Trial, times: np.ndarray, *, worn: bool = True):
+        """The subject, its state and its markers (:class:`scene.MarkerGeometry`, landmark tags
+        at their own sizes) in `trial` at `times` (s); ``worn=False`` keeps every marker,
+        the ones the trial removes included."""
+        subject = self.subject()
+        state = subject.state(times, static=trial.static, position=trial.position or (0.0, 0.0))
+        geo = marker_geometry(subject, state, self.marker_set, remove=trial.remove if worn else ())
+        return subject, state, sized_landmark_tags(geo, subject, self.marker_set)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """A trial of a synthetic session.
+
+    Attributes
+    ----------
+    name : str
+    static : bool
+        The subject stands still (the static calibration trial).
+    frames : int
+    remove : tuple of str
+        Landmark markers not worn in this trial.
+    position : (float, float) or None
+        Where a standing subject stands, lab metres (None: the walk's own path).
+    """
+
+    name: str
+    static: bool
+    frames: int
+    remove: tuple = ()
+    position: tuple | None = None
+
+
+# the names benchmarks/render.py imports
+_trials = SessionSpec.trials
+_geometry = SessionSpec.geometry
+
 
 # ----------------------------------------------------------------------------- scene timing
-def _trials(spec: SessionSpec) -> list[dict]:
-    c = volume_centre(spec.floor_board)
-    return [
-        {"name": "static", "static": True, "frames": int(spec.static_frames), "remove": (),
-         "position": (c[0] - 0.1, c[1])},
-        {"name": "walking", "static": False, "frames": int(spec.frames), "remove": MEDIAL,
-         "position": None},
-    ]
-
-
 def _sub_offsets(spec: SessionSpec) -> np.ndarray:
     n = int(spec.motion_blur)
     if n <= 1:
         return np.zeros(1)
     return (np.arange(n) / (n - 1) - 0.5) * spec.exposure
-
-
-def _geometry(spec: SessionSpec, trial: dict, times: np.ndarray, *, worn: bool = True):
-    subject = spec.subject()
-    state = subject.state(times, static=trial["static"],
-                          position=trial["position"] or (0.0, 0.0))
-    geo = marker_geometry(subject, state, spec.marker_set, remove=trial["remove"] if worn else ())
-    return subject, state, sized_landmark_tags(geo, subject, spec.marker_set)
 
 
 def sized_landmark_tags(geo, subject: Subject, markers) -> object:
@@ -281,11 +364,11 @@ def _render_camera(args) -> str:
         _tick()
     writer.close()
     # trials
-    for v, trial in enumerate(_trials(spec), start=2):
-        times = np.arange(trial["frames"]) / spec.rate
+    for v, trial in enumerate(spec.trials(), start=2):
+        times = np.arange(trial.frames) / spec.rate
         sub_times = (times[:, None] + offsets[None, :]).reshape(-1)
-        _, _, geo = _geometry(spec, trial, sub_times)
-        writer = _FrameWriter(out / _media(spec, f"trials/{trial['name']}", cam.name), spec.size,
+        _, _, geo = spec.geometry(trial, sub_times)
+        writer = _FrameWriter(out / _media(spec, f"trials/{trial.name}", cam.name), spec.size,
                               spec.rate, spec.images)
         for i in range(times.size):
             acc = None
@@ -299,11 +382,11 @@ def _render_camera(args) -> str:
 
 
 # ----------------------------------------------------------------------------- truth
-def _truth_trial(spec: SessionSpec, trial: dict, cameras, model, truth: TruthFolder) -> None:
-    times = np.arange(trial["frames"]) / spec.rate
-    _, _, geo = _geometry(spec, trial, times)
-    _, _, full = _geometry(spec, trial, times, worn=False)
-    name = trial["name"]
+def _truth_trial(spec: SessionSpec, trial: Trial, cameras, model, truth: TruthFolder) -> None:
+    times = np.arange(trial.frames) / spec.rate
+    _, _, geo = spec.geometry(trial, times)
+    _, _, full = spec.geometry(trial, times, worn=False)
+    name = trial.name
     labels = list(geo.points)
     pos = np.stack([geo.points[lab] for lab in labels], axis=1)
     write_markers(truth.markers(name), labels, pos)
@@ -382,11 +465,11 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
         markers["sphere_diameter"] = ms.sphere_diameter
         markers["colours"] = {lab: list(rgb) for lab, rgb in ms.colours(subject.landmarks).items()}
     trials = {}
-    for t in _trials(spec):
-        worn = [lab for lab in subject.landmarks if lab not in t["remove"]]
-        trials[t["name"]] = {"static": t["static"], "frames": t["frames"],
-                             "videos": {n: _media(spec, f"trials/{t['name']}", n) for n in names},
-                             "landmarks": worn}
+    for t in spec.trials():
+        worn = [lab for lab in subject.landmarks if lab not in t.remove]
+        trials[t.name] = {"static": t.static, "frames": t.frames,
+                          "videos": {n: _media(spec, f"trials/{t.name}", n) for n in names},
+                          "landmarks": worn}
     return session_document(
         name="synthetic", frame_rate=spec.rate, media="images" if spec.images else "video",
         cameras=names, calibration={n: _media(spec, "calibration", n) for n in names},
@@ -401,48 +484,17 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
 
 
 # ----------------------------------------------------------------------------- API
-def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 100, seed: int = 0,
-                 noise: float = 2.0, markers: str = "aruco", images: bool = False,
-                 static_frames: int = 5, calibration_frames: int = 60, rate: float = 50.0,
-                 blur: float = 0.6, motion_blur: int = 0, supersample: int = 1,
-                 tag_size: float = 0.07, height: float = 1.75, processes: int | None = None,
+def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | None = None,
                  overwrite: bool = False, progress: bool | Callable[[int, int], None] = False,
-                 model=None, calibration_board: BoardSpec | dict | None = None,
-                 floor_board: BoardSpec | dict | None = None) -> Path:
+                 model=None, **options) -> Path:
     """Render a synthetic session folder with complete ground truth.
 
     Parameters
     ----------
     out_dir : str or Path
         The session folder to create (must be empty or absent unless `overwrite`).
-    cameras : int
-        Number of cameras, 2..12, on a ring around the volume (:func:`rig.default_rig`).
-    size : (int, int)
-        Image (width, height), pixels.
-    frames : int
-        Frames of the walking trial.
-    seed : int
-        Seeds the rig's variations, the board motion and the sensor noise.
-    noise : float
-        Gaussian sensor noise, grey levels (0 = none).
-    markers : {"aruco", "colour"}
-        Landmark markers as ArUco tags or coloured spheres (clusters are tags either way).
-    images : bool
-        PNG folders (byte-identical for the same arguments) instead of mp4 videos.
-    static_frames, calibration_frames : int
-        Frames of the static trial and of the calibration footage.
-    rate : float
-        Frame rate, frames per second.
-    blur : float
-        Defocus, Gaussian sigma in pixels (0 = none).
-    motion_blur : int
-        Sub-frames averaged over the exposure (0 or 1 = none).
-    supersample : int
-        Samples per pixel along each axis (1..4).
-    tag_size : float
-        Black-square side of every tag, metres.
-    height : float
-        Subject height, metres.
+    spec : SessionSpec, optional
+        What to render (default: :class:`SessionSpec`'s defaults, the demo session).
     processes : int, optional
         Worker processes (default: up to 2, one camera each at a time).
     overwrite : bool
@@ -451,22 +503,21 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
         True shows a tqdm bar; a callable gets ``(done, total)`` camera-frames.
     model : str or Path, optional
         Model file for the truth (default: the package's lower-limb model).
-    calibration_board, floor_board : BoardSpec or dict, optional
-        The ChArUco boards (keys as in session.toml: squares, square_length,
-        marker_length, dictionary, inverted, legacy); defaults 8 x 6 squares of 75 mm and
-        10 x 7 squares of 120 mm, DICT_5X5_100.
+    **options
+        Fields of :class:`SessionSpec` (``cameras=4, size=(1280, 720), frames=100, seed=0,
+        noise=2.0, markers="aruco", images=False, ...``), replacing those of `spec`.
 
     Returns
     -------
     Path
         The session folder.
+
+    Raises
+    ------
+    SessionError
+        An invalid or unknown option, or a non-empty `out_dir` without `overwrite`.
     """
-    spec = SessionSpec(cameras=cameras, size=tuple(size), frames=frames, static_frames=static_frames,
-                       calibration_frames=calibration_frames, rate=rate, seed=seed, noise=noise,
-                       blur=blur, motion_blur=motion_blur, markers=markers, images=images,
-                       supersample=supersample, tag_size=tag_size, height=height,
-                       **{k: _board(v) for k, v in (("calibration_board", calibration_board),
-                                                    ("floor_board", floor_board)) if v is not None})
+    spec = SessionSpec.from_options(spec, **options)
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -480,12 +531,12 @@ def make_session(out_dir, *, cameras: int = 4, size=(1280, 720), frames: int = 1
     rig = spec.rig()
     truth = TruthFolder(out / "truth")
     write_rig(truth.rig, rig)
-    for trial in _trials(spec):
+    for trial in spec.trials():
         _truth_trial(spec, trial, rig, model_obj, truth)
     _truth_boards(spec, rig, truth)
     write_session(out, _document(spec, rig, model))
 
-    per_camera = 1 + spec.calibration_frames + sum(t["frames"] for t in _trials(spec))
+    per_camera = 1 + spec.calibration_frames + sum(t.frames for t in spec.trials())
     total = per_camera * spec.cameras
     bar = None
     if progress is True:

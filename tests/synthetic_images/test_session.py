@@ -2,6 +2,7 @@
 
 import hashlib
 import tomllib
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from calibration.rig import CameraRig
 from kinematics.io import read_angles_csv
 from kinematics.model import load_model
-from synthetic_images.session import SessionError, make_session
+from synthetic_images.session import SessionError, SessionSpec, make_session
 from synthetic_images.subject import MEDIAL
 
 SMALL = dict(cameras=2, size=(320, 180), frames=3, static_frames=1, calibration_frames=2,
@@ -88,6 +89,19 @@ def test_same_seed_same_bytes(small, tmp_path):
     assert _digest(again) == _digest(small)
     other = make_session(tmp_path / "other", **{**SMALL, "seed": 1})
     assert _digest(other) != _digest(small)
+
+
+def test_spec_or_keywords_give_the_same_session(small, tmp_path):
+    spec = SessionSpec(**{k: v for k, v in SMALL.items() if k != "processes"})
+    assert _digest(make_session(tmp_path / "spec", spec, processes=1)) == _digest(small)
+    assert SessionSpec.from_options(spec, seed=4) == replace(spec, seed=4)
+    board = {"squares": [5, 4], "square_length": 0.1, "marker_length": 0.07, "dictionary": "DICT_4X4_50"}
+    assert SessionSpec(calibration_board=board).calibration_board.squares == (5, 4)
+    assert SessionSpec(floor_board=None).floor_board == SessionSpec().floor_board
+    with pytest.raises(SessionError, match=r"Unknown session option\(s\) 'camera'.*fields of SessionSpec: "
+                                           r"cameras, size, frames"):
+        make_session(tmp_path / "typo", camera=3)
+    assert not (tmp_path / "typo").exists()
 
 
 def test_truth_matches_what_opencv_detects(tmp_path):
