@@ -7,7 +7,7 @@ from kinematics.model import load_model
 from synthetic_images.render import CameraRenderer, finish, point_visibility
 from synthetic_images.rig import WALKWAY, default_rig, rig_azimuth
 from synthetic_images.scene import SceneError, room, volume_centre
-from synthetic_images.session import SessionSpec, _geometry, _trials
+from synthetic_images.session import SessionSpec
 
 
 @pytest.mark.parametrize("n", [2, 4, 7, 12])
@@ -69,8 +69,8 @@ def test_bad_rigs():
 def static_view():
     """The demo's static trial (1280 x 720), frame 0: marker geometry and per-camera truth."""
     spec = SessionSpec()
-    trial = _trials(spec)[0]
-    subject, _, geo = _geometry(spec, trial, np.zeros(1))
+    trial = spec.trials()[0]
+    subject, _, geo = spec.geometry(trial, np.zeros(1))
     cams = spec.rig()
     labels = list(geo.points)
     pos = np.stack([geo.points[lab] for lab in labels], 1)

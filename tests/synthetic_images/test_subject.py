@@ -81,12 +81,12 @@ def test_prints_clear_the_body(static):
     """Every printed tag and cluster plate, at the sizes the session prints them, lies 2 mm or
     more outside every body capsule (a corner inside the body hides the tag's quiet zone), in
     the static pose and through a stride; the PSIS tags included."""
-    from synthetic_images.session import SessionSpec, _geometry, _trials
+    from synthetic_images.session import SessionSpec
 
     spec = SessionSpec()
-    trial = _trials(spec)[0 if static else 1]
+    trial = spec.trials()[0 if static else 1]
     times = np.arange(0, 1 if static else spec.frames, 3) / spec.rate
-    _, _, geo = _geometry(spec, trial, times)
+    _, _, geo = spec.geometry(trial, times)
     assert {"RPSI", "LPSI"} <= {name for name, _, _ in geo.plates}
     for name, T, tex in geo.plates:
         u0, u1, v0, v1 = tex.extent
