@@ -63,15 +63,13 @@ class Processing:
     min_cameras : int
         Fewest cameras that must see a marker for it to be triangulated.
     max_gap : int
-        Longest gap filled, frames (spline and rigid-body fill). 3 frames (60 ms at 50 Hz):
-        on the synthetic walking session the filled samples are off by 2.4 mm RMS with gaps
-        up to 3 frames, 3.4 mm up to 5 and 16 mm up to 10 (the feet move fast in swing).
+        Longest gap filled, frames (spline and rigid-body fill): 3 frames (60 ms at 50 Hz),
+        because the feet move too fast in swing for longer gaps to be filled to a few mm.
     cutoff : float or None
         Low-pass cut-off of the marker trajectories, Hz (4th-order zero-lag Butterworth,
-        Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz: the paths are
-        used for positions and angles, not differentiated, and a 6 Hz filter alone moves the
-        true marker paths of the synthetic walk by 1.5 mm RMS (10 Hz: 0.5 mm, 15 Hz: 0.2 mm)
-        while the triangulation noise it removes is below 1 mm.
+        Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz, because the paths
+        give positions and angles, not derivatives, and a lower cut-off moves the true paths
+        of a walk by more than the triangulation noise it removes.
     workers : int or None
         Detection worker processes (None = all cores).
     """
