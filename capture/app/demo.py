@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.app.pipeline import log, write_json
+from capture.app.text import fmt_number
 from kinematics.validation import MarkerlabError
 
 __all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
@@ -45,19 +46,6 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _truth_markers(path: Path) -> tuple[list[str], np.ndarray]:
-    """truth/<trial>/markers.csv (long table frame,label,x,y,z) -> labels, (n_frames, n_labels, 3)."""
-    raw = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
-    frames = np.asarray(raw["frame"], dtype=int)
-    labels_all = np.asarray(raw["label"]).astype(str)
-    labels = list(dict.fromkeys(labels_all.tolist()))
-    index = {lab: k for k, lab in enumerate(labels)}
-    pos = np.full((frames.max() + 1, len(labels), 3), np.nan)
-    cols = np.array([index[lab] for lab in labels_all])
-    pos[frames, cols] = np.stack([raw["x"], raw["y"], raw["z"]], axis=1)
-    return labels, pos
-
-
 def compare_with_truth(session, trial: str = "walking") -> dict:
     """Errors of a processed synthetic session against its truth (see the module docstring).
 
@@ -72,14 +60,16 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
     from calibration.rig import CameraRig
     from capture.trajectories import MarkerTrajectories
     from kinematics.io import read_angles_csv
+    from synthetic_images.truth import TruthFolder, read_angles, read_markers, read_rig
 
-    truth, out = session.truth, session.output
+    out = session.output
     result: dict = {"calibration": {}, "markers": {}, "joints": {}, "joint_coverage": {}}
-    if truth is None:
+    if session.truth is None:
         return result
+    truth = TruthFolder(session.truth)
     cal_file = out / "calibration.toml"
-    if cal_file.is_file() and (truth / "calibration.toml").is_file():
-        est, true = CameraRig.load(cal_file), CameraRig.load(truth / "calibration.toml")
+    if cal_file.is_file() and truth.rig.is_file():
+        est, true = CameraRig.load(cal_file), read_rig(truth.rig)
         quality = json.loads((out / "calibration.json").read_text()) if (out / "calibration.json").is_file() else {}
         for cam in true:
             if cam.name not in est:
@@ -90,10 +80,10 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
                 "rotation_deg": _rotation_angle_deg(e.rotation_matrix, cam.rotation_matrix),
                 "reprojection_px": quality.get("cameras", {}).get(cam.name, {}).get("rms_px"),
             }
-    tm = truth / trial / "markers.csv"
+    tm = truth.markers(trial)
     mm = out / trial / "markers.csv"
     if tm.is_file() and mm.is_file():
-        labels, true_pos = _truth_markers(tm)
+        labels, true_pos = read_markers(tm)
         traj = MarkerTrajectories.from_csv(mm)
         common = [lab for lab in labels if lab in traj.labels]
         n = min(len(true_pos), traj.n_frames)
@@ -113,9 +103,9 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
             "coverage": {lab: 100.0 * float(ok[:, k].mean()) for k, lab in enumerate(common)},
             "measured": measured,
         }
-    ta, ea = truth / trial / "angles.csv", out / trial / "angles.csv"
+    ta, ea = truth.angles(trial), out / trial / "angles.csv"
     if ta.is_file() and ea.is_file():
-        _, true_cols = read_angles_csv(ta)
+        _, true_cols = read_angles(ta)
         _, est_cols = read_angles_csv(ea)
         from kinematics.model import load_model
 
@@ -144,13 +134,13 @@ def format_table(summary: dict) -> str:
     if cal:
         lines += ["", "calibration         centre (mm)  rotation (deg)  reprojection (px)"]
         for cam, v in cal.items():
-            lines.append(f"  {cam:16s} {_f(v.get('position_mm'), 2):>11s}  {_f(v.get('rotation_deg'), 4):>14s}"
-                         f"  {_f(v.get('reprojection_px'), 3):>17s}")
+            lines.append(f"  {cam:16s} {fmt_number(v.get('position_mm'), 2):>11s}  {fmt_number(v.get('rotation_deg'), 4):>14s}"
+                         f"  {fmt_number(v.get('reprojection_px'), 3):>17s}")
     m = summary.get("markers", {})
     if m:
         cov = m.get("coverage", {}) or {}
         centres = {k: v for k, v in cov.items() if "_c" not in k}
-        lines += ["", f"markers (walking)   RMS {_f(m.get('rms_mm'), 3)} mm, median {_f(m.get('median_mm'), 3)} mm "
+        lines += ["", f"markers (walking)   RMS {fmt_number(m.get('rms_mm'), 3)} mm, median {fmt_number(m.get('median_mm'), 3)} mm "
                       f"over every reconstructed sample",
                   "  % of frames with a position (tag centres / spheres):"]
         row = []
@@ -166,13 +156,9 @@ def format_table(summary: dict) -> str:
         cover = summary.get("joint_coverage", {}) or {}
         lines += ["", "joint angles (walking), RMS error (deg); % of frames with a value"]
         for j, per in joints.items():
-            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {_f(v, 3):>6s}" for a, v in per.items())
+            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {fmt_number(v, 3):>6s}" for a, v in per.items())
                          + (f"  {cover[j]:5.1f} %" if j in cover else ""))
     return "\n".join(lines)
-
-
-def _f(v, digits: int) -> str:
-    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
 def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,
@@ -203,6 +189,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     from capture.app.report import write_report
     from capture.app.session import load_session
     from synthetic_images.session import make_session
+    from synthetic_images.truth import TruthFolder
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -224,7 +211,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     notes = []
     calibration = None
     if importlib.util.find_spec("calibration.rig_calibration") is None:
-        calibration = session.truth / "calibration.toml"
+        calibration = TruthFolder(session.truth).rig
         notes.append("multi-camera calibration is not available in this installation: the pipeline used the "
                      "TRUE calibration, so the calibration rows show no error")
     seconds = {"render": t_render}
@@ -247,7 +234,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
 
     ok = attempt(calibration)
     if not ok and calibration is None and steps[-1] == "calibrate":
-        attempt(session.truth / "calibration.toml")
+        attempt(TruthFolder(session.truth).rig)
     summary = compare_with_truth(session)
     summary["seconds"] = time.perf_counter() - t0
     summary["seconds_per_step"] = seconds

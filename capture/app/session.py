@@ -1,11 +1,12 @@
 """Session folders: ``session.toml`` read and validated, with the paths of everything in it.
 
-A session folder (DESIGN.md) holds ``session.toml`` (schema in ``docs/session.md``, as
-written by :func:`synthetic_images.session.make_session`), the calibration footage, the
-floor-board stills, the trials, and after processing ``output/``. :func:`load_session`
-reads the file, checks every key (unknown keys, missing keys, wrong types and values, and
-files that do not exist are errors whose message names the key, the file and the fix) and
-returns a :class:`Session`.
+A session folder (DESIGN.md) holds ``session.toml`` (schema in ``docs/session.md``), the
+calibration footage, the floor-board stills, the trials, and after processing ``output/``.
+This module is the one reader and writer of that file: :func:`load_session` reads it, checks
+every key (unknown keys, missing keys, wrong types and values, and files that do not exist
+are errors whose message names the key, the file and the fix) and returns a
+:class:`Session`; :func:`session_document` builds its content and :func:`write_session`
+writes it (as :func:`synthetic_images.session.make_session` does for rendered sessions).
 
 Schema (format 1)::
 
@@ -33,14 +34,14 @@ from __future__ import annotations
 
 import colorsys
 import os
-import tomllib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from kinematics.schema import Schema, read_toml
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Processing", "Session", "SessionFileError", "load_session"]
+__all__ = ["Processing", "Session", "SessionFileError", "load_session", "session_document", "write_session"]
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.toml"
@@ -62,15 +63,13 @@ class Processing:
     min_cameras : int
         Fewest cameras that must see a marker for it to be triangulated.
     max_gap : int
-        Longest gap filled, frames (spline and rigid-body fill). 3 frames (60 ms at 50 Hz):
-        on the synthetic walking session the filled samples are off by 2.4 mm RMS with gaps
-        up to 3 frames, 3.4 mm up to 5 and 16 mm up to 10 (the feet move fast in swing).
+        Longest gap filled, frames (spline and rigid-body fill): 3 frames (60 ms at 50 Hz),
+        because the feet move too fast in swing for longer gaps to be filled to a few mm.
     cutoff : float or None
         Low-pass cut-off of the marker trajectories, Hz (4th-order zero-lag Butterworth,
-        Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz: the paths are
-        used for positions and angles, not differentiated, and a 6 Hz filter alone moves the
-        true marker paths of the synthetic walk by 1.5 mm RMS (10 Hz: 0.5 mm, 15 Hz: 0.2 mm)
-        while the triangulation noise it removes is below 1 mm.
+        Winter 2009); None = no filtering. 12 Hz rather than Winter's 6 Hz, because the paths
+        give positions and angles, not derivatives, and a lower cut-off moves the true paths
+        of a walk by more than the triangulation noise it removes.
     workers : int or None
         Detection worker processes (None = all cores).
     """
@@ -200,8 +199,13 @@ class Session:
         return dict(self.floor)
 
     def truth_angles(self, trial: str) -> Path | None:
-        """``truth/<trial>/angles.csv`` of a synthetic session, if any."""
-        return None if self.truth is None else self.truth / trial / "angles.csv"
+        """``truth/<trial>/angles.csv`` of a synthetic session (layout:
+        :class:`synthetic_images.truth.TruthFolder`); None for a recorded session."""
+        if self.truth is None:
+            return None
+        from synthetic_images.truth import TruthFolder
+
+        return TruthFolder(self.truth).angles(trial)
 
     # ------------------------------------------------------------------ fingerprints
     @property
@@ -253,82 +257,22 @@ def _need(path: Path, key: str, source: Path, what: str) -> None:
 # =========================================================================== parsing
 
 
-class _Checker:
-    def __init__(self, path: Path):
-        self.path = path
-
-    def fail(self, key: str, message: str, fix: str) -> SessionFileError:
-        return SessionFileError(f"{self.path}: {key}: {message} Likely fix: {fix}")
-
-    def table(self, value, key: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
-        if not isinstance(value, dict):
-            raise self.fail(key, f"expected a table, got {type(value).__name__} {value!r}.",
-                            f"write it as [{key}] followed by key = value lines.")
-        allowed = list(required) + list(optional)
-        for k in value:
-            if k not in allowed:
-                raise self.fail(f"{key}.{k}" if key != "top level" else k, "unknown key.",
-                                f"check the spelling; the keys allowed in [{key}] are {', '.join(allowed)}.")
-        for k in required:
-            if k not in value:
-                where = k if key == "top level" else f"{key}.{k}"
-                raise self.fail(where, "missing.", f"add {k} = ... to [{key}] (see docs/session.md).")
-        return value
-
-    def string(self, value, key: str, choices: Sequence[str] | None = None) -> str:
-        if not isinstance(value, str) or not value:
-            raise self.fail(key, f"expected a non-empty string, got {value!r}.", f'write {key} = "...".')
-        if choices is not None and value not in choices:
-            raise self.fail(key, f"{value!r} is not one of {', '.join(map(repr, choices))}.",
-                            "use one of the listed values.")
-        return value
-
-    def number(self, value, key: str, *, positive: bool = False, minimum: float | None = None) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {value!r}.", f"write {key} = 1.0 (no quotes).")
-        v = float(value)
-        if positive and not v > 0:
-            raise self.fail(key, f"expected a positive number, got {value!r}.", "give a value > 0.")
-        if minimum is not None and v < minimum:
-            raise self.fail(key, f"expected at least {minimum:g}, got {value!r}.", f"give a value >= {minimum:g}.")
-        return v
-
-    def integer(self, value, key: str, minimum: int | None = None) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"expected a whole number, got {value!r}.", f"write {key} = 1 (no quotes).")
-        if minimum is not None and value < minimum:
-            raise self.fail(key, f"expected at least {minimum}, got {value!r}.", f"give a value >= {minimum}.")
-        return int(value)
-
-    def boolean(self, value, key: str) -> bool:
-        if not isinstance(value, bool):
-            raise self.fail(key, f"expected true or false, got {value!r}.", f"write {key} = true or false.")
-        return value
-
-    def names(self, value, key: str) -> tuple[str, ...]:
-        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise self.fail(key, f"expected a list of names, got {value!r}.", f'write {key} = ["a", "b"].')
-        dup = sorted({v for v in value if value.count(v) > 1})
-        if dup:
-            raise self.fail(key, f"{', '.join(dup)} listed more than once.", "list each name once.")
-        return tuple(value)
-
-    def per_camera(self, value, key: str, cameras: Sequence[str], root: Path) -> dict:
-        table = self.table(value, key, list(cameras))
-        out = {}
-        for cam in cameras:
-            rel = self.string(table[cam], f"{key}.{cam}")
-            out[cam] = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
-        return out
-
-    def pair(self, value, key: str) -> tuple[int, int]:
-        if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-            raise self.fail(key, f"expected two whole numbers [nx, ny], got {value!r}.", f"write {key} = [8, 6].")
-        return int(value[0]), int(value[1])
+def _checker(toml: Path) -> Schema:
+    """The checker of session.toml's keys (messages name each key by its dotted path)."""
+    return Schema(toml, SessionFileError, key_paths=True, docs="docs/session.md")
 
 
-def _board(c: _Checker, value, key: str):
+def _per_camera(c: Schema, value, key: str, cameras: Sequence[str], root: Path) -> dict:
+    """``<camera> = "relative/path"`` for every camera, resolved against the session folder."""
+    table = c.table(value, key, list(cameras))
+    out = {}
+    for cam in cameras:
+        rel = c.string(table[cam], f"{key}.{cam}")
+        out[cam] = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
+    return out
+
+
+def _board(c: Schema, value, key: str):
     from calibration.boards import CharucoBoard
 
     b = c.table(value, key, ["type", "squares", "square_length", "marker_length", "dictionary"],
@@ -359,7 +303,7 @@ def colour_range(rgb, tolerance: float = COLOUR_HUE_TOLERANCE):
                        value=(max(0.0, 255 * v * 0.2), 255.0))
 
 
-def _markers(c: _Checker, value) -> tuple[str, str, dict, dict]:
+def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
     m = c.table(value, "markers", ["kind", "dictionary", "ids"],
                 ["tag_size", "tag_border", "tag_sizes", "sphere_diameter", "colours"])
     kind = c.string(m["kind"], "markers.kind", ["aruco", "colour"])
@@ -433,28 +377,45 @@ def load_session(path) -> Session:
     Raises
     ------
     SessionFileError
-        No session.toml; invalid TOML; unknown, missing or mistyped keys; files that do
-        not exist. The message names the file, the key and the fix.
+        No session.toml; a file that is not UTF-8 text; invalid TOML; unknown, missing or
+        mistyped keys; files that do not exist. The message names the file, the key and the
+        fix. A UTF-8 byte-order mark (as Windows Notepad writes) is accepted.
     """
+    toml = _session_file(path)
+    root = toml.parent.resolve()
+    doc = read_toml(toml, what="session file", error=SessionFileError)
+    c = _checker(toml)
+    c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
+                               "static_trial"], ["model", "synthetic"])
+    name, rate = _session_table(c, doc["session"], root)
+    cameras, calibration, floor = _cameras(c, doc["cameras"], root)
+    calibration_board = _board(c, doc["calibration_board"], "calibration_board")
+    floor_board = _board(c, doc["floor_board"], "floor_board")
+    kind, dictionary, ids, colours = _markers(c, doc["markers"])
+    trials, landmarks, static = _trials(c, doc["trials"], doc["static_trial"], cameras, root)
+    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
+                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
+                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
+                   landmarks=landmarks, model_path=_model_path(c, doc.get("model"), root),
+                   truth=_truth(c, doc.get("synthetic"), root), document=doc)
+
+
+def _session_file(path) -> Path:
+    """The session.toml of a session folder (or the file itself); it must exist."""
     p = Path(path)
     toml = p / SESSION_FILE if p.is_dir() or p.suffix != ".toml" else p
-    root = toml.parent.resolve()
     if not toml.is_file():
         if not toml.parent.exists():
             raise SessionFileError(f"Session folder {toml.parent} does not exist. Likely fix: check the "
                                    "path, or make a session with `markerlab synth FOLDER`.")
         raise SessionFileError(f"No {SESSION_FILE} in {toml.parent}. Likely fix: give the session folder "
                                f"(the one holding {SESSION_FILE}; see docs/session.md), or write one.")
-    try:
-        doc = tomllib.loads(toml.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise SessionFileError(f"{toml} is not valid TOML: {exc}. Likely fix: correct that line.") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionFileError(f"Cannot read {toml}: {exc}.") from None
-    c = _Checker(toml)
-    c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
-                               "static_trial"], ["model", "synthetic"])
-    s = c.table(doc["session"], "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
+    return toml
+
+
+def _session_table(c: Schema, value, root: Path) -> tuple[str, float]:
+    """``[session]``: the name (default: the folder's) and the frame rate."""
+    s = c.table(value, "session", ["format", "frame_rate"], ["name", "media", "synthetic"])
     fmt = c.integer(s["format"], "session.format")
     if fmt != FORMAT_VERSION:
         raise c.fail("session.format", f"this markerlab reads format {FORMAT_VERSION}, the file says {fmt}.",
@@ -465,19 +426,24 @@ def load_session(path) -> Session:
         c.string(s["media"], "session.media", ["video", "images"])
     if "synthetic" in s:
         c.boolean(s["synthetic"], "session.synthetic")
+    return name, rate
 
-    cams = c.table(doc["cameras"], "cameras", ["names", "calibration", "floor"])
+
+def _cameras(c: Schema, value, root: Path) -> tuple[tuple[str, ...], dict, dict]:
+    """``[cameras]``: the names, in order, and each camera's calibration footage and floor still."""
+    cams = c.table(value, "cameras", ["names", "calibration", "floor"])
     cameras = c.names(cams["names"], "cameras.names")
     if not cameras:
         raise c.fail("cameras.names", "no cameras listed.", 'list them: names = ["cam_00", "cam_01"].')
-    calibration = c.per_camera(cams["calibration"], "cameras.calibration", cameras, root)
-    floor = c.per_camera(cams["floor"], "cameras.floor", cameras, root)
+    calibration = _per_camera(c, cams["calibration"], "cameras.calibration", cameras, root)
+    floor = _per_camera(c, cams["floor"], "cameras.floor", cameras, root)
+    return cameras, calibration, floor
 
-    calibration_board = _board(c, doc["calibration_board"], "calibration_board")
-    floor_board = _board(c, doc["floor_board"], "floor_board")
-    kind, dictionary, ids, colours = _markers(c, doc["markers"])
 
-    trials_raw = doc["trials"]
+def _trials(c: Schema, trials_raw, static_trial, cameras: Sequence[str], root: Path
+            ) -> tuple[dict, dict, str]:
+    """``[trials.<name>]`` and ``static_trial``: each trial's videos and landmarks, and the
+    static trial (which must not say ``static = false``)."""
     if not isinstance(trials_raw, dict) or not trials_raw:
         raise c.fail("trials", "no trials.", "add a [trials.<name>] table per trial (see docs/session.md).")
     trials, landmarks, static_flags = {}, {}, {}
@@ -488,38 +454,132 @@ def load_session(path) -> Session:
         if "frames" in t:
             c.integer(t["frames"], f"{key}.frames", minimum=1)
         landmarks[tname] = c.names(t.get("landmarks", []), f"{key}.landmarks")
-        trials[tname] = c.per_camera(t["videos"], f"{key}.videos", cameras, root)
-    static = c.string(doc["static_trial"], "static_trial")
+        trials[tname] = _per_camera(c, t["videos"], f"{key}.videos", cameras, root)
+    static = c.string(static_trial, "static_trial")
     if static not in trials:
         raise c.fail("static_trial", f"{static!r} is not one of the trials ({', '.join(trials)}).",
                      "name the static (standing) trial's [trials.<name>] table.")
     if "static" in trials_raw[static] and not static_flags[static]:
         raise c.fail(f"trials.{static}.static", "is false, but static_trial names this trial.",
                      f"set static = true in [trials.{static}], or name another static trial.")
+    return trials, landmarks, static
 
-    model_path = None
-    if "model" in doc:
-        mt = c.table(doc["model"], "model", ["file"])
-        f = c.string(mt["file"], "model.file")
-        if f != "default":
-            model_path = (root / f).resolve()
-            if not model_path.is_file():
-                raise c.fail("model.file", f"the model file {model_path} does not exist.",
-                             'correct the path (relative to the session folder) or write file = "default".')
-    truth = None
-    if "synthetic" in doc:
-        syn = c.table(doc["synthetic"], "synthetic", [],
-                      ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
-                       "truth"])
-        for k in ("noise", "blur", "height", "calibration_duration"):
-            if k in syn:
-                c.number(syn[k], f"synthetic.{k}", minimum=0.0)
-        for k in ("seed", "motion_blur", "supersample"):
-            if k in syn:
-                c.integer(syn[k], f"synthetic.{k}", minimum=0)
-        if "truth" in syn:
-            truth = root / c.string(syn["truth"], "synthetic.truth")
-    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
-                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
-                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
-                   landmarks=landmarks, model_path=model_path, truth=truth, document=doc)
+
+def _model_path(c: Schema, value, root: Path) -> Path | None:
+    """``[model]``: the model file (None = the default model); it must exist."""
+    if value is None:
+        return None
+    mt = c.table(value, "model", ["file"])
+    f = c.string(mt["file"], "model.file")
+    if f == "default":
+        return None
+    model_path = (root / f).resolve()
+    if not model_path.is_file():
+        raise c.fail("model.file", f"the model file {model_path} does not exist.",
+                     'correct the path (relative to the session folder) or write file = "default".')
+    return model_path
+
+
+def _truth(c: Schema, value, root: Path) -> Path | None:
+    """``[synthetic]`` (rendered sessions): its values checked, and the truth folder."""
+    if value is None:
+        return None
+    syn = c.table(value, "synthetic", [],
+                  ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
+                   "truth"])
+    for k in ("noise", "blur", "height", "calibration_duration"):
+        if k in syn:
+            c.number(syn[k], f"synthetic.{k}", minimum=0.0)
+    for k in ("seed", "motion_blur", "supersample"):
+        if k in syn:
+            c.integer(syn[k], f"synthetic.{k}", minimum=0)
+    return root / c.string(syn["truth"], "synthetic.truth") if "truth" in syn else None
+
+
+# =========================================================================== writing
+
+
+def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], floor: Mapping[str, str],
+                     calibration_board: Mapping, floor_board: Mapping, markers: Mapping,
+                     trials: Mapping[str, Mapping], static_trial: str, frame_rate: float,
+                     name: str | None = None, media: str | None = None, model: str = "default",
+                     synthetic: Mapping | None = None) -> dict:
+    """The content of a session.toml (schema in the module docstring and ``docs/session.md``).
+
+    Parameters
+    ----------
+    cameras : sequence of str
+        Camera names, in order.
+    calibration, floor : mapping camera -> str
+        Calibration footage (video file or image folder) and floor-board still of each
+        camera, relative to the session folder.
+    calibration_board, floor_board : mapping
+        ChArUco boards: squares, square_length, marker_length (metres), dictionary, and
+        optionally inverted, legacy (``type = "charuco"`` is added).
+    markers : mapping
+        The ``[markers]`` table: kind, dictionary, ids, and the optional keys of its kind.
+    trials : mapping trial -> mapping
+        Per trial ``videos`` (camera -> relative path) and optionally ``static``, ``frames``
+        and ``landmarks``, in file order.
+    static_trial : str
+        The static (standing) trial.
+    frame_rate : float
+        Frames per second.
+    name, media : str, optional
+        Session name; ``"video"`` or ``"images"``.
+    model : str
+        The model file, relative to the session folder, or ``"default"``.
+    synthetic : mapping, optional
+        The ``[synthetic]`` table of a rendered session (it also sets ``session.synthetic``).
+
+    Returns
+    -------
+    dict
+        Tables in schema order, ready for :func:`write_session`.
+    """
+    session = {"format": FORMAT_VERSION}
+    if name is not None:
+        session["name"] = name
+    session["frame_rate"] = float(frame_rate)
+    if media is not None:
+        session["media"] = media
+    if synthetic is not None:
+        session["synthetic"] = True
+    doc = {
+        "session": session,
+        "cameras": {"names": list(cameras), "calibration": dict(calibration), "floor": dict(floor)},
+        "calibration_board": {"type": "charuco", **calibration_board},
+        "floor_board": {"type": "charuco", **floor_board},
+        "markers": dict(markers),
+        "trials": {t: {k: spec[k] for k in ("static", "frames", "videos", "landmarks") if k in spec}
+                   for t, spec in trials.items()},
+        "static_trial": static_trial,
+        "model": {"file": str(model)},
+    }
+    if synthetic is not None:
+        doc["synthetic"] = dict(synthetic)
+    return doc
+
+
+def write_session(path, document: Mapping) -> Path:
+    """Write a session.toml (atomic: a finished file appears, or none).
+
+    Parameters
+    ----------
+    path : str or Path
+        The session folder (the file is ``<path>/session.toml``), or the .toml file itself.
+    document : mapping
+        The content, as :func:`session_document` builds it.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    import tomli_w
+
+    from kinematics.files import atomic_write_text
+
+    p = Path(path)
+    toml = p if p.suffix == ".toml" else p / SESSION_FILE
+    return atomic_write_text(toml, tomli_w.dumps(document))
