@@ -33,6 +33,15 @@ What is rendered, and how:
   ``1 / supersample`` px in a pattern that repeats from pixel to pixel and bias corner
   positions by up to ``1 / (2 supersample)`` px, while jitter turns that into small
   independent noise. The true corners are :func:`board_corners`.
+* **Spheres through a lens** (:func:`render_spheres`): spheres seen by a
+  :class:`~calibration.camera.Camera`, its distortion included. Every sub-pixel sample is
+  back-projected through the camera (``Camera.undistort``) and its ray intersected with the
+  spheres analytically, so a sphere's silhouette is the true section of its tangent cone,
+  distorted by the lens: the shift of the silhouette's centre away from the image of the
+  sphere's centre (perspective) and the lens distortion are both in the image, as a real camera
+  records them. :func:`sphere_outline` is that silhouette's exact outline (the projected
+  tangent circle) and :func:`polygon_centroid_area` its centroid and area: the references of
+  the sphere-centre correction (:func:`capture.blobs.correct_sphere_centres`).
 """
 
 from __future__ import annotations
@@ -48,8 +57,8 @@ from synthetic_images.render import RenderError
 
 __all__ = [
     "UNIT_SQUARE", "board_cells", "board_corners", "board_homography", "board_view", "homography_to",
-    "project_board", "random_tag_corners", "render_board", "render_discs", "render_tags", "tag_bits",
-    "tag_corners",
+    "polygon_centroid_area", "project_board", "random_tag_corners", "render_board", "render_discs",
+    "render_spheres", "render_tags", "sphere_outline", "tag_bits", "tag_corners",
 ]
 
 #: The tag's corners in tag coordinates (4, 2), OpenCV's order (clockwise from the top-left).
@@ -463,3 +472,138 @@ def board_view(board, *, px_per_square: float, tilt_deg: float, size=(960, 540),
         centre -= np.array([board.square_length, board.square_length, 0.0])
     t = np.array([0.0, 0.0, distance]) - R @ centre
     return board_homography(K, R, t), K, R, t
+
+
+# --------------------------------------------------------------------------- spheres through a lens
+
+
+def render_spheres(camera, spheres, *, background=(40, 40, 40), supersample: int = 6,
+                   noise: float = 0.0, seed: int = 0, shading: float = 0.3) -> np.ndarray:
+    """Render spheres seen by a camera (its lens model included) into a uint8 BGR image.
+
+    Parameters
+    ----------
+    camera : calibration.camera.Camera
+        Intrinsics, distortion and pose; the image has the camera's size.
+    spheres : list of (centre (3,), radius, bgr (3,))
+        Centre in lab metres, radius in metres, colour on 0..255. Nearer spheres hide farther
+        ones (painter's order).
+    background : (3,) float
+        BGR colour of the image outside the spheres, 0..255.
+    supersample : int
+        Point samples per pixel side (each back-projected through the lens).
+    noise : float
+        Standard deviation of Gaussian noise added to every pixel, grey levels.
+    seed : int
+        Seed of the noise.
+    shading : float
+        Lambertian darkening towards the rim, lit from the camera: colour * (1 - shading *
+        (1 - cos)), cos the cosine between the surface normal and the ray; the silhouette is
+        unchanged.
+
+    Returns
+    -------
+    ndarray of shape (height, width, 3), uint8
+    """
+    w, h = camera.size
+    img = np.empty((h, w, 3))
+    img[:] = np.asarray(background, float)
+    C = camera.center
+    order = sorted(range(len(spheres)), key=lambda k: -np.linalg.norm(spheres[k][0] - C))
+    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
+    for k in order:                                      # far to near: painter's order
+        S, r, bgr = spheres[k]
+        S = np.asarray(S, float)
+        u, v = camera.project(S)
+        dist = np.linalg.norm(S - C)
+        f = camera.matrix[0, 0]
+        rad = 1.6 * f * r / np.sqrt(max(dist ** 2 - r ** 2, 1e-12)) + 3
+        x0, y0 = max(int(u - rad), 0), max(int(v - rad), 0)
+        x1, y1 = min(int(u + rad) + 2, w), min(int(v + rad) + 2, h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        ys, xs = np.mgrid[y0:y1, x0:x1].astype(float)
+        sx, sy = np.broadcast_arrays(xs[..., None, None] + offs[None, :],
+                                     ys[..., None, None] + offs[:, None])
+        xy = camera.undistort(np.stack([sx.reshape(-1), sy.reshape(-1)], axis=-1), tol_px=1e-9)
+        d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ camera.rotation_matrix
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        q = S - C
+        along = d @ q
+        miss2 = q @ q - along ** 2
+        hit = (along > 0) & (miss2 < r * r)
+        cos = np.sqrt(np.clip(1.0 - miss2 / (r * r), 0.0, 1.0))
+        gain = (1.0 - shading * (1.0 - cos))[:, None] * np.asarray(bgr, float)
+        patch = img[y0:y1, x0:x1]
+        base = np.broadcast_to(patch[:, :, None, None, :], sx.shape + (3,)).reshape(-1, 3)
+        samples = np.where(hit[:, None], gain, base).reshape(sx.shape + (3,))
+        img[y0:y1, x0:x1] = samples.mean(axis=(2, 3))
+    if noise:
+        img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def sphere_outline(camera, centre, radius, n: int = 4096) -> np.ndarray:
+    """The exact outline of a sphere's silhouette: its tangent circle projected through the lens.
+
+    Parameters
+    ----------
+    camera : calibration.camera.Camera
+    centre : array_like of shape (3,)
+        Sphere centre, lab metres.
+    radius : float
+        Metres.
+    n : int
+        Points on the outline.
+
+    Returns
+    -------
+    ndarray of shape (n, 2)
+        Distorted pixels, in order round the outline.
+
+    Notes
+    -----
+    The rays from the camera centre ``C`` tangent to a sphere of radius ``r`` at distance ``D``
+    touch it on a circle of radius ``r cos(alpha)`` centred ``D - r sin(alpha)`` from ``C``
+    along the axis, ``sin(alpha) = r / D``.
+    """
+    C = camera.center
+    q = np.asarray(centre, float) - C
+    D = np.linalg.norm(q)
+    axis = q / D
+    a = np.cross(axis, [0.0, 0.0, 1.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(axis, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(axis, a)
+    sin_a = radius / D
+    cos_a = np.sqrt(1 - sin_a ** 2)
+    centre_t = C + axis * (D - radius * sin_a)
+    rho = radius * cos_a
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pts = centre_t + rho * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
+    return camera.project(pts)
+
+
+def polygon_centroid_area(poly) -> tuple[np.ndarray, float]:
+    """Centroid and area of a closed polygon (shoelace formulas).
+
+    Parameters
+    ----------
+    poly : array_like of shape (n, 2)
+        Vertices in order (either orientation), pixels.
+
+    Returns
+    -------
+    centroid : ndarray of shape (2,)
+        Pixels.
+    area : float
+        Pixels squared.
+    """
+    x, y = np.asarray(poly, float).T
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    cx = ((x + xn) * cross).sum() / (6 * area)
+    cy = ((y + yn) * cross).sum() / (6 * area)
+    return np.array([cx, cy]), abs(area)

@@ -1,11 +1,11 @@
-"""Sphere blobs on exact renders of spheres through a distorting lens (tests/capture/render_spheres.py)."""
+"""Sphere blobs on exact renders of spheres through a distorting lens (synthetic_images.exact)."""
 
 import numpy as np
 import pytest
 
 from calibration.camera import Camera
 from capture.blobs import BlobError, Blobs, BlobTable, correct_sphere_centres, detect_blobs
-from tests.capture.render_spheres import polygon_centroid_area, render_spheres, silhouette_outline
+from synthetic_images.exact import polygon_centroid_area, render_spheres, sphere_outline
 
 K_WIDE = np.array([[700.0, 0, 640], [0, 700, 360], [0, 0, 1]])
 DIST = [-0.2, 0.04, 0.0005, -0.0005, 0.0]
@@ -44,7 +44,7 @@ def test_perspective_correction_matches_the_exact_silhouette():
                    for u, v, d in ((100, 80, 0.8), (1180, 640, 0.5), (640, 360, 1.0), (300, 600, 0.7))]
         spheres += [(_on_ray(cam, rng.uniform([0, 0], [1280, 720]), rng.uniform(0.4, 4)), 0.0125, None)
                     for _ in range(20)]
-        outlines = [polygon_centroid_area(silhouette_outline(cam, S, r)) for S, r, _ in spheres]
+        outlines = [polygon_centroid_area(sphere_outline(cam, S, r)) for S, r, _ in spheres]
         cen = np.array([c for c, _ in outlines])
         area = np.array([a for _, a in outlines])
         truth = cam.project(np.array([S for S, _, _ in spheres]))
@@ -69,7 +69,7 @@ def test_many_spheres_sub_pixel_centres():
     assert err.max() < 0.025                            # px (measured 0.012)
     err_plain, _ = _nearest_error(plain.centres, truth)
     assert np.sqrt(np.mean(err ** 2)) < 0.7 * np.sqrt(np.mean(err_plain ** 2))   # correction helps
-    area = np.array([polygon_centroid_area(silhouette_outline(cam, S, r))[1] for S, r, _ in spheres])
+    area = np.array([polygon_centroid_area(sphere_outline(cam, S, r))[1] for S, r, _ in spheres])
     # coverage-weighted area; the shaded rim unmixes a little low (measured -5 .. -7 %)
     np.testing.assert_allclose(found.areas, area[idx], rtol=0.1)
 
