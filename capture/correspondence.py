@@ -11,7 +11,10 @@ systems call reconstruction; Hartley & Zisserman 2004, ch. 9-12):
    pixels of its camera) and whose rays meet in front of both cameras.
 2. **Support.** Each candidate pair's ray midpoint is projected into every other camera; the
    nearest blob of that frame and group within ``support_px`` joins the candidate's set.
-   The same marker found from several camera pairs gives the same set, kept once.
+   The same marker found from several camera pairs gives the same set, kept once. The pair
+   without its support is kept as a fallback: a blob near the projection may be another
+   marker's, in front of this one on the line of sight of a camera that does not see it
+   (in a static trial, in every frame), and then belongs to that marker.
 3. **Triangulation** of every candidate set at once with :func:`capture.triangulation.triangulate`
    (DLT + Gauss-Newton, outlying views dropped); sets whose reprojection error exceeds
    ``max_error_px`` are discarded.
@@ -22,7 +25,8 @@ systems call reconstruction; Hartley & Zisserman 2004, ch. 9-12):
    the greedy one in that order (accept the best candidate, drop every candidate sharing one
    of its blobs, repeat), computed in rounds over all frames at once: every candidate that is
    the best of every blob it uses is accepted in a round, which gives exactly the sequential
-   greedy result.
+   greedy result. The fallbacks of step 2 come after all other candidates: a pair is taken
+   without its support only when no other candidate wanted its two blobs.
 
 A **ghost** is a point built from blobs of different markers. Ghosts that survive step 4 come
 from blobs whose own marker is seen by one camera only (its other views hidden); they are
@@ -277,10 +281,11 @@ def _support(rig, cams, X: np.ndarray, key: np.ndarray, k: int, support_px: floa
     return out
 
 
-def _candidate_sets(rig, cams, epipolar_px, support_px) -> np.ndarray:
-    """Unique candidate view sets (n, C) of table rows (-1 = view not used)."""
+def _candidate_sets(rig, cams, epipolar_px, support_px) -> tuple[np.ndarray, np.ndarray]:
+    """Unique candidate view sets (n, C) of table rows (-1 = view not used), and whether each is
+    a supported pair's fallback without its support (bool (n,))."""
     C = len(rig)
-    sets = []
+    sets, fallbacks = [], []
     for i in range(C):
         for j in range(i + 1, C):
             a, b, X = _pair_candidates(rig, cams, i, j, epipolar_px)
@@ -290,19 +295,25 @@ def _candidate_sets(rig, cams, epipolar_px, support_px) -> np.ndarray:
             v[:, i] = cams[i].rows[a]
             v[:, j] = cams[j].rows[b]
             key = cams[i].key[a]
+            bare = v.copy()
             for k in range(C):
                 if k not in (i, j):
                     v[:, k] = _support(rig, cams, X, key, k, support_px)
             sets.append(v)
+            # the pair on its own too, where a support blob may be another marker's (one in front
+            # of this marker on the line of sight of a camera that cannot see it)
+            fallbacks.append(bare[(v >= 0).sum(axis=1) > 2])
     if not sets:
-        return np.zeros((0, C), np.int64)
-    sets = np.concatenate(sets)
-    # the same set found from several camera pairs: keep one (rows hashed to one int64 each)
+        return np.zeros((0, C), np.int64), np.zeros(0, bool)
+    n_first = sum(len(v) for v in sets)
+    sets = np.concatenate(sets + fallbacks)
+    # the same set found from several camera pairs: keep one (rows hashed to one int64 each),
+    # a set found with its support before the same set as a fallback
     weights = np.random.default_rng(0).integers(1, 2 ** 62, C, dtype=np.int64) | 1
     with np.errstate(over="ignore"):
         h = (sets + 1) @ weights
     _, first = np.unique(h, return_index=True)
-    return sets[first]
+    return sets[first], first >= n_first
 
 
 def _greedy_assignment(views: np.ndarray, rank: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -405,14 +416,16 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
     n_groups = len(blobs[0].groups)
     slices = [t.frame_slices() for t in blobs]
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in blobs])])
-    parts = []
+    parts, fallback = [], []
     for f0 in range(0, max(n_frames, 1), int(chunk_frames)):   # chunks of frames, not frames
         f1 = min(f0 + int(chunk_frames), n_frames)
         cams = [_chunk(cam, t, s[f0], s[f1], f0, n_groups) for cam, t, s in zip(rig, blobs, slices)]
-        views = _candidate_sets(rig, cams, epipolar_px, support_px)
+        views, fb = _candidate_sets(rig, cams, epipolar_px, support_px)
         if len(views):
             parts.append(views)
+            fallback.append(fb)
     views = np.concatenate(parts) if parts else np.zeros((0, C), np.int64)
+    fallback = np.concatenate(fallback) if fallback else np.zeros(0, bool)
     obs = np.full((C, len(views), 2), np.nan)
     for c, t in enumerate(blobs):
         has = views[:, c] >= 0
@@ -422,13 +435,15 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
     views = np.where(tri.used.T, views, -1)
     ok = np.isfinite(tri.points[:, 0]) & (tri.reprojection_error <= max_error_px) & \
         (tri.n_cameras >= min_cameras)
-    # rank: more views, fewer competitors, smaller error
+    # rank: more views, fewer competitors (among the candidates that are not fallbacks), smaller
+    # error; the fallbacks after all others, for the blobs no other candidate took
     gid = np.where(views >= 0, views + offsets[:C], offsets[-1])
-    usage = np.bincount(gid[ok].ravel(), minlength=offsets[-1] + 1)
+    usage = np.bincount(gid[ok & ~fallback].ravel(), minlength=offsets[-1] + 1)
     usage[-1] = 1
     conflicts = (usage[gid] - 1).sum(axis=1)
     cand = np.flatnonzero(ok)
-    order = np.lexsort((tri.reprojection_error[cand], conflicts[cand], -tri.n_cameras[cand]))
+    order = np.lexsort((tri.reprojection_error[cand], conflicts[cand], -tri.n_cameras[cand],
+                        fallback[cand]))
     rank = np.empty(len(cand), np.int64)
     rank[order] = np.arange(len(cand))
     acc = cand[_greedy_assignment(views[cand], rank, offsets)]

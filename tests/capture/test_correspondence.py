@@ -44,7 +44,7 @@ def test_exact_blobs_give_every_marker_and_no_ghost():
     scene, rig, tables, ids, pts = _forty(noise=0.0, dropout=0.0)
     assert len(scene.labels) == 40
     truth, ghosts, missed = _scores(scene, tables, ids, pts)
-    assert ghosts == 0 and missed < 0.004           # measured: 0 ghosts, 0.18 % missed
+    assert ghosts == 0 and missed < 0.004           # measured: 0 ghosts, 0.03 % missed
     err = np.linalg.norm(pts.points - scene.positions[pts.frame, truth], axis=1)
     # exact blobs give exact points, but for merged blobs split with 0.25 px error
     exact = err < 1e-6
@@ -56,11 +56,11 @@ def test_ghosts_and_misses_with_40_identical_markers(seed):
     """The issue's figure: 40 identical markers, 4 cameras, 0.3 px noise, body occlusion."""
     scene, rig, tables, ids, pts = _forty(seed)
     truth, ghosts, missed = _scores(scene, tables, ids, pts)
-    assert ghosts < 0.005                           # share of points (measured 0.13, 0.05 %)
-    assert missed < 0.01                            # share of markers seen twice (0.25 %)
+    assert ghosts < 0.005                           # share of points (measured 0.15, 0.23 %)
+    assert missed < 0.01                            # share of markers seen twice (0.20, 0.28 %)
     ok = truth >= 0
     err = np.linalg.norm(pts.points[ok] - scene.positions[pts.frame[ok], truth[ok]], axis=1)
-    assert np.sqrt(np.mean(err ** 2)) < 1.2e-3      # metres (measured 1.00, 1.04 mm)
+    assert np.sqrt(np.mean(err ** 2)) < 1.2e-3      # metres (measured 1.02, 1.05 mm)
     # the points are what the triangulation makes of their views
     obs = np.full((len(rig), len(pts), 2), np.nan)
     for c, t in enumerate(tables):
@@ -104,6 +104,25 @@ def test_spurious_blobs_add_ghosts():
     pts = reconstruct_frames(rig, tables)
     truth, ghosts, missed = _scores(scene, tables, ids, pts)
     assert 0.005 < ghosts < 0.03 and missed < 0.02   # measured 1.1 % ghosts, 0.8 % missed
+
+
+def test_a_marker_behind_another_is_found_from_its_other_views():
+    """Marker A is seen by cameras 0 and 1 only: camera 2 sees marker B in front of it, on the
+    same line of sight, so B's blob is where A would project. A's pair of views is supported by
+    B's blob in camera 2; B's own point takes that blob, and A is reconstructed from its pair."""
+    rig = S.rig()
+    B = np.array([0.3, -0.2, 1.0])
+    A = B + 0.15 * (B - rig[2].center) / np.linalg.norm(B - rig[2].center)   # behind B for cam 2
+    assert np.linalg.norm(rig[2].project(A) - rig[2].project(B)) < 1e-6
+    tables = []
+    for c, cam in enumerate(rig):
+        pts = [B] + ([A] if c in (0, 1) else [])
+        tables.append(BlobTable(np.zeros(len(pts), np.int64), cam.project(np.array(pts)), n_frames=1))
+    got = reconstruct_frames(rig, tables)
+    assert len(got) == 2
+    d = np.linalg.norm(got.points[:, None] - np.array([A, B])[None], axis=-1)
+    assert d.min(axis=0).max() < 1e-6                              # both, exact
+    np.testing.assert_array_equal(np.sort(got.n_views), [2, 4])
 
 
 def test_residuals_are_ray_distances():
