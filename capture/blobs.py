@@ -9,9 +9,15 @@ marker candidate, kept with its group index; which marker it is is decided later
 
 Centres
 -------
-- A round blob's centre is the coverage-weighted centroid of :mod:`capture.colour` (its
-  silhouette filled, the one-pixel boundary band weighted by the unmixed fraction of marker
-  colour): a few hundredths of a pixel for an area-sampled disc.
+- A round blob's centre is a coverage-weighted centroid, as in :mod:`capture.colour`: its
+  silhouette filled, and each pixel of the boundary band weighted by the fraction of marker
+  colour in it, from unmixing the pixel between the marker's and the background's colours
+  (``p = alpha m + (1 - alpha) b``, least squares; Porter & Duff 1984). A sphere is shaded:
+  its rim is darker on the side away from the light, so ``m`` and ``b`` are taken locally, the
+  mean colour of the blob's inner pixels and of the background ring within two pixels of each
+  band pixel; one colour for the whole blob would weigh the dark side's rim too little and move
+  the centre towards the light by a few tenths of a pixel. A few hundredths of a pixel for an
+  area-sampled disc.
 - **Perspective correction.** A sphere's silhouette is the section of the cone of rays
   tangent to it, an ellipse whose centre is not the image of the sphere's centre: for a sphere
   of angular radius ``alpha`` seen at ``theta`` off the optical axis, the ellipse centre lies at
@@ -34,6 +40,7 @@ Centres
 
 References: Kasa I (1976) A circle fitting procedure and its error analysis, IEEE Trans.
 Instrum. Meas. 25:8-14. Hartley R, Zisserman A (2004) Multiple View Geometry, 2nd ed.
+Porter T, Duff T (1984) Compositing digital images, SIGGRAPH Comput. Graph. 18:253-259.
 
 Conventions: pixels, x = column, y = row, origin at the centre of the top-left pixel
 (OpenCV); images are BGR uint8 (floats on 0..255 are rounded; a grey image is taken as
@@ -49,7 +56,7 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
-from capture.colour import DEFAULT_COLOURS, ColourRange, _blob_centre
+from capture.colour import DEFAULT_COLOURS, ColourRange
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -67,11 +74,12 @@ class BlobError(MarkerlabError):
 
 
 #: Colour groups for sphere markers: the painted colours of :data:`capture.colour.DEFAULT_COLOURS`,
-#: ``white`` (unsaturated and bright: white spheres under room light) and ``bright`` (any
-#: colour, very bright: retro-reflective spheres under ring lights, on a dark image).
+#: ``white`` (unsaturated and light: white spheres under room light, their shaded side
+#: included, against a darker background) and ``bright`` (any colour, very bright:
+#: retro-reflective spheres under ring lights, on a dark image).
 SPHERE_COLOURS: dict[str, ColourRange] = {
     **DEFAULT_COLOURS,
-    "white": ColourRange((0, 180), (0, 70), (150, 255)),
+    "white": ColourRange((0, 180), (0, 60), (110, 255)),
     "bright": ColourRange((0, 180), (0, 255), (170, 255)),
 }
 
@@ -393,12 +401,54 @@ def _split_merged(contour: np.ndarray, radius_eq: float):
     return out
 
 
+def _box_mean(values: np.ndarray, weight: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of `values` (h, w, 3) over `weight` (h, w) in size x size windows, and the
+    weight in each window."""
+    k = (size, size)
+    den = cv2.boxFilter(weight, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    num = cv2.boxFilter(values * weight[..., None], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / den[..., None], den
+
+
+def _sphere_centre(bgr: np.ndarray, filled: np.ndarray, x0: int, y0: int):
+    """Coverage-weighted centroid and area of one filled blob (mask `filled` of a crop at (x0,
+    y0)), the boundary band unmixed between the local inner and background colours (module
+    docstring)."""
+    k3 = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(filled, k3)
+    grown = cv2.dilate(filled, k3, iterations=2)
+    outer = cv2.dilate(grown, k3) & ~grown
+    crop = bgr.astype(np.float32)
+    inside = inner if inner.any() else filled
+    m_all = np.median(crop[inside > 0], axis=0)
+    b_all = np.median(crop[outer > 0], axis=0) if outer.any() else np.zeros(3, np.float32)
+    m, b = m_all, b_all
+    for size in (5, 3):                      # the nearest inner and background pixels
+        mk, nm = _box_mean(crop, (inside > 0).astype(np.float32), size)
+        bk, nb = _box_mean(crop, (outer > 0).astype(np.float32), size)
+        m = np.where(nm[..., None] > 0, mk, m)
+        b = np.where(nb[..., None] > 0, bk, b)
+    d = m - b
+    dd = np.einsum("ijk,ijk->ij", d, d)
+    band = (grown > 0) & (inner == 0)
+    w = (inner > 0).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        alpha = np.clip(np.einsum("ijk,ijk->ij", crop - b, d) / dd, 0.0, 1.0)
+    w[band] = np.where(dd[band] > 1.0, alpha[band], filled[band] > 0)
+    ys, xs = np.mgrid[0:filled.shape[0], 0:filled.shape[1]]
+    area = w.sum()
+    cx = (w * xs).sum() / area + x0
+    cy = (w * ys).sum() / area + y0
+    return np.array([cx, cy]), area
+
+
 def _blob_centres(bgr, contour, min_circularity, split):
     """Centres (m, 2), radii, areas and split flag of the blob outlined by `contour` (m = 1 or
     2), or None when it is rejected."""
     h, w = bgr.shape[:2]
     x, y, bw, bh = cv2.boundingRect(contour)
-    x0, y0, x1, y1 = max(x - 3, 0), max(y - 3, 0), min(x + bw + 3, w), min(y + bh + 3, h)
+    x0, y0, x1, y1 = max(x - 4, 0), max(y - 4, 0), min(x + bw + 4, w), min(y + bh + 4, h)
     filled = np.zeros((y1 - y0, x1 - x0), np.uint8)
     c = contour - [x0, y0]
     cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
@@ -407,7 +457,7 @@ def _blob_centres(bgr, contour, min_circularity, split):
     circ = min(4 * np.pi * area / (arc + np.pi) ** 2, 1.0)
     _, r_fit, rms = _fit_circle(c[:, 0].astype(np.float64)) if len(c) >= 5 else (None, 0.0, 0.0)
     if circ >= min_circularity and _round_enough(rms, r_fit):
-        centre, area_w = _blob_centre(bgr[y0:y1, x0:x1], filled, x0, y0)
+        centre, area_w = _sphere_centre(bgr[y0:y1, x0:x1], filled, x0, y0)
         return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
     if not split:
         return None

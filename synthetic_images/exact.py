@@ -478,7 +478,8 @@ def board_view(board, *, px_per_square: float, tilt_deg: float, size=(960, 540),
 
 
 def render_spheres(camera, spheres, *, background=(40, 40, 40), supersample: int = 6,
-                   noise: float = 0.0, seed: int = 0, shading: float = 0.3) -> np.ndarray:
+                   noise: float = 0.0, seed: int = 0, shading: float = 0.3, light=None,
+                   ambient: float = 0.6) -> np.ndarray:
     """Render spheres seen by a camera (its lens model included) into a uint8 BGR image.
 
     Parameters
@@ -500,6 +501,12 @@ def render_spheres(camera, spheres, *, background=(40, 40, 40), supersample: int
         Lambertian darkening towards the rim, lit from the camera: colour * (1 - shading *
         (1 - cos)), cos the cosine between the surface normal and the ray; the silhouette is
         unchanged.
+    light : array_like of shape (3,), optional
+        Lit instead by a directional light (lab unit vector towards it) and an ambient term:
+        colour * (ambient + (1 - ambient) max(0, n . light)), n the surface normal; the side
+        away from the light is darker, as under a lab's lights.
+    ambient : float
+        The ambient share with `light`.
 
     Returns
     -------
@@ -533,7 +540,13 @@ def render_spheres(camera, spheres, *, background=(40, 40, 40), supersample: int
         miss2 = q @ q - along ** 2
         hit = (along > 0) & (miss2 < r * r)
         cos = np.sqrt(np.clip(1.0 - miss2 / (r * r), 0.0, 1.0))
-        gain = (1.0 - shading * (1.0 - cos))[:, None] * np.asarray(bgr, float)
+        if light is None:
+            gain = (1.0 - shading * (1.0 - cos))[:, None] * np.asarray(bgr, float)
+        else:
+            hit_point = C + d * (along - r * cos)[:, None]          # first intersection
+            n = (hit_point - S) / r
+            lam = np.clip(n @ (np.asarray(light, float) / np.linalg.norm(light)), 0.0, None)
+            gain = (ambient + (1.0 - ambient) * lam)[:, None] * np.asarray(bgr, float)
         patch = img[y0:y1, x0:x1]
         base = np.broadcast_to(patch[:, :, None, None, :], sx.shape + (3,)).reshape(-1, 3)
         samples = np.where(hit[:, None], gain, base).reshape(sx.shape + (3,))

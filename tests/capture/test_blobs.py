@@ -66,11 +66,11 @@ def test_many_spheres_sub_pixel_centres():
     assert len(found) == len(spheres) == 40 and found.n_rejected == 0
     err, idx = _nearest_error(found.centres, truth)
     assert sorted(idx) == list(range(40))               # one blob per sphere
-    assert err.max() < 0.025                            # px (measured 0.012)
+    assert err.max() < 0.025                            # px (measured 0.017)
     err_plain, _ = _nearest_error(plain.centres, truth)
     assert np.sqrt(np.mean(err ** 2)) < 0.7 * np.sqrt(np.mean(err_plain ** 2))   # correction helps
     area = np.array([polygon_centroid_area(sphere_outline(cam, S, r))[1] for S, r, _ in spheres])
-    # coverage-weighted area; the shaded rim unmixes a little low (measured -5 .. -7 %)
+    # coverage-weighted area; the shaded rim unmixes a little low (measured -3 .. -5 %)
     np.testing.assert_allclose(found.areas, area[idx], rtol=0.1)
 
 
@@ -87,6 +87,25 @@ def test_colour_groups_are_kept():
     err, idx = _nearest_error(found.centres, truth)
     assert err.max() < 0.05                             # px; small spheres (3-6 px radius)
     np.testing.assert_array_equal(found.group, idx % 4)  # sphere k was painted colour k % 4
+
+
+def test_spheres_lit_from_one_side():
+    """White spheres under a lab's light from above: the side away from it is darker (0.6 of
+    the lit side), and the boundary is unmixed against the colours next to it, so the centres do
+    not move towards the light."""
+    rng = np.random.default_rng(5)
+    cam = _camera()
+    spheres = _grid_spheres(cam, rng, depth=(1.5, 3.0), colours=((245, 245, 245),))
+    img = render_spheres(cam, spheres, background=(35, 35, 40), noise=1.5, seed=5, light=[0.3, -0.4, 0.87])
+    truth = cam.project(np.array([S for S, _, _ in spheres]))
+    found = detect_blobs(img, ["white"], camera=cam)
+    assert len(found) == 40
+    err, idx = _nearest_error(found.centres, truth)
+    assert sorted(idx) == list(range(40))
+    bias = (found.centres - truth[idx]).mean(axis=0)
+    # px, spheres of 3-4 px radius (measured 0.06 and 0.14; unmixed against one colour for the
+    # whole blob, the centres move 0.37 px towards the light)
+    assert np.linalg.norm(bias) < 0.1 and err.max() < 0.25
 
 
 def test_bright_spheres_on_a_dark_grey_image():
