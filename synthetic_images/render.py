@@ -28,6 +28,13 @@ Visibility: surfaces are drawn far to near into a per-sample depth buffer (``z_c
 sample is written where the surface is nearer; partially covered samples blend over what is
 behind (premultiplied alpha).
 
+Light: one directional light (:data:`LIGHT_DIRECTION`) with an ambient term shades planes,
+capsules and matte spheres (Lambert); ``exposure`` scales all of it. A retro-reflective sphere
+(``Sphere(retro=True)``) is lit by a ring light round the lens instead: it returns the light
+towards the camera, so its brightness does not depend on the scene's light or the exposure and
+falls off only a little towards its limb (:data:`RETRO_FALLOFF`). A short exposure then gives
+what optical motion-capture cameras see: bright discs on a dark image.
+
 Conventions
 -----------
 - Pixels ``(x, y)`` = (column, row), origin at the centre of the top-left pixel (OpenCV).
@@ -77,6 +84,9 @@ __all__ = [
 LIGHT_DIRECTION = np.array([0.3, -0.4, 0.866])
 AMBIENT = 0.62
 DIFFUSE = 0.38
+#: Retro-reflective spheres: brightness ``1 - RETRO_FALLOFF (1 - cos)``, ``cos`` between the
+#: surface normal and the line of sight (1 at the disc's centre, 0 at its limb).
+RETRO_FALLOFF = 0.3
 
 
 # ----------------------------------------------------------------------------- primitives
@@ -126,12 +136,17 @@ class Plane:
 
 @dataclass(frozen=True, eq=False)
 class Sphere:
-    """A matte coloured sphere: centre (3,) lab metres, radius metres, BGR colour 0..1."""
+    """A coloured sphere: centre (3,) lab metres, radius metres, BGR colour 0..1.
+
+    Matte (lit by the scene's light), or retro-reflective (``retro=True``: lit by a ring light
+    at the camera, see the module docstring; a colour above 1 saturates the image).
+    """
 
     centre: np.ndarray
     radius: float
     colour: tuple = (0.2, 0.2, 0.9)
     name: str = ""
+    retro: bool = False
 
     def outline(self) -> np.ndarray:
         c = np.asarray(self.centre, dtype=np.float64)
@@ -236,6 +251,10 @@ class CameraRenderer:
         Objects that never move (floor, walls); rendered once and reused every frame.
     light : (3,) array_like
         Lab direction towards the light.
+    exposure : float
+        Gain on everything the scene's light shades (1 = as lit; e.g. 0.12 for the short
+        exposure of an optical motion-capture camera, under which only retro-reflective
+        spheres stay bright).
 
     Notes
     -----
@@ -244,14 +263,18 @@ class CameraRenderer:
     footprint for prefiltering. Samples whose pixel the lens model cannot invert stay black.
     """
 
-    def __init__(self, camera: Camera, *, supersample: int = 2, static=(), light=LIGHT_DIRECTION):
+    def __init__(self, camera: Camera, *, supersample: int = 2, static=(), light=LIGHT_DIRECTION,
+                 exposure: float = 1.0):
         if not isinstance(camera, Camera):
             raise RenderError(f"Expected a calibration.camera.Camera, got {type(camera).__name__}.")
         s = int(supersample)
         if not 1 <= s <= 4:
             raise RenderError(f"Expected `supersample` in 1..4, got {supersample!r}.")
+        if not (np.isfinite(exposure) and exposure > 0):
+            raise RenderError(f"Expected `exposure` > 0, got {exposure!r}.")
         self.camera = camera
         self.s = s
+        self.exposure = float(exposure)
         w, h = camera.size
         self.size = (w, h)
         sub = (np.arange(s) + 0.5) / s - 0.5
@@ -280,7 +303,7 @@ class CameraRenderer:
         if s > 1 and static:
             # prints are prefiltered, so the static background is drawn once per pixel and
             # its colour and depth repeated over the samples
-            base = CameraRenderer(camera, supersample=1, static=static, light=light)
+            base = CameraRenderer(camera, supersample=1, static=static, light=light, exposure=exposure)
             self.bg_colour = np.repeat(np.repeat(base.bg_colour, s, axis=0), s, axis=1)
             self.bg_depth = np.repeat(np.repeat(base.bg_depth, s, axis=0), s, axis=1)
         else:
@@ -397,7 +420,7 @@ class CameraRenderer:
 
     def _shade(self, normal_cam) -> np.ndarray:
         lam = normal_cam @ self.light_cam
-        return AMBIENT + DIFFUSE * np.clip(lam, 0.0, None)
+        return (AMBIENT + DIFFUSE * np.clip(lam, 0.0, None)) * self.exposure
 
     def _plane(self, obj: Plane, xn, yn, g):
         T = np.asarray(obj.T_lab_obj, dtype=np.float64)
@@ -428,6 +451,7 @@ class CameraRenderer:
         shade = 1.0
         if obj.shaded:
             shade = float(AMBIENT + DIFFUSE * max(0.0, float(-(T[:3, 2] @ self.light_lab))))
+        shade = shade * self.exposure
         u0, u1, v0, v1 = ext
         with np.errstate(invalid="ignore"):
             sel = ((z > 0) & (u > u0 - hu) & (u < u1 + hu) & (v > v0 - hv) & (v < v1 + hv))
@@ -441,7 +465,7 @@ class CameraRenderer:
         else:
             cover = ((np.clip(us + hus, u0, u1) - np.clip(us - hus, u0, u1))
                      * (np.clip(vs + hvs, v0, v1) - np.clip(vs - hvs, v0, v1)) / (4 * hus * hvs))
-            back_shade = AMBIENT + DIFFUSE * max(0.0, float(T[:3, 2] @ self.light_lab))
+            back_shade = (AMBIENT + DIFFUSE * max(0.0, float(T[:3, 2] @ self.light_lab))) * self.exposure
             col = cover[:, None] * (np.asarray(obj.back) * 255.0 * back_shade)
             a = cover
         premult = np.zeros(u.shape + (3,), np.float32)
@@ -499,7 +523,11 @@ class CameraRenderer:
         z = np.full(alpha.shape, np.inf)
         z[near] = np.where(hit, t_hit, tc_) / dn[near]
         shade = np.zeros(alpha.shape)
-        shade[near] = self._shade(normal)
+        if sphere and obj.retro:            # a ring light at the lens: brightest face-on
+            cos = np.clip(-np.einsum("nk,nk->n", normal, d), 0.0, 1.0)
+            shade[near] = 1.0 - RETRO_FALLOFF * (1.0 - cos)
+        else:
+            shade[near] = self._shade(normal)
         colour = np.asarray(obj.colour, dtype=np.float64) * 255.0
         premult = (alpha * shade)[..., None] * colour
         return premult.astype(np.float32), alpha.astype(np.float32), z.astype(np.float32)

@@ -10,7 +10,10 @@ origin as DESIGN.md defines it: X along the board's x, Y = Z × X); the renderer
 - :func:`board_motion` is a hand-held calibration board shown to each camera in turn, and to
   neighbouring cameras together.
 - :class:`MarkerSet` and :func:`marker_geometry` put ArUco tags (or coloured spheres) on the
-  subject's landmark sites and three-tag cluster plates on pelvis, thighs and shanks.
+  subject's landmark sites and three-tag cluster plates on pelvis, thighs and shanks; or, with
+  ``kind="spheres"``, identical spheres on every site and three-sphere plates (the spheres where
+  the tags' centres are, one radius off the plate), in 1 to 4 colour groups or retro-reflective
+  (:data:`SPHERE_PAINTS`, :meth:`MarkerSet.sphere_colours`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from synthetic_images.subject import CLUSTERS, Subject, SubjectState
 from synthetic_images.textures import PAPER, Texture, compose_textures, tag_texture, uniform_texture
 
 __all__ = [
+    "SPHERE_GROUPS",
+    "SPHERE_PAINTS",
     "BoardSpec",
     "MarkerSet",
     "SceneError",
@@ -77,11 +82,19 @@ def _mottled(extent, tile, seam, cell, base, rng, contrast=0.05, seam_shade=0.6)
 
 
 def room(*, seed: int = 0, floor_board: BoardSpec = FLOOR_BOARD, half: float = 5.0,
-         height: float = 3.0) -> list[Plane]:
-    """The static background: a tiled floor (z = -1 mm, under the floor board) and four walls."""
+         height: float = 3.0, tone: float = 1.0) -> list[Plane]:
+    """The static background: a tiled floor (z = -1 mm, under the floor board) and four walls.
+
+    `tone` scales the reflectance of floor and walls (1: a light room; e.g. 0.35: the dark
+    matte walls and floor of a motion-capture lab).
+    """
     rng = np.random.default_rng([seed, 11])
     c = volume_centre(floor_board)
-    floor_tex = _mottled((-half, half, -half, half), 0.6, 0.006, 0.05, (0.50, 0.53, 0.55), rng)
+
+    def toned(rgb):
+        return tuple(tone * v for v in rgb)
+
+    floor_tex = _mottled((-half, half, -half, half), 0.6, 0.006, 0.05, toned((0.50, 0.53, 0.55)), rng)
     # floor: local x = lab X, local y = lab Y, local z = +Z would point into the print from
     # below; the print faces up, so local z = -Z: x = X, y = -Y
     floor = Plane(_plane_pose(c + [0.0, 0.0, -0.001], [1, 0, 0], [0, -1, 0]), floor_tex, name="floor")
@@ -92,12 +105,12 @@ def room(*, seed: int = 0, floor_board: BoardSpec = FLOOR_BOARD, half: float = 5
         out = np.array([np.cos(a), np.sin(a), 0.0])
         along = np.array([-np.sin(a), np.cos(a), 0.0])
         origin = c + half * out
-        tex = _mottled((-half, half, -height, 0.0), 1.2, 0.01, 0.2, wall_colour[k], rng,
+        tex = _mottled((-half, half, -height, 0.0), 1.2, 0.01, 0.2, toned(wall_colour[k]), rng,
                        contrast=0.03, seam_shade=0.85)
         # seen from inside: local x along the wall, local y down, local z = outward (into print)
         walls.append(Plane(_plane_pose(origin, -along, [0, 0, -1]), tex, name=f"wall_{k}"))
         # a skirting board makes the floor line visible
-        skirt = uniform_texture((-half, half, -0.1, 0.0), (0.25, 0.25, 0.28))
+        skirt = uniform_texture((-half, half, -0.1, 0.0), toned((0.25, 0.25, 0.28)))
         walls.append(Plane(_plane_pose(origin - 0.002 * out, -along, [0, 0, -1]), skirt,
                            name=f"skirting_{k}"))
     return [floor, *walls]
@@ -305,14 +318,31 @@ def _hue_colours(n: int) -> list[tuple[int, int, int]]:
     return out
 
 
+#: Paints of sphere markers by colour group (BGR reflectance 0..1; the groups of
+#: capture.blobs.SPHERE_COLOURS): white matte spheres, four paints, and ``bright``, the
+#: retro-reflective spheres under the cameras' ring lights (above 1: they saturate the image).
+SPHERE_PAINTS = {"white": (0.97, 0.97, 0.97), "red": (0.12, 0.12, 0.86), "green": (0.23, 0.75, 0.16),
+                 "blue": (0.86, 0.27, 0.16), "yellow": (0.12, 0.78, 0.90), "bright": (1.3, 1.3, 1.3)}
+#: The colour groups of sessions with 1 to 4 sphere colours.
+SPHERE_GROUPS = {1: ("white",), 2: ("red", "blue"), 3: ("red", "green", "blue"),
+                 4: ("red", "green", "blue", "yellow")}
+#: The suit of a subject wearing spheres (BGR 0..1): black, as motion-capture suits are, so that
+#: white spheres stand out from it.
+SUIT = (0.10, 0.10, 0.11)
+#: Sphere cluster plates: reflectance (BGR 0..1) and the rim round the spheres' feet, metres.
+SPHERE_PLATE = ((0.15, 0.15, 0.16), 0.012)
+
+
 @dataclass(frozen=True)
 class MarkerSet:
-    """How markers are made: ArUco tags or coloured spheres on the landmarks, tag clusters.
+    """How markers are made: ArUco tags, coloured or identical spheres.
 
     Parameters
     ----------
-    kind : {"aruco", "colour"}
-        Landmark markers as printed tags or as painted spheres. Clusters are always tags.
+    kind : {"aruco", "colour", "spheres"}
+        ``"aruco"``: printed tags on the landmarks; ``"colour"``: a sphere of its own colour on
+        each landmark; clusters are tag plates for both. ``"spheres"``: identical spheres on
+        every landmark and three-sphere cluster plates (or tag plates with `cluster_tags`).
     dictionary : str
         OpenCV ArUco dictionary of all tags.
     tag_size : float
@@ -320,7 +350,14 @@ class MarkerSet:
     border : float
         White quiet zone around each tag, metres (default one bit cell).
     sphere_diameter : float
-        Colour markers, metres.
+        Sphere markers, metres.
+    colour_groups : int
+        ``"spheres"``: 1 to 4 colours shared by the spheres (:meth:`sphere_colours`).
+    reflective : bool
+        ``"spheres"``: retro-reflective spheres (one colour group, ``bright``).
+    cluster_tags : bool
+        ``"spheres"``: the cluster plates carry ArUco tags (labelled by their ids) instead of
+        spheres.
     """
 
     kind: str = "aruco"
@@ -329,13 +366,25 @@ class MarkerSet:
     border: float | None = None
     sphere_diameter: float = 0.03
     labels: tuple = field(default=())
+    colour_groups: int = 1
+    reflective: bool = False
+    cluster_tags: bool = False
 
     def __post_init__(self):
-        if self.kind not in ("aruco", "colour"):
-            raise SceneError(f"Expected markers 'aruco' or 'colour', got {self.kind!r}.")
+        if self.kind not in ("aruco", "colour", "spheres"):
+            raise SceneError(f"Expected markers 'aruco', 'colour' or 'spheres', got {self.kind!r}.")
         if not 0.005 <= float(self.tag_size) <= 0.3:
             raise SceneError(f"Expected a tag_size in metres (0.005..0.3), got {self.tag_size!r}; "
                              "give metres, not millimetres.")
+        if not 0.005 <= float(self.sphere_diameter) <= 0.1:
+            raise SceneError(f"Expected a sphere_diameter in metres (0.005..0.1), got "
+                             f"{self.sphere_diameter!r}; give metres, not millimetres.")
+        if self.colour_groups not in SPHERE_GROUPS:
+            raise SceneError(f"Expected 1 to 4 sphere colour groups, got {self.colour_groups!r}.")
+        if self.reflective and (self.kind != "spheres" or self.colour_groups != 1):
+            raise SceneError("Retro-reflective markers are identical spheres of one colour: use "
+                             f"kind='spheres' with one colour group (got kind={self.kind!r}, "
+                             f"{self.colour_groups} groups).")
 
     @property
     def cell(self) -> float:
@@ -348,10 +397,15 @@ class MarkerSet:
     def border_width(self) -> float:
         return self.cell if self.border is None else float(self.border)
 
+    @property
+    def tag_clusters(self) -> bool:
+        """Whether the cluster plates carry tags (all kinds but spheres without `cluster_tags`)."""
+        return self.kind != "spheres" or self.cluster_tags
+
     def ids(self, landmarks, clusters=CLUSTERS) -> dict[str, int]:
         """Tag label -> id: the landmark tags first (aruco only), then the cluster tags."""
-        labels = (list(landmarks) if self.kind == "aruco" else []) + [
-            lab for labs in clusters.values() for lab in labs]
+        labels = (list(landmarks) if self.kind == "aruco" else []) + (
+            [lab for labs in clusters.values() for lab in labs] if self.tag_clusters else [])
         import cv2
 
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
@@ -363,6 +417,33 @@ class MarkerSet:
     def colours(self, landmarks) -> dict[str, tuple[int, int, int]]:
         """Colour marker label -> sRGB (0..255), one hue each."""
         return dict(zip(landmarks, _hue_colours(len(landmarks))))
+
+    def sphere_colours(self, landmarks, clusters=CLUSTERS) -> dict[str, str]:
+        """Sphere label -> colour group (a name of :data:`SPHERE_PAINTS`), for ``"spheres"``.
+
+        Every sphere (the landmarks, and the cluster markers unless they are tags) is
+        ``bright`` when reflective, else in one of :data:`SPHERE_GROUPS` by the side its label
+        names (``L``/``R`` prefix; others are central): one group for all; left and right (the
+        central ones with the right); left, right and central; or left landmarks, right (and
+        central) landmarks, left clusters, right (and central) clusters. Markers near each other
+        on one limb then differ in colour from the other limb's, which they pass when the legs
+        cross.
+        """
+        if self.kind != "spheres":
+            return {}
+        cluster = {lab for labs in clusters.values() for lab in labs}
+        labels = list(landmarks) + ([] if self.tag_clusters else [lab for labs in clusters.values()
+                                                                  for lab in labs])
+        names = SPHERE_GROUPS[self.colour_groups]
+        out = {}
+        for lab in labels:
+            side = 0 if lab[:1] == "L" else 1 if lab[:1] == "R" else 2
+            if self.reflective:
+                out[lab] = "bright"
+                continue
+            k = {1: 0, 2: min(side, 1), 3: side, 4: min(side, 1) + (2 if lab in cluster else 0)}[len(names)]
+            out[lab] = names[k]
+        return out
 
 
 def _tag_frame(normal, up) -> np.ndarray:
@@ -393,6 +474,8 @@ class MarkerGeometry:
     plates : list of (name, T_lab_obj (n, 4, 4), Texture)
     spheres : list of (name, centre (n, 3), radius, colour BGR 0..1)
     capsules : list of (name, a (n, 3), b (n, 3), radius, colour)
+    retro : bool
+        The spheres are retro-reflective (:class:`synthetic_images.render.Sphere`).
     """
 
     points: dict
@@ -401,12 +484,13 @@ class MarkerGeometry:
     plates: list
     spheres: list
     capsules: list
+    retro: bool = False
 
     def objects(self, i: int) -> list:
         """Renderable objects at time index `i`."""
         out = [Capsule(a[i], b[i], r, colour, name) for name, a, b, r, colour in self.capsules]
         out += [Plane(T[i], tex, name=name) for name, T, tex in self.plates]
-        out += [Sphere(c[i], r, colour, name) for name, c, r, colour in self.spheres]
+        out += [Sphere(c[i], r, colour, name, retro=self.retro) for name, c, r, colour in self.spheres]
         return out
 
 
@@ -425,15 +509,19 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
     remove : iterable of str
         Landmark labels not worn (e.g. the medial markers of a walking trial).
     """
-    geo = MarkerGeometry({}, {}, {}, [], [], [])
+    geo = MarkerGeometry({}, {}, {}, [], [], [], retro=markers.reflective)
     ids = markers.ids(subject.landmarks)
     _landmark_markers(geo, subject, state, markers, ids, set(remove))
-    _cluster_plates(geo, subject, state, markers, ids)
+    if markers.tag_clusters:
+        _cluster_plates(geo, subject, state, markers, ids)
+    else:
+        _sphere_plates(geo, subject, state, markers)
     for seg, (a, b, r) in subject.capsules().items():
         Ts = state.T_lab_seg[seg]
         pa = Ts[:, :3, :3] @ np.asarray(a, float) + Ts[:, :3, 3]
         pb = Ts[:, :3, :3] @ np.asarray(b, float) + Ts[:, :3, 3]
-        geo.capsules.append((seg, pa, pb, r, _SKIN[seg.split("_")[0]]))
+        colour = SUIT if markers.kind == "spheres" else _SKIN[seg.split("_")[0]]
+        geo.capsules.append((seg, pa, pb, r, colour))
     return geo
 
 
@@ -458,6 +546,7 @@ def _landmark_markers(geo: MarkerGeometry, subject: Subject, state: SubjectState
     """A tag (or a sphere) on every landmark site worn, facing out of the skin."""
     ts = markers.tag_size
     colours = markers.colours(subject.landmarks)
+    groups = markers.sphere_colours(subject.landmarks)
     for label, site in subject.sites.items():
         if label in removed:
             continue
@@ -477,21 +566,22 @@ def _landmark_markers(geo: MarkerGeometry, subject: Subject, state: SubjectState
             _add_tag(geo, label, Tt, len(geo.plates) - 1, ts)
         else:
             r = markers.sphere_diameter / 2
-            rgb = colours[label]
-            geo.spheres.append((label, p_lab + r * n_lab, r, tuple(c / 255.0 for c in rgb[::-1])))
+            if markers.kind == "spheres":
+                bgr = SPHERE_PAINTS[groups[label]]
+            else:
+                bgr = tuple(c / 255.0 for c in colours[label][::-1])
+            geo.spheres.append((label, p_lab + r * n_lab, r, bgr))
             geo.points[label] = p_lab + r * n_lab
             geo.normals[label] = np.full(p_lab.shape, np.nan)
             geo.owners[label] = ("sphere", len(geo.spheres) - 1)
 
 
-def _cluster_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, markers: MarkerSet,
-                    ids: dict) -> None:
-    """Cluster plates: three tags in a staggered column along a limb (a staggered row across the
-    sacrum), so that their centres are not collinear."""
+def _plate_layouts(subject: Subject, state: SubjectState, markers: MarkerSet):
+    """Each cluster plate's segment, labels, pose T_lab_plate (n, 4, 4) and the in-plate offsets
+    (u, v) of its three tag centres, metres."""
     ts = markers.tag_size
     bw = markers.border_width
     pitch = ts + 2 * bw + 0.004
-    rim = 0.006
     for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
         labels = CLUSTERS[seg]
         if seg == "pelvis":
@@ -505,6 +595,38 @@ def _cluster_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, 
         Tp = np.tile(np.eye(4), (Ts.shape[0], 1, 1))
         Tp[:, :3, :3] = _tag_frame(n_lab, up)
         Tp[:, :3, 3] = R_seg @ np.asarray(centre, float) + Ts[:, :3, 3]
+        yield seg, labels, Tp, offsets
+
+
+def _sphere_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, markers: MarkerSet) -> None:
+    """Sphere cluster plates: the tag plates' layout (:func:`_cluster_plates`), a sphere resting
+    on the plate where each tag's centre is (its centre one radius off the plate), on a plain
+    plate just larger than the spheres' feet."""
+    r = markers.sphere_diameter / 2
+    groups = markers.sphere_colours(subject.landmarks)
+    colour, rim = SPHERE_PLATE
+    for seg, labels, Tp, offsets in _plate_layouts(subject, state, markers):
+        ou = [o[0] for o in offsets]
+        ov = [o[1] for o in offsets]
+        ext = (min(ou) - r - rim, max(ou) + r + rim, min(ov) - r - rim, max(ov) + r + rim)
+        geo.plates.append((f"plate_{seg}", Tp, uniform_texture(ext, colour)))
+        out = -Tp[:, :3, 2]                                  # the plate's outward normal
+        for lab, off in zip(labels, offsets):
+            c = Tp[:, :3, 3] + Tp[:, :3, 0] * off[0] + Tp[:, :3, 1] * off[1] + r * out
+            geo.spheres.append((lab, c, r, SPHERE_PAINTS[groups[lab]]))
+            geo.points[lab] = c
+            geo.normals[lab] = np.full(c.shape, np.nan)
+            geo.owners[lab] = ("sphere", len(geo.spheres) - 1)
+
+
+def _cluster_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, markers: MarkerSet,
+                    ids: dict) -> None:
+    """Cluster plates: three tags in a staggered column along a limb (a staggered row across the
+    sacrum), so that their centres are not collinear."""
+    ts = markers.tag_size
+    bw = markers.border_width
+    rim = 0.006
+    for seg, labels, Tp, offsets in _plate_layouts(subject, state, markers):
         hp = ts / 2 + bw + rim
         ou = [o[0] for o in offsets]
         ov = [o[1] for o in offsets]

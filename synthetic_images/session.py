@@ -58,7 +58,7 @@ from synthetic_images.scene import (
     room,
     volume_centre,
 )
-from synthetic_images.subject import MEDIAL, Subject
+from synthetic_images.subject import MEDIAL, SPHERE_SITES, Subject
 from synthetic_images.textures import tag_texture
 from synthetic_images.truth import (
     TruthFolder,
@@ -76,6 +76,12 @@ __all__ = ["SessionError", "SessionSpec", "make_session"]
 #: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
 #: the walk is slower, at least 0.8 m/s, and shorter).
 WALK_LENGTH = 2.0
+#: Sessions with identical spheres are filmed in a motion-capture lab: reflectance of its dark
+#: matte walls and floor relative to the light room of the other sessions.
+LAB_TONE = 0.35
+#: Retro-reflective spheres: the exposure of the trials, relative to the calibration footage
+#: (the cameras' ring lights on and a short exposure: only the spheres stay bright).
+REFLECTIVE_EXPOSURE = 0.3
 
 
 class SessionError(MarkerlabError):
@@ -111,8 +117,21 @@ class SessionSpec:
         Sub-frames averaged over the exposure (0 or 1 = none).
     exposure : float
         Exposure time of motion blur, seconds.
-    markers : {"aruco", "colour"}
-        Landmark markers as ArUco tags or coloured spheres (clusters are tags either way).
+    markers : {"aruco", "colour", "spheres"}
+        Landmark markers as ArUco tags or coloured spheres (clusters are tags for both); or
+        ``"spheres"``: identical spheres on every landmark and on the cluster plates, as
+        commercial systems use (:class:`scene.MarkerSet`), in a dark lab, the subject in a
+        black suit.
+    colours : int
+        ``"spheres"``: colour groups, 1 (white spheres) to 4.
+    reflective : bool
+        ``"spheres"``: retro-reflective spheres; the trials are filmed with ring lights and a
+        short exposure (:data:`REFLECTIVE_EXPOSURE`): bright discs on a dark image. The
+        calibration footage and the floor still are filmed in the lab's light.
+    cluster_tags : bool
+        ``"spheres"``: ArUco tag plates as clusters, spheres on the landmarks only.
+    sphere_diameter : float
+        ``"spheres"``: metres (25 mm; coloured landmark spheres are 30 mm).
     images : bool
         PNG folders (byte-identical for the same arguments) instead of mp4 videos.
     supersample : int
@@ -142,6 +161,10 @@ class SessionSpec:
     motion_blur: int = 0
     exposure: float = 0.008
     markers: str = "aruco"
+    colours: int = 1
+    reflective: bool = False
+    cluster_tags: bool = False
+    sphere_diameter: float = 0.025
     images: bool = False
     supersample: int = 1
     tag_size: float = 0.07
@@ -163,7 +186,15 @@ class SessionSpec:
             (float(self.noise) >= 0, "noise", ">= 0 grey levels"),
             (float(self.blur) >= 0, "blur", ">= 0 px"),
             (int(self.motion_blur) >= 0, "motion_blur", ">= 0 sub-frames"),
-            (self.markers in ("aruco", "colour"), "markers", "'aruco' or 'colour'"),
+            (self.markers in ("aruco", "colour", "spheres"), "markers", "'aruco', 'colour' or 'spheres'"),
+            (int(self.colours) in (1, 2, 3, 4), "colours", "1..4 sphere colour groups"),
+            (int(self.colours) == 1 or self.markers == "spheres", "colours",
+             "1 unless markers='spheres' (colour groups are for identical spheres)"),
+            (not (self.reflective or self.cluster_tags) or self.markers == "spheres",
+             "reflective" if self.reflective else "cluster_tags", "False unless markers='spheres'"),
+            (not self.reflective or int(self.colours) == 1, "colours",
+             "1 with reflective spheres (they are all alike)"),
+            (0.005 <= float(self.sphere_diameter) <= 0.1, "sphere_diameter", "0.005..0.1 metres"),
         ]
         for ok, name, want in checks:
             if not ok:
@@ -191,7 +222,11 @@ class SessionSpec:
 
     @property
     def marker_set(self) -> MarkerSet:
-        return MarkerSet(kind=self.markers, dictionary=self.dictionary, tag_size=self.tag_size)
+        if self.markers != "spheres":
+            return MarkerSet(kind=self.markers, dictionary=self.dictionary, tag_size=self.tag_size)
+        return MarkerSet(kind="spheres", dictionary=self.dictionary, tag_size=self.tag_size,
+                         sphere_diameter=float(self.sphere_diameter), colour_groups=int(self.colours),
+                         reflective=bool(self.reflective), cluster_tags=bool(self.cluster_tags))
 
     def subject(self) -> Subject:
         """The walking subject: crosses the volume along +X, centred on it."""
@@ -201,7 +236,15 @@ class SessionSpec:
         c = volume_centre(self.floor_board)
         stride = 1.05 + 0.5 * (1.4 - speed)
         return Subject(height=self.height, speed=speed, start=(c[0] - distance / 2, c[1]),
-                       stride_time=stride, phase=0.05)
+                       stride_time=stride, phase=0.05,
+                       site_geometry=SPHERE_SITES if self.markers == "spheres" else None)
+
+    def room(self) -> list:
+        """The static background (:func:`scene.room`): a light room, or for sphere sessions a
+        motion-capture lab's dark one (:data:`LAB_TONE`)."""
+        if self.markers == "spheres":
+            return room(seed=self.seed, floor_board=self.floor_board, tone=LAB_TONE)
+        return room(seed=self.seed, floor_board=self.floor_board)
 
     def rig(self) -> list[Camera]:
         return default_rig(self.cameras, self.size, seed=self.seed, floor_board=self.floor_board)
@@ -334,8 +377,10 @@ def _render_camera(args) -> str:
     spec, k, out = args
     out = Path(out)
     cam = spec.rig()[k]
-    renderer = CameraRenderer(cam, supersample=spec.supersample, static=room(seed=spec.seed,
-                                                                             floor_board=spec.floor_board))
+    renderer = CameraRenderer(cam, supersample=spec.supersample, static=spec.room())
+    # the trials of retro-reflective spheres: ring lights on, a short exposure
+    trial_renderer = (CameraRenderer(cam, supersample=spec.supersample, static=spec.room(),
+                                     exposure=REFLECTIVE_EXPOSURE) if spec.reflective else renderer)
 
     def finished(img, video, frame):
         rng = np.random.default_rng([spec.seed, video, k, frame])
@@ -373,7 +418,7 @@ def _render_camera(args) -> str:
         for i in range(times.size):
             acc = None
             for j in range(offsets.size):
-                img = renderer.render(geo.objects(i * offsets.size + j))
+                img = trial_renderer.render(geo.objects(i * offsets.size + j))
                 acc = img if acc is None else acc + img
             writer.write(finished(acc / offsets.size, v, i))
             _tick()
@@ -464,6 +509,14 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
     if spec.markers == "colour":
         markers["sphere_diameter"] = ms.sphere_diameter
         markers["colours"] = {lab: list(rgb) for lab, rgb in ms.colours(subject.landmarks).items()}
+    if spec.markers == "spheres":
+        markers = {"kind": "spheres", "sphere_diameter": ms.sphere_diameter}
+        if ms.cluster_tags:
+            markers.update({"dictionary": ms.dictionary, "tag_size": ms.tag_size,
+                            "tag_border": ms.border_width, "ids": ms.ids(subject.landmarks)})
+        groups = ms.sphere_colours(subject.landmarks)
+        paints = sorted(set(groups.values()))
+        markers["colours"] = paints[0] if len(paints) == 1 else groups
     trials = {}
     for t in spec.trials():
         worn = [lab for lab in subject.landmarks if lab not in t.remove]

@@ -34,6 +34,8 @@ __all__ = [
     "CLUSTERS",
     "MEDIAL",
     "SEGMENTS",
+    "SITE_GEOMETRY",
+    "SPHERE_SITES",
     "Subject",
     "SubjectError",
     "SubjectState",
@@ -91,6 +93,14 @@ SITE_GEOMETRY = {
     "toe_local": (0.20, 0.053, 0.032), "toe": (0.0, 0.643, 0.766),
     "mt": (0.15, 0.13, 0.053, 0.032), "mt1": (0.0, 0.643, -0.766), "mt5": (0.0, 0.643, 0.766),
 }
+#: Sphere markers (``Subject(site_geometry=SPHERE_SITES)``): the sites of SITE_GEOMETRY, except
+#: the fifth metatarsal head, whose sphere sits on the lateral border of the forefoot (facing
+#: sideways, 2.5 cm lower than the heel and toe, whose lateral sites it shares with the tags'
+#: roof otherwise). Heel, toe and fifth metatarsal are then the corners of a triangle, so the
+#: three pose the foot while the first metatarsal sphere (medial) is hidden; at the tags' sites
+#: the three centres are in a line (the tags' corners, not their centres, pose the foot).
+SPHERE_SITES = {**SITE_GEOMETRY,
+                "mt5_local": (0.13, 0.028, 0.0268), "mt5": (0.0, 0.126, 0.992)}
 #: The pelvis cluster: a plate on the right flank between the iliac crest and the trochanter, its
 #: three tags in a row (fore and aft), facing laterally and a little up (centre, normal, up).
 PELVIS_CLUSTER = ((-0.10, 0.13, 0.11), (0.0, 0.25, 1.0), (0.0, 1.0, 0.0))
@@ -154,6 +164,9 @@ class Subject:
         Seconds per stride.
     phase : float
         Stride phase at time 0 (0 = right heel strike).
+    site_geometry : mapping, optional
+        Where the landmark markers sit (the keys of :data:`SITE_GEOMETRY`, its default;
+        :data:`SPHERE_SITES` for sphere markers).
     """
 
     height: float = 1.75
@@ -162,6 +175,7 @@ class Subject:
     heading: float = 0.0
     stride_time: float = 1.1
     phase: float = 0.0
+    site_geometry: dict | None = field(default=None, repr=False)
     sites: dict = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -202,7 +216,7 @@ class Subject:
     def _sites(self) -> dict:
         pw, pd = self.pelvis_width, self.pelvis_depth
         lt, ls, ah = self.thigh_length, self.shank_length, self.ankle_height
-        g = SITE_GEOMETRY
+        g = SITE_GEOMETRY if self.site_geometry is None else self.site_geometry
         so, sm = g["standoff"], g["small"]
         s = {}
         for side, p in ((1, "R"), (-1, "L")):
@@ -227,7 +241,11 @@ class Subject:
             # medially and laterally like a roof
             x1, x5, y, z = g["mt"]
             s[f"{p}MT1"] = Site(f"foot_{sd}", (x1, -ah + y, -side * z), _side(g["mt1"], side), sm)
-            s[f"{p}MT5"] = Site(f"foot_{sd}", (x5, -ah + y, side * z), _side(g["mt5"], side), sm)
+            if "mt5_local" in g:                         # the fifth metatarsal placed on its own
+                x5, y5, z5 = g["mt5_local"]
+                s[f"{p}MT5"] = Site(f"foot_{sd}", (x5, -ah + y5, side * z5), _side(g["mt5"], side), sm)
+            else:
+                s[f"{p}MT5"] = Site(f"foot_{sd}", (x5, -ah + y, side * z), _side(g["mt5"], side), sm)
         return s
 
     @property

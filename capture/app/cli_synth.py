@@ -21,7 +21,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     out = make_session(args.out, cameras=args.cameras, size=args.size, frames=args.frames,
                        seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
                        static_frames=args.static_frames, calibration_frames=args.calibration_frames,
-                       overwrite=args.overwrite, processes=args.processes, progress=not args.quiet)
+                       overwrite=args.overwrite, processes=args.processes, progress=not args.quiet,
+                       colours=args.colours, reflective=args.reflective, cluster_tags=args.cluster_tags)
     if not args.quiet:
         print(f"wrote {out} (session.toml, calibration/, floor/, trials/, truth/)")
     return 0
@@ -49,8 +50,15 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
                    help="sensor noise, grey levels (2.0; 0 for clean images)")
     p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
-    p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
-                   help="landmark markers: ArUco tags or coloured spheres (aruco)")
+    p.add_argument("--markers", choices=("aruco", "colour", "spheres"), default="aruco",
+                   help="landmark markers: ArUco tags or coloured spheres (clusters are tags for both); "
+                        "spheres: identical spheres on every marker, as commercial systems use (aruco)")
+    p.add_argument("--colours", type=int, choices=(1, 2, 3, 4), default=1, metavar="N",
+                   help="--markers spheres: colour groups, 1 (white) to 4 (1)")
+    p.add_argument("--reflective", action="store_true",
+                   help="--markers spheres: retro-reflective spheres, filmed under ring lights (bright on dark)")
+    p.add_argument("--cluster-tags", action="store_true",
+                   help="--markers spheres: ArUco tag plates as clusters, spheres on the landmarks only")
     p.add_argument("--processes", type=int, default=None, metavar="P",
                    help="worker processes (default: up to 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")

@@ -3,11 +3,13 @@
 No images are rendered: every sphere centre is projected through each camera's lens model,
 with the occlusion a camera would see and the noise a blob detector leaves:
 
-- the marker set of docs/markers.md as spheres (synthetic_images.scene.marker_geometry with
-  ``kind="colour"`` gives the landmark spheres, 1 sphere radius off their sites; the cluster
-  spheres sit one radius above the plate's tag centres; ``four_sphere_plates`` adds a fourth
-  sphere per plate, as labs' 4-marker plates have);
-- optionally each landmark moved off its site by a random offset along the skin, fixed in its
+- the marker set of docs/markers.md as identical spheres, where the renderer puts them
+  (synthetic_images.scene.marker_geometry with ``kind="spheres"``: the landmark spheres one
+  radius off their sites, the heel and toe on the foot's midline, the cluster spheres one radius
+  above the plate where its tags' centres would be); ``four_sphere_plates`` adds a fourth
+  sphere per plate, as labs' 4-marker plates have;
+- optionally each landmark moved off its site by a random offset along the skin (across the
+  direction from the segment's long axis; on the feet, across the site's normal), fixed in its
   segment, and each cluster plate moved by twice as much (its spheres together: the plate is
   rigid) and turned about its normal (another subject, another experimenter);
 - occlusion by the body: a sphere is hidden from a camera when the line of sight to its centre
@@ -30,7 +32,7 @@ from calibration.rig import CameraRig
 from capture.blobs import BlobTable
 from synthetic_images.layout import volume_centre
 from synthetic_images.rig import default_rig
-from synthetic_images.scene import MarkerSet, marker_geometry
+from synthetic_images.scene import marker_geometry
 from synthetic_images.session import SessionSpec
 from synthetic_images.subject import CLUSTERS, MEDIAL
 
@@ -66,7 +68,7 @@ def sphere_scene(*, static: bool = False, frames: int = 100, rate: float = 50.0,
                  placement_sd: float = 0.0, plate_turn_deg: float = 0.0, position=None,
                  static_heading_deg: float = 0.0, seed: int = 0) -> SphereScene:
     """The walking (or standing) subject of a default synthetic session, wearing spheres."""
-    spec = SessionSpec(frames=frames, rate=rate, height=height)
+    spec = SessionSpec(frames=frames, rate=rate, height=height, markers="spheres", sphere_diameter=diameter)
     subject = spec.subject()
     if static:
         subject = replace(subject, heading=np.deg2rad(static_heading_deg))
@@ -76,7 +78,7 @@ def sphere_scene(*, static: bool = False, frames: int = 100, rate: float = 50.0,
     state = subject.state(times, static=static, position=pos)
     if remove is None:
         remove = () if static else MEDIAL
-    geo = marker_geometry(subject, state, MarkerSet(kind="colour", sphere_diameter=diameter), remove=remove)
+    geo = marker_geometry(subject, state, spec.marker_set, remove=remove)
     r = diameter / 2
     points, segment = {}, {}
     for label, site in subject.sites.items():
@@ -84,14 +86,15 @@ def sphere_scene(*, static: bool = False, frames: int = 100, rate: float = 50.0,
             points[label] = geo.points[label]
             segment[label] = site.segment
     for seg, labs in CLUSTERS.items():
-        ps = [geo.points[lab] + r * geo.normals[lab] for lab in labs]
+        ps = [geo.points[lab] for lab in labs]
+        normal = np.cross(ps[1] - ps[0], ps[2] - ps[0])                 # the plate's normal
         if four_sphere_plates:
             ps.append(ps[0] + ps[2] - ps[1])
             labs = labs + (labs[0][:-1] + "4",)
         centre = np.mean(ps, axis=0)
         rng = np.random.default_rng([seed, 11, zlib.crc32(seg.encode())])
         if plate_turn_deg:
-            R = _rot(geo.normals[labs[0]], np.deg2rad(rng.normal(0, plate_turn_deg)))
+            R = _rot(normal, np.deg2rad(rng.normal(0, plate_turn_deg)))
             ps = [centre + np.einsum("nij,nj->ni", R, p - centre) for p in ps]
         for lab, p in zip(labs, ps):
             points[lab] = p
@@ -108,6 +111,9 @@ def sphere_scene(*, static: bool = False, frames: int = 100, rate: float = 50.0,
         where = np.array([local[[j for j, o in enumerate(labels) if plate.get(o) == plate[lab]]].mean(axis=0)
                           if lab in plate else local[k] for k, lab in enumerate(labels)])
         radial = where * [1.0, 0.0, 1.0]                               # off the long (y) axis
+        for k, lab in enumerate(labels):        # a foot's skin: across its site's normal
+            if segment[lab].startswith("foot"):
+                radial[k] = subject.sites[lab].normal
         radial /= np.linalg.norm(radial, axis=1, keepdims=True)
         off = np.array([np.random.default_rng([seed, 12, zlib.crc32(plate.get(k, k).encode())])
                         .normal(0.0, placement_sd * (2 if k in plate else 1), 3) for k in labels])

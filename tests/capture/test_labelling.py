@@ -118,7 +118,7 @@ def test_walking_trial_labels(groups, seed):
     present = np.zeros((walk.n_frames, len(walk.labels)), bool)
     present[pts.frame[truth >= 0], truth[truth >= 0]] = True
     present = present[:, cols]                                # the markers' reconstructed samples
-    assert (right & present).sum() / present.sum() >= 0.995   # measured 99.94-100 %
+    assert (right & present).sum() / present.sum() >= 0.995   # measured 99.94-99.97 %
     runs = gap_runs(wrong)
     assert not len(runs[0]) or (runs[2] - runs[1]).max() <= 2  # measured: no wrong sample
     assert report.labelled_fraction >= 0.995

@@ -219,6 +219,36 @@ def test_sphere_centroid(strong_camera, strong_renderer, centre):
     assert np.linalg.norm(found - expected) < 0.3     # px, blob-detector accuracy budget
 
 
+def test_retro_reflective_spheres_under_a_short_exposure(strong_camera):
+    """Ring lights and a short exposure: a retro-reflective sphere stays bright whatever the
+    scene's light (1 - 0.3 (1 - cos) of its colour, saturated) over its exact silhouette;
+    everything the scene's light shades is dimmed by the exposure."""
+    from synthetic_images.exact import polygon_centroid_area, sphere_outline
+    from synthetic_images.render import RETRO_FALLOFF
+
+    dark = CameraRenderer(strong_camera, supersample=2, exposure=0.3)
+    lit = CameraRenderer(strong_camera, supersample=2)
+    centre, radius = np.array([0.05, -0.02, 0.55]), 0.02
+    back = Plane(_pose((0.0, 0.0, 0.0), [0.0, 0.0, 0.8], [0.0, 0.0, 0.0]),
+                 tag_texture("DICT_4X4_50", 3, 0.3))
+    retro = finish(dark.render([back, Sphere(centre, radius, (1.3, 1.3, 1.3), retro=True)]))
+    plain = finish(dark.render([back])).astype(float)
+    assert plain.max() < 0.35 * finish(lit.render([back])).max()
+    grey = retro[..., 0].astype(float)
+    disc = grey >= 0.5 * (255.0 + plain.max())
+    inner = cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert grey[inner].min() >= 255 * 1.3 * (1 - RETRO_FALLOFF) - 5     # bright to the rim
+    # coverage: the brightness above the dimmed background, over the sphere's
+    alpha = np.clip((grey - plain[..., 0]) / (255.0 - plain[..., 0]), 0.0, 1.0)
+    ys, xs = np.mgrid[0:H, 0:W]
+    found = np.array([(alpha * xs).sum(), (alpha * ys).sum()]) / alpha.sum()
+    expected, area = polygon_centroid_area(sphere_outline(strong_camera, centre, radius))
+    assert np.linalg.norm(found - expected) < 0.1                     # px
+    assert abs(alpha.sum() / area - 1) < 0.03
+    with pytest.raises(RenderError, match="exposure"):
+        CameraRenderer(strong_camera, exposure=0.0)
+
+
 def test_capsule_occludes_tag_and_visibility_says_so(strong_camera, strong_renderer):
     tex = tag_texture("DICT_4X4_50", 3, 0.04)
     T = _pose((0.0, 0.0, 0.0), [0.0, 0.0, 0.5], [0.0, 0.0, 0.0])

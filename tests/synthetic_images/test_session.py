@@ -146,6 +146,80 @@ def test_truth_matches_what_opencv_detects(tmp_path):
     assert n_found_large >= 0.7 * n_visible_large
 
 
+@pytest.fixture(scope="module")
+def spheres(tmp_path_factory):
+    """Small sphere sessions: three colour groups; and retro-reflective spheres."""
+    root = tmp_path_factory.mktemp("spheres")
+    return (make_session(root / "three", markers="spheres", colours=3, **SMALL),
+            make_session(root / "reflective", markers="spheres", reflective=True, **SMALL))
+
+
+def test_sphere_sessions(spheres):
+    """session.toml names every sphere's colour group (one name for all with one group); the
+    truth has sphere centres only (no tag corners); the reflective trials are dark but for the
+    spheres, their calibration footage is not."""
+    three, reflective = spheres
+    doc = tomllib.loads((three / "session.toml").read_text())
+    m = doc["markers"]
+    assert m["kind"] == "spheres" and m["sphere_diameter"] == pytest.approx(0.025)
+    assert "ids" not in m and "dictionary" not in m
+    assert set(m["colours"].values()) == {"red", "green", "blue"}
+    assert (m["colours"]["LASI"], m["colours"]["RASI"], m["colours"]["SAC2"]) == ("red", "green", "blue")
+    lines = (three / "truth" / "walking" / "markers.csv").read_text().splitlines()[1:]
+    labels = {line.split(",")[1] for line in lines}
+    assert labels == set(m["colours"]) - set(MEDIAL)
+    proj = np.load(three / "truth" / "walking" / "projections.npz")
+    assert proj["facing"].all()                                  # spheres face every camera
+    doc = tomllib.loads((reflective / "session.toml").read_text())
+    assert doc["markers"]["colours"] == "bright"
+    name = doc["cameras"]["names"][0]
+    trial = cv2.imread(str(reflective / doc["trials"]["walking"]["videos"][name] / "000000.png"))
+    calib = cv2.imread(str(next((reflective / doc["cameras"]["calibration"][name]).glob("*.png"))))
+    assert np.percentile(trial, 99) < 40 and trial.max() == 255
+    assert np.percentile(calib, 50) > 2 * np.percentile(trial, 50)
+    with pytest.raises(SessionError, match="colours"):
+        SessionSpec(markers="aruco", colours=3)
+    with pytest.raises(SessionError, match="reflective"):
+        SessionSpec(markers="colour", reflective=True)
+    with pytest.raises(SessionError, match="colours"):
+        SessionSpec(markers="spheres", reflective=True, colours=2)
+
+
+def test_truth_matches_the_sphere_blobs():
+    """A full-size walking frame of white spheres: every blob found is at a sphere the truth
+    calls visible, and most visible spheres are found."""
+    from capture.blobs import detect_blobs
+    from synthetic_images.render import CameraRenderer, finish, point_visibility
+
+    spec = SessionSpec(markers="spheres", frames=10)
+    trial = spec.trials()[1]
+    found_visible = n_visible = n_found = 0
+    for cam in spec.rig()[:2]:
+        _, _, geo = spec.geometry(trial, np.array([0.1]))
+        img = finish(CameraRenderer(cam, supersample=1, static=spec.room()).render(geo.objects(0)))
+        labels = list(geo.points)
+        pos = np.stack([geo.points[k] for k in labels], axis=1)
+        vis = point_visibility(cam, pos, owners=[geo.owners[k] for k in labels],
+                               capsules=(np.stack([c[1] for c in geo.capsules], axis=1),
+                                         np.stack([c[2] for c in geo.capsules], axis=1),
+                                         np.array([c[3] for c in geo.capsules])),
+                               plates=(np.stack([p[1] for p in geo.plates], axis=1),
+                                       np.array([p[2].extent for p in geo.plates])),
+                               spheres=(np.stack([s[1] for s in geo.spheres], axis=1),
+                                        np.array([s[2] for s in geo.spheres])))
+        blobs = detect_blobs(img, ["white"], camera=cam)
+        uv, seen = vis["uv"][0], vis["visible"][0]
+        d = np.linalg.norm(blobs.centres[:, None] - uv[None], axis=-1)
+        nearest = d.argmin(axis=1)
+        assert np.all(seen[nearest[~blobs.split]])
+        ok = ~blobs.split & (d.min(axis=1) < 1.0)
+        assert ok.sum() >= 0.8 * (~blobs.split).sum()
+        found_visible += ok.sum()
+        n_visible += seen.sum()
+        n_found += len(np.unique(nearest[d.min(axis=1) < 1.0]))
+    assert found_visible >= 30 and n_found >= 0.85 * n_visible     # measured 45 of 46
+
+
 def test_motion_blur_and_custom_boards(tmp_path):
     clean = dict(SMALL, noise=0.0)
     sharp = make_session(tmp_path / "sharp", **clean)

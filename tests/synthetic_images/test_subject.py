@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kinematics.model import load_model
-from synthetic_images.scene import MarkerSet, marker_geometry
+from synthetic_images.scene import MarkerSet, SceneError, marker_geometry
 from synthetic_images.subject import MEDIAL, SEGMENTS, Subject, SubjectError
 
 
@@ -105,6 +105,84 @@ def test_colour_markers_are_spheres_off_the_skin(walk):
     assert "RASI_c0" not in geo.points and "RTH1_c0" in geo.points      # clusters stay tags
     colours = ms.colours(subject.landmarks)
     assert len(set(colours.values())) == len(colours)                   # one hue each
+
+
+def _line_distance(p, a, b):
+    """Distance of points p from the line through a and b (all (n, 3))."""
+    u = (b - a) / np.linalg.norm(b - a, axis=-1, keepdims=True)
+    q = p - a
+    return np.linalg.norm(q - np.sum(q * u, axis=-1, keepdims=True) * u, axis=-1)
+
+
+def test_identical_spheres_on_every_marker(walk):
+    """kind="spheres": a sphere on every landmark and three on each cluster plate, where the tag
+    plates' tag centres are, one radius off the plate; every sphere outside the body."""
+    from synthetic_images.session import SessionSpec
+    from synthetic_images.subject import CLUSTERS, SPHERE_SITES
+
+    subject, state, tags = walk
+    ms = MarkerSet(kind="spheres", sphere_diameter=0.025)
+    spheres = marker_geometry(subject, state, ms)
+    clusters = [lab for labs in CLUSTERS.values() for lab in labs]
+    assert len(spheres.spheres) == len(subject.landmarks) + len(clusters)
+    assert set(spheres.points) == set(subject.landmarks) | set(clusters)      # no tag corners
+    assert ms.ids(subject.landmarks) == {}
+    for lab in clusters:
+        # the plate's outward normal is the tag's print normal
+        np.testing.assert_allclose(spheres.points[lab], tags.points[lab] + 0.0125 * tags.normals[lab], atol=1e-12)
+    for name, a, b, r, _ in spheres.capsules:
+        P = np.stack([c for _, c, _, _ in spheres.spheres], axis=1)
+        assert _inside_depth(P, a, b, r).max() < -0.0125 + 1e-3, name       # a sphere's radius out
+    # the feet: heel, toe and fifth metatarsal are a triangle with the sphere sites (they pose the
+    # foot when the first metatarsal is hidden); the tags' centres are in a line
+    feet = Subject(speed=1.2, start=(-1.0, 0.0), site_geometry=SPHERE_SITES)
+    geo = marker_geometry(feet, feet.state(state.times), ms)
+    for side in "RL":
+        d = _line_distance(geo.points[f"{side}MT5"], geo.points[f"{side}HEE"], geo.points[f"{side}TOE"])
+        assert d.min() > 0.025, side                                     # m (measured 31 mm)
+        d_tags = _line_distance(tags.points[f"{side}MT5"], tags.points[f"{side}HEE"], tags.points[f"{side}TOE"])
+        assert d_tags.max() < 1e-6
+    assert SessionSpec(markers="spheres").subject().site_geometry is SPHERE_SITES
+
+
+def test_sphere_colour_groups(walk):
+    subject = walk[0]
+    labels = list(subject.landmarks) + ["SAC1", "RTH1", "LSH2"]
+    by_n = {n: MarkerSet(kind="spheres", colour_groups=n).sphere_colours(subject.landmarks) for n in (1, 2, 3, 4)}
+    assert set(by_n[1].values()) == {"white"} and set(by_n[1]) >= set(labels)
+    assert (by_n[2]["LASI"], by_n[2]["RASI"], by_n[2]["SAC1"]) == ("red", "blue", "blue")
+    assert (by_n[3]["LASI"], by_n[3]["RASI"], by_n[3]["SAC1"]) == ("red", "green", "blue")
+    assert (by_n[4]["LASI"], by_n[4]["RASI"], by_n[4]["LSH2"], by_n[4]["RTH1"], by_n[4]["SAC1"]) == \
+        ("red", "green", "blue", "yellow", "yellow")
+    reflective = MarkerSet(kind="spheres", reflective=True).sphere_colours(subject.landmarks)
+    assert set(reflective.values()) == {"bright"}
+    mixed = MarkerSet(kind="spheres", cluster_tags=True)
+    assert "RTH1" not in mixed.sphere_colours(subject.landmarks)
+    assert set(mixed.ids(subject.landmarks)) == {lab for lab in labels[-3:]} | {
+        f"{p}{k}" for p in ("SAC", "RTH", "LTH", "RSH", "LSH") for k in (1, 2, 3)}
+    assert MarkerSet().sphere_colours(subject.landmarks) == {}
+    with pytest.raises(SceneError, match="one colour group"):
+        MarkerSet(kind="spheres", reflective=True, colour_groups=3)
+    with pytest.raises(SceneError, match="1 to 4"):
+        MarkerSet(kind="spheres", colour_groups=5)
+    with pytest.raises(SceneError, match="millimetres"):
+        MarkerSet(kind="spheres", sphere_diameter=25)
+
+
+def test_labelling_template_is_where_the_spheres_are():
+    """The default model's labelling template (kinematics/models/lower_limb_template.toml) is the
+    sphere session's subject standing (1.75 m): body frame x forward, y left, z up, origin on the
+    floor below mid-ASIS."""
+    from capture.marker_template import LabellingTemplate
+    from synthetic_images.session import SessionSpec
+
+    spec = SessionSpec(markers="spheres")
+    _, _, geo = spec.geometry(spec.trials()[0], np.zeros(1), worn=False)
+    template = LabellingTemplate.for_model(load_model())
+    assert set(template.labels) == set(geo.points)
+    origin = (geo.points["RASI"][0] + geo.points["LASI"][0]) / 2 * [1, 1, 0]
+    for lab, p in zip(template.labels, template.positions):
+        assert np.linalg.norm(geo.points[lab][0] - origin - p) < 1.5e-3, lab   # m (rounded to mm)
 
 
 def test_bad_subject():

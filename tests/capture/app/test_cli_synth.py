@@ -6,6 +6,7 @@ import tomllib
 import pytest
 
 from capture.app.cli_synth import add_synth_command
+from kinematics.validation import MarkerlabError
 
 
 def _parser():
@@ -24,6 +25,26 @@ def test_synth_options_and_run(tmp_path, capsys):
     doc = tomllib.loads((tmp_path / "s" / "session.toml").read_text())
     assert doc["markers"]["kind"] == "colour" and "RASI" in doc["markers"]["colours"]
     assert doc["synthetic"]["seed"] == 4 and doc["session"]["media"] == "images"
+
+
+def test_synth_spheres(tmp_path):
+    args = _parser().parse_args(["synth", str(tmp_path / "s"), "--cameras", "2", "--frames", "1",
+                                 "--static-frames", "1", "--calibration-frames", "1", "--size", "160x120",
+                                 "--images", "--markers", "spheres", "--colours", "3", "--processes", "1",
+                                 "--quiet"])
+    assert args.func(args) == 0
+    m = tomllib.loads((tmp_path / "s" / "session.toml").read_text())["markers"]
+    assert m["kind"] == "spheres" and set(m["colours"].values()) == {"red", "green", "blue"}
+    args = _parser().parse_args(["synth", str(tmp_path / "r"), "--markers", "spheres", "--reflective",
+                                 "--cluster-tags", "--frames", "1", "--static-frames", "1",
+                                 "--calibration-frames", "1", "--size", "160x120", "--cameras", "2",
+                                 "--images", "--processes", "1", "--quiet"])
+    assert args.func(args) == 0
+    m = tomllib.loads((tmp_path / "r" / "session.toml").read_text())["markers"]
+    assert m["colours"] == "bright" and "RTH1" in m["ids"] and "RASI" not in m["ids"]
+    args = _parser().parse_args(["synth", str(tmp_path / "x"), "--colours", "3", "--quiet"])
+    with pytest.raises(MarkerlabError, match="colours"):
+        args.func(args)
 
 
 def test_bad_size_is_a_usage_error(capsys):
