@@ -1,0 +1,268 @@
+"""Step 3, kinematics: the model calibrated on the static trial, joint kinematics of each trial.
+
+:func:`kinematics_session` calibrates the model on the static trial (CAST, Cappozzo et al.
+1995; :meth:`kinematics.model.Model.calibrate`) -> ``output/model_calibration.toml``; for every
+dynamic trial the segment poses, joint angles (degrees in the files) and joint translations ->
+``<trial>/angles.mot``, ``angles.csv``, ``poses.npz``, the ``kinematics`` part of
+``summary.json``, ``<trial>/angles.png``. :func:`kinematics_from_files` does the same for
+marker files of any system (C3D, TRC, CSV).
+
+Units: lab metres inside (docs/conventions.md), degrees in angle files; NaN = missing.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture.app.session import Processing
+from capture.app.steps import (
+    PipelineError,
+    StepCache,
+    _update_summary,
+    file_fingerprint,
+    write_json,
+)
+from capture.app.track import _read_tracked, process_markers
+from capture.trajectories import MarkerTrajectories, atomic_write
+from kinematics.validation import MarkerlabError
+
+__all__ = [
+    "Kinematics",
+    "compute_kinematics",
+    "kinematics_from_files",
+    "kinematics_session",
+    "load_calibrated_model",
+    "read_markers",
+    "write_kinematics",
+]
+
+log = logging.getLogger("markerlab")
+
+_DEFAULTS = Processing()
+
+
+def load_calibrated_model(model_path, static: MarkerTrajectories, *, where: str = "the static trial"):
+    """Read the model and calibrate it on static-trial markers (CAST static offsets).
+
+    Raises
+    ------
+    MissingMarkersError
+        The static trial lacks landmarks or cluster markers the model needs (named, with
+        `where` in the message).
+    """
+    from kinematics.model import MissingMarkersError, load_model
+
+    model = load_model(model_path)
+    try:
+        return model.calibrate(static)
+    except MissingMarkersError as exc:
+        raise MissingMarkersError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Segment poses, joint angles and joint translations of one trial.
+
+    Attributes
+    ----------
+    times : ndarray of shape (n,)
+        Seconds.
+    poses : dict segment -> ndarray of shape (n, 4, 4)
+        ``T_lab_skel``, lab metres; NaN where the segment could not be posed.
+    angles : dict column -> ndarray of shape (n,)
+        ``<joint>_<angle>`` in degrees, clinical signs applied.
+    translations : dict joint -> ndarray of shape (n, 3)
+        Distal origin in the proximal skeletal frame, metres.
+    joints : dict joint -> tuple of 3 column names
+    """
+
+    times: np.ndarray
+    poses: dict
+    angles: dict
+    translations: dict
+    joints: dict = field(default_factory=dict)
+
+
+def compute_kinematics(model, traj: MarkerTrajectories) -> Kinematics:
+    """Segment poses (landmarks, or clusters + CAST offsets), joint angles and translations.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    traj : MarkerTrajectories
+        Lab metres, NaN = missing.
+    """
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames are reported in the summary
+        poses = model.skeletal_poses(traj)
+        angles = model.angle_table(poses, degrees=True)
+        translations = model.joint_translations(poses)
+    joints = {name: tuple(j.columns) for name, j in model.joints.items()}
+    return Kinematics(np.asarray(traj.times), poses, angles, translations, joints)
+
+
+def write_kinematics(out: Path, kin: Kinematics, *, name: str = "angles", truth=None,
+                     title: str = "") -> tuple[list[Path], dict]:
+    """Write angles.mot, angles.csv (degrees), poses.npz and angles.png; return (files, summary)."""
+    from capture.app.plots import plot_joint_angles
+    from kinematics.io import write_angles_csv, write_mot
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    columns = dict(kin.angles)
+    for joint, tr in kin.translations.items():
+        for k, axis in enumerate("xyz"):
+            columns[f"{joint}_t{axis}"] = tr[:, k]
+    angles_only = dict(kin.angles)
+    files = [write_mot(out / f"{name}.mot", kin.times, angles_only, in_degrees=True, name=name),
+             write_angles_csv(out / f"{name}.csv", kin.times, angles_only, in_degrees=True)]
+    arrays = {f"T_lab_{seg}": T for seg, T in kin.poses.items()}
+    arrays.update({f"translation_{j}": t for j, t in kin.translations.items()})
+    arrays["time"] = kin.times
+    files.append(atomic_write(out / "poses.npz", lambda tmp: np.savez_compressed(tmp, **arrays)))
+    truth_times = truth_table = None
+    if truth is not None:
+        truth_times, truth_table = truth
+    files.append(plot_joint_angles(kin.times, kin.angles, out / f"{name}.png", joints=kin.joints,
+                                   truth=truth_table, truth_times=truth_times, title=title))
+    summary = {"units": {"angles": "deg", "translations": "m"}, "angles": {}, "translations": {},
+               "segments_posed_fraction": {s: float(np.isfinite(T[:, 0, 0]).mean()) if len(T) else 0.0
+                                           for s, T in kin.poses.items()}}
+    for col, v in kin.angles.items():
+        f = v[np.isfinite(v)]
+        summary["angles"][col] = ({"min": float(f.min()), "max": float(f.max()), "range": float(np.ptp(f)),
+                                   "mean": float(f.mean()), "valid_fraction": f.size / max(len(v), 1)}
+                                  if f.size else {"min": None, "max": None, "range": None, "mean": None,
+                                                  "valid_fraction": 0.0})
+    for joint, tr in kin.translations.items():
+        ok = np.isfinite(tr).all(axis=1)
+        summary["translations"][joint] = {"mean_m": tr[ok].mean(axis=0).tolist() if ok.any() else None}
+    return files, summary
+
+
+def _truth_angles(session, trial: str):
+    path = session.truth_angles(trial)
+    if path is None or not path.is_file():
+        return None
+    from kinematics.io import read_angles_csv
+
+    try:
+        return read_angles_csv(path)
+    except MarkerlabError:
+        return None
+
+
+def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, MarkerTrajectories], *,
+                       cache: StepCache | None = None, force: bool = False) -> dict:
+    """Calibrate the model on the static trial, then joint kinematics of each dynamic trial.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    trials : sequence of str
+        Dynamic trials to process.
+    tracked : mapping trial -> MarkerTrajectories
+        Tracked markers of the static trial and of `trials` (read from output/ if absent).
+    """
+    cache = cache or StepCache(session.output)
+    static = session.static_trial
+    static_csv = session.output / static / "markers.csv"
+    if static not in tracked and not static_csv.is_file():
+        raise PipelineError(f"The static trial {static!r} has not been tracked ({static_csv} is missing). "
+                            f"Likely fix: run `markerlab track {session.root} --trial {static}` first.")
+    model_file = session.output / "model_calibration.toml"
+    model_src = session.model_path
+    inputs = {"static": file_fingerprint(static_csv), "model": file_fingerprint(model_src) if model_src
+              else "default"}
+    from kinematics.model import CalibratedModel
+
+    if not force and cache.fresh("model", inputs):
+        model = CalibratedModel.load(model_file)
+    else:
+        static_traj = tracked.get(static) or _read_tracked(session.output / static)
+        model = load_calibrated_model(model_src, static_traj,
+                                      where=f"static trial {static!r} ({session.trial_dir(static)})")
+        model.save(model_file)
+        cache.record("model", inputs, [model_file])
+        log.info("kinematics: model %r calibrated on static trial %r -> %s", model.name, static, model_file)
+    results = {}
+    for trial in trials:
+        out = session.output / trial
+        csv = out / "markers.csv"
+        key = f"kinematics/{trial}"
+        t_inputs = {"markers": file_fingerprint(csv), "model": file_fingerprint(model_file)}
+        if not force and cache.fresh(key, t_inputs):
+            log.info("kinematics %s: up to date", trial)
+            continue
+        traj = tracked.get(trial) or _read_tracked(out)
+        kin = compute_kinematics(model, traj)
+        files, summary = write_kinematics(out, kin, truth=_truth_angles(session, trial),
+                                          title=f"{trial}: joint angles (deg)")
+        files.append(_update_summary(out / "summary.json", {"kinematics": summary}))
+        cache.update_output(f"track/{trial}", out / "summary.json")
+        cache.record(key, t_inputs, files)
+        results[trial] = kin
+        log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)
+    return results
+
+
+def read_markers(path) -> MarkerTrajectories:
+    """Read marker trajectories from a C3D, TRC or markerlab CSV file (by suffix)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"No such marker file: {p}")
+    suffix = p.suffix.lower()
+    if suffix == ".c3d":
+        return MarkerTrajectories.from_c3d(p)
+    if suffix == ".trc":
+        return MarkerTrajectories.from_trc(p)
+    if suffix == ".csv":
+        return MarkerTrajectories.from_csv(p)
+    raise PipelineError(f"Cannot read {p}: expected a .c3d, .trc or .csv marker file, got {suffix!r}.")
+
+
+def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int = _DEFAULTS.max_gap,
+                          cutoff: float | None = _DEFAULTS.cutoff) -> tuple[Kinematics, Path]:
+    """Joint kinematics of a marker file from any system: fill, filter, calibrate, angles.
+
+    Parameters
+    ----------
+    markers : str or Path
+        The dynamic trial (C3D, TRC or markerlab CSV).
+    static : str or Path
+        The static trial in the same format family, with every landmark of the model.
+    model : str or Path, optional
+        Model TOML file (default: the lower-limb model shipped with markerlab).
+    out : str or Path, optional
+        Output folder (default: ``<markers stem>_kinematics`` next to the markers file).
+    max_gap, cutoff
+        As :func:`process_markers`.
+
+    Returns
+    -------
+    (Kinematics, Path)
+        The kinematics and the output folder, holding angles.mot, angles.csv (degrees),
+        poses.npz, angles.png, model_calibration.toml and summary.json.
+    """
+    mpath = Path(markers)
+    out = mpath.parent / f"{mpath.stem}_kinematics" if out is None else Path(out)
+    traj = read_markers(mpath)
+    static_traj = read_markers(static)
+    traj = process_markers(traj, max_gap=max_gap, cutoff=cutoff)
+    static_traj = process_markers(static_traj, max_gap=max_gap, cutoff=cutoff)
+    cal = load_calibrated_model(model, static_traj, where=f"static file {static}")
+    kin = compute_kinematics(cal, traj)
+    out.mkdir(parents=True, exist_ok=True)
+    cal.save(out / "model_calibration.toml")
+    _, summary = write_kinematics(out, kin, title=f"{mpath.name}: joint angles (deg)")
+    write_json(out / "summary.json", {"markers_file": str(mpath), "static_file": str(static),
+                                      "frames": traj.n_frames, "rate_hz": traj.rate,
+                                      "kinematics": summary})
+    return kin, out
