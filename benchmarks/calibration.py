@@ -274,7 +274,8 @@ def desynchrony(result, img, obj):
     offset along the board's motion that would explain it (caliscope's footage)."""
     import csv
 
-    from calibration.bundle import _fit_boards, _intrinsics, _pose_jacobians, _rotvec
+    from calibration.pose_graph import _intrinsics, _rotvec
+    from calibration.view_tests import _fit_boards, _pose_jacobians
 
     stamps = (ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
               / "calibration" / "extrinsic" / "timestamps.csv")
@@ -333,7 +334,7 @@ def resection_px(ext_c, intr_c, obj_c, img_c, boards, frames):
     board poses the other cameras give (soft_l1): what a better lens model could explain."""
     from scipy.optimize import least_squares
 
-    from calibration.bundle import _board_pixels
+    from calibration.view_tests import _board_pixels
 
     uv = img_c[frames]
     seen = np.isfinite(uv[..., 0])

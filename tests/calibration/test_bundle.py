@@ -200,7 +200,9 @@ def test_consistency_test_leaves_consistent_views_alone(subtle_case):
     """On views with Gaussian noise only, the Bonferroni bound (1 % for the whole rig) finds
     none, so the adjustment is the plain one."""
     cams, obj, clean, _, init, _ = subtle_case
-    from calibration.bundle import _fit_boards, _intrinsics, inconsistent_views
+    from calibration.bundle import inconsistent_views
+    from calibration.pose_graph import _intrinsics
+    from calibration.view_tests import _fit_boards
 
     ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
     intr = np.stack([_intrinsics(c) for c in cams])

@@ -1,0 +1,309 @@
+"""Tests of board views against the other cameras' views of the same frame.
+
+Unsynchronised webcams catch a moving board at slightly different instants: such a view fits
+well alone but not against the board pose the other cameras agree on. Two tests find them,
+both run by :func:`calibration.bundle.bundle_adjust`:
+
+- **The RMS test** (:func:`rms_outliers`, every round of the adjustment). A frame is
+  inconsistent when one of its views fits the adjusted board pose with an RMS above both
+  ``desync_min_px`` and ``desync_ratio`` times its own single-view PnP RMS. With three or more
+  views the culprit is the view whose removal leaves the others consistent (leave-one-out
+  board fits, batched over frames); when none stands out, or with two views, all the frame's
+  views go.
+- **The chi-square test** (:func:`inconsistent_views`, optional: ``consistency_alpha``). Each
+  view is tested against the board pose of its frame's other views alone, with a Gaussian
+  noise model fitted to the views (white noise, one offset per view, the uncertainty of the
+  others' pose) and a Bonferroni bound over the views tested.
+
+Both take the cameras and board poses as parameter vectors: per camera a rotation vector and
+translation ``ext`` (6,) (``x_cam = R x_rig + t``) and intrinsics ``intr`` (9,) in
+:data:`calibration.pose_graph.INTRINSIC_NAMES` order; per frame a board pose (6,), rotation
+vector and the position of the board's centroid in the rig frame, for board points given
+about their centroid. Pixels ``(x, y)`` = (column, row), origin at the centre of the top-left
+pixel; NaN marks an unseen point (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calibration.pose_graph import (
+    _camera_from,
+    _project_normalised,
+    _rodrigues,
+    single_view_poses,
+)
+
+__all__ = ["inconsistent_views", "rms_outliers"]
+
+
+def _board_pixels(ext_c, intr_c, obj_c, boards):
+    """Pixels (F, P, 2) of the centred board points for board poses (F, 6) in one camera."""
+    R = _rodrigues(boards[:, :3])
+    X = np.einsum("fij,pj->fpi", R, obj_c) + boards[:, None, 3:]
+    Xc = X @ _rodrigues(ext_c[:3]).T + ext_c[3:]
+    z = np.where(Xc[..., 2] > 1e-9, Xc[..., 2], 1e-9)
+    return _project_normalised(Xc[..., 0] / z, Xc[..., 1] / z, intr_c)
+
+
+def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
+    """Board poses (F, 6) of `frames` fitted to the views in `mask` (C, F), cameras fixed.
+
+    Damped Gauss-Newton, batched over frames (finite-difference Jacobian of six columns).
+    """
+    b = boards0.copy()
+    idx = np.flatnonzero(frames)
+    sub = b[idx]
+    m = mask[:, idx]                                                # (C, n)
+
+    def residual(bb):
+        r = np.stack([_board_pixels(ext[c], intr[c], obj_c, bb) - img[c, idx]
+                      for c in range(len(ext))], axis=1)            # (n, C, P, 2)
+        r = np.where(m.T[:, :, None, None] & np.isfinite(r), r, 0.0)
+        return r.reshape(len(idx), -1)
+
+    h = 1e-6
+    for _ in range(iterations):
+        r0 = residual(sub)
+        J = np.stack([(residual(sub + h * np.eye(6)[j]) - r0) / h for j in range(6)], axis=-1)
+        A = np.einsum("nmi,nmj->nij", J, J) + 1e-9 * np.eye(6)
+        g = np.einsum("nmi,nm->ni", J, r0)
+        sub = sub - np.linalg.solve(A, g[..., None])[..., 0]
+    b[idx] = sub
+    return b
+
+
+
+def _leave_one_out(ext, intr, obj_c, img, use, boards, frames):
+    """For each camera k with used views in `frames` (F,): (k, its frames, the other cameras'
+    used views, their board poses (F, 6) fitted without camera k). Loops over cameras only."""
+    for k in range(len(ext)):
+        test = use[k] & frames
+        if not test.any():
+            continue
+        others = use.copy()
+        others[k] = False
+        yield k, test, others, _fit_boards(ext, intr, obj_c, img, others, boards, test)
+
+
+def _pose_jacobians(ext_c, intr_c, obj_c, boards, h=1e-6):
+    """Pixels (F, P, 2) of board poses (F, 6) in one camera and their Jacobian (F, P, 2, 6)."""
+    p0 = _board_pixels(ext_c, intr_c, obj_c, boards)
+    J = np.stack([(_board_pixels(ext_c, intr_c, obj_c, boards + h * np.eye(6)[j]) - p0) / h
+                  for j in range(6)], axis=-1)
+    return p0, J
+
+
+def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
+                       alpha: float = 0.01, refits: int = 4):
+    """Views (C, F) inconsistent with their frame's other views, and the offset scale (px).
+
+    Each used view of a frame seen by two or more cameras is tested against the board pose
+    fitted to the frame's other views alone (cameras fixed), so that a displaced view cannot
+    hide behind its share of the joint fit. Its residuals against that pose are modelled as
+    Gaussian: the detections' white noise ``white_px`` per coordinate (a float, or (C, F) for
+    each view's own: a slanted or blurred board's corners are noisier), one offset per view
+    shared by all its points (variance ``s**2`` per coordinate: rolling shutter, a board
+    caught moving), and the uncertainty of the other views' pose (their information under
+    the same model, projected into the view). ``s**2`` is the maximum likelihood estimate
+    over the tested views, refitted without those beyond the bound (`refits` times at most).
+    A view is inconsistent when the chi-square probability of its residuals (2 n degrees of
+    freedom: a displaced view fits the others' pose with the wrong shape as well as in the
+    wrong place) is below ``alpha / (views tested)`` (Bonferroni). Per frame only the least
+    consistent view is flagged; with two views, which cannot be told apart, both are.
+
+    Parameters
+    ----------
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        Each camera's rotation vector and translation (x_cam = R x_rig + t), and its
+        intrinsics in :data:`INTRINSIC_NAMES` order.
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    use : ndarray of bool, shape (C, F)
+        The views in the adjustment; only they are tested, and only against each other.
+    boards : ndarray of shape (F, 6)
+        Board poses (rotation vector, centroid position in the rig frame) to start the
+        leave-one-out fits from.
+    alpha : float
+        Family-wise significance level.
+
+    Returns
+    -------
+    bad : ndarray of bool, shape (C, F)
+    s_px : float
+        The fitted offset scale (per coordinate), pixels; NaN when no view could be tested.
+    """
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import chi2
+
+    n_cams, n_frames, n_pts = img.shape[:3]
+    w2_view = np.broadcast_to(np.asarray(white_px, dtype=np.float64) ** 2, use.shape)
+    multi = use.sum(axis=0) >= 2
+    seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
+    # per test (camera k, frame f): residuals, Jacobian, and the other views' normal blocks
+    rows_d, rows_J, rows_m, rows_G, rows_a, rows_n, rows_w, rows_cf = [], [], [], [], [], [], [], []
+    for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi):
+        b_k = b_k[test]
+        idx = np.flatnonzero(test)
+        p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
+        m = seen_all[k, idx]                                          # (T, P)
+        d = np.where(m[..., None], img[k, idx] - p0, 0.0)
+        J = np.where(m[..., None, None], J, 0.0)
+        G = np.zeros((idx.size, n_cams, 6, 6))
+        a = np.zeros((idx.size, n_cams, 2, 6))
+        n = np.zeros((idx.size, n_cams))
+        w2 = np.ones((idx.size, n_cams))
+        for u in range(n_cams):
+            if u == k:
+                continue
+            mu = seen_all[u, idx] & others[u, idx][:, None]
+            if not mu.any():
+                continue
+            Ju = np.where(mu[..., None, None], _pose_jacobians(ext[u], intr[u], obj_c, b_k)[1],
+                          0.0)
+            G[:, u] = np.einsum("tpci,tpcj->tij", Ju, Ju)
+            a[:, u] = Ju.sum(axis=1)
+            n[:, u] = mu.sum(axis=1)
+            w2[:, u] = w2_view[u, idx]
+        rows_d.append(d.reshape(idx.size, -1))
+        rows_J.append(J.reshape(idx.size, -1, 6))
+        rows_m.append(np.repeat(m, 2, axis=1))
+        rows_G.append(G)
+        rows_a.append(np.einsum("tcki,tckj->tcij", a, a))
+        rows_n.append(n)
+        rows_w.append(np.concatenate([w2_view[k, idx][:, None], w2], axis=1))
+        rows_cf.append(np.stack([np.full(idx.size, k), idx], axis=1))
+    bad = np.zeros((n_cams, n_frames), bool)
+    if not rows_d:
+        return bad, float("nan")
+    d = np.concatenate(rows_d)                                        # (T, 2P)
+    J = np.concatenate(rows_J)                                        # (T, 2P, 6)
+    mask = np.concatenate(rows_m).astype(np.float64)                  # (T, 2P)
+    G = np.concatenate(rows_G)
+    aa = np.concatenate(rows_a)
+    n_u = np.concatenate(rows_n)
+    w2_all = np.concatenate(rows_w)
+    w2, w2_u = w2_all[:, 0], w2_all[:, 1:]                             # the view's, the others'
+    cf = np.concatenate(rows_cf)
+    n_t = mask.sum(axis=1) / 2.0
+    # A spreads a view's offset over its points' (x, y) coordinates
+    A = np.tile(np.eye(2), (n_pts, 1))[None] * mask[..., None]        # (T, 2P, 2)
+
+    def covariance(s2):
+        # the others' information: (G - s2 / (w2 + n s2) a^T a) / w2 per view (Woodbury)
+        info = np.sum((G - (s2 / (w2_u + n_u * s2))[..., None, None] * aa)
+                      / w2_u[..., None, None], axis=1)
+        P = np.linalg.inv(info + 1e-12 * np.eye(6))
+        S = (w2[:, None, None] * mask[:, :, None] * np.eye(mask.shape[1])
+             + s2 * A @ np.swapaxes(A, 1, 2)
+             + J @ P @ np.swapaxes(J, 1, 2))
+        return S + (1.0 - mask)[:, :, None] * np.eye(mask.shape[1])    # unseen rows: 1
+
+    def chi_square(s2):
+        S = covariance(s2)
+        q = np.einsum("ti,ti->t", d, np.linalg.solve(S, d[..., None])[..., 0])
+        return q, np.linalg.slogdet(S)[1]
+
+    def nll(log_s2, subset):
+        q, logdet = chi_square(np.exp(log_s2))
+        return 0.5 * float(np.sum((logdet + q)[subset]))
+
+    bound = alpha / len(d)
+    subset = np.ones(len(d), bool)
+    for _ in range(refits):
+        log_s2 = minimize_scalar(nll, bounds=(np.log(1e-6), np.log(25.0)), args=(subset,),
+                                 method="bounded").x
+        p = chi2.sf(chi_square(np.exp(log_s2))[0], 2.0 * n_t)
+        keep = p >= bound
+        if np.array_equal(keep, subset):
+            break
+        subset = keep
+    for f in np.unique(cf[:, 1]):
+        rows = np.flatnonzero(cf[:, 1] == f)
+        worst = rows[np.argmin(p[rows])]
+        if p[worst] < bound:
+            flag = rows if rows.size == 2 else [worst]
+            bad[cf[flag, 0], f] = True
+    return bad, float(np.sqrt(np.exp(log_s2)))
+
+
+def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
+                 desync_min_px: float, desync_ratio: float, min_points: int) -> np.ndarray:
+    """Views (C, F) of frames where a view fits the joint board pose much worse than alone.
+
+    Parameters
+    ----------
+    view_rms : ndarray of shape (C, F)
+        Reprojection RMS of each view against the adjusted board pose, pixels; NaN where the
+        view is not in the adjustment.
+    cameras : sequence of Camera
+        The cameras (their names and models; intrinsics from `intr`).
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        The adjusted cameras' parameter vectors (module notes).
+    obj, obj_c : ndarray of shape (P, 3)
+        The board's points in its own frame, and about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    use : ndarray of bool, shape (C, F)
+        The views in the adjustment.
+    boards : ndarray of shape (F, 6)
+        Adjusted board poses (module notes).
+    desync_min_px, desync_ratio : float
+        A view is suspect when its RMS is above ``desync_min_px`` (pixels) and above
+        ``desync_ratio`` times the RMS of its own single-view PnP fit.
+    min_points : int
+        Fewest points of a view for its single-view fit.
+
+    Returns
+    -------
+    ndarray of bool, shape (C, F)
+        The views to leave out: the culprit of each inconsistent frame, or all its views
+        when the leave-one-out fits cannot tell (module notes).
+    """
+    n_cams, n_frames = use.shape
+    # a frame is inconsistent when one of its views fits the joint board pose much worse
+    # than it fits alone
+    multi = use.sum(axis=0) >= 2
+    multi = use.sum(axis=0) >= 2
+    cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
+    if not cand.any():
+        return cand
+    cams_now = [_camera_from(cameras[c], intr[c], np.eye(4)) for c in range(n_cams)]
+    alone = np.full((n_cams, n_frames), np.nan)
+    for c in range(n_cams):
+        frames = np.flatnonzero(cand[c])
+        sub = np.full_like(img[c], np.nan)
+        sub[frames] = img[c, frames]
+        alone[c, frames] = single_view_poses(cams_now[c], sub, obj, min_points=min_points)[1][frames]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(cand, view_rms / np.nan_to_num(alone, nan=np.inf), 0.0)
+    frames_bad = (ratio > desync_ratio).any(axis=0)
+    # the culprit: with three or more views, the view whose removal leaves the others
+    # consistent (leave-one-out; the joint pose is dragged toward a displaced view and
+    # spreads its error over all, so the largest joint residual can point at a good view).
+    # When no view stands out (the others' RMS without it under `desync_ratio` / 2 times
+    # that without any other view), or with two views, every view of the frame goes.
+    bad = np.zeros_like(cand)
+    bad[:, frames_bad] = use[:, frames_bad]
+    three = frames_bad & (use.sum(axis=0) >= 3)
+    if three.any():
+        rest = np.full((n_cams, n_frames), np.inf)
+        for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, three):
+            sq = np.zeros(n_frames)
+            n = np.zeros(n_frames)
+            for j in np.flatnonzero(others[:, test].any(axis=1)):
+                d = _board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
+                e = np.sum(d * d, axis=-1)
+                ok = np.isfinite(e) & others[j, test][:, None]
+                sq[test] += np.where(ok, e, 0.0).sum(axis=-1)
+                n[test] += ok.sum(axis=-1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rest[k, test] = np.sqrt(sq[test] / n[test])
+        order = np.sort(rest, axis=0)
+        clear = three & (order[0] * desync_ratio / 2 < order[1])
+        culprit = np.argmin(rest, axis=0)
+        bad[:, clear] = False
+        bad[culprit[clear], np.flatnonzero(clear)] = True
+    return bad
