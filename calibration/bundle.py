@@ -52,6 +52,7 @@ NaN marks an unseen point. Distances in metres.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -88,6 +89,7 @@ from kinematics.validation import check_shape
 __all__ = [
     "BundleError",
     "BundleResult",
+    "BundleSettings",
     "INTRINSIC_NAMES",
     "WandObservations",
     "average_rotations",
@@ -99,10 +101,6 @@ __all__ = [
     "single_view_poses",
     "triangulate_linear",
 ]
-
-#: Prior standard deviations of the intrinsics in the adjustment (fx, fy relative).
-DEFAULT_INTRINSIC_SIGMA = (0.01, 0.01, 5.0, 5.0, 0.02, 0.05, 0.002, 0.002, 0.1)
-
 
 # ---------------------------------------------------------------------------- wand
 @dataclass(frozen=True)
@@ -179,30 +177,15 @@ class BundleResult:
     noise_px: float = float("nan")
 
 
-def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bool = True,
-                  wand: WandObservations | None = None, wand_weight: float = 1000.0,
-                  loss: str = "soft_l1", loss_scale_px: float = 1.0, min_points: int = 4,
-                  max_pnp_rms_px: float = 3.0, find_desynchronised: bool = True,
-                  desync_min_px: float = 1.0, desync_ratio: float = 3.0,
-                  consistency_alpha: float | None = None, max_rounds: int = 5,
-                  intrinsic_sigma=DEFAULT_INTRINSIC_SIGMA, noise_px: float | None = None,
-                  max_nfev: int | None = None, weigh_views: bool = True) -> BundleResult:
-    """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
+
+@dataclass(frozen=True)
+class BundleSettings:
+    """Options of :func:`bundle_adjust`; the defaults of the adjustment live here.
 
     Parameters
     ----------
-    cameras : sequence of Camera
-        Initial cameras (their intrinsics are used, their poses ignored), in the order of
-        `image_points`. Pinhole model, up to 5 distortion terms.
-    image_points : array_like of shape (n_cams, n_frames, n_points, 2)
-        Detected board points per camera and (synchronised) frame, pixels; NaN = not detected.
-    object_points : array_like of shape (n_points, 3)
-        The board's points in its own frame, metres.
     refine_intrinsics : bool
         Also refine fx, fy, cx, cy, k1, k2, p1, p2, k3 of every camera.
-    wand : WandObservations, optional
-        Wand frames to include; each adds the two ends (rig frame) as unknowns, their
-        reprojection residuals, and ``wand_weight * (|A - B| - length)``.
     wand_weight : float
         Weight of the wand-length residual, pixels per metre (1000: an error of 1 mm weighs
         as much as 1 px of reprojection error).
@@ -248,158 +231,297 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
         if the noise were 1 px): the white noise of the single-view PnP fits
         (:func:`detection_noise_px`) plus the error shared by a view's points (desynchronised
         cameras, rolling shutter), measured from the views' mean residuals and counted once
-        per view rather than once per point (:func:`_effective_noise_px`); the adjustment is
-        repeated while the estimate moves by more than 25 % (within `max_rounds`).
+        per view rather than once per point (:func:`calibration.adjustment._effective_noise_px`);
+        the adjustment is repeated while the estimate moves by more than 25 % (within
+        `max_rounds`).
     max_nfev : int, optional
         Cap on residual evaluations per round (scipy's default otherwise).
     weigh_views : bool
         Weigh each view's residuals by the detections' noise over the view's own, where its
-        single-view fit proves it noisier (:func:`_view_weights`: corners seen at a slant,
-        a blurred board); False: every point weighs alike.
-
-    Returns
-    -------
-    BundleResult
+        single-view fit proves it noisier (:func:`calibration.adjustment._view_weights`:
+        corners seen at a slant, a blurred board); False: every point weighs alike.
 
     Raises
     ------
     BundleError
-        A camera has no usable view or shares none with the others (named in the message).
+        `noise_px` given but not a positive number of pixels.
     """
-    t_start = time.perf_counter()
-    cameras = tuple(cameras)
+
+    refine_intrinsics: bool = True
+    wand_weight: float = 1000.0
+    loss: str = "soft_l1"
+    loss_scale_px: float = 1.0
+    min_points: int = 4
+    max_pnp_rms_px: float = 3.0
+    find_desynchronised: bool = True
+    desync_min_px: float = 1.0
+    desync_ratio: float = 3.0
+    consistency_alpha: float | None = None
+    max_rounds: int = 5
+    intrinsic_sigma: object = (0.01, 0.01, 5.0, 5.0, 0.02, 0.05, 0.002, 0.002, 0.1)
+    noise_px: float | None = None
+    max_nfev: int | None = None
+    weigh_views: bool = True
+
+    def __post_init__(self):
+        if self.noise_px is not None and not (np.isfinite(self.noise_px) and self.noise_px > 0):
+            raise BundleError(f"Expected a positive `noise_px` (pixels), got {self.noise_px!r}.")
+
+    @classmethod
+    def of(cls, settings: BundleSettings | None = None, **options) -> BundleSettings:
+        """`settings` (default: the defaults) with the fields named in `options` changed.
+
+        Raises
+        ------
+        TypeError
+            An option that is not a field, naming the fields.
+        """
+        base = cls() if settings is None else settings
+        unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise TypeError(f"Unknown bundle adjustment option(s) {unknown}; expected fields of "
+                            f"BundleSettings: {[f.name for f in dataclasses.fields(cls)]}.")
+        return dataclasses.replace(base, **options) if options else base
+
+
+@dataclass(frozen=True)
+class _Start:
+    """The pose graph's rig as the adjustment's parameter vectors, and the views' noise.
+
+    ext : (C, 6) rotation vectors and translations of the cameras (``x_cam = R x_rig + t``);
+    boards : (F, 6) board poses about the board's centroid, zero where not posed;
+    use : (C, F) views posed; T_cam_rig : (C, 4, 4); white_px : the detections' white noise
+    per coordinate (pixels, from the single-view fits); view_weight : (C, F) or None, each
+    view's weight (:func:`calibration.adjustment._view_weights`).
+    """
+
+    ext: np.ndarray
+    boards: np.ndarray
+    use: np.ndarray
+    T_cam_rig: np.ndarray
+    white_px: float
+    view_weight: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _AdjustmentRound:
+    """One calibration from the pose graph: the rounds of adjustment until no view is left out.
+
+    ext : (C, 6), intr : (C, 9), boards : (F, 6) the adjusted parameter vectors; use : (C, F)
+    the views in the last round; desynchronised : (camera, frame) indices left out by the RMS
+    test; n_evaluations : residual evaluations; noise_px : the noise the intrinsics prior was
+    last weighed against; view_noise_px : float or (C, F), each view's white noise (pixels,
+    the detections' over the view's weight).
+    """
+
+    ext: np.ndarray
+    intr: np.ndarray
+    boards: np.ndarray
+    use: np.ndarray
+    desynchronised: list
+    n_evaluations: int
+    noise_px: float
+    view_noise_px: object
+
+
+def _checked_inputs(image_points, object_points):
+    """`image_points` (C, F, P, 2) and `object_points` (P, 3) as float arrays, checked."""
     img = check_shape(image_points, "(C, F, P, 2)", "image_points",
                       hint="Give (n_cams, n_frames, n_points, 2) pixels with NaN for unseen points.")
     obj = check_shape(object_points, "(P, 3)", "object_points")
     if img.shape[2] != obj.shape[0]:
         raise BundleError(f"Expected `image_points` to have one column per board point "
                           f"({obj.shape[0]}), got {img.shape[2]}.")
-    n_cams, n_frames = img.shape[:2]
-    names = [c.name for c in cameras]
-    intr0 = np.stack([_intrinsics(c) for c in cameras])
-    sig = None
-    if refine_intrinsics and intrinsic_sigma is not None:
-        sig = np.broadcast_to(np.asarray(intrinsic_sigma, dtype=np.float64), (n_cams, 9)).copy()
-        sig[:, :2] *= intr0[:, :2]                 # focal sigmas are relative
-        if not np.all(sig > 0):
-            raise BundleError(f"Expected positive `intrinsic_sigma`, got {intrinsic_sigma!r}.")
-    if noise_px is not None and not (np.isfinite(noise_px) and noise_px > 0):
-        raise BundleError(f"Expected a positive `noise_px` (pixels), got {noise_px!r}.")
-    # board poses are adjusted about the board's centroid, which decouples their rotation from
-    # their translation (far better conditioned normal equations, fewer LSMR iterations)
+    return img, obj
+
+
+def _prior_sigma(settings: BundleSettings, intr0: np.ndarray) -> np.ndarray | None:
+    """Standard deviations (C, 9) of the intrinsics prior in absolute units, or None (no prior).
+
+    The focal lengths' sigmas of ``settings.intrinsic_sigma`` are relative to `intr0` (C, 9).
+    """
+    if not settings.refine_intrinsics or settings.intrinsic_sigma is None:
+        return None
+    sig = np.broadcast_to(np.asarray(settings.intrinsic_sigma, dtype=np.float64),
+                          intr0.shape).copy()
+    sig[:, :2] *= intr0[:, :2]                 # focal sigmas are relative
+    if not np.all(sig > 0):
+        raise BundleError(f"Expected positive `intrinsic_sigma`, got {settings.intrinsic_sigma!r}.")
+    return sig
+
+
+def _initial_state(cameras, img, obj, settings: BundleSettings) -> _Start:
+    """The pose graph (:func:`initial_poses`) as parameter vectors, and the views' noise.
+
+    Board poses are parametrised about the board's centroid, which decouples their rotation
+    from their translation (far better conditioned normal equations, fewer LSMR iterations).
+    """
+    n_frames = img.shape[1]
     centroid = obj.mean(axis=0)
-    obj_c = obj - centroid
+    T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
+        cameras, img, obj, min_points=settings.min_points,
+        max_pnp_rms_px=settings.max_pnp_rms_px)
+    n_seen = np.all(np.isfinite(img), axis=-1).sum(axis=-1)
+    white_px = detection_noise_px(pnp_rms, n_seen)
+    # floor: exact (noise-free) projections would otherwise switch the prior off
+    white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
+    view_weight = _view_weights(pnp_rms, n_seen, white_px) if settings.weigh_views else None
+    ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
+    boards = np.zeros((n_frames, 6))
+    posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
+    boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
+    boards[posed, 3:] = T_rig_board[posed, :3, 3]
+    use = np.isfinite(pnp_rms) & posed[None]
+    boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
+    return _Start(ext, boards, use, T_cam_rig, white_px, view_weight)
 
-    def adjust(excluded, intr, noise_px):
-        """Pose graph and adjustment rounds without the views `excluded` (C, F), from the
-        initial intrinsics `intr` (C, 9) and the given noise (None: estimated)."""
-        img_k = np.where(excluded[..., None, None], np.nan, img)
-        T_cam_rig, T_rig_board, _, pnp_rms = initial_poses(
-            cameras, img_k, obj, min_points=min_points, max_pnp_rms_px=max_pnp_rms_px)
-        estimate_noise = noise_px is None
-        n_seen = np.all(np.isfinite(img_k), axis=-1).sum(axis=-1)
-        white_px = detection_noise_px(pnp_rms, n_seen)
-        # floor: exact (noise-free) projections would otherwise switch the prior off
-        white_px = max(white_px, _MIN_NOISE_PX) if np.isfinite(white_px) else 1.0
-        view_weight = None
-        if weigh_views:
-            view_weight = _view_weights(pnp_rms, n_seen, white_px)
-        if estimate_noise:
-            # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
-            # so that views not yet found desynchronised cannot drag them; later rounds weigh the
-            # prior against the noise the residuals show
-            noise_px = max(_FIRST_ROUND_NOISE_PX, white_px)
-        prior_center = intr.copy()
-        prior = None if sig is None else (prior_center, sig / noise_px)
-        ext = np.concatenate([_rotvec(T_cam_rig[:, :3, :3]), T_cam_rig[:, :3, 3]], axis=1)
-        boards = np.zeros((n_frames, 6))
-        posed = np.all(np.isfinite(T_rig_board.reshape(n_frames, -1)), axis=1)
-        boards[posed, :3] = _rotvec(T_rig_board[posed, :3, :3])
-        boards[posed, 3:] = T_rig_board[posed, :3, 3]
-        use = np.isfinite(pnp_rms) & posed[None]
-        boards[posed, 3:] += np.einsum("fij,j->fi", T_rig_board[posed, :3, :3], centroid)
 
-        wand_data = None
-        wand_pts = None
-        if wand is not None:
-            if wand.image_points.shape[0] != n_cams:
-                raise BundleError(f"Expected wand observations for {n_cams} cameras, got "
-                                  f"{wand.image_points.shape[0]}.")
-            cams0 = [_camera_from(cameras[c], intr[c], T_cam_rig[c]) for c in range(n_cams)]
-            ends = triangulate_linear(cams0, wand.image_points)        # (F, 2, 3)
-            good = np.all(np.isfinite(ends.reshape(ends.shape[0], -1)), axis=1)
-            wand_pts = ends[good]
-            wand_data = {"pixels": np.asarray(wand.image_points)[:, good], "length": wand.length}
+def _wand_start(cameras, intr, T_cam_rig, wand: WandObservations | None):
+    """The wand's pixels and its ends' start points (rig frame), from the pose graph's rig.
 
-        desync: list[tuple[int, int]] = []
-        nfev = 0
-        for _round in range(max_rounds):
-            problem = _Problem(img_k, obj_c, use, n_cams, refine_intrinsics, {0}, wand_data, wand_weight,
-                               prior, view_weight)
-            x0 = problem.pack(ext, intr, boards, wand_pts)
-            sol = _solve(problem, x0, ext, intr, loss, loss_scale_px, max_nfev, warm=_round > 0)
-            nfev += sol.nfev
-            ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
-            boards[problem.frames] = b
-            if wp is not None:
-                wand_pts = wp
-            # the noise the prior is weighed against: the adjustment's own residual scale
-            # (model errors included), estimated again until it settles
-            noise_changed = False
-            if estimate_noise and prior is not None:
-                with _one_blas_thread():
-                    new_noise = _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px,
-                                                    loss, loss_scale_px)
-                if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
-                    noise_px = max(new_noise, _MIN_NOISE_PX)
-                    prior = (prior_center, sig / noise_px)
-                    noise_changed = True
-            if not find_desynchronised:
-                if noise_changed:
-                    continue
-                break
+    Returns ``(None, None)`` without a wand; otherwise ``{"pixels": (C, W, 2, 2), "length"}``
+    and the linearly triangulated ends (W, 2, 3) of the W frames with both ends triangulated.
+    """
+    if wand is None:
+        return None, None
+    n_cams = len(cameras)
+    if wand.image_points.shape[0] != n_cams:
+        raise BundleError(f"Expected wand observations for {n_cams} cameras, got "
+                          f"{wand.image_points.shape[0]}.")
+    cams0 = [_camera_from(cameras[c], intr[c], T_cam_rig[c]) for c in range(n_cams)]
+    ends = triangulate_linear(cams0, wand.image_points)        # (F, 2, 3)
+    good = np.all(np.isfinite(ends.reshape(ends.shape[0], -1)), axis=1)
+    return {"pixels": np.asarray(wand.image_points)[:, good], "length": wand.length}, ends[good]
+
+
+def _reestimated_noise(problem, ext, intr, boards, wand_pts, white_px, noise_px,
+                       settings: BundleSettings) -> float | None:
+    """The noise (pixels) to weigh the prior against after a round, or None if it settled.
+
+    The adjustment's own residual scale (model errors included,
+    :func:`calibration.adjustment._effective_noise_px`); a change under 25 % counts as settled.
+    """
+    with _one_blas_thread():
+        new_noise = _effective_noise_px(problem, ext, intr, boards, wand_pts, white_px,
+                                        settings.loss, settings.loss_scale_px)
+    if np.isfinite(new_noise) and abs(np.log(new_noise / noise_px)) > np.log(1.25):
+        return max(new_noise, _MIN_NOISE_PX)
+    return None
+
+
+def _adjust(cameras, img, obj, excluded, intr, sig, settings: BundleSettings,
+            wand: WandObservations | None) -> _AdjustmentRound:
+    """Pose graph and adjustment rounds without the views `excluded` (C, F), from the initial
+    intrinsics `intr` (C, 9) and the prior's sigmas `sig` (C, 9) or None.
+
+    Each round adjusts the views in use, re-estimates the noise the prior is weighed against
+    (when ``settings.noise_px`` is None) and leaves out the views the RMS test finds
+    (:func:`calibration.view_tests.rms_outliers`); the rounds stop when neither changes, or
+    after ``settings.max_rounds``.
+    """
+    s = settings
+    n_cams, n_frames = img.shape[:2]
+    obj_c = obj - obj.mean(axis=0)
+    img_k = np.where(excluded[..., None, None], np.nan, img)
+    start = _initial_state(cameras, img_k, obj, s)
+    ext, boards, use = start.ext, start.boards, start.use
+    estimate_noise = s.noise_px is None
+    # the first round holds the intrinsics firmly (as if the detections had 1 px of noise),
+    # so that views not yet found desynchronised cannot drag them; later rounds weigh the
+    # prior against the noise the residuals show
+    noise_px = max(_FIRST_ROUND_NOISE_PX, start.white_px) if estimate_noise else s.noise_px
+    prior_center = intr.copy()
+    prior = None if sig is None else (prior_center, sig / noise_px)
+    wand_data, wand_pts = _wand_start(cameras, intr, start.T_cam_rig, wand)
+    desync: list[tuple[int, int]] = []
+    nfev = 0
+    for _round in range(s.max_rounds):
+        problem = _Problem(img_k, obj_c, use, n_cams, s.refine_intrinsics, {0}, wand_data,
+                           s.wand_weight, prior, start.view_weight)
+        x0 = problem.pack(ext, intr, boards, wand_pts)
+        sol = _solve(problem, x0, ext, intr, s.loss, s.loss_scale_px, s.max_nfev,
+                     warm=_round > 0)
+        nfev += sol.nfev
+        ext, intr, b, wp = problem.unpack(sol.x, ext, intr)
+        boards[problem.frames] = b
+        if wp is not None:
+            wand_pts = wp
+        noise_changed = False
+        if estimate_noise and prior is not None:
+            new_noise = _reestimated_noise(problem, ext, intr, boards, wand_pts, start.white_px,
+                                           noise_px, s)
+            if new_noise is not None:
+                noise_px = new_noise
+                prior = (prior_center, sig / noise_px)
+                noise_changed = True
+        bad = None
+        if s.find_desynchronised:
             view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
             bad = rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img_k, use, boards,
-                               desync_min_px, desync_ratio, min_points)
-            if not bad.any():
-                if noise_changed:
-                    continue
-                break
-            desync.extend(zip(*np.nonzero(bad)))
-            use = use & ~bad
-        view_noise = white_px if view_weight is None else white_px / view_weight
-        return ext, intr, boards, use, desync, nfev, noise_px, view_noise
+                               s.desync_min_px, s.desync_ratio, s.min_points)
+        if bad is None or not bad.any():
+            if noise_changed:
+                continue
+            break
+        desync.extend(zip(*np.nonzero(bad)))
+        use = use & ~bad
+    view_noise = start.white_px if start.view_weight is None else start.white_px / start.view_weight
+    return _AdjustmentRound(ext, intr, boards, use, desync, nfev, noise_px, view_noise)
 
-    # views inconsistent with the other cameras' pose of their frame are left out, and the rig
-    # is calibrated once more from the start: the RMS test's choices, made against a rig those
-    # views had dragged, are made again. One test, not a loop: testing the survivors again
-    # against the offset scale of the survivors alone would cut into consistent views.
+
+def _adjust_consistent(cameras, img, obj, intr0, sig, settings: BundleSettings,
+                       wand: WandObservations | None):
+    """The calibration, and again without the views the chi-square test finds inconsistent.
+
+    Views inconsistent with the other cameras' pose of their frame
+    (:func:`inconsistent_views`, when ``settings.consistency_alpha`` is set) are left out, and
+    the rig is calibrated once more from the start: the RMS test's choices, made against a rig
+    those views had dragged, are made again. One test, not a loop: testing the survivors again
+    against the offset scale of the survivors alone would cut into consistent views.
+
+    Returns the last :class:`_AdjustmentRound`, the views (C, F) the test left out, and the
+    residual evaluations of both calibrations.
+    """
+    n_cams, n_frames = img.shape[:2]
     excluded = np.zeros((n_cams, n_frames), bool)
-    ext, intr, boards, use, desync, nfev, noise_est, view_noise = adjust(excluded, intr0, noise_px)
-    if find_desynchronised and consistency_alpha is not None:
-        excluded = inconsistent_views(ext, intr, obj_c, img, use, boards, view_noise,
-                                      alpha=consistency_alpha)[0]
+    adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand)
+    nfev = adj.n_evaluations
+    if settings.find_desynchronised and settings.consistency_alpha is not None:
+        obj_c = obj - obj.mean(axis=0)
+        excluded = inconsistent_views(adj.ext, adj.intr, obj_c, img, adj.use, adj.boards,
+                                      adj.view_noise_px, alpha=settings.consistency_alpha)[0]
         if excluded.any():
             try:
-                ext, intr, boards, use, desync, n_eval, noise_est, view_noise = adjust(
-                    excluded, intr0, noise_px)
+                adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand)
             except BundleError as exc:
                 raise BundleError(
                     f"Without the {int(excluded.sum())} views the consistency test found "
                     f"inconsistent across cameras: {exc} Calibrate without the test "
                     "(consistency_alpha=None), or record views the cameras share in step."
                 ) from exc
-            nfev += n_eval
-    noise_px = noise_est
-    desync = sorted(set(desync) | set(zip(*np.nonzero(excluded))))
+            nfev += adj.n_evaluations
+    return adj, excluded, nfev
 
-    problem = _Problem(img, obj_c, use, n_cams, refine_intrinsics, {0}, None, wand_weight)
+
+def _result(cameras, img, obj, adj: _AdjustmentRound, excluded, nfev: int,
+            settings: BundleSettings, wand: WandObservations | None,
+            t_start: float) -> BundleResult:
+    """The :class:`BundleResult` of an adjustment: cameras, board poses, per-view and
+    per-camera RMS, single-view RMS with the final intrinsics, and the wand's lengths."""
+    n_cams, n_frames = img.shape[:2]
+    centroid = obj.mean(axis=0)
+    obj_c = obj - centroid
+    ext, intr, boards, use = adj.ext, adj.intr, adj.boards, adj.use
+    desync = sorted(set(adj.desynchronised) | set(zip(*np.nonzero(excluded))))
+    problem = _Problem(img, obj_c, use, n_cams, settings.refine_intrinsics, {0}, None,
+                       settings.wand_weight)
     view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
     T_cam = _transform(_rodrigues(ext[:, :3]), ext[:, 3:])
     out_cams = tuple(_camera_from(cameras[c], intr[c], T_cam[c]) for c in range(n_cams))
     pnp_final = np.full((n_cams, n_frames), np.nan)
     for c in range(n_cams):
-        pnp_final[c] = single_view_poses(out_cams[c], img[c], obj, min_points=min_points)[1]
+        pnp_final[c] = single_view_poses(out_cams[c], img[c], obj,
+                                         min_points=settings.min_points)[1]
     res = problem.board_residuals(ext, intr, boards[problem.frames])
     sq = np.sum(res * res, axis=-1)
     tot = np.bincount(problem.obs_cam, sq, minlength=n_cams)
@@ -414,9 +536,53 @@ def bundle_adjust(cameras, image_points, object_points, *, refine_intrinsics: bo
     if wand is not None:
         ends = triangulate_linear(out_cams, wand.image_points)
         wand_lengths = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1)
+    names = [c.name for c in cameras]
     desync_named = tuple(sorted((names[c], int(f)) for c, f in desync))
     return BundleResult(
         cameras=out_cams, T_rig_board=T_rb, view_rms_px=view_rms, pnp_rms_px=pnp_final,
         rms_px=rms_cam, views_used=use.sum(axis=1), desynchronised=desync_named,
         wand_lengths=wand_lengths, n_iterations=nfev, seconds=time.perf_counter() - t_start,
-        noise_px=float(noise_px))
+        noise_px=float(adj.noise_px))
+
+
+def bundle_adjust(cameras, image_points, object_points, *, wand: WandObservations | None = None,
+                  settings: BundleSettings | None = None, **options) -> BundleResult:
+    """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        Initial cameras (their intrinsics are used, their poses ignored), in the order of
+        `image_points`. Pinhole model, up to 5 distortion terms.
+    image_points : array_like of shape (n_cams, n_frames, n_points, 2)
+        Detected board points per camera and (synchronised) frame, pixels; NaN = not detected.
+    object_points : array_like of shape (n_points, 3)
+        The board's points in its own frame, metres.
+    wand : WandObservations, optional
+        Wand frames to include; each adds the two ends (rig frame) as unknowns, their
+        reprojection residuals, and ``wand_weight * (|A - B| - length)``.
+    settings : BundleSettings, optional
+        The adjustment's options (default: ``BundleSettings()``).
+    **options
+        Fields of :class:`BundleSettings` to change, e.g. ``refine_intrinsics=False``,
+        ``consistency_alpha=0.01``, ``noise_px=0.3``.
+
+    Returns
+    -------
+    BundleResult
+
+    Raises
+    ------
+    BundleError
+        A camera has no usable view or shares none with the others (named in the message).
+    TypeError
+        An option that is not a field of :class:`BundleSettings`.
+    """
+    t_start = time.perf_counter()
+    settings = BundleSettings.of(settings, **options)
+    cameras = tuple(cameras)
+    img, obj = _checked_inputs(image_points, object_points)
+    intr0 = np.stack([_intrinsics(c) for c in cameras])
+    sig = _prior_sigma(settings, intr0)
+    adj, excluded, nfev = _adjust_consistent(cameras, img, obj, intr0, sig, settings, wand)
+    return _result(cameras, img, obj, adj, excluded, nfev, settings, wand, t_start)
