@@ -291,6 +291,31 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     BundleError
         A camera shares no board view with the others.
     """
+    names, detections, sizes = _detect_all(views, board, progress)
+    n_frames = len(detections[names[0]])
+    image_points = np.stack([board_image_points(detections[n], len(board.object_points))
+                             for n in names])
+    cams, intrinsic_reports = _initial_cameras(cameras, names, detections, sizes)
+    adjusted_points, object_points = image_points, board.object_points
+    if floor_views is not None:
+        adjusted_points, object_points = _with_floor_frame(
+            image_points, board, floor_views, board if floor_board is None else floor_board, names)
+    result = bundle_adjust(cams, adjusted_points, object_points,
+                           refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
+    rig = CameraRig(result.cameras)
+    frame, floor_rms = "first camera", {}
+    if floor_views is not None:
+        rig, result, floor_rms = _in_floor_lab(result, image_points, names)
+        frame = "lab"
+    report = _report(result, names, n_frames, intrinsic_reports, image_points,
+                     floor_joined=floor_views is not None)
+    return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
+                                    floor_rms_px=floor_rms)
+
+
+def _detect_all(views, board, progress: bool):
+    """The board's detections in every camera's footage: (names, {name: detections},
+    {name: image size}), checked for equal frame counts and a board seen by every camera."""
     if not isinstance(views, Mapping) or not views:
         raise RigCalibrationError("Expected `views` as a dict {camera name: frames or video path}, "
                                   f"got {type(views).__name__}.")
@@ -313,8 +338,15 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
                 f"The board was never detected by camera {name!r}{where} in {counts[name]} frames. "
                 "Check that the board definition (squares, marker size, dictionary, inverted "
                 "print) matches the printed board, and that the camera sees it.")
-    n_points = len(board.object_points)
-    image_points = np.stack([board_image_points(detections[n], n_points) for n in names])
+    return names, detections, sizes
+
+
+def _initial_cameras(cameras, names, detections, sizes):
+    """The cameras the adjustment starts from, and the reports of those calibrated here.
+
+    Cameras given are checked against the footage's image size; without `cameras`, each is
+    calibrated from its own detections (:func:`calibration.intrinsics.calibrate_detections`).
+    """
     intrinsic_reports = {}
     if cameras is None:
         from calibration.intrinsics import View, calibrate_detections
@@ -324,65 +356,68 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
             vs = [View(k, d) for k, d in enumerate(detections[name]) if d is not None and len(d) >= 6]
             try:
                 cam, rep = calibrate_detections(vs, sizes[name], name=name,
-                                                n_frames=counts[name])
+                                                n_frames=len(detections[name]))
             except MarkerlabError as exc:
                 raise RigCalibrationError(f"Intrinsic calibration of camera {name!r} failed: {exc}") from exc
             cams.append(cam)
             intrinsic_reports[name] = rep
-    else:
-        cams = _as_camera_list(cameras, names)
-        for cam in cams:
-            if tuple(cam.size) != sizes[cam.name]:
-                raise RigCalibrationError(
-                    f"Camera {cam.name!r} was calibrated at {cam.size[0]} x {cam.size[1]} px but its "
-                    f"calibration frames are {sizes[cam.name][0]} x {sizes[cam.name][1]} px.")
-    object_points = board.object_points
-    adjusted_points = image_points
-    if floor_views is not None:
-        # the floor board as one more frame: its points get their own columns, so that the
-        # frame's pose is the floor board's (both boards' points in their own board frame)
-        floor_board = board if floor_board is None else floor_board
-        unknown = [n for n in floor_views if n not in names]
-        if unknown:
-            raise RigCalibrationError(f"Floor views of cameras {unknown} that are not in `views` "
-                                      f"{names}.")
-        n_floor = len(floor_board.object_points)
-        floor_px = np.full((len(names), 1, n_points + n_floor, 2), np.nan)
-        for name, image in floor_views.items():
-            det = floor_board.detect(np.asarray(image))
-            floor_px[names.index(name), 0, n_points:] = board_image_points([det], n_floor)[0]
-        if not np.isfinite(floor_px).any():
-            raise RigCalibrationError(f"The floor board was not detected in the floor views of "
-                                      f"{list(floor_views)}.")
-        pad = np.full(image_points.shape[:2] + (n_floor, 2), np.nan)
-        adjusted_points = np.concatenate(
-            [np.concatenate([image_points, pad], axis=2), floor_px], axis=1)
-        object_points = np.concatenate([object_points, floor_board.object_points])
-    result = bundle_adjust(cams, adjusted_points, object_points,
-                           refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
-    rig = CameraRig(result.cameras)
-    frame = "first camera"
-    if floor_views is not None:
-        T_rig_floor = result.T_rig_board[-1]
-        if not np.all(np.isfinite(T_rig_floor)):
+        return cams, intrinsic_reports
+    cams = _as_camera_list(cameras, names)
+    for cam in cams:
+        if tuple(cam.size) != sizes[cam.name]:
             raise RigCalibrationError(
-                "The floor board could not be posed in the adjustment (seen with too few corners). "
-                "Use set_lab_frame with the calibrated rig instead.")
-        rig = _express_in(rig, T_rig_floor @ T_BOARD_LAB)
-        frame = "lab"
-        # the per-camera RMS over the calibration board's views (as the view counts), the
-        # floor view's on its own: its corners, seen at a slant, are the less precise ones
-        board_rms = result.view_rms_px[:, :-1]
-        n_pts = np.where(np.isfinite(board_rms), np.isfinite(image_points[..., 0]).sum(axis=2), 0)
-        with np.errstate(invalid="ignore"):
-            rms = np.sqrt(np.nansum(board_rms ** 2 * n_pts, axis=1) / n_pts.sum(axis=1))
-        floor_rms = {n: float(r) for n, r in zip(names, result.view_rms_px[:, -1])}
-        result = dataclasses.replace(result, cameras=tuple(rig), view_rms_px=board_rms, rms_px=rms,
-                                     views_used=np.isfinite(board_rms).sum(axis=1))
-    report = _report(result, names, counts[names[0]], intrinsic_reports, image_points,
-                     floor_joined=floor_views is not None)
-    return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
-                                    floor_rms_px=floor_rms if floor_views is not None else {})
+                f"Camera {cam.name!r} was calibrated at {cam.size[0]} x {cam.size[1]} px but its "
+                f"calibration frames are {sizes[cam.name][0]} x {sizes[cam.name][1]} px.")
+    return cams, intrinsic_reports
+
+
+def _with_floor_frame(image_points, board, floor_views, floor_board, names):
+    """Image points (C, F + 1, P + Q, 2) and object points (P + Q, 3) with the floor board as
+    one more frame.
+
+    Its Q points get their own columns, so that the frame's pose is the floor board's (both
+    boards' points in their own board frame); the calibration board's frames have NaN there.
+    """
+    unknown = [n for n in floor_views if n not in names]
+    if unknown:
+        raise RigCalibrationError(f"Floor views of cameras {unknown} that are not in `views` "
+                                  f"{names}.")
+    n_points = image_points.shape[2]
+    n_floor = len(floor_board.object_points)
+    floor_px = np.full((len(names), 1, n_points + n_floor, 2), np.nan)
+    for name, image in floor_views.items():
+        det = floor_board.detect(np.asarray(image))
+        floor_px[names.index(name), 0, n_points:] = board_image_points([det], n_floor)[0]
+    if not np.isfinite(floor_px).any():
+        raise RigCalibrationError(f"The floor board was not detected in the floor views of "
+                                  f"{list(floor_views)}.")
+    pad = np.full(image_points.shape[:2] + (n_floor, 2), np.nan)
+    adjusted_points = np.concatenate(
+        [np.concatenate([image_points, pad], axis=2), floor_px], axis=1)
+    return adjusted_points, np.concatenate([board.object_points, floor_board.object_points])
+
+
+def _in_floor_lab(result, image_points, names):
+    """The rig of an adjustment whose last frame is the floor board, in that board's lab
+    frame; the result with the calibration board's views only; the floor views' RMS.
+
+    The per-camera RMS is over the calibration board's views (as the view counts), the floor
+    view's on its own: its corners, seen at a slant, are the less precise ones.
+    """
+    T_rig_floor = result.T_rig_board[-1]
+    if not np.all(np.isfinite(T_rig_floor)):
+        raise RigCalibrationError(
+            "The floor board could not be posed in the adjustment (seen with too few corners). "
+            "Use set_lab_frame with the calibrated rig instead.")
+    rig = _express_in(CameraRig(result.cameras), T_rig_floor @ T_BOARD_LAB)
+    board_rms = result.view_rms_px[:, :-1]
+    n_pts = np.where(np.isfinite(board_rms), np.isfinite(image_points[..., 0]).sum(axis=2), 0)
+    with np.errstate(invalid="ignore"):
+        rms = np.sqrt(np.nansum(board_rms ** 2 * n_pts, axis=1) / n_pts.sum(axis=1))
+    floor_rms = {n: float(r) for n, r in zip(names, result.view_rms_px[:, -1])}
+    result = dataclasses.replace(result, cameras=tuple(rig), view_rms_px=board_rms, rms_px=rms,
+                                 views_used=np.isfinite(board_rms).sum(axis=1))
+    return rig, result, floor_rms
 
 
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:

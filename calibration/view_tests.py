@@ -25,6 +25,8 @@ pixel; NaN marks an unseen point (docs/conventions.md).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from calibration.pose_graph import (
@@ -135,98 +137,146 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
     s_px : float
         The fitted offset scale (per coordinate), pixels; NaN when no view could be tested.
     """
-    from scipy.optimize import minimize_scalar
-    from scipy.stats import chi2
+    tests = _tested_views(ext, intr, obj_c, img, use, boards, white_px)
+    bad = np.zeros(use.shape, bool)
+    if tests is None:
+        return bad, float("nan")
+    bound = alpha / len(tests.d)
+    log_s2, p = _offset_scale(tests, bound, refits)
+    for f in np.unique(tests.cf[:, 1]):
+        rows = np.flatnonzero(tests.cf[:, 1] == f)
+        worst = rows[np.argmin(p[rows])]
+        if p[worst] < bound:
+            flag = rows if rows.size == 2 else [worst]
+            bad[tests.cf[flag, 0], f] = True
+    return bad, float(np.sqrt(np.exp(log_s2)))
 
-    n_cams, n_frames, n_pts = img.shape[:3]
+
+@dataclass(frozen=True)
+class _ViewTests:
+    """The T views tested by :func:`inconsistent_views`, each against the board pose of its
+    frame's other views, stacked over tests (pixels; P board points, C cameras).
+
+    d : (T, 2P) residuals against that pose, 0 where unseen; J : (T, 2P, 6) their Jacobian
+    with respect to the pose; mask : (T, 2P) 1 where seen; A : (T, 2P, 2) spreads a view's
+    offset over its seen coordinates; G : (T, C, 6, 6) and aa : (T, C, 6, 6) each other
+    view's normal block and the outer product of its summed Jacobian; n_u : (T, C) its
+    points; w2 : (T,) and w2_u : (T, C) the white noise variances of the tested and the other
+    views; cf : (T, 2) the tested (camera, frame).
+    """
+
+    d: np.ndarray
+    J: np.ndarray
+    mask: np.ndarray
+    A: np.ndarray
+    G: np.ndarray
+    aa: np.ndarray
+    n_u: np.ndarray
+    w2: np.ndarray
+    w2_u: np.ndarray
+    cf: np.ndarray
+
+    @property
+    def n_points(self) -> np.ndarray:
+        """Points seen (T,) of each tested view."""
+        return self.mask.sum(axis=1) / 2.0
+
+
+def _camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view):
+    """The rows of :class:`_ViewTests` of camera k's views in `test` (F,), against the board
+    poses `b_k` (F, 6) fitted to the `others` (C, F) views; a dict of the fields."""
+    n_cams = len(ext)
+    b_k = b_k[test]
+    idx = np.flatnonzero(test)
+    p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
+    m = seen_all[k, idx]                                          # (T, P)
+    d = np.where(m[..., None], img[k, idx] - p0, 0.0)
+    J = np.where(m[..., None, None], J, 0.0)
+    G = np.zeros((idx.size, n_cams, 6, 6))
+    a = np.zeros((idx.size, n_cams, 2, 6))
+    n = np.zeros((idx.size, n_cams))
+    w2 = np.ones((idx.size, n_cams))
+    for u in range(n_cams):
+        if u == k:
+            continue
+        mu = seen_all[u, idx] & others[u, idx][:, None]
+        if not mu.any():
+            continue
+        Ju = np.where(mu[..., None, None], _pose_jacobians(ext[u], intr[u], obj_c, b_k)[1],
+                      0.0)
+        G[:, u] = np.einsum("tpci,tpcj->tij", Ju, Ju)
+        a[:, u] = Ju.sum(axis=1)
+        n[:, u] = mu.sum(axis=1)
+        w2[:, u] = w2_view[u, idx]
+    return {"d": d.reshape(idx.size, -1), "J": J.reshape(idx.size, -1, 6),
+            "mask": np.repeat(m, 2, axis=1), "G": G, "aa": np.einsum("tcki,tckj->tcij", a, a),
+            "n_u": n, "w2": np.concatenate([w2_view[k, idx][:, None], w2], axis=1),
+            "cf": np.stack([np.full(idx.size, k), idx], axis=1)}
+
+
+def _tested_views(ext, intr, obj_c, img, use, boards, white_px) -> _ViewTests | None:
+    """Every used view of a frame seen by two or more cameras, against the board pose of the
+    frame's other views (leave-one-out fits, cameras fixed); None when there is none."""
+    n_pts = img.shape[2]
     w2_view = np.broadcast_to(np.asarray(white_px, dtype=np.float64) ** 2, use.shape)
     multi = use.sum(axis=0) >= 2
     seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
-    # per test (camera k, frame f): residuals, Jacobian, and the other views' normal blocks
-    rows_d, rows_J, rows_m, rows_G, rows_a, rows_n, rows_w, rows_cf = [], [], [], [], [], [], [], []
-    for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi):
-        b_k = b_k[test]
-        idx = np.flatnonzero(test)
-        p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
-        m = seen_all[k, idx]                                          # (T, P)
-        d = np.where(m[..., None], img[k, idx] - p0, 0.0)
-        J = np.where(m[..., None, None], J, 0.0)
-        G = np.zeros((idx.size, n_cams, 6, 6))
-        a = np.zeros((idx.size, n_cams, 2, 6))
-        n = np.zeros((idx.size, n_cams))
-        w2 = np.ones((idx.size, n_cams))
-        for u in range(n_cams):
-            if u == k:
-                continue
-            mu = seen_all[u, idx] & others[u, idx][:, None]
-            if not mu.any():
-                continue
-            Ju = np.where(mu[..., None, None], _pose_jacobians(ext[u], intr[u], obj_c, b_k)[1],
-                          0.0)
-            G[:, u] = np.einsum("tpci,tpcj->tij", Ju, Ju)
-            a[:, u] = Ju.sum(axis=1)
-            n[:, u] = mu.sum(axis=1)
-            w2[:, u] = w2_view[u, idx]
-        rows_d.append(d.reshape(idx.size, -1))
-        rows_J.append(J.reshape(idx.size, -1, 6))
-        rows_m.append(np.repeat(m, 2, axis=1))
-        rows_G.append(G)
-        rows_a.append(np.einsum("tcki,tckj->tcij", a, a))
-        rows_n.append(n)
-        rows_w.append(np.concatenate([w2_view[k, idx][:, None], w2], axis=1))
-        rows_cf.append(np.stack([np.full(idx.size, k), idx], axis=1))
-    bad = np.zeros((n_cams, n_frames), bool)
-    if not rows_d:
-        return bad, float("nan")
-    d = np.concatenate(rows_d)                                        # (T, 2P)
-    J = np.concatenate(rows_J)                                        # (T, 2P, 6)
-    mask = np.concatenate(rows_m).astype(np.float64)                  # (T, 2P)
-    G = np.concatenate(rows_G)
-    aa = np.concatenate(rows_a)
-    n_u = np.concatenate(rows_n)
-    w2_all = np.concatenate(rows_w)
-    w2, w2_u = w2_all[:, 0], w2_all[:, 1:]                             # the view's, the others'
-    cf = np.concatenate(rows_cf)
-    n_t = mask.sum(axis=1) / 2.0
-    # A spreads a view's offset over its points' (x, y) coordinates
-    A = np.tile(np.eye(2), (n_pts, 1))[None] * mask[..., None]        # (T, 2P, 2)
+    rows = [_camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view)
+            for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi)]
+    if not rows:
+        return None
+    cat = {key: np.concatenate([r[key] for r in rows]) for key in rows[0]}
+    mask = cat["mask"].astype(np.float64)                             # (T, 2P)
+    w2_all = cat["w2"]
+    return _ViewTests(
+        d=cat["d"], J=cat["J"], mask=mask,
+        # A spreads a view's offset over its points' (x, y) coordinates
+        A=np.tile(np.eye(2), (n_pts, 1))[None] * mask[..., None],       # (T, 2P, 2)
+        G=cat["G"], aa=cat["aa"], n_u=cat["n_u"],
+        w2=w2_all[:, 0], w2_u=w2_all[:, 1:],                           # the view's, the others'
+        cf=cat["cf"])
 
-    def covariance(s2):
-        # the others' information: (G - s2 / (w2 + n s2) a^T a) / w2 per view (Woodbury)
-        info = np.sum((G - (s2 / (w2_u + n_u * s2))[..., None, None] * aa)
-                      / w2_u[..., None, None], axis=1)
-        P = np.linalg.inv(info + 1e-12 * np.eye(6))
-        S = (w2[:, None, None] * mask[:, :, None] * np.eye(mask.shape[1])
-             + s2 * A @ np.swapaxes(A, 1, 2)
-             + J @ P @ np.swapaxes(J, 1, 2))
-        return S + (1.0 - mask)[:, :, None] * np.eye(mask.shape[1])    # unseen rows: 1
 
-    def chi_square(s2):
-        S = covariance(s2)
-        q = np.einsum("ti,ti->t", d, np.linalg.solve(S, d[..., None])[..., 0])
-        return q, np.linalg.slogdet(S)[1]
+def _covariance(t: _ViewTests, s2: float) -> np.ndarray:
+    """Covariance (T, 2P, 2P) of each tested view's residuals at offset variance `s2`: white
+    noise, the shared offset, and the other views' pose uncertainty; unseen rows are 1."""
+    # the others' information: (G - s2 / (w2 + n s2) a^T a) / w2 per view (Woodbury)
+    info = np.sum((t.G - (s2 / (t.w2_u + t.n_u * s2))[..., None, None] * t.aa)
+                  / t.w2_u[..., None, None], axis=1)
+    P = np.linalg.inv(info + 1e-12 * np.eye(6))
+    S = (t.w2[:, None, None] * t.mask[:, :, None] * np.eye(t.mask.shape[1])
+         + s2 * t.A @ np.swapaxes(t.A, 1, 2)
+         + t.J @ P @ np.swapaxes(t.J, 1, 2))
+    return S + (1.0 - t.mask)[:, :, None] * np.eye(t.mask.shape[1])    # unseen rows: 1
+
+
+def _chi_square(t: _ViewTests, s2: float):
+    """Each tested view's chi-square statistic (T,) and log-determinant (T,) at `s2`."""
+    S = _covariance(t, s2)
+    q = np.einsum("ti,ti->t", t.d, np.linalg.solve(S, t.d[..., None])[..., 0])
+    return q, np.linalg.slogdet(S)[1]
+
+
+def _offset_scale(t: _ViewTests, bound: float, refits: int):
+    """The maximum likelihood log offset variance over the views within `bound`, refitted
+    without those beyond it (`refits` times at most), and each view's chi-square p (T,)."""
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import chi2
 
     def nll(log_s2, subset):
-        q, logdet = chi_square(np.exp(log_s2))
+        q, logdet = _chi_square(t, np.exp(log_s2))
         return 0.5 * float(np.sum((logdet + q)[subset]))
 
-    bound = alpha / len(d)
-    subset = np.ones(len(d), bool)
+    subset = np.ones(len(t.d), bool)
     for _ in range(refits):
         log_s2 = minimize_scalar(nll, bounds=(np.log(1e-6), np.log(25.0)), args=(subset,),
                                  method="bounded").x
-        p = chi2.sf(chi_square(np.exp(log_s2))[0], 2.0 * n_t)
+        p = chi2.sf(_chi_square(t, np.exp(log_s2))[0], 2.0 * t.n_points)
         keep = p >= bound
         if np.array_equal(keep, subset):
             break
         subset = keep
-    for f in np.unique(cf[:, 1]):
-        rows = np.flatnonzero(cf[:, 1] == f)
-        worst = rows[np.argmin(p[rows])]
-        if p[worst] < bound:
-            flag = rows if rows.size == 2 else [worst]
-            bad[cf[flag, 0], f] = True
-    return bad, float(np.sqrt(np.exp(log_s2)))
+    return log_s2, p
 
 
 def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
