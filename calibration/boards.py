@@ -34,7 +34,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from calibration.corners import refine_saddle, to_gray
+from calibration.corners import refine_saddle
+from calibration.images import to_grey
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -478,8 +479,8 @@ class CharucoBoard:
 
         Parameters
         ----------
-        image : ndarray of shape (H, W) or (H, W, 3)
-            Grey or BGR frame.
+        image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+            Grey or BGR(A) frame, made 8-bit grey by :func:`calibration.images.to_grey`.
         refine : {"saddle", "opencv", "none"}
             Sub-pixel refinement: the saddle-point fit (default), OpenCV's ``cornerSubPix``
             as run inside ``CharucoDetector``, or none beyond that.
@@ -493,7 +494,7 @@ class CharucoBoard:
         """
         if refine not in _REFINE:
             raise MarkerlabError(f"Expected `refine` to be one of {_REFINE}, got {refine!r}.")
-        gray = to_gray(image)
+        gray = to_grey(image)
         if self.inverted:
             gray = 255 - gray
         return self._detect_gray(gray, refine, sigma)
@@ -607,8 +608,8 @@ class Chessboard:
 
         Parameters
         ----------
-        image : ndarray of shape (H, W) or (H, W, 3)
-            Grey or BGR frame.
+        image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+            Grey or BGR(A) frame, made 8-bit grey by :func:`calibration.images.to_grey`.
         refine : {"saddle", "opencv", "none"}
             Sub-pixel refinement: the saddle-point fit (default); ``"opencv"`` is the recipe
             of OpenCV's calibration test, ``cornerSubPix`` with a (5, 5) window and criteria
@@ -627,7 +628,7 @@ class Chessboard:
         """
         if refine not in _REFINE:
             raise MarkerlabError(f"Expected `refine` to be one of {_REFINE}, got {refine!r}.")
-        gray = to_gray(image)
+        gray = to_grey(image)
         nx, ny = self.inner_corners
         if flags is None:
             flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -765,8 +766,9 @@ def diagnose_board(image, board) -> BoardDiagnosis:
 
     Parameters
     ----------
-    image : ndarray of shape (H, W) or (H, W, 3)
-        One image showing the board.
+    image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+        One image showing the board (grey or BGR(A), as :func:`calibration.images.to_grey`
+        takes).
     board : CharucoBoard or Chessboard
         The definition to check.
 
@@ -777,7 +779,7 @@ def diagnose_board(image, board) -> BoardDiagnosis:
     """
     if not isinstance(board, CharucoBoard | Chessboard):
         raise MarkerlabError(f"Expected a CharucoBoard or Chessboard, got {type(board).__name__}.")
-    gray = to_gray(image)
+    gray = to_grey(image)
     n_total = len(board.object_points)
 
     def count(b):

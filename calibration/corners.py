@@ -55,52 +55,15 @@ import math
 import cv2
 import numpy as np
 
+from calibration.images import to_grey
 from kinematics.validation import MarkerlabError, check_shape
 
-__all__ = ["refine_saddle", "to_gray"]
+__all__ = ["refine_saddle"]
 
 #: Fewest corners whose level slopes are pooled for the second pass (see the module notes).
 MIN_POOLED = 4
-
-
-def to_gray(image) -> np.ndarray:
-    """The image as a single-channel uint8 array (BGR or BGRA colour is converted).
-
-    Parameters
-    ----------
-    image : ndarray of shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)
-        8-bit, 16-bit or float (0..1 or 0..255) image.
-
-    Returns
-    -------
-    ndarray of shape (H, W), uint8
-    """
-    img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[..., 0]
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        if img.dtype != np.uint8:
-            img = _as_uint8(img)
-        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
-        return cv2.cvtColor(np.ascontiguousarray(img), code)
-    if img.ndim != 2:
-        raise MarkerlabError(
-            f"Expected an image of shape (H, W) or (H, W, 3), got {img.shape}. "
-            "Pass one video frame at a time (a (n_frames, H, W, 3) stack is a list of frames).")
-    return np.ascontiguousarray(_as_uint8(img))
-
-
-def _as_uint8(img: np.ndarray) -> np.ndarray:
-    if img.dtype == np.uint8:
-        return img
-    if img.dtype == np.uint16:
-        return (img >> 8).astype(np.uint8)
-    if img.dtype == bool:
-        return img.astype(np.uint8) * 255
-    f = np.asarray(img, dtype=np.float64)
-    finite = f[np.isfinite(f)]
-    scale = 255.0 if finite.size and finite.max() <= 1.0 else 1.0
-    return np.clip(np.nan_to_num(f) * scale + 0.5, 0, 255).astype(np.uint8)
+#: :func:`calibration.images.to_grey` under its former name here.
+to_gray = to_grey
 
 
 def _taper(u: np.ndarray) -> np.ndarray:
@@ -191,8 +154,9 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
 
     Parameters
     ----------
-    image : ndarray of shape (H, W) or (H, W, 3)
-        The image the corners were found in.
+    image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+        The image the corners were found in (grey or BGR(A); made 8-bit grey by
+        :func:`calibration.images.to_grey`).
     corners : array_like of shape (K, 2)
         Initial corner estimates, pixels (origin at the centre of the top-left pixel).
         NaN rows are returned as NaN and not ok.
@@ -228,7 +192,7 @@ def refine_saddle(image, corners, axes, *, sigma: float = 1.0,
     ok : ndarray of shape (K,), bool
         The fit converged to a saddle within `max_shift` of the start.
     """
-    gray = to_gray(image)
+    gray = to_grey(image)
     c0 = check_shape(corners, "(K, 2)", "corners")
     K = len(c0)
     J = np.asarray(axes, dtype=np.float64)

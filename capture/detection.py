@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import dictionary_name, get_dictionary
+from calibration.images import to_grey
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
 from kinematics.validation import MarkerlabError, check_shape
 
@@ -150,38 +151,6 @@ def parameters_fingerprint(p: cv2.aruco.DetectorParameters) -> dict:
 # ---------------------------------------------------------------------------
 # detection
 # ---------------------------------------------------------------------------
-
-def to_grey(image) -> np.ndarray:
-    """A uint8 grey (H, W) image from grey or BGR(A) input (uint8, uint16 or floats on 0..255)."""
-    img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[..., 0]
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        if img.dtype != np.uint8:
-            img = _to_uint8(img)
-        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
-        return cv2.cvtColor(img, code)
-    if img.ndim != 2:
-        raise DetectionError(f"Expected `image` to be a grey (H, W) or BGR (H, W, 3) image, "
-                             f"got an array of shape {img.shape}.")
-    if img.size == 0:
-        raise DetectionError(f"Expected a non-empty image, got shape {img.shape}.")
-    return img if img.dtype == np.uint8 else _to_uint8(img)
-
-
-def _to_uint8(img: np.ndarray) -> np.ndarray:
-    if img.dtype == np.uint8:
-        return img
-    if np.issubdtype(img.dtype, np.floating):
-        if not np.isfinite(img).all():
-            raise DetectionError("Expected a finite image, got NaN or infinite pixels.")
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
-    if np.issubdtype(img.dtype, np.integer) or img.dtype == bool:
-        if img.dtype == np.uint16:
-            return (img >> 8).astype(np.uint8)
-        return np.clip(img, 0, 255).astype(np.uint8)
-    raise DetectionError(f"Expected an image of numbers, got dtype {img.dtype}.")
-
 
 @dataclass
 class TagDetector:

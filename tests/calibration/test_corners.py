@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calibration.boards import CharucoBoard, Chessboard
-from calibration.corners import refine_saddle, to_gray
+from calibration.corners import refine_saddle
 from kinematics.validation import MarkerlabError, ShapeError
 from tests.calibration.render_board import render, true_corners, view
 
@@ -113,14 +113,7 @@ def test_bad_inputs():
     with pytest.raises(MarkerlabError, match="one window per corner"):
         refine_saddle(img, np.zeros((3, 2)), np.ones((2, 2, 2)))
     with pytest.raises(MarkerlabError, match=r"shape \(H, W\)"):
-        to_gray(np.zeros((2, 20, 20, 3), np.uint8))
-
-
-def test_to_gray_matches_opencv_and_scales_floats():
-    rng = np.random.default_rng(1)
-    bgr = rng.integers(0, 256, (10, 12, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(to_gray(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
-    np.testing.assert_array_equal(to_gray(np.full((4, 4), 0.5)), np.full((4, 4), 128, np.uint8))
+        refine_saddle(np.zeros((2, 20, 20, 3), np.uint8), np.zeros((3, 2)), 3.0)
 
 
 def _unevenly_lit(board, H, size, ink_slope, paper_slope, rng):
