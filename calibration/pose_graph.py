@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera, polynomial_distortion
+from kinematics.transforms import invert
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -87,12 +88,6 @@ def _transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    R = T[..., :3, :3]
-    Rt = np.swapaxes(R, -1, -2)
-    return _transform(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
 
 def _project_normalised(x, y, intr):
@@ -273,7 +268,7 @@ def detection_noise_px(pnp_rms_px, n_points) -> float:
 
 def _pair_pose(T_i_b: np.ndarray, T_j_b: np.ndarray) -> np.ndarray:
     """Robust T_ci_cj from per-frame board poses (F, 4, 4) seen by both cameras."""
-    T_ij = T_i_b @ _invert(T_j_b)
+    T_ij = T_i_b @ invert(T_j_b)
     R = average_rotations(T_ij[:, :3, :3])
     t = np.median(T_ij[:, :3, 3], axis=0)
     return _transform(R, t)
@@ -364,7 +359,7 @@ def initial_poses(cameras, image_points, object_points, *, min_points: int = 4,
     # board poses: per frame, the single-view candidate that reprojects best into every camera
     # that sees the frame (a mirrored planar PnP solution fits its own view but no other)
     intr = np.stack([_intrinsics(c) for c in cameras])
-    cand = _invert(T_cam_rig)[:, None] @ np.where(ok[..., None, None], T_cb, np.nan)   # (C, F, 4, 4)
+    cand = invert(T_cam_rig)[:, None] @ np.where(ok[..., None, None], T_cb, np.nan)   # (C, F, 4, 4)
     seen = np.all(np.isfinite(img), axis=-1) & ok[..., None]                          # (C, F, P)
     X_rig = np.einsum("cfij,pj->cfpi", cand[..., :3, :3], obj) + cand[:, :, None, :3, 3]
     err = np.zeros((n_cams, n_frames))                   # candidate camera x frame
