@@ -30,6 +30,7 @@ import functools
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Self
 
 import cv2
 import numpy as np
@@ -308,8 +309,28 @@ def _consistent_corners(grid: np.ndarray, img: np.ndarray, *, reach: int = 3,
 
 
 # ---------------------------------------------------------------------------- boards
+class _BoardDefinition:
+    """What the board classes share: pickling of the definition only, and :meth:`replace`.
+
+    The boards are frozen dataclasses compared and hashed by their fields (the dataclass's
+    ``__eq__`` and ``__hash__``); the OpenCV objects they cache on first use (dictionary,
+    board, detectors) cannot be pickled and are made again after unpickling.
+    """
+
+    def __getstate__(self):
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def __setstate__(self, state):
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+
+    def replace(self, **changes) -> Self:
+        """A copy with some fields changed, validated again."""
+        return dataclasses.replace(self, **changes)
+
+
 @dataclass(frozen=True, eq=True)
-class CharucoBoard:
+class CharucoBoard(_BoardDefinition):
     """A ChArUco board: a chessboard with ArUco markers in its white squares (OpenCV layout).
 
     Parameters
@@ -365,20 +386,6 @@ class CharucoBoard:
         set_(self, "dictionary", name)
         set_(self, "inverted", bool(self.inverted))
         set_(self, "legacy", bool(self.legacy))
-
-    def __hash__(self):
-        return hash(dataclasses.astuple(self))
-
-    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    def __setstate__(self, state):
-        for k, v in state.items():
-            object.__setattr__(self, k, v)
-
-    def replace(self, **changes) -> CharucoBoard:
-        """A copy with some fields changed, validated again."""
-        return dataclasses.replace(self, **changes)
 
     # --- OpenCV objects
     @cached_property
@@ -530,7 +537,7 @@ class CharucoBoard:
 
 
 @dataclass(frozen=True, eq=True)
-class Chessboard:
+class Chessboard(_BoardDefinition):
     """A plain chessboard, described by its inner corners.
 
     Parameters
@@ -565,20 +572,6 @@ class Chessboard:
             raise BoardError(f"Expected at least 2 inner corners each way, got {(nx, ny)}.")
         object.__setattr__(self, "inner_corners", (nx, ny))
         object.__setattr__(self, "square_length", _positive_length(self.square_length, "square_length"))
-
-    def __hash__(self):
-        return hash(dataclasses.astuple(self))
-
-    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    def __setstate__(self, state):
-        for k, v in state.items():
-            object.__setattr__(self, k, v)
-
-    def replace(self, **changes) -> Chessboard:
-        """A copy with some fields changed, validated again."""
-        return dataclasses.replace(self, **changes)
 
     @cached_property
     def object_points(self) -> np.ndarray:
