@@ -22,6 +22,7 @@ from calibration.bundle import (
 from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
 from calibration.intrinsics import CalibrationError, calibrate_camera
+from calibration.plots import PlotError, plot_camera_layout
 from calibration.printing import board_image, save_board
 from calibration.report import CalibrationReport, CameraCalibrationReport
 from calibration.rig import CameraRig, RigError, RigFileError
@@ -30,7 +31,6 @@ from calibration.rig_calibration import (
     RigCalibrationReport,
     calibrate_rig,
     lab_frame_from_detections,
-    plot_camera_layout,
     set_lab_frame,
     wand_lengths,
 )
@@ -40,6 +40,7 @@ __all__ = [
     "diagnose_board", "BundleError", "WandObservations", "Camera", "CameraError",
     "refine_saddle", "CalibrationError", "calibrate_camera", "board_image", "save_board",
     "CalibrationReport", "CameraCalibrationReport", "CameraRig", "RigError", "RigFileError",
-    "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
+    "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "PlotError",
+    "plot_camera_layout", "set_lab_frame",
     "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
 ]

@@ -34,7 +34,6 @@ from calibration.bundle import (
 from calibration.camera import Camera
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
-from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -44,7 +43,6 @@ __all__ = [
     "calibrate_rig",
     "detect_board_views",
     "lab_frame_from_detections",
-    "plot_camera_layout",
     "set_lab_frame",
     "wand_lengths",
     "weakest_link",
@@ -640,64 +638,6 @@ def set_lab_frame(rig: CameraRig, floor_views, board) -> CameraRig:
             f"The floor board was not detected in the floor views of {list(floor_views)}. Check "
             "the floor board definition and that it is in view.")
     return lab_frame_from_detections(rig, img, board.object_points)
-
-
-# ---------------------------------------------------------------------------- plot
-def plot_camera_layout(rig: CameraRig, path, *, volume=None, axis_length: float = 0.5,
-                       dpi: int = 100) -> Path:
-    """Write a top view (lab X-Y) of the camera layout and the capture volume as a PNG.
-
-    Parameters
-    ----------
-    rig : CameraRig
-        Cameras in the lab frame.
-    path : str or Path
-        PNG file to write (atomically).
-    volume : array_like of shape (2, 3) or (2, 2), optional
-        Opposite corners ``[[x0, y0(, z0)], [x1, y1(, z1)]]`` of the capture volume, lab
-        metres, drawn as a rectangle.
-    axis_length : float
-        Length of the drawn optical axes, metres.
-    dpi : int
-
-    Returns
-    -------
-    Path
-    """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Rectangle
-
-    path = Path(path)
-    fig = Figure(figsize=(6, 6))
-    ax = fig.add_subplot(1, 1, 1)
-    centers = np.stack([c.center for c in rig])
-    axes = np.stack([c.rotation_matrix[2] for c in rig])       # optical axis in lab
-    ax.scatter(centers[:, 0], centers[:, 1], c="tab:blue", zorder=3)
-    for cam, c, a in zip(rig, centers, axes):
-        ax.annotate("", xy=c[:2] + axis_length * a[:2], xytext=c[:2],
-                    arrowprops={"arrowstyle": "->", "color": "tab:blue"})
-        ax.annotate(f"{cam.name}\nz={c[2]:.2f} m", c[:2], textcoords="offset points",
-                    xytext=(6, 6), fontsize=8)
-    if volume is not None:
-        v = np.asarray(volume, dtype=float)
-        if v.shape not in ((2, 3), (2, 2)):
-            raise RigCalibrationError(f"Expected `volume` of shape (2, 3) or (2, 2), got {v.shape}.")
-        lo, hi = v.min(axis=0), v.max(axis=0)
-        ax.add_patch(Rectangle(lo[:2], *(hi[:2] - lo[:2]), fill=False, ec="tab:orange",
-                               label="capture volume"))
-        ax.legend(loc="upper right", fontsize=8)
-    ax.plot([0, 0.3], [0, 0], color="red")
-    ax.plot([0, 0], [0, 0.3], color="green")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("lab X (m)")
-    ax.set_ylabel("lab Y (m)")
-    ax.set_title("camera layout (top view)")
-    ax.grid(True, alpha=0.3)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
 
 
 def wand_lengths(rig: CameraRig, image_points) -> np.ndarray:

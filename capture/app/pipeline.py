@@ -346,7 +346,7 @@ def draw_layout(session, rig, *, cache: StepCache | None = None) -> Path:
     The volume is the bounding box of every tracked marker of every trial (lab metres);
     redrawn only when the calibration or a trial's markers changed.
     """
-    from capture.app.plots import plot_camera_layout
+    from calibration.plots import plot_camera_layout
 
     cache = cache or StepCache(session.output)
     target = session.output / "camera_layout.png"

@@ -8,8 +8,6 @@ it atomically (temporary file + rename) to the path given.
   (synthetic sessions) dashed on top when given.
 - :func:`plot_marker_quality`: per marker, the 3D residual over time and a map of the frames
   where it was measured, filled or missing.
-- :func:`plot_camera_layout`: the cameras (centres, optical axes, viewing frusta) and the
-  capture volume in the lab frame, seen from above and from the side.
 - :func:`plot_reprojection_errors`: per camera, the distribution of reprojection errors in
   pixels.
 
@@ -28,7 +26,6 @@ import numpy as np
 from capture.trajectories import MarkerTrajectories, atomic_write
 
 __all__ = [
-    "plot_camera_layout",
     "plot_joint_angles",
     "plot_marker_quality",
     "plot_reprojection_errors",
@@ -167,79 +164,6 @@ def _nan_rows_percentile(a: np.ndarray, q: float) -> np.ndarray:
     if ok.any():
         out[ok] = np.nanpercentile(a[ok], q, axis=1)
     return out
-
-
-def plot_camera_layout(rig, path, *, volume: np.ndarray | None = None, points: np.ndarray | None = None,
-                       frustum_depth: float = 0.6, title: str = "") -> Path:
-    """The cameras and the capture volume in the lab frame: top view and side view.
-
-    Parameters
-    ----------
-    rig : CameraRig
-        Calibrated cameras (lab frame).
-    path : str or Path
-        PNG file to write.
-    volume : ndarray of shape (2, 3), optional
-        Lower and upper corners of the capture volume (lab metres), drawn as a box.
-    points : ndarray of shape (..., 3), optional
-        Marker positions (lab metres, NaN ignored), drawn as a faint cloud.
-    frustum_depth : float
-        Depth at which each camera's viewing pyramid is cut, metres.
-    title : str
-
-    Returns
-    -------
-    Path
-    """
-    fig = _figure(10.0, 4.6)
-    top, side = fig.subplots(1, 2)
-    views = ((top, 0, 1, "X (m)", "Y (m)", "top view"), (side, 0, 2, "X (m)", "Z (m)", "side view"))
-    cloud = None
-    if points is not None:
-        cloud = np.asarray(points, dtype=float).reshape(-1, 3)
-        cloud = cloud[np.isfinite(cloud).all(axis=1)]
-        if len(cloud) > 20000:
-            cloud = cloud[:: len(cloud) // 20000 + 1]
-    for ax, i, j, xl, yl, name in views:
-        if cloud is not None and len(cloud):
-            ax.scatter(cloud[:, i], cloud[:, j], s=1, color="0.6", alpha=0.3, lw=0)
-        if volume is not None:
-            lo, hi = np.asarray(volume, dtype=float)
-            ax.add_patch(_rect(lo[i], lo[j], hi[i] - lo[i], hi[j] - lo[j]))
-        for k, cam in enumerate(rig):
-            c = cam.center
-            w, h = cam.size
-            corners_px = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1], [(w - 1) / 2, (h - 1) / 2]],
-                                  dtype=float)
-            rays = cam.undistort(corners_px)  # normalised (5, 2)
-            rays_cam = np.concatenate([rays, np.ones((5, 1))], axis=1) * frustum_depth
-            R = cam.rotation_matrix
-            far = (rays_cam - cam.translation) @ R  # lab: R^T (x_cam - t)
-            colour = f"C{k % 10}"
-            for p in far[:4]:
-                ax.plot([c[i], p[i]], [c[j], p[j]], color=colour, lw=0.6, alpha=0.7)
-            ring = np.vstack([far[:4], far[:1]])
-            ax.plot(ring[:, i], ring[:, j], color=colour, lw=0.6, alpha=0.7)
-            ax.plot([c[i], far[4, i]], [c[j], far[4, j]], color=colour, lw=1.4)
-            ax.plot(c[i], c[j], "o", color=colour, ms=5)
-            ax.annotate(cam.name, (c[i], c[j]), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.plot([0, 0.3], [0, 0], color="r", lw=2)
-        ax.plot([0, 0], [0, 0.3], color="g" if j == 1 else "b", lw=2)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel(xl, fontsize=8)
-        ax.set_ylabel(yl, fontsize=8)
-        ax.set_title(name, fontsize=9)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
-
-
-def _rect(x, y, w, h):
-    from matplotlib.patches import Rectangle
-
-    return Rectangle((x, y), w, h, fill=False, ls="--", lw=1.0, color="k")
 
 
 def plot_reprojection_errors(errors: Mapping[str, np.ndarray], path, *, title: str = "",

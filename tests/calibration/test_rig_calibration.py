@@ -1,4 +1,4 @@
-"""Tests of calibration.rig_calibration: the lab frame, the report, the layout plot, bad input."""
+"""Tests of calibration.rig_calibration: the lab frame, the report, bad input."""
 
 import dataclasses
 
@@ -17,7 +17,6 @@ from calibration.rig_calibration import (
     RigCalibrationError,
     calibrate_rig,
     lab_frame_from_detections,
-    plot_camera_layout,
     set_lab_frame,
     wand_lengths,
     weakest_link,
@@ -108,15 +107,6 @@ def test_floor_board_seen_by_no_camera_fails():
         set_lab_frame(rig, {"cam0": blank, "cam1": blank}, FLOOR)
     with pytest.raises(RigCalibrationError, match=r"cameras \['camX'\] that are not in the rig"):
         set_lab_frame(rig, {"camX": blank}, FLOOR)
-
-
-def test_camera_layout_png(tmp_path):
-    rng = np.random.default_rng(1)
-    rig = CameraRig(synthetic_cameras(rng))
-    out = plot_camera_layout(rig, tmp_path / "layout.png", volume=[[-1, -1, 0], [1, 1, 2]])
-    image = cv2.imread(str(out))
-    assert image is not None and image.shape[0] > 100
-    assert (image < 128).any()                               # something was drawn
 
 
 # ---------------------------------------------------------------------------- bad input
