@@ -274,8 +274,7 @@ def desynchrony(result, img, obj):
     offset along the board's motion that would explain it (caliscope's footage)."""
     import csv
 
-    from calibration.pose_graph import _intrinsics, _rotvec
-    from calibration.view_tests import _fit_boards, _pose_jacobians
+    from calibration.bundle import board_pixels_jacobian, fit_board_poses, intrinsic_vector
 
     stamps = (ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
               / "calibration" / "extrinsic" / "timestamps.csv")
@@ -289,12 +288,12 @@ def desynchrony(result, img, obj):
     t_frame = np.nanmedian(t, axis=0)
     use = np.isfinite(result.view_rms_px)
     ext = np.stack([np.r_[c.rotation, c.translation] for c in result.cameras])
-    intr = np.stack([_intrinsics(c) for c in result.cameras])
+    intr = np.stack([intrinsic_vector(c) for c in result.cameras])
     T = result.T_rig_board
     posed = np.isfinite(T[:, 0, 0])
     centroid = obj.mean(axis=0)
     boards = np.zeros((n_frames, 6))
-    boards[posed, :3] = _rotvec(T[posed, :3, :3])
+    boards[posed, :3] = Rotation.from_matrix(T[posed, :3, :3]).as_rotvec()
     boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ centroid
     velocity = np.full((n_frames, 6), np.nan)                    # pose change per second
     inner = np.flatnonzero(posed[:-2] & posed[2:]) + 1
@@ -311,10 +310,10 @@ def desynchrony(result, img, obj):
         others = use.copy()
         others[k] = False
         test = detected[k] & (others.sum(axis=0) >= 1) & np.isfinite(velocity[:, 0])
-        b_k = _fit_boards(ext, intr, obj - centroid, img, others, boards, test)
+        b_k = fit_board_poses(ext, intr, obj - centroid, img, others, boards, test)
         rms, after, tau = [], [], []
         for f in np.flatnonzero(test):
-            p0, J = _pose_jacobians(ext[k], intr[k], obj - centroid, b_k[f][None])
+            p0, J = board_pixels_jacobian(ext[k], intr[k], obj - centroid, b_k[f][None])
             seen = np.isfinite(img[k, f, :, 0])
             d = (img[k, f] - p0[0])[seen]
             g = (J[0] @ velocity[f])[seen]                       # pixels per second
@@ -334,13 +333,13 @@ def resection_px(ext_c, intr_c, obj_c, img_c, boards, frames):
     board poses the other cameras give (soft_l1): what a better lens model could explain."""
     from scipy.optimize import least_squares
 
-    from calibration.view_tests import _board_pixels
+    from calibration.bundle import board_pixels
 
     uv = img_c[frames]
     seen = np.isfinite(uv[..., 0])
 
     def residual(p):
-        return (_board_pixels(p[:6], p[6:], obj_c, boards[frames]) - uv)[seen].ravel()
+        return (board_pixels(p[:6], p[6:], obj_c, boards[frames]) - uv)[seen].ravel()
 
     fit = least_squares(residual, np.r_[ext_c, intr_c], loss="soft_l1", x_scale="jac")
     return float(np.median(np.hypot(*fit.fun.reshape(-1, 2).T)))

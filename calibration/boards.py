@@ -328,6 +328,32 @@ class _BoardDefinition:
         """A copy with some fields changed, validated again."""
         return dataclasses.replace(self, **changes)
 
+    def window_axes(self, object_points, image_points) -> np.ndarray | None:
+        """Window axes of the saddle fit at detected corners, from the homography they give.
+
+        For :func:`calibration.corners.refine_saddle` on corners found another way. The
+        windows of :meth:`detect` are these, with the homography fitted to the markers'
+        corners as well on a ChArUco board, and widened where shorter than 3 px.
+
+        Parameters
+        ----------
+        object_points : array_like of shape (K, 3)
+            The corners in the board frame, metres (z = 0).
+        image_points : array_like of shape (K, 2)
+            Their positions in the image, pixels.
+
+        Returns
+        -------
+        ndarray of shape (K, 2, 2) or None
+            Column k of each 2 x 2 matrix is the image displacement (pixels) of a step of the
+            board's preferred window half-width along board axis k, by the Jacobian of the
+            homography fitted to the K pairs. None with fewer than 4 corners or a degenerate
+            homography.
+        """
+        xy = np.asarray(object_points, dtype=np.float64)[:, :2]
+        half, _ = self._window_half_width
+        return _local_axes(xy, np.asarray(image_points, dtype=np.float64), xy, half)
+
 
 @dataclass(frozen=True, eq=True)
 class CharucoBoard(_BoardDefinition):

@@ -72,7 +72,6 @@ from calibration.pose_graph import (
     INTRINSIC_NAMES,
     BundleError,
     _camera_from,
-    _intrinsics,
     _rodrigues,
     _rotvec,
     _transform,
@@ -80,10 +79,17 @@ from calibration.pose_graph import (
     board_image_points,
     detection_noise_px,
     initial_poses,
+    intrinsic_vector,
     single_view_poses,
     triangulate_linear,
 )
-from calibration.view_tests import inconsistent_views, rms_outliers
+from calibration.view_tests import (
+    board_pixels,
+    board_pixels_jacobian,
+    fit_board_poses,
+    inconsistent_views,
+    rms_outliers,
+)
 from kinematics.validation import check_shape
 
 __all__ = [
@@ -94,10 +100,15 @@ __all__ = [
     "WandObservations",
     "average_rotations",
     "board_image_points",
+    "board_pixels",
+    "board_pixels_jacobian",
     "bundle_adjust",
     "detection_noise_px",
+    "fit_board_poses",
     "inconsistent_views",
     "initial_poses",
+    "intrinsic_vector",
+    "rms_outliers",
     "single_view_poses",
     "triangulate_linear",
 ]
@@ -582,7 +593,7 @@ def bundle_adjust(cameras, image_points, object_points, *, wand: WandObservation
     settings = BundleSettings.of(settings, **options)
     cameras = tuple(cameras)
     img, obj = _checked_inputs(image_points, object_points)
-    intr0 = np.stack([_intrinsics(c) for c in cameras])
+    intr0 = np.stack([intrinsic_vector(c) for c in cameras])
     sig = _prior_sigma(settings, intr0)
     adj, excluded, nfev = _adjust_consistent(cameras, img, obj, intr0, sig, settings, wand)
     return _result(cameras, img, obj, adj, excluded, nfev, settings, wand, t_start)

@@ -47,6 +47,7 @@ __all__ = [
     "board_image_points",
     "detection_noise_px",
     "initial_poses",
+    "intrinsic_vector",
     "single_view_poses",
     "triangulate_linear",
 ]
@@ -157,7 +158,24 @@ def board_image_points(detections, n_points: int) -> np.ndarray:
     return np.array(rows).reshape(len(rows), n_points, 2)
 
 
-def _intrinsics(camera: Camera) -> np.ndarray:
+def intrinsic_vector(camera: Camera) -> np.ndarray:
+    """The camera's intrinsics as the adjustment's vector, in :data:`INTRINSIC_NAMES` order.
+
+    Parameters
+    ----------
+    camera : Camera
+        A pinhole camera with up to 5 distortion terms (more are accepted when zero).
+
+    Returns
+    -------
+    ndarray of shape (9,)
+        fx, fy, cx, cy (pixels) and k1, k2, p1, p2, k3 (OpenCV's model; missing terms 0).
+
+    Raises
+    ------
+    BundleError
+        Another camera model, or non-zero rational, prism or tilt terms.
+    """
     if camera.model != "pinhole":
         raise BundleError(f"Camera {camera.name!r} uses the {camera.model} model; the bundle "
                           "adjustment handles OpenCV's pinhole model with up to 5 distortion "
@@ -358,7 +376,7 @@ def initial_poses(cameras, image_points, object_points, *, min_points: int = 4,
         in_tree.add(c)
     # board poses: per frame, the single-view candidate that reprojects best into every camera
     # that sees the frame (a mirrored planar PnP solution fits its own view but no other)
-    intr = np.stack([_intrinsics(c) for c in cameras])
+    intr = np.stack([intrinsic_vector(c) for c in cameras])
     cand = invert(T_cam_rig)[:, None] @ np.where(ok[..., None, None], T_cb, np.nan)   # (C, F, 4, 4)
     seen = np.all(np.isfinite(img), axis=-1) & ok[..., None]                          # (C, F, P)
     X_rig = np.einsum("cfij,pj->cfpi", cand[..., :3, :3], obj) + cand[:, :, None, :3, 3]

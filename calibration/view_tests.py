@@ -36,11 +36,33 @@ from calibration.pose_graph import (
     single_view_poses,
 )
 
-__all__ = ["inconsistent_views", "rms_outliers"]
+__all__ = [
+    "board_pixels",
+    "board_pixels_jacobian",
+    "fit_board_poses",
+    "inconsistent_views",
+    "rms_outliers",
+]
 
 
-def _board_pixels(ext_c, intr_c, obj_c, boards):
-    """Pixels (F, P, 2) of the centred board points for board poses (F, 6) in one camera."""
+def board_pixels(ext_c, intr_c, obj_c, boards):
+    """The board's points as one camera sees them, for board poses given as vectors.
+
+    Parameters
+    ----------
+    ext_c, intr_c : ndarray of shape (6,) and (9,)
+        The camera's parameter vectors (module notes).
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    boards : ndarray of shape (F, 6)
+        Board poses: rotation vector and the centroid's position in the rig frame (metres).
+
+    Returns
+    -------
+    ndarray of shape (F, P, 2)
+        Pixels (OpenCV's model with distortion); a point behind the camera is projected as
+        if 1e-9 m in front of it (finite, far off).
+    """
     R = _rodrigues(boards[:, :3])
     X = np.einsum("fij,pj->fpi", R, obj_c) + boards[:, None, 3:]
     Xc = X @ _rodrigues(ext_c[:3]).T + ext_c[3:]
@@ -48,10 +70,33 @@ def _board_pixels(ext_c, intr_c, obj_c, boards):
     return _project_normalised(Xc[..., 0] / z, Xc[..., 1] / z, intr_c)
 
 
-def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
-    """Board poses (F, 6) of `frames` fitted to the views in `mask` (C, F), cameras fixed.
+def fit_board_poses(ext, intr, obj_c, img, mask, boards0, frames, iterations: int = 6):
+    """Board poses fitted to the views of some cameras, the cameras fixed.
 
-    Damped Gauss-Newton, batched over frames (finite-difference Jacobian of six columns).
+    Gauss-Newton (normal equations damped by 1e-9), batched over frames, with a
+    finite-difference Jacobian of the six pose parameters; least squares in pixels.
+
+    Parameters
+    ----------
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        The cameras' parameter vectors (module notes).
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    mask : ndarray of bool, shape (C, F)
+        The views to fit to.
+    boards0 : ndarray of shape (F, 6)
+        Start poses (rotation vector, centroid position in the rig frame, metres).
+    frames : ndarray of bool, shape (F,)
+        The frames to fit; each needs views in `mask` that pin its pose.
+    iterations : int
+        Gauss-Newton steps.
+
+    Returns
+    -------
+    ndarray of shape (F, 6)
+        `boards0` with the poses of `frames` fitted.
     """
     b = boards0.copy()
     idx = np.flatnonzero(frames)
@@ -59,7 +104,7 @@ def _fit_boards(ext, intr, obj_c, img, mask, boards0, frames, iterations=6):
     m = mask[:, idx]                                                # (C, n)
 
     def residual(bb):
-        r = np.stack([_board_pixels(ext[c], intr[c], obj_c, bb) - img[c, idx]
+        r = np.stack([board_pixels(ext[c], intr[c], obj_c, bb) - img[c, idx]
                       for c in range(len(ext))], axis=1)            # (n, C, P, 2)
         r = np.where(m.T[:, :, None, None] & np.isfinite(r), r, 0.0)
         return r.reshape(len(idx), -1)
@@ -85,13 +130,27 @@ def _leave_one_out(ext, intr, obj_c, img, use, boards, frames):
             continue
         others = use.copy()
         others[k] = False
-        yield k, test, others, _fit_boards(ext, intr, obj_c, img, others, boards, test)
+        yield k, test, others, fit_board_poses(ext, intr, obj_c, img, others, boards, test)
 
 
-def _pose_jacobians(ext_c, intr_c, obj_c, boards, h=1e-6):
-    """Pixels (F, P, 2) of board poses (F, 6) in one camera and their Jacobian (F, P, 2, 6)."""
-    p0 = _board_pixels(ext_c, intr_c, obj_c, boards)
-    J = np.stack([(_board_pixels(ext_c, intr_c, obj_c, boards + h * np.eye(6)[j]) - p0) / h
+def board_pixels_jacobian(ext_c, intr_c, obj_c, boards, h: float = 1e-6):
+    """:func:`board_pixels` and its Jacobian with respect to the board poses.
+
+    Parameters
+    ----------
+    ext_c, intr_c, obj_c, boards
+        As :func:`board_pixels`.
+    h : float
+        Forward-difference step of each pose parameter (radians, metres).
+
+    Returns
+    -------
+    pixels : ndarray of shape (F, P, 2)
+    jacobian : ndarray of shape (F, P, 2, 6)
+        Pixels per unit of each pose parameter (forward differences).
+    """
+    p0 = board_pixels(ext_c, intr_c, obj_c, boards)
+    J = np.stack([(board_pixels(ext_c, intr_c, obj_c, boards + h * np.eye(6)[j]) - p0) / h
                   for j in range(6)], axis=-1)
     return p0, J
 
@@ -188,7 +247,7 @@ def _camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view
     n_cams = len(ext)
     b_k = b_k[test]
     idx = np.flatnonzero(test)
-    p0, J = _pose_jacobians(ext[k], intr[k], obj_c, b_k)
+    p0, J = board_pixels_jacobian(ext[k], intr[k], obj_c, b_k)
     m = seen_all[k, idx]                                          # (T, P)
     d = np.where(m[..., None], img[k, idx] - p0, 0.0)
     J = np.where(m[..., None, None], J, 0.0)
@@ -202,7 +261,7 @@ def _camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view
         mu = seen_all[u, idx] & others[u, idx][:, None]
         if not mu.any():
             continue
-        Ju = np.where(mu[..., None, None], _pose_jacobians(ext[u], intr[u], obj_c, b_k)[1],
+        Ju = np.where(mu[..., None, None], board_pixels_jacobian(ext[u], intr[u], obj_c, b_k)[1],
                       0.0)
         G[:, u] = np.einsum("tpci,tpcj->tij", Ju, Ju)
         a[:, u] = Ju.sum(axis=1)
@@ -344,7 +403,7 @@ def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
             sq = np.zeros(n_frames)
             n = np.zeros(n_frames)
             for j in np.flatnonzero(others[:, test].any(axis=1)):
-                d = _board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
+                d = board_pixels(ext[j], intr[j], obj_c, b_k[test]) - img[j, test]
                 e = np.sum(d * d, axis=-1)
                 ok = np.isfinite(e) & others[j, test][:, None]
                 sq[test] += np.where(ok, e, 0.0).sum(axis=-1)

@@ -200,12 +200,10 @@ def test_consistency_test_leaves_consistent_views_alone(subtle_case):
     """On views with Gaussian noise only, the Bonferroni bound (1 % for the whole rig) finds
     none, so the adjustment is the plain one."""
     cams, obj, clean, _, init, _ = subtle_case
-    from calibration.bundle import inconsistent_views
-    from calibration.pose_graph import _intrinsics
-    from calibration.view_tests import _fit_boards
+    from calibration.bundle import fit_board_poses, inconsistent_views, intrinsic_vector
 
     ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
-    intr = np.stack([_intrinsics(c) for c in cams])
+    intr = np.stack([intrinsic_vector(c) for c in cams])
     obj_c = obj - obj.mean(axis=0)
     use = np.isfinite(clean[..., 0]).sum(axis=-1) >= 4
     boards = np.zeros((clean.shape[1], 6))
@@ -213,8 +211,8 @@ def test_consistency_test_leaves_consistent_views_alone(subtle_case):
     assert result.desynchronised == bundle_adjust(init, clean, obj).desynchronised == ()
     # against the true cameras and poses, the offset scale fitted to the views is ~0 and no
     # view fails
-    boards = _fit_boards(ext, intr, obj_c, clean, use, boards + [0, 0, 0, 0, 0, 1.0],
-                         use.sum(axis=0) >= 1, iterations=12)
+    boards = fit_board_poses(ext, intr, obj_c, clean, use, boards + [0, 0, 0, 0, 0, 1.0],
+                             use.sum(axis=0) >= 1, iterations=12)
     bad, s_px = inconsistent_views(ext, intr, obj_c, clean, use, boards, NOISE_PX)
     assert not bad.any()
     assert s_px < 0.05                                          # pixels, against 0.2 of noise

@@ -148,10 +148,7 @@ def test_uneven_lighting_does_not_split_the_two_corner_colourings(board):
         e = pts - truth[ids]
         return np.linalg.norm(e[colour[ids] == 1].mean(0) - e[colour[ids] == 0].mean(0))
 
-    from calibration.boards import _local_axes
-    half, _ = board._window_half_width
-    axes = _local_axes(start.object_points[:, :2], start.image_points,
-                       start.object_points[:, :2], half)
+    axes = board.window_axes(start.object_points, start.image_points)
     plain, ok = refine_saddle(image, start.image_points, axes, even_levels=False)
     assert ok.all()
     assert split(start.ids, plain) > 0.03  # the plain fit's bias: 0.037 (ChArUco), 0.069 px
