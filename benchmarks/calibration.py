@@ -11,11 +11,18 @@ Both run in this process on the same detections:
    the full-board views, markerlab also on all; the board's adjacent-corner spacing
    triangulated (linear) with each rig, against the printed 54.0 mm.
 
-Run:  /work/venv/bin/python benchmarks/calibration.py
+The synthetic rigs come from calibration.simulation. Run:
+
+    python benchmarks/calibration.py [all | synthetic | wand | real | rendered [FOLDER] |
+                                      desynchronised [SEEDS]]
+
+``all`` (the default) runs synthetic, wand, real and rendered; ``desynchronised`` runs the
+desynchronised synthetic rig over SEEDS seeds (8) and the caliscope consistency study.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -25,6 +32,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
+# run as a script, this folder comes first on sys.path and this file's name would shadow the
+# calibration package: the repository's root goes first
 sys.path.insert(0, str(ROOT))
 
 from calibration.boards import CharucoBoard  # noqa: E402
@@ -32,11 +41,11 @@ from calibration.bundle import board_image_points, bundle_adjust, triangulate_li
 from calibration.camera import Camera  # noqa: E402
 from calibration.rig import CameraRig  # noqa: E402
 from calibration.rig_calibration import detect_board_views  # noqa: E402
-from tests.calibration.test_bundle import (  # noqa: E402
+from calibration.simulation import (  # noqa: E402
+    board_views,
     grid_points,
-    perturbed,
-    synthetic_cameras,
-    synthetic_views,
+    ring_of_cameras,
+    unposed_guess,
 )
 
 
@@ -85,9 +94,9 @@ def spacing_mm(rig, img):
 
 def synthetic():
     rng = np.random.default_rng(7)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 100, rng, noise=0.3)
+    img, _ = board_views(cams, obj, 100, rng, noise=0.3)
     full = np.isfinite(img[..., 0]).all(axis=-1)
     img_full = np.where(full[..., None, None], img, np.nan)
     print(f"synthetic: 4 cameras, 100 frames, {int(np.isfinite(img[..., 0, 0]).sum())} views "
@@ -95,7 +104,7 @@ def synthetic():
     c0 = time.process_time()
     mv, t_mv, rms_mv = multiview(cams, img_full, obj)
     cpu_mv = time.process_time() - c0
-    init = [perturbed(c) for c in cams]
+    init = [unposed_guess(c) for c in cams]
     t, c0 = time.perf_counter(), time.process_time()
     ours_full = bundle_adjust(init, img_full, obj)
     t_full, cpu_full = time.perf_counter() - t, time.process_time() - c0
@@ -125,9 +134,9 @@ def wand():
     from calibration.bundle import WandObservations
 
     rng = np.random.default_rng(21)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 40, rng, noise=0.3, spread=0.25)
+    img, _ = board_views(cams, obj, 40, rng, noise=0.3, spread=0.25)
     n = 300
     a = np.array([0, 0, 0.9]) + rng.uniform([-1.0, -1.0, -0.7], [1.0, 1.0, 0.9], (n, 3))
     d = rng.normal(size=(n, 3))
@@ -136,7 +145,7 @@ def wand():
     px += rng.normal(0, 0.3, px.shape)
     px[~np.stack([c.in_image(p) for c, p in zip(cams, px)])] = np.nan
     w = WandObservations(px, 0.5)
-    init = [perturbed(c) for c in cams]
+    init = [unposed_guess(c) for c in cams]
     print(f"\nwand: 40 board frames in the central 0.5 m, then a 500 mm wand in {n} frames over "
           "2 x 2 x 1.6 m, 0.3 px noise")
     print(f"{'adjustment':30s} {'centre err mm (max/mean)':>26s} {'rot err deg (max/mean)':>24s} "
@@ -218,9 +227,9 @@ def desynchronised(seeds=8):
     totals = np.zeros((2, 2))
     for seed in range(seeds):
         rng = np.random.default_rng(100 + seed)
-        cams = synthetic_cameras(rng)
+        cams = ring_of_cameras(rng)
         obj = grid_points()
-        img, T = synthetic_views(cams, obj, 80, rng, noise=0.15)
+        img, T = board_views(cams, obj, 80, rng, noise=0.15)
         v, w = rng.normal(0, 0.5, (80, 3)), rng.normal(0, 1.0, (80, 3))
         centre = obj.mean(axis=0)
         for c, cam in enumerate(cams):
@@ -230,7 +239,7 @@ def desynchronised(seeds=8):
                  + (T[:, :3, :3] @ centre + T[:, :3, 3] + v * dt[:, None])[:, None])
             px = cam.project(X) + rng.normal(0, 0.15, X.shape[:-1] + (2,))
             img[c] = np.where(np.isfinite(img[c]), px, np.nan)
-        init = [perturbed(c) for c in cams]
+        init = [unposed_guess(c) for c in cams]
         row, kept = [], []
         for k, alpha in enumerate((None, 0.01)):
             r = bundle_adjust(init, img, obj, consistency_alpha=alpha)
@@ -421,15 +430,29 @@ def rendered(folder=None, images=False):
         tmp.cleanup()
 
 
-if __name__ == "__main__":
+def main(argv=None) -> int:
+    """Run the benchmark parts named on the command line; 0 when done."""
+    parser = argparse.ArgumentParser(
+        description="Rig calibration: markerlab's bundle adjustment against OpenCV's "
+                    "cv2.calibrateMultiview (module docstring: what each part measures).")
+    parser.add_argument("part", nargs="?", default="all",
+                        choices=("all", "synthetic", "wand", "real", "rendered", "desynchronised"))
+    parser.add_argument("arg", nargs="?", help="rendered: a session folder to use instead of "
+                        "rendering one; desynchronised: the number of seeds (8)")
+    args = parser.parse_args(argv)
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
-    if sys.argv[1:2] == ["rendered"]:
-        rendered(*sys.argv[2:3])
-    elif sys.argv[1:2] == ["desynchronised"]:
-        desynchronised(*[int(a) for a in sys.argv[2:3]])
+    if args.part == "rendered":
+        rendered(args.arg)
+    elif args.part == "desynchronised":
+        desynchronised(8 if args.arg is None else int(args.arg))
         consistency()
     else:
-        synthetic()
-        wand()
-        real()
-        rendered()
+        parts = {"synthetic": synthetic, "wand": wand, "real": real, "rendered": rendered}
+        for name, run in parts.items():
+            if args.part in ("all", name):
+                run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

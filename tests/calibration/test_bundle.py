@@ -1,7 +1,8 @@
 """Tests of calibration.bundle: pose graph and bundle adjustment on synthetic board detections.
 
 The detections are made by projecting the board's points through known cameras
-(Camera.project) and adding Gaussian pixel noise; the adjusted rig is compared with the truth.
+(calibration.simulation: Camera.project plus Gaussian pixel noise); the adjusted rig is
+compared with the truth.
 """
 
 import dataclasses
@@ -21,74 +22,12 @@ from calibration.bundle import (
     triangulate_linear,
 )
 from calibration.camera import Camera
+from calibration.simulation import board_views, grid_points, ring_of_cameras, unposed_guess
 
 NOISE_PX = 0.2          # per-coordinate standard deviation of the injected pixel noise
 
 
 # ---------------------------------------------------------------------------- synthetic rig
-def synthetic_cameras(rng, n_cams=4, radius=1.5):
-    """Cameras on a circle around the volume, 1.4-1.8 m up, looking at (0, 0, 0.8)."""
-    cams = []
-    for k in range(n_cams):
-        a = np.deg2rad(45 + 360 / n_cams * k + rng.uniform(-10, 10))
-        eye = [radius * np.cos(a), radius * np.sin(a), 1.6 + rng.uniform(-0.2, 0.2)]
-        f = 900 + rng.uniform(-50, 50)
-        K = [[f, 0, 640 + rng.uniform(-10, 10)], [0, f * (1 + rng.uniform(-0.005, 0.005)),
-                                                    360 + rng.uniform(-10, 10)], [0, 0, 1]]
-        d = np.array([-0.12, 0.08, 0.001, -0.0005, -0.02]) * rng.uniform(0.5, 1.5)
-        cams.append(Camera.look_at(f"cam{k}", (1280, 720), K, eye, [0, 0, 0.8], distortion=d))
-    return cams
-
-
-def grid_points(nx=10, ny=7, square=0.05):
-    """A planar board's inner corners (nx * ny, 3), board frame, metres, OpenCV's order."""
-    g = np.stack(np.meshgrid(np.arange(1, nx + 1), np.arange(1, ny + 1)), -1).reshape(-1, 2)
-    return np.concatenate([g * square, np.zeros((len(g), 1))], axis=1)
-
-
-def synthetic_views(cams, obj, n_frames, rng, noise=NOISE_PX, spread=0.6, tilt=0.8):
-    """Board moved through the volume facing a random camera; (n_cams, n_frames, P, 2), T_lab_board.
-
-    A camera sees a view if the board's printed face (board -z) is within 70 degrees of it and
-    the point falls inside the image.
-    """
-    centers = np.array([c.center for c in cams])
-    img = np.full((len(cams), n_frames, len(obj), 2), np.nan)
-    T = np.tile(np.eye(4), (n_frames, 1, 1))
-    for f in range(n_frames):
-        pos = np.array([0, 0, 0.8]) + rng.uniform(-spread, spread, 3)
-        n = centers[rng.integers(len(cams))] - pos
-        n = Rotation.from_rotvec(rng.normal(0, tilt, 3)).apply(n / np.linalg.norm(n))
-        z = -n
-        x = np.cross([0, 0, 1], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z], 1) @ Rotation.from_rotvec(
-            [0, 0, rng.uniform(-np.pi, np.pi)]).as_matrix()
-        T[f, :3, :3] = R
-        T[f, :3, 3] = pos - R @ obj.mean(0)
-    X = np.einsum("fij,pj->fpi", T[:, :3, :3], obj) + T[:, None, :3, 3]
-    for c, cam in enumerate(cams):
-        v = cam.center - T[:, :3, 3]
-        v /= np.linalg.norm(v, axis=-1, keepdims=True)
-        faces = np.einsum("fi,fi->f", v, -T[:, :3, 2]) > np.cos(np.deg2rad(70))
-        px = cam.project(X) + rng.normal(0, noise, X.shape[:-1] + (2,))
-        px[~cam.in_image(px)] = np.nan
-        px[~faces] = np.nan
-        img[c] = px
-    return img, T
-
-
-def perturbed(cam):
-    """Initial guess: focal off by 1 %, principal point by 2-3 px, distortion by 20 %, no pose."""
-    K = cam.matrix.copy()
-    K[0, 0] *= 1.01
-    K[1, 1] *= 0.99
-    K[0, 2] += 2.5
-    K[1, 2] -= 2.0
-    return dataclasses.replace(cam, matrix=K, distortion=cam.distortion * 0.8,
-                               rotation=np.zeros(3), translation=np.zeros(3))
-
-
 def in_true_lab(cam_rig, true_cam0):
     """An adjusted camera (rig frame = camera 0's frame) expressed in the true lab frame."""
     return Camera.from_T_cam_lab(cam_rig.name, cam_rig.size, cam_rig.matrix, cam_rig.distortion,
@@ -106,15 +45,15 @@ DESYNC_SHIFT_PX = (5.0, -4.0)
 def rig_case():
     """Four cameras, 80 board views, three views displaced as by a late shutter, one adjustment."""
     rng = np.random.default_rng(7)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, T = synthetic_views(cams, obj, 80, rng)
+    img, T = board_views(cams, obj, 80, rng, noise=NOISE_PX)
     seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20                 # well-seen views
     multi = np.flatnonzero(seen.sum(axis=0) >= 3)
     desync = {(int(np.flatnonzero(seen[:, f])[k % 3]), int(f)) for k, f in enumerate(multi[:3])}
     for c, f in desync:
         img[c, f] += DESYNC_SHIFT_PX
-    init = [perturbed(c) for c in cams]
+    init = [unposed_guess(c) for c in cams]
     result = bundle_adjust(init, img, obj)
     return cams, obj, img, T, init, desync, result
 
@@ -165,9 +104,9 @@ def subtle_case():
     0.4 degrees about its normal (a board caught turning a moment later), moving its corners
     by 0.2-0.6 px: under the RMS test's 1 px floor."""
     rng = np.random.default_rng(7)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, T = synthetic_views(cams, obj, 80, rng)
+    img, T = board_views(cams, obj, 80, rng, noise=NOISE_PX)
     seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20
     multi = np.flatnonzero(seen.sum(axis=0) >= 3)
     turned = {(int(np.flatnonzero(seen[:, f])[k % 3]), int(f)) for k, f in enumerate(multi[:3])}
@@ -179,7 +118,7 @@ def subtle_case():
         X = X @ T[f, :3, :3].T + T[f, :3, 3]
         px = cams[c].project(X) + rng.normal(0, NOISE_PX, (len(obj), 2))
         img[c, f] = np.where(np.isfinite(img[c, f]), px, np.nan)
-    init = [perturbed(c) for c in cams]
+    init = [unposed_guess(c) for c in cams]
     return cams, obj, clean, img, init, turned
 
 
@@ -232,21 +171,21 @@ def test_board_poses_match_truth(rig_case):
 
 def test_camera_sharing_no_view_fails_naming_it():
     rng = np.random.default_rng(3)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 30, rng)
+    img, _ = board_views(cams, obj, 30, rng, noise=NOISE_PX)
     others = np.isfinite(img[:3, :, 0, 0]).any(axis=0)
     img[3, others] = np.nan                 # cam3 sees the board only when no other camera does
     assert np.isfinite(img[3]).any()
     with pytest.raises(BundleError, match="Camera 'cam3' shares no board view"):
-        bundle_adjust([perturbed(c) for c in cams], img, obj)
+        bundle_adjust([unposed_guess(c) for c in cams], img, obj)
 
 
 def test_camera_seeing_nothing_fails_naming_it():
     rng = np.random.default_rng(4)
-    cams = synthetic_cameras(rng, n_cams=3)
+    cams = ring_of_cameras(rng, n_cams=3)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 20, rng)
+    img, _ = board_views(cams, obj, 20, rng, noise=NOISE_PX)
     img[1] = np.nan
     with pytest.raises(BundleError, match="Camera 'cam1' has no usable board view"):
         bundle_adjust(cams, img, obj)
@@ -254,16 +193,16 @@ def test_camera_seeing_nothing_fails_naming_it():
 
 def test_wand_length_is_reported_and_held():
     rng = np.random.default_rng(11)
-    cams = synthetic_cameras(rng, n_cams=3)
+    cams = ring_of_cameras(rng, n_cams=3)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 40, rng)
+    img, _ = board_views(cams, obj, 40, rng, noise=NOISE_PX)
     n = 60
     a = np.array([0, 0, 0.8]) + rng.uniform(-0.5, 0.5, (n, 3))
     direction = rng.normal(size=(n, 3))
     b = a + 0.5 * direction / np.linalg.norm(direction, axis=-1, keepdims=True)
     ends = np.stack([a, b], axis=1)                                         # (n, 2, 3)
     wand_px = np.stack([c.project(ends) for c in cams]) + rng.normal(0, NOISE_PX, (3, n, 2, 2))
-    result = bundle_adjust([perturbed(c) for c in cams], img, obj,
+    result = bundle_adjust([unposed_guess(c) for c in cams], img, obj,
                            wand=WandObservations(wand_px, 0.5))
     lengths = result.wand_lengths
     assert np.isfinite(lengths).all()
@@ -300,7 +239,7 @@ def test_average_rotations_is_robust(seed, outliers):
 
 def test_triangulate_linear_round_trip():
     rng = np.random.default_rng(5)
-    cams = synthetic_cameras(rng, n_cams=3)
+    cams = ring_of_cameras(rng, n_cams=3)
     p = np.array([0, 0, 0.8]) + rng.uniform(-0.4, 0.4, (7, 5, 3))
     px = np.stack([c.project(p) for c in cams])
     px[2, 0] = np.nan                       # seen by two cameras: still triangulated
@@ -318,9 +257,9 @@ def test_noise_estimate_separates_view_offsets_from_noisy_views(case):
     points (the whole board displaced) once per point, and a view with large but independent
     residuals (corners seen at a slant) not at all."""
     rng = np.random.default_rng(1)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 40, rng)
+    img, _ = board_views(cams, obj, 40, rng, noise=NOISE_PX)
     n_per_view = np.isfinite(img[..., 0]).sum() / np.isfinite(img[..., 0]).any(axis=-1).sum()
     if case == "shared":
         shared = 0.3                                     # px per coordinate, one per view

@@ -6,12 +6,12 @@ import pytest
 
 from calibration.plots import PlotError, plot_camera_layout
 from calibration.rig import CameraRig
-from tests.calibration.test_bundle import synthetic_cameras
+from calibration.simulation import ring_of_cameras
 
 
 def test_camera_layout_png(tmp_path):
     rng = np.random.default_rng(1)
-    rig = CameraRig(synthetic_cameras(rng))
+    rig = CameraRig(ring_of_cameras(rng))
     plain = cv2.imread(str(plot_camera_layout(rig, tmp_path / "plain.png")))
     points = rng.normal([0, 0, 0.8], 0.3, (400, 30, 3))
     points[::7] = np.nan                                     # frames where markers are missing
@@ -32,7 +32,7 @@ def test_camera_layout_png(tmp_path):
 
 
 def test_camera_layout_bad_input_says_what_was_expected(tmp_path):
-    rig = CameraRig(synthetic_cameras(np.random.default_rng(1)))
+    rig = CameraRig(ring_of_cameras(np.random.default_rng(1)))
     with pytest.raises(PlotError, match=r"`volume` of shape \(2, 3\) or \(2, 2\).*got \(3,\)"):
         plot_camera_layout(rig, tmp_path / "a.png", volume=[1.0, 2.0, 3.0])
     with pytest.raises(PlotError, match=r"`points` of shape \(\.\.\., 3\).*got \(4, 2\)"):

@@ -21,13 +21,8 @@ from calibration.rig_calibration import (
     wand_lengths,
     weakest_link,
 )
-from tests.calibration.test_bundle import (
-    grid_points,
-    perturbed,
-    rotation_error_deg,
-    synthetic_cameras,
-    synthetic_views,
-)
+from calibration.simulation import board_views, grid_points, ring_of_cameras, unposed_guess
+from tests.calibration.test_bundle import rotation_error_deg
 from tests.data import shared_data
 
 FLOOR = CharucoBoard((7, 5), 0.08, 0.06, "DICT_4X4_50")
@@ -68,7 +63,7 @@ def random_transform(rng):
 def test_lab_frame_from_images_puts_cameras_above_the_floor():
     rng = np.random.default_rng(2)
     truth = CameraRig([dataclasses.replace(c, distortion=np.zeros(5))
-                       for c in synthetic_cameras(rng, n_cams=3, radius=1.2)])
+                       for c in ring_of_cameras(rng, n_cams=3, radius=1.2)])
     # aim the cameras down at the floor board (the synthetic rig looks at the volume centre)
     truth = CameraRig([Camera.look_at(c.name, c.size, c.matrix, c.center, [0.28, -0.2, 0.0])
                        for c in truth])
@@ -85,10 +80,10 @@ def test_lab_frame_from_images_puts_cameras_above_the_floor():
 def test_synthetic_rig_in_the_lab_frame_matches_truth():
     """Acceptance (a): 4 cameras, perturbed intrinsics, 2 mm and 0.1 degree in the lab frame."""
     rng = np.random.default_rng(7)
-    cams = synthetic_cameras(rng)
+    cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, _ = synthetic_views(cams, obj, 60, rng)
-    result = bundle_adjust([perturbed(c) for c in cams], img, obj)
+    img, _ = board_views(cams, obj, 60, rng)
+    result = bundle_adjust([unposed_guess(c) for c in cams], img, obj)
     floor_px = np.stack([c.project(floor_points_lab(BIG_FLOOR)) for c in cams])
     floor_px += rng.normal(0, 0.2, floor_px.shape)
     floor_px[~np.stack([c.in_image(p) for c, p in zip(cams, floor_px)])] = np.nan
@@ -101,7 +96,7 @@ def test_synthetic_rig_in_the_lab_frame_matches_truth():
 
 def test_floor_board_seen_by_no_camera_fails():
     rng = np.random.default_rng(1)
-    rig = CameraRig(synthetic_cameras(rng, n_cams=2))
+    rig = CameraRig(ring_of_cameras(rng, n_cams=2))
     blank = np.full((720, 1280), 255, np.uint8)
     with pytest.raises(RigCalibrationError, match="floor board was not detected"):
         set_lab_frame(rig, {"cam0": blank, "cam1": blank}, FLOOR)
@@ -152,7 +147,7 @@ def test_views_must_be_a_dict():
 
 def test_wand_lengths_with_the_true_rig():
     rng = np.random.default_rng(9)
-    rig = CameraRig(synthetic_cameras(rng, n_cams=3))
+    rig = CameraRig(ring_of_cameras(rng, n_cams=3))
     a = np.array([0, 0, 0.8]) + rng.uniform(-0.4, 0.4, (20, 3))
     b = a + [0.0, 0.3, 0.0]
     px = np.stack([c.project(np.stack([a, b], axis=1)) for c in rig])
