@@ -34,11 +34,10 @@ except ImportError:  # pragma: no cover - optional
 _LSMR_TOL = 1e-8
 #: Relative finite-difference step in the whitened variables (scipy's default is sqrt(eps),
 #: 1.5e-8). A whitened unit moves the residuals by about 1 px in norm (a block's standard
-#: deviation at 1 px of noise). With the default step the Jacobian is noisy enough (the
-#: first-order optimality stalls near 1e-4) that the trust-region ratio test keeps failing
-#: once the cost has settled, and a solve spent 5-15 evaluations on steps changing the cost
-#: by under 1e-10 of itself; 1e-5 of a unit is still far inside the quadratic range
-#: (benchmarks/RESULTS_calibration.md: same errors to 0.02 mm).
+#: deviation at 1 px of noise), so 1e-5 of a unit is far inside the quadratic range, while
+#: the Jacobian stays precise enough for the trust-region ratio test once the cost has
+#: settled (with scipy's step its first-order optimality stalls near 1e-4 and the steps
+#: there keep failing).
 _DIFF_STEP = 1e-5
 #: Residual evaluations of one whitened solve before the whitening is recomputed, and in all.
 _RESTART_NFEV = 40

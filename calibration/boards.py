@@ -443,9 +443,9 @@ class CharucoBoard(_BoardDefinition):
         """Marker corners (M, 1, 4, 2) float32 and ids (M, 1), or None.
 
         The first pass is OpenCV's; then OpenCV looks again, where the board layout puts them,
-        for the markers it missed (``refineDetectedMarkers``): small or foreshortened boards (a
-        floor board seen at 60 deg in a 640 x 480 image: 1-16 of its 54 corners without it,
-        40-54 with it). A marker found that way is kept only if it agrees with a homography
+        for the markers it missed (``refineDetectedMarkers``), most of a small or
+        foreshortened board's (a floor board seen at a grazing angle in a small image). A
+        marker found that way is kept only if it agrees with a homography
         fitted (RANSAC) to all the markers: from a pose guessed off two or three markers it
         can take a wrong candidate 15 px away.
         """

@@ -220,11 +220,11 @@ class BundleSettings:
         After the adjustment, test each view against the board pose of its frame's other views
         (:func:`inconsistent_views`, chi-square at this family-wise level, Bonferroni over the
         views tested), leave the inconsistent ones out as desynchronised too, and calibrate
-        once more from the start. None (default): the RMS test only. The kept views then
-        agree better (caliscope's webcams at 0.01: 63 of 207 views left out instead of 47,
-        the board's stretch 0.25 mm instead of 0.52), but on a desynchronised synthetic rig
-        the cameras come out no closer to the truth on average, so it is not the default
-        (benchmarks/RESULTS_calibration.md).
+        once more from the start. None (default): the RMS test only. The test keeps the
+        views that agree with each other, which is a property of the views kept, not of the
+        cameras: on a desynchronised synthetic rig with known truth it does not bring the
+        cameras closer to the truth, so it is not the default (``benchmarks/calibration.py
+        desynchronised`` compares both).
     max_rounds : int
         Adjustment rounds at most (each after leaving out newly found desynchronised views).
     intrinsic_sigma : array_like of shape (9,) or (n_cams, 9), or None
