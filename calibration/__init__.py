@@ -15,12 +15,14 @@ from calibration.boards import (
 from calibration.bundle import (
     BundleError,
     BundleResult,
+    BundleSettings,
     WandObservations,
     bundle_adjust,
     triangulate_linear,
 )
 from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
+from calibration.images import ImageError, to_grey
 from calibration.intrinsics import CalibrationError, calibrate_camera
 from calibration.plots import PlotError, plot_camera_layout
 from calibration.printing import board_image, save_board
@@ -43,4 +45,5 @@ __all__ = [
     "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "PlotError",
     "plot_camera_layout", "set_lab_frame",
     "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
+    "BundleSettings", "ImageError", "to_grey",
 ]
