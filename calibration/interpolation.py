@@ -26,12 +26,14 @@ the nominal ``times[k]`` (positive: the camera exposes later than the common clo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from kinematics.validation import MarkerlabError, check_shape
 
-__all__ = ["ObservationResampler", "TrackInterpolator", "frame_times", "interpolate_samples",
-           "resample_observations"]
+__all__ = ["Interpolated", "ObservationResampler", "TrackInterpolator", "frame_times",
+           "interpolate_samples", "resample_observations"]
 
 #: A query instant within this fraction of the frame interval of a sample takes the sample.
 _ON_SAMPLE = 1e-9
@@ -141,7 +143,7 @@ def _slopes(values: np.ndarray, valid: np.ndarray, times: np.ndarray, link: np.n
 
 
 def interpolate_samples(values, times, query, *, max_gap_s: float | None = None,
-                        derivative: bool = False, noise_gain: bool = False):
+                        derivative: bool = False):
     """Values of sampled tracks at other instants (cubic Hermite, never across a gap).
 
     Parameters
@@ -158,11 +160,6 @@ def interpolate_samples(values, times, query, *, max_gap_s: float | None = None,
         :data:`MAX_GAP_FRAMES` median sample intervals.
     derivative : bool
         Also return the rate of change at the query instants (units of `values` per second).
-    noise_gain : bool
-        Also return the standard deviation of each interpolated value relative to that of the
-        samples, for samples with independent noise of equal variance: ``sqrt(sum c_j**2)``
-        over the interpolant's weights ``c_j`` on the samples (1 on a sample; about 0.7
-        half-way between two samples).
 
     Returns
     -------
@@ -171,13 +168,41 @@ def interpolate_samples(values, times, query, *, max_gap_s: float | None = None,
         outside ``[times[0], times[-1]]``.
     rate_of_change : ndarray of shape (n_query, ...), only if `derivative`
         NaN where `out` is NaN, and where a single isolated sample was hit exactly.
-    gain : ndarray of shape (n_query, ...), only if `noise_gain`
-        NaN where `out` is NaN.
-    gain_rate : ndarray of shape (n_query, ...), only if `noise_gain` and `derivative`
-        Rate of change of `gain` with the query instant, per second (0 on a sample).
     """
-    return TrackInterpolator(values, times, max_gap_s=max_gap_s)(
-        query, derivative=derivative, noise_gain=noise_gain)
+    r = TrackInterpolator(values, times, max_gap_s=max_gap_s)(query, derivative=derivative)
+    return (r.value, r.rate) if derivative else r.value
+
+
+@dataclass(frozen=True)
+class Interpolated:
+    """Tracks at query instants (:class:`TrackInterpolator`), each array shaped like the
+    query times followed by the tracks' trailing axes; NaN where not interpolated.
+
+    Attributes
+    ----------
+    value : ndarray
+        The interpolated values.
+    rate : ndarray or None
+        Their rate of change with the query instant, per second (with `derivative`).
+    gain : ndarray or None
+        Standard deviation of each value relative to a sample's, for samples with
+        independent noise of equal variance: ``sqrt(sum c_j**2)`` over the interpolant's
+        weights ``c_j`` on the samples (1 on a sample, about 0.84 half-way between two);
+        with `noise`.
+    gain_rate : ndarray or None
+        Rate of change of `gain` with the query instant, per second (0 on a sample); with
+        `noise` and `derivative`.
+    rate_gain : ndarray or None
+        Standard deviation of `rate`, per second, relative to a sample's (the noise a
+        derivative of noisy samples carries even where nothing moves); with `noise` and
+        `derivative`.
+    """
+
+    value: np.ndarray
+    rate: np.ndarray | None = None
+    gain: np.ndarray | None = None
+    gain_rate: np.ndarray | None = None
+    rate_gain: np.ndarray | None = None
 
 
 class TrackInterpolator:
@@ -213,8 +238,9 @@ class TrackInterpolator:
         self._gain_terms = (np.sum(w * w, axis=-1), np.sum(w[..., 1:] * nxt[..., :4], axis=-1),
                             w[..., 1], w[..., 2], w[..., 3])
 
-    def __call__(self, query, *, derivative: bool = False, noise_gain: bool = False):
-        """Values (n_query, ...) at instants `query` (n_query,) s, as :func:`interpolate_samples`."""
+    def __call__(self, query, *, derivative: bool = False, noise: bool = False) -> Interpolated:
+        """The tracks at instants `query` (n_query,) s (:func:`interpolate_samples`); with
+        `derivative` their rate of change, with `noise` the noise gains (:class:`Interpolated`)."""
         q = check_shape(query, "(Q,)", "query")
         v, t, n = self.values, self.times, self.times.size
         extra = (slice(None),) + (None,) * (v.ndim - 1)
@@ -238,40 +264,46 @@ class TrackInterpolator:
                    + (-2 * uu ** 3 + 3 * uu ** 2) * f1 + (uu ** 3 - uu ** 2) * hh * m1)
         on = on_sample[extra] & self.valid[hit]
         out = np.where(on, v[hit], np.where(ok, val, np.nan))
-        extras = []
+        rate = None
         if derivative:
             with np.errstate(invalid="ignore"):
                 d = ((6 * uu ** 2 - 6 * uu) * f0 + (3 * uu ** 2 - 4 * uu + 1) * hh * m0
                      + (-6 * uu ** 2 + 6 * uu) * f1 + (3 * uu ** 2 - 2 * uu) * hh * m1) / hh
-            extras.append(np.where(on, self.slope[hit], np.where(ok, d, np.nan)))
-        if noise_gain:
-            extras += self._gain(i, j, uu, hh, ok, on, derivative)
-        return (out, *extras) if extras else out
+            rate = np.where(on, self.slope[hit], np.where(ok, d, np.nan))
+        if not noise:
+            return Interpolated(out, rate)
+        return Interpolated(out, rate, *self._gain(i, j, hit, uu, hh, ok, on, derivative))
 
-    def _gain(self, i, j, uu, hh, ok, on, derivative):
-        """sqrt(sum c_d**2) of the interpolant's weights c_d on the samples (offsets -2..3 from
-        sample i): ``c = A w_i + B w_j (shifted by one) + h00 e_0 + h01 e_1``, expanded so that
-        only per-sample sums of the slope weights w are gathered; with `derivative` also its
-        rate of change with the query instant (per second)."""
+    def _gain(self, i, j, hit, uu, hh, ok, on, derivative):
+        """Noise gains of the values, their rate with the query instant, and of the rates.
+
+        The value is ``sum_d c_d f_(i+d)`` (d = -2..3) with ``c = A w_i + B w_j (shifted by
+        one) + h00 e_0 + h01 e_1`` (w: the slope weights of the two samples, A, B, h00, h01
+        the Hermite basis); ``sum c_d**2`` is expanded so that only per-sample sums of the
+        slope weights are gathered. The rate's weights are ``dc_d/du / h``."""
         norm2, cross, w_m1, w_0, w_p1 = self._gain_terms
         n0, n1, x, a0, a1, b0, b1 = norm2[i], norm2[j], cross[i], w_0[i], w_p1[i], w_m1[j], w_0[j]
         u = uu
-        A, B = (u ** 3 - 2 * u ** 2 + u) * hh, (u ** 3 - u ** 2) * hh
-        h00, h01 = 2 * u ** 3 - 3 * u ** 2 + 1, -2 * u ** 3 + 3 * u ** 2
-        g2 = (A * A * n0 + B * B * n1 + h00 * h00 + h01 * h01 + 2 * A * B * x
-              + 2 * A * (h00 * a0 + h01 * a1) + 2 * B * (h00 * b0 + h01 * b1))
+
+        def sum_sq(A, B, h00, h01, A2, B2, g00, g01):
+            """sum_d c_d c'_d for the weights (A, B, h00, h01) and (A2, B2, g00, g01)."""
+            return (A * A2 * n0 + B * B2 * n1 + h00 * g00 + h01 * g01 + (A * B2 + A2 * B) * x
+                    + A * (g00 * a0 + g01 * a1) + A2 * (h00 * a0 + h01 * a1)
+                    + B * (g00 * b0 + g01 * b1) + B2 * (h00 * b0 + h01 * b1))
+
+        basis = ((u ** 3 - 2 * u ** 2 + u) * hh, (u ** 3 - u ** 2) * hh,
+                 2 * u ** 3 - 3 * u ** 2 + 1, -2 * u ** 3 + 3 * u ** 2)
+        g2 = sum_sq(*basis, *basis)
         g = np.where(on, 1.0, np.where(ok, np.sqrt(np.maximum(g2, 0.0)), np.nan))
         if not derivative:
-            return [g]
-        dA, dB = (3 * u ** 2 - 4 * u + 1) * hh, (3 * u ** 2 - 2 * u) * hh
-        d00, d01 = 6 * u ** 2 - 6 * u, -6 * u ** 2 + 6 * u
-        dg2 = (2 * A * dA * n0 + 2 * B * dB * n1 + 2 * h00 * d00 + 2 * h01 * d01
-               + 2 * (dA * B + A * dB) * x + 2 * dA * (h00 * a0 + h01 * a1)
-               + 2 * A * (d00 * a0 + d01 * a1) + 2 * dB * (h00 * b0 + h01 * b1)
-               + 2 * B * (d00 * b0 + d01 * b1))
+            return g, None, None
+        dbasis = ((3 * u ** 2 - 4 * u + 1) * hh, (3 * u ** 2 - 2 * u) * hh,
+                  6 * u ** 2 - 6 * u, -6 * u ** 2 + 6 * u)
         with np.errstate(invalid="ignore", divide="ignore"):
-            dg = np.where(ok & ~on, dg2 / (2.0 * g * hh), 0.0)
-        return [g, np.where(np.isfinite(g), dg, np.nan)]
+            dg = np.where(ok & ~on, sum_sq(*basis, *dbasis) / (g * hh), 0.0)
+            rg = np.sqrt(np.maximum(sum_sq(*dbasis, *dbasis), 0.0)) / hh
+        rg = np.where(on, np.sqrt(norm2[hit]), np.where(ok, rg, np.nan))
+        return g, np.where(np.isfinite(g), dg, np.nan), rg
 
 
 class ObservationResampler:
@@ -295,29 +327,27 @@ class ObservationResampler:
         self.tracks = [TrackInterpolator(obs[c], self.times, max_gap_s=max_gap_s)
                        for c in range(self.n_cams)]
 
-    def __call__(self, offsets_s, *, velocity: bool = False, noise_gain: bool = False):
-        """The observations at the common instants for offsets (n_cams,) s, as
-        :func:`resample_observations`."""
+    def __call__(self, offsets_s, *, velocity: bool = False, noise: bool = False) -> Interpolated:
+        """The observations at the common instants for offsets (n_cams,) s: each field of the
+        :class:`Interpolated` is (n_cams, n_frames, n_points, 2) (pixels; velocities in
+        pixels per second)."""
         if hasattr(offsets_s, "correction_s"):
             offsets_s = offsets_s.correction_s
         off = np.asarray(offsets_s, dtype=np.float64)
         if off.shape != (self.n_cams,) or not np.all(np.isfinite(off)):
             raise MarkerlabError(f"Expected one finite time offset (seconds) per camera "
                                  f"({self.n_cams}), got {np.ravel(off).tolist()}.")
-        outs = None
-        for c, track in enumerate(self.tracks):          # loop over cameras only
-            res = track(self.times - off[c], derivative=velocity, noise_gain=noise_gain)
-            res = res if isinstance(res, tuple) else (res,)
-            if outs is None:
-                outs = [np.empty((self.n_cams,) + r.shape) for r in res]
-            for k, r in enumerate(res):
-                outs[k][c] = r
-        return tuple(outs) if len(outs) > 1 else outs[0]
+        parts = [track(self.times - off[c], derivative=velocity, noise=noise)
+                 for c, track in enumerate(self.tracks)]          # loop over cameras only
+        fields = {}
+        for name in ("value", "rate", "gain", "gain_rate", "rate_gain"):
+            got = [getattr(p, name) for p in parts]
+            fields[name] = None if got[0] is None else np.stack(got)
+        return Interpolated(**fields)
 
 
 def resample_observations(observations, rate: float | None, offsets_s, *, times=None,
-                          max_gap_s: float | None = None, velocity: bool = False,
-                          noise_gain: bool = False):
+                          max_gap_s: float | None = None, velocity: bool = False):
     """Every camera's 2D observations at the common instants, from its own exposure instants.
 
     Parameters
@@ -337,9 +367,6 @@ def resample_observations(observations, rate: float | None, offsets_s, *, times=
         median frame intervals: a track is never interpolated across a missing detection).
     velocity : bool
         Also return each track's rate of change at the common instants.
-    noise_gain : bool
-        Also return each resampled value's noise standard deviation relative to the
-        detections' (:func:`interpolate_samples`; 1 where nothing was interpolated).
 
     Returns
     -------
@@ -349,14 +376,12 @@ def resample_observations(observations, rate: float | None, offsets_s, *, times=
         sample). A camera whose offset is 0 comes back unchanged.
     velocity_px_s : ndarray of shape (n_cams, n_frames, n_points, 2), only if `velocity`
         Pixels per second; NaN where `resampled` is NaN or no neighbour gives a slope.
-    gain : ndarray of shape (n_cams, n_frames, n_points, 2), only if `noise_gain`
-    gain_rate : ndarray of shape (n_cams, n_frames, n_points, 2), if `noise_gain` and `velocity`
-        Rate of change of `gain` with the instant, per second.
 
     Notes
     -----
     Stills (a floor board's one view per camera) have no time axis and no offset: do not
     pass them here.
     """
-    return ObservationResampler(observations, rate, times=times, max_gap_s=max_gap_s)(
-        offsets_s, velocity=velocity, noise_gain=noise_gain)
+    r = ObservationResampler(observations, rate, times=times, max_gap_s=max_gap_s)(
+        offsets_s, velocity=velocity)
+    return (r.value, r.rate) if velocity else r.value

@@ -177,10 +177,11 @@ class _Problem:
         """Residuals (C, K, P, 2) px (NaN = no observation), divided by their interpolation's
         noise gain unless not `whiten`; with `jacobian` also the camera (C, K, P, 2, 16) and
         board (C, K, P, 2, 6) Jacobians and the image velocities (C, K, P, 2) px/s."""
-        obs, vel, gain, gain_rate = self.resample(s.offsets, velocity=True, noise_gain=True)
+        r = self.resample(s.offsets, velocity=True, noise=True)
         f = self.frames
-        obs, vel, gain_rate = obs[:, f], np.nan_to_num(vel[:, f]), np.nan_to_num(gain_rate[:, f])
-        inv = 1.0 / gain[:, f, :, :1] if whiten else np.ones(obs.shape[:3] + (1,))
+        obs, vel, gain_rate = r.value[:, f], np.nan_to_num(r.rate[:, f]), np.nan_to_num(r.gain_rate[:, f])
+        inv = 1.0 / r.gain[:, f][..., :1] if whiten else np.ones(obs.shape[:3] + (1,))
+        self.rate_noise = np.nan_to_num(r.rate_gain[:, f][..., 0] * inv[..., 0])
         a = np.einsum("kij,pj->kpi", s.R_k, self.q)                      # (K, P, 3)
         X = a + s.p_k[:, None]
         res = np.full(obs.shape, np.nan)
@@ -319,7 +320,7 @@ def _start(cameras, img, obj, times, offsets, active, min_points):
     from calibration.bundle import BundleError, initial_poses
 
     idx = np.flatnonzero(active)
-    img_r = ObservationResampler(img, times=times)(offsets)[idx]
+    img_r = ObservationResampler(img, times=times)(offsets).value[idx]
     try:
         T_cam_rig, T_rig_board, _, _ = initial_poses([cameras[c] for c in idx], img_r, obj,
                                                      min_points=min_points)
@@ -362,12 +363,17 @@ def _stderr(problem, s, free, scale):
     n_res = 2 * int(np.isfinite(res[..., 0]).sum())
     n_par = 6 * len(problem.frames) + int(free.sum())
     r = np.nan_to_num(res) * np.sqrt(w)[..., None]
-    cov = float(np.sum(r * r)) / max(n_res - n_par, 1) * np.linalg.pinv(S_f)
+    sigma2 = float(np.sum(r * r)) / max(n_res - n_par, 1)
+    cov = np.linalg.pinv(S_f)
     where = np.flatnonzero(free.ravel())
     stderr = np.full(len(problem.lens), np.nan)
     for c in np.flatnonzero(free[:, OFFSET]):
         k = int(np.flatnonzero(where == N_CAM * c + OFFSET)[0])
-        stderr[c] = np.sqrt(max(cov[k, k], 0.0))
+        # the offset's information (given the other parameters) comes from the tracks'
+        # velocities, which carry the detections' noise, differentiated: without taking out
+        # its share a still board would seem to tell the offset as well as a moving one
+        info = 1.0 / cov[k, k] - 2.0 * sigma2 * float(np.sum(w[c] * problem.rate_noise[c] ** 2))
+        stderr[c] = np.sqrt(sigma2 / info) if info > 0 else np.inf
     return stderr, vel
 
 

@@ -176,7 +176,8 @@ class TimeOffsets:
     @property
     def desynchronised(self) -> tuple:
         """Cameras whose offset exceeds 3 standard errors and :data:`DESYNC_FRAMES` frames."""
-        limit = np.maximum(3.0 * np.nan_to_num(self.stderr_s), DESYNC_FRAMES / self.rate)
+        se = np.where(np.isfinite(self.stderr_s), self.stderr_s, 0.0)
+        limit = np.maximum(3.0 * se, DESYNC_FRAMES / self.rate)
         bad = self.estimable & (np.abs(self.correction_s) > limit)
         return tuple(c for c, b in zip(self.cameras, bad) if b)
 
