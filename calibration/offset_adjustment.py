@@ -177,11 +177,14 @@ class _Problem:
         """Residuals (C, K, P, 2) px (NaN = no observation), divided by their interpolation's
         noise gain unless not `whiten`; with `jacobian` also the camera (C, K, P, 2, 16) and
         board (C, K, P, 2, 6) Jacobians and the image velocities (C, K, P, 2) px/s."""
-        r = self.resample(s.offsets, velocity=True, noise=True)
+        r = self.resample(s.offsets, velocity=jacobian, noise=True)
         f = self.frames
-        obs, vel, gain_rate = r.value[:, f], np.nan_to_num(r.rate[:, f]), np.nan_to_num(r.gain_rate[:, f])
+        obs = r.value[:, f]
         inv = 1.0 / r.gain[:, f][..., :1] if whiten else np.ones(obs.shape[:3] + (1,))
-        self.rate_noise = np.nan_to_num(r.rate_gain[:, f][..., 0] * inv[..., 0])
+        vel = np.zeros(obs.shape)
+        if jacobian:
+            vel, gain_rate = np.nan_to_num(r.rate[:, f]), np.nan_to_num(r.gain_rate[:, f])
+            self.rate_noise = np.nan_to_num(r.rate_gain[:, f][..., 0] * inv[..., 0])
         a = np.einsum("kij,pj->kpi", s.R_k, self.q)                      # (K, P, 3)
         X = a + s.p_k[:, None]
         res = np.full(obs.shape, np.nan)
@@ -225,13 +228,19 @@ class _Problem:
 
     def normal_equations(self, res, Jc, Jb, w):
         """Blocks U (C, 16, 16), V (K, 6, 6), W (C, K, 16, 6) and gradients (C, 16), (K, 6)."""
-        r = np.nan_to_num(res) * w[..., None]
-        wJc = Jc * w[..., None, None]
-        wJb = Jb * w[..., None, None]
-        U = np.einsum("ckpia,ckpib->cab", wJc, Jc, optimize=True)
-        V = np.einsum("ckpia,ckpib->kab", wJb, Jb, optimize=True)
-        W = np.einsum("ckpia,ckpib->ckab", wJc, Jb, optimize=True)
-        return U, V, W, np.einsum("ckpia,ckpi->ca", Jc, r), np.einsum("ckpia,ckpi->ka", Jb, r)
+        C, K, P = res.shape[:3]
+        sw = np.sqrt(w)[..., None, None]
+        A = (Jc * sw).reshape(C, K, 2 * P, N_CAM)                   # weighted Jacobians
+        B = (Jb * sw).reshape(C, K, 2 * P, 6)
+        r = (np.nan_to_num(res) * np.sqrt(w)[..., None]).reshape(C, K, 2 * P)
+        At = np.swapaxes(A, -1, -2)
+        W = At @ B                                                  # (C, K, 16, 6)
+        U = np.swapaxes(A.reshape(C, K * 2 * P, N_CAM), 1, 2) @ A.reshape(C, K * 2 * P, N_CAM)
+        Bk = np.swapaxes(B, 0, 1).reshape(K, C * 2 * P, 6)
+        V = np.swapaxes(Bk, 1, 2) @ Bk
+        gc = (At @ r[..., None])[..., 0].sum(axis=1)
+        gb = (np.swapaxes(B, -1, -2) @ r[..., None])[..., 0].sum(axis=0)
+        return U, V, W, gc, gb
 
 
 # ---------------------------------------------------------------------------- solver
@@ -255,25 +264,28 @@ def _reduced(U, V, W, gc, gb, free, lam):
     Vd = Vd + (1e-12 * (np.trace(V, axis1=1, axis2=2) + 1e-6))[:, None, None] * np.eye(6)
     Vinv = np.linalg.inv(Vd)
     Y = np.einsum("ckab,kbd->ckad", W, Vinv)
-    n_cams = U.shape[0]
-    S = -np.einsum("ckad,ekbd->caeb", Y, W, optimize=True)
+    n_cams, n_k = W.shape[:2]
+    flat = (N_CAM * n_cams, 6 * n_k)
+    S = -(np.swapaxes(Y, 1, 2).reshape(flat) @ np.swapaxes(W, 1, 2).reshape(flat).T)
     for c in range(n_cams):                                         # loop over cameras
-        S[c, :, c, :] += U[c] + lam * diag(U[c])
-    S = S.reshape(N_CAM * n_cams, N_CAM * n_cams)
+        S[N_CAM * c: N_CAM * (c + 1), N_CAM * c: N_CAM * (c + 1)] += U[c] + lam * diag(U[c])
     rhs = (-gc + np.einsum("ckad,kd->ca", Y, gb)).ravel()
     f = free.ravel()
     S_f = S[np.ix_(f, f)]
     d_cam = np.zeros(N_CAM * n_cams)
     if f.any():
         scale = np.sqrt(np.maximum(np.diag(S_f), 1e-300))
-        step = np.linalg.lstsq(S_f / np.outer(scale, scale), rhs[f] / scale, rcond=None)[0]
+        try:
+            step = np.linalg.solve(S_f / np.outer(scale, scale), rhs[f] / scale)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(S_f / np.outer(scale, scale), rhs[f] / scale, rcond=None)[0]
         d_cam[f] = step / scale
     d_cam = d_cam.reshape(n_cams, N_CAM)
     d_board = -np.einsum("kab,kb->ka", Vinv, gb + np.einsum("ckab,ca->kb", W, d_cam))
     return d_cam, d_board, S_f
 
 
-def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-10, max_iter=50):
+def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-8, max_iter=50):
     """Minimise the Huber cost (plus the intrinsics prior) over the free camera parameters and
     every board pose, until an iteration lowers it by under `tol` of itself (iteratively
     reweighted: where many residuals lie beyond the Huber scale convergence is linear, and a
@@ -299,7 +311,7 @@ def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-10
             lam *= 4.0
             if lam > 1e12:
                 return s
-        s, lam = trial, max(lam / 3.0, 1e-9)
+        s, lam = trial, max(lam / 10.0, 1e-12)
         res, Jc, Jb, _ = problem.evaluate(s, jacobian=True)
         if c0 - c1 <= tol * c0:
             break
@@ -452,11 +464,14 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
     free[:, OFFSET] = est & active
     if refine_intrinsics:
         free[:, INTRINSICS] = (active & problem.polynomial)[:, None]
+    # poses first; then everything, roughly, and again with the Huber scale of the residuals
+    # that leaves (the first scale is that of misfits the offsets and intrinsics then explain)
+    s = _levenberg_marquardt(problem, s, geometry, _robust_scale(problem.evaluate(s)), tol=1e-5,
+                             max_iter=15)
+    s = _levenberg_marquardt(problem, s, free, _robust_scale(problem.evaluate(s)), tol=1e-4,
+                             max_iter=10)
     scale = _robust_scale(problem.evaluate(s))
-    s = _levenberg_marquardt(problem, s, geometry, scale, tol=1e-5, max_iter=15)   # poses first
-    for _ in range(2):                                  # then everything, the scale re-estimated
-        scale = _robust_scale(problem.evaluate(s))
-        s = _levenberg_marquardt(problem, s, free, scale)
+    s = _levenberg_marquardt(problem, s, free, scale)
     return _result(problem, s, free, scale, cameras, active, n_frames, compare_uncorrected,
                    float(np.median(np.diff(t))))
 
@@ -482,7 +497,7 @@ def _result(problem, s, free, scale, cameras, active, n_frames, compare, dt) -> 
         zero = dataclasses.replace(s, offsets=np.zeros(len(cameras)))
         held = free.copy()
         held[:, OFFSET] = False
-        zero = _levenberg_marquardt(problem, zero, held, scale, tol=1e-5, max_iter=15)
+        zero = _levenberg_marquardt(problem, zero, held, scale, tol=1e-5, max_iter=8)
         rms0 = _per_camera(problem.evaluate(zero, whiten=False), vel, dt)[0]
     out = []
     for c, cam in enumerate(cameras):

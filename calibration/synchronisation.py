@@ -9,22 +9,21 @@ markers are triangulated).
 
 Method
 ------
-1. **Single-view poses.** Each view's board pose in its camera (PnP with the camera's
-   intrinsics, :func:`calibration.bundle.single_view_poses`).
-2. **Motion signals.** For each camera, the board's motion between consecutive frames in the
-   board's own frame: the rotation vector of ``R_k^T R_(k+1)`` and ``R_k^T (p_(k+1) - p_k)``
-   (p the board centroid), per second. Both are the same whatever the camera's pose (the
-   camera's rotation and position cancel), so every camera sees the same signal, shifted in
-   time by its offset.
-3. **Sub-frame cross-correlation.** For every pair of cameras whose signals overlap, the shift
-   that best maps one signal onto the other (a grid of a tenth of a frame over the search
-   range, then a bounded scalar minimisation of the robust cost; the second signal is
-   interpolated by :func:`calibration.interpolation.interpolate_samples`), each component
-   weighed by the signals' noise (from their third differences). The pairwise shifts are
-   combined by weighted least squares over the graph of pairs (offset_0 = 0), dropping pairs
-   that disagree by more than four standard errors.
-4. **Joint refinement** (a bundle adjustment whose observations are interpolated in time):
-   the offsets are estimated together with the camera poses (intrinsics held) and the board
+1. **Undistortion** of every camera's corner tracks with its (approximate) intrinsics.
+2. **Epipolar consistency.** The corners two synchronised cameras see in all their shared
+   frames lie on one epipolar geometry; a time offset moves one camera's corners along the
+   board's motion, off it. For every pair, camera b's undistorted tracks are interpolated to
+   camera a's exposure instants shifted by d (a grid of a tenth of a frame over the search
+   range, :class:`calibration.interpolation.TrackInterpolator`), a fundamental matrix is
+   fitted to the correspondences (normalised 8-point method, Hartley 1997, reweighted), and
+   the soft-L1 cost of their Sampson distances measured; a parabola through the best grid
+   point gives d = offset_b - offset_a. It needs no camera pose, and intrinsics only to
+   undistort (their errors bend the geometry alike at every shift).
+3. **Graph.** The pairwise shifts are combined by weighted least squares over the graph of
+   pairs (offset_0 = 0), dropping pairs that disagree by more than four standard errors.
+4. **Joint refinement** (:func:`calibration.offset_adjustment.adjust_offsets`, a bundle
+   adjustment whose observations are interpolated in time): the offsets are estimated
+   together with the camera poses, their intrinsics (under a prior) and the board
    pose of every frame seen by two or more cameras, by Levenberg-Marquardt with a Huber loss
    on the reprojection error of each camera's corner tracks interpolated to the frame's
    common instant. The derivative of a residual with respect to its camera's offset is the
@@ -48,12 +47,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize_scalar
-from scipy.spatial.transform import Rotation
 
 from calibration.interpolation import (
     frame_times,
-    interpolate_samples,
     resample_observations,
 )
 from kinematics.validation import MarkerlabError, check_shape
@@ -61,7 +57,6 @@ from kinematics.validation import MarkerlabError, check_shape
 __all__ = [
     "SynchronisationError",
     "TimeOffsets",
-    "board_motion_signals",
     "estimate_time_offsets",
     "resample_observations",
 ]
@@ -73,8 +68,8 @@ MAX_STDERR_FRAMES = 0.1
 #: A camera is named desynchronised when its offset exceeds 3 standard errors and this many
 #: frame intervals.
 DESYNC_FRAMES = 0.05
-#: Fewest overlapping motion samples for a pair of cameras to be cross-correlated.
-MIN_OVERLAP = 6
+#: Fewest point correspondences for a pair of cameras to be timed against each other.
+MIN_CORRESPONDENCES = 200
 
 
 class SynchronisationError(MarkerlabError):
@@ -210,99 +205,95 @@ class TimeOffsets:
                 "desynchronised": list(self.desynchronised), "notes": list(self.notes)}
 
 
-# ---------------------------------------------------------------------------- motion signals
-def board_motion_signals(T_cam_board, times, *, centroid=None, max_gap_s: float | None = None):
-    """The board's motion between consecutive frames, in its own frame: pose-invariant.
+# ---------------------------------------------------------------------------- coarse offsets
+def _epipolar_errors(xa, xb, iterations: int = 4):
+    """Sampson distances (G, N) (normalised image units) of correspondences ``xa``, ``xb``
+    (G, N, 2) (NaN = none) to the fundamental matrix fitted to each of the G sets: the
+    normalised 8-point method (Hartley 1997) by iteratively reweighted least squares with
+    Cauchy weights (rank 2 not enforced: the distances only compare shifts)."""
+    ok = np.isfinite(xa[..., 0]) & np.isfinite(xb[..., 0])
+    one = np.ones(ok.shape + (1,))
+    ha = np.where(ok[..., None], np.concatenate([xa, one], axis=-1), 0.0)
+    hb = np.where(ok[..., None], np.concatenate([xb, one], axis=-1), 0.0)
+    A = (hb[..., :, None] * ha[..., None, :]).reshape(ok.shape + (9,))
+    w = ok.astype(float)
+    for _ in range(iterations):
+        M = np.einsum("gni,gn,gnj->gij", A, w, A)
+        F = np.linalg.eigh(M)[1][..., 0].reshape(-1, 3, 3)
+        Fa = np.einsum("gij,gnj->gni", F, ha)
+        Fb = np.einsum("gji,gnj->gni", F, hb)
+        num = np.einsum("gni,gni->gn", hb, Fa)
+        den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Fb[..., 0] ** 2 + Fb[..., 1] ** 2
+        e = np.where(ok, np.abs(num) / np.sqrt(np.maximum(den, 1e-300)), np.nan)
+        with np.errstate(invalid="ignore"):
+            s = np.nanmedian(np.where(ok.any(axis=1, keepdims=True), e, 0.0), axis=1,
+                             keepdims=True) / 0.6745
+        w = np.where(ok, 1.0 / (1.0 + (e / np.maximum(2.0 * s, 1e-12)) ** 2), 0.0)
+    return e
+
+
+def _pair_shift(xa, track_b, times, search_s, step_s, min_points: int = MIN_CORRESPONDENCES):
+    """Shift d (s) = offset_b - offset_a at which camera b's tracks, interpolated to camera
+    a's exposure instants, agree best with one epipolar geometry; its standard error and
+    the correspondences used. (NaN, NaN, n) with fewer than `min_points` correspondences.
 
     Parameters
     ----------
-    T_cam_board : array_like of shape (n_frames, 4, 4)
-        The board's pose in one camera per frame; NaN where not posed.
-    times : array_like of shape (n_frames,)
-        Nominal frame instants, seconds.
-    centroid : array_like of shape (3,), optional
-        The board point whose velocity is taken (board frame, metres; default the origin).
-    max_gap_s : float, optional
-        Consecutive frames further apart than this are not differenced (default 1.5 median
-        frame intervals).
+    xa : ndarray of shape (F, P, 2)
+        Camera a's undistorted normalised image points; NaN = not seen.
+    track_b : TrackInterpolator
+        Camera b's undistorted normalised image points, (F, P, 2) per sample.
 
-    Returns
-    -------
-    signal : ndarray of shape (n_frames - 1, 6)
-        Angular velocity (rad/s) and velocity of `centroid` (m/s), both in the board frame at
-        the earlier frame, between frames j and j + 1; NaN where either is not posed.
-    mid_times : ndarray of shape (n_frames - 1,)
-        Nominal instants of the samples (midpoints of the frame pairs), seconds.
+    The cost of a shift is the mean soft-L1 Sampson distance of the correspondences to
+    their fitted fundamental matrix, scaled by the smallest median distance over the grid
+    (the detections' noise); a grid of `step_s` over the search range, then a parabola
+    through the best grid point. Synchronised cameras see every frame's correspondences on
+    one epipolar geometry; an offset moves camera b's points along the board's motion, off
+    it. Distortion left by approximate intrinsics bends the geometry the same at every shift.
     """
-    T = check_shape(T_cam_board, "(F, 4, 4)", "T_cam_board")
-    t = check_shape(times, "(F,)", "times")
-    if t.size != T.shape[0]:
-        raise SynchronisationError(f"Expected one time per pose ({T.shape[0]}), got {t.size}.")
-    c = np.zeros(3) if centroid is None else np.asarray(centroid, float)
-    R, p = T[:, :3, :3], T[:, :3, 3] + T[:, :3, :3] @ c
-    dt = np.diff(t)
-    gap = 1.5 * np.median(dt) if max_gap_s is None else max_gap_s
-    ok = np.isfinite(T[:-1, 0, 0]) & np.isfinite(T[1:, 0, 0]) & (dt <= gap)
-    sig = np.full((t.size - 1, 6), np.nan)
-    if ok.any():
-        Ra, Rb = R[:-1][ok], R[1:][ok]
-        rel = np.swapaxes(Ra, 1, 2) @ Rb
-        sig[ok, :3] = Rotation.from_matrix(rel).as_rotvec() / dt[ok, None]
-        sig[ok, 3:] = np.einsum("nji,nj->ni", Ra, p[1:][ok] - p[:-1][ok]) / dt[ok, None]
-    return sig, 0.5 * (t[:-1] + t[1:])
-
-
-def _signal_noise(sig: np.ndarray) -> np.ndarray:
-    """Per-component noise (6,) of a motion signal: the robust spread of its third
-    differences (white pose noise: a first difference's variance is 1/10 of its third's)."""
-    d3 = np.diff(sig, n=2, axis=0)
-    d3 = d3[np.all(np.isfinite(d3), axis=1)]
-    if len(d3) < 3:
-        return np.full(6, np.nan)
-    return 1.4826 * np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0) / np.sqrt(10.0)
-
-
-def _pair_shift(sig_a, sig_b, mid, weight, search_s, step_s):
-    """Shift d (s) with sig_b(tau) ~ sig_a(tau + d), its standard error and the overlap.
-
-    Grid search over [-search_s, search_s], then a bounded scalar minimisation around the
-    best grid point, of the mean soft-L1 cost of the weighted component differences."""
+    near = np.isfinite(xa[..., 0]).sum(axis=1) >= 4
+    frames = np.flatnonzero(near)
+    if frames.size == 0:
+        return np.nan, np.nan, 0
     grid = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
-    have_b = np.all(np.isfinite(sig_b), axis=1)
-    if have_b.sum() < MIN_OVERLAP:
-        return np.nan, np.nan, 0
 
-    def residuals(shifts):
-        q = (mid[have_b][None, :] + np.asarray(shifts)[:, None]).ravel()
-        a = interpolate_samples(sig_a, mid, q).reshape(len(shifts), -1, 6)
-        return (sig_b[have_b][None] - a) * weight
+    def errors(shifts):
+        out = []
+        for chunk in np.array_split(np.asarray(shifts, float), max(1, len(shifts) // 8)):
+            q = track_b((times[frames][None] - chunk[:, None]).ravel()).value
+            xb = q.reshape((len(chunk), frames.size) + xa.shape[1:]).reshape(len(chunk), -1, 2)
+            xa_g = np.broadcast_to(xa[frames].reshape(1, -1, 2), xb.shape)
+            out.append(_epipolar_errors(xa_g, xb))
+        return np.concatenate(out)
 
-    def cost(shifts):
-        z2 = np.sum(residuals(shifts) ** 2, axis=-1)
-        n = np.isfinite(z2).sum(axis=1)
-        c = np.nansum(2.0 * (np.sqrt(1.0 + z2) - 1.0), axis=1) / np.maximum(n, 1)
-        return np.where(n >= MIN_OVERLAP, c, np.inf), n
-
-    costs, _ = cost(grid)
-    if not np.isfinite(costs).any():
-        return np.nan, np.nan, 0
+    e = errors(grid)
+    n = np.isfinite(e).sum(axis=1)
+    if n.max(initial=0) < min_points:
+        return np.nan, np.nan, int(n.max(initial=0))
+    with np.errstate(invalid="ignore"):
+        med = np.where(n >= min_points, np.nanmedian(np.where(n[:, None] > 0, e, 0.0), axis=1),
+                       np.inf)
+    sigma = max(float(med.min()), 1e-12) / 0.6745
+    z2 = (e / sigma) ** 2
+    m = np.isfinite(z2).sum(axis=1)
+    costs = np.where(m >= min_points,
+                     np.nansum(2.0 * (np.sqrt(1.0 + z2) - 1.0), axis=1) / np.maximum(m, 1), np.inf)
     g = int(np.argmin(costs))
-    lo, hi = grid[max(g - 1, 0)], grid[min(g + 1, grid.size - 1)]
-    best = minimize_scalar(lambda d: float(cost([d])[0][0]), bounds=(lo, hi), method="bounded",
-                           options={"xatol": 1e-4 * step_s}).x
-    # standard error from the curvature of the (non-robust) sum of squares on the samples the
-    # best shift uses, scaled by its reduced chi-square
+    best = float(grid[g])
+    if 0 < g < grid.size - 1 and np.all(np.isfinite(costs[g - 1: g + 2])):
+        c0, c1, c2 = costs[g - 1: g + 2]
+        if c0 - 2 * c1 + c2 > 0:
+            best += 0.5 * (c0 - c2) / (c0 - 2 * c1 + c2) * step_s
+    # standard error: curvature of the robust sum at the best shift, on the correspondences
+    # it uses, scaled by its reduced value
     h = 0.5 * step_s
-    r = residuals([best - h, best, best + h])
-    use = np.all(np.isfinite(r), axis=(0, 2))
-    n_use = int(use.sum())
-    if n_use < MIN_OVERLAP:
-        return np.nan, np.nan, n_use
-    q = np.sum(r[:, use] ** 2, axis=(1, 2))
-    curv = (q[0] - 2.0 * q[1] + q[2]) / h ** 2
-    s2 = q[1] / max(6 * n_use - 1, 1)
-    stderr = np.sqrt(2.0 * s2 / curv) if curv > 0 else np.inf
-    return float(best), float(stderr), n_use
+    e3 = errors([best - h, best, best + h])
+    use = np.all(np.isfinite(e3), axis=0)
+    r = np.sum(2.0 * (np.sqrt(1.0 + (e3[:, use] / sigma) ** 2) - 1.0), axis=1)
+    curv = (r[0] - 2.0 * r[1] + r[2]) / h ** 2
+    dof = max(int(use.sum()) - 8, 1)
+    stderr = np.sqrt(2.0 * max(r[1] / dof, 1.0) / curv) if curv > 0 else np.inf
+    return best, float(stderr), int(use.sum())
 
 
 def _graph_offsets(n_cams, pairs):
@@ -347,29 +338,19 @@ def _graph_offsets(n_cams, pairs):
     return off, se
 
 
-def _coarse_offsets(cameras, img, obj, times, search_s, min_points):
-    """Offsets and standard errors (n_cams,) from the cross-correlation of motion signals."""
-    from calibration.bundle import single_view_poses
+def _coarse_offsets(cameras, img, times, search_s):
+    """Offsets and standard errors (n_cams,) from the pairs' epipolar consistency."""
+    from calibration.interpolation import TrackInterpolator
 
-    n_cams = len(cameras)
-    centroid = obj.mean(axis=0)
-    sigs, noise = [], []
-    mid = None
-    for c, cam in enumerate(cameras):                  # one-off PnP per view
-        T = single_view_poses(cam, img[c], obj, min_points=min_points)[0]
-        s, mid = board_motion_signals(T, times, centroid=centroid)
-        sigs.append(s)
-        noise.append(_signal_noise(s))
+    norm = [cam.undistort(img[c]) for c, cam in enumerate(cameras)]
+    tracks = [TrackInterpolator(x, times) for x in norm]
     dt = float(np.median(np.diff(times)))
     pairs = []
-    for a in range(n_cams):
-        for b in range(a + 1, n_cams):
-            var = noise[a] ** 2 + noise[b] ** 2
-            if not np.all(np.isfinite(var) & (var > 0)):
-                continue
-            d, se, _ = _pair_shift(sigs[a], sigs[b], mid, 1.0 / np.sqrt(var), search_s, 0.1 * dt)
+    for a in range(len(cameras)):                       # loop over camera pairs
+        for b in range(a + 1, len(cameras)):
+            d, se, _ = _pair_shift(norm[a], tracks[b], times, search_s, 0.1 * dt)
             pairs.append((a, b, d, se))
-    return _graph_offsets(n_cams, pairs)
+    return _graph_offsets(len(cameras), pairs)
 
 
 def _object_points(board) -> np.ndarray:
@@ -443,7 +424,7 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
     search = SEARCH_FRAMES * dt if max_offset_s is None else float(max_offset_s)
     limit = MAX_STDERR_FRAMES * dt if max_stderr_s is None else float(max_stderr_s)
     names = tuple(c.name for c in cameras)
-    coarse, coarse_se = _coarse_offsets(cameras, img, obj, t, search, min_points)
+    coarse, coarse_se = _coarse_offsets(cameras, img, t, search)
     n = np.zeros(n_cams, int)
     rms = rms0 = motion = np.full(n_cams, np.nan)
     offsets, stderr = coarse, coarse_se
@@ -477,11 +458,11 @@ def _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion) -> 
                          f"no moving board views of the cameras linked to {names[0]!r}. Film the "
                          "board moving where it and a neighbouring camera both see it")
         else:
-            moved = f"{motion[k]:.2f} px" if np.isfinite(motion[k]) else "an unknown amount"
+            moved = (f"; the board moved a median {motion[k]:.2f} px per frame in its "
+                     f"{int(n[k])} shared corner positions" if n[k] else "")
             notes.append(f"camera {names[k]!r}: time offset not estimable: "
                          f"{1e3 * offsets[k]:+.2f} +/- {1e3 * stderr[k]:.2f} ms, over the "
-                         f"{1e3 * limit:.2f} ms limit; the board moved a median {moved} per frame "
-                         f"in its {int(n[k])} shared points. Move the board more (it must move "
+                         f"{1e3 * limit:.2f} ms limit{moved}. Move the board more (it must move "
                          "while two cameras see it), or give the offset")
     return TimeOffsets(names, offsets, stderr, estimable, "board", 1.0 / dt, motion, rms, rms0,
                        n, tuple(notes))
