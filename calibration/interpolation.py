@@ -33,7 +33,7 @@ import numpy as np
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["Interpolated", "ObservationResampler", "TrackInterpolator", "frame_times",
-           "interpolate_samples", "resample_observations"]
+           "interpolate_samples", "prediction_error", "resample_observations"]
 
 #: A query instant within this fraction of the frame interval of a sample takes the sample.
 _ON_SAMPLE = 1e-9
@@ -385,3 +385,47 @@ def resample_observations(observations, rate: float | None, offsets_s, *, times=
     r = ObservationResampler(observations, rate, times=times, max_gap_s=max_gap_s)(
         offsets_s, velocity=velocity)
     return (r.value, r.rate) if velocity else r.value
+
+
+def prediction_error(observations, rate: float | None = None, *, times=None,
+                     max_gap_s: float | None = None) -> np.ndarray:
+    """How well each camera's tracks interpolate: the median error of predicting every other
+    sample from the samples either side of it.
+
+    Parameters
+    ----------
+    observations : array_like of shape (n_cams, n_frames, n_points, 2)
+        Pixels; NaN = not seen.
+    rate, times, max_gap_s
+        As in :func:`resample_observations` (gaps are judged at the double spacing).
+
+    Returns
+    -------
+    ndarray of shape (n_cams,)
+        Median 2-D error, pixels, of the interpolant through the even samples at the odd ones
+        and through the odd at the even (NaN where no sample can be predicted). It holds the
+        detections' noise (white noise: about 1.5 times a sample's per-coordinate noise) and the
+        interpolation error at twice the frame interval, which for smooth motion is some 16
+        times (the interpolant's fourth-order error) the error half-way between two frames.
+        A camera whose tracks are rougher than the others' may have frames irregular in time;
+        tracks predicted tens of pixels off (a time-lapse) cannot be interpolated at all.
+    """
+    obs = check_shape(observations, "(C, F, P, 2)", "observations")
+    t = frame_times(obs.shape[1], rate, times)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    gap = 2.0 * (MAX_GAP_FRAMES * dt if max_gap_s is None else float(max_gap_s))
+    obs = np.where(np.all(np.isfinite(obs), axis=-1, keepdims=True), obs, np.nan)
+    out = np.full(obs.shape[0], np.nan)
+    for c in range(obs.shape[0]):                        # loop over cameras only
+        errors = []
+        for first in (0, 1):
+            if t[first::2].size < 2 or t[1 - first::2].size < 1:
+                continue
+            track = TrackInterpolator(obs[c, first::2], t[first::2], max_gap_s=gap)
+            d = track(t[1 - first::2]).value - obs[c, 1 - first::2]
+            errors.append(np.linalg.norm(d, axis=-1).ravel())
+        e = np.concatenate(errors) if errors else np.zeros(0)
+        e = e[np.isfinite(e)]
+        if e.size:
+            out[c] = float(np.median(e))
+    return out

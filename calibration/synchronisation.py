@@ -44,19 +44,18 @@ seen; ``x_cam = R @ x_rig + t``, the rig frame is the first camera's.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.interpolation import (
-    frame_times,
-    resample_observations,
-)
+from calibration.interpolation import frame_times, prediction_error, resample_observations
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
     "SynchronisationError",
     "TimeOffsets",
+    "interpolation_notes",
     "estimate_time_offsets",
     "resample_observations",
 ]
@@ -68,6 +67,12 @@ MAX_STDERR_FRAMES = 0.1
 #: A camera is named desynchronised when its offset exceeds 3 standard errors and this many
 #: frame intervals.
 DESYNC_FRAMES = 0.05
+#: A camera whose tracks, predicted from the frames either side, miss by more than this
+#: (pixels, median) cannot be interpolated: the scene moves too far between its frames.
+MAX_PREDICTION_PX = 10.0
+#: A camera whose tracks predict this many times worse than the others' median (and by over
+#: 1 px) is named as rough: its frames may be irregular in time.
+ROUGH_RATIO = 3.0
 #: Fewest point correspondences for a pair of cameras to be timed against each other.
 MIN_CORRESPONDENCES = 200
 
@@ -107,6 +112,10 @@ class TimeOffsets:
         The same with every offset 0 (the footage as recorded), pixels.
     n_observations : ndarray of shape (n_cams,)
         Points (corner or marker positions) of each camera in the estimate.
+    prediction_px : ndarray of shape (n_cams,)
+        How smooth each camera's tracks are: the median error of predicting every other frame
+        from the frames either side (:func:`calibration.interpolation.prediction_error`),
+        pixels.
     notes : tuple of str
         Why a camera's offset could not be estimated, naming it and the figures.
     """
@@ -122,6 +131,7 @@ class TimeOffsets:
     rms_uncorrected_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     n_observations: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     notes: tuple = ()
+    prediction_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self):
         n = len(self.cameras)
@@ -129,7 +139,8 @@ class TimeOffsets:
         set_(self, "cameras", tuple(str(c) for c in self.cameras))
         for name, dtype in (("offsets_s", float), ("stderr_s", float), ("estimable", bool),
                             ("motion_px", float), ("rms_px", float),
-                            ("rms_uncorrected_px", float), ("n_observations", int)):
+                            ("rms_uncorrected_px", float), ("n_observations", int),
+                            ("prediction_px", float)):
             a = np.asarray(getattr(self, name), dtype=dtype)
             if a.size == 0:
                 a = np.zeros(n, dtype) if dtype is bool or dtype is int else np.full(n, np.nan)
@@ -189,7 +200,9 @@ class TimeOffsets:
                 rms = (f", RMS {self.rms_px[k]:.3f} px (uncorrected "
                        f"{self.rms_uncorrected_px[k]:.3f} px)")
             flag = " (desynchronised)" if name in self.desynchronised else ""
-            lines.append(f"  {name}: {o}{flag}{rms}")
+            smooth = (f", tracks predict to {self.prediction_px[k]:.2f} px"
+                      if np.isfinite(self.prediction_px[k]) else "")
+            lines.append(f"  {name}: {o}{flag}{rms}{smooth}")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -202,7 +215,47 @@ class TimeOffsets:
                 "method": self.method, "rate": self.rate, "motion_px": clean(self.motion_px),
                 "rms_px": clean(self.rms_px), "rms_uncorrected_px": clean(self.rms_uncorrected_px),
                 "n_observations": self.n_observations.tolist(),
+                "prediction_px": clean(self.prediction_px),
                 "desynchronised": list(self.desynchronised), "notes": list(self.notes)}
+
+
+def interpolation_notes(names, prediction_px):
+    """Which cameras' tracks can be interpolated, and notes on those that cannot or are rough.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Camera names, in rig order.
+    prediction_px : array_like of shape (n_cams,)
+        :func:`calibration.interpolation.prediction_error` of each camera, pixels.
+
+    Returns
+    -------
+    interpolable : ndarray of bool, shape (n_cams,)
+        False for a camera (other than the first, which is never interpolated) whose tracks
+        predict worse than :data:`MAX_PREDICTION_PX`: its offset is neither estimated nor
+        corrected.
+    notes : list of str
+    """
+    p = np.asarray(prediction_px, float)
+    interpolable = ~(p > MAX_PREDICTION_PX)
+    interpolable[0] = True
+    notes = []
+    for k, name in enumerate(names):
+        others = np.delete(p, k)
+        typical = float(np.nanmedian(others)) if np.isfinite(others).any() else np.nan
+        if k > 0 and not interpolable[k]:
+            notes.append(f"camera {name!r}: its tracks cannot be interpolated in time: predicted "
+                         f"from the frames either side they miss by a median {p[k]:.1f} px (over "
+                         f"{MAX_PREDICTION_PX:g} px; the scene moves too far between frames, as in "
+                         "a time-lapse). Its offset is not corrected; record at a higher frame rate "
+                         "or in bursts of consecutive frames")
+        elif p[k] > max(ROUGH_RATIO * typical, 1.0):
+            notes.append(f"camera {name!r}: its tracks are rougher than the other cameras' "
+                         f"({p[k]:.2f} px against {typical:.2f} px predicting every other frame): "
+                         "its frames may be irregular in time (jitter, dropped frames), which one "
+                         "constant offset does not correct")
+    return interpolable, notes
 
 
 # ---------------------------------------------------------------------------- coarse offsets
@@ -424,7 +477,10 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
     search = SEARCH_FRAMES * dt if max_offset_s is None else float(max_offset_s)
     limit = MAX_STDERR_FRAMES * dt if max_stderr_s is None else float(max_stderr_s)
     names = tuple(c.name for c in cameras)
+    prediction = prediction_error(img, times=t)
+    interpolable, track_notes = interpolation_notes(names, prediction)
     coarse, coarse_se = _coarse_offsets(cameras, img, t, search)
+    coarse = np.where(interpolable, coarse, np.where(np.isfinite(coarse), 0.0, np.nan))
     n = np.zeros(n_cams, int)
     rms = rms0 = motion = np.full(n_cams, np.nan)
     offsets, stderr = coarse, coarse_se
@@ -434,24 +490,31 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
 
         try:
             adj = adjust_offsets(img, cameras, obj, np.where(linked, coarse, 0.0), times=t,
-                                 refine_intrinsics=refine_intrinsics, min_points=min_points)
+                                 estimate=interpolable, refine_intrinsics=refine_intrinsics,
+                                 min_points=min_points)
         except OffsetAdjustmentError as exc:
             raise SynchronisationError(f"Cannot synchronise the cameras: {exc}") from exc
         offsets, stderr, linked = adj.offsets_s, adj.stderr_s, np.isfinite(adj.offsets_s)
         rms, rms0, n, motion = (adj.rms_px, adj.rms_uncorrected_px, adj.n_observations,
                                 adj.motion_px)
-    return _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion)
+    stderr = np.where(interpolable, stderr, np.inf)
+    result = _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion,
+                     skip=~interpolable)
+    return dataclasses.replace(result, notes=tuple(track_notes) + result.notes,
+                               prediction_px=prediction)
 
 
-def _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion) -> TimeOffsets:
-    """The result, with a note on every camera whose offset is not estimable."""
+def _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion,
+            skip=None) -> TimeOffsets:
+    """The result, with a note on every camera whose offset is not estimable (but those in
+    `skip`, noted already)."""
     notes = []
     estimable = linked & np.isfinite(stderr) & (stderr <= limit)
     estimable[0] = True
     stderr = np.array(stderr, float)
     stderr[0] = 0.0
     for k in range(1, len(names)):
-        if estimable[k]:
+        if estimable[k] or (skip is not None and skip[k]):
             continue
         if not linked[k]:
             notes.append(f"camera {names[k]!r}: no time offset estimated; its board views overlap "

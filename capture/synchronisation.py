@@ -39,15 +39,23 @@ seen; points in lab metres.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from calibration.interpolation import ObservationResampler, frame_times, resample_observations
+from calibration.interpolation import (
+    ObservationResampler,
+    frame_times,
+    prediction_error,
+    resample_observations,
+)
 from calibration.rig import CameraRig
 from calibration.synchronisation import (
     MAX_STDERR_FRAMES,
     SEARCH_FRAMES,
     SynchronisationError,
     TimeOffsets,
+    interpolation_notes,
 )
 from capture.triangulation import triangulate
 from kinematics.validation import check_shape
@@ -261,6 +269,9 @@ def estimate_offsets_from_markers(rig: CameraRig, observations, rate: float | No
     t = frame_times(n_frames, rate, times)
     dt = float(np.median(np.diff(t)))
     est = np.ones(n_cams, bool) if estimate is None else np.asarray(estimate, bool).copy()
+    prediction = prediction_error(obs, times=t)
+    interpolable, track_notes = interpolation_notes(rig.names, prediction)
+    est &= interpolable
     est[0] = False
     problem = _Markers(rig, obs, t, min_cameras)
     zero = np.zeros(n_cams)
@@ -275,7 +286,9 @@ def estimate_offsets_from_markers(rig: CameraRig, observations, rate: float | No
     search = SEARCH_FRAMES * dt if max_offset_s is None else float(max_offset_s)
     start = _coarse(problem, zero, est, search, dt)
     off, S, cost, n, n_par = _gauss_newton(problem, start, est)
-    return _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stderr_s)
+    result = _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stderr_s)
+    return dataclasses.replace(result, notes=tuple(track_notes) + result.notes,
+                               prediction_px=prediction)
 
 
 def _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stderr_s):

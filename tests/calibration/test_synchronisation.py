@@ -16,6 +16,7 @@ from calibration.interpolation import (
     ObservationResampler,
     TrackInterpolator,
     interpolate_samples,
+    prediction_error,
     resample_observations,
 )
 from calibration.synchronisation import SynchronisationError, TimeOffsets, estimate_time_offsets
@@ -254,6 +255,30 @@ def test_epipolar_search_alone_is_within_a_quarter_frame(board_case):
     _, obj, img, _, init, _ = board_case
     r = estimate_time_offsets(img, init, obj, RATE, refine=False)
     assert np.abs(r.offsets_s - OFFSETS).max() < 0.25 / RATE
+
+
+def test_prediction_error_tells_smooth_rough_and_time_lapse_tracks():
+    """Smooth tracks at 50 fps predict to their noise (white noise: 1.54 x the per-coordinate
+    noise, the median of a Rayleigh of scale 1.31 sigma); a camera whose exposures jitter
+    predicts worse; a time-lapse (frames 0.5 s apart) cannot be predicted at all."""
+    cams = ring_cameras(np.random.default_rng(3), 4)
+    obj = board_points(8, 5, 0.06)
+    t = np.arange(N_FRAMES) / RATE
+    jitter = np.random.default_rng(9).uniform(-0.015, 0.015, N_FRAMES)
+    img = board_views(cams, obj, t, np.zeros(4), np.random.default_rng(8), period=3.0)
+    img[2] = board_views(cams[2:3], obj, t + jitter, [0.0], np.random.default_rng(10),
+                         period=3.0)[0]
+    p = prediction_error(img, RATE)
+    np.testing.assert_allclose(p[[0, 1, 3]], 1.54 * 0.2, rtol=0.15)
+    assert p[2] > 3 * p[[0, 1, 3]].max()
+    r = estimate_time_offsets(img, cams, obj, RATE)
+    assert any(n.startswith("camera 'cam2': its tracks are rougher") for n in r.notes)
+    np.testing.assert_allclose(r.prediction_px, p)
+    lapse = np.arange(40) * 0.5
+    img = board_views(cams, obj, lapse, OFFSETS, np.random.default_rng(11), period=10.0)
+    r = estimate_time_offsets(img, cams, obj, times=lapse)
+    assert not r.estimable[1:].any() and np.all(r.correction_s == 0.0)
+    assert sum("cannot be interpolated" in n for n in r.notes) == 3
 
 
 def test_given_offsets():
