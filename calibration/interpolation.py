@@ -33,7 +33,8 @@ import numpy as np
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["Interpolated", "ObservationResampler", "TrackInterpolator", "frame_times",
-           "interpolate_samples", "prediction_error", "resample_observations"]
+           "interpolate_samples", "motion_snr", "motion_statistics", "prediction_error",
+           "resample_observations"]
 
 #: A query instant within this fraction of the frame interval of a sample takes the sample.
 _ON_SAMPLE = 1e-9
@@ -429,3 +430,77 @@ def prediction_error(observations, rate: float | None = None, *, times=None,
         if e.size:
             out[c] = float(np.median(e))
     return out
+
+
+def motion_statistics(residuals, velocity, frame_interval_s: float):
+    """Per-camera statistics of reprojection residuals of moving tracks.
+
+    Parameters
+    ----------
+    residuals : array_like of shape (n_cams, ..., 2)
+        Reprojection residuals, pixels; NaN = none.
+    velocity : array_like of shape (n_cams, ..., 2)
+        The tracks' image velocities there, pixels per second.
+    frame_interval_s : float
+        The frame interval, seconds.
+
+    Returns
+    -------
+    rms_px : ndarray of shape (n_cams,)
+        RMS of the 2-D residuals; NaN without any.
+    count : ndarray of int, shape (n_cams,)
+        Residuals counted.
+    motion_px : ndarray of shape (n_cams,)
+        Median image motion per frame interval of those tracks, pixels.
+    along_motion : ndarray of shape (n_cams,)
+        Share of the residuals' variance along the image motion, over tracks moving more than
+        half a pixel per frame: 0.5 for isotropic noise, near 1 when the camera's frames are
+        caught at the wrong instants (timing jitter); NaN without moving tracks.
+    """
+    res = np.asarray(residuals, float)
+    vel = np.asarray(velocity, float)
+    n_cams = res.shape[0]
+    res, vel = res.reshape(n_cams, -1, 2), vel.reshape(n_cams, -1, 2)
+    e2 = np.sum(res * res, axis=-1)
+    ok = np.isfinite(e2)
+    n = ok.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.where(ok, e2, 0.0).sum(axis=1) / n)
+        speed = np.linalg.norm(vel, axis=-1)
+        moving = ok & (speed * frame_interval_s > 0.5)
+        along = np.where(moving, np.sum(res * vel, axis=-1) ** 2 / np.where(moving, speed, 1.0) ** 2,
+                         0.0)
+        share = along.sum(axis=1) / np.where(moving, e2, 0.0).sum(axis=1)
+    motion = np.array([np.median(speed[c][ok[c]]) * frame_interval_s if ok[c].any() else np.nan
+                       for c in range(n_cams)])
+    return rms, n, motion, np.where(moving.any(axis=1), share, np.nan)
+
+
+def motion_snr(velocity, rate_gain, noise_px) -> np.ndarray:
+    """How far each camera's image motion stands above the noise its differentiation carries.
+
+    Parameters
+    ----------
+    velocity : array_like of shape (n_cams, ..., 2)
+        Tracks' rates of change, pixels per second; NaN = none.
+    rate_gain : array_like of shape (n_cams, ...)
+        Their noise gains (:attr:`Interpolated.rate_gain`), per second.
+    noise_px : array_like of shape (n_cams,)
+        Each camera's detection noise per coordinate, pixels.
+
+    Returns
+    -------
+    ndarray of shape (n_cams,)
+        ``sum |v|**2 / sum 2 (noise * rate_gain)**2`` over the tracks: about 1 for tracks that
+        do not move (their velocities are differentiated noise), large for moving ones; NaN
+        without tracks. A time offset is only observable where it is well above 1.
+    """
+    v = np.asarray(velocity, float)
+    g = np.asarray(rate_gain, float)
+    n_cams = v.shape[0]
+    v2 = np.sum(v * v, axis=-1).reshape(n_cams, -1)
+    noise2 = (2.0 * (np.asarray(noise_px, float)[:, None] * g.reshape(n_cams, -1)) ** 2)
+    ok = np.isfinite(v2) & np.isfinite(noise2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok.any(axis=1), np.where(ok, v2, 0.0).sum(axis=1)
+                        / np.where(ok, noise2, 0.0).sum(axis=1), np.nan)

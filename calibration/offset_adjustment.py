@@ -11,6 +11,12 @@ Method
 ------
 Levenberg-Marquardt with a Huber loss (iteratively reweighted), Triggs et al. 2000:
 
+- Each camera's residuals are in units of its own noise, with the Huber loss beyond
+  :data:`HUBER` standard deviations: a noisy camera weighs as little as its noise says, and
+  the standard errors hold for cameras of unequal noise. The cameras' relative noise comes
+  from their single-view board fits (:func:`calibration.bundle.detection_noise_px`), which
+  the offsets do not affect; one common factor from the joint fit's median residual, twice
+  as the fit settles.
 - The residual of a corner is ``(project(camera, board pose, corner) - track(t_k - offset_c))
   / gain``, where ``gain`` is the interpolated track's noise relative to a detection's
   (:meth:`calibration.interpolation.TrackInterpolator.__call__`): a track interpolated between
@@ -22,8 +28,8 @@ Levenberg-Marquardt with a Huber loss (iteratively reweighted), Triggs et al. 20
 - Cameras follow OpenCV's pinhole model with up to five distortion terms, projected with
   :func:`calibration.camera.polynomial_distortion`; their intrinsics (fx, fy, cx, cy, k1, k2,
   p1, p2, k3) are refined under the Gaussian prior of :func:`calibration.bundle.bundle_adjust`
-  (``DEFAULT_INTRINSIC_SIGMA``, weighed against the residuals' noise). Other lens models are
-  held fixed and projected by :meth:`Camera.project`.
+  (``DEFAULT_INTRINSIC_SIGMA``, in the same units: the maximum a posteriori estimate). Other
+  lens models are held fixed and projected by :meth:`Camera.project`.
 - The board poses (6 per frame) are eliminated by the Schur complement and the camera
   parameters (rotation, translation, offset, intrinsics: 16 per camera) solved for; the board
   steps follow by back-substitution.
@@ -43,11 +49,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calibration.camera import Camera, polynomial_distortion
-from calibration.interpolation import ObservationResampler, frame_times
+from calibration.interpolation import (
+    ObservationResampler,
+    frame_times,
+    motion_snr,
+    motion_statistics,
+)
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["OffsetAdjustment", "OffsetAdjustmentError", "adjust_offsets"]
 
+#: Residuals beyond this many of their camera's standard deviations weigh linearly (Huber).
+HUBER = 3.0
+#: A camera's offset is observable only where its tracks' image motion carries this many
+#: times the energy of the noise differentiating them adds (:func:`motion_snr`); below it the
+#: standard error is infinite (a board held still). A fit to noise picks the instants where
+#: the noise's slopes happen to fit, so its own curvature would not say so.
+MIN_MOTION_SNR = 9.0
 #: Parameters of a camera block: rotation (3), translation (3), offset (1), intrinsics (9).
 N_CAM = 16
 OFFSET = 6
@@ -81,6 +99,10 @@ class OffsetAdjustment:
         Median image motion of those corners, pixels per frame interval.
     T_rig_board : ndarray of shape (n_frames, 4, 4)
         The board's pose at each frame's common instant; NaN for frames not adjusted.
+    along_motion : ndarray of shape (n_cams,)
+        Share of each camera's residual variance along its tracks' image motion
+        (:func:`calibration.interpolation.motion_statistics`: 0.5 for noise, near 1 for
+        frames caught at irregular instants).
     """
 
     cameras: tuple
@@ -91,6 +113,7 @@ class OffsetAdjustment:
     n_observations: np.ndarray
     motion_px: np.ndarray
     T_rig_board: np.ndarray
+    along_motion: np.ndarray
 
 
 # ---------------------------------------------------------------------------- state
@@ -185,6 +208,8 @@ class _Problem:
         if jacobian:
             vel, gain_rate = np.nan_to_num(r.rate[:, f]), np.nan_to_num(r.gain_rate[:, f])
             self.rate_noise = np.nan_to_num(r.rate_gain[:, f][..., 0] * inv[..., 0])
+            self.rate_gain = np.where(np.isfinite(obs[..., 0]), r.rate_gain[:, f][..., 0], np.nan)
+            self.velocity = np.where(np.isfinite(obs), r.rate[:, f], np.nan)
         a = np.einsum("kij,pj->kpi", s.R_k, self.q)                      # (K, P, 3)
         X = a + s.p_k[:, None]
         res = np.full(obs.shape, np.nan)
@@ -215,13 +240,14 @@ class _Problem:
             Jc, Jb = np.nan_to_num(Jc), np.nan_to_num(Jb)
         return (res, Jc, Jb, vel) if jacobian else res
 
-    def prior(self, s: _State, noise_px: float):
-        """The intrinsics prior: its cost and its (C, 16) gradient and diagonal Hessian."""
+    def prior(self, s: _State):
+        """The intrinsics prior (in the cost's units: squared standard deviations): its cost
+        and its (C, 16) gradient and diagonal Hessian."""
         g = np.zeros((len(self.lens), N_CAM))
         h = np.zeros((len(self.lens), N_CAM))
         if self.prior_sigma is None:
             return 0.0, g, h
-        w = (noise_px / self.prior_sigma) ** 2
+        w = 1.0 / self.prior_sigma ** 2
         d = s.intr - self.intr0
         g[:, INTRINSICS], h[:, INTRINSICS] = w * d, w
         return float(np.sum(w * d * d)), g, h
@@ -244,14 +270,16 @@ class _Problem:
 
 
 # ---------------------------------------------------------------------------- solver
-def _huber(res, scale):
-    """Weights (C, K, P) (0 where no observation) and cost of residuals (C, K, P, 2)."""
+def _huber(res, sigma):
+    """Weights (C, K, P) (0 where no observation) and cost of residuals (C, K, P, 2) pixels,
+    for each camera's noise `sigma` (C,) px: the Huber loss of the residuals in standard
+    deviations, beyond :data:`HUBER` of them linear. The weights include 1 / sigma**2."""
     e = np.sqrt(np.sum(res * res, axis=-1))
     ok = np.isfinite(e)
-    e = np.where(ok, e, 0.0)
-    w = np.where(ok, np.where(e <= scale, 1.0, scale / np.maximum(e, 1e-300)), 0.0)
-    cost = np.where(e <= scale, e * e, 2.0 * scale * e - scale * scale)
-    return w, float(np.sum(np.where(ok, cost, 0.0)))
+    z = np.where(ok, e, 0.0) / sigma[:, None, None]
+    w = np.where(ok, np.where(z <= HUBER, 1.0, HUBER / np.maximum(z, 1e-300)), 0.0)
+    cost = np.where(z <= HUBER, z * z, 2.0 * HUBER * z - HUBER * HUBER)
+    return w / sigma[:, None, None] ** 2, float(np.sum(np.where(ok, cost, 0.0)))
 
 
 def _reduced(U, V, W, gc, gb, free, lam):
@@ -285,18 +313,17 @@ def _reduced(U, V, W, gc, gb, free, lam):
     return d_cam, d_board, S_f
 
 
-def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-8, max_iter=50):
+def _levenberg_marquardt(problem: _Problem, s: _State, free, sigma, *, tol=1e-8, max_iter=50):
     """Minimise the Huber cost (plus the intrinsics prior) over the free camera parameters and
     every board pose, until an iteration lowers it by under `tol` of itself (iteratively
-    reweighted: where many residuals lie beyond the Huber scale convergence is linear, and a
+    reweighted: where many residuals lie beyond the Huber threshold convergence is linear, and a
     loose `tol` is what a starting or a comparison fit needs)."""
-    noise = scale / 3.0
     res, Jc, Jb, _ = problem.evaluate(s, jacobian=True)
     lam = 1e-4
     for _ in range(max_iter):
-        w, _ = _huber(res, scale)
+        w, _ = _huber(res, sigma)
         U, V, W, gc, gb = problem.normal_equations(res, Jc, Jb, w)
-        p0, pg, ph = problem.prior(s, noise)
+        p0, pg, ph = problem.prior(s)
         U = U + ph[:, :, None] * np.eye(N_CAM)
         gc = gc + pg
         while True:
@@ -304,8 +331,8 @@ def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-8,
             trial = s.moved(d_cam, d_board)
             res_t = problem.evaluate(trial)
             common = (np.isfinite(res[..., 0]) & np.isfinite(res_t[..., 0]))[..., None]
-            c0 = _huber(np.where(common, res, np.nan), scale)[1] + p0
-            c1 = _huber(np.where(common, res_t, np.nan), scale)[1] + problem.prior(trial, noise)[0]
+            c0 = _huber(np.where(common, res, np.nan), sigma)[1] + p0
+            c1 = _huber(np.where(common, res_t, np.nan), sigma)[1] + problem.prior(trial)[0]
             if c1 <= c0:
                 break
             lam *= 4.0
@@ -318,24 +345,32 @@ def _levenberg_marquardt(problem: _Problem, s: _State, free, scale, *, tol=1e-8,
     return s
 
 
-def _robust_scale(res) -> float:
-    """Huber threshold, px: three times the noise from the median 2-D residual (Rayleigh)."""
-    e = np.sqrt(np.sum(res * res, axis=-1))
+def _noise(problem: _Problem, s: _State) -> np.ndarray:
+    """Each camera's noise (C,), px per coordinate: its detections' noise relative to the
+    others' (``problem.relative_noise``, from its single-view fits, which neither the other
+    cameras nor the offsets affect) times one factor for all, from the median residual of the
+    joint fit in those units (Rayleigh). Noise estimated from each camera's joint residuals
+    alone is not identifiable on real footage: a camera weighed as less noisy pulls the
+    boards to itself and its residuals shrink on (caliscope: cam_1 0.29 px, cam_0 0.89)."""
+    res = problem.evaluate(s)
+    rel = problem.relative_noise
+    e = np.sqrt(np.sum(res * res, axis=-1)) / rel[:, None, None]
     e = e[np.isfinite(e)]
-    return max(3.0 * float(np.median(e)) / 1.1774, 1e-3) if e.size else 1.0
+    k = float(np.median(e)) / 1.1774 if e.size else 1.0
+    return np.maximum(k * rel, 1e-4)
 
 
 # ---------------------------------------------------------------------------- entry point
 def _start(cameras, img, obj, times, offsets, active, min_points):
     """Initial state from the pose graph of the footage resampled at `offsets`: camera poses
     and the board pose of every frame that two or more active cameras see."""
-    from calibration.bundle import BundleError, initial_poses
+    from calibration.bundle import BundleError, detection_noise_px, initial_poses
 
     idx = np.flatnonzero(active)
     img_r = ObservationResampler(img, times=times)(offsets).value[idx]
     try:
-        T_cam_rig, T_rig_board, _, _ = initial_poses([cameras[c] for c in idx], img_r, obj,
-                                                     min_points=min_points)
+        T_cam_rig, T_rig_board, _, pnp_rms = initial_poses([cameras[c] for c in idx], img_r, obj,
+                                                           min_points=min_points)
     except BundleError as exc:
         raise OffsetAdjustmentError(f"Cannot pose the cameras: {exc}") from exc
     views = (np.isfinite(img_r[..., 0]).sum(axis=-1) >= min_points).sum(axis=0)
@@ -348,29 +383,24 @@ def _start(cameras, img, obj, times, offsets, active, min_points):
     p_k = T[:, :3, 3] + T[:, :3, :3] @ obj.mean(axis=0)
     intr = np.stack([_intrinsics(c) if _intrinsics(c) is not None else np.zeros(9)
                      for c in cameras])
-    return _State(R_c, t_c, np.array(offsets, float), intr, T[:, :3, :3].copy(), p_k), frames
+    # each camera's detection noise from its single-view fits, relative to the others'
+    noise = np.ones(n_cams)
+    for k, c in enumerate(idx):                                     # loop over cameras
+        n_seen = np.isfinite(img_r[k, ..., 0]).sum(axis=-1)
+        noise[c] = detection_noise_px(pnp_rms[k], n_seen)
+    ok = np.isfinite(noise) & (noise > 0)
+    noise = np.where(ok, noise, np.median(noise[ok]) if ok.any() else 1.0)
+    state = _State(R_c, t_c, np.array(offsets, float), intr, T[:, :3, :3].copy(), p_k)
+    return state, frames, noise / np.median(noise)
 
 
-def _per_camera(res, vel, dt):
-    """RMS (C,), points (C,) and median image motion per frame interval (C,) of residuals."""
-    e2 = np.sum(res * res, axis=-1)
-    ok = np.isfinite(e2)
-    n = ok.sum(axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        rms = np.sqrt(np.where(ok, e2, 0.0).sum(axis=(1, 2)) / n)
-    speed = np.linalg.norm(vel, axis=-1) * dt
-    motion = np.array([np.median(speed[c][ok[c]]) if ok[c].any() else np.nan
-                       for c in range(res.shape[0])])
-    return rms, n, motion
-
-
-def _stderr(problem, s, free, scale):
+def _stderr(problem, s, free, sigma):
     """Standard errors (C,) of the free offsets (Gauss-Newton covariance at the solution) and
     the image velocities (C, K, P, 2) there."""
     res, Jc, Jb, vel = problem.evaluate(s, jacobian=True)
-    w, _ = _huber(res, scale)
+    w, _ = _huber(res, sigma)
     U, V, W, gc, gb = problem.normal_equations(res, Jc, Jb, w)
-    U = U + problem.prior(s, scale / 3.0)[2][:, :, None] * np.eye(N_CAM)
+    U = U + problem.prior(s)[2][:, :, None] * np.eye(N_CAM)
     S_f = _reduced(U, V, W, gc, gb, free, 0.0)[2]
     n_res = 2 * int(np.isfinite(res[..., 0]).sum())
     n_par = 6 * len(problem.frames) + int(free.sum())
@@ -379,12 +409,17 @@ def _stderr(problem, s, free, scale):
     cov = np.linalg.pinv(S_f)
     where = np.flatnonzero(free.ravel())
     stderr = np.full(len(problem.lens), np.nan)
+    snr = motion_snr(problem.velocity, problem.rate_gain, sigma)
     for c in np.flatnonzero(free[:, OFFSET]):
+        if not snr[c] >= MIN_MOTION_SNR:
+            stderr[c] = np.inf          # the board's motion is within the noise: no offset
+            continue
         k = int(np.flatnonzero(where == N_CAM * c + OFFSET)[0])
         # the offset's information (given the other parameters) comes from the tracks'
         # velocities, which carry the detections' noise, differentiated: without taking out
         # its share a still board would seem to tell the offset as well as a moving one
-        info = 1.0 / cov[k, k] - 2.0 * sigma2 * float(np.sum(w[c] * problem.rate_noise[c] ** 2))
+        info = 1.0 / cov[k, k] - 2.0 * sigma2 * sigma[c] ** 2 * float(
+            np.sum(w[c] * problem.rate_noise[c] ** 2))
         stderr[c] = np.sqrt(sigma2 / info) if info > 0 else np.inf
     return stderr, vel
 
@@ -446,7 +481,7 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
     est[0] = False
     views = np.isfinite(img[..., 0]).sum(axis=-1) >= min_points
     active = _linked(views)
-    s, frames = _start(cameras, img, obj, t, off, active, min_points)
+    s, frames, relative_noise = _start(cameras, img, obj, t, off, active, min_points)
     sigma = None
     if refine_intrinsics:
         from calibration.bundle import DEFAULT_INTRINSIC_SIGMA
@@ -457,6 +492,7 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
         sigma[:, :2] *= np.maximum(np.abs(s.intr[:, :2]), 1.0)
     problem = _Problem(cameras, img, obj, t, frames, active, sigma)
     problem.intr0 = s.intr.copy()
+    problem.relative_noise = relative_noise
     free = np.zeros((n_cams, N_CAM), bool)
     free[active, :6] = True
     free[0, :6] = False
@@ -464,15 +500,13 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
     free[:, OFFSET] = est & active
     if refine_intrinsics:
         free[:, INTRINSICS] = (active & problem.polynomial)[:, None]
-    # poses first; then everything, roughly, and again with the Huber scale of the residuals
-    # that leaves (the first scale is that of misfits the offsets and intrinsics then explain)
-    s = _levenberg_marquardt(problem, s, geometry, _robust_scale(problem.evaluate(s)), tol=1e-5,
-                             max_iter=15)
-    s = _levenberg_marquardt(problem, s, free, _robust_scale(problem.evaluate(s)), tol=1e-4,
-                             max_iter=10)
-    scale = _robust_scale(problem.evaluate(s))
-    s = _levenberg_marquardt(problem, s, free, scale)
-    return _result(problem, s, free, scale, cameras, active, n_frames, compare_uncorrected,
+    # poses first; then everything, roughly, and again with the cameras' noise as the residuals
+    # then show it (the first is that of misfits the offsets and intrinsics then explain)
+    s = _levenberg_marquardt(problem, s, geometry, _noise(problem, s), tol=1e-5, max_iter=15)
+    s = _levenberg_marquardt(problem, s, free, _noise(problem, s), tol=1e-4, max_iter=10)
+    sigma = _noise(problem, s)
+    s = _levenberg_marquardt(problem, s, free, sigma)
+    return _result(problem, s, free, sigma, cameras, active, n_frames, compare_uncorrected,
                    float(np.median(np.diff(t))))
 
 
@@ -489,16 +523,16 @@ def _linked(views) -> np.ndarray:
         linked = grown
 
 
-def _result(problem, s, free, scale, cameras, active, n_frames, compare, dt) -> OffsetAdjustment:
-    stderr, vel = _stderr(problem, s, free, scale)
-    rms, n_obs, motion = _per_camera(problem.evaluate(s, whiten=False), vel, dt)
+def _result(problem, s, free, sigma, cameras, active, n_frames, compare, dt) -> OffsetAdjustment:
+    stderr, vel = _stderr(problem, s, free, sigma)
+    rms, n_obs, motion, along = motion_statistics(problem.evaluate(s, whiten=False), vel, dt)
     rms0 = np.full(len(cameras), np.nan)
     if compare:
         zero = dataclasses.replace(s, offsets=np.zeros(len(cameras)))
         held = free.copy()
         held[:, OFFSET] = False
-        zero = _levenberg_marquardt(problem, zero, held, scale, tol=1e-5, max_iter=8)
-        rms0 = _per_camera(problem.evaluate(zero, whiten=False), vel, dt)[0]
+        zero = _levenberg_marquardt(problem, zero, held, sigma, tol=1e-5, max_iter=8)
+        rms0 = motion_statistics(problem.evaluate(zero, whiten=False), vel, dt)[0]
     out = []
     for c, cam in enumerate(cameras):
         K, d = cam.matrix, cam.distortion
@@ -516,4 +550,5 @@ def _result(problem, s, free, scale, cameras, active, n_frames, compare, dt) -> 
     offsets = np.where(active, s.offsets, np.nan)
     return OffsetAdjustment(tuple(out), offsets, np.where(active, stderr, np.nan),
                             np.where(active, rms, np.nan), np.where(active, rms0, np.nan),
-                            np.where(active, n_obs, 0), np.where(active, motion, np.nan), T_rb)
+                            np.where(active, n_obs, 0), np.where(active, motion, np.nan), T_rb,
+                            np.where(active, along, np.nan))

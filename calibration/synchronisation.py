@@ -73,6 +73,9 @@ MAX_PREDICTION_PX = 10.0
 #: A camera whose tracks predict this many times worse than the others' median (and by over
 #: 1 px) is named as rough: its frames may be irregular in time.
 ROUGH_RATIO = 3.0
+#: A rough camera whose residuals have more than this share of their variance along the image
+#: motion is named as irregular in time rather than noisy.
+ALONG_JITTER = 0.7
 #: Fewest point correspondences for a pair of cameras to be timed against each other.
 MIN_CORRESPONDENCES = 200
 
@@ -112,6 +115,10 @@ class TimeOffsets:
         The same with every offset 0 (the footage as recorded), pixels.
     n_observations : ndarray of shape (n_cams,)
         Points (corner or marker positions) of each camera in the estimate.
+    along_motion : ndarray of shape (n_cams,)
+        Share of each camera's residual variance along its tracks' image motion
+        (:func:`calibration.interpolation.motion_statistics`): 0.5 for isotropic noise, near
+        1 when its frames are caught at irregular instants.
     prediction_px : ndarray of shape (n_cams,)
         How smooth each camera's tracks are: the median error of predicting every other frame
         from the frames either side (:func:`calibration.interpolation.prediction_error`),
@@ -132,6 +139,7 @@ class TimeOffsets:
     n_observations: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     notes: tuple = ()
     prediction_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    along_motion: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self):
         n = len(self.cameras)
@@ -140,7 +148,7 @@ class TimeOffsets:
         for name, dtype in (("offsets_s", float), ("stderr_s", float), ("estimable", bool),
                             ("motion_px", float), ("rms_px", float),
                             ("rms_uncorrected_px", float), ("n_observations", int),
-                            ("prediction_px", float)):
+                            ("prediction_px", float), ("along_motion", float)):
             a = np.asarray(getattr(self, name), dtype=dtype)
             if a.size == 0:
                 a = np.zeros(n, dtype) if dtype is bool or dtype is int else np.full(n, np.nan)
@@ -216,10 +224,11 @@ class TimeOffsets:
                 "rms_px": clean(self.rms_px), "rms_uncorrected_px": clean(self.rms_uncorrected_px),
                 "n_observations": self.n_observations.tolist(),
                 "prediction_px": clean(self.prediction_px),
+                "along_motion": clean(self.along_motion),
                 "desynchronised": list(self.desynchronised), "notes": list(self.notes)}
 
 
-def interpolation_notes(names, prediction_px):
+def interpolation_notes(names, prediction_px, along_motion):
     """Which cameras' tracks can be interpolated, and notes on those that cannot or are rough.
 
     Parameters
@@ -228,6 +237,9 @@ def interpolation_notes(names, prediction_px):
         Camera names, in rig order.
     prediction_px : array_like of shape (n_cams,)
         :func:`calibration.interpolation.prediction_error` of each camera, pixels.
+    along_motion : array_like of shape (n_cams,)
+        Share of each camera's residual variance along its image motion
+        (:func:`calibration.interpolation.motion_statistics`); NaN where unknown.
 
     Returns
     -------
@@ -236,8 +248,12 @@ def interpolation_notes(names, prediction_px):
         predict worse than :data:`MAX_PREDICTION_PX`: its offset is neither estimated nor
         corrected.
     notes : list of str
+        For those, and for a camera whose tracks predict :data:`ROUGH_RATIO` times worse than
+        the others' (and by over 1 px): its frames irregular in time when its residuals lie
+        along the motion (over :data:`ALONG_JITTER` of their variance), else noisier.
     """
     p = np.asarray(prediction_px, float)
+    along = np.asarray(along_motion, float)
     interpolable = ~(p > MAX_PREDICTION_PX)
     interpolable[0] = True
     notes = []
@@ -251,10 +267,19 @@ def interpolation_notes(names, prediction_px):
                          "a time-lapse). Its offset is not corrected; record at a higher frame rate "
                          "or in bursts of consecutive frames")
         elif p[k] > max(ROUGH_RATIO * typical, 1.0):
-            notes.append(f"camera {name!r}: its tracks are rougher than the other cameras' "
-                         f"({p[k]:.2f} px against {typical:.2f} px predicting every other frame): "
-                         "its frames may be irregular in time (jitter, dropped frames), which one "
-                         "constant offset does not correct")
+            rough = (f"camera {name!r}: its tracks are rougher than the other cameras' "
+                     f"({p[k]:.2f} px against {typical:.2f} px predicting every other frame)")
+            if along[k] > ALONG_JITTER:
+                notes.append(f"{rough}, and its residuals lie along the image motion "
+                             f"({100 * along[k]:.0f} % of their variance): its frames are caught "
+                             "at irregular instants (jitter, dropped frames), which one constant "
+                             "offset does not correct")
+            elif np.isfinite(along[k]):
+                notes.append(f"{rough}, its residuals not along the motion "
+                             f"({100 * along[k]:.0f} % of their variance): its detections are "
+                             "noisier (blur, focus, compression, a small image of the board)")
+            else:
+                notes.append(f"{rough}: noisier detections, or frames irregular in time")
     return interpolable, notes
 
 
@@ -478,11 +503,11 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
     limit = MAX_STDERR_FRAMES * dt if max_stderr_s is None else float(max_stderr_s)
     names = tuple(c.name for c in cameras)
     prediction = prediction_error(img, times=t)
-    interpolable, track_notes = interpolation_notes(names, prediction)
+    interpolable = interpolation_notes(names, prediction, np.full(n_cams, np.nan))[0]
     coarse, coarse_se = _coarse_offsets(cameras, img, t, search)
     coarse = np.where(interpolable, coarse, np.where(np.isfinite(coarse), 0.0, np.nan))
     n = np.zeros(n_cams, int)
-    rms = rms0 = motion = np.full(n_cams, np.nan)
+    rms = rms0 = motion = along = np.full(n_cams, np.nan)
     offsets, stderr = coarse, coarse_se
     linked = np.isfinite(coarse)
     if refine:
@@ -495,13 +520,14 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
         except OffsetAdjustmentError as exc:
             raise SynchronisationError(f"Cannot synchronise the cameras: {exc}") from exc
         offsets, stderr, linked = adj.offsets_s, adj.stderr_s, np.isfinite(adj.offsets_s)
-        rms, rms0, n, motion = (adj.rms_px, adj.rms_uncorrected_px, adj.n_observations,
-                                adj.motion_px)
+        rms, rms0, n, motion, along = (adj.rms_px, adj.rms_uncorrected_px, adj.n_observations,
+                                       adj.motion_px, adj.along_motion)
     stderr = np.where(interpolable, stderr, np.inf)
     result = _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion,
                      skip=~interpolable)
+    track_notes = interpolation_notes(names, prediction, along)[1]
     return dataclasses.replace(result, notes=tuple(track_notes) + result.notes,
-                               prediction_px=prediction)
+                               prediction_px=prediction, along_motion=along)
 
 
 def _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion,
@@ -521,11 +547,14 @@ def _finish(names, offsets, stderr, linked, limit, dt, rms, rms0, n, motion,
                          f"no moving board views of the cameras linked to {names[0]!r}. Film the "
                          "board moving where it and a neighbouring camera both see it")
         else:
-            moved = (f"; the board moved a median {motion[k]:.2f} px per frame in its "
+            moved = (f"the board moved a median {motion[k]:.2f} px per frame in its "
                      f"{int(n[k])} shared corner positions" if n[k] else "")
-            notes.append(f"camera {names[k]!r}: time offset not estimable: "
-                         f"{1e3 * offsets[k]:+.2f} +/- {1e3 * stderr[k]:.2f} ms, over the "
-                         f"{1e3 * limit:.2f} ms limit{moved}. Move the board more (it must move "
-                         "while two cameras see it), or give the offset")
+            if not np.isfinite(stderr[k]):
+                why = f"{moved}, no more than the detections' noise shows"
+            else:
+                why = (f"{1e3 * offsets[k]:+.2f} +/- {1e3 * stderr[k]:.2f} ms, over the "
+                       f"{1e3 * limit:.2f} ms limit" + (f"; {moved}" if moved else ""))
+            notes.append(f"camera {names[k]!r}: time offset not estimable: {why}. Move the board "
+                         "more (it must move while two cameras see it), or give the offset")
     return TimeOffsets(names, offsets, stderr, estimable, "board", 1.0 / dt, motion, rms, rms0,
                        n, tuple(notes))

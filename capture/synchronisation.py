@@ -23,7 +23,9 @@ Method
    error divided by its interpolation's noise gain (an interpolated track averages the noise
    of two detections; without the weight the cost favours offsets half-way between frames),
    with a Huber loss; its derivative with respect to its camera's offset is the track's
-   velocity plus the gain's change, over the gain. Per point, the 3x3 normal block is
+   velocity plus the gain's change, over the gain. Each camera's residuals are in units of
+   its own noise (its median residual, estimated twice), so that a noisy camera weighs as
+   little as its noise says. Per point, the 3x3 normal block is
    eliminated (Schur complement), leaving a small system in the offsets; Levenberg-Marquardt
    steps, each accepted when the cost at the new offsets, re-triangulated, is lower.
 3. **Standard errors**: the inverse of the reduced normal matrix times the residual
@@ -46,9 +48,12 @@ import numpy as np
 from calibration.interpolation import (
     ObservationResampler,
     frame_times,
+    motion_snr,
+    motion_statistics,
     prediction_error,
     resample_observations,
 )
+from calibration.offset_adjustment import MIN_MOTION_SNR
 from calibration.rig import CameraRig
 from calibration.synchronisation import (
     MAX_STDERR_FRAMES,
@@ -63,6 +68,8 @@ from kinematics.validation import check_shape
 __all__ = ["SynchronisationError", "TimeOffsets", "estimate_offsets_from_markers",
            "resample_observations"]
 
+#: Residuals beyond this many of their camera's standard deviations weigh linearly (Huber).
+HUBER = 3.0
 #: Grid step of the coarse search, in frame intervals.
 COARSE_STEP_FRAMES = 0.25
 
@@ -74,13 +81,30 @@ class _Markers:
         self.rig = rig
         self.resample = ObservationResampler(obs, times=times)
         self.min_cameras = min_cameras
-        self.scale = None
+        self.sigma = np.ones(len(rig))                  # each camera's noise, px
+
+    def noise(self, offsets):
+        """Each camera's noise (C,) px from its median whitened residual at `offsets`, the
+        points refined with the current noise (a noisy camera's error, triangulated with
+        equal weights, would spread into the others')."""
+        res, gain = self.linearise(offsets)[5][0], self.last_gain
+        # a view's residual holds 2 - leverage of its 2 coordinates' noise: without the
+        # correction, a camera estimated less noisy pulls its points nearer, and shrinks on
+        e = np.sqrt(np.sum(res ** 2, axis=-1) / np.maximum(1.0 - self.leverage / 2.0, 0.05)) / gain
+        out = np.ones(len(self.rig))
+        for c in range(len(self.rig)):                            # loop over cameras
+            ec = e[c][np.isfinite(e[c])]
+            if ec.size:
+                out[c] = max(float(np.median(ec)) / 1.1774, 1e-4)
+        return out
 
     def views(self, offsets):
         """Resampled observations, velocities, gains, gain rates, and the points (F, P, 3)."""
         r = self.resample(offsets, velocity=True, noise=True)
         tri = triangulate(self.rig, r.value, min_cameras=self.min_cameras, outlier_threshold=None)
         self.rate_noise = np.nan_to_num(r.rate_gain[..., 0] / r.gain[..., 0])
+        self.rate_gain = np.where(np.isfinite(r.value[..., 0]), r.rate_gain[..., 0], np.nan)
+        self.velocity = np.where(np.isfinite(r.value), r.rate, np.nan)
         return (r.value, np.nan_to_num(r.rate), r.gain[..., 0], np.nan_to_num(r.gain_rate),
                 tri.points)
 
@@ -97,12 +121,15 @@ class _Markers:
         return res, J
 
     def weights(self, res):
+        """Huber weights (C, F, P) (with 1 / sigma**2), cost (in squared standard
+        deviations) and count of the residuals (C, F, P, 2) px."""
         e = np.sqrt(np.sum(res * res, axis=-1))
         ok = np.isfinite(e)
-        e = np.where(ok, e, 0.0)
-        w = np.where(ok, np.minimum(1.0, self.scale / np.maximum(e, 1e-300)), 0.0)
-        cost = np.where(e <= self.scale, e * e, 2.0 * self.scale * e - self.scale ** 2)
-        return w, float(np.sum(np.where(ok, cost, 0.0))), int(ok.sum())
+        z = np.where(ok, e, 0.0) / self.sigma[:, None, None]
+        w = np.where(ok, np.minimum(1.0, HUBER / np.maximum(z, 1e-300)), 0.0)
+        cost = np.where(z <= HUBER, z * z, 2.0 * HUBER * z - HUBER ** 2)
+        return (w / self.sigma[:, None, None] ** 2, float(np.sum(np.where(ok, cost, 0.0))),
+                int(ok.sum()))
 
     def cost(self, offsets):
         """Robust cost per residual degree of freedom at `offsets`, and the views it used."""
@@ -116,6 +143,7 @@ class _Markers:
         """At `offsets`: the points refined by one robust Gauss-Newton step, and the reduced
         normal matrix (C, C), gradient (C,), cost, residual count and parameter count."""
         obs, vel, gain, gain_rate, X = self.views(offsets)
+        self.last_gain = gain
         res, J = self.residuals(X, obs, gain, jacobian=True)
         w = self.weights(res)[0]
         r = np.nan_to_num(res) * w[..., None]
@@ -132,15 +160,18 @@ class _Markers:
         H = np.einsum("cfpia,cfpib->fpab", J * w[..., None, None], J) + 1e-12 * np.eye(3)
         B = np.einsum("cfpia,cfpi->fpac", J * w[..., None, None], A)      # (F, P, 3, C)
         a = np.einsum("cfp,cfpi,cfpi->c", w, A, A)
-        Hinv_B = np.linalg.solve(H, B)
+        Hinv = np.linalg.inv(H)
+        Hinv_B = Hinv @ B
         S = np.diag(a) - np.einsum("fpac,fpad->cd", B, Hinv_B)
+        # each view's leverage on its point (of its 2 coordinates' residual degrees of freedom)
+        self.leverage = w * np.einsum("cfpia,fpab,cfpib->cfp", J, Hinv, J)
         g = np.einsum("cfpi,cfpi->c", A, r) - np.einsum(
             "fpac,fpa->c", Hinv_B, np.einsum("cfpia,cfpi->fpa", J, r))
         n_par = 3 * int(ok.sum())
         # the share of the offsets' information that is the velocities' noise (per unit
         # detection variance): a still marker's differentiated noise tells no offset
-        noise_info = 2.0 * np.einsum("cfp,cfp->c", w, np.where(np.isfinite(res[..., 0]),
-                                                               self.rate_noise, 0.0) ** 2)
+        noise_info = 2.0 * self.sigma ** 2 * np.einsum(
+            "cfp,cfp->c", w, np.where(np.isfinite(res[..., 0]), self.rate_noise, 0.0) ** 2)
         return S, g, cost, n, n_par, (res * gain[..., None], vel, noise_info)
 
 
@@ -202,19 +233,6 @@ def _gauss_newton(problem: _Markers, offsets, free, max_iter=30):
     return off, S, cost, n, n_par
 
 
-def _per_camera(res, vel, dt):
-    """RMS (C,), views (C,) and median image motion per frame interval (C,)."""
-    e2 = np.sum(res * res, axis=-1)
-    ok = np.isfinite(e2)
-    n = ok.sum(axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        rms = np.sqrt(np.where(ok, e2, 0.0).sum(axis=(1, 2)) / n)
-    speed = np.linalg.norm(vel, axis=-1) * dt
-    motion = np.array([np.median(speed[c][ok[c]]) if ok[c].any() else np.nan
-                       for c in range(res.shape[0])])
-    return rms, n, motion
-
-
 def estimate_offsets_from_markers(rig: CameraRig, observations, rate: float | None = None, *,
                                   times=None, max_offset_s: float | None = None, estimate=None,
                                   min_cameras: int = 2,
@@ -270,7 +288,7 @@ def estimate_offsets_from_markers(rig: CameraRig, observations, rate: float | No
     dt = float(np.median(np.diff(t)))
     est = np.ones(n_cams, bool) if estimate is None else np.asarray(estimate, bool).copy()
     prediction = prediction_error(obs, times=t)
-    interpolable, track_notes = interpolation_notes(rig.names, prediction)
+    interpolable = interpolation_notes(rig.names, prediction, np.full(n_cams, np.nan))[0]
     est &= interpolable
     est[0] = False
     problem = _Markers(rig, obs, t, min_cameras)
@@ -280,13 +298,16 @@ def estimate_offsets_from_markers(rig: CameraRig, observations, rate: float | No
         raise SynchronisationError(f"No point is seen by {min_cameras} or more cameras in any "
                                    "frame: the observations cannot synchronise the cameras.")
     res0 = problem.residuals(X0, obs0, gain0)[0] * gain0[..., None]
-    e = np.sqrt(np.nansum(res0 ** 2, axis=-1))
-    problem.scale = max(3.0 * float(np.nanmedian(np.where(np.isfinite(res0[..., 0]), e, np.nan)))
-                        / 1.1774, 1e-3)
+    for _ in range(3):
+        problem.sigma = problem.noise(zero)
     search = SEARCH_FRAMES * dt if max_offset_s is None else float(max_offset_s)
-    start = _coarse(problem, zero, est, search, dt)
-    off, S, cost, n, n_par = _gauss_newton(problem, start, est)
+    off = _coarse(problem, zero, est, search, dt)
+    for _ in range(2):             # each camera's noise as the residuals at the offsets show it
+        for _ in range(3):
+            problem.sigma = problem.noise(off)
+        off, S, cost, n, n_par = _gauss_newton(problem, off, est)
     result = _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stderr_s)
+    track_notes = interpolation_notes(rig.names, prediction, result.along_motion)[1]
     return dataclasses.replace(result, notes=tuple(track_notes) + result.notes,
                                prediction_px=prediction)
 
@@ -302,8 +323,12 @@ def _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stder
         sigma2 = cost / max(2 * n - n_par - f.size, 1)
         info = 1.0 / np.diag(np.linalg.pinv(S[np.ix_(f, f)])) - sigma2 * noise_info[f]
         stderr[f] = np.where(info > 0, np.sqrt(sigma2 / np.where(info > 0, info, 1.0)), np.inf)
-    rms, n_obs, motion = _per_camera(res, vel, dt)
-    rms0 = _per_camera(res0, vel0, dt)[0]
+        # a fit to noise picks the instants where the noise's slopes happen to fit: below
+        # this the markers do not move enough to tell an offset, whatever its curvature says
+        snr = motion_snr(problem.velocity, problem.rate_gain, problem.sigma)
+        stderr[f] = np.where(snr[f] >= MIN_MOTION_SNR, stderr[f], np.inf)
+    rms, n_obs, motion, along = motion_statistics(res, vel, dt)
+    rms0 = motion_statistics(res0, vel0, dt)[0]
     limit = MAX_STDERR_FRAMES * dt if max_stderr_s is None else float(max_stderr_s)
     estimable = np.isfinite(stderr) & (stderr <= limit)
     estimable[0] = True
@@ -311,11 +336,14 @@ def _result(problem, rig, off, S, cost, n, n_par, est, res0, vel0, dt, max_stder
     for c in range(1, n_cams):
         if estimable[c] or not est[c]:
             continue
-        moved = f"{motion[c]:.2f} px" if np.isfinite(motion[c]) else "an unknown amount"
-        notes.append(f"camera {rig.names[c]!r}: time offset not estimable from the markers: "
-                     f"{1e3 * off[c]:+.2f} +/- {1e3 * stderr[c]:.2f} ms, over the "
-                     f"{1e3 * limit:.2f} ms limit; its {int(n_obs[c])} views of markers seen by "
-                     f"another camera moved a median {moved} per frame. Use a trial with "
-                     "movement (walking), or the calibration board's footage, or give the offset")
+        moved = (f"its {int(n_obs[c])} views of markers another camera sees moved a median "
+                 f"{motion[c]:.2f} px per frame")
+        why = (f"{moved}, no more than the detections' noise shows" if not np.isfinite(stderr[c])
+               else f"{1e3 * off[c]:+.2f} +/- {1e3 * stderr[c]:.2f} ms, over the "
+                    f"{1e3 * limit:.2f} ms limit; {moved}")
+        notes.append(f"camera {rig.names[c]!r}: time offset not estimable from the markers: {why}. "
+                     "Use a trial with movement (walking), or the calibration board's footage, or "
+                     "give the offset")
     return TimeOffsets(rig.names, np.where(est | (np.arange(n_cams) == 0), off, 0.0), stderr,
-                       estimable, "markers", 1.0 / dt, motion, rms, rms0, n_obs, tuple(notes))
+                       estimable, "markers", 1.0 / dt, motion, rms, rms0, n_obs, tuple(notes),
+                       along_motion=along)

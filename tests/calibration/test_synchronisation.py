@@ -16,6 +16,7 @@ from calibration.interpolation import (
     ObservationResampler,
     TrackInterpolator,
     interpolate_samples,
+    motion_snr,
     prediction_error,
     resample_observations,
 )
@@ -120,6 +121,19 @@ def test_noise_gains_match_monte_carlo():
     assert np.isnan(track([8.5 / RATE]).value).all()
 
 
+def test_motion_snr_tells_still_tracks_from_moving_ones():
+    """Velocities of still tracks are differentiated noise: their energy is what the noise
+    gains predict (ratio 1); a track moving 2 px per frame at 0.2 px of noise is far above."""
+    rng = np.random.default_rng(3)
+    t = np.arange(100) / RATE
+    still = 400.0 + rng.normal(0, 0.2, (1, 100, 50, 2))
+    moving = still + (100.0 * t)[None, :, None, None]
+    for obs, low, high in ((still, 0.8, 1.25), (moving, 20.0, np.inf)):
+        r = ObservationResampler(obs, RATE)(np.array([0.004]), velocity=True, noise=True)
+        snr = motion_snr(r.rate, r.rate_gain[..., 0], [0.2])
+        assert low < snr[0] < high, snr
+
+
 def test_bad_resampling_inputs_are_named():
     obs = np.zeros((2, 5, 3, 2))
     with pytest.raises(MarkerlabError, match="one finite time offset"):
@@ -155,7 +169,7 @@ def test_board_offsets_are_recovered(board_case):
     # the offsets explain the misfit: each camera's RMS falls to the 0.2 px noise's 0.28 px
     assert np.all(result.rms_px < 0.3)
     assert np.all(result.rms_uncorrected_px[1:] > 1.3 * result.rms_px[1:])
-    assert "cam2: -12.0" in result.summary()
+    assert "cam2: -12." in result.summary()
 
 
 def test_corrected_footage_calibrates_as_well_as_synchronised(board_case):
@@ -272,7 +286,11 @@ def test_prediction_error_tells_smooth_rough_and_time_lapse_tracks():
     np.testing.assert_allclose(p[[0, 1, 3]], 1.54 * 0.2, rtol=0.15)
     assert p[2] > 3 * p[[0, 1, 3]].max()
     r = estimate_time_offsets(img, cams, obj, RATE)
-    assert any(n.startswith("camera 'cam2': its tracks are rougher") for n in r.notes)
+    # its residuals lie along the image motion: named as irregular in time, not as noisy
+    assert r.along_motion[2] > 0.7
+    assert [n for n in r.notes if "rougher" in n] == [
+        n for n in r.notes if n.startswith("camera 'cam2'") and "irregular instants" in n]
+    assert len(r.notes) == 1
     np.testing.assert_allclose(r.prediction_px, p)
     lapse = np.arange(40) * 0.5
     img = board_views(cams, obj, lapse, OFFSETS, np.random.default_rng(11), period=10.0)

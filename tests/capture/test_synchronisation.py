@@ -116,6 +116,24 @@ def test_standard_errors_match_the_spread_of_the_estimates():
     assert np.all((ratio > 0.45) & (ratio < 1.9)), ratio
 
 
+def test_a_noisy_camera_weighs_as_its_noise_says():
+    """One camera with 1.5 px of noise (the others 0.2 px): every offset is still recovered,
+    the noisy camera's within its larger standard error, and its RMS names it."""
+    cams = ring_cameras(np.random.default_rng(3), 4)
+    rig = CameraRig(cams)
+    t = np.arange(80) / RATE
+    obs, _ = marker_views(cams, t, OFFSETS, np.random.default_rng(12))
+    noisy, _ = marker_views(cams, t, OFFSETS, np.random.default_rng(13), noise=1.5)
+    obs[2] = noisy[2]
+    r = estimate_offsets_from_markers(rig, obs, RATE)
+    err = np.abs(r.offsets_s - OFFSETS)
+    assert np.all(err[1:] < 4 * r.stderr_s[1:]) and err.max() < 0.3e-3
+    assert r.stderr_s[2] > 2 * max(r.stderr_s[1], r.stderr_s[3])
+    assert r.rms_px[2] > 4 * np.delete(r.rms_px, 2).max()
+    assert r.along_motion[2] < 0.6                       # its residuals are noise, not timing
+    assert all("irregular" not in n for n in r.notes)
+
+
 def test_given_offsets_correct_as_estimated_ones(walk):
     rig, obs, _, truth, result = walk
     given = TimeOffsets.given(rig.names, dict(zip(rig.names, OFFSETS)), RATE)
