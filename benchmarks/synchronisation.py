@@ -18,7 +18,9 @@ them does to the calibration and to triangulated markers.
    to be out of step): the offsets, their stability (each half of the recording alone), and
    the triangulated board's corner spacing (printed 54.0 mm) before and after correcting.
 
-Run:  .venv/bin/python benchmarks/synchronisation.py [board|markers|caliscope] [SEEDS]
+   ``noisy``: as ``board``, one camera with 1 px of noise (a blurred or badly focused one).
+
+Run:  .venv/bin/python benchmarks/synchronisation.py [board|noisy|markers|caliscope] [SEEDS]
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def offsets_for(seed, n_cams=4):
 
 
 def board_footage(cams, offsets, rng, noise):
-    """Board corners (n_cams, 240, 35, 2) px in bursts, and their nominal times (240,) s."""
+    """Board corners (n_cams, 240, 35, 2) px in bursts, and their nominal times (240,) s;
+    `noise` per coordinate, px: one value, or one per camera."""
     from synthetic_images.layout import CALIBRATION_BOARD
     from synthetic_images.scene import board_motion
 
@@ -70,7 +73,8 @@ def board_footage(cams, offsets, rng, noise):
         v = cam.center - X.mean(axis=1)
         v /= np.linalg.norm(v, axis=-1, keepdims=True)
         faces = np.einsum("fi,fi->f", v, -T[:, :3, 2]) > np.cos(np.deg2rad(75))
-        px = cam.project(X) + rng.normal(0, noise, X.shape[:-1] + (2,))
+        px = cam.project(X) + rng.normal(0, np.broadcast_to(noise, (len(cams),))[c],
+                                         X.shape[:-1] + (2,))
         px[~cam.in_image(px)] = np.nan
         px[~faces] = np.nan
         img[c] = px
@@ -93,11 +97,25 @@ def board(seeds=3, noise=0.05):
     init = [perturbed(c) for c in cams]
     print(f"\nboard: renderer rig and board motion, 60 bursts x 4 frames at {RATE:g} fps, "
           f"{noise} px noise, intrinsics 1 % / 2-3 px / 20 % off")
+    _board_rows(cams, init, range(seeds), noise)
+
+
+def noisy(seeds=1, noise=0.05, noisy_px=1.0):
+    """As `board`, cam_02 with `noisy_px` of noise (a blurred or badly focused camera)."""
+    cams = renderer_rig()
+    init = [perturbed(c) for c in cams]
+    print(f"\nboard, one noisy camera: as above, cam_02 at {noisy_px} px noise, the others at {noise}")
+    r = _board_rows(cams, init, range(seeds), np.array([noise, noise, noisy_px, noise]))
+    print(r.summary())
+
+
+def _board_rows(cams, init, seeds, noise):
+    r = None
     print("| seed | true offsets ms | error ms (cam 1..3) | stderr ms | estimate s (CPU) | "
           "centre mm sync / recorded / corrected | rotation deg sync / recorded / corrected |")
     print("|---|---|---|---|---|---|---|")
     totals = []
-    for seed in range(seeds):
+    for seed in seeds:
         off = offsets_for(seed)
         img, times, obj = board_footage(cams, off, np.random.default_rng(seed), noise)
         sync, _, _ = board_footage(cams, np.zeros(4), np.random.default_rng(seed), noise)
@@ -119,6 +137,7 @@ def board(seeds=3, noise=0.05):
           f"recorded {t[:, 3].mean():.2f}, corrected {t[:, 5].mean():.2f} mm (corrected / sync "
           f"{t[:, 5].mean() / t[:, 1].mean():.2f}); rotation {t[:, 2].mean():.3f} / "
           f"{t[:, 4].mean():.3f} / {t[:, 6].mean():.3f} deg")
+    return r
 
 
 def walking_tracks(cams, offsets, rng, noise, n_frames=100):
@@ -230,7 +249,7 @@ if __name__ == "__main__":
     import cv2
 
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
-    parts = sys.argv[1:2] or ["board", "markers", "caliscope"]
+    parts = sys.argv[1:2] or ["board", "noisy", "markers", "caliscope"]
     seeds = [int(a) for a in sys.argv[2:3]]
-    for part in parts if parts[0] != "all" else ["board", "markers", "caliscope"]:
-        {"board": board, "markers": markers, "caliscope": caliscope}[part](*seeds)
+    for part in parts:
+        {"board": board, "noisy": noisy, "markers": markers, "caliscope": caliscope}[part](*seeds)
