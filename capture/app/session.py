@@ -22,7 +22,8 @@ Schema (format 1)::
                   [markers.colours] <label> = [r, g, b] (0..255)
     [trials.<name>] static = bool, frames, landmarks = [...],
                   [trials.<name>.videos] <camera> = "relative/path"
-    [model]       file = "default" | "path/to/model.toml"
+    [model]       file = "default" | "plugingait" | "path/to/model.toml",
+                  subject = "subject.toml" (Plug-in Gait's measurements; with "plugingait" only)
     [synthetic]   seed, noise, blur, motion_blur, supersample, height,
                   calibration_duration, truth = "truth"   (rendered sessions only)
 
@@ -111,8 +112,11 @@ class Session:
     static_trial : str
     landmarks : dict trial -> tuple of str
         Landmark markers worn in each trial (as declared; may be empty).
-    model_path : Path or None
-        The model file; None = the default lower-limb model.
+    model_file : str
+        ``[model] file``: ``"default"`` (the lower-limb model), ``"plugingait"``, or the resolved
+        path of a model TOML file (:func:`kinematics.registry.choose_model`).
+    subject_path : Path or None
+        ``[model] subject``: Plug-in Gait's subject measurements file (TOML, millimetres).
     truth : Path or None
         Ground-truth folder of a synthetic session.
     processing : Processing
@@ -136,7 +140,8 @@ class Session:
     trials: dict
     static_trial: str
     landmarks: dict = field(default_factory=dict)
-    model_path: Path | None = None
+    model_file: str = "default"
+    subject_path: Path | None = None
     truth: Path | None = None
     processing: Processing = field(default_factory=Processing)
     document: dict = field(default_factory=dict, repr=False, compare=False)
@@ -207,14 +212,32 @@ class Session:
 
         return TruthFolder(self.truth).angles(trial)
 
+    # ------------------------------------------------------------------ model
+    @property
+    def model(self):
+        """The session's model (:class:`kinematics.registry.ModelChoice`) to calibrate."""
+        from kinematics.registry import choose_model
+
+        return choose_model(self.model_file)
+
+    @property
+    def model_path(self) -> Path | None:
+        """The model TOML file named by ``[model] file``; None for a shipped model (``"default"``,
+        ``"plugingait"``)."""
+        from kinematics.registry import SHIPPED_MODELS
+
+        return None if self.model_file in SHIPPED_MODELS else Path(self.model_file)
+
     # ------------------------------------------------------------------ fingerprints
     @property
     def clusters(self) -> list[tuple[str, ...]]:
-        """Technical cluster labels per segment of the session's model (for rigid-body fill)."""
-        from kinematics.model import load_model
-
+        """Technical cluster labels per segment of the session's model (for rigid-body fill; none
+        for Plug-in Gait, whose segments are posed from their landmarks)."""
         try:
-            model = load_model(self.model_path)
+            choice = self.model
+            if choice.is_plugingait:
+                return []
+            model = choice.model()
         except MarkerlabError:
             return []
         return [seg.cluster for seg in model.segments.values() if seg.cluster]
@@ -396,7 +419,7 @@ def load_session(path) -> Session:
     return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
                    floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
                    dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
-                   landmarks=landmarks, model_path=_model_path(c, doc.get("model"), root),
+                   landmarks=landmarks, **_model(c, doc.get("model"), root),
                    truth=_truth(c, doc.get("synthetic"), root), document=doc)
 
 
@@ -465,19 +488,46 @@ def _trials(c: Schema, trials_raw, static_trial, cameras: Sequence[str], root: P
     return trials, landmarks, static
 
 
-def _model_path(c: Schema, value, root: Path) -> Path | None:
-    """``[model]``: the model file (None = the default model); it must exist."""
+def _model(c: Schema, value, root: Path) -> dict:
+    """``[model]``: ``model_file`` ("default", "plugingait" or an existing model file's path) and,
+    for Plug-in Gait, ``subject_path`` (an existing, valid subject file)."""
+    from kinematics.registry import SHIPPED_MODELS
+
     if value is None:
-        return None
-    mt = c.table(value, "model", ["file"])
+        return {}
+    mt = c.table(value, "model", ["file"], ["subject"])
     f = c.string(mt["file"], "model.file")
-    if f == "default":
-        return None
-    model_path = (root / f).resolve()
-    if not model_path.is_file():
-        raise c.fail("model.file", f"the model file {model_path} does not exist.",
-                     'correct the path (relative to the session folder) or write file = "default".')
-    return model_path
+    shipped = " or ".join(f'file = "{name}"' for name in SHIPPED_MODELS)
+    if f in SHIPPED_MODELS:
+        model_file = f
+    else:
+        model_path = (root / f).resolve()
+        if not model_path.is_file():
+            raise c.fail("model.file", f"the model file {model_path} does not exist.",
+                         f"correct the path (relative to the session folder) or write {shipped}.")
+        model_file = str(model_path)
+    if model_file != "plugingait":
+        if "subject" in mt:
+            raise c.fail("model.subject", f"subject measurements are used by the Plug-in Gait model only, "
+                         f"and [model] file = {f!r}.",
+                         'remove model.subject, or write file = "plugingait".')
+        return {"model_file": model_file}
+    from kinematics.plugingait import EXAMPLE_SUBJECT, load_subject
+
+    if "subject" not in mt:
+        raise c.fail("model.subject", "missing: the Plug-in Gait model needs the subject's measurements "
+                     "(leg lengths, knee and ankle widths, marker diameter).",
+                     f'add subject = "subject.toml" to [model], a file like {EXAMPLE_SUBJECT}.')
+    subject_path = (root / c.string(mt["subject"], "model.subject")).resolve()
+    if not subject_path.is_file():
+        raise c.fail("model.subject", f"the subject file {subject_path} does not exist.",
+                     f"correct the path (relative to the session folder); {EXAMPLE_SUBJECT} is an example "
+                     "to copy.")
+    try:
+        load_subject(subject_path)
+    except MarkerlabError as exc:
+        raise c.fail("model.subject", str(exc)) from None
+    return {"model_file": model_file, "subject_path": subject_path}
 
 
 def _truth(c: Schema, value, root: Path) -> Path | None:
@@ -503,7 +553,7 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
                      calibration_board: Mapping, floor_board: Mapping, markers: Mapping,
                      trials: Mapping[str, Mapping], static_trial: str, frame_rate: float,
                      name: str | None = None, media: str | None = None, model: str = "default",
-                     synthetic: Mapping | None = None) -> dict:
+                     subject: str | None = None, synthetic: Mapping | None = None) -> dict:
     """The content of a session.toml (schema in the module docstring and ``docs/session.md``).
 
     Parameters
@@ -528,7 +578,9 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
     name, media : str, optional
         Session name; ``"video"`` or ``"images"``.
     model : str
-        The model file, relative to the session folder, or ``"default"``.
+        The model file, relative to the session folder, ``"default"`` or ``"plugingait"``.
+    subject : str, optional
+        Plug-in Gait's subject file, relative to the session folder (``[model] subject``).
     synthetic : mapping, optional
         The ``[synthetic]`` table of a rendered session (it also sets ``session.synthetic``).
 
@@ -554,7 +606,7 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
         "trials": {t: {k: spec[k] for k in ("static", "frames", "videos", "landmarks") if k in spec}
                    for t, spec in trials.items()},
         "static_trial": static_trial,
-        "model": {"file": str(model)},
+        "model": {"file": str(model), **({} if subject is None else {"subject": str(subject)})},
     }
     if synthetic is not None:
         doc["synthetic"] = dict(synthetic)
