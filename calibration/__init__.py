@@ -15,13 +15,16 @@ from calibration.boards import (
 from calibration.bundle import (
     BundleError,
     BundleResult,
+    BundleSettings,
     WandObservations,
     bundle_adjust,
     triangulate_linear,
 )
 from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
+from calibration.images import ImageError, to_grey
 from calibration.intrinsics import CalibrationError, calibrate_camera
+from calibration.plots import PlotError, plot_camera_layout
 from calibration.printing import board_image, save_board
 from calibration.report import CalibrationReport, CameraCalibrationReport
 from calibration.rig import CameraRig, RigError, RigFileError
@@ -30,7 +33,6 @@ from calibration.rig_calibration import (
     RigCalibrationReport,
     calibrate_rig,
     lab_frame_from_detections,
-    plot_camera_layout,
     set_lab_frame,
     wand_lengths,
 )
@@ -40,6 +42,8 @@ __all__ = [
     "diagnose_board", "BundleError", "WandObservations", "Camera", "CameraError",
     "refine_saddle", "CalibrationError", "calibrate_camera", "board_image", "save_board",
     "CalibrationReport", "CameraCalibrationReport", "CameraRig", "RigError", "RigFileError",
-    "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "plot_camera_layout", "set_lab_frame",
+    "RigCalibrationError", "RigCalibrationReport", "calibrate_rig", "PlotError",
+    "plot_camera_layout", "set_lab_frame",
     "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
+    "BundleSettings", "ImageError", "to_grey",
 ]
