@@ -8,7 +8,9 @@ Each subcommand is a thin call into the library:
 - ``markerlab run SESSION [--only STEP] [--trial NAME]``: everything, resuming where a
   previous run stopped, and ``output/report.html``;
 - ``markerlab kinematics MARKERS --static STATIC [--model MODEL]``: joint angles from
-  marker files of any system (C3D, TRC, CSV);
+  marker files of any system (C3D, TRC, CSV); ``--model plugingait`` computes Vicon Plug-in
+  Gait from the raw markers (subject measurements from the static C3D's PROCESSING group, or
+  ``--subject FILE``);
 - ``markerlab report SESSION``: rebuild ``output/report.html``;
 - ``markerlab demo [OUT]``: render a synthetic session, process it, compare with its truth;
 - ``markerlab board make|check``, ``markerlab synth`` (when installed).
@@ -165,12 +167,22 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_kinematics(args: argparse.Namespace) -> int:
     from capture.app.pipeline import kinematics_from_files
     from capture.app.session import Processing
+    from kinematics.registry import choose_model
 
-    defaults = Processing()
-    cutoff = defaults.cutoff if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
-    max_gap = defaults.max_gap if args.max_gap is None else args.max_gap
-    kin, out = kinematics_from_files(args.markers, args.static, model=args.model, out=args.out,
-                                     max_gap=max_gap, cutoff=cutoff)
+    choice = choose_model(args.model)
+    if not choice.is_plugingait:
+        given = [opt for opt, value in (("--subject", args.subject), ("--marker-diameter", args.marker_diameter),
+                                        ("--flat-foot", args.flat_foot)) if value is not None]
+        if given:
+            raise MarkerlabError(f"{', '.join(given)}: Plug-in Gait's subject options, but the model is "
+                                 f"{choice.describe()}. Likely fix: add --model plugingait, or leave them out.")
+    cutoff = "auto" if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
+    max_gap = Processing().max_gap if args.max_gap is None else args.max_gap
+    kin, out = kinematics_from_files(
+        args.markers, args.static, model=args.model, out=args.out, max_gap=max_gap, cutoff=cutoff,
+        subject=args.subject,
+        marker_diameter=None if args.marker_diameter is None else args.marker_diameter / 1000.0,
+        flat_foot=args.flat_foot)
     _say(args, f"{len(kin.angles)} joint angles x {len(kin.times)} frames -> {out} "
                "(angles.mot, angles.csv in degrees; poses.npz)")
     return 0
@@ -217,6 +229,17 @@ def _frequency(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a frequency in Hz (0 = no filter), got {text!r}") from None
     if not (value >= 0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"expected a frequency >= 0 Hz (0 = no filter), got {text}")
+    return value
+
+
+def _millimetres(text: str) -> float:
+    """An argparse type: a length > 0 in millimetres."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a length in millimetres, got {text!r}") from None
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a length > 0 in millimetres, got {text}")
     return value
 
 
@@ -272,15 +295,38 @@ def build_parser() -> argparse.ArgumentParser:
                           force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
 
-    kin = sub.add_parser("kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system")
-    kin.add_argument("markers", metavar="C3D_OR_TRC", help="the dynamic trial's marker file")
+    kin = sub.add_parser(
+        "kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system",
+        description="Joint angles from the marker files of any system: the model is calibrated on the "
+                    "static trial, then the dynamic trial's angles are written to angles.mot and "
+                    "angles.csv (degrees), with poses.npz and model_calibration.toml.",
+        epilog="Plug-in Gait (--model plugingait, docs/plugingait.md): the subject's measurements come "
+               "from the static C3D's PROCESSING group (Vicon writes them there); the C3D does not store "
+               "the marker diameter and the flat-foot option: give them with --marker-diameter and "
+               "--flat-foot. Without PROCESSING values, --subject FILE (an example: "
+               "kinematics/models/plugingait_subject.toml). Vicon's marker paths are already filtered, so "
+               "with --model plugingait no low-pass is applied unless --cutoff is given; the angles then "
+               "match Vicon's own.")
+    kin.add_argument("markers", metavar="MARKERS", help="the dynamic trial's marker file (C3D, TRC or CSV)")
     kin.add_argument("--static", required=True, metavar="STATIC", help="the static trial's marker file")
     kin.add_argument("--model", metavar="MODEL", default=None,
-                     help="model TOML file (default: markerlab's lower-limb model)")
+                     help="'default' (markerlab's lower-limb model), 'plugingait' (Vicon Plug-in Gait from "
+                          "the raw markers), or a model TOML file (default: 'default')")
     kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
     kin.add_argument("--max-gap", type=_whole(0, "a number of frames"), default=None,
                      help="longest gap filled, frames (3)")
-    kin.add_argument("--cutoff", type=_frequency, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
+    kin.add_argument("--cutoff", type=_frequency, default=None,
+                     help="low-pass cut-off of the marker paths, Hz (12; with --model plugingait none; "
+                          "0 = no filter)")
+    pig = kin.add_argument_group("Plug-in Gait (--model plugingait)")
+    pig.add_argument("--subject", metavar="FILE", default=None,
+                     help="subject measurements (TOML, millimetres) instead of the static C3D's PROCESSING "
+                          "group")
+    pig.add_argument("--marker-diameter", metavar="MM", type=_millimetres, default=None,
+                     help="marker diameter with PROCESSING measurements, mm (14, Vicon's default)")
+    pig.add_argument("--flat-foot", action=argparse.BooleanOptionalAction, default=None,
+                     help="flat-foot option with PROCESSING measurements: the soles are flat on the floor in "
+                          "the static trial (off)")
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 

@@ -1,7 +1,8 @@
 """Step 3, kinematics: the model calibrated on the static trial, joint kinematics of each trial.
 
 :func:`kinematics_session` calibrates the model on the static trial (CAST, Cappozzo et al.
-1995; :meth:`kinematics.model.Model.calibrate`) -> ``output/model_calibration.toml``; for every
+1995, for a model file; hip centres and foot offsets for Plug-in Gait; the model is chosen and
+reloaded by :mod:`kinematics.registry`) -> ``output/model_calibration.toml``; for every
 dynamic trial the segment poses, joint angles (degrees in the files) and joint translations ->
 ``<trial>/angles.mot``, ``angles.csv``, ``poses.npz``, the ``kinematics`` part of
 ``summary.json``, ``<trial>/angles.png``. :func:`kinematics_from_files` does the same for
@@ -46,22 +47,28 @@ log = logging.getLogger("markerlab")
 _DEFAULTS = Processing()
 
 
-def load_calibrated_model(model_path, static: MarkerTrajectories, *, where: str = "the static trial"):
-    """Read the model and calibrate it on static-trial markers (CAST static offsets).
+def load_calibrated_model(model, static: MarkerTrajectories, *, subject=None, where: str = "the static trial"):
+    """Calibrate the model named by `model` on static-trial markers (:mod:`kinematics.registry`).
+
+    Parameters
+    ----------
+    model : str, Path or None
+        ``"default"`` / None, ``"plugingait"``, or a model TOML file.
+    static : MarkerTrajectories
+    subject : kinematics.plugingait.Subject, optional
+        Plug-in Gait's measurements.
+    where : str
+        The static trial, as messages name it.
 
     Raises
     ------
     MissingMarkersError
-        The static trial lacks landmarks or cluster markers the model needs (named, with
-        `where` in the message).
+        The static trial lacks markers the model needs (named, with `where` in the message), or
+        was recorded with another marker set (ForeignMarkerSetError: its labels listed).
     """
-    from kinematics.model import MissingMarkersError, load_model
+    from kinematics.registry import choose_model
 
-    model = load_model(model_path)
-    try:
-        return model.calibrate(static)
-    except MissingMarkersError as exc:
-        raise MissingMarkersError(f"{where}: {exc}") from None
+    return choose_model(model).calibrate(static, subject=subject, where=where)
 
 
 @dataclass(frozen=True)
@@ -178,16 +185,19 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
         raise PipelineError(f"The static trial {static!r} has not been tracked ({static_csv} is missing). "
                             f"Likely fix: run `markerlab track {session.root} --trial {static}` first.")
     model_file = session.output / "model_calibration.toml"
-    model_src = session.model_path
-    inputs = {"static": file_fingerprint(static_csv), "model": file_fingerprint(model_src) if model_src
-              else "default"}
-    from kinematics.model import CalibratedModel
+    from kinematics.registry import load_calibration, plugingait_subject
 
+    choice = session.model
+    inputs = {"static": file_fingerprint(static_csv),
+              "model": file_fingerprint(choice.path) if session.model_path else choice.spec}
+    if session.subject_path is not None:
+        inputs["subject"] = file_fingerprint(session.subject_path)
     if not force and cache.fresh("model", inputs):
-        model = CalibratedModel.load(model_file)
+        model = load_calibration(model_file)
     else:
         static_traj = tracked.get(static) or _read_tracked(session.output / static)
-        model = load_calibrated_model(model_src, static_traj,
+        subject = plugingait_subject(subject_file=session.subject_path) if choice.is_plugingait else None
+        model = load_calibrated_model(session.model_file, static_traj, subject=subject,
                                       where=f"static trial {static!r} ({session.trial_dir(static)})")
         model.save(model_file)
         cache.record("model", inputs, [model_file])
@@ -229,7 +239,8 @@ def read_markers(path) -> MarkerTrajectories:
 
 
 def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int = _DEFAULTS.max_gap,
-                          cutoff: float | None = _DEFAULTS.cutoff) -> tuple[Kinematics, Path]:
+                          cutoff: float | None | str = "auto", subject=None, marker_diameter: float | None = None,
+                          flat_foot: bool | None = None) -> tuple[Kinematics, Path]:
     """Joint kinematics of a marker file from any system: fill, filter, calibrate, angles.
 
     Parameters
@@ -239,11 +250,23 @@ def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int
     static : str or Path
         The static trial in the same format family, with every landmark of the model.
     model : str or Path, optional
-        Model TOML file (default: the lower-limb model shipped with markerlab).
+        ``"default"`` (or None: the lower-limb model shipped with markerlab), ``"plugingait"``
+        (Vicon Plug-in Gait from the raw markers), or a model TOML file.
     out : str or Path, optional
         Output folder (default: ``<markers stem>_kinematics`` next to the markers file).
-    max_gap, cutoff
+    max_gap
         As :func:`process_markers`.
+    cutoff : float, None or "auto"
+        Low-pass cut-off of the marker paths, Hz; None = no filter. ``"auto"``: none for
+        Plug-in Gait (another system's paths come filtered, and Vicon's angles were computed from
+        them as stored), the pipeline's default for the other models.
+    subject : str or Path, optional
+        Plug-in Gait: a subject file; without it the measurements come from the static C3D's
+        PROCESSING group (:func:`kinematics.registry.plugingait_subject`).
+    marker_diameter : float, optional
+        Plug-in Gait with PROCESSING measurements: marker diameter, metres (default 14 mm).
+    flat_foot : bool, optional
+        Plug-in Gait with PROCESSING measurements: the flat-foot option (default off).
 
     Returns
     -------
@@ -251,18 +274,34 @@ def kinematics_from_files(markers, static, *, model=None, out=None, max_gap: int
         The kinematics and the output folder, holding angles.mot, angles.csv (degrees),
         poses.npz, angles.png, model_calibration.toml and summary.json.
     """
+    from kinematics.model import MissingMarkersError
+    from kinematics.registry import choose_model, plugingait_subject
+
+    choice = choose_model(model)
+    if cutoff == "auto":
+        cutoff = None if choice.is_plugingait else _DEFAULTS.cutoff
     mpath = Path(markers)
     out = mpath.parent / f"{mpath.stem}_kinematics" if out is None else Path(out)
     traj = read_markers(mpath)
     static_traj = read_markers(static)
     traj = process_markers(traj, max_gap=max_gap, cutoff=cutoff)
     static_traj = process_markers(static_traj, max_gap=max_gap, cutoff=cutoff)
-    cal = load_calibrated_model(model, static_traj, where=f"static file {static}")
-    kin = compute_kinematics(cal, traj)
+    where = f"static file {static}"
+    subj = None
+    if choice.is_plugingait:
+        extras = static_traj.c3d_extras
+        subj = plugingait_subject(subject_file=subject, marker_diameter=marker_diameter, flat_foot=flat_foot,
+                                  processing=extras.parameters.get("PROCESSING") if extras else None,
+                                  source=where)
+    cal = choice.calibrate(static_traj, subject=subj, where=where)
+    try:
+        kin = compute_kinematics(cal, traj)
+    except MissingMarkersError as exc:
+        raise MissingMarkersError(f"markers file {mpath}: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
     cal.save(out / "model_calibration.toml")
     _, summary = write_kinematics(out, kin, title=f"{mpath.name}: joint angles (deg)")
     write_json(out / "summary.json", {"markers_file": str(mpath), "static_file": str(static),
-                                      "frames": traj.n_frames, "rate_hz": traj.rate,
-                                      "kinematics": summary})
+                                      "model": cal.name, "frames": traj.n_frames, "rate_hz": traj.rate,
+                                      "cutoff_hz": cutoff, "kinematics": summary})
     return kin, out
