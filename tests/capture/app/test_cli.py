@@ -46,9 +46,11 @@ def assert_user_error(code, err, *words):
 
 
 def digests(folder):
-    """{relative path: sha1} of every file below `folder` (the record of steps excluded)."""
+    """{relative path: sha1} of every file below `folder`; the run's own records (the steps, the
+    log, how the last run ended, the session lock's holder) are rewritten by every run and left out."""
+    records = ("steps.json", "markerlab.log", "last_run.json", ".markerlab.lock", ".markerlab.lock.json")
     return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.name not in ("steps.json", "markerlab.log")}
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name not in records}
 
 
 # --------------------------------------------------------------------------- fast checks
