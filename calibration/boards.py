@@ -30,11 +30,13 @@ import functools
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Self
 
 import cv2
 import numpy as np
 
-from calibration.corners import refine_saddle, to_gray
+from calibration.corners import refine_saddle
+from calibration.images import to_grey
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -307,8 +309,54 @@ def _consistent_corners(grid: np.ndarray, img: np.ndarray, *, reach: int = 3,
 
 
 # ---------------------------------------------------------------------------- boards
+class _BoardDefinition:
+    """What the board classes share: pickling of the definition only, and :meth:`replace`.
+
+    The boards are frozen dataclasses compared and hashed by their fields (the dataclass's
+    ``__eq__`` and ``__hash__``); the OpenCV objects they cache on first use (dictionary,
+    board, detectors) cannot be pickled and are made again after unpickling.
+    """
+
+    def __getstate__(self):
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def __setstate__(self, state):
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+
+    def replace(self, **changes) -> Self:
+        """A copy with some fields changed, validated again."""
+        return dataclasses.replace(self, **changes)
+
+    def window_axes(self, object_points, image_points) -> np.ndarray | None:
+        """Window axes of the saddle fit at detected corners, from the homography they give.
+
+        For :func:`calibration.corners.refine_saddle` on corners found another way. The
+        windows of :meth:`detect` are these, with the homography fitted to the markers'
+        corners as well on a ChArUco board, and widened where shorter than 3 px.
+
+        Parameters
+        ----------
+        object_points : array_like of shape (K, 3)
+            The corners in the board frame, metres (z = 0).
+        image_points : array_like of shape (K, 2)
+            Their positions in the image, pixels.
+
+        Returns
+        -------
+        ndarray of shape (K, 2, 2) or None
+            Column k of each 2 x 2 matrix is the image displacement (pixels) of a step of the
+            board's preferred window half-width along board axis k, by the Jacobian of the
+            homography fitted to the K pairs. None with fewer than 4 corners or a degenerate
+            homography.
+        """
+        xy = np.asarray(object_points, dtype=np.float64)[:, :2]
+        half, _ = self._window_half_width
+        return _local_axes(xy, np.asarray(image_points, dtype=np.float64), xy, half)
+
+
 @dataclass(frozen=True, eq=True)
-class CharucoBoard:
+class CharucoBoard(_BoardDefinition):
     """A ChArUco board: a chessboard with ArUco markers in its white squares (OpenCV layout).
 
     Parameters
@@ -365,20 +413,6 @@ class CharucoBoard:
         set_(self, "inverted", bool(self.inverted))
         set_(self, "legacy", bool(self.legacy))
 
-    def __hash__(self):
-        return hash(dataclasses.astuple(self))
-
-    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    def __setstate__(self, state):
-        for k, v in state.items():
-            object.__setattr__(self, k, v)
-
-    def replace(self, **changes) -> CharucoBoard:
-        """A copy with some fields changed, validated again."""
-        return dataclasses.replace(self, **changes)
-
     # --- OpenCV objects
     @cached_property
     def cv_dictionary(self):
@@ -409,9 +443,9 @@ class CharucoBoard:
         """Marker corners (M, 1, 4, 2) float32 and ids (M, 1), or None.
 
         The first pass is OpenCV's; then OpenCV looks again, where the board layout puts them,
-        for the markers it missed (``refineDetectedMarkers``): small or foreshortened boards (a
-        floor board seen at 60 deg in a 640 x 480 image: 1-16 of its 54 corners without it,
-        40-54 with it). A marker found that way is kept only if it agrees with a homography
+        for the markers it missed (``refineDetectedMarkers``), most of a small or
+        foreshortened board's (a floor board seen at a grazing angle in a small image). A
+        marker found that way is kept only if it agrees with a homography
         fitted (RANSAC) to all the markers: from a pose guessed off two or three markers it
         can take a wrong candidate 15 px away.
         """
@@ -478,8 +512,8 @@ class CharucoBoard:
 
         Parameters
         ----------
-        image : ndarray of shape (H, W) or (H, W, 3)
-            Grey or BGR frame.
+        image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+            Grey or BGR(A) frame, made 8-bit grey by :func:`calibration.images.to_grey`.
         refine : {"saddle", "opencv", "none"}
             Sub-pixel refinement: the saddle-point fit (default), OpenCV's ``cornerSubPix``
             as run inside ``CharucoDetector``, or none beyond that.
@@ -493,7 +527,7 @@ class CharucoBoard:
         """
         if refine not in _REFINE:
             raise MarkerlabError(f"Expected `refine` to be one of {_REFINE}, got {refine!r}.")
-        gray = to_gray(image)
+        gray = to_grey(image)
         if self.inverted:
             gray = 255 - gray
         return self._detect_gray(gray, refine, sigma)
@@ -529,7 +563,7 @@ class CharucoBoard:
 
 
 @dataclass(frozen=True, eq=True)
-class Chessboard:
+class Chessboard(_BoardDefinition):
     """A plain chessboard, described by its inner corners.
 
     Parameters
@@ -565,20 +599,6 @@ class Chessboard:
         object.__setattr__(self, "inner_corners", (nx, ny))
         object.__setattr__(self, "square_length", _positive_length(self.square_length, "square_length"))
 
-    def __hash__(self):
-        return hash(dataclasses.astuple(self))
-
-    def __getstate__(self):  # pickle the definition only, not the cached OpenCV objects
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    def __setstate__(self, state):
-        for k, v in state.items():
-            object.__setattr__(self, k, v)
-
-    def replace(self, **changes) -> Chessboard:
-        """A copy with some fields changed, validated again."""
-        return dataclasses.replace(self, **changes)
-
     @cached_property
     def object_points(self) -> np.ndarray:
         nx, ny = self.inner_corners
@@ -607,8 +627,8 @@ class Chessboard:
 
         Parameters
         ----------
-        image : ndarray of shape (H, W) or (H, W, 3)
-            Grey or BGR frame.
+        image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+            Grey or BGR(A) frame, made 8-bit grey by :func:`calibration.images.to_grey`.
         refine : {"saddle", "opencv", "none"}
             Sub-pixel refinement: the saddle-point fit (default); ``"opencv"`` is the recipe
             of OpenCV's calibration test, ``cornerSubPix`` with a (5, 5) window and criteria
@@ -627,7 +647,7 @@ class Chessboard:
         """
         if refine not in _REFINE:
             raise MarkerlabError(f"Expected `refine` to be one of {_REFINE}, got {refine!r}.")
-        gray = to_gray(image)
+        gray = to_grey(image)
         nx, ny = self.inner_corners
         if flags is None:
             flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -765,8 +785,9 @@ def diagnose_board(image, board) -> BoardDiagnosis:
 
     Parameters
     ----------
-    image : ndarray of shape (H, W) or (H, W, 3)
-        One image showing the board.
+    image : ndarray of shape (H, W), (H, W, 3) or (H, W, 4)
+        One image showing the board (grey or BGR(A), as :func:`calibration.images.to_grey`
+        takes).
     board : CharucoBoard or Chessboard
         The definition to check.
 
@@ -777,7 +798,7 @@ def diagnose_board(image, board) -> BoardDiagnosis:
     """
     if not isinstance(board, CharucoBoard | Chessboard):
         raise MarkerlabError(f"Expected a CharucoBoard or Chessboard, got {type(board).__name__}.")
-    gray = to_gray(image)
+    gray = to_grey(image)
     n_total = len(board.object_points)
 
     def count(b):

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calibration.boards import CharucoBoard, Chessboard
-from calibration.corners import refine_saddle, to_gray
+from calibration.corners import refine_saddle
 from kinematics.validation import MarkerlabError, ShapeError
 from synthetic_images.exact import board_corners as true_corners
 from synthetic_images.exact import board_view as view
@@ -115,14 +115,7 @@ def test_bad_inputs():
     with pytest.raises(MarkerlabError, match="one window per corner"):
         refine_saddle(img, np.zeros((3, 2)), np.ones((2, 2, 2)))
     with pytest.raises(MarkerlabError, match=r"shape \(H, W\)"):
-        to_gray(np.zeros((2, 20, 20, 3), np.uint8))
-
-
-def test_to_gray_matches_opencv_and_scales_floats():
-    rng = np.random.default_rng(1)
-    bgr = rng.integers(0, 256, (10, 12, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(to_gray(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
-    np.testing.assert_array_equal(to_gray(np.full((4, 4), 0.5)), np.full((4, 4), 128, np.uint8))
+        refine_saddle(np.zeros((2, 20, 20, 3), np.uint8), np.zeros((3, 2)), 3.0)
 
 
 def _unevenly_lit(board, H, size, ink_slope, paper_slope, rng):
@@ -157,10 +150,7 @@ def test_uneven_lighting_does_not_split_the_two_corner_colourings(board):
         e = pts - truth[ids]
         return np.linalg.norm(e[colour[ids] == 1].mean(0) - e[colour[ids] == 0].mean(0))
 
-    from calibration.boards import _local_axes
-    half, _ = board._window_half_width
-    axes = _local_axes(start.object_points[:, :2], start.image_points,
-                       start.object_points[:, :2], half)
+    axes = board.window_axes(start.object_points, start.image_points)
     plain, ok = refine_saddle(image, start.image_points, axes, even_levels=False)
     assert ok.all()
     assert split(start.ids, plain) > 0.03  # the plain fit's bias: 0.037 (ChArUco), 0.069 px
