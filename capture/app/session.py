@@ -17,9 +17,13 @@ Schema (format 1)::
     [calibration_board], [floor_board]
                   type = "charuco", squares = [nx, ny], square_length, marker_length
                   (metres), dictionary, inverted, legacy
-    [markers]     kind = "aruco" | "colour", dictionary, tag_size (metres), tag_border,
+    [markers]     kind = "aruco" | "colour" | "spheres", dictionary, tag_size (metres), tag_border,
                   [markers.ids] <label> = tag id; colour: sphere_diameter,
-                  [markers.colours] <label> = [r, g, b] (0..255)
+                  [markers.colours] <label> = [r, g, b] (0..255); spheres: sphere_diameter,
+                  colours = "white" (one group for all) or [markers.colours] <label> = group
+                  (a name of capture.blobs.SPHERE_COLOURS or [r, g, b]), hand_labels =
+                  "relative/path" (one static frame labelled by hand), facing = [x, y];
+                  tags (dictionary, ids, ...) optional
     [trials.<name>] static = bool, frames, landmarks = [...],
                   [trials.<name>.videos] <camera> = "relative/path"
     [model]       file = "default" | "plugingait" | "path/to/model.toml",
@@ -42,7 +46,8 @@ from pathlib import Path
 from kinematics.schema import Schema, read_toml
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Processing", "Session", "SessionFileError", "load_session", "session_document", "write_session"]
+__all__ = ["Processing", "Session", "SessionFileError", "SphereMarkers", "load_session", "session_document",
+           "write_session"]
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.toml"
@@ -82,6 +87,50 @@ class Processing:
 
 
 @dataclass(frozen=True)
+class SphereMarkers:
+    """The identical spheres of a session (``markers.kind = "spheres"``, docs/session.md).
+
+    Attributes
+    ----------
+    diameter : float
+        Sphere diameter, metres.
+    colour : str or None
+        The colour group of every sphere (``colours = "white"``); None when ``[markers.colours]``
+        gives each sphere its own.
+    colours : dict label -> str
+        Each sphere's colour group (empty with one colour for all).
+    ranges : dict str -> ColourRange
+        The HSV range that detects each colour group (:data:`capture.blobs.SPHERE_COLOURS`, or
+        the hue band of a paint given as ``[r, g, b]``).
+    hand_labels : Path or None
+        A static frame labelled by hand (C3D, TRC or markerlab CSV): the static trial is
+        labelled from it instead of the model's labelling template.
+    facing : (float, float) or None
+        The horizontal lab direction (x, y) the subject faces in the static trial; None: the
+        direction the subject walks in the dynamic trials.
+    """
+
+    diameter: float
+    colour: str | None
+    colours: dict
+    ranges: dict
+    hand_labels: Path | None = None
+    facing: tuple[float, float] | None = None
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        """The colour groups, in order (of :attr:`ranges`)."""
+        return tuple(self.ranges)
+
+    def groups_of(self, labels) -> dict[str, str]:
+        """The colour group of each of `labels` (sphere labels not in ``[markers.colours]`` have
+        none and are left out)."""
+        if self.colour is not None:
+            return {lab: self.colour for lab in labels}
+        return {lab: self.colours[lab] for lab in labels if lab in self.colours}
+
+
+@dataclass(frozen=True)
 class Session:
     """A validated session folder.
 
@@ -101,12 +150,13 @@ class Session:
     floor : dict camera -> Path
         Floor-board still image.
     calibration_board, floor_board : CharucoBoard
-    marker_kind : {"aruco", "colour"}
-    dictionary : str
-        ArUco dictionary of the marker tags.
+    marker_kind : {"aruco", "colour", "spheres"}
+    dictionary : str or None
+        ArUco dictionary of the marker tags (None: a sphere session without tags).
     marker_set : dict label -> tag id
+        The tags (may be empty in a sphere session).
     colours : dict label -> ColourRange
-        Coloured markers (empty for ArUco-only sessions).
+        Coloured markers, one colour each (empty for ArUco-only and sphere sessions).
     trials : dict name -> dict camera -> Path
         Trial videos (or image folders), in file order.
     static_trial : str
@@ -120,6 +170,8 @@ class Session:
     truth : Path or None
         Ground-truth folder of a synthetic session.
     processing : Processing
+    spheres : SphereMarkers or None
+        The identical spheres of a ``kind = "spheres"`` session.
     document : dict
         The parsed TOML.
     """
@@ -134,7 +186,7 @@ class Session:
     calibration_board: object
     floor_board: object
     marker_kind: str
-    dictionary: str
+    dictionary: str | None
     marker_set: dict
     colours: dict
     trials: dict
@@ -144,6 +196,7 @@ class Session:
     subject_path: Path | None = None
     truth: Path | None = None
     processing: Processing = field(default_factory=Processing)
+    spheres: SphereMarkers | None = None
     document: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ paths
@@ -326,10 +379,23 @@ def colour_range(rgb, tolerance: float = COLOUR_HUE_TOLERANCE):
                        value=(max(0.0, 255 * v * 0.2), 255.0))
 
 
-def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
-    m = c.table(value, "markers", ["kind", "dictionary", "ids"],
-                ["tag_size", "tag_border", "tag_sizes", "sphere_diameter", "colours"])
-    kind = c.string(m["kind"], "markers.kind", ["aruco", "colour"])
+def _markers(c: Schema, value, root: Path) -> tuple[str, str | None, dict, dict, SphereMarkers | None]:
+    kind = value.get("kind") if isinstance(value, dict) else None
+    spheres = kind == "spheres"
+    tag_keys = ["dictionary", "ids"]
+    m = c.table(value, "markers", ["kind"] + ([] if spheres else tag_keys),
+                ["tag_size", "tag_border", "tag_sizes", "sphere_diameter", "colours"]
+                + (tag_keys + ["hand_labels", "facing"] if spheres else []))
+    kind = c.string(m["kind"], "markers.kind", ["aruco", "colour", "spheres"])
+    if spheres and "ids" not in m:                  # spheres only, no tag
+        for k in ("dictionary", "tag_size", "tag_border", "tag_sizes"):
+            if k in m:
+                raise c.fail(f"markers.{k}", "given, but the session has no tags ([markers.ids]).",
+                             f"remove markers.{k}, or add [markers.ids] for the tags worn with the spheres.")
+        return kind, None, {}, {}, _spheres(c, m, {}, root)
+    if "dictionary" not in m:
+        raise c.fail("markers.dictionary", "missing: the tags of [markers.ids] need their dictionary.",
+                     'add dictionary = "DICT_4X4_50" (the one they were printed from).')
     dictionary = c.string(m["dictionary"], "markers.dictionary")
     from capture.detection import get_dictionary
 
@@ -360,6 +426,8 @@ def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
                          "give sizes only to labels of [markers.ids], or add the label there.")
         c.number(size, f"markers.tag_sizes.{lab}", positive=True)
     colours = {}
+    if spheres:
+        return kind, dictionary, ids, colours, _spheres(c, m, ids, root)
     if kind == "colour":
         if "colours" not in m:
             raise c.fail("markers.colours", "missing (markers.kind is 'colour').",
@@ -382,7 +450,74 @@ def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
     elif "colours" in m:
         raise c.fail("markers.colours", "given, but markers.kind is 'aruco'.",
                      'set kind = "colour", or remove [markers.colours].')
-    return kind, dictionary, ids, colours
+    return kind, dictionary, ids, colours, None
+
+
+def _sphere_group(c: Schema, value, key: str) -> tuple[str, object]:
+    """A colour group of spheres: a name of SPHERE_COLOURS, or [r, g, b] of a paint."""
+    from capture.blobs import SPHERE_COLOURS
+
+    if isinstance(value, str):
+        if value not in SPHERE_COLOURS:
+            raise c.fail(key, f"{value!r} is not a colour group of spheres.",
+                         f"use one of {', '.join(SPHERE_COLOURS)}, or [r, g, b] (0..255) of the paint.")
+        return value, SPHERE_COLOURS[value]
+    if (isinstance(value, list) and len(value) == 3
+            and all(isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= 255 for v in value)):
+        r, g, b = (float(v) / 255.0 for v in value)
+        if colorsys.rgb_to_hsv(r, g, b)[1] < 0.3:
+            raise c.fail(key, f"{value!r} is too grey to be told from the background by its hue.",
+                         'write "white" for white spheres, "bright" for retro-reflective ones.')
+        return "rgb({}, {}, {})".format(*(round(float(v)) for v in value)), colour_range(value)
+    raise c.fail(key, f"expected a colour group name or [r, g, b] (0..255), got {value!r}.",
+                 'write e.g. "white", "red" or [255, 0, 0].')
+
+
+def _spheres(c: Schema, m: dict, ids: dict, root: Path) -> SphereMarkers:
+    """The ``kind = "spheres"`` keys of ``[markers]`` (the tags' keys checked already)."""
+    if "sphere_diameter" not in m:
+        raise c.fail("markers.sphere_diameter", "missing (markers.kind is 'spheres').",
+                     "add sphere_diameter = 0.014 (the spheres' diameter in metres).")
+    diameter = c.number(m["sphere_diameter"], "markers.sphere_diameter", positive=True)
+    if diameter > 0.1:
+        raise c.fail("markers.sphere_diameter", f"{diameter:g} m is larger than any marker sphere.",
+                     "give metres, not millimetres (e.g. 0.014).")
+    if "colours" not in m:
+        raise c.fail("markers.colours", "missing (markers.kind is 'spheres').",
+                     'add colours = "white" (one colour for every sphere), or [markers.colours] with '
+                     'lines such as RASI = "red".')
+    raw = m["colours"]
+    colour, colours, ranges = None, {}, {}
+    if isinstance(raw, dict):
+        if not raw:
+            raise c.fail("markers.colours", "empty.", 'give every sphere its colour group, e.g. RASI = "red".')
+        for lab, v in raw.items():
+            key = f"markers.colours.{lab}"
+            if lab in ids:
+                raise c.fail(key, f"{lab!r} is both a tag (markers.ids) and a sphere.",
+                             "keep it in one of the two tables.")
+            colours[lab], rng = _sphere_group(c, v, key)
+            ranges.setdefault(colours[lab], rng)
+    else:
+        colour, rng = _sphere_group(c, raw, "markers.colours")
+        ranges[colour] = rng
+    hand = None
+    if "hand_labels" in m:
+        hand = (root / c.string(m["hand_labels"], "markers.hand_labels")).resolve()
+        if not hand.is_file():
+            raise c.fail("markers.hand_labels", f"the labelled static frame {hand} does not exist.",
+                         "correct the path (relative to the session folder), or remove hand_labels to "
+                         "label the static trial from the model's template.")
+        if hand.suffix.lower() not in (".c3d", ".trc", ".csv"):
+            raise c.fail("markers.hand_labels", f"{hand.name} is not a C3D, TRC or markerlab CSV file.",
+                         "save the labelled frame as C3D (e.g. from Mokka or Vicon Nexus).")
+    facing = None
+    if "facing" in m:
+        facing = c.numbers(m["facing"], "markers.facing", 2)
+        if not (facing[0] ** 2 + facing[1] ** 2) > 1e-12:
+            raise c.fail("markers.facing", "is [0, 0], which is no direction.",
+                         "give the lab direction the subject faces in the static trial, e.g. [1, 0].")
+    return SphereMarkers(diameter, colour, colours, ranges, hand, facing)
 
 
 def load_session(path) -> Session:
@@ -414,13 +549,21 @@ def load_session(path) -> Session:
     cameras, calibration, floor = _cameras(c, doc["cameras"], root)
     calibration_board = _board(c, doc["calibration_board"], "calibration_board")
     floor_board = _board(c, doc["floor_board"], "floor_board")
-    kind, dictionary, ids, colours = _markers(c, doc["markers"])
+    kind, dictionary, ids, colours, spheres = _markers(c, doc["markers"], root)
     trials, landmarks, static = _trials(c, doc["trials"], doc["static_trial"], cameras, root)
+    model_doc = doc.get("model")
+    if spheres is not None and isinstance(model_doc, dict) and model_doc.get("file") == "plugingait":
+        raise c.fail("model.file", "identical spheres are labelled from a model's segments and labelling "
+                     "template (kinematics/models/lower_limb_template.toml); Plug-in Gait has none here.",
+                     'use file = "default" (or a model file with a <name>_template.toml beside it), or '
+                     "label the trials in Vicon Nexus and run `markerlab kinematics --model plugingait` on "
+                     "its C3D files.")
+    model = _model(c, model_doc, root)
     return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
                    floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
                    dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
-                   landmarks=landmarks, **_model(c, doc.get("model"), root),
-                   truth=_truth(c, doc.get("synthetic"), root), document=doc)
+                   landmarks=landmarks, **model, truth=_truth(c, doc.get("synthetic"), root), spheres=spheres,
+                   document=doc)
 
 
 def _session_file(path) -> Path:

@@ -200,3 +200,77 @@ def test_markers_worn_per_trial(tmp_path):
     assert s.worn(s.marker_set, "walk") == {"RASI": 0}       # LASI taken off after the static trial
     plain = load_session(_write(tmp_path / "t"))             # walk declares no landmarks: all worn
     assert plain.worn(plain.marker_set, "walk") == {"RASI": 0, "LASI": 1}
+
+
+SPHERES = VALID.replace('''[markers]
+kind = "aruco"
+dictionary = "DICT_4X4_50"
+tag_size = 0.055
+
+[markers.ids]
+RASI = 0
+LASI = 1
+''', '''[markers]
+kind = "spheres"
+sphere_diameter = 0.014
+colours = "white"
+''')
+
+
+def test_identical_spheres(tmp_path):
+    """kind = "spheres": a diameter and the spheres' colour groups, one for all or per label
+    (names or a paint's [r, g, b]); tags may be mixed in; a labelled static frame and the
+    direction the subject faces may be given."""
+    from capture.blobs import SPHERE_COLOURS
+
+    assert SPHERES != VALID
+    s = load_session(_write(tmp_path / "s", SPHERES))
+    assert s.marker_kind == "spheres" and s.marker_set == {} and s.dictionary is None
+    sp = s.spheres
+    assert sp.diameter == 0.014 and sp.colour == "white" and sp.ranges == {"white": SPHERE_COLOURS["white"]}
+    assert sp.groups_of(["RASI", "LTH1"]) == {"RASI": "white", "LTH1": "white"}
+    assert sp.hand_labels is None and sp.facing is None
+    groups = SPHERES.replace('colours = "white"\n', 'facing = [0.0, -1.0]\nhand_labels = "static.c3d"\n'
+                             '\n[markers.colours]\nRASI = "red"\nLASI = [0, 40, 255]\nSAC1 = "red"\n')
+    folder = _write(tmp_path / "g", groups)
+    (folder / "static.c3d").write_bytes(b"x")
+    sp = load_session(folder).spheres
+    assert sp.colour is None and sp.groups == ("red", "rgb(0, 40, 255)")
+    assert sp.groups_of(["RASI", "LASI", "RTH1"]) == {"RASI": "red", "LASI": "rgb(0, 40, 255)"}
+    assert sp.hand_labels == (folder / "static.c3d").resolve() and sp.facing == (0.0, -1.0)
+    mixed = SPHERES.replace('colours = "white"\n', 'colours = "white"\ndictionary = "DICT_4X4_50"\n'
+                            '\n[markers.ids]\nRTH1 = 3\n')
+    s = load_session(_write(tmp_path / "m", mixed))
+    assert s.marker_set == {"RTH1": 3} and s.dictionary == "DICT_4X4_50"
+
+
+@pytest.mark.parametrize("old, new, key, words", [
+    ('sphere_diameter = 0.014\n', '', "markers.sphere_diameter", "missing"),
+    ('sphere_diameter = 0.014', 'sphere_diameter = 14', "markers.sphere_diameter", "millimetres"),
+    ('colours = "white"\n', '', "markers.colours", 'colours = "white"'),
+    ('colours = "white"', 'colours = "mauve"', "markers.colours", "bright"),
+    ('colours = "white"', 'colours = [200, 200, 200]', "markers.colours", "too grey"),
+    ('colours = "white"', 'colours = "white"\ntag_size = 0.05', "markers.tag_size", "no tags"),
+    ('colours = "white"', 'colours = "white"\nids = { RASI = 1 }', "markers.dictionary", "missing"),
+    ('colours = "white"', 'colours = "white"\nhand_labels = "nope.c3d"', "markers.hand_labels", "does not exist"),
+    ('colours = "white"', 'colours = "white"\nfacing = [0, 0]', "markers.facing", "no direction"),
+    ('colours = "white"', 'colours = "white"\nfacing = [1]', "markers.facing", "2 numbers"),
+    ('file = "default"', 'file = "plugingait"', "model.file", "labelling"),
+])
+def test_sphere_mistakes_name_the_key(tmp_path, old, new, key, words):
+    text = SPHERES.replace(old, new)
+    assert text != SPHERES
+    with pytest.raises(SessionFileError) as err:
+        load_session(_write(tmp_path / "s", text))
+    assert key in str(err.value) and words in str(err.value), str(err.value)
+
+
+def test_sphere_keys_belong_to_sphere_sessions(tmp_path):
+    text = VALID.replace('tag_size = 0.055', 'tag_size = 0.055\nhand_labels = "static.c3d"')
+    with pytest.raises(SessionFileError, match="hand_labels"):
+        load_session(_write(tmp_path / "s", text))
+    both = SPHERES.replace('colours = "white"', 'colours = "white"\ndictionary = "DICT_4X4_50"\n'
+                           '\n[markers.ids]\nRASI = 0\n\n[markers.colours]\nRASI = "red"\n')
+    both = both.replace('colours = "white"\n', '', 1)
+    with pytest.raises(SessionFileError, match=r"markers\.colours\.RASI.*both a tag"):
+        load_session(_write(tmp_path / "t", both))
