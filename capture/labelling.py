@@ -11,16 +11,31 @@ could not; it is scaled to the subject's size and fitted to the points by a simi
 with one-to-one assignment, then each segment is fitted rigidly on its own, proximal to
 distal, from a few rotations about the lateral axis (knees a little bent, toes turned out).
 Cluster plates are found first by their exact shape (the template's plate, not scaled: plates
-are made, not grown) where the posed template puts them; then all segments' predictions are
-assigned to the remaining points at once (:mod:`capture.segment_fit`), and a last pass gives
-a marker still without a point the leftover point that is unambiguously nearest it. A segment
-with fewer than ``min_markers`` markers found fails: the error names it, lists what was
-found, and says how to label one frame by hand instead (``hand_labels``). The labelled static
-points are this subject's marker geometry: every segment's rigid inter-marker distances, kept
-in the returned :class:`CalibratedLabeller`. The template need only be close: with landmarks
-within about 1 cm and plates within about 2 cm (and 10 degrees) of the template's sites the
-static trial is labelled in full; markers placed much farther from them may be labelled
-wrongly, which is what ``hand_labels`` is for.
+are made, not grown) where the posed template puts them (a plate with one sphere unseen by the
+pair of points at the exact distance of two of its spheres); then all segments' predictions
+are assigned to the remaining points at once (:mod:`capture.segment_fit`), and a last pass
+gives a marker still without a point the leftover point that is unambiguously nearest it.
+The assignment is then improved by local search (:func:`capture.segment_fit.refine_assignment`):
+swapping two markers' points, giving a marker a free point, and placing each segment's markers
+anew as a whole, scored by how far the markers are from their segment's rigid fit (the plates
+down-weighted, since a plate's place on the limb varies from one subject to the next); a
+template fitted a few centimetres off gives a marker its neighbour's point (the lateral
+malleolus the heel's, a whole foot one marker out of step), which breaks its segment's fit.
+A segment with fewer than ``min_markers`` markers found fails: the error names it, lists what
+was found, and says how to label one frame by hand instead (``hand_labels``). The labelled
+static points are this subject's marker geometry: every segment's rigid inter-marker
+distances, kept in the returned :class:`CalibratedLabeller`.
+
+How sure the static labelling is (:class:`StaticQuality`): each segment's markers' RMS
+distance from the template fitted to it, the farthest marker, each label's margin (how much
+worse the cheapest other point fits), and the model's joint angles of the labelled standing
+pose; a segment fitting the template worse than a subject's markers normally do, or a standing
+joint angle no one stands with, makes it doubtful, which is warned of and reported. The
+template need only be close: with landmarks within about 1.5 cm and plates within about 3 cm
+(and 15 degrees) of the template's sites the static trial is labelled in full; markers placed
+much farther from them may be labelled wrongly, and are then reported doubtful; that is what
+``hand_labels`` is for. Markers labelled by another means (ArUco tags mixed with the spheres,
+labelled by their ids: ``fixed``) keep their labels and place their segments.
 
 Dynamic trials (:func:`label_trial`)
 ------------------------------------
@@ -52,6 +67,11 @@ Labels are given to whole tracks (:mod:`capture.tracking3d`), segment by segment
 
 What is left unlabelled (ghosts, markers not in the template, spurious reflections) is kept
 as unlabelled trajectories ``*0``, ``*1``, ... in order of appearance, as Vicon writes them.
+A label found in few of the frames in which its segment is tracked while an unlabelled
+trajectory moves rigidly with that segment, or the labels of a segment hardly ever found
+while long unlabelled trajectories remain, are reported (:attr:`LabellingReport.suspect`):
+the static trial may have given them to the wrong markers. Markers labelled by another means
+(``fixed``: tags) are held labelled and seed and pose their segments.
 
 Conventions: lab metres, Z up (docs/conventions.md); NaN = missing; -1 = no label.
 """
@@ -67,6 +87,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from capture.correspondence import FramePoints
 from capture.labelling_trial import TrialLabelling
 from capture.marker_template import LabellingTemplate, segment_markers
 from capture.segment_fit import (
@@ -76,17 +97,27 @@ from capture.segment_fit import (
     fit_segments,
     icp_assign,
     match_segment,
+    refine_assignment,
     rigid_fits,
+    segment_residuals,
 )
 from capture.tracking3d import Tracks
 from capture.trajectories import MarkerTrajectories
 from kinematics.model import Model
 from kinematics.validation import MarkerlabError
 
-__all__ = ["CalibratedLabeller", "LabellingError", "LabellingReport", "StaticLabellingError",
+__all__ = ["CalibratedLabeller", "LabellingError", "LabellingReport", "StaticLabellingError", "StaticQuality",
            "label_static", "label_trial"]
 
 _UP = np.array([0.0, 0.0, 1.0])
+#: Colour group of markers labelled by another means (ArUco tags, by their ids): `fixed`.
+FIXED_GROUP = "labelled"
+#: A static labelling is doubtful when a segment's landmarks are farther than this from the
+#: template fitted to it (RMS, metres), one landmark farther than LANDMARK_LIMIT, or a joint
+#: angle of the standing pose beyond STATIC_ANGLE_LIMIT (degrees).
+LANDMARK_RMS_LIMIT = 0.030
+LANDMARK_LIMIT = 0.070
+STATIC_ANGLE_LIMIT = 60.0
 
 
 class LabellingError(MarkerlabError):
@@ -95,6 +126,65 @@ class LabellingError(MarkerlabError):
 
 class StaticLabellingError(LabellingError):
     """The static trial could not be labelled from the template."""
+
+
+@dataclass(frozen=True)
+class StaticQuality:
+    """How sure the labelling of a static trial is.
+
+    Attributes
+    ----------
+    source : str
+        ``"template"`` (the model's labelling template) or ``"hand_labels"``.
+    landmark_rms : dict segment -> float
+        RMS distance of the segment's markers (its cluster plate's left out) from the template
+        fitted to the segment (the plate down-weighted: a plate's place on the limb varies),
+        metres. A subject's markers are typically 10-25 mm from the template's sites.
+    worst : dict segment -> (str, float)
+        The segment's marker farthest from that fit, and how far, metres.
+    margin : dict label -> float
+        How much the assignment's cost rises, as a distance (metres), for the cheapest other
+        point of each label: a small margin is a label another point could as well have.
+    static_angles : dict str -> float
+        The model's joint angles of the labelled standing pose, degrees (NaN where not posed).
+    doubtful : tuple of str
+        Why the labelling may be wrong (empty: nothing found): a segment whose markers fit the
+        template badly (landmark RMS above :data:`LANDMARK_RMS_LIMIT`, one marker beyond
+        :data:`LANDMARK_LIMIT`), or a standing joint angle beyond :data:`STATIC_ANGLE_LIMIT`.
+    """
+
+    source: str
+    landmark_rms: Mapping[str, float] = field(default_factory=dict)
+    worst: Mapping[str, tuple] = field(default_factory=dict)
+    margin: Mapping[str, float] = field(default_factory=dict)
+    static_angles: Mapping[str, float] = field(default_factory=dict)
+    doubtful: tuple[str, ...] = ()
+
+    @property
+    def sure(self) -> bool:
+        """No reason to doubt the labelling was found."""
+        return not self.doubtful
+
+    def summary(self) -> str:
+        """One paragraph for logs and the report."""
+        if self.source == "hand_labels":
+            return "The static trial was labelled from hand-labelled positions."
+        rms = max(self.landmark_rms.values(), default=float("nan"))
+        m = min(self.margin.values(), default=float("inf"))
+        head = (f"Static labelling from the template: markers within {1000 * rms:.0f} mm RMS of the "
+                f"template fitted to each segment; the least certain label has a margin of "
+                f"{1000 * m:.0f} mm.")
+        if self.sure:
+            return head
+        return head + " Doubtful: " + "; ".join(self.doubtful) + (
+            ". Check the static labels (e.g. in the static trial's markers.c3d), or label one static "
+            "frame by hand (hand_labels).")
+
+    def as_dict(self) -> dict:
+        return {"source": self.source, "sure": self.sure, "doubtful": list(self.doubtful),
+                "landmark_rms_m": dict(self.landmark_rms),
+                "worst": {k: {"label": v[0], "distance_m": v[1]} for k, v in self.worst.items()},
+                "margin_m": dict(self.margin), "static_angles_deg": dict(self.static_angles)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +214,10 @@ class CalibratedLabeller:
         Horizontal unit vector the subject faced in the static trial.
     static_rms : dict str -> float
         RMS distance of each segment's markers from the template fitted to them, metres.
+    quality : StaticQuality, optional
+        How sure the static labelling is.
+    fixed : tuple of str
+        Labels given by another means (ArUco tags): never given to a sphere.
     """
 
     labels: tuple[str, ...]
@@ -136,6 +230,8 @@ class CalibratedLabeller:
     groups: tuple[str, ...]
     forward: np.ndarray
     static_rms: Mapping[str, float] = field(default_factory=dict)
+    quality: StaticQuality | None = None
+    fixed: tuple[str, ...] = ()
 
     def __post_init__(self):
         for name in ("segment_of", "reference", "group", "forward"):
@@ -175,6 +271,11 @@ class LabellingReport:
         Frames in which segments were found from scratch.
     coverage : dict str -> float
         Share of frames in which each label is present.
+    suspect : dict str -> str
+        Labels the static trial may have given to the wrong marker, and why: a label found in
+        few of the frames in which its segment is tracked while an unlabelled trajectory moves
+        rigidly with that segment (the marker the label should have been given), or the labels
+        of a segment hardly ever found while long unlabelled trajectories remain.
     """
 
     n_samples: int
@@ -184,12 +285,13 @@ class LabellingReport:
     unlabelled_tracks: int
     seeds: int
     coverage: Mapping[str, float]
+    suspect: Mapping[str, str] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {"n_samples": self.n_samples, "labelled_fraction": self.labelled_fraction,
                 "swaps_corrected": self.swaps_corrected, "unlabelled_points": self.unlabelled_points,
                 "unlabelled_tracks": self.unlabelled_tracks, "seeds": self.seeds,
-                "coverage": dict(self.coverage)}
+                "coverage": dict(self.coverage), "suspect": dict(self.suspect)}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -295,12 +397,13 @@ def _static_points(tracks: Tracks, min_fraction: float):
 
 # --------------------------------------------------------------------------- static trial
 
-def _match_plates(template_pos, posed, clusters, P, label_group, Pg) -> dict[int, int]:
+def _match_plates(template_pos, posed, clusters, P, label_group, Pg, given=None) -> dict[int, int]:
     """Cluster plates found by their exact shape (the template's, unscaled: plates are made, not
-    grown) near where the posed template puts them: {label row: point}."""
-    fixed: dict[int, int] = {}
+    grown) near where the posed template puts them: {label row: point}; the markers `given`
+    (label row -> point) first."""
+    fixed: dict[int, int] = dict(given or {})
     for rows in clusters.values():
-        if len(rows) < 3:
+        if len(rows) < 3 or any(int(r) in fixed for r in rows):
             continue
         free = np.setdiff1d(np.arange(len(P)), list(fixed.values()))
         fit = match_segment(template_pos[rows], P[free], 0.012, tol=0.008, prior=posed[rows],
@@ -308,7 +411,37 @@ def _match_plates(template_pos, posed, clusters, P, label_group, Pg) -> dict[int
                             pt_group=Pg[free])
         if fit is not None and len(fit.rows) == len(rows):
             fixed.update({int(rows[r]): int(free[c]) for r, c in zip(fit.rows, fit.cols)})
+        else:
+            fixed.update(_plate_pair(template_pos, posed, rows, P, free, label_group, Pg))
     return fixed
+
+
+def _plate_pair(template_pos, posed, rows, P, free, label_group, Pg, tol: float = 0.008, reach: float = 0.12,
+                clear: float = 0.02) -> dict[int, int]:
+    """Two spheres of a plate whose third was not seen: the pair of points at the exact distance
+    of two of the plate's spheres (plates are made: their distances are the template's) nearest
+    where the posed template puts them, when no other pair is nearly as near."""
+    best = []
+    X = P[free]
+    D = np.linalg.norm(X[:, None] - X[None], axis=-1)
+    for i, a in enumerate(rows):
+        for b in rows[i + 1:]:
+            d_ab = np.linalg.norm(template_pos[a] - template_pos[b])
+            p, q = np.nonzero(np.abs(D - d_ab) < tol)           # ordered pairs: both ways
+            if label_group is not None:
+                ok = ((label_group[a] < 0) | (Pg[free[p]] == label_group[a])) & \
+                    ((label_group[b] < 0) | (Pg[free[q]] == label_group[b]))
+                p, q = p[ok], q[ok]
+            away = np.sqrt((np.sum((X[p] - posed[a]) ** 2, axis=1) + np.sum((X[q] - posed[b]) ** 2, axis=1)) / 2)
+            best += [(float(w), int(a), int(b), int(free[pp]), int(free[qq])) for w, pp, qq in zip(away, p, q)]
+    best.sort()
+    if not best or best[0][0] > reach:
+        return {}
+    w, a, b, pa, pb = best[0]
+    rivals = [r for r in best[1:] if {r[3], r[4]} != {pa, pb} or (r[1], r[2]) != (a, b)]
+    if rivals and rivals[0][0] - w < clear:
+        return {}
+    return {a: pa, b: pb}
 
 
 def _assign_with_fixed(posed, poses, seg_rows, P, gate, fixed, label_group, Pg) -> np.ndarray:
@@ -324,9 +457,24 @@ def _assign_with_fixed(posed, poses, seg_rows, P, gate, fixed, label_group, Pg) 
     return point
 
 
-def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_group, forward, max_turn):
-    """Place, scale and fit the template; returns (point per label (-1 none), per-segment fits,
-    the direction the subject faces)."""
+@dataclass
+class _TemplateFit:
+    """What :func:`_fit_template` found: the point of each label (-1 none), per-segment fits,
+    the direction the subject faces, the posed template (L, 3), the labels held fixed, the
+    weight of each label's point in its segment's pose, and each label's margin (metres)."""
+
+    point: np.ndarray
+    fits: dict
+    facing: np.ndarray
+    posed: np.ndarray | None = None
+    fixed: tuple = ()
+    weight: np.ndarray | None = None
+    margin: np.ndarray | None = None
+
+
+def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_group, forward, max_turn,
+                  given=None) -> _TemplateFit:
+    """Place, scale and fit the template (the markers `given`, label row -> point, held)."""
     f = _horizontal(forward)
     lateral = np.cross(_UP, f)
     z90 = np.percentile(P[:, 2], 90) if len(P) else 1.0
@@ -343,7 +491,7 @@ def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_
         if fit is not None and (best is None or fit.score > best.score):
             best = fit
     if best is None:
-        return np.full(len(ref), -1, np.int64), {}, f
+        return _TemplateFit(np.full(len(ref), -1, np.int64), {}, f)
     posed = apply(best.T, ref)
     facing = _horizontal(best.T[:3, :3] @ np.array([1.0, 0.0, 0.0]))
     names = list(seg_rows)
@@ -352,7 +500,7 @@ def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_
     fits = fit_segments(posed, seg_rows, par, piv, P, np.eye(4), lateral, (-20.0, 0.0, 20.0),
                         (0.10, 0.07, 0.05), ref_group=label_group, pt_group=Pg)
     poses = {n: (ft.T if ft is not None else np.eye(4)) for n, ft in fits.items()}
-    fixed = _match_plates(template_pos, posed, clusters, P, label_group, Pg)
+    fixed = _match_plates(template_pos, posed, clusters, P, label_group, Pg, given)
     for gate in (0.06, 0.05):              # assign all at once, refit each segment, again
         point = _assign_with_fixed(posed, poses, seg_rows, P, gate, fixed, label_group, Pg)
         for n, rows in seg_rows.items():
@@ -364,7 +512,21 @@ def _fit_template(template_pos, seg_rows, clusters, parent, pivot, P, Pg, label_
             else:
                 fits[n] = None
     _leftovers(posed, poses, seg_rows, P, point, label_group, Pg)
-    return point, fits, facing
+    weight = np.ones(len(posed))
+    on_plates = {int(r) for rows in clusters.values() for r in rows}
+    plates = [k for k in fixed if k not in (given or {}) or k in on_plates]
+    weight[plates] = 0.2                       # a plate's place on its segment is known least
+    point, margin = refine_assignment(posed, seg_rows, P, point, fixed=list(fixed), weight=weight,
+                                      ref_group=label_group, pt_group=Pg)
+    for n, rows in seg_rows.items():
+        got = rows[point[rows] >= 0]
+        if len(got) >= 3:
+            T = rigid_fits(posed[got], P[point[got]])
+            d = np.linalg.norm(apply(T, posed[got]) - P[point[got]], axis=1)
+            fits[n] = SegmentFit(T, got, point[got], float(np.sqrt(np.mean(d ** 2))))
+        else:
+            fits[n] = None
+    return _TemplateFit(point, fits, facing, posed, tuple(plates), weight, margin)
 
 
 def _predictions(posed, poses, seg_rows) -> np.ndarray:
@@ -438,11 +600,52 @@ def _static_failure(template_src, failed, fits, point, labels, seg_rows, n_point
             "(or a mapping label -> (x, y, z) in lab metres), or write a template for this marker set.")
 
 
+def _standing_angles(model: Model, labels, reference) -> dict[str, float]:
+    """The model's joint angles (degrees) of the labelled standing pose, from its landmarks."""
+    markers = {lab: reference[k][None] for k, lab in enumerate(labels) if np.isfinite(reference[k, 0])}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            table = model.angle_table(model.skeletal_poses(markers), degrees=True)
+    except MarkerlabError:
+        return {}
+    return {col: float(v[0]) for col, v in table.items()}
+
+
+def _static_quality(model, labels, seg_rows, tf: _TemplateFit, P, reference) -> StaticQuality:
+    """How sure the template's labelling of the static trial is (StaticQuality's limits)."""
+    dist, _ = segment_residuals(tf.posed, seg_rows, P, tf.point, weight=tf.weight)
+    plate = np.zeros(len(labels), bool)
+    plate[list(tf.fixed)] = True                 # the plates found by their shape
+    rms, worst, doubtful = {}, {}, []
+    for n, rows in seg_rows.items():
+        mine = rows[~plate[rows] & np.isfinite(dist[rows])]
+        if not len(mine):
+            continue
+        rms[n] = float(np.sqrt(np.mean(dist[mine] ** 2)))
+        k = int(mine[np.argmax(dist[mine])])
+        worst[n] = (labels[k], float(dist[k]))
+        if rms[n] > LANDMARK_RMS_LIMIT:
+            doubtful.append(f"{n}: its markers are {1000 * rms[n]:.0f} mm RMS from the template fitted to it "
+                            f"(above {1000 * LANDMARK_RMS_LIMIT:.0f} mm)")
+        elif dist[k] > LANDMARK_LIMIT:
+            doubtful.append(f"{n}: {labels[k]} is {1000 * dist[k]:.0f} mm from where the template fitted to "
+                            f"the segment puts it (above {1000 * LANDMARK_LIMIT:.0f} mm)")
+    angles = _standing_angles(model, labels, reference)
+    odd = {c: v for c, v in angles.items() if np.isfinite(v) and abs(v) > STATIC_ANGLE_LIMIT}
+    if odd:
+        doubtful.append("the labelled standing pose has " + ", ".join(f"{c} {v:.0f} deg" for c, v in odd.items())
+                        + f" (beyond {STATIC_ANGLE_LIMIT:.0f} deg)")
+    margin = {labels[k]: float(m) for k, m in enumerate(tf.margin) if np.isfinite(m)} \
+        if tf.margin is not None else {}
+    return StaticQuality("template", rms, worst, margin, angles, tuple(doubtful))
+
+
 def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
                  template: LabellingTemplate | None = None, hand_labels=None,
                  marker_groups: Mapping[str, str] | None = None,
                  extra_segments: Mapping[str, str] | None = None, max_turn_deg: float = 60.0,
-                 min_fraction: float = 0.5, min_markers: int = 3) -> CalibratedLabeller:
+                 min_fraction: float = 0.5, min_markers: int = 3, fixed=None) -> CalibratedLabeller:
     """Label the static trial from the model's template (or hand labels); the subject's geometry.
 
     Parameters
@@ -468,10 +671,16 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
         A static point must be seen in this fraction of the static frames.
     min_markers : int
         Fewest markers a segment needs (3 define its pose).
+    fixed : mapping label -> (3,) or MarkerTrajectories, optional
+        Markers labelled by another means in the static trial (ArUco tags mixed with the
+        spheres, labelled by their ids: their centres, lab metres): each keeps its label and
+        position and takes no sphere's point; they place their segments for the spheres.
+        Every other marker then needs a colour group (`marker_groups`, or the points' only one).
 
     Returns
     -------
     CalibratedLabeller
+        With its :class:`StaticQuality` (``quality``); a doubtful labelling is also warned of.
 
     Raises
     ------
@@ -509,18 +718,42 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
             keep = [k for k, lab in enumerate(labels) if lab in on_segments]
             labels, pos = [labels[k] for k in keep], pos[keep]
     names, seg_of, parent = _structure(model, labels, extra)
-    lgroup = _group_index(labels, marker_groups, static.points.groups)
+    groups = tuple(static.points.groups)
+    lgroup = _group_index(labels, marker_groups, groups)
+    given_pos = {k: v for k, v in (_hand_positions(fixed) if fixed is not None else {}).items() if k in labels}
+    given = {}
+    fixed_group = -2
+    if given_pos:                            # tags: their own points, in a group of their own
+        groups = groups + (FIXED_GROUP,)
+        fixed_group = len(groups) - 1
+        rows = [labels.index(k) for k in given_pos]
+        if (lgroup < 0).any():
+            if len(static.points.groups) != 1:
+                untold = [labels[k] for k in np.flatnonzero(lgroup < 0) if k not in rows]
+                raise LabellingError(f"With markers labelled by another means (fixed), every sphere needs "
+                                     f"its colour group; {', '.join(untold[:8])} have none (marker_groups).")
+            lgroup = np.where(lgroup < 0, 0, lgroup)
+        lgroup[rows] = fixed_group
+        given = {r: len(P) + j for j, r in enumerate(rows)}
+        P = np.concatenate([P, np.array(list(given_pos.values())).reshape(-1, 3)])
+        Pg = np.concatenate([Pg, np.full(len(rows), fixed_group)])
+        spread = np.concatenate([spread, np.zeros(len(rows))])
     seg_rows = {n: np.flatnonzero(seg_of == s) for s, n in enumerate(names)}
     facing = _horizontal(forward)
+    quality = StaticQuality("hand_labels")
     if hand_labels is None:
-        clusters = {n: np.array([labels.index(k) for k in model.segments[n].cluster if k in labels], int)
-                    for n in names}
-        point, fits, facing = _fit_template(pos, seg_rows, clusters, parent, _pivots(pos, seg_of, parent),
-                                            P, Pg, lgroup, forward, max_turn_deg)
+        landmarks = set(model.landmarks)         # a cluster of landmarks (the feet's) is no plate
+        clusters = {n: np.array([labels.index(k) for k in model.segments[n].cluster
+                                 if k in labels and k not in landmarks], int) for n in names}
+        tf = _fit_template(pos, seg_rows, clusters, parent, _pivots(pos, seg_of, parent), P, Pg, lgroup,
+                           forward, max_turn_deg, given)
+        point, fits, facing = tf.point, tf.fits, tf.facing
     else:
         rows, cols, _ = assign_points(pos, P, 0.02, lgroup, Pg)
         point = np.full(len(labels), -1, np.int64)
         point[rows] = cols
+        for r, q in given.items():
+            point[r] = q
     found = point >= 0
     failed = [n for n, rows in seg_rows.items() if len(rows) and found[rows].sum() < min(min_markers, len(rows))]
     if failed:
@@ -528,15 +761,66 @@ def label_static(model: Model, static: Tracks, *, forward=(1.0, 0.0, 0.0),
                                                    forward))
     reference = np.full((len(labels), 3), np.nan)
     reference[found] = P[point[found]]
+    if hand_labels is None:
+        quality = _static_quality(model, labels, seg_rows, tf, P, reference)
+        if not quality.sure:
+            warnings.warn(quality.summary(), stacklevel=2)
     static_rms = {n: float(ft.rms) for n, ft in fits.items() if ft is not None}
     return CalibratedLabeller(tuple(labels), names, seg_of, parent, _pivots(reference, seg_of, parent),
-                              reference, lgroup, tuple(static.points.groups), facing, static_rms)
+                              reference, lgroup, groups, facing, static_rms, quality, tuple(given_pos))
 
 
 # --------------------------------------------------------------------------- dynamic trials
 
-def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, rate: float):
-    """MarkerTrajectories (labels then *0, *1, ...) and the LabellingReport of a labelled trial."""
+def _suspects(labeller: CalibratedLabeller, P: np.ndarray, T: Mapping[str, np.ndarray], worn: np.ndarray,
+              L: int, min_share: float = 0.3, rigid: float = 0.005) -> dict[str, str]:
+    """Labels found in under half of the frames their segment is tracked in, while an unlabelled
+    trajectory lasting `min_share` of the trial keeps its distances (within `rigid` metres, std)
+    to that segment's labelled markers: {label: why}."""
+    F = P.shape[0]
+    seen = np.isfinite(P[..., 0])
+    long = [c for c in range(L, P.shape[1]) if seen[:, c].mean() >= min_share]
+    out = {}
+    if not long or not F:
+        return out
+    for s, name in enumerate(labeller.segment_names):
+        posed = np.isfinite(T[name][:, 0, 0]) if name in T else np.zeros(F, bool)
+        rows = np.flatnonzero((labeller.segment_of == s) & worn)
+        if not len(rows):
+            continue
+        if posed.mean() < 0.1:                      # the segment is hardly ever found
+            for r in rows:
+                if labeller.labels[r] not in labeller.fixed:
+                    out[labeller.labels[r]] = (
+                        f"its segment {name} is found in {100 * posed.mean():.0f} % of the frames, while "
+                        f"{len(long)} unlabelled trajectories last {100 * min_share:.0f} % of the trial or "
+                        "more: the static trial may have labelled this segment's markers wrongly")
+            continue
+        if posed.sum() < 10:
+            continue
+        low = [r for r in rows if labeller.labels[r] not in labeller.fixed
+               and seen[posed, r].mean() < 0.5]
+        if not low:
+            continue
+        riders = []
+        for c in long:
+            d = np.linalg.norm(P[:, c, None] - P[:, rows], axis=-1)           # (F, k)
+            common = np.isfinite(d)
+            stds = [np.std(d[common[:, j], j]) for j in range(len(rows)) if common[:, j].sum() >= 10]
+            if len(stds) >= 2 and np.median(stds) < rigid:
+                riders.append(c)
+        for r in low:
+            if riders:
+                out[labeller.labels[r]] = (
+                    f"found in {100 * seen[posed, r].mean():.0f} % of the {int(posed.sum())} frames in which "
+                    f"{name} is tracked, while unlabelled trajectory *{riders[0] - L} moves with {name}: the "
+                    "static trial may have given this label to another marker")
+    return out
+
+
+def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, rate: float, worn, n_fixed: int):
+    """MarkerTrajectories (labels then *0, *1, ...) and the LabellingReport of a labelled trial
+    (the last `n_fixed` tracks are the fixed markers', not counted in the report)."""
     pts = tracks.points
     F, L = tracks.n_frames, len(labeller.labels)
     lab = st.point_labels()
@@ -557,16 +841,58 @@ def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, 
     N[st.frame, col] = ncam
     names = list(labeller.labels) + [f"*{k}" for k in range(len(un_pieces))]
     traj = MarkerTrajectories(names, rate, P, residuals=R, n_cameras=N)
-    n = len(lab)
+    spheres = tracks.track[st.rows] < tracks.n_tracks - n_fixed
+    n = int(spheres.sum())
     coverage = {name: float(np.isfinite(P[:, k, 0]).mean()) if F else 0.0
                 for k, name in enumerate(labeller.labels)}
-    report = LabellingReport(n, float((lab >= 0).mean()) if n else 0.0, st.swaps, int((lab < 0).sum()),
-                             len(un_pieces), st.seeds, coverage)
+    T, _, _ = st.poses()
+    suspect = _suspects(labeller, P, T, worn, L)
+    if suspect:
+        warnings.warn("Labelling: " + "; ".join(f"{k} {v}" for k, v in suspect.items()) + ". Check the static "
+                      "trial's labels, or label one static frame by hand (hand_labels).", stacklevel=3)
+    report = LabellingReport(n, float((lab[spheres] >= 0).mean()) if n else 0.0, st.swaps,
+                             int((lab[spheres] < 0).sum()), len(un_pieces), st.seeds, coverage, suspect)
     return traj, report
 
 
+def _with_fixed(tracks: Tracks, fixed, labeller: CalibratedLabeller):
+    """`tracks` with one more track per marker of `fixed` (label -> (F, 3) lab metres) in the
+    FIXED_GROUP colour group, and the labels of those tracks (label row per new track)."""
+    pts = tracks.points
+    F = tracks.n_frames
+    labs = [k for k in fixed if k in labeller.labels]
+    if not labs:
+        return tracks, []
+    groups = tuple(pts.groups) + (() if FIXED_GROUP in pts.groups else (FIXED_GROUP,))
+    g = groups.index(FIXED_GROUP)
+    frames, xyz, track = [pts.frame], [pts.points], [tracks.track]
+    for j, lab in enumerate(labs):
+        X = np.asarray(fixed[lab], float).reshape(F, 3)
+        f = np.flatnonzero(np.isfinite(X).all(axis=1))
+        frames.append(f)
+        xyz.append(X[f])
+        track.append(np.full(len(f), tracks.n_tracks + j))
+    frame = np.concatenate(frames)
+    order = np.argsort(frame, kind="stable")
+    n_new = len(frame) - len(pts)
+    cat = np.concatenate
+    points = FramePoints(frame[order], cat(xyz)[order], cat([pts.group, np.full(n_new, g)])[order],
+                         cat([pts.n_views, np.zeros(n_new, np.int64)])[order],
+                         cat([pts.reprojection_error, np.full(n_new, np.nan)])[order],
+                         cat([pts.residual, np.full(n_new, np.nan)])[order],
+                         cat([pts.views, np.full((n_new, pts.views.shape[1]), -1, np.int64)])[order],
+                         groups, pts.n_frames, pts.cameras)
+    new_track = cat(track)[order]
+    starts = [np.min(f) if len(f) else 0 for f in frames[1:]]
+    stops = [np.max(f) + 1 if len(f) else 0 for f in frames[1:]]
+    out = Tracks(points, new_track, cat([tracks.start, starts]).astype(np.int64),
+                 cat([tracks.stop, stops]).astype(np.int64), cat([tracks.length, [len(f) for f in frames[1:]]]),
+                 cat([tracks.group, np.full(len(labs), g)]).astype(np.int64), tracks.n_split)
+    return out, [labeller.labels.index(k) for k in labs]
+
+
 def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
-                labels: Sequence[str] | None = None, gate: float = 0.015, max_seeds: int = 20,
+                labels: Sequence[str] | None = None, fixed=None, gate: float = 0.015, max_seeds: int = 20,
                 max_rounds: int = 30) -> tuple[MarkerTrajectories, LabellingReport]:
     """Label a trial's tracks with the subject's geometry from :func:`label_static`.
 
@@ -580,6 +906,10 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
     labels : sequence of str, optional
         The markers worn in this trial (default: all of the labeller's); e.g. without the
         medial markers that only the static trial has. Only these are given.
+    fixed : mapping label -> ndarray (n_frames, 3) or MarkerTrajectories, optional
+        Markers labelled by another means in this trial (ArUco tags, by their ids), lab metres,
+        NaN where not seen: they keep their labels, place their segments for the spheres, and
+        their columns of the result are these positions.
     gate : float
         A marker within this distance (metres) of the position its segment predicts follows
         it; it must exceed the reconstruction noise and the markers' motion on the skin
@@ -603,6 +933,19 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
         raise LabellingError(f"Expected Tracks (from link_tracks), got {type(tracks).__name__}.")
     if not (np.isfinite(gate) and gate > 0):
         raise LabellingError(f"Expected `gate` > 0 metres, got {gate!r}.")
+    given = {}
+    if fixed is not None:
+        if isinstance(fixed, MarkerTrajectories):
+            if fixed.n_frames != tracks.n_frames:
+                raise LabellingError(f"Expected `fixed` over the trial's {tracks.n_frames} frames, got "
+                                     f"{fixed.n_frames}.")
+            given = {lab: fixed.positions[:, k] for k, lab in enumerate(fixed.labels)}
+        elif isinstance(fixed, Mapping):
+            given = dict(fixed)
+        else:
+            raise LabellingError(f"Expected `fixed` as MarkerTrajectories or a mapping label -> (n_frames, 3), "
+                                 f"got {type(fixed).__name__}.")
+    tracks, fixed_rows = _with_fixed(tracks, given, labeller)
     names = tracks.points.groups
     lgroup = np.array([names.index(labeller.groups[g]) if g >= 0 and labeller.groups[g] in names else -1
                        for g in labeller.group], np.int64)
@@ -617,6 +960,8 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
     seg_names = labeller.segment_names
     parent = {n: (seg_names[p] if p >= 0 else None) for n, p in zip(seg_names, labeller.parent)}
     pivot = dict(zip(seg_names, _pivots(ref, labeller.segment_of, labeller.parent)))
-    st = TrialLabelling(ref, segments, parent, pivot, lgroup, tracks, gate)
+    n_fixed = len(fixed_rows)
+    locked = {tracks.n_tracks - n_fixed + j: r for j, r in enumerate(fixed_rows)}
+    st = TrialLabelling(ref, segments, parent, pivot, lgroup, tracks, gate, locked=locked)
     st.run(max_rounds=int(max_rounds), max_seeds=int(max_seeds))
-    return _assemble(labeller, tracks, st, rate)
+    return _assemble(labeller, tracks, st, rate, np.isfinite(ref[:, 0]), n_fixed)

@@ -87,10 +87,13 @@ class TrialLabelling:
     tracks : Tracks
     gate : float
         Metres: a marker within this of its prediction follows it.
+    locked : mapping int -> int, optional
+        Tracks labelled from the start (track -> label row; markers labelled by another
+        means), never unlabelled or split.
     """
 
     def __init__(self, reference, segments: Mapping[str, np.ndarray], parent, pivot, label_group,
-                 tracks: Tracks, gate: float):
+                 tracks: Tracks, gate: float, locked: Mapping[int, int] | None = None):
         ok = tracks.track >= 0
         pts = tracks.points
         self.ref = np.asarray(reference, float)
@@ -109,6 +112,10 @@ class TrialLabelling:
         self.rows = np.flatnonzero(ok)                  # rows of tracks.points
         self.piece = tracks.track[ok].copy()
         self.piece_label = np.full(tracks.n_tracks, -1, np.int64)
+        self.locked = np.zeros(tracks.n_tracks, bool)
+        for t, lab in (locked or {}).items():
+            self.piece_label[t] = lab
+            self.locked[t] = True
         self.F, self.L = tracks.n_frames, len(self.ref)
         self.gate = float(gate)
         self.slices = np.searchsorted(self.frame, np.arange(self.F + 1))
@@ -185,6 +192,7 @@ class TrialLabelling:
         run_id = np.maximum.accumulate(np.where(change, np.arange(len(order)), 0))
         self.piece[order] = ids[run_id]
         self.piece_label = np.concatenate([self.piece_label, self.piece_label[p[new]]])
+        self.locked = np.concatenate([self.locked, self.locked[p[new]]])
         run_flag = np.zeros(len(self.piece_label), bool)
         run_flag[self.piece[order]] = fl
         return run_flag
@@ -194,7 +202,7 @@ class TrialLabelling:
         """Unlabel the runs of labelled samples that break their segment's geometry."""
         lab = self.point_labels()
         flag = np.zeros(len(lab), bool)
-        ok = lab >= 0
+        ok = (lab >= 0) & ~self.locked[self.piece]
         flag[ok] = bad[self.frame[ok], lab[ok]]
         which = np.zeros(len(self.piece_label), bool)
         which[self.piece[flag]] = True

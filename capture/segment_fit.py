@@ -46,9 +46,12 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 __all__ = ["SegmentFit", "assign_points", "consistent_poses", "fit_segments", "icp_assign",
-           "match_segment", "prediction_spread", "resolve_assignment", "rigid_fits", "rotation_about"]
+           "match_segment", "prediction_spread", "refine_assignment", "resolve_assignment", "rigid_fits",
+           "rotation_about", "segment_residuals"]
 
 _BIG = 1e9
+#: refine_assignment: a marker without a point costs as much as one this many times `cap` off.
+_MISSING = 1.5
 
 
 @dataclass(frozen=True)
@@ -323,7 +326,7 @@ def resolve_assignment(ref, poses: Mapping[str, np.ndarray], segments: Mapping[s
     return out
 
 
-def rigid_fits(ref, observed) -> np.ndarray:
+def rigid_fits(ref, observed, weights=None) -> np.ndarray:
     """Least-squares rigid poses of many marker sets at once, each with its own reference.
 
     The Söderkvist & Wedin (1993) solution (SVD of the weighted cross-covariance, reflection
@@ -337,6 +340,8 @@ def rigid_fits(ref, observed) -> np.ndarray:
         Reference markers, metres; NaN rows are ignored.
     observed : ndarray of shape (..., k, 3)
         Observed markers, lab metres; NaN = not seen (ignored).
+    weights : ndarray of shape (..., k), optional
+        Weight of each marker (default 1): the weighted least-squares pose.
 
     Returns
     -------
@@ -344,14 +349,19 @@ def rigid_fits(ref, observed) -> np.ndarray:
         Reference -> lab; NaN (upper 12 entries) with fewer than 3 markers seen.
     """
     ref, obs = np.broadcast_arrays(np.asarray(ref, float), np.asarray(observed, float))
-    w = (np.isfinite(ref[..., 0]) & np.isfinite(obs[..., 0])).astype(np.float64)
+    seen = np.isfinite(ref[..., 0]) & np.isfinite(obs[..., 0])
+    w = seen.astype(np.float64)
+    if weights is not None:
+        w = w * np.broadcast_to(np.asarray(weights, float), w.shape)
+        seen &= w > 0
+    count = seen.sum(axis=-1)
     n = w.sum(axis=-1)
     r = np.where(w[..., None] > 0, ref, 0.0)
     o = np.where(w[..., None] > 0, obs, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         rc = (w[..., None] * r).sum(axis=-2) / n[..., None]
         oc = (w[..., None] * o).sum(axis=-2) / n[..., None]
-    enough = n >= 3
+    enough = count >= 3
     rc, oc = np.where(enough[..., None], rc, 0.0), np.where(enough[..., None], oc, 0.0)
     S = np.einsum("...k,...ki,...kj->...ij", w, o - oc[..., None, :], r - rc[..., None, :])
     U, _, Vt = np.linalg.svd(S)
@@ -442,3 +452,244 @@ def prediction_spread(ref, used, sigma: float) -> np.ndarray:
         lam = np.linalg.eigvalsh(np.where(n[:, None, None] >= 3, M, np.eye(3)))[:, 0]
         out = sigma * np.sqrt(sq) / np.sqrt(np.maximum(lam, 1e-12))[:, None]
     return np.where((n >= 3)[:, None], out, np.inf)
+
+
+def _padded(segments: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(S, K) label rows of each segment, -1 padding."""
+    K = max((len(r) for r in segments.values()), default=0)
+    out = np.full((len(segments), K), -1, np.int64)
+    for s, rows in enumerate(segments.values()):
+        out[s, :len(rows)] = rows
+    return out
+
+
+def _prior_poses(ref, rows, pts, point, prior: float, weight=None):
+    """Each segment's pose (..., S, 4, 4) for assignments `point` (..., L): the rigid fit of its
+    reference markers to their points (weight 1) and to the reference itself (weight `prior`:
+    the pose is kept near the reference's, so that a segment seen by few markers does not swing
+    about them), each marker weighted by `weight` (L,) (default 1); with the reference markers
+    (S, K, 3) and which have a point (..., S, K)."""
+    real = rows >= 0                                                  # (S, K)
+    r = np.maximum(rows, 0)
+    p = point[..., r]                                                 # (..., S, K)
+    has = real & (p >= 0)
+    obs = np.where(has[..., None], pts[np.maximum(p, 0)], np.nan)     # (..., S, K, 3)
+    ref_s = np.where(real[..., None], ref[r], np.nan)                 # (S, K, 3)
+    both_ref = np.concatenate([ref_s, ref_s], axis=-2)
+    both_obs = np.concatenate([obs, np.broadcast_to(ref_s, obs.shape)], axis=-2)
+    wm = np.ones(rows.shape) if weight is None else np.where(real, np.asarray(weight, float)[r], 0.0)
+    w = np.concatenate([np.broadcast_to(wm, obs.shape[:-1]), np.full(obs.shape[:-1], float(prior))], axis=-1)
+    return rigid_fits(both_ref, both_obs, w), ref_s, obs, has
+
+
+def _segment_costs(ref, rows, pts, point, cap: float, prior: float, weight=None) -> np.ndarray:
+    """Cost (..., S) of assignments `point` (..., L): per segment, the truncated squared
+    distances min(r^2, cap^2) of its markers from their points, the segment posed by
+    :func:`_prior_poses`; (_MISSING cap)^2 for a marker without a point."""
+    T, ref_s, obs, has = _prior_poses(ref, rows, pts, point, prior, weight)
+    d2 = np.sum((apply(T, ref_s) - obs) ** 2, axis=-1)
+    c2 = cap * cap
+    cost = np.where(has, np.minimum(np.nan_to_num(d2, nan=c2), c2), _MISSING ** 2 * c2)
+    return np.where(rows >= 0, cost, 0.0).sum(axis=-1)
+
+
+def refine_assignment(ref, segments: Mapping[str, np.ndarray], pts, point, *, fixed=(),
+                      reach: float = 0.15, cap: float = 0.05, prior: float = 0.3, weight=None,
+                      ref_group=None, pt_group=None, max_moves: int = 60,
+                      max_maps: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Improve a one-to-one assignment of markers to points by local search on rigid fits.
+
+    The cost of an assignment is the sum over segments of the truncated squared distances
+    ``min(r^2, cap^2)`` of each marker from its point, ``(1.5 cap)^2`` for a marker without a
+    point (a marker keeps a point that fits badly rather than none),
+    each segment posed by the weighted rigid fit (Soderkvist & Wedin 1993) of its reference
+    markers to their points and, with weight `prior`, to the reference itself (a segment keeps
+    near the reference's pose when few of its markers have points). Moves are swapping the
+    points of two markers less than `reach` apart, and giving a marker a free point less than
+    `reach` from its point or its predicted position; the best improving move is made until
+    none improves (or `max_moves`). Then each segment's markers are placed anew as a whole: every
+    one-to-one map of its markers to the points within `reach` of any of its predicted markers
+    (or, past `max_maps` maps, of each marker's own prediction; points taken from other markers
+    leave those without) is tried, the best kept if it improves, and the local search run
+    again. A marker given a point near another marker's
+    site, by a template fitted a few centimetres off, breaks its segment's rigid fit and is
+    moved; a segment fitted one marker out of step (a foot turned) is placed again.
+
+    Parameters
+    ----------
+    ref : ndarray of shape (L, 3)
+        Reference marker positions (e.g. the posed template), metres.
+    segments : mapping name -> ndarray of int
+        Marker rows of each segment.
+    pts : ndarray of shape (n, 3)
+        Points, lab metres.
+    point : ndarray of int of shape (L,)
+        Point of each marker, -1 for none.
+    fixed : iterable of int
+        Markers whose point does not change.
+    reach, cap : float
+        Metres.
+    prior : float
+        Weight of each reference marker in its segment's pose, relative to a marker's point.
+    weight : ndarray of shape (L,), optional
+        Weight of each marker's point in its segment's pose (default 1; e.g. less for a cluster
+        plate's markers, whose place on the segment the reference knows less well).
+    ref_group, pt_group : ndarray of int, optional
+        Colour groups (-1: any).
+
+    Returns
+    -------
+    point : ndarray of int of shape (L,)
+        The improved assignment.
+    margin : ndarray of shape (L,)
+        For each marker, how much the cost rises by the cheapest move of its point (or to it),
+        as an equivalent distance ``sqrt(delta)``, metres (inf: no move); a small margin is an
+        ambiguous label.
+    """
+    ref = np.asarray(ref, float)
+    pts = np.asarray(pts, float)
+    point = np.asarray(point, np.int64).copy()
+    L, n = len(ref), len(pts)
+    rows = _padded(segments)
+    frozen = np.zeros(L, bool)
+    frozen[list(fixed)] = True
+    lg = np.full(L, -1) if ref_group is None else np.asarray(ref_group)
+    pg = np.full(n, -1) if pt_group is None else np.asarray(pt_group)
+    seg_of = np.full(L, -1, np.int64)
+    for s, r in enumerate(segments.values()):
+        seg_of[np.asarray(r)] = s
+
+    def ok_group(a, q):
+        return (lg[a] < 0) | (pg[q] == lg[a])
+
+    def moves(point):
+        """Candidate assignments (M, L) and the markers each moves (M, 2; -1 pads)."""
+        poses = _prior_poses(ref, rows, pts, point, prior, weight)[0]
+        pred = np.full((L, 3), np.nan)
+        for s in range(len(rows)):
+            real = rows[s] >= 0
+            pred[rows[s][real]] = apply(poses[s], ref[rows[s][real]])
+        have = np.flatnonzero((point >= 0) & ~frozen & (seg_of >= 0))
+        out, who = [], []
+        if len(have) > 1:
+            X = pts[point[have]]
+            a, b = np.nonzero(np.triu(np.linalg.norm(X[:, None] - X[None], axis=-1) < reach, 1))
+            a, b = have[a], have[b]
+            good = ok_group(a, point[b]) & ok_group(b, point[a])
+            a, b = a[good], b[good]
+            P = np.repeat(point[None], len(a), axis=0)
+            P[np.arange(len(a)), a], P[np.arange(len(a)), b] = point[b], point[a]
+            out.append(P)
+            who.append(np.stack([a, b], axis=1))
+        free = np.setdiff1d(np.arange(n), point[point >= 0])
+        cand = np.flatnonzero(~frozen & (seg_of >= 0))
+        if len(free) and len(cand):
+            here = np.where((point[cand] >= 0)[:, None, None], pts[np.maximum(point[cand], 0)][:, None], np.nan)
+            near = (np.linalg.norm(pred[cand, None] - pts[None, free], axis=-1) < reach) | \
+                (np.linalg.norm(here - pts[None, free], axis=-1) < reach)
+            a, q = np.nonzero(near)
+            a, q = cand[a], free[q]
+            good = ok_group(a, q)
+            a, q = a[good], q[good]
+            P = np.repeat(point[None], len(a), axis=0)
+            P[np.arange(len(a)), a] = q
+            out.append(P)
+            who.append(np.stack([a, np.full(len(a), -1)], axis=1))
+        if not out:
+            return np.zeros((0, L), np.int64), np.zeros((0, 2), np.int64)
+        return np.concatenate(out), np.concatenate(who)
+
+    def local_search(point):
+        cost = _segment_costs(ref, rows, pts, point, cap, prior, weight).sum()
+        for _ in range(int(max_moves)):
+            cand, _ = moves(point)
+            if not len(cand):
+                break
+            c = _segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1)
+            k = int(np.argmin(c))
+            if not c[k] < cost - 1e-9:
+                break
+            point, cost = cand[k], float(c[k])
+        return point, cost
+
+    def segment_maps(point, s):
+        """Assignments (M, L) giving segment s's free markers every injective map into the
+        points within `reach` of their predictions (others' points taken from them)."""
+        labs = rows[s][(rows[s] >= 0)]
+        labs = labs[~frozen[labs]]
+        if not len(labs):
+            return np.zeros((0, L), np.int64)
+        pose = _prior_poses(ref, rows[s:s + 1], pts, point, prior, weight)[0][0]
+        pred = apply(pose, ref[labs])
+        near = np.linalg.norm(pred[:, None] - pts[None], axis=-1) < reach       # (k, n)
+        for spread in (near.any(axis=0)[None], near):   # any point near the segment, else near each
+            options = [np.r_[np.flatnonzero(spread[min(a, len(spread) - 1)] & ok_group(lab, np.arange(n))), -1]
+                       for a, lab in enumerate(labs)]
+            if np.prod([len(o) for o in options], dtype=float) <= max_maps:
+                break
+        else:
+            return np.zeros((0, L), np.int64)
+        grid = np.stack(np.meshgrid(*options, indexing="ij"), axis=-1).reshape(-1, len(labs))
+        taken = np.where(grid >= 0, grid, -1 - np.arange(len(labs)))
+        distinct = np.array([len(np.unique(t)) == len(t) for t in taken])
+        grid = grid[distinct]
+        out = np.repeat(point[None], len(grid), axis=0)
+        owner = np.full(n, -1, np.int64)
+        owner[point[point >= 0]] = np.flatnonzero(point >= 0)
+        for col, lab in enumerate(labs):
+            q = grid[:, col]
+            prev = np.where(q >= 0, owner[np.maximum(q, 0)], -1)
+            steal = (prev >= 0) & ~np.isin(prev, labs)
+            out[np.flatnonzero(steal), prev[steal]] = -1                    # taken from another marker
+            out[:, lab] = q
+        return out[~np.any(frozen[None] & (out != point[None]), axis=1)]
+
+    point, cost = local_search(point)
+    for s in range(len(rows)):                 # each segment's markers re-placed as a whole
+        cand = segment_maps(point, s)
+        if not len(cand):
+            continue
+        c = _segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1)
+        k = int(np.argmin(c))
+        if c[k] < cost - 1e-9:
+            point, cost = local_search(cand[k])
+    cand, who = moves(point)
+    margin = np.full(L, np.inf)
+    if len(cand):
+        delta = np.maximum(_segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1) - cost, 0.0)
+        for col in (0, 1):
+            m = who[:, col] >= 0
+            np.minimum.at(margin, who[m, col], np.sqrt(delta[m]))
+    return point, margin
+
+
+def segment_residuals(ref, segments: Mapping[str, np.ndarray], pts, point, *, prior: float = 0.3,
+                      weight=None) -> tuple[np.ndarray, np.ndarray]:
+    """Each marker's distance from its segment's fit, as :func:`refine_assignment` poses segments.
+
+    Parameters
+    ----------
+    ref, segments, pts, point, prior, weight
+        As :func:`refine_assignment`.
+
+    Returns
+    -------
+    distance : ndarray of shape (L,)
+        Metres from each marker's point to where its segment's pose puts it; NaN for a marker
+        without a point.
+    predicted : ndarray of shape (L, 3)
+        Where each marker's segment's pose puts it, lab metres (NaN for a marker on no segment).
+    """
+    ref = np.asarray(ref, float)
+    pts = np.asarray(pts, float)
+    point = np.asarray(point, np.int64)
+    rows = _padded(segments)
+    T, ref_s, obs, has = _prior_poses(ref, rows, pts, point, prior, weight)
+    pred_s = apply(T, ref_s)
+    distance = np.full(len(ref), np.nan)
+    predicted = np.full((len(ref), 3), np.nan)
+    real = rows >= 0
+    predicted[rows[real]] = pred_s[real]
+    d = np.linalg.norm(pred_s - obs, axis=-1)
+    distance[rows[real & has]] = d[real & has]
+    return distance, predicted

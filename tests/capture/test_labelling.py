@@ -8,6 +8,7 @@ A labelled sample is right when it lies within 10 mm of that marker's true posit
 wrong when it lies within 10 mm of another marker.
 """
 
+import warnings
 from dataclasses import replace
 from functools import cache
 
@@ -21,6 +22,7 @@ from capture.labelling import (
     CalibratedLabeller,
     LabellingError,
     StaticLabellingError,
+    StaticQuality,
     label_static,
     label_trial,
 )
@@ -122,7 +124,7 @@ def test_walking_trial_labels(groups, seed):
     runs = gap_runs(wrong)
     assert not len(runs[0]) or (runs[2] - runs[1]).max() <= 2  # measured: no wrong sample
     assert report.labelled_fraction >= 0.995
-    assert report.n_samples == len(pts)
+    assert report.n_samples == len(pts) and report.suspect == {}
     labelled = traj.select([k for k in traj.labels if k in walk.labels])
     smooth = lowpass(fill_gaps(labelled, max_gap=3), cutoff=12.0)
     err = np.linalg.norm(smooth.positions - walk.positions[:, [walk.labels.index(k) for k in labelled.labels]],
@@ -259,3 +261,114 @@ def test_bad_input():
         label_static(MODEL, tracks, marker_groups={"RASI": "blue"})
     with pytest.raises(LabellingError, match="horizontal"):
         label_static(MODEL, tracks, forward=(0.0, 0.0, 1.0))
+
+
+def _wrong_labels(labeller, scene, tol=0.01):
+    """Labels whose static point is not that marker's (within `tol` metres of another's)."""
+    truth = scene.positions.mean(axis=0)
+    out = []
+    for k, lab in enumerate(labeller.labels):
+        if lab in scene.labels and np.isfinite(labeller.reference[k, 0]):
+            d = np.linalg.norm(truth - labeller.reference[k], axis=1)
+            if scene.labels[d.argmin()] != lab or d.min() > tol:
+                out.append(lab)
+    return out
+
+
+def _static_far(seed, sd, turn):
+    scene = S.sphere_scene(static=True, frames=10, height=1.75, placement_sd=sd, plate_turn_deg=turn, seed=seed)
+    pts, _ = _observe(scene, seed, False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)            # doubtful labellings are warned of
+        return scene, label_static(MODEL, link_tracks(pts))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_markers_far_from_the_template(seed):
+    """Landmarks 1.5 cm and plates 3 cm and 15 degrees off the template's sites (random, per
+    subject): every marker labelled right, and the labelling sure of itself (measured: 58 of 60
+    subjects right and sure, one right but doubtful, one wrong and reported doubtful)."""
+    scene, labeller = _static_far(seed, 0.015, 15.0)
+    assert _wrong_labels(labeller, scene) == [] and labeller.missing == ()
+    q = labeller.quality
+    assert q.sure and q.source == "template" and set(q.landmark_rms) == set(MODEL.segments)
+    assert max(q.landmark_rms.values()) < 0.03                 # m (the limit of a sure labelling)
+    assert min(q.margin.values()) > 0.005 and set(q.margin) <= set(labeller.labels)
+    assert max(abs(v) for v in q.static_angles.values()) < 60.0
+    assert "within" in q.summary() and q.as_dict()["sure"] is True
+
+
+def test_wrong_static_labels_are_reported():
+    """Landmarks 2.5 cm and plates 5 cm and 25 degrees off the template's sites: some subjects
+    are labelled wrongly, and each of those is reported doubtful, with a warning (measured: 10
+    of 20 wrong, all doubtful; 7 of the 10 right ones doubtful as well)."""
+    wrong = 0
+    for seed in (1, 3, 8, 9):                                  # subjects the template misses
+        scene, labeller = _static_far(seed, 0.025, 25.0)
+        if _wrong_labels(labeller, scene):
+            wrong += 1
+            assert not labeller.quality.sure, seed
+            assert "Doubtful" in labeller.quality.summary() and "hand" in labeller.quality.summary()
+    assert wrong >= 3
+    scene = S.sphere_scene(static=True, frames=10, height=1.75, placement_sd=0.025, plate_turn_deg=25.0, seed=3)
+    pts, _ = _observe(scene, 3, False)
+    with pytest.warns(UserWarning, match="Doubtful"):
+        label_static(MODEL, link_tracks(pts))
+
+
+def test_a_wrong_static_label_is_suspected_in_the_walking_trial():
+    """A subject whose static trial the template labels wrongly (landmarks 2.5 cm off): in the
+    walking trial the wrongly labelled marker rides on its segment unlabelled, while its label
+    is rarely found, and the report names the label."""
+    kw = dict(height=1.75, placement_sd=0.025, plate_turn_deg=25.0, seed=1)
+    scene, labeller = _static_far(1, 0.025, 25.0)
+    wrong = _wrong_labels(labeller, scene)
+    assert wrong
+    walk = S.sphere_scene(frames=100, **kw)
+    pts, _ = _observe(walk, 101, False)
+    worn = [k for k in labeller.labels if k in walk.labels]
+    with pytest.warns(UserWarning, match="static trial may have"):
+        traj, report = label_trial(labeller, link_tracks(pts), rate=walk.rate, labels=worn)
+    assert report.suspect and set(report.suspect) <= set(wrong)   # measured: RGTR (wrong: RGTR)
+    assert "static trial" in next(iter(report.suspect.values()))
+    assert report.as_dict()["suspect"] == dict(report.suspect)
+
+
+def test_tags_mixed_with_spheres():
+    """Cluster plates of ArUco tags (labelled by their ids, given as fixed) and spheres on the
+    landmarks: the spheres are labelled from the template and the tags' places, in the static and
+    the walking trial (tags lost in 10 % of the frames)."""
+    from synthetic_images.subject import CLUSTERS
+
+    plates = [lab for labs in CLUSTERS.values() for lab in labs]
+    kw = _subject(1)
+    scene = S.sphere_scene(static=True, frames=10, **kw)
+    pts, _ = _observe(scene, 1, False, drop=plates)
+    tags = {lab: scene.positions[:, scene.labels.index(lab)].mean(axis=0) for lab in plates}
+    labeller = label_static(MODEL, link_tracks(pts), fixed=tags)
+    assert labeller.fixed == tuple(plates) and labeller.missing == () and labeller.quality.sure
+    assert _wrong_labels(labeller, scene, tol=0.003) == []
+    walk = S.sphere_scene(frames=100, **kw)
+    wp, ids = _observe(walk, 101, False, drop=plates)
+    rng = np.random.default_rng(1)
+    seen = rng.random((walk.n_frames, 1)) >= 0.1
+    fixed = MarkerTrajectories(plates, walk.rate, np.stack(
+        [np.where(seen, walk.positions[:, walk.labels.index(lab)], np.nan) for lab in plates], axis=1))
+    worn = [k for k in labeller.labels if k in walk.labels]
+    traj, report = label_trial(labeller, link_tracks(wp), rate=walk.rate, labels=worn, fixed=fixed)
+    np.testing.assert_array_equal(traj.select(plates).positions, fixed.positions)   # the tags as given
+    spheres = traj.select([k for k in worn if k not in plates])
+    right, wrong = _right_and_wrong(spheres, walk)
+    runs = gap_runs(wrong)
+    assert not len(runs[0]) or (runs[2] - runs[1]).max() <= 2
+    assert report.n_samples == len(wp) and report.labelled_fraction >= 0.995
+    with pytest.raises(LabellingError, match="fixed"):
+        label_trial(labeller, link_tracks(wp), rate=walk.rate, fixed=[1, 2])
+
+
+def test_static_quality_of_hand_labels():
+    scene, tracks, _ = _static(0)
+    frame0 = {lab: scene.positions[0, k] for k, lab in enumerate(scene.labels)}
+    by_hand = label_static(MODEL, tracks, hand_labels=frame0, extra_segments={"RGTR": "thigh_r", "LGTR": "thigh_l"})
+    assert by_hand.quality == StaticQuality("hand_labels") and by_hand.quality.sure
+    assert "hand" in by_hand.quality.summary()

@@ -13,7 +13,9 @@ from capture.segment_fit import (
     consistent_poses,
     match_segment,
     prediction_spread,
+    refine_assignment,
     rigid_fits,
+    segment_residuals,
 )
 from kinematics.frames import fit_pose
 
@@ -143,3 +145,59 @@ def test_a_plate_of_four_spheres_fits_a_three_sphere_plate_twice():
     expected = apply(T, ref) + rng.normal(0, 0.02, (3, 3))    # a template 2 cm off
     fit = match_segment(ref, plate, gate=0.01, prior=expected)
     np.testing.assert_array_equal(fit.cols[np.argsort(fit.rows)], [0, 1, 2])
+
+
+def test_weighted_rigid_fits_agree_with_duplicated_markers():
+    """Weight 2 on a marker is the same fit as that marker given twice."""
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(5, 3)) * 0.1
+    obs = apply(_pose(rng), ref) + rng.normal(0, 5e-3, (5, 3))
+    w = np.array([2.0, 1.0, 1.0, 1.0, 1.0])
+    twice = rigid_fits(np.r_[ref, ref[:1]], np.r_[obs, obs[:1]])
+    np.testing.assert_allclose(rigid_fits(ref, obs, w), twice, atol=1e-12)
+    assert np.isnan(rigid_fits(ref, obs, [1.0, 1.0, 0.0, 0.0, 0.0])[0, 0])   # 2 markers weighed in
+
+
+def _two_segments(rng, offset=0.01):
+    """Two 4-marker segments 8 cm apart and their points, each marker `offset` off its reference
+    site at random; the reference is where the template puts the markers."""
+    a = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.0], [0.0, 0.09, 0.0], [0.05, 0.04, 0.07]])
+    ref = np.r_[a, a + [0.0, 0.0, -0.08] + [[0.01, 0.0, 0.0]]]
+    pts = ref + rng.normal(0, offset, ref.shape)
+    return ref, {"upper": np.arange(4), "lower": np.arange(4, 8)}, pts
+
+
+def test_refine_assignment_undoes_swaps_and_fills_gaps():
+    """A marker given its neighbour's point (and one given none) is put right: the assignment
+    with every marker at its own point is the cheapest, and each label's margin says how much."""
+    rng = np.random.default_rng(4)
+    ref, segments, pts = _two_segments(rng)
+    right = np.arange(8)
+    wrong = right.copy()
+    wrong[[1, 5]] = wrong[[5, 1]]               # two markers of different segments swapped
+    wrong[3] = -1                               # a marker without its point
+    point, margin = refine_assignment(ref, segments, pts, wrong)
+    np.testing.assert_array_equal(point, right)
+    assert np.all(margin > 0.01)                # metres: every other point fits worse
+    again, _ = refine_assignment(ref, segments, pts, right)
+    np.testing.assert_array_equal(again, right)
+    held, _ = refine_assignment(ref, segments, pts, wrong, fixed=[1, 5])
+    np.testing.assert_array_equal(held[[1, 5]], wrong[[1, 5]])   # held markers keep their points
+    dist, pred = segment_residuals(ref, segments, pts, right)
+    assert np.all(dist < 0.04) and np.isfinite(pred).all()
+    d_wrong, _ = segment_residuals(ref, segments, pts, wrong)
+    assert np.isnan(d_wrong[3]) and d_wrong[[1, 5]].min() > 0.03
+
+
+def test_refine_assignment_places_a_segment_anew():
+    """A segment assigned one marker out of step (each marker its neighbour's point, a cycle no
+    single swap undoes) is placed again as a whole."""
+    rng = np.random.default_rng(5)
+    ref, segments, pts = _two_segments(rng, offset=0.005)
+    cycled = np.arange(8)
+    cycled[4:] = [5, 6, 7, 4]
+    point, _ = refine_assignment(ref, segments, pts, cycled)
+    np.testing.assert_array_equal(point, np.arange(8))
+    groups = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    point, _ = refine_assignment(ref, segments, pts, cycled, ref_group=groups, pt_group=groups)
+    np.testing.assert_array_equal(point, np.arange(8))
