@@ -66,6 +66,7 @@ __all__ = [
     "Blobs",
     "correct_sphere_centres",
     "detect_blobs",
+    "detect_trial_blobs",
 ]
 
 
@@ -529,3 +530,134 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
         c = np.where(np.isfinite(corrected), corrected, c)
     return Blobs(c, _cat(radii, (0,)), a, _cat(group, (0,), np.int64), _cat(was_split, (0,), bool),
                  tuple(ranges), rejected)
+
+
+# --------------------------------------------------------------------------- whole trials
+
+BLOB_CACHE_VERSION = 1
+
+
+def _camera_meta(camera) -> object:
+    if camera is None:
+        return None
+    return {"matrix": np.asarray(camera.matrix).tolist(), "distortion": np.asarray(camera.distortion).tolist(),
+            "rotation": np.asarray(camera.rotation).tolist(), "translation": np.asarray(camera.translation).tolist(),
+            "model": getattr(camera, "model", None)}
+
+
+def _blob_meta(source, offset: int, n: int, camera, ranges, options) -> str:
+    import json
+    from dataclasses import asdict
+
+    return json.dumps({"version": BLOB_CACHE_VERSION, "source": source.fingerprint(), "offset": int(offset),
+                       "n_frames": int(n), "camera": _camera_meta(camera),
+                       "groups": {k: asdict(v) for k, v in ranges.items()}, "options": dict(options)},
+                      sort_keys=True, default=str)
+
+
+def _camera_blob_table(task) -> tuple[str, dict]:
+    """One camera's blobs over frames offset .. offset + n of its source (a worker's task)."""
+    name, source, offset, n, camera, ranges, options = task
+    cv2.setNumThreads(1)
+    found = [detect_blobs(frame, ranges, camera=camera, **options) for frame in source.frames(offset, offset + n)]
+    if len(found) != n:
+        raise BlobError(f"Camera {name!r}: read {len(found)} frames of {source.path}, expected {n}.")
+    t = BlobTable.from_frames(found, tuple(ranges))
+    return name, {"frame": t.frame, "centres": t.centres, "group": t.group, "radii": t.radii}
+
+
+def detect_trial_blobs(sources, groups: Sequence[str] | Mapping[str, ColourRange], *, cameras=None,
+                       out=None, n_workers: int | None = None, progress: bool = False, force: bool = False,
+                       **options) -> list[BlobTable]:
+    """The sphere blobs of every frame of every camera of a trial.
+
+    Parameters
+    ----------
+    sources : MultiCameraSource, or mapping camera name -> video file / image folder
+        The trial's cameras, frame-synchronised, in order.
+    groups : sequence of names or mapping name -> ColourRange
+        Colour groups (as :func:`detect_blobs`).
+    cameras : CameraRig or mapping name -> Camera, optional
+        Each camera's model, for the sphere-centre correction (:func:`correct_sphere_centres`).
+    out : path, optional
+        A trial's output folder: each camera's blobs are cached in
+        ``out/detections/<camera>.blobs.npz`` (atomically), with what they depend on (the
+        recording's size and modification time, the camera model, the colour ranges, the
+        options); a rerun with the same reads the cache.
+    n_workers : int, optional
+        Worker processes, one camera each (default: all cores; 1 = this process).
+    progress : bool
+        A progress bar (per camera).
+    force : bool
+        Detect again, ignoring the cache.
+    **options
+        Keywords of :func:`detect_blobs` (``min_area``, ``max_area``, ``min_circularity``, ``split``).
+
+    Returns
+    -------
+    list of BlobTable
+        One per camera, in the order of `sources`.
+    """
+    import os
+    from pathlib import Path
+
+    from capture.sources import MultiCameraSource
+    from capture.workers import run_pooled
+    from kinematics.files import atomic_write
+
+    multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
+    ranges = _resolve_groups(groups)
+    n = len(multi)
+    names = multi.names
+
+    def camera_of(name):
+        if cameras is None:
+            return None
+        try:
+            return cameras[name]
+        except (KeyError, IndexError, TypeError):
+            raise BlobError(f"No camera model for camera {name!r} in `cameras`.") from None
+
+    tasks, meta, tables = [], {}, {}
+    cache = Path(out) / "detections" if out is not None else None
+    for name in names:
+        cam = camera_of(name)
+        meta[name] = _blob_meta(multi[name], multi.offsets[name], n, cam, ranges, options)
+        path = cache / f"{name}.blobs.npz" if cache is not None else None
+        if path is not None and path.is_file() and not force:
+            try:
+                with np.load(path) as z:
+                    if str(z["meta"]) == meta[name]:
+                        tables[name] = {k: z[k] for k in ("frame", "centres", "group", "radii")}
+                        continue
+            except (OSError, ValueError, KeyError):
+                pass
+        tasks.append((name, multi[name], multi.offsets[name], n, cam, ranges, dict(options)))
+    bar = None
+    if progress and tasks:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc="detecting spheres", unit="camera", leave=False)
+
+    def keep(result):
+        name, arrays = result
+        tables[name] = arrays
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+            atomic_write(cache / f"{name}.blobs.npz",
+                         lambda tmp: np.savez_compressed(tmp, meta=np.array(meta[name]), **arrays))
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
+        if workers == 1 or len(tasks) <= 1:
+            for task in tasks:
+                keep(_camera_blob_table(task))
+        else:
+            run_pooled(min(workers, len(tasks)), _camera_blob_table, tasks, keep)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [BlobTable(tables[k]["frame"], tables[k]["centres"], tables[k]["group"], tables[k]["radii"],
+                      tuple(ranges), n) for k in names]

@@ -18,6 +18,9 @@ systems call reconstruction; Hartley & Zisserman 2004, ch. 9-12):
 3. **Triangulation** of every candidate set at once with :func:`capture.triangulation.triangulate`
    (DLT + Gauss-Newton, outlying views dropped); sets whose reprojection error exceeds
    ``max_error_px`` are discarded.
+   With the spheres' size known, a set whose blob in some view is not the size of the sphere at
+   the set's depth is discarded (a sliver of a sphere peeking out behind a limb has its centre
+   pixels off; a nearer or farther marker's blob is another size).
 4. **Consistent assignment.** Candidates compete for blobs: each blob is used by at most one
    point. They are ranked by number of views (more first), then by the number of other
    candidates they share a blob with (fewer first: a wrong match between two markers' blobs
@@ -350,6 +353,22 @@ def _residual_m(rig, used: np.ndarray, view_error: np.ndarray, points: np.ndarra
         return np.where(n > 0, np.sqrt(out2 / n), np.nan)
 
 
+def _sizes_agree(rig, blobs, views: np.ndarray, points: np.ndarray, radius: float, tolerance: float) -> np.ndarray:
+    """(n,) whether every view of each candidate has the blob radius of a sphere of `radius`
+    metres at the candidate's depth (a blob without a radius agrees)."""
+    ok = np.ones(len(views), bool)
+    lo, hi = 1.0 - tolerance, 1.0 / (1.0 - tolerance)
+    for c, (cam, t) in enumerate(zip(rig, blobs)):
+        has = views[:, c] >= 0
+        if not has.any():
+            continue
+        z = points[has] @ cam.rotation_matrix[2] + cam.translation[2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = t.radii[views[has, c]] / (_focal(cam) * radius / z)
+        ok[np.flatnonzero(has)[(ratio < lo) | (ratio > hi)]] = False      # NaN ratios pass
+    return ok
+
+
 def _check_inputs(rig, blobs, epipolar_px, support_px, max_error_px, min_cameras) -> None:
     if not isinstance(rig, CameraRig):
         raise CorrespondenceError(f"Expected `rig` to be a CameraRig, got {type(rig).__name__}. "
@@ -374,8 +393,8 @@ def _check_inputs(rig, blobs, epipolar_px, support_px, max_error_px, min_cameras
 
 def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_px: float = 2.0,
                        support_px: float = 2.5, max_error_px: float = 1.5, outlier_px: float = 1.5,
-                       min_cameras: int = 2, pixel_noise: float = 0.3,
-                       chunk_frames: int = 128) -> FramePoints:
+                       min_cameras: int = 2, pixel_noise: float = 0.3, sphere_radius: float | None = None,
+                       size_tolerance: float = 0.2, chunk_frames: int = 128) -> FramePoints:
     """Unlabelled 3D points of every frame from the blobs of identical markers.
 
     Parameters
@@ -397,6 +416,14 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
         Fewest views of a point (2 or more).
     pixel_noise : float
         Standard deviation of the blob centres, pixels (for the triangulation's covariance).
+    sphere_radius : float, optional
+        The spheres' radius, metres: a candidate with a view whose blob radius is not that of
+        the sphere at the candidate's depth (``f radius / z``, within `size_tolerance`, as a
+        fraction) is refused: the blob is a sliver of a sphere hidden behind a limb (its centre
+        pixels off) or another marker's. Blobs without a radius (NaN) are not checked.
+    size_tolerance : float
+        Blob radii from ``(1 - size_tolerance)`` to ``1 / (1 - size_tolerance)`` of the
+        sphere's are accepted.
     chunk_frames : int
         Frames handled together (bounds the memory of the all-pairs step).
 
@@ -435,6 +462,8 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
     views = np.where(tri.used.T, views, -1)
     ok = np.isfinite(tri.points[:, 0]) & (tri.reprojection_error <= max_error_px) & \
         (tri.n_cameras >= min_cameras)
+    if sphere_radius is not None:
+        ok &= _sizes_agree(rig, blobs, views, tri.points, float(sphere_radius), float(size_tolerance))
     # rank: more views, fewer competitors (among the candidates that are not fallbacks), smaller
     # error; the fallbacks after all others, for the blobs no other candidate took
     gid = np.where(views >= 0, views + offsets[:C], offsets[-1])

@@ -81,6 +81,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -248,6 +249,45 @@ class CalibratedLabeller:
     def missing(self) -> tuple[str, ...]:
         """Labels not found in the static trial."""
         return tuple(lab for lab, ok in zip(self.labels, np.isfinite(self.reference[:, 0])) if not ok)
+
+    def save(self, path) -> Path:
+        """Write it as JSON (atomically; reference in lab metres, null where not found)."""
+        import json
+
+        from kinematics.files import atomic_write_text
+
+        q = self.quality
+        doc = {"format": 1, "labels": list(self.labels), "segment_names": list(self.segment_names),
+               "segment_of": self.segment_of.tolist(), "parent": list(self.parent), "pivot": list(self.pivot),
+               "reference": [None if not np.isfinite(r[0]) else r.tolist() for r in self.reference],
+               "group": self.group.tolist(), "groups": list(self.groups), "forward": self.forward.tolist(),
+               "static_rms": dict(self.static_rms), "fixed": list(self.fixed),
+               "quality": None if q is None else {
+                   "source": q.source, "landmark_rms": dict(q.landmark_rms),
+                   "worst": {k: list(v) for k, v in q.worst.items()}, "margin": dict(q.margin),
+                   "static_angles": {k: (v if np.isfinite(v) else None) for k, v in q.static_angles.items()},
+                   "doubtful": list(q.doubtful)}}
+        return atomic_write_text(Path(path), json.dumps(doc, indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path) -> CalibratedLabeller:
+        """Read what :meth:`save` wrote."""
+        import json
+
+        try:
+            d = json.loads(Path(path).read_text(encoding="utf-8"))
+            ref = np.array([[np.nan] * 3 if r is None else r for r in d["reference"]], float).reshape(-1, 3)
+            q = d.get("quality")
+            quality = None if q is None else StaticQuality(
+                q["source"], q["landmark_rms"], {k: tuple(v) for k, v in q["worst"].items()}, q["margin"],
+                {k: (np.nan if v is None else v) for k, v in q["static_angles"].items()}, tuple(q["doubtful"]))
+            return cls(tuple(d["labels"]), tuple(d["segment_names"]), np.array(d["segment_of"], np.int64),
+                       tuple(d["parent"]), tuple(d["pivot"]), ref, np.array(d["group"], np.int64),
+                       tuple(d["groups"]), np.array(d["forward"], float), d["static_rms"], quality,
+                       tuple(d["fixed"]))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise LabellingError(f"Cannot read the static labelling {path}: {exc}. Likely fix: track the "
+                                 "static trial again (it writes this file).") from None
 
 
 @dataclass(frozen=True)
@@ -818,9 +858,12 @@ def _suspects(labeller: CalibratedLabeller, P: np.ndarray, T: Mapping[str, np.nd
     return out
 
 
-def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, rate: float, worn, n_fixed: int):
-    """MarkerTrajectories (labels then *0, *1, ...) and the LabellingReport of a labelled trial
-    (the last `n_fixed` tracks are the fixed markers', not counted in the report)."""
+def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, rate: float, worn, n_fixed: int,
+              origin: np.ndarray):
+    """MarkerTrajectories (labels then *0, *1, ...), the LabellingReport of a labelled trial
+    (the last `n_fixed` tracks are the fixed markers', not counted in the report), and the row
+    of the caller's points of each sample (`origin`: row of each of `tracks`' points, -1 for a
+    fixed marker's)."""
     pts = tracks.points
     F, L = tracks.n_frames, len(labeller.labels)
     lab = st.point_labels()
@@ -839,6 +882,8 @@ def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, 
     P[st.frame, col] = st.X
     R[st.frame, col] = res
     N[st.frame, col] = ncam
+    rows = np.full((F, n_cols), -1, np.int64)
+    rows[st.frame, col] = origin[st.rows]
     names = list(labeller.labels) + [f"*{k}" for k in range(len(un_pieces))]
     traj = MarkerTrajectories(names, rate, P, residuals=R, n_cameras=N)
     spheres = tracks.track[st.rows] < tracks.n_tracks - n_fixed
@@ -852,17 +897,18 @@ def _assemble(labeller: CalibratedLabeller, tracks: Tracks, st: TrialLabelling, 
                       "trial's labels, or label one static frame by hand (hand_labels).", stacklevel=3)
     report = LabellingReport(n, float((lab[spheres] >= 0).mean()) if n else 0.0, st.swaps,
                              int((lab[spheres] < 0).sum()), len(un_pieces), st.seeds, coverage, suspect)
-    return traj, report
+    return traj, report, rows
 
 
 def _with_fixed(tracks: Tracks, fixed, labeller: CalibratedLabeller):
     """`tracks` with one more track per marker of `fixed` (label -> (F, 3) lab metres) in the
-    FIXED_GROUP colour group, and the labels of those tracks (label row per new track)."""
+    FIXED_GROUP colour group, the labels of those tracks (label row per new track), and the row
+    in `tracks` of each point (-1 for the new ones)."""
     pts = tracks.points
     F = tracks.n_frames
     labs = [k for k in fixed if k in labeller.labels]
     if not labs:
-        return tracks, []
+        return tracks, [], np.arange(len(pts))
     groups = tuple(pts.groups) + (() if FIXED_GROUP in pts.groups else (FIXED_GROUP,))
     g = groups.index(FIXED_GROUP)
     frames, xyz, track = [pts.frame], [pts.points], [tracks.track]
@@ -888,12 +934,13 @@ def _with_fixed(tracks: Tracks, fixed, labeller: CalibratedLabeller):
     out = Tracks(points, new_track, cat([tracks.start, starts]).astype(np.int64),
                  cat([tracks.stop, stops]).astype(np.int64), cat([tracks.length, [len(f) for f in frames[1:]]]),
                  cat([tracks.group, np.full(len(labs), g)]).astype(np.int64), tracks.n_split)
-    return out, [labeller.labels.index(k) for k in labs]
+    origin = cat([np.arange(len(pts)), np.full(n_new, -1)])[order]
+    return out, [labeller.labels.index(k) for k in labs], origin
 
 
 def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
                 labels: Sequence[str] | None = None, fixed=None, gate: float = 0.015, max_seeds: int = 20,
-                max_rounds: int = 30) -> tuple[MarkerTrajectories, LabellingReport]:
+                max_rounds: int = 30, with_rows: bool = False):
     """Label a trial's tracks with the subject's geometry from :func:`label_static`.
 
     Parameters
@@ -919,6 +966,8 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
         Frames in which segments may be searched from scratch.
     max_rounds : int
         Propagation rounds after each seed.
+    with_rows : bool
+        Also return which reconstructed point each sample is.
 
     Returns
     -------
@@ -926,6 +975,9 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
         One column per label of `labeller` (NaN where absent), then the unlabelled tracks
         ``*0``, ``*1``, ...; lab metres, residuals (metres) and camera counts of each sample.
     report : LabellingReport
+    rows : ndarray of int of shape (n_frames, n_columns)
+        Only with ``with_rows=True``: the row of ``tracks.points`` of each sample (-1 for none,
+        and for the samples of `fixed`).
     """
     if not isinstance(labeller, CalibratedLabeller):
         raise LabellingError(f"Expected a CalibratedLabeller (from label_static), got {type(labeller).__name__}.")
@@ -945,7 +997,7 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
         else:
             raise LabellingError(f"Expected `fixed` as MarkerTrajectories or a mapping label -> (n_frames, 3), "
                                  f"got {type(fixed).__name__}.")
-    tracks, fixed_rows = _with_fixed(tracks, given, labeller)
+    tracks, fixed_rows, origin = _with_fixed(tracks, given, labeller)
     names = tracks.points.groups
     lgroup = np.array([names.index(labeller.groups[g]) if g >= 0 and labeller.groups[g] in names else -1
                        for g in labeller.group], np.int64)
@@ -964,4 +1016,5 @@ def label_trial(labeller: CalibratedLabeller, tracks: Tracks, *, rate: float,
     locked = {tracks.n_tracks - n_fixed + j: r for j, r in enumerate(fixed_rows)}
     st = TrialLabelling(ref, segments, parent, pivot, lgroup, tracks, gate, locked=locked)
     st.run(max_rounds=int(max_rounds), max_seeds=int(max_seeds))
-    return _assemble(labeller, tracks, st, rate, np.isfinite(ref[:, 0]), n_fixed)
+    traj, report, rows = _assemble(labeller, tracks, st, rate, np.isfinite(ref[:, 0]), n_fixed, origin)
+    return (traj, report, rows) if with_rows else (traj, report)

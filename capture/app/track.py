@@ -6,7 +6,9 @@
 rigid-body fill inside each tag and cluster) and a zero-lag low-pass
 (:func:`capture.filtering.lowpass`) -> ``<trial>/markers.c3d``, ``.trc`` (millimetres),
 ``.csv`` (metres), ``<trial>/summary.json`` (markers found per frame, residuals, gaps),
-``<trial>/tracking.npz``, ``<trial>/marker_quality.png``, ``<trial>/reprojection.png``.
+``<trial>/tracking.npz``, ``<trial>/marker_quality.png``, ``<trial>/reprojection.png``. A session
+of identical spheres (``markers.kind = "spheres"``) is detected, reconstructed and labelled by
+:func:`capture.app.track_spheres.track_spheres` instead, into the same files.
 
 Units: lab metres inside (docs/conventions.md), millimetres in C3D/TRC; NaN = missing.
 """
@@ -233,6 +235,11 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     PipelineError
         No marker was triangulated in any frame.
     """
+    if session.marker_kind == "spheres":                 # identical spheres: detected, then labelled
+        from capture.app.track_spheres import track_spheres
+
+        return track_spheres(session, trial, rig, progress=progress, force=force, cache=cache,
+                             calibration_file=calibration_file)
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.detect_trial import detect_trial
 

@@ -125,6 +125,28 @@ def test_a_marker_behind_another_is_found_from_its_other_views():
     np.testing.assert_array_equal(np.sort(got.n_views), [2, 4])
 
 
+def test_a_sliver_of_a_hidden_sphere_is_not_a_view():
+    """A sphere seen whole by cameras 0 and 1, and by camera 2 only as a sliver past the limb
+    hiding it (a blob a third of its size, 2 px off its centre): with the spheres' radius known
+    the sliver is refused, and the point is the two whole views'."""
+    rig = S.rig()
+    A = np.array([0.3, -0.2, 1.0])
+    radius = 0.0125
+    tables = []
+    for c, cam in enumerate(rig):
+        z = A @ cam.rotation_matrix[2] + cam.translation[2]
+        r_px = 0.5 * (cam.matrix[0, 0] + cam.matrix[1, 1]) * radius / z
+        uv = cam.project(A[None]) + ([[2.0, 0.0]] if c == 2 else 0.0)
+        tables.append(BlobTable(np.zeros(1, np.int64), uv, radii=np.array([r_px / 3 if c == 2 else r_px]),
+                                n_frames=1) if c < 3 else BlobTable(np.zeros(0, np.int64), np.zeros((0, 2)),
+                                                                    n_frames=1))
+    loose = reconstruct_frames(rig, tables)
+    sized = reconstruct_frames(rig, tables, sphere_radius=radius)
+    assert loose.n_views[0] == 3 and np.linalg.norm(loose.points[0] - A) > 1e-3    # pulled by the sliver
+    assert sized.n_views[0] == 2 and np.linalg.norm(sized.points[0] - A) < 1e-6
+    np.testing.assert_array_equal(sized.views[0] >= 0, [True, True, False, False])
+
+
 def test_residuals_are_ray_distances():
     scene, rig, tables, ids, pts = _forty(0)
     k = np.argmax(pts.n_views)
