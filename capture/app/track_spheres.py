@@ -146,7 +146,6 @@ def _tags(session, trial: str, rig, *, progress: bool, force: bool):
 
 def _labeller(session, rig, model, static_tracks, tag_traj, *, progress: bool):
     """Label the static trial: the subject's marker geometry (CalibratedLabeller)."""
-    from capture.app.joint_kinematics import read_markers
     from capture.labelling import label_static
 
     spheres = session.spheres
@@ -157,7 +156,10 @@ def _labeller(session, rig, model, static_tracks, tag_traj, *, progress: bool):
         fixed = tag_traj.select(centres)
     hand = None
     if spheres.hand_labels is not None:
-        hand = read_markers(spheres.hand_labels)
+        path = spheres.hand_labels
+        read = {".c3d": MarkerTrajectories.from_c3d, ".trc": MarkerTrajectories.from_trc}.get(
+            path.suffix.lower(), MarkerTrajectories.from_csv)
+        hand = read(path)
         log.info("track %s: labelled from %s (hand labels)", session.static_trial, spheres.hand_labels)
         return label_static(model, static_tracks, hand_labels=hand, marker_groups=groups, fixed=fixed,
                             extra_segments=_extra_segments(model))
