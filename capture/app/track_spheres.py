@@ -20,7 +20,7 @@
    centres are held labelled and pose their segments for the spheres.
 4. **Trajectories**: labelled spheres, the tags' points, and the unlabelled trajectories
    ``*0``, ``*1``, ... (as Vicon writes them) go through the gap filling and low-pass filter of
-   a tag session (:func:`capture.app.track.process_markers`) into the same files:
+   a tag session (:func:`capture.app.marker_processing.process_markers`) into the same files:
    ``<trial>/markers.c3d``, ``.trc``, ``.csv``, ``summary.json`` (with a ``labelling`` part:
    :class:`capture.labelling.LabellingReport`, and for the static trial the
    :class:`~capture.labelling.StaticQuality`), ``tracking.npz``, ``marker_quality.png``,
@@ -129,7 +129,7 @@ def _tags(session, trial: str, rig, *, progress: bool, force: bool):
     """The tags of a sphere session with tags: their points (centres and corners) as
     MarkerTrajectories (residuals, camera counts) and the triangulation (for view errors), or
     (None, None) without tags."""
-    from capture.app.track import _residual_m, _triangulate_frames
+    from capture.app.marker_processing import residual_m, triangulate_frames
     from capture.detect_trial import detect_trial
 
     tags = session.worn(session.marker_set, trial)
@@ -138,8 +138,8 @@ def _tags(session, trial: str, rig, *, progress: bool, force: bool):
     det = detect_trial(session.trial_sources(trial), tags, session.dictionary, out=session.output / trial,
                        cameras=rig, progress=progress, n_workers=session.processing.workers, force=force)
     cam_rig = rig if list(rig.names) == list(det.cameras) else type(rig)([rig[c] for c in det.cameras])
-    tri = _triangulate_frames(cam_rig, det.observations, session.processing.min_cameras, progress=progress)
-    traj = MarkerTrajectories(det.labels, session.rate, tri.points, residuals=_residual_m(cam_rig, tri, tri.points),
+    tri = triangulate_frames(cam_rig, det.observations, session.processing.min_cameras, progress=progress)
+    traj = MarkerTrajectories(det.labels, session.rate, tri.points, residuals=residual_m(cam_rig, tri, tri.points),
                               n_cameras=tri.n_cameras)
     return traj, tri
 
@@ -254,8 +254,13 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     PipelineError
         Nothing was reconstructed, or a dynamic trial is tracked before the static one.
     """
+    from capture.app.marker_processing import (
+        marker_summary,
+        process_markers,
+        read_tracked,
+        tag_groups,
+    )
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
-    from capture.app.track import _read_tracked, _tag_groups, marker_summary, process_markers
     from capture.labelling import CalibratedLabeller, label_trial
 
     out = session.output / trial
@@ -278,7 +283,7 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
         log.info("track %s: up to date", trial)
-        return _read_tracked(out)
+        return read_tracked(out)
 
     t0 = time.perf_counter()
     proc = session.processing
@@ -323,7 +328,7 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     sphere_rows = rows[:, [labelled.labels.index(k) for k in keep]]
     raw = spheres if tag_traj is None else _join(tag_traj, spheres)
     measured = np.isfinite(raw.positions[..., 0])
-    traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff, rigid_groups=_tag_groups(session, raw.labels))
+    traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff, rigid_groups=tag_groups(session, raw.labels))
     written += [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
     view_error = _view_errors(rig, tables, tracks, sphere_rows)
     if tag_tri is not None:                                  # the tags' columns come first
