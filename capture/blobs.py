@@ -30,6 +30,16 @@ Centres
   centre back along the radial direction. The shift grows with the sphere's angular size and
   its distance from the image centre: about 0.01 px for a 25 mm sphere 4 m away at the image
   edge, 0.1-0.3 px at 1 m.
+- **Outline.** A group's pixels (an HSV range) give a blob; its outline is then where the
+  pixels are at least half marker colour (unmixed as above): the colour mask's outline is
+  blocky where colour is sampled coarser than the image (video's 4:2:0 chroma), the pixels'
+  colours are not.
+- **Chroma.** Video stores colour at half the resolution of brightness (4:2:0, ITU-R BT.601)
+  and decoders upsample it in blocks, so the outline of a red or blue sphere, whose contrast
+  is mostly colour, is blocky and fails the roundness test. A saturated group (its range's
+  saturation starts above 0) is found, outlined and centred in the image with its chroma
+  (YCrCb Cr and Cb) smoothed by a Gaussian of :data:`CHROMA_SIGMA` px, the brightness
+  untouched; white and bright groups use the image as it is.
 - **Merged blobs** (two spheres touching or overlapping in the image, one behind the other)
   are not round. A blob below ``min_circularity`` is split when its outline has exactly two
   concavities deep enough (``cv2.convexityDefects``): the outline is cut there and a circle is
@@ -37,6 +47,8 @@ Centres
   sphere's silhouette, so its circle's centre is that sphere's image centre whichever sphere
   is in front. A blob that cannot be split so (three or more spheres, arcs that are not
   circular, a smear) is rejected: a marker missed in one view costs less than a false centre.
+  So is a sphere partly hidden by a limb or a plate, whose outline is the occluder's edge
+  there: a chord inside the circle fitted to the outline.
 
 References: Kasa I (1976) A circle fitting procedure and its error analysis, IEEE Trans.
 Instrum. Meas. 25:8-14. Hartley R, Zisserman A (2004) Multiple View Geometry, 2nd ed.
@@ -78,6 +90,10 @@ class BlobError(MarkerlabError):
 #: ``white`` (unsaturated and light: white spheres under room light, their shaded side
 #: included, against a darker background) and ``bright`` (any colour, very bright:
 #: retro-reflective spheres under ring lights, on a dark image).
+#: Gaussian sigma (px) of the chroma smoothing of saturated groups (module docstring): the
+#: 2 x 2 blocks of 4:2:0 chroma blend into a round outline.
+CHROMA_SIGMA = 0.8
+
 SPHERE_COLOURS: dict[str, ColourRange] = {
     **DEFAULT_COLOURS,
     "white": ColourRange((0, 180), (0, 60), (110, 255)),
@@ -362,10 +378,13 @@ def _fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
     return centre + m, r, float(np.sqrt(np.mean(res ** 2)))
 
 
-def _round_enough(rms: float, radius: float) -> bool:
-    """Whether an outline's circle-fit residual (px) is that of one digital disc of `radius`
-    (about 0.2-0.3 px from pixel quantisation; two merged discs give 0.7 px and more)."""
-    return rms <= 0.4 + 0.03 * radius
+def _round_enough(rms: float, inward: float, radius: float) -> bool:
+    """Whether an outline's circle-fit residuals (px: RMS, and the farthest inside the circle)
+    are those of one digital disc of `radius`: about 0.2-0.3 px RMS and 0.7 px inside from
+    pixel quantisation. Two merged discs give 0.7 px RMS and more; a disc with a part hidden
+    behind a limb (its outline a chord there) 0.4 px and more, and its chord 1 px or more inside
+    the fitted circle."""
+    return rms <= 0.36 + 0.01 * radius and inward >= -(0.8 + 0.02 * radius)
 
 
 def _split_merged(contour: np.ndarray, radius_eq: float):
@@ -444,22 +463,72 @@ def _sphere_centre(bgr: np.ndarray, filled: np.ndarray, x0: int, y0: int):
     return np.array([cx, cy]), area
 
 
+def _chroma_smoothed(bgr: np.ndarray) -> np.ndarray:
+    """`bgr` (H, W, 3) uint8 with its chroma (YCrCb Cr, Cb) smoothed by a Gaussian of
+    :data:`CHROMA_SIGMA` px and its brightness (Y) kept."""
+    ycc = cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb)
+    ycc[..., 1:] = cv2.GaussianBlur(ycc[..., 1:], (0, 0), CHROMA_SIGMA)
+    return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2BGR)
+
+
+def _refined(crop: np.ndarray, filled: np.ndarray):
+    """The blob's outline (contour, crop coordinates) and filled mask where its pixels are at
+    least half marker colour (unmixed between the blob's and the background's median colours):
+    the colour mask's outline is blocky where the colour is sampled coarser than the image
+    (video's 4:2:0 chroma), the brightness is not. None when the blob has no contrast."""
+    k3 = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(filled, k3)
+    near = cv2.dilate(filled, k3, iterations=2)
+    ring = cv2.dilate(near, k3) & ~near
+    if not ring.any():
+        return None
+    img = crop.astype(np.float32)
+    m = np.median(img[(inner if inner.any() else filled) > 0], axis=0)
+    b = np.median(img[ring > 0], axis=0)
+    d = m - b
+    dd = float(d @ d)
+    if dd < 100.0:
+        return None
+    mask = ((((img - b) @ d) / dd >= 0.5) & (near > 0)).astype(np.uint8) * 255
+    found, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not found:
+        return None
+    c = max(found, key=cv2.contourArea)
+    out = np.zeros_like(filled)
+    cv2.drawContours(out, [c], -1, 255, thickness=cv2.FILLED)
+    return c, out
+
+
+def _outline_shape(c: np.ndarray) -> tuple[float, float, float, float, float]:
+    """Pixel area, circularity ``4 pi A / P^2``, and the fitted circle's radius, RMS residual
+    and farthest residual inside it (px), of the outline `c` (contour, pixel centres)."""
+    arc = cv2.arcLength(c, True)
+    area = cv2.contourArea(c) + 0.5 * arc              # pixel-centre outline -> pixel area
+    circ = min(4 * np.pi * area / (arc + np.pi) ** 2, 1.0)
+    if len(c) < 5:
+        return area, circ, 0.0, 0.0, 0.0
+    outline = c[:, 0].astype(np.float64)
+    centre_fit, r_fit, rms = _fit_circle(outline)
+    inward = float((np.hypot(*(outline - centre_fit).T) - r_fit).min()) if np.isfinite(r_fit) else 0.0
+    return area, circ, r_fit, rms, inward
+
+
 def _blob_centres(bgr, contour, min_circularity, split):
     """Centres (m, 2), radii, areas and split flag of the blob outlined by `contour` (m = 1 or
-    2), or None when it is rejected."""
+    2), or None when it is rejected. The blob is round when its unmixed outline is, or (a
+    small blob, whose unmixed outline loses its partly covered pixels) its colour mask's."""
     h, w = bgr.shape[:2]
     x, y, bw, bh = cv2.boundingRect(contour)
     x0, y0, x1, y1 = max(x - 4, 0), max(y - 4, 0), min(x + bw + 4, w), min(y + bh + 4, h)
     filled = np.zeros((y1 - y0, x1 - x0), np.uint8)
     c = contour - [x0, y0]
     cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
-    arc = cv2.arcLength(c, True)
-    area = cv2.contourArea(c) + 0.5 * arc              # pixel-centre outline -> pixel area
-    circ = min(4 * np.pi * area / (arc + np.pi) ** 2, 1.0)
-    _, r_fit, rms = _fit_circle(c[:, 0].astype(np.float64)) if len(c) >= 5 else (None, 0.0, 0.0)
-    if circ >= min_circularity and _round_enough(rms, r_fit):
-        centre, area_w = _sphere_centre(bgr[y0:y1, x0:x1], filled, x0, y0)
-        return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
+    better = _refined(bgr[y0:y1, x0:x1], filled)
+    for c_try, filled_try in ([better] if better is not None else []) + [(c, filled)]:
+        area, circ, r_fit, rms, inward = _outline_shape(c_try)
+        if circ >= min_circularity and _round_enough(rms, inward, r_fit):
+            centre, area_w = _sphere_centre(bgr[y0:y1, x0:x1], filled_try, x0, y0)
+            return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
     if not split:
         return None
     parts = _split_merged(c, np.sqrt(area / np.pi))
@@ -504,16 +573,21 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
         raise BlobError(f"Expected 0 <= min_area <= max_area, got {min_area}, {max_area}.")
     if not 0 < min_circularity <= 1:
         raise BlobError(f"Expected 0 < min_circularity <= 1, got {min_circularity}.")
-    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    images = {False: (bgr, cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))}
     centres, radii, areas, group, was_split = [], [], [], [], []
     rejected = 0
     for g, rng in enumerate(ranges.values()):
+        saturated = rng.saturation[0] > 0
+        if saturated not in images:
+            smooth = _chroma_smoothed(bgr)
+            images[True] = (smooth, cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV))
+        img, hsv = images[saturated]
         found, _ = cv2.findContours(rng.mask(hsv), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         for contour in found:                         # blobs of one image and group
             area = cv2.contourArea(contour) + 0.5 * cv2.arcLength(contour, True)
             if area < min_area or (max_area is not None and area > max_area):
                 continue
-            got = _blob_centres(bgr, contour, min_circularity, split)
+            got = _blob_centres(img, contour, min_circularity, split)
             if got is None:
                 rejected += 1
                 continue
