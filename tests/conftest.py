@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.data import CLI_SESSION, RIG_SESSION
+from tests.data import CLI_SESSION, RIG_SESSION, SPHERES_SESSION
 
 #: The session fixtures below; a test that uses any of them is an end-to-end test.
-RENDERED_SESSIONS = ("aruco_session", "colour_session", "rig_session")
+RENDERED_SESSIONS = ("aruco_session", "colour_session", "rig_session", "spheres_session", "spheres3_session")
 
 
 def _render(factory, name: str, **kwargs) -> Path:
@@ -39,6 +39,18 @@ def aruco_session(tmp_path_factory) -> Path:
 def colour_session(tmp_path_factory) -> Path:
     """The same session with coloured spheres on the landmarks. Never modified."""
     return _render(tmp_path_factory, "colour", markers="colour", processes=2, **CLI_SESSION)
+
+
+@pytest.fixture(scope="session")
+def spheres_session(tmp_path_factory) -> Path:
+    """Identical white spheres on every marker (tests.data.SPHERES_SESSION). Never modified."""
+    return _render(tmp_path_factory, "spheres", processes=2, colours=1, **SPHERES_SESSION)
+
+
+@pytest.fixture(scope="session")
+def spheres3_session(tmp_path_factory) -> Path:
+    """The same in three colour groups (left, right, the pelvis plate). Never modified."""
+    return _render(tmp_path_factory, "spheres3", processes=2, colours=3, **SPHERES_SESSION)
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,11 @@ renderer wrote:
   each marker has a position;
 - joints, walking trial: RMS error of every joint angle against the model applied to the
   true marker positions (degrees), over the frames that have a value, and the percentage of
-  frames in which each joint has all its angles.
+  frames in which each joint has all its angles;
+- labels, walking trial of identical spheres: of the markers' reconstructed samples (a
+  sample within 10 mm of a marker's true position, labelled or not), the percentage carrying
+  that marker's label; the samples whose label is another marker's (within 10 mm of that
+  marker) and the longest run of frames a label stays on another marker.
 
 A rerun in the same folder with the same options reuses the rendered session and the
 pipeline's finished steps.
@@ -31,7 +35,8 @@ from capture.app.pipeline import log, write_json
 from capture.app.text import fmt_number
 from kinematics.validation import MarkerlabError
 
-__all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "run_demo"]
+__all__ = ["DEMO_SESSION", "QUICK_SESSION", "compare_with_truth", "format_table", "labels_against_truth",
+           "run_demo"]
 
 #: make_session arguments of the default demo (4 cameras, 1280 x 720).
 DEMO_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 100, "static_frames": 5,
@@ -44,6 +49,55 @@ QUICK_SESSION = {"cameras": 4, "size": (960, 540), "frames": 40, "static_frames"
 def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra @ Rb.T) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def labels_against_truth(session, trial: str = "walking", tol: float = 0.01) -> dict:
+    """How right the labels of a synthetic trial of identical spheres are (module docstring).
+
+    Returns
+    -------
+    dict
+        ``{"right_percent", "measured_samples", "right_samples", "wrong_samples",
+        "longest_wrong_frames", "unlabelled_samples"}``; empty without the trial's raw labelled
+        samples (``tracking.npz`` ``points_m``) or its truth.
+    """
+    from capture.gapfill import gap_runs
+    from capture.trajectories import MarkerTrajectories
+    from synthetic_images.truth import TruthFolder, read_markers
+
+    if session.truth is None:
+        return {}
+    tm, npz, csv = (TruthFolder(session.truth).markers(trial), session.output / trial / "tracking.npz",
+                    session.output / trial / "markers.csv")
+    if not (tm.is_file() and npz.is_file() and csv.is_file()):
+        return {}
+    with np.load(npz) as z:
+        if "points_m" not in z.files:
+            return {}
+        P = z["points_m"]
+    names = MarkerTrajectories.from_csv(csv).labels
+    labels, true = read_markers(tm)
+    n = min(len(true), len(P))
+    P, true = P[:n], true[:n]
+    d = np.linalg.norm(P[:, :, None] - true[:, None], axis=-1)                 # (F, columns, markers)
+    near = d < tol
+    nearest = np.where(np.isfinite(d).any(axis=-1), np.nanargmin(np.where(np.isfinite(d), d, np.inf), axis=-1), -1)
+    own = np.array([labels.index(lab) if lab in labels else -1 for lab in names])
+    close = near.any(axis=-1)                                                   # a sample of some marker
+    measured = np.zeros(true.shape[:2], bool)
+    f, c = np.nonzero(close)
+    measured[f, nearest[f, c]] = True
+    labelled = own >= 0
+    right_at = close & labelled[None] & (nearest == own[None])
+    right = np.zeros(true.shape[:2], bool)
+    f, c = np.nonzero(right_at)
+    right[f, own[c]] = True
+    wrong = close & labelled[None] & (nearest != own[None])
+    _, start, stop = gap_runs(wrong[:, labelled]) if wrong[:, labelled].any() else (None, np.zeros(0), np.zeros(0))
+    return {"right_percent": 100.0 * float(right.sum() / max(measured.sum(), 1)),
+            "measured_samples": int(measured.sum()), "right_samples": int(right.sum()),
+            "wrong_samples": int(wrong.sum()), "longest_wrong_frames": int((stop - start).max()) if len(start) else 0,
+            "unlabelled_samples": int((close & ~labelled[None]).sum())}
 
 
 def compare_with_truth(session, trial: str = "walking") -> dict:
@@ -66,6 +120,9 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
     result: dict = {"calibration": {}, "markers": {}, "joints": {}, "joint_coverage": {}}
     if session.truth is None:
         return result
+    labels = labels_against_truth(session, trial)
+    if labels:
+        result["labels"] = labels
     truth = TruthFolder(session.truth)
     cal_file = out / "calibration.toml"
     if cal_file.is_file() and truth.rig.is_file():
@@ -151,6 +208,12 @@ def format_table(summary: dict) -> str:
                 row = []
         if row:
             lines.append("    " + "  ".join(row))
+    labels = summary.get("labels", {})
+    if labels:
+        lines += ["", f"labels (walking)    {fmt_number(labels.get('right_percent'), 2)} % of the markers' "
+                      f"{labels.get('measured_samples')} reconstructed samples carry the right label; "
+                      f"{labels.get('wrong_samples')} another marker's (longest {labels.get('longest_wrong_frames')} "
+                      f"frames); {labels.get('unlabelled_samples')} left unlabelled"]
     joints = summary.get("joints", {})
     if joints:
         cover = summary.get("joint_coverage", {}) or {}
@@ -161,16 +224,19 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,
-             json_summary: bool = False) -> dict:
+def run_demo(out="markerlab-demo", *, markers: str = "aruco", colours: int = 1, quick: bool = False,
+             progress: bool = True, json_summary: bool = False) -> dict:
     """Render (or reuse) a synthetic session in `out`, process it, and compare with its truth.
 
     Parameters
     ----------
     out : str or Path
         Demo folder; the session is rendered into ``out/session``.
-    markers : {"aruco", "colour"}
-        Landmark markers as ArUco tags or coloured spheres.
+    markers : {"aruco", "colour", "spheres"}
+        Landmark markers as ArUco tags or coloured spheres (the clusters are tags), or identical
+        spheres on every marker, labelled from the model and the static trial.
+    colours : int
+        ``"spheres"``: colour groups, 1 (white spheres) to 4.
     quick : bool
         A smaller session (:data:`QUICK_SESSION`).
     progress : bool
@@ -196,6 +262,8 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     out.mkdir(parents=True, exist_ok=True)
     folder = out / "session"
     params = dict(QUICK_SESSION if quick else DEMO_SESSION, markers=markers)
+    if markers == "spheres":
+        params["colours"] = int(colours)
     stamp = out / "demo.json"
     previous = json.loads(stamp.read_text()) if stamp.is_file() else None
     wanted = json.loads(json.dumps(params))
@@ -244,8 +312,9 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     write_report(session)
     summary["table"] = format_table(summary)
     if json_summary:
-        write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
-                                                                  "joint_coverage",
-                                                                  "seconds_per_step", "notes", "ok")})
+        write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "labels",
+                                                                  "joints", "joint_coverage",
+                                                                  "seconds_per_step", "notes", "ok")
+                                          if k in summary})
     summary["session"] = folder
     return summary

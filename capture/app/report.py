@@ -3,7 +3,9 @@
 :func:`write_report` gathers what the pipeline wrote in ``output/`` — ``calibration.json``,
 each trial's ``summary.json``, the PNG figures and, for a synthetic session run by the demo,
 ``truth_comparison.json`` — and writes ``output/report.html``: tables of calibration
-quality, marker coverage and joint-angle ranges, and every figure embedded as a base64 PNG
+quality, marker coverage, the labelling of identical spheres (how many samples carry a label,
+swaps corrected, what was left unlabelled, how sure the static trial's labels are, labels to
+check) and joint-angle ranges, and every figure embedded as a base64 PNG
 (``data:`` URIs), with inline CSS and no script, so the page opens from a USB stick or an
 e-mail attachment with no network and no other file.
 
@@ -138,6 +140,43 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
     return "".join(parts)
 
 
+def _labelling_section(out: Path, trials: Sequence[str]) -> str:
+    """Identical spheres: how well each trial was labelled, and how sure the static labels are."""
+    rows, notes = [], []
+    for trial in trials:
+        lab = _read(out / trial / "summary.json").get("labelling")
+        if not lab:
+            continue
+        suspect = lab.get("suspect") or {}
+        rows.append([html.escape(trial), _num(lab.get("labelled_fraction"), 2, 100, " %"),
+                     _num(lab.get("n_samples"), 0), _num(lab.get("unlabelled_points"), 0),
+                     _num(lab.get("unlabelled_tracks"), 0), _num(lab.get("swaps_corrected"), 0),
+                     _num(lab.get("seeds"), 0),
+                     (f'<span class="warn">{html.escape(", ".join(suspect))}</span>' if suspect else "none")])
+        for label, why in suspect.items():
+            notes.append(f'<li class="warn">{html.escape(trial)}: {html.escape(label)} {html.escape(why)}.</li>')
+        static = lab.get("static")
+        if static:
+            cls = "ok" if static.get("sure") else "warn"
+            notes.insert(0, f'<li class="{cls} static-labelling">{html.escape(trial)}: '
+                            f"{html.escape(static.get('summary', ''))}</li>")
+            rms = static.get("landmark_rms_m") or {}
+            worst = static.get("worst") or {}
+            if rms:
+                seg_rows = [[html.escape(seg), _num(v, 1, 1000), html.escape(worst.get(seg, {}).get("label", "")),
+                             _num(worst.get(seg, {}).get("distance_m"), 1, 1000)] for seg, v in rms.items()]
+                notes.append("<li><details><summary>the static labels against the template, per segment"
+                             "</summary>" + _table(["segment", "markers from the template, RMS (mm)",
+                                                     "farthest marker", "its distance (mm)"], seg_rows,
+                                                    css="static-labelling") + "</details></li>")
+    if not rows:
+        return ""
+    return ("<h2>Labelling (identical spheres)</h2>"
+            + _table(["trial", "samples labelled", "samples", "unlabelled samples", "unlabelled trajectories",
+                      "swaps corrected", "seeds", "labels to check"], rows, css="labelling")
+            + ("<ul>" + "".join(notes) + "</ul>" if notes else ""))
+
+
 def _angles_section(out: Path, trials: Sequence[str]) -> str:
     parts = ["<h2>Joint angles</h2>"]
     any_ = False
@@ -171,6 +210,12 @@ def _truth_section(out: Path) -> str:
     m = t.get("markers", {})
     if m:
         parts.append(f"<p>Marker RMS error: <b>{_num(m.get('rms_mm'), 3)} mm</b>.</p>")
+    lab = t.get("labels", {})
+    if lab:
+        parts.append(f"<p>Labels: <b>{_num(lab.get('right_percent'), 2)} %</b> of the markers' "
+                     f"{_num(lab.get('measured_samples'), 0)} reconstructed samples carry the right label; "
+                     f"{_num(lab.get('wrong_samples'), 0)} carry another marker's (the longest for "
+                     f"{_num(lab.get('longest_wrong_frames'), 0)} frames).</p>")
     rows = [[html.escape(f"{j} {a}"), _num(v, 3)] for j, angles in t.get("joints", {}).items()
             for a, v in angles.items()]
     if rows:
@@ -206,7 +251,8 @@ def render_report(out, *, name: str, trials: Sequence[str], static_trial: str | 
     body = [f"<h1>markerlab session report: {html.escape(name)}</h1>", _last_run_section(out),
             f'<p class="muted">Generated {when} from the session\'s <code>output/</code> folder. Trials: '
             f"{trial_list}. Lab frame: metres, Z up, origin at the floor board.</p>",
-            _calibration_section(out), _coverage_section(out, trials), _angles_section(out, trials),
+            _calibration_section(out), _coverage_section(out, trials), _labelling_section(out, trials),
+            _angles_section(out, trials),
             _truth_section(out)]
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>markerlab report: {html.escape(name)}</title><style>{_CSS}</style></head><body>"

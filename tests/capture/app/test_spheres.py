@@ -1,0 +1,157 @@
+"""Identical spheres end to end: rendered sessions (tests.data.SPHERES_SESSION, one colour and
+three colour groups) tracked, labelled and taken to joint angles by ``markerlab run`` with the
+true calibration, against the renderer's truth.
+
+The targets (the issue's): >= 99.5 % of the markers' reconstructed samples carry the right label,
+no wrong label held for more than 2 frames, walking markers < 1 mm RMS, joint angles within the
+tag demo's targets (flexion < 0.5 deg, every other angle < 1 deg).
+"""
+
+import json
+import shutil
+import tomllib
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.trajectories import MarkerTrajectories
+from tests.capture.app.test_cli import (
+    KINEMATICS_FILES,
+    TRIAL_FILES,
+    TRUE_CALIBRATION,
+    _on_copy,
+    _session,
+    markerlab,
+)
+from tests.data import SPHERES_SESSION
+
+JOINTS = ("hip_r", "hip_l", "knee_r", "knee_l", "ankle_r", "ankle_l")
+
+
+@pytest.fixture(scope="module")
+def white_run(spheres_session, tmp_path_factory):
+    return _on_copy(spheres_session, tmp_path_factory, "white_run", "run", *TRUE_CALIBRATION)
+
+
+@pytest.fixture(scope="module")
+def groups_run(spheres3_session, tmp_path_factory):
+    return _on_copy(spheres3_session, tmp_path_factory, "groups_run", "run", *TRUE_CALIBRATION)
+
+
+@pytest.fixture(params=["white", "groups"])
+def run(request, white_run, groups_run):
+    return {"white": white_run, "groups": groups_run}[request.param]
+
+
+def test_labels_markers_and_angles_meet_the_targets(run):
+    from capture.app.demo import compare_with_truth
+
+    folder, code, out, err = run
+    assert code == 0, err
+    assert "Traceback" not in err and out == "" and err == ""      # --quiet
+    for trial in ("static", "walking"):
+        for name in TRIAL_FILES:
+            assert (folder / "output" / trial / name).is_file(), (trial, name)
+    for name in KINEMATICS_FILES:
+        assert (folder / "output" / "walking" / name).is_file(), name
+    traj = MarkerTrajectories.from_c3d(folder / "output" / "walking" / "markers.c3d")
+    assert traj.n_frames == SPHERES_SESSION["frames"] and traj.residuals is not None
+    t = compare_with_truth(_session(folder))
+    labels = t["labels"]
+    assert labels["right_percent"] >= 99.5, labels                # measured 100 %
+    assert labels["longest_wrong_frames"] <= 2, labels              # measured: no wrong label
+    assert t["markers"]["rms_mm"] < 1.0, t["markers"]               # measured 0.5-0.6 mm
+    for joint in JOINTS:
+        for angle, rms in t["joints"][joint].items():
+            limit = 0.5 if angle in ("flexion", "dorsiflexion") else 1.0
+            assert rms is not None and rms < limit, (joint, angle, rms)
+
+
+def test_labelling_is_reported(run):
+    folder, code, _, err = run
+    assert code == 0, err
+    output = folder / "output"
+    walking = json.loads((output / "walking" / "summary.json").read_text())["labelling"]
+    assert walking["labelled_fraction"] >= 0.995 and walking["suspect"] == {}
+    assert walking["n_samples"] == walking["points"] and sum(walking["blobs"].values()) > walking["points"]
+    static = json.loads((output / "static" / "summary.json").read_text())["labelling"]
+    assert static["static"]["sure"] and static["labelled_fraction"] == 1.0
+    assert (output / "labeller.json").is_file()
+    html = (output / "report.html").read_text()
+    assert "Labelling (identical spheres)" in html and "samples labelled" in html
+    traj = MarkerTrajectories.from_c3d(output / "walking" / "markers.c3d")
+    truth_labels = {line.split(",")[1] for line in
+                    (folder / "truth" / "walking" / "markers.csv").read_text().splitlines()[1:]}
+    assert truth_labels <= set(traj.labels)                         # every worn sphere labelled
+    assert not [k for k in traj.labels if k.endswith("_c0")]        # no tag corners: spheres
+
+
+def test_colour_groups_are_in_the_session_file(groups_run):
+    folder = groups_run[0]
+    doc = tomllib.loads((folder / "session.toml").read_text())
+    assert set(doc["markers"]["colours"].values()) == {"red", "green", "blue"}
+    lab = json.loads((folder / "output" / "labeller.json").read_text())
+    assert set(lab["groups"]) == {"red", "green", "blue"}
+
+
+#: The left shank's and foot's spheres (lower_limb_template.toml): hidden in the bad static trial.
+HIDDEN = ("LSH1", "LSH2", "LSH3", "LLMA", "LMMA", "LHEE", "LTOE", "LMT1", "LMT5")
+
+
+def _hide_markers(folder, labels, radius_px=12):
+    """Paint a dark disc over each of `labels` in every static video (truth projections)."""
+    z = np.load(folder / "truth" / "static" / "projections.npz")
+    cols = [list(z["labels"]).index(lab) for lab in labels]
+    for k, cam in enumerate(z["cameras"]):
+        path = folder / "trials" / "static" / f"{cam}.mp4"
+        cap = cv2.VideoCapture(str(path))
+        frames = []
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            frames.append(img)
+        cap.release()
+        h, w = frames[0].shape[:2]
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 50.0, (w, h))
+        for f, img in enumerate(frames):
+            for c in cols:
+                if z["in_image"][k, f, c]:
+                    u, v = np.round(z["uv"][k, f, c]).astype(int)
+                    cv2.circle(img, (int(u), int(v)), radius_px, (20, 20, 20), thickness=-1)
+            writer.write(img)
+        writer.release()
+
+
+def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path):
+    """The left shank's and foot's spheres are hidden in the static trial: the run stops with an
+    error naming those segments and how to label a frame by hand."""
+    folder = tmp_path / "session"
+    shutil.copytree(spheres_session, folder)
+    _hide_markers(folder, HIDDEN)
+    text = (folder / "session.toml").read_text()
+    # the walking direction given, so that the walking trial is not tracked for it
+    text = text.replace('kind = "spheres"\n', 'kind = "spheres"\nfacing = [1.0, 0.0]\n', 1)
+    (folder / "session.toml").write_text(text)
+    code, _, err = markerlab("track", folder, "--trial", "static", "--calibration",
+                             folder / "truth" / "calibration.toml", "--quiet")
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert "the template did not fit segment(s)" in err, err
+    failed = set(err.split("segment(s) ")[1].split(":")[0].split(", "))
+    assert {"shank_l", "foot_l"} <= failed <= {"shank_l", "foot_l", "thigh_l"}, failed
+    assert "label one static frame by hand" in err and "[markers] hand_labels" in err, err
+    assert not (folder / "output" / "labeller.json").exists()
+
+
+def test_rerun_skips_the_sphere_steps(white_run, tmp_path):
+    folder, code, _, err = white_run
+    assert code == 0, err
+    copy = tmp_path / "session"
+    shutil.copytree(folder, copy)
+    code, _, err = markerlab("run", copy, *[str(o).replace("{folder}", str(copy)) for o in TRUE_CALIBRATION])
+    assert code == 0, err
+    assert "track static: up to date" in err and "track walking: up to date" in err
+    measured = np.load(copy / "output" / "walking" / "tracking.npz")["points_m"]
+    assert np.isfinite(measured).any()
