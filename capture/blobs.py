@@ -466,9 +466,9 @@ def _sphere_centre(bgr: np.ndarray, filled: np.ndarray, x0: int, y0: int):
 def _chroma_smoothed(bgr: np.ndarray) -> np.ndarray:
     """`bgr` (H, W, 3) uint8 with its chroma (YCrCb Cr, Cb) smoothed by a Gaussian of
     :data:`CHROMA_SIGMA` px and its brightness (Y) kept."""
-    ycc = cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb)
-    ycc[..., 1:] = cv2.GaussianBlur(ycc[..., 1:], (0, 0), CHROMA_SIGMA)
-    return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2BGR)
+    y, cr, cb = cv2.split(cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb))
+    cr, cb = (cv2.GaussianBlur(ch, (0, 0), CHROMA_SIGMA) for ch in (cr, cb))
+    return cv2.cvtColor(cv2.merge((y, cr, cb)), cv2.COLOR_YCrCb2BGR)
 
 
 def _refined(crop: np.ndarray, filled: np.ndarray):
@@ -573,14 +573,14 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
         raise BlobError(f"Expected 0 <= min_area <= max_area, got {min_area}, {max_area}.")
     if not 0 < min_circularity <= 1:
         raise BlobError(f"Expected 0 < min_circularity <= 1, got {min_circularity}.")
-    images = {False: (bgr, cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))}
+    images = {}                                        # saturated -> (image, its HSV)
     centres, radii, areas, group, was_split = [], [], [], [], []
     rejected = 0
     for g, rng in enumerate(ranges.values()):
         saturated = rng.saturation[0] > 0
         if saturated not in images:
-            smooth = _chroma_smoothed(bgr)
-            images[True] = (smooth, cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV))
+            img = _chroma_smoothed(bgr) if saturated else bgr
+            images[saturated] = (img, cv2.cvtColor(img, cv2.COLOR_BGR2HSV))
         img, hsv = images[saturated]
         found, _ = cv2.findContours(rng.mask(hsv), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         for contour in found:                         # blobs of one image and group

@@ -18,10 +18,10 @@ CLI_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames":
 
 #: The rendered sessions of identical spheres (make_session arguments; ``colours`` 1 or 3 is added):
 #: the default 4 cameras at 1280 x 720 (at 960 x 540 the spheres' images, 3-4 px in radius, put the
-#: walking markers above 1 mm RMS) and 30 walking frames (0.6 s, more than a step), as small as
+#: walking markers above 1 mm RMS) and 20 walking frames (0.4 s, a step), as small as
 #: still shows the labelling, marker and angle targets; one frame of calibration footage (the
 #: tests process them with the true calibration: calibrating is tested on the tag sessions).
-SPHERES_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames": 3, "calibration_frames": 1,
+SPHERES_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 20, "static_frames": 3, "calibration_frames": 1,
                    "seed": 1, "markers": "spheres"}
 
 #: The rendered session of the rig-calibration tests: 4 cameras (at the corners of the volume,

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
+from capture.app.cli import main
 from capture.trajectories import MarkerTrajectories
 from tests.capture.app.test_cli import (
     KINEMATICS_FILES,
@@ -124,7 +125,7 @@ def _hide_markers(folder, labels, radius_px=12):
         writer.release()
 
 
-def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path):
+def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path, capsys):
     """The left shank's and foot's spheres are hidden in the static trial: the run stops with an
     error naming those segments and how to label a frame by hand."""
     folder = tmp_path / "session"
@@ -134,8 +135,9 @@ def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path):
     # the walking direction given, so that the walking trial is not tracked for it
     text = text.replace('kind = "spheres"\n', 'kind = "spheres"\nfacing = [1.0, 0.0]\n', 1)
     (folder / "session.toml").write_text(text)
-    code, _, err = markerlab("track", folder, "--trial", "static", "--calibration",
-                             folder / "truth" / "calibration.toml", "--quiet")
+    code = main(["track", str(folder), "--trial", "static", "--calibration",
+                 str(folder / "truth" / "calibration.toml"), "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err
     assert code == 2, err
     assert "Traceback" not in err
     assert "the template did not fit segment(s)" in err, err
