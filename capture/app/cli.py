@@ -191,9 +191,13 @@ def _cmd_kinematics(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from capture.app.demo import run_demo
 
+    if args.colours != 1 and args.markers != "spheres":
+        raise MarkerlabError(f"--colours {args.colours} is for --markers spheres (colour groups of identical "
+                              f"spheres), got --markers {args.markers}, which gives each marker its own tag or "
+                              "colour. Likely fix: add --markers spheres, or leave out --colours.")
     args.logging.to_file(Path(args.out))
-    result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
-                      json_summary=args.json)
+    result = run_demo(args.out, markers=args.markers, colours=args.colours, quick=args.quick,
+                      progress=not args.quiet, json_summary=args.json)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
@@ -337,8 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
     demo.add_argument("out", nargs="?", default="markerlab-demo", help="output folder")
-    demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
-                      help="landmark markers: ArUco tags or coloured spheres")
+    demo.add_argument("--markers", choices=["aruco", "colour", "spheres"], default="aruco",
+                      help="landmark markers: ArUco tags or coloured spheres (clusters are tags); spheres: "
+                           "identical spheres on every marker, labelled from the model and the static trial")
+    demo.add_argument("--colours", type=int, choices=(1, 2, 3, 4), default=1, metavar="N",
+                      help="--markers spheres: colour groups, 1 (white) to 4 (1)")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
     _common(demo)

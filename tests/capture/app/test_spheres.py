@@ -157,3 +157,16 @@ def test_rerun_skips_the_sphere_steps(white_run, tmp_path):
     assert "track static: up to date" in err and "track walking: up to date" in err
     measured = np.load(copy / "output" / "walking" / "tracking.npz")["points_m"]
     assert np.isfinite(measured).any()
+
+
+def test_demo_options(tmp_path, capsys):
+    """`markerlab demo --markers spheres [--colours N]`: the options reach the demo; colour
+    groups without spheres are refused before anything is rendered."""
+    from capture.app.cli import build_parser
+
+    args = build_parser().parse_args(["demo", str(tmp_path / "d"), "--markers", "spheres", "--colours", "3"])
+    assert (args.markers, args.colours) == ("spheres", 3)
+    assert main(["demo", str(tmp_path / "d"), "--colours", "3", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--colours 3 is for --markers spheres" in err and "--markers aruco" in err
+    assert "Traceback" not in err and not (tmp_path / "d").exists()
