@@ -21,8 +21,12 @@ Speed:
   pixels (shortest side) are decoded at twice their size, which finds tags of
   14-18 px that decoding at their own size misses; a full-frame search (at the
   image's resolution) is completed by the tags the upsampled box search finds.
-* Parallelism. The trial is cut into chunks of frames per camera, and chunks
-  are detected in parallel worker processes (one OpenCV thread each).
+* Parallelism. The trial is cut into chunks of frames per camera
+  (:func:`detection_chunks`: at most :data:`CHUNK_FRAMES` frames each, a plan
+  that depends on the trial's length only, so that the results do not depend
+  on the number of workers), and chunks are detected in parallel worker
+  processes (one OpenCV thread each), or as separate tasks of a scheduler
+  (:func:`detect_chunk`, as ``markerlab batch`` does).
 * Cache. Each camera's raw detections (every tag found, not just the marker
   set's) are stored in ``<out>/detections/<camera>.npz``, written atomically
   (temporary file + rename), with metadata (source file size / mtime / frame
@@ -71,7 +75,9 @@ __all__ = [
     "CameraDetections",
     "TrialDetections",
     "detect_camera",
+    "detect_chunk",
     "detect_trial",
+    "detection_chunks",
 ]
 
 CACHE_VERSION = 1
@@ -135,10 +141,12 @@ class TrialDetectionSettings:
     colour_options : mapping, optional
         Keyword arguments of :func:`capture.colour.detect_colour_markers`.
     n_workers : int, optional
-        Worker processes (None: all cores); 1 detects in this process.
+        Worker processes (None: all cores); 1 detects in this process. It changes how fast,
+        never what is detected.
     chunk_frames : int, optional
-        Frames per task (None: enough chunks to keep every worker busy, at most
-        :data:`MAX_CHUNK_FRAMES`).
+        Frames per task (None: the trial cut into equal chunks of at most
+        :data:`CHUNK_FRAMES`, :func:`detection_chunks`). Each chunk starts with a full-frame
+        search, so the chunks (not the workers) decide the detections.
     """
 
     dictionary: object = TagDetector.dictionary
@@ -571,17 +579,39 @@ def _camera_model_meta(camera) -> object:
     return out
 
 
-MAX_CHUNK_FRAMES = 900
+#: Most frames of a detection chunk (one task, one cache part) when the settings give no
+#: ``chunk_frames``: 5 s at 100 fps. Trials of up to this many frames are one chunk per camera.
+CHUNK_FRAMES = 500
 
 
-def _chunks(n: int, n_cams: int, n_workers: int, chunk_frames: int | None) -> list[tuple[int, int]]:
-    """Frame ranges per task: at least two tasks per worker, at most MAX_CHUNK_FRAMES frames each
-    (a long recording is saved, and resumable, chunk by chunk)."""
-    if chunk_frames is None:
-        per_cam = max(1, -(-2 * n_workers // n_cams)) if n_workers > 1 else 1
-        chunk_frames = min(MAX_CHUNK_FRAMES, max(50, -(-n // per_cam)))
-    chunk_frames = max(1, int(chunk_frames))
-    return [(s, min(s + chunk_frames, n)) for s in range(0, n, chunk_frames)]
+def detection_chunks(n_frames: int, chunk_frames: int | None = None) -> list[tuple[int, int]]:
+    """The frame ranges ``(start, stop)`` a trial of `n_frames` frames is detected in.
+
+    Every camera has the same ranges. The plan depends on the trial only, never on the number
+    of workers: each chunk starts with a full-frame search (:func:`detect_camera`), so a plan
+    that followed the worker count would make the detections follow it too.
+
+    Parameters
+    ----------
+    n_frames : int
+        Synchronised frames of the trial.
+    chunk_frames : int, optional
+        Frames per chunk, the last chunk taking what is left; None cuts the trial into the
+        fewest equal chunks (sizes differing by one frame at most) of at most
+        :data:`CHUNK_FRAMES` frames.
+
+    Returns
+    -------
+    list of (int, int)
+        Consecutive ranges covering ``0 .. n_frames``.
+    """
+    n = int(n_frames)
+    if chunk_frames is not None:
+        size = max(1, int(chunk_frames))
+        return [(s, min(s + size, n)) for s in range(0, n, size)]
+    k = -(-n // CHUNK_FRAMES)
+    bounds = [n * i // k for i in range(k + 1)] if k else []
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
@@ -641,6 +671,66 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
     return TrialDetections(plan.names, plan.labels, obs, results)
 
 
+def detect_chunk(sources, marker_set: Mapping[str, int], dictionary=None, *, camera: str,
+                 chunk: tuple[int, int], out, labels: Sequence[str] | None = None, colours=None,
+                 cameras=None, settings: TrialDetectionSettings | None = None, force: bool = False,
+                 **options) -> CameraDetections | None:
+    """Detect one chunk of frames of one camera into the trial's detection cache.
+
+    The unit of work of a scheduler running a trial's chunks as separate tasks
+    (``markerlab batch``): once every chunk is cached, :func:`detect_trial` with the same
+    arguments reads them, detects nothing and returns what it would have detected itself. The
+    chunk is detected in this process (OpenCV on one thread): a task starts no processes.
+
+    Parameters
+    ----------
+    sources, marker_set, dictionary, labels, colours, cameras, settings, **options
+        As :func:`detect_trial`, with the same values (other values give other cache
+        metadata, and :func:`detect_trial` would detect again).
+    camera : str
+        One camera of `sources`.
+    chunk : (int, int)
+        Frames ``start .. stop-1``: one of ``detection_chunks(n_frames, chunk_frames)`` of the
+        trial (:func:`detection_chunks`, the plan :func:`detect_trial` follows).
+    out : path
+        Output folder; the chunk goes to ``out/detections/<camera>.part-<start>-<stop>.npz``,
+        written atomically, so a chunk cut short leaves nothing and one run again writes the
+        same detections.
+    force : bool
+        Detect again even if cached (the camera's whole-trial cache file is removed).
+
+    Returns
+    -------
+    CameraDetections or None
+        The chunk's raw detections (read from its cache part, or detected and cached); None
+        when the camera's detections of the whole trial are cached already.
+    """
+    if out is None:
+        raise TrialDetectionError("detect_chunk needs `out`, the session output folder its chunk is "
+                                  "cached in; got None.")
+    settings = _with_options(settings, dictionary, options)
+    plan = _plan(sources, marker_set, labels, out, colours, cameras, settings)
+    if camera not in plan.names:
+        raise TrialDetectionError(f"No camera {camera!r} in the sources; they are {', '.join(plan.names)}.")
+    chunk = (int(chunk[0]), int(chunk[1]))
+    if chunk not in plan.chunks:
+        raise TrialDetectionError(f"Frames {chunk[0]}..{chunk[1]} are not a chunk of this {plan.n_frames}-frame "
+                                  f"trial; its chunks are {plan.chunks}. Likely fix: take the chunks from "
+                                  "detection_chunks(n_frames, chunk_frames).")
+    if not force:
+        whole = CameraDetections.load(plan.cache_file(camera), plan.metas[camera])
+        if whole is not None and whole.start == 0 and whole.stop == plan.n_frames:
+            return None
+        part = CameraDetections.load(plan.cache_file(camera, chunk), plan.metas[camera])
+        if part is not None and (part.start, part.stop) == chunk:
+            return part
+    else:
+        plan.cache_file(camera).unlink(missing_ok=True)
+    parts: dict[str, list[CameraDetections]] = {camera: []}
+    _run_in_process(plan, [_Chunk(camera, *chunk)], parts, None)
+    return parts[camera][0]
+
+
 def _with_options(settings: TrialDetectionSettings | None, dictionary,
                   options: Mapping) -> TrialDetectionSettings:
     """`settings` (default: the defaults) with `dictionary` (if given) and `options` put in."""
@@ -687,7 +777,7 @@ class _TrialPlan:
     cache_dir : Path or None
         ``out/detections``; None without `out`.
     chunks : list of (start, stop)
-        Frame ranges of the tasks, the same for every camera.
+        Frame ranges of the tasks, the same for every camera (:func:`detection_chunks`).
     """
 
     source: MultiCameraSource
@@ -744,7 +834,7 @@ def _plan(sources, marker_set, labels, out, colours, cameras,
                                settings) for name in names}
     return _TrialPlan(multi, names, n, list(labels), colours, settings, n_workers, detectors,
                       detect_tags, metas, Path(out) / "detections" if out is not None else None,
-                      _chunks(n, len(names), n_workers, settings.chunk_frames))
+                      detection_chunks(n, settings.chunk_frames))
 
 
 def _colour_ranges(colours) -> dict[str, ColourRange] | None:
