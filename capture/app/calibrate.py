@@ -20,7 +20,7 @@ from capture.app.steps import PipelineError, StepCache, _newest_mtime, file_fing
 from capture.trajectories import MarkerTrajectories
 from kinematics.validation import MarkerlabError
 
-__all__ = ["calibrate_session", "draw_layout"]
+__all__ = ["calibrate_session", "draw_layout", "session_rig"]
 
 log = logging.getLogger("markerlab")
 
@@ -94,6 +94,34 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     log.info("calibrate: done in %.1f s, RMS reprojection %.3f px -> %s", time.perf_counter() - t0,
              quality["rms_px"], target)
     return rig
+
+
+def session_rig(session, *, only: str | None = None, calibration=None, cache: StepCache | None = None,
+                progress: bool = True, force: bool = False):
+    """The rig the session's trials are tracked with, as ``markerlab run`` gets it.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    only : {None, "calibrate", "track"}
+        The step asked for: ``"track"`` takes ``output/calibration.toml`` as it is when there
+        is one (and never calibrates again with `force`).
+    calibration : str or Path, optional
+        A calibration file to use instead of calibrating.
+    cache, progress, force
+        As :func:`calibrate_session`.
+
+    Returns
+    -------
+    CameraRig
+        In session order, lab metres.
+    """
+    target = session.output / "calibration.toml"
+    if calibration is not None:
+        return _load_rig(Path(calibration), session)
+    if only == "track" and target.is_file():
+        return _load_rig(target, session)
+    return calibrate_session(session, progress=progress, force=force and only != "track", cache=cache)
 
 
 def _load_rig(path: Path, session):

@@ -33,11 +33,13 @@ from kinematics.validation import MarkerlabError
 
 __all__ = [
     "Kinematics",
+    "calibrate_model",
     "compute_kinematics",
     "kinematics_from_files",
     "kinematics_session",
     "load_calibrated_model",
     "read_markers",
+    "trial_kinematics",
     "write_kinematics",
 ]
 
@@ -163,6 +165,9 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
                        cache: StepCache | None = None, force: bool = False) -> dict:
     """Calibrate the model on the static trial, then joint kinematics of each dynamic trial.
 
+    :func:`calibrate_model` then :func:`trial_kinematics` for each trial (the batch graph runs
+    them as separate tasks).
+
     Parameters
     ----------
     session : capture.app.session.Session
@@ -170,13 +175,46 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
         Dynamic trials to process.
     tracked : mapping trial -> MarkerTrajectories
         Tracked markers of the static trial and of `trials` (read from output/ if absent).
+
+    Returns
+    -------
+    dict trial -> Kinematics
+        The trials computed (those up to date are left out).
     """
     cache = cache or StepCache(session.output)
-    static = session.static_trial
-    static_csv = session.output / static / "markers.csv"
-    if static not in tracked and not static_csv.is_file():
-        raise PipelineError(f"The static trial {static!r} has not been tracked ({static_csv} is missing). "
-                            f"Likely fix: run `markerlab track {session.root} --trial {static}` first.")
+    model = calibrate_model(session, tracked.get(session.static_trial), cache=cache, force=force)
+    results = {}
+    for trial in trials:
+        kin = trial_kinematics(session, trial, model, tracked.get(trial), cache=cache, force=force)
+        if kin is not None:
+            results[trial] = kin
+    return results
+
+
+def calibrate_model(session, static: MarkerTrajectories | None = None, *, cache: StepCache | None = None,
+                    force: bool = False):
+    """The session's model calibrated on its static trial -> ``output/model_calibration.toml``.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    static : MarkerTrajectories, optional
+        The static trial's tracked markers, lab metres, NaN = missing (default: read from
+        ``output/<static>/``).
+    cache, force
+        As :func:`capture.app.calibrate.calibrate_session`; the file is reused while the
+        static trial's markers and the model file are unchanged.
+
+    Returns
+    -------
+    CalibratedModel
+    """
+    cache = cache or StepCache(session.output)
+    static_name = session.static_trial
+    static_csv = session.output / static_name / "markers.csv"
+    if static is None and not static_csv.is_file():
+        raise PipelineError(f"The static trial {static_name!r} has not been tracked ({static_csv} is missing). "
+                            f"Likely fix: run `markerlab track {session.root} --trial {static_name}` first.")
     model_file = session.output / "model_calibration.toml"
     model_src = session.model_path
     inputs = {"static": file_fingerprint(static_csv), "model": file_fingerprint(model_src) if model_src
@@ -184,33 +222,56 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
     from kinematics.model import CalibratedModel
 
     if not force and cache.fresh("model", inputs):
-        model = CalibratedModel.load(model_file)
-    else:
-        static_traj = tracked.get(static) or _read_tracked(session.output / static)
-        model = load_calibrated_model(model_src, static_traj,
-                                      where=f"static trial {static!r} ({session.trial_dir(static)})")
-        model.save(model_file)
-        cache.record("model", inputs, [model_file])
-        log.info("kinematics: model %r calibrated on static trial %r -> %s", model.name, static, model_file)
-    results = {}
-    for trial in trials:
-        out = session.output / trial
-        csv = out / "markers.csv"
-        key = f"kinematics/{trial}"
-        t_inputs = {"markers": file_fingerprint(csv), "model": file_fingerprint(model_file)}
-        if not force and cache.fresh(key, t_inputs):
-            log.info("kinematics %s: up to date", trial)
-            continue
-        traj = tracked.get(trial) or _read_tracked(out)
-        kin = compute_kinematics(model, traj)
-        files, summary = write_kinematics(out, kin, truth=_truth_angles(session, trial),
-                                          title=f"{trial}: joint angles (deg)")
-        files.append(_update_summary(out / "summary.json", {"kinematics": summary}))
-        cache.update_output(f"track/{trial}", out / "summary.json")
-        cache.record(key, t_inputs, files)
-        results[trial] = kin
-        log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)
-    return results
+        return CalibratedModel.load(model_file)
+    static_traj = static or _read_tracked(session.output / static_name)
+    model = load_calibrated_model(model_src, static_traj,
+                                  where=f"static trial {static_name!r} ({session.trial_dir(static_name)})")
+    model.save(model_file)
+    cache.record("model", inputs, [model_file])
+    log.info("kinematics: model %r calibrated on static trial %r -> %s", model.name, static_name, model_file)
+    return model
+
+
+def trial_kinematics(session, trial: str, model, traj: MarkerTrajectories | None = None, *,
+                     cache: StepCache | None = None, force: bool = False) -> Kinematics | None:
+    """Joint kinematics of one dynamic trial -> ``output/<trial>/angles.mot``, ``angles.csv``,
+    ``poses.npz``, ``angles.png`` and the ``kinematics`` part of its ``summary.json``.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    trial : str
+    model : CalibratedModel
+        From :func:`calibrate_model` (saved as ``output/model_calibration.toml``).
+    traj : MarkerTrajectories, optional
+        The trial's tracked markers, lab metres, NaN = missing (default: read from
+        ``output/<trial>/``).
+    cache, force
+        As :func:`calibrate_model`; the step is skipped while the trial's markers and the
+        model calibration file are unchanged.
+
+    Returns
+    -------
+    Kinematics or None
+        None when the trial's kinematics were up to date.
+    """
+    cache = cache or StepCache(session.output)
+    out = session.output / trial
+    key = f"kinematics/{trial}"
+    t_inputs = {"markers": file_fingerprint(out / "markers.csv"),
+                "model": file_fingerprint(session.output / "model_calibration.toml")}
+    if not force and cache.fresh(key, t_inputs):
+        log.info("kinematics %s: up to date", trial)
+        return None
+    traj = traj or _read_tracked(out)
+    kin = compute_kinematics(model, traj)
+    files, summary = write_kinematics(out, kin, truth=_truth_angles(session, trial),
+                                      title=f"{trial}: joint angles (deg)")
+    files.append(_update_summary(out / "summary.json", {"kinematics": summary}))
+    cache.update_output(f"track/{trial}", out / "summary.json")
+    cache.record(key, t_inputs, files)
+    log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)
+    return kin
 
 
 def read_markers(path) -> MarkerTrajectories:

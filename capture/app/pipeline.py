@@ -48,7 +48,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from capture.app.calibrate import _load_rig, calibrate_session, draw_layout
+from capture.app.calibrate import _load_rig, calibrate_session, draw_layout, session_rig
 from capture.app.joint_kinematics import (
     Kinematics,
     compute_kinematics,
@@ -192,16 +192,12 @@ def _record_run(out: Path, command: str, status: str, step: str | None, error: s
 
 def _run_steps(session, only, chosen, calibration, cache, result, step, *, progress, force):
     """The steps of :func:`run_session`; returns the rig (or None)."""
-    seconds, out = result["seconds"], session.output
+    seconds = result["seconds"]
     rig = None
     if only in (None, "calibrate", "track"):
         t = step("calibrate")
-        if calibration is not None:
-            rig = _load_rig(Path(calibration), session)
-        elif only == "track" and (out / "calibration.toml").is_file():
-            rig = _load_rig(out / "calibration.toml", session)
-        else:
-            rig = calibrate_session(session, progress=progress, force=force and only != "track", cache=cache)
+        rig = session_rig(session, only=only, calibration=calibration, cache=cache, progress=progress,
+                          force=force)
         seconds["calibrate"] = time.perf_counter() - t
         result["rig"] = rig
     if only in (None, "track"):

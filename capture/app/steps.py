@@ -127,6 +127,11 @@ class StepCache:
     ----------
     out : str or Path
         The session's output folder.
+    autosave : bool
+        Write ``steps.json`` after every change (default). False keeps the changes in
+        :attr:`changes` only, for one process to gather and save: the tasks of the batch
+        graph run in other processes and hand their changes to the batch driver, the only
+        writer of the file.
 
     Notes
     -----
@@ -135,11 +140,14 @@ class StepCache:
     every output it listed still exists with the size and modification time recorded.
     """
 
-    def __init__(self, out):
+    def __init__(self, out, *, autosave: bool = True):
         self.out = Path(out)
         self.path = self.out / STEPS_FILE
+        self.autosave = autosave
         data = _read_json(self.path)
         self.steps: dict = data.get("steps", {}) if data.get("version") == STEPS_VERSION else {}
+        #: Records set (a dict) or dropped (None) since this cache was read, by key.
+        self.changes: dict = {}
 
     def fresh(self, key: str, inputs) -> bool:
         """Whether step `key` finished with these `inputs` (and this markerlab version) and its
@@ -155,9 +163,8 @@ class StepCache:
         for p in outputs:
             p = Path(p)
             outs[str(p.relative_to(self.out))] = file_fingerprint(p)
-        self.steps[key] = {"inputs": _jsonable(inputs), "outputs": outs, "version": _VERSION,
-                           "finished": time.time()}
-        self._save()
+        self._set(key, {"inputs": _jsonable(inputs), "outputs": outs, "version": _VERSION,
+                        "finished": time.time()})
 
     def update_output(self, key: str, path: Path) -> None:
         """Record that a later step rewrote `path`, an output of step `key`, on purpose (as the
@@ -165,17 +172,39 @@ class StepCache:
         rec = self.steps.get(key)
         rel = str(Path(path).relative_to(self.out))
         if rec is not None and rel in rec.get("outputs", {}):
-            rec["outputs"][rel] = file_fingerprint(Path(path))
-            self._save()
+            rec = dict(rec, outputs=dict(rec["outputs"], **{rel: file_fingerprint(Path(path))}))
+            self._set(key, rec)
 
     def forget(self, key: str) -> None:
         """Drop the record of step `key` (it will run again)."""
-        if self.steps.pop(key, None) is not None:
-            self._save()
+        if key in self.steps:
+            self._set(key, None)
 
-    def _save(self) -> None:
+    def merge(self, changes) -> None:
+        """Take in the :attr:`changes` of another cache of the same folder (records set, or
+        dropped when None), and save them when `autosave`."""
+        autosave, self.autosave = self.autosave, False
+        try:
+            for key, rec in dict(changes).items():
+                self._set(key, rec)
+        finally:
+            self.autosave = autosave
+        if autosave and changes:
+            self.save()
+
+    def save(self) -> None:
+        """Write ``steps.json`` (atomically)."""
         self.out.mkdir(parents=True, exist_ok=True)
         write_json(self.path, {"version": STEPS_VERSION, "steps": self.steps})
+
+    def _set(self, key: str, rec: dict | None) -> None:
+        if rec is None:
+            self.steps.pop(key, None)
+        else:
+            self.steps[key] = rec
+        self.changes[key] = rec
+        if self.autosave:
+            self.save()
 
 
 def _update_summary(path: Path, part: dict, *, replace_all: bool = False) -> Path:

@@ -27,7 +27,7 @@ from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
-__all__ = ["marker_summary", "process_markers", "track_trial"]
+__all__ = ["detection_arguments", "marker_summary", "process_markers", "track_inputs", "track_trial"]
 
 log = logging.getLogger("markerlab")
 
@@ -205,8 +205,38 @@ def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, prog
                          np.concatenate([p.view_error for p in parts], axis=1))
 
 
+def track_inputs(session, trial: str, calibration_file=None) -> dict:
+    """What the track step of `trial` depends on, as recorded in ``steps.json``: the
+    fingerprints of its videos and of the calibration file, the marker set and the processing
+    parameters that change results (not the number of workers).
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    trial : str
+    calibration_file : str or Path, optional
+        The calibration the trial is tracked with (default ``output/calibration.toml``).
+    """
+    sources = session.trial_sources(trial)
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    return {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
+            "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
+            "processing": session.processing_spec}
+
+
+def detection_arguments(session, trial: str, rig) -> dict:
+    """The arguments of :func:`capture.detect_trial.detect_trial` for `trial`: its sources,
+    the tags and colours worn in it, the dictionary, the cameras (for the edge fit) and the
+    cache folder. :func:`track_trial` and the batch graph's detection chunks
+    (:func:`capture.detect_trial.detect_chunk`) both use them, so they share one cache."""
+    return {"sources": session.trial_sources(trial), "marker_set": session.worn(session.marker_set, trial),
+            "dictionary": session.dictionary, "out": session.output / trial,
+            "colours": session.worn(session.colours, trial) or None, "cameras": rig}
+
+
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,
-                cache: StepCache | None = None, calibration_file=None) -> MarkerTrajectories:
+                cache: StepCache | None = None, calibration_file=None,
+                force_detection: bool | None = None) -> MarkerTrajectories:
     """Detect, triangulate, gap-fill and filter one trial; write its marker files.
 
     Parameters
@@ -221,6 +251,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     calibration_file : str or Path, optional
         The file `rig` was read from, for the step's fingerprint (default
         ``output/calibration.toml``).
+    force_detection : bool, optional
+        Detect again although the detection cache is valid (default: `force`). The batch
+        graph, whose chunk tasks have just detected the trial, passes False.
 
     Returns
     -------
@@ -239,11 +272,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
-    sources = session.trial_sources(trial)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
-    inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
-              "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
-              "processing": session.processing_spec}
+    inputs = track_inputs(session, trial, calibration_file)
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -252,9 +281,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
-    det = detect_trial(sources, session.worn(session.marker_set, trial), session.dictionary, out=out,
-                       colours=session.worn(session.colours, trial) or None, cameras=rig, progress=progress,
-                       n_workers=proc.workers, force=force)
+    det = detect_trial(**detection_arguments(session, trial, rig), progress=progress, n_workers=proc.workers,
+                       force=force if force_detection is None else force_detection)
     labels = det.labels
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
              det.observations.shape[1], len(det.cameras), time.perf_counter() - t0)
