@@ -9,6 +9,8 @@ Each subcommand is a thin call into the library:
   previous run stopped, and ``output/report.html``;
 - ``markerlab kinematics MARKERS --static STATIC [--model MODEL]``: joint angles from
   marker files of any system (C3D, TRC, CSV);
+- ``markerlab batch SESSION... [--scheduler ADDRESS] [--workers N]``: many sessions as one Dask
+  task graph (docs/batch.md), with a ``batch_summary.json`` / ``.csv``;
 - ``markerlab report SESSION``: rebuild ``output/report.html``;
 - ``markerlab demo [OUT]``: render a synthetic session, process it, compare with its truth;
 - ``markerlab board make|check``, ``markerlab synth`` (when installed).
@@ -154,6 +156,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from capture.app.batch import run_batch
+
+    processing = {k: getattr(args, k) for k in ("min_cameras", "max_gap") if getattr(args, k) is not None}
+    if args.cutoff is not None:
+        processing["cutoff"] = None if args.cutoff <= 0 else args.cutoff
+    result = run_batch(args.sessions, scheduler=args.scheduler, workers=args.workers, only=args.only,
+                       force=args.force, processing=processing, summary=args.summary, progress=not args.quiet,
+                       say=lambda line: _say(args, line))
+    failed = [s for s in result.sessions if not s.ok]
+    _say(args, f"{len(result.sessions) - len(failed)} of {len(result.sessions)} sessions done, {len(failed)} "
+               f"failed, in {result.seconds:.1f} s on {result.workers} workers ({result.tasks} tasks); "
+               f"summary: {result.summary}")
+    for s in failed:
+        args.logging.error(f"markerlab batch: {s.path}: failed at {s.step or 'start'}: {s.error}")
+    return 0 if result.ok else 1
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from capture.app.report import write_report
 
@@ -271,6 +291,22 @@ def build_parser() -> argparse.ArgumentParser:
                           calibration_help="use this calibration.toml instead of calibrating",
                           force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
+
+    batch = sub.add_parser("batch", help="many sessions on Dask (local processes or a cluster), as `run` does each")
+    batch.add_argument("sessions", nargs="+", metavar="SESSION",
+                       help="session folders, folders of sessions, or text files listing them")
+    batch.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                       help="Dask scheduler address (tcp://host:8786) or scheduler file (.json); default: a "
+                            "local cluster")
+    batch.add_argument("--workers", type=_whole(1, "a number of processes"), default=None,
+                       help="worker processes of the local cluster (the cores)")
+    batch.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
+    batch.add_argument("--force", action="store_true", help="rerun every step even if up to date")
+    batch.add_argument("--summary", metavar="FILE", default="batch_summary.json",
+                       help="the batch summary (and .csv beside it); default batch_summary.json")
+    _processing_options(batch, workers=False)
+    _common(batch)
+    batch.set_defaults(func=_cmd_batch)
 
     kin = sub.add_parser("kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system")
     kin.add_argument("markers", metavar="C3D_OR_TRC", help="the dynamic trial's marker file")
