@@ -55,7 +55,6 @@ def main(argv=None) -> int:
     from capture.app.batch import run_batch
 
     with make_cluster(args) as cluster, Client(cluster) as client:
-        print(f"Dask dashboard: {client.dashboard_link}")
         result = run_batch(args.sessions, client=client, summary=args.summary, say=print)
     print(f"{sum(s.ok for s in result.sessions)} of {len(result.sessions)} sessions ok in {result.seconds:.1f} s; "
           f"summary: {result.summary}")

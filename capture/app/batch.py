@@ -396,7 +396,7 @@ class _Driver:
         if progress:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=0, desc="markerlab batch", unit="task", dynamic_ncols=True)
+            self.bar = tqdm(total=0, desc="markerlab batch", unit="task", dynamic_ncols=True, mininterval=0.5)
 
     # ------------------------------------------------------------------ loop
     def run(self) -> None:
@@ -522,7 +522,6 @@ class _Driver:
         job.tasks += 1
         if self.bar is not None:
             self.bar.total += 1
-            self.bar.refresh()
         self.done.add(fut)
         return fut
 

@@ -306,10 +306,11 @@ def detect_step(session, cache, plan, rig, *, trial, camera, chunk, force):
 
     if not force and cache.fresh(f"track/{trial}", track_inputs(session, trial)):
         return _WithInfo(None, {"frames": 0, "up_to_date": True})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     part = detect_chunk(**detection_arguments(session, trial, rig), camera=camera, chunk=chunk, force=force)
     return _WithInfo(None, {"frames": chunk[1] - chunk[0], "up_to_date": part is None,
-                            "detect_seconds": time.perf_counter() - t0})
+                            "detect_seconds": time.perf_counter() - t0,
+                            "detect_cpu_seconds": time.process_time() - c0})
 
 
 def track_step(session, cache, plan, rig, *chunks, trial, force):

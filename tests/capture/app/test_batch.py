@@ -124,13 +124,15 @@ def test_broken_sessions_are_reported_and_do_not_stop_the_others(study, batch):
     last = json.loads((root / "broken_video" / "output" / "last_run.json").read_text())
     assert last["status"] == "failed" and "cam_01.mp4" in last["error"]
     bad = status["bad_toml"]
-    assert bad.status == "failed" and bad.step == "load" and "framerate" in bad.error
+    assert bad.status == "failed" and bad.step == "load"
+    assert "bad_toml/session.toml" in bad.error and "cameras: missing" in bad.error
     # the summary lists every session, with the headline figures of the good ones
     summary = json.loads((root / "batch_summary.json").read_text())
     assert (summary["ok"], summary["failed"]) == (2, 2)
-    rows = {r["name"] or os.path.basename(r["session"]): r
-            for r in csv.DictReader((root / "batch_summary.csv").open())}
-    assert len(rows) == 4
+    rows = {os.path.basename(r["session"]): r for r in csv.DictReader((root / "batch_summary.csv").open())}
+    assert {k: r["status"] for k, r in rows.items()} == {"aruco": "ok", "colour": "ok", "broken_video": "failed",
+                                                         "bad_toml": "failed"}
+    assert rows["broken_video"]["failed_step"] == "check" and "cam_01.mp4" in rows["broken_video"]["error"]
     for name in ("aruco", "colour"):
         row = next(r for r in summary["sessions"] if r["session"].endswith(name))
         cal = json.loads((root / name / "output" / "calibration.json").read_text())
@@ -158,7 +160,7 @@ def test_a_rerun_skips_what_is_up_to_date(study, batch, client):
 
 
 def _executing(dask_worker):
-    return [str(k) for k in dask_worker.state.executing] if hasattr(dask_worker, "state") else []
+    return [str(ts.key) for ts in dask_worker.state.executing]
 
 
 @pytest.mark.slow
