@@ -61,7 +61,7 @@ from capture.detection import (
 )
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
 from capture.sources import FrameSource, MultiCameraSource
-from capture.workers import WORKER_START_HINT, WorkersStopped, run_pooled, starting_worker
+from capture.workers import WorkersStopped, report_progress, run_pooled
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
 
@@ -550,10 +550,11 @@ class _ChunkTask(NamedTuple):
 
 
 def _run_chunk(task: _ChunkTask) -> CameraDetections:
+    """One chunk in a worker process, each frame's progress reported to the main process."""
     spec, source, camera, start, stop, tracking, colours, colour_options = task
     det = spec.build() if spec is not None else None
     return detect_camera(source, det, camera=camera, start=start, stop=stop, tracking=tracking,
-                         colours=colours, colour_options=colour_options)
+                         colours=colours, colour_options=colour_options, progress=report_progress)
 
 
 # ---------------------------------------------------------------------------
@@ -615,18 +616,15 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
     **options
         Fields of :class:`TrialDetectionSettings` (``refine``, ``inverted``, ``parameters``,
         ``edge_settings``, ``upsample_below``, ``tracking``, ``colour_options``,
-        ``n_workers``, ``chunk_frames``) that replace those of `settings`. Workers re-import
-        the main script, so a script calls detect_trial under ``if __name__ == "__main__":``
-        (or passes ``n_workers=1``).
+        ``n_workers``, ``chunk_frames``) that replace those of `settings`. The worker
+        processes (:mod:`capture.workers`) are fresh interpreters that do not re-import the
+        main script, and end with this process however it ends.
 
     Returns
     -------
     TrialDetections
         ``observations (n_cams, n_frames, n_points, 2)``, pixels, NaN = unseen.
     """
-    if starting_worker():
-        raise TrialDetectionError(f"detect_trial was called while a worker process was starting. "
-                                  f"{WORKER_START_HINT}")
     settings = _with_options(settings, dictionary, options)
     # sources, labels, detectors, cache metadata and chunks
     plan = _plan(sources, marker_set, labels, out, colours, cameras, settings)
@@ -840,23 +838,23 @@ def _run_in_process(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
 
 
 def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
-    """The chunks in the worker processes (capture.workers), each kept as it finishes."""
+    """The chunks in the worker processes (capture.workers), each kept as it finishes (an
+    interrupted run leaves the finished ones cached)."""
     specs = {name: _DetectorSpec.of(plan.detectors[name]) if plan.detect_tags else None
              for name in plan.names}
     s = plan.settings
     tasks = [_ChunkTask(specs[c.camera], plan.source, c.camera, c.start, c.stop, s.tracking,
                         plan.colours, s.colour_options) for c in todo]
 
-    def keep(part: CameraDetections) -> None:
-        _keep_part(plan, part, parts)
-        if bar is not None:
-            bar.update(part.n_frames)
-
     try:
-        run_pooled(plan.n_workers, _run_chunk, tasks, keep)
-    except WorkersStopped:
-        raise TrialDetectionError(f"Detection worker processes stopped unexpectedly. "
-                                  f"{WORKER_START_HINT}") from None
+        run_pooled(plan.n_workers, _run_chunk, tasks, lambda part: _keep_part(plan, part, parts),
+                   bar.update if bar is not None else None)
+    except WorkersStopped as exc:
+        kept = (f"the chunks finished so far are kept in {plan.cache_dir} and reused by the next "
+                "run" if plan.cache_dir is not None else "nothing was kept (no output folder)")
+        raise TrialDetectionError(f"Detection stopped: a {exc}; {kept}. Likely fix: run again; if "
+                                  "workers keep being killed (out of memory), use fewer workers "
+                                  "(--workers, n_workers).") from None
 
 
 def _keep_part(plan: _TrialPlan, part: CameraDetections, parts) -> None:

@@ -315,21 +315,50 @@ class Terminated(BaseException):
         self.signum = signum
 
 
-def _raise_terminated(signum, _frame):
-    raise Terminated(signum)
+def _on_signals(exiting: bool):
+    """Handle SIGINT, SIGTERM and SIGHUP for one command; return a function that puts the
+    previous handlers back.
 
-
-def _on_termination():
-    """Install :func:`_raise_terminated` for SIGTERM and SIGHUP; return a function that puts the
-    previous handlers back (only in the main thread, where Python delivers signals)."""
+    The first of them raises (``KeyboardInterrupt`` for SIGINT, :class:`Terminated` for the
+    others) and from then on all three are ignored, so that the cleanup (``finally`` blocks:
+    worker processes killed, the session lock released) runs to its end and the command exits
+    with its one line and its exit code however often Ctrl-C is pressed (Ctrl-\\, SIGQUIT,
+    still ends it at once). With `exiting` (the console script, which exits when the command
+    returns) they then stay ignored until the process has exited; otherwise the returned
+    function restores the previous handlers. A signal ignored when the command starts
+    (``nohup``; SIGINT in a background job) stays ignored. Signals are only handled in the
+    main thread, where Python delivers them.
+    """
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
-    previous = {n: signal.signal(getattr(signal, n), _raise_terminated) for n in names}
-    return lambda: [signal.signal(getattr(signal, n), h) for n, h in previous.items()]
+    ours = [getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {}
+    received = []
+
+    def first(signum, _frame):
+        received.append(signum)
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    for s in ours:
+        current = signal.getsignal(s)
+        if current is signal.SIG_IGN or (s == signal.SIGINT and current is not signal.default_int_handler):
+            continue
+        previous[s] = signal.signal(s, first)
+
+    def restore():
+        if exiting and received:
+            return
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    return restore
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -337,7 +366,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Exit codes: 0 done, 1 a check that did not pass (``board check``, a demo beyond its
     targets), 2 a user error (one line on stderr: what, and the likely fix), 130 interrupted
-    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM).
+    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM, 129 for SIGHUP).
+    An interrupted or terminated command prints one line and has stopped its worker
+    processes (:mod:`capture.workers`) before it returns; repeated signals during that cleanup
+    are ignored (:func:`_on_signals`).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -348,7 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not hasattr(args, "quiet"):
         args.quiet = False
     args.logging = _Logging(args.quiet)
-    restore = _on_termination()
+    restore = _on_signals(exiting=argv is None)
     try:
         return int(func(args) or 0)
     except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:

@@ -242,24 +242,28 @@ def test_colour_only_marker_set(trial, monkeypatch):
     np.testing.assert_allclose(res.observations[:, :, 0], red_truth, atol=0.05)
 
 
-def test_script_without_main_guard_fails_clearly(trial, tmp_path):
-    """Worker processes re-import the main script; without a main guard that must end in a clear
-    error, not in workers that die and restart for ever."""
+def test_script_without_main_guard_runs_workers(trial, tmp_path):
+    """Worker processes are fresh interpreters that do not re-import the main script: a script
+    without a main guard detects with 2 workers and gets what one process gets."""
     import subprocess
     import sys
     from pathlib import Path
 
     root, _ = trial
     script = tmp_path / "unguarded.py"
+    out = tmp_path / "two.npy"
     script.write_text(
+        "import numpy as np\n"
         "from capture.detect_trial import detect_trial\n"
-        f"detect_trial({{'a': {str(root / 'a')!r}, 'b': {str(root / 'b')!r}}}, {{'T': 10}},\n"
-        "             n_workers=2, chunk_frames=12, progress=False)\n")
+        f"res = detect_trial({{'a': {str(root / 'a')!r}, 'b': {str(root / 'b')!r}}}, {MARKERS!r},\n"
+        "                   n_workers=2, chunk_frames=12, progress=False)\n"
+        f"np.save({str(out)!r}, res.observations)\n")
     repo = Path(__file__).resolve().parents[2]
-    proc = subprocess.run([sys.executable, str(script)], cwd=repo, capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
                           timeout=300, env={**os.environ, "PYTHONPATH": str(repo)})
-    assert proc.returncode != 0
-    assert 'if __name__ == "__main__":' in proc.stderr and "n_workers=1" in proc.stderr
+    assert proc.returncode == 0, proc.stderr
+    one = detect_trial(_sources(root), MARKERS, n_workers=1, progress=False, chunk_frames=12)
+    np.testing.assert_array_equal(np.load(out), one.observations)
 
 
 DICT_4 = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
