@@ -269,7 +269,10 @@ class WorkerPool:
             for _ in range(n_workers):
                 worker = _Worker(env, self._messages)
                 self._workers.append(worker)
-                worker.send(_INIT, 0, init)
+                try:
+                    worker.send(_INIT, 0, init)
+                except BrokenPipeError:
+                    raise WorkersStopped(worker.pid, worker.returncode(CLOSE_TIMEOUT)) from None
         except BaseException:
             self.close(kill=True)
             raise
