@@ -59,7 +59,7 @@ from capture.detection import (
     tag_point_labels,
     to_grey,
 )
-from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
+from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
 from capture.sources import FrameSource, MultiCameraSource
 from capture.workers import WorkersStopped, report_progress, run_pooled
 from kinematics.files import atomic_write
@@ -549,6 +549,15 @@ class _ChunkTask(NamedTuple):
     colour_options: Mapping | None
 
 
+def _start_worker() -> None:
+    """A detection worker's start: OpenCV on one thread and the compiled edge-fit kernel loaded
+    (rather than inside the first chunk)."""
+    cv2.setNumThreads(1)
+    img = np.zeros((40, 40), np.uint8)
+    img[10:30, 10:30] = 255
+    refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
+
+
 def _run_chunk(task: _ChunkTask) -> CameraDetections:
     """One chunk in a worker process, each frame's progress reported to the main process."""
     spec, source, camera, start, stop, tracking, colours, colour_options = task
@@ -848,7 +857,7 @@ def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
 
     try:
         run_pooled(plan.n_workers, _run_chunk, tasks, lambda part: _keep_part(plan, part, parts),
-                   bar.update if bar is not None else None)
+                   bar.update if bar is not None else None, initializer=_start_worker)
     except WorkersStopped as exc:
         kept = (f"the chunks finished so far are kept in {plan.cache_dir} and reused by the next "
                 "run" if plan.cache_dir is not None else "nothing was kept (no output folder)")

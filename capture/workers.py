@@ -2,51 +2,49 @@
 
 A :class:`WorkerPool` is a few fresh Python interpreters (``python -c ...``, not
 ``multiprocessing``) that run ``function(task)`` for the main process: each reads its tasks,
-pickled, from a pipe on its standard input and sends the results (or the exception, with its
-traceback, and the warnings it raised) back over a pipe on its standard output (a worker's own
-``print`` goes to standard error). A fresh interpreter inherits no OpenCV or BLAS threads and
-does not re-import the main script, so a script needs no ``if __name__ == "__main__":`` guard.
-No helper process (fork server, resource tracker) and no temporary folder is involved.
+pickled, from a pipe on its standard input and sends back over a pipe on its standard output
+the result, or the exception with its traceback, and the warnings the task raised (a worker's
+own ``print`` goes to standard error). A fresh interpreter inherits no OpenCV or BLAS threads
+and does not re-import the main script, so a script needs no ``if __name__ == "__main__":``
+guard. No helper process (fork server, resource tracker) and no temporary file or folder is
+involved.
 
-:func:`run_pooled` runs the tasks of trial detection (:func:`capture.detect_trial.detect_trial`)
-on one pool per worker count kept for the rest of the process, so that workers stay warm
-between trials: each starts once, with OpenCV on one thread and the compiled edge-fit kernel
-loaded (:func:`warm_detection_worker`).
+:func:`run_pooled` runs tasks on a pool kept for the rest of the process (one per worker
+count and initializer), so that workers stay warm between calls: trial detection
+(:func:`capture.detect_trial.detect_trial`) starts each worker once, with OpenCV on one thread
+and the compiled edge-fit kernel loaded.
 
-The lifeline. The write end of a worker's task pipe is held by the main process alone (it is
-not inheritable, other workers are started without it, and a child forked from the main
-closes its copy through :func:`os.register_at_fork`). A thread in each worker waits on that
-pipe from the moment the interpreter starts, and when it reads end-of-file the worker ends at
-once (``os._exit``), even in the middle of a task. The operating system closes the pipe when
-the main process ends, however it ends, so:
+The lifeline. The write end of a worker's task pipe is held by the main process alone: it is
+not inheritable, every worker is started with only its own pipes, and a child forked from the
+main process closes its copies (:func:`os.register_at_fork`). A thread of the worker reads
+that pipe from the worker's first statements on, before any heavy import, and at end of file
+it ends the worker at once (``os._exit``), in the middle of a task too. The operating system
+closes the pipe when the main process ends, however it ends. What ends the workers:
 
-- the main process finishes, or calls :meth:`WorkerPool.close`: the pipes are closed, the
-  idle workers read end-of-file and exit (those still running after 2 s are killed);
-- Ctrl-C (SIGINT to the terminal's whole process group): workers ignore SIGINT (from the
-  moment they start: the main blocks SIGINT, SIGTERM and SIGHUP while it starts one, and the
-  worker ignores SIGINT before unblocking them), so they print nothing; the main process
-  raises ``KeyboardInterrupt``, which kills the pool's workers (SIGKILL, then waits for them)
-  before it propagates;
+- the main process exits, or calls :meth:`WorkerPool.close`: the pipes are closed, the workers
+  read end-of-file and exit (any still running after :data:`CLOSE_TIMEOUT` is killed);
+- Ctrl-C (SIGINT to the terminal's whole process group): workers ignore SIGINT from their
+  first instant (the main process blocks SIGINT, SIGTERM and SIGHUP while it starts one, so a
+  signal stays pending until the worker has set SIGINT to be ignored), so they print nothing;
+  in the main process the ``KeyboardInterrupt`` kills the running pool's workers (SIGKILL,
+  then waits for them) before it propagates;
 - SIGTERM or SIGHUP to the main process: where the application turns them into an exception
-  (``markerlab``'s command line does), as Ctrl-C; otherwise (the default action ends the main
-  process) as SIGKILL;
-- SIGKILL of the main process, or a crash: the kernel closes the main's pipes and each worker
-  exits within milliseconds of it (a worker still importing its modules, within about a
-  second: its lifeline thread starts before the imports);
-- SIGTERM, SIGHUP or SIGKILL sent to the whole process group: workers take the default action
-  (they end, silently) and the main process as above;
-- a worker ends while it holds a task (killed, out of memory): the main process raises
-  :class:`WorkersStopped` naming the worker's pid and exit status, and kills the others;
-- a task raises: the exception is raised in the main process (its ``__cause__`` holds the
-  worker's traceback); the workers still running a task are killed and the pool is replaced
-  at the next run.
+  (the ``markerlab`` command line does), as Ctrl-C; otherwise their default action ends the
+  main process, and then as SIGKILL;
+- SIGKILL of the main process, or its crash: the kernel closes its pipes and every worker
+  exits as soon as its lifeline thread runs (at once when idle; within the interpreter's
+  thread switch interval in a task or an import);
+- SIGTERM, SIGHUP or SIGKILL to the whole process group: workers take the default action (they
+  end, silently), and the main process as above;
+- a worker ends during a run (killed, out of memory): the main process raises
+  :class:`WorkersStopped` naming its pid and exit status, and kills the others;
+- a task raises: the main process raises the exception (its ``__cause__`` holds the worker's
+  traceback); if other tasks were running, their workers are killed.
 
-A pool whose workers were killed or ended is closed; :func:`run_pooled` starts a fresh one
-at its next call.
-
-Other users (the renderer, say) need a module-level function taking one picklable task, an
-optional initializer, and :func:`report_progress` calls inside the task for a per-unit
-progress bar (``on_progress`` of :meth:`WorkerPool.run`).
+A pool whose workers were killed or ended is closed; :func:`run_pooled` replaces it at its next
+call. Another user of worker processes (the session renderer, say) needs a module-level
+function of one picklable task, an optional initializer, and :func:`report_progress` calls in
+the task for a progress bar in the main process (``on_progress`` of :meth:`WorkerPool.run`).
 """
 
 from __future__ import annotations
@@ -68,7 +66,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-__all__ = ["WorkerPool", "WorkersStopped", "report_progress", "run_pooled", "warm_detection_worker"]
+__all__ = ["WorkerPool", "WorkersStopped", "report_progress", "run_pooled"]
 
 #: Seconds a worker is given to exit by itself after its task pipe is closed, before SIGKILL.
 CLOSE_TIMEOUT = 2.0
@@ -410,46 +408,33 @@ def _kill(proc: subprocess.Popen) -> None:
         pass
 
 
-# --------------------------------------------------------------------------- detection pools
+# --------------------------------------------------------------------------- pools kept warm
 
-_POOLS: dict[int, WorkerPool] = {}
+_POOLS: dict[tuple, WorkerPool] = {}
 _POOLS_LOCK = threading.Lock()
 
 
-def warm_detection_worker() -> None:
-    """A detection worker's start: OpenCV on one thread, :mod:`capture.detect_trial` imported
-    and the compiled edge-fit kernel loaded (rather than inside the first chunk)."""
-    import cv2
-    import numpy as np
-
-    import capture.detect_trial  # noqa: F401  (what the tasks run)
-    from capture.edges import refine_tag_corners
-
-    cv2.setNumThreads(1)
-    img = np.zeros((40, 40), np.uint8)
-    img[10:30, 10:30] = 255
-    refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
-
-
 def run_pooled(n_workers: int, function: Callable, tasks: Iterable, on_result: Callable,
-               on_progress: Callable[[int], object] | None = None) -> None:
-    """:meth:`WorkerPool.run` on the detection pool of `n_workers` workers kept for the rest
-    of the process (started at the first call, its workers warmed by
-    :func:`warm_detection_worker`; a pool that was closed or lost a worker is replaced). If
-    that pool is busy (a run in another thread), a pool of its own serves the call.
+               on_progress: Callable[[int], object] | None = None,
+               initializer: Callable[[], object] | None = None) -> None:
+    """:meth:`WorkerPool.run` on the pool of `n_workers` workers started with `initializer`
+    that is kept for the rest of the process (started at the first call; a pool that was
+    closed or lost a worker is replaced), so that its workers stay warm between calls. If that
+    pool is busy (a run in another thread), a pool of its own serves the call.
     """
+    key = (n_workers, initializer)
     with _POOLS_LOCK:
-        pool = _POOLS.get(n_workers)
+        pool = _POOLS.get(key)
         if pool is not None and not pool._lock.acquire(blocking=False):
             pool = None                                 # busy in another thread
         elif pool is None or not pool.alive():
             if pool is not None:
                 pool.close(kill=True)
                 pool._lock.release()
-            pool = _POOLS[n_workers] = WorkerPool(n_workers, warm_detection_worker)
+            pool = _POOLS[key] = WorkerPool(n_workers, initializer)
             pool._lock.acquire()
     if pool is None:
-        with WorkerPool(n_workers, warm_detection_worker) as own:
+        with WorkerPool(n_workers, initializer) as own:
             own.run(function, tasks, on_result, on_progress)
         return
     try:
