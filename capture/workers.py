@@ -229,6 +229,10 @@ def _worker_env() -> dict:
 
 _LIVE_POOLS: weakref.WeakSet = weakref.WeakSet()
 
+#: Where the warnings of tasks, raised again here, are recorded as shown (so that the warning
+#: filters' "default" action shows each one once, as for the same code run in this process).
+_WARNED: dict = {}
+
 
 class WorkerPool:
     """`n_workers` worker processes that run ``function(task)`` for this process.
@@ -350,8 +354,8 @@ class WorkerPool:
             else:                                        # the initializer's outcome
                 self._broken = kind == _ERROR
             result, caught = pickle.loads(payload)
-            for w in caught:
-                warnings.warn_explicit(*w)
+            for message, category, filename, lineno in caught:
+                warnings.warn_explicit(message, category, filename, lineno, registry=_WARNED)
             if kind == _ERROR:
                 exc, text = result
                 exc.__cause__ = _RemoteTraceback(text)
