@@ -64,14 +64,15 @@ class Job:
     to a folder of its own (to see what temporary files it leaves)."""
 
     def __init__(self, args, workdir: Path, env: dict | None = None, stdout=subprocess.DEVNULL,
-                 stdin=subprocess.DEVNULL):
+                 stdin=subprocess.DEVNULL, preexec=None):
         self.tmp = workdir / "tmp"
         self.tmp.mkdir(parents=True, exist_ok=True)
         self._err_path = workdir / "stderr.txt"
         self._err = open(self._err_path, "w+b")
         environ = {**os.environ, **(env or {}), "TMPDIR": str(self.tmp)}
         self.proc = subprocess.Popen([str(a) for a in args], start_new_session=True, stdin=stdin,
-                                     stdout=stdout, stderr=self._err, env=environ)
+                                     stdout=stdout, stderr=self._err, env=environ,
+                                     preexec_fn=preexec)
         self.pid = self.proc.pid
 
     def processes(self) -> dict[int, str]:

@@ -1,7 +1,8 @@
 """Ending ``markerlab track`` mid-detection, as a terminal or a process manager does: Ctrl-C to the
-whole process group, SIGTERM or SIGKILL to the main process. Each must end with one line and
-its exit code, leave no process of its session and no temporary folder, and the next run must
-resume (the finished chunks reused) and write what an uninterrupted run writes.
+whole process group (once, or three times), SIGTERM or SIGKILL to the main process. Each must
+end with one line and its exit code, leave no process of its session and no temporary folder,
+and the next run must resume (the finished chunks reused) and write what an uninterrupted run
+writes. A run started with SIGHUP ignored (``nohup``) is not interrupted by SIGHUP.
 
 A small rendered session: 3 cameras at 640 x 480 (two of them see each side's tags), 40 walking
 PNG frames, tracked with the true calibration and 2 detection workers.
@@ -13,6 +14,7 @@ import re
 import shutil
 import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -70,22 +72,43 @@ def _start_and_wait(folder, tmp_path, until=_parts) -> Job:
 
 @pytest.fixture(scope="module")
 def uninterrupted(session, tmp_path_factory):
-    """The session tracked without interruption."""
+    """The session tracked to the end, started with SIGHUP ignored (as ``nohup`` starts it) and
+    sent SIGHUP mid-detection, which must not interrupt it: (folder, job)."""
     folder = _copy(session, tmp_path_factory.mktemp("uninterrupted"))
-    job = Job(_track(folder, "--quiet"), folder.parent / "job")
+    job = Job(_track(folder, "--quiet"), folder.parent / "job",
+              preexec=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
     try:
-        assert job.wait(600) == 0, job.stderr
+        assert wait_until(lambda: _parts(folder) or job.proc.poll() is not None, 300, step=0.02)
+        os.kill(job.pid, signal.SIGHUP)
+        job.wait(600)
     finally:
         job.close()
-    return folder
+    return folder, job
 
 
-@pytest.mark.parametrize("until", [_parts, _detected], ids=["mid-detection", "workers-idle"])
-def test_ctrl_c_prints_one_line_and_exits_130(session, tmp_path, until):
+def test_sighup_ignored_at_start_stays_ignored(uninterrupted):
+    _, job = uninterrupted
+    assert job.proc.returncode == 0, job.stderr
+    assert job.stderr == ""
+
+
+def _ctrl_c(pid):
+    os.killpg(pid, signal.SIGINT)
+
+
+def _ctrl_c_three_times(pid):
+    for _ in range(3):
+        os.killpg(pid, signal.SIGINT)
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize(("until", "send"), [(_parts, _ctrl_c), (_detected, _ctrl_c), (_parts, _ctrl_c_three_times)],
+                         ids=["mid-detection", "workers-idle", "pressed-three-times"])
+def test_ctrl_c_prints_one_line_and_exits_130(session, tmp_path, until, send):
     folder = _copy(session, tmp_path)
     job = _start_and_wait(folder, tmp_path, until)
     try:
-        os.killpg(job.pid, signal.SIGINT)                   # as a terminal sends Ctrl-C
+        send(job.pid)                                       # to the group, as a terminal sends Ctrl-C
         assert job.wait(60) == 130
         assert job.stderr.splitlines() == ["markerlab track: interrupted"]
         assert job.left_over(GONE_WITHIN) == {}
@@ -108,6 +131,7 @@ def test_sigterm_prints_one_line_and_exits_143(session, tmp_path):
 
 
 def test_sigkill_leaves_nothing_and_the_next_run_resumes(session, uninterrupted, tmp_path):
+    reference = uninterrupted[0]
     folder = _copy(session, tmp_path)
     job = _start_and_wait(folder, tmp_path)
     try:
@@ -130,7 +154,7 @@ def test_sigkill_leaves_nothing_and_the_next_run_resumes(session, uninterrupted,
     assert totals == {N_CAMERA_FRAMES - done}               # only the frames not kept were detected
     assert _parts(folder) == []
 
-    out, ref = folder / "output" / "walking", uninterrupted / "output" / "walking"
+    out, ref = folder / "output" / "walking", reference / "output" / "walking"
     for name in ("markers.csv", "markers.trc"):
         assert (out / name).read_bytes() == (ref / name).read_bytes(), name
     for cached in sorted((ref / "detections").glob("*.npz")):
