@@ -6,6 +6,8 @@
 that holds it. The lock is released by the operating system when the holding process ends in any
 way (a crash or SIGKILL included), so a lock left by a killed run never blocks: the next run takes
 it, says that it recovered it, and overwrites the holder record ``output/.markerlab.lock.json``.
+Once the lock is held, the temporary files that a killed run's atomic writes left in the output
+folder are removed (:func:`kinematics.files.remove_stale_temporaries`): nobody else writes there.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 from filelock import FileLock, Timeout
 
+from kinematics.files import remove_stale_temporaries
 from kinematics.validation import MarkerlabError
 
 __all__ = ["SessionLock", "SessionLockedError"]
@@ -85,6 +88,9 @@ class SessionLock:
         previous = self.holder()
         if previous and previous.get("running"):
             log.info("lock: recovered the lock of a run that did not finish: %s", _describe(previous))
+        stale = remove_stale_temporaries(self.out)
+        if stale:
+            log.info("lock: removed %d unfinished temporary file(s) of an interrupted run", len(stale))
         self._lock = lock
         record = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
                   "started": time.time(), "running": True}

@@ -59,3 +59,25 @@ def test_the_lock_is_released_after_an_error(tmp_path):
     with SessionLock(tmp_path):
         pass
     assert time.perf_counter() - t0 < 1.0  # taken at once
+
+
+def test_a_killed_writer_leaves_nothing_once_the_lock_is_taken(tmp_path, caplog):
+    script = textwrap.dedent("""
+        import os, signal, sys
+        from pathlib import Path
+        from kinematics.files import atomic_write
+        def write(tmp):
+            tmp.write_bytes(b"half")
+            os.kill(os.getpid(), signal.SIGKILL)   # killed in the middle of the write
+        atomic_write(Path(sys.argv[1]) / "trial" / "markers.c3d", write)
+    """)
+    (tmp_path / "trial").mkdir()
+    (tmp_path / "trial" / ".keep.json").write_text("{}")  # a hidden file that is not a temporary
+    proc = subprocess.run([sys.executable, "-c", script, str(tmp_path)])
+    assert proc.returncode == -signal.SIGKILL
+    left = [p.name for p in (tmp_path / "trial").iterdir()]
+    assert len(left) == 2 and any(n.startswith(".markers.") and n.endswith(".tmp.c3d") for n in left)
+    with caplog.at_level("INFO", logger="markerlab"), SessionLock(tmp_path):
+        pass
+    assert [p.name for p in (tmp_path / "trial").iterdir()] == [".keep.json"]
+    assert "removed 1 unfinished temporary file(s)" in caplog.text
