@@ -8,7 +8,9 @@ Each subcommand is a thin call into the library:
 - ``markerlab run SESSION [--only STEP] [--trial NAME]``: everything, resuming where a
   previous run stopped, and ``output/report.html``;
 - ``markerlab kinematics MARKERS --static STATIC [--model MODEL]``: joint angles from
-  marker files of any system (C3D, TRC, CSV);
+  marker files of any system (C3D, TRC, CSV); ``--model plugingait`` computes Vicon Plug-in
+  Gait from the raw markers (subject measurements from the static C3D's PROCESSING group, or
+  ``--subject FILE``);
 - ``markerlab batch SESSION... [--scheduler ADDRESS] [--workers N]``: many sessions as one Dask
   task graph (docs/batch.md), with a ``batch_summary.json`` / ``.csv``;
 - ``markerlab report SESSION``: rebuild ``output/report.html``;
@@ -185,12 +187,22 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_kinematics(args: argparse.Namespace) -> int:
     from capture.app.pipeline import kinematics_from_files
     from capture.app.session import Processing
+    from kinematics.registry import choose_model
 
-    defaults = Processing()
-    cutoff = defaults.cutoff if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
-    max_gap = defaults.max_gap if args.max_gap is None else args.max_gap
-    kin, out = kinematics_from_files(args.markers, args.static, model=args.model, out=args.out,
-                                     max_gap=max_gap, cutoff=cutoff)
+    choice = choose_model(args.model)
+    if not choice.is_plugingait:
+        given = [opt for opt, value in (("--subject", args.subject), ("--marker-diameter", args.marker_diameter),
+                                        ("--flat-foot", args.flat_foot)) if value is not None]
+        if given:
+            raise MarkerlabError(f"{', '.join(given)}: Plug-in Gait's subject options, but the model is "
+                                 f"{choice.describe()}. Likely fix: add --model plugingait, or leave them out.")
+    cutoff = "auto" if args.cutoff is None else (None if args.cutoff <= 0 else args.cutoff)
+    max_gap = Processing().max_gap if args.max_gap is None else args.max_gap
+    kin, out = kinematics_from_files(
+        args.markers, args.static, model=args.model, out=args.out, max_gap=max_gap, cutoff=cutoff,
+        subject=args.subject,
+        marker_diameter=None if args.marker_diameter is None else args.marker_diameter / 1000.0,
+        flat_foot=args.flat_foot)
     _say(args, f"{len(kin.angles)} joint angles x {len(kin.times)} frames -> {out} "
                "(angles.mot, angles.csv in degrees; poses.npz)")
     return 0
@@ -237,6 +249,17 @@ def _frequency(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a frequency in Hz (0 = no filter), got {text!r}") from None
     if not (value >= 0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"expected a frequency >= 0 Hz (0 = no filter), got {text}")
+    return value
+
+
+def _millimetres(text: str) -> float:
+    """An argparse type: a length > 0 in millimetres."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a length in millimetres, got {text!r}") from None
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a length > 0 in millimetres, got {text}")
     return value
 
 
@@ -308,15 +331,38 @@ def build_parser() -> argparse.ArgumentParser:
     _common(batch)
     batch.set_defaults(func=_cmd_batch)
 
-    kin = sub.add_parser("kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system")
-    kin.add_argument("markers", metavar="C3D_OR_TRC", help="the dynamic trial's marker file")
+    kin = sub.add_parser(
+        "kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system",
+        description="Joint angles from the marker files of any system: the model is calibrated on the "
+                    "static trial, then the dynamic trial's angles are written to angles.mot and "
+                    "angles.csv (degrees), with poses.npz and model_calibration.toml.",
+        epilog="Plug-in Gait (--model plugingait, docs/plugingait.md): the subject's measurements come "
+               "from the static C3D's PROCESSING group (Vicon writes them there); the C3D does not store "
+               "the marker diameter and the flat-foot option: give them with --marker-diameter and "
+               "--flat-foot. Without PROCESSING values, --subject FILE (an example: "
+               "kinematics/models/plugingait_subject.toml). Vicon's marker paths are already filtered, so "
+               "with --model plugingait no low-pass is applied unless --cutoff is given; the angles then "
+               "match Vicon's own.")
+    kin.add_argument("markers", metavar="MARKERS", help="the dynamic trial's marker file (C3D, TRC or CSV)")
     kin.add_argument("--static", required=True, metavar="STATIC", help="the static trial's marker file")
     kin.add_argument("--model", metavar="MODEL", default=None,
-                     help="model TOML file (default: markerlab's lower-limb model)")
+                     help="'default' (markerlab's lower-limb model), 'plugingait' (Vicon Plug-in Gait from "
+                          "the raw markers), or a model TOML file (default: 'default')")
     kin.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <markers>_kinematics)")
     kin.add_argument("--max-gap", type=_whole(0, "a number of frames"), default=None,
                      help="longest gap filled, frames (3)")
-    kin.add_argument("--cutoff", type=_frequency, default=None, help="low-pass cut-off, Hz (12; 0 = no filter)")
+    kin.add_argument("--cutoff", type=_frequency, default=None,
+                     help="low-pass cut-off of the marker paths, Hz (12; with --model plugingait none; "
+                          "0 = no filter)")
+    pig = kin.add_argument_group("Plug-in Gait (--model plugingait)")
+    pig.add_argument("--subject", metavar="FILE", default=None,
+                     help="subject measurements (TOML, millimetres) instead of the static C3D's PROCESSING "
+                          "group")
+    pig.add_argument("--marker-diameter", metavar="MM", type=_millimetres, default=None,
+                     help="marker diameter with PROCESSING measurements, mm (14, Vicon's default)")
+    pig.add_argument("--flat-foot", action=argparse.BooleanOptionalAction, default=None,
+                     help="flat-foot option with PROCESSING measurements: the soles are flat on the floor in "
+                          "the static trial (off)")
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 
@@ -351,21 +397,50 @@ class Terminated(BaseException):
         self.signum = signum
 
 
-def _raise_terminated(signum, _frame):
-    raise Terminated(signum)
+def _on_signals(exiting: bool):
+    """Handle SIGINT, SIGTERM and SIGHUP for one command; return a function that puts the
+    previous handlers back.
 
-
-def _on_termination():
-    """Install :func:`_raise_terminated` for SIGTERM and SIGHUP; return a function that puts the
-    previous handlers back (only in the main thread, where Python delivers signals)."""
+    The first of them raises (``KeyboardInterrupt`` for SIGINT, :class:`Terminated` for the
+    others) and from then on all three are ignored, so that the cleanup (``finally`` blocks:
+    worker processes killed, the session lock released) runs to its end and the command exits
+    with its one line and its exit code however often Ctrl-C is pressed (Ctrl-\\, SIGQUIT,
+    still ends it at once). With `exiting` (the console script, which exits when the command
+    returns) they then stay ignored until the process has exited; otherwise the returned
+    function restores the previous handlers. A signal ignored when the command starts
+    (``nohup``; SIGINT in a background job) stays ignored. Signals are only handled in the
+    main thread, where Python delivers them.
+    """
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
-    previous = {n: signal.signal(getattr(signal, n), _raise_terminated) for n in names}
-    return lambda: [signal.signal(getattr(signal, n), h) for n, h in previous.items()]
+    ours = [getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {}
+    received = []
+
+    def first(signum, _frame):
+        received.append(signum)
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    for s in ours:
+        current = signal.getsignal(s)
+        if current is signal.SIG_IGN or (s == signal.SIGINT and current is not signal.default_int_handler):
+            continue
+        previous[s] = signal.signal(s, first)
+
+    def restore():
+        if exiting and received:
+            return
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    return restore
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -373,7 +448,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Exit codes: 0 done, 1 a check that did not pass (``board check``, a demo beyond its
     targets), 2 a user error (one line on stderr: what, and the likely fix), 130 interrupted
-    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM).
+    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM, 129 for SIGHUP).
+    An interrupted or terminated command prints one line and has stopped its worker
+    processes (:mod:`capture.workers`) before it returns; repeated signals during that cleanup
+    are ignored (:func:`_on_signals`).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -384,7 +462,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not hasattr(args, "quiet"):
         args.quiet = False
     args.logging = _Logging(args.quiet)
-    restore = _on_termination()
+    restore = _on_signals(exiting=argv is None)
     try:
         return int(func(args) or 0)
     except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
