@@ -35,10 +35,10 @@ _DPI = 90
 _CORNER = re.compile(r"_c[0-3]$")
 
 
-def _figure(width: float, height: float):
+def _figure(width: float, height: float, *, layout: str | None = "constrained"):
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(width, height), dpi=_DPI, layout="constrained")
+    return Figure(figsize=(width, height), dpi=_DPI, layout=layout)
 
 
 def _save(fig, path) -> Path:
@@ -74,7 +74,12 @@ def plot_joint_angles(times, angles: Mapping[str, np.ndarray], path, *, joints: 
     times = np.asarray(times, dtype=float)
     truth_times = times if truth_times is None else np.asarray(truth_times, dtype=float)
     names = list(joints)
-    fig = _figure(10.0, 1.9 * max(1, len(names)) + 0.4)
+    height = 1.9 * max(1, len(names)) + 0.4
+    # a fixed grid (margins in inches) rather than the constrained layout, which costs as much
+    # again as drawing the 3 x n panels
+    fig = _figure(10.0, height, layout=None)
+    fig.subplots_adjust(left=0.7 / 10.0, right=1 - 0.2 / 10.0, bottom=0.5 / height,
+                        top=1 - (0.75 if title else 0.35) / height, hspace=0.42, wspace=0.22)
     axes = fig.subplots(max(1, len(names)), 3, squeeze=False, sharex=True)
     for r, joint in enumerate(names):
         for c, column in enumerate(joints[joint]):
@@ -95,7 +100,7 @@ def plot_joint_angles(times, angles: Mapping[str, np.ndarray], path, *, joints: 
     if truth is not None:
         axes[0, 0].legend(fontsize=7, loc="best")
     if title:
-        fig.suptitle(title, fontsize=11)
+        fig.suptitle(title, fontsize=11, y=1 - 0.2 / height)
     return _save(fig, path)
 
 
