@@ -167,6 +167,7 @@ COUNTING_MAIN = textwrap.dedent("""\
         results = []
         pool.run(abs, range(-20, 0), results.append)
     print(sorted(results), len(count) > 0, flush=True)
+    sys.stdin.readline()  # the storm has ended: finalisation restores SIGINT's default action
     """)
 
 
@@ -195,6 +196,8 @@ def test_workers_ignore_sigint_from_their_first_instant(tmp_path):
         out = job.proc.stdout.readline().decode()
         storm.set()
         sender.join()
+        job.proc.stdin.write(b"bye\n")
+        job.proc.stdin.flush()
         assert job.wait(60) == 0, job.stderr
         assert out.split(" True")[0] == str(list(range(1, 21))) and out.strip().endswith("True"), out
         assert job.stderr == ""
