@@ -11,12 +11,33 @@ depend on zero padding.
 Images are returned as OpenCV reads them: uint8 BGR ``(H, W, 3)`` (grey files
 are converted to BGR) with pixel ``(row, col)``; coordinates elsewhere in
 markerlab use x = column, y = row, origin at the centre of the top-left pixel.
+
+What can go wrong is said, never passed over: a video that cannot be opened is examined
+(:func:`video_problem`: an empty file, an MP4 that ends inside a box or has no 'moov' index,
+as an unfinished recording or an incomplete copy leaves it, a file that is not a video); an
+image folder whose numbering has holes names the missing files
+(:attr:`ImageFolderSource.missing`); cameras of different lengths name the counts and where
+the frames are missing. FFmpeg, behind ``cv2.VideoCapture``, writes its own lines (``[mov,mp4
+@ 0x...] moov atom not found``) straight to the process's standard error: while a video is
+opened or read here, file descriptor 2 is sent to a temporary file and what FFmpeg wrote goes
+to the ``markerlab.ffmpeg`` logger (level INFO; the command line keeps it out of the console
+and in ``markerlab.log``).
+
+The ISO base media file format (MP4, MOV) is a sequence of boxes, each a 32-bit big-endian
+size and a four-letter type (ISO/IEC 14496-12, section 4.2); the 'moov' box holds the index
+of the frames in 'mdat', and recorders write it when the recording ends.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
+import os
 import re
+import struct
+import sys
+import tempfile
+import threading
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +56,7 @@ __all__ = [
     "MultiCameraSource",
     "open_source",
     "natural_sort_key",
+    "video_problem",
     "IMAGE_SUFFIXES",
     "VIDEO_SUFFIXES",
 ]
@@ -45,6 +67,152 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv
 
 class FrameSourceError(MarkerlabError):
     """A frame source cannot be opened or read (missing file, bad frame, length mismatch)."""
+
+
+_ffmpeg_log = logging.getLogger("markerlab.ffmpeg")
+_fd2_lock = threading.RLock()
+
+
+class _FFmpegOutput:
+    """File descriptor 2 redirected to a temporary file while OpenCV's FFmpeg backend runs.
+
+    ``with out:`` redirects (re-entrant, one thread at a time); :meth:`close` logs what was
+    written, one record per line, to the ``markerlab.ffmpeg`` logger and keeps it in
+    :attr:`text`. Where fd 2 cannot be duplicated (closed), nothing is redirected.
+    """
+
+    def __init__(self, where: str):
+        self.where = where
+        self.text = ""
+        self._tmp = None
+        self._saved: list[int] = []
+
+    def __enter__(self):
+        _fd2_lock.acquire()
+        try:
+            if self._tmp is None:
+                self._tmp = tempfile.TemporaryFile()
+            try:
+                sys.stderr.flush()
+            except (AttributeError, OSError, ValueError):
+                pass
+            self._saved.append(os.dup(2))
+            os.dup2(self._tmp.fileno(), 2)
+        except OSError:
+            self._saved.append(-1)
+        return self
+
+    def __exit__(self, *exc):
+        saved = self._saved.pop()
+        try:
+            if saved >= 0:
+                os.dup2(saved, 2)
+                os.close(saved)
+        finally:
+            _fd2_lock.release()
+        return False
+
+    def read(self) -> str:
+        """What FFmpeg wrote so far (all of it since this object was made)."""
+        if self._tmp is None:
+            return self.text
+        self._tmp.seek(0)
+        self.text = self._tmp.read().decode("utf-8", errors="replace")
+        self._tmp.seek(0, os.SEEK_END)
+        return self.text
+
+    def close(self) -> str:
+        """Log what FFmpeg wrote, release the temporary file, and return the text."""
+        text = self.read()
+        if self._tmp is not None:
+            self._tmp.close()
+            self._tmp = None
+        for line in text.splitlines():
+            if line.strip():
+                _ffmpeg_log.info("FFmpeg (%s): %s", self.where, line.strip())
+        return text
+
+
+# ISO base media (MP4 / MOV) files: the suffixes whose boxes video_problem reads
+_ISO_SUFFIXES = (".mp4", ".mov", ".m4v", ".3gp")
+_ISO_TOP_BOXES = {b"ftyp", b"moov", b"mdat", b"free", b"skip", b"wide", b"uuid", b"meta",
+                  b"moof", b"mfra", b"pdin", b"styp", b"sidx", b"udta", b"pnot", b"prfl"}
+
+
+def _iso_boxes(path: Path) -> tuple[list[tuple[str, int, int]], int, str | None]:
+    """The top-level boxes of an ISO base media file: ([(type, offset, size)], file size,
+    problem), where problem names a box that runs past the end of the file or a size that
+    cannot be a box (None when the boxes tile the file)."""
+    total = path.stat().st_size
+    boxes, offset = [], 0
+    with open(path, "rb") as f:
+        while offset < total:
+            f.seek(offset)
+            head = f.read(16)
+            if len(head) < 8:
+                return boxes, total, f"it ends {len(head)} byte(s) into a box header at byte {offset}"
+            size, kind = struct.unpack(">I4s", head[:8])
+            name = kind.decode("latin-1")
+            if size == 1:
+                if len(head) < 16:
+                    return boxes, total, f"it ends inside the header of its {name!r} box"
+                size = struct.unpack(">Q", head[8:16])[0]
+            elif size == 0:  # the box runs to the end of the file (a recording's last mdat)
+                size = total - offset
+            if size < 8:
+                return boxes, total, f"its {name!r} box at byte {offset} has an impossible size ({size})"
+            boxes.append((name, offset, size))
+            if offset + size > total:
+                return boxes, total, (f"it ends {total - offset:,} bytes into its {name!r} box, which "
+                                      f"declares {size:,} bytes")
+            offset += size
+    return boxes, total, None
+
+
+def video_problem(path) -> str | None:
+    """Why a video file cannot be read, if its bytes show it; None when they do not.
+
+    Parameters
+    ----------
+    path : str or Path
+        A video file.
+
+    Returns
+    -------
+    str or None
+        A phrase completing "the file ..." -- empty; an MP4 (or MOV) that ends inside a box
+        or has no 'moov' box (the frame index that recorders write when the recording ends):
+        an unfinished recording or an incomplete copy; a file whose first bytes are not an
+        MP4 box although its suffix says MP4 -- or None (the bytes look whole: the cause is
+        elsewhere, e.g. a codec OpenCV lacks).
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except OSError:
+        return None
+    if size == 0:
+        return "is empty (0 bytes): a recording that never started or a copy that failed"
+    if p.suffix.lower() not in _ISO_SUFFIXES:
+        return None
+    try:
+        boxes, total, broken = _iso_boxes(p)
+    except OSError:
+        return None
+    if not boxes or boxes[0][0].encode("latin-1") not in _ISO_TOP_BOXES:
+        return (f"is not an MP4 file: its first bytes are not an MP4 box (found "
+                f"{boxes[0][0]!r} where 'ftyp' belongs)" if boxes else "is not an MP4 file")
+    kinds = [b[0] for b in boxes]
+    incomplete = ("an unfinished recording (the camera stopped, or its card or disk filled) or an "
+                  "incomplete copy")
+    if broken is not None:
+        return (f"is incomplete: {broken} ({total:,} bytes in all)"
+                + ("" if "moov" in kinds else ", and it has no 'moov' box (the index of its frames)")
+                + f". Likely cause: {incomplete}")
+    if "moov" not in kinds and "moof" not in kinds:
+        return (f"is incomplete: it has no 'moov' box (the index of its frames; boxes found: "
+                f"{', '.join(kinds)}). Likely cause: {incomplete}")
+    return None
 
 
 def natural_sort_key(name: str):
@@ -129,25 +297,48 @@ class VideoSource(FrameSource):
         finally:
             cap.release()
         if n_frames is None and count_frames:
+            out = _FFmpegOutput(str(self.path))
             cap = self._open()
             try:
                 count = 0
-                while cap.grab():
+                while True:
+                    with out:
+                        if not cap.grab():
+                            break
                     count += 1
             finally:
                 cap.release()
+                out.close()
         self._n = int(n_frames) if n_frames is not None else count
         if self._n <= 0:
-            raise FrameSourceError(f"Camera {self.camera!r}: video file {self.path} reports no frames; "
-                                   "it may be empty or in a format OpenCV cannot read.")
+            problem = video_problem(self.path)
+            raise FrameSourceError(
+                f"Camera {self.camera!r}: video file {self.path} "
+                + (f"{problem}." if problem else "reports no frames; it may be empty or in a format "
+                   "OpenCV cannot read.")
+                + " Likely fix: copy or export the recording again (H.264 MP4), or export an image "
+                  "folder.")
 
     def _open(self) -> cv2.VideoCapture:
-        cap = cv2.VideoCapture(str(self.path))
-        if not cap.isOpened():
+        out = _FFmpegOutput(str(self.path))
+        try:
+            with out:
+                cap = cv2.VideoCapture(str(self.path))
+                opened = cap.isOpened()
+        finally:
+            said = out.close()
+        if not opened:
             cap.release()
+            problem = video_problem(self.path)
+            if problem is not None:
+                raise FrameSourceError(f"Camera {self.camera!r}: cannot open video file {self.path}: the "
+                                       f"file {problem}. Likely fix: copy the recording again from the "
+                                       "camera, or re-export it (H.264 MP4) or as an image folder.")
+            said = "; ".join(ln.split("] ", 1)[-1].strip() for ln in said.splitlines() if ln.strip())
             raise FrameSourceError(f"Camera {self.camera!r}: cannot open video file {self.path} "
-                                   "(unsupported codec or not a video). Convert it to H.264 MP4, or "
-                                   "export an image folder.")
+                                   "(unsupported codec or not a video"
+                                   + (f"; FFmpeg: {said}" if said else "") + "). Convert it to H.264 "
+                                   "MP4, or export an image folder.")
         return cap
 
     def __len__(self) -> int:
@@ -156,24 +347,36 @@ class VideoSource(FrameSource):
     def frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         start, stop = self._range(start, stop)
         cap = self._open()
+        out = _FFmpegOutput(str(self.path))
         try:
             if start > 0:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, start)
-                if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) != start:   # no exact seek: decode forward
+                with out:
+                    cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+                    exact = int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == start
+                if not exact:   # no exact seek: decode forward
                     cap.release()
                     cap = self._open()
                     for i in range(start):
-                        if not cap.grab():
+                        with out:
+                            ok = cap.grab()
+                        if not ok:
                             raise self._bad_frame(i)
             for i in range(start, stop):
-                ok, frame = cap.read()
+                with out:
+                    ok, frame = cap.read()
                 if not ok or frame is None:
                     raise self._bad_frame(i)
                 yield frame
         finally:
             cap.release()
+            out.close()
 
     def _bad_frame(self, i: int) -> FrameSourceError:
+        problem = video_problem(self.path)
+        if problem is not None:
+            return FrameSourceError(f"Camera {self.camera!r}: could not read frame {i} of {self._n} from "
+                                    f"video file {self.path}: the file {problem}. Likely fix: copy the "
+                                    "recording again, or re-export it.")
         return FrameSourceError(f"Camera {self.camera!r}: could not read frame {i} of {self._n} from video "
                                 f"file {self.path}; the file may be truncated or its frame count wrong. "
                                 "Re-export the video, or pass n_frames to use only the readable part.")
@@ -209,6 +412,13 @@ class ImageFolderSource(FrameSource):
         self.size = (first.shape[1], first.shape[0])
         self.fps = float("nan")
 
+    @property
+    def missing(self) -> list[str]:
+        """Names of the files missing from the folder's numbering (``000010.png`` when the
+        folder holds ``000009.png`` and ``000011.png``); empty when the files are not all
+        numbered alike (one prefix, one suffix) or the numbers run without a hole."""
+        return _numbering_holes([f.name for f in self.files])
+
     def __len__(self) -> int:
         return len(self.files)
 
@@ -237,6 +447,52 @@ class ImageFolderSource(FrameSource):
                 "size": int(sum(s.st_size for s in stats)),
                 "mtime_ns": int(max(s.st_mtime_ns for s in stats)),
                 "names_hash": _hash_names([f.name for f in self.files])}
+
+
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def _numbering_holes(names: Sequence[str], limit: int = 1000) -> list[str]:
+    """The names missing from a run of numbered names (one prefix and suffix; the padding of
+    the first name); at most `limit` of them."""
+    parts = [_NUMBERED.match(n) for n in names]
+    if not parts or any(m is None for m in parts):
+        return []
+    stems = {(m.group(1), m.group(3).lower()) for m in parts}
+    if len(stems) != 1:
+        return []
+    numbers = sorted(int(m.group(2)) for m in parts)
+    have = set(numbers)
+    width = len(parts[0].group(2)) if len({len(m.group(2)) for m in parts}) == 1 else 0
+    prefix, suffix = parts[0].group(1), parts[0].group(3)
+    holes = []
+    for k in range(numbers[0], numbers[-1] + 1):
+        if k not in have:
+            holes.append(f"{prefix}{k:0{width}d}{suffix}")
+            if len(holes) >= limit:
+                break
+    return holes
+
+
+def describe_shortfall(source: FrameSource, n_wanted: int) -> str:
+    """Where `source` lacks frames to reach `n_wanted`: its missing numbered files, or (a video,
+    or a folder without holes) the frame indices missing at the end."""
+    n = len(source)
+    holes = source.missing if isinstance(source, ImageFolderSource) else []
+    if holes:
+        shown = ", ".join(holes[:5]) + (f" and {len(holes) - 5} more" if len(holes) > 5 else "")
+        return f"missing file{'s' if len(holes) > 1 else ''} {shown} (file index{'es' if len(holes) > 1 else ''} " \
+               + ", ".join(str(_index_of(source, h)) for h in holes[:5]) + ")"
+    if n < n_wanted:
+        return (f"frame index {n} is missing" if n_wanted - n == 1
+                else f"frame indices {n}..{n_wanted - 1} are missing") + " at the end"
+    return f"{n - n_wanted} frame(s) more than {n_wanted}"
+
+
+def _index_of(source: ImageFolderSource, name: str) -> int:
+    """The position a missing file would have in the folder's sorted list of frames."""
+    key = natural_sort_key(name)
+    return sum(natural_sort_key(f.name) < key for f in source.files)
 
 
 def _hash_names(names: Sequence[str]) -> str:
@@ -272,11 +528,19 @@ class MultiCameraSource:
         Leading frames to skip per camera, >= 0: synchronised frame ``i`` is
         camera ``c``'s frame ``i + offsets[c]``.
     on_mismatch : {"error", "truncate"}
-        Cameras of different lengths (after offsets): raise (default), or use
-        the common part and warn.
+        Cameras of different lengths (after offsets), or not of `n_frames`: raise (default),
+        naming each camera's count and where its frames are missing (the numbered files
+        missing from an image folder, the indices missing at the end); or use the frames
+        every camera has and warn.
+    n_frames : int, optional
+        The number of synchronised frames expected (the session's ``frames``); None takes
+        the cameras' common length.
     """
 
-    def __init__(self, sources, offsets: Mapping[str, int] | None = None, *, on_mismatch: str = "error"):
+    def __init__(self, sources, offsets: Mapping[str, int] | None = None, *, on_mismatch: str = "error",
+                 n_frames: int | None = None):
+        if on_mismatch not in ("error", "truncate"):
+            raise FrameSourceError(f"Expected on_mismatch 'error' or 'truncate', got {on_mismatch!r}.")
         if isinstance(sources, Mapping):
             items = [(str(k), v if isinstance(v, FrameSource) else open_source(v, str(k)))
                      for k, v in sources.items()]
@@ -309,17 +573,38 @@ class MultiCameraSource:
             specs.append(_Spec(n, s, int(off)))
         self._specs = specs
         lengths = {sp.name: len(sp.source) - sp.offset for sp in specs}
-        if len(set(lengths.values())) > 1:
-            desc = ", ".join(f"{n!r}: {lengths[n]} ({sp.source.path})" for n, sp in zip(lengths, specs))
+        common = min(lengths.values())
+        wanted = max(lengths.values()) if n_frames is None else int(n_frames)
+        if n_frames is not None and (int(n_frames) != n_frames or n_frames < 1):
+            raise FrameSourceError(f"Expected n_frames, a whole number >= 1, got {n_frames}.")
+        short = {n: v for n, v in lengths.items() if v != wanted}
+        if short:
+            desc = self._mismatch(lengths, wanted, n_frames)
             if on_mismatch == "error":
-                raise FrameSourceError(
-                    f"Cameras have different numbers of frames after offsets: {desc}. Trim the recordings, "
-                    "set frame offsets, or pass on_mismatch='truncate' to use the common part.")
-            if on_mismatch != "truncate":
-                raise FrameSourceError(f"Expected on_mismatch 'error' or 'truncate', got {on_mismatch!r}.")
-            warnings.warn(f"Cameras have different numbers of frames ({desc}); using the first "
-                          f"{min(lengths.values())}.", stacklevel=2)
-        self._n = min(lengths.values())
+                raise FrameSourceError(f"{desc} Restore the missing frames, trim the recordings, set frame "
+                                       "offsets, or pass on_mismatch='truncate' to use the frames every "
+                                       "camera has.")
+            warnings.warn(f"{desc} Using the first {min(common, wanted)} frames, which every camera has.",
+                          stacklevel=2)
+        self._n = min(common, wanted)
+
+    def _mismatch(self, lengths: dict, wanted: int, n_frames: int | None) -> str:
+        """The sentence saying which cameras lack (or have extra) frames, and where."""
+        parts = []
+        for sp in self._specs:
+            n = lengths[sp.name]
+            text = f"{sp.name!r}: {n} ({sp.source.path}"
+            if n != wanted:
+                text += "; " + describe_shortfall(sp.source, wanted + sp.offset)
+            parts.append(text + ")")
+        head = (f"Expected {n_frames} frames from every camera" if n_frames is not None
+                else "Cameras have different numbers of frames after offsets")
+        return f"{head}: {', '.join(parts)}."
+
+    @property
+    def sizes(self) -> dict[str, tuple[int, int]]:
+        """Image (width, height) of each camera, pixels."""
+        return {sp.name: tuple(sp.source.size) for sp in self._specs}
 
     @property
     def names(self) -> list[str]:

@@ -15,6 +15,7 @@ from capture.sources import (
     VideoSource,
     natural_sort_key,
     open_source,
+    video_problem,
 )
 
 W, H = 64, 48
@@ -90,7 +91,7 @@ def test_mismatched_lengths_name_the_cameras(tmp_path):
     b = _folder(tmp_path / "b", 12)
     with pytest.raises(FrameSourceError, match=r"different numbers of frames.*'a': 10.*'b': 12"):
         MultiCameraSource({"a": a, "b": b})
-    with pytest.warns(UserWarning, match="using the first 10"):
+    with pytest.warns(UserWarning, match="Using the first 10 frames"):
         multi = MultiCameraSource({"a": a, "b": b}, on_mismatch="truncate")
     assert len(multi) == 10
 
@@ -161,3 +162,61 @@ def test_streaming_memory_is_bounded(tmp_path):
     tracemalloc.stop()
     assert n == 200
     assert peak < 10 * frame.nbytes            # all 200 frames would be 200 x 230 kB
+
+
+# --------------------------------------------------------------------------- what went wrong
+
+
+def _cut(path, fraction):
+    """`path` truncated to `fraction` of its bytes (as an interrupted copy leaves it)."""
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * fraction)])
+    return path
+
+
+def test_video_problem_reads_the_mp4_boxes(tmp_path):
+    good = _video(tmp_path / "good.mp4", 20, "mp4v")
+    assert video_problem(good) is None
+    half = _cut(_video(tmp_path / "half.mp4", 20, "mp4v"), 0.5)
+    said = video_problem(half)
+    # OpenCV's mp4v writer puts the 'moov' index after the frames: half a file ends in 'mdat'
+    assert "is incomplete" in said and "'mdat' box" in said and "no 'moov' box" in said, said
+    assert "unfinished recording" in said
+    assert video_problem(_cut(_video(tmp_path / "z.mp4", 3, "mp4v"), 0.0)).startswith("is empty")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(bytes(range(256)) * 8)
+    assert "not an MP4 file" in video_problem(junk)
+    assert video_problem(_video(tmp_path / "ok.avi", 3)) is None  # not ISO media: not judged
+
+
+def test_truncated_mp4_is_named_and_ffmpeg_kept_off_stderr(tmp_path, capfd, caplog):
+    half = _cut(_video(tmp_path / "cam_01.mp4", 20, "mp4v"), 0.5)
+    with caplog.at_level("INFO", logger="markerlab.ffmpeg"):
+        with pytest.raises(FrameSourceError, match=r"Camera 'cam_01': cannot open video file .*cam_01.mp4: "
+                                                   r"the file is incomplete.*no 'moov' box"):
+            VideoSource(half)
+    assert "moov atom not found" not in capfd.readouterr().err
+    assert any("moov atom not found" in r.getMessage() for r in caplog.records), caplog.records
+
+
+def test_missing_image_file_is_named_with_its_index(tmp_path):
+    a = _folder(tmp_path / "a", 20, pad=True)
+    b = _folder(tmp_path / "b", 20, pad=True)
+    (b / "frame_0010.png").unlink()
+    assert ImageFolderSource(b).missing == ["frame_0010.png"]
+    assert ImageFolderSource(a).missing == []
+    with pytest.raises(FrameSourceError, match=r"'a': 20 .*'b': 19 \(.*missing file frame_0010.png "
+                                               r"\(file index 10\)"):
+        MultiCameraSource({"a": a, "b": b})
+
+
+def test_expected_frame_count(tmp_path):
+    a = _folder(tmp_path / "a", 6)
+    v = _video(tmp_path / "v.avi", 6)
+    with pytest.raises(FrameSourceError, match=r"Expected 9 frames from every camera: 'a': 6 .*frame "
+                                               r"indices 6..8 are missing at the end"):
+        MultiCameraSource({"a": a, "v": v}, n_frames=9)
+    with pytest.warns(UserWarning, match="Using the first 4 frames"):
+        assert len(MultiCameraSource({"a": a, "v": v}, n_frames=4, on_mismatch="truncate")) == 4
+    multi = MultiCameraSource({"a": a, "v": v}, n_frames=6)
+    assert len(multi) == 6 and multi.sizes == {"a": (W, H), "v": (W, H)}
