@@ -153,6 +153,52 @@ def _float_fourth_words(path: Path, n_frames: int) -> tuple[np.ndarray, float] |
     return np.where(np.isfinite(fourth), fourth, -1.0).astype(np.int64), -scale
 
 
+def _check_complete(path: Path, n_read: int) -> None:
+    """Raise TrajectoryFileError when the file holds fewer frames than its header declares.
+
+    The header (C3D user guide, "The header section": words 2-5 points, analog samples per
+    frame, first and last frame; word 7-8 the scale, whose sign gives the word size; word 9
+    the first data block) fixes the bytes every frame takes; a file cut short, by an
+    interrupted copy or download, holds fewer of them. ezc3d reads what is there and
+    rewrites its own frame counts to match, so the header's are read here from the bytes. A
+    header whose last frame is 65535 (the 16-bit field saturated: the count is then only in
+    the parameters) is not judged.
+    """
+    with open(path, "rb") as f:
+        head = f.read(512)
+        if len(head) < 512 or head[1] != 0x50:
+            return
+        f.seek((head[0] - 1) * 512)
+        param_head = f.read(4)
+    if len(param_head) < 4 or param_head[3] not in _PROCESSORS:
+        return
+    processor = _PROCESSORS[param_head[3]]
+    order = ">" if processor == "mips" else "<"
+    n_points, n_analog, first, last = struct.unpack_from(order + "HHHH", head, 2)
+    data_start = struct.unpack_from(order + "H", head, 16)[0]
+    scale_raw = np.frombuffer(head, dtype=np.uint8, count=4, offset=12)
+    if processor == "dec":
+        scale = float(_dec_to_ieee(scale_raw.copy().view("<f4"))[0])
+    else:
+        scale = float(np.frombuffer(scale_raw.tobytes(), dtype=order + "f4")[0])
+    if last == 0xFFFF or last < first or data_start < 1:
+        return
+    declared = last - first + 1
+    frame_bytes = (4 * n_points + n_analog) * (4 if scale < 0 else 2)
+    if frame_bytes == 0:
+        return
+    start = (data_start - 1) * 512
+    size = path.stat().st_size
+    held = max(size - start, 0) // frame_bytes
+    if min(n_read, held) >= declared:
+        return
+    raise TrajectoryFileError(
+        f"{path}: the header declares {declared} frames ({first}..{last}) but the file holds "
+        f"{min(n_read, held)}: it is {size:,} bytes, and {declared} frames end at byte "
+        f"{start + declared * frame_bytes:,}. Likely cause: a truncated copy or download; copy "
+        "the file again from its source.")
+
+
 def _patch_fourth_words(path: Path, words: np.ndarray, scale: float) -> None:
     """Overwrite the fourth word of every sample and the header scale of an Intel float file."""
     with open(path, "r+b") as f:
@@ -194,7 +240,8 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
     Raises
     ------
     TrajectoryFileError
-        The file is missing, is not a C3D file, or has inconsistent labels or
+        The file is missing, is not a C3D file, holds fewer frames than its
+        header declares (a truncated copy), or has inconsistent labels or
         units.
     """
     path = Path(path)
@@ -206,6 +253,7 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         raise TrajectoryFileError(f"{path}: not a readable C3D file ({exc}).") from None
     point = c3d["parameters"]["POINT"]
     data = np.asarray(c3d["data"]["points"], dtype=np.float64)  # (4, n_points, n_frames)
+    _check_complete(path, data.shape[2])
     n_points = data.shape[1]
     labels = _unique_labels(path, point, n_points)
     rate = float(np.ravel(_value(point, "RATE", [0.0]))[0] or c3d["header"]["points"]["frame_rate"])
