@@ -11,6 +11,7 @@ writes it (as :func:`synthetic_images.session.make_session` does for rendered se
 Schema (format 1)::
 
     static_trial = "static"                   # a trial below with static = true
+    exclude_cameras = ["cam_03"]              # optional: cameras left out of every step
     [session]     format = 1, frame_rate = 50.0 (frames per second), name, media, synthetic
     [cameras]     names = ["cam_00", ...]; [cameras.calibration] / [cameras.floor]:
                   <camera> = "relative/path" (video file or image folder / still image)
@@ -116,6 +117,11 @@ class Session:
     truth : Path or None
         Ground-truth folder of a synthetic session.
     processing : Processing
+    frames : dict trial -> int
+        The frame count each trial declares (``frames``; trials that declare none are absent).
+    excluded : tuple of str
+        Cameras of ``cameras.names`` left out of every step (``exclude_cameras``, or
+        :meth:`exclude`); they are in none of `cameras`, `calibration`, `floor`, `trials`.
     document : dict
         The parsed TOML.
     """
@@ -139,6 +145,8 @@ class Session:
     model_path: Path | None = None
     truth: Path | None = None
     processing: Processing = field(default_factory=Processing)
+    frames: dict = field(default_factory=dict)
+    excluded: tuple = ()
     document: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ paths
@@ -242,6 +250,24 @@ class Session:
         """A copy with processing parameters changed (unknown names are errors)."""
         return replace(self, processing=replace(self.processing, **changes))
 
+    def exclude(self, cameras: Sequence[str], *, source: str = "--exclude-camera") -> Session:
+        """A copy without `cameras`: they take part in no step (calibration, tracking).
+
+        Parameters
+        ----------
+        cameras : sequence of str
+            Names of ``cameras.names`` (excluding one twice, or one already excluded, is
+            harmless).
+        source : str
+            Where the names came from, for messages.
+
+        Raises
+        ------
+        SessionFileError
+            A name that is not a camera of the session, or fewer than two cameras left.
+        """
+        return _excluding(self, cameras, source)
+
 
 def _common_parent(paths, root: Path) -> Path:
     paths = [str(Path(p).parent) for p in paths]
@@ -323,6 +349,14 @@ def _markers(c: Schema, value) -> tuple[str, str, dict, dict]:
         raise c.fail("markers.ids", f"expected a table of label = tag id, got {ids_raw!r}.",
                      "add [markers.ids] with lines such as RASI = 0.")
     ids = {lab: c.integer(v, f"markers.ids.{lab}", minimum=0) for lab, v in ids_raw.items()}
+    capacity = len(get_dictionary(dictionary).bytesList)
+    outside = {lab: i for lab, i in ids.items() if i >= capacity}
+    if outside:
+        lab, i = next(iter(outside.items()))
+        more = f" (and {', '.join(f'{k} = {v}' for k, v in list(outside.items())[1:])})" if len(outside) > 1 else ""
+        raise c.fail(f"markers.ids.{lab}", f"tag id {i}{more} is not in {dictionary}, whose ids are "
+                     f"0..{capacity - 1}.", "give the id printed on the tag, or the dictionary the tags were "
+                     "printed from (markers.dictionary).")
     dup = sorted({i for i in ids.values() if list(ids.values()).count(i) > 1})
     if dup:
         raise c.fail("markers.ids", f"tag id(s) {dup} given to more than one label.",
@@ -386,18 +420,58 @@ def load_session(path) -> Session:
     doc = read_toml(toml, what="session file", error=SessionFileError)
     c = _checker(toml)
     c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
-                               "static_trial"], ["model", "synthetic"])
+                               "static_trial"], ["model", "synthetic", "exclude_cameras"])
     name, rate = _session_table(c, doc["session"], root)
     cameras, calibration, floor = _cameras(c, doc["cameras"], root)
     calibration_board = _board(c, doc["calibration_board"], "calibration_board")
     floor_board = _board(c, doc["floor_board"], "floor_board")
     kind, dictionary, ids, colours = _markers(c, doc["markers"])
     trials, landmarks, static = _trials(c, doc["trials"], doc["static_trial"], cameras, root)
-    return Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
-                   floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
-                   dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
-                   landmarks=landmarks, model_path=_model_path(c, doc.get("model"), root),
-                   truth=_truth(c, doc.get("synthetic"), root), document=doc)
+    session = Session(root=root, path=toml, name=name, rate=rate, cameras=cameras, calibration=calibration,
+                      floor=floor, calibration_board=calibration_board, floor_board=floor_board,
+                      marker_kind=kind, dictionary=dictionary, marker_set=ids, colours=colours,
+                      trials=trials, static_trial=static, landmarks=landmarks,
+                      model_path=_model_path(c, doc.get("model"), root),
+                      truth=_truth(c, doc.get("synthetic"), root), frames=_trial_frames(doc["trials"]),
+                      document=doc)
+    if "exclude_cameras" in doc:
+        session = _excluding(session, c.names(doc["exclude_cameras"], "exclude_cameras"),
+                             "exclude_cameras", checker=c)
+    return session
+
+
+def _trial_frames(trials_raw: dict) -> dict:
+    """``{trial: frames}`` of the trials that declare ``frames`` (checked by :func:`_trials`)."""
+    return {t: int(spec["frames"]) for t, spec in trials_raw.items() if "frames" in spec}
+
+
+def _excluding(session: Session, names: Sequence[str], source: str, checker: Schema | None = None) -> Session:
+    """`session` without the cameras `names` (see :meth:`Session.exclude`)."""
+    every = session.cameras + tuple(session.excluded)
+    listed = list(session.document.get("cameras", {}).get("names", ()))
+    every = tuple(sorted(every, key=lambda n: listed.index(n) if n in listed else len(listed)))
+    unknown = [n for n in names if n not in every]
+
+    def fail(message: str, fix: str) -> SessionFileError:
+        if checker is not None:
+            return checker.fail(source, message, fix)
+        return SessionFileError(f"{source}: {message} Likely fix: {fix}")
+
+    if unknown:
+        raise fail(f"{', '.join(map(repr, unknown))} {'is' if len(unknown) == 1 else 'are'} not "
+                   f"a camera of {session.path} (cameras: {', '.join(every)}).",
+                   "name cameras of cameras.names.")
+    excluded = tuple(n for n in every if n in set(names) | set(session.excluded))
+    kept = tuple(n for n in session.cameras if n not in excluded)
+    if len(kept) < 2:
+        raise fail(f"leaving out {', '.join(excluded)} leaves {len(kept)} camera(s); triangulation "
+                   "needs 2 or more.", "exclude fewer cameras.")
+
+    def only(table: dict) -> dict:
+        return {k: v for k, v in table.items() if k in kept}
+
+    return replace(session, cameras=kept, calibration=only(session.calibration), floor=only(session.floor),
+                   trials={t: only(v) for t, v in session.trials.items()}, excluded=excluded)
 
 
 def _session_file(path) -> Path:

@@ -110,6 +110,13 @@ def test_notepad_files_are_read_and_binary_files_named(tmp_path):
     ('kind = "aruco"', 'kind = "paint"', "markers.kind", "not one of"),
     ('dictionary = "DICT_4X4_50"', 'dictionary = "DICT_9X9_1"', "markers.dictionary", "not an OpenCV"),
     ('LASI = 1', 'LASI = 0', "markers.ids", "more than one label"),
+    ('LASI = 1', 'LASI = 77', "markers.ids.LASI", "tag id 77 is not in DICT_4X4_50, whose ids are 0..49"),
+    ('static_trial = "static"', 'static_trial = "static"\nexclude_cameras = ["cam_7"]', "exclude_cameras",
+     "'cam_7' is not a camera"),
+    ('static_trial = "static"', 'static_trial = "static"\nexclude_cameras = ["cam_0", "cam_2"]',
+     "exclude_cameras", "leaves 1 camera(s)"),
+    ('static_trial = "static"', 'static_trial = "static"\nexclude_cameras = "cam_0"', "exclude_cameras",
+     "expected a list of names"),
     ('squares = [8, 6]', 'squares = [8]', "calibration_board.squares", "two whole numbers"),
     ('type = "charuco"', 'type = "chessboard"', "calibration_board.type", "not one of 'charuco'"),
     ('marker_length = 0.056', 'marker_length = 0.08', "calibration_board", "less than"),
@@ -200,3 +207,33 @@ def test_markers_worn_per_trial(tmp_path):
     assert s.worn(s.marker_set, "walk") == {"RASI": 0}       # LASI taken off after the static trial
     plain = load_session(_write(tmp_path / "t"))             # walk declares no landmarks: all worn
     assert plain.worn(plain.marker_set, "walk") == {"RASI": 0, "LASI": 1}
+
+
+def test_tag_ids_are_checked_against_their_dictionary(tmp_path):
+    """DICT_4X4_50 holds ids 0..49 (OpenCV's dictionary has 50 codes); DICT_4X4_100 holds 77."""
+    import cv2
+
+    assert len(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50).bytesList) == 50
+    text = VALID.replace("LASI = 1", "LASI = 49")
+    assert load_session(_write(tmp_path / "s", text)).marker_set["LASI"] == 49
+    text = VALID.replace("LASI = 1", "LASI = 77").replace('"DICT_4X4_50"', '"DICT_4X4_100"')
+    assert load_session(_write(tmp_path / "t", text)).marker_set["LASI"] == 77
+
+
+def test_excluded_cameras_take_no_part(tmp_path):
+    text = VALID.replace('static_trial = "static"', 'static_trial = "static"\nexclude_cameras = ["cam_1"]')
+    folder = _write(tmp_path / "s", text)
+    (folder / "trials/walk/cam_1.mp4").unlink()   # an excluded camera's files need not exist
+    s = load_session(folder)
+    assert s.cameras == ("cam_0", "cam_2") and s.excluded == ("cam_1",)
+    assert list(s.calibration) == list(s.floor) == ["cam_0", "cam_2"]
+    assert list(s.trial_sources("walk")) == ["cam_0", "cam_2"]
+    with pytest.raises(SessionFileError, match=r"--exclude-camera: leaving out cam_1, cam_2 leaves 1 camera"):
+        s.exclude(["cam_2"])
+    full = load_session(_write(tmp_path / "t"))
+    fewer = full.exclude(["cam_0", "cam_0"])
+    assert fewer.cameras == ("cam_1", "cam_2") and fewer.excluded == ("cam_0",)
+    assert fewer.exclude(["cam_0"]) == fewer
+    with pytest.raises(SessionFileError, match=r"--exclude-camera: 'cam_9' is not a camera .*cam_0, cam_1, cam_2"):
+        full.exclude(["cam_9"])
+    assert full.frames == {"static": 5}
