@@ -1,0 +1,188 @@
+"""Per-camera checks of a tracked trial: a camera that saw little, or whose views disagree.
+
+A camera blank for a whole trial, out of focus or knocked out of its calibrated pose does not
+stop the pipeline: the other cameras still triangulate, and only the coverage (94 % falling to
+49 %) or the residuals show that something is wrong. After each trial is tracked,
+:func:`check_cameras` compares each camera with the others and with its calibration, and
+names the ones that stand out, with their numbers:
+
+- **detections**: marker points it found in the trial's images. None, or fewer than
+  :data:`FEW_SHARE` of the median of the other cameras (a blank, covered or unfocused
+  camera), is flagged.
+- **observations**: its detections used in a triangulation (seen by another camera too, and
+  not rejected as an outlier). Fewer than :data:`FEW_SHARE` of its own detections, when the
+  other cameras use most of theirs, is flagged: its points disagree with the others' (a camera
+  moved since calibration, frames out of step) or nobody else sees them.
+- **reprojection RMS**: RMS image distance between its observations and the triangulated
+  points, pixels. More than :data:`RMS_RATIO` times the reference, and more than
+  :data:`RMS_FLOOR_PX`, is flagged. The reference is the camera's calibration RMS when known
+  (``calibration.json``), otherwise the median of the other cameras' RMS in this trial.
+
+The flags go into the trial's ``summary.json`` (``cameras``) and the report; the warnings
+name the trial, the camera and the numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from kinematics.validation import check_shape
+
+__all__ = ["FEW_SHARE", "RMS_FLOOR_PX", "RMS_RATIO", "CameraCheck", "check_cameras", "lost_by"]
+
+#: A camera with fewer detections (observations) than this share of the reference is flagged.
+FEW_SHARE = 0.25
+#: A camera whose reprojection RMS is this many times its reference is flagged...
+RMS_RATIO = 3.0
+#: ... when it is also above this many pixels (well-calibrated cameras reach a few tenths).
+RMS_FLOOR_PX = 1.0
+
+
+@dataclass(frozen=True)
+class CameraCheck:
+    """What :func:`check_cameras` found for one camera in one trial.
+
+    Attributes
+    ----------
+    camera : str
+    detections : int
+        Marker points detected in the trial (all frames).
+    observations : int
+        Detections used in a triangulation.
+    rms_px : float or None
+        Reprojection RMS of the observations, pixels (None without observations).
+    reference_rms_px : float or None
+        What `rms_px` is compared with: the calibration RMS, or the other cameras' median.
+    reference : str
+        ``"calibration"`` or ``"other cameras"``.
+    flags : tuple of str
+        ``"no detections"``, ``"few detections"``, ``"few observations"``,
+        ``"high reprojection RMS"``; empty for a camera that does not stand out.
+    message : str
+        The warning (empty when not flagged).
+    """
+
+    camera: str
+    detections: int
+    observations: int
+    rms_px: float | None
+    reference_rms_px: float | None
+    reference: str
+    flags: tuple = ()
+    message: str = ""
+
+    def as_json(self) -> dict:
+        """Plain JSON for summary.json."""
+        out = asdict(self)
+        out["flags"] = list(self.flags)
+        return out
+
+
+def check_cameras(cameras: Sequence[str], detected, view_error_px, *, trial: str,
+                  calibration_rms_px: Mapping[str, float | None] | None = None) -> list[CameraCheck]:
+    """Flag the cameras of a tracked trial that saw little or disagree (module notes).
+
+    Parameters
+    ----------
+    cameras : sequence of str
+        Camera names, in the order of the first axis of the arrays.
+    detected : array_like of bool, shape (n_cams, n_frames, n_points)
+        Where each camera detected each point (before triangulation).
+    view_error_px : array_like, shape (n_cams, n_frames, n_points)
+        Image distance of each view used in a triangulation to the triangulated point's
+        projection, pixels; NaN where the view was not used.
+    trial : str
+        The trial, for messages.
+    calibration_rms_px : mapping camera -> float or None, optional
+        Each camera's reprojection RMS in its calibration, pixels (None or absent: unknown).
+
+    Returns
+    -------
+    list of CameraCheck
+        One per camera, in order.
+    """
+    det = np.asarray(detected, dtype=bool)
+    if det.ndim != 3 or det.shape[0] != len(cameras):
+        raise ValueError(f"Expected `detected` of shape ({len(cameras)}, n_frames, n_points), got {det.shape}.")
+    err = check_shape(view_error_px, "(C, F, P)", "view_error_px")
+    if err.shape != det.shape:
+        raise ValueError(f"Expected `view_error_px` of shape {det.shape}, got {err.shape}.")
+    calibration_rms_px = dict(calibration_rms_px or {})
+    n_det = det.sum(axis=(1, 2))
+    used = np.isfinite(err)
+    n_obs = used.sum(axis=(1, 2))
+    sq = np.where(used, err, 0.0).reshape(len(cameras), -1) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.where(n_obs > 0, np.sqrt(sq.sum(axis=1) / n_obs), np.nan)
+    n_frames = det.shape[1]
+    out = []
+    for k, cam in enumerate(cameras):
+        others = [j for j in range(len(cameras)) if j != k]
+        med_det = float(np.median(n_det[others])) if others else float(n_det[k])
+        share = n_obs[others] / np.maximum(n_det[others], 1) if others else np.array([1.0])
+        ref = calibration_rms_px.get(cam)
+        reference = "calibration"
+        if ref is None or not np.isfinite(ref):
+            finite = rms[others][np.isfinite(rms[others])] if others else np.zeros(0)
+            ref = float(np.median(finite)) if finite.size else None
+            reference = "other cameras"
+        flags, said = [], []
+        where = f"trial {trial!r}: camera {cam!r}"
+        if n_det[k] == 0:
+            flags.append("no detections")
+            said.append(f"detected no marker in {n_frames} frames (the other cameras: median "
+                        f"{med_det:.0f} points); is it blank, covered, out of focus, or pointed elsewhere?")
+        elif med_det > 0 and n_det[k] < FEW_SHARE * med_det:
+            flags.append("few detections")
+            said.append(f"detected {int(n_det[k])} marker points in {n_frames} frames, "
+                        f"{100 * n_det[k] / med_det:.0f} % of the other cameras' median ({med_det:.0f}); "
+                        "check its images (blank, covered, out of focus, overexposed)")
+        if n_det[k] > 0 and n_obs[k] < FEW_SHARE * n_det[k] and np.median(share) >= 2 * FEW_SHARE:
+            flags.append("few observations")
+            said.append(f"{int(n_obs[k])} of its {int(n_det[k])} detections were used in a triangulation "
+                        f"({100 * n_obs[k] / n_det[k]:.0f} %; the other cameras: median "
+                        f"{100 * float(np.median(share)):.0f} %): its points disagree with the other "
+                        "cameras' (moved since the calibration? frames out of step?) or no other camera "
+                        "sees them")
+        if np.isfinite(rms[k]) and ref is not None and rms[k] > max(RMS_RATIO * ref, RMS_FLOOR_PX):
+            flags.append("high reprojection RMS")
+            said.append(f"reprojection RMS {rms[k]:.2f} px over {int(n_obs[k])} observations, "
+                        f"{rms[k] / ref:.1f} x {'its calibration' if reference == 'calibration' else 'the other cameras'} "
+                        f"({ref:.2f} px): it has moved or been refocused since the calibration, its "
+                        "frames are out of step, or its images are scaled (check its resolution)")
+        message = f"{where}: " + "; ".join(said) + "." if said else ""
+        out.append(CameraCheck(cam, int(n_det[k]), int(n_obs[k]),
+                               float(rms[k]) if np.isfinite(rms[k]) else None,
+                               float(ref) if ref is not None else None, reference, tuple(flags), message))
+    return out
+
+
+def lost_by(cameras: Sequence[str], detected, labels: Sequence[str], missing: Sequence[str]) -> dict:
+    """Which cameras detected each of the `missing` markers, and in how many frames.
+
+    Parameters
+    ----------
+    cameras : sequence of str
+    detected : array_like of bool, shape (n_cams, n_frames, n_points)
+        Detections, points in the order of `labels`.
+    labels : sequence of str
+        The point labels.
+    missing : sequence of str
+        The markers asked about (those not in `labels` count as seen by none).
+
+    Returns
+    -------
+    dict label -> dict camera -> int
+        Frames in which each camera detected the marker (cameras with 0 left out).
+    """
+    det = np.asarray(detected, dtype=bool)
+    index = {lab: j for j, lab in enumerate(labels)}
+    out = {}
+    for lab in missing:
+        j = index.get(lab)
+        per = det[:, :, j].sum(axis=1) if j is not None else np.zeros(len(cameras), int)
+        out[lab] = {cam: int(n) for cam, n in zip(cameras, per) if n > 0}
+    return out

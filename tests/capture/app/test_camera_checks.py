@@ -1,0 +1,85 @@
+"""Per-camera checks of a tracked trial, on detections and view errors made here with known
+counts and RMS."""
+
+import numpy as np
+import pytest
+
+from capture.app.camera_checks import FEW_SHARE, RMS_RATIO, check_cameras, lost_by
+
+CAMS = ["cam_00", "cam_01", "cam_02", "cam_03"]
+
+
+def _trial(seed=0, n_frames=30, n_points=40, sigma=(0.05, 0.05, 0.05, 0.05)):
+    """Every camera sees 80 % of the points; each view used with Gaussian pixel errors of
+    `sigma` px per coordinate (2-D RMS sigma * sqrt(2))."""
+    rng = np.random.default_rng(seed)
+    detected = rng.random((4, n_frames, n_points)) < 0.8
+    err = np.where(detected, np.hypot(*rng.normal(0, 1, (2, 4, n_frames, n_points)))
+                   * np.asarray(sigma)[:, None, None], np.nan)
+    return detected, err
+
+
+def test_normal_cameras_are_not_flagged():
+    detected, err = _trial()
+    checks = check_cameras(CAMS, detected, err, trial="walking",
+                           calibration_rms_px={c: 0.03 for c in CAMS})
+    assert [c.flags for c in checks] == [()] * 4 and all(c.message == "" for c in checks)
+    for k, c in enumerate(checks):
+        assert c.detections == detected[k].sum() == c.observations
+        # 2-D RMS of sigma-per-coordinate errors is sigma * sqrt(2), within 5 % over ~960 views
+        assert c.rms_px == pytest.approx(0.05 * np.sqrt(2), rel=0.05)
+        assert c.reference == "calibration" and c.reference_rms_px == 0.03
+
+
+def test_a_blank_camera_and_the_one_it_leaves_alone():
+    detected, err = _trial()
+    detected[2] = False
+    err[2] = np.nan
+    err[0, :, :30] = np.nan   # cam_00's views of 30 of the 40 points lost their partner
+    checks = {c.camera: c for c in check_cameras(CAMS, detected, err, trial="walking")}
+    assert checks["cam_02"].flags == ("no detections",)
+    assert "trial 'walking': camera 'cam_02': detected no marker in 30 frames" in checks["cam_02"].message
+    share = checks["cam_00"].observations / checks["cam_00"].detections
+    assert share < FEW_SHARE and checks["cam_00"].flags == ("few observations",)
+    assert f"{checks['cam_00'].observations} of its {checks['cam_00'].detections} detections" \
+        in checks["cam_00"].message
+    assert checks["cam_01"].flags == checks["cam_03"].flags == ()
+
+
+def test_few_detections():
+    detected, err = _trial()
+    keep = np.zeros_like(detected[1])
+    keep[:3] = True                   # 3 of 30 frames: 10 % of the others
+    detected[1] &= keep
+    err[1][~detected[1]] = np.nan
+    c = check_cameras(CAMS, detected, err, trial="static")[1]
+    assert c.flags == ("few detections",) and "% of the other cameras' median" in c.message
+
+
+def test_high_reprojection_rms_against_calibration_or_the_others():
+    detected, err = _trial(sigma=(0.05, 0.05, 3.0, 0.05))
+    checks = check_cameras(CAMS, detected, err, trial="walking", calibration_rms_px={"cam_02": 0.3})
+    c = checks[2]
+    assert c.flags == ("high reprojection RMS",) and c.reference == "calibration"
+    assert c.rms_px == pytest.approx(3.0 * np.sqrt(2), rel=0.05)
+    assert f"reprojection RMS {c.rms_px:.2f} px" in c.message and "its calibration (0.30 px)" in c.message
+    # without a calibration RMS, the other cameras' median is the reference
+    c = check_cameras(CAMS, detected, err, trial="walking")[2]
+    assert c.reference == "other cameras" and c.rms_px / c.reference_rms_px > RMS_RATIO
+    assert "the other cameras" in c.message
+    # a small RMS is never flagged, however many times its reference
+    detected, err = _trial(sigma=(0.05, 0.05, 0.5, 0.05))
+    assert check_cameras(CAMS, detected, err, trial="walking")[2].flags == ()
+
+
+def test_lost_by_names_who_detected_what():
+    detected = np.zeros((4, 5, 3), bool)
+    detected[1, :, 0] = True
+    detected[3, :2, 0] = True
+    assert lost_by(CAMS, detected, ["RMFE", "RMMA", "X"], ["RMFE", "RMMA", "NONE"]) == {
+        "RMFE": {"cam_01": 5, "cam_03": 2}, "RMMA": {}, "NONE": {}}
+
+
+def test_shapes_are_checked():
+    with pytest.raises(ValueError, match=r"Expected `detected` of shape \(4, n_frames, n_points\)"):
+        check_cameras(CAMS, np.zeros((3, 2, 2), bool), np.zeros((3, 2, 2)), trial="t")
