@@ -48,7 +48,9 @@ def _version() -> str:
 class _Logging:
     """Console and log-file handlers on the ``markerlab`` logger for one command.
 
-    ``warnings.warn`` messages go to the same handlers as one line (no source line).
+    ``warnings.warn`` messages go to the same handlers as one line (no source line). What
+    FFmpeg wrote while a video was read (the ``markerlab.ffmpeg`` logger,
+    :mod:`capture.sources`) goes to the log file only.
     """
 
     def __init__(self, quiet: bool):
@@ -61,6 +63,7 @@ class _Logging:
         if not quiet:
             self.console = logging.StreamHandler(sys.stderr)
             self.console.setFormatter(logging.Formatter("%(message)s"))
+            self.console.addFilter(lambda record: not record.name.startswith("markerlab.ffmpeg"))
             log.addHandler(self.console)
         self._showwarning = warnings.showwarning
         warnings.showwarning = lambda message, *rest, **kw: log.warning("warning: %s", message)

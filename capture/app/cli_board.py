@@ -77,29 +77,39 @@ def _cmd_tags(args: argparse.Namespace) -> int:
 
 
 def _check_frames(path: Path, n: int):
-    """(label, frame) pairs: the image itself, or up to `n` frames spread over a video."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is not None:
+    """(label, frame) pairs: the image itself, or up to `n` frames spread over a video.
+
+    The suffix says which: an image (:data:`capture.sources.IMAGE_SUFFIXES`) or a video
+    (:data:`capture.sources.VIDEO_SUFFIXES`), read through :mod:`capture.sources` (FFmpeg's
+    own lines kept off the console, an incomplete file named); anything else is an error.
+    """
+    from capture.sources import IMAGE_SUFFIXES, VIDEO_SUFFIXES, FrameSourceError, VideoSource
+
+    if path.is_dir():
+        raise MarkerlabError(f"{path} is a folder. Likely fix: give one of its images.")
+    suffix = path.suffix.lower()
+    if suffix in IMAGE_SUFFIXES:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise MarkerlabError(f"Could not read {path} as an image: it is empty, damaged, or not an "
+                                 "image. Likely fix: export the photo again (PNG or JPEG).")
         return [(path.name, img)]
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise MarkerlabError(f"Could not read {path} as an image or a video.")
+    if suffix not in VIDEO_SUFFIXES:
+        raise MarkerlabError(f"Expected a photo ({', '.join(IMAGE_SUFFIXES)}) or a video "
+                             f"({', '.join(VIDEO_SUFFIXES)}) of the board, got {path.name}. Likely fix: "
+                             "give the photo or video file.")
     try:
-        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or n
-        wanted = set(np.linspace(0, max(total - 1, 0), min(n, max(total, 1))).round().astype(int).tolist())
-        out, k = [], 0
-        while wanted and k <= max(wanted):
-            ok, frame = cap.read()
-            if not ok:
-                break
+        video = VideoSource(path)
+        total = len(video)
+        wanted = sorted(set(np.linspace(0, total - 1, min(n, total)).round().astype(int).tolist()))
+        out = []
+        frames = video.frames(0, wanted[-1] + 1)
+        for k, frame in enumerate(frames):
             if k in wanted:
                 out.append((f"{path.name} frame {k}", frame))
-            k += 1
-    finally:
-        cap.release()
-    if not out:
-        raise MarkerlabError(f"No frames could be read from {path}.")
-    return out
+        return out
+    except FrameSourceError as exc:
+        raise MarkerlabError(str(exc)) from None
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
