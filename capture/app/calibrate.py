@@ -70,9 +70,14 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     import cv2
 
     from calibration.rig_calibration import calibrate_rig
+    from capture.app.preflight import calibration_source
 
     t0 = time.perf_counter()
     sources = session.calibration_sources()
+    if session.processing.common_frames:  # the frames every camera has, if their counts differ
+        multi = calibration_source(session, common_frames=True)
+        if any(len(multi[c]) != len(multi) for c in multi.names):
+            sources = {c: multi.camera_frames(c) for c in multi.names}
     floor_views = {}
     for name, path in session.floor_images().items():
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -87,6 +92,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
                                 floor_board=session.floor_board, progress=progress)
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
+    quality["excluded_cameras"] = list(session.excluded)
     rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})
     outputs = [target, write_json(out / "calibration.json", quality),
                _calibration_error_plot(out, report, quality)]

@@ -186,3 +186,57 @@ def lost_by(cameras: Sequence[str], detected, labels: Sequence[str], missing: Se
         per = det[:, :, j].sum(axis=1) if j is not None else np.zeros(len(cameras), int)
         out[lab] = {cam: int(n) for cam, n in zip(cameras, per) if n > 0}
     return out
+
+
+def explain_missing(trial_output, missing: Sequence[str]) -> str:
+    """A sentence naming the cameras behind markers a tracked trial lacks, or "".
+
+    Parameters
+    ----------
+    trial_output : str or Path
+        The trial's output folder, holding ``tracking.npz`` (``detected``, ``labels``,
+        ``cameras``) and ``summary.json`` (``cameras``), as :func:`capture.app.track.track_trial`
+        writes them.
+    missing : sequence of str
+        The markers a later step found missing.
+
+    Returns
+    -------
+    str
+        Which cameras detected each missing marker (grouped), and the cameras the trial's
+        checks flagged, with their numbers; "" when the files are not there.
+    """
+    import json
+    from pathlib import Path
+
+    folder = Path(trial_output)
+    try:
+        with np.load(folder / "tracking.npz") as data:
+            detected, labels, cameras = data["detected"], list(data["labels"]), list(data["cameras"])
+    except (OSError, KeyError, ValueError):
+        return ""
+    try:
+        flagged = {name: c for name, c in json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+                   .get("markers", {}).get("cameras", {}).items() if c.get("flags")}
+    except (OSError, ValueError, AttributeError):
+        flagged = {}
+    groups: dict[tuple, list[str]] = {}
+    for lab, per in lost_by(cameras, detected, labels, missing).items():
+        groups.setdefault(tuple(per), []).append(lab)
+    parts = []
+    for cams, labs in groups.items():
+        names = ", ".join(labs)
+        if not cams:
+            parts.append(f"{names} {'was' if len(labs) == 1 else 'were'} detected by no camera")
+        elif len(cams) == 1:
+            parts.append(f"{names} {'was' if len(labs) == 1 else 'were'} detected by {cams[0]} only (a marker "
+                         "needs two cameras)")
+        else:
+            parts.append(f"{names} {'was' if len(labs) == 1 else 'were'} detected by {' and '.join(cams)}, "
+                         "whose views of it disagree")
+    text = "; ".join(parts)
+    if flagged:
+        text += ("; " if text else "") + "the checks of this trial flagged " + "; ".join(
+            f"camera {name!r} ({', '.join(c['flags'])})" for name, c in flagged.items()) \
+            + ", the likely cause"
+    return (text[0].upper() + text[1:] + ".") if text else ""

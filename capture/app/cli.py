@@ -100,11 +100,15 @@ def _session(args: argparse.Namespace):
     from capture.app.session import load_session
 
     session = load_session(args.session)
+    if getattr(args, "exclude_camera", None):
+        session = session.exclude(args.exclude_camera)
     changes = {}
     for opt in ("min_cameras", "max_gap", "workers"):
         value = getattr(args, opt, None)
         if value is not None:
             changes[opt] = value
+    if getattr(args, "common_frames", False):
+        changes["common_frames"] = True
     cutoff = getattr(args, "cutoff", None)
     if cutoff is not None:
         changes["cutoff"] = None if cutoff <= 0 else cutoff
@@ -236,6 +240,15 @@ def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> 
                        help="detection processes (all cores)")
 
 
+def _media_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recordings")
+    g.add_argument("--exclude-camera", metavar="NAME", action="append", default=None,
+                   help="leave this camera out of every step (repeatable; session.toml: exclude_cameras)")
+    g.add_argument("--common-frames", action="store_true",
+                   help="when the cameras' frame counts differ, use the frames every camera has "
+                        "(default: stop, naming the camera and the missing frames)")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars or messages (errors only)")
 
@@ -258,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
         if calibration_help:
             p.add_argument("--calibration", metavar="FILE", help=calibration_help)
         p.add_argument("--force", action="store_true", help=force_help)
+        _media_options(p)
         if processing:
             _processing_options(p)
         _common(p)

@@ -159,6 +159,20 @@ def _truth_angles(session, trial: str):
         return None
 
 
+def _cameras_behind(session, model_src, static_traj: MarkerTrajectories) -> str:
+    """Which cameras of the static trial detected the markers the model lacks, and the cameras
+    its checks flagged (:func:`capture.app.camera_checks.explain_missing`)."""
+    from capture.app.camera_checks import explain_missing
+    from kinematics.model import load_model
+
+    model = load_model(model_src)
+    have = {lab: np.isfinite(static_traj.positions[:, j]).all(axis=-1).mean()
+            for j, lab in enumerate(static_traj.labels)}
+    needed = list(dict.fromkeys([*model.landmarks, *model.cluster_markers]))
+    missing = [m for m in needed if have.get(m, 0.0) < 0.5]
+    return explain_missing(session.output / session.static_trial, missing) if missing else ""
+
+
 def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, MarkerTrajectories], *,
                        cache: StepCache | None = None, force: bool = False) -> dict:
     """Calibrate the model on the static trial, then joint kinematics of each dynamic trial.
@@ -181,14 +195,17 @@ def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, Mar
     model_src = session.model_path
     inputs = {"static": file_fingerprint(static_csv), "model": file_fingerprint(model_src) if model_src
               else "default"}
-    from kinematics.model import CalibratedModel
+    from kinematics.model import CalibratedModel, MissingMarkersError
 
     if not force and cache.fresh("model", inputs):
         model = CalibratedModel.load(model_file)
     else:
         static_traj = tracked.get(static) or _read_tracked(session.output / static)
-        model = load_calibrated_model(model_src, static_traj,
-                                      where=f"static trial {static!r} ({session.trial_dir(static)})")
+        try:
+            model = load_calibrated_model(model_src, static_traj,
+                                          where=f"static trial {static!r} ({session.trial_dir(static)})")
+        except MissingMarkersError as exc:
+            raise MissingMarkersError(f"{exc} {_cameras_behind(session, model_src, static_traj)}".strip()) from None
         model.save(model_file)
         cache.record("model", inputs, [model_file])
         log.info("kinematics: model %r calibrated on static trial %r -> %s", model.name, static, model_file)

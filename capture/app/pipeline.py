@@ -23,6 +23,10 @@ atomically: temporary file + rename):
    ``poses.npz``, the ``kinematics`` part of ``summary.json``, ``<trial>/angles.png``.
 4. **report**: ``report.html`` (:mod:`capture.app.report`), rebuilt after every run.
 
+Before the first step, every recording the run will read is opened and checked
+(:func:`capture.app.preflight.preflight`: image sizes against the calibration, frame counts,
+incomplete files), so that a mistake in them stops the run before any work.
+
 The steps live in their own modules, which ``markerlab run`` (:func:`run_session`) and
 ``markerlab batch`` (:mod:`capture.app.batch`) both call: :mod:`capture.app.steps` (the step
 record), :mod:`capture.app.calibrate`, :mod:`capture.app.track`,
@@ -192,22 +196,33 @@ def _record_run(out: Path, command: str, status: str, step: str | None, error: s
 
 def _run_steps(session, only, chosen, calibration, cache, result, step, *, progress, force):
     """The steps of :func:`run_session`; returns the rig (or None)."""
+    from capture.app.preflight import preflight
+
     seconds, out = result["seconds"], session.output
     rig = None
+    order = []
+    if only in (None, "track"):
+        order = [session.static_trial] + [x for x in chosen if x != session.static_trial] \
+            if only is None or session.static_trial in chosen else chosen
     if only in (None, "calibrate", "track"):
-        t = step("calibrate")
+        t = step("check")
+        given = None
         if calibration is not None:
-            rig = _load_rig(Path(calibration), session)
+            given = Path(calibration)
         elif only == "track" and (out / "calibration.toml").is_file():
-            rig = _load_rig(out / "calibration.toml", session)
-        else:
+            given = out / "calibration.toml"
+        if given is not None:
+            rig = _load_rig(given, session)
+        preflight(session, order, calibrate=given is None, rig=rig, rig_file=given,
+                  common_frames=session.processing.common_frames)
+        seconds["check"] = time.perf_counter() - t
+        t = step("calibrate")
+        if rig is None:
             rig = calibrate_session(session, progress=progress, force=force and only != "track", cache=cache)
         seconds["calibrate"] = time.perf_counter() - t
         result["rig"] = rig
     if only in (None, "track"):
         t = step("track")
-        order = [session.static_trial] + [x for x in chosen if x != session.static_trial] \
-            if only is None or session.static_trial in chosen else chosen
         for trial in order:
             result["trajectories"][trial] = track_trial(session, trial, rig, progress=progress, force=force,
                                                         cache=cache, calibration_file=calibration)

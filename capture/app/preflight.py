@@ -41,7 +41,7 @@ from capture.sources import (
 )
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Preflight", "PreflightError", "TrialMedia", "preflight", "trial_source"]
+__all__ = ["Preflight", "PreflightError", "TrialMedia", "calibration_source", "preflight", "trial_source"]
 
 
 class PreflightError(MarkerlabError):
@@ -210,14 +210,9 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
     floor_sizes: dict = {}
     reference: dict = {}   # camera -> (size, where it comes from)
     if calibrate:
-        what = f"Calibration footage ({session.calibration_dir})"
-        sources = _sources(session.calibration_sources(), what)
-        n, warning = _count_problem(sources, None, what, None, common_frames)
-        if warning:
-            said.append(warning)
-        calibration = TrialMedia("calibration", n, {c: len(s) for c, s in sources.items()},
-                                 {c: tuple(s.size) for c, s in sources.items()},
-                                 {c: s.path for c, s in sources.items()})
+        multi = _calibration_checked(session, common_frames, said)
+        calibration = TrialMedia("calibration", len(multi), {c: len(multi[c]) for c in multi.names},
+                                 multi.sizes, {c: multi[c].path for c in multi.names})
         for cam, size in calibration.sizes.items():
             reference[cam] = (size, f"its calibration footage {calibration.paths[cam]}")
         for cam, path in session.floor_images().items():
@@ -258,12 +253,39 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
     return Preflight(media, calibration, floor_sizes, tuple(said))
 
 
+def calibration_source(session, *, common_frames: bool = False) -> MultiCameraSource:
+    """The calibration footage of every camera, checked as :func:`preflight` checks it.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    common_frames : bool
+        Use the frames every camera has when the counts differ, instead of an error.
+
+    Returns
+    -------
+    MultiCameraSource
+        In session camera order, of the frames to calibrate from.
+    """
+    return _calibration_checked(session, common_frames, [])
+
+
+def _calibration_checked(session, common_frames: bool, said: list[str]) -> MultiCameraSource:
+    what = f"Calibration footage ({session.calibration_dir})"
+    return _checked(_sources(session.calibration_sources(), what), None, what, None, common_frames, said)
+
+
 def _trial_checked(session, trial: str, common_frames: bool, said: list[str]) -> MultiCameraSource:
     """:func:`trial_source`, with its warning (if any) added to `said`."""
     what = f"Trial {trial!r} ({session.trial_dir(trial)})"
-    sources = _sources(session.trial_sources(trial), what)
-    n, warning = _count_problem(sources, session.frames.get(trial), what, f"trials.{trial}.frames",
-                                common_frames)
+    return _checked(_sources(session.trial_sources(trial), what), session.frames.get(trial), what,
+                    f"trials.{trial}.frames", common_frames, said)
+
+
+def _checked(sources: Mapping[str, FrameSource], declared: int | None, what: str, key: str | None,
+             common_frames: bool, said: list[str]) -> MultiCameraSource:
+    """The synchronised sources after :func:`_count_problem` (its warning added to `said`)."""
+    n, warning = _count_problem(sources, declared, what, key, common_frames)
     if warning:
         said.append(warning)
     with warnings.catch_warnings():

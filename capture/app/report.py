@@ -7,6 +7,10 @@ quality, marker coverage and joint-angle ranges, and every figure embedded as a 
 (``data:`` URIs), with inline CSS and no script, so the page opens from a USB stick or an
 e-mail attachment with no network and no other file.
 
+Each trial's cameras carry the flags of :mod:`capture.app.camera_checks` (no or few
+detections, few observations, a reprojection RMS far above the calibration's), with the
+warning that named them; cameras left out of the session (``exclude_cameras``) are named.
+
 Units in the tables: pixels for reprojection errors, millimetres for residuals and
 positions errors, degrees for angles, metres for camera positions.
 """
@@ -91,6 +95,10 @@ def _calibration_section(out: Path) -> str:
                      _num(c.get("cy_px"), 1), ", ".join(_num(v, 3) for v in centre)])
     parts.append(_table(["camera", "RMS (px)", "views", "image (px)", "fx (px)", "fy (px)", "cx (px)",
                          "cy (px)", "centre (m)"], rows, css="calibration"))
+    excluded = cal.get("excluded_cameras") or []
+    if excluded:
+        parts.append(f'<p class="warn excluded">Left out of the calibration and of every trial: '
+                     f'{", ".join(html.escape(c) for c in excluded)} (exclude_cameras, or --exclude-camera).</p>')
     warns = cal.get("warnings") or []
     if warns:
         parts.append("<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warns) + "</ul>")
@@ -109,7 +117,10 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
             continue
         mpf = m.get("markers_per_frame", {})
         res = m.get("residual_mm", {})
-        rows.append([html.escape(trial), _num(m.get("frames"), 0), _num(m.get("markers"), 0),
+        flagged = m.get("flagged_cameras") or []
+        rows.append([html.escape(trial) + (f' <span class="warn">(flagged: {", ".join(map(html.escape, flagged))})'
+                                           "</span>" if flagged else ""),
+                     _num(m.get("frames"), 0), _num(m.get("markers"), 0),
                      _num(m.get("measured_fraction"), 1, 100, " %"),
                      f"{_num(mpf.get('min'), 0)} / {_num(mpf.get('median'), 0)} / {_num(mpf.get('max'), 0)}",
                      _num(m.get("gaps"), 0), _num(m.get("filled_samples"), 0),
@@ -120,13 +131,19 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
                  _num(v.get("longest_gap_frames"), 0), _num(v.get("residual_mm_median"), 2),
                  _num(v.get("mean_cameras"), 1)] for lab, v in per.items() if not _CORNER.search(lab)]
         reproj = m.get("reprojection", {})
-        rrow = [[html.escape(cam), _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
-                 _num(v.get("observations"), 0)] for cam, v in reproj.items()]
+        checks = m.get("cameras", {})
+        rrow = [[html.escape(cam), _num(checks.get(cam, {}).get("detections"), 0), _num(v.get("observations"), 0),
+                 _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
+                 _flags(checks.get(cam, {}).get("flags"))] for cam, v in reproj.items()]
+        flagged = [c for c in checks.values() if c.get("flags")]
         details.append(
             f"<h3>{html.escape(trial)}</h3>"
+            + "".join(f'<p class="warn camera-flag">{html.escape(c.get("message", ""))}</p>' for c in flagged)
+            + (f'<p class="warn excluded">Cameras left out: {", ".join(map(html.escape, m["excluded_cameras"]))}.</p>'
+               if m.get("excluded_cameras") else "")
             + _image(out / trial / "marker_quality.png", f"{trial} residuals and gaps")
-            + (_table(["camera", "RMS (px)", "median (px)", "observations"], rrow, css="reprojection")
-               if rrow else "")
+            + (_table(["camera", "detections", "observations", "RMS (px)", "median (px)", "flags"], rrow,
+                      css="reprojection") if rrow else "")
             + _image(out / trial / "reprojection.png", f"{trial} reprojection errors")
             + f"<details><summary>every marker of {html.escape(trial)} (tag centres)</summary>"
             + _table(["marker", "measured", "after filling", "gaps", "longest gap (frames)",
@@ -136,6 +153,13 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
                          "gaps", "filled samples", "residual median / p95 (mm)"], rows, css="coverage"))
     parts.extend(details)
     return "".join(parts)
+
+
+def _flags(flags) -> str:
+    """A camera's flags (:mod:`capture.app.camera_checks`) for a table cell."""
+    if not flags:
+        return '<span class="ok">&ndash;</span>'
+    return '<span class="warn">' + html.escape(", ".join(flags)) + "</span>"
 
 
 def _angles_section(out: Path, trials: Sequence[str]) -> str:

@@ -73,12 +73,18 @@ class Processing:
         of a walk by more than the triangulation noise it removes.
     workers : int or None
         Detection worker processes (None = all cores).
+    common_frames : bool
+        When a trial's cameras have different frame counts (or not its declared ``frames``),
+        use the frames every camera has, with a warning, instead of stopping
+        (:mod:`capture.app.preflight`; a hole inside an image folder's numbering stops the run
+        whatever this says).
     """
 
     min_cameras: int = 2
     max_gap: int = 3
     cutoff: float | None = 12.0
     workers: int | None = None
+    common_frames: bool = False
 
 
 @dataclass(frozen=True)
@@ -241,9 +247,11 @@ class Session:
 
     @property
     def processing_spec(self) -> dict:
-        """The processing parameters that change results (not the number of workers)."""
+        """The processing parameters that change results (not the number of workers; nor
+        common_frames, whose frames follow from the recordings, which are fingerprinted)."""
         spec = asdict(self.processing)
         spec.pop("workers")
+        spec.pop("common_frames")
         return spec
 
     def with_processing(self, **changes) -> Session:

@@ -8,6 +8,12 @@ rigid-body fill inside each tag and cluster) and a zero-lag low-pass
 ``.csv`` (metres), ``<trial>/summary.json`` (markers found per frame, residuals, gaps),
 ``<trial>/tracking.npz``, ``<trial>/marker_quality.png``, ``<trial>/reprojection.png``.
 
+The trial's sources are opened through :func:`capture.app.preflight.trial_source` (frame counts
+checked, or the common frames used with ``Processing.common_frames``). After triangulation every
+camera is checked (:func:`capture.app.camera_checks.check_cameras`): one that detected nothing
+or little, whose detections the others do not confirm, or whose reprojection RMS is far above
+its calibration's is warned about by name and flagged in ``summary.json`` (``cameras``).
+
 Units: lab metres inside (docs/conventions.md), millimetres in C3D/TRC; NaN = missing.
 """
 
@@ -15,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -233,7 +240,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     PipelineError
         No marker was triangulated in any frame.
     """
+    from capture.app.camera_checks import check_cameras
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
+    from capture.app.preflight import trial_source
     from capture.detect_trial import detect_trial
 
     out = session.output / trial
@@ -252,7 +261,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
-    det = detect_trial(sources, session.worn(session.marker_set, trial), session.dictionary, out=out,
+    multi = trial_source(session, trial, common_frames=proc.common_frames)
+    det = detect_trial(multi, session.worn(session.marker_set, trial), session.dictionary, out=out,
                        colours=session.worn(session.colours, trial) or None, cameras=rig, progress=progress,
                        n_workers=proc.workers, force=force)
     labels = det.labels
@@ -262,6 +272,12 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     tri = _triangulate_frames(cam_rig, det.observations, proc.min_cameras, progress=progress)
     points = tri.points
     measured = np.isfinite(points[..., 0])
+    detected = np.isfinite(det.observations[..., 0])
+    checks = check_cameras(det.cameras, detected, tri.view_error, trial=trial,
+                           calibration_rms_px=_calibration_rms(calib_file))
+    for c in checks:
+        if c.message:
+            warnings.warn(c.message, stacklevel=2)
     if not measured.any():
         raise PipelineError(
             f"Trial {trial!r} ({session.trial_dir(trial)}): no marker was seen by {proc.min_cameras} or "
@@ -277,9 +293,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
                                                           view_error_px=tri.view_error,
-                                                          n_cameras=tri.n_cameras))
+                                                          n_cameras=tri.n_cameras, detected=detected,
+                                                          labels=np.asarray(labels, dtype=str),
+                                                          cameras=np.asarray(det.cameras, dtype=str)))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
     summary["trial"] = trial
+    summary["cameras"] = {c.camera: c.as_json() for c in checks}
+    summary["flagged_cameras"] = [c.camera for c in checks if c.flags]
+    summary["excluded_cameras"] = list(session.excluded)
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]
@@ -293,6 +314,19 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
              trial, traj.n_markers, 100 * summary["measured_fraction"],
              fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
     return traj
+
+
+def _calibration_rms(calib_file: Path) -> dict:
+    """Each camera's reprojection RMS in its calibration (the ``calibration.json`` the
+    calibrate step wrote beside `calib_file`), pixels; empty when there is none."""
+    import json
+
+    quality = Path(calib_file).with_name("calibration.json")
+    try:
+        data = json.loads(quality.read_text(encoding="utf-8"))
+        return {name: cam.get("rms_px") for name, cam in data.get("cameras", {}).items()}
+    except (OSError, ValueError, AttributeError):
+        return {}
 
 
 def _read_tracked(out: Path) -> MarkerTrajectories:

@@ -12,14 +12,14 @@ from tests.capture.app.sessions import VALID, write_folder
 
 
 def test_a_failed_run_is_recorded_and_shown(tmp_path, capsys):
-    folder = write_folder(tmp_path / "s", VALID)  # placeholder videos: calibration cannot read them
+    folder = write_folder(tmp_path / "s", VALID)  # placeholder videos: the checks before work stop
     assert main(["run", str(folder), "--quiet"]) == 2
     error = capsys.readouterr().err.strip().splitlines()[-1]
     run = json.loads((folder / "output" / "last_run.json").read_text())
-    assert run["status"] == "failed" and run["step"] == "calibrate" and run["command"] == "markerlab run"
+    assert run["status"] == "failed" and run["step"] == "check" and run["command"] == "markerlab run"
     assert run["error"] and run["error"] in error
     page = (folder / "output" / "report.html").read_text()
-    assert "The last run (markerlab run," in page and "failed</b> in step <b>calibrate</b>" in page
+    assert "The last run (markerlab run," in page and "failed</b> in step <b>check</b>" in page
     assert str(tmp_path) not in page and str(folder.resolve()) not in page
 
 

@@ -149,3 +149,31 @@ def test_report_renders_in_a_browser(output, tmp_path):
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[0] > 100
     assert (img < 200).any(axis=2).mean() > 0.02  # text, tables and figures were drawn
+
+
+def test_report_flags_cameras_and_names_the_excluded(tmp_path):
+    """The per-camera checks of a trial (capture.app.camera_checks) and the cameras left out."""
+    from capture.app.camera_checks import check_cameras
+
+    out = tmp_path / "output"
+    (out / "walk").mkdir(parents=True)
+    (out / "calibration.json").write_text(json.dumps({"rms_px": 0.2, "excluded_cameras": ["c3"], "cameras": {}}))
+    detected = np.ones((3, 10, 5), bool)
+    detected[2] = False
+    err = np.where(detected, 0.1, np.nan)
+    checks = check_cameras(["c0", "c1", "c2"], detected, err, trial="walk")
+    markers = {"frames": 10, "markers": 5, "measured_fraction": 1.0, "gaps": 0, "filled_samples": 0,
+               "markers_per_frame": {}, "residual_mm": {}, "per_marker": {},
+               "reprojection": {c: {"rms_px": 0.1 if c != "c2" else None, "observations": 50 if c != "c2" else 0}
+                                for c in ("c0", "c1", "c2")},
+               "cameras": {c.camera: c.as_json() for c in checks}, "flagged_cameras": ["c2"],
+               "excluded_cameras": ["c3"]}
+    (out / "walk" / "summary.json").write_text(json.dumps({"trial": "walk", "markers": markers}))
+    text = render_report(out, name="lab", trials=["walk"])
+    page = _page(text)
+    assert page.tables["coverage"][1][0] == "walk (flagged: c2)"
+    assert page.tables["reprojection"][1:] == [["c0", "50", "50", "0.100", "–", "–"],
+                                               ["c1", "50", "50", "0.100", "–", "–"],
+                                               ["c2", "0", "0", "–", "–", "no detections"]]
+    assert "trial &#x27;walk&#x27;: camera &#x27;c2&#x27;: detected no marker in 10 frames" in text
+    assert "Left out of the calibration and of every trial: c3" in text
