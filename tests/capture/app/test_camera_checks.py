@@ -4,7 +4,7 @@ counts and RMS."""
 import numpy as np
 import pytest
 
-from capture.app.camera_checks import FEW_SHARE, RMS_RATIO, check_cameras, lost_by
+from capture.app.camera_checks import FEW_SHARE, check_cameras, lost_by
 
 CAMS = ["cam_00", "cam_01", "cam_02", "cam_03"]
 
@@ -43,6 +43,7 @@ def test_a_blank_camera_and_the_one_it_leaves_alone():
     assert share < FEW_SHARE and checks["cam_00"].flags == ("few observations",)
     assert f"{checks['cam_00'].observations} of its {checks['cam_00'].detections} detections" \
         in checks["cam_00"].message
+    assert "the camera(s) sharing its view of them saw little (cam_02)" in checks["cam_00"].message
     assert checks["cam_01"].flags == checks["cam_03"].flags == ()
 
 
@@ -63,13 +64,36 @@ def test_high_reprojection_rms_against_calibration_or_the_others():
     assert c.flags == ("high reprojection RMS",) and c.reference == "calibration"
     assert c.rms_px == pytest.approx(3.0 * np.sqrt(2), rel=0.05)
     assert f"reprojection RMS {c.rms_px:.2f} px" in c.message and "its calibration (0.30 px)" in c.message
-    # without a calibration RMS, the other cameras' median is the reference
+    assert [x.flags for k, x in enumerate(checks) if k != 2] == [()] * 3  # its partners are cleared
+    assert "while cam_00-cam_01 " in c.message
+    # without a calibration RMS, the best-agreeing pair is the reference: 0.05 * sqrt(2) px
     c = check_cameras(CAMS, detected, err, trial="walking")[2]
-    assert c.reference == "other cameras" and c.rms_px / c.reference_rms_px > RMS_RATIO
-    assert "the other cameras" in c.message
+    assert c.reference == "best pair" and c.reference_rms_px == pytest.approx(0.05 * np.sqrt(2), rel=0.1)
+    assert "the best-agreeing pair" in c.message
     # a small RMS is never flagged, however many times its reference
-    detected, err = _trial(sigma=(0.05, 0.05, 0.5, 0.05))
+    detected, err = _trial(sigma=(0.05, 0.05, 0.3, 0.05))
     assert check_cameras(CAMS, detected, err, trial="walking")[2].flags == ()
+
+
+def test_blame_goes_to_the_camera_common_to_the_pairs_that_disagree():
+    """Points seen by two cameras only (pairs 0-2, 1-2, 1-3): a shifted cam_02 puts its two pairs
+    off, and both of its views' errors up, cam_00's (paired with cam_02 only) as much as its own."""
+    n = 600
+    err = np.full((4, 1, 3 * n), np.nan)
+    rng = np.random.default_rng(1)
+    for a, b, s, cols in ((0, 2, 1.0, slice(0, n)), (1, 2, 0.7, slice(n, 2 * n)), (1, 3, 0.06, slice(2 * n, 3 * n))):
+        err[a, 0, cols] = np.abs(rng.normal(0, s, n))
+        err[b, 0, cols] = np.abs(rng.normal(0, s, n))
+    detected = np.isfinite(err)
+    checks = check_cameras(CAMS, detected, err, trial="walking", calibration_rms_px={c: 0.03 for c in CAMS})
+    assert [c.flags for c in checks] == [(), (), ("high reprojection RMS",), ()]
+    assert checks[0].rms_px > checks[2].rms_px       # the partner's own RMS is the highest
+    assert "with cam_00 1.0" in checks[2].message and "cam_01 0.7" in checks[2].message
+    # two cameras that see only each other and disagree: both named
+    only = np.full((2, 1, n), np.nan)
+    only[:, 0] = np.abs(rng.normal(0, 1.0, (2, n)))
+    pair = check_cameras(CAMS[:2], np.isfinite(only), only, trial="t", calibration_rms_px={c: 0.03 for c in CAMS})
+    assert [c.flags for c in pair] == [("high reprojection RMS",)] * 2
 
 
 def test_lost_by_names_who_detected_what():
