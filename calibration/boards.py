@@ -448,19 +448,30 @@ class CharucoBoard(_BoardDefinition):
         marker found that way is kept only if it agrees with a homography
         fitted (RANSAC) to all the markers: from a pose guessed off two or three markers it
         can take a wrong candidate 15 px away.
+
+        A decoded id that is not on the board (a tag of the same dictionary in view, or a
+        sliver of a marker decoded as another code) is dropped before either step.
         """
         det = self._marker_detector
         corners, ids, rejected = det.detectMarkers(gray)
         if ids is None or len(ids) == 0:
             return None, None
+        on_board, _ = self.marker_index(np.asarray(ids).reshape(-1))
+        if not on_board.all():
+            ids = np.asarray(ids).reshape(-1, 1)[on_board]
+            corners = tuple(c for c, ok in zip(corners, on_board) if ok)
+            if len(ids) == 0:
+                return None, None
         first = set(np.asarray(ids).ravel().tolist())
         corners, ids, _, _ = det.refineDetectedMarkers(gray, self.cv_board, corners, ids, rejected)
         ids = np.asarray(ids).reshape(-1)
         img = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
-        new = np.array([i not in first for i in ids.tolist()])
+        known, where = self.marker_index(ids)
+        if not known.all():  # refinement only adds the board's markers; kept safe all the same
+            ids, img, where = ids[known], img[known], where[known]
+        new = np.array([i not in first for i in ids.tolist()], dtype=bool)
         if new.any() and len(ids) >= 4:
-            board_ids = np.asarray(self.cv_board.getIds()).reshape(-1)
-            obj = self.marker_object_points[np.searchsorted(board_ids, ids)][..., :2]
+            obj = self.marker_object_points[where][..., :2]
             side = np.median(np.linalg.norm(np.diff(img, axis=1), axis=-1))
             tol = max(3.0, 0.3 * side)
             H, _ = cv2.findHomography(obj.reshape(-1, 2), img.reshape(-1, 2), cv2.RANSAC, tol)
@@ -471,6 +482,26 @@ class CharucoBoard(_BoardDefinition):
                 img, ids = img[keep], ids[keep]
         return (tuple(c.reshape(1, 4, 2).astype(np.float32) for c in img),
                 ids.reshape(-1, 1).astype(np.int32))
+
+    def marker_index(self, ids) -> tuple[np.ndarray, np.ndarray]:
+        """Which of the decoded marker `ids` are on this board, and where.
+
+        Parameters
+        ----------
+        ids : array_like of int, shape (M,)
+
+        Returns
+        -------
+        on_board : ndarray of bool, shape (M,)
+        index : ndarray of int, shape (M,)
+            Row of :attr:`marker_object_points` of each id on the board (0 for the others).
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        board_ids = np.asarray(self.cv_board.getIds(), dtype=np.int64).reshape(-1)
+        order = np.argsort(board_ids)
+        pos = np.minimum(np.searchsorted(board_ids[order], ids), len(board_ids) - 1)
+        on_board = board_ids[order][pos] == ids
+        return on_board, np.where(on_board, order[pos], 0)
 
     @cached_property
     def object_points(self) -> np.ndarray:
@@ -549,9 +580,7 @@ class CharucoBoard(_BoardDefinition):
         ids, img = ids[order], img[order]
         obj = self.object_points[ids]
         if refine != "opencv":
-            board_ids = np.asarray(self.cv_board.getIds()).reshape(-1)
-            pos = np.searchsorted(board_ids, m_ids)
-            known = (pos < len(board_ids)) & (board_ids[np.minimum(pos, len(board_ids) - 1)] == m_ids)
+            known, pos = self.marker_index(m_ids)
             fit_obj = np.concatenate([obj[:, :2],
                                       self.marker_object_points[pos[known]][..., :2].reshape(-1, 2)])
             fit_img = np.concatenate([img, m_corners[known].reshape(-1, 2)])

@@ -103,6 +103,25 @@ def test_small_slanted_board_markers_found_again_from_the_layout():
     np.testing.assert_allclose(det.image_points, true_corners(floor, H)[det.ids], atol=0.1)
 
 
+def test_a_tag_not_on_the_board_is_dropped():
+    """A tag of the board's dictionary but not on the board (id 190 of DICT_5X5_250, beside a
+    5 x 7 board of 17 markers) while OpenCV's second pass adds missed markers: once an
+    IndexError in the marker lookup; now the tag is dropped and the board found whole."""
+    board = CharucoBoard((5, 7), 0.04, 0.03, "DICT_5X5_250")
+    H, *_ = view(board, px_per_square=24, tilt_deg=40, size=(640, 480))
+    image = render(board, H, (640, 480), blur_sigma=0.8)
+    image[10:52, 10:52] = cv2.aruco.generateImageMarker(board.cv_dictionary, 190, 42)
+    opencv = cv2.aruco.ArucoDetector(board.cv_dictionary)
+    first = opencv.detectMarkers(image)[1].ravel()
+    assert 190 in first and len(first) - 1 < board.n_markers   # the second pass has work to do
+    det = board.detect(image)
+    assert sorted(det.marker_ids.tolist()) == list(range(board.n_markers))
+    assert len(det) == len(board.object_points)
+    np.testing.assert_allclose(det.image_points, true_corners(board, H)[det.ids], atol=0.15)
+    on_board, index = board.marker_index([3, 190, 16])
+    assert on_board.tolist() == [True, False, True] and index.tolist() == [3, 0, 16]
+
+
 def test_detect_colour_image_same_as_grey():
     image, _ = _render(BOARD)
     bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
