@@ -20,7 +20,7 @@ video). ``refine="opencv"`` reproduces OpenCV's ``cornerSubPix`` recipe instead.
 
 ``diagnose_board`` explains the most common failure of printed boards: a print that does
 not match its definition (another dictionary, the pre-4.6 "legacy" layout, an inverted
-print, rows and columns swapped).
+print, rows and columns swapped, another number of squares).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ __all__ = [
     "BoardDiagnosis",
     "diagnose_board",
     "DICTIONARY_NAMES",
+    "SQUARE_SEARCH",
 ]
 
 #: Predefined ArUco dictionary names accepted by :class:`CharucoBoard`.
@@ -804,13 +805,94 @@ def _count_markers(gray: np.ndarray, dictionary_names, inverted: bool) -> dict[s
     return counts
 
 
+#: How far :func:`diagnose_board` searches the square counts of a ChArUco board, each side.
+SQUARE_SEARCH = 3
+
+
+def _family(name: str, counts: dict) -> str:
+    """`name` and the dictionaries of the same marker size that saw as many markers: the
+    smaller ones' codes begin the larger ones', so a print of low ids cannot tell them apart."""
+    bits = _dictionary_capacity(name)[0]
+    same = [n for n in sorted(DICTIONARY_NAMES, key=_dictionary_capacity)
+            if n != name and _dictionary_capacity(n)[0] == bits and n.startswith("DICT_")
+            and "APRILTAG" not in n and "ARUCO" not in n and counts.get(n) == counts.get(name)]
+    return name + (f" (or {', '.join(same)}: the markers seen do not tell them apart)" if same else "")
+
+
+def _differences(board: CharucoBoard, other: CharucoBoard, counts: dict) -> str:
+    """What `other` changes in `board`, in words."""
+    out = []
+    if other.squares != board.squares:
+        swapped = other.squares == board.squares[::-1]
+        out.append(f"rows and columns swapped ({other.squares[0]} x {other.squares[1]} squares)" if swapped
+                   else f"{other.squares[0]} x {other.squares[1]} squares, not {board.squares[0]} x "
+                        f"{board.squares[1]}")
+    if other.dictionary != board.dictionary:
+        out.append(f"dictionary {_family(other.dictionary, counts)}")
+    if other.inverted != board.inverted:
+        out.append("an inverted (white-on-black) print" if other.inverted else "a normal (black-on-white) print")
+    if other.legacy != board.legacy:
+        out.append("the legacy (pre-OpenCV 4.6) layout" if other.legacy else "the current layout")
+    return " and ".join(out)
+
+
+def _square_search(gray: np.ndarray, board: CharucoBoard, counts: dict, reach: int = SQUARE_SEARCH):
+    """The ChArUco board, among the square counts within `reach` of the definition's (each side,
+    both ways round) with the dictionaries seen, normal or inverted, current or legacy layout,
+    that finds the most corners, the most of its own corners breaking ties (the whole print
+    is in view). Markers are found once per dictionary and polarity; each candidate only
+    interpolates its corners from them. Returns (board, corners) or (None, 0)."""
+    nx, ny = board.squares
+    sizes = sorted({(ax + dx, ay + dy) for ax, ay in ((nx, ny), (ny, nx))
+                    for dx in range(-reach, reach + 1) for dy in range(-reach, reach + 1)
+                    if ax + dx >= 2 and ay + dy >= 2 and (ax + dx) * (ay + dy) >= 5})
+    top = max(counts.values(), default=0)
+    dictionaries = [board.dictionary] + [n for n in sorted(DICTIONARY_NAMES, key=_dictionary_capacity)
+                                         if n != board.dictionary and counts.get(n, 0) >= max(2, top // 2)]
+    best, best_key = None, (0, 0.0, 0)
+    tried: set = set()
+    for inverted in (board.inverted, not board.inverted):
+        g = 255 - gray if inverted else gray
+        for name in dictionaries:
+            corners, ids, _ = cv2.aruco.ArucoDetector(
+                cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))).detectMarkers(g)
+            if ids is None or len(ids) < 2:
+                continue
+            ids = np.asarray(ids).reshape(-1)
+            seen = (inverted, tuple(sorted(ids.tolist())))
+            for squares in sizes:
+                for legacy in (board.legacy, not board.legacy):
+                    if (seen, squares, legacy) in tried:  # a larger dictionary of the same family
+                        continue
+                    try:
+                        b = board.replace(squares=squares, dictionary=name, inverted=inverted, legacy=legacy)
+                    except BoardError:
+                        continue
+                    on_board, _ = b.marker_index(ids)
+                    if on_board.sum() < 2:
+                        continue
+                    tried.add((seen, squares, legacy))
+                    ch, ch_ids, _, _ = b._detector.detectBoard(
+                        g, markerCorners=tuple(c for c, ok in zip(corners, on_board) if ok),
+                        markerIds=ids[on_board].reshape(-1, 1).astype(np.int32))
+                    n = 0 if ch_ids is None else len(ch_ids)
+                    same = (squares == board.squares) + (name == board.dictionary) + \
+                        (inverted == board.inverted) + (legacy == board.legacy)
+                    key = (n, n / len(b.object_points), same)
+                    if key > best_key:
+                        best, best_key = b, key
+    return best, best_key[0]
+
+
 def diagnose_board(image, board) -> BoardDiagnosis:
     """Check whether an image of a printed board fits its definition, and say what fits better.
 
     Tries the board as defined, then its common misprints: the legacy layout, an inverted
     print, rows and columns swapped, another dictionary of the same marker family (ChArUco);
-    swapped or miscounted inner corners (chessboard). The variant that finds the most
-    corners is named with the fix.
+    swapped or miscounted inner corners (chessboard). When none of these fits a ChArUco
+    print, the square counts within :data:`SQUARE_SEARCH` of the definition's, each side and
+    both ways round, are searched together with the dictionaries seen, inversion and the
+    legacy layout. The variant that finds the most corners is named with the fix.
 
     Parameters
     ----------
@@ -860,6 +942,16 @@ def diagnose_board(image, board) -> BoardDiagnosis:
                 n, _m = count(extra)
                 if n > best_n:
                     best_label, best_board, best_n = f"{label} and {extra_label}", extra, n
+    # another number of squares, with any of the above
+    if isinstance(board, CharucoBoard) and (
+            best_board is None or best_n < max(4, int(0.5 * len(best_board.object_points)))):
+        found, _n = _square_search(gray, board, counts)
+        if found is not None and found != best_board:
+            n, _m = count(found)
+            if n > best_n:
+                best_label, best_board, best_n = _differences(board, found, counts), found, n
+    if best_label is not None and best_label.startswith("dictionary "):
+        best_label = "dictionary " + _family(best_board.dictionary, counts)
     head = (f"With {board.describe()}: {n0} of {n_total} corners"
             + (f", {m0} markers" if isinstance(board, CharucoBoard) else "") + " found.")
     if best_board is not None:
@@ -874,5 +966,10 @@ def diagnose_board(image, board) -> BoardDiagnosis:
     elif n0 > 0:
         hint = " The board is only partly visible or blurred; the definition itself may be right."
     else:
-        hint = " No variant of the definition finds the board: is it in view, sharp and lit?"
+        nx, ny = board.squares if isinstance(board, CharucoBoard) else board.inner_corners
+        hint = (" No variant of the definition finds the board" + (
+            f" (nor any board of {nx - SQUARE_SEARCH}..{nx + SQUARE_SEARCH} x {ny - SQUARE_SEARCH}.."
+            f"{ny + SQUARE_SEARCH} squares, either way round, in the dictionaries seen, normal or "
+            "inverted, current or legacy layout)" if isinstance(board, CharucoBoard) else "")
+            + ": is it in view, sharp and lit?")
     return BoardDiagnosis(board, n0, m0, n0 > 0, None, n0, head + hint)

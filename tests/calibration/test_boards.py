@@ -311,3 +311,32 @@ def test_diagnose_chessboard_miscounted():
 def test_diagnose_nothing_in_view():
     d = diagnose_board(np.full((200, 200), 128, np.uint8), BOARD)
     assert not d.fits and "No ArUco markers" in d.message
+
+
+@pytest.mark.parametrize(("printed", "defined", "words"), [
+    # the report's case: the floor board's photo checked against the calibration board
+    (CharucoBoard((10, 7), 0.12, 0.09, "DICT_5X5_100"), CharucoBoard((8, 6), 0.075, 0.056, "DICT_5X5_100"),
+     "10 x 7 squares, not 8 x 6"),
+    (CharucoBoard((8, 6), 0.075, 0.056, "DICT_5X5_100"), CharucoBoard((7, 5), 0.075, 0.056, "DICT_5X5_100"),
+     "8 x 6 squares, not 7 x 5"),
+    (CharucoBoard((6, 5), 0.04, 0.03, "DICT_4X4_50"), CharucoBoard((8, 4), 0.04, 0.03, "DICT_4X4_50"),
+     "6 x 5 squares, not 8 x 4"),
+    (CharucoBoard((8, 6), 0.04, 0.03, "DICT_5X5_100", legacy=True, inverted=True),
+     CharucoBoard((9, 5), 0.04, 0.03, "DICT_4X4_50"), "8 x 6 squares, not 9 x 5 and dictionary DICT_5X5_"),
+])
+def test_diagnose_searches_the_square_counts(printed, defined, words):
+    H, *_ = view(printed, px_per_square=60, tilt_deg=25, roll_deg=5, size=(960, 720))
+    image = render(printed, H, (960, 720), blur_sigma=0.7, noise_sigma=1.0, rng=np.random.default_rng(4))
+    d = diagnose_board(image, defined)
+    assert not d.fits and words in d.message, d.message
+    assert (d.best.squares, d.best.inverted, d.best.legacy) == (printed.squares, printed.inverted, printed.legacy)
+    assert d.best.dictionary.startswith(printed.dictionary[:8])  # 5X5_50 and 5X5_100 share their codes
+    assert d.best_corners == len(printed.object_points)          # the whole print in view: all found
+
+
+def test_diagnose_real_photo_with_a_wrong_square_count():
+    """OpenCV's tutorial board (5 x 7 squares, 40 / 20 mm, DICT_6X6_250) checked as 6 x 8."""
+    photo = cv2.imread(str(shared_data("opencv_aruco_charuco_tutorial") / "choriginal.jpg"))
+    d = diagnose_board(photo, CharucoBoard((6, 8), 0.04, 0.02, "DICT_6X6_250"))
+    assert d.best == CharucoBoard((5, 7), 0.04, 0.02, "DICT_6X6_250") and d.best_corners == 24
+    assert "5 x 7 squares, not 6 x 8" in d.message
