@@ -251,6 +251,9 @@ class BundleSettings:
         Weigh each view's residuals by the detections' noise over the view's own, where its
         single-view fit proves it noisier (:func:`calibration.adjustment._view_weights`:
         corners seen at a slant, a blurred board); False: every point weighs alike.
+    still_frames : tuple of int
+        Frames of a board that did not move (the floor board's stills): no instant to be out
+        of step with, so the desynchronisation tests never leave their views out.
 
     Raises
     ------
@@ -273,6 +276,7 @@ class BundleSettings:
     noise_px: float | None = None
     max_nfev: int | None = None
     weigh_views: bool = True
+    still_frames: tuple = ()
 
     def __post_init__(self):
         if self.noise_px is not None and not (np.isfinite(self.noise_px) and self.noise_px > 0):
@@ -470,6 +474,7 @@ def _adjust(cameras, img, obj, excluded, intr, sig, settings: BundleSettings,
             view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
             bad = rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img_k, use, boards,
                                s.desync_min_px, s.desync_ratio, s.min_points)
+            bad[:, list(s.still_frames)] = False
         if bad is None or not bad.any():
             if noise_changed:
                 continue
@@ -501,6 +506,7 @@ def _adjust_consistent(cameras, img, obj, intr0, sig, settings: BundleSettings,
         obj_c = obj - obj.mean(axis=0)
         excluded = inconsistent_views(adj.ext, adj.intr, obj_c, img, adj.use, adj.boards,
                                       adj.view_noise_px, alpha=settings.consistency_alpha)[0]
+        excluded[:, list(settings.still_frames)] = False
         if excluded.any():
             try:
                 adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand)

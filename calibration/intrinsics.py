@@ -30,13 +30,15 @@ from calibration.camera import Camera
 from calibration.report import CameraCalibrationReport, coverage_grid
 from kinematics.validation import MarkerlabError
 
-__all__ = ["CalibrationError", "calibrate_camera", "calibrate_detections", "detect_views",
-           "iter_frames", "select_views", "View"]
+__all__ = ["CalibrationError", "MIN_VIEW_CORNERS", "TooFewViewsError", "calibrate_camera", "calibrate_detections",
+           "degenerate_view", "detect_views", "iter_frames", "select_views", "View"]
 
 MODELS = ("pinhole", "rational", "fisheye")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: Warn when fewer views than this are used.
 MIN_GOOD_VIEWS = 6
+#: Fewest corners of a view for Zhang's method (a homography per view, then the intrinsics).
+MIN_VIEW_CORNERS = 6
 #: Warn when corners were seen in less than this fraction of the image cells.
 MIN_COVERAGE = 0.5
 #: Warn when no view tilts the board by more than this (degrees): the focal length is then
@@ -46,6 +48,10 @@ MIN_MAX_TILT_DEG = 20.0
 
 class CalibrationError(MarkerlabError):
     """A calibration could not be computed from the views given."""
+
+
+class TooFewViewsError(CalibrationError):
+    """Fewer than three usable views of the board."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,15 +131,16 @@ def _imread(path: Path) -> np.ndarray:
 
 
 def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
-                 min_corners: int | None = None, progress: bool = False
-                 ) -> tuple[list[View], tuple[int, int] | None, int]:
+                 min_corners: int | None = None, progress: bool = False,
+                 drop_degenerate: bool = True) -> tuple[list[View], tuple[int, int] | None, int]:
     """Detect the board in every frame of `source`, keeping only the detections.
 
     Returns
     -------
     views : list of View
         Frames with at least `min_corners` corners (default: 90 % of a chessboard's corners,
-        6 of a ChArUco board, which ``calibrateCamera`` needs as non-collinear points).
+        6 of a ChArUco board, which ``calibrateCamera`` needs as non-collinear points), and,
+        with `drop_degenerate`, not degenerate (:func:`degenerate_view`).
     size : (int, int) or None
         Image (width, height); None if there were no frames.
     n_frames : int
@@ -161,15 +168,58 @@ def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
             raise MarkerlabError(f"Expected every frame to be {size[0]} x {size[1]} px, frame {k} is "
                                  f"{this[0]} x {this[1]}. Calibrate each camera resolution separately.")
         det = board.detect(frame, refine=refine)
-        if len(det) >= min_corners and _not_collinear(det):
+        if len(det) >= min_corners and (not drop_degenerate or degenerate_view(det, min_corners=0) is None):
             views.append(View(k, det))
     return views, size, n
 
 
-def _not_collinear(det: BoardDetection) -> bool:
-    xy = det.object_points[:, :2] - det.object_points[:, :2].mean(axis=0)
-    s = np.linalg.svd(xy, compute_uv=False)
-    return len(s) == 2 and s[1] > 1e-6 * max(s[0], 1e-12)
+def degenerate_view(det: BoardDetection, *, min_corners: int = MIN_VIEW_CORNERS) -> str | None:
+    """Why one view cannot take part in a calibration, or None when it can.
+
+    Zhang's method (Zhang 2000) starts from the homography between the board and each view,
+    and OpenCV stops the whole calibration (``matH0.size() == Size(3, 3)``) when one view's
+    homography cannot be computed. A view is degenerate when it has fewer than `min_corners`
+    corners; when its corners lie on one line, on the board or in the image (a board seen
+    edge-on, or a single row of corners at the image's edge); or when the homography from its
+    board points to its image points cannot be computed or is singular.
+
+    Parameters
+    ----------
+    det : BoardDetection
+        The view's corners.
+    min_corners : int
+        Fewest corners.
+
+    Returns
+    -------
+    str or None
+        ``"too few corners"``, ``"corners on one line"`` or ``"no homography"``; None for a
+        usable view.
+    """
+    if len(det) < max(min_corners, 4):
+        return "too few corners" if len(det) < min_corners or len(det) < 4 else None
+    for xy in (det.object_points[:, :2], det.image_points):
+        c = xy - xy.mean(axis=0)
+        sv = np.linalg.svd(c, compute_uv=False)
+        if len(sv) < 2 or not sv[1] > 1e-3 * max(sv[0], 1e-12):
+            return "corners on one line"
+    H, _ = cv2.findHomography(det.object_points[:, :2].astype(np.float64),
+                              det.image_points.astype(np.float64), 0)
+    if H is None or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12 * np.abs(H).max() ** 3:
+        return "no homography"
+    return None
+
+
+def _drop_degenerate(views: list[View], min_corners: int = MIN_VIEW_CORNERS):
+    """(usable views, {reason: frames}) of `views`."""
+    kept, dropped = [], {}
+    for v in views:
+        why = degenerate_view(v.detection, min_corners=min_corners)
+        if why is None:
+            kept.append(v)
+        else:
+            dropped.setdefault(why, []).append(v.frame)
+    return kept, dropped
 
 
 # ---------------------------------------------------------------------------- view choice
@@ -259,13 +309,22 @@ def calibrate_detections(views: list[View], size: tuple[int, int], *, model: str
                          name: str = "camera", flags: int = 0, reject_outliers: bool = True,
                          outlier_k: float = 3.0, n_frames: int | None = None,
                          refine: str = "saddle") -> tuple[Camera, CameraCalibrationReport]:
-    """Calibrate from detections already made (see :func:`calibrate_camera`)."""
+    """Calibrate from detections already made (see :func:`calibrate_camera`).
+
+    Degenerate views (:func:`degenerate_view`: too few corners, corners on one line, no
+    homography) are dropped first, never fatal while three views remain; the report lists
+    them (``views_degenerate``) and counts them in its warnings.
+    """
     if model not in MODELS:
         raise MarkerlabError(f"Expected `model` to be one of {MODELS}, got {model!r}.")
+    views, degenerate = _drop_degenerate(list(views))
+    n_degenerate = sum(len(f) for f in degenerate.values())
     if len(views) < 3:
-        raise CalibrationError(
+        said = (f" ({n_degenerate} more view(s) were degenerate: {_said(degenerate)})"
+                if n_degenerate else "")
+        raise TooFewViewsError(
             f"Expected the board in at least 3 frames (better 10 or more, tilted and spread "
-            f"over the image), found it in {len(views)}. Check the board definition with "
+            f"over the image), found it in {len(views)}{said}. Check the board definition with "
             "`markerlab board check`.")
     rms, K, dist, rvecs, tvecs, per_view, std = _solve(views, size, model, flags)
     rejected, rejected_err, threshold = [], np.zeros(0), float("nan")
@@ -311,6 +370,8 @@ def calibrate_detections(views: list[View], size: tuple[int, int], *, model: str
     if rejected:
         notes.append(f"{len(rejected)} view(s) rejected as outliers: frames "
                      + ", ".join(map(str, rejected)))
+    if n_degenerate:
+        notes.append(f"{n_degenerate} degenerate view(s) left out: {_said(degenerate)}")
     report = CameraCalibrationReport(
         camera=name, model=model, image_size=size, rms_px=float(rms),
         views_used=tuple(v.frame for v in views), per_view_rms_px=per_view,
@@ -319,8 +380,15 @@ def calibrate_detections(views: list[View], size: tuple[int, int], *, model: str
         n_frames=int(n_frames if n_frames is not None else len(views) + len(rejected)),
         n_detected=len(views) + len(rejected), matrix_std=matrix_std,
         distortion_std=distortion_std, T_cam_board=T, tilt_deg=tilt, corners_px=corners,
-        coverage=cover, warnings=tuple(notes), refine=refine)
+        coverage=cover, warnings=tuple(notes), refine=refine,
+        views_degenerate={why: tuple(f) for why, f in degenerate.items()})
     return camera, report
+
+
+def _said(degenerate: dict) -> str:
+    """``"2 with corners on one line (frames 4, 9), 1 with no homography (frame 12)"``."""
+    return ", ".join(f"{len(f)} with {why} (frame{'s' if len(f) > 1 else ''} {', '.join(map(str, f))})"
+                     for why, f in degenerate.items())
 
 
 def calibrate_camera(images: Iterable | str | Path, board, *, model: str = "pinhole",
@@ -378,13 +446,19 @@ def calibrate_camera(images: Iterable | str | Path, board, *, model: str = "pinh
     if model not in MODELS:
         raise MarkerlabError(f"Expected `model` to be one of {MODELS}, got {model!r}.")
     views, size, n = detect_views(images, board, refine=refine, every=every,
-                                  min_corners=min_corners, progress=progress)
+                                  min_corners=min_corners, progress=progress, drop_degenerate=False)
     if size is None:
         raise CalibrationError("No frames were given to calibrate from.")
+    views, degenerate = _drop_degenerate(views, min_corners=0)
     keep = select_views(views, size, max_views)
     camera, report = calibrate_detections([views[i] for i in keep], size, model=model, name=name,
                                           flags=flags, reject_outliers=reject_outliers,
                                           outlier_k=outlier_k, n_frames=n, refine=refine)
+    if degenerate:
+        n_degenerate = sum(len(f) for f in degenerate.values())
+        report = dataclasses.replace(report, views_degenerate={w: tuple(f) for w, f in degenerate.items()},
+                                     warnings=report.warnings + (
+                                         f"{n_degenerate} degenerate view(s) left out: {_said(degenerate)}",))
     report = dataclasses.replace(report, n_detected=len(views))
     if coverage_png is not None:
         report.save_coverage_map(coverage_png)

@@ -119,6 +119,10 @@ class CameraCalibrationReport(CalibrationReport):
         Problems found: poor coverage, too little tilt, few views, rejected views.
     refine : str
         Corner refinement used (``"saddle"`` or ``"opencv"``...).
+    views_degenerate : dict of str to tuple of int
+        Frames of the views left out as degenerate, by reason (``"too few corners"``,
+        ``"corners on one line"``, ``"no homography"``;
+        :func:`calibration.intrinsics.degenerate_view`).
     """
 
     camera: str
@@ -140,6 +144,7 @@ class CameraCalibrationReport(CalibrationReport):
     coverage: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))
     warnings: tuple[str, ...] = ()
     refine: str = "saddle"
+    views_degenerate: dict = field(default_factory=dict)
 
     def __post_init__(self):
         set_ = object.__setattr__

@@ -37,6 +37,7 @@ from calibration.rig import CameraRig
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
+    "CameraWithoutBoardError",
     "RigCalibrationError",
     "RigCalibrationReport",
     "T_BOARD_LAB",
@@ -62,6 +63,20 @@ WEAK_LINK_VIEWS = 5
 
 class RigCalibrationError(MarkerlabError):
     """The calibration footage or floor views cannot calibrate the rig."""
+
+
+class CameraWithoutBoardError(RigCalibrationError):
+    """One or more cameras never saw the board (while others did, or none did).
+
+    Attributes
+    ----------
+    cameras : tuple of str
+        The cameras that never detected the board.
+    """
+
+    def __init__(self, message: str, cameras):
+        super().__init__(message)
+        self.cameras = tuple(cameras)
 
 
 # ---------------------------------------------------------------------------- report
@@ -119,6 +134,11 @@ class RigCalibrationReport(CalibrationReport):
         Fewest calibration-board views shared across any split of the cameras into two groups
         (the weakest edge of the maximum spanning tree of shared views); the floor board,
         when it joins the adjustment, is not counted.
+    degenerate_views : dict of str to dict of str to int
+        Per camera, the views left out as degenerate, counted by reason
+        (:func:`calibration.intrinsics.degenerate_view`): "corners on one line" and "no
+        homography" are left out of the whole calibration; "too few corners" (4 or 5) of the
+        intrinsic calibration only.
     """
 
     cameras: tuple
@@ -142,6 +162,7 @@ class RigCalibrationReport(CalibrationReport):
     initial_cameras: tuple = ()
     floor_rms_px: dict = field(default_factory=dict)
     weakest_link: int = 0
+    degenerate_views: dict = field(default_factory=dict)
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -160,6 +181,10 @@ class RigCalibrationReport(CalibrationReport):
         if self.desynchronised:
             lines.append(f"  {len(self.desynchronised)} desynchronised view(s) left out: "
                          + ", ".join(f"{n}@{f}" for n, f in self.desynchronised))
+        for name, reasons in self.degenerate_views.items():
+            if reasons:
+                lines.append(f"  {name}: degenerate view(s) left out: "
+                             + ", ".join(f"{n} with {why}" for why, n in reasons.items()))
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
@@ -290,25 +315,55 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         A camera shares no board view with the others.
     """
     names, detections, sizes = _detect_all(views, board, progress)
+    detections, degenerate = _without_degenerate(detections)
     n_frames = len(detections[names[0]])
     image_points = np.stack([board_image_points(detections[n], len(board.object_points))
                              for n in names])
-    cams, intrinsic_reports = _initial_cameras(cameras, names, detections, sizes)
+    cams, intrinsic_reports = _initial_cameras(cameras, names, detections, sizes, views, board)
+    for name, rep in intrinsic_reports.items():
+        for why, frames in rep.views_degenerate.items():
+            degenerate[name][why] = degenerate[name].get(why, 0) + len(frames)
     adjusted_points, object_points = image_points, board.object_points
+    floor_board = board if floor_board is None else floor_board
     if floor_views is not None:
-        adjusted_points, object_points = _with_floor_frame(
-            image_points, board, floor_views, board if floor_board is None else floor_board, names)
+        adjusted_points, object_points = _with_floor_frame(image_points, board, floor_views, floor_board,
+                                                           names)
+        # the floor board lies still: its views are never judged out of step
+        still = tuple(adjust_options.pop("still_frames", ())) + (n_frames,)
+        adjust_options["still_frames"] = still
     result = bundle_adjust(cams, adjusted_points, object_points,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
     rig = CameraRig(result.cameras)
-    frame, floor_rms = "first camera", {}
+    frame, floor_rms, extra = "first camera", {}, []
     if floor_views is not None:
-        rig, result, floor_rms = _in_floor_lab(result, image_points, names)
+        rig, result, floor_rms, extra = _in_floor_lab(result, image_points, names, adjusted_points,
+                                                      object_points)
         frame = "lab"
     report = _report(result, names, n_frames, intrinsic_reports, image_points,
                      floor_joined=floor_views is not None)
     return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
-                                    floor_rms_px=floor_rms)
+                                    floor_rms_px=floor_rms, warnings=report.warnings + tuple(extra),
+                                    degenerate_views={n: dict(d) for n, d in degenerate.items()})
+
+
+def _without_degenerate(detections: dict) -> tuple[dict, dict]:
+    """The detections without the views no calibration can use (corners on one line, no
+    homography: :func:`calibration.intrinsics.degenerate_view` with 4 corners at least), and
+    their counts by camera and reason."""
+    from calibration.intrinsics import degenerate_view
+
+    kept, counts = {}, {}
+    for name, dets in detections.items():
+        counts[name] = {}
+        out = []
+        for d in dets:
+            why = None if d is None else degenerate_view(d, min_corners=4)
+            if why is not None and why != "too few corners":
+                counts[name][why] = counts[name].get(why, 0) + 1
+                d = None
+            out.append(d)
+        kept[name] = out
+    return kept, counts
 
 
 def _detect_all(views, board, progress: bool):
@@ -329,34 +384,99 @@ def _detect_all(views, board, progress: bool):
             + ", ".join(f"{n}: {c}" for n, c in counts.items())
             + ". Trim the videos to the same start and length (frame k of every camera must be "
             "the same instant).")
-    for name in names:
-        if not any(d is not None for d in detections[name]):
-            where = f" ({views[name]})" if isinstance(views[name], str | Path) else ""
-            raise RigCalibrationError(
-                f"The board was never detected by camera {name!r}{where} in {counts[name]} frames. "
-                "Check that the board definition (squares, marker size, dictionary, inverted "
-                "print) matches the printed board, and that the camera sees it.")
+    blind = [n for n in names if not any(d is not None for d in detections[n])]
+    if blind:
+        raise _never_detected(blind, names, views, detections, counts, board)
     return names, detections, sizes
 
 
-def _initial_cameras(cameras, names, detections, sizes):
+def _never_detected(blind, names, views, detections, counts, board) -> CameraWithoutBoardError:
+    """The error naming the cameras that never detected the board: against the cameras that
+    did, or, when none did, with what :func:`calibration.boards.diagnose_board` finds in a
+    few of the footage's frames."""
+    def where(n):
+        return f" ({views[n]})" if isinstance(views[n], str | Path) else ""
+
+    seeing = [n for n in names if n not in blind]
+    if seeing:
+        saw = ", ".join(f"{n} in {sum(d is not None for d in detections[n])}" for n in seeing)
+        who = ", ".join(f"{n!r}{where(n)}" for n in blind)
+        many = len(blind) > 1
+        return CameraWithoutBoardError(
+            f"The board was never detected by camera{'s' if many else ''} {who} in its "
+            f"{counts[blind[0]]} frames, while the other cameras detected it ({saw} frames): the "
+            f"board definition is right, and {'these cameras do' if many else 'this camera does'} not "
+            "show the board (blank or covered, out of focus, pointed elsewhere, or the footage of "
+            f"another recording). Likely fix: check {'their' if many else 'its'} footage, record the "
+            f"board in view of {'them' if many else 'it'}, or calibrate without "
+            f"{'them' if many else 'it'}.", blind)
+    diagnosis = _diagnose_footage(views, names, board)
+    return CameraWithoutBoardError(
+        f"The board was never detected by any camera ({', '.join(f'{n!r}{where(n)}' for n in names)}) in "
+        f"{counts[names[0]]} frames. " + (diagnosis or "Likely fix: check that the board definition "
+                                          "(squares, marker size, dictionary, inverted print) matches the "
+                                          "printed board, and that the cameras see it."), blind)
+
+
+def _diagnose_footage(views, names, board, n_frames: int = 5) -> str:
+    """What :func:`calibration.boards.diagnose_board` says of up to `n_frames` frames spread
+    over the first camera's footage given as a path ("" when there is none to read again)."""
+    from calibration.boards import diagnose_board
+    from calibration.intrinsics import iter_frames
+
+    for name in names:
+        source = views[name]
+        if not isinstance(source, str | Path):
+            continue
+        try:
+            total = sum(1 for _ in iter_frames(source, every=10 ** 9))
+            if not total:
+                continue
+            wanted = set(np.linspace(0, total - 1, min(n_frames, total)).round().astype(int).tolist())
+            found: dict = {}
+            first = None
+            for k, frame in enumerate(iter_frames(source)):
+                if k in wanted and frame is not None:
+                    d = diagnose_board(frame, board)
+                    first = first or d
+                    if d.best is not None:
+                        found.setdefault(d.best, [0, d])[0] += 1
+                if k >= max(wanted):
+                    break
+        except (MarkerlabError, FileNotFoundError, OSError):
+            continue
+        if found:
+            best, (hits, d) = max(found.items(), key=lambda kv: kv[1][0])
+            return (f"Checked against {len(wanted)} frames of camera {name!r}: {d.message} (the print "
+                    f"matched {best.describe()} in {hits} of them)")
+        if first is not None:
+            return f"Checked against {len(wanted)} frames of camera {name!r}: {first.message}"
+    return ""
+
+
+def _initial_cameras(cameras, names, detections, sizes, views=None, board=None):
     """The cameras the adjustment starts from, and the reports of those calibrated here.
 
     Cameras given are checked against the footage's image size; without `cameras`, each is
     calibrated from its own detections (:func:`calibration.intrinsics.calibrate_detections`).
+    A camera whose board views are too few is checked against the board definition
+    (:func:`calibration.boards.diagnose_board` on its footage, when given as a path).
     """
     intrinsic_reports = {}
     if cameras is None:
-        from calibration.intrinsics import View, calibrate_detections
+        from calibration.intrinsics import TooFewViewsError, View, calibrate_detections
 
         cams = []
         for name in names:
-            vs = [View(k, d) for k, d in enumerate(detections[name]) if d is not None and len(d) >= 6]
+            vs = [View(k, d) for k, d in enumerate(detections[name]) if d is not None]
             try:
                 cam, rep = calibrate_detections(vs, sizes[name], name=name,
                                                 n_frames=len(detections[name]))
             except MarkerlabError as exc:
-                raise RigCalibrationError(f"Intrinsic calibration of camera {name!r} failed: {exc}") from exc
+                few = isinstance(exc, TooFewViewsError)
+                diagnosis = _diagnose_footage({name: views[name]}, [name], board) if few and views else ""
+                raise RigCalibrationError(f"Intrinsic calibration of camera {name!r} failed: {exc}"
+                                          + (f" {diagnosis}" if diagnosis else "")) from exc
             cams.append(cam)
             intrinsic_reports[name] = rep
         return cams, intrinsic_reports
@@ -395,19 +515,36 @@ def _with_floor_frame(image_points, board, floor_views, floor_board, names):
     return adjusted_points, np.concatenate([board.object_points, floor_board.object_points])
 
 
-def _in_floor_lab(result, image_points, names):
+def _in_floor_lab(result, image_points, names, adjusted_points, object_points):
     """The rig of an adjustment whose last frame is the floor board, in that board's lab
-    frame; the result with the calibration board's views only; the floor views' RMS.
+    frame; the result with the calibration board's views only; the floor views' RMS; and the
+    warnings (a floor board the adjustment could not pose).
 
     The per-camera RMS is over the calibration board's views (as the view counts), the floor
-    view's on its own: its corners, seen at a slant, are the less precise ones.
+    view's on its own: its corners, seen at a slant, are the less precise ones. When the
+    adjustment could not pose the floor board (its views too few or rejected), the lab frame is
+    set from its detections afterwards with the cameras fixed (:func:`lab_frame_from_detections`).
     """
     T_rig_floor = result.T_rig_board[-1]
-    if not np.all(np.isfinite(T_rig_floor)):
-        raise RigCalibrationError(
-            "The floor board could not be posed in the adjustment (seen with too few corners). "
-            "Use set_lab_frame with the calibrated rig instead.")
-    rig = _express_in(CameraRig(result.cameras), T_rig_floor @ T_BOARD_LAB)
+    warnings_ = []
+    n_points = image_points.shape[2]
+    floor_px = adjusted_points[:, -1, n_points:]
+    if np.all(np.isfinite(T_rig_floor)):
+        rig = _express_in(CameraRig(result.cameras), T_rig_floor @ T_BOARD_LAB)
+    else:
+        seen = {n: int(np.isfinite(floor_px[k, :, 0]).sum()) for k, n in enumerate(names)}
+        try:
+            rig = lab_frame_from_detections(CameraRig(result.cameras), floor_px, object_points[n_points:])
+        except RigCalibrationError:
+            raise RigCalibrationError(
+                "The floor board was seen with too few corners to set the lab frame ("
+                + ", ".join(f"{n}: {c} of {floor_px.shape[1]}" for n, c in seen.items())
+                + " corners). Likely fix: take the floor stills again with the whole floor board in "
+                "view, lit and in focus, and check the floor board definition (squares, marker size, "
+                "dictionary).") from None
+        warnings_.append("the floor board could not join the adjustment (corners seen: "
+                         + ", ".join(f"{n} {c}" for n, c in seen.items())
+                         + "); the lab frame was set from it afterwards, with the cameras fixed")
     board_rms = result.view_rms_px[:, :-1]
     n_pts = np.where(np.isfinite(board_rms), np.isfinite(image_points[..., 0]).sum(axis=2), 0)
     with np.errstate(invalid="ignore"):
@@ -415,7 +552,7 @@ def _in_floor_lab(result, image_points, names):
     floor_rms = {n: float(r) for n, r in zip(names, result.view_rms_px[:, -1])}
     result = dataclasses.replace(result, cameras=tuple(rig), view_rms_px=board_rms, rms_px=rms,
                                  views_used=np.isfinite(board_rms).sum(axis=1))
-    return rig, result, floor_rms
+    return rig, result, floor_rms, warnings_
 
 
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:

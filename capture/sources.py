@@ -378,8 +378,9 @@ class VideoSource(FrameSource):
                                     f"video file {self.path}: the file {problem}. Likely fix: copy the "
                                     "recording again, or re-export it.")
         return FrameSourceError(f"Camera {self.camera!r}: could not read frame {i} of {self._n} from video "
-                                f"file {self.path}; the file may be truncated or its frame count wrong. "
-                                "Re-export the video, or pass n_frames to use only the readable part.")
+                                f"file {self.path}: the file is damaged, or its container's frame count is "
+                                "wrong. Likely fix: re-export the video (H.264 MP4), or export an image "
+                                "folder.")
 
     def fingerprint(self) -> dict:
         st = self.path.stat()

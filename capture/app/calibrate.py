@@ -69,7 +69,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
 
     import cv2
 
-    from calibration.rig_calibration import calibrate_rig
+    from calibration.rig_calibration import CameraWithoutBoardError, calibrate_rig
     from capture.app.preflight import calibration_source
 
     t0 = time.perf_counter()
@@ -88,8 +88,16 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     log.info("calibrate: %d cameras from %s", len(sources), session.calibration_dir)
     # the floor board joins the bundle adjustment as one more (static) view, seen by every
     # camera: it fixes the lab frame and links cameras that share few views of the moving board
-    rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
-                                floor_board=session.floor_board, progress=progress)
+    try:
+        rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
+                                    floor_board=session.floor_board, progress=progress)
+    except CameraWithoutBoardError as exc:
+        if len(exc.cameras) >= len(session.cameras) - 1:
+            raise
+        names = " ".join(f"--exclude-camera {c}" for c in exc.cameras)
+        listed = ", ".join(f'"{c}"' for c in exc.cameras)
+        raise PipelineError(f"{exc} To go on without {'them' if len(exc.cameras) > 1 else 'it'}: {names} "
+                            f"(or exclude_cameras = [{listed}] in {session.path}).") from None
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
     quality["excluded_cameras"] = list(session.excluded)
@@ -124,6 +132,9 @@ def _calibration_quality(report, rig) -> dict:
             "cx_px": float(cam.matrix[0, 2]), "cy_px": float(cam.matrix[1, 2]),
             "size": list(cam.size), "centre_m": cam.center.tolist(),
         }
+    for name, reasons in getattr(report, "degenerate_views", {}).items():
+        if name in per_camera:
+            per_camera[name]["degenerate_views"] = dict(reasons)
     return {"units": {"position": "m", "errors": "px"}, "rms_px": float(report.rms_px), "cameras": per_camera,
             "frames": report.n_frames, "desynchronised_views": len(report.desynchronised),
             "warnings": list(report.warnings), "summary": report.summary()}

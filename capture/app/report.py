@@ -89,12 +89,14 @@ def _calibration_section(out: Path) -> str:
     rows = []
     for name, c in cal.get("cameras", {}).items():
         centre = c.get("centre_m") or [None] * 3
+        dropped = c.get("degenerate_views") or {}
         rows.append([html.escape(name), _num(c.get("rms_px"), 3), _num(c.get("views"), 0),
+                     html.escape(", ".join(f"{n} {why}" for why, n in dropped.items())) or "&ndash;",
                      f"{c.get('size', ['?', '?'])[0]} &times; {c.get('size', ['?', '?'])[1]}",
                      _num(c.get("fx_px"), 1), _num(c.get("fy_px"), 1), _num(c.get("cx_px"), 1),
                      _num(c.get("cy_px"), 1), ", ".join(_num(v, 3) for v in centre)])
-    parts.append(_table(["camera", "RMS (px)", "views", "image (px)", "fx (px)", "fy (px)", "cx (px)",
-                         "cy (px)", "centre (m)"], rows, css="calibration"))
+    parts.append(_table(["camera", "RMS (px)", "views", "degenerate views left out", "image (px)", "fx (px)",
+                         "fy (px)", "cx (px)", "cy (px)", "centre (m)"], rows, css="calibration"))
     excluded = cal.get("excluded_cameras") or []
     if excluded:
         parts.append(f'<p class="warn excluded">Left out of the calibration and of every trial: '

@@ -7,11 +7,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calibration.boards import CharucoBoard, Chessboard
+from calibration.boards import BoardDetection, CharucoBoard, Chessboard
 from calibration.intrinsics import (
     CalibrationError,
+    TooFewViewsError,
     View,
     calibrate_camera,
+    calibrate_detections,
+    degenerate_view,
     detect_views,
     select_views,
 )
@@ -334,3 +337,33 @@ def test_the_report_is_a_calibration_report():
         _, rep = calibrate_camera([root / f"img_0{i}.jpg" for i in range(4)], board)
     assert isinstance(rep, CameraCalibrationReport) and isinstance(rep, CalibrationReport)
     assert "RMS" in rep.summary()
+
+
+def _one_row(det, n=6):
+    """The first `n` corners of the view's first row of corners: all on one line."""
+    row = det.object_points[:, 1] == det.object_points[0, 1]
+    keep = np.flatnonzero(row)[:n]
+    return BoardDetection(det.ids[keep], det.object_points[keep], det.image_points[keep])
+
+
+def test_degenerate_views_are_left_out_and_counted(synthetic):
+    """One view of 6 corners in one row (an edge of the board at the image's edge) made OpenCV
+    stop the whole calibration (matH0.size() == Size(3, 3)); it is left out and counted."""
+    views, size, _ = detect_views(synthetic, SYN_BOARD)
+    bad = View(99, _one_row(views[3].detection))
+    assert len(bad.detection) == 6 and degenerate_view(bad.detection) == "corners on one line"
+    with pytest.raises(cv2.error, match=r"matH0.size\(\) == Size\(3, 3\)"):
+        cv2.calibrateCamera([v.detection.object_points.astype(np.float32) for v in [*views, bad]],
+                            [v.detection.image_points.astype(np.float32) for v in [*views, bad]],
+                            size, None, None)
+    cam, rep = calibrate_detections([*views, bad], size)
+    ref, _ = calibrate_detections(views, size)
+    np.testing.assert_allclose(cam.matrix, ref.matrix, atol=1e-9)   # as if it had never come
+    assert rep.views_degenerate == {"corners on one line": (99,)} and 99 not in rep.views_used
+    assert "1 degenerate view(s) left out: 1 with corners on one line (frame 99)" in rep.warnings
+    few = BoardDetection(views[0].detection.ids[:5], views[0].detection.object_points[:5],
+                         views[0].detection.image_points[:5])
+    assert degenerate_view(few) == "too few corners" and degenerate_view(views[0].detection) is None
+    with pytest.raises(TooFewViewsError, match=r"found it in 2 \(2 more view\(s\) were degenerate: 1 with too "
+                                               r"few corners \(frame 7\), 1 with corners on one line"):
+        calibrate_detections([views[0], views[1], View(7, few), bad], size)

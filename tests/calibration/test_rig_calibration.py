@@ -10,10 +10,12 @@ from scipy.spatial.transform import Rotation
 from calibration.boards import CharucoBoard
 from calibration.bundle import bundle_adjust
 from calibration.camera import Camera
+from calibration.intrinsics import iter_frames
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
 from calibration.rig_calibration import (
     T_BOARD_LAB,
+    CameraWithoutBoardError,
     RigCalibrationError,
     calibrate_rig,
     lab_frame_from_detections,
@@ -121,14 +123,30 @@ def test_board_never_detected_fails_naming_camera_and_file():
     video = shared_data("caliscope_multicam") / "post_optimization/calibration/extrinsic/cam_0.mp4"
     wrong = CharucoBoard((4, 5), 0.054, 0.0405, "DICT_4X4_1000", inverted=False)   # not inverted
     frames = iter(blank_frames(57))
-    with pytest.raises(RigCalibrationError,
-                       match=r"never detected by camera 'cam_0' \(.*cam_0\.mp4\) in 57 frames"):
+    # no camera sees the board: the footage given as a file is checked against the definition
+    with pytest.raises(CameraWithoutBoardError,
+                       match=r"never detected by any camera \('cam_0' \(.*cam_0\.mp4\), 'cam_1'\) in 57 "
+                             r"frames\. Checked against 5 frames of camera 'cam_0': .*The print looks like an "
+                             r"inverted \(white-on-black\) print") as err:
         calibrate_rig({"cam_0": video, "cam_1": frames}, wrong)
+    assert err.value.cameras == ("cam_0", "cam_1")
 
 
 def test_camera_seeing_nothing_fails_naming_it():
-    with pytest.raises(RigCalibrationError, match="never detected by camera 'dark'"):
+    with pytest.raises(RigCalibrationError, match="never detected by any camera \\('dark', 'also'\\)"):
         calibrate_rig({"dark": blank_frames(2), "also": blank_frames(2)}, BOARD)
+
+
+def test_one_blind_camera_is_named_against_the_others():
+    """The board definition is right when other cameras detect the board: the camera is named,
+    with the others' counts, and the fix is about the camera, not the definition."""
+    video = shared_data("caliscope_multicam") / "post_optimization/calibration/extrinsic/cam_0.mp4"
+    n = sum(1 for _ in iter_frames(video))
+    with pytest.raises(CameraWithoutBoardError, match=rf"never detected by camera 'dark' in its {n} frames, "
+                                                      r"while the other cameras detected it \(cam_0 in \d+ "
+                                                      r"frames\).*calibrate without it") as err:
+        calibrate_rig({"cam_0": video, "dark": iter(blank_frames(n))}, BOARD)
+    assert err.value.cameras == ("dark",)
 
 
 def test_corrupt_video_fails_naming_camera_and_file(tmp_path):
@@ -262,3 +280,46 @@ def test_weakest_link_finds_the_split():
     assert shared == 1 and sorted([a, b]) == [[0, 2], [1, 3]]
     used[:, 9] = False
     assert weakest_link(used)[0] == 0       # split
+
+
+class _OneRowAt:
+    """The session's board, but in one given frame only its first row of corners is found
+    (as when the board's edge alone is in view at the image's edge): a degenerate view."""
+
+    def __init__(self, board, frame):
+        self.board, self.frame = board, frame
+        self.object_points = board.object_points
+
+    def detect(self, image):
+        det = self.board.detect(image)
+        if image is not self.frame or not len(det):
+            return det
+        row = det.object_points[:, 1] == det.object_points[0, 1]
+        keep = np.flatnonzero(row)[:6]
+        return type(det)(det.ids[keep], det.object_points[keep], det.image_points[keep])
+
+
+def test_unsynchronised_camera_keeps_its_floor_view_and_a_degenerate_view_is_dropped(rig_session):
+    """cam_01's calibration frames one frame late (a time offset): many of its board views are
+    left out as desynchronised, but never its floor still, which holds its place in the lab
+    (before: the floor view was left out too and cam_01 came out 2.1 m off). One view of
+    cam_02 with its corners on one line is left out and counted, not fatal."""
+    from capture.app.session import load_session
+
+    session = load_session(rig_session)
+    floor = {n: cv2.imread(str(p)) for n, p in session.floor_images().items()}
+    frames = {n: list(iter_frames(p)) for n, p in session.calibration_sources().items()}
+    late = frames["cam_01"]
+    frames["cam_01"] = late[1:] + late[:1]
+    n = len(late)
+    bad = next(k for k in range(n) if len(session.calibration_board.detect(frames["cam_02"][k])) >= 12)
+    board = _OneRowAt(session.calibration_board, frames["cam_02"][bad])
+    rig, report = calibrate_rig(frames, board, floor_views=floor, floor_board=session.floor_board)
+    assert any(name == "cam_01" for name, _ in report.desynchronised)
+    assert all(f < n for _, f in report.desynchronised)             # frame n is the floor still
+    assert np.isfinite(report.floor_rms_px["cam_01"])
+    assert report.degenerate_views["cam_02"].get("corners on one line") == 1
+    assert "cam_02: degenerate view(s) left out: 1 with corners on one line" in report.summary()
+    truth = CameraRig.load(rig_session / "truth" / "calibration.toml")
+    for est, true in zip(rig, truth):  # 0.4-2.2 mm measured
+        assert np.linalg.norm(est.center - true.center) < 5e-3, est.name
