@@ -28,6 +28,7 @@ import numpy as np
 from calibration.boards import BoardDetection, CharucoBoard, Chessboard
 from calibration.camera import Camera
 from calibration.report import CameraCalibrationReport, coverage_grid
+from calibration.video_files import FFmpegOutput, video_problem
 from kinematics.validation import MarkerlabError
 
 __all__ = ["CalibrationError", "MIN_VIEW_CORNERS", "TooFewViewsError", "calibrate_camera", "calibrate_detections",
@@ -94,18 +95,25 @@ def iter_frames(source, *, every: int = 1) -> Iterator[np.ndarray]:
         if path.suffix.lower() in IMAGE_SUFFIXES:
             yield _imread(path)
             return
-        cap = cv2.VideoCapture(str(path))
-        if not cap.isOpened():
-            raise MarkerlabError(f"Could not open {path} as a video (OpenCV cannot decode it). "
-                                 "Convert it to MP4 (H.264) or pass a folder of images.")
+        out = FFmpegOutput(str(path))  # FFmpeg's own lines go to the log, not the console
+        with out:
+            cap = cv2.VideoCapture(str(path))
+            opened = cap.isOpened()
+        if not opened:
+            out.close()
+            problem = video_problem(path)
+            raise MarkerlabError(f"Could not open {path} as a video: "
+                                 + (f"the file {problem}." if problem else "OpenCV cannot decode it. "
+                                    "Convert it to MP4 (H.264) or pass a folder of images."))
         try:
             k = 0
             while True:
-                if k % every == 0:
-                    ok, frame = cap.read()
-                else:
-                    ok = cap.grab()
-                    frame = None
+                with out:
+                    if k % every == 0:
+                        ok, frame = cap.read()
+                    else:
+                        ok = cap.grab()
+                        frame = None
                 if not ok:
                     break
                 if frame is not None:
@@ -115,6 +123,7 @@ def iter_frames(source, *, every: int = 1) -> Iterator[np.ndarray]:
                 k += 1
         finally:
             cap.release()
+            out.close()
         return
     for k, item in enumerate(source):
         if k % every:

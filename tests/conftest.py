@@ -12,6 +12,7 @@ Every test that uses one of these sessions (directly or through another fixture)
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -45,6 +46,19 @@ def colour_session(tmp_path_factory) -> Path:
 def rig_session(tmp_path_factory) -> Path:
     """The rig-calibration tests' session (tests.data.RIG_SESSION), PNG frames. Never modified."""
     return _render(tmp_path_factory, "rig", processes=1, **RIG_SESSION)
+
+
+@pytest.fixture(scope="session")
+def processed_session(aruco_session, tmp_path_factory) -> Path:
+    """`aruco_session` after a finished ``markerlab run`` (detection in this process): the start
+    of every fault of tests/capture/app/test_reliability.py. Never modified: copy it (with
+    ``shutil.copytree``, which keeps the modification times, so its finished steps stay fresh)."""
+    from capture.app.cli import main
+
+    folder = tmp_path_factory.mktemp("processed") / "session"
+    shutil.copytree(aruco_session, folder)
+    assert main(["run", str(folder), "--quiet", "--workers", "1"]) == 0
+    return folder
 
 
 def pytest_collection_modifyitems(items):

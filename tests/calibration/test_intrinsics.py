@@ -16,6 +16,7 @@ from calibration.intrinsics import (
     calibrate_detections,
     degenerate_view,
     detect_views,
+    iter_frames,
     select_views,
 )
 from kinematics.validation import MarkerlabError
@@ -367,3 +368,15 @@ def test_degenerate_views_are_left_out_and_counted(synthetic):
     with pytest.raises(TooFewViewsError, match=r"found it in 2 \(2 more view\(s\) were degenerate: 1 with too "
                                                r"few corners \(frame 7\), 1 with corners on one line"):
         calibrate_detections([views[0], views[1], View(7, few), bad], size)
+
+
+def test_incomplete_video_is_named_and_ffmpeg_kept_off_stderr(tmp_path, capfd):
+    path = tmp_path / "cam_0.mp4"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (160, 120))
+    for i in range(10):
+        w.write(np.full((120, 160, 3), 20 * i, np.uint8))
+    w.release()
+    path.write_bytes(path.read_bytes()[:1500])
+    with pytest.raises(MarkerlabError, match=r"Could not open .*cam_0.mp4 as a video: the file is incomplete"):
+        list(iter_frames(path))
+    assert "moov atom" not in capfd.readouterr().err
