@@ -302,8 +302,10 @@ def explain_missing(trial_output, missing: Sequence[str]) -> str:
             parts.append(f"{names} {'was' if len(labs) == 1 else 'were'} detected by {' and '.join(cams)}, "
                          "whose views of it disagree")
     text = "; ".join(parts)
-    if flagged:
-        text += ("; " if text else "") + "the checks of this trial flagged " + "; ".join(
-            f"camera {name!r} ({', '.join(c['flags'])})" for name, c in flagged.items()) \
-            + ", the likely cause"
+    # the cameras that saw little or disagree; "few observations" alone follows from another's
+    causes = {name: [f for f in c["flags"] if f != "few observations"] for name, c in flagged.items()}
+    causes = {name: f for name, f in causes.items() if f}
+    if causes:
+        text += ("; " if text else "") + "the likely cause: " + "; ".join(
+            f"camera {name!r} ({', '.join(f)} in this trial)" for name, f in causes.items())
     return (text[0].upper() + text[1:] + ".") if text else ""

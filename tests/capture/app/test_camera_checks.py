@@ -107,3 +107,26 @@ def test_lost_by_names_who_detected_what():
 def test_shapes_are_checked():
     with pytest.raises(ValueError, match=r"Expected `detected` of shape \(4, n_frames, n_points\)"):
         check_cameras(CAMS, np.zeros((3, 2, 2), bool), np.zeros((3, 2, 2)), trial="t")
+
+
+def test_explain_missing_names_who_detected_the_markers_and_the_cause(tmp_path):
+    """What the static trial's kinematics step adds to its missing-markers error, from the files
+    track_trial writes (tracking.npz: detected, labels, cameras; summary.json: the checks)."""
+    import json
+
+    from capture.app.camera_checks import explain_missing
+
+    labels = ["RMFE", "RMMA", "LASI", "RASI"]
+    detected = np.zeros((4, 3, 4), bool)
+    detected[1, :, :2] = True                 # RMFE, RMMA: cam_01 only
+    detected[[1, 3], :, 3] = True             # RASI: two cameras
+    np.savez(tmp_path / "tracking.npz", detected=detected, labels=np.array(labels), cameras=np.array(CAMS))
+    checks = check_cameras(CAMS, detected, np.where(detected, 0.1, np.nan), trial="static")
+    (tmp_path / "summary.json").write_text(json.dumps({"markers": {"cameras": {c.camera: c.as_json()
+                                                                               for c in checks}}}))
+    text = explain_missing(tmp_path, ["RMFE", "RMMA", "LASI"])
+    assert text.startswith("RMFE, RMMA were detected by cam_01 only (a marker needs two cameras); LASI was "
+                           "detected by no camera"), text
+    assert "the likely cause: camera 'cam_00' (no detections in this trial); camera 'cam_02' (no detections" \
+        in text
+    assert explain_missing(tmp_path / "nothing", ["RMFE"]) == ""
