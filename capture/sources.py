@@ -297,7 +297,8 @@ _NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
 
 def _numbering_holes(names: Sequence[str], limit: int = 1000) -> list[str]:
     """The names missing from a run of numbered names (one prefix and suffix; the padding of
-    the first name); at most `limit` of them."""
+    the first name), counting in the run's own step (the commonest difference between
+    consecutive numbers: 1, or 2 for every other frame exported); at most `limit` of them."""
     parts = [_NUMBERED.match(n) for n in names]
     if not parts or any(m is None for m in parts):
         return []
@@ -305,11 +306,17 @@ def _numbering_holes(names: Sequence[str], limit: int = 1000) -> list[str]:
     if len(stems) != 1:
         return []
     numbers = sorted(int(m.group(2)) for m in parts)
+    if len(numbers) < 2:
+        return []
+    steps, counts = np.unique(np.diff(numbers), return_counts=True)
+    step = int(steps[np.argmax(counts)])
+    if step < 1:
+        return []
     have = set(numbers)
     width = len(parts[0].group(2)) if len({len(m.group(2)) for m in parts}) == 1 else 0
     prefix, suffix = parts[0].group(1), parts[0].group(3)
     holes = []
-    for k in range(numbers[0], numbers[-1] + 1):
+    for k in range(numbers[0], numbers[-1] + 1, step):
         if k not in have:
             holes.append(f"{prefix}{k:0{width}d}{suffix}")
             if len(holes) >= limit:

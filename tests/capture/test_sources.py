@@ -220,3 +220,14 @@ def test_expected_frame_count(tmp_path):
         assert len(MultiCameraSource({"a": a, "v": v}, n_frames=4, on_mismatch="truncate")) == 4
     multi = MultiCameraSource({"a": a, "v": v}, n_frames=6)
     assert len(multi) == 6 and multi.sizes == {"a": (W, H), "v": (W, H)}
+
+
+def test_numbering_holes_count_in_the_folders_own_step(tmp_path):
+    """Every other frame exported (000000, 000002, ...) has no hole; one of them missing has."""
+    folder = tmp_path / "every_other"
+    folder.mkdir()
+    for i in range(0, 20, 2):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), _frame(i // 2))
+    assert ImageFolderSource(folder).missing == []
+    (folder / "000008.png").unlink()
+    assert ImageFolderSource(folder).missing == ["000008.png"]
