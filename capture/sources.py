@@ -11,6 +11,14 @@ depend on zero padding.
 Images are returned as OpenCV reads them: uint8 BGR ``(H, W, 3)`` (grey files
 are converted to BGR) with pixel ``(row, col)``; coordinates elsewhere in
 markerlab use x = column, y = row, origin at the centre of the top-left pixel.
+
+What can go wrong is said, never passed over: a video that cannot be opened is examined
+(:func:`calibration.video_files.video_problem`: an empty file, an MP4 that ends inside a box
+or has no 'moov' index, as an unfinished recording or an incomplete copy leaves it, a file
+that is not a video); an image folder whose numbering has holes names the missing files
+(:attr:`ImageFolderSource.missing`); cameras of different lengths name the counts and where
+the frames are missing. What FFmpeg writes while a video is opened or read goes to the
+``markerlab.ffmpeg`` logger, not to the console (:class:`calibration.video_files.FFmpegOutput`).
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calibration.video_files import FFmpegOutput, video_problem
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -35,6 +44,7 @@ __all__ = [
     "MultiCameraSource",
     "open_source",
     "natural_sort_key",
+    "video_problem",
     "IMAGE_SUFFIXES",
     "VIDEO_SUFFIXES",
 ]
@@ -129,25 +139,48 @@ class VideoSource(FrameSource):
         finally:
             cap.release()
         if n_frames is None and count_frames:
+            out = FFmpegOutput(str(self.path))
             cap = self._open()
             try:
                 count = 0
-                while cap.grab():
+                while True:
+                    with out:
+                        if not cap.grab():
+                            break
                     count += 1
             finally:
                 cap.release()
+                out.close()
         self._n = int(n_frames) if n_frames is not None else count
         if self._n <= 0:
-            raise FrameSourceError(f"Camera {self.camera!r}: video file {self.path} reports no frames; "
-                                   "it may be empty or in a format OpenCV cannot read.")
+            problem = video_problem(self.path)
+            raise FrameSourceError(
+                f"Camera {self.camera!r}: video file {self.path} "
+                + (f"{problem}." if problem else "reports no frames; it may be empty or in a format "
+                   "OpenCV cannot read.")
+                + " Likely fix: copy or export the recording again (H.264 MP4), or export an image "
+                  "folder.")
 
     def _open(self) -> cv2.VideoCapture:
-        cap = cv2.VideoCapture(str(self.path))
-        if not cap.isOpened():
+        out = FFmpegOutput(str(self.path))
+        try:
+            with out:
+                cap = cv2.VideoCapture(str(self.path))
+                opened = cap.isOpened()
+        finally:
+            said = out.close()
+        if not opened:
             cap.release()
+            problem = video_problem(self.path)
+            if problem is not None:
+                raise FrameSourceError(f"Camera {self.camera!r}: cannot open video file {self.path}: the "
+                                       f"file {problem}. Likely fix: copy the recording again from the "
+                                       "camera, or re-export it (H.264 MP4) or as an image folder.")
+            said = "; ".join(ln.split("] ", 1)[-1].strip() for ln in said.splitlines() if ln.strip())
             raise FrameSourceError(f"Camera {self.camera!r}: cannot open video file {self.path} "
-                                   "(unsupported codec or not a video). Convert it to H.264 MP4, or "
-                                   "export an image folder.")
+                                   "(unsupported codec or not a video"
+                                   + (f"; FFmpeg: {said}" if said else "") + "). Convert it to H.264 "
+                                   "MP4, or export an image folder.")
         return cap
 
     def __len__(self) -> int:
@@ -156,27 +189,40 @@ class VideoSource(FrameSource):
     def frames(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         start, stop = self._range(start, stop)
         cap = self._open()
+        out = FFmpegOutput(str(self.path))
         try:
             if start > 0:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, start)
-                if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) != start:   # no exact seek: decode forward
+                with out:
+                    cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+                    exact = int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == start
+                if not exact:   # no exact seek: decode forward
                     cap.release()
                     cap = self._open()
                     for i in range(start):
-                        if not cap.grab():
+                        with out:
+                            ok = cap.grab()
+                        if not ok:
                             raise self._bad_frame(i)
             for i in range(start, stop):
-                ok, frame = cap.read()
+                with out:
+                    ok, frame = cap.read()
                 if not ok or frame is None:
                     raise self._bad_frame(i)
                 yield frame
         finally:
             cap.release()
+            out.close()
 
     def _bad_frame(self, i: int) -> FrameSourceError:
+        problem = video_problem(self.path)
+        if problem is not None:
+            return FrameSourceError(f"Camera {self.camera!r}: could not read frame {i} of {self._n} from "
+                                    f"video file {self.path}: the file {problem}. Likely fix: copy the "
+                                    "recording again, or re-export it.")
         return FrameSourceError(f"Camera {self.camera!r}: could not read frame {i} of {self._n} from video "
-                                f"file {self.path}; the file may be truncated or its frame count wrong. "
-                                "Re-export the video, or pass n_frames to use only the readable part.")
+                                f"file {self.path}: the file is damaged, or its container's frame count is "
+                                "wrong. Likely fix: re-export the video (H.264 MP4), or export an image "
+                                "folder.")
 
     def fingerprint(self) -> dict:
         st = self.path.stat()
@@ -209,6 +255,13 @@ class ImageFolderSource(FrameSource):
         self.size = (first.shape[1], first.shape[0])
         self.fps = float("nan")
 
+    @property
+    def missing(self) -> list[str]:
+        """Names of the files missing from the folder's numbering (``000010.png`` when the
+        folder holds ``000009.png`` and ``000011.png``); empty when the files are not all
+        numbered alike (one prefix, one suffix) or the numbers run without a hole."""
+        return _numbering_holes([f.name for f in self.files])
+
     def __len__(self) -> int:
         return len(self.files)
 
@@ -237,6 +290,59 @@ class ImageFolderSource(FrameSource):
                 "size": int(sum(s.st_size for s in stats)),
                 "mtime_ns": int(max(s.st_mtime_ns for s in stats)),
                 "names_hash": _hash_names([f.name for f in self.files])}
+
+
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def _numbering_holes(names: Sequence[str], limit: int = 1000) -> list[str]:
+    """The names missing from a run of numbered names (one prefix and suffix; the padding of
+    the first name), counting in the run's own step (the commonest difference between
+    consecutive numbers: 1, or 2 for every other frame exported); at most `limit` of them."""
+    parts = [_NUMBERED.match(n) for n in names]
+    if not parts or any(m is None for m in parts):
+        return []
+    stems = {(m.group(1), m.group(3).lower()) for m in parts}
+    if len(stems) != 1:
+        return []
+    numbers = sorted(int(m.group(2)) for m in parts)
+    if len(numbers) < 2:
+        return []
+    steps, counts = np.unique(np.diff(numbers), return_counts=True)
+    step = int(steps[np.argmax(counts)])
+    if step < 1:
+        return []
+    have = set(numbers)
+    width = len(parts[0].group(2)) if len({len(m.group(2)) for m in parts}) == 1 else 0
+    prefix, suffix = parts[0].group(1), parts[0].group(3)
+    holes = []
+    for k in range(numbers[0], numbers[-1] + 1, step):
+        if k not in have:
+            holes.append(f"{prefix}{k:0{width}d}{suffix}")
+            if len(holes) >= limit:
+                break
+    return holes
+
+
+def describe_shortfall(source: FrameSource, n_wanted: int) -> str:
+    """Where `source` lacks frames to reach `n_wanted`: its missing numbered files, or (a video,
+    or a folder without holes) the frame indices missing at the end."""
+    n = len(source)
+    holes = source.missing if isinstance(source, ImageFolderSource) else []
+    if holes:
+        shown = ", ".join(holes[:5]) + (f" and {len(holes) - 5} more" if len(holes) > 5 else "")
+        return f"missing file{'s' if len(holes) > 1 else ''} {shown} (file index{'es' if len(holes) > 1 else ''} " \
+               + ", ".join(str(_index_of(source, h)) for h in holes[:5]) + ")"
+    if n < n_wanted:
+        return (f"frame index {n} is missing" if n_wanted - n == 1
+                else f"frame indices {n}..{n_wanted - 1} are missing") + " at the end"
+    return f"{n - n_wanted} frame(s) more than {n_wanted}"
+
+
+def _index_of(source: ImageFolderSource, name: str) -> int:
+    """The position a missing file would have in the folder's sorted list of frames."""
+    key = natural_sort_key(name)
+    return sum(natural_sort_key(f.name) < key for f in source.files)
 
 
 def _hash_names(names: Sequence[str]) -> str:
@@ -272,11 +378,19 @@ class MultiCameraSource:
         Leading frames to skip per camera, >= 0: synchronised frame ``i`` is
         camera ``c``'s frame ``i + offsets[c]``.
     on_mismatch : {"error", "truncate"}
-        Cameras of different lengths (after offsets): raise (default), or use
-        the common part and warn.
+        Cameras of different lengths (after offsets), or not of `n_frames`: raise (default),
+        naming each camera's count and where its frames are missing (the numbered files
+        missing from an image folder, the indices missing at the end); or use the frames
+        every camera has and warn.
+    n_frames : int, optional
+        The number of synchronised frames expected (the session's ``frames``); None takes
+        the cameras' common length.
     """
 
-    def __init__(self, sources, offsets: Mapping[str, int] | None = None, *, on_mismatch: str = "error"):
+    def __init__(self, sources, offsets: Mapping[str, int] | None = None, *, on_mismatch: str = "error",
+                 n_frames: int | None = None):
+        if on_mismatch not in ("error", "truncate"):
+            raise FrameSourceError(f"Expected on_mismatch 'error' or 'truncate', got {on_mismatch!r}.")
         if isinstance(sources, Mapping):
             items = [(str(k), v if isinstance(v, FrameSource) else open_source(v, str(k)))
                      for k, v in sources.items()]
@@ -309,17 +423,38 @@ class MultiCameraSource:
             specs.append(_Spec(n, s, int(off)))
         self._specs = specs
         lengths = {sp.name: len(sp.source) - sp.offset for sp in specs}
-        if len(set(lengths.values())) > 1:
-            desc = ", ".join(f"{n!r}: {lengths[n]} ({sp.source.path})" for n, sp in zip(lengths, specs))
+        common = min(lengths.values())
+        wanted = max(lengths.values()) if n_frames is None else int(n_frames)
+        if n_frames is not None and (int(n_frames) != n_frames or n_frames < 1):
+            raise FrameSourceError(f"Expected n_frames, a whole number >= 1, got {n_frames}.")
+        short = {n: v for n, v in lengths.items() if v != wanted}
+        if short:
+            desc = self._mismatch(lengths, wanted, n_frames)
             if on_mismatch == "error":
-                raise FrameSourceError(
-                    f"Cameras have different numbers of frames after offsets: {desc}. Trim the recordings, "
-                    "set frame offsets, or pass on_mismatch='truncate' to use the common part.")
-            if on_mismatch != "truncate":
-                raise FrameSourceError(f"Expected on_mismatch 'error' or 'truncate', got {on_mismatch!r}.")
-            warnings.warn(f"Cameras have different numbers of frames ({desc}); using the first "
-                          f"{min(lengths.values())}.", stacklevel=2)
-        self._n = min(lengths.values())
+                raise FrameSourceError(f"{desc} Restore the missing frames, trim the recordings, set frame "
+                                       "offsets, or pass on_mismatch='truncate' to use the frames every "
+                                       "camera has.")
+            warnings.warn(f"{desc} Using the first {min(common, wanted)} frames, which every camera has.",
+                          stacklevel=2)
+        self._n = min(common, wanted)
+
+    def _mismatch(self, lengths: dict, wanted: int, n_frames: int | None) -> str:
+        """The sentence saying which cameras lack (or have extra) frames, and where."""
+        parts = []
+        for sp in self._specs:
+            n = lengths[sp.name]
+            text = f"{sp.name!r}: {n} ({sp.source.path}"
+            if n != wanted:
+                text += "; " + describe_shortfall(sp.source, wanted + sp.offset)
+            parts.append(text + ")")
+        head = (f"Expected {n_frames} frames from every camera" if n_frames is not None
+                else "Cameras have different numbers of frames after offsets")
+        return f"{head}: {', '.join(parts)}."
+
+    @property
+    def sizes(self) -> dict[str, tuple[int, int]]:
+        """Image (width, height) of each camera, pixels."""
+        return {sp.name: tuple(sp.source.size) for sp in self._specs}
 
     @property
     def names(self) -> list[str]:

@@ -52,7 +52,9 @@ def _version() -> str:
 class _Logging:
     """Console and log-file handlers on the ``markerlab`` logger for one command.
 
-    ``warnings.warn`` messages go to the same handlers as one line (no source line).
+    ``warnings.warn`` messages go to the same handlers as one line (no source line). What
+    FFmpeg wrote while a video was read (the ``markerlab.ffmpeg`` logger,
+    :mod:`capture.sources`) goes to the log file only.
     """
 
     def __init__(self, quiet: bool):
@@ -65,6 +67,7 @@ class _Logging:
         if not quiet:
             self.console = logging.StreamHandler(sys.stderr)
             self.console.setFormatter(logging.Formatter("%(message)s"))
+            self.console.addFilter(lambda record: not record.name.startswith("markerlab.ffmpeg"))
             log.addHandler(self.console)
         self._showwarning = warnings.showwarning
         warnings.showwarning = lambda message, *rest, **kw: log.warning("warning: %s", message)
@@ -101,11 +104,15 @@ def _session(args: argparse.Namespace):
     from capture.app.session import load_session
 
     session = load_session(args.session)
+    if getattr(args, "exclude_camera", None):
+        session = session.exclude(args.exclude_camera)
     changes = {}
     for opt in ("min_cameras", "max_gap", "workers"):
         value = getattr(args, opt, None)
         if value is not None:
             changes[opt] = value
+    if getattr(args, "common_frames", False):
+        changes["common_frames"] = True
     cutoff = getattr(args, "cutoff", None)
     if cutoff is not None:
         changes["cutoff"] = None if cutoff <= 0 else cutoff
@@ -276,6 +283,15 @@ def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> 
                        help="detection processes (all cores)")
 
 
+def _media_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recordings")
+    g.add_argument("--exclude-camera", metavar="NAME", action="append", default=None,
+                   help="leave this camera out of every step (repeatable; session.toml: exclude_cameras)")
+    g.add_argument("--common-frames", action="store_true",
+                   help="when the cameras' frame counts differ, use the frames every camera has "
+                        "(default: stop, naming the camera and the missing frames)")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars or messages (errors only)")
 
@@ -298,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
         if calibration_help:
             p.add_argument("--calibration", metavar="FILE", help=calibration_help)
         p.add_argument("--force", action="store_true", help=force_help)
+        _media_options(p)
         if processing:
             _processing_options(p)
         _common(p)

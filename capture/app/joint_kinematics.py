@@ -168,6 +168,21 @@ def _truth_angles(session, trial: str):
         return None
 
 
+def _cameras_behind(session, static_traj: MarkerTrajectories) -> str:
+    """Which cameras of the static trial detected the markers the model lacks, and the cameras
+    its checks flagged (:func:`capture.app.camera_checks.explain_missing`)."""
+    from capture.app.camera_checks import explain_missing
+
+    have = {lab: np.isfinite(static_traj.positions[:, j]).all(axis=-1).mean()
+            for j, lab in enumerate(static_traj.labels)}
+    try:
+        needed = session.model.markers()
+    except MarkerlabError:
+        return ""
+    missing = [m for m in needed if have.get(m, 0.0) < 0.5]
+    return explain_missing(session.output / session.static_trial, missing) if missing else ""
+
+
 def kinematics_session(session, trials: Sequence[str], tracked: Mapping[str, MarkerTrajectories], *,
                        cache: StepCache | None = None, force: bool = False) -> dict:
     """Calibrate the model on the static trial, then joint kinematics of each dynamic trial.
@@ -223,6 +238,7 @@ def calibrate_model(session, static: MarkerTrajectories | None = None, *, cache:
         raise PipelineError(f"The static trial {static_name!r} has not been tracked ({static_csv} is missing). "
                             f"Likely fix: run `markerlab track {session.root} --trial {static_name}` first.")
     model_file = session.output / "model_calibration.toml"
+    from kinematics.model import MissingMarkersError
     from kinematics.registry import load_calibration, plugingait_subject
 
     choice = session.model
@@ -234,8 +250,11 @@ def calibrate_model(session, static: MarkerTrajectories | None = None, *, cache:
         return load_calibration(model_file)
     static_traj = static or _read_tracked(session.output / static_name)
     subject = plugingait_subject(subject_file=session.subject_path) if choice.is_plugingait else None
-    model = load_calibrated_model(session.model_file, static_traj, subject=subject,
-                                  where=f"static trial {static_name!r} ({session.trial_dir(static_name)})")
+    try:
+        model = load_calibrated_model(session.model_file, static_traj, subject=subject,
+                                      where=f"static trial {static_name!r} ({session.trial_dir(static_name)})")
+    except MissingMarkersError as exc:
+        raise type(exc)(f"{exc} {_cameras_behind(session, static_traj)}".strip()) from None
     model.save(model_file)
     cache.record("model", inputs, [model_file])
     log.info("kinematics: model %r calibrated on static trial %r -> %s", model.name, static_name, model_file)

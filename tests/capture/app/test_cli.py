@@ -7,6 +7,7 @@ pipeline run below works on its own copy.
 
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -338,6 +339,8 @@ def test_static_trial_without_the_landmarks(tracked, tmp_path):
     s = _copy(tracked[0], tmp_path)
     # the walking trial has no medial markers: as the static trial, the model cannot be calibrated
     toml = (s / "session.toml").read_text().replace('"trials/static/', '"trials/walking/')
+    # the static trial's declared frame count is the static recording's, not the walking one's
+    toml = re.sub(r"(\[trials\.static\]\nstatic = true\n)frames = \d+\n", r"\1", toml)
     (s / "session.toml").write_text(toml)
     keep = {k: v for k, v in digests(s / "output").items() if k.startswith("walking/markers")}
     code, _, err = markerlab("run", s, "--quiet", "--calibration", s / "truth" / "calibration.toml")
@@ -354,6 +357,7 @@ def test_trial_with_no_markers_seen(tracked, tmp_path):
     s = _copy(tracked[0], tmp_path)
     # the calibration footage shows the board only: none of the session's tags
     toml = (s / "session.toml").read_text().replace('"trials/walking/', '"calibration/')
+    toml = re.sub(r"(\[trials\.walking\]\nstatic = false\n)frames = \d+\n", r"\1", toml)  # the footage's own length
     (s / "session.toml").write_text(toml)
     keep = {k: v for k, v in digests(s / "output").items() if not k.startswith("walking/")}
     keep.pop("report.html")
