@@ -20,7 +20,7 @@ from capture.app.steps import PipelineError, StepCache, _newest_mtime, file_fing
 from capture.trajectories import MarkerTrajectories
 from kinematics.validation import MarkerlabError
 
-__all__ = ["calibrate_session", "draw_layout"]
+__all__ = ["calibrate_session", "draw_layout", "session_rig"]
 
 log = logging.getLogger("markerlab")
 
@@ -69,10 +69,15 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
 
     import cv2
 
-    from calibration.rig_calibration import calibrate_rig
+    from calibration.rig_calibration import CameraWithoutBoardError, calibrate_rig
+    from capture.app.preflight import calibration_source
 
     t0 = time.perf_counter()
     sources = session.calibration_sources()
+    if session.processing.common_frames:  # the frames every camera has, if their counts differ
+        multi = calibration_source(session, common_frames=True)
+        if any(len(multi[c]) != len(multi) for c in multi.names):
+            sources = {c: multi.camera_frames(c) for c in multi.names}
     floor_views = {}
     for name, path in session.floor_images().items():
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -83,10 +88,19 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     log.info("calibrate: %d cameras from %s", len(sources), session.calibration_dir)
     # the floor board joins the bundle adjustment as one more (static) view, seen by every
     # camera: it fixes the lab frame and links cameras that share few views of the moving board
-    rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
-                                floor_board=session.floor_board, progress=progress)
+    try:
+        rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
+                                    floor_board=session.floor_board, progress=progress)
+    except CameraWithoutBoardError as exc:
+        if len(exc.cameras) >= len(session.cameras) - 1:
+            raise
+        names = " ".join(f"--exclude-camera {c}" for c in exc.cameras)
+        listed = ", ".join(f'"{c}"' for c in exc.cameras)
+        raise PipelineError(f"{exc} To go on without {'them' if len(exc.cameras) > 1 else 'it'}: {names} "
+                            f"(or exclude_cameras = [{listed}] in {session.path}).") from None
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
+    quality["excluded_cameras"] = list(session.excluded)
     rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})
     outputs = [target, write_json(out / "calibration.json", quality),
                _calibration_error_plot(out, report, quality)]
@@ -94,6 +108,34 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     log.info("calibrate: done in %.1f s, RMS reprojection %.3f px -> %s", time.perf_counter() - t0,
              quality["rms_px"], target)
     return rig
+
+
+def session_rig(session, *, only: str | None = None, calibration=None, cache: StepCache | None = None,
+                progress: bool = True, force: bool = False):
+    """The rig the session's trials are tracked with, as ``markerlab run`` gets it.
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    only : {None, "calibrate", "track"}
+        The step asked for: ``"track"`` takes ``output/calibration.toml`` as it is when there
+        is one (and never calibrates again with `force`).
+    calibration : str or Path, optional
+        A calibration file to use instead of calibrating.
+    cache, progress, force
+        As :func:`calibrate_session`.
+
+    Returns
+    -------
+    CameraRig
+        In session order, lab metres.
+    """
+    target = session.output / "calibration.toml"
+    if calibration is not None:
+        return _load_rig(Path(calibration), session)
+    if only == "track" and target.is_file():
+        return _load_rig(target, session)
+    return calibrate_session(session, progress=progress, force=force and only != "track", cache=cache)
 
 
 def _load_rig(path: Path, session):
@@ -118,6 +160,9 @@ def _calibration_quality(report, rig) -> dict:
             "cx_px": float(cam.matrix[0, 2]), "cy_px": float(cam.matrix[1, 2]),
             "size": list(cam.size), "centre_m": cam.center.tolist(),
         }
+    for name, reasons in getattr(report, "degenerate_views", {}).items():
+        if name in per_camera:
+            per_camera[name]["degenerate_views"] = dict(reasons)
     return {"units": {"position": "m", "errors": "px"}, "rms_px": float(report.rms_px), "cameras": per_camera,
             "frames": report.n_frames, "desynchronised_views": len(report.desynchronised),
             "warnings": list(report.warnings), "summary": report.summary()}

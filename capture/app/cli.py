@@ -11,6 +11,8 @@ Each subcommand is a thin call into the library:
   marker files of any system (C3D, TRC, CSV); ``--model plugingait`` computes Vicon Plug-in
   Gait from the raw markers (subject measurements from the static C3D's PROCESSING group, or
   ``--subject FILE``);
+- ``markerlab batch SESSION... [--scheduler ADDRESS] [--workers N]``: many sessions as one Dask
+  task graph (docs/batch.md), with a ``batch_summary.json`` / ``.csv``;
 - ``markerlab report SESSION``: rebuild ``output/report.html``;
 - ``markerlab demo [OUT]``: render a synthetic session, process it, compare with its truth;
 - ``markerlab board make|check``, ``markerlab synth`` (when installed).
@@ -50,7 +52,9 @@ def _version() -> str:
 class _Logging:
     """Console and log-file handlers on the ``markerlab`` logger for one command.
 
-    ``warnings.warn`` messages go to the same handlers as one line (no source line).
+    ``warnings.warn`` messages go to the same handlers as one line (no source line). What
+    FFmpeg wrote while a video was read (the ``markerlab.ffmpeg`` logger,
+    :mod:`capture.sources`) goes to the log file only.
     """
 
     def __init__(self, quiet: bool):
@@ -63,6 +67,7 @@ class _Logging:
         if not quiet:
             self.console = logging.StreamHandler(sys.stderr)
             self.console.setFormatter(logging.Formatter("%(message)s"))
+            self.console.addFilter(lambda record: not record.name.startswith("markerlab.ffmpeg"))
             log.addHandler(self.console)
         self._showwarning = warnings.showwarning
         warnings.showwarning = lambda message, *rest, **kw: log.warning("warning: %s", message)
@@ -99,11 +104,15 @@ def _session(args: argparse.Namespace):
     from capture.app.session import load_session
 
     session = load_session(args.session)
+    if getattr(args, "exclude_camera", None):
+        session = session.exclude(args.exclude_camera)
     changes = {}
     for opt in ("min_cameras", "max_gap", "workers"):
         value = getattr(args, opt, None)
         if value is not None:
             changes[opt] = value
+    if getattr(args, "common_frames", False):
+        changes["common_frames"] = True
     cutoff = getattr(args, "cutoff", None)
     if cutoff is not None:
         changes["cutoff"] = None if cutoff <= 0 else cutoff
@@ -154,6 +163,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
                          calibration=args.calibration)
     _say(args, f"report: {result['report']}")
     return 0
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from capture.app.batch import run_batch
+
+    processing = {k: getattr(args, k) for k in ("min_cameras", "max_gap") if getattr(args, k) is not None}
+    if args.cutoff is not None:
+        processing["cutoff"] = None if args.cutoff <= 0 else args.cutoff
+    result = run_batch(args.sessions, scheduler=args.scheduler, workers=args.workers, only=args.only,
+                       force=args.force, processing=processing, summary=args.summary, progress=not args.quiet,
+                       say=lambda line: _say(args, line))
+    failed = [s for s in result.sessions if not s.ok]
+    _say(args, f"{len(result.sessions) - len(failed)} of {len(result.sessions)} sessions done, {len(failed)} "
+               f"failed, in {result.seconds:.1f} s on {result.workers} workers ({result.tasks} tasks); "
+               f"summary: {result.summary}")
+    for s in failed:
+        args.logging.error(f"markerlab batch: {s.path}: failed at {s.step or 'start'}: {s.error}")
+    return 0 if result.ok else 1
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -260,6 +287,15 @@ def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> 
                        help="detection processes (all cores)")
 
 
+def _media_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recordings")
+    g.add_argument("--exclude-camera", metavar="NAME", action="append", default=None,
+                   help="leave this camera out of every step (repeatable; session.toml: exclude_cameras)")
+    g.add_argument("--common-frames", action="store_true",
+                   help="when the cameras' frame counts differ, use the frames every camera has "
+                        "(default: stop, naming the camera and the missing frames)")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars or messages (errors only)")
 
@@ -282,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
         if calibration_help:
             p.add_argument("--calibration", metavar="FILE", help=calibration_help)
         p.add_argument("--force", action="store_true", help=force_help)
+        _media_options(p)
         if processing:
             _processing_options(p)
         _common(p)
@@ -298,6 +335,22 @@ def build_parser() -> argparse.ArgumentParser:
                           calibration_help="use this calibration.toml instead of calibrating",
                           force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
+
+    batch = sub.add_parser("batch", help="many sessions on Dask (local processes or a cluster), as `run` does each")
+    batch.add_argument("sessions", nargs="+", metavar="SESSION",
+                       help="session folders, folders of sessions, or text files listing them")
+    batch.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                       help="Dask scheduler address (tcp://host:8786) or scheduler file (.json); default: a "
+                            "local cluster")
+    batch.add_argument("--workers", type=_whole(1, "a number of processes"), default=None,
+                       help="worker processes of the local cluster (the cores)")
+    batch.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
+    batch.add_argument("--force", action="store_true", help="rerun every step even if up to date")
+    batch.add_argument("--summary", metavar="FILE", default="batch_summary.json",
+                       help="the batch summary (and .csv beside it); default batch_summary.json")
+    _processing_options(batch, workers=False)
+    _common(batch)
+    batch.set_defaults(func=_cmd_batch)
 
     kin = sub.add_parser(
         "kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system",
@@ -368,21 +421,50 @@ class Terminated(BaseException):
         self.signum = signum
 
 
-def _raise_terminated(signum, _frame):
-    raise Terminated(signum)
+def _on_signals(exiting: bool):
+    """Handle SIGINT, SIGTERM and SIGHUP for one command; return a function that puts the
+    previous handlers back.
 
-
-def _on_termination():
-    """Install :func:`_raise_terminated` for SIGTERM and SIGHUP; return a function that puts the
-    previous handlers back (only in the main thread, where Python delivers signals)."""
+    The first of them raises (``KeyboardInterrupt`` for SIGINT, :class:`Terminated` for the
+    others) and from then on all three are ignored, so that the cleanup (``finally`` blocks:
+    worker processes killed, the session lock released) runs to its end and the command exits
+    with its one line and its exit code however often Ctrl-C is pressed (Ctrl-\\, SIGQUIT,
+    still ends it at once). With `exiting` (the console script, which exits when the command
+    returns) they then stay ignored until the process has exited; otherwise the returned
+    function restores the previous handlers. A signal ignored when the command starts
+    (``nohup``; SIGINT in a background job) stays ignored. Signals are only handled in the
+    main thread, where Python delivers them.
+    """
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
-    previous = {n: signal.signal(getattr(signal, n), _raise_terminated) for n in names}
-    return lambda: [signal.signal(getattr(signal, n), h) for n, h in previous.items()]
+    ours = [getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {}
+    received = []
+
+    def first(signum, _frame):
+        received.append(signum)
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    for s in ours:
+        current = signal.getsignal(s)
+        if current is signal.SIG_IGN or (s == signal.SIGINT and current is not signal.default_int_handler):
+            continue
+        previous[s] = signal.signal(s, first)
+
+    def restore():
+        if exiting and received:
+            return
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    return restore
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -390,7 +472,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Exit codes: 0 done, 1 a check that did not pass (``board check``, a demo beyond its
     targets), 2 a user error (one line on stderr: what, and the likely fix), 130 interrupted
-    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM).
+    (Ctrl-C), 128 + the signal number when terminated (143 for SIGTERM, 129 for SIGHUP).
+    An interrupted or terminated command prints one line and has stopped its worker
+    processes (:mod:`capture.workers`) before it returns; repeated signals during that cleanup
+    are ignored (:func:`_on_signals`).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -401,7 +486,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not hasattr(args, "quiet"):
         args.quiet = False
     args.logging = _Logging(args.quiet)
-    restore = _on_termination()
+    restore = _on_signals(exiting=argv is None)
     try:
         return int(func(args) or 0)
     except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:

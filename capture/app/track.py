@@ -11,6 +11,12 @@ filling, filtering and summary every kind of marker shares are in
 :mod:`capture.app.marker_processing`. A session of identical spheres (``markers.kind = "spheres"``) is detected, reconstructed and labelled by
 :func:`capture.app.track_spheres.track_spheres` instead, into the same files.
 
+The trial's sources are opened through :func:`capture.app.preflight.trial_source` (frame counts
+checked, or the common frames used with ``Processing.common_frames``). After triangulation every
+camera is checked (:func:`capture.app.camera_checks.check_cameras`): one that detected nothing
+or little, whose detections the others do not confirm, or whose reprojection RMS is far above
+its calibration's is warned about by name and flagged in ``summary.json`` (``cameras``).
+
 Units: lab metres inside (docs/conventions.md), millimetres in C3D/TRC; NaN = missing.
 """
 
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +38,46 @@ from capture.app.steps import PipelineError, StepCache, _update_summary, file_fi
 from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 
-__all__ = ["marker_summary", "process_markers", "track_trial"]
+__all__ = ["detection_arguments", "marker_summary", "process_markers", "track_inputs", "track_trial"]
 
 log = logging.getLogger("markerlab")
 
+
+def track_inputs(session, trial: str, calibration_file=None) -> dict:
+    """What the track step of `trial` depends on, as recorded in ``steps.json``: the
+    fingerprints of its videos and of the calibration file, the marker set and the processing
+    parameters that change results (not the number of workers).
+
+    Parameters
+    ----------
+    session : capture.app.session.Session
+    trial : str
+    calibration_file : str or Path, optional
+        The calibration the trial is tracked with (default ``output/calibration.toml``).
+    """
+    sources = session.trial_sources(trial)
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    return {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
+            "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
+            "processing": session.processing_spec}
+
+
+def detection_arguments(session, trial: str, rig) -> dict:
+    """The arguments of :func:`capture.detect_trial.detect_trial` for `trial`: its sources,
+    the tags and colours worn in it, the dictionary, the cameras (for the edge fit) and the
+    cache folder. The sources are checked as the run's preflight checks them. :func:`track_trial` and the batch graph's detection chunks
+    (:func:`capture.detect_trial.detect_chunk`) both use them, so they share one cache."""
+    from capture.app.preflight import trial_source
+
+    sources = trial_source(session, trial, common_frames=session.processing.common_frames)
+    return {"sources": sources, "marker_set": session.worn(session.marker_set, trial),
+            "dictionary": session.dictionary, "out": session.output / trial,
+            "colours": session.worn(session.colours, trial) or None, "cameras": rig}
+
+
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,
-                cache: StepCache | None = None, calibration_file=None) -> MarkerTrajectories:
+                cache: StepCache | None = None, calibration_file=None,
+                force_detection: bool | None = None) -> MarkerTrajectories:
     """Detect, triangulate, gap-fill and filter one trial; write its marker files.
 
     Parameters
@@ -51,6 +92,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     calibration_file : str or Path, optional
         The file `rig` was read from, for the step's fingerprint (default
         ``output/calibration.toml``).
+    force_detection : bool, optional
+        Detect again although the detection cache is valid (default: `force`). The batch
+        graph, whose chunk tasks have just detected the trial, passes False.
 
     Returns
     -------
@@ -68,17 +112,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
         return track_spheres(session, trial, rig, progress=progress, force=force, cache=cache,
                              calibration_file=calibration_file)
+    from capture.app.camera_checks import check_cameras
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.detect_trial import detect_trial
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
-    sources = session.trial_sources(trial)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
-    inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
-              "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
-              "processing": session.processing_spec}
+    inputs = track_inputs(session, trial, calibration_file)
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -87,9 +128,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
-    det = detect_trial(sources, session.worn(session.marker_set, trial), session.dictionary, out=out,
-                       colours=session.worn(session.colours, trial) or None, cameras=rig, progress=progress,
-                       n_workers=proc.workers, force=force)
+    det = detect_trial(**detection_arguments(session, trial, rig), progress=progress, n_workers=proc.workers,
+                       force=force if force_detection is None else force_detection)
     labels = det.labels
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
              det.observations.shape[1], len(det.cameras), time.perf_counter() - t0)
@@ -97,6 +137,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     tri = _triangulate_frames(cam_rig, det.observations, proc.min_cameras, progress=progress)
     points = tri.points
     measured = np.isfinite(points[..., 0])
+    detected = np.isfinite(det.observations[..., 0])
+    checks = check_cameras(det.cameras, detected, tri.view_error, trial=trial,
+                           calibration_rms_px=_calibration_rms(
+                               session.output / "calibration.toml" if calibration_file is None
+                               else Path(calibration_file)))
+    for c in checks:
+        if c.message:
+            warnings.warn(c.message, stacklevel=2)
     if not measured.any():
         raise PipelineError(
             f"Trial {trial!r} ({session.trial_dir(trial)}): no marker was seen by {proc.min_cameras} or "
@@ -112,9 +160,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
                                                           view_error_px=tri.view_error,
-                                                          n_cameras=tri.n_cameras))
+                                                          n_cameras=tri.n_cameras, detected=detected,
+                                                          labels=np.asarray(labels, dtype=str),
+                                                          cameras=np.asarray(det.cameras, dtype=str)))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
     summary["trial"] = trial
+    summary["cameras"] = {c.camera: c.as_json() for c in checks}
+    summary["flagged_cameras"] = [c.camera for c in checks if c.flags]
+    summary["excluded_cameras"] = list(session.excluded)
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]
@@ -128,3 +181,16 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
              trial, traj.n_markers, 100 * summary["measured_fraction"],
              fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
     return traj
+
+
+def _calibration_rms(calib_file: Path) -> dict:
+    """Each camera's reprojection RMS in its calibration (the ``calibration.json`` the
+    calibrate step wrote beside `calib_file`), pixels; empty when there is none."""
+    import json
+
+    quality = Path(calib_file).with_name("calibration.json")
+    try:
+        data = json.loads(quality.read_text(encoding="utf-8"))
+        return {name: cam.get("rms_px") for name, cam in data.get("cameras", {}).items()}
+    except (OSError, ValueError, AttributeError):
+        return {}
