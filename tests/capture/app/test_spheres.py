@@ -7,6 +7,8 @@ no wrong label held for more than 2 frames, walking markers < 1 mm RMS, joint an
 tag demo's targets (flexion < 0.5 deg, every other angle < 1 deg).
 """
 
+import contextlib
+import io
 import json
 import shutil
 import tomllib
@@ -17,27 +19,37 @@ import pytest
 
 from capture.app.cli import main
 from capture.trajectories import MarkerTrajectories
-from tests.capture.app.test_cli import (
-    KINEMATICS_FILES,
-    TRIAL_FILES,
-    TRUE_CALIBRATION,
-    _on_copy,
-    _session,
-    markerlab,
-)
+from tests.capture.app.test_cli import KINEMATICS_FILES, TRIAL_FILES, _session
 from tests.data import SPHERES_SESSION
 
 JOINTS = ("hip_r", "hip_l", "knee_r", "knee_l", "ankle_r", "ankle_l")
 
 
+def _markerlab(*args):
+    """`markerlab ARGS` in this process (the detection workers stay warm between runs):
+    (returncode, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _run_copy(src, folder, *options):
+    """`markerlab run` with the true calibration on a copy of `src` in `folder`:
+    (folder, returncode, stdout, stderr)."""
+    shutil.copytree(src, folder)
+    return (folder, *_markerlab("run", folder, "--calibration", folder / "truth" / "calibration.toml",
+                                *options))
+
+
 @pytest.fixture(scope="module")
 def white_run(spheres_session, tmp_path_factory):
-    return _on_copy(spheres_session, tmp_path_factory, "white_run", "run", *TRUE_CALIBRATION)
+    return _run_copy(spheres_session, tmp_path_factory.mktemp("white_run") / "session", "--quiet")
 
 
 @pytest.fixture(scope="module")
 def groups_run(spheres3_session, tmp_path_factory):
-    return _on_copy(spheres3_session, tmp_path_factory, "groups_run", "run", *TRUE_CALIBRATION)
+    return _run_copy(spheres3_session, tmp_path_factory.mktemp("groups_run") / "session", "--quiet")
 
 
 @pytest.fixture(params=["white", "groups"])
@@ -85,6 +97,10 @@ def test_labelling_is_reported(run):
     truth_labels = {line.split(",")[1] for line in
                     (folder / "truth" / "walking" / "markers.csv").read_text().splitlines()[1:]}
     assert truth_labels <= set(traj.labels)                         # every worn sphere labelled
+    unlabelled = [k for k in traj.labels if k.startswith("*")]      # as Vicon writes them
+    assert unlabelled == [f"*{k}" for k in range(walking["unlabelled_tracks"])], traj.labels
+    for words in ("swaps corrected", "unlabelled trajectories", "unlabelled samples"):
+        assert words in html, words
     assert not [k for k in traj.labels if k.endswith("_c0")]        # no tag corners: spheres
 
 
@@ -125,7 +141,7 @@ def _hide_markers(folder, labels, radius_px=12):
         writer.release()
 
 
-def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path, capsys):
+def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path):
     """The left shank's and foot's spheres are hidden in the static trial: the run stops with an
     error naming those segments and how to label a frame by hand."""
     folder = tmp_path / "session"
@@ -135,9 +151,8 @@ def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path, capsys):
     # the walking direction given, so that the walking trial is not tracked for it
     text = text.replace('kind = "spheres"\n', 'kind = "spheres"\nfacing = [1.0, 0.0]\n', 1)
     (folder / "session.toml").write_text(text)
-    code = main(["track", str(folder), "--trial", "static", "--calibration",
-                 str(folder / "truth" / "calibration.toml"), "--workers", "1", "--quiet"])
-    err = capsys.readouterr().err
+    code, _, err = _markerlab("track", folder, "--trial", "static", "--calibration",
+                              folder / "truth" / "calibration.toml", "--quiet")
     assert code == 2, err
     assert "Traceback" not in err
     assert "the template did not fit segment(s)" in err, err
@@ -150,9 +165,7 @@ def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path, capsys):
 def test_rerun_skips_the_sphere_steps(white_run, tmp_path):
     folder, code, _, err = white_run
     assert code == 0, err
-    copy = tmp_path / "session"
-    shutil.copytree(folder, copy)
-    code, _, err = markerlab("run", copy, *[str(o).replace("{folder}", str(copy)) for o in TRUE_CALIBRATION])
+    copy, code, _, err = _run_copy(folder, tmp_path / "session")
     assert code == 0, err
     assert "track static: up to date" in err and "track walking: up to date" in err
     measured = np.load(copy / "output" / "walking" / "tracking.npz")["points_m"]
