@@ -22,6 +22,7 @@ from capture.trajectories import MarkerTrajectories
 from tests.capture.app.test_cli import KINEMATICS_FILES, TRIAL_FILES, _session
 from tests.data import SPHERES_SESSION
 
+SPHERE_DIAMETER = 0.025        # m, the renderer's (SessionSpec.sphere_diameter)
 JOINTS = ("hip_r", "hip_l", "knee_r", "knee_l", "ankle_r", "ankle_l")
 
 
@@ -116,10 +117,16 @@ def test_colour_groups_are_in_the_session_file(groups_run):
 HIDDEN = ("LSH1", "LSH2", "LSH3", "LLMA", "LMMA", "LHEE", "LTOE", "LMT1", "LMT5")
 
 
-def _hide_markers(folder, labels, radius_px=12):
-    """Paint a dark disc over each of `labels` in every static video (truth projections)."""
+def _hide_markers(folder, labels, radius_px=12, moved=None):
+    """Paint a dark disc over each of `labels` in every static video (truth projections);
+    `moved` ``{label: offset}`` paints that sphere again `offset` (3,) lab metres away."""
+    from calibration.rig import CameraRig
+    from synthetic_images.truth import read_markers
+
     z = np.load(folder / "truth" / "static" / "projections.npz")
     cols = [list(z["labels"]).index(lab) for lab in labels]
+    rig = CameraRig.load(folder / "truth" / "calibration.toml")
+    names, true = read_markers(folder / "truth" / "static" / "markers.csv")
     for k, cam in enumerate(z["cameras"]):
         path = folder / "trials" / "static" / f"{cam}.mp4"
         cap = cv2.VideoCapture(str(path))
@@ -137,6 +144,17 @@ def _hide_markers(folder, labels, radius_px=12):
                 if z["in_image"][k, f, c]:
                     u, v = np.round(z["uv"][k, f, c]).astype(int)
                     cv2.circle(img, (int(u), int(v)), radius_px, (20, 20, 20), thickness=-1)
+            for lab, offset in (moved or {}).items():
+                offset = np.asarray(offset, float)
+                uv = rig[str(cam)].project(true[f, names.index(lab)] + np.asarray(offset))
+                p_cam = rig[str(cam)].T_cam_lab[:3, :3] @ (true[f, names.index(lab)] + offset) \
+                    + rig[str(cam)].T_cam_lab[:3, 3]
+                r = rig[str(cam)].matrix[0, 0] * 0.5 * SPHERE_DIAMETER / p_cam[2]   # px
+                canvas = np.zeros(img.shape[:2], np.uint8)
+                cv2.circle(canvas, tuple(int(round(16 * t)) for t in uv), int(round(16 * r)), 255,
+                           thickness=-1, lineType=cv2.LINE_AA, shift=4)
+                a = canvas[..., None] / 255.0
+                img[:] = np.round(img * (1 - a) + np.array([235, 235, 235]) * a).astype(np.uint8)
             writer.write(img)
         writer.release()
 
@@ -160,6 +178,25 @@ def test_static_trial_that_cannot_be_fitted(spheres_session, tmp_path):
     assert {"shank_l", "foot_l"} <= failed <= {"shank_l", "foot_l", "thigh_l"}, failed
     assert "label one static frame by hand" in err and "[markers] hand_labels" in err, err
     assert not (folder / "output" / "labeller.json").exists()
+
+
+def test_doubtful_static_labelling_warns(spheres_session, tmp_path):
+    """LLFE's sphere painted 80 mm lateral of where it is in the static trial: the template
+    still fits every segment, but that marker is far from its site, so the labelling is
+    doubtful: the step warns (naming the trial and the segment) and records it for the report."""
+    folder = tmp_path / "session"
+    shutil.copytree(spheres_session, folder)
+    _hide_markers(folder, ["LLFE"], moved={"LLFE": (0.0, 0.08, 0.0)})
+    text = (folder / "session.toml").read_text()
+    text = text.replace('kind = "spheres"\n', 'kind = "spheres"\nfacing = [1.0, 0.0]\n', 1)
+    (folder / "session.toml").write_text(text)
+    code, _, err = _markerlab("track", folder, "--trial", "static", "--calibration",
+                              folder / "truth" / "calibration.toml")
+    assert code == 0, err
+    assert "track static: Static labelling from the template" in err and "Doubtful:" in err, err
+    assert "label one static frame by hand" in err
+    static = json.loads((folder / "output" / "static" / "summary.json").read_text())["labelling"]["static"]
+    assert not static["sure"] and any("thigh_l" in why for why in static["doubtful"]), static
 
 
 def test_rerun_skips_the_sphere_steps(white_run, tmp_path):
