@@ -437,6 +437,12 @@ class CameraRenderer:
         pz = z - o[2]
         u = eu[0] * px + eu[1] * py + eu[2] * pz
         v = ev[0] * px + ev[1] * py + ev[2] * pz
+        ext = obj.texture.extent
+        big = max(ext[1] - ext[0], ext[3] - ext[2])
+        u0, u1, v0, v1 = ext
+        with np.errstate(invalid="ignore"):            # a footprint is at most `big`: none is hit
+            if not np.any((z > 0) & (u > u0 - big) & (u < u1 + big) & (v > v0 - big) & (v < v1 + big)):
+                return None
         # footprint of one sample: rays step by g in x_n and in y_n
         with np.errstate(divide="ignore", invalid="ignore"):
             k = z * g
@@ -444,15 +450,12 @@ class CameraRenderer:
             qv = (ev[0] * xn + ev[1] * yn + ev[2]) / denom
             hu = 0.5 * np.abs(k) * (np.abs(eu[0] - qu * n[0]) + np.abs(eu[1] - qu * n[1]))
             hv = 0.5 * np.abs(k) * (np.abs(ev[0] - qv * n[0]) + np.abs(ev[1] - qv * n[1]))
-        ext = obj.texture.extent
-        big = max(ext[1] - ext[0], ext[3] - ext[2])
         hu = np.minimum(np.nan_to_num(hu, nan=big), big)
         hv = np.minimum(np.nan_to_num(hv, nan=big), big)
         shade = 1.0
         if obj.shaded:
             shade = float(AMBIENT + DIFFUSE * max(0.0, float(-(T[:3, 2] @ self.light_lab))))
         shade = shade * self.exposure
-        u0, u1, v0, v1 = ext
         with np.errstate(invalid="ignore"):
             sel = ((z > 0) & (u > u0 - hu) & (u < u1 + hu) & (v > v0 - hv) & (v < v1 + hv))
         if not np.any(sel):
