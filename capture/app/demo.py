@@ -54,6 +54,16 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 def labels_against_truth(session, trial: str = "walking", tol: float = 0.01) -> dict:
     """How right the labels of a synthetic trial of identical spheres are (module docstring).
 
+    Parameters
+    ----------
+    session : capture.app.session.Session
+        A processed synthetic session (its ``truth`` folder and ``output/<trial>``).
+    trial : str
+        The trial compared.
+    tol : float
+        Metres: a reconstructed sample within `tol` of a marker's true position is a sample of
+        that marker (the nearest one when several are).
+
     Returns
     -------
     dict

@@ -75,7 +75,7 @@ def test_labels_markers_and_angles_meet_the_targets(run):
     labels = t["labels"]
     assert labels["right_percent"] >= 99.5, labels                # measured 100 %
     assert labels["longest_wrong_frames"] <= 2, labels              # measured: no wrong label
-    assert t["markers"]["rms_mm"] < 1.0, t["markers"]               # measured 0.5-0.6 mm
+    assert t["markers"]["rms_mm"] < 1.0, t["markers"]               # measured 0.58 (white), 0.83 mm (groups)
     for joint in JOINTS:
         for angle, rms in t["joints"][joint].items():
             limit = 0.5 if angle in ("flexion", "dorsiflexion") else 1.0
