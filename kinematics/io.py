@@ -16,9 +16,14 @@ As OpenSim's ``Storage`` and ``DelimFileAdapter`` read it:
 - every line up to a line that is exactly ``endheader`` (surrounding blanks
   allowed) is header; lines of the form ``key=value`` are metadata, the first
   other line is the file's name;
-- ``nRows`` is the number of data rows and ``nColumns`` the number of columns
-  *including* time; ``inDegrees=yes`` tells OpenSim that rotational
-  coordinates are in degrees; ``version=1`` is the legacy Storage version;
+- ``inDegrees=yes`` tells OpenSim that rotational coordinates are in degrees;
+  ``DataType=double`` and ``version=3`` are what OpenSim 4's
+  ``STOFileAdapter`` writes. Older files carry ``version=1`` with ``nRows``
+  (the number of data rows) and ``nColumns`` (columns *including* time);
+  :func:`read_mot` checks those when present. :func:`write_mot` writes the
+  OpenSim 4 header: OpenSim's ``Storage`` reader keeps only the first row of
+  a ``version=1`` file that has a NaN cell, silently, while it reads every row
+  of a ``version=3`` file;
 - a line of numbers before ``endheader`` is an error ("Missing end of header
   block");
 - the next non-empty line holds the column labels, separated by tabs, and the
@@ -217,15 +222,20 @@ def write_mot(path, time, columns: Mapping[str, np.ndarray], in_degrees: bool = 
 
     Notes
     -----
-    Header written::
+    Header written (OpenSim 4's, as its ``STOFileAdapter`` writes it, after a
+    name line that OpenSim keeps as the table's name)::
 
         <name>
-        version=1
-        nRows=<n>
-        nColumns=<1 + number of columns>
         inDegrees=yes
+        DataType=double
+        version=3
         endheader
         time<TAB>name1<TAB>name2...
+
+    OpenSim's ``Storage`` and ``TimeSeriesTable`` both read every row of such
+    a file, NaN cells as NaN; the legacy ``version=1`` header (with
+    ``nRows``/``nColumns``) made ``Storage`` keep only the first row of a file
+    with a NaN cell. What OpenSim can do with the file: docs/opensim.md.
     """
     path = Path(path)
     time, names, data = _check_table(time, columns, path)
@@ -233,9 +243,8 @@ def write_mot(path, time, columns: Mapping[str, np.ndarray], in_degrees: bool = 
     if not title.strip() or "\n" in title or "=" in title or title.strip() == "endheader":
         raise AnglesFileError(f"MOT name line {title!r} is not allowed: it must be one non-empty "
                               "line without '=' and not 'endheader'.")
-    head = (f"{title}\nversion=1\nnRows={time.shape[0]}\nnColumns={len(names) + 1}\n"
-            f"inDegrees={'yes' if in_degrees else 'no'}\nendheader\n"
-            + "\t".join(["time", *names]) + "\n")
+    head = (f"{title}\ninDegrees={'yes' if in_degrees else 'no'}\nDataType=double\nversion=3\n"
+            "endheader\n" + "\t".join(["time", *names]) + "\n")
     atomic_write_text(path, head + _rows(time, data, "\t"))
     return path
 

@@ -36,11 +36,12 @@ def test_mot_header_follows_opensim_rules(tmp_path):
     path = write_mot(tmp_path / "walk.mot", time, cols)
     lines = path.read_text().splitlines()
     assert lines[0] == "walk"  # name line
-    assert lines[1:6] == ["version=1", "nRows=12", "nColumns=4", "inDegrees=yes", "endheader"]
-    assert lines[6].split("\t") == ["time", *cols]  # tab-separated labels, time first
-    assert len(lines) == 7 + 12
-    assert all(len(ln.split("\t")) == 4 for ln in lines[7:])
-    assert "NaN" in lines[7 + 3]
+    # OpenSim 4's header (STOFileAdapter's keys; no legacy nRows/nColumns)
+    assert lines[1:5] == ["inDegrees=yes", "DataType=double", "version=3", "endheader"]
+    assert lines[5].split("\t") == ["time", *cols]  # tab-separated labels, time first
+    assert len(lines) == 6 + 12
+    assert all(len(ln.split("\t")) == 4 for ln in lines[6:])
+    assert "NaN" in lines[6 + 3]
 
 
 def test_mot_round_trip_and_header_dict(tmp_path):
@@ -51,8 +52,7 @@ def test_mot_round_trip_and_header_dict(tmp_path):
     np.testing.assert_array_equal(t2, time)
     for name in cols:
         np.testing.assert_array_equal(c2[name], cols[name])
-    assert header == {"name": "trial one", "version": "1", "nRows": str(len(time)),
-                      "nColumns": "4", "inDegrees": "no"}
+    assert header == {"name": "trial one", "inDegrees": "no", "DataType": "double", "version": "3"}
 
 
 def test_read_mot_written_by_opensim_style_writer(tmp_path):
