@@ -20,6 +20,11 @@ Conventions (see docs/conventions.md)
   so slicing a trial keeps its times.
 - Files users read are in millimetres: C3D and TRC are written in mm with
   their unit field set; the CSV format is in metres and reads back exactly.
+- Axes: positions are in the lab frame (Z up, see docs/conventions.md).
+  :meth:`MarkerTrajectories.to_trc` and :meth:`MarkerTrajectories.to_c3d`
+  can write them in OpenSim's ground frame instead (``axes="opensim"``, Y up,
+  :data:`AXES`); :meth:`MarkerTrajectories.transformed` moves them to any
+  frame.
 
 File formats
 ------------
@@ -54,9 +59,11 @@ from types import MappingProxyType
 import numpy as np
 
 from kinematics.files import atomic_write  # also re-exported: capture.app imports it from here
+from kinematics.transforms import apply, check_transform
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
 __all__ = [
+    "AXES",
     "C3DExtras",
     "MarkerTrajectories",
     "PointQuantity",
@@ -81,6 +88,34 @@ def _readonly(array: np.ndarray) -> np.ndarray:
     array = np.array(array, copy=True)
     array.flags.writeable = False
     return array
+
+
+#: The frames marker files can be written in: ``{name: T_axes_lab}``, the pose of the lab frame
+#: in that frame (4, 4), read-only.
+#:
+#: - ``"lab"``: the lab frame itself (identity): X along the floor board's x, Z up.
+#: - ``"opensim"``: OpenSim's ground frame, Y up (OpenSim's models have gravity along -Y), X
+#:   forward, Z to the right of a subject facing +X: ``x = X_lab, y = Z_lab, z = -Y_lab``, a
+#:   rotation of -90 degrees about the lab X axis. A subject walking along the lab's +X walks
+#:   forward in OpenSim, upright. (Pose2Sim's ``zup2yup`` uses ``x = Y_lab, y = Z_lab,
+#:   z = X_lab`` instead, for subjects walking along the lab's Y.)
+AXES = MappingProxyType({
+    "lab": _readonly(np.eye(4)),
+    "opensim": _readonly(np.array([[1.0, 0.0, 0.0, 0.0],
+                                   [0.0, 0.0, 1.0, 0.0],
+                                   [0.0, -1.0, 0.0, 0.0],
+                                   [0.0, 0.0, 0.0, 1.0]])),
+})
+
+
+def axes_transform(axes: str) -> np.ndarray:
+    """``AXES[axes]``, with an error that lists the choices for an unknown name."""
+    try:
+        return AXES[axes]
+    except (KeyError, TypeError):
+        raise MarkerlabError(f"Unknown axes {axes!r}; expected one of {', '.join(map(repr, AXES))}. "
+                             f"Likely fix: axes=\"opensim\" for OpenSim's Y-up ground frame.") from None
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -401,6 +436,42 @@ class MarkerTrajectories:
         rename = names if callable(names) else (lambda lab: names.get(lab, lab))
         return replace(self, labels=tuple(rename(lab) for lab in self.labels))
 
+    def transformed(self, T_new_lab) -> MarkerTrajectories:
+        """The same trajectories with positions expressed in another frame.
+
+        Parameters
+        ----------
+        T_new_lab : array_like of shape (4, 4)
+            The pose of the lab frame in the new frame (a rigid transform,
+            metres), e.g. ``AXES["opensim"]``; ``p_new = R @ p_lab + t``.
+
+        Returns
+        -------
+        MarkerTrajectories
+            Positions in the new frame, NaN where missing as before; residuals,
+            camera counts and masks, the filled mask and frame numbers are
+            unchanged (a rigid motion does not change them).
+
+        Raises
+        ------
+        MarkerlabError
+            If the trajectories carry C3D quantities or parameter groups
+            (angles, forces, force-plate corners), which are lab-frame values
+            this would not move. Likely fix: ``replace(traj, quantities={},
+            c3d_extras=None)`` first.
+        """
+        T = check_transform(np.asarray(T_new_lab, dtype=np.float64), "T_new_lab")
+        if T.shape != (4, 4):
+            raise ShapeError(f"Expected `T_new_lab` to have shape (4, 4), got {T.shape}.")
+        if self.quantities or self.c3d_extras is not None:
+            raise MarkerlabError(
+                "These trajectories carry C3D quantities or parameter groups (angles, forces, "
+                "force-plate corners) in the frame they were recorded in, which transformed() "
+                "would not move. Likely fix: dataclasses.replace(traj, quantities={}, "
+                "c3d_extras=None) first."
+            )
+        return replace(self, positions=apply(T, self.positions))
+
     def as_dict(self) -> dict[str, np.ndarray]:
         """``{label: (n_frames, 3) positions in lab metres}``, read-only views, in label order."""
         return {lab: self.positions[:, i] for i, lab in enumerate(self.labels)}
@@ -413,18 +484,22 @@ class MarkerTrajectories:
 
         return read_c3d(path)
 
-    def to_c3d(self, path: str | os.PathLike) -> Path:
-        """Write a C3D file in millimetres; see :func:`capture.trajectories_c3d.write_c3d`."""
+    def to_c3d(self, path: str | os.PathLike, *, axes: str = "lab") -> Path:
+        """Write a C3D file in millimetres; see :func:`capture.trajectories_c3d.write_c3d`.
+
+        ``axes="opensim"`` writes the positions in OpenSim's Y-up ground frame
+        (:data:`AXES`).
+        """
         from capture.trajectories_c3d import write_c3d
 
-        return write_c3d(self, path)
+        return write_c3d(self, path, axes=axes)
 
     @classmethod
     def from_trc(cls, path: str | os.PathLike) -> MarkerTrajectories:
         """Read an OpenSim TRC file (units m, cm or mm); empty fields are missing samples."""
         return _read_trc(Path(path))
 
-    def to_trc(self, path: str | os.PathLike, *, decimals: int = 5) -> Path:
+    def to_trc(self, path: str | os.PathLike, *, decimals: int = 5, axes: str = "lab") -> Path:
         """Write an OpenSim TRC file in millimetres, missing samples as empty fields.
 
         Parameters
@@ -433,6 +508,10 @@ class MarkerTrajectories:
             Target file; written atomically.
         decimals : int
             Decimal places of the millimetre values (5 = 10 nm).
+        axes : {"lab", "opensim"}
+            The frame of the written positions (:data:`AXES`): the lab frame
+            (Z up), or OpenSim's ground frame (Y up), in which an OpenSim
+            model stands upright.
 
         Notes
         -----
@@ -444,7 +523,9 @@ class MarkerTrajectories:
         Path
             The path written.
         """
-        return _write_trc(self, Path(path), decimals)
+        T = axes_transform(axes)
+        traj = self if axes == "lab" else replace(self, positions=_apply(T, self.positions))
+        return _write_trc(traj, Path(path), decimals)
 
     @classmethod
     def from_csv(cls, path: str | os.PathLike) -> MarkerTrajectories:
@@ -466,6 +547,11 @@ class MarkerTrajectories:
 _TRC_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _TRC_KEYS = ["DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
              "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames"]
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Points `p` (..., 3) mapped by the rigid transform `T` (4, 4); NaN stays NaN."""
+    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def _checked_labels(labels) -> tuple[str, ...]:

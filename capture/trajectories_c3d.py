@@ -11,7 +11,15 @@ What is read and written
 - The fourth word of each sample: a negative residual marks the sample
   missing (read as NaN); otherwise it holds the residual (in point units) and
   the 7-bit camera-contribution mask, read into ``residuals`` (metres),
-  ``camera_masks`` and ``n_cameras`` (bits set).
+  ``camera_masks`` and ``n_cameras`` (bits set). Bit k of the mask stands for
+  camera k + 1 of the system (C3D user guide: "bit 0 ... camera #1"); markerlab
+  writes its rig's camera k (0-based, rig order) as bit k, so cameras beyond
+  the seventh cannot be shown. Only ``camera_masks`` is written there: a
+  count of cameras without their identities (``n_cameras`` alone) leaves the
+  camera byte 0, as C3D has no way to say "two unnamed cameras".
+- ``POINT:X_SCREEN`` and ``POINT:Y_SCREEN``, the axes a viewer (Mokka,
+  Nexus) draws to the right and upward: "+X", "+Z" for the lab frame, "+X",
+  "+Y" for OpenSim's axes (``axes="opensim"``).
 - Non-positional POINT entries, which Vicon and Qualisys list in
   ``POINT:ANGLES``, ``FORCES``, ``MOMENTS``, ``POWERS``, ``SCALARS`` (and any
   group named in ``POINT:TYPE_GROUPS`` whose unit is not a length), are not
@@ -56,7 +64,13 @@ from pathlib import Path
 import ezc3d
 import numpy as np
 
-from capture.trajectories import C3DExtras, MarkerTrajectories, PointQuantity, TrajectoryFileError
+from capture.trajectories import (
+    C3DExtras,
+    MarkerTrajectories,
+    PointQuantity,
+    TrajectoryFileError,
+    axes_transform,
+)
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
 
@@ -72,6 +86,7 @@ _MANAGED_POINT = re.compile(r"(USED|FRAMES|DATA_START|SCALE|RATE|TYPE_GROUPS|"
                             r"(LABELS|DESCRIPTIONS|UNITS)\d*)")
 _DROPPED_GROUPS = {"EZC3D", "ROTATION"}  # ezc3d writes its own; rotations are not kept
 _RESIDUAL_STEPS = (0.01, 0.1, 1.0, 10.0)  # |POINT:SCALE| candidates, mm per residual unit
+_SCREEN = {"lab": ("+X", "+Z"), "opensim": ("+X", "+Y")}  # POINT:X_SCREEN, Y_SCREEN per axes
 
 
 def _value(group: dict, name: str, default=None):
@@ -424,7 +439,7 @@ def _split_labels(point_labels: list[str]) -> list[list[str]]:
             for k in range(0, max(len(point_labels), 1), _LABELS_PER_PARAMETER)]
 
 
-def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
+def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike, *, axes: str = "lab") -> Path:
     """Write `traj` to a C3D file in millimetres (POINT:UNITS "mm"), atomically.
 
     Markers are written first, then the ``quantities`` unchanged in their own
@@ -433,8 +448,8 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     Missing samples get the fourth word -1 (C3D's "invalid" flag); valid
     samples carry the residual in steps of ``|POINT:SCALE|`` mm (see the module
     notes; 0 for ``filled`` samples, and everywhere when ``residuals`` is None)
-    and the camera bits (``camera_masks``, else the lowest ``n_cameras`` bits,
-    at most 7).
+    and the camera bits ``camera_masks`` (bit k = rig camera k; 0 when the
+    trajectories do not say which cameras saw the sample).
 
     Parameters
     ----------
@@ -442,6 +457,12 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
         The trajectories to write.
     path : path-like
         Target file (``.c3d``).
+    axes : {"lab", "opensim"}
+        The frame of the written positions (``capture.trajectories.AXES``):
+        the lab frame (Z up) or OpenSim's ground frame (Y up); recorded in
+        ``POINT:X_SCREEN`` / ``Y_SCREEN``. Trajectories read from another
+        system's C3D (with quantities or parameter groups) can only be written
+        in their own frame.
 
     Returns
     -------
@@ -450,6 +471,8 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     _check_writable(traj, path)
+    if axes != "lab":
+        traj = traj.transformed(axes_transform(axes))
     n_frames = traj.n_frames
     names = list(traj.quantities)
     point_labels = list(traj.labels) + names
@@ -465,6 +488,10 @@ def write_c3d(traj: MarkerTrajectories, path: str | os.PathLike) -> Path:
     for k, chunk in enumerate(chunks[1:], start=2):
         c3d.add_parameter("POINT", f"LABELS{k}", chunk)
     c3d.add_parameter("POINT", "UNITS", ["mm"])
+    screen = c3d["parameters"]["POINT"]
+    if "X_SCREEN" not in screen and "Y_SCREEN" not in screen:  # a read file keeps its own
+        c3d.add_parameter("POINT", "X_SCREEN", [_SCREEN[axes][0]])
+        c3d.add_parameter("POINT", "Y_SCREEN", [_SCREEN[axes][1]])
     type_groups = _add_quantity_kinds(c3d, traj, names, type_groups)
     if type_groups:
         c3d.add_parameter("POINT", "TYPE_GROUPS", type_groups)
@@ -539,10 +566,8 @@ def _fourth_word_values(traj: MarkerTrajectories, invalid: np.ndarray) -> tuple[
     if traj.filled is not None:
         residual_byte[:, :n_markers][traj.filled] = 0
     masks = np.zeros((n_frames, n_points), dtype=np.int64)
-    if traj.camera_masks is not None:
+    if traj.camera_masks is not None:  # which cameras; a bare count has no place in the byte
         masks[:, :n_markers] = traj.camera_masks
-    elif traj.n_cameras is not None:
-        masks[:, :n_markers] = (1 << np.minimum(traj.n_cameras, 7)) - 1
     return np.where(invalid, -1, (masks << 8) | residual_byte).astype(np.float32), step
 
 

@@ -220,10 +220,23 @@ def _with_metadata(seed=4, n_frames=25, n_markers=4):
     positions = rng.uniform(-1.0, 1.0, (n_frames, n_markers, 3))
     positions[rng.random((n_frames, n_markers)) < 0.1] = np.nan
     residuals = rng.uniform(1e-5, 2.5e-3, (n_frames, n_markers))  # 0.01 .. 2.5 mm
-    n_cameras = rng.integers(2, 8, (n_frames, n_markers))
+    masks = _camera_masks(rng, (n_frames, n_markers))
     filled = rng.random((n_frames, n_markers)) < 0.1
     return MarkerTrajectories([f"T{i}" for i in range(n_markers)], 120.0, positions,
-                              residuals=residuals, n_cameras=n_cameras, filled=filled)
+                              residuals=residuals, n_cameras=_bit_count(masks), camera_masks=masks,
+                              filled=filled)
+
+
+def _camera_masks(rng, shape):
+    """Random sets of at least 2 of 7 cameras, as C3D bit masks (bit k = camera k)."""
+    masks = rng.integers(0, 128, shape)
+    few = _bit_count(masks) < 2
+    masks[few] |= 0b11 << rng.integers(0, 6, few.sum())  # two neighbouring cameras added
+    return masks
+
+
+def _bit_count(masks):
+    return sum((np.asarray(masks) >> k) & 1 for k in range(7))
 
 
 def test_residuals_cameras_and_filled_round_trip(tmp_path):
@@ -232,7 +245,8 @@ def test_residuals_cameras_and_filled_round_trip(tmp_path):
     _assert_same(back, traj)
     valid = ~traj.missing
     np.testing.assert_array_equal(back.filled, traj.filled & valid)
-    np.testing.assert_array_equal(back.n_cameras, traj.n_cameras)
+    np.testing.assert_array_equal(back.n_cameras, np.where(valid, traj.n_cameras, 0))
+    np.testing.assert_array_equal(back.camera_masks, np.where(valid, traj.camera_masks, 0))
     measured = valid & ~traj.filled
     # residuals are stored in 0.01 mm steps (POINT:SCALE -0.01), at least one step when measured
     np.testing.assert_allclose(back.residuals[measured], traj.residuals[measured], atol=5e-6 + 1e-12)
@@ -260,7 +274,7 @@ def test_c3d_package_reads_our_residuals_and_cameras(tmp_path):
     valid = ~traj.missing
     np.testing.assert_allclose(points[..., 3][valid] * 1e-3, traj.residuals[valid], atol=5e-6 + 1e-12)
     bits = points[..., 4][valid].astype(int)
-    np.testing.assert_array_equal(bits, (1 << traj.n_cameras[valid]) - 1)
+    np.testing.assert_array_equal(bits, traj.camera_masks[valid])
 
 
 def test_reads_residuals_written_by_c3d_package(tmp_path):
@@ -352,7 +366,7 @@ def test_c3d_round_trip_property(tmp_path_factory, n_frames, n_markers, first_fr
     positions[rng.random((n_frames, n_markers)) < 0.3] = np.nan
     traj = MarkerTrajectories([f"P{i}" for i in range(n_markers)], float(rng.uniform(10, 2000)),
                               positions, residuals=rng.uniform(1e-5, 2e-3, (n_frames, n_markers)),
-                              n_cameras=rng.integers(0, 8, (n_frames, n_markers)),
+                              camera_masks=rng.integers(0, 128, (n_frames, n_markers)),
                               first_frame=first_frame)
     path = tmp_path_factory.mktemp("c3d") / "p.c3d"
     back = MarkerTrajectories.from_c3d(traj.to_c3d(path))
@@ -362,11 +376,12 @@ def test_c3d_round_trip_property(tmp_path_factory, n_frames, n_markers, first_fr
         np.testing.assert_allclose(back.residuals[valid], traj.residuals[valid], atol=5e-6 + 1e-12)
     else:  # nothing valid: the file carries no residual
         assert back.residuals is None
-    expected_cameras = np.where(valid, traj.n_cameras, 0)
-    if expected_cameras.any():
-        np.testing.assert_array_equal(back.n_cameras, expected_cameras)
+    expected_masks = np.where(valid, traj.camera_masks, 0)
+    if expected_masks.any():
+        np.testing.assert_array_equal(back.camera_masks, expected_masks)
+        np.testing.assert_array_equal(back.n_cameras, _bit_count(expected_masks))
     else:
-        assert back.n_cameras is None
+        assert back.n_cameras is None and back.camera_masks is None
 
 
 def test_c3d_package_reads_the_same_analogs_after_rewrite(tmp_path):
