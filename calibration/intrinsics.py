@@ -146,8 +146,8 @@ def detect_views(source, board, *, refine: str = "saddle", every: int = 1,
         min_corners = int(0.9 * len(board.object_points)) if isinstance(board, Chessboard) else 6
     frames = iter_frames(source, every=every)
     if progress:
-        from tqdm import tqdm
-        frames = tqdm(frames, desc="detecting board", unit="frame")
+        from kinematics.progress import progress_bar
+        frames = progress_bar(frames, desc="detecting board", unit="frame")
     views, size, n = [], None, 0
     for k, frame in enumerate(frames):
         n = k + 1

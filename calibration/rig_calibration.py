@@ -197,8 +197,8 @@ def detect_board_views(name: str, source, board, *, progress: bool = False):
     where = f"camera {name!r}" + (f" ({source})" if isinstance(source, str | Path) else "")
     frames = iter_frames(source)
     if progress:
-        from tqdm import tqdm
-        frames = tqdm(frames, desc=f"board {name}", unit="frame")
+        from kinematics.progress import progress_bar
+        frames = progress_bar(frames, desc=f"board {name}", unit="frame")
     detections, size = [], None
     try:
         for k, frame in enumerate(frames):

@@ -609,7 +609,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
     settings : TrialDetectionSettings, optional
         How to detect and how to run (default: ``TrialDetectionSettings()``).
     progress : bool
-        Show a progress bar (tqdm).
+        Show progress (a bar on a terminal: kinematics.progress).
     force : bool
         Ignore the cache and detect again.
     **options
@@ -892,9 +892,9 @@ def _unknown_colour(name):
 def _progress_bar(total: int, enabled: bool):
     if not enabled or total == 0:
         return None
-    from tqdm.auto import tqdm
+    from kinematics.progress import progress_bar
 
-    return tqdm(total=total, desc="detecting markers", unit="frame")
+    return progress_bar(total=total, desc="detecting markers", unit="frame")
 
 
 def _warn_unseen(obs: np.ndarray, labels: Sequence[str]) -> None:

@@ -500,7 +500,7 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     overwrite : bool
         Replace an existing non-empty folder.
     progress : bool or callable
-        True shows a tqdm bar; a callable gets ``(done, total)`` camera-frames.
+        True shows progress (a bar on a terminal: kinematics.progress); a callable gets ``(done, total)`` camera-frames.
     model : str or Path, optional
         Model file for the truth (default: the package's lower-limb model).
     **options
@@ -540,9 +540,9 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     total = per_camera * spec.cameras
     bar = None
     if progress is True:
-        from tqdm import tqdm
+        from kinematics.progress import progress_bar
 
-        bar = tqdm(total=total, unit="frame", desc="rendering", leave=False)
+        bar = progress_bar(total=total, unit="frame", desc="rendering", leave=False)
     report = (bar.update if bar is not None else None)
     done = 0
 

@@ -193,9 +193,9 @@ def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, prog
     n = observations.shape[1]
     starts = range(0, n, block)
     if progress and n > block:
-        from tqdm.auto import tqdm
+        from kinematics.progress import progress_bar
 
-        starts = tqdm(starts, desc="triangulating", unit="block", leave=False)
+        starts = progress_bar(starts, desc="triangulating", unit="block", leave=False)
     parts = [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras) for s in starts]
     if not parts:
         parts = [triangulate(rig, observations, min_cameras=min_cameras)]
