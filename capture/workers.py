@@ -93,6 +93,9 @@ def _pool(n_workers: int) -> ProcessPoolExecutor:
     """A worker pool kept for the rest of the process (workers stay warm between trials)."""
     pool = _POOLS.get(n_workers)
     if pool is None:
+        from capture.kernels import prepare_kernels
+
+        prepare_kernels(["edges"])  # compiled once here, if need be, not in every worker at once
         pool = _POOLS[n_workers] = ProcessPoolExecutor(n_workers, mp_context=_mp_context(),
                                                        initializer=_worker_init)
     return pool

@@ -235,6 +235,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     """
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.detect_trial import detect_trial
+    from capture.kernels import prepare_kernels
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
@@ -252,6 +253,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
+    prepare_kernels(notice=log.info)  # before the detection workers start: compiled once, if need be
     det = detect_trial(sources, session.worn(session.marker_set, trial), session.dictionary, out=out,
                        colours=session.worn(session.colours, trial) or None, cameras=rig, progress=progress,
                        n_workers=proc.workers, force=force)
