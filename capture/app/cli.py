@@ -98,7 +98,7 @@ def _session(args: argparse.Namespace):
 
     session = load_session(args.session)
     changes = {}
-    for opt in ("min_cameras", "max_gap", "workers"):
+    for opt in ("min_cameras", "max_gap", "workers", "axes"):
         value = getattr(args, opt, None)
         if value is not None:
             changes[opt] = value
@@ -179,12 +179,18 @@ def _cmd_kinematics(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from capture.app.demo import run_demo
 
-    args.logging.to_file(Path(args.out))
     result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
-                      json_summary=args.json)
+                      json_summary=args.json, axes=args.axes or "lab", log_to=args.logging.to_file)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
+    output = Path(result["output"])
+    _say(args, "")
+    _say(args, f"session: {result['session']} (session.toml, the rendered footage, truth/)")
+    _say(args, f"outputs: {output} (calibration.toml; per trial markers.c3d, .trc, .csv, "
+               "angles.mot, .csv, plots)")
+    _say(args, f"report:  {result['report']}")
+    _say(args, f"log:     {output / LOG_FILE}")
     return 0 if result["ok"] else 1
 
 
@@ -231,6 +237,15 @@ def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> 
     if workers:
         g.add_argument("--workers", type=_whole(1, "a number of processes"), default=None,
                        help="detection processes (all cores)")
+    _axes_option(g)
+
+
+def _axes_option(p) -> None:
+    g = p.add_argument_group("files") if isinstance(p, argparse.ArgumentParser) else p
+    g.add_argument("--axes", choices=["lab", "opensim"], default=None,
+                   help="axes of markers.c3d and markers.trc: the lab frame, Z up (lab), or "
+                        "OpenSim's ground frame, Y up (opensim: x = X, y = Z, z = -Y of the lab; "
+                        "docs/opensim.md)")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -290,11 +305,14 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=_cmd_report)
 
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
-    demo.add_argument("out", nargs="?", default="markerlab-demo", help="output folder")
+    demo.add_argument("out", nargs="?", default="markerlab-demo",
+                      help="demo folder; the session is rendered into OUT/session and processed into "
+                           "OUT/session/output (default: ./markerlab-demo)")
     demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
                       help="landmark markers: ArUco tags or coloured spheres")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
+    _axes_option(demo)
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
 

@@ -162,7 +162,7 @@ def format_table(summary: dict) -> str:
 
 
 def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,
-             json_summary: bool = False) -> dict:
+             json_summary: bool = False, axes: str = "lab", log_to=None) -> dict:
     """Render (or reuse) a synthetic session in `out`, process it, and compare with its truth.
 
     Parameters
@@ -177,13 +177,18 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
         Progress bars.
     json_summary : bool
         Also write ``out/summary.json``.
+    axes : {"lab", "opensim"}
+        Axes of the marker files for other tools (``Processing.axes``).
+    log_to : callable, optional
+        Called with the session's output folder once the session is rendered, before the
+        pipeline runs (the command line starts ``output/markerlab.log`` there, as ``run``).
 
     Returns
     -------
     dict
-        ``{"seconds", "calibration", "markers", "joints", "table", "session", "notes", "ok"}``;
-        ``ok`` is False when a step failed (the notes say which and why; what was measured
-        before is still reported).
+        ``{"seconds", "calibration", "markers", "joints", "table", "session", "output",
+        "report", "notes", "ok"}``; ``ok`` is False when a step failed (the notes say which
+        and why; what was measured before is still reported).
     """
     from capture.app.pipeline import run_session
     from capture.app.report import write_report
@@ -208,6 +213,11 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
         log.info("demo: reusing the session rendered in %s", folder)
     t_render = time.perf_counter() - t0
     session = load_session(folder)
+    if axes != "lab":
+        session = session.with_processing(axes=axes)
+    if log_to is not None:
+        log_to(session.output)
+        log.info("markerlab demo: session %s (rendered in %.1f s)", session.path, t_render)
     notes = []
     calibration = None
     if importlib.util.find_spec("calibration.rig_calibration") is None:
@@ -241,11 +251,13 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     summary["notes"] = notes
     summary["ok"] = ok
     write_json(session.output / "truth_comparison.json", summary)
-    write_report(session)
+    report = write_report(session)
     summary["table"] = format_table(summary)
     if json_summary:
         write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
                                                                   "joint_coverage",
                                                                   "seconds_per_step", "notes", "ok")})
     summary["session"] = folder
+    summary["output"] = session.output
+    summary["report"] = report
     return summary

@@ -72,12 +72,17 @@ class Processing:
         of a walk by more than the triangulation noise it removes.
     workers : int or None
         Detection worker processes (None = all cores).
+    axes : {"lab", "opensim"}
+        The frame of the marker files for other tools (markers.c3d, markers.trc): the lab
+        frame (Z up), or OpenSim's ground frame (Y up; ``capture.trajectories.AXES``).
+        markers.csv and every other output stay in the lab frame.
     """
 
     min_cameras: int = 2
     max_gap: int = 3
     cutoff: float | None = 12.0
     workers: int | None = None
+    axes: str = "lab"
 
 
 @dataclass(frozen=True)
@@ -236,6 +241,8 @@ class Session:
         """The processing parameters that change results (not the number of workers)."""
         spec = asdict(self.processing)
         spec.pop("workers")
+        if spec["axes"] == "lab":  # the default: fingerprints as before the option existed
+            spec.pop("axes")
         return spec
 
     def with_processing(self, **changes) -> Session:

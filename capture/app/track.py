@@ -27,7 +27,7 @@ from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
-__all__ = ["marker_summary", "process_markers", "track_trial"]
+__all__ = ["camera_masks", "marker_summary", "process_markers", "track_trial"]
 
 log = logging.getLogger("markerlab")
 
@@ -159,6 +159,33 @@ def marker_summary(traj: MarkerTrajectories, measured: np.ndarray, reprojection_
     return summary
 
 
+def camera_masks(used: np.ndarray, cameras: Sequence[str], rig_order: Sequence[str]) -> np.ndarray:
+    """C3D camera masks: bit k set where camera k of the rig (its order) gave a view.
+
+    Parameters
+    ----------
+    used : ndarray of bool of shape (n_cams, n_frames, n_points)
+        Which camera's view each triangulated point used (``Triangulation.used``).
+    cameras : sequence of str
+        The cameras of the first axis of `used`.
+    rig_order : sequence of str
+        The rig's camera names in order: the bit of each camera (C3D has 7 camera bits, so
+        cameras after the seventh have none).
+
+    Returns
+    -------
+    ndarray of int of shape (n_frames, n_points)
+        0..127; 0 where no camera saw the point.
+    """
+    order = list(rig_order)
+    masks = np.zeros(used.shape[1:], dtype=np.int64)
+    for k, name in enumerate(cameras):
+        bit = order.index(name)
+        if bit < 7:
+            masks |= used[k].astype(np.int64) << bit
+    return masks
+
+
 def _residual_m(rig, tri, points: np.ndarray) -> np.ndarray:
     """3D residual per point: RMS over the views used of the pixel error times depth / focal.
 
@@ -225,8 +252,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     Returns
     -------
     MarkerTrajectories
-        Lab metres after gap filling and low-pass filtering, with residuals (metres) and
-        camera counts of the measured samples.
+        Lab metres after gap filling and low-pass filtering, with residuals (metres), camera
+        counts and camera masks (bit k = rig camera k) of the measured samples. The C3D and
+        TRC files are written in ``session.processing.axes``.
 
     Raises
     ------
@@ -271,10 +299,12 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
             f"videos show the markers, and the marker dictionary ({session.dictionary}) and tag ids in "
             f"{session.path}.")
     raw = MarkerTrajectories(labels, session.rate, points, residuals=_residual_m(cam_rig, tri, points),
-                             n_cameras=tri.n_cameras)
+                             n_cameras=tri.n_cameras,
+                             camera_masks=camera_masks(tri.used, det.cameras, rig.names))
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff,
                            rigid_groups=_tag_groups(session, labels))
-    written = [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
+    written = [traj.to_c3d(files[0], axes=proc.axes), traj.to_trc(files[1], axes=proc.axes),
+               traj.to_csv(files[2])]
     np_save = out / "tracking.npz"
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
@@ -282,6 +312,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                                                           n_cameras=tri.n_cameras))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
     summary["trial"] = trial
+    summary["axes"] = {"markers.c3d": proc.axes, "markers.trc": proc.axes, "markers.csv": "lab"}
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]
@@ -306,5 +337,6 @@ def _read_tracked(out: Path) -> MarkerTrajectories:
         return csv
     extra = {}
     if c3d.labels == csv.labels and c3d.n_frames == csv.n_frames:
-        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled}
+        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled,
+                 "camera_masks": c3d.camera_masks}
     return replace(csv, **{k: v for k, v in extra.items() if v is not None})
