@@ -11,8 +11,20 @@ Two file formats are read and written:
   ``cam_00``, ``cam_01``, ... (zero-padded) to keep the cameras in order for it; our loader
   keeps the order of the file whatever the names.
 - **caliscope** ``camera_array.toml``: tables ``[cameras.<id>]`` with ``cam_id``, ``size``,
-  ``matrix``, ``distortions``, ``rotation`` (3x3 matrix), ``translation`` and more;
-  ``x_cam = R x_world + t`` in metres, as ours. Cameras named ``cam_<id>``.
+  ``matrix``, ``distortions``, ``rotation``, ``translation`` and more; ``x_cam = R x_world +
+  t`` in metres, as ours. Cameras named ``cam_<id>``. caliscope 0.11 writes ``rotation`` as a
+  Rodrigues vector, older versions as a 3x3 matrix; both are read (we write the matrix, which
+  every version reads).
+
+Also read, as Pose2Sim reads them: anipose-style files with other top-level content. The
+tables ``[capture_volume]``, ``[charuco]`` and ``[checkerboard]`` (board and volume settings,
+not cameras) and top-level values that are not tables (``CreationDate = ...``) are skipped
+with a note on the ``markerlab`` logger; camera tables may carry caliscope's own keys
+(``cam_id`` instead of ``name``, ``error``, ``exposure``, ``grid_count``, ``ignore``,
+``verified_resolutions``, ``rotation_count``) and a 3x3 ``rotation``. That is older
+caliscope's project file ``config.toml``: ``[cam_<id>]`` tables beside ``[charuco]``,
+``[capture_volume]`` and ``CreationDate``. A camera marked ``ignore = true`` is left out, with
+a warning.
 
 Conventions: ``x_cam = R @ x_lab + t`` (OpenCV), metres; see :mod:`calibration.camera`.
 Writes are atomic (a temporary file in the same folder, then ``os.replace``).
@@ -20,7 +32,7 @@ Writes are atomic (a temporary file in the same folder, then ``os.replace``).
 
 from __future__ import annotations
 
-import tomllib
+import logging
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,12 +44,18 @@ from scipy.spatial.transform import Rotation
 
 from calibration.camera import Camera
 from kinematics.files import atomic_write_text
+from kinematics.schema import read_toml
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = ["CameraRig", "RigError", "RigFileError"]
 
 _ANIPOSE_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translation")
 _ANIPOSE_OPTIONAL = ("fisheye",)
+# caliscope's own keys in a camera table (old config.toml [cam_<id>], camera_array.toml)
+_CALISCOPE_EXTRA = ("cam_id", "rotation_count", "error", "exposure", "grid_count", "ignore",
+                    "verified_resolutions")
+# top-level tables that hold no camera (Pose2Sim's reader skips the same names)
+_NOT_CAMERAS = ("capture_volume", "charuco", "checkerboard")
 _ANIPOSE_ALIASES = {"distortion": "distortions"}
 _CALISCOPE_KEYS = ("size", "matrix", "distortions", "rotation", "translation")
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -149,8 +167,8 @@ class CameraRig:
     # ------------------------------------------------------------------ files
     @classmethod
     def load(cls, path, *, format: str | None = None) -> CameraRig:
-        """Read a calibration file, anipose/Pose2Sim ``calibration.toml`` or caliscope
-        ``camera_array.toml``.
+        """Read a calibration file: anipose/Pose2Sim ``calibration.toml``, caliscope's
+        ``camera_array.toml`` (any version) or older caliscope's ``config.toml``.
 
         Parameters
         ----------
@@ -167,17 +185,19 @@ class CameraRig:
         Raises
         ------
         RigFileError
-            Unreadable TOML, missing or unknown keys, wrong shapes, non-finite values,
-            duplicate names; the message names the key, the table and the file.
+            Unreadable file (absent, binary, not UTF-8, not TOML), missing or unknown keys,
+            wrong shapes, non-finite values, duplicate names; the message names the key, the
+            table and the file.
+
+        Notes
+        -----
+        What is skipped (tables and values that are not cameras) is said on the ``markerlab``
+        logger, at INFO level; see the module notes.
         """
         path = Path(path)
-        try:
-            with path.open("rb") as f:
-                doc = tomllib.load(f)
-        except FileNotFoundError:
-            raise RigFileError(f"Calibration file {path} does not exist.") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise RigFileError(f"Calibration file {path} is not valid TOML: {exc}.") from None
+        doc = read_toml(path, what="calibration file", error=RigFileError,
+                        fix="check the path (a calibration.toml written by markerlab, anipose or "
+                            "Pose2Sim, or caliscope's camera_array.toml or config.toml).")
         if format is None:
             format = "caliscope" if _looks_like_caliscope(doc) else "anipose"
         if format not in _FORMATS:
@@ -278,24 +298,33 @@ def _read_anipose(doc: dict, path: Path) -> list[Camera]:
                            f"got {units!r}.")
     scale = _UNITS[units]
     cameras = []
+    skipped = []
     for section, table in doc.items():
         if section == "metadata":
             continue
         if not isinstance(table, dict):
-            raise RigFileError(
-                f"Unexpected top-level key {section!r} in {path}: an anipose calibration file has "
-                "only camera tables and [metadata]. Remove the key or move it under [metadata].")
+            skipped.append(section)
+            continue
+        if section in _NOT_CAMERAS:
+            skipped.append(f"[{section}]")
+            continue
         where = f"table [{section}] of {path}"
+        if table.get("ignore", False) is True:
+            warnings.warn(f"Camera [{section}] is marked ignore = true in {path}; it is left out "
+                          "of the rig.", stacklevel=3)
+            continue
+        if "name" not in table and "cam_id" in table:  # caliscope names its cameras cam_<id>
+            table = {"name": f"cam_{table['cam_id']}", **table}
         for alias, key in _ANIPOSE_ALIASES.items():
             if alias in table:
                 if key in table:
                     raise RigFileError(f"Both {alias!r} and {key!r} in {where}; keep one.")
                 table = {(key if k == alias else k): v for k, v in table.items()}
-        unknown = [k for k in table if k not in _ANIPOSE_KEYS + _ANIPOSE_OPTIONAL]
+        unknown = [k for k in table if k not in _ANIPOSE_KEYS + _ANIPOSE_OPTIONAL + _CALISCOPE_EXTRA]
         if unknown:
             raise RigFileError(f"Unknown key {unknown[0]!r} in {where}; the keys are "
-                               f"{list(_ANIPOSE_KEYS + _ANIPOSE_OPTIONAL)}. Remove it or fix its "
-                               "spelling.")
+                               f"{list(_ANIPOSE_KEYS + _ANIPOSE_OPTIONAL)} (and caliscope's "
+                               f"{list(_CALISCOPE_EXTRA)}). Remove it or fix its spelling.")
         missing = [k for k in _ANIPOSE_KEYS if k not in table]
         if missing:
             raise RigFileError(f"Missing key {missing[0]!r} in {where}; every camera needs "
@@ -305,8 +334,11 @@ def _read_anipose(doc: dict, path: Path) -> list[Camera]:
             raise RigFileError(f"Expected `fisheye` in {where} to be true or false, got {fisheye!r}.")
         translation = _array(table["translation"], "translation", where) * scale
         cameras.append(_camera(where, str(table["name"]), table["size"], table["matrix"],
-                               table["distortions"], table["rotation"], translation,
-                               "fisheye" if fisheye else "pinhole"))
+                               table["distortions"], _rotation_vector(table["rotation"], where),
+                               translation, "fisheye" if fisheye else "pinhole"))
+    if skipped:
+        logging.getLogger("markerlab").info(
+            "calibration file %s: skipped %s (not cameras)", path, ", ".join(skipped))
     if not cameras:
         raise RigFileError(f"No camera tables in {path}; expected [cam_00], [cam_01], ... ")
     if scale == 1.0 and "units" not in metadata:
@@ -338,20 +370,27 @@ def _read_caliscope(doc: dict, path: Path) -> list[Camera]:
                 f"Missing key {missing[0]!r} in {where}; a calibrated caliscope camera has "
                 f"{list(_CALISCOPE_KEYS)}. A camera without rotation/translation has only "
                 "intrinsics: run caliscope's extrinsic calibration first.")
-        R = _array(table["rotation"], "rotation", where)
-        if R.shape != (3, 3):
-            raise RigFileError(f"Expected `rotation` in {where} to be a 3x3 matrix, got shape "
-                               f"{R.shape}.")
-        if not (np.all(np.isfinite(R)) and np.allclose(R @ R.T, np.eye(3), atol=1e-6)
-                and np.linalg.det(R) > 0):
-            raise RigFileError(f"Expected `rotation` in {where} to be a finite proper rotation "
-                               f"matrix (R R^T = I, det R = +1), got {R.tolist()}.")
-        rvec = Rotation.from_matrix(R).as_rotvec()
+        rvec = _rotation_vector(table["rotation"], where)
         cam_id = table.get("cam_id", key)
         model = "fisheye" if table.get("fisheye", False) else "pinhole"
         cameras.append(_camera(where, f"cam_{cam_id}", table["size"], table["matrix"],
                                table["distortions"], rvec, table["translation"], model))
     return cameras
+
+
+def _rotation_vector(value, where: str):
+    """A camera's rotation as given (Rodrigues vector (3,), or (3, 1) as cv2 returns it), or
+    the Rodrigues vector of a 3x3 rotation matrix (caliscope before 0.11)."""
+    R = _array(value, "rotation", where)
+    if R.shape in ((3, 1), (1, 3)):
+        return R.ravel()
+    if R.shape != (3, 3):
+        return value  # the camera's own check says what shape was expected
+    if not (np.all(np.isfinite(R)) and np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+            and np.linalg.det(R) > 0):
+        raise RigFileError(f"Expected `rotation` in {where} to be a Rodrigues vector or a finite "
+                           f"proper rotation matrix (R R^T = I, det R = +1), got {R.tolist()}.")
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def _array(value, key: str, where: str) -> np.ndarray:

@@ -140,7 +140,6 @@ def _delete(doc, section, key):
      r"In table \[cam_00\].*translation.*finite"),
     (lambda d: _set(d, "cam_02", "matrix", [[1.0, 0.0], [0.0, 1.0]]), r"\[cam_02\].*matrix.*\(3, 3\)"),
     (lambda d: _set(d, "cam_01", "name", "camera A"), r"unique camera names.*'camera A'"),
-    (lambda d: {"stray": 1, **d}, "Unexpected top-level key 'stray'"),
     (lambda d: _set(d, "cam_00", "fisheye", 0), "true or false"),
     (lambda d: _set(d, "cam_00", "distortion", [0.0] * 5), "Both 'distortion' and 'distortions'"),
     (lambda d: _set(d, "metadata", "units", "inch"), "units"),
@@ -160,7 +159,7 @@ def test_invalid_toml_is_reported(tmp_path):
 
 
 def test_missing_file_and_bad_format(tmp_path):
-    with pytest.raises(RigFileError, match="does not exist"):
+    with pytest.raises(RigFileError, match="Cannot read calibration file .*nope.toml"):
         CameraRig.load(tmp_path / "nope.toml")
     with pytest.raises(RigFileError, match="format"):
         ring(2).save(tmp_path / "c.toml", format="json")
