@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import DICTIONARY_NAMES, CharucoBoard, Chessboard, diagnose_board
-from calibration.printing import save_board, save_tag_sheet
+from calibration.printing import PAPERS, board_print, save_board, save_tag_sheet
 from kinematics.validation import MarkerlabError
 
 __all__ = ["add_board_commands", "board_from_args"]
@@ -47,8 +47,17 @@ def board_from_args(args: argparse.Namespace):
 
 def _cmd_make(args: argparse.Namespace) -> int:
     board = board_from_args(args)
-    path = save_board(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
-    print(f"wrote {path}: {board.describe()} at {args.dpi:g} dpi. Print at 100% and measure a square.")
+    square = f"one square = {board.square_length * 1000:g} mm"
+    if Path(args.output).suffix.lower() != ".pdf":
+        path = save_board(board, args.output, dpi=args.dpi, margin_mm=args.margin_mm)
+        print(f"wrote {path}: {board.describe()}, one image at {args.dpi:g} dpi. Print at 100% and measure "
+              f"a square ({square}); for pages of a paper size, write a .pdf.")
+        return 0
+    paper = None if args.paper == "exact" else args.paper
+    result = board_print(board, args.output, paper=paper, margin_mm=args.margin_mm, overlap_mm=args.overlap_mm)
+    how = "" if result.pages == 1 else " Cut and tape the tiles as the first page shows."
+    print(f"wrote {result.path}: {board.describe()}, vector, {result.describe()}.{how} Print at 100% (actual "
+          f"size, no fit-to-page) and measure the 100 mm ruler bar; {square}.")
     return 0
 
 
@@ -135,11 +144,17 @@ def add_board_commands(subparsers) -> argparse.ArgumentParser:
     board = subparsers.add_parser("board", help="make a printable calibration board or tag sheet, or check a "
                                   "photo of a board")
     sub = board.add_subparsers(dest="board_command", metavar="ACTION")
-    make = sub.add_parser("make", help="write a printable board (PNG or PDF) with its definition in the margin")
+    make = sub.add_parser("make", help="write a printable board (vector PDF, on pages of a paper size; or a PNG) "
+                                       "with its definition and a ruler bar")
     _add_board_options(make)
-    make.add_argument("output", help="output file, .png or .pdf")
-    make.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
-    make.add_argument("--margin-mm", type=float, default=15.0, help="margin, mm (default 15)")
+    make.add_argument("output", help="output file, .pdf (vector) or .png (raster)")
+    make.add_argument("--paper", choices=[*PAPERS, "exact"], default="A4",
+                      help="PDF: paper size; the board on one page if it fits, else cut into tiles with "
+                           "overlap, crop and registration marks and a page map first (default A4); exact: "
+                           "one page the board's size, for a plotter or print shop")
+    make.add_argument("--overlap-mm", type=float, default=10.0, help="PDF tiles: overlap, mm (default 10)")
+    make.add_argument("--dpi", type=float, default=300.0, help="PNG: printer resolution (default 300)")
+    make.add_argument("--margin-mm", type=float, default=15.0, help="margin round the board, mm (default 15)")
     make.set_defaults(func=_cmd_make)
     check = sub.add_parser("check", help="check that a photo or video of a printed board fits its definition")
     check.add_argument("image", metavar="IMAGE_OR_VIDEO")

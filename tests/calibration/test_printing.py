@@ -61,15 +61,16 @@ def test_save_png_records_resolution(tmp_path):
 
 
 def test_save_pdf_exact_page_size(tmp_path):
-    dpi = 150
-    path = save_board(BOARD, tmp_path / "board.pdf", dpi=dpi)
+    path = save_board(BOARD, tmp_path / "board.pdf", margin_mm=15.0)  # vector, one page: the sheet
     data = path.read_bytes()
     box = re.search(rb"/MediaBox\s*\[\s*([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s*\]", data)
     assert box is not None
-    h, w = board_image(BOARD, dpi=dpi).shape
-    # points (1/72 inch): the page is the image at its resolution, hence the board is exact
-    assert float(box.group(3)) == pytest.approx(w / dpi * 72, abs=0.01)
-    assert float(box.group(4)) == pytest.approx(h / dpi * 72, abs=0.01)
+    nx, ny = BOARD.squares
+    # points (1/72 inch): the board and its 15 mm margins, 22 mm below for the text and ruler
+    width_mm = nx * BOARD.square_length * 1000 + 30.0
+    height_mm = ny * BOARD.square_length * 1000 + 15.0 + 22.0
+    assert float(box.group(3)) == pytest.approx(width_mm / 25.4 * 72, abs=1e-3)
+    assert float(box.group(4)) == pytest.approx(height_mm / 25.4 * 72, abs=1e-3)
 
 
 def test_bad_arguments(tmp_path):
