@@ -17,6 +17,7 @@ from synthetic_images.subject import Subject
 
 osim = pytest.importorskip("opensim", reason="the opensim package (test extra) is not installed")
 osim.Logger.setLevelString("error")  # OpenSim logs every file and frame at info level
+osim.Logger.removeFileSink()  # no opensim.log in the working folder
 
 SUBJECT = Subject()
 MARKERS = {"pelvis": ("RASI", "LASI", "RPSI", "LPSI"), "thigh_r": ("RGTR", "RLFE", "RMFE")}

@@ -12,6 +12,7 @@ from kinematics.io import read_mot, write_mot
 
 osim = pytest.importorskip("opensim", reason="the opensim package (test extra) is not installed")
 osim.Logger.setLevelString("error")  # OpenSim logs every file it reads at info level
+osim.Logger.removeFileSink()  # no opensim.log in the working folder
 
 
 def _angles(n=100, rate=50.0, seed=0):

@@ -93,6 +93,7 @@ def test_trc_in_opensim_axes(demo):
 def test_opensim_reads_the_pipelines_files(demo):
     osim = pytest.importorskip("opensim", reason="the opensim package (test extra) is not installed")
     osim.Logger.setLevelString("error")
+    osim.Logger.removeFileSink()  # no opensim.log in the working folder
     from kinematics.io import read_mot
 
     trial = demo[0] / "session" / "output" / "walking"
