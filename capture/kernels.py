@@ -117,8 +117,9 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
     helper process (one core each), which leaves them in the cache; this process then loads
     them. Without numba (or with the kernels already loaded here) nothing happens.
     """
-    wanted = [f for f in FAMILIES if f in set(families)]
-    unknown = set(families) - set(FAMILIES)
+    families = set(families)
+    wanted = [f for f in FAMILIES if f in families]
+    unknown = families - set(FAMILIES)
     if unknown:
         raise ValueError(f"Unknown kernel families {sorted(unknown)}; expected some of {list(FAMILIES)}.")
     event = _numba_event()
@@ -129,7 +130,7 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
         todo = [f for f in wanted if f not in _LOADED]
         if not todo:
             return False
-        state = {"compiled": False, "helper": None}
+        state = {"compiled": False, "helper": None, "current": 0}
 
         class _OnCompile(event.Listener):
             def on_start(self, ev):
@@ -137,7 +138,7 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
                     return
                 state["compiled"] = True
                 say(NOTICE)
-                rest = todo[1:]
+                rest = todo[state["current"] + 1:]  # the families after the one compiling here
                 if rest:
                     state["helper"] = _helper(rest)
 
@@ -145,11 +146,10 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
                 pass
 
         with event.install_listener("numba:compile", _OnCompile()):
-            _WARM[todo[0]]()
-            helper = state["helper"]
-            if helper is not None:
-                helper.wait()
-            for family in todo[1:]:
+            for k, family in enumerate(todo):
+                state["current"] = k
+                if state["helper"] is not None and k > 0:
+                    state["helper"].wait()  # it has compiled this one: load it from the cache
                 _WARM[family]()
         _LOADED.update(todo)
         return state["compiled"]
