@@ -219,7 +219,7 @@ def _sheet(board, margin_mm: float) -> tuple[Drawing, float, float]:
     d.text(margin_mm, y + 9.5, f"print at 100 % (actual size); one square = {board.square_length * 1000:g} mm; "
                                f"board {w_board:.1f} x {h_board:.1f} mm", 2.8)
     if not inverted:
-        _ruler(d, margin_mm, y + 13.0, min(PAGE["ruler"], w_board / 2))
+        _ruler(d, margin_mm, y + 13.0, next((n for n in (PAGE["ruler"], 50.0, 20.0) if n <= w_board / 2), 10.0))
     return d, width, height
 
 
@@ -400,7 +400,7 @@ def _page_label(d: Drawing, board, page_w: float, page_h: float, where: str) -> 
     d.grey(0.0)
     d.text(x, y + 3.5, where, 2.8)
     d.text(x, y + 7.5, board.describe() + "; print at 100 % (actual size, no fit-to-page)", 2.5)
-    _ruler(d, x, y + 9.5, min(PAGE["ruler"], page_w - 2 * x - 70.0))
+    _ruler(d, x, y + 9.5, next((n for n in (PAGE["ruler"], 50.0, 20.0) if n <= page_w - 2 * x - 70.0), 10.0))
 
 
 def _tile_map(board, margin, page_w, page_h, sheet_w, sheet_h, tiles, rows, cols) -> Drawing:
