@@ -34,7 +34,8 @@ from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
-__all__ = ["detection_arguments", "marker_summary", "process_markers", "track_inputs", "track_trial"]
+__all__ = ["camera_masks", "detection_arguments", "marker_summary", "process_markers", "track_inputs",
+           "track_trial"]
 
 log = logging.getLogger("markerlab")
 
@@ -166,6 +167,33 @@ def marker_summary(traj: MarkerTrajectories, measured: np.ndarray, reprojection_
     return summary
 
 
+def camera_masks(used: np.ndarray, cameras: Sequence[str], rig_order: Sequence[str]) -> np.ndarray:
+    """C3D camera masks: bit k set where camera k of the rig (its order) gave a view.
+
+    Parameters
+    ----------
+    used : ndarray of bool of shape (n_cams, n_frames, n_points)
+        Which camera's view each triangulated point used (``Triangulation.used``).
+    cameras : sequence of str
+        The cameras of the first axis of `used`.
+    rig_order : sequence of str
+        The rig's camera names in order: the bit of each camera (C3D has 7 camera bits, so
+        cameras after the seventh have none).
+
+    Returns
+    -------
+    ndarray of int of shape (n_frames, n_points)
+        0..127; 0 where no camera saw the point.
+    """
+    order = list(rig_order)
+    masks = np.zeros(used.shape[1:], dtype=np.int64)
+    for k, name in enumerate(cameras):
+        bit = order.index(name)
+        if bit < 7:
+            masks |= used[k].astype(np.int64) << bit
+    return masks
+
+
 def _residual_m(rig, tri, points: np.ndarray) -> np.ndarray:
     """3D residual per point: RMS over the views used of the pixel error times depth / focal.
 
@@ -200,9 +228,9 @@ def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, prog
     n = observations.shape[1]
     starts = range(0, n, block)
     if progress and n > block:
-        from tqdm.auto import tqdm
+        from kinematics.progress import progress_bar
 
-        starts = tqdm(starts, desc="triangulating", unit="block", leave=False)
+        starts = progress_bar(starts, desc="triangulating", unit="block", leave=False)
     parts = [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras) for s in starts]
     if not parts:
         parts = [triangulate(rig, observations, min_cameras=min_cameras)]
@@ -234,7 +262,8 @@ def track_inputs(session, trial: str, calibration_file=None) -> dict:
 def detection_arguments(session, trial: str, rig) -> dict:
     """The arguments of :func:`capture.detect_trial.detect_trial` for `trial`: its sources,
     the tags and colours worn in it, the dictionary, the cameras (for the edge fit) and the
-    cache folder. The sources are checked as the run's preflight checks them. :func:`track_trial` and the batch graph's detection chunks
+    cache folder. The sources are checked as the run's preflight checks them.
+    :func:`track_trial` and the batch graph's detection chunks
     (:func:`capture.detect_trial.detect_chunk`) both use them, so they share one cache."""
     from capture.app.preflight import trial_source
 
@@ -268,8 +297,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     Returns
     -------
     MarkerTrajectories
-        Lab metres after gap filling and low-pass filtering, with residuals (metres) and
-        camera counts of the measured samples.
+        Lab metres after gap filling and low-pass filtering, with residuals (metres), camera
+        counts and camera masks (bit k = rig camera k) of the measured samples. The C3D and
+        TRC files are written in ``session.processing.axes``.
 
     Raises
     ------
@@ -279,6 +309,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     from capture.app.camera_checks import check_cameras
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.detect_trial import detect_trial
+    from capture.kernels import prepare_kernels
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
@@ -292,6 +323,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
 
     t0 = time.perf_counter()
     proc = session.processing
+    prepare_kernels(notice=log.info)  # before the detection workers start: compiled once, if need be
     det = detect_trial(**detection_arguments(session, trial, rig), progress=progress, n_workers=proc.workers,
                        force=force if force_detection is None else force_detection)
     labels = det.labels
@@ -316,10 +348,12 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
             f"videos show the markers, and the marker dictionary ({session.dictionary}) and tag ids in "
             f"{session.path}.")
     raw = MarkerTrajectories(labels, session.rate, points, residuals=_residual_m(cam_rig, tri, points),
-                             n_cameras=tri.n_cameras)
+                             n_cameras=tri.n_cameras,
+                             camera_masks=camera_masks(tri.used, det.cameras, rig.names))
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff,
                            rigid_groups=_tag_groups(session, labels))
-    written = [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
+    written = [traj.to_c3d(files[0], axes=proc.axes), traj.to_trc(files[1], axes=proc.axes),
+               traj.to_csv(files[2])]
     np_save = out / "tracking.npz"
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
@@ -332,6 +366,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     summary["cameras"] = {c.camera: c.as_json() for c in checks}
     summary["flagged_cameras"] = [c.camera for c in checks if c.flags]
     summary["excluded_cameras"] = list(session.excluded)
+    summary["axes"] = {"markers.c3d": proc.axes, "markers.trc": proc.axes, "markers.csv": "lab"}
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]
@@ -369,5 +404,6 @@ def _read_tracked(out: Path) -> MarkerTrajectories:
         return csv
     extra = {}
     if c3d.labels == csv.labels and c3d.n_frames == csv.n_frames:
-        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled}
+        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled,
+                 "camera_masks": c3d.camera_masks}
     return replace(csv, **{k: v for k, v in extra.items() if v is not None})
