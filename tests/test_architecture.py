@@ -168,3 +168,23 @@ def test_the_check_catches_an_upward_import(tmp_path):
         ROOT = saved
     assert "capture.detection" in found and "capture.triangulation" in found
     assert "capture.detection" in [name for name, _ in imports(ROOT / "capture" / "detect_trial.py")]
+
+
+def test_every_module_is_in_the_architecture_page():
+    """docs/architecture.md names every module under its package's heading, so that a reader
+    (and a new module's author) finds where each part lives."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    sections = {}
+    for block in text.split("\n**")[1:]:
+        title, _, body = block.partition("**")
+        sections[title.split()[0]] = body.split("\n**")[0].split("\n## ")[0]
+    missing = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            if path.name == "__init__.py":
+                continue
+            name = module_name(path)
+            section = "capture.app" if layer(name) == "capture.app" else package
+            if f"`{path.name}`" not in sections.get(section, ""):
+                missing.append(f"{name} (under **{section}**)")
+    assert not missing, "docs/architecture.md does not name: " + ", ".join(missing)
