@@ -107,7 +107,7 @@ def _session(args: argparse.Namespace):
     if getattr(args, "exclude_camera", None):
         session = session.exclude(args.exclude_camera)
     changes = {}
-    for opt in ("min_cameras", "max_gap", "workers"):
+    for opt in ("min_cameras", "max_gap", "workers", "axes"):
         value = getattr(args, opt, None)
         if value is not None:
             changes[opt] = value
@@ -222,12 +222,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise MarkerlabError(f"--colours {args.colours} is for --markers spheres (colour groups of identical "
                               f"spheres), got --markers {args.markers}, which gives each marker its own tag or "
                               "colour. Likely fix: add --markers spheres, or leave out --colours.")
-    args.logging.to_file(Path(args.out))
     result = run_demo(args.out, markers=args.markers, colours=args.colours, quick=args.quick,
-                      progress=not args.quiet, json_summary=args.json)
+                      progress=not args.quiet, json_summary=args.json, axes=args.axes or "lab",
+                      log_to=args.logging.to_file)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
+    output = Path(result["output"])
+    _say(args, "")
+    _say(args, f"session: {result['session']} (session.toml, the rendered footage, truth/)")
+    _say(args, f"outputs: {output} (calibration.toml; per trial markers.c3d, .trc, .csv, "
+               "angles.mot, .csv, plots)")
+    _say(args, f"report:  {result['report']}")
+    _say(args, f"log:     {output / LOG_FILE}")
     return 0 if result["ok"] else 1
 
 
@@ -285,6 +292,15 @@ def _processing_options(p: argparse.ArgumentParser, *, workers: bool = True) -> 
     if workers:
         g.add_argument("--workers", type=_whole(1, "a number of processes"), default=None,
                        help="detection processes (all cores)")
+    _axes_option(g)
+
+
+def _axes_option(p) -> None:
+    g = p.add_argument_group("files") if isinstance(p, argparse.ArgumentParser) else p
+    g.add_argument("--axes", choices=["lab", "opensim"], default=None,
+                   help="axes of markers.c3d and markers.trc: the lab frame, Z up (lab), or "
+                        "OpenSim's ground frame, Y up (opensim: x = X, y = Z, z = -Y of the lab; "
+                        "docs/opensim.md)")
 
 
 def _media_options(p: argparse.ArgumentParser) -> None:
@@ -393,7 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=_cmd_report)
 
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
-    demo.add_argument("out", nargs="?", default="markerlab-demo", help="output folder")
+    demo.add_argument("out", nargs="?", default="markerlab-demo",
+                      help="demo folder; the session is rendered into OUT/session and processed into "
+                           "OUT/session/output (default: ./markerlab-demo)")
     demo.add_argument("--markers", choices=["aruco", "colour", "spheres"], default="aruco",
                       help="landmark markers: ArUco tags or coloured spheres (clusters are tags); spheres: "
                            "identical spheres on every marker, labelled from the model and the static trial")
@@ -401,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="--markers spheres: colour groups, 1 (white) to 4 (1)")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
+    _axes_option(demo)
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
 

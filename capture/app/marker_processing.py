@@ -187,9 +187,9 @@ def triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, progr
     n = observations.shape[1]
     starts = range(0, n, block)
     if progress and n > block:
-        from tqdm.auto import tqdm
+        from kinematics.progress import progress_bar
 
-        starts = tqdm(starts, desc="triangulating", unit="block", leave=False)
+        starts = progress_bar(starts, desc="triangulating", unit="block", leave=False)
     parts = [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras) for s in starts]
     if not parts:
         parts = [triangulate(rig, observations, min_cameras=min_cameras)]
@@ -208,5 +208,6 @@ def read_tracked(out: Path) -> MarkerTrajectories:
         return csv
     extra = {}
     if c3d.labels == csv.labels and c3d.n_frames == csv.n_frames:
-        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled}
+        extra = {"residuals": c3d.residuals, "n_cameras": c3d.n_cameras, "filled": c3d.filled,
+                 "camera_masks": c3d.camera_masks}
     return replace(csv, **{k: v for k, v in extra.items() if v is not None})

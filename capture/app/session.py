@@ -84,6 +84,10 @@ class Processing:
         use the frames every camera has, with a warning, instead of stopping
         (:mod:`capture.app.preflight`; a hole inside an image folder's numbering stops the run
         whatever this says).
+    axes : {"lab", "opensim"}
+        The frame of the marker files for other tools (markers.c3d, markers.trc): the lab
+        frame (Z up), or OpenSim's ground frame (Y up; ``capture.trajectories.AXES``).
+        markers.csv and every other output stay in the lab frame.
     """
 
     min_cameras: int = 2
@@ -91,6 +95,7 @@ class Processing:
     cutoff: float | None = 12.0
     workers: int | None = None
     common_frames: bool = False
+    axes: str = "lab"
 
 
 @dataclass(frozen=True)
@@ -328,6 +333,8 @@ class Session:
         spec = asdict(self.processing)
         spec.pop("workers")
         spec.pop("common_frames")
+        if spec["axes"] == "lab":  # the default: fingerprints as before the option existed
+            spec.pop("axes")
         return spec
 
     def with_processing(self, **changes) -> Session:

@@ -329,7 +329,8 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     raw = spheres if tag_traj is None else _join(tag_traj, spheres)
     measured = np.isfinite(raw.positions[..., 0])
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff, rigid_groups=tag_groups(session, raw.labels))
-    written += [traj.to_c3d(files[0]), traj.to_trc(files[1]), traj.to_csv(files[2])]
+    written += [traj.to_c3d(files[0], axes=proc.axes), traj.to_trc(files[1], axes=proc.axes),
+                traj.to_csv(files[2])]
     view_error = _view_errors(rig, tables, tracks, sphere_rows)
     if tag_tri is not None:                                  # the tags' columns come first
         view_error = np.concatenate([tag_tri.view_error, view_error], axis=2)
@@ -340,6 +341,7 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
                                                           n_cameras=np.asarray(raw.n_cameras)))
     summary = marker_summary(traj, measured, view_error, list(rig.names))
     summary["trial"] = trial
+    summary["axes"] = {"markers.c3d": proc.axes, "markers.trc": proc.axes, "markers.csv": "lab"}
     summary["seconds"] = time.perf_counter() - t0
     part = {"trial": trial, "markers": summary, "labelling": report.as_dict()}
     part["labelling"]["blobs"] = {name: int(len(t)) for name, t in zip(rig.names, tables)}
