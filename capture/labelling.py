@@ -636,9 +636,9 @@ def _static_failure(template_src, failed, fits, point, labels, seg_rows, n_point
             f"causes: markers missing or hidden in the static trial, the subject not standing upright "
             f"facing the walking direction ({', '.join(f'{v:.2f}' for v in np.ravel(forward))}), or markers "
             "far from the template's sites. Fix: label one static frame by hand (e.g. in Mokka or Vicon "
-            "Nexus, saved as a C3D file) and pass it as hand_labels=MarkerTrajectories.from_c3d(path) "
-            "(or a mapping label -> (x, y, z) in lab metres; in session.toml: [markers] hand_labels = "
-            "\"static_labelled.c3d\"), or write a template for this marker set.")
+            "Nexus, saved as a C3D file next to session.toml) and name it in session.toml as [markers] "
+            "hand_labels = \"static_labelled.c3d\" (in Python: hand_labels=MarkerTrajectories.from_c3d(path), "
+            "or a mapping label -> (x, y, z) in lab metres), or write a template for this marker set.")
 
 
 def _standing_angles(model: Model, labels, reference) -> dict[str, float]:
