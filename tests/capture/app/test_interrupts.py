@@ -145,12 +145,13 @@ def test_sigkill_leaves_nothing_and_the_next_run_resumes(session, uninterrupted,
     done = sum(int(m[1]) - int(m[0]) for m in (re.search(r"part-(\d+)-(\d+)", p.name).groups() for p in kept))
     assert done > 0
 
-    rerun = Job(_track(folder), tmp_path / "rerun")         # with its progress bar
+    rerun = Job(_track(folder), tmp_path / "rerun")         # with its progress line
     try:
         assert rerun.wait(600) == 0, rerun.stderr
     finally:
         rerun.close()
-    totals = {int(t) for t in re.findall(r"detecting markers:.*?\d+/(\d+)", rerun.stderr)}
+    # stderr is a pipe: the progress report is one line, "detecting markers: N frames in T s"
+    totals = {int(t) for t in re.findall(r"detecting markers: (\d+) frames in", rerun.stderr)}
     assert totals == {N_CAMERA_FRAMES - done}               # only the frames not kept were detected
     assert _parts(folder) == []
 

@@ -243,9 +243,7 @@ FAULTS = [
     Fault("option-exclude-unknown-camera", None, ("run", "{s}", *RUN, "--exclude-camera", "cam_9"), 2,
           ("--exclude-camera: 'cam_9' is not a camera",)),
     Fault("option-calibration-binary", _write("bad.toml", bytes(range(256)) * 12),
-          ("run", "{s}", *RUN, "--calibration", "{s}/bad.toml"), 2, ("bad.toml",),
-          marks=(pytest.mark.xfail(reason="CameraRig.load reads through read_toml in another branch",
-                                   strict=False),)),
+          ("run", "{s}", *RUN, "--calibration", "{s}/bad.toml"), 2, ("bad.toml",)),
     # ------------------------------------------------------------------ media
     Fault("media-missing-video", lambda s: (s / "trials/walking/cam_01.mp4").unlink(), ("run", "{s}", *RUN), 2,
           ("trials.walking.videos.cam_01", "does not exist")),
