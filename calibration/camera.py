@@ -105,6 +105,10 @@ class Camera:
         ``t`` in ``x_cam = R @ x_lab + t``, metres (the lab origin in camera coordinates).
     model : {"pinhole", "fisheye"}
         Distortion model.
+    pixel_noise : float, optional
+        Standard deviation of the camera's image noise per pixel coordinate, pixels, as its
+        calibration measured it (:func:`calibration.calibrate_rig`); None = not measured.
+        :func:`capture.triangulate` weighs the camera's views by it.
 
     Notes
     -----
@@ -119,6 +123,7 @@ class Camera:
     rotation: np.ndarray
     translation: np.ndarray
     model: str = "pinhole"
+    pixel_noise: float | None = None
 
     # ------------------------------------------------------------------ construction
     def __post_init__(self):
@@ -175,13 +180,23 @@ class Camera:
                                   hint="Give t of x_cam = R @ x_lab + t in metres.")
         _finite(translation, "translation", name)
 
+        noise = self.pixel_noise
+        if noise is not None:
+            if (isinstance(noise, bool) or not isinstance(noise, int | float | np.integer | np.floating)
+                    or not (math.isfinite(noise) and noise > 0)):
+                raise CameraError(
+                    f"Expected `pixel_noise` of camera {name!r} to be a positive number of pixels "
+                    f"or None (not measured), got {noise!r}.")
+            set_(self, "pixel_noise", float(noise))
+
         set_(self, "matrix", _readonly(matrix))
         set_(self, "distortion", _readonly(dist))
         set_(self, "rotation", _readonly(rotation))
         set_(self, "translation", _readonly(translation))
 
     @classmethod
-    def from_T_cam_lab(cls, name, size, matrix, distortion, T_cam_lab, model="pinhole") -> Camera:
+    def from_T_cam_lab(cls, name, size, matrix, distortion, T_cam_lab, model="pinhole",
+                       pixel_noise=None) -> Camera:
         """Build a camera from its extrinsic transform.
 
         Parameters
@@ -189,7 +204,7 @@ class Camera:
         T_cam_lab : array_like of shape (4, 4) or (3, 4)
             Maps lab points (metres) to camera coordinates; its rotation part must be a
             proper rotation (checked to 1e-6).
-        name, size, matrix, distortion, model
+        name, size, matrix, distortion, model, pixel_noise
             As for :class:`Camera`.
         """
         T = np.asarray(T_cam_lab, dtype=np.float64)
@@ -204,7 +219,8 @@ class Camera:
                 f"(R R^T = I, det R = +1), got det = {np.linalg.det(R):.6g}. A det of -1 means a "
                 "left-handed frame; a scaled matrix means the transform includes scale.")
         rvec = Rotation.from_matrix(np.array(R)).as_rotvec()
-        return cls(name, size, matrix, distortion, rvec, T[:3, 3], model=model)
+        return cls(name, size, matrix, distortion, rvec, T[:3, 3], model=model,
+                   pixel_noise=pixel_noise)
 
     @classmethod
     def look_at(cls, name, size, matrix, eye, target, up=(0.0, 0.0, 1.0), distortion=(),
@@ -238,6 +254,7 @@ class Camera:
         if not isinstance(other, Camera):
             return NotImplemented
         return (self.name == other.name and self.size == other.size and self.model == other.model
+                and self.pixel_noise == other.pixel_noise
                 and all(np.array_equal(getattr(self, f), getattr(other, f))
                         for f in ("matrix", "distortion", "rotation", "translation")))
 

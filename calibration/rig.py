@@ -6,7 +6,8 @@ Two file formats are read and written:
   ``name``, ``size``, ``matrix``, ``distortions`` (aniposelib's spelling; ``distortion`` is
   accepted on reading), ``rotation`` (Rodrigues vector), ``translation`` and ``fisheye``
   (written by Pose2Sim, whose sizes are floats such as ``[1920.0, 1080.0]``; both optional on
-  reading), plus a ``[metadata]`` table. We write ``units = "m"`` in the metadata and read ``"m"``, ``"cm"``
+  reading), plus a ``[metadata]`` table. A camera whose noise was measured also has
+  ``pixel_noise`` (pixels, :attr:`Camera.pixel_noise`), a key aniposelib and Pose2Sim ignore. We write ``units = "m"`` in the metadata and read ``"m"``, ``"cm"``
   or ``"mm"``. aniposelib sorts the tables by name when it loads a file, so we name them
   ``cam_00``, ``cam_01``, ... (zero-padded) to keep the cameras in order for it; our loader
   keeps the order of the file whatever the names.
@@ -37,7 +38,7 @@ from kinematics.validation import MarkerlabError, check_shape
 __all__ = ["CameraRig", "RigError", "RigFileError"]
 
 _ANIPOSE_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translation")
-_ANIPOSE_OPTIONAL = ("fisheye",)
+_ANIPOSE_OPTIONAL = ("fisheye", "pixel_noise")
 _ANIPOSE_ALIASES = {"distortion": "distortions"}
 _CALISCOPE_KEYS = ("size", "matrix", "distortions", "rotation", "translation")
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -234,6 +235,8 @@ class CameraRig:
                 "translation": c.translation.tolist(),
                 "fisheye": c.model == "fisheye",
             }
+            if c.pixel_noise is not None:
+                doc[f"cam_{i:0{width}d}"]["pixel_noise"] = c.pixel_noise
         meta = {"adjusted": False, "error": 0.0}
         meta.update(metadata)
         meta["units"] = "m"
@@ -306,7 +309,7 @@ def _read_anipose(doc: dict, path: Path) -> list[Camera]:
         translation = _array(table["translation"], "translation", where) * scale
         cameras.append(_camera(where, str(table["name"]), table["size"], table["matrix"],
                                table["distortions"], table["rotation"], translation,
-                               "fisheye" if fisheye else "pinhole"))
+                               "fisheye" if fisheye else "pinhole", table.get("pixel_noise")))
     if not cameras:
         raise RigFileError(f"No camera tables in {path}; expected [cam_00], [cam_01], ... ")
     if scale == 1.0 and "units" not in metadata:
@@ -361,13 +364,15 @@ def _array(value, key: str, where: str) -> np.ndarray:
         raise RigFileError(f"Expected `{key}` in {where} to be numbers, got {value!r}.") from None
 
 
-def _camera(where, name, size, matrix, distortion, rotation, translation, model) -> Camera:
+def _camera(where, name, size, matrix, distortion, rotation, translation, model,
+            pixel_noise=None) -> Camera:
     try:
         if isinstance(size, list):     # Pose2Sim writes [1920.0, 1080.0]
             size = tuple(int(s) if isinstance(s, float) and s.is_integer() else s for s in size)
         return Camera(name, size, _array(matrix, "matrix", where),
                       _array(distortion, "distortion", where), _array(rotation, "rotation", where),
-                      _array(translation, "translation", where), model=model)
+                      _array(translation, "translation", where), model=model,
+                      pixel_noise=pixel_noise)
     except RigFileError:
         raise
     except MarkerlabError as exc:

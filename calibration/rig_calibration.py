@@ -23,17 +23,20 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from calibration.bundle import (
     WandObservations,
     board_image_points,
     bundle_adjust,
+    intrinsic_vector,
     single_view_poses,
     triangulate_linear,
 )
 from calibration.camera import Camera
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
+from calibration.view_tests import view_offsets
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -119,6 +122,10 @@ class RigCalibrationReport(CalibrationReport):
         Fewest calibration-board views shared across any split of the cameras into two groups
         (the weakest edge of the maximum spanning tree of shared views); the floor board,
         when it joins the adjustment, is not counted.
+    pixel_noise_px : dict of str to float
+        Each camera's measured image noise per pixel coordinate (its ``Camera.pixel_noise``),
+        pixels: the calibration residuals', or for a camera found out of step with the others
+        the spread of its views' offsets against the board pose the other cameras give.
     """
 
     cameras: tuple
@@ -142,6 +149,7 @@ class RigCalibrationReport(CalibrationReport):
     initial_cameras: tuple = ()
     floor_rms_px: dict = field(default_factory=dict)
     weakest_link: int = 0
+    pixel_noise_px: dict = field(default_factory=dict)
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -152,6 +160,8 @@ class RigCalibrationReport(CalibrationReport):
             lines.append(f"  {name}: RMS {self.per_camera_rms_px[name]:.3f} px over "
                          f"{self.views_per_camera[name]} views, centre ({c[0]:+.3f}, {c[1]:+.3f}, "
                          f"{c[2]:+.3f}) m"
+                         + (f", noise {self.pixel_noise_px[name]:.3f} px"
+                            if name in self.pixel_noise_px else "")
                          + (f", floor view RMS {self.floor_rms_px[name]:.3f} px"
                             if name in self.floor_rms_px else ""))
         if self.wand_frames:
@@ -300,6 +310,11 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
             image_points, board, floor_views, board if floor_board is None else floor_board, names)
     result = bundle_adjust(cams, adjusted_points, object_points,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
+    noise = _measured_noise(result, adjusted_points, object_points, n_frames,
+                            _out_of_step(result.desynchronised, names, image_points))
+    result = dataclasses.replace(result, cameras=tuple(
+        c.replace(pixel_noise=float(s) if np.isfinite(s) else None)
+        for c, s in zip(result.cameras, noise)))
     rig = CameraRig(result.cameras)
     frame, floor_rms = "first camera", {}
     if floor_views is not None:
@@ -308,7 +323,9 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     report = _report(result, names, n_frames, intrinsic_reports, image_points,
                      floor_joined=floor_views is not None)
     return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
-                                    floor_rms_px=floor_rms)
+                                    floor_rms_px=floor_rms, pixel_noise_px={
+                                        c.name: c.pixel_noise for c in rig
+                                        if c.pixel_noise is not None})
 
 
 def _detect_all(views, board, progress: bool):
@@ -421,7 +438,8 @@ def _in_floor_lab(result, image_points, names):
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
     """The rig's cameras re-expressed in a new frame given by its pose in the current one."""
     return CameraRig([Camera.from_T_cam_lab(c.name, c.size, c.matrix, c.distortion,
-                                            np.asarray(c.T_cam_lab) @ T_frame_new, model=c.model)
+                                            np.asarray(c.T_cam_lab) @ T_frame_new, model=c.model,
+                                            pixel_noise=c.pixel_noise)
                       for c in rig])
 
 
@@ -476,6 +494,57 @@ def weakest_link(views_used) -> tuple[int, list[int], list[int]]:
     return max(w, 0), sorted(group), sorted(set(range(n)) - group)
 
 
+def _out_of_step(desynchronised, names, image_points) -> list[int]:
+    """Cameras (indices) out of step with the others: at least ``DESYNC_WARN_VIEWS`` of their
+    views shared with other cameras, and ``DESYNC_WARN_SHARE`` of them, were left out as
+    desynchronised. `image_points` (C, F, P, 2) are the calibration board's detections."""
+    detected = np.isfinite(np.asarray(image_points)[..., 0]).any(axis=-1)
+    shared = (detected & (detected.sum(axis=0) >= 2)[None]).sum(axis=1)
+    off = np.zeros(len(names), int)
+    for n, _ in desynchronised:
+        off[names.index(n)] += 1
+    return [k for k in range(len(names))
+            if off[k] >= DESYNC_WARN_VIEWS and off[k] >= DESYNC_WARN_SHARE * shared[k]]
+
+
+def _measured_noise(result, image_points, object_points, n_frames: int, out_of_step) -> np.ndarray:
+    """Each camera's image noise per pixel coordinate (C,), pixels; NaN without views.
+
+    The RMS of the camera's calibration residuals over the calibration board's views used
+    (the first `n_frames` frames of `image_points` (C, F, P, 2); a floor view is left out: its
+    corners, seen at a slant, are the less precise ones), per coordinate. For a camera `out_of_step`
+    (desynchronised) the residuals of the views kept understate what its views of a moving
+    target are off by: it gets the RMS per coordinate of all its views' offsets against the
+    board pose the other cameras' views give (:func:`calibration.view_tests.view_offsets`),
+    when that is larger.
+    """
+    img = np.asarray(image_points)
+    rms = result.view_rms_px[:, :n_frames]
+    n_pts = np.where(np.isfinite(rms), np.isfinite(img[:, :n_frames, :, 0]).sum(axis=2), 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        noise = np.sqrt(np.nansum(rms ** 2 * n_pts, axis=1) / (2.0 * n_pts.sum(axis=1)))
+    if not out_of_step:
+        return noise
+    cams = result.cameras
+    ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
+    intr = np.stack([intrinsic_vector(c) for c in cams])
+    obj = np.asarray(object_points)
+    centroid = obj.mean(axis=0)
+    T = result.T_rig_board
+    posed = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    boards = np.zeros((len(T), 6))
+    boards[posed, :3] = Rotation.from_matrix(T[posed, :3, :3]).as_rotvec()
+    boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ centroid
+    use = np.isfinite(result.view_rms_px) & posed[None]
+    for k in out_of_step:
+        d = view_offsets(ext, intr, obj - centroid, img, use, boards, k)
+        if np.isfinite(d[..., 0]).any(axis=-1).sum() < DESYNC_WARN_VIEWS:
+            d = view_offsets(ext, intr, obj - centroid, img, use, boards, k, min_others=1)
+        if np.isfinite(d).any():
+            noise[k] = max(noise[k], float(np.sqrt(np.nanmean(d ** 2))))
+    return noise
+
+
 def _report(result, names, n_frames, intrinsic_reports, image_points, *,
             floor_joined: bool = False) -> RigCalibrationReport:
     cams = result.cameras
@@ -491,13 +560,13 @@ def _report(result, names, n_frames, intrinsic_reports, image_points, *,
     off = {n: 0 for n in names}
     for n, _ in result.desynchronised:
         off[n] += 1
-    for k, n in enumerate(names):
-        if off[n] >= DESYNC_WARN_VIEWS and off[n] >= DESYNC_WARN_SHARE * shared[k].sum():
-            warnings_.append(
-                f"camera {n!r}: {off[n]} of its {int(shared[k].sum())} views shared with other "
-                "cameras caught the board at another instant (desynchronised) and were left out; "
-                "its frames are not in step with the others'. Synchronise the cameras (a common "
-                "trigger, or one capture clock), or move the board slowly")
+    for k in _out_of_step(result.desynchronised, names, image_points):
+        n = names[k]
+        warnings_.append(
+            f"camera {n!r}: {off[n]} of its {int(shared[k].sum())} views shared with other "
+            "cameras caught the board at another instant (desynchronised) and were left out; "
+            "its frames are not in step with the others'. Synchronise the cameras (a common "
+            "trigger, or one capture clock), or move the board slowly")
     used = np.isfinite(result.view_rms_px)
     link, group_a, group_b = weakest_link(used)
     if link < WEAK_LINK_VIEWS and len(names) > 1 and not floor_joined:

@@ -42,6 +42,7 @@ __all__ = [
     "fit_board_poses",
     "inconsistent_views",
     "rms_outliers",
+    "view_offsets",
 ]
 
 
@@ -131,6 +132,48 @@ def _leave_one_out(ext, intr, obj_c, img, use, boards, frames):
         others = use.copy()
         others[k] = False
         yield k, test, others, fit_board_poses(ext, intr, obj_c, img, others, boards, test)
+
+
+def view_offsets(ext, intr, obj_c, img, use, boards, camera: int, *, min_others: int = 2):
+    """One camera's detections against the board poses the other cameras' views give.
+
+    A desynchronised camera catches a moving board at other instants than the rest of the
+    rig: its views are displaced against the board pose the others agree on, by offsets its
+    own calibration residuals (over the views kept) do not show. Each detected view of
+    `camera` in a frame with at least `min_others` used views of other cameras is compared
+    with the board pose fitted to those views alone (:func:`fit_board_poses`, cameras fixed),
+    whether the view was used or left out.
+
+    Parameters
+    ----------
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        The cameras' parameter vectors (module notes).
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    use : ndarray of bool, shape (C, F)
+        The views in the adjustment.
+    boards : ndarray of shape (F, 6)
+        Board poses to start the fits from (rotation vector, centroid position, metres).
+    camera : int
+        The camera tested.
+    min_others : int
+        Fewest used views of other cameras a frame needs.
+
+    Returns
+    -------
+    ndarray of shape (n_views, P, 2)
+        Detected minus predicted pixels of each tested view, pixels; NaN where unseen.
+    """
+    others = use.copy()
+    others[camera] = False
+    test = (np.isfinite(img[camera, ..., 0]).sum(axis=-1) >= 4) & (others.sum(axis=0) >= min_others)
+    if not test.any():
+        return np.zeros((0,) + img.shape[2:])
+    b = fit_board_poses(ext, intr, obj_c, img, others, boards, test)
+    idx = np.flatnonzero(test)
+    return img[camera, idx] - board_pixels(ext[camera], intr[camera], obj_c, b[idx])
 
 
 def board_pixels_jacobian(ext_c, intr_c, obj_c, boards, h: float = 1e-6):

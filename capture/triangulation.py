@@ -25,10 +25,40 @@ Method (Hartley & Zisserman 2004, ch. 12 and appendix 6; Triggs et al. 2000)
 4. **Outlier views**: with 3 or more views, a point whose worst view is off by more than
    ``outlier_threshold`` pixels has each view left out in turn (linear estimate without it);
    the view whose removal best explains the others is dropped and the point refined again,
-   repeated while the point still has an outlying view and 3 or more views.
-5. **Covariance** ``pixel_noise^2 (J^T J)^-1`` from the Jacobian of the views used at the
-   solution: the Cramér-Rao bound for Gaussian pixel noise of that standard deviation, and to
-   first order the covariance of the estimate.
+   repeated while the point still has an outlying view and 3 or more views. With cameras of
+   unequal noise, errors are compared in units of the least noisy camera's noise (a camera
+   with twice its noise may be off by twice the threshold).
+5. **Covariance** ``(sum_c J_c^T J_c / sigma_c^2)^-1`` from the Jacobian of the views used
+   at the solution, sigma_c the pixel noise of camera c: the Cramér-Rao bound for Gaussian
+   pixel noise of those standard deviations, and to first order the covariance of the estimate.
+
+Per-camera noise
+----------------
+Cameras differ: a blurred, distant or desynchronised camera's observations scatter more. Each
+view's pixel residual is then weighted by ``1 / sigma_c^2`` in the linear estimate and in
+Gauss-Newton (the maximum-likelihood estimate under independent Gaussian noise of standard
+deviation sigma_c per pixel coordinate in camera c). With equal noise the weights are all 1
+and the solution is the unweighted one. The noise comes from the cameras' calibration
+(:attr:`calibration.Camera.pixel_noise`), is given, or is estimated from the observations
+themselves (``pixel_noise="estimate"``), robustly and from **leave-one-camera-out**
+residuals: for every point seen by two or more cameras, each view is compared with the
+point the other views give (to first order, from the weighted normal equations:
+``e_c = r_c - J_c A_c^-1 g_c``, with ``A_c`` and ``g_c`` the other views' information and
+gradient, and ``S_c = J_c A_c^-1 J_c^T`` their covariance in camera c's image). ``e_c`` does
+not depend on camera c's own weight, so the estimate cannot drift toward whichever camera is
+weighted most (plain residuals shrink toward it). Under the model
+``e_c ~ N(0, sigma_c^2 I + S_c)`` and ``q = e_c^T (sigma_c^2 I + S_c)^-1 e_c`` is chi-square
+with 2 degrees of freedom; when the other views are one camera's, the point is free along
+that camera's ray and only the component of e_c across the ray's image (the epipolar line)
+is measured, with 1 degree of freedom. sigma_c is set so that the median over the camera's
+views of the chi-square distribution function of q is 1/2 (a scale that gross errors cannot
+move), then so that the mean of q / dof is 1 over the views within the chi-square quantile
+``1 - 1e-4`` at that scale (iterated): the variance of all but the gross errors, so that the
+points' covariance stays honest when the noise has heavier tails than Gaussian. Each camera's estimate depends on the
+others' (through S_c), so they are iterated together (damped); then the points are re-solved
+with them, until every camera's noise moves by less than 2 % (a few rounds). With two
+cameras only their sum is measured, and in a rig whose points are each seen by two cameras
+the split between cameras rests on the geometry and on the points seen by three.
 
 Compiled kernels (:mod:`capture.triangulation_kernels`): when every camera has a polynomial
 lens and numba is installed, steps 1-3 and 5 run as compiled loops over points (numba,
@@ -45,6 +75,7 @@ cameras in rig order, NaN = unseen; points are lab metres; NaN = not triangulate
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -56,7 +87,7 @@ from capture import triangulation_kernels as kernels
 from capture.triangulation_kernels import adjugate_solve, cofactors, polynomial_lens
 from kinematics.validation import MarkerlabError, ShapeError, check_shape
 
-__all__ = ["Triangulation", "triangulate"]
+__all__ = ["DEFAULT_PIXEL_NOISE", "ESTIMATE_MIN_VIEWS", "Triangulation", "triangulate"]
 
 # Packed order of the unique entries of a symmetric 3x3 matrix.
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -82,11 +113,14 @@ class Triangulation:
     used : ndarray of bool of shape (n_cams, ...)
         Which views were used; seen views not used were rejected as outliers.
     covariance : ndarray of shape (..., 3, 3)
-        ``pixel_noise^2 (J^T J)^-1``, square metres; NaN where `points` is NaN.
+        ``(sum_c J_c^T J_c / pixel_noise[c]^2)^-1`` over the views used, square metres; NaN
+        where `points` is NaN.
     view_error : ndarray of shape (n_cams, ...)
         Pixel error of every seen view at the final point (used or not), pixels; NaN if unseen.
-    pixel_noise : float
-        The pixel standard deviation the covariance assumes, pixels.
+    pixel_noise : ndarray of shape (n_cams,)
+        The standard deviation of each camera's pixel noise (per coordinate) that weighted the
+        solution and that the covariance assumes, pixels, in rig order (estimated with
+        ``pixel_noise="estimate"``).
     """
 
     points: np.ndarray
@@ -95,10 +129,11 @@ class Triangulation:
     used: np.ndarray
     covariance: np.ndarray
     view_error: np.ndarray
-    pixel_noise: float
+    pixel_noise: np.ndarray
 
     def __post_init__(self):
-        for name in ("points", "reprojection_error", "n_cameras", "used", "covariance", "view_error"):
+        for name in ("points", "reprojection_error", "n_cameras", "used", "covariance",
+                     "view_error", "pixel_noise"):
             getattr(self, name).setflags(write=False)
 
     @property
@@ -107,25 +142,46 @@ class Triangulation:
         return np.sqrt(np.trace(self.covariance, axis1=-2, axis2=-1))
 
 
+#: Pixel noise (standard deviation per coordinate, pixels) of a camera that has no measured
+#: noise (a calibration file written by another tool).
+DEFAULT_PIXEL_NOISE = 0.5
+#: ``pixel_noise="estimate"``: fewest leave-one-camera-out views a camera needs for its noise
+#: to be estimated (else it keeps its prior noise), the relative change below which the
+#: estimate has settled, the rounds of estimate and re-solve at most, the damped iterations of
+#: one estimate at most, the points sampled at most (evenly spread over the observations),
+#: and the smallest noise returned (pixels).
+ESTIMATE_MIN_VIEWS = 10
+_ESTIMATE_RTOL = 0.02
+_ESTIMATE_ROUNDS = 5
+_ESTIMATE_INNER = 100
+_ESTIMATE_MAX_POINTS = 50_000
+_ESTIMATE_FLOOR_PX = 1e-3
+#: Tail probability beyond which a view's left-out residual counts as a gross error (left out
+#: of the noise estimate; 3.9 sigma for one coordinate).
+_ESTIMATE_TRIM = 1e-4
+
+
 @dataclass(frozen=True)
 class _Options:
-    """The options of :func:`triangulate` (documented there), checked."""
+    """The options of :func:`triangulate` (documented there), checked; `pixel_noise` is the
+    noise of each camera (pixels, rig order), `estimate` whether it is to be re-estimated."""
 
     min_cameras: int
     outlier_threshold: float | None
     max_iter: int
     tol_px: float
     undistort_tol_px: float
-    pixel_noise: float
+    pixel_noise: tuple
     backend: str
+    estimate: bool = False
 
     def __post_init__(self):
         n, noise, thr, tol, it = (self.min_cameras, self.pixel_noise, self.outlier_threshold,
                                   self.tol_px, self.max_iter)
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 2:
             raise MarkerlabError(f"Expected `min_cameras` to be an integer >= 2, got {n!r}.")
-        if not (np.isfinite(noise) and noise > 0):
-            raise MarkerlabError(f"Expected `pixel_noise` > 0 pixels, got {noise!r}.")
+        if not all(np.isfinite(s) and s > 0 for s in noise):
+            raise MarkerlabError(f"Expected `pixel_noise` > 0 pixels, got {list(noise)!r}.")
         if thr is not None and not thr > 0:
             raise MarkerlabError(f"Expected `outlier_threshold` > 0 pixels or None, got {thr!r}.")
         if not tol > 0:
@@ -138,14 +194,43 @@ class _Options:
 
     @property
     def variance(self) -> float:
-        """``pixel_noise^2``, pixels^2: the covariance is ``variance (J^T J)^-1``."""
-        return self.pixel_noise ** 2
+        """The smallest camera variance ``min(pixel_noise)^2``, pixels^2: the covariance is
+        ``variance (sum_c weight_c J_c^T J_c)^-1``."""
+        return min(self.pixel_noise) ** 2
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Each camera's weight ``variance / pixel_noise^2`` (n_cams,), rig order: 1 for the
+        least noisy camera, and for every camera when their noise is equal."""
+        return self.variance / np.square(self.pixel_noise)
 
 
 _BACKENDS = ("auto", "compiled", "numpy")
 
 
-def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise: float = 0.5,
+def _noise_option(rig: CameraRig, pixel_noise) -> tuple[tuple, bool]:
+    """The `pixel_noise` argument of :func:`triangulate` as (noise per camera, estimate)."""
+    estimate = isinstance(pixel_noise, str)
+    if estimate and pixel_noise != "estimate":
+        raise MarkerlabError(f"Expected `pixel_noise` to be a number of pixels, one per camera, "
+                             f"None or \"estimate\", got {pixel_noise!r}.")
+    if pixel_noise is None or estimate:
+        return tuple(DEFAULT_PIXEL_NOISE if c.pixel_noise is None else c.pixel_noise
+                     for c in rig), estimate
+    try:
+        noise = np.asarray(pixel_noise, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MarkerlabError(f"Expected `pixel_noise` to be a number of pixels, one per camera, "
+                             f"None or \"estimate\", got {pixel_noise!r}.") from None
+    if noise.ndim == 0:
+        noise = np.full(len(rig), float(noise))
+    if noise.shape != (len(rig),):
+        raise MarkerlabError(f"Expected `pixel_noise` to be one number or one per camera "
+                             f"({len(rig)}: {list(rig.names)}), got shape {noise.shape}.")
+    return tuple(float(s) for s in noise), False
+
+
+def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise=None,
                 outlier_threshold: float | None = 10.0, max_iter: int = 10, tol_px: float = 1e-3,
                 undistort_tol_px: float = 0.01, backend: str = "auto") -> Triangulation:
     """Triangulate distorted pixel observations from a calibrated rig.
@@ -159,16 +244,25 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         e.g. ``(n_cams, n_frames, n_markers, 2)``. NaN (either coordinate) = unseen.
     min_cameras : int
         Fewest views a point needs (at least 2); points with fewer are NaN.
-    pixel_noise : float
-        Standard deviation of the observation noise, pixels, for the covariance.
+    pixel_noise : None, float, array_like of shape (n_cams,), or "estimate"
+        Standard deviation of each camera's pixel noise per coordinate, pixels: it weights
+        each view (``1 / pixel_noise^2``) and sets the covariance. None: each camera's
+        measured :attr:`~calibration.Camera.pixel_noise`, and ``DEFAULT_PIXEL_NOISE`` (0.5 px)
+        for a camera without one (a calibration file written by another tool). A number: the
+        same for every camera. ``"estimate"``: estimated from these observations, starting
+        from the values None gives, by leave-one-camera-out residuals of the points seen by
+        two or more cameras (module notes); a camera with fewer than ``ESTIMATE_MIN_VIEWS``
+        such views keeps its starting value, with a warning naming it.
     outlier_threshold : float or None
-        A view whose pixel error exceeds this (pixels) is rejected when the point has 3 or
-        more views; None keeps every view.
+        A view whose pixel error exceeds this (pixels; for a camera of noise sigma_c,
+        ``outlier_threshold * sigma_c / min(pixel_noise)``) is rejected when the point has 3
+        or more views; None keeps every view.
     max_iter : int
         Gauss-Newton iterations at most.
     tol_px : float
         Gauss-Newton stops for a point once its update moves the reprojections by less than
-        this, pixels (``sqrt(delta^T J^T J delta)``: a tolerance in units of the measurement,
+        this, pixels of the least noisy camera (``sqrt(delta^T J^T W J delta)`` with the
+        cameras' weights W, 1 for the least noisy: a tolerance in units of the measurement,
         so equally strict for well and poorly conditioned points). The update is applied and
         the iteration contracts, so the default 1e-3 px leaves the point within 1e-3 standard
         deviations of full convergence (nanometres with four or more views).
@@ -207,22 +301,34 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         raise ShapeError(f"Expected `observations` to have shape (n_cams, ..., 2) with n_cams = "
                          f"{n_cams} (the rig's cameras {list(rig.names)}), got {obs.shape}. "
                          "Put the camera axis first, in rig order.")
+    noise, estimate = _noise_option(rig, pixel_noise)
     options = _Options(min_cameras, outlier_threshold, max_iter, tol_px, undistort_tol_px,
-                       pixel_noise, backend)
+                       noise, backend, estimate)
 
     batch = obs.shape[1:-1]
     flat = obs.reshape(n_cams, -1, 2)
     n = flat.shape[1]
-    points = np.empty((n, 3))
-    rms = np.empty(n)
-    used = np.empty((n_cams, n), dtype=bool)
-    cov = np.empty((n, 3, 3))
-    view_err = np.empty((n_cams, n))
     solver = _Solver(rig, options)
     if solver.compiled:
         flat = np.ascontiguousarray(flat, dtype=np.float64)
-    for start in range(0, n, _BLOCK):
-        solver.solve(flat, start, min(start + _BLOCK, n), points, rms, used, cov, view_err)
+    out = _solve_all(solver, flat)
+    if estimate:
+        warned = set()
+        for _ in range(_ESTIMATE_ROUNDS):
+            new, few = _estimated_noise(rig, flat, out, np.array(options.pixel_noise))
+            for c in few - warned:
+                warnings.warn(
+                    f"Camera {rig.names[c]!r}: fewer than {ESTIMATE_MIN_VIEWS} of its views are "
+                    f"of points seen by 2 or more cameras, too few to estimate its pixel noise; "
+                    f"{options.pixel_noise[c]:.3g} px (its calibrated value, or the default) is "
+                    "kept.", stacklevel=2)
+            warned |= few
+            if np.allclose(new, options.pixel_noise, rtol=_ESTIMATE_RTOL, atol=0.0):
+                break
+            options = dataclasses.replace(options, pixel_noise=tuple(float(s) for s in new))
+            solver = _Solver(rig, options)
+            out = _solve_all(solver, flat)
+    points, rms, used, cov, view_err = out
 
     if solver.unconverged:
         warnings.warn(f"{solver.unconverged} of {n} points still moved by more than tol_px = "
@@ -237,8 +343,181 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         used=used.reshape((n_cams,) + batch),
         covariance=cov.reshape(batch + (3, 3)),
         view_error=view_err.reshape((n_cams,) + batch),
-        pixel_noise=float(pixel_noise),
+        pixel_noise=np.array(options.pixel_noise),
     )
+
+
+def _solve_all(solver: _Solver, flat: np.ndarray):
+    """Points (n, 3), rms (n,), used (C, n), covariance (n, 3, 3) and view errors (C, n) of
+    the observations `flat` (C, n, 2), block by block."""
+    n_cams, n = flat.shape[:2]
+    points = np.empty((n, 3))
+    rms = np.empty(n)
+    used = np.empty((n_cams, n), dtype=bool)
+    cov = np.empty((n, 3, 3))
+    view_err = np.empty((n_cams, n))
+    for start in range(0, n, _BLOCK):
+        solver.solve(flat, start, min(start + _BLOCK, n), points, rms, used, cov, view_err)
+    return points, rms, used, cov, view_err
+
+
+def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray):
+    """Each camera's pixel noise (C,) from the leave-one-camera-out residuals of the points
+    seen by two or more cameras (module notes), and the set of cameras with too few such
+    views (they keep `noise`).
+
+    `flat` (C, n, 2) are the observations, `solved` what :func:`_solve_all` made of them, and
+    `noise` (C,) the starting values, pixels. The residuals and Jacobians are taken at the
+    solved points; the point each camera's view is left out of is, to first order, the
+    solved point plus the weighted least-squares step of the other views. Each camera's
+    noise depends on the others' (their uncertainty, projected into its image, explains part
+    of its residuals), so the medians are iterated, damped (the mean of the old and new
+    variances), until they move by less than 0.1 %; then one factor scales them all
+    (:func:`_variance_factor`).
+    """
+    points, _, used, _, _ = solved
+    C = len(rig)
+    sel = np.flatnonzero((used.sum(axis=0) >= 2) & np.all(np.isfinite(points), axis=1))
+    if sel.size > _ESTIMATE_MAX_POINTS:
+        sel = sel[np.linspace(0, sel.size - 1, _ESTIMATE_MAX_POINTS).astype(np.intp)]
+    P = points[sel]
+    r = np.empty((C, sel.size, 2))
+    J = np.empty((C, sel.size, 2, 3))
+    for c, cam in enumerate(rig):                          # loop over cameras
+        px, J[c] = cam.project(P, return_jacobian=True)
+        r[c] = px - flat[c, sel]
+    ok = used[:, sel] & np.all(np.isfinite(r), axis=-1) & np.all(np.isfinite(J), axis=(-2, -1))
+    ok &= ok.sum(axis=0) >= 2
+    r = np.where(ok[..., None], r, 0.0)
+    J = np.where(ok[..., None, None], J, 0.0)
+    JtJ = np.einsum("cmki,cmkj->cmij", J, J)               # (C, m, 3, 3)
+    Jtr = np.einsum("cmki,cmk->cmi", J, r)                 # (C, m, 3)
+    # each camera's views of points seen by three or more cameras, where it has enough of them
+    # (their left-out residuals measure it in both image directions); else of points seen by
+    # two or more (with two, one direction only, and shared with the other camera)
+    three = ok & (ok.sum(axis=0) >= 3)
+    rows = [np.flatnonzero(three[c] if three[c].sum() >= ESTIMATE_MIN_VIEWS else ok[c])
+            for c in range(C)]
+    few = {c for c in range(C) if rows[c].size < ESTIMATE_MIN_VIEWS}
+    var = np.square(np.asarray(noise, dtype=np.float64))
+    for _ in range(_ESTIMATE_INNER):
+        w = 1.0 / var
+        A = np.einsum("c,cmij->mij", w, JtJ)
+        g = np.einsum("c,cmi->mi", w, Jtr)
+        new = var.copy()
+        for c in range(C):
+            if c in few:
+                continue
+            stats = _left_out(A, g, w[c], JtJ[c, rows[c]], Jtr[c, rows[c]], J[c, rows[c]],
+                              r[c, rows[c]], rows[c])
+            if stats is None:
+                few.add(c)
+                continue
+            new[c] = _median_scale(*stats) ** 2
+        new = 0.5 * (var + new)
+        settled = np.allclose(np.sqrt(new), np.sqrt(var), rtol=1e-3, atol=0.0)
+        var = new
+        if settled:
+            break
+    # the median sets the cameras' relative noise; one factor for all sets its scale (the
+    # views' mean q / dof, gross errors left out), so that the covariance is honest when the
+    # noise has heavier tails than Gaussian
+    w = 1.0 / var
+    A = np.einsum("c,cmij->mij", w, JtJ)
+    g = np.einsum("c,cmi->mi", w, Jtr)
+    stats = [None if c in few else _left_out(A, g, w[c], JtJ[c, rows[c]], Jtr[c, rows[c]],
+                                              J[c, rows[c]], r[c, rows[c]], rows[c])
+             for c in range(C)]
+    estimated = [c for c in range(C) if stats[c] is not None]
+    var[estimated] *= _variance_factor(stats, var)
+    out = np.sqrt(var)
+    out[list(few)] = np.asarray(noise)[list(few)]
+    return out, few
+
+
+def _left_out(A, g, w_c, JtJ_c, Jtr_c, J_c, r_c, k):
+    """One camera's views k of points seen by two or more cameras against the points the
+    other views give: (lam, f2, dof) for :func:`_median_scale`, or None if fewer than
+    ``ESTIMATE_MIN_VIEWS`` views are usable.
+
+    With the others' information ``A_c`` (from `A` (m, 3, 3), `g` (m, 3) of every view, less
+    the camera's own ``w_c J_c^T J_c``), the left-out residual is ``e = r_c - J_c A_c^-1 g_c``
+    and ``S = J_c A_c^-1 J_c^T`` the others' covariance in its image. A point whose other
+    views are one camera's is free along that camera's ray: only the component of e across
+    the ray's image (the epipolar line) is measured, with 1 degree of freedom.
+    """
+    Ac = A[k] - w_c * JtJ_c
+    gc = g[k] - w_c * Jtr_c
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        vals, vecs = np.linalg.eigh(Ac)                    # ascending
+        null = vals < 1e-9 * vals[:, -1:]
+        inv = np.where(null, 0.0, 1.0 / vals)
+        Ainv = np.einsum("kij,kj,klj->kil", vecs, inv, vecs)
+        e = r_c - np.einsum("kij,kj->ki", J_c, np.einsum("kij,kj->ki", Ainv, gc))
+        S = J_c @ Ainv @ np.swapaxes(J_c, 1, 2)
+        lam, V = np.linalg.eigh(S)
+        f2 = np.square(np.einsum("kji,kj->ki", V, e))
+        # one null direction (two views): the image direction across the ray's image
+        m = np.einsum("kij,kj->ki", J_c, vecs[:, :, 0])
+        n = np.stack([-m[:, 1], m[:, 0]], axis=1) / np.linalg.norm(m, axis=1, keepdims=True)
+        one = null.sum(axis=1) == 1
+        f2[one] = np.stack([np.einsum("ki,ki->k", n, e)[one] ** 2, np.zeros(one.sum())], axis=1)
+        lam[one] = np.stack([np.einsum("ki,kij,kj->k", n, S, n)[one], np.ones(one.sum())], axis=1)
+    dof = np.where(one, 1, 2)
+    good = (null.sum(axis=1) <= 1) & np.all(np.isfinite(f2), axis=1) & np.all(np.isfinite(lam),
+                                                                             axis=1)
+    if np.count_nonzero(good) < ESTIMATE_MIN_VIEWS:
+        return None
+    return np.maximum(lam[good], 0.0), f2[good], dof[good]
+
+
+def _median_scale(lam: np.ndarray, f2: np.ndarray, dof: np.ndarray) -> float:
+    """sigma (pixels) such that the median over k of ``F_dof(sum_j f2_kj / (sigma^2 +
+    lam_kj))`` is 1/2, F_d the chi-square distribution function with d (1 or 2) degrees of
+    freedom: each view's squared left-out residual f2 (k, 2) along the eigenvectors of the
+    others' covariance in its image, of eigenvalues lam (k, 2). At least
+    ``_ESTIMATE_FLOOR_PX``."""
+    from scipy.optimize import brentq
+    from scipy.special import erf
+
+    two = dof == 2
+
+    def excess(log_s2):
+        q = np.sum(f2 / (np.exp(log_s2) + lam), axis=1)
+        F = np.where(two, -np.expm1(-0.5 * q), erf(np.sqrt(0.5 * q)))
+        return float(np.median(F)) - 0.5
+
+    lo = 2.0 * math.log(_ESTIMATE_FLOOR_PX)
+    if excess(lo) <= 0.0:          # the others' uncertainty alone explains the residuals
+        return _ESTIMATE_FLOOR_PX
+    hi = math.log(max(float(np.median(np.sum(f2, axis=1))), 1e-12)) + 2.0
+    while excess(hi) > 0.0:
+        hi += 2.0
+    return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-6)))
+
+
+def _variance_factor(stats, var: np.ndarray) -> float:
+    """The factor k^2 by which every camera's variance `var` (C,) is to be scaled so that the
+    views' ``q / dof`` average 1 over all cameras, leaving out the views beyond the chi-square
+    quantile ``1 - _ESTIMATE_TRIM`` (gross errors), iterated; `stats` are each camera's
+    (lam, f2, dof) at `var` (None for a camera not estimated). Scaling every variance by k^2
+    scales each q by 1 / k^2 (the others' covariance scales with them)."""
+    from scipy.stats import chi2
+
+    q = np.concatenate([np.sum(st[1] / (v + st[0]), axis=1)
+                        for st, v in zip(stats, var) if st is not None])
+    dof = np.concatenate([st[2] for st in stats if st is not None])
+    if q.size == 0:
+        return 1.0
+    bound = chi2.isf(_ESTIMATE_TRIM, dof)
+    k2, kept = 1.0, None
+    for _ in range(50):
+        keep = q <= k2 * bound
+        if kept is not None and np.array_equal(keep, kept):
+            break
+        kept = keep
+        k2 = float(np.sum(q[keep]) / np.sum(dof[keep]))
+    return k2
 
 
 def _solve_sym3(h, g):
@@ -296,7 +575,11 @@ class _Solver:
         self.max_iter = options.max_iter
         self.tol = options.tol_px
         self.undistort_tol_px = options.undistort_tol_px
-        self.variance = options.variance  # pixel_noise^2: covariance = variance (J^T J)^-1
+        # covariance = variance (J^T W J)^-1, W the cameras' weights variance / pixel_noise^2
+        self.variance = options.variance
+        weights = options.weights[order]                  # internal camera order
+        self.weighted = bool(np.any(weights != 1.0))
+        self.cam_weight = weights[:, None]                # (C, 1)
         self.unconverged = 0          # points still moving by more than tol_px after max_iter
         self._buffers = {}
         self.cx = np.array([c.matrix[0, 2] for c in self.cameras])[:, None]   # (C, 1)
@@ -343,7 +626,10 @@ class _Solver:
             blocks.append(np.stack([np.concatenate([m[iu], -v]) for m, v in zip(mats, vecs)]))
             focal2.append(0.5 * (cam.matrix[0, 0] ** 2 + cam.matrix[1, 1] ** 2))
         self.blocks_t = np.ascontiguousarray(np.concatenate(blocks).T)   # (9, 4 n_cams)
+        # linear weights: f^2 (pixel-like algebraic error) times the camera's weight
         self.focal2 = np.array(focal2)[:, None]                          # (n_cams, 1)
+        if self.weighted:
+            self.focal2 = self.focal2 * self.cam_weight
         self.R3 = np.stack([c.rotation_matrix[2] for c in self.cameras])  # (n_cams, 3)
         self.t3 = np.array([c.translation[2] for c in self.cameras])[:, None]
         # Compiled kernels when every camera has a polynomial lens.
@@ -352,6 +638,8 @@ class _Solver:
             raise MarkerlabError(_not_compiled_message(cams, lens))
         if self.compiled:
             self.cp, self.grid, self.nodes = kernels.camera_constants(self.cameras)
+            if self.weighted:
+                self.cp = kernels.weighted_constants(self.cp, weights)
 
     # ---------------------------------------------------------------- linear
     def _linear(self, xs, ys, w):
@@ -503,16 +791,22 @@ class _Solver:
             Jv += np.multiply(a1v, b, out=tmp)
 
     # ---------------------------------------------------------------- refinement
-    @staticmethod
-    def _normal_equations(J, r):
-        """Packed ``J^T J`` (6, m) and ``J^T r`` (3, m), summed over views and pixel axes."""
+    def _normal_equations(self, J, r):
+        """Packed ``J^T W J`` (6, m) and ``J^T W r`` (3, m), summed over views and pixel axes,
+        W the cameras' weights (J (3, 2, C, m), r (2, C, m))."""
         m = r.shape[-1]
         Jf = J.reshape(3, -1, m)
+        if self.weighted:
+            WJ = J * self.cam_weight
+            r = r * self.cam_weight
+        else:
+            WJ = J
+        WJf = WJ.reshape(3, -1, m)
         rf = r.reshape(-1, m)
         h = np.empty((6, m))
         g = np.empty((3, m))
         for q, (a, b) in enumerate(_PAIRS):
-            np.einsum("km,km->m", Jf[a], Jf[b], out=h[q])
+            np.einsum("km,km->m", Jf[a], WJf[b], out=h[q])
         for k in range(3):
             np.einsum("km,km->m", Jf[k], rf, out=g[k])
         return h, g
@@ -550,7 +844,8 @@ class _Solver:
             else:
                 h, g = self._normal_equations(np.where(ok, J, 0.0), np.where(ok, r, 0.0))
             d = np.stack(_solve_sym3(h, g))
-            # size of the update in pixels: |J d| over the used views = sqrt(d . J^T J d)
+            # size of the update in pixels (of the least noisy camera): |W^1/2 J d| over the
+            # used views = sqrt(d . J^T W J d)
             step = np.sqrt(np.abs(np.einsum("im,im->m", d, g)))
             done = step <= self.tol
             bad = ~np.isfinite(step)
@@ -710,14 +1005,15 @@ class _Solver:
 
     def _reject(self, X, err2, hess, conv, views, xs, ys, used):
         """Drop, one at a time, the view whose removal best explains the others, for points
-        with 3+ views whose worst view is off by more than the threshold. `views` are the
+        with 3+ views whose worst view is off by more than the threshold (errors in pixels of
+        the least noisy camera: each view's squared error times its camera's weight). `views` are the
         observations as the refinement takes them: (ouc, ovc) (C, n) each, or (obs,) (C, n, 2)
         for the compiled kernels."""
         thr2 = self.threshold ** 2
         C = len(self.cameras)
         for _ in range(C - 2):
             # a used view that projects to NaN (behind the camera) counts as outlying
-            outlying = used & ~(err2 <= thr2)
+            outlying = used & ~(err2 * self.cam_weight <= thr2)
             if not outlying.any():              # the common case: one cheap pass, no work
                 break
             flagged = np.flatnonzero(outlying.any(axis=0) & (used.sum(axis=0) >= 3))
@@ -733,6 +1029,8 @@ class _Solver:
                 keep = u_f.copy()
                 keep[c] = False
                 e = self._linear_errors(xs_f, ys_f, np.where(keep, w, 0.0), views_f)
+                if self.weighted:
+                    e = e * self.cam_weight
                 e = np.where(keep, np.where(np.isnan(e), np.inf, e), 0.0)
                 score[c] = np.where(u_f[c], e.max(axis=0), np.inf)
             drop = np.argmin(score, axis=0)

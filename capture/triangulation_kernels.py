@@ -14,8 +14,9 @@ The kernels read the cameras as rows of :func:`camera_constants` (columns named 
 ``_C*`` constants below) and write into arrays the caller allocates: points (3, m),
 per-view quantities (C, m) and packed symmetric 3x3 matrices (6, m) (entries 00, 01, 02,
 11, 12, 22), as the array code stores them. Observations are distorted pixels
-``(C, n, 2)``, NaN = unseen. Each view's residual is unweighted, in pixels; the covariance
-is ``scale (J^T J)^-1`` with ``scale`` the pixel noise variance.
+``(C, n, 2)``, NaN = unseen. Each view's residual is in pixels, weighted in the sums by its
+camera's weight ``w = variance / pixel_noise^2`` (1 for every camera when their noise is
+equal); the covariance is ``scale (J^T W J)^-1`` with ``scale`` that variance.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ __all__ = [
     "refine",
     "solve",
     "undistort",
+    "weighted_constants",
 ]
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -82,10 +84,11 @@ def adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2):
 
 
 # Columns of the per-camera parameter rows (C, _NPAR) the kernels read: R row-major, t, fx,
-# fy, cx, cy, k1, k2, k3, p1, p2 and the linear weight f^2.
-_CR, _CT, _CFX, _CFY, _CCX, _CCY, _CK1, _CK2, _CK3, _CP1, _CP2, _CF2 = (0, 9, 12, 13, 14, 15, 16,
-                                                                       17, 18, 19, 20, 21)
-_NPAR = 22
+# fy, cx, cy, k1, k2, k3, p1, p2, the linear weight f^2 w and the camera's weight w of its
+# pixel residuals (1 unless weighted_constants sets it).
+_CR, _CT, _CFX, _CFY, _CCX, _CCY, _CK1, _CK2, _CK3, _CP1, _CP2, _CF2, _CW = (
+    0, 9, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22)
+_NPAR = 23
 # Columns of the per-camera undistortion grid rows (C, _NGRID): first node (u, v), 1 / spacing,
 # nodes along u and v, offset of the camera's nodes in the concatenated (N, 2) grid, and
 # whether the lens distorts at all (0/1).
@@ -114,6 +117,7 @@ def camera_constants(cameras):
         cp[c, [_CFX, _CFY, _CCX, _CCY]] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         cp[c, [_CK1, _CK2, _CK3, _CP1, _CP2]] = k1, k2, k3, p1, p2
         cp[c, _CF2] = 0.5 * (K[0, 0] ** 2 + K[1, 1] ** 2)
+        cp[c, _CW] = 1.0
         if any((k1, k2, k3, p1, p2)):
             # Camera.undistort_rows starts Newton from this grid of exact inverses (cached
             # on the camera); the kernel starts from the same one.
@@ -131,6 +135,17 @@ def camera_constants(cameras):
 
 # Constants of the kernels for recent camera lists (camera_constants).
 _CONSTANTS = {}
+
+
+def weighted_constants(cp, weights):
+    """A copy of the camera rows `cp` (:func:`camera_constants`) whose cameras' pixel residuals
+    are weighted by `weights` (C,) in the Gauss-Newton sums and in the linear estimate
+    (``variance / pixel_noise^2`` of each camera)."""
+    out = np.array(cp, dtype=np.float64, copy=True)
+    w = np.asarray(weights, dtype=np.float64)
+    out[:, _CF2] *= w
+    out[:, _CW] = w
+    return out
 
 
 def _lens_source(cp, c):
@@ -244,18 +259,19 @@ def _gauss_newton_point_source(j, X0, X1, X2, obs, j0, used, cp, max_iter, tol, 
             rj[c, 7] = b2
             rj[c, 8] = e2
             if used[c, j] and np.isfinite(e2):
-                h00 += a0 * a0 + b0 * b0
-                h01 += a0 * a1 + b0 * b1
-                h02 += a0 * a2 + b0 * b2
-                h11 += a1 * a1 + b1 * b1
-                h12 += a1 * a2 + b1 * b2
-                h22 += a2 * a2 + b2 * b2
-                g0 += a0 * ru + b0 * rv
-                g1 += a1 * ru + b1 * rv
-                g2 += a2 * ru + b2 * rv
+                wc = cp[c, _CW]
+                h00 += wc * (a0 * a0 + b0 * b0)
+                h01 += wc * (a0 * a1 + b0 * b1)
+                h02 += wc * (a0 * a2 + b0 * b2)
+                h11 += wc * (a1 * a1 + b1 * b1)
+                h12 += wc * (a1 * a2 + b1 * b2)
+                h22 += wc * (a2 * a2 + b2 * b2)
+                g0 += wc * (a0 * ru + b0 * rv)
+                g1 += wc * (a1 * ru + b1 * rv)
+                g2 += wc * (a2 * ru + b2 * rv)
         c00, c01, c02, c11, c12, c22, det = _cofactors(h00, h01, h02, h11, h12, h22)
         d0, d1, d2 = _adjugate_solve(c00, c01, c02, c11, c12, c22, det, g0, g1, g2)
-        # size of the update in pixels, |J d| = sqrt(d . J^T J d) = sqrt(d . g)
+        # size of the update in pixels, |W^1/2 J d| = sqrt(d . J^T W J d) = sqrt(d . g)
         step2 = np.abs(d0 * g0 + d1 * g1 + d2 * g2)
         if not np.isfinite(step2):
             X0 = X1 = X2 = np.nan
@@ -384,7 +400,8 @@ def _solve_source(obs, j0, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
     """_Solver.solve's two-pass linear estimate and Gauss-Newton of every point of
     obs[:, j0:j0 + m] (undistorted: xs, ys, valid (C, m)), into X (3, m),
     used (C, m), err2 (C, m), hess (6, m), conv (m,). Returns the number of points with 3 or
-    more views of which one is off by more than sqrt(thr2) pixels (not counted if thr2 < 0)."""
+    more views of which one is off by more than sqrt(thr2) pixels of the least noisy camera
+    (squared error times the camera's weight; not counted if thr2 < 0)."""
     C, m = xs.shape
     rj = np.empty((C, 9))
     none = np.empty((0, 0))
@@ -413,7 +430,7 @@ def _solve_source(obs, j0, xs, ys, valid, cp, min_cameras, max_iter, tol, thr2,
         X[2, j] = X2
         if thr2 >= 0 and count >= 3:
             for c in range(C):
-                if used[c, j] and not err2[c, j] <= thr2:
+                if used[c, j] and not err2[c, j] * cp[c, _CW] <= thr2:
                     flagged += 1
                     break
     return flagged

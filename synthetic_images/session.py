@@ -73,6 +73,9 @@ from synthetic_images.truth import (
 
 __all__ = ["SessionError", "SessionSpec", "make_session"]
 
+#: Sensor noise (grey levels) of the cameras a per-camera `noise` mapping does not name: the
+#: default of SessionSpec.noise.
+_DEFAULT_NOISE = 2.0
 #: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
 #: the walk is slower, at least 0.8 m/s, and shorter).
 WALK_LENGTH = 2.0
@@ -103,8 +106,9 @@ class SessionSpec:
         Frame rate, frames per second.
     seed : int
         Seeds the rig's variations, the board motion and the sensor noise.
-    noise : float
-        Gaussian sensor noise, grey levels (0 = none).
+    noise : float or mapping of str to float
+        Gaussian sensor noise, grey levels (0 = none); a mapping gives it per camera name
+        (``{"cam_02": 8.0}``), the cameras it does not name keeping the default 2.0.
     blur : float
         Defocus, Gaussian sigma in pixels (0 = none).
     motion_blur : int
@@ -137,7 +141,7 @@ class SessionSpec:
     calibration_duration: float = 30.0
     rate: float = 50.0
     seed: int = 0
-    noise: float = 2.0
+    noise: float = _DEFAULT_NOISE          # or a dict {camera name: grey levels}
     blur: float = 0.6
     motion_blur: int = 0
     exposure: float = 0.008
@@ -160,7 +164,8 @@ class SessionSpec:
             (int(self.static_frames) >= 1, "static_frames", ">= 1"),
             (int(self.calibration_frames) >= 1, "calibration_frames", ">= 1"),
             (float(self.rate) > 0, "rate", "> 0 frames per second"),
-            (float(self.noise) >= 0, "noise", ">= 0 grey levels"),
+            (all(float(v) >= 0 for v in (self.noise.values() if isinstance(self.noise, dict)
+                                         else [self.noise])), "noise", ">= 0 grey levels"),
             (float(self.blur) >= 0, "blur", ">= 0 px"),
             (int(self.motion_blur) >= 0, "motion_blur", ">= 0 sub-frames"),
             (self.markers in ("aruco", "colour"), "markers", "'aruco' or 'colour'"),
@@ -202,6 +207,12 @@ class SessionSpec:
         stride = 1.05 + 0.5 * (1.4 - speed)
         return Subject(height=self.height, speed=speed, start=(c[0] - distance / 2, c[1]),
                        stride_time=stride, phase=0.05)
+
+    def camera_noise(self, name: str) -> float:
+        """The sensor noise of the camera called `name`, grey levels."""
+        if isinstance(self.noise, dict):
+            return float(self.noise.get(name, _DEFAULT_NOISE))
+        return self.noise
 
     def rig(self) -> list[Camera]:
         return default_rig(self.cameras, self.size, seed=self.seed, floor_board=self.floor_board)
@@ -339,7 +350,7 @@ def _render_camera(args) -> str:
 
     def finished(img, video, frame):
         rng = np.random.default_rng([spec.seed, video, k, frame])
-        return finish(img, rng=rng, noise=spec.noise, blur=spec.blur)
+        return finish(img, rng=rng, noise=spec.camera_noise(cam.name), blur=spec.blur)
 
     # floor board still
     img = renderer.render([board_plane(spec.floor_board, floor_board_pose())])
@@ -477,7 +488,9 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
         calibration_board=spec.calibration_board.as_dict(), floor_board=spec.floor_board.as_dict(),
         markers=markers, trials=trials, static_trial="static",
         model="default" if model is None else str(model),
-        synthetic={"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
+        synthetic={"seed": spec.seed, "blur": spec.blur,
+                   # session.toml's noise is one number (per-camera noise is not recorded)
+                   **({} if isinstance(spec.noise, dict) else {"noise": spec.noise}),
                    "motion_blur": spec.motion_blur, "supersample": spec.supersample,
                    "height": spec.height, "calibration_duration": spec.calibration_duration,
                    "truth": "truth"})

@@ -15,6 +15,17 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _noise(text: str):
+    """``SIGMA`` (every camera) or ``NAME=SIGMA[,NAME=SIGMA...]`` (those cameras) -> float or dict."""
+    try:
+        if "=" not in text:
+            return float(text)
+        return {k.strip(): float(v) for k, v in (item.split("=") for item in text.split(","))}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected grey levels such as 2.0, or camera=levels such "
+                                         f"as cam_02=8, got {text!r}") from None
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from synthetic_images.session import make_session
 
@@ -46,8 +57,9 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
                    help="frames of calibration footage (60)")
     p.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH", help="image size (1280x720)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (0)")
-    p.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
-                   help="sensor noise, grey levels (2.0; 0 for clean images)")
+    p.add_argument("--noise", type=_noise, default=2.0, metavar="SIGMA",
+                   help="sensor noise, grey levels (2.0; 0 for clean images); NAME=SIGMA[,...] "
+                        "sets it per camera (e.g. cam_02=8), the others keeping 2.0")
     p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
     p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
                    help="landmark markers: ArUco tags or coloured spheres (aruco)")

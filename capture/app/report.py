@@ -121,11 +121,13 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
                  _num(v.get("mean_cameras"), 1)] for lab, v in per.items() if not _CORNER.search(lab)]
         reproj = m.get("reprojection", {})
         rrow = [[html.escape(cam), _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
-                 _num(v.get("observations"), 0)] for cam, v in reproj.items()]
+                 _num(v.get("noise_px"), 3), _num(v.get("observations"), 0)]
+                for cam, v in reproj.items()]
         details.append(
             f"<h3>{html.escape(trial)}</h3>"
             + _image(out / trial / "marker_quality.png", f"{trial} residuals and gaps")
-            + (_table(["camera", "RMS (px)", "median (px)", "observations"], rrow, css="reprojection")
+            + (_table(["camera", "RMS (px)", "median (px)", "noise (px)", "observations"], rrow,
+                      css="reprojection")
                if rrow else "")
             + _image(out / trial / "reprojection.png", f"{trial} reprojection errors")
             + f"<details><summary>every marker of {html.escape(trial)} (tag centres)</summary>"

@@ -183,26 +183,35 @@ class _Triangulated:
     n_cameras: np.ndarray     # (n_frames, n_points)
     used: np.ndarray          # (n_cams, n_frames, n_points)
     view_error: np.ndarray    # (n_cams, n_frames, n_points) px
+    pixel_noise: np.ndarray   # (n_cams,) px, estimated from the trial
 
 
 def _triangulate_frames(rig, observations: np.ndarray, min_cameras: int, *, progress: bool,
                         block: int = 500) -> _Triangulated:
-    """:func:`capture.triangulation.triangulate` in blocks of frames, with a progress bar."""
+    """:func:`capture.triangulation.triangulate` in blocks of frames, with a progress bar.
+
+    Each camera's pixel noise is estimated from the trial (``pixel_noise="estimate"``: on
+    every frame of a trial of one block, else on `block` frames spread evenly over it) and
+    weights every block.
+    """
     from capture.triangulation import triangulate
 
     n = observations.shape[1]
+    sample = observations[:, np.linspace(0, n - 1, min(n, block)).astype(int)] if n else observations
+    first = triangulate(rig, sample, min_cameras=min_cameras, pixel_noise="estimate")
+    noise = first.pixel_noise
     starts = range(0, n, block)
     if progress and n > block:
         from tqdm.auto import tqdm
 
         starts = tqdm(starts, desc="triangulating", unit="block", leave=False)
-    parts = [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras) for s in starts]
-    if not parts:
-        parts = [triangulate(rig, observations, min_cameras=min_cameras)]
+    parts = ([first] if n <= block else
+             [triangulate(rig, observations[:, s:s + block], min_cameras=min_cameras,
+                          pixel_noise=noise) for s in starts])
     return _Triangulated(np.concatenate([p.points for p in parts], axis=0),
                          np.concatenate([p.n_cameras for p in parts], axis=0),
                          np.concatenate([p.used for p in parts], axis=1),
-                         np.concatenate([p.view_error for p in parts], axis=1))
+                         np.concatenate([p.view_error for p in parts], axis=1), noise)
 
 
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,
@@ -279,6 +288,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                                                           view_error_px=tri.view_error,
                                                           n_cameras=tri.n_cameras))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
+    for name, noise in zip(det.cameras, tri.pixel_noise):     # estimated from this trial
+        summary["reprojection"][name]["noise_px"] = float(noise)
     summary["trial"] = trial
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)

@@ -174,3 +174,101 @@ def test_floor_views_joining_the_adjustment_give_the_same_lab(calibrated):
         assert a.center[2] > 0.5, a.name
         # two estimates of one lab frame from the same footage: within 1 cm
         assert np.linalg.norm(a.center - b.center) < 0.01, a.name
+
+
+# ---------------------------------------------------------------------------- per-camera noise
+def opencv_charuco_corners(names):
+    """OpenCV's own ChArUco corners (CharucoDetector, marker corners refined by
+    CORNER_REFINE_SUBPIX, on 255 - grey: the print is inverted) in every frame of every camera:
+    (n_cams, 57, 12, 2) pixels, NaN where not found. Independent of markerlab's detector."""
+    import cv2
+
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
+    board = cv2.aruco.CharucoBoard((4, 5), 0.054, 0.0405, dictionary)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.CharucoDetector(board, cv2.aruco.CharucoParameters(), params)
+    out = []
+    for name in names:
+        cap = cv2.VideoCapture(str(root / "calibration" / "extrinsic" / f"{name}.mp4"))
+        frames = []
+        while True:
+            ok, image = cap.read()
+            if not ok:
+                break
+            corners, ids, _, _ = detector.detectBoard(255 - cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+            px = np.full((12, 2), np.nan)
+            if ids is not None and len(ids):
+                px[np.ravel(ids)] = np.asarray(corners).reshape(-1, 2)
+            frames.append(px)
+        cap.release()
+        out.append(np.stack(frames))
+    return np.stack(out)
+
+
+def adjacent_pairs():
+    """Index pairs (17, 2) of horizontally and vertically adjacent corners of the 3 x 4 grid."""
+    pairs = [(i, i + 1) for i in range(12) if i % 3 != 2] + [(i, i + 3) for i in range(9)]
+    return np.array(pairs)
+
+
+@pytest.fixture(scope="module")
+def own_intrinsics():
+    """The rig calibrated from the four videos alone (each camera's intrinsics from its own
+    views), and OpenCV's corners of every frame."""
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    names = CameraRig.load(root / "camera_array.toml").names
+    videos = {name: root / "calibration" / "extrinsic" / f"{name}.mp4" for name in names}
+    rig, report = calibrate_rig(videos, BOARD)
+    return rig, report, opencv_charuco_corners(names)
+
+
+def test_each_camera_carries_its_measured_noise(calibrated, own_intrinsics, tmp_path):
+    """The calibration residuals give each camera's noise; the out-of-step cam_1 gets the
+    spread of its views' offsets against the other cameras' board pose instead (several px)."""
+    for rig, report in (calibrated[1:], own_intrinsics[:2]):
+        noise = {c.name: c.pixel_noise for c in rig}
+        assert noise == report.pixel_noise_px
+        for name in ("cam_0", "cam_2", "cam_3"):
+            # per coordinate: the per-camera 2-D RMS over sqrt(2)
+            assert noise[name] == pytest.approx(report.per_camera_rms_px[name] / np.sqrt(2),
+                                                rel=1e-9)
+        assert noise["cam_1"] > 3.0 > 5 * max(noise["cam_0"], noise["cam_2"], noise["cam_3"])
+        rig.save(tmp_path / "calibration.toml")
+        assert CameraRig.load(tmp_path / "calibration.toml") == rig
+
+
+def test_estimated_noise_puts_the_square_at_54_mm(own_intrinsics):
+    """OpenCV's corners, triangulated from all four cameras with the rig calibrated from the
+    videos alone: over the adjacent corners both seen by 3 or more cameras (753 pairs), the
+    spacing with the noise estimated per camera is 54.04 +/- 0.35 mm, against 54.13 +/- 0.73
+    with 0.5 px for every camera, 53.74 +/- 0.53 through caliscope's calibration, and
+    54.02 +/- 0.37 with cam_1 left out of the triangulation."""
+    from capture.triangulation import triangulate
+
+    rig, _, corners = own_intrinsics
+    pairs = adjacent_pairs()
+    seen = np.isfinite(corners[..., 0]).sum(axis=0)                       # (57, 12)
+    three = (seen[:, pairs[:, 0]] >= 3) & (seen[:, pairs[:, 1]] >= 3)
+    assert three.sum() == 753
+
+    def spacing_mm(tri):
+        p = tri.points
+        return 1e3 * np.linalg.norm(p[:, pairs[:, 0]] - p[:, pairs[:, 1]], axis=-1)[three]
+
+    estimated = triangulate(rig, corners, pixel_noise="estimate")
+    s = spacing_mm(estimated)
+    assert abs(s.mean() - SQUARE_MM) < 0.1 and s.std() <= 0.40
+    equal = spacing_mm(triangulate(rig, corners, pixel_noise=0.5))
+    assert s.std() < 0.6 * equal.std()
+    root = shared_data("caliscope_multicam") / "post_optimization"
+    theirs = spacing_mm(triangulate(CameraRig.load(root / "camera_array.toml"), corners))
+    assert s.std() < theirs.std() and abs(s.mean() - SQUARE_MM) < abs(theirs.mean() - SQUARE_MM)
+    # cam_1, out of step, is found the noisiest by far
+    noise = dict(zip(rig.names, estimated.pixel_noise))
+    assert noise["cam_1"] > 5 * max(noise["cam_0"], noise["cam_2"], noise["cam_3"])
+    # as good as leaving cam_1 out, which the figures measured before knew to do
+    without = corners.copy()
+    without[1] = np.nan
+    assert s.std() <= spacing_mm(triangulate(rig, without, pixel_noise=0.5)).std() + 0.02

@@ -217,3 +217,16 @@ def test_in_image_uses_pixel_centre_convention():
     camera = Camera("c", (640, 480), K, (), [0, 0, 0], [0, 0, 0])
     px = [[-0.5, -0.5], [639.5, 479.5], [-0.51, 10.0], [10.0, 479.6], [np.nan, 1.0]]
     assert camera.in_image(px).tolist() == [True, True, False, False, False]
+
+
+def test_pixel_noise_is_validated_kept_and_compared():
+    camera = Camera("c", (1280, 720), K, (), [0, 0, 0], [0, 0, 1])
+    assert camera.pixel_noise is None                      # not measured
+    noisy = camera.replace(pixel_noise=np.float32(0.25))
+    assert type(noisy.pixel_noise) is float and noisy.pixel_noise == 0.25
+    assert noisy != camera and noisy == camera.replace(pixel_noise=0.25)
+    moved = Camera.from_T_cam_lab("c", (1280, 720), K, (), noisy.T_cam_lab, pixel_noise=0.25)
+    assert moved == noisy
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "0.3", True):
+        with pytest.raises(CameraError, match=r"`pixel_noise` of camera 'c'.*positive number"):
+            camera.replace(pixel_noise=bad)

@@ -107,9 +107,12 @@ def test_millimetre_looking_file_without_units_warns(tmp_path):
 def test_aniposelib_reads_what_we_write_and_we_read_what_it_writes(tmp_path):
     aniposelib = pytest.importorskip("aniposelib")
     # 12 cameras named against sorted order: aniposelib sorts tables, our cam_00.. keep order
+    # with our extra key, pixel_noise, which aniposelib ignores
     rig = CameraRig([Camera(f"view {11 - i}", (1280, 720), K, [0.01 * i, -0.02, 0.001, 0.0, 0.01],
-                            c.rotation, c.translation) for i, c in enumerate(ring(12))])
+                            c.rotation, c.translation, pixel_noise=0.2 + 0.01 * i)
+                     for i, c in enumerate(ring(12))])
     path = rig.save(tmp_path / "calibration.toml")
+    assert "pixel_noise = 0.2" in path.read_text()
     group = aniposelib.cameras.CameraGroup.load(str(path))
     assert group.get_names() == list(rig.names)     # zero-padded tables survive its sorting
     p = np.random.default_rng(2).uniform(-0.5, 0.5, (50, 3)) + [0, 0, 1]
@@ -118,6 +121,7 @@ def test_aniposelib_reads_what_we_write_and_we_read_what_it_writes(tmp_path):
     group.dump(str(tmp_path / "theirs.toml"))
     back = CameraRig.load(tmp_path / "theirs.toml")
     assert back.names == rig.names
+    assert all(c.pixel_noise is None for c in back)        # aniposelib does not keep it
     np.testing.assert_allclose(back.project(p), rig.project(p), atol=1e-9)
 
 
@@ -232,3 +236,17 @@ def test_caliscope_missing_extrinsics_and_ignored_cameras(tmp_path):
     path.write_text(tomli_w.dumps(doc))
     with pytest.raises(RigFileError, match=r"Missing key 'translation' in table \[cameras.0\]"):
         CameraRig.from_caliscope(path)
+
+
+def test_measured_pixel_noise_is_kept_as_an_extra_key(tmp_path):
+    cams = ring(3)
+    rig = CameraRig([cams[0].replace(pixel_noise=0.31), cams[1], cams[2].replace(pixel_noise=2.5)])
+    path = rig.save(tmp_path / "calibration.toml")
+    doc = tomllib.loads(path.read_text())
+    assert doc["cam_00"]["pixel_noise"] == 0.31 and "pixel_noise" not in doc["cam_01"]
+    back = CameraRig.load(path)
+    assert back == rig and [c.pixel_noise for c in back] == [0.31, None, 2.5]
+    doc["cam_01"]["pixel_noise"] = -0.1
+    (tmp_path / "bad.toml").write_text(tomli_w.dumps(doc))
+    with pytest.raises(RigFileError, match=r"\[cam_01\].*pixel_noise.*positive number"):
+        CameraRig.load(tmp_path / "bad.toml")

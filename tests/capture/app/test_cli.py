@@ -268,6 +268,7 @@ def test_track_writes_marker_files_close_to_the_truth(tracked):
     np.testing.assert_allclose(c3d.positions, traj.positions, atol=2e-6)  # float32 mm
     summary = json.loads((output / "walking" / "summary.json").read_text())["markers"]
     assert summary["frames"] == SESSION["frames"] and list(summary["reprojection"]) == CAMERAS
+    assert all(v["noise_px"] > 0 for v in summary["reprojection"].values())   # estimated
 
 
 def _marker_errors_mm(folder, trial="walking"):

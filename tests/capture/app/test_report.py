@@ -86,7 +86,8 @@ def output(tmp_path_factory):
                "per_marker": {"RASI": {"measured_fraction": 1.0, "final_fraction": 1.0, "gaps": 0},
                               "RASI_c0": {"measured_fraction": 0.93, "gaps": 1},
                               "LASI": {"measured_fraction": 1.0, "gaps": 0}},
-               "reprojection": {"c0": {"rms_px": 0.25, "median_px": 0.2, "observations": 180}}}
+               "reprojection": {"c0": {"rms_px": 0.25, "median_px": 0.2, "noise_px": 0.31,
+                                       "observations": 180}}}
     kin = {"angles": {k: {"min": float(v.min()), "max": float(v.max()), "range": float(np.ptp(v)),
                           "mean": float(v.mean()), "valid_fraction": 1.0} for k, v in angles.items()}}
     (out / "walk" / "summary.json").write_text(json.dumps({"trial": "walk", "markers": markers, "kinematics": kin}))
@@ -113,6 +114,10 @@ def test_report_has_the_tables_with_the_numbers(output):
     static, walk = page.all_tables["markers"]
     assert [r[0] for r in walk[1:]] == [r[0] for r in static[1:]] == ["RASI", "LASI"]
     assert page.tables["truth-joints"][1] == ["knee_r flexion", "0.300"]
+    # each camera's pixel noise, estimated from the trial
+    assert page.tables["reprojection"][0] == ["camera", "RMS (px)", "median (px)", "noise (px)",
+                                              "observations"]
+    assert page.tables["reprojection"][1] == ["c0", "0.250", "0.200", "0.310", "180"]
 
 
 def test_report_is_self_contained(output):
