@@ -387,7 +387,8 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
         px, J[c] = cam.project(P, return_jacobian=True)
         r[c] = px - flat[c, sel]
     ok = used[:, sel] & np.all(np.isfinite(r), axis=-1) & np.all(np.isfinite(J), axis=(-2, -1))
-    ok &= ok.sum(axis=0) >= 2
+    n_views = ok.sum(axis=0)
+    ok &= n_views >= 2
     r = np.where(ok[..., None], r, 0.0)
     J = np.where(ok[..., None, None], J, 0.0)
     JtJ = np.einsum("cmki,cmkj->cmij", J, J)               # (C, m, 3, 3)
@@ -395,39 +396,37 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
     # each camera's views of points seen by three or more cameras, where it has enough of them
     # (their left-out residuals measure it in both image directions); else of points seen by
     # two or more (with two, one direction only, and shared with the other camera)
-    three = ok & (ok.sum(axis=0) >= 3)
+    three = ok & (n_views >= 3)
     rows = [np.flatnonzero(three[c] if three[c].sum() >= ESTIMATE_MIN_VIEWS else ok[c])
             for c in range(C)]
+    dof = np.where(n_views >= 3, 2, 1)
     few = {c for c in range(C) if rows[c].size < ESTIMATE_MIN_VIEWS}
     var = np.square(np.asarray(noise, dtype=np.float64))
-    for _ in range(_ESTIMATE_INNER):
+
+    def left_out(var):
         w = 1.0 / var
         A = np.einsum("c,cmij->mij", w, JtJ)
         g = np.einsum("c,cmi->mi", w, Jtr)
+        return [None if c in few else
+                _left_out(A[k], g[k], w[c], JtJ[c, k], Jtr[c, k], J[c, k], r[c, k], dof[k])
+                for c, k in enumerate(rows)]
+
+    for _ in range(_ESTIMATE_INNER):
         new = var.copy()
-        for c in range(C):
-            if c in few:
-                continue
-            stats = _left_out(A, g, w[c], JtJ[c, rows[c]], Jtr[c, rows[c]], J[c, rows[c]],
-                              r[c, rows[c]], rows[c])
-            if stats is None:
+        for c, st in enumerate(left_out(var)):
+            if st is None:
                 few.add(c)
-                continue
-            new[c] = _median_scale(*stats) ** 2
+            else:
+                new[c] = _median_scale(*st) ** 2
         new = 0.5 * (var + new)
         settled = np.allclose(np.sqrt(new), np.sqrt(var), rtol=1e-3, atol=0.0)
         var = new
         if settled:
             break
-    # the median sets the cameras' relative noise; one factor for all sets its scale (the
+    # the medians set the cameras' relative noise; one factor for all sets its scale (the
     # views' mean q / dof, gross errors left out), so that the covariance is honest when the
     # noise has heavier tails than Gaussian
-    w = 1.0 / var
-    A = np.einsum("c,cmij->mij", w, JtJ)
-    g = np.einsum("c,cmi->mi", w, Jtr)
-    stats = [None if c in few else _left_out(A, g, w[c], JtJ[c, rows[c]], Jtr[c, rows[c]],
-                                              J[c, rows[c]], r[c, rows[c]], rows[c])
-             for c in range(C)]
+    stats = left_out(var)
     estimated = [c for c in range(C) if stats[c] is not None]
     var[estimated] *= _variance_factor(stats, var)
     out = np.sqrt(var)
@@ -435,47 +434,48 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
     return out, few
 
 
-def _left_out(A, g, w_c, JtJ_c, Jtr_c, J_c, r_c, k):
-    """One camera's views k of points seen by two or more cameras against the points the
-    other views give: (lam, f2, dof) for :func:`_median_scale`, or None if fewer than
-    ``ESTIMATE_MIN_VIEWS`` views are usable.
+def _left_out(A, g, w_c, JtJ_c, Jtr_c, J_c, r_c, dof):
+    """One camera's views (k of them) against the points the other views give: (stats (k, 5),
+    dof (k,)) for :func:`_q`, the usable views only, or None if fewer than
+    ``ESTIMATE_MIN_VIEWS`` are usable.
 
-    With the others' information ``A_c`` (from `A` (m, 3, 3), `g` (m, 3) of every view, less
-    the camera's own ``w_c J_c^T J_c``), the left-out residual is ``e = r_c - J_c A_c^-1 g_c``
-    and ``S = J_c A_c^-1 J_c^T`` the others' covariance in its image. A point whose other
-    views are one camera's is free along that camera's ray: only the component of e across
-    the ray's image (the epipolar line) is measured, with 1 degree of freedom.
+    `A` (k, 3, 3) and `g` (k, 3) are the information and gradient of all the views of each
+    point, weighted; without the camera's own (weight `w_c`) they are the others', ``A_c``
+    and ``g_c``, and the left-out residual is ``e = r_c - J_c A_c^-1 g_c``, the others'
+    covariance in the camera's image ``S = J_c A_c^-1 J_c^T``. A point whose other views are
+    one camera's is free along that camera's ray: ``A_c`` is singular along it and is
+    inverted with a relative ridge of 1e-9, which makes S huge along the ray's image, so that
+    only the component of e across it (the epipolar line) counts, with 1 degree of freedom.
     """
-    Ac = A[k] - w_c * JtJ_c
-    gc = g[k] - w_c * Jtr_c
+    Ac = A - w_c * JtJ_c
+    gc = g - w_c * Jtr_c
+    ridge = 1e-9 * np.trace(Ac, axis1=1, axis2=2)
+    *cof, det = cofactors(*[Ac[:, i, j] + (ridge if i == j else 0.0) for i, j in _PAIRS])
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        vals, vecs = np.linalg.eigh(Ac)                    # ascending
-        null = vals < 1e-9 * vals[:, -1:]
-        inv = np.where(null, 0.0, 1.0 / vals)
-        Ainv = np.einsum("kij,kj,klj->kil", vecs, inv, vecs)
+        Ainv = np.empty(Ac.shape)
+        for (i, j), cij in zip(_PAIRS, cof):
+            Ainv[:, i, j] = Ainv[:, j, i] = cij / det
         e = r_c - np.einsum("kij,kj->ki", J_c, np.einsum("kij,kj->ki", Ainv, gc))
         S = J_c @ Ainv @ np.swapaxes(J_c, 1, 2)
-        lam, V = np.linalg.eigh(S)
-        f2 = np.square(np.einsum("kji,kj->ki", V, e))
-        # one null direction (two views): the image direction across the ray's image
-        m = np.einsum("kij,kj->ki", J_c, vecs[:, :, 0])
-        n = np.stack([-m[:, 1], m[:, 0]], axis=1) / np.linalg.norm(m, axis=1, keepdims=True)
-        one = null.sum(axis=1) == 1
-        f2[one] = np.stack([np.einsum("ki,ki->k", n, e)[one] ** 2, np.zeros(one.sum())], axis=1)
-        lam[one] = np.stack([np.einsum("ki,kij,kj->k", n, S, n)[one], np.ones(one.sum())], axis=1)
-    dof = np.where(one, 1, 2)
-    good = (null.sum(axis=1) <= 1) & np.all(np.isfinite(f2), axis=1) & np.all(np.isfinite(lam),
-                                                                             axis=1)
+    stats = np.stack([S[:, 0, 0], S[:, 0, 1], S[:, 1, 1], e[:, 0], e[:, 1]], axis=1)
+    good = np.all(np.isfinite(stats), axis=1)
     if np.count_nonzero(good) < ESTIMATE_MIN_VIEWS:
         return None
-    return np.maximum(lam[good], 0.0), f2[good], dof[good]
+    return stats[good], dof[good]
 
 
-def _median_scale(lam: np.ndarray, f2: np.ndarray, dof: np.ndarray) -> float:
-    """sigma (pixels) such that the median over k of ``F_dof(sum_j f2_kj / (sigma^2 +
-    lam_kj))`` is 1/2, F_d the chi-square distribution function with d (1 or 2) degrees of
-    freedom: each view's squared left-out residual f2 (k, 2) along the eigenvectors of the
-    others' covariance in its image, of eigenvalues lam (k, 2). At least
+def _q(stats: np.ndarray, s2) -> np.ndarray:
+    """``e^T (s2 I + S)^-1 e`` of each view (k,) at the camera variance s2 (pixels^2), from
+    stats (k, 5) = S00, S01, S11, e0, e1 (closed form of the 2 x 2 inverse)."""
+    S00, S01, S11, e0, e1 = stats.T
+    a = S00 + s2
+    c = S11 + s2
+    return (c * e0 * e0 - 2.0 * S01 * e0 * e1 + a * e1 * e1) / (a * c - S01 * S01)
+
+
+def _median_scale(stats: np.ndarray, dof: np.ndarray) -> float:
+    """sigma (pixels) such that the median over the views of ``F_dof(q)`` (:func:`_q`) is 1/2,
+    F_d the chi-square distribution function with d (1 or 2) degrees of freedom. At least
     ``_ESTIMATE_FLOOR_PX``."""
     from scipy.optimize import brentq
     from scipy.special import erf
@@ -483,30 +483,29 @@ def _median_scale(lam: np.ndarray, f2: np.ndarray, dof: np.ndarray) -> float:
     two = dof == 2
 
     def excess(log_s2):
-        q = np.sum(f2 / (np.exp(log_s2) + lam), axis=1)
+        q = _q(stats, math.exp(log_s2))
         F = np.where(two, -np.expm1(-0.5 * q), erf(np.sqrt(0.5 * q)))
         return float(np.median(F)) - 0.5
 
     lo = 2.0 * math.log(_ESTIMATE_FLOOR_PX)
     if excess(lo) <= 0.0:          # the others' uncertainty alone explains the residuals
         return _ESTIMATE_FLOOR_PX
-    hi = math.log(max(float(np.median(np.sum(f2, axis=1))), 1e-12)) + 2.0
+    hi = math.log(max(float(np.median(stats[:, 3] ** 2 + stats[:, 4] ** 2)), 1e-12)) + 2.0
     while excess(hi) > 0.0:
         hi += 2.0
-    return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-6)))
+    return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-4)))
 
 
 def _variance_factor(stats, var: np.ndarray) -> float:
     """The factor k^2 by which every camera's variance `var` (C,) is to be scaled so that the
     views' ``q / dof`` average 1 over all cameras, leaving out the views beyond the chi-square
     quantile ``1 - _ESTIMATE_TRIM`` (gross errors), iterated; `stats` are each camera's
-    (lam, f2, dof) at `var` (None for a camera not estimated). Scaling every variance by k^2
-    scales each q by 1 / k^2 (the others' covariance scales with them)."""
+    (stats, dof) of :func:`_left_out` at `var` (None for a camera not estimated). Scaling
+    every variance by k^2 scales each q by 1 / k^2 (the others' covariance scales with them)."""
     from scipy.stats import chi2
 
-    q = np.concatenate([np.sum(st[1] / (v + st[0]), axis=1)
-                        for st, v in zip(stats, var) if st is not None])
-    dof = np.concatenate([st[2] for st in stats if st is not None])
+    q = np.concatenate([_q(st[0], v) for st, v in zip(stats, var) if st is not None] or [[]])
+    dof = np.concatenate([st[1] for st in stats if st is not None] or [[]])
     if q.size == 0:
         return 1.0
     bound = chi2.isf(_ESTIMATE_TRIM, dof)
