@@ -57,8 +57,11 @@ move), then so that the mean of q / dof is 1 over the views within the chi-squar
 points' covariance stays honest when the noise has heavier tails than Gaussian. Each camera's estimate depends on the
 others' (through S_c), so they are iterated together (damped); then the points are re-solved
 with them, until every camera's noise moves by less than 2 % (a few rounds). With two
-cameras only their sum is measured, and in a rig whose points are each seen by two cameras
-the split between cameras rests on the geometry and on the points seen by three.
+cameras only their sum is measured, and in a ring of four whose points are each seen by two
+neighbours opposite cameras can trade noise freely: a camera with fewer than
+``ESTIMATE_MIN_VIEWS`` views of points seen by three or more cameras therefore keeps its
+starting noise relative to the other such cameras (its calibrated noise), all of them scaled
+by one factor that the two-view residuals measure.
 
 Compiled kernels (:mod:`capture.triangulation_kernels`): when every camera has a polynomial
 lens and numba is installed, steps 1-3 and 5 run as compiled loops over points (numba,
@@ -411,13 +414,25 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
                 _left_out(A[k], g[k], w[c], JtJ[c, k], Jtr[c, k], J[c, k], r[c, k], dof[k])
                 for c, k in enumerate(rows)]
 
+    # cameras measured by two-view points only: the residual across the epipolar line measures
+    # a pair of cameras together, not their split (in a ring of four, opposite cameras trade
+    # noise freely), so they keep their relative starting noise, scaled by one common factor
+    paired = [c for c in range(C) if c not in few and three[c].sum() < ESTIMATE_MIN_VIEWS]
+    base = var.copy()
     for _ in range(_ESTIMATE_INNER):
         new = var.copy()
-        for c, st in enumerate(left_out(var)):
+        stats = left_out(var)
+        for c, st in enumerate(stats):
             if st is None:
                 few.add(c)
-            else:
+            elif c not in paired:
                 new[c] = _median_scale(*st) ** 2
+        group = [c for c in paired if stats[c] is not None]
+        if group:
+            k = _median_scale(np.concatenate([stats[c][0] for c in group]),
+                              np.concatenate([stats[c][1] for c in group]),
+                              np.concatenate([np.full(len(stats[c][1]), base[c]) for c in group]))
+            new[group] = k ** 2 * base[group]
         new = 0.5 * (var + new)
         settled = np.allclose(np.sqrt(new), np.sqrt(var), rtol=1e-3, atol=0.0)
         var = new
@@ -473,9 +488,10 @@ def _q(stats: np.ndarray, s2) -> np.ndarray:
     return (c * e0 * e0 - 2.0 * S01 * e0 * e1 + a * e1 * e1) / (a * c - S01 * S01)
 
 
-def _median_scale(stats: np.ndarray, dof: np.ndarray) -> float:
-    """sigma (pixels) such that the median over the views of ``F_dof(q)`` (:func:`_q`) is 1/2,
-    F_d the chi-square distribution function with d (1 or 2) degrees of freedom. At least
+def _median_scale(stats: np.ndarray, dof: np.ndarray, base=1.0) -> float:
+    """sigma (pixels; with `base` (k,), the factor k of each view's variance ``k^2 base``)
+    such that the median over the views of ``F_dof(q)`` (:func:`_q`) is 1/2, F_d the
+    chi-square distribution function with d (1 or 2) degrees of freedom. At least
     ``_ESTIMATE_FLOOR_PX``."""
     from scipy.optimize import brentq
     from scipy.special import erf
@@ -483,14 +499,15 @@ def _median_scale(stats: np.ndarray, dof: np.ndarray) -> float:
     two = dof == 2
 
     def excess(log_s2):
-        q = _q(stats, math.exp(log_s2))
+        q = _q(stats, math.exp(log_s2) * base)
         F = np.where(two, -np.expm1(-0.5 * q), erf(np.sqrt(0.5 * q)))
         return float(np.median(F)) - 0.5
 
-    lo = 2.0 * math.log(_ESTIMATE_FLOOR_PX)
+    lo = 2.0 * math.log(_ESTIMATE_FLOOR_PX / math.sqrt(float(np.min(base))))
     if excess(lo) <= 0.0:          # the others' uncertainty alone explains the residuals
-        return _ESTIMATE_FLOOR_PX
-    hi = math.log(max(float(np.median(stats[:, 3] ** 2 + stats[:, 4] ** 2)), 1e-12)) + 2.0
+        return math.exp(0.5 * lo)
+    hi = math.log(max(float(np.median((stats[:, 3] ** 2 + stats[:, 4] ** 2) / base)),
+                      1e-12)) + 2.0
     while excess(hi) > 0.0:
         hi += 2.0
     return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-4)))

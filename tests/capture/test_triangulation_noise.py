@@ -180,3 +180,66 @@ def test_bad_noise_is_rejected():
                        ([[0.5]], "got shape")):
         with pytest.raises(MarkerlabError, match=match):
             triangulate(rig, obs, pixel_noise=bad)
+
+
+# ---------------------------------------------------------------------------- rendered session
+@pytest.fixture(scope="module")
+def noisy_camera_session(tmp_path_factory):
+    """A small rendered session (4 cameras, 640 x 480, 40 walking frames) whose cam_02 has 12x
+    the others' sensor noise (24 grey levels), calibrated (floor board in the adjustment) and
+    its walking trial detected: (calibrated rig, detections, true marker positions, the true
+    projections of the detected points)."""
+    import cv2
+
+    from calibration.rig_calibration import calibrate_rig
+    from capture.app.session import load_session
+    from capture.detect_trial import detect_trial
+    from synthetic_images.session import make_session
+    from synthetic_images.truth import read_markers, read_projections
+
+    folder = make_session(tmp_path_factory.mktemp("noisy") / "session", cameras=4,
+                          size=(640, 480), frames=40, static_frames=1, calibration_frames=30,
+                          seed=1, noise={"cam_02": 24.0}, processes=2)
+    session = load_session(folder)
+    floor = {n: cv2.imread(str(p)) for n, p in session.floor_images().items()}
+    rig, _ = calibrate_rig(session.calibration_sources(), session.calibration_board,
+                           floor_views=floor, floor_board=session.floor_board)
+    rig = CameraRig([rig[n] for n in session.cameras])
+    det = detect_trial(session.trial_sources("walking"), session.worn(session.marker_set, "walking"),
+                       session.dictionary, cameras=rig, progress=False, n_workers=1)
+    labels, true = read_markers(folder / "truth" / "walking" / "markers.csv")
+    proj = read_projections(folder / "truth" / "walking" / "projections.npz")
+    uv = proj["uv"][:, :, [list(proj["labels"]).index(lab) for lab in det.labels]]
+    return rig, det.observations, true[:, [labels.index(lab) for lab in det.labels]], uv
+
+
+@pytest.mark.slow
+def test_a_noisy_rendered_camera_weighs_less(noisy_camera_session):
+    """Every marker point of the walk is seen by two cameras at most, so a camera's noise
+    cannot be told from its partner's by residuals: the estimate keeps the calibration's
+    relative noise (cam_02's board corners are the noisiest) at the scale the residuals show.
+    Weighted, the markers are closer to the truth than with equal weights; leaving cam_02 out
+    loses every point it sees and changes none of the others."""
+    rig, obs, truth, uv = noisy_camera_session
+    assert np.all(np.isfinite(obs[..., 0]).sum(axis=0) <= 2)
+    detection_px = [np.sqrt(np.nanmean((obs[c] - uv[c]) ** 2)) for c in range(4)]
+    assert np.argmax(detection_px) == 2                 # cam_02's tags are the least precise
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                 # two-view points only: warnings expected
+        weighted = triangulate(rig, obs, pixel_noise="estimate")
+        equal = triangulate(rig, obs, pixel_noise=0.5)
+        without = obs.copy()
+        without[2] = np.nan
+        left_out = triangulate(rig, without, pixel_noise="estimate")
+    noise = weighted.pixel_noise
+    assert np.argmax(noise) == 2 and noise[2] > 2 * np.median(noise)
+    ok = np.isfinite(weighted.points[..., 0])
+    assert np.array_equal(ok, np.isfinite(equal.points[..., 0]))
+
+    def rms_mm(points, mask):
+        return 1e3 * np.sqrt(np.mean(np.sum((points[mask] - truth[mask]) ** 2, axis=-1)))
+
+    assert rms_mm(weighted.points, ok) < rms_mm(equal.points, ok)
+    both = ok & np.isfinite(left_out.points[..., 0])
+    assert both.sum() < 0.6 * ok.sum()                  # cam_02 is in nearly half the points
+    assert rms_mm(weighted.points, both) <= 1.01 * rms_mm(left_out.points, both)
