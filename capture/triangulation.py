@@ -157,7 +157,7 @@ ESTIMATE_MIN_VIEWS = 10
 _ESTIMATE_RTOL = 0.02
 _ESTIMATE_ROUNDS = 5
 _ESTIMATE_INNER = 100
-_ESTIMATE_MAX_POINTS = 50_000
+_ESTIMATE_MAX_POINTS = 20_000
 _ESTIMATE_FLOOR_PX = 1e-3
 #: Tail probability beyond which a view's left-out residual counts as a gross error (left out
 #: of the noise estimate; 3.9 sigma for one coordinate).
@@ -375,7 +375,7 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
     solved point plus the weighted least-squares step of the other views. Each camera's
     noise depends on the others' (their uncertainty, projected into its image, explains part
     of its residuals), so the medians are iterated, damped (the mean of the old and new
-    variances), until they move by less than 0.1 %; then one factor scales them all
+    variances), until they move by less than 0.3 %; then one factor scales them all
     (:func:`_variance_factor`).
     """
     points, _, used, _, _ = solved
@@ -434,7 +434,7 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
                               np.concatenate([np.full(len(stats[c][1]), base[c]) for c in group]))
             new[group] = k ** 2 * base[group]
         new = 0.5 * (var + new)
-        settled = np.allclose(np.sqrt(new), np.sqrt(var), rtol=1e-3, atol=0.0)
+        settled = np.allclose(np.sqrt(new), np.sqrt(var), rtol=3e-3, atol=0.0)
         var = new
         if settled:
             break
@@ -495,13 +495,21 @@ def _median_scale(stats: np.ndarray, dof: np.ndarray, base=1.0) -> float:
     ``_ESTIMATE_FLOOR_PX``."""
     from scipy.optimize import brentq
     from scipy.special import erf
+    from scipy.stats import chi2
 
     two = dof == 2
+    if two.all() or not two.any():          # one distribution: the median of q itself
+        target = chi2.median(2 if two.all() else 1)
 
-    def excess(log_s2):
-        q = _q(stats, math.exp(log_s2) * base)
-        F = np.where(two, -np.expm1(-0.5 * q), erf(np.sqrt(0.5 * q)))
-        return float(np.median(F)) - 0.5
+        def excess(log_s2):
+            return float(np.median(_q(stats, math.exp(log_s2) * base))) - target
+    else:
+        def excess(log_s2):
+            q = _q(stats, math.exp(log_s2) * base)
+            F = np.empty(q.shape)
+            F[two] = -np.expm1(-0.5 * q[two])
+            F[~two] = erf(np.sqrt(0.5 * q[~two]))
+            return float(np.median(F)) - 0.5
 
     lo = 2.0 * math.log(_ESTIMATE_FLOOR_PX / math.sqrt(float(np.min(base))))
     if excess(lo) <= 0.0:          # the others' uncertainty alone explains the residuals
@@ -510,7 +518,7 @@ def _median_scale(stats: np.ndarray, dof: np.ndarray, base=1.0) -> float:
                       1e-12)) + 2.0
     while excess(hi) > 0.0:
         hi += 2.0
-    return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-4)))
+    return float(math.exp(0.5 * brentq(excess, lo, hi, xtol=1e-3)))
 
 
 def _variance_factor(stats, var: np.ndarray) -> float:

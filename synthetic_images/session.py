@@ -488,10 +488,10 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
         calibration_board=spec.calibration_board.as_dict(), floor_board=spec.floor_board.as_dict(),
         markers=markers, trials=trials, static_trial="static",
         model="default" if model is None else str(model),
-        synthetic={"seed": spec.seed, "blur": spec.blur,
-                   # session.toml's noise is one number (per-camera noise is not recorded)
+        # session.toml's noise is one number (a per-camera noise is not recorded)
+        synthetic={"seed": spec.seed,
                    **({} if isinstance(spec.noise, dict) else {"noise": spec.noise}),
-                   "motion_blur": spec.motion_blur, "supersample": spec.supersample,
+                   "blur": spec.blur, "motion_blur": spec.motion_blur, "supersample": spec.supersample,
                    "height": spec.height, "calibration_duration": spec.calibration_duration,
                    "truth": "truth"})
 
