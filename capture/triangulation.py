@@ -376,7 +376,9 @@ def _estimated_noise(rig: CameraRig, flat: np.ndarray, solved, noise: np.ndarray
     noise depends on the others' (their uncertainty, projected into its image, explains part
     of its residuals), so the medians are iterated, damped (the mean of the old and new
     variances), until they move by less than 0.3 %; then one factor scales them all
-    (:func:`_variance_factor`).
+    (:func:`_variance_factor`). Cameras with fewer than ``ESTIMATE_MIN_VIEWS`` views of
+    points seen by three or more cameras share one factor on their starting noise (module
+    notes).
     """
     points, _, used, _, _ = solved
     C = len(rig)
