@@ -135,7 +135,7 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
         reproj = m.get("reprojection", {})
         checks = m.get("cameras", {})
         rrow = [[html.escape(cam), _num(checks.get(cam, {}).get("detections"), 0), _num(v.get("observations"), 0),
-                 _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3),
+                 _num(v.get("rms_px"), 3), _num(v.get("median_px"), 3), _num(v.get("noise_px"), 3),
                  _flags(checks.get(cam, {}).get("flags"))] for cam, v in reproj.items()]
         flagged = [c for c in checks.values() if c.get("flags")]
         details.append(
@@ -144,8 +144,8 @@ def _coverage_section(out: Path, trials: Sequence[str]) -> str:
             + (f'<p class="warn excluded">Cameras left out: {", ".join(map(html.escape, m["excluded_cameras"]))}.</p>'
                if m.get("excluded_cameras") else "")
             + _image(out / trial / "marker_quality.png", f"{trial} residuals and gaps")
-            + (_table(["camera", "detections", "observations", "RMS (px)", "median (px)", "flags"], rrow,
-                      css="reprojection") if rrow else "")
+            + (_table(["camera", "detections", "observations", "RMS (px)", "median (px)", "noise (px)",
+                       "flags"], rrow, css="reprojection") if rrow else "")
             + _image(out / trial / "reprojection.png", f"{trial} reprojection errors")
             + f"<details><summary>every marker of {html.escape(trial)} (tag centres)</summary>"
             + _table(["marker", "measured", "after filling", "gaps", "longest gap (frames)",
