@@ -12,6 +12,15 @@ Layout (DESIGN.md)::
       truth/floor.npz                                          floor board corners, projections
       truth/<trial>/markers.csv  poses.npz  angles.csv  projections.npz
 
+Unsynchronised cameras (``time_offsets``): camera c exposes its frame k at ``times[k] +
+offset_c`` (the calibration footage and every trial; the floor board is still). Every truth
+file is at the common instants ``times[k]``: what a synchronised rig would have filmed. The
+calibration footage is a time-lapse by default (``calibration_frames`` spread over
+``calibration_duration``); with ``calibration_burst`` it is filmed in bursts of that many
+consecutive frames at the frame rate, and the nominal instant of each frame is written to
+``calibration/times.csv`` (named by session.toml's ``[cameras] calibration_times``), so
+that each camera's board tracks can be interpolated in time within a burst.
+
 The keys of session.toml are in docs/session.md; its content is built and written by
 :func:`capture.app.session.session_document` and :func:`~capture.app.session.write_session`,
 and the truth files by :mod:`synthetic_images.truth`, which also reads them.
@@ -34,7 +43,7 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -42,7 +51,7 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
-from capture.app.session import session_document, write_session
+from capture.app.session import session_document, write_frame_times, write_session
 from kinematics.validation import MarkerlabError
 from synthetic_images.render import CameraRenderer, finish, point_visibility
 from synthetic_images.rig import default_rig
@@ -72,6 +81,10 @@ from synthetic_images.truth import (
 )
 
 __all__ = ["SessionError", "SessionSpec", "make_session"]
+
+#: The nominal frame instants of calibration footage filmed in bursts (session.toml's
+#: ``[cameras] calibration_times``).
+CALIBRATION_TIMES = "calibration/times.csv"
 
 #: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
 #: the walk is slower, at least 0.8 m/s, and shorter).
@@ -105,12 +118,23 @@ class SessionSpec:
         Seeds the rig's variations, the board motion and the sensor noise.
     noise : float
         Gaussian sensor noise, grey levels (0 = none).
-    blur : float
-        Defocus, Gaussian sigma in pixels (0 = none).
+    blur : float or mapping of str to float
+        Defocus, Gaussian sigma in pixels (0 = none); a mapping gives it per camera name
+        (``{"cam_02": 1.2}``), the cameras it does not name keeping the default (0.6 px).
     motion_blur : int
         Sub-frames averaged over the exposure (0 or 1 = none).
     exposure : float
         Exposure time of motion blur, seconds.
+    time_offsets : mapping of str to float, optional
+        Per camera name, its exposure instants minus the common instants, seconds (positive:
+        later); cameras not named are at 0. The truth stays at the common instants.
+    calibration_burst : int
+        0: the calibration footage is a time-lapse. Otherwise it comes in bursts of this many
+        consecutive frames (at `rate`), the bursts spread evenly over `calibration_duration`
+        (`calibration_frames` in all).
+    jpeg_quality : int, optional
+        Every image (floor stills, calibration footage, trials) JPEG-compressed at this quality
+        (1..100) and decoded again before it is written, as a camera streaming MJPEG does.
     markers : {"aruco", "colour"}
         Landmark markers as ArUco tags or coloured spheres (clusters are tags either way).
     images : bool
@@ -149,11 +173,19 @@ class SessionSpec:
     height: float = 1.75
     calibration_board: BoardSpec = field(default_factory=lambda: CALIBRATION_BOARD)
     floor_board: BoardSpec = field(default_factory=lambda: FLOOR_BOARD)
+    time_offsets: Mapping | None = None
+    calibration_burst: int = 0
+    jpeg_quality: int | None = None
 
     def __post_init__(self):
         for name, default in (("calibration_board", CALIBRATION_BOARD), ("floor_board", FLOOR_BOARD)):
             value = getattr(self, name)
             object.__setattr__(self, name, default if value is None else _board(value))
+        names = [f"cam_{k:02d}" for k in range(int(self.cameras))]
+        object.__setattr__(self, "time_offsets", _per_camera(self.time_offsets, "time_offsets", names,
+                                                             "seconds", signed=True) or None)
+        if isinstance(self.blur, Mapping):
+            object.__setattr__(self, "blur", _per_camera(self.blur, "blur", names, "px"))
         checks = [
             (2 <= int(self.cameras) <= 12, "cameras", "2..12"),
             (int(self.frames) >= 1, "frames", ">= 1"),
@@ -161,9 +193,12 @@ class SessionSpec:
             (int(self.calibration_frames) >= 1, "calibration_frames", ">= 1"),
             (float(self.rate) > 0, "rate", "> 0 frames per second"),
             (float(self.noise) >= 0, "noise", ">= 0 grey levels"),
-            (float(self.blur) >= 0, "blur", ">= 0 px"),
+            (isinstance(self.blur, dict) or float(self.blur) >= 0, "blur", ">= 0 px"),
             (int(self.motion_blur) >= 0, "motion_blur", ">= 0 sub-frames"),
             (self.markers in ("aruco", "colour"), "markers", "'aruco' or 'colour'"),
+            (int(self.calibration_burst) >= 0, "calibration_burst", ">= 0 frames"),
+            (self.jpeg_quality is None or 1 <= int(self.jpeg_quality) <= 100, "jpeg_quality",
+             "1..100 (or None: no compression)"),
         ]
         for ok, name, want in checks:
             if not ok:
@@ -172,6 +207,35 @@ class SessionSpec:
         if len(size) != 2 or size[0] < 64 or size[1] < 48:
             raise SessionError(f"Expected `size` (width, height) of at least (64, 48), got {self.size!r}.")
         object.__setattr__(self, "size", size)
+        times = self.calibration_times()
+        if times.size > 1 and np.any(np.diff(times) <= 0):
+            raise SessionError(
+                f"Calibration bursts of {self.calibration_burst} frames at {self.rate:g} frames/s "
+                f"overlap: {self.calibration_frames} frames in {self.calibration_duration:g} s. "
+                "Likely fix: fewer calibration frames, shorter bursts or a longer duration.")
+
+    def camera_offset(self, k: int) -> float:
+        """Time offset of camera `k` (seconds): its exposure instants minus the common ones."""
+        return float((self.time_offsets or {}).get(f"cam_{k:02d}", 0.0))
+
+    def camera_blur(self, k: int) -> float:
+        """Defocus sigma of camera `k`, pixels."""
+        if isinstance(self.blur, dict):
+            return float(self.blur.get(f"cam_{k:02d}", _default("blur")))
+        return float(self.blur)
+
+    def calibration_times(self) -> np.ndarray:
+        """Nominal instants (calibration_frames,) of the calibration frames, seconds: a
+        time-lapse over `calibration_duration`, or bursts of `calibration_burst` consecutive
+        frames centred on evenly spread instants."""
+        n, burst = int(self.calibration_frames), int(self.calibration_burst)
+        duration = float(self.calibration_duration)
+        if burst <= 0:
+            return np.linspace(0.0, duration, n, endpoint=False) + 0.5 * duration / n
+        n_bursts = -(-n // burst)
+        centres = (np.arange(n_bursts) + 0.5) * duration / n_bursts
+        within = (np.arange(burst) - 0.5 * (burst - 1)) / float(self.rate)
+        return (centres[:, None] + within[None, :]).ravel()[:n]
 
     @classmethod
     def from_options(cls, spec: SessionSpec | None = None, **options) -> SessionSpec:
@@ -282,8 +346,38 @@ def sized_landmark_tags(geo, subject: Subject, markers) -> object:
 
 
 def _calibration_times(spec: SessionSpec) -> np.ndarray:
-    n = int(spec.calibration_frames)
-    return np.linspace(0.0, spec.calibration_duration, n, endpoint=False) + 0.5 * spec.calibration_duration / n
+    return spec.calibration_times()
+
+
+def _default(name: str):
+    """The default of a :class:`SessionSpec` field."""
+    return next(f.default for f in fields(SessionSpec) if f.name == name)
+
+
+def _per_camera(value, name: str, cameras, unit: str, *, signed: bool = False) -> dict:
+    """A mapping camera name -> number, checked against the rig's `cameras` ({} for None)."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise SessionError(f"Expected `{name}` as a mapping of camera name to {unit}, got {value!r}.")
+    unknown = [k for k in value if k not in cameras]
+    if unknown:
+        raise SessionError(f"`{name}` names camera(s) {unknown} that the rig does not have; its "
+                           f"cameras are {list(cameras)}.")
+    out = {}
+    for k in cameras:
+        if k not in value:
+            continue
+        try:
+            v = float(value[k])
+        except (TypeError, ValueError):
+            v = float("nan")
+        if not np.isfinite(v) or (not signed and v < 0):
+            raise SessionError(f"Expected `{name}` of camera {k!r} as a {'finite' if signed else '>= 0'} "
+                               f"number of {unit}, got {value[k]!r}.")
+        out[k] = v
+    return out
+
 
 
 # ----------------------------------------------------------------------------- writers
@@ -337,9 +431,15 @@ def _render_camera(args) -> str:
     renderer = CameraRenderer(cam, supersample=spec.supersample, static=room(seed=spec.seed,
                                                                              floor_board=spec.floor_board))
 
+    blur, offset = spec.camera_blur(k), spec.camera_offset(k)
+
     def finished(img, video, frame):
         rng = np.random.default_rng([spec.seed, video, k, frame])
-        return finish(img, rng=rng, noise=spec.noise, blur=spec.blur)
+        out = finish(img, rng=rng, noise=spec.noise, blur=blur)
+        if spec.jpeg_quality is not None:
+            ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
+            out = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        return out
 
     # floor board still
     img = renderer.render([board_plane(spec.floor_board, floor_board_pose())])
@@ -350,7 +450,7 @@ def _render_camera(args) -> str:
     offsets = _sub_offsets(spec)
     cameras = spec.rig()
     times = _calibration_times(spec)
-    sub_times = (times[:, None] + offsets[None, :]).reshape(-1)
+    sub_times = (times[:, None] + offset + offsets[None, :]).reshape(-1)
     poses = board_motion(sub_times, cameras, spec.calibration_board, seed=spec.seed,
                          duration=spec.calibration_duration, floor_board=spec.floor_board)
     texture = spec.calibration_board.texture()
@@ -366,7 +466,7 @@ def _render_camera(args) -> str:
     # trials
     for v, trial in enumerate(spec.trials(), start=2):
         times = np.arange(trial.frames) / spec.rate
-        sub_times = (times[:, None] + offsets[None, :]).reshape(-1)
+        sub_times = (times[:, None] + offset + offsets[None, :]).reshape(-1)
         _, _, geo = spec.geometry(trial, sub_times)
         writer = _FrameWriter(out / _media(spec, f"trials/{trial.name}", cam.name), spec.size,
                               spec.rate, spec.images)
@@ -470,17 +570,23 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
         trials[t.name] = {"static": t.static, "frames": t.frames,
                           "videos": {n: _media(spec, f"trials/{t.name}", n) for n in names},
                           "landmarks": worn}
+    synthetic = {"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
+                 "motion_blur": spec.motion_blur, "supersample": spec.supersample,
+                 "height": spec.height, "calibration_duration": spec.calibration_duration,
+                 "truth": "truth"}
+    # what only the newer options set, so that sessions without them keep their bytes
+    extra = {"exposure": spec.exposure if spec.exposure != _default("exposure") else None,
+             "time_offsets": spec.time_offsets, "calibration_burst": spec.calibration_burst or None,
+             "jpeg_quality": spec.jpeg_quality}
+    synthetic.update({k: v for k, v in extra.items() if v is not None})
     return session_document(
         name="synthetic", frame_rate=spec.rate, media="images" if spec.images else "video",
+        calibration_times=CALIBRATION_TIMES if spec.calibration_burst else None,
         cameras=names, calibration={n: _media(spec, "calibration", n) for n in names},
         floor={n: f"floor/{n}.png" for n in names},
         calibration_board=spec.calibration_board.as_dict(), floor_board=spec.floor_board.as_dict(),
         markers=markers, trials=trials, static_trial="static",
-        model="default" if model is None else str(model),
-        synthetic={"seed": spec.seed, "noise": spec.noise, "blur": spec.blur,
-                   "motion_blur": spec.motion_blur, "supersample": spec.supersample,
-                   "height": spec.height, "calibration_duration": spec.calibration_duration,
-                   "truth": "truth"})
+        model="default" if model is None else str(model), synthetic=synthetic)
 
 
 # ----------------------------------------------------------------------------- API
@@ -534,6 +640,8 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     for trial in spec.trials():
         _truth_trial(spec, trial, rig, model_obj, truth)
     _truth_boards(spec, rig, truth)
+    if spec.calibration_burst:
+        write_frame_times(out / CALIBRATION_TIMES, spec.calibration_times())
     write_session(out, _document(spec, rig, model))
 
     per_camera = 1 + spec.calibration_frames + sum(t.frames for t in spec.trials())

@@ -15,13 +15,58 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _camera_values(text: str) -> tuple[float | None, dict]:
+    """``VALUE`` and/or ``CAM=VALUE`` pairs, comma-separated: (the bare value or None, {camera: value})."""
+    default, named = None, {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, eq, value = item.rpartition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number or CAMERA=NUMBER, got {item!r}") from None
+        if eq:
+            named[name.strip()] = number
+        else:
+            default = number
+    return default, named
+
+
+def _time_offsets(text: str) -> dict:
+    default, named = _camera_values(text)
+    if default is not None:
+        raise argparse.ArgumentTypeError(f"expected CAMERA=SECONDS pairs such as cam_01=0.008, got {text!r}")
+    return named
+
+
+#: Sub-frames rendered per millisecond of motion-blur exposure (and one more).
+SUBFRAMES_PER_MS = 1.0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from synthetic_images.session import make_session
 
+    options = {}
+    if args.time_offsets:
+        options["time_offsets"] = args.time_offsets
+    if args.blur is not None:
+        default, named = args.blur
+        if not named:
+            options["blur"] = default
+        else:      # the bare value for the cameras not named (else the session's default)
+            every = {} if default is None else {f"cam_{k:02d}": default for k in range(args.cameras)}
+            options["blur"] = {**every, **named}
+    if args.motion_blur:
+        options["exposure"] = args.motion_blur / 1000.0
+        options["motion_blur"] = max(3, int(round(SUBFRAMES_PER_MS * args.motion_blur)) + 1)
+    if args.calibration_burst:
+        options["calibration_burst"] = args.calibration_burst
+    if args.jpeg_quality is not None:
+        options["jpeg_quality"] = args.jpeg_quality
     out = make_session(args.out, cameras=args.cameras, size=args.size, frames=args.frames,
                        seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
                        static_frames=args.static_frames, calibration_frames=args.calibration_frames,
-                       overwrite=args.overwrite, processes=args.processes, progress=not args.quiet)
+                       overwrite=args.overwrite, processes=args.processes, progress=not args.quiet,
+                       **options)
     if not args.quiet:
         print(f"wrote {out} (session.toml, calibration/, floor/, trials/, truth/)")
     return 0
@@ -48,6 +93,19 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (0)")
     p.add_argument("--noise", type=float, default=2.0, metavar="SIGMA",
                    help="sensor noise, grey levels (2.0; 0 for clean images)")
+    p.add_argument("--blur", type=_camera_values, default=None, metavar="SIGMA[,CAM=SIGMA]",
+                   help="defocus, Gaussian sigma in px, for every camera and/or per camera, e.g. "
+                        "cam_02=1.2 (0.6)")
+    p.add_argument("--motion-blur", type=float, default=0.0, metavar="MS",
+                   help="exposure time of motion blur, milliseconds (0: none)")
+    p.add_argument("--jpeg-quality", type=int, default=None, metavar="Q",
+                   help="JPEG-compress every image at quality Q (1..100) before writing it")
+    p.add_argument("--time-offsets", type=_time_offsets, default=None, metavar="CAM=S[,CAM=S]",
+                   help="exposure offsets of unsynchronised cameras against the common clock, seconds, "
+                        "e.g. cam_01=0.008,cam_02=-0.012 (the truth stays at the common instants)")
+    p.add_argument("--calibration-burst", type=int, default=0, metavar="N",
+                   help="film the calibration footage in bursts of N consecutive frames "
+                        "(0: a time-lapse; bursts let time offsets be estimated from the board)")
     p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
     p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
                    help="landmark markers: ArUco tags or coloured spheres (aruco)")

@@ -13,7 +13,11 @@ Schema (format 1)::
     static_trial = "static"                   # a trial below with static = true
     [session]     format = 1, frame_rate = 50.0 (frames per second), name, media, synthetic
     [cameras]     names = ["cam_00", ...]; [cameras.calibration] / [cameras.floor]:
-                  <camera> = "relative/path" (video file or image folder / still image)
+                  <camera> = "relative/path" (video file or image folder / still image);
+                  optional: calibration_times = "relative/path" (the nominal instant of each
+                  calibration frame, seconds, one per line: footage in bursts), and
+                  [cameras.time_offsets] <camera> = seconds (known exposure offsets against
+                  the first camera; cameras not named are at 0)
     [calibration_board], [floor_board]
                   type = "charuco", squares = [nx, ny], square_length, marker_length
                   (metres), dictionary, inverted, legacy
@@ -24,7 +28,8 @@ Schema (format 1)::
                   [trials.<name>.videos] <camera> = "relative/path"
     [model]       file = "default" | "path/to/model.toml"
     [synthetic]   seed, noise, blur, motion_blur, supersample, height,
-                  calibration_duration, truth = "truth"   (rendered sessions only)
+                  calibration_duration, truth = "truth", and when set: exposure,
+                  time_offsets, calibration_burst, jpeg_quality   (rendered sessions only)
 
 Paths are relative to the session folder. Lengths are metres, the frame rate is in frames
 per second.
@@ -41,7 +46,8 @@ from pathlib import Path
 from kinematics.schema import Schema, read_toml
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Processing", "Session", "SessionFileError", "load_session", "session_document", "write_session"]
+__all__ = ["Processing", "Session", "SessionFileError", "load_session", "read_frame_times", "session_document",
+           "write_frame_times", "write_session"]
 
 FORMAT_VERSION = 1
 SESSION_FILE = "session.toml"
@@ -115,6 +121,12 @@ class Session:
         The model file; None = the default lower-limb model.
     truth : Path or None
         Ground-truth folder of a synthetic session.
+    time_offsets : dict camera -> float
+        Known time offsets (``[cameras] time_offsets``), seconds: each camera's exposure
+        instants minus the first camera's; empty when not given (they are then estimated).
+    calibration_times : Path or None
+        File of the calibration frames' nominal instants (``[cameras] calibration_times``);
+        None: frame k at ``k / rate``.
     processing : Processing
     document : dict
         The parsed TOML.
@@ -138,6 +150,8 @@ class Session:
     landmarks: dict = field(default_factory=dict)
     model_path: Path | None = None
     truth: Path | None = None
+    time_offsets: dict = field(default_factory=dict)
+    calibration_times: Path | None = None
     processing: Processing = field(default_factory=Processing)
     document: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -191,6 +205,27 @@ class Session:
         for cam, p in self.calibration.items():
             _need(p, f"cameras.calibration.{cam}", self.path, "calibration footage")
         return dict(self.calibration)
+
+    def calibration_frame_times(self, n_frames: int):
+        """Nominal instants (n_frames,) of the calibration frames, seconds: the
+        ``calibration_times`` file, or ``k / rate``.
+
+        Raises
+        ------
+        SessionFileError
+            The file does not hold `n_frames` increasing times.
+        """
+        import numpy as np
+
+        if self.calibration_times is None:
+            return np.arange(n_frames) / self.rate
+        times = read_frame_times(self.calibration_times)
+        if times.size != n_frames:
+            raise SessionFileError(
+                f"{self.path}: cameras.calibration_times: {self.calibration_times} holds {times.size} "
+                f"times, the calibration footage has {n_frames} frames. Likely fix: one line per "
+                "frame, in order.")
+        return times
 
     def floor_images(self) -> dict:
         """``{camera: floor still}``; each must exist."""
@@ -388,7 +423,7 @@ def load_session(path) -> Session:
     c.table(doc, "top level", ["session", "cameras", "calibration_board", "floor_board", "markers", "trials",
                                "static_trial"], ["model", "synthetic"])
     name, rate = _session_table(c, doc["session"], root)
-    cameras, calibration, floor = _cameras(c, doc["cameras"], root)
+    cameras, calibration, floor, offsets, calibration_times = _cameras(c, doc["cameras"], root)
     calibration_board = _board(c, doc["calibration_board"], "calibration_board")
     floor_board = _board(c, doc["floor_board"], "floor_board")
     kind, dictionary, ids, colours = _markers(c, doc["markers"])
@@ -397,7 +432,8 @@ def load_session(path) -> Session:
                    floor=floor, calibration_board=calibration_board, floor_board=floor_board, marker_kind=kind,
                    dictionary=dictionary, marker_set=ids, colours=colours, trials=trials, static_trial=static,
                    landmarks=landmarks, model_path=_model_path(c, doc.get("model"), root),
-                   truth=_truth(c, doc.get("synthetic"), root), document=doc)
+                   truth=_truth(c, doc.get("synthetic"), root), time_offsets=offsets,
+                   calibration_times=calibration_times, document=doc)
 
 
 def _session_file(path) -> Path:
@@ -429,15 +465,28 @@ def _session_table(c: Schema, value, root: Path) -> tuple[str, float]:
     return name, rate
 
 
-def _cameras(c: Schema, value, root: Path) -> tuple[tuple[str, ...], dict, dict]:
-    """``[cameras]``: the names, in order, and each camera's calibration footage and floor still."""
-    cams = c.table(value, "cameras", ["names", "calibration", "floor"])
+def _cameras(c: Schema, value, root: Path):
+    """``[cameras]``: the names, in order, each camera's calibration footage and floor still, the
+    known time offsets (seconds) and the file of the calibration frames' times (or None)."""
+    cams = c.table(value, "cameras", ["names", "calibration", "floor"], ["time_offsets", "calibration_times"])
     cameras = c.names(cams["names"], "cameras.names")
     if not cameras:
         raise c.fail("cameras.names", "no cameras listed.", 'list them: names = ["cam_00", "cam_01"].')
     calibration = _per_camera(c, cams["calibration"], "cameras.calibration", cameras, root)
     floor = _per_camera(c, cams["floor"], "cameras.floor", cameras, root)
-    return cameras, calibration, floor
+    offsets = {}
+    if "time_offsets" in cams:
+        table = c.table(cams["time_offsets"], "cameras.time_offsets", [], list(cameras))
+        offsets = {cam: c.number(table[cam], f"cameras.time_offsets.{cam}") for cam in cameras if cam in table}
+    times = None
+    if "calibration_times" in cams:
+        rel = c.string(cams["calibration_times"], "cameras.calibration_times")
+        times = (root / rel).resolve() if not Path(rel).is_absolute() else Path(rel)
+        if not times.is_file():
+            raise c.fail("cameras.calibration_times", f"the file {times} does not exist.",
+                         "write the nominal time of each calibration frame there (seconds, one per line), "
+                         "or remove the key (frame k is then at k / frame_rate).")
+    return cameras, calibration, floor, offsets, times
 
 
 def _trials(c: Schema, trials_raw, static_trial, cameras: Sequence[str], root: Path
@@ -486,13 +535,21 @@ def _truth(c: Schema, value, root: Path) -> Path | None:
         return None
     syn = c.table(value, "synthetic", [],
                   ["seed", "noise", "blur", "motion_blur", "supersample", "height", "calibration_duration",
-                   "truth"])
-    for k in ("noise", "blur", "height", "calibration_duration"):
+                   "truth", "exposure", "time_offsets", "calibration_burst", "jpeg_quality"])
+    for k in ("noise", "height", "calibration_duration", "exposure"):
         if k in syn:
             c.number(syn[k], f"synthetic.{k}", minimum=0.0)
-    for k in ("seed", "motion_blur", "supersample"):
+    for k in ("seed", "motion_blur", "supersample", "calibration_burst", "jpeg_quality"):
         if k in syn:
             c.integer(syn[k], f"synthetic.{k}", minimum=0)
+    if isinstance(syn.get("blur"), dict):                     # per camera
+        for cam, v in syn["blur"].items():
+            c.number(v, f"synthetic.blur.{cam}", minimum=0.0)
+    elif "blur" in syn:
+        c.number(syn["blur"], "synthetic.blur", minimum=0.0)
+    if "time_offsets" in syn:
+        for cam, v in c.table(syn["time_offsets"], "synthetic.time_offsets", [], list(syn["time_offsets"])).items():
+            c.number(v, f"synthetic.time_offsets.{cam}")
     return root / c.string(syn["truth"], "synthetic.truth") if "truth" in syn else None
 
 
@@ -503,7 +560,8 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
                      calibration_board: Mapping, floor_board: Mapping, markers: Mapping,
                      trials: Mapping[str, Mapping], static_trial: str, frame_rate: float,
                      name: str | None = None, media: str | None = None, model: str = "default",
-                     synthetic: Mapping | None = None) -> dict:
+                     synthetic: Mapping | None = None, time_offsets: Mapping[str, float] | None = None,
+                     calibration_times: str | None = None) -> dict:
     """The content of a session.toml (schema in the module docstring and ``docs/session.md``).
 
     Parameters
@@ -531,6 +589,11 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
         The model file, relative to the session folder, or ``"default"``.
     synthetic : mapping, optional
         The ``[synthetic]`` table of a rendered session (it also sets ``session.synthetic``).
+    time_offsets : mapping camera -> float, optional
+        Known time offsets, seconds (``[cameras] time_offsets``).
+    calibration_times : str, optional
+        The file of the calibration frames' nominal instants, relative to the session folder
+        (:func:`write_frame_times`).
 
     Returns
     -------
@@ -545,9 +608,14 @@ def session_document(*, cameras: Sequence[str], calibration: Mapping[str, str], 
         session["media"] = media
     if synthetic is not None:
         session["synthetic"] = True
+    cams = {"names": list(cameras), "calibration": dict(calibration), "floor": dict(floor)}
+    if calibration_times is not None:
+        cams["calibration_times"] = str(calibration_times)
+    if time_offsets:
+        cams["time_offsets"] = {k: float(v) for k, v in time_offsets.items()}
     doc = {
         "session": session,
-        "cameras": {"names": list(cameras), "calibration": dict(calibration), "floor": dict(floor)},
+        "cameras": cams,
         "calibration_board": {"type": "charuco", **calibration_board},
         "floor_board": {"type": "charuco", **floor_board},
         "markers": dict(markers),
@@ -583,3 +651,55 @@ def write_session(path, document: Mapping) -> Path:
     p = Path(path)
     toml = p if p.suffix == ".toml" else p / SESSION_FILE
     return atomic_write_text(toml, tomli_w.dumps(document))
+
+
+def write_frame_times(path, times) -> Path:
+    """Write the nominal instants of a recording's frames (seconds), one per line (atomic).
+
+    Parameters
+    ----------
+    path : str or Path
+    times : array_like of shape (n_frames,)
+        Seconds, increasing.
+    """
+    import numpy as np
+
+    from kinematics.files import atomic_write_text
+
+    t = np.asarray(times, dtype=float).ravel()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(p, "time_s\n" + "".join(f"{v!r}\n" for v in t.tolist()))
+
+
+def read_frame_times(path):
+    """The frame instants (n_frames,) of a file :func:`write_frame_times` wrote (a first line
+    that is not a number is a header; ``#`` starts a comment).
+
+    Raises
+    ------
+    SessionFileError
+        The file cannot be read, holds something other than numbers, or times that do not
+        increase.
+    """
+    import numpy as np
+
+    p = Path(path)
+    try:
+        lines = [ln.split("#")[0].strip() for ln in p.read_text(encoding="utf-8").splitlines()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionFileError(f"Cannot read the frame times {p}: {exc}.") from None
+    lines = [ln for ln in lines if ln]
+    if lines:
+        try:
+            float(lines[0])
+        except ValueError:
+            lines = lines[1:]                       # a header
+    try:
+        t = np.array([float(ln) for ln in lines])
+    except ValueError as exc:
+        raise SessionFileError(f"{p}: expected one time in seconds per line, got {exc}.") from None
+    if t.size == 0 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise SessionFileError(f"{p}: expected increasing, finite frame times (seconds), one per line; "
+                               f"got {t.size} values. Likely fix: write each frame's nominal instant in order.")
+    return t

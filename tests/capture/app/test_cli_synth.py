@@ -30,3 +30,28 @@ def test_bad_size_is_a_usage_error(capsys):
     with pytest.raises(SystemExit):
         _parser().parse_args(["synth", "out", "--size", "1280by720"])
     assert "WIDTHxHEIGHT" in capsys.readouterr().err
+
+
+def test_synth_timing_and_image_options(tmp_path):
+    """--time-offsets, --calibration-burst, --blur per camera, --motion-blur in ms and
+    --jpeg-quality reach the session (its [synthetic] table records them)."""
+    args = _parser().parse_args(["synth", str(tmp_path / "s"), "--cameras", "2", "--frames", "2",
+                                 "--static-frames", "1", "--calibration-frames", "2",
+                                 "--calibration-burst", "2", "--size", "160x120", "--noise", "0",
+                                 "--time-offsets", "cam_01=-0.012", "--blur", "0.3,cam_01=1.2",
+                                 "--motion-blur", "4", "--jpeg-quality", "85", "--images",
+                                 "--processes", "1", "--quiet"])
+    assert args.func(args) == 0
+    doc = tomllib.loads((tmp_path / "s" / "session.toml").read_text())
+    syn = doc["synthetic"]
+    assert syn["time_offsets"] == {"cam_01": -0.012} and syn["calibration_burst"] == 2
+    assert syn["blur"] == {"cam_00": 0.3, "cam_01": 1.2} and syn["jpeg_quality"] == 85
+    assert syn["exposure"] == pytest.approx(0.004) and syn["motion_blur"] == 5
+    assert doc["cameras"]["calibration_times"] == "calibration/times.csv"
+
+
+@pytest.mark.parametrize("option, value", [("--time-offsets", "0.008"), ("--blur", "cam_01=soft")])
+def test_bad_camera_values_are_usage_errors(option, value, capsys):
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["synth", "out", option, value])
+    assert "CAMERA=" in capsys.readouterr().err
