@@ -23,6 +23,7 @@ from calibration.bundle import (
 from calibration.camera import Camera, CameraError
 from calibration.corners import refine_saddle
 from calibration.images import ImageError, to_grey
+from calibration.interpolation import resample_observations
 from calibration.intrinsics import CalibrationError, calibrate_camera
 from calibration.plots import PlotError, plot_camera_layout
 from calibration.printing import board_image, save_board
@@ -36,6 +37,7 @@ from calibration.rig_calibration import (
     set_lab_frame,
     wand_lengths,
 )
+from calibration.synchronisation import SynchronisationError, TimeOffsets, estimate_time_offsets
 
 __all__ = [
     "BoardDetection", "BoardDiagnosis", "BoardError", "CharucoBoard", "Chessboard",
@@ -46,4 +48,5 @@ __all__ = [
     "plot_camera_layout", "set_lab_frame",
     "BundleResult", "bundle_adjust", "triangulate_linear", "lab_frame_from_detections", "wand_lengths",
     "BundleSettings", "ImageError", "to_grey",
+    "SynchronisationError", "TimeOffsets", "estimate_time_offsets", "resample_observations",
 ]

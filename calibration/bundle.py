@@ -421,14 +421,14 @@ def _reestimated_noise(problem, ext, intr, boards, wand_pts, white_px, noise_px,
 
 
 def _adjust(cameras, img, obj, excluded, intr, sig, settings: BundleSettings,
-            wand: WandObservations | None) -> _AdjustmentRound:
+            wand: WandObservations | None, tested=None) -> _AdjustmentRound:
     """Pose graph and adjustment rounds without the views `excluded` (C, F), from the initial
     intrinsics `intr` (C, 9) and the prior's sigmas `sig` (C, 9) or None.
 
     Each round adjusts the views in use, re-estimates the noise the prior is weighed against
     (when ``settings.noise_px`` is None) and leaves out the views the RMS test finds
-    (:func:`calibration.view_tests.rms_outliers`); the rounds stop when neither changes, or
-    after ``settings.max_rounds``.
+    (:func:`calibration.view_tests.rms_outliers`, in the frames `tested` (F,), default all);
+    the rounds stop when neither changes, or after ``settings.max_rounds``.
     """
     s = settings
     n_cams, n_frames = img.shape[:2]
@@ -469,7 +469,7 @@ def _adjust(cameras, img, obj, excluded, intr, sig, settings: BundleSettings,
         if s.find_desynchronised:
             view_rms = _view_rms(problem, ext, intr, boards, (n_cams, n_frames))
             bad = rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img_k, use, boards,
-                               s.desync_min_px, s.desync_ratio, s.min_points)
+                               s.desync_min_px, s.desync_ratio, s.min_points, frames=tested)
         if bad is None or not bad.any():
             if noise_changed:
                 continue
@@ -481,7 +481,7 @@ def _adjust(cameras, img, obj, excluded, intr, sig, settings: BundleSettings,
 
 
 def _adjust_consistent(cameras, img, obj, intr0, sig, settings: BundleSettings,
-                       wand: WandObservations | None):
+                       wand: WandObservations | None, tested=None):
     """The calibration, and again without the views the chi-square test finds inconsistent.
 
     Views inconsistent with the other cameras' pose of their frame
@@ -495,15 +495,16 @@ def _adjust_consistent(cameras, img, obj, intr0, sig, settings: BundleSettings,
     """
     n_cams, n_frames = img.shape[:2]
     excluded = np.zeros((n_cams, n_frames), bool)
-    adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand)
+    adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand, tested)
     nfev = adj.n_evaluations
     if settings.find_desynchronised and settings.consistency_alpha is not None:
         obj_c = obj - obj.mean(axis=0)
         excluded = inconsistent_views(adj.ext, adj.intr, obj_c, img, adj.use, adj.boards,
-                                      adj.view_noise_px, alpha=settings.consistency_alpha)[0]
+                                      adj.view_noise_px, alpha=settings.consistency_alpha,
+                                      frames=tested)[0]
         if excluded.any():
             try:
-                adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand)
+                adj = _adjust(cameras, img, obj, excluded, intr0, sig, settings, wand, tested)
             except BundleError as exc:
                 raise BundleError(
                     f"Without the {int(excluded.sum())} views the consistency test found "
@@ -557,7 +558,7 @@ def _result(cameras, img, obj, adj: _AdjustmentRound, excluded, nfev: int,
 
 
 def bundle_adjust(cameras, image_points, object_points, *, wand: WandObservations | None = None,
-                  settings: BundleSettings | None = None, **options) -> BundleResult:
+                  settings: BundleSettings | None = None, still_frames=(), **options) -> BundleResult:
     """Calibrate a camera rig from board detections: pose graph, then sparse bundle adjustment.
 
     Parameters
@@ -574,6 +575,10 @@ def bundle_adjust(cameras, image_points, object_points, *, wand: WandObservation
         reprojection residuals, and ``wand_weight * (|A - B| - length)``.
     settings : BundleSettings, optional
         The adjustment's options (default: ``BundleSettings()``).
+    still_frames : sequence of int
+        Frames of a board that did not move (a floor board's stills, one view per camera):
+        the desynchronisation tests never leave their views out, since a still board cannot
+        be caught at another instant (module notes, step 6).
     **options
         Fields of :class:`BundleSettings` to change, e.g. ``refine_intrinsics=False``,
         ``consistency_alpha=0.01``, ``noise_px=0.3``.
@@ -595,5 +600,7 @@ def bundle_adjust(cameras, image_points, object_points, *, wand: WandObservation
     img, obj = _checked_inputs(image_points, object_points)
     intr0 = np.stack([intrinsic_vector(c) for c in cameras])
     sig = _prior_sigma(settings, intr0)
-    adj, excluded, nfev = _adjust_consistent(cameras, img, obj, intr0, sig, settings, wand)
+    tested = np.ones(img.shape[1], bool)
+    tested[np.asarray(still_frames, dtype=int)] = False
+    adj, excluded, nfev = _adjust_consistent(cameras, img, obj, intr0, sig, settings, wand, tested)
     return _result(cameras, img, obj, adj, excluded, nfev, settings, wand, t_start)

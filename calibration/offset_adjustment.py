@@ -28,7 +28,7 @@ Levenberg-Marquardt with a Huber loss (iteratively reweighted), Triggs et al. 20
 - Cameras follow OpenCV's pinhole model with up to five distortion terms, projected with
   :func:`calibration.camera.polynomial_distortion`; their intrinsics (fx, fy, cx, cy, k1, k2,
   p1, p2, k3) are refined under the Gaussian prior of :func:`calibration.bundle.bundle_adjust`
-  (``DEFAULT_INTRINSIC_SIGMA``, in the same units: the maximum a posteriori estimate). Other
+  (``BundleSettings.intrinsic_sigma``, in the same units: the maximum a posteriori estimate). Other
   lens models are held fixed and projected by :meth:`Camera.project`.
 - The board poses (6 per frame) are eliminated by the Schur complement and the camera
   parameters (rotation, translation, offset, intrinsics: 16 per camera) solved for; the board
@@ -451,7 +451,7 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
     refine_intrinsics : bool
         Refine the intrinsics of pinhole cameras (up to 5 distortion terms) under a prior.
     intrinsic_sigma : array_like of shape (9,), optional
-        The prior's standard deviations (default ``calibration.bundle.DEFAULT_INTRINSIC_SIGMA``;
+        The prior's standard deviations (default ``calibration.bundle.BundleSettings().intrinsic_sigma``;
         fx, fy relative).
     min_points : int
         Fewest points of a view for the pose graph.
@@ -484,10 +484,10 @@ def adjust_offsets(image_points, cameras, object_points, offsets_s, rate: float 
     s, frames, relative_noise = _start(cameras, img, obj, t, off, active, min_points)
     sigma = None
     if refine_intrinsics:
-        from calibration.bundle import DEFAULT_INTRINSIC_SIGMA
+        from calibration.bundle import BundleSettings
 
-        sig = np.array(DEFAULT_INTRINSIC_SIGMA if intrinsic_sigma is None else intrinsic_sigma,
-                       float)
+        sig = np.array(BundleSettings().intrinsic_sigma if intrinsic_sigma is None
+                       else intrinsic_sigma, float)
         sigma = np.broadcast_to(sig, (n_cams, 9)).copy()
         sigma[:, :2] *= np.maximum(np.abs(s.intr[:, :2]), 1.0)
     problem = _Problem(cameras, img, obj, t, frames, active, sigma)

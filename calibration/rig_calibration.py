@@ -6,6 +6,14 @@ detections, calibrates the intrinsics of cameras not given (``calibrate_detectio
 optional wand refinement), leaving out desynchronised views. The rig comes out in the first
 camera's frame; :func:`set_lab_frame` re-expresses it in the lab frame of a board on the floor.
 
+Unsynchronised cameras (``time_offsets``): after the detections and each camera's own
+intrinsics, the cameras' time offsets are estimated from the board's motion
+(:func:`calibration.synchronisation.estimate_time_offsets`) or taken as given, and every
+camera's board tracks are resampled to the common instants
+(:func:`calibration.interpolation.resample_observations`) before the adjustment. The floor
+board's stills have no time axis: they are neither resampled nor judged by the
+desynchronisation tests (``still_frames`` of :func:`calibration.bundle.bundle_adjust`).
+
 Lab frame (docs/conventions.md): origin at the floor board's origin as OpenCV defines it (the
 outer corner of its first square), X along the board's x, Z up out of the printed face,
 Y = Z x X. OpenCV's board frame has its z axis *into* the printed face (x right, y down as
@@ -119,6 +127,10 @@ class RigCalibrationReport(CalibrationReport):
         Fewest calibration-board views shared across any split of the cameras into two groups
         (the weakest edge of the maximum spanning tree of shared views); the floor board,
         when it joins the adjustment, is not counted.
+    time_offsets : TimeOffsets or None
+        The cameras' time offsets the board tracks were resampled with
+        (:class:`calibration.synchronisation.TimeOffsets`); None when the footage was taken
+        as synchronised.
     """
 
     cameras: tuple
@@ -142,6 +154,7 @@ class RigCalibrationReport(CalibrationReport):
     initial_cameras: tuple = ()
     floor_rms_px: dict = field(default_factory=dict)
     weakest_link: int = 0
+    time_offsets: object = None
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -157,6 +170,8 @@ class RigCalibrationReport(CalibrationReport):
         if self.wand_frames:
             lines.append(f"  wand: {self.wand_length_mean_mm:.2f} +/- {self.wand_length_std_mm:.2f} mm "
                          f"over {self.wand_frames} frames")
+        if self.time_offsets is not None:
+            lines += ["  " + line for line in self.time_offsets.summary().splitlines()]
         if self.desynchronised:
             lines.append(f"  {len(self.desynchronised)} desynchronised view(s) left out: "
                          + ", ".join(f"{n}@{f}" for n, f in self.desynchronised))
@@ -241,7 +256,8 @@ def _as_camera_list(cameras, names):
 
 def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None = None,
                   floor_views=None, floor_board=None, refine_intrinsics: bool = True,
-                  progress: bool = False, **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
+                  progress: bool = False, time_offsets=None, rate: float | None = None, times=None,
+                  **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
     """Calibrate the intrinsics and relative poses of synchronised cameras from board footage.
 
     Parameters
@@ -270,6 +286,18 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         Refine focal lengths, principal points and distortion in the bundle adjustment.
     progress : bool
         Progress bars while detecting.
+    time_offsets : {None, "estimate"}, TimeOffsets or dict of str to float
+        None: the cameras are taken as synchronised (frame k of every camera the same
+        instant). "estimate": each camera's constant time offset is estimated from the
+        board's motion (:func:`calibration.synchronisation.estimate_time_offsets`, with the
+        initial intrinsics); or the offsets are given (seconds, per camera name; cameras not
+        named at 0). Each camera's board tracks are then resampled to the common instants
+        before the adjustment (module notes); the floor views never are.
+    rate : float, optional
+        Frames per second of the calibration footage (frame k at ``k / rate``), with
+        `time_offsets`; or give `times`.
+    times : array_like of shape (n_frames,), optional
+        The nominal instant of each calibration frame, seconds (footage in bursts).
     **adjust_options
         Passed to :func:`calibration.bundle.bundle_adjust` (``loss``, ``loss_scale_px``,
         ``desync_min_px``, ``desync_ratio``, ``wand_weight``...).
@@ -294,11 +322,13 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     image_points = np.stack([board_image_points(detections[n], len(board.object_points))
                              for n in names])
     cams, intrinsic_reports = _initial_cameras(cameras, names, detections, sizes)
-    adjusted_points, object_points = image_points, board.object_points
+    image_points, offsets = _synchronised(image_points, cams, board, time_offsets, rate, times)
+    adjusted_points, object_points, still = image_points, board.object_points, ()
     if floor_views is not None:
         adjusted_points, object_points = _with_floor_frame(
             image_points, board, floor_views, board if floor_board is None else floor_board, names)
-    result = bundle_adjust(cams, adjusted_points, object_points,
+        still = (adjusted_points.shape[1] - 1,)          # the floor board: never judged in time
+    result = bundle_adjust(cams, adjusted_points, object_points, still_frames=still,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
     rig = CameraRig(result.cameras)
     frame, floor_rms = "first camera", {}
@@ -307,8 +337,52 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         frame = "lab"
     report = _report(result, names, n_frames, intrinsic_reports, image_points,
                      floor_joined=floor_views is not None)
+    if offsets is not None:
+        report = dataclasses.replace(report, time_offsets=offsets,
+                                     warnings=tuple(offsets.warnings()) + report.warnings)
     return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
                                     floor_rms_px=floor_rms)
+
+
+def _synchronised(image_points, cameras, board, time_offsets, rate, times):
+    """The board's image points (C, F, P, 2) at the common instants and the cameras' offsets
+    (:func:`calibrate_rig`'s `time_offsets`); as they are and None for None."""
+    if time_offsets is None:
+        return image_points, None
+    from calibration.interpolation import frame_times, resample_observations
+    from calibration.synchronisation import SynchronisationError, TimeOffsets, estimate_time_offsets
+
+    names = tuple(c.name for c in cameras)
+    n_frames = image_points.shape[1]
+    try:
+        t = frame_times(n_frames, rate, times)
+    except MarkerlabError as exc:
+        raise RigCalibrationError(f"Time offsets need the calibration frames' times: {exc}") from exc
+    dt = float(np.median(np.diff(t))) if n_frames > 1 else 1.0 / (rate or 1.0)
+    if isinstance(time_offsets, str):
+        if time_offsets != "estimate":
+            raise RigCalibrationError(f'Expected time_offsets None, "estimate", TimeOffsets or a dict of '
+                                      f"seconds per camera, got {time_offsets!r}.")
+        try:
+            offsets = estimate_time_offsets(image_points, cameras, board, times=t)
+        except SynchronisationError as exc:
+            unknown = np.r_[0.0, np.full(len(names) - 1, np.nan)]
+            offsets = TimeOffsets(names, unknown, unknown, np.eye(len(names), dtype=bool)[0], "board",
+                                  1.0 / dt, notes=(f"the calibration footage cannot time the cameras: "
+                                                   f"{exc}; it is taken as synchronised",))
+    elif isinstance(time_offsets, TimeOffsets):
+        if time_offsets.cameras != names:
+            raise RigCalibrationError(f"Time offsets of cameras {list(time_offsets.cameras)}, the footage's "
+                                      f"cameras are {list(names)}; give them in that order.")
+        offsets = time_offsets
+    else:
+        try:
+            offsets = TimeOffsets.given(names, dict(time_offsets), 1.0 / dt)
+        except (SynchronisationError, TypeError, ValueError) as exc:
+            raise RigCalibrationError(f"Bad time offsets {time_offsets!r}: {exc}") from exc
+    if not np.any(offsets.correction_s):
+        return image_points, offsets
+    return resample_observations(image_points, None, offsets, times=t), offsets
 
 
 def _detect_all(views, board, progress: bool):

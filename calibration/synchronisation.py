@@ -76,6 +76,8 @@ ROUGH_RATIO = 3.0
 #: A rough camera whose residuals have more than this share of their variance along the image
 #: motion is named as irregular in time rather than noisy.
 ALONG_JITTER = 0.7
+#: An estimated offset within this many standard errors of 0 is not corrected.
+SIGNIFICANT = 3.0
 #: Fewest point correspondences for a pair of cameras to be timed against each other.
 MIN_CORRESPONDENCES = 200
 
@@ -180,8 +182,12 @@ class TimeOffsets:
 
     @property
     def correction_s(self) -> np.ndarray:
-        """The offsets to correct with (n_cams,), seconds: 0 where not estimable."""
-        return np.where(self.estimable & np.isfinite(self.offsets_s), self.offsets_s, 0.0)
+        """The offsets to correct with (n_cams,), seconds: 0 where not estimable, and where an
+        estimate is within :data:`SIGNIFICANT` standard errors of 0 (a camera in step stays as
+        recorded: resampling it would only lose a track's first or last sample)."""
+        se = np.where(np.isfinite(self.stderr_s), self.stderr_s, 0.0)
+        use = self.estimable & np.isfinite(self.offsets_s) & (np.abs(self.offsets_s) > SIGNIFICANT * se)
+        return np.where(use, self.offsets_s, 0.0)
 
     def offset(self, name: str) -> float:
         """The offset of camera `name`, seconds."""
@@ -213,6 +219,44 @@ class TimeOffsets:
             lines.append(f"  {name}: {o}{flag}{rms}{smooth}")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
+
+    def warnings(self) -> list:
+        """What a report warns about: each desynchronised camera with its offset, uncertainty
+        and where the offset came from (naming the camera), then the :attr:`notes`."""
+        source = {"board": "estimated from the calibration board's motion",
+                  "markers": "estimated from the trial's markers",
+                  "given": "as given"}.get(self.method, self.method)
+        out = []
+        for name in self.desynchronised:
+            k = self.cameras.index(name)
+            o, se = self.offsets_s[k], self.stderr_s[k]
+            pm = f" +/- {1e3 * se:.2f}" if np.isfinite(se) and se > 0 else ""
+            out.append(f"camera {name!r} is out of step: its frames are exposed {1e3 * o:+.2f}{pm} ms "
+                       f"({o * self.rate:+.2f} frames) from {self.cameras[0]!r}'s ({source}); its "
+                       "2D tracks are resampled to the common instants")
+        return out + list(self.notes)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TimeOffsets:
+        """The offsets :meth:`as_dict` wrote (None read as NaN).
+
+        Raises
+        ------
+        SynchronisationError
+            A table without the keys :meth:`as_dict` writes.
+        """
+        def arr(key, dtype=float):
+            return np.array([np.nan if v is None else v for v in d.get(key, [])], dtype=dtype)
+
+        try:
+            return cls(tuple(d["cameras"]), arr("offsets_s"), arr("stderr_s"),
+                       np.array(d["estimable"], bool), str(d["method"]), float(d["rate"]),
+                       arr("motion_px"), arr("rms_px"), arr("rms_uncorrected_px"),
+                       np.array(d.get("n_observations", []), int), tuple(d.get("notes", ())),
+                       arr("prediction_px"), arr("along_motion"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SynchronisationError(f"Expected time offsets as TimeOffsets.as_dict writes them, "
+                                       f"got {sorted(d) if isinstance(d, dict) else d!r} ({exc}).") from None
 
     def as_dict(self) -> dict:
         """Plain values for JSON reports (seconds; NaN as None)."""
@@ -503,7 +547,11 @@ def estimate_time_offsets(image_points, cameras, board, rate: float | None = Non
     limit = MAX_STDERR_FRAMES * dt if max_stderr_s is None else float(max_stderr_s)
     names = tuple(c.name for c in cameras)
     prediction = prediction_error(img, times=t)
-    interpolable = interpolation_notes(names, prediction, np.full(n_cams, np.nan))[0]
+    interpolable, track_notes = interpolation_notes(names, prediction, np.full(n_cams, np.nan))
+    if not interpolable[1:].any():          # a time-lapse: no camera's tracks can be shifted
+        none = np.r_[0.0, np.full(n_cams - 1, np.nan)]
+        return TimeOffsets(names, none, none, np.eye(n_cams, dtype=bool)[0], "board", 1.0 / dt,
+                           notes=tuple(track_notes), prediction_px=prediction)
     coarse, coarse_se = _coarse_offsets(cameras, img, t, search)
     coarse = np.where(interpolable, coarse, np.where(np.isfinite(coarse), 0.0, np.nan))
     n = np.zeros(n_cams, int)

@@ -156,7 +156,7 @@ def board_pixels_jacobian(ext_c, intr_c, obj_c, boards, h: float = 1e-6):
 
 
 def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
-                       alpha: float = 0.01, refits: int = 4):
+                       alpha: float = 0.01, refits: int = 4, frames=None):
     """Views (C, F) inconsistent with their frame's other views, and the offset scale (px).
 
     Each used view of a frame seen by two or more cameras is tested against the board pose
@@ -189,6 +189,9 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
         leave-one-out fits from.
     alpha : float
         Family-wise significance level.
+    frames : ndarray of bool, shape (F,), optional
+        The frames whose views are tested (default all): a board that did not move (a floor
+        board's stills) cannot be caught at another instant, and is not.
 
     Returns
     -------
@@ -196,7 +199,7 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
     s_px : float
         The fitted offset scale (per coordinate), pixels; NaN when no view could be tested.
     """
-    tests = _tested_views(ext, intr, obj_c, img, use, boards, white_px)
+    tests = _tested_views(ext, intr, obj_c, img, use, boards, white_px, frames)
     bad = np.zeros(use.shape, bool)
     if tests is None:
         return bad, float("nan")
@@ -273,12 +276,15 @@ def _camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view
             "cf": np.stack([np.full(idx.size, k), idx], axis=1)}
 
 
-def _tested_views(ext, intr, obj_c, img, use, boards, white_px) -> _ViewTests | None:
-    """Every used view of a frame seen by two or more cameras, against the board pose of the
-    frame's other views (leave-one-out fits, cameras fixed); None when there is none."""
+def _tested_views(ext, intr, obj_c, img, use, boards, white_px, frames=None) -> _ViewTests | None:
+    """Every used view of a frame (of `frames` (F,), default all) seen by two or more cameras,
+    against the board pose of the frame's other views (leave-one-out fits, cameras fixed);
+    None when there is none."""
     n_pts = img.shape[2]
     w2_view = np.broadcast_to(np.asarray(white_px, dtype=np.float64) ** 2, use.shape)
     multi = use.sum(axis=0) >= 2
+    if frames is not None:
+        multi &= np.asarray(frames, bool)
     seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
     rows = [_camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view)
             for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi)]
@@ -339,7 +345,8 @@ def _offset_scale(t: _ViewTests, bound: float, refits: int):
 
 
 def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
-                 desync_min_px: float, desync_ratio: float, min_points: int) -> np.ndarray:
+                 desync_min_px: float, desync_ratio: float, min_points: int, *,
+                 frames=None) -> np.ndarray:
     """Views (C, F) of frames where a view fits the joint board pose much worse than alone.
 
     Parameters
@@ -364,6 +371,9 @@ def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
         ``desync_ratio`` times the RMS of its own single-view PnP fit.
     min_points : int
         Fewest points of a view for its single-view fit.
+    frames : ndarray of bool, shape (F,), optional
+        The frames tested (default all): a board that did not move (a floor board's stills)
+        cannot be caught at another instant, and its views are never left out.
 
     Returns
     -------
@@ -375,7 +385,8 @@ def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
     # a frame is inconsistent when one of its views fits the joint board pose much worse
     # than it fits alone
     multi = use.sum(axis=0) >= 2
-    multi = use.sum(axis=0) >= 2
+    if frames is not None:
+        multi &= np.asarray(frames, bool)
     cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
     if not cand.any():
         return cand

@@ -23,6 +23,8 @@ _EXPORTS = {
                              "TrajectoryFileError", "UnknownLabelError"],
     "capture.gapfill": ["fill_gaps", "rigid_body_fill"],
     "capture.filtering": ["lowpass"],
+    "capture.synchronisation": ["estimate_offsets_from_markers", "resample_observations",
+                                "TimeOffsets", "SynchronisationError"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 

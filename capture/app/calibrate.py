@@ -5,7 +5,9 @@ footage and the floor-board stills in one bundle adjustment
 (:func:`calibration.rig_calibration.calibrate_rig` with ``floor_views``: the floor board sets
 the lab frame) -> ``output/calibration.toml`` (anipose format, lab metres,
 ``[metadata] units = "m"``), ``calibration.json`` (errors per camera),
-``calibration_errors.png``; :func:`draw_layout` -> ``camera_layout.png``.
+``calibration_errors.png``; :func:`draw_layout` -> ``camera_layout.png``. Unsynchronised
+cameras: their time offsets (given in session.toml, or estimated from the board's motion) correct
+the board's tracks before the adjustment (:mod:`capture.app.synchronisation`).
 """
 
 from __future__ import annotations
@@ -58,6 +60,10 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
               "floor": file_fingerprint(session.floor_dir),
               "cameras": list(session.cameras),
               "board": session.calibration_board_spec, "floor_board": session.floor_board_spec}
+    if session.time_offsets or session.calibration_times is not None:
+        inputs["timing"] = {"time_offsets": session.time_offsets,
+                            "times": file_fingerprint(session.calibration_times)
+                            if session.calibration_times is not None else None}
     if not force and target.is_file():
         if cache.fresh("calibrate", inputs):
             log.info("calibrate: %s is up to date, reusing it", target)
@@ -70,6 +76,7 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     import cv2
 
     from calibration.rig_calibration import calibrate_rig
+    from capture.app.synchronisation import calibration_synchronisation, calibration_timing
 
     t0 = time.perf_counter()
     sources = session.calibration_sources()
@@ -84,9 +91,11 @@ def calibrate_session(session, *, progress: bool = True, force: bool = False, ca
     # the floor board joins the bundle adjustment as one more (static) view, seen by every
     # camera: it fixes the lab frame and links cameras that share few views of the moving board
     rig, report = calibrate_rig(sources, session.calibration_board, floor_views=floor_views,
-                                floor_board=session.floor_board, progress=progress)
+                                floor_board=session.floor_board, progress=progress,
+                                **calibration_timing(session))
     rig = CameraRig([rig[name] for name in session.cameras])
     quality = _calibration_quality(report, rig)
+    quality.update(calibration_synchronisation(report))
     rig.save(target, metadata={"error": quality["rms_px"], "adjusted": True, "session": session.name})
     outputs = [target, write_json(out / "calibration.json", quality),
                _calibration_error_plot(out, report, quality)]

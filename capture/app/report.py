@@ -178,6 +178,33 @@ def _truth_section(out: Path) -> str:
     return "".join(parts)
 
 
+def _timing_section(out: Path, trials: Sequence[str]) -> str:
+    """The cameras' time offsets (``time_offsets`` of calibration.json and of each trial's
+    summary.json), in milliseconds against the first camera, and their warnings."""
+    sources = [("calibration", _read(out / "calibration.json").get("time_offsets"))]
+    sources += [(t, (_read(out / t / "summary.json").get("markers") or {}).get("time_offsets")) for t in trials]
+    rows, warns = [], []
+    for where, t in sources:
+        if not t or not t.get("cameras"):
+            continue
+        cells = []
+        for k in range(len(t["cameras"])):
+            o, se = t["offsets_s"][k], t["stderr_s"][k]
+            cells.append("&ndash;" if o is None or not t["estimable"][k] else
+                         _num(o, 2, 1e3) + ("" if not se else f" &plusmn; {_num(se, 2, 1e3)}"))
+        rows.append([html.escape(where), html.escape(t.get("source", t.get("method", ""))), *cells])
+        warns += [f"{where}: {w}" for w in t.get("warnings", []) if where != "calibration"]
+    if not rows:
+        return ""
+    cams = next(t for _, t in sources if t and t.get("cameras"))["cameras"]
+    return ("<h2>Camera time offsets</h2><p>Exposure instants of each camera against "
+            f"{html.escape(cams[0])}'s (ms); the 2D tracks of a camera out of step are resampled to the "
+            "common instants before calibration and triangulation.</p>"
+            + _table(["footage", "from", *cams], rows, css="time-offsets")
+            + ("<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warns) + "</ul>"
+               if warns else ""))
+
+
 def _last_run_section(out: Path) -> str:
     """A banner when the last run did not finish: what it was doing and why it stopped."""
     run = _read(out / LAST_RUN_FILE)
@@ -206,7 +233,8 @@ def render_report(out, *, name: str, trials: Sequence[str], static_trial: str | 
     body = [f"<h1>markerlab session report: {html.escape(name)}</h1>", _last_run_section(out),
             f'<p class="muted">Generated {when} from the session\'s <code>output/</code> folder. Trials: '
             f"{trial_list}. Lab frame: metres, Z up, origin at the floor board.</p>",
-            _calibration_section(out), _coverage_section(out, trials), _angles_section(out, trials),
+            _calibration_section(out), _timing_section(out, trials), _coverage_section(out, trials),
+            _angles_section(out, trials),
             _truth_section(out)]
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>markerlab report: {html.escape(name)}</title><style>{_CSS}</style></head><body>"

@@ -7,6 +7,8 @@ rigid-body fill inside each tag and cluster) and a zero-lag low-pass
 (:func:`capture.filtering.lowpass`) -> ``<trial>/markers.c3d``, ``.trc`` (millimetres),
 ``.csv`` (metres), ``<trial>/summary.json`` (markers found per frame, residuals, gaps),
 ``<trial>/tracking.npz``, ``<trial>/marker_quality.png``, ``<trial>/reprojection.png``.
+Unsynchronised cameras: each camera's detections are resampled to the common instants before
+triangulation, with the time offsets of :func:`capture.app.synchronisation.synchronise_trial`.
 
 Units: lab metres inside (docs/conventions.md), millimetres in C3D/TRC; NaN = missing.
 """
@@ -234,6 +236,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
         No marker was triangulated in any frame.
     """
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
+    from capture.app.synchronisation import synchronise_trial
     from capture.detect_trial import detect_trial
 
     out = session.output / trial
@@ -244,6 +247,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
               "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
               "processing": session.processing_spec}
+    if session.time_offsets:
+        inputs["time_offsets"] = session.time_offsets
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -259,7 +264,9 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
              det.observations.shape[1], len(det.cameras), time.perf_counter() - t0)
     cam_rig = rig if list(rig.names) == list(det.cameras) else type(rig)([rig[c] for c in det.cameras])
-    tri = _triangulate_frames(cam_rig, det.observations, proc.min_cameras, progress=progress)
+    observations, timing = synchronise_trial(session, trial, det.observations, labels, det.cameras, cam_rig,
+                                             calib_file)
+    tri = _triangulate_frames(cam_rig, observations, proc.min_cameras, progress=progress)
     points = tri.points
     measured = np.isfinite(points[..., 0])
     if not measured.any():
@@ -280,6 +287,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                                                           n_cameras=tri.n_cameras))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
     summary["trial"] = trial
+    summary["time_offsets"] = timing
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]

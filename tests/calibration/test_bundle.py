@@ -275,3 +275,20 @@ def test_noise_estimate_separates_view_offsets_from_noisy_views(case):
     # the board poses and cameras absorb all but ~15 of the 130 offset coordinates: an estimate
     # of the shared variance from those has a standard error of ~35 % (18 % in the scale)
     assert expected / 1.3 < result.noise_px < expected * 1.3
+
+
+def test_still_frames_are_never_left_out_as_desynchronised(rig_case):
+    """A still (a floor board's view per camera) has no instant to be caught at: a view of it
+    displaced as the desynchronised ones are stays in the adjustment when the frame is named
+    in `still_frames`, while the moving board's displaced views are still found."""
+    cams, obj, img, _, init, desync, _ = rig_case
+    seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20
+    frames = [f for f in np.flatnonzero(seen.sum(axis=0) >= 3) if f not in {f for _, f in desync}]
+    still = int(frames[0])
+    cam = int(np.flatnonzero(seen[:, still])[0])
+    shifted = img.copy()
+    shifted[cam, still] += DESYNC_SHIFT_PX
+    result = bundle_adjust(init, shifted, obj, still_frames=[still])
+    frames_out = {f for _, f in result.desynchronised}
+    assert still not in frames_out and np.isfinite(result.view_rms_px[cam, still])
+    assert {(cams[c].name, f) for c, f in desync} <= set(result.desynchronised)

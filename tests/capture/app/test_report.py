@@ -149,3 +149,27 @@ def test_report_renders_in_a_browser(output, tmp_path):
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[0] > 100
     assert (img < 200).any(axis=2).mean() > 0.02  # text, tables and figures were drawn
+
+
+def test_time_offsets_table_and_warnings(tmp_path):
+    """The cameras' offsets (ms, with their standard errors) from calibration.json and from a
+    trial that timed the cameras by its markers, and that trial's warnings by camera name."""
+    from calibration.synchronisation import TimeOffsets
+
+    out = tmp_path / "output"
+    (out / "walk").mkdir(parents=True)
+    board = TimeOffsets(("a", "b", "c"), [0.0, 0.008, np.nan], [0.0, 2e-5, np.nan], [True, True, False],
+                        "board", 50.0)
+    markers = TimeOffsets(("a", "b", "c"), [0.0, 0.0081, -0.0120], [0.0, 1e-4, 2e-4], [True] * 3,
+                          "markers", 50.0)
+    (out / "calibration.json").write_text(json.dumps({"time_offsets": board.as_dict(), "warnings": []}))
+    (out / "walk" / "summary.json").write_text(json.dumps({"markers": {"time_offsets": {
+        **markers.as_dict(), "source": "markers of walk", "warnings": markers.warnings()}}}))
+    page = _Page()
+    page.feed(render_report(out, name="s", trials=["walk"]))
+    rows = page.tables["time-offsets"]
+    assert rows[0] == ["footage", "from", "a", "b", "c"]
+    assert rows[1][2:] == ["0.00", "8.00 ± 0.02", "–"]
+    assert rows[2][:2] == ["walk", "markers of walk"] and rows[2][4] == "-12.00 ± 0.20"
+    html_text = render_report(out, name="s", trials=["walk"])
+    assert "walk: camera &#x27;c&#x27; is out of step: its frames are exposed -12.00 +/- 0.20 ms" in html_text
