@@ -19,13 +19,32 @@ them does to the calibration and to triangulated markers.
    the triangulated board's corner spacing (printed 54.0 mm) before and after correcting.
 
    ``noisy``: as ``board``, one camera with 1 px of noise (a blurred or badly focused one).
+4. ``session``: a session rendered by the project's renderer (synthetic_images.make_session:
+   the demo's 4 cameras at 1280 x 720 and 50 fps, 100 walking frames; calibration footage in 60
+   bursts of 6 consecutive frames), its cameras cam_01..cam_03 exposing +8, -12 and +15 ms off
+   cam_00, through the whole pipeline (capture.app.pipeline.run_session); against the truth:
+   the offsets recovered (from the board, and from the walking trial's markers), camera-centre
+   errors, walking-marker RMS and joint angles, for the same session rendered in step
+   ("sync"), the desynchronised one processed as synchronised (session.toml's time offsets
+   given as 0: "uncorrected") and processed as it comes ("corrected").
+5. ``field``: the field session an outside reviewer measured: 5 cameras at 60 fps, offsets
+   +8, -12, +5, -15 ms (cam_01..cam_04), cam_02 with 8 grey levels of sensor noise and 1.2 px
+   of defocus, 4 ms motion blur, every image JPEG-compressed at quality 85; the board waved
+   through the footage (bursts of 6 frames), the subject walking. The run must complete, name
+   the desynchronised and the noisy cameras, and give cameras within 3 mm, walking markers
+   under 0.8 mm RMS, flexion under 0.5 deg and every other angle under 1 deg.
 
-Run:  .venv/bin/python benchmarks/synchronisation.py [board|noisy|markers|caliscope] [SEEDS]
+Run:  .venv/bin/python -m benchmarks.synchronisation [board|noisy|markers|caliscope|session|field]
+      [SEEDS] (sessions are rendered into $MARKERLAB_BENCH or /tmp/markerlab-sync-bench, and
+      reused when they are there)
 """
 
 from __future__ import annotations
 
 import csv
+import json
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -39,10 +58,10 @@ sys.path.insert(0, str(ROOT))
 from calibration.bundle import bundle_adjust  # noqa: E402
 from calibration.interpolation import resample_observations  # noqa: E402
 from calibration.rig import CameraRig  # noqa: E402
+from calibration.simulation import unposed_guess as perturbed  # noqa: E402
 from calibration.synchronisation import estimate_time_offsets  # noqa: E402
 from capture.synchronisation import estimate_offsets_from_markers  # noqa: E402
 from capture.triangulation import triangulate  # noqa: E402
-from tests.calibration._desynchronised import perturbed  # noqa: E402
 
 RATE = 50.0
 
@@ -243,13 +262,178 @@ def caliscope():
         print(f"| {name} | {m:.3f} | {sd:.3f} | {st:.3f} | {p:.3f} | {int((use.sum(axis=0) >= 2).sum())} "
               f"| {' '.join(f'{x:.2f}' for x in b.rms_px)} | {' '.join(str(int(n)) for n in b.views_used)} "
               f"| {len(b.desynchronised)} |")
+    # the same through the pipeline's hook: calibrate_rig detects, estimates and resamples
+    from calibration.rig_calibration import calibrate_rig
+
+    videos = {n: ROOT.parent / "shared" / "data" / "caliscope_multicam" / "post_optimization"
+              / "calibration" / "extrinsic" / f"{n}.mp4" for n in initial.names}
+    rig, rep = calibrate_rig(videos, board_, initial, time_offsets="estimate", times=times)
+    im = np.where(rep.views_used[..., None, None], rep.image_points, np.nan)
+    m, sd, st, p = spacing_mm(list(rig), im)
+    print(f"| calibrate_rig(time_offsets=\"estimate\") | {m:.3f} | {sd:.3f} | {st:.3f} | {p:.3f} | "
+          f"{int((rep.views_used.sum(axis=0) >= 2).sum())} | "
+          f"{' '.join(f'{rep.per_camera_rms_px[n]:.2f}' for n in rig.names)} | "
+          f"{' '.join(str(rep.views_per_camera[n]) for n in rig.names)} | {len(rep.desynchronised)} |")
+    print("\n".join(f"- {w}" for w in rep.warnings))
+
+
+# ---------------------------------------------------------------------------- rendered sessions
+BENCH = Path(os.environ.get("MARKERLAB_BENCH", "/tmp/markerlab-sync-bench"))
+#: The rendered desynchronised session (make_session options) and its cameras' offsets.
+SESSION = dict(cameras=4, size=(1280, 720), frames=100, static_frames=5, calibration_frames=360,
+               calibration_burst=6, seed=0)
+SESSION_OFFSETS = {"cam_01": 0.008, "cam_02": -0.012, "cam_03": 0.015}
+#: The field session of the outside review.
+FIELD = dict(cameras=5, size=(1280, 720), rate=60.0, frames=100, static_frames=5,
+             calibration_frames=360, calibration_burst=6, seed=0, exposure=0.004, motion_blur=5,
+             jpeg_quality=85, noise={"cam_02": 8.0}, blur={"cam_02": 1.2})
+FIELD_OFFSETS = {"cam_01": 0.008, "cam_02": -0.012, "cam_03": 0.005, "cam_04": -0.015}
+
+
+def rendered(name, **options):
+    """A session rendered into BENCH/name (reused when its options match), its folder."""
+    from synthetic_images.session import make_session
+
+    folder = BENCH / name
+    stamp = folder / "bench.json"
+    wanted = json.loads(json.dumps(options, default=list))
+    if not (stamp.is_file() and json.loads(stamp.read_text()) == wanted):
+        t0 = time.perf_counter()
+        make_session(folder / "session", overwrite=True, processes=2, **options)
+        stamp.write_text(json.dumps(wanted))
+        print(f"rendered {name} in {time.perf_counter() - t0:.0f} s")
+    return folder / "session"
+
+
+def processed(folder, name, *, offsets=None):
+    """A fresh copy of the session `folder` at BENCH/name, with known `offsets` written into
+    its session.toml ([cameras] time_offsets) when given, run through the whole pipeline;
+    the session, the comparison with its truth, the seconds, and the error (or None)."""
+    from capture.app.demo import compare_with_truth
+    from capture.app.pipeline import run_session
+    from capture.app.session import load_session
+    from kinematics.validation import MarkerlabError
+
+    dest = BENCH / name
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(folder, dest, ignore=shutil.ignore_patterns("output"))
+    if offsets is not None:
+        toml = dest / "session.toml"
+        table = "[cameras.time_offsets]\n" + "".join(f"{k} = {v}\n" for k, v in offsets.items())
+        toml.write_text(toml.read_text().replace("[cameras.calibration]", table + "\n[cameras.calibration]", 1))
+    session = load_session(dest)
+    t0 = time.perf_counter()
+    error = None
+    try:
+        run_session(session, progress=False)
+    except MarkerlabError as exc:
+        error = str(exc)
+    return session, compare_with_truth(session), time.perf_counter() - t0, error
+
+
+def _row(label, cmp, seconds, error):
+    cal = cmp.get("calibration", {})
+    centre = [v["position_mm"] for v in cal.values()]
+    joints = cmp.get("joints", {})
+    flex = [a.get("flexion", a.get("dorsiflexion")) for a in joints.values()]
+    other = [v for a in joints.values() for k, v in a.items() if k not in ("flexion", "dorsiflexion")]
+    flex = [v for v in flex if v is not None]
+    other = [v for v in other if v is not None]
+    rms = cmp.get("markers", {}).get("rms_mm")
+    return (f"| {label} | {' '.join(f'{c:.2f}' for c in centre) or '-'} | "
+            f"{max(centre) if centre else float('nan'):.2f} | "
+            f"{rms if rms is not None else float('nan'):.3f} | "
+            f"{max(flex) if flex else float('nan'):.3f} | {max(other) if other else float('nan'):.3f} | "
+            f"{seconds:.0f} | {error or 'ok'} |")
+
+
+def _offsets_rows(session, truth):
+    """The board's offsets (calibration.json) and the walking trial's (its markers, with the
+    calibrated rig) against the true ones, ms."""
+    from calibration.rig import CameraRig
+    from capture.detect_trial import detect_trial
+
+    cal = json.loads((session.output / "calibration.json").read_text())
+    t = cal["time_offsets"]
+    true = np.array([1e3 * truth.get(n, 0.0) for n in t["cameras"]])
+    det = detect_trial(session.trial_sources("walking"), session.worn(session.marker_set, "walking"),
+                       session.dictionary, out=session.output / "walking", progress=False)
+    rig = CameraRig.load(session.output / "calibration.toml")
+    centres = np.array([lab[-3:-1] != "_c" for lab in det.labels])
+    c0 = time.process_time()
+    m = estimate_offsets_from_markers(rig, det.observations[:, :, centres], session.rate)
+    cpu = time.process_time() - c0
+    print("| estimate | " + " | ".join(f"{n} ms" for n in t["cameras"][1:]) + " | worst error ms |")
+    print("|---|" + "---|" * len(t["cameras"]))
+    print("| true | " + " | ".join(f"{x:+.2f}" for x in true[1:]) + " | |")
+    for name, off, se in (("board (calibration)", t["offsets_s"], t["stderr_s"]),
+                          (f"walking markers ({cpu:.1f} s CPU)", m.offsets_s, m.stderr_s)):
+        off = 1e3 * np.array(off, float)
+        se = 1e3 * np.array(se, float)
+        print(f"| {name} | " + " | ".join(f"{o:+.2f} +/- {e:.2f}" for o, e in zip(off[1:], se[1:]))
+              + f" | {np.nanmax(np.abs(off - true)[1:]):.3f} |")
+    return cal
+
+
+def _warnings(session, cal):
+    print("\ncalibration warnings:")
+    for w in cal["warnings"]:
+        print(f"- {w}")
+    for trial in session.trials:
+        summary = json.loads((session.output / trial / "summary.json").read_text())["markers"]
+        for w in (summary.get("time_offsets") or {}).get("warnings", []):
+            print(f"- {trial}: {w}")
+
+
+HEAD = ("| run | camera centre error mm (per camera) | worst mm | walking markers RMS mm | "
+        "worst flexion deg | worst other angle deg | pipeline s | outcome |\n|---|---|---|---|---|---|---|---|")
+
+
+def session(*_):
+    sync = rendered("sync", **SESSION)
+    desync = rendered("desync", time_offsets=SESSION_OFFSETS, **SESSION)
+    print(f"\nsession: {SESSION}, offsets {SESSION_OFFSETS}")
+    runs = [("sync", sync, None), ("uncorrected", desync, {n: 0.0 for n in SESSION_OFFSETS}),
+            ("corrected", desync, None)]
+    results = {}
+    for label, folder, given in runs:
+        results[label] = processed(folder, f"run_{label}", offsets=given)
+    print(HEAD)
+    for label, (_, cmp, seconds, error) in results.items():
+        print(_row(label, cmp, seconds, error))
+    s, cmp, _, _ = results["corrected"]
+    rms = {k: v[1].get("markers", {}).get("rms_mm") for k, v in results.items()}
+    cal = {k: np.mean([c["position_mm"] for c in v[1]["calibration"].values()]) for k, v in results.items()}
+    print(f"corrected / sync: markers {rms['corrected'] / rms['sync']:.3f}, mean camera-centre error "
+          f"{cal['corrected'] / cal['sync']:.3f}; uncorrected / sync: markers "
+          f"{rms['uncorrected'] / rms['sync']:.1f}, cameras {cal['uncorrected'] / cal['sync']:.1f}\n")
+    _warnings(s, _offsets_rows(s, SESSION_OFFSETS))
+
+
+def field(*_):
+    folder = rendered("field", time_offsets=FIELD_OFFSETS, **FIELD)
+    print(f"\nfield: {FIELD}, offsets {FIELD_OFFSETS}")
+    results = {"uncorrected": processed(folder, "run_field_uncorrected",
+                                        offsets={n: 0.0 for n in FIELD_OFFSETS}),
+               "corrected": processed(folder, "run_field")}
+    print(HEAD)
+    for label, (_, cmp, seconds, error) in results.items():
+        print(_row(label, cmp, seconds, error))
+    s = results["corrected"][0]
+    _warnings(s, _offsets_rows(s, FIELD_OFFSETS))
+    cmp = results["corrected"][1]
+    print("\njoint angles, corrected run, RMS error deg:")
+    for joint, angles in cmp.get("joints", {}).items():
+        print(f"- {joint}: " + ", ".join(f"{a} {v:.3f}" for a, v in angles.items() if v is not None))
 
 
 if __name__ == "__main__":
     import cv2
 
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}")
-    parts = sys.argv[1:2] or ["board", "noisy", "markers", "caliscope"]
+    parts = sys.argv[1:2] or ["board", "noisy", "markers", "caliscope", "session", "field"]
     seeds = [int(a) for a in sys.argv[2:3]]
     for part in parts:
-        {"board": board, "noisy": noisy, "markers": markers, "caliscope": caliscope}[part](*seeds)
+        {"board": board, "noisy": noisy, "markers": markers, "caliscope": caliscope,
+         "session": session, "field": field}[part](*seeds)

@@ -66,6 +66,9 @@ T_BOARD_LAB = np.diag([1.0, -1.0, -1.0, 1.0])
 T_BOARD_LAB.setflags(write=False)
 #: Fewest board views shared across a split of the rig before the report warns.
 WEAK_LINK_VIEWS = 5
+#: A camera whose board corners fit this many times worse (reprojection RMS) than the other
+#: cameras' median is named as noisier than them.
+NOISY_RATIO = 3.0
 
 
 class RigCalibrationError(MarkerlabError):
@@ -340,8 +343,24 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     if offsets is not None:
         report = dataclasses.replace(report, time_offsets=offsets,
                                      warnings=tuple(offsets.warnings()) + report.warnings)
+    report = dataclasses.replace(report, warnings=report.warnings + tuple(_noisy(report)))
     return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
                                     floor_rms_px=floor_rms)
+
+
+def _noisy(report) -> list:
+    """Warnings on the cameras whose corners fit :data:`NOISY_RATIO` times worse than the
+    others' median (naming the camera and both RMS)."""
+    rms = np.array([report.per_camera_rms_px[n] for n in report.cameras], float)
+    out = []
+    for k, name in enumerate(report.cameras):
+        others = np.delete(rms, k)
+        typical = float(np.nanmedian(others)) if np.isfinite(others).any() else np.nan
+        if rms[k] > NOISY_RATIO * typical:
+            out.append(f"camera {name!r}: its board corners are noisier than the other cameras' "
+                       f"(reprojection RMS {rms[k]:.3f} px against {typical:.3f} px); it weighs less "
+                       "in the adjustment. Check its focus, exposure and compression")
+    return out
 
 
 def _synchronised(image_points, cameras, board, time_offsets, rate, times):

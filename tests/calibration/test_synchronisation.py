@@ -316,3 +316,24 @@ def test_bad_board_inputs_are_named(board_case):
         estimate_time_offsets(img[:, :1], init, obj, RATE)
     with pytest.raises(MarkerlabError, match="shape"):
         estimate_time_offsets(img[0], init, obj, RATE)
+
+
+def test_insignificant_offsets_are_not_corrected_and_the_dict_round_trips():
+    """An estimate within 3 standard errors of 0 stays as recorded (resampling a camera in step
+    would only lose its tracks' ends); warnings name the cameras out of step with their
+    figures, then the notes; from_dict(as_dict()) gives the same offsets."""
+    r = TimeOffsets(("cam0", "cam1", "cam2", "cam3"), [0.0, 0.00004, 0.0080, np.nan],
+                    [0.0, 0.00002, 0.00003, np.nan], [True, True, True, False], "board", RATE,
+                    notes=("camera 'cam3': time offset not estimable",))
+    np.testing.assert_array_equal(r.correction_s, [0.0, 0.0, 0.008, 0.0])
+    assert r.desynchronised == ("cam2",)
+    assert r.warnings() == [
+        "camera 'cam2' is out of step: its frames are exposed +8.00 +/- 0.03 ms (+0.40 frames) from "
+        "'cam0''s (estimated from the calibration board's motion); its 2D tracks are resampled to the "
+        "common instants", "camera 'cam3': time offset not estimable"]
+    back = TimeOffsets.from_dict(r.as_dict())
+    np.testing.assert_array_equal(back.offsets_s, r.offsets_s)
+    np.testing.assert_array_equal(back.correction_s, r.correction_s)
+    assert back.notes == r.notes and back.cameras == r.cameras and back.method == "board"
+    with pytest.raises(SynchronisationError, match="as_dict"):
+        TimeOffsets.from_dict({"cameras": ["a"]})
