@@ -6,6 +6,14 @@ detections, calibrates the intrinsics of cameras not given (``calibrate_detectio
 optional wand refinement), leaving out desynchronised views. The rig comes out in the first
 camera's frame; :func:`set_lab_frame` re-expresses it in the lab frame of a board on the floor.
 
+Unsynchronised cameras (``time_offsets``): after the detections and each camera's own
+intrinsics, the cameras' time offsets are estimated from the board's motion
+(:func:`calibration.synchronisation.estimate_time_offsets`) or taken as given, and every
+camera's board tracks are resampled to the common instants
+(:func:`calibration.interpolation.resample_observations`) before the adjustment. The floor
+board's stills have no time axis: they are neither resampled nor judged by the
+desynchronisation tests (``still_frames`` of :func:`calibration.bundle.bundle_adjust`).
+
 Lab frame (docs/conventions.md): origin at the floor board's origin as OpenCV defines it (the
 outer corner of its first square), X along the board's x, Z up out of the printed face,
 Y = Z x X. OpenCV's board frame has its z axis *into* the printed face (x right, y down as
@@ -23,17 +31,20 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from calibration.bundle import (
     WandObservations,
     board_image_points,
     bundle_adjust,
+    intrinsic_vector,
     single_view_poses,
     triangulate_linear,
 )
 from calibration.camera import Camera
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
+from calibration.view_tests import view_offsets
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -59,6 +70,9 @@ T_BOARD_LAB = np.diag([1.0, -1.0, -1.0, 1.0])
 T_BOARD_LAB.setflags(write=False)
 #: Fewest board views shared across a split of the rig before the report warns.
 WEAK_LINK_VIEWS = 5
+#: A camera whose board corners fit this many times worse (reprojection RMS) than the other
+#: cameras' median is named as noisier than them.
+NOISY_RATIO = 3.0
 
 
 class RigCalibrationError(MarkerlabError):
@@ -139,6 +153,14 @@ class RigCalibrationReport(CalibrationReport):
         (:func:`calibration.intrinsics.degenerate_view`): "corners on one line" and "no
         homography" are left out of the whole calibration; "too few corners" (4 or 5) of the
         intrinsic calibration only.
+    pixel_noise_px : dict of str to float
+        Each camera's measured image noise per pixel coordinate (its ``Camera.pixel_noise``),
+        pixels: the calibration residuals', or for a camera found out of step with the others
+        the spread of its views' offsets against the board pose the other cameras give.
+    time_offsets : TimeOffsets or None
+        The cameras' time offsets the board tracks were resampled with
+        (:class:`calibration.synchronisation.TimeOffsets`); None when the footage was taken
+        as synchronised.
     """
 
     cameras: tuple
@@ -163,6 +185,8 @@ class RigCalibrationReport(CalibrationReport):
     floor_rms_px: dict = field(default_factory=dict)
     weakest_link: int = 0
     degenerate_views: dict = field(default_factory=dict)
+    pixel_noise_px: dict = field(default_factory=dict)
+    time_offsets: object = None
 
     def summary(self) -> str:
         """A few lines for users: per camera RMS, views, position; wand; left-out views."""
@@ -173,11 +197,15 @@ class RigCalibrationReport(CalibrationReport):
             lines.append(f"  {name}: RMS {self.per_camera_rms_px[name]:.3f} px over "
                          f"{self.views_per_camera[name]} views, centre ({c[0]:+.3f}, {c[1]:+.3f}, "
                          f"{c[2]:+.3f}) m"
+                         + (f", noise {self.pixel_noise_px[name]:.3f} px"
+                            if name in self.pixel_noise_px else "")
                          + (f", floor view RMS {self.floor_rms_px[name]:.3f} px"
                             if name in self.floor_rms_px else ""))
         if self.wand_frames:
             lines.append(f"  wand: {self.wand_length_mean_mm:.2f} +/- {self.wand_length_std_mm:.2f} mm "
                          f"over {self.wand_frames} frames")
+        if self.time_offsets is not None:
+            lines += ["  " + line for line in self.time_offsets.summary().splitlines()]
         if self.desynchronised:
             lines.append(f"  {len(self.desynchronised)} desynchronised view(s) left out: "
                          + ", ".join(f"{n}@{f}" for n, f in self.desynchronised))
@@ -266,7 +294,8 @@ def _as_camera_list(cameras, names):
 
 def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None = None,
                   floor_views=None, floor_board=None, refine_intrinsics: bool = True,
-                  progress: bool = False, **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
+                  progress: bool = False, time_offsets=None, rate: float | None = None, times=None,
+                  **adjust_options) -> tuple[CameraRig, RigCalibrationReport]:
     """Calibrate the intrinsics and relative poses of synchronised cameras from board footage.
 
     Parameters
@@ -295,6 +324,18 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         Refine focal lengths, principal points and distortion in the bundle adjustment.
     progress : bool
         Progress bars while detecting.
+    time_offsets : {None, "estimate"}, TimeOffsets or dict of str to float
+        None: the cameras are taken as synchronised (frame k of every camera the same
+        instant). "estimate": each camera's constant time offset is estimated from the
+        board's motion (:func:`calibration.synchronisation.estimate_time_offsets`, with the
+        initial intrinsics); or the offsets are given (seconds, per camera name; cameras not
+        named at 0). Each camera's board tracks are then resampled to the common instants
+        before the adjustment (module notes); the floor views never are.
+    rate : float, optional
+        Frames per second of the calibration footage (frame k at ``k / rate``), with
+        `time_offsets`; or give `times`.
+    times : array_like of shape (n_frames,), optional
+        The nominal instant of each calibration frame, seconds (footage in bursts).
     **adjust_options
         Passed to :func:`calibration.bundle.bundle_adjust` (``loss``, ``loss_scale_px``,
         ``desync_min_px``, ``desync_ratio``, ``wand_weight``...).
@@ -323,16 +364,22 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
     for name, rep in intrinsic_reports.items():
         for why, frames in rep.views_degenerate.items():
             degenerate[name][why] = degenerate[name].get(why, 0) + len(frames)
+    image_points, offsets = _synchronised(image_points, cams, board, time_offsets, rate, times)
     adjusted_points, object_points = image_points, board.object_points
     floor_board = board if floor_board is None else floor_board
     if floor_views is not None:
         adjusted_points, object_points = _with_floor_frame(image_points, board, floor_views, floor_board,
                                                            names)
-        # the floor board lies still: its views are never judged out of step
+        # the floor board lies still: its views are never judged out of step (nor in time)
         still = tuple(adjust_options.pop("still_frames", ())) + (n_frames,)
         adjust_options["still_frames"] = still
     result = bundle_adjust(cams, adjusted_points, object_points,
                            refine_intrinsics=refine_intrinsics, wand=wand, **adjust_options)
+    noise = _measured_noise(result, adjusted_points, object_points, n_frames,
+                            _out_of_step(result.desynchronised, names, image_points))
+    result = dataclasses.replace(result, cameras=tuple(
+        c.replace(pixel_noise=float(s) if np.isfinite(s) else None)
+        for c, s in zip(result.cameras, noise)))
     rig = CameraRig(result.cameras)
     frame, floor_rms, extra = "first camera", {}, []
     if floor_views is not None:
@@ -341,9 +388,15 @@ def calibrate_rig(views, board, cameras=None, *, wand: WandObservations | None =
         frame = "lab"
     report = _report(result, names, n_frames, intrinsic_reports, image_points,
                      floor_joined=floor_views is not None)
+    if offsets is not None:
+        report = dataclasses.replace(report, time_offsets=offsets,
+                                     warnings=tuple(offsets.warnings()) + report.warnings)
+    report = dataclasses.replace(report, warnings=report.warnings + tuple(_noisy(report)))
     return rig, dataclasses.replace(report, frame=frame, initial_cameras=tuple(cams),
                                     floor_rms_px=floor_rms, warnings=report.warnings + tuple(extra),
-                                    degenerate_views={n: dict(d) for n, d in degenerate.items()})
+                                    degenerate_views={n: dict(d) for n, d in degenerate.items()},
+                                    pixel_noise_px={c.name: c.pixel_noise for c in rig
+                                                    if c.pixel_noise is not None})
 
 
 def _without_degenerate(detections: dict) -> tuple[dict, dict]:
@@ -364,6 +417,62 @@ def _without_degenerate(detections: dict) -> tuple[dict, dict]:
             out.append(d)
         kept[name] = out
     return kept, counts
+
+
+def _noisy(report) -> list:
+    """Warnings on the cameras whose corners fit :data:`NOISY_RATIO` times worse than the
+    others' median (naming the camera and both RMS)."""
+    rms = np.array([report.per_camera_rms_px[n] for n in report.cameras], float)
+    out = []
+    for k, name in enumerate(report.cameras):
+        others = np.delete(rms, k)
+        typical = float(np.nanmedian(others)) if np.isfinite(others).any() else np.nan
+        if rms[k] > NOISY_RATIO * typical:
+            out.append(f"camera {name!r}: its board corners are noisier than the other cameras' "
+                       f"(reprojection RMS {rms[k]:.3f} px against {typical:.3f} px); it weighs less "
+                       "in the adjustment. Check its focus, exposure and compression")
+    return out
+
+
+def _synchronised(image_points, cameras, board, time_offsets, rate, times):
+    """The board's image points (C, F, P, 2) at the common instants and the cameras' offsets
+    (:func:`calibrate_rig`'s `time_offsets`); as they are and None for None."""
+    if time_offsets is None:
+        return image_points, None
+    from calibration.interpolation import frame_times, resample_observations
+    from calibration.synchronisation import SynchronisationError, TimeOffsets, estimate_time_offsets
+
+    names = tuple(c.name for c in cameras)
+    n_frames = image_points.shape[1]
+    try:
+        t = frame_times(n_frames, rate, times)
+    except MarkerlabError as exc:
+        raise RigCalibrationError(f"Time offsets need the calibration frames' times: {exc}") from exc
+    dt = float(np.median(np.diff(t))) if n_frames > 1 else 1.0 / (rate or 1.0)
+    if isinstance(time_offsets, str):
+        if time_offsets != "estimate":
+            raise RigCalibrationError(f'Expected time_offsets None, "estimate", TimeOffsets or a dict of '
+                                      f"seconds per camera, got {time_offsets!r}.")
+        try:
+            offsets = estimate_time_offsets(image_points, cameras, board, times=t)
+        except SynchronisationError as exc:
+            unknown = np.r_[0.0, np.full(len(names) - 1, np.nan)]
+            offsets = TimeOffsets(names, unknown, unknown, np.eye(len(names), dtype=bool)[0], "board",
+                                  1.0 / dt, notes=(f"the calibration footage cannot time the cameras: "
+                                                   f"{exc}; it is taken as synchronised",))
+    elif isinstance(time_offsets, TimeOffsets):
+        if time_offsets.cameras != names:
+            raise RigCalibrationError(f"Time offsets of cameras {list(time_offsets.cameras)}, the footage's "
+                                      f"cameras are {list(names)}; give them in that order.")
+        offsets = time_offsets
+    else:
+        try:
+            offsets = TimeOffsets.given(names, dict(time_offsets), 1.0 / dt)
+        except (SynchronisationError, TypeError, ValueError) as exc:
+            raise RigCalibrationError(f"Bad time offsets {time_offsets!r}: {exc}") from exc
+    if not np.any(offsets.correction_s):
+        return image_points, offsets
+    return resample_observations(image_points, None, offsets, times=t), offsets
 
 
 def _detect_all(views, board, progress: bool):
@@ -558,7 +667,8 @@ def _in_floor_lab(result, image_points, names, adjusted_points, object_points):
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
     """The rig's cameras re-expressed in a new frame given by its pose in the current one."""
     return CameraRig([Camera.from_T_cam_lab(c.name, c.size, c.matrix, c.distortion,
-                                            np.asarray(c.T_cam_lab) @ T_frame_new, model=c.model)
+                                            np.asarray(c.T_cam_lab) @ T_frame_new, model=c.model,
+                                            pixel_noise=c.pixel_noise)
                       for c in rig])
 
 
@@ -613,6 +723,57 @@ def weakest_link(views_used) -> tuple[int, list[int], list[int]]:
     return max(w, 0), sorted(group), sorted(set(range(n)) - group)
 
 
+def _out_of_step(desynchronised, names, image_points) -> list[int]:
+    """Cameras (indices) out of step with the others: at least ``DESYNC_WARN_VIEWS`` of their
+    views shared with other cameras, and ``DESYNC_WARN_SHARE`` of them, were left out as
+    desynchronised. `image_points` (C, F, P, 2) are the calibration board's detections."""
+    detected = np.isfinite(np.asarray(image_points)[..., 0]).any(axis=-1)
+    shared = (detected & (detected.sum(axis=0) >= 2)[None]).sum(axis=1)
+    off = np.zeros(len(names), int)
+    for n, _ in desynchronised:
+        off[names.index(n)] += 1
+    return [k for k in range(len(names))
+            if off[k] >= DESYNC_WARN_VIEWS and off[k] >= DESYNC_WARN_SHARE * shared[k]]
+
+
+def _measured_noise(result, image_points, object_points, n_frames: int, out_of_step) -> np.ndarray:
+    """Each camera's image noise per pixel coordinate (C,), pixels; NaN without views.
+
+    The RMS of the camera's calibration residuals over the calibration board's views used
+    (the first `n_frames` frames of `image_points` (C, F, P, 2); a floor view is left out: its
+    corners, seen at a slant, are the less precise ones), per coordinate. For a camera `out_of_step`
+    (desynchronised) the residuals of the views kept understate what its views of a moving
+    target are off by: it gets the RMS per coordinate of all its views' offsets against the
+    board pose the other cameras' views give (:func:`calibration.view_tests.view_offsets`),
+    when that is larger.
+    """
+    img = np.asarray(image_points)
+    rms = result.view_rms_px[:, :n_frames]
+    n_pts = np.where(np.isfinite(rms), np.isfinite(img[:, :n_frames, :, 0]).sum(axis=2), 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        noise = np.sqrt(np.nansum(rms ** 2 * n_pts, axis=1) / (2.0 * n_pts.sum(axis=1)))
+    if not out_of_step:
+        return noise
+    cams = result.cameras
+    ext = np.stack([np.r_[c.rotation, c.translation] for c in cams])
+    intr = np.stack([intrinsic_vector(c) for c in cams])
+    obj = np.asarray(object_points)
+    centroid = obj.mean(axis=0)
+    T = result.T_rig_board
+    posed = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    boards = np.zeros((len(T), 6))
+    boards[posed, :3] = Rotation.from_matrix(T[posed, :3, :3]).as_rotvec()
+    boards[posed, 3:] = T[posed, :3, 3] + T[posed, :3, :3] @ centroid
+    use = np.isfinite(result.view_rms_px) & posed[None]
+    for k in out_of_step:
+        d = view_offsets(ext, intr, obj - centroid, img, use, boards, k)
+        if np.isfinite(d[..., 0]).any(axis=-1).sum() < DESYNC_WARN_VIEWS:
+            d = view_offsets(ext, intr, obj - centroid, img, use, boards, k, min_others=1)
+        if np.isfinite(d).any():
+            noise[k] = max(noise[k], float(np.sqrt(np.nanmean(d ** 2))))
+    return noise
+
+
 def _report(result, names, n_frames, intrinsic_reports, image_points, *,
             floor_joined: bool = False) -> RigCalibrationReport:
     cams = result.cameras
@@ -628,13 +789,13 @@ def _report(result, names, n_frames, intrinsic_reports, image_points, *,
     off = {n: 0 for n in names}
     for n, _ in result.desynchronised:
         off[n] += 1
-    for k, n in enumerate(names):
-        if off[n] >= DESYNC_WARN_VIEWS and off[n] >= DESYNC_WARN_SHARE * shared[k].sum():
-            warnings_.append(
-                f"camera {n!r}: {off[n]} of its {int(shared[k].sum())} views shared with other "
-                "cameras caught the board at another instant (desynchronised) and were left out; "
-                "its frames are not in step with the others'. Synchronise the cameras (a common "
-                "trigger, or one capture clock), or move the board slowly")
+    for k in _out_of_step(result.desynchronised, names, image_points):
+        n = names[k]
+        warnings_.append(
+            f"camera {n!r}: {off[n]} of its {int(shared[k].sum())} views shared with other "
+            "cameras caught the board at another instant (desynchronised) and were left out; "
+            "its frames are not in step with the others'. Synchronise the cameras (a common "
+            "trigger, or one capture clock), or move the board slowly")
     used = np.isfinite(result.view_rms_px)
     link, group_a, group_b = weakest_link(used)
     if link < WEAK_LINK_VIEWS and len(names) > 1 and not floor_joined:

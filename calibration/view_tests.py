@@ -42,6 +42,7 @@ __all__ = [
     "fit_board_poses",
     "inconsistent_views",
     "rms_outliers",
+    "view_offsets",
 ]
 
 
@@ -133,6 +134,48 @@ def _leave_one_out(ext, intr, obj_c, img, use, boards, frames):
         yield k, test, others, fit_board_poses(ext, intr, obj_c, img, others, boards, test)
 
 
+def view_offsets(ext, intr, obj_c, img, use, boards, camera: int, *, min_others: int = 2):
+    """One camera's detections against the board poses the other cameras' views give.
+
+    A desynchronised camera catches a moving board at other instants than the rest of the
+    rig: its views are displaced against the board pose the others agree on, by offsets its
+    own calibration residuals (over the views kept) do not show. Each detected view of
+    `camera` in a frame with at least `min_others` used views of other cameras is compared
+    with the board pose fitted to those views alone (:func:`fit_board_poses`, cameras fixed),
+    whether the view was used or left out.
+
+    Parameters
+    ----------
+    ext, intr : ndarray of shape (C, 6) and (C, 9)
+        The cameras' parameter vectors (module notes).
+    obj_c : ndarray of shape (P, 3)
+        The board's points about their centroid, metres.
+    img : ndarray of shape (C, F, P, 2)
+        Detected pixels, NaN unseen.
+    use : ndarray of bool, shape (C, F)
+        The views in the adjustment.
+    boards : ndarray of shape (F, 6)
+        Board poses to start the fits from (rotation vector, centroid position, metres).
+    camera : int
+        The camera tested.
+    min_others : int
+        Fewest used views of other cameras a frame needs.
+
+    Returns
+    -------
+    ndarray of shape (n_views, P, 2)
+        Detected minus predicted pixels of each tested view, pixels; NaN where unseen.
+    """
+    others = use.copy()
+    others[camera] = False
+    test = (np.isfinite(img[camera, ..., 0]).sum(axis=-1) >= 4) & (others.sum(axis=0) >= min_others)
+    if not test.any():
+        return np.zeros((0,) + img.shape[2:])
+    b = fit_board_poses(ext, intr, obj_c, img, others, boards, test)
+    idx = np.flatnonzero(test)
+    return img[camera, idx] - board_pixels(ext[camera], intr[camera], obj_c, b[idx])
+
+
 def board_pixels_jacobian(ext_c, intr_c, obj_c, boards, h: float = 1e-6):
     """:func:`board_pixels` and its Jacobian with respect to the board poses.
 
@@ -156,7 +199,7 @@ def board_pixels_jacobian(ext_c, intr_c, obj_c, boards, h: float = 1e-6):
 
 
 def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
-                       alpha: float = 0.01, refits: int = 4):
+                       alpha: float = 0.01, refits: int = 4, frames=None):
     """Views (C, F) inconsistent with their frame's other views, and the offset scale (px).
 
     Each used view of a frame seen by two or more cameras is tested against the board pose
@@ -189,6 +232,9 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
         leave-one-out fits from.
     alpha : float
         Family-wise significance level.
+    frames : ndarray of bool, shape (F,), optional
+        The frames whose views are tested (default all): a board that did not move (a floor
+        board's stills) cannot be caught at another instant, and is not.
 
     Returns
     -------
@@ -196,7 +242,7 @@ def inconsistent_views(ext, intr, obj_c, img, use, boards, white_px, *,
     s_px : float
         The fitted offset scale (per coordinate), pixels; NaN when no view could be tested.
     """
-    tests = _tested_views(ext, intr, obj_c, img, use, boards, white_px)
+    tests = _tested_views(ext, intr, obj_c, img, use, boards, white_px, frames)
     bad = np.zeros(use.shape, bool)
     if tests is None:
         return bad, float("nan")
@@ -273,12 +319,15 @@ def _camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view
             "cf": np.stack([np.full(idx.size, k), idx], axis=1)}
 
 
-def _tested_views(ext, intr, obj_c, img, use, boards, white_px) -> _ViewTests | None:
-    """Every used view of a frame seen by two or more cameras, against the board pose of the
-    frame's other views (leave-one-out fits, cameras fixed); None when there is none."""
+def _tested_views(ext, intr, obj_c, img, use, boards, white_px, frames=None) -> _ViewTests | None:
+    """Every used view of a frame (of `frames` (F,), default all) seen by two or more cameras,
+    against the board pose of the frame's other views (leave-one-out fits, cameras fixed);
+    None when there is none."""
     n_pts = img.shape[2]
     w2_view = np.broadcast_to(np.asarray(white_px, dtype=np.float64) ** 2, use.shape)
     multi = use.sum(axis=0) >= 2
+    if frames is not None:
+        multi &= np.asarray(frames, bool)
     seen_all = np.isfinite(img[..., 0]) & use[..., None]             # (C, F, P)
     rows = [_camera_tests(k, test, others, b_k, ext, intr, obj_c, img, seen_all, w2_view)
             for k, test, others, b_k in _leave_one_out(ext, intr, obj_c, img, use, boards, multi)]
@@ -339,7 +388,8 @@ def _offset_scale(t: _ViewTests, bound: float, refits: int):
 
 
 def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
-                 desync_min_px: float, desync_ratio: float, min_points: int) -> np.ndarray:
+                 desync_min_px: float, desync_ratio: float, min_points: int, *,
+                 frames=None) -> np.ndarray:
     """Views (C, F) of frames where a view fits the joint board pose much worse than alone.
 
     Parameters
@@ -364,6 +414,9 @@ def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
         ``desync_ratio`` times the RMS of its own single-view PnP fit.
     min_points : int
         Fewest points of a view for its single-view fit.
+    frames : ndarray of bool, shape (F,), optional
+        The frames tested (default all): a board that did not move (a floor board's stills)
+        cannot be caught at another instant, and its views are never left out.
 
     Returns
     -------
@@ -375,7 +428,8 @@ def rms_outliers(view_rms, cameras, ext, intr, obj, obj_c, img, use, boards,
     # a frame is inconsistent when one of its views fits the joint board pose much worse
     # than it fits alone
     multi = use.sum(axis=0) >= 2
-    multi = use.sum(axis=0) >= 2
+    if frames is not None:
+        multi &= np.asarray(frames, bool)
     cand = use & multi[None] & np.isfinite(view_rms) & (view_rms > desync_min_px)
     if not cand.any():
         return cand

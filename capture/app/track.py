@@ -8,8 +8,11 @@ rigid-body fill inside each tag and cluster) and a zero-lag low-pass
 ``.csv`` (metres), ``<trial>/summary.json`` (markers found per frame, residuals, gaps),
 ``<trial>/tracking.npz``, ``<trial>/marker_quality.png``, ``<trial>/reprojection.png``; the
 filling, filtering and summary every kind of marker shares are in
-:mod:`capture.app.marker_processing`. A session of identical spheres (``markers.kind = "spheres"``) is detected, reconstructed and labelled by
+:mod:`capture.app.marker_processing`. A session of identical spheres (``markers.kind =
+"spheres"``) is detected, reconstructed and labelled by
 :func:`capture.app.track_spheres.track_spheres` instead, into the same files.
+Unsynchronised cameras: each camera's detections are resampled to the common instants before
+triangulation, with the time offsets of :func:`capture.app.synchronisation.synchronise_trial`.
 
 The trial's sources are opened through :func:`capture.app.preflight.trial_source` (frame counts
 checked, or the common frames used with ``Processing.common_frames``). After triangulation every
@@ -89,7 +92,8 @@ def track_inputs(session, trial: str, calibration_file=None) -> dict:
     calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     return {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
             "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
-            "processing": session.processing_spec}
+            "processing": session.processing_spec,
+            **({"time_offsets": session.time_offsets} if session.time_offsets else {})}
 
 
 def detection_arguments(session, trial: str, rig) -> dict:
@@ -146,12 +150,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                              calibration_file=calibration_file)
     from capture.app.camera_checks import check_cameras
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
+    from capture.app.synchronisation import synchronise_trial
     from capture.detect_trial import detect_trial
     from capture.kernels import prepare_kernels
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     inputs = track_inputs(session, trial, calibration_file)
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
@@ -168,14 +174,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     log.info("track %s: detected %d points in %d frames of %d cameras (%.1f s)", trial, len(labels),
              det.observations.shape[1], len(det.cameras), time.perf_counter() - t0)
     cam_rig = rig if list(rig.names) == list(det.cameras) else type(rig)([rig[c] for c in det.cameras])
-    tri = _triangulate_frames(cam_rig, det.observations, proc.min_cameras, progress=progress)
+    observations, timing = synchronise_trial(session, trial, det.observations, labels, det.cameras, cam_rig,
+                                             calib_file)
+    tri = _triangulate_frames(cam_rig, observations, proc.min_cameras, progress=progress)
     points = tri.points
     measured = np.isfinite(points[..., 0])
     detected = np.isfinite(det.observations[..., 0])
     checks = check_cameras(det.cameras, detected, tri.view_error, trial=trial,
-                           calibration_rms_px=_calibration_rms(
-                               session.output / "calibration.toml" if calibration_file is None
-                               else Path(calibration_file)))
+                           calibration_rms_px=_calibration_rms(calib_file))
     for c in checks:
         if c.message:
             warnings.warn(c.message, stacklevel=2)
@@ -200,11 +206,14 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                                                           labels=np.asarray(labels, dtype=str),
                                                           cameras=np.asarray(det.cameras, dtype=str)))
     summary = marker_summary(traj, measured, tri.view_error, det.cameras)
+    for name, noise in zip(det.cameras, tri.pixel_noise):     # estimated from this trial
+        summary["reprojection"][name]["noise_px"] = float(noise)
     summary["trial"] = trial
     summary["cameras"] = {c.camera: c.as_json() for c in checks}
     summary["flagged_cameras"] = [c.camera for c in checks if c.flags]
     summary["excluded_cameras"] = list(session.excluded)
     summary["axes"] = {"markers.c3d": proc.axes, "markers.trc": proc.axes, "markers.csv": "lab"}
+    summary["time_offsets"] = timing
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
     written += [files[3], np_save]

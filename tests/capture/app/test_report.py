@@ -86,7 +86,8 @@ def output(tmp_path_factory):
                "per_marker": {"RASI": {"measured_fraction": 1.0, "final_fraction": 1.0, "gaps": 0},
                               "RASI_c0": {"measured_fraction": 0.93, "gaps": 1},
                               "LASI": {"measured_fraction": 1.0, "gaps": 0}},
-               "reprojection": {"c0": {"rms_px": 0.25, "median_px": 0.2, "observations": 180}}}
+               "reprojection": {"c0": {"rms_px": 0.25, "median_px": 0.2, "noise_px": 0.31,
+                                       "observations": 180}}}
     kin = {"angles": {k: {"min": float(v.min()), "max": float(v.max()), "range": float(np.ptp(v)),
                           "mean": float(v.mean()), "valid_fraction": 1.0} for k, v in angles.items()}}
     (out / "walk" / "summary.json").write_text(json.dumps({"trial": "walk", "markers": markers, "kinematics": kin}))
@@ -113,6 +114,10 @@ def test_report_has_the_tables_with_the_numbers(output):
     static, walk = page.all_tables["markers"]
     assert [r[0] for r in walk[1:]] == [r[0] for r in static[1:]] == ["RASI", "LASI"]
     assert page.tables["truth-joints"][1] == ["knee_r flexion", "0.300"]
+    # each camera's pixel noise, estimated from the trial
+    assert page.tables["reprojection"][0] == ["camera", "detections", "observations", "RMS (px)",
+                                              "median (px)", "noise (px)", "flags"]
+    assert page.tables["reprojection"][1] == ["c0", "–", "180", "0.250", "0.200", "0.310", "–"]
 
 
 def test_report_is_self_contained(output):
@@ -172,8 +177,32 @@ def test_report_flags_cameras_and_names_the_excluded(tmp_path):
     text = render_report(out, name="lab", trials=["walk"])
     page = _page(text)
     assert page.tables["coverage"][1][0] == "walk (flagged: c2)"
-    assert page.tables["reprojection"][1:] == [["c0", "50", "50", "0.100", "–", "–"],
-                                               ["c1", "50", "50", "0.100", "–", "–"],
-                                               ["c2", "0", "0", "–", "–", "no detections"]]
+    assert page.tables["reprojection"][1:] == [["c0", "50", "50", "0.100", "–", "–", "–"],
+                                               ["c1", "50", "50", "0.100", "–", "–", "–"],
+                                               ["c2", "0", "0", "–", "–", "–", "no detections"]]
     assert "trial &#x27;walk&#x27;: camera &#x27;c2&#x27;: detected no marker in 10 frames" in text
     assert "Left out of the calibration and of every trial: c3" in text
+
+
+def test_time_offsets_table_and_warnings(tmp_path):
+    """The cameras' offsets (ms, with their standard errors) from calibration.json and from a
+    trial that timed the cameras by its markers, and that trial's warnings by camera name."""
+    from calibration.synchronisation import TimeOffsets
+
+    out = tmp_path / "output"
+    (out / "walk").mkdir(parents=True)
+    board = TimeOffsets(("a", "b", "c"), [0.0, 0.008, np.nan], [0.0, 2e-5, np.nan], [True, True, False],
+                        "board", 50.0)
+    markers = TimeOffsets(("a", "b", "c"), [0.0, 0.0081, -0.0120], [0.0, 1e-4, 2e-4], [True] * 3,
+                          "markers", 50.0)
+    (out / "calibration.json").write_text(json.dumps({"time_offsets": board.as_dict(), "warnings": []}))
+    (out / "walk" / "summary.json").write_text(json.dumps({"markers": {"time_offsets": {
+        **markers.as_dict(), "source": "markers of walk", "warnings": markers.warnings()}}}))
+    page = _Page()
+    page.feed(render_report(out, name="s", trials=["walk"]))
+    rows = page.tables["time-offsets"]
+    assert rows[0] == ["footage", "from", "a", "b", "c"]
+    assert rows[1][2:] == ["0.00", "8.00 ± 0.02", "–"]
+    assert rows[2][:2] == ["walk", "markers of walk"] and rows[2][4] == "-12.00 ± 0.20"
+    html_text = render_report(out, name="s", trials=["walk"])
+    assert "walk: camera &#x27;c&#x27; is out of step: its frames are exposed -12.00 +/- 0.20 ms" in html_text
