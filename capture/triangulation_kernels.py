@@ -27,6 +27,7 @@ from calibration.camera import polynomial_distortion
 
 __all__ = [
     "AVAILABLE",
+    "SYM3_PAIRS",
     "adjugate_solve",
     "camera_constants",
     "cofactors",
@@ -46,6 +47,10 @@ except ImportError:  # pragma: no cover
 
 #: Whether the kernels are compiled (numba is installed); the functions below are None if not.
 AVAILABLE = _numba is not None
+
+#: Packed order of the unique entries (i, j) of a symmetric 3x3 matrix, as :func:`cofactors`
+#: takes them.
+SYM3_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def polynomial_lens(cam):
