@@ -52,10 +52,8 @@ import numpy as np
 from capture.colour import DEFAULT_COLOURS, ColourRange, detect_colour_markers
 from capture.detection import (
     UPSAMPLE_BELOW,
+    DetectorSpec,
     TagDetector,
-    dictionary_name,
-    get_dictionary,
-    parameters_fingerprint,
     points_from_detections,
     tag_point_labels,
     to_grey,
@@ -134,6 +132,10 @@ class TrialDetectionSettings:
         Tracked regions whose smallest expected tag side is below this many pixels are
         decoded at twice their size (:class:`capture.detection.TagDetector`); 0 never
         upsamples.
+    search_upsample : int
+        Full-frame searches are completed by a search of the image resized by this factor
+        (:meth:`capture.detection.TagDetector.detect_raw_full`); 1 never (the static trial
+        of a session uses 3: capture.app.track).
     tracking : TrackingSettings
     colour_options : mapping, optional
         Keyword arguments of :func:`capture.colour.detect_colour_markers`.
@@ -152,6 +154,7 @@ class TrialDetectionSettings:
     parameters: cv2.aruco.DetectorParameters | None = None
     edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS
     upsample_below: float = UPSAMPLE_BELOW
+    search_upsample: int = 1
     tracking: TrackingSettings = TrackingSettings()
     colour_options: Mapping | None = None
     n_workers: int | None = None
@@ -469,7 +472,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
             if len(found) < len(expected) or not np.isin(expected, found).all():
                 full = True                                      # a tag was lost: search everything
         if full:
-            ids, corners = detector.detect_raw(grey)
+            ids, corners = detector.detect_raw_full(grey)
             if tracking.enabled and prev_ids is not None and detector.upsample_below > 0:
                 ids, corners = _add_small_tags(t, grey, detector, ids, corners, region_ids, region_c,
                                                (prev_ids, prev_c, prev2_ids, prev2_c, last_seen, last_pose),
@@ -502,49 +505,11 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
 # workers
 # ---------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class _DetectorSpec:
-    """A picklable description of a TagDetector (OpenCV objects cannot be pickled)."""
-
-    dictionary: object          # name, or (markerSize, maxCorrectionBits, bytesList) for custom ones
-    inverted: bool
-    refine: str
-    parameters: dict
-    edge_settings: dict
-    camera: object
-    upsample_below: float = UPSAMPLE_BELOW
-
-    @classmethod
-    def of(cls, det: TagDetector) -> _DetectorSpec:
-        d = det._dictionary
-        name = dictionary_name(d)
-        dic = name if not name.startswith("custom_") else (int(d.markerSize), int(d.maxCorrectionBits),
-                                                          np.asarray(d.bytesList).copy())
-        return cls(dic, det.inverted, det.refine, parameters_fingerprint(det._parameters),
-                   asdict(det.edge_settings), det.camera, det.upsample_below)
-
-    def build(self) -> TagDetector:
-        if isinstance(self.dictionary, tuple):
-            size, corr, blist = self.dictionary
-            d = cv2.aruco.Dictionary(blist, size, corr)
-        else:
-            d = get_dictionary(self.dictionary)
-        p = cv2.aruco.DetectorParameters()
-        for k, v in self.parameters.items():
-            try:
-                setattr(p, k, v)
-            except (AttributeError, TypeError):
-                pass
-        return TagDetector(d, inverted=self.inverted, refine=self.refine, parameters=p,
-                           camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings),
-                           upsample_below=self.upsample_below)
-
-
 class _ChunkTask(NamedTuple):
     """One chunk for a worker process: what :func:`detect_camera` takes, the detector as a
     picklable spec (None: colour markers only)."""
 
-    spec: _DetectorSpec | None
+    spec: DetectorSpec | None
     source: MultiCameraSource
     camera: str
     start: int
@@ -650,7 +615,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
         Ignore the cache and detect again.
     **options
         Fields of :class:`TrialDetectionSettings` (``refine``, ``inverted``, ``parameters``,
-        ``edge_settings``, ``upsample_below``, ``tracking``, ``colour_options``,
+        ``edge_settings``, ``upsample_below``, ``search_upsample``, ``tracking``, ``colour_options``,
         ``n_workers``, ``chunk_frames``) that replace those of `settings`. The worker
         processes (:mod:`capture.workers`) are fresh interpreters that do not re-import the
         main script, and end with this process however it ends.
@@ -861,7 +826,8 @@ def _detector(settings: TrialDetectionSettings, camera) -> TagDetector:
     """The tag detector of the settings, with `camera`'s model for the edge fit."""
     s = settings
     return TagDetector(s.dictionary, inverted=s.inverted, refine=s.refine, parameters=s.parameters,
-                       camera=camera, edge_settings=s.edge_settings, upsample_below=s.upsample_below)
+                       camera=camera, edge_settings=s.edge_settings, upsample_below=s.upsample_below,
+                       search_upsample=s.search_upsample)
 
 
 def _cache_meta(multi: MultiCameraSource, name: str, detector: TagDetector | None, colours,
@@ -934,7 +900,7 @@ def _run_in_process(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
 def _run_in_workers(plan: _TrialPlan, todo: list[_Chunk], parts, bar) -> None:
     """The chunks in the worker processes (capture.workers), each kept as it finishes (an
     interrupted run leaves the finished ones cached)."""
-    specs = {name: _DetectorSpec.of(plan.detectors[name]) if plan.detect_tags else None
+    specs = {name: DetectorSpec.of(plan.detectors[name]) if plan.detect_tags else None
              for name in plan.names}
     s = plan.settings
     tasks = [_ChunkTask(specs[c.camera], plan.source, c.camera, c.start, c.stop, s.tracking,

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
@@ -42,6 +42,7 @@ from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
     "ArucoDetections",
+    "DetectorSpec",
     "TagDetector",
     "default_parameters",
     "detect_aruco",
@@ -176,6 +177,11 @@ class TagDetector:
         In :meth:`detect_raw_regions`, regions whose smallest predicted tag side is
         below this many pixels are decoded at twice their size; 0 never upsamples
         (the default's choice: benchmarks/RESULTS_detection.md).
+    search_upsample : int
+        :meth:`detect_raw_full` completes the search at the image's resolution with one of
+        the image resized by this factor (bicubic), for tags too small to decode at their own
+        size (a 60 mm tag seen edge-on from 4 m: 12 x 25 px); 1 never does. It costs the
+        factor squared in pixels, so it suits short trials (the static one).
     """
 
     dictionary: object = "DICT_6X6_250"
@@ -185,6 +191,7 @@ class TagDetector:
     camera: object = None
     edge_settings: EdgeRefineSettings = field(default_factory=lambda: DEFAULT_SETTINGS)
     upsample_below: float = UPSAMPLE_BELOW
+    search_upsample: int = 1
 
     def __post_init__(self):
         if self.refine not in REFINE_METHODS:
@@ -197,6 +204,9 @@ class TagDetector:
         if not np.isfinite(self.upsample_below) or self.upsample_below < 0:
             raise DetectionError(f"Expected `upsample_below` to be a tag side in pixels >= 0 "
                                  f"(0 never upsamples), got {self.upsample_below}.")
+        if not isinstance(self.search_upsample, (int, np.integer)) or not 1 <= self.search_upsample <= 4:
+            raise DetectionError(f"Expected `search_upsample` to be a whole factor 1..4 (1: never), "
+                                 f"got {self.search_upsample!r}.")
         self._dictionary = get_dictionary(self.dictionary)
         p = _copy_parameters(self.parameters)
         p.detectInvertedMarker = bool(self.inverted or p.detectInvertedMarker)
@@ -221,6 +231,8 @@ class TagDetector:
             "camera": None if self.camera is None else getattr(self.camera, "name", "camera"),
             "upsample_below": self.upsample_below,
             "upsample": [UPSAMPLE_FACTOR, "cubic"],
+            # only when used, so that the caches of other detections stay valid
+            **({"search_upsample": int(self.search_upsample)} if self.search_upsample > 1 else {}),
         }
 
     def detect_raw(self, grey: np.ndarray, offset=(0, 0)):
@@ -232,6 +244,22 @@ class TagDetector:
         if offset[0] or offset[1]:
             c = c + np.asarray(offset, np.float64)
         return np.asarray(ids, np.int64).reshape(-1), c
+
+    def detect_raw_full(self, grey: np.ndarray):
+        """:meth:`detect_raw` on the whole image, completed (``search_upsample`` > 1) by the
+        tags only a search of the upsampled image decodes: ids (K,), unrefined corners
+        (K, 4, 2) in the image's pixels."""
+        ids, corners = self.detect_raw(grey)
+        s = int(self.search_upsample)
+        if s <= 1:
+            return ids, corners
+        big = cv2.resize(grey, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        up_ids, up_c = self.detect_raw(big)
+        new = ~np.isin(up_ids, ids)
+        if not new.any():
+            return ids, corners
+        return (np.concatenate([ids, up_ids[new]]),
+                np.concatenate([corners, _from_scaled(up_c[new], s, (0, 0))]))
 
     def refine_corners(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
         """Apply the edge refinement (when ``refine="edges"``) to corners (K, 4, 2)."""
@@ -257,7 +285,7 @@ class TagDetector:
         """
         grey = to_grey(image)
         if regions is None:
-            ids, corners = self.detect_raw(grey)
+            ids, corners = self.detect_raw_full(grey)
         else:
             ids, corners = self.detect_raw_regions(grey, regions, tag_sizes=tag_sizes)
         corners = self.refine_corners(grey, corners)
@@ -360,6 +388,46 @@ def _from_scaled(corners, scale, origin):
     samples source pixel (x' + 0.5) / scale - 0.5) -> pixels of the image the crop starts at
     `origin` (x0, y0) of."""
     return (corners + 0.5) / scale - 0.5 + np.asarray(origin, np.float64)
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """A picklable description of a :class:`TagDetector` (OpenCV objects cannot be pickled),
+    for worker processes: :meth:`of` describes one, :meth:`build` makes it again."""
+
+    dictionary: object          # name, or (markerSize, maxCorrectionBits, bytesList) for custom ones
+    inverted: bool
+    refine: str
+    parameters: dict
+    edge_settings: dict
+    camera: object
+    upsample_below: float = UPSAMPLE_BELOW
+    search_upsample: int = 1
+
+    @classmethod
+    def of(cls, det: TagDetector) -> DetectorSpec:
+        d = det._dictionary
+        name = dictionary_name(d)
+        dic = name if not name.startswith("custom_") else (int(d.markerSize), int(d.maxCorrectionBits),
+                                                          np.asarray(d.bytesList).copy())
+        return cls(dic, det.inverted, det.refine, parameters_fingerprint(det._parameters),
+                   asdict(det.edge_settings), det.camera, det.upsample_below, det.search_upsample)
+
+    def build(self) -> TagDetector:
+        if isinstance(self.dictionary, tuple):
+            size, corr, blist = self.dictionary
+            d = cv2.aruco.Dictionary(blist, size, corr)
+        else:
+            d = get_dictionary(self.dictionary)
+        p = cv2.aruco.DetectorParameters()
+        for k, v in self.parameters.items():
+            try:
+                setattr(p, k, v)
+            except (AttributeError, TypeError):
+                pass
+        return TagDetector(d, inverted=self.inverted, refine=self.refine, parameters=p,
+                           camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings),
+                           upsample_below=self.upsample_below, search_upsample=self.search_upsample)
 
 
 @functools.lru_cache(maxsize=16)

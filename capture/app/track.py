@@ -41,6 +41,11 @@ __all__ = ["camera_masks", "detection_arguments", "marker_summary", "process_mar
 
 log = logging.getLogger("markerlab")
 
+#: The static trial's full-frame searches are completed by a search at this many times the
+#: image's size (``TrialDetectionSettings.search_upsample``): a landmark tag seen edge-on and
+#: far (12 x 25 px) is then decoded, at a few tens of milliseconds per searched frame.
+STATIC_SEARCH_UPSAMPLE = 3
+
 _DEFAULTS = Processing()
 
 
@@ -274,15 +279,20 @@ def track_inputs(session, trial: str, calibration_file=None) -> dict:
 def detection_arguments(session, trial: str, rig) -> dict:
     """The arguments of :func:`capture.detect_trial.detect_trial` for `trial`: its sources,
     the tags and colours worn in it, the dictionary, the cameras (for the edge fit) and the
-    cache folder. The sources are checked as the run's preflight checks them.
+    cache folder. The sources are checked as the run's preflight checks them. The static
+    trial, short and the one that must show every landmark, is also searched at
+    :data:`STATIC_SEARCH_UPSAMPLE` times its resolution for tags too small to decode.
     :func:`track_trial` and the batch graph's detection chunks
     (:func:`capture.detect_trial.detect_chunk`) both use them, so they share one cache."""
     from capture.app.preflight import trial_source
 
     sources = trial_source(session, trial, common_frames=session.processing.common_frames)
-    return {"sources": sources, "marker_set": session.worn(session.marker_set, trial),
+    args = {"sources": sources, "marker_set": session.worn(session.marker_set, trial),
             "dictionary": session.dictionary, "out": session.output / trial,
             "colours": session.worn(session.colours, trial) or None, "cameras": rig}
+    if trial == session.static_trial:
+        args["search_upsample"] = STATIC_SEARCH_UPSAMPLE
+    return args
 
 
 def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool = False,

@@ -413,3 +413,45 @@ def test_upsampling_setting_is_in_the_fingerprint_and_checked():
     img, _, boxes = _small_tags(0, 20, n=2)
     with pytest.raises(MarkerlabError, match="one tag size per region"):
         TagDetector(DICT_4).detect(img, regions=boxes, tag_sizes=[20])
+
+
+def _small_oblique_tag(width: int, height: int, blur: float):
+    """A DICT_4X4_50 tag (id 6) warped onto a `width` x `height` px quadrilateral of a grey
+    240 x 200 image (a landmark tag seen edge-on from afar), optionally defocused, then JPEG
+    quality 85; the image and the tag's true corners (4, 2), pixels."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    pad, side = 40, 240
+    flat = np.full((side + 2 * pad,) * 2, 255, np.uint8)
+    flat[pad:pad + side, pad:pad + side] = cv2.aruco.generateImageMarker(dictionary, 6, side, borderBits=1)
+    quad = np.array([[100, 100], [100 + width, 96], [101 + width, 96 + height], [101, 100 + height]],
+                    np.float32)
+    square = np.array([[pad, pad], [pad + side, pad], [pad + side, pad + side], [pad, pad + side]], np.float32)
+    H = cv2.getPerspectiveTransform(square, quad)
+    warped = cv2.warpPerspective(flat, H, (240, 200), flags=cv2.INTER_AREA)
+    inside = cv2.warpPerspective(np.full(flat.shape, 255, np.uint8), H, (240, 200)) > 127
+    img = np.where(inside, warped, 110).astype(np.uint8)
+    if blur:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    _, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return cv2.imdecode(jpeg, cv2.IMREAD_GRAYSCALE), quad
+
+
+def test_upsampled_search_decodes_tags_too_small_at_their_size():
+    """search_upsample = 3 (the static trial's) keeps every tag the search at the image's size
+    finds and adds tags of 6-9 x 14-20 px that it cannot decode, corners within a pixel."""
+    plain = TagDetector("DICT_4X4_50", refine="none")
+    upsampled = TagDetector("DICT_4X4_50", refine="none", search_upsample=3)
+    found_plain = found_up = 0
+    for width, height in [(6, 14), (7, 16), (8, 18), (9, 20)]:
+        for blur in (0.0, 0.6):
+            img, quad = _small_oblique_tag(width, height, blur)
+            ids, _ = plain.detect_raw_full(img)
+            up_ids, up_corners = upsampled.detect_raw_full(img)
+            assert set(ids) <= set(up_ids)
+            found_plain += 6 in ids
+            if 6 in up_ids:
+                found_up += 1
+                assert np.abs(up_corners[list(up_ids).index(6)] - quad).max() <= 1.05  # unrefined polygon
+    assert found_up >= found_plain + 2, (found_plain, found_up)
+    with pytest.raises(MarkerlabError, match="search_upsample"):
+        TagDetector("DICT_4X4_50", search_upsample=0)
