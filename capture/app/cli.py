@@ -352,6 +352,26 @@ def build_parser() -> argparse.ArgumentParser:
                           force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
 
+    _add_batch_command(sub)
+    _add_kinematics_command(sub)
+
+    rep = sub.add_parser("report", help="rebuild output/report.html of a session")
+    rep.add_argument("session", metavar="SESSION")
+    _common(rep)
+    rep.set_defaults(func=_cmd_report)
+
+    _add_demo_command(sub)
+
+    from capture.app.cli_board import add_board_commands
+    from capture.app.cli_synth import add_synth_command
+
+    add_board_commands(sub)
+    add_synth_command(sub)
+    return parser
+
+
+def _add_batch_command(sub) -> None:
+    """``markerlab batch``: many sessions as one Dask task graph."""
     batch = sub.add_parser("batch", help="many sessions on Dask (local processes or a cluster), as `run` does each")
     batch.add_argument("sessions", nargs="+", metavar="SESSION",
                        help="session folders, folders of sessions, or text files listing them")
@@ -368,6 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(batch)
     batch.set_defaults(func=_cmd_batch)
 
+
+def _add_kinematics_command(sub) -> None:
+    """``markerlab kinematics``: joint angles from the marker files of any system."""
     kin = sub.add_parser(
         "kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system",
         description="Joint angles from the marker files of any system: the model is calibrated on the "
@@ -403,11 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 
-    rep = sub.add_parser("report", help="rebuild output/report.html of a session")
-    rep.add_argument("session", metavar="SESSION")
-    _common(rep)
-    rep.set_defaults(func=_cmd_report)
 
+def _add_demo_command(sub) -> None:
+    """``markerlab demo``: render a session, process it, compare with the truth."""
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
     demo.add_argument("out", nargs="?", default="markerlab-demo",
                       help="demo folder; the session is rendered into OUT/session and processed into "
@@ -422,13 +443,6 @@ def build_parser() -> argparse.ArgumentParser:
     _axes_option(demo)
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
-
-    from capture.app.cli_board import add_board_commands
-    from capture.app.cli_synth import add_synth_command
-
-    add_board_commands(sub)
-    add_synth_command(sub)
-    return parser
 
 
 class Terminated(BaseException):

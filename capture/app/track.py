@@ -159,7 +159,6 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
         return track_spheres(session, trial, rig, progress=progress, force=force, cache=cache,
                              calibration_file=calibration_file)
     from capture.app.camera_checks import check_cameras
-    from capture.app.plots import plot_marker_quality, plot_reprojection_errors
     from capture.app.synchronisation import synchronise_trial
     from capture.detect_trial import detect_trial
     from capture.kernels import prepare_kernels
@@ -169,7 +168,6 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     cache = cache or StepCache(session.output)
     calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     inputs = track_inputs(session, trial, calibration_file)
-    files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
         log.info("track %s: up to date", trial)
@@ -206,8 +204,27 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                              camera_masks=camera_masks(tri.used, det.cameras, rig.names))
     traj = process_markers(raw, max_gap=proc.max_gap, cutoff=proc.cutoff,
                            rigid_groups=_tag_groups(session, labels))
-    written = [traj.to_c3d(files[0], axes=proc.axes), traj.to_trc(files[1], axes=proc.axes),
-               traj.to_csv(files[2])]
+    written, summary = _write_tracked(session, trial, traj, raw, tri, det, checks, timing, t0)
+    cache.record(key, inputs, written)
+    log.info("track %s: %d markers, %.0f %% of samples measured, median residual %s mm (%.1f s)",
+             trial, traj.n_markers, 100 * summary["measured_fraction"],
+             fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
+    return traj
+
+
+def _write_tracked(session, trial: str, traj: MarkerTrajectories, raw: MarkerTrajectories, tri, det, checks,
+                   timing, t0: float) -> tuple[list, dict]:
+    """The track step's files of a tag trial: markers.c3d, .trc, .csv (after filling and
+    filtering), tracking.npz, summary.json (with the camera checks and the time offsets) and
+    the two figures; the files written and the summary's ``markers`` part."""
+    from capture.app.plots import plot_marker_quality, plot_reprojection_errors
+
+    out, proc = session.output / trial, session.processing
+    measured = np.isfinite(tri.points[..., 0])
+    detected = np.isfinite(det.observations[..., 0])
+    labels = det.labels
+    written = [traj.to_c3d(out / "markers.c3d", axes=proc.axes), traj.to_trc(out / "markers.trc", axes=proc.axes),
+               traj.to_csv(out / "markers.csv")]
     np_save = out / "tracking.npz"
     atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured,
                                                           residual_m=np.asarray(raw.residuals),
@@ -226,17 +243,13 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     summary["time_offsets"] = timing
     summary["seconds"] = time.perf_counter() - t0
     _update_summary(out / "summary.json", {"trial": trial, "markers": summary}, replace_all=True)
-    written += [files[3], np_save]
+    written += [out / "summary.json", np_save]
     written.append(plot_marker_quality(traj, out / "marker_quality.png", measured=measured,
                                        title=f"{trial}: marker residuals and gaps"))
     written.append(plot_reprojection_errors({c: tri.view_error[k] for k, c in enumerate(det.cameras)},
                                             out / "reprojection.png",
                                             title=f"{trial}: marker reprojection error per camera"))
-    cache.record(key, inputs, written)
-    log.info("track %s: %d markers, %.0f %% of samples measured, median residual %s mm (%.1f s)",
-             trial, traj.n_markers, 100 * summary["measured_fraction"],
-             fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
-    return traj
+    return written, summary
 
 
 def _calibration_rms(calib_file: Path) -> dict:
