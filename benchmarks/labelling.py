@@ -48,7 +48,8 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from capture.correspondence import reconstruct_frames  # noqa: E402
-from capture.labelling import label_static, label_trial  # noqa: E402
+from capture.labelling import label_trial  # noqa: E402
+from capture.labelling_static import label_static  # noqa: E402
 from capture.tracking3d import link_tracks  # noqa: E402
 from kinematics.model import load_model  # noqa: E402
 from tests.capture import spheres_scene as S  # noqa: E402

@@ -10,14 +10,15 @@
    views of a blob the wrong size for the sphere rejected
    (:func:`capture.correspondence.reconstruct_frames`), then linked into tracks
    (:func:`capture.tracking3d.link_tracks`, the gates grown for frame rates below 50 Hz).
-3. **Labels** (:mod:`capture.labelling`): the static trial is labelled once, from the model's
-   labelling template (or from ``[markers] hand_labels``), facing ``[markers] facing`` or else
-   the direction the subject walks in the first dynamic trial (the opposite way too when that
-   labelling is doubtful); the subject's marker geometry is written to ``output/labeller.json``.
-   Every trial, the static one included, is then labelled with it, only the markers the trial
-   declares worn. ArUco tags mixed with the spheres (``[markers.ids]``) are detected and
-   triangulated as in a tag session (:mod:`capture.app.track`) and labelled by their ids; their
-   centres are held labelled and pose their segments for the spheres.
+3. **Labels** (:mod:`capture.labelling_static`, :mod:`capture.labelling`): the static trial is
+   labelled once, from the model's labelling template (or from ``[markers] hand_labels``),
+   facing ``[markers] facing`` or else the direction the subject walks in the first dynamic
+   trial (the opposite way too when that labelling is doubtful); the subject's marker geometry
+   is written to ``output/labeller.json``. Every trial, the static one included, is then
+   labelled with it, only the markers the trial declares worn. ArUco tags mixed with the
+   spheres (``[markers.ids]``) are detected and triangulated as in a tag session
+   (:mod:`capture.app.track`) and labelled by their ids; their centres are held labelled and
+   pose their segments for the spheres.
 4. **Trajectories**: labelled spheres, the tags' points, and the unlabelled trajectories
    ``*0``, ``*1``, ... (as Vicon writes them) go through the gap filling and low-pass filter of
    a tag session (:func:`capture.app.marker_processing.process_markers`) into the same files:
@@ -146,7 +147,7 @@ def _tags(session, trial: str, rig, *, progress: bool, force: bool):
 
 def _labeller(session, rig, model, static_tracks, tag_traj, *, progress: bool):
     """Label the static trial: the subject's marker geometry (CalibratedLabeller)."""
-    from capture.labelling import label_static
+    from capture.labelling_static import label_static
 
     spheres = session.spheres
     groups = spheres.groups_of(_sphere_labels(session, model))

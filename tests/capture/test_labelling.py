@@ -23,9 +23,9 @@ from capture.labelling import (
     LabellingError,
     StaticLabellingError,
     StaticQuality,
-    label_static,
     label_trial,
 )
+from capture.labelling_static import label_static
 from capture.tracking3d import Tracks, link_tracks
 from capture.trajectories import MarkerTrajectories
 from kinematics.model import load_model
