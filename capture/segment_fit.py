@@ -493,6 +493,169 @@ def _segment_costs(ref, rows, pts, point, cap: float, prior: float, weight=None)
     return np.where(rows >= 0, cost, 0.0).sum(axis=-1)
 
 
+@dataclass(frozen=True, eq=False)
+class _Search:
+    """What :func:`refine_assignment`'s stages share: the reference (L, 3), the segments' label
+    rows (S, K; -1 pads), the points (n, 3), the pose prior and marker weights, the cost cap and
+    the reach (metres), the markers held (L,), the colour groups of markers (L,) and points (n,)
+    (-1: any) and each marker's segment (L,; -1: none)."""
+
+    ref: np.ndarray
+    rows: np.ndarray
+    pts: np.ndarray
+    prior: float
+    weight: np.ndarray | None
+    cap: float
+    reach: float
+    frozen: np.ndarray
+    lg: np.ndarray
+    pg: np.ndarray
+    seg_of: np.ndarray
+
+    @property
+    def L(self) -> int:
+        return len(self.ref)
+
+    @property
+    def n(self) -> int:
+        return len(self.pts)
+
+
+def _search_costs(sr: _Search, point) -> np.ndarray:
+    """:func:`_segment_costs` (..., S) of assignments `point` (..., L) of the search."""
+    return _segment_costs(sr.ref, sr.rows, sr.pts, point, sr.cap, sr.prior, sr.weight)
+
+
+def _ok_group(sr: _Search, a, q):
+    """Whether markers `a` may take points `q` (their colour groups)."""
+    return (sr.lg[a] < 0) | (sr.pg[q] == sr.lg[a])
+
+
+def _swap_moves(sr: _Search, point):
+    """Assignments (M, L) swapping the points of two free markers less than `reach` apart,
+    and the two markers each moves (M, 2); None if fewer than two free markers have points."""
+    have = np.flatnonzero((point >= 0) & ~sr.frozen & (sr.seg_of >= 0))
+    if not len(have) > 1:
+        return None
+    X = sr.pts[point[have]]
+    a, b = np.nonzero(np.triu(np.linalg.norm(X[:, None] - X[None], axis=-1) < sr.reach, 1))
+    a, b = have[a], have[b]
+    good = _ok_group(sr, a, point[b]) & _ok_group(sr, b, point[a])
+    a, b = a[good], b[good]
+    P = np.repeat(point[None], len(a), axis=0)
+    P[np.arange(len(a)), a], P[np.arange(len(a)), b] = point[b], point[a]
+    return P, np.stack([a, b], axis=1)
+
+
+def _free_point_moves(sr: _Search, point, pred):
+    """Assignments (M, L) giving a free marker a free point less than `reach` from its point or
+    from its predicted position `pred` (L, 3), and the marker each moves (M, 2; -1 pads); None
+    without free points or markers."""
+    free = np.setdiff1d(np.arange(sr.n), point[point >= 0])
+    cand = np.flatnonzero(~sr.frozen & (sr.seg_of >= 0))
+    if not (len(free) and len(cand)):
+        return None
+    here = np.where((point[cand] >= 0)[:, None, None], sr.pts[np.maximum(point[cand], 0)][:, None], np.nan)
+    near = (np.linalg.norm(pred[cand, None] - sr.pts[None, free], axis=-1) < sr.reach) | \
+        (np.linalg.norm(here - sr.pts[None, free], axis=-1) < sr.reach)
+    a, q = np.nonzero(near)
+    a, q = cand[a], free[q]
+    good = _ok_group(sr, a, q)
+    a, q = a[good], q[good]
+    P = np.repeat(point[None], len(a), axis=0)
+    P[np.arange(len(a)), a] = q
+    return P, np.stack([a, np.full(len(a), -1)], axis=1)
+
+
+def _moves(sr: _Search, point):
+    """Candidate assignments (M, L) and the markers each moves (M, 2; -1 pads)."""
+    poses = _prior_poses(sr.ref, sr.rows, sr.pts, point, sr.prior, sr.weight)[0]
+    pred = np.full((sr.L, 3), np.nan)
+    for s in range(len(sr.rows)):
+        real = sr.rows[s] >= 0
+        pred[sr.rows[s][real]] = apply(poses[s], sr.ref[sr.rows[s][real]])
+    found = [m for m in (_swap_moves(sr, point), _free_point_moves(sr, point, pred)) if m is not None]
+    if not found:
+        return np.zeros((0, sr.L), np.int64), np.zeros((0, 2), np.int64)
+    return np.concatenate([P for P, _ in found]), np.concatenate([who for _, who in found])
+
+
+def _local_search(sr: _Search, point, max_moves: int):
+    """The best improving move made until none improves (or `max_moves`): (point, cost)."""
+    cost = _search_costs(sr, point).sum()
+    for _ in range(int(max_moves)):
+        cand, _ = _moves(sr, point)
+        if not len(cand):
+            break
+        c = _search_costs(sr, cand).sum(axis=-1)
+        k = int(np.argmin(c))
+        if not c[k] < cost - 1e-9:
+            break
+        point, cost = cand[k], float(c[k])
+    return point, cost
+
+
+def _segment_maps(sr: _Search, point, s: int, max_maps: int):
+    """Assignments (M, L) giving segment s's free markers every injective map into the
+    points within `reach` of their predictions (others' points taken from them)."""
+    L, n, rows, frozen = sr.L, sr.n, sr.rows, sr.frozen
+    labs = rows[s][(rows[s] >= 0)]
+    labs = labs[~frozen[labs]]
+    if not len(labs):
+        return np.zeros((0, L), np.int64)
+    pose = _prior_poses(sr.ref, rows[s:s + 1], sr.pts, point, sr.prior, sr.weight)[0][0]
+    pred = apply(pose, sr.ref[labs])
+    near = np.linalg.norm(pred[:, None] - sr.pts[None], axis=-1) < sr.reach       # (k, n)
+    for spread in (near.any(axis=0)[None], near):   # any point near the segment, else near each
+        options = [np.r_[np.flatnonzero(spread[min(a, len(spread) - 1)] & _ok_group(sr, lab, np.arange(n))), -1]
+                   for a, lab in enumerate(labs)]
+        if np.prod([len(o) for o in options], dtype=float) <= max_maps:
+            break
+    else:
+        return np.zeros((0, L), np.int64)
+    grid = np.stack(np.meshgrid(*options, indexing="ij"), axis=-1).reshape(-1, len(labs))
+    taken = np.where(grid >= 0, grid, -1 - np.arange(len(labs)))
+    distinct = np.array([len(np.unique(t)) == len(t) for t in taken])
+    grid = grid[distinct]
+    out = np.repeat(point[None], len(grid), axis=0)
+    owner = np.full(n, -1, np.int64)
+    owner[point[point >= 0]] = np.flatnonzero(point >= 0)
+    for col, lab in enumerate(labs):
+        q = grid[:, col]
+        prev = np.where(q >= 0, owner[np.maximum(q, 0)], -1)
+        steal = (prev >= 0) & ~np.isin(prev, labs)
+        out[np.flatnonzero(steal), prev[steal]] = -1                    # taken from another marker
+        out[:, lab] = q
+    return out[~np.any(frozen[None] & (out != point[None]), axis=1)]
+
+
+def _replace_segments(sr: _Search, point, cost, max_moves: int, max_maps: int):
+    """Each segment's markers re-placed as a whole (:func:`_segment_maps`), the best map kept
+    if it improves, and the local search run again: (point, cost)."""
+    for s in range(len(sr.rows)):
+        cand = _segment_maps(sr, point, s, max_maps)
+        if not len(cand):
+            continue
+        c = _search_costs(sr, cand).sum(axis=-1)
+        k = int(np.argmin(c))
+        if c[k] < cost - 1e-9:
+            point, cost = _local_search(sr, cand[k], max_moves)
+    return point, cost
+
+
+def _margins(sr: _Search, point, cost) -> np.ndarray:
+    """Each marker's margin (L,): sqrt of the cheapest rise of the cost by a move of its point
+    (or to it), metres; inf without a move."""
+    cand, who = _moves(sr, point)
+    margin = np.full(sr.L, np.inf)
+    if len(cand):
+        delta = np.maximum(_search_costs(sr, cand).sum(axis=-1) - cost, 0.0)
+        for col in (0, 1):
+            m = who[:, col] >= 0
+            np.minimum.at(margin, who[m, col], np.sqrt(delta[m]))
+    return margin
+
+
 def refine_assignment(ref, segments: Mapping[str, np.ndarray], pts, point, *, fixed=(),
                       reach: float = 0.15, cap: float = 0.05, prior: float = 0.3, weight=None,
                       ref_group=None, pt_group=None, max_moves: int = 60,
@@ -550,117 +713,17 @@ def refine_assignment(ref, segments: Mapping[str, np.ndarray], pts, point, *, fi
     pts = np.asarray(pts, float)
     point = np.asarray(point, np.int64).copy()
     L, n = len(ref), len(pts)
-    rows = _padded(segments)
     frozen = np.zeros(L, bool)
     frozen[list(fixed)] = True
-    lg = np.full(L, -1) if ref_group is None else np.asarray(ref_group)
-    pg = np.full(n, -1) if pt_group is None else np.asarray(pt_group)
     seg_of = np.full(L, -1, np.int64)
     for s, r in enumerate(segments.values()):
         seg_of[np.asarray(r)] = s
-
-    def ok_group(a, q):
-        return (lg[a] < 0) | (pg[q] == lg[a])
-
-    def moves(point):
-        """Candidate assignments (M, L) and the markers each moves (M, 2; -1 pads)."""
-        poses = _prior_poses(ref, rows, pts, point, prior, weight)[0]
-        pred = np.full((L, 3), np.nan)
-        for s in range(len(rows)):
-            real = rows[s] >= 0
-            pred[rows[s][real]] = apply(poses[s], ref[rows[s][real]])
-        have = np.flatnonzero((point >= 0) & ~frozen & (seg_of >= 0))
-        out, who = [], []
-        if len(have) > 1:
-            X = pts[point[have]]
-            a, b = np.nonzero(np.triu(np.linalg.norm(X[:, None] - X[None], axis=-1) < reach, 1))
-            a, b = have[a], have[b]
-            good = ok_group(a, point[b]) & ok_group(b, point[a])
-            a, b = a[good], b[good]
-            P = np.repeat(point[None], len(a), axis=0)
-            P[np.arange(len(a)), a], P[np.arange(len(a)), b] = point[b], point[a]
-            out.append(P)
-            who.append(np.stack([a, b], axis=1))
-        free = np.setdiff1d(np.arange(n), point[point >= 0])
-        cand = np.flatnonzero(~frozen & (seg_of >= 0))
-        if len(free) and len(cand):
-            here = np.where((point[cand] >= 0)[:, None, None], pts[np.maximum(point[cand], 0)][:, None], np.nan)
-            near = (np.linalg.norm(pred[cand, None] - pts[None, free], axis=-1) < reach) | \
-                (np.linalg.norm(here - pts[None, free], axis=-1) < reach)
-            a, q = np.nonzero(near)
-            a, q = cand[a], free[q]
-            good = ok_group(a, q)
-            a, q = a[good], q[good]
-            P = np.repeat(point[None], len(a), axis=0)
-            P[np.arange(len(a)), a] = q
-            out.append(P)
-            who.append(np.stack([a, np.full(len(a), -1)], axis=1))
-        if not out:
-            return np.zeros((0, L), np.int64), np.zeros((0, 2), np.int64)
-        return np.concatenate(out), np.concatenate(who)
-
-    def local_search(point):
-        cost = _segment_costs(ref, rows, pts, point, cap, prior, weight).sum()
-        for _ in range(int(max_moves)):
-            cand, _ = moves(point)
-            if not len(cand):
-                break
-            c = _segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1)
-            k = int(np.argmin(c))
-            if not c[k] < cost - 1e-9:
-                break
-            point, cost = cand[k], float(c[k])
-        return point, cost
-
-    def segment_maps(point, s):
-        """Assignments (M, L) giving segment s's free markers every injective map into the
-        points within `reach` of their predictions (others' points taken from them)."""
-        labs = rows[s][(rows[s] >= 0)]
-        labs = labs[~frozen[labs]]
-        if not len(labs):
-            return np.zeros((0, L), np.int64)
-        pose = _prior_poses(ref, rows[s:s + 1], pts, point, prior, weight)[0][0]
-        pred = apply(pose, ref[labs])
-        near = np.linalg.norm(pred[:, None] - pts[None], axis=-1) < reach       # (k, n)
-        for spread in (near.any(axis=0)[None], near):   # any point near the segment, else near each
-            options = [np.r_[np.flatnonzero(spread[min(a, len(spread) - 1)] & ok_group(lab, np.arange(n))), -1]
-                       for a, lab in enumerate(labs)]
-            if np.prod([len(o) for o in options], dtype=float) <= max_maps:
-                break
-        else:
-            return np.zeros((0, L), np.int64)
-        grid = np.stack(np.meshgrid(*options, indexing="ij"), axis=-1).reshape(-1, len(labs))
-        taken = np.where(grid >= 0, grid, -1 - np.arange(len(labs)))
-        distinct = np.array([len(np.unique(t)) == len(t) for t in taken])
-        grid = grid[distinct]
-        out = np.repeat(point[None], len(grid), axis=0)
-        owner = np.full(n, -1, np.int64)
-        owner[point[point >= 0]] = np.flatnonzero(point >= 0)
-        for col, lab in enumerate(labs):
-            q = grid[:, col]
-            prev = np.where(q >= 0, owner[np.maximum(q, 0)], -1)
-            steal = (prev >= 0) & ~np.isin(prev, labs)
-            out[np.flatnonzero(steal), prev[steal]] = -1                    # taken from another marker
-            out[:, lab] = q
-        return out[~np.any(frozen[None] & (out != point[None]), axis=1)]
-
-    point, cost = local_search(point)
-    for s in range(len(rows)):                 # each segment's markers re-placed as a whole
-        cand = segment_maps(point, s)
-        if not len(cand):
-            continue
-        c = _segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1)
-        k = int(np.argmin(c))
-        if c[k] < cost - 1e-9:
-            point, cost = local_search(cand[k])
-    cand, who = moves(point)
-    margin = np.full(L, np.inf)
-    if len(cand):
-        delta = np.maximum(_segment_costs(ref, rows, pts, cand, cap, prior, weight).sum(axis=-1) - cost, 0.0)
-        for col in (0, 1):
-            m = who[:, col] >= 0
-            np.minimum.at(margin, who[m, col], np.sqrt(delta[m]))
-    return point, margin
+    sr = _Search(ref, _padded(segments), pts, prior, weight, cap, reach, frozen,
+                 np.full(L, -1) if ref_group is None else np.asarray(ref_group),
+                 np.full(n, -1) if pt_group is None else np.asarray(pt_group), seg_of)
+    point, cost = _local_search(sr, point, max_moves)
+    point, cost = _replace_segments(sr, point, cost, max_moves, max_maps)
+    return point, _margins(sr, point, cost)
 
 
 def segment_residuals(ref, segments: Mapping[str, np.ndarray], pts, point, *, prior: float = 0.3,
