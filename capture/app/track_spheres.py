@@ -226,6 +226,108 @@ def _view_errors(rig, tables, tracks, rows: np.ndarray) -> np.ndarray:
     return err
 
 
+def _track_inputs(session, trial: str, static: bool, labeller_file: Path, calibration_file) -> dict:
+    """What the track step of a sphere trial depends on, for its cache record."""
+    sources = session.trial_sources(trial)
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
+              "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
+              "processing": session.processing_spec, "model": session.model_file,
+              "hand_labels": file_fingerprint(session.spheres.hand_labels) if session.spheres.hand_labels else None}
+    if static and session.spheres.facing is None and session.spheres.hand_labels is None:
+        inputs["walking"] = {t: {c: file_fingerprint(p) for c, p in session.trials[t].items()}
+                             for t in session.trials if t != trial}
+    if not static:
+        inputs["labeller"] = file_fingerprint(labeller_file)
+    return inputs
+
+
+def _trial_tracks(session, trial: str, rig, t0: float, *, progress: bool, force: bool):
+    """The trial's blob tables and tracks (:func:`sphere_points`); PipelineError if no sphere
+    was reconstructed."""
+    proc = session.processing
+    tables, tracks = sphere_points(session, trial, rig, progress=progress, force=force)
+    if not len(tracks.points):
+        raise PipelineError(
+            f"Trial {trial!r} ({session.trial_dir(trial)}): no sphere was matched in {proc.min_cameras} or more "
+            f"cameras in any frame. Likely fix: check that the videos show the spheres and that their colour "
+            f"groups in {session.path} ([markers] colours) are the spheres' colours.")
+    log.info("track %s: %d blobs in %d cameras, %d points, %d tracks (%.1f s)", trial,
+             sum(len(t) for t in tables), len(tables), len(tracks.points), tracks.n_tracks,
+             time.perf_counter() - t0)
+    return tables, tracks
+
+
+def _trial_labeller(session, trial: str, rig, model, tracks, tag_traj, labeller_file: Path, *, static: bool,
+                    progress: bool):
+    """The subject's CalibratedLabeller: from the static trial (labelled and saved), else read
+    from `labeller_file`; and the files written."""
+    from capture.labelling import CalibratedLabeller
+
+    written = []
+    if static:
+        labeller = _labeller(session, rig, model, tracks, tag_traj, progress=progress)
+        written.append(labeller.save(labeller_file))
+        (log.info if labeller.quality.sure else log.warning)("track %s: %s", trial, labeller.quality.summary())
+    else:
+        if not labeller_file.is_file():
+            raise PipelineError(f"Trial {trial!r}: the static trial {session.static_trial!r} has not been "
+                                f"labelled ({labeller_file} is missing). Likely fix: run `markerlab track "
+                                f"{session.root} --trial {session.static_trial}` first.")
+        labeller = CalibratedLabeller.load(labeller_file)
+    return labeller, written
+
+
+def _label_spheres(session, trial: str, labeller, tracks, tag_traj):
+    """The trial labelled (:func:`capture.labelling.label_trial`, the markers the trial wears and
+    the tags' centres held): trajectories, report and each sample's row of ``tracks.points``;
+    the labelling's warnings logged."""
+    from capture.labelling import label_trial
+
+    worn = [k for k in session.worn({k: 0 for k in labeller.labels}, trial) if k in labeller.labels]
+    fixed = None
+    if tag_traj is not None:
+        fixed = tag_traj.select([k for k in tag_traj.labels if k in labeller.fixed])
+        worn = sorted(set(worn) | set(fixed.labels), key=labeller.labels.index)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        labelled, report, rows = label_trial(labeller, tracks, rate=session.rate, labels=worn, fixed=fixed,
+                                             with_rows=True)
+    for w in caught:
+        log.warning("track %s: %s", trial, w.message)
+    return labelled, report, rows
+
+
+def _save_tracking(path: Path, raw: MarkerTrajectories, measured, view_error) -> Path:
+    """``tracking.npz``: which samples were measured, the raw points (m), residuals (m), view
+    errors (px) and camera counts."""
+    atomic_write(path, lambda tmp: np.savez_compressed(tmp, measured=measured, points_m=raw.positions,
+                                                       residual_m=np.asarray(raw.residuals),
+                                                       view_error_px=view_error,
+                                                       n_cameras=np.asarray(raw.n_cameras)))
+    return path
+
+
+def _summary_part(trial: str, rig, tables, tracks, traj, measured, view_error, report, labeller, *,
+                  static: bool, axes: str, t0: float) -> dict:
+    """The trial's part of ``summary.json``: its markers' summary and its labelling."""
+    from capture.app.marker_processing import marker_summary
+
+    summary = marker_summary(traj, measured, view_error, list(rig.names))
+    summary["trial"] = trial
+    summary["axes"] = {"markers.c3d": axes, "markers.trc": axes, "markers.csv": "lab"}
+    summary["seconds"] = time.perf_counter() - t0
+    part = {"trial": trial, "markers": summary, "labelling": report.as_dict()}
+    part["labelling"]["blobs"] = {name: int(len(t)) for name, t in zip(rig.names, tables)}
+    part["labelling"]["points"] = int(len(tracks.points))
+    if static:
+        part["labelling"]["static"] = labeller.quality.as_dict()
+        part["labelling"]["static"]["summary"] = labeller.quality.summary()
+    return part
+
+
 def track_spheres(session, trial: str, rig, *, progress: bool = True, force: bool = False,
                   cache: StepCache | None = None, calibration_file=None) -> MarkerTrajectories:
     """Detect, reconstruct, label, gap-fill and filter one trial of identical spheres.
@@ -255,31 +357,15 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     PipelineError
         Nothing was reconstructed, or a dynamic trial is tracked before the static one.
     """
-    from capture.app.marker_processing import (
-        marker_summary,
-        process_markers,
-        read_tracked,
-        tag_groups,
-    )
+    from capture.app.marker_processing import process_markers, read_tracked, tag_groups
     from capture.app.plots import plot_marker_quality, plot_reprojection_errors
-    from capture.labelling import CalibratedLabeller, label_trial
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
-    sources = session.trial_sources(trial)
     static = trial == session.static_trial
     labeller_file = session.output / LABELLER_FILE
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
-    inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
-              "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
-              "processing": session.processing_spec, "model": session.model_file,
-              "hand_labels": file_fingerprint(session.spheres.hand_labels) if session.spheres.hand_labels else None}
-    if static and session.spheres.facing is None and session.spheres.hand_labels is None:
-        inputs["walking"] = {t: {c: file_fingerprint(p) for c, p in session.trials[t].items()}
-                             for t in session.trials if t != trial}
-    if not static:
-        inputs["labeller"] = file_fingerprint(labeller_file)
+    inputs = _track_inputs(session, trial, static, labeller_file, calibration_file)
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -289,40 +375,11 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     t0 = time.perf_counter()
     proc = session.processing
     model = _model(session)
-    tables, tracks = sphere_points(session, trial, rig, progress=progress, force=force)
-    if not len(tracks.points):
-        raise PipelineError(
-            f"Trial {trial!r} ({session.trial_dir(trial)}): no sphere was matched in {proc.min_cameras} or more "
-            f"cameras in any frame. Likely fix: check that the videos show the spheres and that their colour "
-            f"groups in {session.path} ([markers] colours) are the spheres' colours.")
-    log.info("track %s: %d blobs in %d cameras, %d points, %d tracks (%.1f s)", trial,
-             sum(len(t) for t in tables), len(tables), len(tracks.points), tracks.n_tracks,
-             time.perf_counter() - t0)
+    tables, tracks = _trial_tracks(session, trial, rig, t0, progress=progress, force=force)
     tag_traj, tag_tri = _tags(session, trial, rig, progress=progress, force=force)
-    written = []
-    if static:
-        labeller = _labeller(session, rig, model, tracks, tag_traj, progress=progress)
-        written.append(labeller.save(labeller_file))
-        (log.info if labeller.quality.sure else log.warning)("track %s: %s", trial, labeller.quality.summary())
-    else:
-        if not labeller_file.is_file():
-            raise PipelineError(f"Trial {trial!r}: the static trial {session.static_trial!r} has not been "
-                                f"labelled ({labeller_file} is missing). Likely fix: run `markerlab track "
-                                f"{session.root} --trial {session.static_trial}` first.")
-        labeller = CalibratedLabeller.load(labeller_file)
-    worn = [k for k in session.worn({k: 0 for k in labeller.labels}, trial) if k in labeller.labels]
-    fixed = None
-    if tag_traj is not None:
-        fixed = tag_traj.select([k for k in tag_traj.labels if k in labeller.fixed])
-        worn = sorted(set(worn) | set(fixed.labels), key=labeller.labels.index)
-    import warnings
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", UserWarning)
-        labelled, report, rows = label_trial(labeller, tracks, rate=session.rate, labels=worn, fixed=fixed,
-                                             with_rows=True)
-    for w in caught:
-        log.warning("track %s: %s", trial, w.message)
+    labeller, written = _trial_labeller(session, trial, rig, model, tracks, tag_traj, labeller_file,
+                                        static=static, progress=progress)
+    labelled, report, rows = _label_spheres(session, trial, labeller, tracks, tag_traj)
     # the spheres' columns (the tags' come from their own triangulation, with their corners)
     keep = [k for k in labelled.labels if k not in labeller.fixed]
     spheres = labelled.select(keep)
@@ -335,21 +392,9 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     view_error = _view_errors(rig, tables, tracks, sphere_rows)
     if tag_tri is not None:                                  # the tags' columns come first
         view_error = np.concatenate([tag_tri.view_error, view_error], axis=2)
-    np_save = out / "tracking.npz"
-    atomic_write(np_save, lambda tmp: np.savez_compressed(tmp, measured=measured, points_m=raw.positions,
-                                                          residual_m=np.asarray(raw.residuals),
-                                                          view_error_px=view_error,
-                                                          n_cameras=np.asarray(raw.n_cameras)))
-    summary = marker_summary(traj, measured, view_error, list(rig.names))
-    summary["trial"] = trial
-    summary["axes"] = {"markers.c3d": proc.axes, "markers.trc": proc.axes, "markers.csv": "lab"}
-    summary["seconds"] = time.perf_counter() - t0
-    part = {"trial": trial, "markers": summary, "labelling": report.as_dict()}
-    part["labelling"]["blobs"] = {name: int(len(t)) for name, t in zip(rig.names, tables)}
-    part["labelling"]["points"] = int(len(tracks.points))
-    if static:
-        part["labelling"]["static"] = labeller.quality.as_dict()
-        part["labelling"]["static"]["summary"] = labeller.quality.summary()
+    np_save = _save_tracking(out / "tracking.npz", raw, measured, view_error)
+    part = _summary_part(trial, rig, tables, tracks, traj, measured, view_error, report, labeller,
+                         static=static, axes=proc.axes, t0=t0)
     _update_summary(out / "summary.json", part, replace_all=True)
     written += [files[3], np_save]
     written.append(plot_marker_quality(traj, out / "marker_quality.png", measured=measured,
@@ -361,7 +406,7 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     log.info("track %s: %d spheres labelled (%.1f %% of %d points; %d unlabelled trajectories, %d swaps "
              "corrected), median residual %s mm (%.1f s)", trial, len(keep) - report.unlabelled_tracks,
              100 * report.labelled_fraction, report.n_samples, report.unlabelled_tracks, report.swaps_corrected,
-             fmt_number(summary["residual_mm"]["median"]), time.perf_counter() - t0)
+             fmt_number(part["markers"]["residual_mm"]["median"]), time.perf_counter() - t0)
     return traj
 
 
