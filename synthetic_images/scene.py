@@ -426,7 +426,7 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
         Landmark labels not worn (e.g. the medial markers of a walking trial).
     """
     geo = MarkerGeometry({}, {}, {}, [], [], [])
-    ids = markers.ids(subject.landmarks)
+    ids = markers.ids(subject.landmarks, subject.clusters)
     _landmark_markers(geo, subject, state, markers, ids, set(remove))
     _cluster_plates(geo, subject, state, markers, ids)
     for seg, (a, b, r) in subject.capsules().items():
@@ -493,7 +493,7 @@ def _cluster_plates(geo: MarkerGeometry, subject: Subject, state: SubjectState, 
     pitch = ts + 2 * bw + 0.004
     rim = 0.006
     for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
-        labels = CLUSTERS[seg]
+        labels = subject.clusters[seg]
         if seg == "pelvis":
             offsets = [(-pitch, 0.0), (0.0, -0.4 * pitch), (pitch, 0.0)]
         else:

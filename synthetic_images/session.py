@@ -26,7 +26,10 @@ The keys of session.toml are in docs/session.md; its content is built and writte
 and the truth files by :mod:`synthetic_images.truth`, which also reads them.
 
 Truth: ``markers.csv`` lists every marker point worn in the trial (tag centres ``L`` and
-corners ``L_c0``..``L_c3``, sphere centres). The segment poses and joint angles are the
+corners ``L_c0``..``L_c3``, sphere centres). With ``model="plugingait"`` (the subject in
+Plug-in Gait's marker set, :mod:`synthetic_images.plugingait`) the session also holds
+``subject.toml``, and the poses and angles are Plug-in Gait's, calibrated on the true static
+trial's marker paths with those measurements. Otherwise the segment poses and joint angles are the
 model's (:func:`kinematics.model.load_model`) skeletal frames and angles computed from the
 true positions of *all* markers, the medial ones included — what a perfect measurement
 would give under the model's definitions. ``projections.npz`` holds, per camera, frame and
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -53,6 +57,7 @@ import numpy as np
 from calibration.camera import Camera
 from capture.app.session import session_document, write_frame_times, write_session
 from kinematics.validation import MarkerlabError
+from synthetic_images.plugingait import PlugInGaitSubject, subject_toml
 from synthetic_images.render import CameraRenderer, finish, point_visibility
 from synthetic_images.rig import default_rig
 from synthetic_images.scene import (
@@ -89,6 +94,11 @@ _DEFAULT_NOISE = 2.0
 #: The nominal frame instants of calibration footage filmed in bursts (session.toml's
 #: ``[cameras] calibration_times``).
 CALIBRATION_TIMES = "calibration/times.csv"
+
+#: The marker sets (and models) a session's subject can wear: SessionSpec.model.
+MODELS = ("default", "plugingait")
+#: Plug-in Gait's subject measurements in a Plug-in Gait session (session.toml's [model] subject).
+SUBJECT_FILE = "subject.toml"
 
 #: Distance (m) the pelvis travels in the walking trial, centred on the volume (for short trials
 #: the walk is slower, at least 0.8 m/s, and shorter).
@@ -152,6 +162,12 @@ class SessionSpec:
         OpenCV ArUco dictionary of the tags.
     height : float
         Subject height, metres.
+    model : {"default", "plugingait"}
+        The marker set the subject wears and the model session.toml names: markerlab's
+        landmark tags and cluster plates for its lower-limb model (medial markers off in the
+        walking trial), or Plug-in Gait's lower-body markers as tags
+        (:mod:`synthetic_images.plugingait`; with ``markers="aruco"`` only), with the subject
+        file ``subject.toml`` of its measurements and the truth from Plug-in Gait.
     calibration_board, floor_board : BoardSpec or dict
         The ChArUco boards (a dict has the keys of session.toml: squares, square_length,
         marker_length, dictionary, inverted, legacy; None = the default); defaults 8 x 6
@@ -181,6 +197,7 @@ class SessionSpec:
     time_offsets: Mapping | None = None
     calibration_burst: int = 0
     jpeg_quality: int | None = None
+    model: str = "default"
 
     def __post_init__(self):
         for name, default in (("calibration_board", CALIBRATION_BOARD), ("floor_board", FLOOR_BOARD)):
@@ -202,6 +219,9 @@ class SessionSpec:
             (isinstance(self.blur, dict) or float(self.blur) >= 0, "blur", ">= 0 px"),
             (int(self.motion_blur) >= 0, "motion_blur", ">= 0 sub-frames"),
             (self.markers in ("aruco", "colour"), "markers", "'aruco' or 'colour'"),
+            (self.model in MODELS, "model", " or ".join(map(repr, MODELS))),
+            (self.model == "default" or self.markers == "aruco", "markers",
+             "'aruco' with model 'plugingait' (its markers are tags)"),
             (int(self.calibration_burst) >= 0, "calibration_burst", ">= 0 frames"),
             (self.jpeg_quality is None or 1 <= int(self.jpeg_quality) <= 100, "jpeg_quality",
              "1..100 (or None: no compression)"),
@@ -270,7 +290,8 @@ class SessionSpec:
         distance = speed * duration
         c = volume_centre(self.floor_board)
         stride = 1.05 + 0.5 * (1.4 - speed)
-        return Subject(height=self.height, speed=speed, start=(c[0] - distance / 2, c[1]),
+        kind = PlugInGaitSubject if self.model == "plugingait" else Subject
+        return kind(height=self.height, speed=speed, start=(c[0] - distance / 2, c[1]),
                        stride_time=stride, phase=0.05)
 
     def camera_noise(self, name: str) -> float:
@@ -284,10 +305,11 @@ class SessionSpec:
 
     def trials(self) -> list[Trial]:
         """The trials, in session order: standing still near the volume's centre, then walking
-        across it without the medial markers."""
+        across it without the medial markers (Plug-in Gait's marker set has none)."""
         c = volume_centre(self.floor_board)
         return [Trial("static", static=True, frames=int(self.static_frames), position=(c[0] - 0.1, c[1])),
-                Trial("walking", static=False, frames=int(self.frames), remove=MEDIAL)]
+                Trial("walking", static=False, frames=int(self.frames),
+                      remove=MEDIAL if self.model == "default" else ())]
 
     def geometry(self, trial: Trial, times: np.ndarray, *, worn: bool = True):
         """The subject, its state and its markers (:class:`scene.MarkerGeometry`, landmark tags
@@ -342,7 +364,7 @@ def sized_landmark_tags(geo, subject: Subject, markers) -> object:
     Modifies and returns `geo` (a :class:`scene.MarkerGeometry`)."""
     if markers.kind != "aruco":
         return geo
-    ids = markers.ids(subject.landmarks)
+    ids = markers.ids(subject.landmarks, subject.clusters)
     for label, site in subject.sites.items():
         if site.size is None or label not in geo.points:
             continue
@@ -504,7 +526,10 @@ def _truth_trial(spec: SessionSpec, trial: Trial, cameras, model, truth: TruthFo
     write_markers(truth.markers(name), labels, pos)
     # model truth from the true positions of every marker (medial ones included)
     markers_all = {lab: full.points[lab] for lab in full.points}
-    poses = model.skeletal_poses(markers_all)
+    with warnings.catch_warnings():
+        # Plug-in Gait on a trial under 10 frames: progression along +X, the walking direction
+        warnings.filterwarnings("ignore", "the trial: the pelvis is not seen", RuntimeWarning)
+        poses = model.skeletal_poses(markers_all)
     write_poses(truth.poses(name), poses)
     write_angles(truth.angles(name), times, model.angle_table(poses, degrees=True))
     # projections and visibility
@@ -533,6 +558,16 @@ def _truth_trial(spec: SessionSpec, trial: Trial, cameras, model, truth: TruthFo
             res[key].append(np.concatenate(parts[key]))
     write_projections(truth.projections(name), labels=labels, cameras=[c.name for c in cameras], time=times,
                       visibility={k: np.stack(v) for k, v in res.items()})
+
+
+def _plugingait_truth_model(spec: SessionSpec, subject_file: Path):
+    """Plug-in Gait calibrated on the true static trial (every tag centre where it is, in
+    every frame) with the measurements of `subject_file`: the model of the session's truth."""
+    from kinematics.plugingait import calibrate, load_subject
+
+    static = next(t for t in spec.trials() if t.static)
+    _, _, full = spec.geometry(static, np.arange(static.frames) / spec.rate, worn=False)
+    return calibrate(full.points, load_subject(subject_file), where="the true static trial")
 
 
 def _truth_boards(spec: SessionSpec, cameras, truth: TruthFolder) -> None:
@@ -568,7 +603,7 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
     ms = spec.marker_set
     subject = spec.subject()
     markers = {"kind": spec.markers, "dictionary": ms.dictionary, "tag_size": ms.tag_size,
-               "tag_border": ms.border_width, "ids": ms.ids(subject.landmarks)}
+               "tag_border": ms.border_width, "ids": ms.ids(subject.landmarks, subject.clusters)}
     sizes = {lab: float(site.size) for lab, site in subject.sites.items()
              if spec.markers == "aruco" and site.size is not None and site.size != ms.tag_size}
     if sizes:
@@ -599,7 +634,8 @@ def _document(spec: SessionSpec, cameras, model=None) -> dict:
         floor={n: f"floor/{n}.png" for n in names},
         calibration_board=spec.calibration_board.as_dict(), floor_board=spec.floor_board.as_dict(),
         markers=markers, trials=trials, static_trial="static",
-        model="default" if model is None else str(model), synthetic=synthetic)
+        model=spec.model if model is None else str(model),
+        subject=SUBJECT_FILE if spec.model == "plugingait" else None, synthetic=synthetic)
 
 
 # ----------------------------------------------------------------------------- API
@@ -621,7 +657,9 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     progress : bool or callable
         True shows progress (a bar on a terminal: kinematics.progress); a callable gets ``(done, total)`` camera-frames.
     model : str or Path, optional
-        Model file for the truth (default: the package's lower-limb model).
+        Model file for the truth (default: the package's lower-limb model); ``"plugingait"``
+        is ``model="plugingait"`` of :class:`SessionSpec`: Plug-in Gait's marker set, calibrated
+        on the true static trial for the truth.
     **options
         Fields of :class:`SessionSpec` (``cameras=4, size=(1280, 720), frames=100, seed=0,
         noise=2.0, markers="aruco", images=False, ...``), replacing those of `spec`.
@@ -636,6 +674,8 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     SessionError
         An invalid or unknown option, or a non-empty `out_dir` without `overwrite`.
     """
+    if model is not None and str(model) == "plugingait":
+        options["model"], model = "plugingait", None
     spec = SessionSpec.from_options(spec, **options)
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -646,10 +686,13 @@ def make_session(out_dir, spec: SessionSpec | None = None, *, processes: int | N
     out.mkdir(parents=True, exist_ok=True)
     from kinematics.model import load_model
 
-    model_obj = load_model(model)
     rig = spec.rig()
     truth = TruthFolder(out / "truth")
     write_rig(truth.rig, rig)
+    if spec.model == "plugingait":
+        model_obj = _plugingait_truth_model(spec, subject_toml(out / SUBJECT_FILE, spec.subject()))
+    else:
+        model_obj = load_model(model)
     for trial in spec.trials():
         _truth_trial(spec, trial, rig, model_obj, truth)
     _truth_boards(spec, rig, truth)

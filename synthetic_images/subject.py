@@ -234,6 +234,11 @@ class Subject:
     def landmarks(self) -> tuple[str, ...]:
         return tuple(self.sites)
 
+    @property
+    def clusters(self) -> dict:
+        """Cluster tag labels per segment (:data:`CLUSTERS`)."""
+        return CLUSTERS
+
     def capsules(self) -> dict:
         """Body capsules per segment: (a (3,), b (3,), radius) in the segment frame. The pelvis is
         narrower than the inter-ASIS width and its back 12 mm in front of the PSIS, so the ASIS
