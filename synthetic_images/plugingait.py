@@ -20,7 +20,8 @@ TOE   over the second metatarsal head, on the dorsum of the forefoot
 HEE   on the calcaneus, at the toe tag's height above the sole
 ====  ======================================================================================
 
-The knee and ankle tags stand :data:`STANDOFF` off the skin over the epicondyle and malleolus,
+The PSIS, knee and ankle tags are 60 mm tags (the subject module's small sites), the others
+70 mm (the marker set's tag size: the foot tags are seen obliquely). The knee and ankle tags stand :data:`STANDOFF` off the skin over the epicondyle and malleolus,
 as the centre of a sphere of twice that diameter would: :func:`subject_measurements` therefore
 gives Plug-in Gait a marker diameter of ``2 * STANDOFF``, and the chord function puts the knee
 and ankle centres exactly at the subject's when the hip centre is the subject's. The foot tags
@@ -56,7 +57,7 @@ THIGH_TAG, SHANK_TAG = (0.60, 0.085), (0.55, 0.072)
 #: metres: over the second metatarsal head and on a bracket behind the heel, at one height; the
 #: tags are tilted 50 deg laterally (as the subject module's foot tags) and their plane passes
 #: 11 mm clear of the 27 mm forefoot body.
-TOE_LOCAL, HEEL_LOCAL = (0.15, 0.060, 0.02), (-0.11, 0.060, 0.02)
+TOE_LOCAL, HEEL_LOCAL = (0.15, 0.060, 0.02), (-0.11, 0.060, 0.032)
 
 
 def _mirror(v, side: int) -> tuple:
@@ -86,7 +87,7 @@ class PlugInGaitSubject(Subject):
                                 _mirror(g["lma"], side), small)
             for name, (x, y, z) in (("HEE", HEEL_LOCAL), ("TOE", TOE_LOCAL)):
                 s[f"{p}{name}"] = Site(f"foot_{sd}", (x, -ah + y, side * z),
-                                       _mirror(g[name.lower()], side), small)
+                                       _mirror(g[name.lower()], side))
         return {label: s[label] for label in MARKERS}
 
     @property
