@@ -219,7 +219,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from capture.app.demo import run_demo
 
     result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
-                      json_summary=args.json, axes=args.axes or "lab", log_to=args.logging.to_file)
+                      json_summary=args.json, axes=args.axes or "lab", log_to=args.logging.to_file,
+                      model=args.model)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
@@ -409,6 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "OUT/session/output (default: ./markerlab-demo)")
     demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
                       help="landmark markers: ArUco tags or coloured spheres")
+    demo.add_argument("--model", choices=["default", "plugingait"], default="default",
+                      help="markerlab's lower-limb model and marker set (default), or Vicon Plug-in Gait's "
+                           "lower-body markers as tags and its angles against Plug-in Gait on the true "
+                           "marker paths (plugingait; 1280 x 720 even with --quick)")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
     _axes_option(demo)

@@ -73,6 +73,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         options["calibration_burst"] = args.calibration_burst
     if args.jpeg_quality is not None:
         options["jpeg_quality"] = args.jpeg_quality
+    if args.model != "default":
+        options["model"] = args.model
     out = make_session(args.out, cameras=args.cameras, size=args.size, frames=args.frames,
                        seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
                        static_frames=args.static_frames, calibration_frames=args.calibration_frames,
@@ -121,6 +123,10 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
     p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
                    help="landmark markers: ArUco tags or coloured spheres (aruco)")
+    p.add_argument("--model", choices=("default", "plugingait"), default="default",
+                   help="the marker set worn and the model session.toml names: markerlab's lower-limb "
+                        "model (default) or Vicon Plug-in Gait's lower-body markers as tags, with the "
+                        "subject's measurements in subject.toml (plugingait; docs/plugingait.md)")
     p.add_argument("--processes", type=int, default=None, metavar="P",
                    help="worker processes (default: up to 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")

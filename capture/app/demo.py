@@ -14,6 +14,13 @@ renderer wrote:
   true marker positions (degrees), over the frames that have a value, and the percentage of
   frames in which each joint has all its angles.
 
+With ``model="plugingait"`` (``markerlab demo --model plugingait``) the subject wears Plug-in
+Gait's lower-body markers as tags (:mod:`synthetic_images.plugingait`) and the session names
+Plug-in Gait and its subject file; the joint rows then compare Plug-in Gait's angles from the
+camera-tracked markers with Plug-in Gait's angles from the true marker paths (the model
+calibrated on the true static trial with the same measurements): the error of the measurement
+chain, not of the model, which docs/plugingait.md validates against Vicon's own outputs.
+
 A rerun in the same folder with the same options reuses the rendered session and the
 pipeline's finished steps.
 """
@@ -39,6 +46,9 @@ DEMO_SESSION = {"cameras": 4, "size": (1280, 720), "frames": 100, "static_frames
 #: ... and of ``--quick``.
 QUICK_SESSION = {"cameras": 4, "size": (960, 540), "frames": 40, "static_frames": 3,
                  "calibration_frames": 40, "seed": 0}
+#: Image size of every Plug-in Gait demo (``--quick`` too): its 60 mm knee and ankle tags and 70 mm foot tags
+#: are seen 45 deg off face-on, 10-14 px at 960 x 540, too small to decode in both cameras.
+PLUGINGAIT_SIZE = (1280, 720)
 
 
 def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -107,10 +117,13 @@ def compare_with_truth(session, trial: str = "walking") -> dict:
     if ta.is_file() and ea.is_file():
         _, true_cols = read_angles(ta)
         _, est_cols = read_angles_csv(ea)
-        from kinematics.model import load_model
+        if session.model.is_plugingait:
+            from kinematics.plugingait import JOINTS as joints
+        else:
+            from kinematics.model import load_model
 
-        model = load_model(session.model_path)
-        for joint in model.joints.values():
+            joints = load_model(session.model_path).joints
+        for joint in joints.values():
             per, valued = {}, None
             for angle, col in zip(joint.angles, joint.columns):
                 if col in true_cols and col in est_cols:
@@ -154,15 +167,20 @@ def format_table(summary: dict) -> str:
     joints = summary.get("joints", {})
     if joints:
         cover = summary.get("joint_coverage", {}) or {}
-        lines += ["", "joint angles (walking), RMS error (deg); % of frames with a value"]
+        if summary.get("model") == "plugingait":
+            lines += ["", "Plug-in Gait angles (walking): tracked markers against the true marker paths, "
+                          "RMS (deg); % of frames with a value"]
+        else:
+            lines += ["", "joint angles (walking), RMS error (deg); % of frames with a value"]
+        width = max(9, *(len(j) for j in joints))
         for j, per in joints.items():
-            lines.append(f"  {j:9s}" + "".join(f"  {a:>18s} {fmt_number(v, 3):>6s}" for a, v in per.items())
+            lines.append(f"  {j:{width}s}" + "".join(f"  {a:>18s} {fmt_number(v, 3):>6s}" for a, v in per.items())
                          + (f"  {cover[j]:5.1f} %" if j in cover else ""))
     return "\n".join(lines)
 
 
 def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = False, progress: bool = True,
-             json_summary: bool = False, axes: str = "lab", log_to=None) -> dict:
+             json_summary: bool = False, axes: str = "lab", log_to=None, model: str = "default") -> dict:
     """Render (or reuse) a synthetic session in `out`, process it, and compare with its truth.
 
     Parameters
@@ -182,11 +200,14 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     log_to : callable, optional
         Called with the session's output folder once the session is rendered, before the
         pipeline runs (the command line starts ``output/markerlab.log`` there, as ``run``).
+    model : {"default", "plugingait"}
+        The marker set and model (:class:`synthetic_images.session.SessionSpec` ``model``);
+        Plug-in Gait's session is rendered at :data:`PLUGINGAIT_SIZE`, with ArUco tags.
 
     Returns
     -------
     dict
-        ``{"seconds", "calibration", "markers", "joints", "table", "session", "output",
+        ``{"seconds", "model", "calibration", "markers", "joints", "table", "session", "output",
         "report", "notes", "ok"}``; ``ok`` is False when a step failed (the notes say which
         and why; what was measured before is still reported).
     """
@@ -201,6 +222,8 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     out.mkdir(parents=True, exist_ok=True)
     folder = out / "session"
     params = dict(QUICK_SESSION if quick else DEMO_SESSION, markers=markers)
+    if model != "default":
+        params.update(model=model, size=PLUGINGAIT_SIZE if model == "plugingait" else params["size"])
     stamp = out / "demo.json"
     previous = json.loads(stamp.read_text()) if stamp.is_file() else None
     wanted = json.loads(json.dumps(params))
@@ -247,6 +270,7 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
         attempt(TruthFolder(session.truth).rig)
     summary = compare_with_truth(session)
     summary["seconds"] = time.perf_counter() - t0
+    summary["model"] = session.model.spec
     summary["seconds_per_step"] = seconds
     summary["notes"] = notes
     summary["ok"] = ok
@@ -254,7 +278,8 @@ def run_demo(out="markerlab-demo", *, markers: str = "aruco", quick: bool = Fals
     report = write_report(session)
     summary["table"] = format_table(summary)
     if json_summary:
-        write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "calibration", "markers", "joints",
+        write_json(out / "summary.json", {k: summary[k] for k in ("seconds", "model", "calibration", "markers",
+                                                                  "joints",
                                                                   "joint_coverage",
                                                                   "seconds_per_step", "notes", "ok")})
     summary["session"] = folder

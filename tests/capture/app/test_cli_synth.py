@@ -55,3 +55,18 @@ def test_bad_camera_values_are_usage_errors(option, value, capsys):
     with pytest.raises(SystemExit):
         _parser().parse_args(["synth", "out", option, value])
     assert "CAMERA=" in capsys.readouterr().err
+
+
+def test_synth_plugingait(tmp_path):
+    """--model plugingait: the Plug-in Gait marker set, its model and subject file in session.toml,
+    and a session that loads with them."""
+    from capture.app.session import load_session
+
+    args = _parser().parse_args(["synth", str(tmp_path / "s"), "--cameras", "2", "--frames", "2",
+                                 "--static-frames", "1", "--calibration-frames", "1", "--size", "160x120",
+                                 "--images", "--model", "plugingait", "--processes", "1", "--quiet"])
+    assert args.func(args) == 0
+    session = load_session(tmp_path / "s")
+    assert session.model.is_plugingait and session.subject_path == (tmp_path / "s" / "subject.toml").resolve()
+    doc = tomllib.loads((tmp_path / "s" / "session.toml").read_text())
+    assert "LTHI" in doc["markers"]["ids"] and "RTH1" not in doc["markers"]["ids"]
