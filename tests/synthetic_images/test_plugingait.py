@@ -89,9 +89,10 @@ def test_tags_are_where_the_chord_function_expects_them(walk):
 
 def test_plugingait_flexion_follows_the_subjects_own(walk):
     """Plug-in Gait's hip, knee and ankle flexion from the true tag paths follow the joint angles
-    that posed the subject (Winter's curves, 2 strides of range 40-60 deg): within 1 deg RMS once
-    the constant offset is removed (the Davis hip centre is not the subject's Harrington one; the
-    PiG foot axis runs toe to ankle centre), and that offset is under 10 deg."""
+    that posed the subject (Winter's curves; 1.6 strides, ranges 26-57 deg): within 1 deg RMS once
+    their constant offset is removed, the offset within 2 deg (measured: 0.17-0.52 deg and
+    0.33-0.97 deg; the Davis hip centre is not the subject's Harrington one). With the flat-foot
+    option on, the ankle's offset would be 6.9 deg: the static stance has the heel raised."""
     subject, state, points, still = walk
     from synthetic_images.plugingait import subject_measurements
 
@@ -100,7 +101,7 @@ def test_plugingait_flexion_follows_the_subjects_own(walk):
     for joint, column in (("hip", "flexion"), ("knee", "flexion"), ("ankle", "dorsiflexion")):
         for s in "lr":
             d = table[f"{joint}_{s}_{column}"] - state.angles[f"{joint}_{s}"][:, 0]
-            assert abs(d.mean()) < 10.0, (joint, s, d.mean())
+            assert abs(d.mean()) < 2.0, (joint, s, d.mean())
             assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 1.0, (joint, s)
 
 
