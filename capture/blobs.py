@@ -9,9 +9,15 @@ marker candidate, kept with its group index; which marker it is is decided later
 
 Centres
 -------
-- A round blob's centre is the coverage-weighted centroid of :mod:`capture.colour` (its
-  silhouette filled, the one-pixel boundary band weighted by the unmixed fraction of marker
-  colour): a few hundredths of a pixel for an area-sampled disc.
+- A round blob's centre is a coverage-weighted centroid, as in :mod:`capture.colour`: its
+  silhouette filled, and each pixel of the boundary band weighted by the fraction of marker
+  colour in it, from unmixing the pixel between the marker's and the background's colours
+  (``p = alpha m + (1 - alpha) b``, least squares; Porter & Duff 1984). A sphere is shaded:
+  its rim is darker on the side away from the light, so ``m`` and ``b`` are taken locally, the
+  mean colour of the blob's inner pixels and of the background ring within two pixels of each
+  band pixel; one colour for the whole blob would weigh the dark side's rim too little and move
+  the centre towards the light by a few tenths of a pixel. A few hundredths of a pixel for an
+  area-sampled disc.
 - **Perspective correction.** A sphere's silhouette is the section of the cone of rays
   tangent to it, an ellipse whose centre is not the image of the sphere's centre: for a sphere
   of angular radius ``alpha`` seen at ``theta`` off the optical axis, the ellipse centre lies at
@@ -24,6 +30,16 @@ Centres
   centre back along the radial direction. The shift grows with the sphere's angular size and
   its distance from the image centre: about 0.01 px for a 25 mm sphere 4 m away at the image
   edge, 0.1-0.3 px at 1 m.
+- **Outline.** A group's pixels (an HSV range) give a blob; its outline is then where the
+  pixels are at least half marker colour (unmixed as above): the colour mask's outline is
+  blocky where colour is sampled coarser than the image (video's 4:2:0 chroma), the pixels'
+  colours are not.
+- **Chroma.** Video stores colour at half the resolution of brightness (4:2:0, ITU-R BT.601)
+  and decoders upsample it in blocks, so the outline of a red or blue sphere, whose contrast
+  is mostly colour, is blocky and fails the roundness test. A saturated group (its range's
+  saturation starts above 0) is found, outlined and centred in the image with its chroma
+  (YCrCb Cr and Cb) smoothed by a Gaussian of :data:`CHROMA_SIGMA` px, the brightness
+  untouched; white and bright groups use the image as it is.
 - **Merged blobs** (two spheres touching or overlapping in the image, one behind the other)
   are not round. A blob below ``min_circularity`` is split when its outline has exactly two
   concavities deep enough (``cv2.convexityDefects``): the outline is cut there and a circle is
@@ -31,9 +47,12 @@ Centres
   sphere's silhouette, so its circle's centre is that sphere's image centre whichever sphere
   is in front. A blob that cannot be split so (three or more spheres, arcs that are not
   circular, a smear) is rejected: a marker missed in one view costs less than a false centre.
+  So is a sphere partly hidden by a limb or a plate, whose outline is the occluder's edge
+  there: a chord inside the circle fitted to the outline.
 
 References: Kasa I (1976) A circle fitting procedure and its error analysis, IEEE Trans.
 Instrum. Meas. 25:8-14. Hartley R, Zisserman A (2004) Multiple View Geometry, 2nd ed.
+Porter T, Duff T (1984) Compositing digital images, SIGGRAPH Comput. Graph. 18:253-259.
 
 Conventions: pixels, x = column, y = row, origin at the centre of the top-left pixel
 (OpenCV); images are BGR uint8 (floats on 0..255 are rounded; a grey image is taken as
@@ -49,7 +68,7 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
-from capture.colour import DEFAULT_COLOURS, ColourRange, _blob_centre
+from capture.colour import DEFAULT_COLOURS, ColourRange
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -59,6 +78,7 @@ __all__ = [
     "Blobs",
     "correct_sphere_centres",
     "detect_blobs",
+    "detect_trial_blobs",
 ]
 
 
@@ -67,11 +87,16 @@ class BlobError(MarkerlabError):
 
 
 #: Colour groups for sphere markers: the painted colours of :data:`capture.colour.DEFAULT_COLOURS`,
-#: ``white`` (unsaturated and bright: white spheres under room light) and ``bright`` (any
-#: colour, very bright: retro-reflective spheres under ring lights, on a dark image).
+#: ``white`` (unsaturated and light: white spheres under room light, their shaded side
+#: included, against a darker background) and ``bright`` (any colour, very bright:
+#: retro-reflective spheres under ring lights, on a dark image).
+#: Gaussian sigma (px) of the chroma smoothing of saturated groups (module docstring): the
+#: 2 x 2 blocks of 4:2:0 chroma blend into a round outline.
+CHROMA_SIGMA = 0.8
+
 SPHERE_COLOURS: dict[str, ColourRange] = {
     **DEFAULT_COLOURS,
-    "white": ColourRange((0, 180), (0, 70), (150, 255)),
+    "white": ColourRange((0, 180), (0, 60), (110, 255)),
     "bright": ColourRange((0, 180), (0, 255), (170, 255)),
 }
 
@@ -353,10 +378,13 @@ def _fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float, float]:
     return centre + m, r, float(np.sqrt(np.mean(res ** 2)))
 
 
-def _round_enough(rms: float, radius: float) -> bool:
-    """Whether an outline's circle-fit residual (px) is that of one digital disc of `radius`
-    (about 0.2-0.3 px from pixel quantisation; two merged discs give 0.7 px and more)."""
-    return rms <= 0.4 + 0.03 * radius
+def _round_enough(rms: float, inward: float, radius: float) -> bool:
+    """Whether an outline's circle-fit residuals (px: RMS, and the farthest inside the circle)
+    are those of one digital disc of `radius`: about 0.2-0.3 px RMS and 0.7 px inside from
+    pixel quantisation. Two merged discs give 0.7 px RMS and more; a disc with a part hidden
+    behind a limb (its outline a chord there) 0.4 px and more, and its chord 1 px or more inside
+    the fitted circle."""
+    return rms <= 0.36 + 0.01 * radius and inward >= -(0.8 + 0.02 * radius)
 
 
 def _split_merged(contour: np.ndarray, radius_eq: float):
@@ -393,22 +421,114 @@ def _split_merged(contour: np.ndarray, radius_eq: float):
     return out
 
 
-def _blob_centres(bgr, contour, min_circularity, split):
-    """Centres (m, 2), radii, areas and split flag of the blob outlined by `contour` (m = 1 or
-    2), or None when it is rejected."""
-    h, w = bgr.shape[:2]
-    x, y, bw, bh = cv2.boundingRect(contour)
-    x0, y0, x1, y1 = max(x - 3, 0), max(y - 3, 0), min(x + bw + 3, w), min(y + bh + 3, h)
-    filled = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    c = contour - [x0, y0]
-    cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
+def _box_mean(values: np.ndarray, weight: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of `values` (h, w, 3) over `weight` (h, w) in size x size windows, and the
+    weight in each window."""
+    k = (size, size)
+    den = cv2.boxFilter(weight, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    num = cv2.boxFilter(values * weight[..., None], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / den[..., None], den
+
+
+def _sphere_centre(bgr: np.ndarray, filled: np.ndarray, x0: int, y0: int):
+    """Coverage-weighted centroid and area of one filled blob (mask `filled` of a crop at (x0,
+    y0)), the boundary band unmixed between the local inner and background colours (module
+    docstring)."""
+    k3 = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(filled, k3)
+    grown = cv2.dilate(filled, k3, iterations=2)
+    outer = cv2.dilate(grown, k3) & ~grown
+    crop = bgr.astype(np.float32)
+    inside = inner if inner.any() else filled
+    m_all = np.median(crop[inside > 0], axis=0)
+    b_all = np.median(crop[outer > 0], axis=0) if outer.any() else np.zeros(3, np.float32)
+    m, b = m_all, b_all
+    for size in (5, 3):                      # the nearest inner and background pixels
+        mk, nm = _box_mean(crop, (inside > 0).astype(np.float32), size)
+        bk, nb = _box_mean(crop, (outer > 0).astype(np.float32), size)
+        m = np.where(nm[..., None] > 0, mk, m)
+        b = np.where(nb[..., None] > 0, bk, b)
+    d = m - b
+    dd = np.einsum("ijk,ijk->ij", d, d)
+    band = (grown > 0) & (inner == 0)
+    w = (inner > 0).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        alpha = np.clip(np.einsum("ijk,ijk->ij", crop - b, d) / dd, 0.0, 1.0)
+    w[band] = np.where(dd[band] > 1.0, alpha[band], filled[band] > 0)
+    ys, xs = np.mgrid[0:filled.shape[0], 0:filled.shape[1]]
+    area = w.sum()
+    cx = (w * xs).sum() / area + x0
+    cy = (w * ys).sum() / area + y0
+    return np.array([cx, cy]), area
+
+
+def _chroma_smoothed(bgr: np.ndarray) -> np.ndarray:
+    """`bgr` (H, W, 3) uint8 with its chroma (YCrCb Cr, Cb) smoothed by a Gaussian of
+    :data:`CHROMA_SIGMA` px and its brightness (Y) kept."""
+    y, cr, cb = cv2.split(cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb))
+    cr, cb = (cv2.GaussianBlur(ch, (0, 0), CHROMA_SIGMA) for ch in (cr, cb))
+    return cv2.cvtColor(cv2.merge((y, cr, cb)), cv2.COLOR_YCrCb2BGR)
+
+
+def _refined(crop: np.ndarray, filled: np.ndarray):
+    """The blob's outline (contour, crop coordinates) and filled mask where its pixels are at
+    least half marker colour (unmixed between the blob's and the background's median colours):
+    the colour mask's outline is blocky where the colour is sampled coarser than the image
+    (video's 4:2:0 chroma), the brightness is not. None when the blob has no contrast."""
+    k3 = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(filled, k3)
+    near = cv2.dilate(filled, k3, iterations=2)
+    ring = cv2.dilate(near, k3) & ~near
+    if not ring.any():
+        return None
+    img = crop.astype(np.float32)
+    m = np.median(img[(inner if inner.any() else filled) > 0], axis=0)
+    b = np.median(img[ring > 0], axis=0)
+    d = m - b
+    dd = float(d @ d)
+    if dd < 100.0:
+        return None
+    mask = ((((img - b) @ d) / dd >= 0.5) & (near > 0)).astype(np.uint8) * 255
+    found, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not found:
+        return None
+    c = max(found, key=cv2.contourArea)
+    out = np.zeros_like(filled)
+    cv2.drawContours(out, [c], -1, 255, thickness=cv2.FILLED)
+    return c, out
+
+
+def _outline_shape(c: np.ndarray) -> tuple[float, float, float, float, float]:
+    """Pixel area, circularity ``4 pi A / P^2``, and the fitted circle's radius, RMS residual
+    and farthest residual inside it (px), of the outline `c` (contour, pixel centres)."""
     arc = cv2.arcLength(c, True)
     area = cv2.contourArea(c) + 0.5 * arc              # pixel-centre outline -> pixel area
     circ = min(4 * np.pi * area / (arc + np.pi) ** 2, 1.0)
-    _, r_fit, rms = _fit_circle(c[:, 0].astype(np.float64)) if len(c) >= 5 else (None, 0.0, 0.0)
-    if circ >= min_circularity and _round_enough(rms, r_fit):
-        centre, area_w = _blob_centre(bgr[y0:y1, x0:x1], filled, x0, y0)
-        return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
+    if len(c) < 5:
+        return area, circ, 0.0, 0.0, 0.0
+    outline = c[:, 0].astype(np.float64)
+    centre_fit, r_fit, rms = _fit_circle(outline)
+    inward = float((np.hypot(*(outline - centre_fit).T) - r_fit).min()) if np.isfinite(r_fit) else 0.0
+    return area, circ, r_fit, rms, inward
+
+
+def _blob_centres(bgr, contour, min_circularity, split):
+    """Centres (m, 2), radii, areas and split flag of the blob outlined by `contour` (m = 1 or
+    2), or None when it is rejected. The blob is round when its unmixed outline is, or (a
+    small blob, whose unmixed outline loses its partly covered pixels) its colour mask's."""
+    h, w = bgr.shape[:2]
+    x, y, bw, bh = cv2.boundingRect(contour)
+    x0, y0, x1, y1 = max(x - 4, 0), max(y - 4, 0), min(x + bw + 4, w), min(y + bh + 4, h)
+    filled = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    c = contour - [x0, y0]
+    cv2.drawContours(filled, [c], -1, 255, thickness=cv2.FILLED)
+    better = _refined(bgr[y0:y1, x0:x1], filled)
+    for c_try, filled_try in ([better] if better is not None else []) + [(c, filled)]:
+        area, circ, r_fit, rms, inward = _outline_shape(c_try)
+        if circ >= min_circularity and _round_enough(rms, inward, r_fit):
+            centre, area_w = _sphere_centre(bgr[y0:y1, x0:x1], filled_try, x0, y0)
+            return centre[None], np.array([np.sqrt(area_w / np.pi)]), np.array([area_w]), False
     if not split:
         return None
     parts = _split_merged(c, np.sqrt(area / np.pi))
@@ -453,16 +573,21 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
         raise BlobError(f"Expected 0 <= min_area <= max_area, got {min_area}, {max_area}.")
     if not 0 < min_circularity <= 1:
         raise BlobError(f"Expected 0 < min_circularity <= 1, got {min_circularity}.")
-    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    images = {}                                        # saturated -> (image, its HSV)
     centres, radii, areas, group, was_split = [], [], [], [], []
     rejected = 0
     for g, rng in enumerate(ranges.values()):
+        saturated = rng.saturation[0] > 0
+        if saturated not in images:
+            img = _chroma_smoothed(bgr) if saturated else bgr
+            images[saturated] = (img, cv2.cvtColor(img, cv2.COLOR_BGR2HSV))
+        img, hsv = images[saturated]
         found, _ = cv2.findContours(rng.mask(hsv), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         for contour in found:                         # blobs of one image and group
             area = cv2.contourArea(contour) + 0.5 * cv2.arcLength(contour, True)
             if area < min_area or (max_area is not None and area > max_area):
                 continue
-            got = _blob_centres(bgr, contour, min_circularity, split)
+            got = _blob_centres(img, contour, min_circularity, split)
             if got is None:
                 rejected += 1
                 continue
@@ -479,3 +604,134 @@ def detect_blobs(image, groups: Sequence[str] | Mapping[str, ColourRange] = ("wh
         c = np.where(np.isfinite(corrected), corrected, c)
     return Blobs(c, _cat(radii, (0,)), a, _cat(group, (0,), np.int64), _cat(was_split, (0,), bool),
                  tuple(ranges), rejected)
+
+
+# --------------------------------------------------------------------------- whole trials
+
+BLOB_CACHE_VERSION = 1
+
+
+def _camera_meta(camera) -> object:
+    if camera is None:
+        return None
+    return {"matrix": np.asarray(camera.matrix).tolist(), "distortion": np.asarray(camera.distortion).tolist(),
+            "rotation": np.asarray(camera.rotation).tolist(), "translation": np.asarray(camera.translation).tolist(),
+            "model": getattr(camera, "model", None)}
+
+
+def _blob_meta(source, offset: int, n: int, camera, ranges, options) -> str:
+    import json
+    from dataclasses import asdict
+
+    return json.dumps({"version": BLOB_CACHE_VERSION, "source": source.fingerprint(), "offset": int(offset),
+                       "n_frames": int(n), "camera": _camera_meta(camera),
+                       "groups": {k: asdict(v) for k, v in ranges.items()}, "options": dict(options)},
+                      sort_keys=True, default=str)
+
+
+def _camera_blob_table(task) -> tuple[str, dict]:
+    """One camera's blobs over frames offset .. offset + n of its source (a worker's task)."""
+    name, source, offset, n, camera, ranges, options = task
+    cv2.setNumThreads(1)
+    found = [detect_blobs(frame, ranges, camera=camera, **options) for frame in source.frames(offset, offset + n)]
+    if len(found) != n:
+        raise BlobError(f"Camera {name!r}: read {len(found)} frames of {source.path}, expected {n}.")
+    t = BlobTable.from_frames(found, tuple(ranges))
+    return name, {"frame": t.frame, "centres": t.centres, "group": t.group, "radii": t.radii}
+
+
+def detect_trial_blobs(sources, groups: Sequence[str] | Mapping[str, ColourRange], *, cameras=None,
+                       out=None, n_workers: int | None = None, progress: bool = False, force: bool = False,
+                       **options) -> list[BlobTable]:
+    """The sphere blobs of every frame of every camera of a trial.
+
+    Parameters
+    ----------
+    sources : MultiCameraSource, or mapping camera name -> video file / image folder
+        The trial's cameras, frame-synchronised, in order.
+    groups : sequence of names or mapping name -> ColourRange
+        Colour groups (as :func:`detect_blobs`).
+    cameras : CameraRig or mapping name -> Camera, optional
+        Each camera's model, for the sphere-centre correction (:func:`correct_sphere_centres`).
+    out : path, optional
+        A trial's output folder: each camera's blobs are cached in
+        ``out/detections/<camera>.blobs.npz`` (atomically), with what they depend on (the
+        recording's size and modification time, the camera model, the colour ranges, the
+        options); a rerun with the same reads the cache.
+    n_workers : int, optional
+        Worker processes, one camera each (default: all cores; 1 = this process).
+    progress : bool
+        A progress bar (per camera).
+    force : bool
+        Detect again, ignoring the cache.
+    **options
+        Keywords of :func:`detect_blobs` (``min_area``, ``max_area``, ``min_circularity``, ``split``).
+
+    Returns
+    -------
+    list of BlobTable
+        One per camera, in the order of `sources`.
+    """
+    import os
+    from pathlib import Path
+
+    from capture.sources import MultiCameraSource
+    from capture.workers import run_pooled
+    from kinematics.files import atomic_write
+
+    multi = sources if isinstance(sources, MultiCameraSource) else MultiCameraSource(sources)
+    ranges = _resolve_groups(groups)
+    n = len(multi)
+    names = multi.names
+
+    def camera_of(name):
+        if cameras is None:
+            return None
+        try:
+            return cameras[name]
+        except (KeyError, IndexError, TypeError):
+            raise BlobError(f"No camera model for camera {name!r} in `cameras`.") from None
+
+    tasks, meta, tables = [], {}, {}
+    cache = Path(out) / "detections" if out is not None else None
+    for name in names:
+        cam = camera_of(name)
+        meta[name] = _blob_meta(multi[name], multi.offsets[name], n, cam, ranges, options)
+        path = cache / f"{name}.blobs.npz" if cache is not None else None
+        if path is not None and path.is_file() and not force:
+            try:
+                with np.load(path) as z:
+                    if str(z["meta"]) == meta[name]:
+                        tables[name] = {k: z[k] for k in ("frame", "centres", "group", "radii")}
+                        continue
+            except (OSError, ValueError, KeyError):
+                pass
+        tasks.append((name, multi[name], multi.offsets[name], n, cam, ranges, dict(options)))
+    bar = None
+    if progress and tasks:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc="detecting spheres", unit="camera", leave=False)
+
+    def keep(result):
+        name, arrays = result
+        tables[name] = arrays
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+            atomic_write(cache / f"{name}.blobs.npz",
+                         lambda tmp: np.savez_compressed(tmp, meta=np.array(meta[name]), **arrays))
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
+        if workers == 1 or len(tasks) <= 1:
+            for task in tasks:
+                keep(_camera_blob_table(task))
+        else:
+            run_pooled(min(workers, len(tasks)), _camera_blob_table, tasks, keep)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [BlobTable(tables[k]["frame"], tables[k]["centres"], tables[k]["group"], tables[k]["radii"],
+                      tuple(ranges), n) for k in names]

@@ -11,10 +11,16 @@ systems call reconstruction; Hartley & Zisserman 2004, ch. 9-12):
    pixels of its camera) and whose rays meet in front of both cameras.
 2. **Support.** Each candidate pair's ray midpoint is projected into every other camera; the
    nearest blob of that frame and group within ``support_px`` joins the candidate's set.
-   The same marker found from several camera pairs gives the same set, kept once.
+   The same marker found from several camera pairs gives the same set, kept once. The pair
+   without its support is kept as a fallback: a blob near the projection may be another
+   marker's, in front of this one on the line of sight of a camera that does not see it
+   (in a static trial, in every frame), and then belongs to that marker.
 3. **Triangulation** of every candidate set at once with :func:`capture.triangulation.triangulate`
    (DLT + Gauss-Newton, outlying views dropped); sets whose reprojection error exceeds
    ``max_error_px`` are discarded.
+   With the spheres' size known, a set whose blob in some view is not the size of the sphere at
+   the set's depth is discarded (a sliver of a sphere peeking out behind a limb has its centre
+   pixels off; a nearer or farther marker's blob is another size).
 4. **Consistent assignment.** Candidates compete for blobs: each blob is used by at most one
    point. They are ranked by number of views (more first), then by the number of other
    candidates they share a blob with (fewer first: a wrong match between two markers' blobs
@@ -22,7 +28,8 @@ systems call reconstruction; Hartley & Zisserman 2004, ch. 9-12):
    the greedy one in that order (accept the best candidate, drop every candidate sharing one
    of its blobs, repeat), computed in rounds over all frames at once: every candidate that is
    the best of every blob it uses is accepted in a round, which gives exactly the sequential
-   greedy result.
+   greedy result. The fallbacks of step 2 come after all other candidates: a pair is taken
+   without its support only when no other candidate wanted its two blobs.
 
 A **ghost** is a point built from blobs of different markers. Ghosts that survive step 4 come
 from blobs whose own marker is seen by one camera only (its other views hidden); they are
@@ -277,10 +284,11 @@ def _support(rig, cams, X: np.ndarray, key: np.ndarray, k: int, support_px: floa
     return out
 
 
-def _candidate_sets(rig, cams, epipolar_px, support_px) -> np.ndarray:
-    """Unique candidate view sets (n, C) of table rows (-1 = view not used)."""
+def _candidate_sets(rig, cams, epipolar_px, support_px) -> tuple[np.ndarray, np.ndarray]:
+    """Unique candidate view sets (n, C) of table rows (-1 = view not used), and whether each is
+    a supported pair's fallback without its support (bool (n,))."""
     C = len(rig)
-    sets = []
+    sets, fallbacks = [], []
     for i in range(C):
         for j in range(i + 1, C):
             a, b, X = _pair_candidates(rig, cams, i, j, epipolar_px)
@@ -290,19 +298,25 @@ def _candidate_sets(rig, cams, epipolar_px, support_px) -> np.ndarray:
             v[:, i] = cams[i].rows[a]
             v[:, j] = cams[j].rows[b]
             key = cams[i].key[a]
+            bare = v.copy()
             for k in range(C):
                 if k not in (i, j):
                     v[:, k] = _support(rig, cams, X, key, k, support_px)
             sets.append(v)
+            # the pair on its own too, where a support blob may be another marker's (one in front
+            # of this marker on the line of sight of a camera that cannot see it)
+            fallbacks.append(bare[(v >= 0).sum(axis=1) > 2])
     if not sets:
-        return np.zeros((0, C), np.int64)
-    sets = np.concatenate(sets)
-    # the same set found from several camera pairs: keep one (rows hashed to one int64 each)
+        return np.zeros((0, C), np.int64), np.zeros(0, bool)
+    n_first = sum(len(v) for v in sets)
+    sets = np.concatenate(sets + fallbacks)
+    # the same set found from several camera pairs: keep one (rows hashed to one int64 each),
+    # a set found with its support before the same set as a fallback
     weights = np.random.default_rng(0).integers(1, 2 ** 62, C, dtype=np.int64) | 1
     with np.errstate(over="ignore"):
         h = (sets + 1) @ weights
     _, first = np.unique(h, return_index=True)
-    return sets[first]
+    return sets[first], first >= n_first
 
 
 def _greedy_assignment(views: np.ndarray, rank: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -339,6 +353,22 @@ def _residual_m(rig, used: np.ndarray, view_error: np.ndarray, points: np.ndarra
         return np.where(n > 0, np.sqrt(out2 / n), np.nan)
 
 
+def _sizes_agree(rig, blobs, views: np.ndarray, points: np.ndarray, radius: float, tolerance: float) -> np.ndarray:
+    """(n,) whether every view of each candidate has the blob radius of a sphere of `radius`
+    metres at the candidate's depth (a blob without a radius agrees)."""
+    ok = np.ones(len(views), bool)
+    lo, hi = 1.0 - tolerance, 1.0 / (1.0 - tolerance)
+    for c, (cam, t) in enumerate(zip(rig, blobs)):
+        has = views[:, c] >= 0
+        if not has.any():
+            continue
+        z = points[has] @ cam.rotation_matrix[2] + cam.translation[2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = t.radii[views[has, c]] / (_focal(cam) * radius / z)
+        ok[np.flatnonzero(has)[(ratio < lo) | (ratio > hi)]] = False      # NaN ratios pass
+    return ok
+
+
 def _check_inputs(rig, blobs, epipolar_px, support_px, max_error_px, min_cameras) -> None:
     if not isinstance(rig, CameraRig):
         raise CorrespondenceError(f"Expected `rig` to be a CameraRig, got {type(rig).__name__}. "
@@ -363,8 +393,8 @@ def _check_inputs(rig, blobs, epipolar_px, support_px, max_error_px, min_cameras
 
 def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_px: float = 2.0,
                        support_px: float = 2.5, max_error_px: float = 1.5, outlier_px: float = 1.5,
-                       min_cameras: int = 2, pixel_noise: float = 0.3,
-                       chunk_frames: int = 128) -> FramePoints:
+                       min_cameras: int = 2, pixel_noise: float = 0.3, sphere_radius: float | None = None,
+                       size_tolerance: float = 0.2, chunk_frames: int = 128) -> FramePoints:
     """Unlabelled 3D points of every frame from the blobs of identical markers.
 
     Parameters
@@ -386,6 +416,14 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
         Fewest views of a point (2 or more).
     pixel_noise : float
         Standard deviation of the blob centres, pixels (for the triangulation's covariance).
+    sphere_radius : float, optional
+        The spheres' radius, metres: a candidate with a view whose blob radius is not that of
+        the sphere at the candidate's depth (``f radius / z``, within `size_tolerance`, as a
+        fraction) is refused: the blob is a sliver of a sphere hidden behind a limb (its centre
+        pixels off) or another marker's. Blobs without a radius (NaN) are not checked.
+    size_tolerance : float
+        Blob radii from ``(1 - size_tolerance)`` to ``1 / (1 - size_tolerance)`` of the
+        sphere's are accepted.
     chunk_frames : int
         Frames handled together (bounds the memory of the all-pairs step).
 
@@ -405,14 +443,16 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
     n_groups = len(blobs[0].groups)
     slices = [t.frame_slices() for t in blobs]
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in blobs])])
-    parts = []
+    parts, fallback = [], []
     for f0 in range(0, max(n_frames, 1), int(chunk_frames)):   # chunks of frames, not frames
         f1 = min(f0 + int(chunk_frames), n_frames)
         cams = [_chunk(cam, t, s[f0], s[f1], f0, n_groups) for cam, t, s in zip(rig, blobs, slices)]
-        views = _candidate_sets(rig, cams, epipolar_px, support_px)
+        views, fb = _candidate_sets(rig, cams, epipolar_px, support_px)
         if len(views):
             parts.append(views)
+            fallback.append(fb)
     views = np.concatenate(parts) if parts else np.zeros((0, C), np.int64)
+    fallback = np.concatenate(fallback) if fallback else np.zeros(0, bool)
     obs = np.full((C, len(views), 2), np.nan)
     for c, t in enumerate(blobs):
         has = views[:, c] >= 0
@@ -422,13 +462,17 @@ def reconstruct_frames(rig: CameraRig, blobs: Sequence[BlobTable], *, epipolar_p
     views = np.where(tri.used.T, views, -1)
     ok = np.isfinite(tri.points[:, 0]) & (tri.reprojection_error <= max_error_px) & \
         (tri.n_cameras >= min_cameras)
-    # rank: more views, fewer competitors, smaller error
+    if sphere_radius is not None:
+        ok &= _sizes_agree(rig, blobs, views, tri.points, float(sphere_radius), float(size_tolerance))
+    # rank: more views, fewer competitors (among the candidates that are not fallbacks), smaller
+    # error; the fallbacks after all others, for the blobs no other candidate took
     gid = np.where(views >= 0, views + offsets[:C], offsets[-1])
-    usage = np.bincount(gid[ok].ravel(), minlength=offsets[-1] + 1)
+    usage = np.bincount(gid[ok & ~fallback].ravel(), minlength=offsets[-1] + 1)
     usage[-1] = 1
     conflicts = (usage[gid] - 1).sum(axis=1)
     cand = np.flatnonzero(ok)
-    order = np.lexsort((tri.reprojection_error[cand], conflicts[cand], -tri.n_cameras[cand]))
+    order = np.lexsort((tri.reprojection_error[cand], conflicts[cand], -tri.n_cameras[cand],
+                        fallback[cand]))
     rank = np.empty(len(cand), np.int64)
     rank[order] = np.arange(len(cand))
     acc = cand[_greedy_assignment(views[cand], rank, offsets)]

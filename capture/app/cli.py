@@ -218,9 +218,13 @@ def _cmd_kinematics(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from capture.app.demo import run_demo
 
-    result = run_demo(args.out, markers=args.markers, quick=args.quick, progress=not args.quiet,
-                      json_summary=args.json, axes=args.axes or "lab", log_to=args.logging.to_file,
-                      model=args.model)
+    if args.colours != 1 and args.markers != "spheres":
+        raise MarkerlabError(f"--colours {args.colours} is for --markers spheres (colour groups of identical "
+                              f"spheres), got --markers {args.markers}, which gives each marker its own tag or "
+                              "colour. Likely fix: add --markers spheres, or leave out --colours.")
+    result = run_demo(args.out, markers=args.markers, colours=args.colours, quick=args.quick,
+                      progress=not args.quiet, json_summary=args.json, axes=args.axes or "lab",
+                      log_to=args.logging.to_file, model=args.model)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
@@ -348,6 +352,26 @@ def build_parser() -> argparse.ArgumentParser:
                           force_help="rerun every step even if up to date")
     run.add_argument("--only", choices=["calibrate", "track", "kinematics"], help="run one step only")
 
+    _add_batch_command(sub)
+    _add_kinematics_command(sub)
+
+    rep = sub.add_parser("report", help="rebuild output/report.html of a session")
+    rep.add_argument("session", metavar="SESSION")
+    _common(rep)
+    rep.set_defaults(func=_cmd_report)
+
+    _add_demo_command(sub)
+
+    from capture.app.cli_board import add_board_commands
+    from capture.app.cli_synth import add_synth_command
+
+    add_board_commands(sub)
+    add_synth_command(sub)
+    return parser
+
+
+def _add_batch_command(sub) -> None:
+    """``markerlab batch``: many sessions as one Dask task graph."""
     batch = sub.add_parser("batch", help="many sessions on Dask (local processes or a cluster), as `run` does each")
     batch.add_argument("sessions", nargs="+", metavar="SESSION",
                        help="session folders, folders of sessions, or text files listing them")
@@ -364,6 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(batch)
     batch.set_defaults(func=_cmd_batch)
 
+
+def _add_kinematics_command(sub) -> None:
+    """``markerlab kinematics``: joint angles from the marker files of any system."""
     kin = sub.add_parser(
         "kinematics", help="joint angles from marker files (C3D, TRC or CSV) of any system",
         description="Joint angles from the marker files of any system: the model is calibrated on the "
@@ -399,33 +426,27 @@ def build_parser() -> argparse.ArgumentParser:
     _common(kin)
     kin.set_defaults(func=_cmd_kinematics)
 
-    rep = sub.add_parser("report", help="rebuild output/report.html of a session")
-    rep.add_argument("session", metavar="SESSION")
-    _common(rep)
-    rep.set_defaults(func=_cmd_report)
 
+def _add_demo_command(sub) -> None:
+    """``markerlab demo``: render a session, process it, compare with the truth."""
     demo = sub.add_parser("demo", help="render a synthetic session, process it, compare with the truth")
     demo.add_argument("out", nargs="?", default="markerlab-demo",
                       help="demo folder; the session is rendered into OUT/session and processed into "
                            "OUT/session/output (default: ./markerlab-demo)")
-    demo.add_argument("--markers", choices=["aruco", "colour"], default="aruco",
-                      help="landmark markers: ArUco tags or coloured spheres")
+    demo.add_argument("--markers", choices=["aruco", "colour", "spheres"], default="aruco",
+                      help="landmark markers: ArUco tags or coloured spheres (clusters are tags); spheres: "
+                           "identical spheres on every marker, labelled from the model and the static trial")
+    demo.add_argument("--colours", type=int, choices=(1, 2, 3, 4), default=1, metavar="N",
+                      help="--markers spheres: colour groups, 1 (white) to 4 (1)")
     demo.add_argument("--model", choices=["default", "plugingait"], default="default",
                       help="markerlab's lower-limb model and marker set (default), or Vicon Plug-in Gait's "
                            "lower-body markers as tags and its angles against Plug-in Gait on the true "
-                           "marker paths (plugingait; 1280 x 720 even with --quick)")
+                           "marker paths (plugingait, with --markers aruco; 1280 x 720 even with --quick)")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
     _axes_option(demo)
     _common(demo)
     demo.set_defaults(func=_cmd_demo)
-
-    from capture.app.cli_board import add_board_commands
-    from capture.app.cli_synth import add_synth_command
-
-    add_board_commands(sub)
-    add_synth_command(sub)
-    return parser
 
 
 class Terminated(BaseException):

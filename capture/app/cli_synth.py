@@ -79,6 +79,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
                        seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
                        static_frames=args.static_frames, calibration_frames=args.calibration_frames,
                        overwrite=args.overwrite, processes=args.processes, progress=not args.quiet,
+                       colours=args.colours, reflective=args.reflective, cluster_tags=args.cluster_tags,
                        **options)
     if not args.quiet:
         print(f"wrote {out} (session.toml, calibration/, floor/, trials/, truth/)")
@@ -121,12 +122,20 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
                    help="film the calibration footage in bursts of N consecutive frames "
                         "(0: a time-lapse; bursts let time offsets be estimated from the board)")
     p.add_argument("--images", action="store_true", help="PNG folders instead of mp4 videos")
-    p.add_argument("--markers", choices=("aruco", "colour"), default="aruco",
-                   help="landmark markers: ArUco tags or coloured spheres (aruco)")
+    p.add_argument("--markers", choices=("aruco", "colour", "spheres"), default="aruco",
+                   help="landmark markers: ArUco tags or coloured spheres (clusters are tags for both); "
+                        "spheres: identical spheres on every marker, as commercial systems use (aruco)")
+    p.add_argument("--colours", type=int, choices=(1, 2, 3, 4), default=1, metavar="N",
+                   help="--markers spheres: colour groups, 1 (white) to 4 (1)")
+    p.add_argument("--reflective", action="store_true",
+                   help="--markers spheres: retro-reflective spheres, filmed under ring lights (bright on dark)")
+    p.add_argument("--cluster-tags", action="store_true",
+                   help="--markers spheres: ArUco tag plates as clusters, spheres on the landmarks only")
     p.add_argument("--model", choices=("default", "plugingait"), default="default",
                    help="the marker set worn and the model session.toml names: markerlab's lower-limb "
                         "model (default) or Vicon Plug-in Gait's lower-body markers as tags, with the "
-                        "subject's measurements in subject.toml (plugingait; docs/plugingait.md)")
+                        "subject's measurements in subject.toml (plugingait, with --markers aruco; "
+                        "docs/plugingait.md)")
     p.add_argument("--processes", type=int, default=None, metavar="P",
                    help="worker processes (default: up to 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
