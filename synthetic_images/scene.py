@@ -510,7 +510,7 @@ def marker_geometry(subject: Subject, state: SubjectState, markers: MarkerSet, *
         Landmark labels not worn (e.g. the medial markers of a walking trial).
     """
     geo = MarkerGeometry({}, {}, {}, [], [], [], retro=markers.reflective)
-    ids = markers.ids(subject.landmarks)
+    ids = markers.ids(subject.landmarks, subject.clusters)
     _landmark_markers(geo, subject, state, markers, ids, set(remove))
     if markers.tag_clusters:
         _cluster_plates(geo, subject, state, markers, ids)
@@ -583,7 +583,7 @@ def _plate_layouts(subject: Subject, state: SubjectState, markers: MarkerSet):
     bw = markers.border_width
     pitch = ts + 2 * bw + 0.004
     for seg, (centre, normal, up_local) in subject.cluster_mounts().items():
-        labels = CLUSTERS[seg]
+        labels = subject.clusters[seg]
         if seg == "pelvis":
             offsets = [(-pitch, 0.0), (0.0, -0.4 * pitch), (pitch, 0.0)]
         else:

@@ -224,7 +224,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                               "colour. Likely fix: add --markers spheres, or leave out --colours.")
     result = run_demo(args.out, markers=args.markers, colours=args.colours, quick=args.quick,
                       progress=not args.quiet, json_summary=args.json, axes=args.axes or "lab",
-                      log_to=args.logging.to_file)
+                      log_to=args.logging.to_file, model=args.model)
     print(result["table"])
     if args.json:
         print(f"summary: {Path(args.out) / 'summary.json'}")
@@ -438,6 +438,10 @@ def _add_demo_command(sub) -> None:
                            "identical spheres on every marker, labelled from the model and the static trial")
     demo.add_argument("--colours", type=int, choices=(1, 2, 3, 4), default=1, metavar="N",
                       help="--markers spheres: colour groups, 1 (white) to 4 (1)")
+    demo.add_argument("--model", choices=["default", "plugingait"], default="default",
+                      help="markerlab's lower-limb model and marker set (default), or Vicon Plug-in Gait's "
+                           "lower-body markers as tags and its angles against Plug-in Gait on the true "
+                           "marker paths (plugingait, with --markers aruco; 1280 x 720 even with --quick)")
     demo.add_argument("--json", action="store_true", help="also write OUT/summary.json")
     demo.add_argument("--quick", action="store_true", help="a smaller session (960 x 540, 40 walking frames)")
     _axes_option(demo)

@@ -73,6 +73,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         options["calibration_burst"] = args.calibration_burst
     if args.jpeg_quality is not None:
         options["jpeg_quality"] = args.jpeg_quality
+    if args.model != "default":
+        options["model"] = args.model
     out = make_session(args.out, cameras=args.cameras, size=args.size, frames=args.frames,
                        seed=args.seed, noise=args.noise, markers=args.markers, images=args.images,
                        static_frames=args.static_frames, calibration_frames=args.calibration_frames,
@@ -129,6 +131,11 @@ def add_synth_command(subparsers) -> argparse.ArgumentParser:
                    help="--markers spheres: retro-reflective spheres, filmed under ring lights (bright on dark)")
     p.add_argument("--cluster-tags", action="store_true",
                    help="--markers spheres: ArUco tag plates as clusters, spheres on the landmarks only")
+    p.add_argument("--model", choices=("default", "plugingait"), default="default",
+                   help="the marker set worn and the model session.toml names: markerlab's lower-limb "
+                        "model (default) or Vicon Plug-in Gait's lower-body markers as tags, with the "
+                        "subject's measurements in subject.toml (plugingait, with --markers aruco; "
+                        "docs/plugingait.md)")
     p.add_argument("--processes", type=int, default=None, metavar="P",
                    help="worker processes (default: up to 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
