@@ -10,6 +10,7 @@ and ``os.killpg`` reaches it and every process it started.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -59,6 +60,15 @@ def wait_until(condition, timeout: float, step: float = 0.05) -> float | None:
     return None
 
 
+def default_sigint(then=None) -> None:
+    """In a child before exec: SIGINT at its default action, as a shell gives a command it runs
+    in the foreground (a test runner may ignore SIGINT, e.g. pytest-xdist's workers, and an
+    ignored signal stays ignored across exec); then `then`, if given."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    if then is not None:
+        then()
+
+
 class Job:
     """A command running as the leader of a new session, its stderr in a file, with TMPDIR set
     to a folder of its own (to see what temporary files it leaves)."""
@@ -72,7 +82,7 @@ class Job:
         environ = {**os.environ, **(env or {}), "TMPDIR": str(self.tmp)}
         self.proc = subprocess.Popen([str(a) for a in args], start_new_session=True, stdin=stdin,
                                      stdout=stdout, stderr=self._err, env=environ,
-                                     preexec_fn=preexec)
+                                     preexec_fn=lambda: default_sigint(preexec))
         self.pid = self.proc.pid
 
     def processes(self) -> dict[int, str]:

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from capture.app.cli import main
+from tests.capture.processes import default_sigint
 
 ROOT = Path(__file__).resolve().parents[3]
 DOC = ROOT / "docs" / "reliability.md"
@@ -379,7 +380,7 @@ def _main(args: list[str]) -> int:
 def _signalled(args: list[str], s: Path, signum: int) -> tuple[int, str]:
     """The command in a process of its own, sent `signum` once it is tracking the walking trial."""
     proc = subprocess.Popen([sys.executable, "-m", "capture.app.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     log = s / "output" / "markerlab.log"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:  # the first run's log says "detected"
