@@ -21,6 +21,8 @@ from tests.data import CLI_SESSION, RIG_SESSION, SPHERES_SESSION
 
 #: The session fixtures below; a test that uses any of them is an end-to-end test.
 RENDERED_SESSIONS = ("aruco_session", "colour_session", "rig_session", "spheres_session", "spheres3_session")
+#: Session fixtures that several test files use: their files run on one pytest-xdist worker.
+SHARED_SESSIONS = ("aruco_session", "colour_session")
 
 
 def _render(factory, name: str, **kwargs) -> Path:
@@ -73,8 +75,20 @@ def processed_session(aruco_session, tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(items):
-    """Mark ``slow`` every test that needs a rendered session."""
+    """Mark ``slow`` every test that needs a rendered session; put each test in the
+    pytest-xdist group of its file, and the tests of every file that uses a session fixture
+    in one group (run with ``--dist loadgroup``, README.md), so that each worker builds its
+    files' module fixtures once and each session fixture is rendered by one worker."""
+    sharing = set()                         # the files with a test that uses a shared session
     for item in items:
-        if any(name in RENDERED_SESSIONS for name in getattr(item, "fixturenames", ())):
+        names = set(getattr(item, "fixturenames", ())) & set(RENDERED_SESSIONS)
+        if names:
             item.add_marker(pytest.mark.slow)
+        if names & set(SHARED_SESSIONS):
+            sharing.add(item.path)
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            group = "sessions:" + ",".join(SHARED_SESSIONS) if item.path in sharing else item.path.as_posix()
+            item.add_marker(pytest.mark.xdist_group(group))

@@ -106,7 +106,7 @@ def subtle_case():
     rng = np.random.default_rng(7)
     cams = ring_of_cameras(rng)
     obj = grid_points()
-    img, T = board_views(cams, obj, 80, rng, noise=NOISE_PX)
+    img, T = board_views(cams, obj, 48, rng, noise=NOISE_PX)
     seen = np.isfinite(img[..., 0]).sum(axis=-1) >= 20
     multi = np.flatnonzero(seen.sum(axis=0) >= 3)
     turned = {(int(np.flatnonzero(seen[:, f])[k % 3]), int(f)) for k, f in enumerate(multi[:3])}

@@ -72,15 +72,17 @@ def client():
 
 
 @pytest.fixture(scope="module")
-def study(aruco_session, colour_session, tmp_path_factory):
+def study(aruco_session, colour_session, processed_session, tmp_path_factory):
     """The study folder: two good sessions, one with a broken video, one with a bad session.toml;
     and markerlab run's outputs of the two good ones (on their own copies)."""
     root = tmp_path_factory.mktemp("study")
-    refs = tmp_path_factory.mktemp("reference")
+    # markerlab run's outputs: the suite's processed ArUco session (run with one detection
+    # process: the number of processes never changes what is detected), the colour one here
+    refs = {"aruco": processed_session, "colour": tmp_path_factory.mktemp("reference") / "colour"}
+    shutil.copytree(colour_session, refs["colour"])
+    assert main(["run", str(refs["colour"]), "-q"]) == 0
     for name, src in (("aruco", aruco_session), ("colour", colour_session)):
         shutil.copytree(src, root / name)
-        shutil.copytree(src, refs / name)
-        assert main(["run", str(refs / name), "-q"]) == 0
     shutil.copytree(aruco_session, root / "broken_video")
     (root / "broken_video" / "trials" / "walking" / "cam_01.mp4").write_bytes(b"not a video" * 100)
     (root / "bad_toml").mkdir()
@@ -103,7 +105,7 @@ def test_good_sessions_are_identical_to_markerlab_run(study, batch):
     status = {s.path.name: s for s in result.sessions}
     for name in ("aruco", "colour"):
         assert status[name].ok, status[name].error
-        got, want = outputs(root / name), outputs(refs / name)
+        got, want = outputs(root / name), outputs(refs[name])
         assert [f for f in want if got[f] != want[f]] == []
         last = json.loads((root / name / "output" / "last_run.json").read_text())
         assert last["status"] == "ok" and last["command"] == "markerlab batch"
@@ -168,7 +170,7 @@ def test_a_worker_killed_during_detection_changes_nothing(study, client, batch, 
     """Kill (SIGKILL) the worker running a detection chunk: the chunk runs again, same files."""
     _, refs = study
     folder = tmp_path / "session"
-    shutil.copytree(refs / "aruco", folder)
+    shutil.copytree(refs["aruco"], folder)
     for trial in TRIAL_FILES:                 # tracked again from the videos; the calibration is kept
         shutil.rmtree(folder / "output" / trial)
     killed = {}
@@ -192,7 +194,7 @@ def test_a_worker_killed_during_detection_changes_nothing(study, client, batch, 
     killer.join(timeout=5)
     assert killed, "no detection chunk was seen running"
     assert result.ok, result.sessions[0].error
-    assert outputs(folder) == outputs(refs / "aruco")
+    assert outputs(folder) == outputs(refs["aruco"])
     # the killed chunk was run again on another (or the restarted) worker
     chunk = [r for r in result.sessions[0].records.values() if r.task == killed["key"]]
     assert len(chunk) == 1 and not chunk[0].worker.startswith(killed["worker"] + " ")
