@@ -154,6 +154,16 @@ def _read_exact(fd: int, n: int) -> bytes | None:
     return b"".join(chunks)
 
 
+def _read_message(fd: int) -> tuple[bytes, int, bytes] | None:
+    """One framed message (kind, task id, payload) from `fd`, or None at end of file."""
+    head = _read_exact(fd, _HEADER.size)
+    if head is None:
+        return None
+    kind, task_id, n = _HEADER.unpack(head)
+    payload = _read_exact(fd, n) if n else b""
+    return None if payload is None else (kind, task_id, payload)
+
+
 class _Worker:
     """One worker process: its Popen, the write end of its task pipe (the lifeline) and the
     thread that reads its messages into the pool's queue."""
@@ -185,15 +195,8 @@ class _Worker:
 
     def _read(self, fd: int, messages: queue.SimpleQueue) -> None:
         try:
-            while True:
-                head = _read_exact(fd, _HEADER.size)
-                if head is None:
-                    break
-                kind, task_id, n = _HEADER.unpack(head)
-                payload = _read_exact(fd, n) if n else b""
-                if payload is None:
-                    break
-                messages.put((self, kind, task_id, payload))
+            while (message := _read_message(fd)) is not None:
+                messages.put((self, *message))
         except OSError:
             pass
         finally:
@@ -502,15 +505,8 @@ def _lifeline(fd: int, tasks: queue.SimpleQueue) -> None:
     """Read the messages of the main process; at end of file (the main process closed the
     pipe, or ended) end this process at once."""
     try:
-        while True:
-            head = _read_exact(fd, _HEADER.size)
-            if head is None:
-                break
-            kind, task_id, n = _HEADER.unpack(head)
-            payload = _read_exact(fd, n) if n else b""
-            if payload is None:
-                break
-            tasks.put((kind, task_id, payload))
+        while (message := _read_message(fd)) is not None:
+            tasks.put(message)
     except OSError:
         pass
     try:
