@@ -12,11 +12,14 @@ One run measures, on copies of the same rendered sessions (each variant on fresh
   worker time not spent inside a task, per task;
 * the cost of one detection chunk (the graph's unit of work), from the task records.
 
-Wall times on a shared machine move with the other jobs, so the CPU time of the processes
-doing the work (the serial runs' child processes, the workers) is printed beside them, and the
-load average before and after.
+Wall times on a shared machine move with the other jobs (a virtual machine's cores also slow
+down and speed up with its neighbours), so the three variants run in rounds (``--rounds``, in a
+rotated order each round), every variant on fresh copies each time; the table holds each
+variant's best wall time and the speed-ups between those, and the speed-up of each round is
+printed too. The CPU time of the processes doing the work (the serial runs' child processes,
+the workers) is printed beside the wall times, and the load average before and after.
 
-    python -m benchmarks.batch [--sessions 6] [--work /tmp/markerlab-bench-batch]
+    python -m benchmarks.batch [--sessions 6] [--rounds 3] [--work /tmp/markerlab-bench-batch]
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ from pathlib import Path
 #: 1280 x 720, a 3-frame static trial, 30 walking frames, 40 calibration frames.
 SESSION = {"cameras": 4, "size": (1280, 720), "frames": 30, "static_frames": 3, "calibration_frames": 40,
            "seed": 1}
+
+
+LABEL = {"serial": "serial markerlab run", "b1": "markerlab batch, 1 worker",
+         "b2": "markerlab batch, 2 workers"}
 
 
 def render(work: Path) -> Path:
@@ -120,6 +127,7 @@ def chunk_cost(result) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sessions", type=int, default=6)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("/tmp/markerlab-bench-batch"))
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -129,20 +137,30 @@ def main(argv=None) -> int:
     print(f"rendered session: {src} ({time.perf_counter() - t:.1f} s)", flush=True)
     n = args.sessions
 
-    ser = serial(copies(src, args.work / "serial", n))
-    print(f"serial markerlab run x {n}: {ser['wall']:.1f} s wall, {ser['cpu']:.1f} s CPU", flush=True)
-    b1 = batch(copies(src, args.work / "batch1", n), 1)
-    print(f"markerlab batch, 1 worker: {b1['wall']:.1f} s wall (cluster start {b1['start']:.1f} s), "
-          f"{b1['cpu']:.1f} s worker CPU", flush=True)
-    b2 = batch(copies(src, args.work / "batch2", n), 2, overhead=True)
-    print(f"markerlab batch, 2 workers: {b2['wall']:.1f} s wall (cluster start {b2['start']:.1f} s), "
-          f"{b2['cpu']:.1f} s worker CPU", flush=True)
+    runs = {"serial": [], "b1": [], "b2": []}
+    order = list(runs)
+    for k in range(args.rounds):
+        for name in order[k % 3:] + order[:k % 3]:
+            folder = args.work / name
+            if name == "serial":
+                r = serial(copies(src, folder, n))
+            else:
+                r = batch(copies(src, folder, n), 1 if name == "b1" else 2, overhead=(name == "b2"))
+                bad = [s for s in r["result"].sessions if not s.ok]
+                if bad:
+                    print(f"FAILED: {bad[0].path}: {bad[0].error}")
+                    return 1
+            runs[name].append(r)
+            start = f" (cluster start {r['start']:.1f} s)" if "start" in r else ""
+            print(f"round {k + 1}, {LABEL[name]}: {r['wall']:.1f} s wall{start}, {r['cpu']:.1f} s CPU", flush=True)
+        ser_k, b1_k, b2_k = (runs[name][-1]["wall"] for name in order)
+        print(f"round {k + 1}: 2 workers {ser_k / b2_k:.2f}x serial, {b1_k / b2_k:.2f}x 1 worker", flush=True)
+    ser, b1, b2 = (min(runs[name], key=lambda r: r["wall"]) for name in order)
     small = batch(copies(src, args.work / "batch2_small", 2), 2)
-    for r in (b1, b2, small):
-        bad = [s for s in r["result"].sessions if not s.ok]
-        if bad:
-            print(f"FAILED: {bad[0].path}: {bad[0].error}")
-            return 1
+    bad = [s for s in small["result"].sessions if not s.ok]
+    if bad:
+        print(f"FAILED: {bad[0].path}: {bad[0].error}")
+        return 1
     cost = chunk_cost(b2["result"])
     tasks = b2["result"].tasks
     idle = (2 * (b2["wall"] - b2["start"]) - cost["task_seconds"]) / tasks
@@ -155,7 +173,7 @@ def main(argv=None) -> int:
     print(f"| `markerlab batch`, 1 worker | {b1['wall']:.1f} | {b1['cpu']:.1f} | {ser['wall'] / b1['wall']:.2f} |")
     print(f"| `markerlab batch`, 2 workers | {b2['wall']:.1f} | {b2['cpu']:.1f} | {ser['wall'] / b2['wall']:.2f} |")
     print()
-    print(f"2 workers over 1: {b1['wall'] / b2['wall']:.2f}x; tasks: {tasks} ({tasks // n} per session)")
+    print(f"best of {args.rounds} rounds each. 2 workers over 1: {b1['wall'] / b2['wall']:.2f}x; tasks: {tasks} ({tasks // n} per session)")
     print(f"peak memory per worker (MB): 2 workers, {n} sessions: {rss(b2)}; 2 sessions: {rss(small)}; "
           f"1 worker, {n} sessions: {rss(b1)}")
     print(f"scheduler overhead: {b2['noop_ms']:.2f} ms per empty task; batch worker time outside tasks "

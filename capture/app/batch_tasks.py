@@ -188,6 +188,7 @@ def run_task(key: str, step: str, ref: SessionRef, upstream: tuple, work: Callab
     passed to `work` and their records are carried on. The step cache is the session's
     ``steps.json`` with the upstream tasks' changes applied, and saves nothing.
     """
+    _one_opencv_thread()
     records: dict = {}
     for res in upstream:
         records.update(res.records)
@@ -228,6 +229,16 @@ def run_task(key: str, step: str, ref: SessionRef, upstream: tuple, work: Callab
     rec.log = handler.lines
     records[key] = rec
     return TaskResult(value if rec.status == "done" else None, records)
+
+
+def _one_opencv_thread() -> None:
+    """OpenCV on one thread in this worker: Dask runs one task per worker thread, and OpenCV's
+    own pool (one thread per core by default) on top of it would oversubscribe the cores, as the
+    Dask nanny's OMP/MKL/OPENBLAS_NUM_THREADS=1 prevents for the numeric libraries."""
+    import cv2
+
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
 
 
 @dataclass(frozen=True)
