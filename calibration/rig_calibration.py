@@ -71,7 +71,9 @@ T_BOARD_LAB.setflags(write=False)
 #: Fewest board views shared across a split of the rig before the report warns.
 WEAK_LINK_VIEWS = 5
 #: A camera whose board corners fit this many times worse (reprojection RMS) than the other
-#: cameras' median is named as noisier than them.
+#: cameras' median is named as noisier than them (cameras alike fit within 2x of each other:
+#: distance, slant and number of views differ; the images' own noise is compared before any
+#: work, :mod:`capture.image_noise`).
 NOISY_RATIO = 3.0
 
 
@@ -429,8 +431,9 @@ def _noisy(report) -> list:
         typical = float(np.nanmedian(others)) if np.isfinite(others).any() else np.nan
         if rms[k] > NOISY_RATIO * typical:
             out.append(f"camera {name!r}: its board corners are noisier than the other cameras' "
-                       f"(reprojection RMS {rms[k]:.3f} px against {typical:.3f} px); it weighs less "
-                       "in the adjustment. Check its focus, exposure and compression")
+                       f"(reprojection RMS {rms[k]:.3f} px against {typical:.3f} px, "
+                       f"{rms[k] / typical:.1f}x); it weighs less in the adjustment and in the "
+                       "triangulation. Check its focus, exposure and compression")
     return out
 
 

@@ -3,7 +3,7 @@
 A mistake in the recordings must stop a run before minutes of detection are spent on it, and
 never give a silently wrong number. :func:`preflight` opens every source a run will read (the
 calibration footage and floor stills when the cameras are to be calibrated, each chosen trial's
-videos or image folders) without reading their frames, and checks:
+videos or image folders), and checks:
 
 - every source opens (an incomplete MP4 is named as incomplete: :func:`capture.sources.video_problem`);
 - every camera's images have one size: a trial's images against the camera's calibration
@@ -15,6 +15,11 @@ videos or image folders) without reading their frames, and checks:
   frame count missing at the end of a video. With ``common_frames`` the frames every camera
   has are used instead (with a warning naming the cameras), unless a camera has a hole in
   its numbering: every frame after a hole would be out of step with the other cameras.
+
+It also reads the first :data:`NOISE_FRAMES` frames of each camera (of the calibration footage,
+else of the first trial) and names a camera whose images are much noisier than the others'
+(:func:`capture.image_noise.noisier_cameras`): a warning, since the camera still measures,
+less precisely (it weighs less in the triangulation by its measured noise).
 
 Session keys (tag ids against their dictionary, excluded cameras) are checked when
 session.toml is read (:func:`capture.app.session.load_session`), and processing options when
@@ -41,7 +46,11 @@ from capture.sources import (
 )
 from kinematics.validation import MarkerlabError
 
-__all__ = ["Preflight", "PreflightError", "TrialMedia", "calibration_source", "preflight", "trial_source"]
+__all__ = ["NOISE_FRAMES", "Preflight", "PreflightError", "TrialMedia", "calibration_source", "preflight",
+           "trial_source"]
+
+#: Frames read from the start of each camera's footage to measure its image noise.
+NOISE_FRAMES = 2
 
 
 class PreflightError(MarkerlabError):
@@ -84,14 +93,18 @@ class Preflight:
     floor_sizes : dict camera -> (int, int)
         Image size of each floor still (empty when not calibrating).
     warnings : tuple of str
-        What was accepted with a warning (``common_frames``), also issued with
-        ``warnings.warn``.
+        What was accepted with a warning (``common_frames``, a noisy camera), also issued
+        with ``warnings.warn``.
+    image_noise : dict camera -> float
+        Each camera's image noise, grey levels (:func:`capture.image_noise.image_noise`, the
+        median over its first frames).
     """
 
     trials: dict
     calibration: TrialMedia | None = None
     floor_sizes: dict = field(default_factory=dict)
     warnings: tuple = ()
+    image_noise: dict = field(default_factory=dict)
 
 
 def _size(s: Sequence[int]) -> str:
@@ -206,11 +219,12 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
     import cv2
 
     said: list[str] = []
+    multi_of: dict[str, MultiCameraSource] = {}
     calibration = None
     floor_sizes: dict = {}
     reference: dict = {}   # camera -> (size, where it comes from)
     if calibrate:
-        multi = _calibration_checked(session, common_frames, said)
+        multi = multi_of["calibration"] = _calibration_checked(session, common_frames, said)
         calibration = TrialMedia("calibration", len(multi), {c: len(multi[c]) for c in multi.names},
                                  multi.sizes, {c: multi[c].path for c in multi.names})
         for cam, size in calibration.sizes.items():
@@ -234,7 +248,7 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
                 reference[cam] = (tuple(int(v) for v in rig[cam].size), where)
     media = {}
     for trial in dict.fromkeys(trials):
-        multi = _trial_checked(session, trial, common_frames, said)
+        multi = multi_of[trial] = _trial_checked(session, trial, common_frames, said)
         sizes = multi.sizes
         for cam, size in sizes.items():
             if cam not in reference:
@@ -248,9 +262,37 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
                     f"from footage at {_size(size)}.")
         media[trial] = TrialMedia(trial, len(multi), {c: len(multi[c]) for c in multi.names}, sizes,
                                   {c: multi[c].path for c in multi.names})
+    noise = {}
+    if calibration is not None or media:
+        first = calibration if calibration is not None else next(iter(media.values()))
+        noise = _image_noise(multi_of[first.name], first.name, said)
     for text in said:
         warnings.warn(text, stacklevel=2)
-    return Preflight(media, calibration, floor_sizes, tuple(said))
+    return Preflight(media, calibration, floor_sizes, tuple(said), noise)
+
+
+def _image_noise(multi: MultiCameraSource, what: str, said: list[str]) -> dict:
+    """Each camera's image noise over its first frames; a warning (in `said`) per camera that
+    stands out."""
+    import numpy as np
+
+    from capture.image_noise import image_noise, noisier_cameras
+
+    noise = {}
+    for cam in multi.names:
+        src = multi[cam]
+        n = min(NOISE_FRAMES, len(src))
+        try:
+            noise[cam] = float(np.median([image_noise(img) for img in src.frames(0, n)])) if n else float("nan")
+        except FrameSourceError:
+            noise[cam] = float("nan")     # the detection step names the frame it cannot read
+    footage = "calibration footage" if what == "calibration" else f"trial {what!r}"
+    for cam, typical in noisier_cameras(noise).items():
+        said.append(f"camera {cam!r}: its images are noisier than the other cameras' (image noise "
+                    f"{noise[cam]:.2f} grey levels against {typical:.2f}, {noise[cam] / typical:.1f}x, in the "
+                    f"first frames of its {footage}): it detects less precisely and weighs less in the "
+                    "triangulation. Check its gain and exposure (light), focus and compression")
+    return noise
 
 
 def calibration_source(session, *, common_frames: bool = False) -> MultiCameraSource:

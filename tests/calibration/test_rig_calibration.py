@@ -323,3 +323,27 @@ def test_unsynchronised_camera_keeps_its_floor_view_and_a_degenerate_view_is_dro
     truth = CameraRig.load(rig_session / "truth" / "calibration.toml")
     for est, true in zip(rig, truth):  # 0.4-2.2 mm measured
         assert np.linalg.norm(est.center - true.center) < 5e-3, est.name
+
+
+@pytest.mark.parametrize(("rms", "named"), [
+    ((0.0366, 0.0317, 0.1240, 0.0330, 0.0413), ["cam_02"]),
+    # the field session's calibration (cam_02 with sensor noise, defocus and compression: 1.8x,
+    # named by its images' noise instead) and rendered cameras alike (up to 2x)
+    ((0.0366, 0.0317, 0.0618, 0.0330, 0.0413), []),
+    ((0.0289, 0.0350, 0.0166, 0.0176), []),
+])
+def test_a_noisy_camera_is_named_with_its_rms(rms, named):
+    from types import SimpleNamespace
+
+    from calibration.rig_calibration import _noisy
+
+    names = tuple(f"cam_{k:02d}" for k in range(len(rms)))
+    found = _noisy(SimpleNamespace(cameras=names, per_camera_rms_px=dict(zip(names, rms))))
+    assert [w.split("'")[1] for w in found] == named
+    for w in found:
+        assert "0.124 px against 0.035 px, 3.6x" in w
+
+
+def test_rendered_cameras_in_focus_are_not_called_noisy(rendered):
+    *_, report, _ = rendered
+    assert not [w for w in report.warnings if "noisier" in w], report.warnings

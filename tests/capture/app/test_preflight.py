@@ -139,3 +139,21 @@ def test_calibration_footage_counts(tmp_path):
                                              r"the end\)"):
         preflight(s, ["walking"], calibrate=True)
     preflight(s, ["walking"], calibrate=False)  # not calibrating: the footage is not read
+
+
+def test_a_camera_with_noisy_images_is_named(tmp_path):
+    # the same scene (a shading gradient and a dark square) through three cameras, with 1.5, 2
+    # and 8 grey levels of Gaussian sensor noise
+    s = _session(tmp_path / "s")
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:SIZE[1], 0:SIZE[0]]
+    scene = 60.0 + 1.5 * xx + 80.0 * ((xx > 20) & (xx < 44) & (yy > 14) & (yy < 34))
+    for cam, sigma in zip(CAMERAS, (1.5, 2.0, 8.0)):
+        for i in range(6):
+            img = np.clip(scene + rng.normal(scale=sigma, size=scene.shape), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(tmp_path / "s" / "calibration" / cam / f"{i:06d}.png"), np.dstack([img] * 3))
+    with pytest.warns(UserWarning, match=r"camera 'cam_2': its images are noisier .* against 1\.\d+, [45]\.\dx"):
+        found = preflight(s, ["walking"], calibrate=True)
+    assert found.image_noise["cam_2"] == pytest.approx(8.0, rel=0.15)
+    assert found.image_noise["cam_0"] == pytest.approx(1.5, rel=0.25)
+    assert len(found.warnings) == 1
