@@ -44,7 +44,7 @@ import numpy as np
 
 from kinematics.validation import MarkerlabError, check_shape
 
-__all__ = ["fit_pose", "segment_frame", "skeletal_frame"]
+__all__ = ["fit_pose", "rotation_dilution", "segment_frame", "skeletal_frame"]
 
 # Markers count as collinear when the sine of the angle at m2 is below this.
 _COLLINEAR_SIN = 1e-9
@@ -399,3 +399,62 @@ def fit_pose(reference, observed, *, return_residual: bool = False):
     rms = np.sqrt(sq.sum(axis=-1) / n_seen)
     rms[~ok] = np.nan
     return T, rms.reshape(batch)
+
+
+def _rotation_information(ref: np.ndarray) -> np.ndarray:
+    """``sum_i |r_i|^2 I - r_i r_i^T`` of markers `ref` (k, 3), centred on their centroid: the
+    inverse, in units of the markers' noise variance, of a rigid fit's rotation covariance."""
+    c = ref - ref.mean(axis=0)
+    return np.sum(c * c) * np.eye(3) - c.T @ c
+
+
+def rotation_dilution(reference, seen) -> np.ndarray:
+    """How much less precisely the seen markers fix a cluster's orientation than all of them.
+
+    For a rigid fit (:func:`fit_pose`) with isotropic marker noise, the rotation error has
+    covariance ``sigma^2 J^-1`` with ``J = sum_i |r_i|^2 I - r_i r_i^T`` over the seen markers
+    (centred on their centroid). The dilution of a frame is the largest ratio, over the
+    directions of rotation, of the standard deviation with the markers seen there to that
+    with the whole cluster: ``sqrt(max eig(J_seen^-1 J_all))``, as the dilution of precision
+    of a satellite fix compares a geometry with the ideal one. It is 1 with every marker
+    seen, grows as the seen markers huddle (one tag's corners of a cluster of three tags:
+    about 9), and is infinite when they are fewer than 3 or collinear.
+
+    Parameters
+    ----------
+    reference : array_like of shape (M, 3)
+        The cluster's markers in its own frame, metres (NaN rows: no reference, never seen).
+    seen : array_like of bool, shape (..., M)
+        Which markers are seen in each frame.
+
+    Returns
+    -------
+    ndarray of shape (...,)
+        The dilution per frame (>= 1; inf without a pose).
+    """
+    ref = check_shape(reference, "(M, 3)", "reference")
+    seen = np.asarray(seen, dtype=bool)
+    M = ref.shape[0]
+    if seen.shape[-1:] != (M,):
+        raise MarkerlabError(f"`seen` must end with the cluster's {M} markers, got shape {seen.shape}.")
+    has_ref = np.isfinite(ref).all(axis=-1)
+    flat = seen.reshape(-1, M) & has_ref
+    out = np.full(flat.shape[0], np.inf)
+    if has_ref.sum() < 3:
+        return out.reshape(seen.shape[:-1])
+    j_all = _rotation_information(ref[has_ref])
+    patterns, inverse = np.unique(flat, axis=0, return_inverse=True)
+    value = np.full(len(patterns), np.inf)
+    for k, w in enumerate(patterns):                    # a loop over patterns, not frames
+        if w.sum() < 3:
+            continue
+        j_seen = _rotation_information(ref[w])
+        ev = np.linalg.eigvalsh(j_seen)
+        if ev[0] <= _COLLINEAR_RATIO * max(ev[-1], np.finfo(float).tiny):
+            continue
+        # J_seen^-1/2 J_all J_seen^-1/2 is symmetric and has the eigenvalues of J_seen^-1 J_all
+        vals, vecs = np.linalg.eigh(j_seen)
+        half = vecs @ np.diag(vals ** -0.5) @ vecs.T
+        value[k] = np.sqrt(max(np.linalg.eigvalsh(half @ j_all @ half)[-1], 1.0))
+    out = value[inverse.reshape(-1)]
+    return out.reshape(seen.shape[:-1])

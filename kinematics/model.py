@@ -40,7 +40,11 @@ their segment. In any later trial the technical pose is
 Rule used by :meth:`CalibratedModel.skeletal_poses` (``source="auto"``): in each
 frame, a segment whose landmark definition is complete (every point it needs is
 present and finite) uses its landmarks; in the other frames it uses its cluster
-and static offset; a segment without a cluster has only its landmarks. Points
+and static offset; a segment without a cluster has only its landmarks. A cluster gives a
+pose from 3 or more of its markers, except where the markers seen fix the orientation over
+:data:`MAX_ROTATION_DILUTION` times less precisely than the whole cluster would
+(:func:`kinematics.frames.rotation_dilution`; e.g. one tag's centre and corners left of
+three tags): such frames have no pose (:meth:`CalibratedModel.diluted_frames` lists them). Points
 fixed in a segment (e.g. the hip centre) follow that segment's pose, whichever
 way it was obtained. ``source="clusters"`` uses clusters wherever a segment has
 one, ``source="landmarks"`` never uses them.
@@ -471,11 +475,24 @@ def _need_pose(poses: Mapping, seg: str, joint: str) -> np.ndarray:
     return check_shape(poses[seg], "(..., 4, 4)", f"poses[{seg!r}]")
 
 
+#: A frame whose seen cluster markers fix the segment's orientation more than this many times
+#: less precisely than the whole cluster (:func:`kinematics.frames.rotation_dilution`) has no
+#: cluster pose. One tag's centre and corners left of a cluster of three tags dilutes it 4.4x
+#: (a compact plate) to 9x (a foot's tags along its length): a few millimetres of error across
+#: a 25-60 mm tag turn the whole segment by degrees. Two tags of three dilute it 1.2-3.8x, three
+#: spheres of a plate of four 1.5-1.8x.
+MAX_ROTATION_DILUTION = 4.0
+
+
 def _technical_pose(reference: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """Technical frame of a cluster: segment_frame for exactly 3 markers, else fit_pose."""
+    """Technical frame of a cluster: segment_frame for exactly 3 markers, else fit_pose; NaN
+    in the frames whose seen markers dilute its precision over :data:`MAX_ROTATION_DILUTION`."""
     if reference.shape[0] == 3:
         return frames.segment_frame(observed[..., 0, :], observed[..., 1, :], observed[..., 2, :])
-    return frames.fit_pose(reference, observed)
+    T = frames.fit_pose(reference, observed)
+    weak = frames.rotation_dilution(reference, np.isfinite(observed).all(axis=-1)) > MAX_ROTATION_DILUTION
+    T[weak, :3, :] = np.nan
+    return T
 
 
 def _plain(obj):
@@ -557,6 +574,22 @@ class CalibratedModel:
             raise MarkerlabError(f"source must be 'auto', 'clusters' or 'landmarks', got {source!r}.")
         ev = _Evaluator(self.model, markers, strict=False, calibration=self, source=source)
         return {name: ev.pose(name) for name in self.model.segments}
+
+    def diluted_frames(self, markers) -> dict[str, np.ndarray]:
+        """Per segment with a cluster, the frames (bool, (n_frames,)) in which 3 or more of its
+        cluster markers are seen but fix its orientation over :data:`MAX_ROTATION_DILUTION`
+        times less precisely than the whole cluster, so that the cluster gives no pose there."""
+        markers = _as_markers(markers)
+        n = _n_frames(markers)
+        out = {}
+        for name, (labels, reference) in self.clusters.items():
+            if reference.shape[0] == 3:
+                continue
+            seen = np.stack([np.isfinite(np.asarray(markers[lb], float)).all(axis=-1) if lb in markers
+                             else np.zeros(n, bool) for lb in labels], axis=1)
+            weak = frames.rotation_dilution(reference, seen) > MAX_ROTATION_DILUTION
+            out[name] = weak & (seen.sum(axis=1) >= 3)
+        return out
 
     def joint_angles(self, poses, *, degrees: bool = False) -> dict[str, np.ndarray]:
         """Same as :meth:`Model.joint_angles`."""

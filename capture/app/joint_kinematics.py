@@ -30,6 +30,7 @@ from capture.app.steps import (
 )
 from capture.app.track import _read_tracked, process_markers
 from capture.trajectories import MarkerTrajectories, atomic_write
+from kinematics.model import MAX_ROTATION_DILUTION
 from kinematics.validation import MarkerlabError
 
 __all__ = [
@@ -88,6 +89,9 @@ class Kinematics:
     translations : dict joint -> ndarray of shape (n, 3)
         Distal origin in the proximal skeletal frame, metres.
     joints : dict joint -> tuple of 3 column names
+    unposed_diluted : dict segment -> int
+        Frames left without a pose because the segment's seen cluster markers fix its
+        orientation too imprecisely (:meth:`kinematics.model.CalibratedModel.diluted_frames`).
     """
 
     times: np.ndarray
@@ -95,6 +99,7 @@ class Kinematics:
     angles: dict
     translations: dict
     joints: dict = field(default_factory=dict)
+    unposed_diluted: dict = field(default_factory=dict)
 
 
 def compute_kinematics(model, traj: MarkerTrajectories) -> Kinematics:
@@ -114,7 +119,10 @@ def compute_kinematics(model, traj: MarkerTrajectories) -> Kinematics:
         angles = model.angle_table(poses, degrees=True)
         translations = model.joint_translations(poses)
     joints = {name: tuple(j.columns) for name, j in model.joints.items()}
-    return Kinematics(np.asarray(traj.times), poses, angles, translations, joints)
+    diluted = model.diluted_frames(traj) if hasattr(model, "diluted_frames") else {}
+    unposed = {seg: int((weak & np.isnan(poses[seg][:, 0, 0])).sum()) for seg, weak in diluted.items()}
+    return Kinematics(np.asarray(traj.times), poses, angles, translations, joints,
+                      {seg: n for seg, n in unposed.items() if n})
 
 
 def write_kinematics(out: Path, kin: Kinematics, *, name: str = "angles", truth=None,
@@ -143,7 +151,8 @@ def write_kinematics(out: Path, kin: Kinematics, *, name: str = "angles", truth=
                                    truth=truth_table, truth_times=truth_times, title=title))
     summary = {"units": {"angles": "deg", "translations": "m"}, "angles": {}, "translations": {},
                "segments_posed_fraction": {s: float(np.isfinite(T[:, 0, 0]).mean()) if len(T) else 0.0
-                                           for s, T in kin.poses.items()}}
+                                           for s, T in kin.poses.items()},
+               "unposed_diluted_frames": dict(kin.unposed_diluted)}
     for col, v in kin.angles.items():
         f = v[np.isfinite(v)]
         summary["angles"][col] = ({"min": float(f.min()), "max": float(f.max()), "range": float(np.ptp(f)),
@@ -299,6 +308,10 @@ def trial_kinematics(session, trial: str, model, traj: MarkerTrajectories | None
     files.append(_update_summary(out / "summary.json", {"kinematics": summary}))
     cache.update_output(f"track/{trial}", out / "summary.json")
     cache.record(key, t_inputs, files)
+    for seg, n in kin.unposed_diluted.items():
+        log.info("kinematics %s: segment %s has no pose in %d frames: its markers seen there fix its "
+                 "orientation over %gx less precisely than its whole cluster (one tag of several)",
+                 trial, seg, n, MAX_ROTATION_DILUTION)
     log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)
     return kin
 

@@ -335,3 +335,66 @@ def test_fit_pose_many_markers_with_gaps():
     ok = np.arange(30) != 3
     np.testing.assert_allclose(T[ok, :3, :3], R[ok], atol=1e-10)
     np.testing.assert_allclose(T[ok, :3, 3], t[ok], atol=1e-10)
+
+
+# Three 40 mm tags on a line (heel, fifth metatarsal, toe), each as its centre and corners:
+# the kind of foot cluster a tag session has.
+def _tag(cx):
+    h = 0.02
+    return [[cx, 0.0, 0.0], [cx - h, 0.0, -h], [cx + h, 0.0, -h], [cx + h, 0.0, h], [cx - h, 0.0, h]]
+
+
+TAG_CLUSTER = np.array(_tag(0.0) + _tag(0.07) + _tag(0.31))
+
+
+def _rotation_errors(ref, seen, rng, n=20_000, sigma=0.5e-3):
+    """fit_pose's rotation errors (body-frame rotation vectors, (n, 3)) on `n` random poses of
+    `ref` with isotropic noise `sigma`, from the markers `seen` only."""
+    R, t = rigid(rng, n)
+    obs = place(R, t, ref) + rng.normal(scale=sigma, size=(n,) + ref.shape)
+    obs[:, ~seen] = np.nan
+    T = frames.fit_pose(ref, obs)
+    return Rotation.from_matrix(np.swapaxes(R, 1, 2) @ T[:, :3, :3]).as_rotvec()
+
+
+@pytest.mark.parametrize("kept", [[0], [0, 1], [1, 2]])
+def test_rotation_dilution_is_the_worst_axis_loss_of_precision(kept):
+    # The dilution is sqrt(max eig(J_seen^-1 J_all)): along the direction where the seen markers
+    # lose most, sd_seen / sd_all. Checked against fit_pose itself on 20,000 noisy frames per
+    # case, projected on that direction (statistical spread about 1 %; tolerance 5 %).
+    rng = np.random.default_rng(11)
+    seen = np.zeros(15, bool)
+    for k in kept:
+        seen[5 * k:5 * k + 5] = True
+    d = frames.rotation_dilution(TAG_CLUSTER, seen)
+    omega_all = _rotation_errors(TAG_CLUSTER, np.ones(15, bool), rng)
+    omega_seen = _rotation_errors(TAG_CLUSTER, seen, rng)
+    j_all, j_seen = (frames._rotation_information(TAG_CLUSTER[m]) for m in (np.ones(15, bool), seen))
+    # the direction w maximising (w' J_seen^-1 w) / (w' J_all^-1 w) is J_all u, u the leading
+    # eigenvector of J_seen^-1 J_all; the ratio's square root there is the dilution
+    vals, vecs = np.linalg.eig(np.linalg.solve(j_seen, j_all))
+    w = j_all @ np.real(vecs[:, np.argmax(np.real(vals))])
+    w /= np.linalg.norm(w)
+    ratio = np.std(omega_seen @ w) / np.std(omega_all @ w)
+    assert ratio == pytest.approx(d, rel=0.05)
+    assert d > 1
+
+
+def test_rotation_dilution_edge_cases():
+    full = np.ones(15, bool)
+    assert frames.rotation_dilution(TAG_CLUSTER, full) == pytest.approx(1.0)
+    one_tag = np.zeros(15, bool)
+    one_tag[10:] = True
+    # one 40 mm tag of the three: over the limit the model applies (its toe tag: 8.8x)
+    from kinematics.model import MAX_ROTATION_DILUTION
+
+    assert MAX_ROTATION_DILUTION < frames.rotation_dilution(TAG_CLUSTER, one_tag) < 20
+    two = np.zeros(15, bool)
+    two[[0, 5]] = True                                   # 2 markers
+    line = np.zeros(15, bool)
+    line[[0, 5, 10]] = True                              # the three centres: collinear
+    batch = frames.rotation_dilution(TAG_CLUSTER, np.stack([full, two, line, one_tag])[None])
+    assert batch.shape == (1, 4)
+    assert np.isinf(batch[0, 1]) and np.isinf(batch[0, 2])
+    with pytest.raises(MarkerlabError, match="15 markers"):
+        frames.rotation_dilution(TAG_CLUSTER, np.ones(4, bool))

@@ -405,3 +405,34 @@ def test_cluster_marker_missing_from_static_is_left_out_when_three_points_remain
     a = full.joint_angles(full.skeletal_poses(walk))
     b = partial.joint_angles(partial.skeletal_poses(walk))
     np.testing.assert_allclose(b["knee_r"], a["knee_r"], atol=1e-9)
+
+
+def test_a_cluster_reduced_to_one_tag_gives_no_pose(model):
+    # shank_l's cluster is three 30 mm tags with their corners. With the lateral malleolus lost
+    # (the landmark frame is incomplete, so the cluster is used), two tags still pose the shank
+    # exactly; one tag alone fixes its orientation 4.9x less precisely than the cluster, over
+    # MAX_ROTATION_DILUTION: no pose, and the frames are counted.
+    from kinematics.model import MAX_ROTATION_DILUTION
+
+    rng = np.random.default_rng(8)
+    static, _, _ = subject(1, rng, angle_scale=1.0)     # one frame: an exact reference
+    cal = model.calibrate(static)
+    walk, poses, _ = subject(12, rng)
+    walk = {k: v.copy() for k, v in walk.items()}
+    walk["LLMA"][4:10] = np.nan
+    for k in walk:
+        if k.startswith("LSH3"):
+            walk[k][4:10] = np.nan
+        if k.startswith("LSH2"):
+            walk[k][4:7] = np.nan
+    est = cal.skeletal_poses(walk)["shank_l"]
+    assert np.isnan(est[4:7, :3]).all()
+    np.testing.assert_allclose(est[7:10], poses["shank_l"][7:10], atol=1e-10)
+    np.testing.assert_allclose(est[:4], poses["shank_l"][:4], atol=1e-10)
+    diluted = cal.diluted_frames(walk)
+    assert np.flatnonzero(diluted["shank_l"]).tolist() == [4, 5, 6]
+    assert not any(d.any() for seg, d in diluted.items() if seg != "shank_l")
+    labels, reference = cal.clusters["shank_l"]
+    seen = np.array([lb.startswith("LSH1") for lb in labels])
+    assert frames.rotation_dilution(reference, seen) == pytest.approx(4.87, abs=0.01)
+    assert frames.rotation_dilution(reference, seen) > MAX_ROTATION_DILUTION

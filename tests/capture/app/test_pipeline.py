@@ -313,6 +313,7 @@ def test_kinematics_step_from_tracked_files_with_resume(tmp_path):
     np.testing.assert_allclose(table["hip_l_adduction"], angles["hip_l"][:, 1], atol=1e-6)  # CSV keeps 17 digits
     summary = json.loads((out / "summary.json").read_text())
     assert summary["kinematics"]["segments_posed_fraction"]["shank_r"] == 1.0
+    assert summary["kinematics"]["unposed_diluted_frames"] == {}
     # nothing changed: nothing recomputed
     again = run_session(session, only="kinematics", progress=False)
     assert again["kinematics"] == {}
@@ -329,3 +330,26 @@ def test_kinematics_step_needs_the_static_trial(tmp_path):
     session, _ = _lab_session(tmp_path)
     with pytest.raises(PipelineError, match=r"static trial 'static' has not been tracked.*markerlab track"):
         run_session(session, only="kinematics", progress=False)
+
+
+def test_frames_left_without_a_pose_by_a_diluted_cluster_are_counted():
+    # shank_l reduced to one tag (and its malleolus lost) in 3 frames: no pose there, counted in
+    # the kinematics summary; the other segments keep every frame
+    from capture.app.joint_kinematics import compute_kinematics
+    from capture.trajectories import MarkerTrajectories
+    from kinematics.model import load_model
+    from tests.kinematics._lower_limb_subject import subject
+
+    rng = np.random.default_rng(8)
+    static, _, _ = subject(1, rng, angle_scale=1.0)
+    cal = load_model().calibrate(static)
+    walk, _, _ = subject(12, rng)
+    labels = list(walk)
+    points = np.stack([walk[lb] for lb in labels], axis=1)
+    for k, lb in enumerate(labels):
+        if lb == "LLMA" or lb.startswith(("LSH2", "LSH3")):
+            points[4:7, k] = np.nan
+    kin = compute_kinematics(cal, MarkerTrajectories(labels, 50.0, points))
+    assert kin.unposed_diluted == {"shank_l": 3}
+    assert np.isnan(kin.angles["knee_l_flexion"][4:7]).all()
+    assert np.isfinite(kin.angles["knee_r_flexion"]).all()
