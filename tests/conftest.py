@@ -62,16 +62,40 @@ def rig_session(tmp_path_factory) -> Path:
     return _render(tmp_path_factory, "rig", processes=1, **RIG_SESSION)
 
 
-@pytest.fixture(scope="session")
-def processed_session(aruco_session, tmp_path_factory) -> Path:
-    """`aruco_session` after a finished ``markerlab run`` (detection in this process): the start
-    of every fault of tests/capture/app/test_reliability.py. Never modified: copy it (with
-    ``shutil.copytree``, which keeps the modification times, so its finished steps stay fresh)."""
-    from capture.app.cli import main
+def _markerlab_run(src: Path, factory, name: str):
+    """``markerlab run --quiet`` in a subprocess (as a user runs it) on a copy of `src`:
+    (folder, returncode, stdout, stderr)."""
+    import subprocess
+    import sys
 
-    folder = tmp_path_factory.mktemp("processed") / "session"
-    shutil.copytree(aruco_session, folder)
-    assert main(["run", str(folder), "--quiet", "--workers", "1"]) == 0
+    folder = factory.mktemp(name) / "session"
+    shutil.copytree(src, folder)
+    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", "run", str(folder), "--quiet"],
+                          capture_output=True, text=True, timeout=900)
+    return folder, proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.fixture(scope="session")
+def aruco_run(aruco_session, tmp_path_factory):
+    """`markerlab run` on a copy of `aruco_session`: (folder, returncode, stdout, stderr). The
+    whole system, run once for the command-line, batch and reliability tests. Never modified:
+    copy the folder (with ``shutil.copytree``, which keeps the modification times, so its
+    finished steps stay fresh)."""
+    return _markerlab_run(aruco_session, tmp_path_factory, "aruco_run")
+
+
+@pytest.fixture(scope="session")
+def colour_run(colour_session, tmp_path_factory):
+    """`markerlab run` on a copy of `colour_session`, as `aruco_run`. Never modified."""
+    return _markerlab_run(colour_session, tmp_path_factory, "colour_run")
+
+
+@pytest.fixture(scope="session")
+def processed_session(aruco_run) -> Path:
+    """The folder of `aruco_run`, which must have succeeded: the start of every fault of
+    tests/capture/app/test_reliability.py. Never modified: copy it."""
+    folder, code, _, err = aruco_run
+    assert code == 0, err
     return folder
 
 

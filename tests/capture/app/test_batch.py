@@ -72,15 +72,12 @@ def client():
 
 
 @pytest.fixture(scope="module")
-def study(aruco_session, colour_session, processed_session, tmp_path_factory):
+def study(aruco_session, colour_session, processed_session, colour_run, tmp_path_factory):
     """The study folder: two good sessions, one with a broken video, one with a bad session.toml;
-    and markerlab run's outputs of the two good ones (on their own copies)."""
+    and markerlab run's outputs of the two good ones (the suite's runs, tests/conftest.py)."""
     root = tmp_path_factory.mktemp("study")
-    # markerlab run's outputs: the suite's processed ArUco session (run with one detection
-    # process: the number of processes never changes what is detected), the colour one here
-    refs = {"aruco": processed_session, "colour": tmp_path_factory.mktemp("reference") / "colour"}
-    shutil.copytree(colour_session, refs["colour"])
-    assert main(["run", str(refs["colour"]), "-q"]) == 0
+    assert colour_run[1] == 0, colour_run[3]
+    refs = {"aruco": processed_session, "colour": colour_run[0]}
     for name, src in (("aruco", aruco_session), ("colour", colour_session)):
         shutil.copytree(src, root / name)
     shutil.copytree(aruco_session, root / "broken_video")

@@ -101,21 +101,9 @@ TRUE_CALIBRATION = ("--calibration", "{folder}/truth/calibration.toml")
 
 
 @pytest.fixture(scope="module")
-def aruco_run(aruco_session, tmp_path_factory):
-    """`markerlab run` on a copy of the rendered session: the whole system."""
-    return _on_copy(aruco_session, tmp_path_factory, "run", "run")
-
-
-@pytest.fixture(scope="module")
 def tracked(aruco_session, tmp_path_factory):
     """`markerlab track` with the true calibration on a copy: detection to marker files only."""
     return _on_copy(aruco_session, tmp_path_factory, "tracked", "track", *TRUE_CALIBRATION)
-
-
-@pytest.fixture(scope="module")
-def colour_run(colour_session, tmp_path_factory):
-    """`markerlab run` on a copy of the session with coloured spheres on the landmarks."""
-    return _on_copy(colour_session, tmp_path_factory, "colour_run", "run")
 
 
 @pytest.fixture(scope="module")
