@@ -332,7 +332,13 @@ def processed(folder, name, *, offsets=None):
     return session, compare_with_truth(session), time.perf_counter() - t0, error
 
 
-def _row(label, cmp, seconds, error):
+def _calibration_rms(session):
+    """The calibration's reprojection RMS, px (calibration.json), NaN without one."""
+    path = session.output / "calibration.json"
+    return json.loads(path.read_text()).get("rms_px", float("nan")) if path.is_file() else float("nan")
+
+
+def _row(label, session, cmp, seconds, error):
     cal = cmp.get("calibration", {})
     centre = [v["position_mm"] for v in cal.values()]
     joints = cmp.get("joints", {})
@@ -342,7 +348,7 @@ def _row(label, cmp, seconds, error):
     other = [v for v in other if v is not None]
     rms = cmp.get("markers", {}).get("rms_mm")
     return (f"| {label} | {' '.join(f'{c:.2f}' for c in centre) or '-'} | "
-            f"{max(centre) if centre else float('nan'):.2f} | "
+            f"{max(centre) if centre else float('nan'):.2f} | {_calibration_rms(session):.4f} | "
             f"{rms if rms is not None else float('nan'):.3f} | "
             f"{max(flex) if flex else float('nan'):.3f} | {max(other) if other else float('nan'):.3f} | "
             f"{seconds:.0f} | {error or 'ok'} |")
@@ -386,8 +392,8 @@ def _warnings(session, cal):
             print(f"- {trial}: {w}")
 
 
-HEAD = ("| run | camera centre error mm (per camera) | worst mm | walking markers RMS mm | "
-        "worst flexion deg | worst other angle deg | pipeline s | outcome |\n|---|---|---|---|---|---|---|---|")
+HEAD = ("| run | camera centre error mm (per camera) | worst mm | calibration RMS px | walking markers RMS mm | "
+        "worst flexion deg | worst other angle deg | pipeline s | outcome |\n|---|---|---|---|---|---|---|---|---|")
 
 
 def session(*_):
@@ -400,12 +406,14 @@ def session(*_):
     for label, folder, given in runs:
         results[label] = processed(folder, f"run_{label}", offsets=given)
     print(HEAD)
-    for label, (_, cmp, seconds, error) in results.items():
-        print(_row(label, cmp, seconds, error))
+    for label, (run, cmp, seconds, error) in results.items():
+        print(_row(label, run, cmp, seconds, error))
     s, cmp, _, _ = results["corrected"]
+    cal_rms = {k: _calibration_rms(v[0]) for k, v in results.items()}
     rms = {k: v[1].get("markers", {}).get("rms_mm") for k, v in results.items()}
     cal = {k: np.mean([c["position_mm"] for c in v[1]["calibration"].values()]) for k, v in results.items()}
-    print(f"corrected / sync: markers {rms['corrected'] / rms['sync']:.3f}, mean camera-centre error "
+    print(f"corrected / sync: markers {rms['corrected'] / rms['sync']:.3f}, calibration RMS "
+          f"{cal_rms['corrected'] / cal_rms['sync']:.3f}, mean camera-centre error "
           f"{cal['corrected'] / cal['sync']:.3f}; uncorrected / sync: markers "
           f"{rms['uncorrected'] / rms['sync']:.1f}, cameras {cal['uncorrected'] / cal['sync']:.1f}\n")
     _warnings(s, _offsets_rows(s, SESSION_OFFSETS))
@@ -418,14 +426,17 @@ def field(*_):
                                         offsets={n: 0.0 for n in FIELD_OFFSETS}),
                "corrected": processed(folder, "run_field")}
     print(HEAD)
-    for label, (_, cmp, seconds, error) in results.items():
-        print(_row(label, cmp, seconds, error))
+    for label, (run, cmp, seconds, error) in results.items():
+        print(_row(label, run, cmp, seconds, error))
     s = results["corrected"][0]
     _warnings(s, _offsets_rows(s, FIELD_OFFSETS))
     cmp = results["corrected"][1]
     print("\njoint angles, corrected run, RMS error deg:")
     for joint, angles in cmp.get("joints", {}).items():
-        print(f"- {joint}: " + ", ".join(f"{a} {v:.3f}" for a, v in angles.items() if v is not None))
+        print(f"- {joint}: " + ", ".join(f"{a} {v:.3f}" for a, v in angles.items() if v is not None)
+              + f" ({cmp.get('joint_coverage', {}).get(joint, float('nan')):.0f} % of frames)")
+    kin = json.loads((s.output / "walking" / "summary.json").read_text()).get("kinematics", {})
+    print(f"segments without a pose where their markers seen dilute it: {kin.get('unposed_diluted_frames')}")
 
 
 if __name__ == "__main__":
