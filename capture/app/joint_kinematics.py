@@ -309,9 +309,9 @@ def trial_kinematics(session, trial: str, model, traj: MarkerTrajectories | None
     cache.update_output(f"track/{trial}", out / "summary.json")
     cache.record(key, t_inputs, files)
     for seg, n in kin.unposed_diluted.items():
-        log.info("kinematics %s: segment %s has no pose in %d frames: its markers seen there fix its "
-                 "orientation over %gx less precisely than its whole cluster (one tag of several)",
-                 trial, seg, n, MAX_ROTATION_DILUTION)
+        log.info("kinematics %s: segment %s has no pose in %d frame%s: its markers seen there fix its "
+                 "orientation over %gx less precisely than its whole cluster", trial, seg, n,
+                 "" if n == 1 else "s", MAX_ROTATION_DILUTION)
     log.info("kinematics %s: %d frames, %d angles -> %s", trial, len(kin.times), len(kin.angles), out)
     return kin
 
