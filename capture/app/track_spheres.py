@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,7 @@ from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
 
-__all__ = ["LABELLER_FILE", "sphere_points", "track_spheres", "walking_direction"]
+__all__ = ["LABELLER_FILE", "out_of_step_warning", "sphere_points", "track_spheres", "walking_direction"]
 
 log = logging.getLogger("markerlab")
 
@@ -126,11 +127,13 @@ def _facing(session, rig, progress: bool) -> tuple[np.ndarray, bool]:
         "facing = [x, y] (the lab direction the subject faces) to [markers].")
 
 
-def _tags(session, trial: str, rig, *, progress: bool, force: bool):
+def _tags(session, trial: str, rig, calibration_file, *, progress: bool, force: bool):
     """The tags of a sphere session with tags: their points (centres and corners) as
     MarkerTrajectories (residuals, camera counts) and the triangulation (for view errors), or
-    (None, None) without tags."""
+    (None, None) without tags. Their 2D tracks are resampled to the common instants as a tag
+    session's are (:func:`capture.app.synchronisation.synchronise_trial`)."""
     from capture.app.marker_processing import residual_m, triangulate_frames
+    from capture.app.synchronisation import synchronise_trial
     from capture.detect_trial import detect_trial
 
     tags = session.worn(session.marker_set, trial)
@@ -139,7 +142,9 @@ def _tags(session, trial: str, rig, *, progress: bool, force: bool):
     det = detect_trial(session.trial_sources(trial), tags, session.dictionary, out=session.output / trial,
                        cameras=rig, progress=progress, n_workers=session.processing.workers, force=force)
     cam_rig = rig if list(rig.names) == list(det.cameras) else type(rig)([rig[c] for c in det.cameras])
-    tri = triangulate_frames(cam_rig, det.observations, session.processing.min_cameras, progress=progress)
+    observations, _ = synchronise_trial(session, trial, det.observations, det.labels, det.cameras, cam_rig,
+                                        calibration_file)
+    tri = triangulate_frames(cam_rig, observations, session.processing.min_cameras, progress=progress)
     traj = MarkerTrajectories(det.labels, session.rate, tri.points, residuals=residual_m(cam_rig, tri, tri.points),
                               n_cameras=tri.n_cameras)
     return traj, tri
@@ -376,7 +381,11 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     proc = session.processing
     model = _model(session)
     tables, tracks = _trial_tracks(session, trial, rig, t0, progress=progress, force=force)
-    tag_traj, tag_tri = _tags(session, trial, rig, progress=progress, force=force)
+    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    warning = out_of_step_warning(session, trial, rig.names, calib_file)
+    if warning:
+        warnings.warn(warning, stacklevel=2)
+    tag_traj, tag_tri = _tags(session, trial, rig, calib_file, progress=progress, force=force)
     labeller, written = _trial_labeller(session, trial, rig, model, tracks, tag_traj, labeller_file,
                                         static=static, progress=progress)
     labelled, report, rows = _label_spheres(session, trial, labeller, tracks, tag_traj)
@@ -408,6 +417,40 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
              100 * report.labelled_fraction, report.n_samples, report.unlabelled_tracks, report.swaps_corrected,
              fmt_number(part["markers"]["residual_mm"]["median"]), time.perf_counter() - t0)
     return traj
+
+
+def out_of_step_warning(session, trial: str, cameras, calibration_file) -> str:
+    """The warning for a sphere trial filmed by cameras out of step ("" when they are in step).
+
+    Identical spheres are matched between cameras frame by frame, before they have an identity
+    over time, so their detections are not resampled to the common instants as tags' tracks are:
+    each camera's offset (session.toml's ``time_offsets``, else the calibration board's) moves a
+    sphere by its speed times the offset. The warning names the cameras, their offsets and what
+    that is at 1 m/s.
+    """
+    from calibration.synchronisation import SynchronisationError, TimeOffsets
+    from capture.app.synchronisation import _board_offsets
+
+    names = list(cameras)
+    if session.time_offsets:
+        try:
+            offsets = TimeOffsets.given(names, dict(session.time_offsets), session.rate)
+        except (SynchronisationError, TypeError, ValueError):
+            return ""
+    else:
+        offsets = _board_offsets(calibration_file, names)
+    if offsets is None:
+        return ""
+    late = [(n, o) for n, o in zip(names, offsets.correction_s) if o != 0.0]
+    if not late:
+        return ""
+    worst = max(abs(o) for _, o in late)
+    listed = ", ".join(f"{n!r} {1e3 * o:+.2f} ms" for n, o in late)
+    return (f"trial {trial!r}: cameras out of step ({listed} from {names[0]!r}); identical spheres are "
+            "matched between cameras frame by frame, so their detections are used as recorded (tags' tracks "
+            f"are resampled): a sphere moving at 1 m/s is placed up to {1e3 * worst:.0f} mm off along its path. "
+            "Likely fix: synchronise the cameras (a shared trigger, or a recording started on one clock), or "
+            "put tags on the segments that move fast")
 
 
 def _join(a: MarkerTrajectories, b: MarkerTrajectories) -> MarkerTrajectories:

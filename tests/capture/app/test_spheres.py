@@ -220,3 +220,27 @@ def test_demo_options(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--colours 3 is for --markers spheres" in err and "--markers aruco" in err
     assert "Traceback" not in err and not (tmp_path / "d").exists()
+
+
+def test_cameras_out_of_step_are_named_for_a_sphere_trial(spheres_session, tmp_path):
+    # the board timed cam_01 +8 ms and cam_03 -15 ms late: a sphere trial cannot be resampled,
+    # so its warning names them, with what the offsets are at 1 m/s
+    from calibration.synchronisation import TimeOffsets
+    from capture.app.session import load_session
+    from capture.app.track_spheres import out_of_step_warning
+
+    session = load_session(spheres_session)
+    names = list(session.cameras)
+    calib = tmp_path / "calibration.toml"
+    off = np.zeros(len(names))
+    off[1], off[3] = 0.008, -0.015
+    board = TimeOffsets(tuple(names), off, np.full(len(names), 1e-5), np.ones(len(names), bool), "board", 50.0)
+    (tmp_path / "calibration.json").write_text(json.dumps({"time_offsets": board.as_dict()}))
+    text = out_of_step_warning(session, "walking", names, calib)
+    assert f"'{names[1]}' +8.00 ms, '{names[3]}' -15.00 ms from '{names[0]}'" in text
+    assert "up to 15 mm off" in text and "trial 'walking'" in text
+    (tmp_path / "calibration.json").write_text(json.dumps({"time_offsets": TimeOffsets(
+        tuple(names), np.zeros(len(names)), np.full(len(names), 1e-5), np.ones(len(names), bool), "board",
+        50.0).as_dict()}))
+    assert out_of_step_warning(session, "walking", names, calib) == ""
+    assert out_of_step_warning(session, "walking", names, tmp_path / "none" / "calibration.toml") == ""
