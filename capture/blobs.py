@@ -709,9 +709,9 @@ def detect_trial_blobs(sources, groups: Sequence[str] | Mapping[str, ColourRange
         tasks.append((name, multi[name], multi.offsets[name], n, cam, ranges, dict(options)))
     bar = None
     if progress and tasks:
-        from tqdm.auto import tqdm
+        from kinematics.progress import progress_bar
 
-        bar = tqdm(total=len(tasks), desc="detecting spheres", unit="camera", leave=False)
+        bar = progress_bar(total=len(tasks), desc="detecting spheres", unit="camera", leave=False)
 
     def keep(result):
         name, arrays = result

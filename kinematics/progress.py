@@ -5,7 +5,8 @@ hundreds of partial lines. :func:`progress_bar` therefore gives a tqdm bar only 
 is a terminal (or a notebook); otherwise it writes one line when the step ends, naming the
 step, how much it did and how long it took (``rendering: 664 frames in 48.5 s``), and one line a
 minute while a long step runs (``rendering: 310 of 664 frames (60 s)``). Both objects take the
-same calls: iteration over a wrapped iterable, ``update(n)``, ``close()`` and ``with``.
+same calls: iteration over a wrapped iterable, ``update(n)``, ``set_postfix_str(text)``,
+``close()`` and ``with``; ``total`` may be changed as the work grows.
 """
 
 from __future__ import annotations
@@ -77,13 +78,19 @@ class PlainProgress:
         self.n = 0
         self._start = self._last = time.monotonic()
         self._closed = False
+        self.postfix = ""
 
     def _units(self) -> str:
         return self.unit if self.unit.endswith("s") else self.unit + "s"
 
     def _write(self, text: str) -> None:
         prefix = f"{self.desc}: " if self.desc else ""
-        print(prefix + text, file=self.stream, flush=True)
+        suffix = f", {self.postfix}" if self.postfix else ""
+        print(prefix + text + suffix, file=self.stream, flush=True)
+
+    def set_postfix_str(self, text: str) -> None:
+        """What the next line adds after the count (tqdm's call of the same name)."""
+        self.postfix = str(text)
 
     def update(self, n: int = 1) -> None:
         """Count `n` more items; every :data:`INTERIM_SECONDS` a line says how far it got."""

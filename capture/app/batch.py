@@ -210,9 +210,9 @@ class _Driver:
         self._counted = (-1e9, 4)
         self.bar = None
         if progress:
-            from tqdm.auto import tqdm
+            from kinematics.progress import progress_bar
 
-            self.bar = tqdm(total=0, desc="markerlab batch", unit="task", dynamic_ncols=True, mininterval=0.5)
+            self.bar = progress_bar(total=0, desc="markerlab batch", unit="task")
 
     # ------------------------------------------------------------------ loop
     def run(self) -> None:

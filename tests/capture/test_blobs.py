@@ -179,3 +179,24 @@ def test_bad_input():
         BlobTable(np.array([0]), np.array([[1.0, 2.0]]), group=np.array([2]), groups=("white",))
     with pytest.raises(BlobError, match="one area per centre"):
         correct_sphere_centres(_camera(), np.zeros((2, 2)), np.ones(3))
+
+
+def test_trial_detection_progress_is_plain_lines_off_a_terminal(tmp_path, capsys):
+    # two cameras of three frames (a white disc on grey): the progress goes to stderr as one
+    # plain line, no carriage-return bar (a log or a pipe records every redraw)
+    import cv2
+
+    from capture.blobs import detect_trial_blobs
+
+    for cam in ("cam_0", "cam_1"):
+        (tmp_path / cam).mkdir()
+        for k in range(3):
+            img = np.full((120, 160, 3), 60, np.uint8)
+            cv2.circle(img, (50 + 10 * k, 60), 9, (240, 240, 240), -1, cv2.LINE_AA)
+            cv2.imwrite(str(tmp_path / cam / f"{k:06d}.png"), img)
+    tables = detect_trial_blobs({c: tmp_path / c for c in ("cam_0", "cam_1")}, ("white",), n_workers=1,
+                                progress=True)
+    assert [len(t) for t in tables] == [3, 3]
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert err.startswith("detecting spheres: 2 cameras in ") and err.count("\n") == 1

@@ -55,3 +55,16 @@ def test_a_bar_on_a_terminal():
     assert isinstance(bar, tqdm.tqdm)
     assert list(bar) == list(range(5))
     assert "\r" in stream.getvalue() and "5/5" in stream.getvalue()
+
+
+def test_a_growing_total_and_a_postfix_as_the_batch_uses_them():
+    stream = io.StringIO()
+    bar = progress_bar(total=0, desc="markerlab batch", unit="task", stream=stream)
+    bar.total += 3
+    bar.update(3)
+    bar.set_postfix_str("sessions 1/1 done, 0 failed")
+    bar.close()
+    line = stream.getvalue().strip()
+    assert "\r" not in line and line.startswith("markerlab batch: 3 tasks in ")
+    assert line.endswith(", sessions 1/1 done, 0 failed")
+
