@@ -16,8 +16,8 @@ videos or image folders), and checks:
   has are used instead (with a warning naming the cameras), unless a camera has a hole in
   its numbering: every frame after a hole would be out of step with the other cameras.
 
-It also reads the first :data:`NOISE_FRAMES` frames of each camera (of the calibration footage,
-else of the first trial) and names a camera whose images are much noisier than the others'
+It also reads the first :data:`NOISE_FRAMES` frames of each camera's footage (calibration and
+trials) and names a camera whose images are much noisier than the others'
 (:func:`capture.image_noise.noisier_cameras`): a warning, since the camera still measures,
 less precisely (it weighs less in the triangulation by its measured noise).
 
@@ -95,9 +95,10 @@ class Preflight:
     warnings : tuple of str
         What was accepted with a warning (``common_frames``, a noisy camera), also issued
         with ``warnings.warn``.
-    image_noise : dict camera -> float
-        Each camera's image noise, grey levels (:func:`capture.image_noise.image_noise`, the
-        median over its first frames).
+    image_noise : dict footage -> dict camera -> float
+        Each camera's image noise in each footage read (``"calibration"`` or the trial's
+        name), grey levels (:func:`capture.image_noise.image_noise`, the median over its
+        first frames).
     """
 
     trials: dict
@@ -262,35 +263,39 @@ def preflight(session, trials: Sequence[str], *, calibrate: bool, rig=None, rig_
                     f"from footage at {_size(size)}.")
         media[trial] = TrialMedia(trial, len(multi), {c: len(multi[c]) for c in multi.names}, sizes,
                                   {c: multi[c].path for c in multi.names})
-    noise = {}
-    if calibration is not None or media:
-        first = calibration if calibration is not None else next(iter(media.values()))
-        noise = _image_noise(multi_of[first.name], first.name, said)
+    noise = _image_noise(multi_of, said)
     for text in said:
         warnings.warn(text, stacklevel=2)
     return Preflight(media, calibration, floor_sizes, tuple(said), noise)
 
 
-def _image_noise(multi: MultiCameraSource, what: str, said: list[str]) -> dict:
-    """Each camera's image noise over its first frames; a warning (in `said`) per camera that
-    stands out."""
+def _image_noise(footage: Mapping[str, MultiCameraSource], said: list[str]) -> dict:
+    """Each camera's image noise over the first frames of each footage (``{footage: {camera:
+    grey levels}}``); one warning (in `said`) per camera that stands out in any of them."""
     import numpy as np
 
     from capture.image_noise import image_noise, noisier_cameras
 
-    noise = {}
-    for cam in multi.names:
-        src = multi[cam]
-        n = min(NOISE_FRAMES, len(src))
-        try:
-            noise[cam] = float(np.median([image_noise(img) for img in src.frames(0, n)])) if n else float("nan")
-        except FrameSourceError:
-            noise[cam] = float("nan")     # the detection step names the frame it cannot read
-    footage = "calibration footage" if what == "calibration" else f"trial {what!r}"
-    for cam, typical in noisier_cameras(noise).items():
-        said.append(f"camera {cam!r}: its images are noisier than the other cameras' (image noise "
-                    f"{noise[cam]:.2f} grey levels against {typical:.2f}, {noise[cam] / typical:.1f}x, in the "
-                    f"first frames of its {footage}): it detects less precisely and weighs less in the "
+    noise: dict = {}
+    found: dict = {}            # camera -> [(footage, its noise, the others' median)]
+    for what, multi in footage.items():
+        noise[what] = {}
+        for cam in multi.names:
+            src = multi[cam]
+            n = min(NOISE_FRAMES, len(src))
+            try:
+                noise[what][cam] = float(np.median([image_noise(img) for img in src.frames(0, n)])) if n \
+                    else float("nan")
+            except FrameSourceError:
+                noise[what][cam] = float("nan")     # the detection step names the frame it cannot read
+        for cam, typical in noisier_cameras(noise[what]).items():
+            found.setdefault(cam, []).append((what, noise[what][cam], typical))
+    for cam, where in found.items():
+        parts = [f"{'its calibration footage' if what == 'calibration' else f'trial {what!r}'}: "
+                 f"{value:.2f} grey levels against {typical:.2f}, {value / typical:.1f}x"
+                 for what, value, typical in where]
+        said.append(f"camera {cam!r}: its images are noisier than the other cameras' (image noise in the "
+                    f"first frames of {'; '.join(parts)}): it detects less precisely and weighs less in the "
                     "triangulation. Check its gain and exposure (light), focus and compression")
     return noise
 

@@ -152,8 +152,10 @@ def test_a_camera_with_noisy_images_is_named(tmp_path):
         for i in range(6):
             img = np.clip(scene + rng.normal(scale=sigma, size=scene.shape), 0, 255).astype(np.uint8)
             cv2.imwrite(str(tmp_path / "s" / "calibration" / cam / f"{i:06d}.png"), np.dstack([img] * 3))
-    with pytest.warns(UserWarning, match=r"camera 'cam_2': its images are noisier .* against 1\.\d+, [45]\.\dx"):
+    with pytest.warns(UserWarning, match=r"camera 'cam_2': its images are noisier .* its calibration footage: "
+                      r"\d\.\d\d grey levels against 1\.\d+, [45]\.\dx\)"):
         found = preflight(s, ["walking"], calibrate=True)
-    assert found.image_noise["cam_2"] == pytest.approx(8.0, rel=0.15)
-    assert found.image_noise["cam_0"] == pytest.approx(1.5, rel=0.25)
+    assert found.image_noise["calibration"]["cam_2"] == pytest.approx(8.0, rel=0.15)
+    assert found.image_noise["calibration"]["cam_0"] == pytest.approx(1.5, rel=0.25)
+    assert found.image_noise["walking"]["cam_2"] < 1.0          # the trial's flat frames: no noise
     assert len(found.warnings) == 1

@@ -103,6 +103,12 @@ def _moved(frames, _s):
     return [cv2.warpAffine(f, M, (f.shape[1], f.shape[0]), borderMode=cv2.BORDER_REPLICATE) for f in frames]
 
 
+def _noisy(frames, _s):
+    """A noisy sensor (high gain): 10 grey levels of Gaussian noise on every frame."""
+    rng = np.random.default_rng(5)
+    return [np.clip(f + rng.normal(scale=10.0, size=f.shape), 0, 255).astype(np.uint8) for f in frames]
+
+
 def _short(frames, _s):
     return frames[:-5]
 
@@ -299,6 +305,10 @@ FAULTS = [
     Fault("trial-camera-moved", _reencode("trials/walking/cam_02.mp4", _moved), ("run", "{s}", *LOUD), 0,
           ("camera 'cam_02': its views disagree with the other cameras'", "x its calibration"),
           rewrites=("walking/", "camera_layout.png"), check=_flagged("walking", cam_02="high reprojection RMS")),
+    Fault("trial-camera-noisy", _reencode("trials/walking/cam_02.mp4", _noisy), ("run", "{s}", *LOUD), 0,
+          ("camera 'cam_02': its images are noisier than the other cameras'", "trial 'walking': ",
+           "Check its gain and exposure"),
+          rewrites=("walking/", "camera_layout.png")),
     Fault("trial-static-camera-blank", _reencode("trials/static/cam_00.mp4", _blank), ("run", "{s}", *RUN), 2,
           ("static trial 'static'", "lacks", "detected by cam_02 only",
            "the likely cause: camera 'cam_00' (no detections in this trial)"),
