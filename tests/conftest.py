@@ -99,6 +99,17 @@ def processed_session(aruco_run) -> Path:
     return folder
 
 
+def pytest_configure(config):
+    """Compile the numba kernels once, in the controller, before any pytest-xdist worker
+    starts (:func:`capture.kernels.prepare_kernels`; a no-op when they are cached): otherwise,
+    after an install, both workers and the first command-line runs compile them side by side."""
+    if hasattr(config, "workerinput"):        # an xdist worker: its controller has done it
+        return
+    from capture.kernels import prepare_kernels
+
+    prepare_kernels()
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(items):
     """Mark ``slow`` every test that needs a rendered session; put each test in the
