@@ -285,11 +285,16 @@ class ImageFolderSource(FrameSource):
             yield img
 
     def fingerprint(self) -> dict:
+        """Path, frame count, total size and latest modification time, and a hash of every
+        file's name, size and modification time: a frame replaced by one of another size or
+        time (an older copy kept with ``cp -p``, a re-export) changes it, as do two frames
+        swapped."""
         stats = [f.stat() for f in self.files]
         return {"kind": "images", "path": str(self.path.resolve()), "n_frames": len(self.files),
                 "size": int(sum(s.st_size for s in stats)),
                 "mtime_ns": int(max(s.st_mtime_ns for s in stats)),
-                "names_hash": _hash_names([f.name for f in self.files])}
+                "files_hash": _hash_names([f"{f.name}\t{s.st_size}\t{s.st_mtime_ns}"
+                                           for f, s in zip(self.files, stats)])}
 
 
 _NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")

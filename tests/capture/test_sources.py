@@ -70,6 +70,28 @@ def test_image_folder_natural_order(tmp_path):
     assert isinstance(open_source(tmp_path / "cam_b"), ImageFolderSource)
 
 
+def test_image_folder_fingerprint_sees_a_frame_replaced_or_swapped(tmp_path):
+    import os
+
+    folder = _folder(tmp_path / "cam_b", 6)
+    a, b = folder / "frame_2.png", folder / "frame_3.png"
+    for k, f in enumerate(sorted(folder.iterdir())):                  # distinct times, 1 s apart
+        os.utime(f, ns=(1_700_000_000 * 10**9 + k * 10**9,) * 2)
+    before = ImageFolderSource(folder).fingerprint()
+    assert ImageFolderSource(folder).fingerprint() == before                  # stable
+    sa, sb = a.stat(), b.stat()
+    # two frames swapped, each keeping the other's modification time: same total size, same
+    # latest time, same names
+    data_a, data_b = a.read_bytes(), b.read_bytes()
+    a.write_bytes(data_b)
+    b.write_bytes(data_a)
+    os.utime(a, ns=(sb.st_atime_ns, sb.st_mtime_ns))
+    os.utime(b, ns=(sa.st_atime_ns, sa.st_mtime_ns))
+    after = ImageFolderSource(folder).fingerprint()
+    assert (after["size"], after["mtime_ns"], after["n_frames"]) == (before["size"], before["mtime_ns"], 6)
+    assert after != before
+
+
 @given(st.lists(st.integers(0, 10_000), min_size=1, max_size=20, unique=True))
 def test_natural_sort_orders_numbers_numerically(nums):
     names = [f"cam_{n}.png" for n in nums]
