@@ -5,7 +5,7 @@
    the difference detectMarkers(SUBPIX) - detectMarkers(NONE) and as the bare cornerSubPix
    calls with OpenCV's window rule (what the SUBPIX step runs).
 2. Whole trial: a rendered 4-camera trial (MJPG videos, 1280x720, 12 moving tags) detected by
-   capture.detect_trial.detect_trial against bare decoding + ArucoDetector.detectMarkers on the
+   capture.trial_detection.detect_trial against bare decoding + ArucoDetector.detectMarkers on the
    same frames, one OpenCV thread each; then the pipeline with 2 worker processes against 1.
 
 Run:  python -m benchmarks.detection [--frames 240] [--refine-only] [--compare REV]
@@ -27,10 +27,10 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
-from capture.detect_trial import TrackingSettings, detect_trial
 from capture.detection import default_parameters
 from capture.edges import refine_tag_corners
 from capture.sources import MultiCameraSource
+from capture.trial_detection import TrackingSettings, detect_trial
 from synthetic_images.exact import homography_to, random_tag_corners, render_tags, tag_bits
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)

@@ -358,7 +358,7 @@ def _offsets_rows(session, truth):
     """The board's offsets (calibration.json) and the walking trial's (its markers, with the
     calibrated rig) against the true ones, ms."""
     from calibration.rig import CameraRig
-    from capture.detect_trial import detect_trial
+    from capture.trial_detection import detect_trial
 
     cal = json.loads((session.output / "calibration.json").read_text())
     t = cal["time_offsets"]

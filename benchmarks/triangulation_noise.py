@@ -162,7 +162,7 @@ def rendered(folder: Path) -> None:
 
     from calibration.rig_calibration import calibrate_rig
     from capture.app.session import load_session
-    from capture.detect_trial import detect_trial
+    from capture.trial_detection import detect_trial
     from synthetic_images.truth import read_markers, read_projections
 
     session = load_session(folder)

@@ -16,7 +16,7 @@ _EXPORTS = {
     "capture.edges": ["refine_tag_corners", "EdgeRefineSettings"],
     "capture.colour": ["detect_colour_markers", "learn_colour_range", "ColourRange", "ColourMarkers",
                        "DEFAULT_COLOURS"],
-    "capture.detect_trial": ["detect_trial", "TrialDetections", "TrackingSettings",
+    "capture.trial_detection": ["detect_trial", "TrialDetections", "TrackingSettings",
                              "TrialDetectionSettings"],
     "capture.triangulation": ["triangulate", "Triangulation"],
     "capture.trajectories": ["MarkerTrajectories", "PointQuantity", "C3DExtras",

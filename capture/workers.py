@@ -11,7 +11,7 @@ involved.
 
 :func:`run_pooled` runs tasks on a pool kept for the rest of the process (one per worker
 count and initializer), so that workers stay warm between calls: trial detection
-(:func:`capture.detect_trial.detect_trial`) starts each worker once, with OpenCV on one thread
+(:func:`capture.trial_detection.detect_trial`) starts each worker once, with OpenCV on one thread
 and the compiled edge-fit kernel loaded.
 
 The lifeline. The write end of a worker's task pipe is held by the main process alone: it is

@@ -167,7 +167,7 @@ def test_the_check_catches_an_upward_import(tmp_path):
     finally:
         ROOT = saved
     assert "capture.detection" in found and "capture.triangulation" in found
-    assert "capture.detection" in [name for name, _ in imports(ROOT / "capture" / "detect_trial.py")]
+    assert "capture.detection" in [name for name, _ in imports(ROOT / "capture" / "trial_detection.py")]
 
 
 def test_every_module_is_in_the_architecture_page():

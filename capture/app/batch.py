@@ -10,10 +10,10 @@ check ──► calibrate ──► detect (trial, camera, chunk) ... ──► 
 
 * ``check`` (one task): a worker loads the session, checks that it can write ``output/`` and
   that every video opens, and plans the detection chunks of each trial
-  (:func:`capture.detect_trial.detection_chunks`, which depends on the trial only).
+  (:func:`capture.trial_detection.detection_chunks`, which depends on the trial only).
 * ``calibrate`` (one task): :func:`capture.app.calibrate.session_rig`.
 * ``detect`` (per trial, camera and chunk of at most
-  :data:`capture.detect_trial.CHUNK_FRAMES` frames): :func:`capture.detect_trial.detect_chunk`
+  :data:`capture.trial_detection.CHUNK_FRAMES` frames): :func:`capture.trial_detection.detect_chunk`
   writes the chunk into the trial's detection cache (atomically), so one long trial spreads
   over the workers, and a chunk is the unit of retry and of resumption.
 * ``track`` (per trial): :func:`capture.app.track.track_trial`, which finds every chunk in the
@@ -22,7 +22,7 @@ check ──► calibrate ──► detect (trial, camera, chunk) ... ──► 
 * ``report`` (one task): ``last_run.json``, the camera layout, ``report.html``.
 
 A session of ``T`` trials (one static) and ``C`` cameras, trials of at most
-:data:`~capture.detect_trial.CHUNK_FRAMES` frames, is ``1 + 1 + T·C + T + 1 + (T-1) + 1`` tasks.
+:data:`~capture.trial_detection.CHUNK_FRAMES` frames, is ``1 + 1 + T·C + T + 1 + (T-1) + 1`` tasks.
 
 Large values (a rig, a trial's trajectories, a calibrated model) stay on the workers and go
 from the task that made them to the tasks that need them; the detections go through the

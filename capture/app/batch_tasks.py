@@ -4,7 +4,7 @@ piece of one session each, run by Dask workers.
 Every task is a plain function of small arguments (a :class:`SessionRef` naming the session
 folder and the options) and of the results of the tasks it depends on. It loads the session on
 the worker that runs it, calls the same step function as :func:`capture.app.pipeline.run_session`
-(:func:`capture.app.calibrate.session_rig`, :func:`capture.detect_trial.detect_chunk`,
+(:func:`capture.app.calibrate.session_rig`, :func:`capture.trial_detection.detect_chunk`,
 :func:`capture.app.track.track_trial`, :func:`capture.app.joint_kinematics.calibrate_model`,
 :func:`capture.app.joint_kinematics.trial_kinematics`, the report), and returns a
 :class:`TaskResult`: the step's value (a rig, a trial's trajectories, a calibrated model; it stays
@@ -274,8 +274,8 @@ def check_step(session, cache, *, only: str | None):
     """What the graph of the session needs, checked on a worker: the folders can be read and
     ``output/`` written, every video to track exists and opens; returns the trials to track with
     their cameras and detection chunks, and the trials to compute kinematics of."""
-    from capture.detect_trial import detection_chunks
     from capture.sources import MultiCameraSource
+    from capture.trial_detection import detection_chunks
 
     out = session.output
     try:
@@ -313,7 +313,7 @@ def detect_step(session, cache, plan, rig, *, trial, camera, chunk, force):
     """One chunk of one camera into the trial's detection cache, unless the trial's track step
     is up to date (then ``markerlab run`` would not detect either)."""
     from capture.app.track import detection_arguments, track_inputs
-    from capture.detect_trial import detect_chunk
+    from capture.trial_detection import detect_chunk
 
     if not force and cache.fresh(f"track/{trial}", track_inputs(session, trial)):
         return _WithInfo(None, {"frames": 0, "up_to_date": True})

@@ -10,7 +10,7 @@ atomically: temporary file + rename):
    lab metres, ``[metadata] units = "m"``), ``calibration.json`` (errors per camera),
    ``camera_layout.png``, ``calibration_errors.png``.
 2. **track** (:func:`track_trial`), per trial: marker detection in every frame of every
-   camera (:func:`capture.detect_trial.detect_trial`, cached in
+   camera (:func:`capture.trial_detection.detect_trial`, cached in
    ``<trial>/detections/``), triangulation (:func:`capture.triangulation.triangulate`),
    gap filling (cubic spline for short gaps, rigid-body fill inside each tag and cluster),
    zero-lag low-pass (:func:`capture.filtering.lowpass`) -> ``<trial>/markers.c3d``,
@@ -39,7 +39,7 @@ Each finished step is recorded in ``output/steps.json`` with a fingerprint of it
 list of files it wrote. A rerun skips a step whose fingerprint is unchanged and whose
 outputs all still exist; anything else runs again, and so do the steps downstream of it
 (their fingerprints include their inputs' files). Detection is additionally cached per
-camera by :mod:`capture.detect_trial`.
+camera by :mod:`capture.trial_detection`.
 
 Units and conventions: lab metres inside (docs/conventions.md), millimetres in C3D/TRC,
 degrees in angle files and reports; NaN = missing.

@@ -1,7 +1,7 @@
 """Step 2, track: one trial's markers, detected, triangulated, gap-filled and filtered.
 
 :func:`track_trial` runs marker detection in every frame of every camera
-(:func:`capture.detect_trial.detect_trial`, cached in ``<trial>/detections/``), triangulation
+(:func:`capture.trial_detection.detect_trial`, cached in ``<trial>/detections/``), triangulation
 (:func:`capture.triangulation.triangulate`), gap filling (cubic spline for short gaps,
 rigid-body fill inside each tag and cluster) and a zero-lag low-pass
 (:func:`capture.filtering.lowpass`) -> ``<trial>/markers.c3d``, ``.trc`` (millimetres),
@@ -102,13 +102,13 @@ def track_inputs(session, trial: str, calibration_file=None) -> dict:
 
 
 def detection_arguments(session, trial: str, rig) -> dict:
-    """The arguments of :func:`capture.detect_trial.detect_trial` for `trial`: its sources,
+    """The arguments of :func:`capture.trial_detection.detect_trial` for `trial`: its sources,
     the tags and colours worn in it, the dictionary, the cameras (for the edge fit) and the
     cache folder. The sources are checked as the run's preflight checks them. The static
     trial, short and the one that must show every landmark, is also searched at
     :data:`STATIC_SEARCH_UPSAMPLE` times its resolution for tags too small to decode.
     :func:`track_trial` and the batch graph's detection chunks
-    (:func:`capture.detect_trial.detect_chunk`) both use them, so they share one cache."""
+    (:func:`capture.trial_detection.detect_chunk`) both use them, so they share one cache."""
     from capture.app.preflight import trial_source
 
     sources = trial_source(session, trial, common_frames=session.processing.common_frames)
@@ -160,8 +160,8 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
                              calibration_file=calibration_file)
     from capture.app.camera_checks import check_cameras
     from capture.app.synchronisation import synchronise_trial
-    from capture.detect_trial import detect_trial
     from capture.kernels import prepare_kernels
+    from capture.trial_detection import detect_trial
 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)

@@ -134,7 +134,7 @@ def _tags(session, trial: str, rig, calibration_file, *, progress: bool, force: 
     session's are (:func:`capture.app.synchronisation.synchronise_trial`)."""
     from capture.app.marker_processing import residual_m, triangulate_frames
     from capture.app.synchronisation import synchronise_trial
-    from capture.detect_trial import detect_trial
+    from capture.trial_detection import detect_trial
 
     tags = session.worn(session.marker_set, trial)
     if not tags:

@@ -193,7 +193,7 @@ def noisy_camera_session(tmp_path_factory):
 
     from calibration.rig_calibration import calibrate_rig
     from capture.app.session import load_session
-    from capture.detect_trial import detect_trial
+    from capture.trial_detection import detect_trial
     from synthetic_images.session import make_session
     from synthetic_images.truth import read_markers, read_projections
 

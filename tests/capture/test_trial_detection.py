@@ -6,14 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
-import capture.detect_trial as dt
-from capture.detect_trial import (
+import capture.trial_detection as dt
+from capture.sources import MultiCameraSource
+from capture.trial_detection import (
     CameraDetections,
     TrackingSettings,
     TrialDetectionSettings,
     detect_trial,
 )
-from capture.sources import MultiCameraSource
 from kinematics.validation import MarkerlabError
 from synthetic_images.exact import (
     homography_to,
@@ -254,7 +254,7 @@ def test_script_without_main_guard_runs_workers(trial, tmp_path):
     out = tmp_path / "two.npy"
     script.write_text(
         "import numpy as np\n"
-        "from capture.detect_trial import detect_trial\n"
+        "from capture.trial_detection import detect_trial\n"
         f"res = detect_trial({{'a': {str(root / 'a')!r}, 'b': {str(root / 'b')!r}}}, {MARKERS!r},\n"
         "                   n_workers=2, chunk_frames=12, progress=False)\n"
         f"np.save({str(out)!r}, res.observations)\n")
@@ -309,3 +309,15 @@ def test_small_tags_are_tracked_upsampled(small_trial, tmp_path, monkeypatch):
     assert seen_up.all() and seen_plain.sum() <= 370
     err = up - want
     assert np.abs(err).max() < 0.8 and np.sqrt((err ** 2).sum(-1).mean()) < 0.25     # px
+
+
+def test_the_public_detect_trial_is_the_function_whatever_was_imported_first():
+    # the module is capture.trial_detection, so importing it never shadows capture.detect_trial
+    import subprocess
+    import sys
+
+    code = ("import capture.trial_detection, capture.triangulation\n"
+            "from capture import detect_trial, triangulate\n"
+            "assert callable(detect_trial) and callable(triangulate), (detect_trial, triangulate)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
