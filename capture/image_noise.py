@@ -62,8 +62,11 @@ def image_noise(image: np.ndarray) -> float:
         raise ValueError(f"Expected a grey or BGR image of at least 3 x 3 pixels, got shape {np.shape(image)}.")
     g = img.astype(np.float32)
     response = np.abs(cv2.filter2D(g, -1, _LAPLACIAN_DIFFERENCE)[1:-1, 1:-1])
-    gradient = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))[1:-1, 1:-1]
-    smooth = gradient <= np.quantile(gradient, 1.0 - _EDGE_SHARE)
+    gradient = cv2.magnitude(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))[1:-1, 1:-1]
+    # the edge threshold from every 4th pixel of every 4th row (the quantile of 1/16 of the
+    # pixels: 57,600 of a 1280 x 720 image), the mean over all the smooth pixels
+    sample = gradient[::4, ::4] if min(gradient.shape) >= 64 else gradient
+    smooth = gradient <= np.quantile(sample, 1.0 - _EDGE_SHARE)
     return float(np.sqrt(np.pi / 2) * response[smooth].mean() / 6.0)
 
 
