@@ -26,6 +26,7 @@ __all__ = [
     "PipelineError",
     "STEPS_FILE",
     "StepCache",
+    "calibration_path",
     "file_fingerprint",
     "markerlab_version",
     "write_json",
@@ -81,6 +82,11 @@ def _read_json(path: Path) -> dict:
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+
+
+def calibration_path(session, calibration_file=None) -> Path:
+    """The calibration a trial is tracked with: `calibration_file`, else ``output/calibration.toml``."""
+    return session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
 
 
 def file_fingerprint(path) -> object:

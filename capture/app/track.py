@@ -38,7 +38,13 @@ from capture.app.marker_processing import read_tracked as _read_tracked
 from capture.app.marker_processing import residual_m as _residual_m
 from capture.app.marker_processing import tag_groups as _tag_groups
 from capture.app.marker_processing import triangulate_frames as _triangulate_frames
-from capture.app.steps import PipelineError, StepCache, _update_summary, file_fingerprint
+from capture.app.steps import (
+    PipelineError,
+    StepCache,
+    _update_summary,
+    calibration_path,
+    file_fingerprint,
+)
 from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 
@@ -94,7 +100,7 @@ def track_inputs(session, trial: str, calibration_file=None) -> dict:
         The calibration the trial is tracked with (default ``output/calibration.toml``).
     """
     sources = session.trial_sources(trial)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    calib_file = calibration_path(session, calibration_file)
     return {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
             "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
             "processing": session.processing_spec,
@@ -166,7 +172,7 @@ def track_trial(session, trial: str, rig, *, progress: bool = True, force: bool 
     out = session.output / trial
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or StepCache(session.output)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
+    calib_file = calibration_path(session, calibration_file)
     inputs = track_inputs(session, trial, calibration_file)
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):

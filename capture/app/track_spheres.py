@@ -39,7 +39,13 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.app.steps import PipelineError, StepCache, _update_summary, file_fingerprint
+from capture.app.steps import (
+    PipelineError,
+    StepCache,
+    _update_summary,
+    calibration_path,
+    file_fingerprint,
+)
 from capture.app.text import fmt_number
 from capture.trajectories import MarkerTrajectories, atomic_write
 from kinematics.validation import MarkerlabError
@@ -231,10 +237,9 @@ def _view_errors(rig, tables, tracks, rows: np.ndarray) -> np.ndarray:
     return err
 
 
-def _track_inputs(session, trial: str, static: bool, labeller_file: Path, calibration_file) -> dict:
+def _track_inputs(session, trial: str, static: bool, labeller_file: Path, calib_file: Path) -> dict:
     """What the track step of a sphere trial depends on, for its cache record."""
     sources = session.trial_sources(trial)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     inputs = {"videos": {c: file_fingerprint(p) for c, p in sources.items()},
               "calibration": file_fingerprint(calib_file), "markers": session.marker_spec,
               "processing": session.processing_spec, "model": session.model_file,
@@ -370,7 +375,8 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     cache = cache or StepCache(session.output)
     static = trial == session.static_trial
     labeller_file = session.output / LABELLER_FILE
-    inputs = _track_inputs(session, trial, static, labeller_file, calibration_file)
+    calib_file = calibration_path(session, calibration_file)
+    inputs = _track_inputs(session, trial, static, labeller_file, calib_file)
     files = [out / "markers.c3d", out / "markers.trc", out / "markers.csv", out / "summary.json"]
     key = f"track/{trial}"
     if not force and cache.fresh(key, inputs):
@@ -381,7 +387,6 @@ def track_spheres(session, trial: str, rig, *, progress: bool = True, force: boo
     proc = session.processing
     model = _model(session)
     tables, tracks = _trial_tracks(session, trial, rig, t0, progress=progress, force=force)
-    calib_file = session.output / "calibration.toml" if calibration_file is None else Path(calibration_file)
     warning = out_of_step_warning(session, trial, rig.names, calib_file)
     if warning:
         warnings.warn(warning, stacklevel=2)
