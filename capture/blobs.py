@@ -675,7 +675,7 @@ def detect_trial_blobs(sources, groups: Sequence[str] | Mapping[str, ColourRange
     import os
     from pathlib import Path
 
-    from capture.sources import MultiCameraSource
+    from capture.sources import MultiCameraSource, camera_model
     from capture.workers import run_pooled
     from kinematics.files import atomic_write
 
@@ -684,18 +684,10 @@ def detect_trial_blobs(sources, groups: Sequence[str] | Mapping[str, ColourRange
     n = len(multi)
     names = multi.names
 
-    def camera_of(name):
-        if cameras is None:
-            return None
-        try:
-            return cameras[name]
-        except (KeyError, IndexError, TypeError):
-            raise BlobError(f"No camera model for camera {name!r} in `cameras`.") from None
-
     tasks, meta, tables = [], {}, {}
     cache = Path(out) / "detections" if out is not None else None
     for name in names:
-        cam = camera_of(name)
+        cam = camera_model(cameras, name, BlobError)
         meta[name] = _blob_meta(multi[name], multi.offsets[name], n, cam, ranges, options)
         path = cache / f"{name}.blobs.npz" if cache is not None else None
         if path is not None and path.is_file() and not force:

@@ -42,6 +42,7 @@ __all__ = [
     "VideoSource",
     "ImageFolderSource",
     "MultiCameraSource",
+    "camera_model",
     "open_source",
     "natural_sort_key",
     "video_problem",
@@ -352,6 +353,17 @@ def _index_of(source: ImageFolderSource, name: str) -> int:
 
 def _hash_names(names: Sequence[str]) -> str:
     return hashlib.sha1("\n".join(names).encode()).hexdigest()[:16]
+
+
+def camera_model(cameras, name: str, error: type[Exception] = FrameSourceError):
+    """The model of camera `name` in `cameras` (a CameraRig or a mapping name -> Camera); None
+    without `cameras`; `error` naming the camera when `cameras` has no model of it."""
+    if cameras is None:
+        return None
+    try:
+        return cameras[name]
+    except (KeyError, IndexError, TypeError):
+        raise error(f"No camera model for camera {name!r} in `cameras`.") from None
 
 
 def open_source(path, camera: str | None = None) -> FrameSource:

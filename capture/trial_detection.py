@@ -59,7 +59,7 @@ from capture.detection import (
     to_grey,
 )
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
-from capture.sources import FrameSource, MultiCameraSource
+from capture.sources import FrameSource, MultiCameraSource, camera_model
 from capture.workers import WorkersStopped, report_progress, run_pooled
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
@@ -796,7 +796,7 @@ def _plan(sources, marker_set, labels, out, colours, cameras,
     n_workers = settings.n_workers
     n_workers = (os.cpu_count() or 1) if n_workers is None else max(1, int(n_workers))
     detect_tags = len(marker_set) > 0          # a colour-only marker set skips tag detection
-    detectors = {name: _detector(settings, _camera_model(cameras, name)) for name in names}
+    detectors = {name: _detector(settings, camera_model(cameras, name, TrialDetectionError)) for name in names}
     metas = {name: _cache_meta(multi, name, detectors[name] if detect_tags else None, colours,
                                settings) for name in names}
     return _TrialPlan(multi, names, n, list(labels), colours, settings, n_workers, detectors,
@@ -810,16 +810,6 @@ def _colour_ranges(colours) -> dict[str, ColourRange] | None:
         colours = {c: DEFAULT_COLOURS[c] if c in DEFAULT_COLOURS else _unknown_colour(c) for c in
                    ([colours] if isinstance(colours, str) else colours)}
     return colours
-
-
-def _camera_model(cameras, name: str):
-    """Camera `name`'s model in `cameras` (None without cameras)."""
-    if cameras is None:
-        return None
-    try:
-        return cameras[name]
-    except (KeyError, IndexError, TypeError):
-        raise TrialDetectionError(f"No camera model for camera {name!r} in `cameras`.") from None
 
 
 def _detector(settings: TrialDetectionSettings, camera) -> TagDetector:
