@@ -448,12 +448,10 @@ def rotation_dilution(reference, seen) -> np.ndarray:
     for k, w in enumerate(patterns):                    # a loop over patterns, not frames
         if w.sum() < 3:
             continue
-        j_seen = _rotation_information(ref[w])
-        ev = np.linalg.eigvalsh(j_seen)
-        if ev[0] <= _COLLINEAR_RATIO * max(ev[-1], np.finfo(float).tiny):
+        vals, vecs = np.linalg.eigh(_rotation_information(ref[w]))
+        if vals[0] <= _COLLINEAR_RATIO * max(vals[-1], np.finfo(float).tiny):
             continue
         # J_seen^-1/2 J_all J_seen^-1/2 is symmetric and has the eigenvalues of J_seen^-1 J_all
-        vals, vecs = np.linalg.eigh(j_seen)
         half = vecs @ np.diag(vals ** -0.5) @ vecs.T
         value[k] = np.sqrt(max(np.linalg.eigvalsh(half @ j_all @ half)[-1], 1.0))
     out = value[inverse.reshape(-1)]

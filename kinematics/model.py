@@ -490,9 +490,14 @@ def _technical_pose(reference: np.ndarray, observed: np.ndarray) -> np.ndarray:
     if reference.shape[0] == 3:
         return frames.segment_frame(observed[..., 0, :], observed[..., 1, :], observed[..., 2, :])
     T = frames.fit_pose(reference, observed)
-    weak = frames.rotation_dilution(reference, np.isfinite(observed).all(axis=-1)) > MAX_ROTATION_DILUTION
-    T[weak, :3, :] = np.nan
+    T[_diluted(reference, np.isfinite(observed).all(axis=-1)), :3, :] = np.nan
     return T
+
+
+def _diluted(reference: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """The frames (bool, ``seen.shape[:-1]``) in which 3 or more of the cluster's markers are seen
+    but fix its orientation over :data:`MAX_ROTATION_DILUTION` times less precisely than all."""
+    return (frames.rotation_dilution(reference, seen) > MAX_ROTATION_DILUTION) & (seen.sum(axis=-1) >= 3)
 
 
 def _plain(obj):
@@ -587,8 +592,7 @@ class CalibratedModel:
                 continue
             seen = np.stack([np.isfinite(np.asarray(markers[lb], float)).all(axis=-1) if lb in markers
                              else np.zeros(n, bool) for lb in labels], axis=1)
-            weak = frames.rotation_dilution(reference, seen) > MAX_ROTATION_DILUTION
-            out[name] = weak & (seen.sum(axis=1) >= 3)
+            out[name] = _diluted(reference, seen)
         return out
 
     def joint_angles(self, poses, *, degrees: bool = False) -> dict[str, np.ndarray]:
