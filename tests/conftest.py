@@ -65,14 +65,11 @@ def rig_session(tmp_path_factory) -> Path:
 def _markerlab_run(src: Path, factory, name: str):
     """``markerlab run --quiet`` in a subprocess (as a user runs it) on a copy of `src`:
     (folder, returncode, stdout, stderr)."""
-    import subprocess
-    import sys
+    from tests.capture.processes import markerlab
 
     folder = factory.mktemp(name) / "session"
     shutil.copytree(src, folder)
-    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", "run", str(folder), "--quiet"],
-                          capture_output=True, text=True, timeout=900)
-    return folder, proc.returncode, proc.stdout, proc.stderr
+    return (folder, *markerlab("run", folder, "--quiet", timeout=900))
 
 
 @pytest.fixture(scope="session")

@@ -22,6 +22,13 @@ linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="lists processes from /proc (Linux)")
 
 
+def markerlab(*args, timeout: float = 600):
+    """Run the console script in a subprocess; (returncode, stdout, stderr)."""
+    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
 def session_processes(sid: int) -> dict[int, str]:
     """{pid: command line} of the live processes of session `sid` (zombies, which have ended
     and wait to be reaped, are not listed)."""

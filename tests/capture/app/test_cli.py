@@ -9,8 +9,6 @@ import hashlib
 import json
 import re
 import shutil
-import subprocess
-import sys
 import tomllib
 
 import numpy as np
@@ -19,6 +17,7 @@ import pytest
 from capture.app.cli import main
 from capture.trajectories import MarkerTrajectories
 from kinematics.io import read_angles_csv, read_mot
+from tests.capture.processes import markerlab
 from tests.data import CLI_SESSION as SESSION
 
 CAMERAS = [f"cam_{k:02d}" for k in range(SESSION["cameras"])]
@@ -27,13 +26,6 @@ TRIAL_FILES = ["markers.c3d", "markers.trc", "markers.csv", "summary.json", "mar
 KINEMATICS_FILES = ["angles.mot", "angles.csv", "poses.npz", "angles.png"]
 SESSION_FILES = ["calibration.toml", "calibration.json", "camera_layout.png", "calibration_errors.png",
                  "model_calibration.toml", "report.html", "markerlab.log", "steps.json"]
-
-
-def markerlab(*args, timeout=600):
-    """Run the console script in a subprocess; (returncode, stdout, stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout)
-    return proc.returncode, proc.stdout, proc.stderr
 
 
 def assert_user_error(code, err, *words):

@@ -11,8 +11,6 @@ OpenSim (when installed).
 
 import json
 import shutil
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -20,6 +18,7 @@ import pytest
 
 from capture.app.demo import DEMO_SESSION
 from capture.trajectories import AXES, MarkerTrajectories
+from tests.capture.processes import markerlab
 
 
 @pytest.fixture(scope="module")
@@ -28,10 +27,9 @@ def demo(aruco_session, tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "demo"
     shutil.copytree(aruco_session, out / "session")
     (out / "demo.json").write_text(json.dumps(dict(DEMO_SESSION, markers="aruco")))  # reuse it
-    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", "demo", str(out), "--axes", "opensim"],
-                          capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, proc.stderr
-    return out, proc.stdout, proc.stderr
+    code, stdout, stderr = markerlab("demo", out, "--axes", "opensim", timeout=1800)
+    assert code == 0, stderr
+    return out, stdout, stderr
 
 
 def test_demo_says_where_everything_is(demo):

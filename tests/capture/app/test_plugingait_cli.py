@@ -13,8 +13,6 @@ tests/kinematics/test_plugingait_model.py, which checks the model itself).
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -27,6 +25,7 @@ from kinematics.io import read_angles_csv, read_mot
 from kinematics.registry import load_calibration
 from tests.capture.app.sessions import VALID
 from tests.capture.app.sessions import write_folder as _write
+from tests.capture.processes import markerlab
 from tests.data import shared_data
 from tests.kinematics._lower_limb_subject import subject as lower_limb_subject
 
@@ -137,11 +136,10 @@ def test_console_script_writes_the_angles(tmp_path):
     """The installed command in a subprocess, as users run it (exit 0, the files, one line of output)."""
     motion_c3d, static_c3d = _files("cadop")
     out = tmp_path / "cadop kinematics"
-    proc = subprocess.run([sys.executable, "-m", "capture.app.cli", "kinematics", str(motion_c3d), "--static",
-                           str(static_c3d), "--model", "plugingait", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("30 joint angles x 323 frames -> ")
+    code, stdout, stderr = markerlab("kinematics", motion_c3d, "--static", static_c3d, "--model", "plugingait",
+                                     "--out", out)
+    assert code == 0, stderr
+    assert stdout.startswith("30 joint angles x 323 frames -> ")
     for name in ("angles.mot", "angles.csv", "poses.npz", "angles.png", "summary.json", "model_calibration.toml"):
         assert (out / name).is_file(), name
 

@@ -121,6 +121,7 @@ def _hide_markers(folder, labels, radius_px=12, moved=None):
     """Paint a dark disc over each of `labels` in every static video (truth projections);
     `moved` ``{label: offset}`` paints that sphere again `offset` (3,) lab metres away."""
     from calibration.rig import CameraRig
+    from capture.sources import VideoSource
     from synthetic_images.truth import read_markers
 
     z = np.load(folder / "truth" / "static" / "projections.npz")
@@ -129,14 +130,7 @@ def _hide_markers(folder, labels, radius_px=12, moved=None):
     names, true = read_markers(folder / "truth" / "static" / "markers.csv")
     for k, cam in enumerate(z["cameras"]):
         path = folder / "trials" / "static" / f"{cam}.mp4"
-        cap = cv2.VideoCapture(str(path))
-        frames = []
-        while True:
-            ok, img = cap.read()
-            if not ok:
-                break
-            frames.append(img)
-        cap.release()
+        frames = list(VideoSource(path))
         h, w = frames[0].shape[:2]
         writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 50.0, (w, h))
         for f, img in enumerate(frames):
