@@ -78,6 +78,10 @@ ROUGH_RATIO = 3.0
 ALONG_JITTER = 0.7
 #: An estimated offset within this many standard errors of 0 is not corrected.
 SIGNIFICANT = 3.0
+#: Nor is one under this many frame intervals: 0.1 ms at 50 frames/s, which moves a marker at
+#: 1 m/s by 0.1 mm, while resampling loses each track's first and last sample and those beside
+#: its gaps. Precise tracks make even a few hundredths of a millisecond significant.
+MIN_CORRECTION_FRAMES = 0.005
 #: Fewest point correspondences for a pair of cameras to be timed against each other.
 MIN_CORRESPONDENCES = 200
 
@@ -183,10 +187,14 @@ class TimeOffsets:
     @property
     def correction_s(self) -> np.ndarray:
         """The offsets to correct with (n_cams,), seconds: 0 where not estimable, and where an
-        estimate is within :data:`SIGNIFICANT` standard errors of 0 (a camera in step stays as
-        recorded: resampling it would only lose a track's first or last sample)."""
+        estimate is within :data:`SIGNIFICANT` standard errors of 0 or under
+        :data:`MIN_CORRECTION_FRAMES` frame intervals (a camera in step stays as recorded:
+        resampling it would only lose a track's first or last sample). Given offsets are
+        corrected whatever their size."""
         se = np.where(np.isfinite(self.stderr_s), self.stderr_s, 0.0)
-        use = self.estimable & np.isfinite(self.offsets_s) & (np.abs(self.offsets_s) > SIGNIFICANT * se)
+        floor = 0.0 if self.method == "given" else MIN_CORRECTION_FRAMES / self.rate
+        use = (self.estimable & np.isfinite(self.offsets_s)
+               & (np.abs(self.offsets_s) > np.maximum(SIGNIFICANT * se, floor)))
         return np.where(use, self.offsets_s, 0.0)
 
     def offset(self, name: str) -> float:

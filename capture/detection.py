@@ -38,6 +38,7 @@ import numpy as np
 from calibration.boards import dictionary_name, get_dictionary
 from calibration.images import to_grey
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
+from capture.tag_pattern import PATTERN_BELOW, fit_tag_patterns, tag_pattern
 from kinematics.validation import MarkerlabError, check_shape
 
 __all__ = [
@@ -153,6 +154,18 @@ def parameters_fingerprint(p: cv2.aruco.DetectorParameters) -> dict:
 # detection
 # ---------------------------------------------------------------------------
 
+def _threshold(value, name: str, what: str, zero: str) -> float:
+    """`value` as a finite number >= 0, else a DetectionError naming `name`."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise DetectionError(f"Expected `{name}` to be {what} (a number, 0: {zero}), got "
+                             f"{value!r}.") from None
+    if not np.isfinite(number) or number < 0:
+        raise DetectionError(f"Expected `{name}` to be {what} >= 0 (0 {zero}), got {number}.")
+    return number
+
+
 @dataclass
 class TagDetector:
     """A reusable tag detector: OpenCV's ArucoDetector plus edge refinement.
@@ -182,6 +195,11 @@ class TagDetector:
         the image resized by this factor (bicubic), for tags too small to decode at their own
         size (a 60 mm tag seen edge-on from 4 m: 12 x 25 px); 1 never does. It costs the
         factor squared in pixels, so it suits short trials (the static one).
+    pattern_below : float
+        With ``refine="edges"`` and the tags' ids known (:meth:`refine_corners`), tags under
+        this many pixels per module are then fitted as a whole decoded pattern
+        (:func:`capture.tag_pattern.fit_tag_patterns`), which removes the bias that the code
+        behind the border gives the edge fit of small tags; 0 never does.
     """
 
     dictionary: object = "DICT_6X6_250"
@@ -192,18 +210,15 @@ class TagDetector:
     edge_settings: EdgeRefineSettings = field(default_factory=lambda: DEFAULT_SETTINGS)
     upsample_below: float = UPSAMPLE_BELOW
     search_upsample: int = 1
+    pattern_below: float = PATTERN_BELOW
 
     def __post_init__(self):
         if self.refine not in REFINE_METHODS:
             raise DetectionError(f"Expected `refine` to be one of {REFINE_METHODS}, got {self.refine!r}.")
-        try:
-            self.upsample_below = float(self.upsample_below)
-        except (TypeError, ValueError):
-            raise DetectionError(f"Expected `upsample_below` to be a tag side in pixels (a number, "
-                                 f"0 to never upsample), got {self.upsample_below!r}.") from None
-        if not np.isfinite(self.upsample_below) or self.upsample_below < 0:
-            raise DetectionError(f"Expected `upsample_below` to be a tag side in pixels >= 0 "
-                                 f"(0 never upsamples), got {self.upsample_below}.")
+        self.upsample_below = _threshold(self.upsample_below, "upsample_below",
+                                         "a tag side in pixels", "never upsamples")
+        self.pattern_below = _threshold(self.pattern_below, "pattern_below", "pixels per module",
+                                        "never fits the pattern")
         if not isinstance(self.search_upsample, (int, np.integer)) or not 1 <= self.search_upsample <= 4:
             raise DetectionError(f"Expected `search_upsample` to be a whole factor 1..4 (1: never), "
                                  f"got {self.search_upsample!r}.")
@@ -233,6 +248,8 @@ class TagDetector:
             "upsample": [UPSAMPLE_FACTOR, "cubic"],
             # only when used, so that the caches of other detections stay valid
             **({"search_upsample": int(self.search_upsample)} if self.search_upsample > 1 else {}),
+            **({"pattern_below": float(self.pattern_below), "pattern_fit": 1}
+               if self.refine == "edges" and self.pattern_below > 0 else {}),
         }
 
     def detect_raw(self, grey: np.ndarray, offset=(0, 0)):
@@ -261,13 +278,27 @@ class TagDetector:
         return (np.concatenate([ids, up_ids[new]]),
                 np.concatenate([corners, _from_scaled(up_c[new], s, (0, 0))]))
 
-    def refine_corners(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
-        """Apply the edge refinement (when ``refine="edges"``) to corners (K, 4, 2)."""
+    def refine_corners(self, grey: np.ndarray, corners: np.ndarray, ids=None) -> np.ndarray:
+        """Apply the edge refinement (when ``refine="edges"``) to corners (K, 4, 2); given the
+        tags' `ids` (K,), tags under ``pattern_below`` pixels per module are then fitted as
+        their whole pattern."""
         if self.refine != "edges" or len(corners) == 0:
             return corners
         border = int(self._parameters.markerBorderBits)
-        return refine_tag_corners(grey, corners, self.marker_size, border_bits=border,
-                                  camera=self.camera, settings=self.edge_settings)
+        corners = refine_tag_corners(grey, corners, self.marker_size, border_bits=border,
+                                     camera=self.camera, settings=self.edge_settings)
+        if ids is None or self.pattern_below <= 0:
+            return corners
+        n = self.marker_size + 2 * border
+        module = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=-1).min(-1) / n
+        small = np.flatnonzero(module < self.pattern_below)
+        if len(small) == 0:
+            return corners
+        bits = tag_pattern(self._dictionary, np.asarray(ids)[small], border)
+        fitted, _ = fit_tag_patterns(grey, corners[small], bits)
+        corners = corners.copy()
+        corners[small] = fitted
+        return corners
 
     def detect(self, image, regions: Sequence[Sequence[int]] | None = None,
                tag_sizes: Sequence[float] | None = None) -> ArucoDetections:
@@ -288,7 +319,7 @@ class TagDetector:
             ids, corners = self.detect_raw_full(grey)
         else:
             ids, corners = self.detect_raw_regions(grey, regions, tag_sizes=tag_sizes)
-        corners = self.refine_corners(grey, corners)
+        corners = self.refine_corners(grey, corners, ids)
         order = np.argsort(ids, kind="stable")
         return ArucoDetections(ids[order], corners[order])
 
@@ -403,6 +434,7 @@ class DetectorSpec:
     camera: object
     upsample_below: float = UPSAMPLE_BELOW
     search_upsample: int = 1
+    pattern_below: float = PATTERN_BELOW
 
     @classmethod
     def of(cls, det: TagDetector) -> DetectorSpec:
@@ -411,7 +443,8 @@ class DetectorSpec:
         dic = name if not name.startswith("custom_") else (int(d.markerSize), int(d.maxCorrectionBits),
                                                           np.asarray(d.bytesList).copy())
         return cls(dic, det.inverted, det.refine, parameters_fingerprint(det._parameters),
-                   asdict(det.edge_settings), det.camera, det.upsample_below, det.search_upsample)
+                   asdict(det.edge_settings), det.camera, det.upsample_below, det.search_upsample,
+                   det.pattern_below)
 
     def build(self) -> TagDetector:
         if isinstance(self.dictionary, tuple):
@@ -427,7 +460,8 @@ class DetectorSpec:
                 pass
         return TagDetector(d, inverted=self.inverted, refine=self.refine, parameters=p,
                            camera=self.camera, edge_settings=EdgeRefineSettings(**self.edge_settings),
-                           upsample_below=self.upsample_below, search_upsample=self.search_upsample)
+                           upsample_below=self.upsample_below, search_upsample=self.search_upsample,
+                           pattern_below=self.pattern_below)
 
 
 @functools.lru_cache(maxsize=16)

@@ -589,8 +589,8 @@ def _undistort_point_source(lens, u, v, x, y):
     return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
 
 
-def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
-    """Refined corners (K, 4, 2) and which tags failed (K,), for the settings record `settings`
+def _kernel_source(grey, corners, n_modules, settings, lens, px_passes, out, failed):
+    """Refined corners into `out` (K, 4, 2) and which tags failed into `failed` (K,), for the settings record `settings`
     (see _KERNEL_RECORD). Passes from `px_passes` on fit the lines in the normalised
     undistorted coordinates of the polynomial lens `lens` (see _undistort_point_source) and
     map the corners back through it; without a lens, `px_passes` is at least the number of
@@ -618,10 +618,10 @@ def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
     tolerance = ks.tolerance_px
     K = corners.shape[0]
     H, W = grey.shape
+    out[:] = corners
+    failed[:] = True
     if H < 2 or W < 2:
-        return corners.copy(), np.ones(corners.shape[0], np.bool_)
-    out = corners.copy()
-    failed = np.ones(K, np.bool_)
+        return
     xs = np.empty(n_along_max)
     ys = np.empty(n_along_max)
     ok = np.empty(n_along_max, np.bool_)
@@ -764,7 +764,6 @@ def _kernel_source(grey, corners, n_modules, settings, lens, px_passes):
             for i in range(4):
                 out[k, i, 0] = cur[i, 0]
                 out[k, i, 1] = cur[i, 1]
-    return out, failed
 
 
 if _numba is not None:  # pragma: no branch
@@ -810,9 +809,12 @@ def _refine_compiled(grey, corners, n_modules, s: EdgeRefineSettings, lens=None)
     pixels, the others in the lens's undistorted coordinates (as the array code)."""
     if not corners.flags.c_contiguous:
         corners = np.ascontiguousarray(corners)
-    if lens is None:
-        return _kernel(grey, corners, float(n_modules), s._kernel_record, _NO_LENS, 1 << 30)
-    return _kernel(grey, corners, float(n_modules), s._kernel_record, lens, 1)
+    # outputs are passed in: returning arrays would box them in Python code inside the call,
+    # where a Ctrl-C's KeyboardInterrupt surfaces as a SystemError
+    out, failed = np.empty_like(corners), np.empty(len(corners), np.bool_)
+    _kernel(grey, corners, float(n_modules), s._kernel_record,
+            _NO_LENS if lens is None else lens, 1 << 30 if lens is None else 1, out, failed)
+    return out, failed
 
 
 def _polynomial_lens(camera):

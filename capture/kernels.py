@@ -1,6 +1,6 @@
 """The compiled kernels: built once per machine and installed version, then loaded from disk.
 
-Tag-corner refinement (:mod:`capture.edges`) and triangulation
+Tag-corner refinement (:mod:`capture.edges`, :mod:`capture.tag_pattern`) and triangulation
 (:mod:`capture.triangulation_kernels`) run as numba kernels compiled with ``cache=True``: the
 first process that calls one after an install or an update compiles it (several seconds of
 CPU each) and stores the machine code in ``__pycache__`` beside the source (or
@@ -40,12 +40,11 @@ _LOCK = threading.Lock()
 
 
 def _warm_edges() -> None:
-    """Call the edge kernel once on a small white square (the types of every real call)."""
-    from capture.edges import refine_tag_corners
+    """Call the tag kernels once: the edge fit on a small white square and the pattern fit
+    (capture.tag_pattern) on a small tag, with the types of every real call."""
+    from capture.tag_pattern import warm_tag_kernels
 
-    img = np.zeros((40, 40), np.uint8)
-    img[10:30, 10:30] = 255
-    refine_tag_corners(img, np.array([[[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]]]), 4)
+    warm_tag_kernels()
 
 
 def _warm_triangulation() -> None:

@@ -58,8 +58,9 @@ from capture.detection import (
     tag_point_labels,
     to_grey,
 )
-from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings, refine_tag_corners
+from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
 from capture.sources import FrameSource, MultiCameraSource, camera_model
+from capture.tag_pattern import warm_tag_kernels
 from capture.workers import WorkersStopped, report_progress, run_pooled
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
@@ -136,6 +137,9 @@ class TrialDetectionSettings:
         Full-frame searches are completed by a search of the image resized by this factor
         (:meth:`capture.detection.TagDetector.detect_raw_full`); 1 never (the static trial
         of a session uses 3: capture.app.track).
+    pattern_below : float
+        Tags under this many pixels per module are fitted as their whole decoded pattern
+        (:class:`capture.detection.TagDetector`); 0 never.
     tracking : TrackingSettings
     colour_options : mapping, optional
         Keyword arguments of :func:`capture.colour.detect_colour_markers`.
@@ -155,6 +159,7 @@ class TrialDetectionSettings:
     edge_settings: EdgeRefineSettings = DEFAULT_SETTINGS
     upsample_below: float = UPSAMPLE_BELOW
     search_upsample: int = 1
+    pattern_below: float = TagDetector.pattern_below
     tracking: TrackingSettings = TrackingSettings()
     colour_options: Mapping | None = None
     n_workers: int | None = None
@@ -480,7 +485,7 @@ def detect_camera(source: FrameSource | MultiCameraSource, detector: TagDetector
             expected = np.sort(ids)
             last_full = t
             n_full += 1
-        corners = detector.refine_corners(grey, corners)
+        corners = detector.refine_corners(grey, corners, ids)
         if tracking.enabled and len(ids):
             vel_now = _velocities(ids, corners, prev_ids, prev_c)
             for k, tag in enumerate(ids.tolist()):
@@ -523,9 +528,7 @@ def _start_worker() -> None:
     """A detection worker's start: OpenCV on one thread and the compiled edge-fit kernel loaded
     (rather than inside the first chunk)."""
     cv2.setNumThreads(1)
-    img = np.zeros((40, 40), np.uint8)
-    img[10:30, 10:30] = 255
-    refine_tag_corners(img, np.array([[[10.0, 10], [30, 10], [30, 30], [10, 30]]]), 4)
+    warm_tag_kernels()
 
 
 def _run_chunk(task: _ChunkTask) -> CameraDetections:
@@ -615,7 +618,7 @@ def detect_trial(sources, marker_set: Mapping[str, int], dictionary=None, *,
         Ignore the cache and detect again.
     **options
         Fields of :class:`TrialDetectionSettings` (``refine``, ``inverted``, ``parameters``,
-        ``edge_settings``, ``upsample_below``, ``search_upsample``, ``tracking``, ``colour_options``,
+        ``edge_settings``, ``upsample_below``, ``search_upsample``, ``pattern_below``, ``tracking``, ``colour_options``,
         ``n_workers``, ``chunk_frames``) that replace those of `settings`. The worker
         processes (:mod:`capture.workers`) are fresh interpreters that do not re-import the
         main script, and end with this process however it ends.
@@ -817,7 +820,7 @@ def _detector(settings: TrialDetectionSettings, camera) -> TagDetector:
     s = settings
     return TagDetector(s.dictionary, inverted=s.inverted, refine=s.refine, parameters=s.parameters,
                        camera=camera, edge_settings=s.edge_settings, upsample_below=s.upsample_below,
-                       search_upsample=s.search_upsample)
+                       search_upsample=s.search_upsample, pattern_below=s.pattern_below)
 
 
 def _cache_meta(multi: MultiCameraSource, name: str, detector: TagDetector | None, colours,

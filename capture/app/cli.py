@@ -504,6 +504,19 @@ def _on_signals(exiting: bool):
     return restore
 
 
+def _signal_cause(exc: BaseException) -> BaseException | None:
+    """The KeyboardInterrupt or Terminated behind `exc` (its chain of causes), if any: a signal
+    handled while an extension module runs Python code (numba boxing a result, say) reaches
+    the caller as a SystemError caused by it."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, Terminated)):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit code.
 
@@ -525,7 +538,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.logging = _Logging(args.quiet)
     restore = _on_signals(exiting=argv is None)
     try:
-        return int(func(args) or 0)
+        try:
+            return int(func(args) or 0)
+        except SystemError as exc:      # a signal's exception raised inside an extension's callback
+            cause = _signal_cause(exc)
+            if cause is None:
+                raise
+            raise cause from None
     except (MarkerlabError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as exc:
         args.logging.error(f"markerlab {args.command}: error: {exc}")
         return EXIT_USER_ERROR

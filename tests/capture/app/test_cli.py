@@ -54,6 +54,29 @@ def test_no_command_prints_help_and_fails(capsys):
     assert "COMMAND" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("signal_exc,code,line", [(KeyboardInterrupt(), 130, "interrupted"),
+                                                  (None, 143, "terminated (signal 15)")])
+def test_a_signal_raised_inside_an_extension_ends_the_run_as_that_signal(monkeypatch, capsys,
+                                                                         signal_exc, code, line):
+    """A signal handled while an extension runs Python code (numba boxing a result) reaches the
+    command as a SystemError caused by the signal's exception: still one line and its code."""
+    import capture.app.cli as cli
+
+    cause = cli.Terminated(15) if signal_exc is None else signal_exc
+
+    def command(_args):
+        try:
+            raise cause
+        except BaseException as exc:
+            raise SystemError("<function _numba_unpickle> returned a result with an exception set") from exc
+
+    monkeypatch.setattr(cli, "_cmd_report", command)
+    assert main(["report", "anywhere"]) == code
+    err = capsys.readouterr().err
+    assert err.strip() == f"markerlab report: {line}"
+    assert cli._signal_cause(SystemError("plain")) is None
+
+
 def test_console_script_runs_in_a_subprocess():
     code, out, _ = markerlab("--version")
     assert code == 0 and out.startswith("markerlab ")
