@@ -186,15 +186,23 @@ def rendered(folder: Path) -> None:
           f"{np.bincount(np.isfinite(obs[..., 0]).sum(axis=0).ravel())}")
     without = obs.copy()
     without[noisiest] = np.nan
-    print(f"{'cameras':12s} {'triangulation':28s} {'samples':>7s} {'RMS mm':>7s} "
+    lab = rig[0].lab_frame_covariance
+    if lab is not None:
+        print("lab frame from the floor views: sd rotation "
+              + " ".join(f"{v:.4f}" for v in np.degrees(np.sqrt(np.diag(lab)[:3])))
+              + " deg, translation " + " ".join(f"{v:.3f}" for v in 1e3 * np.sqrt(np.diag(lab)[3:]))
+              + " mm")
+    print(f"{'cameras':12s} {'triangulation':30s} {'samples':>7s} {'RMS mm':>7s} "
           f"{'error/sigma RMS':>15s}  noise px")
     for rig_label, r in (("true", truth_rig), ("calibrated", rig)):
-        for label, o, noise in (("0.5 px every camera", obs, 0.5),
-                                ("estimated", obs, "estimate"),
-                                (f"{r.names[noisiest]} left out, estimated", without, "estimate")):
-            tri = triangulate(r, o, pixel_noise=noise)
+        rows = [("0.5 px every camera", obs, 0.5, True), ("estimated", obs, "estimate", True),
+                (f"{r.names[noisiest]} left out, estimated", without, "estimate", True)]
+        if r is rig:
+            rows.insert(2, ("estimated, lab frame left out", obs, "estimate", False))
+        for label, o, noise, lab in rows:
+            tri = triangulate(r, o, pixel_noise=noise, lab_frame=lab)
             rms, n = _rms_mm(tri.points, truth)
-            print(f"{rig_label:12s} {label:28s} {n:7d} {rms:7.3f} {_z_rms(tri, truth):15.3f}  "
+            print(f"{rig_label:12s} {label:30s} {n:7d} {rms:7.3f} {_z_rms(tri, truth):15.3f}  "
                   + " ".join(f"{v:.3f}" for v in tri.pixel_noise))
 
 

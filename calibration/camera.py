@@ -109,6 +109,13 @@ class Camera:
         Standard deviation of the camera's image noise per pixel coordinate, pixels, as its
         calibration measured it (:func:`calibration.calibrate_rig`); None = not measured.
         :func:`capture.triangulate` weighs the camera's views by it.
+    lab_frame_covariance : array_like of shape (6, 6), optional
+        Covariance of the lab frame the camera is posed in, as the floor views that set it
+        measured it (:func:`calibration.lab_frame.lab_frame_covariance`): a small rotation
+        ``omega`` (radians, about the lab origin) and translation ``tau`` (metres) of the lab
+        frame against the cameras, ``(omega, tau)``. The cameras of one calibration share it;
+        :func:`capture.triangulate` adds its effect to each point's covariance. None = not
+        measured (a rig in the first camera's frame, a file written by another tool).
 
     Notes
     -----
@@ -124,6 +131,7 @@ class Camera:
     translation: np.ndarray
     model: str = "pinhole"
     pixel_noise: float | None = None
+    lab_frame_covariance: np.ndarray | None = None
 
     # ------------------------------------------------------------------ construction
     def __post_init__(self):
@@ -188,6 +196,17 @@ class Camera:
                     f"Expected `pixel_noise` of camera {name!r} to be a positive number of pixels "
                     f"or None (not measured), got {noise!r}.")
             set_(self, "pixel_noise", float(noise))
+        if self.lab_frame_covariance is not None:
+            cov = check_shape(self.lab_frame_covariance, "(6, 6)",
+                              f"lab_frame_covariance` of camera `{name}",
+                              hint="Give the 6 x 6 covariance of (rotation, translation), or None.")
+            _finite(cov, "lab_frame_covariance", name)
+            cov = 0.5 * (cov + cov.T)
+            if np.any(np.diag(cov) < 0):
+                raise CameraError(f"Expected `lab_frame_covariance` of camera {name!r} to be a "
+                                  f"covariance (non-negative diagonal), got diagonal "
+                                  f"{np.diag(cov).tolist()}.")
+            set_(self, "lab_frame_covariance", _readonly(cov))
 
         set_(self, "matrix", _readonly(matrix))
         set_(self, "distortion", _readonly(dist))
@@ -253,8 +272,11 @@ class Camera:
     def __eq__(self, other):
         if not isinstance(other, Camera):
             return NotImplemented
+        lab_a, lab_b = self.lab_frame_covariance, other.lab_frame_covariance
         return (self.name == other.name and self.size == other.size and self.model == other.model
                 and self.pixel_noise == other.pixel_noise
+                and (lab_a is None) == (lab_b is None)
+                and (lab_a is None or np.array_equal(lab_a, lab_b))
                 and all(np.array_equal(getattr(self, f), getattr(other, f))
                         for f in ("matrix", "distortion", "rotation", "translation")))
 

@@ -7,7 +7,9 @@ Two file formats are read and written:
   accepted on reading), ``rotation`` (Rodrigues vector), ``translation`` and ``fisheye``
   (written by Pose2Sim, whose sizes are floats such as ``[1920.0, 1080.0]``; both optional on
   reading), plus a ``[metadata]`` table. A camera whose noise was measured also has
-  ``pixel_noise`` (pixels, :attr:`Camera.pixel_noise`), a key aniposelib and Pose2Sim ignore. We write ``units = "m"`` in the metadata and read ``"m"``, ``"cm"``
+  ``pixel_noise`` (pixels, :attr:`Camera.pixel_noise`), and a camera posed in a floor board's
+  lab frame ``lab_frame_covariance`` (6 x 6, :attr:`Camera.lab_frame_covariance`): keys
+  aniposelib and Pose2Sim ignore. We write ``units = "m"`` in the metadata and read ``"m"``, ``"cm"``
   or ``"mm"``. aniposelib sorts the tables by name when it loads a file, so we name them
   ``cam_00``, ``cam_01``, ... (zero-padded) to keep the cameras in order for it; our loader
   keeps the order of the file whatever the names.
@@ -51,7 +53,7 @@ from kinematics.validation import MarkerlabError, check_shape
 __all__ = ["CameraRig", "RigError", "RigFileError"]
 
 _ANIPOSE_KEYS = ("name", "size", "matrix", "distortions", "rotation", "translation")
-_ANIPOSE_OPTIONAL = ("fisheye", "pixel_noise")
+_ANIPOSE_OPTIONAL = ("fisheye", "pixel_noise", "lab_frame_covariance")
 # caliscope's own keys in a camera table (old config.toml [cam_<id>], camera_array.toml)
 _CALISCOPE_EXTRA = ("cam_id", "rotation_count", "error", "exposure", "grid_count", "ignore",
                     "verified_resolutions")
@@ -257,6 +259,8 @@ class CameraRig:
             }
             if c.pixel_noise is not None:
                 doc[f"cam_{i:0{width}d}"]["pixel_noise"] = c.pixel_noise
+            if c.lab_frame_covariance is not None:
+                doc[f"cam_{i:0{width}d}"]["lab_frame_covariance"] = c.lab_frame_covariance.tolist()
         meta = {"adjusted": False, "error": 0.0}
         meta.update(metadata)
         meta["units"] = "m"
@@ -336,9 +340,16 @@ def _read_anipose(doc: dict, path: Path) -> list[Camera]:
         if not isinstance(fisheye, bool):
             raise RigFileError(f"Expected `fisheye` in {where} to be true or false, got {fisheye!r}.")
         translation = _array(table["translation"], "translation", where) * scale
+        lab = table.get("lab_frame_covariance")
+        if lab is not None:       # (rotation, translation): the translation rows in the file's unit
+            lab = _array(lab, "lab_frame_covariance", where)
+            if lab.shape == (6, 6):
+                unit = np.r_[np.ones(3), np.full(3, scale)]
+                lab = lab * np.outer(unit, unit)
         cameras.append(_camera(where, str(table["name"]), table["size"], table["matrix"],
                                table["distortions"], _rotation_vector(table["rotation"], where),
-                               translation, "fisheye" if fisheye else "pinhole", table.get("pixel_noise")))
+                               translation, "fisheye" if fisheye else "pinhole", table.get("pixel_noise"),
+                               lab))
     if skipped:
         logging.getLogger("markerlab").info(
             "calibration file %s: skipped %s (not cameras)", path, ", ".join(skipped))
@@ -404,14 +415,14 @@ def _array(value, key: str, where: str) -> np.ndarray:
 
 
 def _camera(where, name, size, matrix, distortion, rotation, translation, model,
-            pixel_noise=None) -> Camera:
+            pixel_noise=None, lab_frame_covariance=None) -> Camera:
     try:
         if isinstance(size, list):     # Pose2Sim writes [1920.0, 1080.0]
             size = tuple(int(s) if isinstance(s, float) and s.is_integer() else s for s in size)
         return Camera(name, size, _array(matrix, "matrix", where),
                       _array(distortion, "distortion", where), _array(rotation, "rotation", where),
                       _array(translation, "translation", where), model=model,
-                      pixel_noise=pixel_noise)
+                      pixel_noise=pixel_noise, lab_frame_covariance=lab_frame_covariance)
     except RigFileError:
         raise
     except MarkerlabError as exc:

@@ -42,6 +42,7 @@ from calibration.bundle import (
     triangulate_linear,
 )
 from calibration.camera import Camera
+from calibration.lab_frame import lab_frame_covariance, with_lab_frame_covariance
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
 from calibration.view_tests import view_offsets
@@ -643,6 +644,7 @@ def _in_floor_lab(result, image_points, names, adjusted_points, object_points):
     floor_px = adjusted_points[:, -1, n_points:]
     if np.all(np.isfinite(T_rig_floor)):
         rig = _express_in(CameraRig(result.cameras), T_rig_floor @ T_BOARD_LAB)
+        rig = _with_floor_uncertainty(rig, floor_px, object_points[n_points:])
     else:
         seen = {n: int(np.isfinite(floor_px[k, :, 0]).sum()) for k, n in enumerate(names)}
         try:
@@ -665,6 +667,14 @@ def _in_floor_lab(result, image_points, names, adjusted_points, object_points):
     result = dataclasses.replace(result, cameras=tuple(rig), view_rms_px=board_rms, rms_px=rms,
                                  views_used=np.isfinite(board_rms).sum(axis=1))
     return rig, result, floor_rms, warnings_
+
+
+def _with_floor_uncertainty(rig: CameraRig, floor_px, floor_object_points) -> CameraRig:
+    """The rig (in the floor board's lab frame) with that frame's covariance from the floor
+    corners `floor_px` (C, Q, 2) (:func:`calibration.lab_frame.lab_frame_covariance`)."""
+    T_lab_board = np.linalg.inv(T_BOARD_LAB)
+    lab_points = floor_object_points @ T_lab_board[:3, :3].T + T_lab_board[:3, 3]
+    return with_lab_frame_covariance(rig, lab_frame_covariance(rig, floor_px, lab_points))
 
 
 def _express_in(rig: CameraRig, T_frame_new) -> CameraRig:
@@ -849,7 +859,8 @@ def lab_frame_from_detections(rig: CameraRig, image_points, object_points) -> Ca
     -------
     CameraRig
         The same cameras posed in the lab frame (module notes): origin at the board origin,
-        X along the board's x, Z up out of its printed face.
+        X along the board's x, Z up out of its printed face, each carrying the frame's
+        covariance from these views (:attr:`Camera.lab_frame_covariance`).
 
     Notes
     -----
@@ -892,7 +903,7 @@ def lab_frame_from_detections(rig: CameraRig, image_points, object_points) -> Ca
     T_frame_board = np.eye(4)
     T_frame_board[:3, :3] = Rotation.from_rotvec(sol.x[:3]).as_matrix()
     T_frame_board[:3, 3] = sol.x[3:]
-    lab = _express_in(rig, T_frame_board @ T_BOARD_LAB)
+    lab = _with_floor_uncertainty(_express_in(rig, T_frame_board @ T_BOARD_LAB), img, obj)
     below = [cam.name for k, cam in enumerate(lab) if counts[k] >= 4 and cam.center[2] <= 0]
     if below:
         raise RigCalibrationError(

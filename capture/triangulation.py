@@ -44,6 +44,10 @@ themselves (``pixel_noise="estimate"``), robustly and from leave-one-camera-out 
 (:mod:`capture.triangulation_noise`), with the points re-solved with the new weights until
 every camera's noise moves by less than 2 % (a few rounds).
 
+The covariance is of the lab coordinates: the measurement's, plus the lab frame's own
+uncertainty when the calibration measured it from its floor views
+(:mod:`calibration.lab_frame`), an error shared by all points that no residual shows.
+
 Compiled kernels (:mod:`capture.triangulation_kernels`): when every camera has a polynomial
 lens and numba is installed, steps 1-3 and 5 run as compiled loops over points (numba,
 ``cache=True``: compiled on first use, once per machine and source version, then loaded
@@ -66,6 +70,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.lab_frame import lab_point_covariance
 from calibration.rig import CameraRig
 from capture import triangulation_kernels as kernels
 from capture.triangulation_kernels import SYM3_PAIRS as _PAIRS
@@ -96,14 +101,20 @@ class Triangulation:
     used : ndarray of bool of shape (n_cams, ...)
         Which views were used; seen views not used were rejected as outliers.
     covariance : ndarray of shape (..., 3, 3)
-        ``(sum_c J_c^T J_c / pixel_noise[c]^2)^-1`` over the views used, square metres; NaN
-        where `points` is NaN.
+        Of the lab coordinates, square metres: ``(sum_c J_c^T J_c / pixel_noise[c]^2)^-1``
+        over the views used, plus `lab_frame_covariance` when there is one; NaN where
+        `points` is NaN.
     view_error : ndarray of shape (n_cams, ...)
         Pixel error of every seen view at the final point (used or not), pixels; NaN if unseen.
     pixel_noise : ndarray of shape (n_cams,)
         The standard deviation of each camera's pixel noise (per coordinate) that weighted the
         solution and that the covariance assumes, pixels, in rig order (estimated with
         ``pixel_noise="estimate"``).
+    lab_frame_covariance : ndarray of shape (..., 3, 3) or None
+        The part of `covariance` that the lab frame's own uncertainty gives each point
+        (:attr:`calibration.Camera.lab_frame_covariance`, :mod:`calibration.lab_frame`): an
+        error shared by every point, where the rest is each point's own. None when the
+        cameras carry none, or with ``lab_frame=False``.
     """
 
     points: np.ndarray
@@ -113,11 +124,13 @@ class Triangulation:
     covariance: np.ndarray
     view_error: np.ndarray
     pixel_noise: np.ndarray
+    lab_frame_covariance: np.ndarray | None = None
 
     def __post_init__(self):
         for name in ("points", "reprojection_error", "n_cameras", "used", "covariance",
-                     "view_error", "pixel_noise"):
-            getattr(self, name).setflags(write=False)
+                     "view_error", "pixel_noise", "lab_frame_covariance"):
+            if getattr(self, name) is not None:
+                getattr(self, name).setflags(write=False)
 
     @property
     def uncertainty(self) -> np.ndarray:
@@ -205,7 +218,8 @@ def _noise_option(rig: CameraRig, pixel_noise) -> tuple[tuple, bool]:
 
 def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noise=None,
                 outlier_threshold: float | None = 10.0, max_iter: int = 10, tol_px: float = 1e-3,
-                undistort_tol_px: float = 0.01, backend: str = "auto") -> Triangulation:
+                undistort_tol_px: float = 0.01, backend: str = "auto",
+                lab_frame: bool = True) -> Triangulation:
     """Triangulate distorted pixel observations from a calibrated rig.
 
     Parameters
@@ -248,6 +262,11 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         is installed and every camera has a polynomial lens (OpenCV's ``k1, k2, p1, p2, k3``),
         else the array code; ``"compiled"`` requires the kernels; ``"numpy"`` always uses the
         array code. Both give the same points to nanometres (see the module notes).
+    lab_frame : bool
+        Add the lab frame's own uncertainty to each point's covariance, when the cameras carry
+        it (:attr:`calibration.Camera.lab_frame_covariance`; the cameras of one calibration
+        share it, and the first camera's that has one is used). It never changes the points
+        or their weights.
 
     Returns
     -------
@@ -309,6 +328,11 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
                       "iterate is returned. A tol_px near floating-point round-off (< 1e-8 px) "
                       "cannot be met; otherwise check the calibration.", stacklevel=2)
     n_used = used.sum(axis=0)
+    lab = next((c.lab_frame_covariance for c in rig if c.lab_frame_covariance is not None), None)
+    lab_cov = None
+    if lab_frame and lab is not None:
+        lab_cov = lab_point_covariance(points, lab).reshape(batch + (3, 3))
+        cov = cov + lab_cov.reshape(cov.shape)
     return Triangulation(
         points=points.reshape(batch + (3,)),
         reprojection_error=rms.reshape(batch),
@@ -317,6 +341,7 @@ def triangulate(rig: CameraRig, observations, *, min_cameras: int = 2, pixel_noi
         covariance=cov.reshape(batch + (3, 3)),
         view_error=view_err.reshape((n_cams,) + batch),
         pixel_noise=np.array(options.pixel_noise),
+        lab_frame_covariance=lab_cov,
     )
 
 

@@ -107,12 +107,14 @@ def test_millimetre_looking_file_without_units_warns(tmp_path):
 def test_aniposelib_reads_what_we_write_and_we_read_what_it_writes(tmp_path):
     aniposelib = pytest.importorskip("aniposelib")
     # 12 cameras named against sorted order: aniposelib sorts tables, our cam_00.. keep order
-    # with our extra key, pixel_noise, which aniposelib ignores
+    # with our extra keys, pixel_noise and lab_frame_covariance, which aniposelib ignores
+    lab = np.diag([1e-8, 1e-8, 2e-8, 4e-10, 4e-10, 9e-10])
     rig = CameraRig([Camera(f"view {11 - i}", (1280, 720), K, [0.01 * i, -0.02, 0.001, 0.0, 0.01],
-                            c.rotation, c.translation, pixel_noise=0.2 + 0.01 * i)
+                            c.rotation, c.translation, pixel_noise=0.2 + 0.01 * i,
+                            lab_frame_covariance=lab)
                      for i, c in enumerate(ring(12))])
     path = rig.save(tmp_path / "calibration.toml")
-    assert "pixel_noise = 0.2" in path.read_text()
+    assert "pixel_noise = 0.2" in path.read_text() and "lab_frame_covariance" in path.read_text()
     group = aniposelib.cameras.CameraGroup.load(str(path))
     assert group.get_names() == list(rig.names)     # zero-padded tables survive its sorting
     p = np.random.default_rng(2).uniform(-0.5, 0.5, (50, 3)) + [0, 0, 1]
@@ -121,7 +123,7 @@ def test_aniposelib_reads_what_we_write_and_we_read_what_it_writes(tmp_path):
     group.dump(str(tmp_path / "theirs.toml"))
     back = CameraRig.load(tmp_path / "theirs.toml")
     assert back.names == rig.names
-    assert all(c.pixel_noise is None for c in back)        # aniposelib does not keep it
+    assert all(c.pixel_noise is None and c.lab_frame_covariance is None for c in back)  # not kept
     np.testing.assert_allclose(back.project(p), rig.project(p), atol=1e-9)
 
 

@@ -219,7 +219,9 @@ def test_a_noisy_rendered_camera_weighs_less(noisy_camera_session):
     cannot be told from its partner's by residuals: the estimate keeps the calibration's
     relative noise (cam_02's board corners are the noisiest) at the scale the residuals show.
     Weighted, the markers are closer to the truth than with equal weights; leaving cam_02 out
-    loses every point it sees and changes none of the others."""
+    loses every point it sees and changes none of the others. The uncertainties are honest:
+    each coordinate's error over the sigma of its covariance (the lab frame's own included) has
+    an RMS within 0.8-1.25 over every sample (measured 1.23; without the lab frame 1.30)."""
     rig, obs, truth, uv = noisy_camera_session
     assert np.all(np.isfinite(obs[..., 0]).sum(axis=0) <= 2)
     detection_px = [np.sqrt(np.nanmean((obs[c] - uv[c]) ** 2)) for c in range(4)]
@@ -243,3 +245,13 @@ def test_a_noisy_rendered_camera_weighs_less(noisy_camera_session):
     both = ok & np.isfinite(left_out.points[..., 0])
     assert both.sum() < 0.6 * ok.sum()                  # cam_02 is in nearly half the points
     assert rms_mm(weighted.points, both) <= 1.01 * rms_mm(left_out.points, both)
+
+    def z_rms(tri):
+        sd = np.sqrt(np.diagonal(tri.covariance[ok], axis1=-2, axis2=-1))
+        return float(np.sqrt(np.mean(((tri.points[ok] - truth[ok]) / sd) ** 2)))
+
+    assert 0.8 <= z_rms(weighted) <= 1.25
+    assert weighted.lab_frame_covariance is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert z_rms(triangulate(rig, obs, pixel_noise="estimate", lab_frame=False)) > z_rms(weighted)
