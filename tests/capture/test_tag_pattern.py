@@ -1,4 +1,5 @@
-"""Whole-pattern fits of small tags against exact renders (true corners known to 1e-12 px)."""
+"""Whole-pattern fits of small tags against exact renders (true corners known to 1e-12 px) and
+real photos."""
 
 import cv2
 import numpy as np
@@ -14,6 +15,7 @@ from synthetic_images.exact import (
     tag_bits,
     tag_corners,
 )
+from tests.data import shared_data
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
 
@@ -166,3 +168,37 @@ def test_the_detector_fits_small_tags_only_and_can_be_told_not_to():
     assert "pattern_below" not in TagDetector(DICT, pattern_below=0).settings()
     with pytest.raises(DetectionError, match="pattern_below"):
         TagDetector(DICT, pattern_below=-1)
+
+
+def test_real_charuco_photos_markers_against_the_board_pose():
+    """OpenCV's ChArUco tutorial photos (real, 640 x 480, DICT_6X6_250 markers of about 3 px per
+    module): each marker's corners against where the board's pose puts them (solvePnP of the
+    chessboard corners with the reference intrinsics, tutorial_camera_charuco.yml). Measured:
+    pattern fit 0.325 px RMS, edge fit 0.359, OpenCV's SUBPIX 0.621 (the prediction's own error,
+    print and pose, is part of each)."""
+    root = shared_data("opencv_aruco_charuco_tutorial")
+    fs = cv2.FileStorage(str(root / "tutorial_camera_charuco.yml"), cv2.FILE_STORAGE_READ)
+    K, dist = fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat()
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
+    board = cv2.aruco.CharucoBoard((5, 7), 0.04, 0.02, dictionary)
+    charuco = cv2.aruco.CharucoDetector(board)
+    board_ids = list(board.getIds().ravel())
+    detector = TagDetector(dictionary, pattern_below=0)
+    errors = {"edges": [], "pattern": []}
+    for name in ("img_00", "img_01", "img_02", "img_03", "chocclusion_original"):
+        grey = cv2.imread(str(root / f"{name}.jpg"), cv2.IMREAD_GRAYSCALE)
+        corners, corner_ids, _, _ = charuco.detectBoard(grey)
+        ok, rvec, tvec = cv2.solvePnP(board.getChessboardCorners()[corner_ids.ravel()], corners, K, dist)
+        assert ok
+        ids, raw = detector.detect_raw(grey)
+        edges = detector.refine_corners(grey, raw)
+        fitted, sigma = fit_tag_patterns(grey, edges, tag_pattern(dictionary, ids))
+        assert np.isfinite(sigma).all()
+        for k, tag_id in enumerate(ids):
+            obj = np.asarray(board.getObjPoints()[board_ids.index(tag_id)], np.float64)
+            predicted = cv2.projectPoints(obj, rvec, tvec, K, dist)[0].reshape(4, 2)
+            errors["edges"].append(edges[k] - predicted)
+            errors["pattern"].append(fitted[k] - predicted)
+    assert len(errors["pattern"]) == 81
+    assert _rms(np.array(errors["pattern"]), 0) < 0.34
+    assert _rms(np.array(errors["pattern"]), 0) < 0.95 * _rms(np.array(errors["edges"]), 0)
