@@ -167,10 +167,14 @@ def check_cameras(cameras: Sequence[str], detected, view_error_px, *, trial: str
             off = ", ".join(f"{cameras[j]} {r:.2f} px" for j, r in blamed[k])
             good = [f"{cameras[a]}-{cameras[b]} {r:.2f} px" for (a, b), (r, n) in pairs.items()
                     if k not in (a, b) and n >= MIN_PAIR_POINTS and r <= max(RMS_RATIO * ref, RMS_FLOOR_PX)]
-            said.append(f"its views disagree with the other cameras': reprojection RMS {rms[k]:.2f} px over "
-                        f"{int(n_obs[k])} observations, {rms[k] / ref:.1f} x "
-                        f"{'its calibration' if reference == 'calibration' else 'the best-agreeing pair'} "
-                        f"({ref:.2f} px); with {off}"
+            against = 'its calibration' if reference == 'calibration' else 'the best-agreeing pair'
+            if rms[k] > ref:
+                own = (f"reprojection RMS {rms[k]:.2f} px over {int(n_obs[k])} observations, "
+                       f"{rms[k] / ref:.1f} x {against} ({ref:.2f} px); with {off}")
+            else:     # the weights put the points on its rays: its pairs show the disagreement
+                own = (f"with {off} against {ref:.2f} px in {against} (its own views fit at "
+                       f"{rms[k]:.2f} px: the triangulation leans on them)")
+            said.append("its views disagree with the other cameras': " + own
                         + (f", while {', '.join(good[:3])} agree" if good else "")
                         + ". It has moved or been refocused since the calibration, its frames are out of "
                         "step, or its images are scaled (check its resolution)")

@@ -96,6 +96,23 @@ def test_blame_goes_to_the_camera_common_to_the_pairs_that_disagree():
     assert [c.flags for c in pair] == [("high reprojection RMS",)] * 2
 
 
+def test_a_blamed_camera_whose_own_views_fit_is_named_by_its_pairs():
+    """Weighted heavily, a camera's own views can fit better than its calibration while its
+    pair disagrees: the message quotes the pair, not a misleading "0.1 x its calibration"."""
+    n = 600
+    rng = np.random.default_rng(3)
+    err = np.full((2, 1, n), np.nan)
+    err[0, 0] = np.abs(rng.normal(0, 0.01, n))            # the points sit on cam_00's rays
+    err[1, 0] = np.abs(rng.normal(0, 1.3, n))
+    checks = check_cameras(CAMS[:2], np.isfinite(err), err, trial="t",
+                           calibration_rms_px={CAMS[0]: 0.2, CAMS[1]: 0.2})
+    first = checks[0]
+    assert first.flags == ("high reprojection RMS",)
+    assert "x its calibration" not in first.message
+    assert f"with {CAMS[1]} " in first.message and "against 0.20 px in its calibration" in first.message
+    assert "its own views fit at 0.01 px" in first.message
+
+
 def test_lost_by_names_who_detected_what():
     detected = np.zeros((4, 5, 3), bool)
     detected[1, :, 0] = True
