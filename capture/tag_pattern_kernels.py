@@ -96,6 +96,58 @@ def _axis_source(t, s, n, X, Xt, Xs):
     return lo, max(lo, hi), tot, tot_t, tot_s
 
 
+def _axis_value_source(t, s, n, X):
+    """As :func:`_axis_source` without the derivatives: X over [lo, hi) and the sum of all cells."""
+    lo = max(0, int(math.floor(t - _REACH * s)) + 1)
+    hi = min(n + 2, int(math.ceil(t + _REACH * s + 1.0)))
+    prev = 0.0
+    for i in range(lo, hi + 1):
+        z = (i - 1.0 - t) / s
+        P = (1.0 if z > 0 else 0.0) if (z > _REACH or z < -_REACH) else _normal(z)[0]
+        if i > lo:
+            X[i - 1] = P - prev
+        prev = P
+    tot = 0.0
+    sign = 1.0
+    for e in (n + 1.0, -1.0):
+        z = (e - t) / s
+        tot += sign * ((1.0 if z > 0 else 0.0) if (z > _REACH or z < -_REACH) else _normal(z)[0])
+        sign = -1.0
+    return lo, max(lo, hi), tot
+
+
+def _pixel_value_source(G, x, y, n, sigma, light, X, Y):
+    """The model's S and L at one pixel (no derivatives)."""
+    u, v, gu, gv = _coords(G, x, y, n)
+    ilo, ihi, Xt = _axis_value(u, max(sigma * gu, 1e-3), n, X)
+    jlo, jhi, Yt = _axis_value(v, max(sigma * gv, 1e-3), n, Y)
+    L = 0.0
+    for i in range(ilo, ihi):
+        py = 0.0
+        for j in range(jlo, jhi):
+            py += light[i, j] * Y[j]
+        L += X[i] * py
+    return Xt * Yt, L
+
+
+def _residual_rms_source(c, sigma, lev, light, n, xs, ys, vals, w, m, Gs, H, X, Y, limit):
+    """RMS residual over the pixels of weight w; with `limit` > 0, first sets w to 0 where the
+    residual exceeds it (and the RMS is then over the others)."""
+    _inverse(c, Gs[0], H)
+    ssr = sw = 0.0
+    for p in range(m):
+        if w[p] == 0.0:
+            continue
+        S, L = _pixel_value(Gs[0], xs[p], ys[p], n, sigma, light, X, Y)
+        r = vals[p] - (lev[0] + lev[1] * S + lev[2] * L)
+        if limit > 0 and abs(r) > limit:
+            w[p] = 0.0
+            continue
+        ssr += w[p] * r * r
+        sw += w[p]
+    return math.sqrt(ssr / max(sw, 1.0))
+
+
 def _coords_source(G, x, y, n):
     """Tag coordinates (u, v) in modules of pixel (x, y) and |grad u|, |grad v|."""
     w0 = G[0, 0] * x + G[0, 1] * y + G[0, 2]
@@ -139,18 +191,17 @@ def _pixel_source(G, x, y, n, sigma, light, X, Xu, Xs, Y, Yv, Ys):
 
 
 def _pass_source(c, sigma, lev, light, n, xs, ys, vals, w, m, Gs, H, X, Xu, Xs, Y, Yv, Ys,
-                 N, g, rms_out, want_normal):
-    """One pass over a tag's pixels: the residual RMS (weights w), and with `want_normal` the
-    normal equations N (12, 12), g (12,) of a Gauss-Newton step."""
+                 N, g, rms_out):
+    """One pass over a tag's pixels: the residual RMS (weights w) and the normal equations
+    N (12, 12) (upper triangle), g (12,) of a Gauss-Newton step."""
     _inverse(c, Gs[0], H)
-    if want_normal:
-        cp = c.copy()
-        for k in range(8):
-            cp[:, :] = c
-            cp[k // 2, k % 2] += _EPS
-            _inverse(cp, Gs[k + 1], H)
-        N[:, :] = 0.0
-        g[:] = 0.0
+    cp = c.copy()
+    for k in range(8):
+        cp[:, :] = c
+        cp[k // 2, k % 2] += _EPS
+        _inverse(cp, Gs[k + 1], H)
+    N[:, :] = 0.0
+    g[:] = 0.0
     J = np.empty(12)
     ssr = sw = 0.0
     for p in range(m):
@@ -162,8 +213,6 @@ def _pass_source(c, sigma, lev, light, n, xs, ys, vals, w, m, Gs, H, X, Xu, Xs, 
         r = vals[p] - (lev[0] + lev[1] * S + lev[2] * L)
         ssr += w[p] * r * r
         sw += w[p]
-        if not want_normal:
-            continue
         I_u = lev[1] * S_u + lev[2] * L_u
         I_v = lev[1] * S_v + lev[2] * L_v
         for k in range(8):
@@ -273,16 +322,15 @@ def _fit_source(grey, corners, light, sigma0, iterations, tol_px, max_shift_modu
             continue
         c = c0.copy()
         sigma = sigma0
-        lev = _start_levels(c, sigma, light[k], n, xs, ys, vals, m, Gs, H, X, Xu, Xs, Y, Yv, Ys)
+        lev = _start_levels(c, sigma, light[k], n, xs, ys, vals, m, Gs, H, X, Y)
         rms0 = -1.0
         for it in range(iterations):
             if it == 3:       # robust pass: pixels far off the model are left out
-                _pass(c, sigma, lev, light[k], n, xs, ys, vals, w, m, Gs, H, X, Xu, Xs,
-                      Y, Yv, Ys, N, g, rms, False)
-                _robust(c, sigma, lev, light[k], n, xs, ys, vals, w, m, max(rms[0], 0.5) * 3.0,
-                        Gs, H, X, Xu, Xs, Y, Yv, Ys)
+                now = _residual_rms(c, sigma, lev, light[k], n, xs, ys, vals, w, m, Gs, H, X, Y, -1.0)
+                _residual_rms(c, sigma, lev, light[k], n, xs, ys, vals, w, m, Gs, H, X, Y,
+                              max(now, 0.5) * 3.0)
             _pass(c, sigma, lev, light[k], n, xs, ys, vals, w, m, Gs, H, X, Xu, Xs,
-                  Y, Yv, Ys, N, g, rms, True)
+                  Y, Yv, Ys, N, g, rms)
             if rms0 < 0:
                 rms0 = rms[0]
             step = _solve(N, g, 1e-6)
@@ -299,17 +347,17 @@ def _fit_source(grey, corners, light, sigma0, iterations, tol_px, max_shift_modu
             lev[2] += step[11]
             if move < tol_px:
                 break
-        _accept(grey, c0, c, sigma, lev, light[k], n, xs, ys, vals, w, m, rms0, max_shift_modules,
-                min_contrast, Gs, H, X, Xu, Xs, Y, Yv, Ys, N, g, rms, out, sigma_out, k)
+        _accept(c0, c, sigma, lev, light[k], n, xs, ys, vals, w, m, rms0, max_shift_modules,
+                min_contrast, Gs, H, X, Y, out, sigma_out, k)
 
 
-def _start_levels_source(c, sigma, light, n, xs, ys, vals, m, Gs, H, X, Xu, Xs, Y, Yv, Ys):
+def _start_levels_source(c, sigma, light, n, xs, ys, vals, m, Gs, H, X, Y):
     """Levels (surround, step of the tag, step of the light cells) by linear least squares."""
     _inverse(c, Gs[0], H)
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for p in range(m):
-        S, L, _, _, _, _, _, _, _, _ = _pixel(Gs[0], xs[p], ys[p], n, sigma, light, X, Xu, Xs, Y, Yv, Ys)
+        S, L = _pixel_value(Gs[0], xs[p], ys[p], n, sigma, light, X, Y)
         row = (1.0, S, L)
         for i in range(3):
             b[i] += row[i] * vals[p]
@@ -320,24 +368,12 @@ def _start_levels_source(c, sigma, light, n, xs, ys, vals, m, Gs, H, X, Xu, Xs, 
     return _cholesky_solve(A, b)
 
 
-def _robust_source(c, sigma, lev, light, n, xs, ys, vals, w, m, limit, Gs, H, X, Xu, Xs, Y, Yv, Ys):
-    """Weights 0 for the pixels whose residual is beyond `limit`."""
-    _inverse(c, Gs[0], H)
-    for p in range(m):
-        if w[p] == 0.0:
-            continue
-        S, L, _, _, _, _, _, _, _, _ = _pixel(Gs[0], xs[p], ys[p], n, sigma, light, X, Xu, Xs, Y, Yv, Ys)
-        if abs(vals[p] - (lev[0] + lev[1] * S + lev[2] * L)) > limit:
-            w[p] = 0.0
-
-
-def _accept_source(grey, c0, c, sigma, lev, light, n, xs, ys, vals, w, m, rms0, max_shift_modules,
-                   min_contrast, Gs, H, X, Xu, Xs, Y, Yv, Ys, N, g, rms, out, sigma_out, k):
+def _accept_source(c0, c, sigma, lev, light, n, xs, ys, vals, w, m, rms0, max_shift_modules,
+                   min_contrast, Gs, H, X, Y, out, sigma_out, k):
     """Keep the fit of tag k when it is finite, near its start, contrasted, not too blurred and
     explains the image at least as well as the start (residual RMS over every pixel)."""
     w[:m] = 1.0
-    _pass(c, sigma, lev, light, n, xs, ys, vals, w, m, Gs, H, X, Xu, Xs, Y, Yv, Ys,
-          N, g, rms, False)
+    rms = _residual_rms(c, sigma, lev, light, n, xs, ys, vals, w, m, Gs, H, X, Y, -1.0)
     module = 0.0
     shift = 0.0
     for i in range(4):
@@ -348,7 +384,7 @@ def _accept_source(grey, c0, c, sigma, lev, light, n, xs, ys, vals, w, m, rms0, 
     for i in range(4):
         finite = finite and math.isfinite(c[i, 0]) and math.isfinite(c[i, 1])
     if (finite and shift <= max_shift_modules * module and abs(lev[2]) >= min_contrast
-            and sigma <= 1.5 * module and rms[0] <= rms0):
+            and sigma <= 1.5 * module and rms <= rms0):
         out[k] = c
         sigma_out[k] = sigma
 
@@ -363,12 +399,14 @@ if _numba is not None:  # pragma: no branch
     _coords = _numba.njit(**_inline)(_coords_source)
     _uv = _numba.njit(**_inline)(_uv_source)
     _pixel = _numba.njit(**_inline)(_pixel_source)
+    _axis_value = _numba.njit(**_inline)(_axis_value_source)
+    _pixel_value = _numba.njit(**_inline)(_pixel_value_source)
+    _residual_rms = _numba.njit(**_opts)(_residual_rms_source)
     _pass = _numba.njit(**_opts)(_pass_source)
     _cholesky_solve = _numba.njit(**_opts)(_cholesky_solve_source)
     _solve = _numba.njit(**_opts)(_solve_source)
     _pixels = _numba.njit(**_opts)(_pixels_source)
     _start_levels = _numba.njit(**_opts)(_start_levels_source)
-    _robust = _numba.njit(**_opts)(_robust_source)
     _accept = _numba.njit(**_opts)(_accept_source)
     fit_kernel = _numba.njit(cache=True, **_opts)(_fit_source)
 else:  # pragma: no cover
