@@ -10,8 +10,9 @@ Left to themselves, the kernels compile where they are first called: the edge ke
 detection worker at once (each worker compiling the same code) and the triangulation kernels
 afterwards in the main process, one after the other. :func:`prepare_kernels` is called before
 the workers start: it loads the kernels in this process and, when they are not cached yet,
-says so in one line and compiles the two families side by side (triangulation here, the edge
-kernel in a helper process), so the workers then load the edge kernel from the cache.
+says so in one line and compiles the families side by side (triangulation here, the edge
+kernel and the pattern kernel each in a helper process), so the workers then load the tag
+kernels from the cache.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 __all__ = ["FAMILIES", "NOTICE", "prepare_kernels"]
 
 #: The kernel families :func:`prepare_kernels` knows, in the order it loads them.
-FAMILIES = ("triangulation", "edges")
+FAMILIES = ("triangulation", "edges", "patterns")
 
 #: The line said when a kernel has to be compiled.
 NOTICE = ("compiling markerlab's kernels for this machine (once after an install or update; "
@@ -40,11 +41,19 @@ _LOCK = threading.Lock()
 
 
 def _warm_edges() -> None:
-    """Call the tag kernels once: the edge fit on a small white square and the pattern fit
-    (capture.tag_pattern) on a small tag, with the types of every real call."""
-    from capture.tag_pattern import warm_tag_kernels
+    """Call the edge kernel once on a small white square (the types of every real call)."""
+    from capture.edges import refine_tag_corners
 
-    warm_tag_kernels()
+    img = np.zeros((40, 40), np.uint8)
+    img[10:30, 10:30] = 255
+    refine_tag_corners(img, np.array([[[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]]]), 4)
+
+
+def _warm_patterns() -> None:
+    """Call the whole-pattern fit's kernel (capture.tag_pattern) once on a small tag."""
+    from capture.tag_pattern import warm_pattern_kernel
+
+    warm_pattern_kernel()
 
 
 def _warm_triangulation() -> None:
@@ -70,7 +79,8 @@ def _warm_triangulation() -> None:
     triangulate(rig, obs)
 
 
-_WARM: dict[str, Callable[[], None]] = {"triangulation": _warm_triangulation, "edges": _warm_edges}
+_WARM: dict[str, Callable[[], None]] = {"triangulation": _warm_triangulation, "edges": _warm_edges,
+                                        "patterns": _warm_patterns}
 
 
 def _numba_event():
@@ -99,8 +109,8 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
 
     Parameters
     ----------
-    families : iterable of {"triangulation", "edges"}
-        The kernels wanted (default: both, in :data:`FAMILIES` order).
+    families : iterable of {"triangulation", "edges", "patterns"}
+        The kernels wanted (default: all, in :data:`FAMILIES` order).
     notice : callable, optional
         Called once with :data:`NOTICE` when a compilation starts; by default the line is
         logged (INFO) on the ``markerlab`` logger.
@@ -112,9 +122,8 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
 
     Notes
     -----
-    When the first family needs compiling, the others are compiled at the same time by a
-    helper process (one core each), which leaves them in the cache; this process then loads
-    them. Without numba (or with the kernels already loaded here) nothing happens.
+    When the first family needs compiling, the others are compiled at the same time, each by
+    a helper process of its own, which leaves it in the cache; this process then loads them. Without numba (or with the kernels already loaded here) nothing happens.
     """
     families = set(families)
     wanted = [f for f in FAMILIES if f in families]
@@ -129,7 +138,7 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
         todo = [f for f in wanted if f not in _LOADED]
         if not todo:
             return False
-        state = {"compiled": False, "helper": None, "current": 0}
+        state = {"compiled": False, "helpers": {}, "current": 0}
 
         class _OnCompile(event.Listener):
             def on_start(self, ev):
@@ -137,9 +146,8 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
                     return
                 state["compiled"] = True
                 say(NOTICE)
-                rest = todo[state["current"] + 1:]  # the families after the one compiling here
-                if rest:
-                    state["helper"] = _helper(rest)
+                for family in todo[state["current"] + 1:]:  # those after the one compiling here
+                    state["helpers"][family] = _helper([family])
 
             def on_end(self, ev):
                 pass
@@ -147,8 +155,9 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
         with event.install_listener("numba:compile", _OnCompile()):
             for k, family in enumerate(todo):
                 state["current"] = k
-                if state["helper"] is not None and k > 0:
-                    state["helper"].wait()  # it has compiled this one: load it from the cache
+                helper = state["helpers"].get(family)
+                if helper is not None:
+                    helper.wait()  # it has compiled this one: load it from the cache
                 _WARM[family]()
         _LOADED.update(todo)
         return state["compiled"]

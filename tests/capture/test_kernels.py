@@ -1,4 +1,4 @@
-"""The compiled kernels on first use: one notice, compiled once (both families, in parallel), then
+"""The compiled kernels on first use: one notice, compiled once (every family, in parallel), then
 loaded from the cache by every later process.
 
 Each run is a fresh Python process with its own empty numba cache (``NUMBA_CACHE_DIR``), as on a
@@ -42,10 +42,11 @@ def test_compiled_once_with_one_notice_then_loaded(tmp_path):
     assert first["compiled"] is True and first["again"] is False
     assert first["said"] == [NOTICE]  # one line, however many kernels compile
     cached = sorted(p.name for p in tmp_path.rglob("*.nbi"))
-    assert any(name.startswith("edges.") for name in cached), cached  # the helper process's
+    assert any(name.startswith("edges.") for name in cached), cached  # the helper processes'
+    assert any(name.startswith("tag_pattern_kernels.") for name in cached), cached
     assert any(name.startswith("triangulation_kernels.") for name in cached), cached
     second = _fresh_process(tmp_path)
-    assert second["compiled"] is False and second["said"] == []  # both families loaded
+    assert second["compiled"] is False and second["said"] == []  # every family loaded
 
 
 def test_unknown_family():
