@@ -392,8 +392,8 @@ def _accept_source(c0, c, sigma, lev, light, n, xs, ys, vals, w, m, rms0, max_sh
 if _numba is not None:  # pragma: no branch
     _opts = dict(nogil=True, error_model="numpy", fastmath=True)
     _inline = dict(_opts, inline="always")
-    _homography = _numba.njit(**_inline)(_homography_source)
-    _inverse = _numba.njit(**_inline)(_inverse_source)
+    _homography = _numba.njit(**_opts)(_homography_source)
+    _inverse = _numba.njit(**_opts)(_inverse_source)
     _normal = _numba.njit(**_inline)(_normal_source)
     _axis = _numba.njit(**_inline)(_axis_source)
     _coords = _numba.njit(**_inline)(_coords_source)
