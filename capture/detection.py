@@ -229,6 +229,7 @@ class TagDetector:
                                     else cv2.aruco.CORNER_REFINE_NONE)
         self._parameters = p
         self._detector = cv2.aruco.ArucoDetector(self._dictionary, p)
+        self._pattern_of: dict[int, np.ndarray] = {}      # tag id -> its printed modules
 
     @property
     def marker_size(self) -> int:
@@ -294,11 +295,17 @@ class TagDetector:
         small = np.flatnonzero(module < self.pattern_below)
         if len(small) == 0:
             return corners
-        bits = tag_pattern(self._dictionary, np.asarray(ids)[small], border)
-        fitted, _ = fit_tag_patterns(grey, corners[small], bits)
+        fitted, _ = fit_tag_patterns(grey, corners[small], self._patterns(np.asarray(ids)[small], border))
         corners = corners.copy()
         corners[small] = fitted
         return corners
+
+    def _patterns(self, ids, border: int) -> np.ndarray:
+        """The printed modules (K, n, n) of tags `ids`, each made once per detector."""
+        missing = [int(i) for i in ids if int(i) not in self._pattern_of]
+        if missing:
+            self._pattern_of.update(zip(missing, tag_pattern(self._dictionary, missing, border)))
+        return np.stack([self._pattern_of[int(i)] for i in ids])
 
     def detect(self, image, regions: Sequence[Sequence[int]] | None = None,
                tag_sizes: Sequence[float] | None = None) -> ArucoDetections:

@@ -590,8 +590,8 @@ def _undistort_point_source(lens, u, v, x, y):
 
 
 def _kernel_source(grey, corners, n_modules, settings, lens, px_passes, out, failed):
-    """Refined corners into `out` (K, 4, 2) and which tags failed into `failed` (K,), for the settings record `settings`
-    (see _KERNEL_RECORD). Passes from `px_passes` on fit the lines in the normalised
+    """Refined corners into `out` (K, 4, 2) and which tags failed into `failed` (K,), for the
+    settings record `settings` (see _KERNEL_RECORD). Passes from `px_passes` on fit the lines in the normalised
     undistorted coordinates of the polynomial lens `lens` (see _undistort_point_source) and
     map the corners back through it; without a lens, `px_passes` is at least the number of
     passes.

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FAMILIES", "NOTICE", "prepare_kernels"]
+__all__ = ["FAMILIES", "NOTICE", "load_kernels", "prepare_kernels"]
 
 #: The kernel families :func:`prepare_kernels` knows, in the order it loads them.
 FAMILIES = ("triangulation", "edges", "patterns")
@@ -51,9 +51,15 @@ def _warm_edges() -> None:
 
 def _warm_patterns() -> None:
     """Call the whole-pattern fit's kernel (capture.tag_pattern) once on a small tag."""
-    from capture.tag_pattern import warm_pattern_kernel
+    import cv2
 
-    warm_pattern_kernel()
+    from capture.tag_pattern import fit_tag_patterns, tag_pattern
+
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    img = np.full((48, 48), 255, np.uint8)
+    img[6:42, 6:42] = cv2.aruco.generateImageMarker(dictionary, 0, 36)
+    corners = np.array([[[5.5, 5.5], [41.5, 5.5], [41.5, 41.5], [5.5, 41.5]]])
+    fit_tag_patterns(img, corners, tag_pattern(dictionary, [0]))
 
 
 def _warm_triangulation() -> None:
@@ -103,6 +109,14 @@ def _helper(families: list[str]) -> subprocess.Popen | None:
         return None
 
 
+def load_kernels(families: Iterable[str]) -> None:
+    """Call the kernels of `families` once in this process (compiling any not cached), with
+    no helper processes: for a detection worker, whose kernels :func:`prepare_kernels` has
+    cached before it started."""
+    for family in families:
+        _WARM[family]()
+
+
 def prepare_kernels(families: Iterable[str] = FAMILIES, *,
                     notice: Callable[[str], None] | None = None) -> bool:
     """Load the compiled kernels of `families` in this process, compiling any not cached yet.
@@ -123,7 +137,8 @@ def prepare_kernels(families: Iterable[str] = FAMILIES, *,
     Notes
     -----
     When the first family needs compiling, the others are compiled at the same time, each by
-    a helper process of its own, which leaves it in the cache; this process then loads them. Without numba (or with the kernels already loaded here) nothing happens.
+    a helper process of its own, which leaves it in the cache; this process then loads them.
+    Without numba (or with the kernels already loaded here) nothing happens.
     """
     families = set(families)
     wanted = [f for f in FAMILIES if f in families]

@@ -47,7 +47,7 @@ from scipy.special import ndtr
 
 from capture.tag_pattern_kernels import fit_kernel
 
-__all__ = ["fit_tag_patterns", "tag_pattern", "warm_pattern_kernel", "warm_tag_kernels", "PATTERN_BELOW"]
+__all__ = ["fit_tag_patterns", "tag_pattern", "PATTERN_BELOW"]
 
 #: Pixels per module below which the detector fits the whole pattern (the edge fit's bias per
 #: coordinate: 0.10 px at 2.2 px per module, 0.02 at 3.3, 0.004 at 5; tests/capture).
@@ -61,25 +61,9 @@ def tag_pattern(dictionary, tag_ids, border_bits: int = 1) -> np.ndarray:
     """The printed modules (K, n, n) of tags `tag_ids` of `dictionary`, True = light."""
     n = dictionary.markerSize + 2 * border_bits
     out = np.zeros((len(tag_ids), n, n), bool)
-    cache = _dictionary_cache(dictionary)
     for k, i in enumerate(np.asarray(tag_ids).ravel()):
-        bits = cache.get((int(i), border_bits))
-        if bits is None:
-            bits = cv2.aruco.generateImageMarker(dictionary, int(i), n, borderBits=border_bits) > 127
-            cache[(int(i), border_bits)] = bits
-        out[k] = bits
+        out[k] = cv2.aruco.generateImageMarker(dictionary, int(i), n, borderBits=border_bits) > 127
     return out
-
-
-_CACHES: dict[int, tuple[object, dict]] = {}
-
-
-def _dictionary_cache(dictionary) -> dict:
-    entry = _CACHES.get(id(dictionary))
-    if entry is None or entry[0] is not dictionary:
-        entry = (dictionary, {})
-        _CACHES[id(dictionary)] = entry
-    return entry[1]
 
 
 def _homographies(c: np.ndarray) -> np.ndarray:
@@ -294,24 +278,3 @@ def _weighted_solve(J: np.ndarray, r: np.ndarray, w: np.ndarray, damping: float)
             out[k] = np.linalg.lstsq(N[k], g[k], rcond=None)[0]
         return out
 
-
-def _warm_image():
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
-    img = np.full((48, 48), 255, np.uint8)
-    img[6:42, 6:42] = cv2.aruco.generateImageMarker(dictionary, 0, 36)
-    return dictionary, img, np.array([[[5.5, 5.5], [41.5, 5.5], [41.5, 41.5], [5.5, 41.5]]])
-
-
-def warm_pattern_kernel() -> None:
-    """Run the pattern fit's compiled kernel once, with the types of every real call."""
-    dictionary, img, corners = _warm_image()
-    fit_tag_patterns(img, corners, tag_pattern(dictionary, [0]))
-
-
-def warm_tag_kernels() -> None:
-    """Run the compiled tag kernels once (edge fit and pattern fit) with the types of every
-    real call, so that a detection loads them before its first frame."""
-    from capture.edges import refine_tag_corners
-
-    dictionary, img, corners = _warm_image()
-    fit_tag_patterns(img, refine_tag_corners(img, corners, 4), tag_pattern(dictionary, [0]))

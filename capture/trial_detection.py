@@ -59,8 +59,8 @@ from capture.detection import (
     to_grey,
 )
 from capture.edges import DEFAULT_SETTINGS, EdgeRefineSettings
+from capture.kernels import load_kernels
 from capture.sources import FrameSource, MultiCameraSource, camera_model
-from capture.tag_pattern import warm_tag_kernels
 from capture.workers import WorkersStopped, report_progress, run_pooled
 from kinematics.files import atomic_write
 from kinematics.validation import MarkerlabError
@@ -525,10 +525,10 @@ class _ChunkTask(NamedTuple):
 
 
 def _start_worker() -> None:
-    """A detection worker's start: OpenCV on one thread and the compiled edge-fit kernel loaded
-    (rather than inside the first chunk)."""
+    """A detection worker's start: OpenCV on one thread and the compiled tag kernels (edge fit,
+    pattern fit) loaded, rather than inside the first chunk."""
     cv2.setNumThreads(1)
-    warm_tag_kernels()
+    load_kernels(("edges", "patterns"))
 
 
 def _run_chunk(task: _ChunkTask) -> CameraDetections:
