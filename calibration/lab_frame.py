@@ -95,17 +95,35 @@ def lab_frame_covariance(rig, image_points, lab_points) -> np.ndarray | None:
     return 0.5 * (cov + cov.T)
 
 
-def lab_point_covariance(points, covariance) -> np.ndarray:
-    """The lab frame's uncertainty at lab points (..., 3): covariances (..., 3, 3), square metres
-    (NaN where a point is NaN)."""
-    X = np.asarray(points, dtype=np.float64)
-    S = check_shape(covariance, "(6, 6)", "covariance")
+def _jacobian(X) -> np.ndarray:
+    """``J = [-[X]_x, I]`` (..., 3, 6) at points X (..., 3)."""
+    X = np.asarray(X, dtype=np.float64)
     J = np.zeros(X.shape + (6,))
     J[..., 0, 1], J[..., 0, 2] = X[..., 2], -X[..., 1]          # -[X]_x
     J[..., 1, 0], J[..., 1, 2] = -X[..., 2], X[..., 0]
     J[..., 2, 0], J[..., 2, 1] = X[..., 1], -X[..., 0]
     J[..., 0, 3] = J[..., 1, 4] = J[..., 2, 5] = 1.0
-    return J @ S @ np.swapaxes(J, -1, -2)
+    return J
+
+
+def lab_point_covariance(points, covariance) -> np.ndarray:
+    """The lab frame's uncertainty at lab points (..., 3): covariances (..., 3, 3), square metres
+    (NaN where a point is NaN).
+
+    ``J S J^T`` is a quadratic polynomial in the point's coordinates (J is linear in them), so
+    its coefficients are found once from `covariance` and every point costs two small matrix
+    products, not a 3 x 6 x 6 x 3 product of its own (triangulate adds it to every point)."""
+    X = np.asarray(points, dtype=np.float64)
+    S = check_shape(covariance, "(6, 6)", "covariance")
+    J0 = _jacobian(np.zeros(3))
+    Ja = _jacobian(np.eye(3)) - J0                        # dJ / dX_a, (3, 3, 6)
+    linear = Ja @ S @ J0.T                                 # (3, 3, 3): X_a (Ja S J0^T + its transpose)
+    linear = linear + np.swapaxes(linear, -1, -2)
+    quadratic = np.einsum("aik,kl,bjl->abij", Ja, S, Ja)   # X_a X_b Ja S Jb^T
+    flat = X.reshape(-1, 3)
+    pairs = (flat[:, :, None] * flat[:, None, :]).reshape(-1, 9)
+    out = J0 @ S @ J0.T + (flat @ linear.reshape(3, 9) + pairs @ quadratic.reshape(9, 9)).reshape(-1, 3, 3)
+    return out.reshape(X.shape[:-1] + (3, 3))
 
 
 def with_lab_frame_covariance(rig, covariance):
