@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from kinematics.validation import check_shape
 
-__all__ = ["lab_frame_covariance", "lab_point_covariance", "with_lab_frame_covariance",
-           "LAB_SIGMA_LIMIT"]
+__all__ = ["board_residuals", "lab_frame_covariance", "lab_point_covariance",
+           "with_lab_frame_covariance", "LAB_SIGMA_LIMIT"]
 
 #: A camera's corners further from the fit than this many times its RMS residual are left out
 #: (gross errors only: floor corners seen at a slant have heavy-tailed errors, whose tails the
@@ -63,9 +63,7 @@ def lab_frame_covariance(rig, image_points, lab_points) -> np.ndarray | None:
     users = [c for c in range(len(rig)) if seen[c].any()]
 
     def residuals(x):
-        R = Rotation.from_rotvec(x[:3]).as_matrix()
-        p = pts @ R.T + x[3:]
-        return np.concatenate([(rig[c].project(p[seen[c]]) - img[c, seen[c]]).ravel() for c in users])
+        return board_residuals(rig, img, pts, x, seen, users)
 
     r = residuals(np.zeros(6))
     J = np.empty((r.size, 6))
@@ -93,6 +91,16 @@ def lab_frame_covariance(rig, image_points, lab_points) -> np.ndarray | None:
         return None
     cov = np.linalg.inv(N)
     return 0.5 * (cov + cov.T)
+
+
+def board_residuals(rig, image_points, points, x, seen, cameras) -> np.ndarray:
+    """Reprojection residuals (pixels, flat) of board `points` (P, 3) moved by the pose
+    ``x = (rotation vector, translation)``, in each of `cameras` (rig positions) at its `seen`
+    (C, P) corners of `image_points` (C, P, 2); a point the camera cannot project counts 1000 px."""
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    p = points @ R.T + x[3:]
+    return np.concatenate([np.nan_to_num(rig[c].project(p[seen[c]]) - image_points[c, seen[c]],
+                                         nan=1e3).ravel() for c in cameras])
 
 
 def _jacobian(X) -> np.ndarray:

@@ -42,7 +42,7 @@ from calibration.bundle import (
     triangulate_linear,
 )
 from calibration.camera import Camera
-from calibration.lab_frame import lab_frame_covariance, with_lab_frame_covariance
+from calibration.lab_frame import board_residuals, lab_frame_covariance, with_lab_frame_covariance
 from calibration.report import CalibrationReport
 from calibration.rig import CameraRig
 from calibration.view_tests import view_offsets
@@ -894,10 +894,7 @@ def lab_frame_from_detections(rig: CameraRig, image_points, object_points) -> Ca
     users = [int(c) for c in np.flatnonzero(counts >= 1)]
 
     def residual(x):
-        R = Rotation.from_rotvec(x[:3]).as_matrix()
-        p = obj @ R.T + x[3:]
-        return np.concatenate([np.nan_to_num(rig[c].project(p[seen[c]]) - img[c, seen[c]],
-                                             nan=1e3).ravel() for c in users])
+        return board_residuals(rig, img, obj, x, seen, users)
 
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0, x_scale="jac")
     T_frame_board = np.eye(4)
